@@ -1,0 +1,44 @@
+"""Small helpers shared by the subcommands: messages, progress, option types."""
+from __future__ import annotations
+
+import sys
+from typing import Iterable, Iterator, TypeVar
+
+import click
+
+T = TypeVar("T")
+
+
+def is_quiet(ctx: click.Context | None = None) -> bool:
+    """True under ``vbm --quiet``."""
+    ctx = ctx or click.get_current_context(silent=True)
+    return bool(ctx and ctx.find_root().obj and ctx.find_root().obj.get("quiet"))
+
+
+def is_verbose(ctx: click.Context | None = None) -> bool:
+    """True under ``vbm --verbose``."""
+    ctx = ctx or click.get_current_context(silent=True)
+    return bool(ctx and ctx.find_root().obj and ctx.find_root().obj.get("verbose"))
+
+
+def info(message: str) -> None:
+    """An informational line on stderr, unless --quiet."""
+    if not is_quiet():
+        click.echo(message, err=True)
+
+
+def warn(message: str) -> None:
+    """A warning line on stderr (shown even with --quiet)."""
+    click.echo(f"vbm: warning: {message}", err=True)
+
+
+def progress(iterable: Iterable[T], total: int | None = None, desc: str = "",
+             unit: str = "frame") -> Iterator[T]:
+    """A tqdm progress bar on a terminal; plain iteration under --quiet or when not a TTY.
+
+    The returned iterator has ``set_postfix_str`` when it is a bar, so callers can show state.
+    """
+    if is_quiet() or not sys.stderr.isatty():
+        return iter(iterable)
+    from tqdm import tqdm
+    return tqdm(iterable, total=total, desc=desc, unit=unit, dynamic_ncols=True, leave=False)

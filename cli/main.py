@@ -1,0 +1,95 @@
+"""The ``vbm`` command group. Subcommands live one per module in ``cli/`` and load lazily,
+so ``vbm --help`` is fast and a broken optional part cannot break the others."""
+from __future__ import annotations
+
+import importlib
+import sys
+
+import click
+
+from vbm import __version__
+from vbm.errors import VbmError
+
+# name -> (module, one-line help shown by `vbm --help`)
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("cli.simulate", "Render a synthetic underwater dataset with exact ground truth."),
+    "calibrate": ("cli.calibrate", "Calibrate a camera or stereo rig from board images, in air or under water."),
+    "track": ("cli.track", "Track a dive video: camera path, 3D map, COLMAP export."),
+    "markers": ("cli.markers", "Fiducial-marker camera poses (ground truth) from a video."),
+    "evaluate": ("cli.evaluate", "Align a trajectory to ground truth (Sim(3)) and report APE, RPE, drift, map error."),
+    "demo": ("cli.demo", "Run the whole chain on sample_data/ and print the results."),
+    "batch": ("cli.batch", "Run a campaign of many dives, locally or on a Dask cluster."),
+}
+
+
+class LazyGroup(click.Group):
+    """A group whose subcommands are imported only when used."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(SUBCOMMANDS)
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name not in SUBCOMMANDS:
+            return None
+        module_name, short = SUBCOMMANDS[name]
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name != module_name:
+                raise
+            return _missing_command(name, short)
+        return module.command
+
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        rows = [(name, short) for name, (_, short) in SUBCOMMANDS.items()]
+        with formatter.section("Commands"):
+            formatter.write_dl(rows)
+
+
+def _missing_command(name: str, short: str) -> click.Command:
+    @click.command(name=name, help=f"{short} (not yet available in this version)",
+                   context_settings={"ignore_unknown_options": True, "allow_extra_args": True})
+    def stub() -> None:
+        raise VbmError(f"'vbm {name}' is not available in vbm {__version__} yet")
+    return stub
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]},
+             epilog="Example: vbm demo   |   vbm track dive.mp4 --camera camera.yaml -o run/")
+@click.version_option(__version__, "--version", prog_name="vbm")
+@click.option("-q", "--quiet", is_flag=True, help="No progress bars or info lines (errors still print).")
+@click.option("-v", "--verbose", is_flag=True, help="Print more detail (per-stage timings, warnings).")
+@click.pass_context
+def vbm(ctx: click.Context, quiet: bool, verbose: bool) -> None:
+    """vbm — underwater vision-based mapping.
+
+    Calibrate a camera in its housing, track a dive video into a camera path and a 3D map
+    of the seabed, and measure the accuracy against fiducial-marker ground truth.
+    Units are metres and radians in every file; poses are camera-to-world.
+    """
+    ctx.ensure_object(dict)
+    ctx.obj["quiet"] = quiet
+    ctx.obj["verbose"] = verbose and not quiet
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``vbm`` console script: user errors become one line and exit 2."""
+    try:
+        rv = vbm.main(args=argv, prog_name="vbm", standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("vbm: interrupted", err=True)
+        return 130
+    except click.ClickException as err:
+        err.show()
+        return err.exit_code
+    except VbmError as err:
+        click.echo(f"vbm: error: {err}", err=True)
+        return 2
+    except KeyboardInterrupt:
+        click.echo("vbm: interrupted", err=True)
+        return 130
+    return rv if isinstance(rv, int) else 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
