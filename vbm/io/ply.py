@@ -1,0 +1,203 @@
+"""Binary PLY point clouds with colours and per-point attributes (map.ply), and mesh reading.
+
+Layout written: ``x y z`` as ``double`` (float64, so a map reads back bit-identical; pass
+``xyz_dtype=np.float32`` for ``float``), ``red green blue`` as ``uchar``, then one scalar
+property per attribute in the array's own type (float64 → double, float32 → float, integers →
+int, bool → uchar). The file is written by numpy in one ``tofile`` of a structured array —
+Open3D's writer refuses empty clouds, and an empty map is a valid result — and reads in
+Open3D, MeshLab, CloudCompare and COLMAP.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from vbm.errors import InputError
+from vbm.io.atomic import atomic_write
+
+# PLY scalar type names <-> numpy (little-endian chosen at write time)
+_PLY_TO_NP = {
+    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
+    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
+    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+}
+_NP_TO_PLY = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
+              "f4": "float", "f8": "double"}
+_RESERVED = {"x", "y", "z", "red", "green", "blue"}
+
+
+def _attr_dtype(name: str, a: np.ndarray) -> np.dtype:
+    if a.dtype == bool:
+        return np.dtype("u1")
+    if np.issubdtype(a.dtype, np.integer):
+        if a.dtype.itemsize <= 4:
+            return np.dtype(a.dtype.str[1:])
+        lo, hi = (int(a.min()), int(a.max())) if a.size else (0, 0)
+        if lo < -2**31 or hi >= 2**31:
+            raise ValueError(f"attribute '{name}' has values outside int32, which PLY cannot store")
+        return np.dtype("i4")
+    if a.dtype == np.float32:
+        return np.dtype("f4")
+    if np.issubdtype(a.dtype, np.floating):
+        return np.dtype("f8")
+    raise ValueError(f"attribute '{name}' has dtype {a.dtype}; PLY stores numbers only")
+
+
+def write_point_cloud(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None = None,
+                      attributes: Mapping[str, np.ndarray] | None = None,
+                      xyz_dtype: Any = np.float64, comment: str | None = None) -> Path:
+    """Write points [N,3], optional uint8 colours [N,3] and per-point scalar attributes as binary PLY, atomically."""
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"xyz must be [N,3], got shape {xyz.shape}")
+    n = len(xyz)
+    fields: list[tuple[str, np.dtype]] = [(c, np.dtype(xyz_dtype).newbyteorder("<")) for c in "xyz"]
+    if fields[0][1].kind != "f":
+        raise ValueError(f"xyz_dtype must be float32 or float64, got {xyz_dtype}")
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != (n, 3):
+            raise ValueError(f"rgb must be [N,3] = [{n},3], got {rgb.shape}")
+        if rgb.dtype != np.uint8:
+            if np.issubdtype(rgb.dtype, np.floating):
+                raise ValueError("rgb must be uint8 (0-255); convert float colours with (c * 255).round()")
+            if rgb.size and (rgb.min() < 0 or rgb.max() > 255):
+                raise ValueError("rgb values must be in 0..255")
+        fields += [(c, np.dtype("u1")) for c in ("red", "green", "blue")]
+    attrs: dict[str, np.ndarray] = {}
+    for name, values in (attributes or {}).items():
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", name) or name in _RESERVED:
+            raise ValueError(f"attribute name {name!r} is not a free PLY property name")
+        a = np.asarray(values)
+        if a.shape not in ((n,), (n, 1)):
+            raise ValueError(f"attribute '{name}' must have shape [{n}], got {a.shape}")
+        attrs[name] = a.reshape(n)
+        fields.append((name, _attr_dtype(name, attrs[name]).newbyteorder("<")))
+    rec = np.empty(n, dtype=np.dtype(fields))
+    for i, c in enumerate("xyz"):
+        rec[c] = xyz[:, i]
+    if rgb is not None:
+        for i, c in enumerate(("red", "green", "blue")):
+            rec[c] = rgb[:, i]
+    for name, a in attrs.items():
+        rec[name] = a
+    header = ["ply", "format binary_little_endian 1.0"]
+    if comment:
+        header += [f"comment {line}" for line in comment.splitlines()]
+    header.append(f"element vertex {n}")
+    header += [f"property {_NP_TO_PLY[dt.str[1:]]} {name}" for name, dt in fields]
+    header.append("end_header")
+    with atomic_write(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(rec.tobytes())
+    return Path(path)
+
+
+def _parse_header(path: Path, f) -> tuple[str, list[tuple[str, int, list[tuple[str, str]] | None]]]:
+    """(format, [(element name, count, [(property, type)] or None if it has list properties)])."""
+    magic = f.readline()
+    if magic.strip() != b"ply":
+        raise InputError("not a PLY file (first line is not 'ply')", path=path)
+    fmt = None
+    elements: list[list[Any]] = []
+    while True:
+        line = f.readline()
+        if not line:
+            raise InputError("PLY header has no 'end_header'", path=path)
+        words = line.decode("ascii", errors="replace").split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "end_header":
+            break
+        if words[0] == "format":
+            fmt = words[1] if len(words) > 1 else ""
+        elif words[0] == "element" and len(words) == 3:
+            try:
+                elements.append([words[1], int(words[2]), []])
+            except ValueError:
+                raise InputError(f"bad PLY element line {line.strip()!r}", path=path) from None
+        elif words[0] == "property" and elements:
+            if len(words) >= 2 and words[1] == "list":
+                elements[-1][2] = None
+            elif len(words) == 3 and elements[-1][2] is not None:
+                if words[1] not in _PLY_TO_NP:
+                    raise InputError(f"unknown PLY property type '{words[1]}'", path=path)
+                elements[-1][2].append((words[2], words[1]))
+        else:
+            raise InputError(f"bad PLY header line {line.strip()!r}", path=path)
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"unknown PLY format {fmt!r}", path=path)
+    return fmt, [tuple(e) for e in elements]
+
+
+def read_point_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
+    """(xyz[N,3] float64, rgb[N,3] uint8 or None, {attribute: array[N]}) from a PLY file's vertex element.
+
+    Reads ascii and binary PLY whose vertex element comes first (every common writer's
+    layout). Float colours in [0, 1] are scaled to uint8; normals come back as attributes
+    ``nx``, ``ny``, ``nz``.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found" if not path.exists() else "expected a PLY file, found a folder",
+                         path=path)
+    with open(path, "rb") as f:
+        fmt, elements = _parse_header(path, f)
+        if not elements or elements[0][0] != "vertex":
+            raise InputError("PLY file has no 'vertex' element first", path=path)
+        _, n, props = elements[0]
+        if props is None:
+            raise InputError("PLY vertex element has list properties, which vbm does not read", path=path)
+        names = [p for p, _ in props]
+        for c in "xyz":
+            if c not in names:
+                raise InputError("PLY vertex element has no coordinate", path=path, field=c)
+        order = ">" if fmt == "binary_big_endian" else "<"
+        dt = np.dtype([(p, order + _PLY_TO_NP[t]) for p, t in props])
+        if fmt == "ascii":
+            rows = [f.readline().decode("ascii", errors="replace") for _ in range(n)]
+            try:
+                table = np.loadtxt(rows, ndmin=2) if n else np.zeros((0, len(props)))
+            except ValueError as err:
+                raise InputError(f"bad ascii PLY vertex data ({err})", path=path) from None
+            if table.shape != (n, len(props)):
+                raise InputError(f"expected {n} vertex rows of {len(props)} numbers", path=path)
+            rec = np.empty(n, dtype=dt)
+            for i, p in enumerate(names):
+                rec[p] = table[:, i]
+        else:
+            data = f.read(n * dt.itemsize)
+            if len(data) < n * dt.itemsize:
+                raise InputError(f"PLY file is truncated: header says {n} vertices, "
+                                 f"data holds {len(data) // max(dt.itemsize, 1)}", path=path)
+            rec = np.frombuffer(data, dtype=dt, count=n)
+    xyz = np.column_stack([rec[c].astype(np.float64) for c in "xyz"]) if n else np.zeros((0, 3))
+    rgb = None
+    colour_names = [c for c in ("red", "green", "blue") if c in names]
+    if len(colour_names) == 3:
+        cols = np.column_stack([rec[c] for c in colour_names]) if n else np.zeros((0, 3))
+        if np.issubdtype(cols.dtype, np.floating):
+            cols = np.round(np.clip(cols, 0.0, 1.0) * 255.0)
+        rgb = np.clip(cols, 0, 255).astype(np.uint8).reshape(n, 3)
+    attributes = {p: rec[p].astype(rec[p].dtype.newbyteorder("=")).copy()
+                  for p in names if p not in _RESERVED}
+    return xyz, rgb, attributes
+
+
+def read_triangle_mesh(path: str | Path):
+    """An ``open3d.geometry.TriangleMesh`` from a PLY/OBJ/STL/OFF/GLB file; InputError when empty or unreadable."""
+    import open3d as o3d
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("file not found" if not path.exists() else "expected a mesh file, found a folder",
+                         path=path)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(str(path))
+    if len(mesh.vertices) == 0:
+        raise InputError("no mesh could be read (unsupported format or no vertices)", path=path)
+    return mesh
