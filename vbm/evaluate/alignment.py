@@ -1,0 +1,111 @@
+"""Aligning an estimated trajectory to ground truth: Sim(3), SE(3), scale only, or none.
+
+The fit is evo's Umeyama (``vbm.geometry.umeyama.umeyama_alignment``) on matched positions,
+estimate -> ground truth, over all matched poses, the first N, or a time window (the seed
+paper fits its seven parameters on ~150 of ~1000 frames); it is then applied to every pose
+the way evo's ``PosePath3D.align`` does: positions p -> s R p + t, orientations R_i -> R R_i.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from vbm.errors import ConfigError, DataError
+from vbm.geometry.umeyama import umeyama_alignment
+
+METHODS = ("sim3", "se3", "scale", "none")
+
+
+@dataclass
+class Alignment:
+    """dst ≈ scale · R · src + t, and which matched pairs the fit used."""
+
+    method: str
+    R: np.ndarray            # 3×3
+    t: np.ndarray            # 3, metres (ground-truth frame)
+    scale: float
+    used: np.ndarray         # indices into the matched pairs that the fit used
+    selection: str = "all"   # how ``used`` was chosen, for the report
+
+    def matrix(self) -> np.ndarray:
+        """The 4×4 Sim(3) matrix [[s R, t], [0, 1]]."""
+        T = np.eye(4)
+        T[:3, :3] = self.scale * self.R
+        T[:3, 3] = self.t
+        return T
+
+    def apply_points(self, points: np.ndarray) -> np.ndarray:
+        """Map points [N,3] (e.g. map.ply) from the estimate's frame into the ground truth's."""
+        P = np.asarray(points, dtype=float)
+        return self.scale * (P @ self.R.T) + self.t
+
+    def apply_rotations(self, rotations: np.ndarray) -> np.ndarray:
+        """Orientations [N,3,3] of camera-to-world poses after alignment: R · R_i."""
+        return np.einsum("ij,njk->nik", self.R, rotations)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready fields for alignment.json."""
+        return {"method": self.method, "R": self.R.tolist(), "t": self.t.tolist(),
+                "scale": float(self.scale), "matrix": self.matrix().tolist(),
+                "poses_used": int(len(self.used)), "selection": self.selection}
+
+
+def select_fit_pairs(n_pairs: int, est_times: np.ndarray, frames: int | None = None,
+                     time_window: tuple[float, float] | None = None) -> tuple[np.ndarray, str]:
+    """Indices of the matched pairs to fit on: all, the first ``frames``, or those in ``time_window``.
+
+    The window is in the estimate's time (s, after ``t_offset``), i.e. the dive video's clock.
+    """
+    if frames is not None and time_window is not None:
+        raise ConfigError("give either align_frames or align_time, not both", field="align_frames")
+    if frames is not None:
+        if int(frames) < 1:
+            raise ConfigError(f"align_frames must be a positive number of poses, got {frames}",
+                              field="align_frames")
+        n = min(int(frames), n_pairs)
+        return np.arange(n), f"first {n} matched poses"
+    if time_window is not None:
+        t0, t1 = map(float, time_window)
+        if not t1 > t0:
+            raise ConfigError(f"align_time must be T0:T1 with T1 > T0 (seconds), got {t0:g}:{t1:g}",
+                              field="align_time")
+        times = np.asarray(est_times, dtype=float)
+        idx = np.flatnonzero((times >= t0) & (times <= t1))
+        if len(idx) == 0:
+            raise DataError(f"no matched poses in the alignment window {t0:g}..{t1:g} s "
+                            f"(matched poses span {times.min():.6g}..{times.max():.6g} s)",
+                            field="align_time")
+        return idx, f"{len(idx)} matched poses in {t0:g}..{t1:g} s"
+    return np.arange(n_pairs), f"all {n_pairs} matched poses"
+
+
+def fit_alignment(est_positions: np.ndarray, gt_positions: np.ndarray, method: str = "sim3",
+                  used: np.ndarray | None = None, selection: str = "all") -> Alignment:
+    """Fit the alignment taking matched estimate positions [N,3] onto ground-truth ones [N,3].
+
+    ``scale`` corrects only the scale (evo's ``correct_only_scale``: c from the Sim(3) fit,
+    no rotation or translation). Raises DataError on < 3 pairs or all-equal / collinear
+    positions, where the rotation (and scale) are not determined.
+    """
+    if method not in METHODS:
+        raise ConfigError(f"unknown alignment '{method}'; expected one of {', '.join(METHODS)}",
+                          field="align")
+    est = np.asarray(est_positions, dtype=float)
+    gt = np.asarray(gt_positions, dtype=float)
+    used = np.arange(len(est)) if used is None else np.asarray(used, dtype=np.int64)
+    if method == "none":
+        return Alignment("none", np.eye(3), np.zeros(3), 1.0, used, selection)
+    src, dst = est[used], gt[used]
+    if len(src) < 3:
+        raise DataError(f"{method} alignment needs at least 3 matched poses, got {len(src)} "
+                        f"({selection})", field="align")
+    try:
+        R, t, c = umeyama_alignment(src, dst, with_scale=method in ("sim3", "scale"))
+    except DataError as err:
+        raise DataError(f"{method} alignment on {selection}: {err} — the rotation is not "
+                        f"determined; use --align none or more/other poses", field="align") from None
+    if method == "scale":
+        return Alignment("scale", np.eye(3), np.zeros(3), float(c), used, selection)
+    return Alignment(method, R, t, float(c), used, selection)

@@ -1,0 +1,193 @@
+"""Absolute and relative pose errors, with exactly evo's definitions, vectorised.
+
+APE (Kümmerle et al. 2009, as ``evo.core.metrics.APE``): translation error e_i = p_est,i - p_gt,i
+(signed per axis, and its norm, the "radius"); rotation error = angle of R_est,iᵀ R_gt,i.
+RPE (Sturm et al. 2012, as ``evo.core.metrics.RPE``): E = (Q_i⁻¹ Q_j)⁻¹ (P_i⁻¹ P_j) for pose pairs
+(i, j) j - i = delta frames; and over path-length windows (Zhang & Scaramuzza 2018,
+rpg_trajectory_evaluation): pairs whose ground-truth path length between them is d, giving
+translation drift in % of d and rotation drift in deg/m.
+Statistics follow evo's ``PE.get_statistic``: rmse = sqrt(mean e²), std = population std.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vbm.errors import DataError
+
+STAT_NAMES = ("max", "min", "mean", "rmse", "std", "median", "n")
+
+
+def statistics(e: np.ndarray) -> dict[str, float]:
+    """max, min, mean, rmse, std, median and n of an error array (evo's formulas); NaN when empty."""
+    e = np.asarray(e, dtype=float).ravel()
+    if len(e) == 0:
+        return {k: (0 if k == "n" else float("nan")) for k in STAT_NAMES}
+    return {"max": float(np.max(e)), "min": float(np.min(e)), "mean": float(np.mean(e)),
+            "rmse": float(np.sqrt(np.mean(e * e))), "std": float(np.std(e)),
+            "median": float(np.median(e)), "n": int(len(e))}
+
+
+def rotation_angles(R: np.ndarray) -> np.ndarray:
+    """Angles (rad, in [0, π]) of rotation matrices [N,3,3], accurate near 0 and π.
+
+    atan2(|vee(R - Rᵀ)|/2, (tr R - 1)/2): the same angle as scipy's rotvec norm used by evo,
+    without arccos' loss of precision at small angles.
+    """
+    R = np.asarray(R, dtype=float)
+    cos = (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0) * 0.5
+    sx = R[..., 2, 1] - R[..., 1, 2]
+    sy = R[..., 0, 2] - R[..., 2, 0]
+    sz = R[..., 1, 0] - R[..., 0, 1]
+    sin = 0.5 * np.sqrt(sx * sx + sy * sy + sz * sz)
+    return np.arctan2(sin, cos)
+
+
+def _rel_angle(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    """Angle of Raᵀ Rb per pair, from rotations [N,3,3] (without forming big 4×4 stacks)."""
+    return rotation_angles(np.einsum("nji,njk->nik", Ra, Rb))
+
+
+@dataclass
+class APEResult:
+    """Per-pose absolute errors after alignment: signed xyz (m), radius (m), rotation (deg)."""
+
+    signed: np.ndarray      # [N,3] p_est - p_gt, metres
+    radius: np.ndarray      # [N] norm of signed
+    rotation_deg: np.ndarray  # [N]
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """Rows x, y, z, radius (m) and rotation_deg (deg) of statistics, DESIGN.md's summary.csv."""
+        rows = {ax: statistics(self.signed[:, k]) for k, ax in enumerate("xyz")}
+        rows["radius"] = statistics(self.radius)
+        rows["rotation_deg"] = statistics(self.rotation_deg)
+        return rows
+
+
+def ape(gt_positions: np.ndarray, gt_rotations: np.ndarray,
+        est_positions: np.ndarray, est_rotations: np.ndarray) -> APEResult:
+    """APE of aligned, matched poses: translation as evo's ``translation_part``, angle as ``rotation_angle_deg``."""
+    signed = np.asarray(est_positions, float) - np.asarray(gt_positions, float)
+    radius = np.sqrt(np.einsum("ij,ij->i", signed, signed))
+    rot = np.degrees(_rel_angle(np.asarray(est_rotations, float), np.asarray(gt_rotations, float)))
+    return APEResult(signed, radius, rot)
+
+
+@dataclass
+class RPEResult:
+    """Relative errors of pose pairs (i, j): translation (m, and % of the window), rotation (deg, deg/m)."""
+
+    kind: str               # "frames" (evo: j - i = delta) or "path" (rpg: path length = delta m)
+    delta: float            # frames or metres
+    i: np.ndarray
+    j: np.ndarray
+    trans_m: np.ndarray
+    rot_deg: np.ndarray
+    path_m: np.ndarray      # ground-truth path length between i and j
+    label: str = ""
+
+    @property
+    def trans_pct(self) -> np.ndarray:
+        """Translation error in % of the ground-truth path length of each pair (rpg's 'trans. %')."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.path_m > 0, 100.0 * self.trans_m / self.path_m, np.nan)
+
+    @property
+    def rot_deg_per_m(self) -> np.ndarray:
+        """Rotation error per metre of ground-truth path (deg/m)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.path_m > 0, self.rot_deg / self.path_m, np.nan)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """Statistics of each quantity (NaN entries, e.g. zero-length pairs, are left out of % and deg/m)."""
+        out = {"trans_m": statistics(self.trans_m), "rot_deg": statistics(self.rot_deg)}
+        tp, rp = self.trans_pct, self.rot_deg_per_m
+        out["trans_pct"] = statistics(tp[np.isfinite(tp)])
+        out["rot_deg_per_m"] = statistics(rp[np.isfinite(rp)])
+        return out
+
+
+def path_lengths(positions: np.ndarray) -> np.ndarray:
+    """Accumulated path length [N] from the first position (evo's ``accumulated_distances``)."""
+    P = np.asarray(positions, dtype=float)
+    steps = np.sqrt(np.sum(np.diff(P, axis=0) ** 2, axis=1))
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def _relative_errors(gt_p, gt_R, est_p, est_R, i, j) -> tuple[np.ndarray, np.ndarray]:
+    """Translation norm and angle (deg) of E = (Q_i⁻¹ Q_j)⁻¹ (P_i⁻¹ P_j), as evo's ``rpe_base``."""
+    # Q_rel = (Rq_iᵀ Rq_j, Rq_iᵀ (tq_j - tq_i)); the same for P; E = (RQᵀ RP, RQᵀ (tP - tQ))
+    RQ = np.einsum("nji,njk->nik", gt_R[i], gt_R[j])
+    tQ = np.einsum("nji,nj->ni", gt_R[i], gt_p[j] - gt_p[i])
+    RP = np.einsum("nji,njk->nik", est_R[i], est_R[j])
+    tP = np.einsum("nji,nj->ni", est_R[i], est_p[j] - est_p[i])
+    tE = np.einsum("nji,nj->ni", RQ, tP - tQ)
+    trans = np.sqrt(np.einsum("ij,ij->i", tE, tE))
+    rot = np.degrees(_rel_angle(RQ, RP))
+    return trans, rot
+
+
+def rpe_frames(gt_positions: np.ndarray, gt_rotations: np.ndarray, est_positions: np.ndarray,
+               est_rotations: np.ndarray, delta: int = 1, all_pairs: bool = False) -> RPEResult:
+    """evo's RPE with delta in frames: pairs (0, d), (d, 2d), ... or, with ``all_pairs``, (i, i + d)."""
+    n = len(gt_positions)
+    delta = int(delta)
+    if delta < 1:
+        raise DataError(f"RPE delta must be at least 1 frame, got {delta}", field="rpe_delta")
+    if all_pairs:
+        i = np.arange(0, max(n - delta, 0))
+    else:
+        ids = np.arange(0, n, delta)
+        i = ids[:-1]
+    j = i + delta
+    if len(i) == 0:
+        raise DataError(f"RPE with delta {delta} frames needs more than {delta} matched poses, got {n}",
+                        field="rpe_delta")
+    gp, gR = np.asarray(gt_positions, float), np.asarray(gt_rotations, float)
+    trans, rot = _relative_errors(gp, gR, np.asarray(est_positions, float),
+                                  np.asarray(est_rotations, float), i, j)
+    acc = path_lengths(gp)
+    return RPEResult("frames", float(delta), i, j, trans, rot, acc[j] - acc[i],
+                     label=f"delta {delta} frame{'s' if delta != 1 else ''}")
+
+
+def pairs_at_path_length(accum: np.ndarray, dist: float, max_dist_diff: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """For every start i, the first j ≥ i whose path length from i is nearest to ``dist``
+    and within ``max_dist_diff`` (rpg_trajectory_evaluation's ``compute_comparison_indices_length``)."""
+    acc = np.asarray(accum, dtype=float)
+    n = len(acc)
+    target = acc + dist
+    k = np.searchsorted(acc, target, side="left")          # first index with acc >= target
+    hi = np.minimum(k, n - 1)
+    # the last value below the target, taken at its first occurrence (rpg keeps the earliest of ties)
+    lo_val = acc[np.maximum(k - 1, 0)]
+    lo = np.searchsorted(acc, lo_val, side="left")
+    lo = np.maximum(lo, np.arange(n))
+    err_hi = np.where(k < n, np.abs(acc[hi] - target), np.inf)
+    err_lo = np.where(k > 0, np.abs(acc[lo] - target), np.inf)
+    use_lo = err_lo <= err_hi  # ties go to the earlier index, as rpg's strict "<" scan does
+    j = np.where(use_lo, lo, hi)
+    err = np.where(use_lo, err_lo, err_hi)
+    i = np.arange(n)
+    ok = (err < max_dist_diff) & (j >= i)
+    return i[ok], j[ok]
+
+
+def rpe_path(gt_positions: np.ndarray, gt_rotations: np.ndarray, est_positions: np.ndarray,
+             est_rotations: np.ndarray, dist: float, rel_tol: float = 0.1) -> RPEResult:
+    """Relative error over ground-truth path-length windows of ``dist`` metres (rpg style).
+
+    Every matched pose starts a window; its end is the pose whose ground-truth path length
+    from the start is nearest to ``dist``, within ``rel_tol · dist``.
+    """
+    if not dist > 0:
+        raise DataError(f"RPE path window must be positive, got {dist} m", field="rpe_windows")
+    gp, gR = np.asarray(gt_positions, float), np.asarray(gt_rotations, float)
+    acc = path_lengths(gp)
+    i, j = pairs_at_path_length(acc, dist, rel_tol * dist)
+    trans, rot = _relative_errors(gp, gR, np.asarray(est_positions, float),
+                                  np.asarray(est_rotations, float), i, j)
+    return RPEResult("path", float(dist), i, j, trans, rot, acc[j] - acc[i],
+                     label=f"window {dist:.4g} m")
