@@ -11,6 +11,7 @@ import numpy as np
 
 from vbm.camera.base import CameraModel, CentralCamera
 from vbm.camera.fisheye import FisheyeCamera
+from vbm.camera.flatport import GLASS_INDEX, WATER_INDEX, FlatPortCamera, FlatPortHousing
 from vbm.camera.opencv import OpenCVCamera, RationalCamera
 from vbm.camera.pinhole import PinholeCamera
 from vbm.camera.rig import StereoRig
@@ -21,15 +22,9 @@ CAMERA_MODELS: dict[str, type[CameraModel]] = {
     "opencv": OpenCVCamera,
     "rational": RationalCamera,
     "fisheye": FisheyeCamera,
+    "flatport": FlatPortCamera,
 }
 CENTRAL_MODELS = ("pinhole", "opencv", "rational", "fisheye")
-
-try:  # the flat-port model lands after the central ones
-    from vbm.camera.flatport import (GLASS_INDEX, WATER_INDEX, FlatPortCamera,  # noqa: F401
-                                     FlatPortHousing)
-    CAMERA_MODELS["flatport"] = FlatPortCamera
-except ImportError:  # pragma: no cover
-    pass
 
 
 def camera_from_dict(d: dict[str, Any], field_prefix: str | None = None) -> CameraModel:
@@ -70,5 +65,6 @@ def camera_from_opencv(K: np.ndarray, dist: np.ndarray | None, width: int, heigh
 
 
 __all__ = ["CAMERA_MODELS", "CENTRAL_MODELS", "CameraModel", "CentralCamera", "PinholeCamera",
-           "OpenCVCamera", "RationalCamera", "FisheyeCamera", "StereoRig", "camera_from_dict",
+           "OpenCVCamera", "RationalCamera", "FisheyeCamera", "FlatPortCamera", "FlatPortHousing",
+           "WATER_INDEX", "GLASS_INDEX", "StereoRig", "camera_from_dict",
            "camera_from_opencv"]
