@@ -1,0 +1,58 @@
+# Defaults of `vbm calibrate` (vbm/calibrate/). Units: metres, pixels, radians unless named.
+
+detection:
+  # "auto": findChessboardCornersSB first (sub-pixel accurate on its own), then the classic
+  # findChessboardCorners + cornerSubPix if SB finds nothing. "classic" reproduces OpenCV's
+  # calibration sample exactly; "sb" never falls back.
+  detector: auto
+  sb_flags: [NORMALIZE_IMAGE, EXHAUSTIVE, ACCURACY]    # cv2.CALIB_CB_* names for findChessboardCornersSB
+  classic_flags: [ADAPTIVE_THRESH, NORMALIZE_IMAGE, FAST_CHECK]   # as OpenCV's calibration sample
+  subpix_window: 11          # cornerSubPix winSize (half-width; the search window is 2·11+1 px), as OpenCV's sample
+  subpix_iterations: 30      # cornerSubPix TermCriteria COUNT (OpenCV sample: 30)
+  subpix_epsilon: 0.0001     # cornerSubPix TermCriteria EPS (OpenCV sample: 1e-4 px)
+  charuco_min_corners: 6     # fewer ChArUco corners than this in a view: treated as "not found"
+  charuco_dictionary: DICT_4X4_50   # default ArUco dictionary of ChArUco boards (the simulator's)
+  charuco_marker_ratio: 0.75 # marker side / square side when --marker is not given
+
+video:
+  candidate_frames: 150      # at most this many evenly spaced frames of a video are searched for the board
+  max_frames: 30             # at most this many of them are used for the fit
+  min_sharpness_ratio: 0.5   # drop frames whose board-region variance of Laplacian < ratio × median
+  coverage_grid: [4, 3]      # board centre binned on this grid (cols, rows) for the spread score
+  # Feature weights of the greedy farthest-point choice: board centre x, y (image fractions),
+  # log of board area (distance proxy) and the two board tilt angles (rad).
+  weights: {x: 1.0, y: 1.0, log_area: 0.7, tilt_x: 1.0, tilt_y: 1.0}
+
+fit:
+  criteria_iterations: 100   # calibrateCamera TermCriteria COUNT (OpenCV default 30; more is cheap here)
+  criteria_epsilon: 1.0e-12  # calibrateCamera TermCriteria EPS (change of the parameter vector)
+
+flatport:
+  lens_model: opencv         # central lens inside the housing: pinhole | opencv
+  initial_distances: [0.005, 0.02, 0.05]   # m, lens centre -> inner glass; the best start is kept
+  glass_thickness: 0.005     # m, default glass/acrylic thickness when --glass-thickness is not given
+  water: sea                 # default water preset (vbm/camera/flatport.py WATER_INDEX)
+  glass: acrylic             # default port material preset (GLASS_INDEX)
+  n_air: 1.0                 # inside the housing
+  max_nfev: 200              # least-squares function evaluations (each is one Jacobian-free projection pass)
+  ftol: 1.0e-10              # relative cost change to stop
+  xtol: 1.0e-10
+  loss: linear               # scipy least_squares loss; soft_l1 is more robust to a few bad corners
+  max_distance: 0.5          # m, distances beyond this are clipped (a flat port farther than this is a tank wall)
+
+model_choice:
+  candidates: [pinhole, opencv, rational, fisheye]   # --model auto tries these (flatport added when under water)
+  folds: 5                   # leave-images-out folds (leave-one-out if there are fewer images)
+  # A more complex model must lower the held-out RMS by this fraction to beat a simpler one.
+  min_improvement: 0.03
+  complexity: [pinhole, fisheye, opencv, rational, flatport]   # simplest first
+
+stereo:
+  max_pair_rms_px: 5.0       # pairs with a per-view stereo RMS above this are reported as suspect
+
+report:
+  min_images: 10             # fewer views than this: warning "too few images"
+  coverage_grid: [8, 6]      # image cells (cols, rows) for the coverage heat map and score
+  min_coverage: 0.6          # fraction of cells with a corner; below: warning "poor coverage"
+  max_rms_px: 0.5            # RMS above this: warning (mapping needs 0.2-0.5 px)
+  residual_scale: 100        # residual arrows are drawn this many times longer than they are
