@@ -232,3 +232,20 @@ def test_central_approximation():
     assert np.sqrt(np.mean(e_near ** 2)) > 20 * rms
     with pytest.raises(ConfigError, match="distance_m"):
         cam.central_approximation(-1.0)
+
+
+def test_housing_presets_file():
+    from vbm.camera.flatport import housing_preset, housing_presets
+
+    presets = housing_presets()
+    assert {"webcam_box_acrylic", "gopro_flat"} <= set(presets)
+    web = housing_preset("webcam_box_acrylic")
+    assert (web.distance, web.thickness, web.n_glass, web.n_water) == (0.010, 0.005, 1.49, 1.333)
+    for housing in presets.values():
+        cam = FlatPortCamera(lenses()["opencv"], housing)
+        px = image_pixels(32)
+        o, d, ok = cam.unproject_valid(px)
+        q, valid = cam.project(o + 2.0 * d)
+        assert ok.all() and valid.all() and np.abs(q - px).max() < 1e-6
+    with pytest.raises(ConfigError, match="housing"):
+        housing_preset("no_such_housing")

@@ -269,3 +269,25 @@ class FlatPortCamera(CameraModel):
         e = e[~np.isnan(e)]  # pixels whose ray never reaches the depth are not part of the image
         rms = float(np.sqrt(np.mean(e ** 2)))  # inf if the central model cannot project some point
         return cam, rms
+
+
+def housing_presets() -> dict[str, FlatPortHousing]:
+    """The named housings of ``configs/housings.yaml``."""
+    from vbm.config import configs_dir, load_yaml
+
+    path = configs_dir() / "housings.yaml"
+    out = {}
+    for name, block in load_yaml(path).items():
+        try:
+            out[name] = FlatPortHousing.from_dict(block)
+        except ConfigError as e:
+            raise ConfigError(str(e).split(": ", 1)[-1], path=path, field=f"{name}.{e.field}") from None
+    return out
+
+
+def housing_preset(name: str) -> FlatPortHousing:
+    """One named housing of ``configs/housings.yaml`` (e.g. ``webcam_box_acrylic``)."""
+    presets = housing_presets()
+    if name not in presets:
+        raise ConfigError(f"expected one of {sorted(presets)}, got {name!r}", field="housing")
+    return presets[name]
