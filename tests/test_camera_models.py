@@ -192,3 +192,29 @@ def test_stereo_rig():
     bad["left"]["fx"] = "x"
     with pytest.raises(ConfigError, match="left.fx"):
         StereoRig.from_dict(bad)
+
+
+@settings(max_examples=40, deadline=None)
+@given(k1=st.floats(-0.4, 0.4), k2=st.floats(-0.1, 0.1), p1=st.floats(-2e-3, 2e-3), p2=st.floats(-2e-3, 2e-3),
+       k3=st.floats(-0.02, 0.02), k456=st.tuples(st.floats(0, 0.5), st.floats(-0.05, 0.05), st.floats(-0.01, 0.01)),
+       rational=st.booleans(), seed=st.integers(0, 2**31))
+def test_radtan_property_vs_cv2(k1, k2, p1, p2, k3, k456, rational, seed):
+    """Any coefficients: projection equals cv2's, and undistort inverts it, inside the model's monotonic radius."""
+    args = dict(k1=k1, k2=k2, p1=p1, p2=p2, k3=k3)
+    cam = RationalCamera(W, H, 400, 410, 320, 240, **args, k4=k456[0], k5=k456[1], k6=k456[2]) if rational \
+        else OpenCVCamera(W, H, 400, 410, 320, 240, **args)
+    r_max = min(0.7 * cam.max_radius, 1.0)
+    rng = np.random.default_rng(seed)
+    r = r_max * np.sqrt(rng.uniform(0, 1, 200))
+    a = rng.uniform(0, 2 * np.pi, 200)
+    xy = np.column_stack([r * np.cos(a), r * np.sin(a)])
+    P = np.column_stack([xy, np.ones(200)]) * rng.uniform(0.05, 20, (200, 1))
+    px, valid = cam.project(P)
+    ref, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), cam.K, cam.dist_coeffs)
+    assert valid.all()
+    np.testing.assert_allclose(px, ref[:, 0], atol=1e-9, rtol=0)
+    back = cam.undistort(px)
+    # Tangential terms can fold the map slightly inside the radial limit; where Newton succeeds it is exact.
+    ok = np.all(np.isfinite(back), axis=1)
+    assert ok.mean() > 0.95
+    np.testing.assert_allclose(back[ok], xy[ok], atol=1e-9, rtol=0)

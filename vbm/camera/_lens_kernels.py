@@ -50,22 +50,26 @@ def _radtan_undistort(p, xd, yd):
     not reached inside the monotonic radius p[12] (beyond the lens model's fold).
     """
     k1, k2, p1, p2, k3, k4, k5, k6 = p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11]
-    x = xd
-    y = yd
-    ex, ey = 0.0, 0.0
-    res = 0.0
+    # Start from one fixed-point step x = xd / radial(xd) (OpenCV's iteration), then Newton.
+    r2 = xd * xd + yd * yd
+    radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    if radial > 0.0:
+        x = xd / radial
+        y = yd / radial
+    else:
+        x = xd
+        y = yd
+    ex, ey = _radtan_distort(p, x, y)
+    ex -= xd
+    ey -= yd
+    res = ex * ex + ey * ey
     for it in range(_NEWTON_ITERS):
+        if res < 1e-32:
+            break
         r2 = x * x + y * y
         a = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
         b = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
         radial = a / b
-        fx_ = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        fy_ = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        ex = fx_ - xd
-        ey = fy_ - yd
-        res = ex * ex + ey * ey
-        if res < 1e-32:
-            break
         # d(radial)/d(r2) = (a' b - a b') / b²
         da = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
         db = k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2)
@@ -83,17 +87,14 @@ def _radtan_undistort(p, xd, yd):
         for _ in range(30):
             xn = x - step * dx
             yn = y - step * dy
-            rn2 = xn * xn + yn * yn
-            an = 1.0 + rn2 * (k1 + rn2 * (k2 + rn2 * k3))
-            bn = 1.0 + rn2 * (k4 + rn2 * (k5 + rn2 * k6))
-            radn = an / bn
-            exn = xn * radn + 2.0 * p1 * xn * yn + p2 * (rn2 + 2.0 * xn * xn) - xd
-            eyn = yn * radn + p1 * (rn2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn - yd
-            if exn * exn + eyn * eyn <= res or step < 1e-6:
+            exn, eyn = _radtan_distort(p, xn, yn)
+            exn -= xd
+            eyn -= yd
+            resn = exn * exn + eyn * eyn
+            if resn <= res or step < 1e-6:
                 break
             step *= 0.5
-        x = xn
-        y = yn
+        x, y, ex, ey, res = xn, yn, exn, eyn, resn
         if abs(dx) + abs(dy) < 1e-16 * (1.0 + abs(x) + abs(y)):
             break
     r2 = x * x + y * y
