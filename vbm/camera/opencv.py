@@ -57,7 +57,7 @@ class OpenCVCamera(KernelCamera):
         return cls(**intrinsics_from_dict(d), **{c: get_float(d, c, default=0.0) for c in cls.COEFFS})
 
     @classmethod
-    def from_opencv(cls, K_: np.ndarray, dist: np.ndarray, width: int, height: int):
+    def from_opencv(cls, K_: np.ndarray, dist: np.ndarray, width: int, height: int) -> "OpenCVCamera":
         """From an OpenCV camera matrix and distortion vector (shorter vectors are zero-padded)."""
         K_ = np.asarray(K_, dtype=float)
         dist = np.asarray(dist, dtype=float).ravel()
