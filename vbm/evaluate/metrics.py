@@ -44,9 +44,19 @@ def rotation_angles(R: np.ndarray) -> np.ndarray:
     return np.arctan2(sin, cos)
 
 
+def _mtm(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Aᵀ B for stacks of 3×3 matrices [N,3,3] (matmul: ~2× faster than einsum on small stacks)."""
+    return np.matmul(np.swapaxes(A, -1, -2), B)
+
+
+def _mtv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Aᵀ v for stacks of 3×3 matrices [N,3,3] and vectors [N,3]."""
+    return np.matmul(v[:, None, :], A)[:, 0]
+
+
 def _rel_angle(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     """Angle of Raᵀ Rb per pair, from rotations [N,3,3] (without forming big 4×4 stacks)."""
-    return rotation_angles(np.einsum("nji,njk->nik", Ra, Rb))
+    return rotation_angles(_mtm(Ra, Rb))
 
 
 @dataclass
@@ -118,11 +128,11 @@ def path_lengths(positions: np.ndarray) -> np.ndarray:
 def _relative_errors(gt_p, gt_R, est_p, est_R, i, j) -> tuple[np.ndarray, np.ndarray]:
     """Translation norm and angle (deg) of E = (Q_i⁻¹ Q_j)⁻¹ (P_i⁻¹ P_j), as evo's ``rpe_base``."""
     # Q_rel = (Rq_iᵀ Rq_j, Rq_iᵀ (tq_j - tq_i)); the same for P; E = (RQᵀ RP, RQᵀ (tP - tQ))
-    RQ = np.einsum("nji,njk->nik", gt_R[i], gt_R[j])
-    tQ = np.einsum("nji,nj->ni", gt_R[i], gt_p[j] - gt_p[i])
-    RP = np.einsum("nji,njk->nik", est_R[i], est_R[j])
-    tP = np.einsum("nji,nj->ni", est_R[i], est_p[j] - est_p[i])
-    tE = np.einsum("nji,nj->ni", RQ, tP - tQ)
+    RQ = _mtm(gt_R[i], gt_R[j])
+    tQ = _mtv(gt_R[i], gt_p[j] - gt_p[i])
+    RP = _mtm(est_R[i], est_R[j])
+    tP = _mtv(est_R[i], est_p[j] - est_p[i])
+    tE = _mtv(RQ, tP - tQ)
     trans = np.sqrt(np.einsum("ij,ij->i", tE, tE))
     rot = np.degrees(_rel_angle(RQ, RP))
     return trans, rot
@@ -176,17 +186,23 @@ def pairs_at_path_length(accum: np.ndarray, dist: float, max_dist_diff: float
 
 
 def rpe_path(gt_positions: np.ndarray, gt_rotations: np.ndarray, est_positions: np.ndarray,
-             est_rotations: np.ndarray, dist: float, rel_tol: float = 0.1) -> RPEResult:
+             est_rotations: np.ndarray, dist: float, rel_tol: float = 0.1,
+             max_pairs: int | None = None) -> RPEResult:
     """Relative error over ground-truth path-length windows of ``dist`` metres (rpg style).
 
     Every matched pose starts a window; its end is the pose whose ground-truth path length
-    from the start is nearest to ``dist``, within ``rel_tol · dist``.
+    from the start is nearest to ``dist``, within ``rel_tol · dist``. With ``max_pairs``,
+    longer lists of windows are thinned to that many evenly spaced ones (overlapping windows
+    of a long trajectory carry little extra information).
     """
     if not dist > 0:
         raise DataError(f"RPE path window must be positive, got {dist} m", field="rpe_windows")
     gp, gR = np.asarray(gt_positions, float), np.asarray(gt_rotations, float)
     acc = path_lengths(gp)
     i, j = pairs_at_path_length(acc, dist, rel_tol * dist)
+    if max_pairs is not None and len(i) > max_pairs > 0:
+        keep = np.unique(np.linspace(0, len(i) - 1, int(max_pairs)).round().astype(np.int64))
+        i, j = i[keep], j[keep]
     trans, rot = _relative_errors(gp, gR, np.asarray(est_positions, float),
                                   np.asarray(est_rotations, float), i, j)
     return RPEResult("path", float(dist), i, j, trans, rot, acc[j] - acc[i],

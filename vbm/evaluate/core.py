@@ -1,0 +1,270 @@
+"""``evaluate()``: read, associate, align, measure, plot and report — the whole of ``vbm evaluate``."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from vbm.errors import ConfigError, DataError, InputError
+from vbm.evaluate.alignment import Alignment, fit_alignment, select_fit_pairs
+from vbm.evaluate.association import Association, associate
+from vbm.evaluate.map_accuracy import MapAccuracy, ReferenceSurface, map_accuracy
+from vbm.evaluate.metrics import APEResult, RPEResult, ape, path_lengths, rpe_frames, rpe_path
+from vbm.geometry.quaternion import quat_to_matrix
+
+RUN_TRAJECTORIES = ("trajectory.csv", "trajectory.tum")
+
+
+@dataclass
+class EvaluationResult:
+    """Everything ``vbm evaluate`` computed, in metres / degrees, and where it was written."""
+
+    estimate_path: Path
+    ground_truth_path: Path
+    out_dir: Path
+    association: Association
+    alignment: Alignment
+    ape: APEResult
+    rpe: list[RPEResult]
+    est_times: np.ndarray          # [M] matched estimate times (s, with t_offset applied)
+    gt_times: np.ndarray           # [M]
+    est_frames: np.ndarray | None  # [M] video frame of each matched estimate pose, if known
+    gt_positions: np.ndarray       # [M,3]
+    est_positions: np.ndarray      # [M,3] aligned
+    step_trans_m: np.ndarray       # [M] RPE translation from the previous matched pose (NaN first)
+    step_rot_deg: np.ndarray       # [M]
+    maps: list[MapAccuracy] = field(default_factory=list)
+    reference_surface: Path | None = None
+    files: dict[str, Path] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def scale_error_pct(self) -> float:
+        """How much larger the estimate is than the truth, in % ((1/s − 1)·100 for dst ≈ s·src)."""
+        return (1.0 / self.alignment.scale - 1.0) * 100.0
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """APE statistics by row (x, y, z, radius in m; rotation_deg in deg)."""
+        return self.ape.summary()
+
+    def alignment_json(self) -> dict[str, Any]:
+        """alignment.json: the transform, how it was fitted and with which poses."""
+        al = self.alignment
+        used = al.used
+        d = al.to_dict()
+        d.update({
+            "direction": "ground_truth ≈ scale * R @ estimate + t",
+            "scale_error_pct": self.scale_error_pct,
+            "used_timestamps": {"first": float(self.est_times[used].min()) if len(used) else None,
+                                "last": float(self.est_times[used].max()) if len(used) else None},
+            "used_indices": used.tolist() if len(used) <= 100000 else None,
+            "association": {"matched": self.association.n_matched, "estimate_poses": self.association.n_est,
+                            "ground_truth_poses": self.association.n_gt,
+                            "t_max_diff": self.association.t_max_diff, "t_offset": self.association.t_offset,
+                            "unmatched": self.association.unmatched},
+            "estimate": str(self.estimate_path), "ground_truth": str(self.ground_truth_path),
+        })
+        return d
+
+
+def resolve_estimate(path: str | Path) -> Path:
+    """A run folder's trajectory.csv (else trajectory.tum), or the file itself."""
+    p = Path(path)
+    if p.is_dir():
+        for name in RUN_TRAJECTORIES:
+            if (p / name).is_file():
+                return p / name
+        raise InputError(f"run folder has no {' or '.join(RUN_TRAJECTORIES)}", path=p)
+    if not p.exists():
+        raise InputError("file not found (expected a run folder or a trajectory file)", path=p)
+    return p
+
+
+def _find_maps(estimate: Path, map_path: str | Path | None) -> list[Path]:
+    """map.ply and map_filtered.ply: from ``map_path`` (and its filtered sibling) or the run folder."""
+    if map_path is not None:
+        mp = Path(map_path)
+        if mp.is_dir():
+            mp = mp / "map.ply"
+        if not mp.is_file():
+            raise InputError("map file not found", path=mp, field="map")
+        maps = [mp]
+        sibling = mp.with_name("map_filtered.ply")
+        if mp.name == "map.ply" and sibling.is_file():
+            maps.append(sibling)
+        return maps
+    folder = Path(estimate) if Path(estimate).is_dir() else None
+    if folder is None:
+        raise InputError("--reference-surface needs a map: give --map RUN_DIR/map.ply or a run folder as ESTIMATE",
+                         path=estimate, field="map")
+    maps = [folder / n for n in ("map.ply", "map_filtered.ply") if (folder / n).is_file()]
+    if not maps:
+        raise InputError("run folder has no map.ply to compare with the reference surface", path=folder,
+                         field="map")
+    return maps
+
+
+def _parse_window(align_time: Any) -> tuple[float, float] | None:
+    if align_time is None:
+        return None
+    if isinstance(align_time, str):
+        parts = align_time.split(":")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            return float(parts[0]), float(parts[1])
+        except ValueError:
+            raise ConfigError(f"expected T0:T1 in seconds (e.g. 0:5), got {align_time!r}",
+                              field="align_time") from None
+    t0, t1 = align_time
+    return float(t0), float(t1)
+
+
+def evaluate(estimate_path: str | Path, ground_truth_path: str | Path, out_dir: str | Path | None,
+             *, align: str | None = None, align_frames: int | None = None, align_time: Any = None,
+             t_max_diff: float | None = None, t_offset: float | None = None, fmt: str = "auto",
+             estimate_format: str = "auto", reference_surface: str | Path | None = None,
+             map_path: str | Path | None = None, config: dict | None = None, plots: bool = True,
+             gt_kwargs: dict | None = None, progress: Callable[[str], None] | None = None
+             ) -> EvaluationResult:
+    """Align an estimated trajectory to ground truth and write the report folder ``out_dir``.
+
+    Options override ``configs/evaluate.yaml`` (``config`` deep-merges over it first).
+    ``fmt`` names the ground truth's format (auto|csv|tum|euroc|kitti); ``gt_kwargs`` go to
+    its reader (KITTI: ``times=``/``fps=``). ``out_dir=None`` computes without writing.
+    ``progress(stage)`` is called as stages start. Raises InputError/ConfigError/DataError.
+    """
+    import time
+
+    from vbm.config import load_config
+    from vbm.io.trajectory import read_trajectory
+
+    cfg = load_config("evaluate", config)
+    acfg, lcfg, rcfg, mcfg, pcfg = (cfg.get(k, {}) for k in ("association", "alignment", "rpe", "map", "plots"))
+    t_max_diff = float(acfg.get("t_max_diff", 0.02) if t_max_diff is None else t_max_diff)
+    t_offset = float(acfg.get("t_offset", 0.0) if t_offset is None else t_offset)
+    method = (align or lcfg.get("method", "sim3")).lower()
+    if align_frames is None and align_time is None:
+        align_frames, align_time = lcfg.get("frames"), lcfg.get("time_window")
+    window = _parse_window(align_time)
+    timings: dict[str, float] = {}
+    note = progress or (lambda stage: None)
+    t0 = time.perf_counter()
+
+    note("reading")
+    est_file = resolve_estimate(estimate_path)
+    gt_path = Path(ground_truth_path)
+    if gt_path.is_dir():
+        raise InputError("expected a ground-truth trajectory file, found a folder", path=gt_path)
+    est = read_trajectory(est_file, estimate_format)
+    gt = read_trajectory(gt_path, fmt, **(gt_kwargs or {}))
+    timings["read"] = time.perf_counter() - t0
+
+    note("associating")
+    t1 = time.perf_counter()
+    assoc = associate(est.timestamps, gt.timestamps, t_max_diff, t_offset,
+                      est_name=str(est_file), gt_name=str(gt_path))
+    ei, gi = assoc.est_idx, assoc.gt_idx
+    est_times = est.timestamps[ei] + t_offset
+    est_p, gt_p = est.positions[ei], gt.positions[gi]
+    est_R, gt_R = quat_to_matrix(est.quaternions[ei]), quat_to_matrix(gt.quaternions[gi])
+    timings["associate"] = time.perf_counter() - t1
+
+    note("aligning")
+    t1 = time.perf_counter()
+    used, selection = select_fit_pairs(len(ei), est_times, align_frames, window)
+    alignment = fit_alignment(est_p, gt_p, method, used, selection)
+    est_pa = alignment.apply_points(est_p)
+    est_Ra = alignment.apply_rotations(est_R)
+    timings["align"] = time.perf_counter() - t1
+
+    note("measuring")
+    t1 = time.perf_counter()
+    ape_res = ape(gt_p, gt_R, est_pa, est_Ra)
+    rpes: list[RPEResult] = []
+    step_t = np.full(len(ei), np.nan)
+    step_r = np.full(len(ei), np.nan)
+    if len(ei) >= 2:
+        for d in rcfg.get("deltas_frames", [1]) or []:
+            if int(d) < len(ei):
+                rpes.append(rpe_frames(gt_p, gt_R, est_pa, est_Ra, int(d), bool(rcfg.get("all_pairs", False))))
+        step = rpe_frames(gt_p, gt_R, est_pa, est_Ra, 1, all_pairs=True)
+        step_t[1:], step_r[1:] = step.trans_m, step.rot_deg
+        total = path_lengths(gt_p)[-1]
+        if total > 0:
+            for frac in rcfg.get("window_fractions", []) or []:
+                r = rpe_path(gt_p, gt_R, est_pa, est_Ra, float(frac) * total,
+                             float(rcfg.get("window_tolerance", 0.1)), rcfg.get("window_max_pairs"))
+                if len(r.i):
+                    r.label = f"window {100 * float(frac):g} % of path ({r.delta:.3g} m)"
+                    rpes.append(r)
+    timings["metrics"] = time.perf_counter() - t1
+
+    maps: list[MapAccuracy] = []
+    if reference_surface is not None:
+        note("map accuracy")
+        t1 = time.perf_counter()
+        surface = ReferenceSurface(reference_surface)
+        for mp in _find_maps(Path(estimate_path), map_path):
+            maps.append(map_accuracy(mp, surface, alignment, float(mcfg.get("within_threshold_m", 0.01)),
+                                     float(mcfg.get("percentile", 95))))
+        timings["map"] = time.perf_counter() - t1
+    elif map_path is not None:
+        raise ConfigError("--map needs --reference-surface (the true surface to compare the map with)",
+                          field="reference_surface")
+
+    result = EvaluationResult(
+        estimate_path=est_file, ground_truth_path=gt_path, out_dir=Path(out_dir) if out_dir else Path("."),
+        association=assoc, alignment=alignment, ape=ape_res, rpe=rpes, est_times=est_times,
+        gt_times=gt.timestamps[gi], est_frames=None if est.frames is None else est.frames[ei],
+        gt_positions=gt_p, est_positions=est_pa, step_trans_m=step_t, step_rot_deg=step_r, maps=maps,
+        reference_surface=None if reference_surface is None else Path(reference_surface), timings=timings)
+
+    if out_dir is not None:
+        from vbm.evaluate.report import write_report
+
+        out = Path(out_dir)
+        if out.exists() and not out.is_dir():
+            raise InputError("the report location exists and is not a folder", path=out)
+        plot_files: dict[str, Path] = {}
+        if plots:
+            note("plotting")
+            t1 = time.perf_counter()
+            plot_files = make_plots(result, pcfg, window)
+            timings["plots"] = time.perf_counter() - t1
+        note("writing")
+        t1 = time.perf_counter()
+        result.files = {**write_report(result, plot_files), **plot_files}
+        timings["write"] = time.perf_counter() - t1
+    timings["total"] = time.perf_counter() - t0
+    return result
+
+
+def make_plots(result: EvaluationResult, pcfg: dict, window: tuple[float, float] | None) -> dict[str, Path]:
+    """All report PNGs into ``result.out_dir``; returns {name: path}."""
+    from vbm.evaluate import plots as P
+
+    out = Path(result.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    mp, dpi = int(pcfg.get("max_line_points", 20000)), int(pcfg.get("dpi", 120))
+    files: dict[str, Path] = {}
+    p2, p3 = P.plot_trajectories(result.gt_positions, result.est_positions, out / "trajectory_top.png",
+                                 out / "trajectory_3d.png", result.alignment.used, mp, dpi)
+    files["trajectory_top.png"], files["trajectory_3d.png"] = p2, p3
+    al = result.alignment
+    fit = None
+    if 0 < len(al.used) < len(result.est_times):
+        fit = (float(result.est_times[al.used].min()), float(result.est_times[al.used].max()))
+    files["error_over_time.png"] = P.plot_error_over_time(result.est_times, result.ape.signed, result.ape.radius,
+                                                          result.ape.rotation_deg, out / "error_over_time.png",
+                                                          mp, dpi, fit)
+    files["error_histogram.png"] = P.plot_histogram(result.ape.radius, out / "error_histogram.png",
+                                                    int(pcfg.get("histogram_bins", 50)), dpi)
+    for m in result.maps:
+        stem = Path(m.name).stem
+        files[f"{stem}_error.png"] = P.plot_map_error(m.points, m.distance, out / f"{stem}_error.png",
+                                                      result.gt_positions, int(pcfg.get("max_map_points", 200000)),
+                                                      dpi, m.name)
+    return files

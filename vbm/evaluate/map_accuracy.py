@@ -1,0 +1,105 @@
+"""Map accuracy: distance of every (aligned) map point to a reference surface.
+
+The map lives in the estimate's world frame; the trajectory's Sim(3) alignment brings it into
+the ground-truth frame. Distances are point-to-triangle for a mesh (open3d's
+``RaycastingScene.compute_distance``: exact unsigned distance) or point-to-nearest-point for a
+reference point cloud (a KD-tree; this over-estimates by up to half the cloud's spacing).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from vbm.errors import DataError, InputError
+
+
+@dataclass
+class MapAccuracy:
+    """Per-point distances (m) of one map file and their statistics."""
+
+    name: str                 # e.g. "map.ply"
+    path: str
+    points: np.ndarray        # [N,3] aligned points (ground-truth frame)
+    distance: np.ndarray      # [N] metres
+    within_threshold_m: float
+    percentile: float
+    reference_kind: str       # "mesh" or "point cloud"
+
+    def summary(self) -> dict[str, float]:
+        """mean, rmse, median, pNN, max (m), fraction within the threshold, n."""
+        d = self.distance
+        if len(d) == 0:
+            return {"n": 0}
+        return {"n": int(len(d)), "mean": float(np.mean(d)), "rmse": float(np.sqrt(np.mean(d * d))),
+                "median": float(np.median(d)), f"p{self.percentile:g}": float(np.percentile(d, self.percentile)),
+                "max": float(np.max(d)),
+                "within": float(np.mean(d <= self.within_threshold_m))}
+
+
+class ReferenceSurface:
+    """A reference mesh or point cloud that answers unsigned point distances, vectorised."""
+
+    def __init__(self, path: str | Path):
+        from vbm.io.ply import read_point_cloud, read_triangle_mesh
+
+        self.path = Path(path)
+        self._scene = None
+        self._tree = None
+        mesh = None
+        try:
+            mesh = read_triangle_mesh(self.path)
+        except InputError:
+            if not self.path.is_file():
+                raise
+        if mesh is not None and len(mesh.triangles) > 0:
+            import open3d as o3d
+
+            self.kind = "mesh"
+            # open3d's scene is float32: centre the mesh so georeferenced (UTM-sized) coordinates
+            # keep sub-millimetre precision
+            verts = np.asarray(mesh.vertices, dtype=float)
+            self._centre = verts.mean(axis=0)
+            tmesh = o3d.t.geometry.TriangleMesh(
+                o3d.core.Tensor((verts - self._centre).astype(np.float32)),
+                o3d.core.Tensor(np.asarray(mesh.triangles, dtype=np.int32)))
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(tmesh)
+            self._scene = scene
+        else:
+            from scipy.spatial import cKDTree
+
+            xyz = read_point_cloud(self.path)[0] if mesh is None else np.asarray(mesh.vertices)
+            if len(xyz) == 0:
+                raise InputError("the reference surface has no points or triangles", path=self.path)
+            self.kind = "point cloud"
+            self._tree = cKDTree(xyz)
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Unsigned distance (m) of points [N,3] to the surface."""
+        P = np.asarray(points, dtype=float)
+        if len(P) == 0:
+            return np.zeros(0)
+        if self._scene is not None:
+            import open3d as o3d
+
+            q = np.ascontiguousarray(P - self._centre, dtype=np.float32)
+            return self._scene.compute_distance(o3d.core.Tensor(q)).numpy().astype(float)
+        return self._tree.query(P, k=1, workers=-1)[0]
+
+
+def map_accuracy(map_path: str | Path, surface: ReferenceSurface, transform,
+                 within_threshold_m: float = 0.01, percentile: float = 95.0) -> MapAccuracy:
+    """Distances of a map.ply's points, mapped by ``transform`` (an Alignment), to ``surface``."""
+    from vbm.io.ply import read_point_cloud
+
+    map_path = Path(map_path)
+    xyz = read_point_cloud(map_path)[0]
+    xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+    if len(xyz) == 0:
+        raise DataError("the map has no points to compare with the reference surface", path=map_path)
+    P = transform.apply_points(xyz)
+    d = surface.distance(P)
+    return MapAccuracy(map_path.name, str(map_path), P, d, float(within_threshold_m), float(percentile),
+                       surface.kind)
