@@ -1,0 +1,59 @@
+# vbm track --method rt3dp: stereo Projection-based Matching with a 1-step GA (seed 000, RT-3DP).
+# Units: metres, pixels, degrees where named. Every number the tracker uses lives here.
+
+fps: 30.0                    # frame rate given to image sequences without timestamps
+
+search_model:                # the evaluation-point grid around the left image centre (eq. 6)
+  x_min_px: -120             # the paper's -120 ... +120 px across
+  x_max_px: 120
+  y_min_px: -110             # and -110 ... +110 px down
+  y_max_px: 110
+  e1_px: 10                  # e1: grid step in x (px); 25 × 23 = 575 points at 10 px
+  e2_px: 10                  # e2: grid step in y (px)
+  min_saturation: 0.08       # hue is ignored on points greyer than this (0..1): hue is undefined on grey
+
+fitness:                     # F = (F_H + F_B)/2, eq. 1-3, with mean (not summed) differences
+  blur_sigma_px: 1.5         # Gaussian blur of both images before sampling: widens the basin the GA climbs
+  hue_scale: 6.0             # F_H = 1/(1 + mean|ΔH|/hue_scale); hue in 0..256 units (one ≈ 1.4°)
+  brightness_scale: 6.0      # F_B = 1/(1 + mean|ΔB|/brightness_scale); brightness 0..255
+  brightness_zero_mean: true # compare brightness after removing each camera's mean offset (gain, light)
+  margin_px: 1.0             # a point closer than this to an image border counts as out of view
+
+depth:                       # ẑ of a new model: its left rays placed on z_H = ẑ, matched in the right image
+  search_min_m: 0.3          # the first model's sweep (uniform in inverse depth) from here ...
+  search_max_m: 3.0          # ... to here
+  search_steps: 200          # samples of that sweep
+  refine_half_range_m: 0.04  # later models: ± this around the chained depth, then a finer pass
+  refine_steps: 21           # samples of each refinement pass (then a parabolic peak)
+  fixed_m: null              # a number here skips the stereo measurement (a known altitude)
+
+ga:                          # real-coded genes (x, y, z, ε3): the pose of the current rig in the model's
+  seed: 0                    # numpy Generator seed: same seed, same run
+  population: 32             # individuals, kept from frame to frame ("1-step GA")
+  generations_per_frame: 5   # generations evolved on each video frame
+  elites: 2                  # best individuals copied unchanged into the next generation
+  tournament: 3              # tournament size of the parent selection
+  blend_alpha: 0.3           # BLX-α crossover: children uniform in the parents' box widened by α
+  mutation_rate: 0.35        # probability that a child's gene gets Gaussian noise
+  sigma_init: {x_m: 0.004, y_m: 0.004, z_m: 0.006, e3_deg: 0.6}     # mutation σ at start
+  sigma_min: {x_m: 0.0002, y_m: 0.0002, z_m: 0.0004, e3_deg: 0.03}  # σ never shrinks below this
+  sigma_max: {x_m: 0.02, y_m: 0.02, z_m: 0.03, e3_deg: 3.0}         # nor grows above this
+  sigma_up: 1.25             # 1/5 success rule: σ × this when more than target_success children improve
+  sigma_down: 0.85           # σ × this otherwise
+  target_success: 0.2        # Rechenberg's 1/5
+  immigrants: 0.1            # fraction of children drawn uniformly in the search box (re-finds a lost track)
+  search_half_width: {x_m: 0.04, y_m: 0.04, z_m: 0.06, e3_deg: 6.0} # genes stay within ± this of the best
+
+model_update:                # when the search model is regenerated from the current frame
+  every_frames: 0            # 1 = the paper (every 33 ms frame); 0 = only when the model has moved:
+  max_shift_px: 35           # the model has slid this far in the left image (translation + turn at the grid corner)
+  max_rotation_deg: 4.0      # or turned this much about the viewing axis
+
+tracking:
+  min_fitness: 0.3           # below this best F the frame is 'lost' (no pose written, model kept)
+  constant_velocity: true    # shift the population by the last per-frame motion before each frame
+  velocity_smoothing: 0.6    # v ← a·v + (1-a)·(last motion): smoothing of that prediction
+
+maps:
+  map2d_resolution_m: 0.001  # R_map of eq. 6: metres per map2d.png pixel
+  map2d_margin_px: 20        # black border around the mosaic

@@ -1,0 +1,255 @@
+"""The Projection-based Matching fitness of RT-3DP (seed 000, eq. 1–3), for a whole GA population.
+
+A candidate φ = (x, y, z, ε3) is the pose of the current rig frame Σ_H(n) in the rig frame of
+the search model Σ_H(m): X_n = Rz(ε3)ᵀ (X_m − t). Each model point is carried into the current
+left and right cameras (``X_L = T_LH X_n``, ``X_R = R X_L + t``), projected through the rig's lens
+models, and its hue and brightness are compared with the images there.
+
+Normalisation (our choice; eq. 1 uses raw sums): D_H and D_B are *means* over every
+(model point, camera) pair, a point that projects outside an image counting as the largest
+difference. With raw sums, 1/(1 + ΣD) is ~1e-4 for any pose and, worse, rewards candidates
+that push points out of view (fewer terms, smaller sum). Dividing the mean by a scale
+(``hue_scale``, ``brightness_scale``: the residual expected at the true pose) keeps eq. 1's
+1/(1 + D) shape while F spans (0, 1] and is ~0.5 per term at one "noise unit" of mismatch.
+Hue is compared as a circular difference; points whose model saturation is below
+``min_saturation`` carry no hue term (hue is undefined on grey). Brightness may be compared
+after removing the per-camera mean difference (``brightness_zero_mean``), which makes the
+fitness blind to the gain differences between the two cameras and to global light changes.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numba import njit, prange
+
+from vbm.camera._lens_kernels import project_dir
+
+HUE_LEVELS = 256.0  # cv2.COLOR_BGR2HSV_FULL: hue 0..255 for 0..360°
+HUE_MAX_DIFF = 128.0  # the largest circular hue difference, in those units
+BRIGHT_MAX_DIFF = 255.0
+
+
+@dataclass
+class StereoImages:
+    """One stereo frame prepared for sampling: hue and brightness planes, float32, of both cameras."""
+
+    left_hue: np.ndarray
+    left_bright: np.ndarray
+    left_sat: np.ndarray
+    right_hue: np.ndarray
+    right_bright: np.ndarray
+    left_bgr: np.ndarray
+
+
+def prepare_planes(bgr: np.ndarray, blur_sigma_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hue (0..256 circular), saturation (0..1) and brightness (0..255) planes of a BGR image.
+
+    The BGR image is blurred *before* the HSV conversion because averaging hue itself is wrong
+    at the 0/360° seam; the blur widens the fitness basin so that the GA sees a slope from afar.
+    """
+    img = bgr if bgr.ndim == 3 else cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
+    if blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV_FULL)
+    hue = hsv[..., 0].astype(np.float32)
+    sat = hsv[..., 1].astype(np.float32) * np.float32(1.0 / 255.0)
+    bright = hsv[..., 2].astype(np.float32)
+    return hue, sat, bright
+
+
+def prepare_stereo(left_bgr: np.ndarray, right_bgr: np.ndarray, blur_sigma_px: float) -> StereoImages:
+    """Both cameras' planes for one frame (see :func:`prepare_planes`)."""
+    lh, ls, lb = prepare_planes(left_bgr, blur_sigma_px)
+    rh, _, rb = prepare_planes(right_bgr, blur_sigma_px)
+    return StereoImages(lh, lb, ls, rh, rb, left_bgr)
+
+
+@njit(cache=True, inline="always")
+def _wrap_hue(d):
+    """Signed circular hue difference in (−128, 128]."""
+    if d > HUE_MAX_DIFF:
+        d -= HUE_LEVELS
+    elif d <= -HUE_MAX_DIFF:
+        d += HUE_LEVELS
+    return d
+
+
+@njit(cache=True)
+def sample_bilinear(img, u, v):
+    """Bilinear sample of a float plane at pixel (u, v); (value, ok)."""
+    h, w = img.shape
+    if not (u >= 0.0 and v >= 0.0 and u <= w - 1.0 and v <= h - 1.0):
+        return 0.0, False
+    x0 = min(int(u), w - 2)
+    y0 = min(int(v), h - 2)
+    ax = u - x0
+    ay = v - y0
+    a = img[y0, x0] + ax * (img[y0, x0 + 1] - img[y0, x0])
+    b = img[y0 + 1, x0] + ax * (img[y0 + 1, x0 + 1] - img[y0 + 1, x0])
+    return a + ay * (b - a), True
+
+
+@njit(cache=True)
+def sample_hue(img, u, v):
+    """Bilinear sample of the circular hue plane: corners unwrapped around the top-left one."""
+    h, w = img.shape
+    if not (u >= 0.0 and v >= 0.0 and u <= w - 1.0 and v <= h - 1.0):
+        return 0.0, False
+    x0 = min(int(u), w - 2)
+    y0 = min(int(v), h - 2)
+    ax = u - x0
+    ay = v - y0
+    h00 = img[y0, x0]
+    h01 = h00 + _wrap_hue(img[y0, x0 + 1] - h00)
+    h10 = h00 + _wrap_hue(img[y0 + 1, x0] - h00)
+    h11 = h00 + _wrap_hue(img[y0 + 1, x0 + 1] - h00)
+    a = h00 + ax * (h01 - h00)
+    b = h10 + ax * (h11 - h10)
+    val = a + ay * (b - a)
+    if val < 0.0:
+        val += HUE_LEVELS
+    elif val >= HUE_LEVELS:
+        val -= HUE_LEVELS
+    return val, True
+
+
+@njit(cache=True)
+def _camera_terms(M, c, pts, mh, mb, mw, code, p, hue, bright, margin, dbuf, okbuf):
+    """Hue and brightness difference sums of the model seen by one camera under X_cam = M X + c.
+
+    Returns (sum |ΔH| w, sum w, sum |ΔB| (after the optional mean removal is done by the caller),
+    number in view); ΔB per point is left in ``dbuf`` with validity in ``okbuf``.
+    """
+    n = pts.shape[0]
+    h, w = hue.shape
+    sh = 0.0
+    sw = 0.0
+    nin = 0
+    for i in range(n):
+        X = M[0, 0] * pts[i, 0] + M[0, 1] * pts[i, 1] + M[0, 2] * pts[i, 2] + c[0]
+        Y = M[1, 0] * pts[i, 0] + M[1, 1] * pts[i, 1] + M[1, 2] * pts[i, 2] + c[1]
+        Z = M[2, 0] * pts[i, 0] + M[2, 1] * pts[i, 1] + M[2, 2] * pts[i, 2] + c[2]
+        u, v, ok = project_dir(code, p, X, Y, Z)
+        if ok:
+            ok = u >= margin and v >= margin and u <= w - 1.0 - margin and v <= h - 1.0 - margin
+        okbuf[i] = ok
+        if not ok:
+            dbuf[i] = 0.0
+            sh += mw[i] * HUE_MAX_DIFF
+            sw += mw[i]
+            continue
+        nin += 1
+        b, _ = sample_bilinear(bright, u, v)
+        dbuf[i] = b - mb[i]
+        if mw[i] > 0.0:
+            hv, _ = sample_hue(hue, u, v)
+            sh += mw[i] * abs(_wrap_hue(hv - mh[i]))
+            sw += mw[i]
+    return sh, sw, nin
+
+
+@njit(cache=True)
+def _brightness_sum(dbuf, okbuf, zero_mean):
+    """Σ|ΔB| over points in view (minus their mean if ``zero_mean``) plus the out-of-view penalty."""
+    n = dbuf.shape[0]
+    mean = 0.0
+    k = 0
+    for i in range(n):
+        if okbuf[i]:
+            mean += dbuf[i]
+            k += 1
+    if zero_mean and k > 0:
+        mean /= k
+    else:
+        mean = 0.0
+    s = 0.0
+    for i in range(n):
+        if okbuf[i]:
+            s += abs(dbuf[i] - mean)
+        else:
+            s += BRIGHT_MAX_DIFF
+    return s
+
+
+def gene_transforms(genes: np.ndarray, R_LH: np.ndarray, t_LH: np.ndarray, R_RL: np.ndarray,
+                    t_RL: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-gene (M_L[P,3,3], c_L[P,3], M_R, c_R) with X_cam = M X_m + c for model points X_m in Σ_H(m).
+
+    X_n = Rz(ε3)ᵀ (X_m − t) (the inverse of eq. 4's ᵐT_n), X_L = R_LH X_n + t_LH, X_R = R_RL X_L + t_RL.
+    """
+    c, s = np.cos(genes[:, 3]), np.sin(genes[:, 3])
+    Rzt = np.zeros((len(genes), 3, 3))
+    Rzt[:, 0, 0], Rzt[:, 0, 1], Rzt[:, 1, 0], Rzt[:, 1, 1], Rzt[:, 2, 2] = c, s, -s, c, 1.0
+    ML = R_LH @ Rzt
+    cL = t_LH - np.einsum("pij,pj->pi", ML, genes[:, :3])
+    MR = R_RL @ ML
+    cR = cL @ R_RL.T + t_RL
+    return (np.ascontiguousarray(ML), np.ascontiguousarray(cL), np.ascontiguousarray(MR),
+            np.ascontiguousarray(cR))
+
+
+@njit(cache=True, parallel=True)
+def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, code_r, p_r, lh, lb, rh, rb,
+                              hue_scale, bright_scale, zero_mean, margin):
+    """F = (F_H + F_B)/2 (eq. 1) of P candidates given as per-camera transforms; (F[P], in-view fraction[P]).
+
+    ``pts`` [N,3] are the model points in Σ_H(m), ``mh, mb, mw`` their hue, brightness and hue
+    weight. Eq. 2–3 differences are taken in both images (S(φ) = left ∪ right projections).
+    """
+    P = ML.shape[0]
+    n = pts.shape[0]
+    F = np.empty(P)
+    frac = np.empty(P)
+    dbuf = np.empty((P, n))
+    okbuf = np.empty((P, n), dtype=np.bool_)
+    for j in prange(P):
+        shl, swl, nl = _camera_terms(ML[j], cL[j], pts, mh, mb, mw, code_l, p_l, lh, lb, margin, dbuf[j], okbuf[j])
+        sbl = _brightness_sum(dbuf[j], okbuf[j], zero_mean)
+        shr, swr, nr = _camera_terms(MR[j], cR[j], pts, mh, mb, mw, code_r, p_r, rh, rb, margin, dbuf[j], okbuf[j])
+        sbr = _brightness_sum(dbuf[j], okbuf[j], zero_mean)
+        sw = swl + swr
+        dh = (shl + shr) / sw if sw > 0.0 else 0.0   # eq. 2, mean over S(φ)
+        db = (sbl + sbr) / (2.0 * n)                  # eq. 3, mean over S(φ)
+        fh = 1.0 / (1.0 + dh / hue_scale)
+        fb = 1.0 / (1.0 + db / bright_scale)
+        F[j] = 0.5 * (fh + fb) if sw > 0.0 else fb    # eq. 1
+        frac[j] = (nl + nr) / (2.0 * n)
+    return F, frac
+
+
+def population_fitness(genes, pts, mh, mb, mw, R_LH, t_LH, R_RL, t_RL, code_l, p_l, code_r, p_r,
+                       lh, lb, rh, rb, hue_scale, bright_scale, zero_mean, margin):
+    """F of every gene [P,4] = (x, y, z, ε3) in one call; (F[P], in-view fraction[P])."""
+    ML, cL, MR, cR = gene_transforms(np.asarray(genes, dtype=float).reshape(-1, 4), R_LH, t_LH, R_RL, t_RL)
+    return population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, code_r, p_r,
+                                     lh, lb, rh, rb, float(hue_scale), float(bright_scale),
+                                     bool(zero_mean), float(margin))
+
+
+@njit(cache=True, parallel=True)
+def depth_fitness(depths, A, B, mh, mb, mw, M_RH, c_RH, code_r, p_r, rh, rb,
+                  hue_scale, bright_scale, zero_mean, margin):
+    """Fitness [K] of the model placed on the seabed plane z_H = depth for each candidate depth [K].
+
+    The model points on that plane are ``A + B·depth`` [N,3] in Σ_H (left-camera rays met by
+    the plane), seen by the right camera ``X_R = M_RH X_H + c_RH``: the stereo measurement of
+    the seabed distance when a new model is made (the paper's "z from the right camera").
+    """
+    K = depths.shape[0]
+    n = A.shape[0]
+    F = np.empty(K)
+    for k in prange(K):
+        pts = A + B * depths[k]
+        dbuf = np.empty(n)
+        okbuf = np.empty(n, dtype=np.bool_)
+        sh, sw, _ = _camera_terms(M_RH, c_RH, pts, mh, mb, mw, code_r, p_r, rh, rb, margin, dbuf, okbuf)
+        sb = _brightness_sum(dbuf, okbuf, zero_mean)
+        dh = sh / sw if sw > 0.0 else 0.0
+        db = sb / n
+        fh = 1.0 / (1.0 + dh / hue_scale)
+        fb = 1.0 / (1.0 + db / bright_scale)
+        F[k] = 0.5 * (fh + fb) if sw > 0.0 else fb
+    return F

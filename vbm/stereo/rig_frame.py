@@ -1,0 +1,97 @@
+"""The paper's hand frame Σ_H (the rig centre) and the lens parameters the numba kernels need.
+
+Σ_H: origin midway between the two projection centres, z along the bisector of the two optical
+axes (towards the seabed), x towards the right camera (orthogonalised against z), y = z × x.
+This is the frame the paper's pose φ = (x, y, z, ε3) and its motions are expressed in
+(ε3 about the rig's viewing axis, as the manipulator turned it). The trajectory files report
+the *left camera* (DESIGN.md): T_wc(n) = T_LH · (ᴴ⁰T_Hn) · T_HL, world = the first left frame.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vbm.camera.base import CameraModel
+from vbm.camera.rig import StereoRig
+from vbm.errors import ConfigError
+
+
+def hand_frame(rig: StereoRig) -> np.ndarray:
+    """T_LH (4×4): the rig-centre frame Σ_H expressed in left-camera coordinates (X_L = T_LH X_H)."""
+    c_right = -rig.R.T @ rig.t                        # right projection centre in the left frame
+    if np.linalg.norm(c_right) < 1e-9:
+        raise ConfigError("the two cameras share one projection centre (zero baseline)", field="t")
+    z = np.array([0.0, 0.0, 1.0]) + rig.R.T @ np.array([0.0, 0.0, 1.0])
+    z /= np.linalg.norm(z)
+    x = c_right - (c_right @ z) * z
+    if np.linalg.norm(x) < 1e-9:
+        raise ConfigError("the baseline is parallel to the viewing direction", field="t")
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], axis=1)
+    T[:3, 3] = 0.5 * c_right
+    return T
+
+
+def kernel_camera(cam: CameraModel) -> tuple[int, np.ndarray]:
+    """(model code, parameter vector) of a camera for ``_lens_kernels.project_dir``.
+
+    Flat-port (non-central) cameras are replaced by their best central approximation at 1 m,
+    which is what a per-point projection inside the GA loop can afford.
+    """
+    if hasattr(cam, "kernel_params"):
+        return cam.kernel_params()
+    if hasattr(cam, "central_approximation"):
+        approx, _ = cam.central_approximation(1.0)
+        return approx.kernel_params()
+    raise ConfigError(f"camera model '{getattr(cam, 'model_name', type(cam).__name__)}' "
+                      "is not supported by rt3dp", field="model")
+
+
+@dataclass
+class RigGeometry:
+    """Everything the fitness needs about the rig, as contiguous float64 arrays."""
+
+    rig: StereoRig
+    T_LH: np.ndarray        # Σ_H in the left frame
+    R_RL: np.ndarray
+    t_RL: np.ndarray
+    code_l: int
+    p_l: np.ndarray
+    code_r: int
+    p_r: np.ndarray
+
+    @classmethod
+    def from_rig(cls, rig: StereoRig) -> "RigGeometry":
+        cl, pl = kernel_camera(rig.left)
+        cr, pr = kernel_camera(rig.right)
+        return cls(rig, hand_frame(rig), np.ascontiguousarray(rig.R, dtype=float),
+                   np.ascontiguousarray(rig.t, dtype=float), int(cl), np.ascontiguousarray(pl, dtype=float),
+                   int(cr), np.ascontiguousarray(pr, dtype=float))
+
+    @property
+    def T_HL(self) -> np.ndarray:
+        """The left camera in Σ_H (X_H = T_HL X_L)."""
+        T = np.eye(4)
+        T[:3, :3] = self.T_LH[:3, :3].T
+        T[:3, 3] = -self.T_LH[:3, :3].T @ self.T_LH[:3, 3]
+        return T
+
+    @property
+    def R_LH(self) -> np.ndarray:
+        return np.ascontiguousarray(self.T_LH[:3, :3])
+
+    @property
+    def t_LH(self) -> np.ndarray:
+        return np.ascontiguousarray(self.T_LH[:3, 3])
+
+    @property
+    def M_RH(self) -> np.ndarray:
+        """Rotation of X_R = M_RH X_H + c_RH."""
+        return np.ascontiguousarray(self.R_RL @ self.R_LH)
+
+    @property
+    def c_RH(self) -> np.ndarray:
+        return np.ascontiguousarray(self.R_RL @ self.t_LH + self.t_RL)

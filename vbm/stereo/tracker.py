@@ -1,0 +1,385 @@
+"""RT-3DP stereo tracking (seed 000 §3): search model → 1-step GA per frame → pose chain → maps.
+
+Per frame n the GA evolves φ = ᵐT_n, the pose of the current rig frame in the frame m of the
+search model. When the model is updated (every ``model_update.every_frames`` frames — 1 is the
+paper's "after 33 ms" — or earlier when the model has moved too far in the image), the motion
+ᵐT_n (eq. 4) is appended to the chain ᵂT_n = ᵂT_0 · ⁰T_1 ⋯ (eq. 5), a new model is taken from
+frame n at a stereo-measured depth, and the population is re-expressed relative to it so that
+the GA keeps its state. The paper's frames: Σ_W = Σ_H of the first frame, Σ_H = the rig centre
+(see ``rig_frame``). Files report the left camera, world = first left-camera frame (DESIGN.md).
+"""
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from vbm.camera.rig import StereoRig
+from vbm.errors import ConfigError, DataError, InputError
+from vbm.stereo import fitness as fit
+from vbm.stereo.ga import GAParams, GeneticSearch, compose4, invert4, pose4_matrix
+from vbm.stereo.maps import ModelMap
+from vbm.stereo.rig_frame import RigGeometry
+from vbm.stereo.search_model import SearchModel, build_search_model
+
+ProgressFn = Callable[[int, str, int], None]
+
+
+# ---------------------------------------------------------------- pose chain (eq. 4–5)
+
+def chain_poses(relative: Sequence[np.ndarray], T_w0: np.ndarray | None = None) -> np.ndarray:
+    """ᵂT_n for n = 0..K: eq. 5's product ᵂT_0 · ⁰T_1 ⋯ ⁿ⁻¹T_n of the relative motions [K,4,4]."""
+    T = np.eye(4) if T_w0 is None else np.asarray(T_w0, dtype=float)
+    out = [T]
+    for Tr in relative:
+        T = T @ Tr
+        out.append(T)
+    return np.stack(out)
+
+
+def rig_to_left(T_wh: np.ndarray, T_LH: np.ndarray) -> np.ndarray:
+    """Left-camera poses in the first left-camera frame from rig poses in Σ_W = Σ_H(0): T_LH · ᵂT_n · T_HL."""
+    T_HL = np.linalg.inv(T_LH)
+    return T_LH @ T_wh @ T_HL
+
+
+# ---------------------------------------------------------------- config
+
+@dataclass
+class Settings:
+    """The parts of ``configs/rt3dp.yaml`` the tracker reads, checked once."""
+
+    model: dict
+    blur: float
+    hue_scale: float
+    bright_scale: float
+    zero_mean: bool
+    margin: float
+    depth_min: float
+    depth_max: float
+    depth_steps: int
+    depth_refine_half: float
+    depth_refine_steps: int
+    depth_fixed: float | None
+    ga: GAParams
+    seed: int
+    every_frames: int
+    max_shift_px: float
+    max_rotation: float
+    min_fitness: float
+    velocity: bool
+    velocity_smoothing: float
+    map_resolution: float
+    map_margin_px: int
+    fps: float
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> "Settings":
+        try:
+            sm, fc, dc = cfg["search_model"], cfg["fitness"], cfg["depth"]
+            mu, tr, mp = cfg["model_update"], cfg["tracking"], cfg["maps"]
+            s = cls(sm, float(fc["blur_sigma_px"]), float(fc["hue_scale"]), float(fc["brightness_scale"]),
+                    bool(fc["brightness_zero_mean"]), float(fc["margin_px"]),
+                    float(dc["search_min_m"]), float(dc["search_max_m"]), int(dc["search_steps"]),
+                    float(dc["refine_half_range_m"]), int(dc["refine_steps"]),
+                    None if dc.get("fixed_m") is None else float(dc["fixed_m"]),
+                    GAParams.from_config(cfg["ga"]), int(cfg["ga"]["seed"]),
+                    int(mu["every_frames"]), float(mu["max_shift_px"]), np.radians(float(mu["max_rotation_deg"])),
+                    float(tr["min_fitness"]), bool(tr["constant_velocity"]), float(tr["velocity_smoothing"]),
+                    float(mp["map2d_resolution_m"]), int(mp["map2d_margin_px"]), float(cfg.get("fps", 30.0)))
+        except KeyError as err:
+            raise ConfigError("missing", field=str(err.args[0])) from None
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"expected a number: {err}", field="rt3dp") from None
+        for name, v in (("fitness.hue_scale", s.hue_scale), ("fitness.brightness_scale", s.bright_scale),
+                        ("maps.map2d_resolution_m", s.map_resolution), ("depth.search_min_m", s.depth_min)):
+            if not v > 0:
+                raise ConfigError(f"expected a positive number, got {v}", field=name)
+        if s.depth_max <= s.depth_min or s.depth_steps < 3 or s.depth_refine_steps < 3:
+            raise ConfigError("expected search_min_m < search_max_m and at least 3 steps", field="depth")
+        if s.every_frames < 0:
+            raise ConfigError("expected 0 (only by motion) or a positive number of frames",
+                              field="model_update.every_frames")
+        return s
+
+
+# ---------------------------------------------------------------- results
+
+@dataclass
+class StereoResult:
+    """What ``track_stereo`` computed and where it wrote it."""
+
+    out_dir: Path
+    frames: np.ndarray            # source frame indices
+    timestamps: np.ndarray        # s
+    T_wh: np.ndarray              # [N,4,4] rig-centre poses in Σ_W = Σ_H(0) (NaN when lost)
+    T_wc: np.ndarray              # [N,4,4] left-camera poses in the first left-camera frame (NaN when lost)
+    phi_world: np.ndarray         # [N,4] (x, y, z, ε3) of Σ_H in Σ_W (m, rad)
+    fitness: np.ndarray           # [N] best F of each frame
+    state: list[str]
+    model_frames: list[int]       # frames where a model was made
+    depths: list[float]           # ẑ of each model
+    timings: dict[str, float]     # seconds per stage, totals
+    stopped_early: str | None = None
+    files: dict[str, str] = field(default_factory=dict)
+
+    @property
+    def ms_per_frame(self) -> float:
+        """Wall time per frame of the whole loop (decode included), ms."""
+        n = max(len(self.frames), 1)
+        return 1e3 * self.timings.get("total", 0.0) / n
+
+
+# ---------------------------------------------------------------- frames
+
+def _as_frames(source: Any, start: float | None, end: float | None, stride: int, fps: float) -> Iterator[tuple[int, float, np.ndarray]]:
+    """(index, timestamp, BGR image) from a path (video / folder / glob, via FrameReader) or an iterable of images."""
+    if isinstance(source, (str, Path)) or (isinstance(source, (list, tuple)) and source
+                                            and isinstance(source[0], (str, Path))):
+        from vbm.io.video import FrameReader
+        for f in FrameReader(source, start=start, end=end, stride=stride):
+            yield f.index, f.timestamp, f.image
+        return
+    k = 0
+    for i, img in enumerate(source):
+        if isinstance(img, tuple):          # (index, timestamp, image) or Frame
+            idx, ts, im = img[0], img[1], img[2]
+        else:
+            idx, ts, im = i, i / fps, img
+        if (start is not None and ts < start) or (end is not None and ts >= end):
+            continue
+        if k % stride == 0:
+            yield int(idx), float(ts), np.asarray(im)
+        k += 1
+
+
+def _paired(left: Iterable, right: Iterable, depth: int = 4) -> Iterator[tuple[tuple, tuple]]:
+    """Pairs of (left, right) frames, decoded in a background thread so decoding overlaps the GA."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    done = object()
+    stop = threading.Event()
+
+    def work() -> None:
+        try:
+            for pair in zip(left, right):
+                while not stop.is_set():
+                    try:
+                        q.put(pair, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            q.put(done)
+        except BaseException as err:  # re-raised in the consumer
+            q.put(err)
+
+    th = threading.Thread(target=work, name="rt3dp-decode", daemon=True)
+    th.start()
+    try:
+        while True:
+            item = q.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+
+
+# ---------------------------------------------------------------- the tracker
+
+class RT3DPTracker:
+    """The per-frame state machine of RT-3DP; ``step`` takes one stereo pair."""
+
+    def __init__(self, rig: StereoRig, settings: Settings):
+        self.geo = RigGeometry.from_rig(rig)
+        self.s = settings
+        self.ga = GeneticSearch(settings.ga, np.random.default_rng(settings.seed))
+        self.model: SearchModel | None = None
+        self.T_wm = np.eye(4)                  # ᵂT_m: Σ_H of the model frame in Σ_W
+        self.relative: list[np.ndarray] = []   # eq. 4's ᵐ⁻¹T_m of every model update
+        self.velocity = np.zeros(4)            # per-frame motion, 4-DOF, smoothed
+        self.prev_phi = np.zeros(4)
+        self.map = ModelMap()
+        self.model_frames: list[int] = []
+        self.depths: list[float] = []
+        self.t = {"prepare": 0.0, "ga": 0.0, "model": 0.0}
+        self._images: fit.StereoImages | None = None
+
+    # fitness of a batch of genes on the current frame, through the numba kernel
+    def _evaluate(self, genes: np.ndarray) -> np.ndarray:
+        m, im, g, s = self.model, self._images, self.geo, self.s
+        F, _ = fit.population_fitness(genes, self._pts, m.hue, m.bright, m.hue_weight, g.R_LH, g.t_LH,
+                                      g.R_RL, g.t_RL, g.code_l, g.p_l, g.code_r, g.p_r, im.left_hue,
+                                      im.left_bright, im.right_hue, im.right_bright, s.hue_scale,
+                                      s.bright_scale, s.zero_mean, s.margin)
+        return F
+
+    def measure_depth(self, model: SearchModel, guess: float | None) -> float:
+        """ẑ of a new model by stereo: the depth at which its left rays best match the right image."""
+        s, g, im = self.s, self.geo, self._images
+
+        def score(d: np.ndarray) -> np.ndarray:
+            return fit.depth_fitness(np.ascontiguousarray(d), model.A, model.B, model.hue, model.bright,
+                                     model.hue_weight, g.M_RH, g.c_RH, g.code_r, g.p_r, im.right_hue,
+                                     im.right_bright, s.hue_scale, s.bright_scale, s.zero_mean, s.margin)
+
+        if s.depth_fixed is not None:
+            return s.depth_fixed
+        if guess is None:  # first model: a coarse sweep in inverse depth (uniform in disparity)
+            inv = np.linspace(1.0 / s.depth_max, 1.0 / s.depth_min, s.depth_steps)
+            d = 1.0 / inv
+            guess = float(d[int(np.argmax(score(d)))])
+        for half in (s.depth_refine_half, s.depth_refine_half / (s.depth_refine_steps // 2)):
+            d = guess + np.linspace(-half, half, s.depth_refine_steps)
+            d = d[d > 1e-3]
+            F = score(d)
+            k = int(np.argmax(F))
+            guess = float(d[k])
+        if 0 < k < len(d) - 1:  # parabolic peak through the best three
+            f0, f1, f2 = F[k - 1], F[k], F[k + 1]
+            den = f0 - 2 * f1 + f2
+            if den < 0:
+                guess += 0.5 * (f0 - f2) / den * (d[1] - d[0])
+        return guess
+
+    def _new_model(self, frame: int, depth_guess: float | None) -> None:
+        t0 = time.perf_counter()
+        m0 = build_search_model(self._images, self.geo, depth_guess or 1.0, frame, self.s.model)
+        depth = self.measure_depth(m0, depth_guess)
+        self.model = m0.at_depth(depth)
+        self._pts = self.model.points
+        xyz_w = self._pts @ self.T_wm[:3, :3].T + self.T_wm[:3, 3]
+        f = self.geo.rig.left
+        fpx = float(getattr(f, "fx", 800.0))
+        step = max(float(self.s.model["e1_px"]), float(self.s.model["e2_px"]))
+        self.map.add(xyz_w, self.model.bgr, step * depth / fpx)
+        self.model_frames.append(frame)
+        self.depths.append(depth)
+        self.t["model"] += time.perf_counter() - t0
+
+    def step(self, frame: int, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray | None, float, bool]:
+        """Track one stereo pair: (ᵂT_n of Σ_H or None when lost, best fitness, model updated here)."""
+        t0 = time.perf_counter()
+        self._images = fit.prepare_stereo(left, right, self.s.blur)
+        self.t["prepare"] += time.perf_counter() - t0
+        if self.model is None:
+            self._new_model(frame, None)
+            self.ga.reset(np.zeros(4))
+            self.ga.evolve(self._evaluate, generations=0)
+            return self.T_wm.copy(), self.ga.best_fitness, True
+        t0 = time.perf_counter()
+        if self.s.velocity:  # constant-velocity prediction of the whole population (body frame)
+            self.ga.transform(lambda g: compose4(g, self.velocity))
+        else:
+            self.ga.transform(lambda g: g)
+        phi = self.ga.evolve(self._evaluate)
+        F = self.ga.best_fitness
+        self.t["ga"] += time.perf_counter() - t0
+        if F < self.s.min_fitness:
+            return None, F, False
+        self.map.observe(F)
+        v = compose4(invert4(self.prev_phi), phi)
+        a = self.s.velocity_smoothing
+        self.velocity = a * self.velocity + (1 - a) * v
+        self.prev_phi = phi
+        T_mn = pose4_matrix(phi)                  # eq. 4
+        T_wn = self.T_wm @ T_mn                   # eq. 5 (the chain so far times the current motion)
+        if self._needs_update(frame, phi):
+            self.relative.append(T_mn)
+            self.T_wm = T_wn
+            depth_guess = self.model.depth - float(phi[2])  # the seabed is z_H = ẑ; moving by z brings it closer
+            self._new_model(frame, depth_guess)
+            inv = invert4(phi)
+            self.ga.transform(lambda g: compose4(inv, g))
+            self.prev_phi = np.zeros(4)
+            return T_wn, F, True
+        return T_wn, F, False
+
+    def _needs_update(self, frame: int, phi: np.ndarray) -> bool:
+        s = self.s
+        if s.every_frames and frame - self.model_frames[-1] >= s.every_frames:
+            return True
+        fpx = float(getattr(self.geo.rig.left, "fx", 800.0))
+        shift = np.hypot(phi[0], phi[1]) * fpx / max(self.model.depth, 1e-6)
+        # a turn by ε3 moves the grid's corners by ε3 × the grid radius
+        radius = np.hypot(max(abs(float(s.model["x_min_px"])), abs(float(s.model["x_max_px"]))),
+                          max(abs(float(s.model["y_min_px"])), abs(float(s.model["y_max_px"]))))
+        shift += abs(phi[3]) * radius
+        return bool(shift > s.max_shift_px or abs(phi[3]) > s.max_rotation)
+
+
+def track_stereo(left_source: Any, right_source: Any, rig: StereoRig, config: dict, out_dir: str | Path,
+                 start: float | None = None, end: float | None = None, stride: int = 1,
+                 progress: ProgressFn | None = None, write: bool = True) -> StereoResult:
+    """Run RT-3DP on a stereo video pair and write the run folder (trajectory.csv/.tum, map2d.png, map.ply, run.json).
+
+    ``left_source``/``right_source`` are videos, image folders, globs, or iterables of BGR images.
+    A run interrupted part-way (an error, Ctrl-C) still writes what it computed, then re-raises.
+    """
+    if not isinstance(rig, StereoRig):
+        raise InputError("expected a StereoRig (vbm.io.camera_file.load_rig)", path="rig")
+    s = Settings.from_config(config)
+    out_dir = Path(out_dir)
+    tracker = RT3DPTracker(rig, s)
+    frames, stamps, poses, fits, states = [], [], [], [], []
+    inview: list[int] = []
+    t_start = time.perf_counter()
+    stopped: str | None = None
+    try:
+        lf = _as_frames(left_source, start, end, stride, s.fps)
+        rf = _as_frames(right_source, start, end, stride, s.fps)
+        for (li, lt, limg), (ri, rt, rimg) in _paired(lf, rf):
+            if limg.shape[:2] != (rig.left.height, rig.left.width) or rimg.shape[:2] != (rig.right.height, rig.right.width):
+                raise InputError(f"frame {li} is {limg.shape[1]}×{limg.shape[0]} / {rimg.shape[1]}×{rimg.shape[0]}, "
+                                 f"the rig says {rig.left.width}×{rig.left.height} / {rig.right.width}×{rig.right.height}",
+                                 path="rig", field="width")
+            T, F, updated = tracker.step(li, limg, rimg)
+            frames.append(li)
+            stamps.append(lt)
+            fits.append(F)
+            if T is None:
+                poses.append(np.full((4, 4), np.nan))
+                states.append("lost")
+            else:
+                poses.append(T)
+                states.append("tracked")
+            if progress is not None:
+                progress(li, states[-1], len(tracker.map))
+    except BaseException as err:
+        stopped = f"{type(err).__name__}: {err}"
+        if write and frames:
+            _finish(tracker, out_dir, config, frames, stamps, poses, fits, states, t_start, stopped, rig)
+        raise
+    if not frames:
+        raise DataError("no stereo frames were read", path=str(left_source) if isinstance(left_source, (str, Path)) else None)
+    return _finish(tracker, out_dir, config, frames, stamps, poses, fits, states, t_start, None, rig, write)
+
+
+def _finish(tracker: RT3DPTracker, out_dir: Path, config: dict, frames: list, stamps: list, poses: list,
+            fits: list, states: list, t_start: float, stopped: str | None, rig: StereoRig,
+            write: bool = True) -> StereoResult:
+    T_wh = np.stack(poses)
+    T_wc = rig_to_left(T_wh, tracker.geo.T_LH)
+    phi = np.full((len(T_wh), 4), np.nan)
+    ok = np.isfinite(T_wh[:, 0, 0])
+    phi[ok, :3] = T_wh[ok, :3, 3]
+    phi[ok, 3] = np.arctan2(T_wh[ok, 1, 0], T_wh[ok, 0, 0])
+    timings = dict(tracker.t)
+    timings["total"] = time.perf_counter() - t_start
+    result = StereoResult(out_dir, np.array(frames), np.array(stamps), T_wh, T_wc, phi, np.array(fits),
+                          list(states), list(tracker.model_frames), list(tracker.depths), timings, stopped)
+    if write:
+        from vbm.stereo.outputs import write_run
+        t0 = time.perf_counter()
+        result.files = write_run(result, tracker, config, rig)
+        result.timings["write"] = time.perf_counter() - t0
+    return result
