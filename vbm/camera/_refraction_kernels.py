@@ -13,7 +13,7 @@ distance of the point from the axis is reached when
 
 since sin θ_glass = μg s and sin θ_water = μw s (Snell). Each term is increasing and convex
 in s, with f'(s) = d/(1-s²)^{3/2} + t μg/(1-μg²s²)^{3/2} + h μw/(1-μw²s²)^{3/2}, so a
-Newton iteration kept inside a shrinking bisection bracket [lo, hi] always converges.
+Halley iteration kept inside a shrinking bisection bracket [lo, hi] always converges.
 """
 from __future__ import annotations
 
@@ -54,8 +54,15 @@ def solve_sin_air(rho, h, d, t, mu_g, mu_w, s0):
             return s, True
         else:  # f > 0, or NaN/inf at the grazing end of the bracket
             hi = s
-        df = d * r0 * r0 * r0 + t * mu_g * rg * rg * rg + h * mu_w * rw * rw * rw
-        s_new = s - f / df if df > 0.0 else -1.0
+        # Halley's step (cubic convergence) from f' and f'' = 3 s Σ a_i b_i² (1 - b_i² s²)^{-5/2}.
+        rg3 = rg * rg * rg
+        rw3 = rw * rw * rw
+        r03 = r0 * r0 * r0
+        df = d * r03 + t * mu_g * rg3 + h * mu_w * rw3
+        d2f = 3.0 * s * (d * r03 * r0 * r0 + t * mu_g * mu_g * mu_g * rg3 * rg * rg
+                         + h * mu_w * mu_w * mu_w * rw3 * rw * rw)
+        den = 2.0 * df * df - f * d2f
+        s_new = s - 2.0 * f * df / den if den > 0.0 else -1.0
         if not (s_new > lo and s_new < hi):
             s_new = 0.5 * (lo + hi)
         if abs(s_new - s) <= 2e-16 * s_new or hi - lo <= 2e-16 * hi:
@@ -74,6 +81,7 @@ def project_flatport(P, code, lp, n, d, t, mu_g, mu_w):
     px = np.empty((m, 2))
     valid = np.empty(m, dtype=np.bool_)
     nx, ny, nz = n[0], n[1], n[2]
+    z_v = d * (1.0 - 1.0 / mu_w) + t * (1.0 - mu_g / mu_w)
     for i in range(m):
         X, Y, Z = P[i, 0], P[i, 1], P[i, 2]
         zn = X * nx + Y * ny + Z * nz
@@ -83,8 +91,10 @@ def project_flatport(P, code, lp, n, d, t, mu_g, mu_w):
             ex, ey, ez = X - zn * nx, Y - zn * ny, Z - zn * nz
             rho = math.sqrt(ex * ex + ey * ey + ez * ez)
             if rho > 1e-300:
-                # Start from the far-field solution sin θ_water ≈ ρ/|X| (Snell back to air).
-                s0 = rho / math.sqrt(rho * rho + zn * zn) / mu_w
+                # Start from the paraxial solution: the water ray seems to come from the axis point
+                # z_v = d (1 - 1/μw) + t (1 - μg/μw); Snell takes its angle back to air.
+                dz = zn - z_v
+                s0 = rho / math.sqrt(rho * rho + dz * dz) / mu_w
                 s, ok = solve_sin_air(rho, h, d, t, mu_g, mu_w, s0)
                 c = math.sqrt(1.0 - s * s)
                 k = s / rho

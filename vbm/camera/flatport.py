@@ -5,7 +5,7 @@ reaches the lens, so the rays of the pixels do not meet in one point: no central
 exact (Treibitz et al., "Flat refractive geometry", PAMI 2012). ``FlatPortCamera`` models
 the lens (any central model) plus the housing exactly; ``unproject`` gives rays in the
 water starting on the outer glass surface, ``project`` solves the forward path in the plane
-of refraction (Agrawal et al., CVPR 2012) with a safeguarded Newton iteration
+of refraction (Agrawal et al., CVPR 2012) with a safeguarded Halley iteration
 (``_refraction_kernels``). ``central_approximation`` fits the best OpenCV camera at one
 working distance, which is what a "calibrate in water, ignore refraction" pipeline gets.
 """
