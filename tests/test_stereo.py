@@ -1,0 +1,196 @@
+"""RT-3DP (vbm.stereo): fitness peak, GA convergence, pose chain, tracker end to end on rendered stereo pairs."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vbm.config import load_yaml, configs_dir
+from vbm.errors import ConfigError
+from vbm.stereo import chain_poses, rig_to_left, synthetic as syn, track_stereo
+from vbm.stereo import fitness as fit
+from vbm.stereo.ga import GAParams, GeneticSearch, compose4, invert4, pose4_matrix
+from vbm.stereo.rig_frame import RigGeometry, hand_frame
+from vbm.stereo.search_model import build_search_model, grid_offsets
+
+
+@pytest.fixture(scope="module")
+def cfg() -> dict:
+    return load_yaml(configs_dir() / "rt3dp.yaml")
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rig, T_HL, _ = syn.paper_rig()
+    texture = syn.seabed_texture(np.random.default_rng(3), 1600, 1200)
+    return rig, T_HL, syn.PlaneScene(texture, 0.0006, 0.8)
+
+
+def _fitness_fn(geo, model, images, cfg):
+    fc = cfg["fitness"]
+
+    def F(genes):
+        return fit.population_fitness(np.atleast_2d(genes), model.points, model.hue, model.bright,
+                                      model.hue_weight, geo.R_LH, geo.t_LH, geo.R_RL, geo.t_RL, geo.code_l,
+                                      geo.p_l, geo.code_r, geo.p_r, images.left_hue, images.left_bright,
+                                      images.right_hue, images.right_bright, fc["hue_scale"],
+                                      fc["brightness_scale"], fc["brightness_zero_mean"], fc["margin_px"])[0]
+    return F
+
+
+def _model_and_frame(scene, cfg, true_phi, depth=0.8, noise=1.5):
+    rig, T_HL, sc = scene
+    geo = RigGeometry.from_rig(rig)
+    rng = np.random.default_rng(5)
+    l0, r0 = sc.render_pair(rig, T_HL, np.eye(4), noise, rng)
+    im0 = fit.prepare_stereo(l0, r0, cfg["fitness"]["blur_sigma_px"])
+    model = build_search_model(im0, geo, depth, 0, cfg["search_model"])
+    l1, r1 = sc.render_pair(rig, T_HL, syn.rig_pose(*true_phi), noise, rng, right_gain=1.1)
+    im1 = fit.prepare_stereo(l1, r1, cfg["fitness"]["blur_sigma_px"])
+    return geo, model, im0, im1
+
+
+def test_hand_frame_is_the_rig_centre(scene):
+    rig, T_HL, _ = scene
+    # the synthetic rig was built from Σ_H: hand_frame must give the same frame back
+    assert np.allclose(hand_frame(rig) @ T_HL, np.eye(4), atol=1e-12)
+
+
+def test_grid_matches_the_paper(cfg):
+    off = grid_offsets(cfg["search_model"])
+    assert off[:, 0].min() == -120 and off[:, 0].max() == 120
+    assert off[:, 1].min() == -110 and off[:, 1].max() == 110
+    assert len(off) == 25 * 23
+
+
+def test_fitness_peaks_at_the_true_pose(scene, cfg):
+    true = np.array([0.012, -0.007, 0.015, np.radians(2.5)])
+    geo, model, _, im1 = _model_and_frame(scene, cfg, true)
+    F = _fitness_fn(geo, model, im1, cfg)
+    f_true = F(true)[0]
+    # one-axis sweeps: every axis peaks within one sample of the truth
+    steps = {0: 0.001, 1: 0.001, 2: 0.002, 3: np.radians(0.2)}
+    for axis, h in steps.items():
+        offs = np.arange(-10, 11) * h
+        g = np.tile(true, (len(offs), 1))
+        g[:, axis] += offs
+        f = F(g)
+        assert abs(offs[int(np.argmax(f))]) <= h + 1e-12, (axis, f)
+    # and the truth beats a cloud of random poses around it
+    rng = np.random.default_rng(0)
+    cloud = true + rng.uniform(-1, 1, (500, 4)) * [0.02, 0.02, 0.03, np.radians(4)]
+    far = np.linalg.norm((cloud - true) / [0.002, 0.002, 0.004, np.radians(0.4)], axis=1) > 1
+    assert f_true > F(cloud)[far].max()
+    assert 0 < f_true <= 1
+
+
+def test_fitness_hue_is_circular():
+    # a hue of 250 against 5 (of 256) is 11 apart, not 245
+    img = np.full((4, 4), 250.0, np.float32)
+    v, ok = fit.sample_hue(img, 1.5, 1.5)
+    assert ok and v == pytest.approx(250.0)
+    img[:, 2:] = 5.0
+    v, _ = fit.sample_hue(img, 1.5, 1.0)  # halfway between 250 and 5 (= 261) on the circle
+    assert v == pytest.approx((250.0 + 11.0 / 2) % 256)
+
+
+def test_depth_measurement_by_stereo(scene, cfg):
+    from vbm.stereo.tracker import RT3DPTracker, Settings
+    rig, T_HL, sc = scene
+    tr = RT3DPTracker(rig, Settings.from_config(cfg))
+    l0, r0 = sc.render_pair(rig, T_HL, syn.rig_pose(0, 0, 0.03, 0), 1.0, np.random.default_rng(1))
+    tr.step(0, l0, r0)
+    assert tr.depths[0] == pytest.approx(0.77, abs=0.002)
+
+
+def test_ga_converges_to_a_known_offset(scene, cfg):
+    true = np.array([0.008, 0.005, -0.01, np.radians(-1.5)])
+    geo, model, _, im1 = _model_and_frame(scene, cfg, true)
+    F = _fitness_fn(geo, model, im1, cfg)
+    params = GAParams.from_config(cfg["ga"])
+    ga = GeneticSearch(params, np.random.default_rng(11))
+    ga.reset(np.zeros(4))
+    for _ in range(40):  # 40 video frames' worth of generations on the same pair
+        best = ga.evolve(F)
+    err = best - true
+    assert np.all(np.abs(err[:3]) < [0.0015, 0.0015, 0.003]), err
+    assert abs(np.degrees(err[3])) < 0.25
+    # deterministic: the same seed gives the same answer
+    ga2 = GeneticSearch(params, np.random.default_rng(11))
+    ga2.reset(np.zeros(4))
+    for _ in range(40):
+        best2 = ga2.evolve(F)
+    assert np.array_equal(best, best2)
+
+
+def test_pose_chain_eq5_matches_direct_composition():
+    rng = np.random.default_rng(2)
+    phis = np.column_stack([rng.normal(0, 0.05, (30, 3)), rng.normal(0, 0.2, 30)])
+    rel = [pose4_matrix(p) for p in phis]
+    chained = chain_poses(rel)
+    # direct composition of the same motions, left to right
+    T = np.eye(4)
+    for k, p in enumerate(phis):
+        T = T @ pose4_matrix(p)
+        assert np.allclose(chained[k + 1], T, atol=1e-12)
+    # and the 4-DOF group law the GA uses agrees with the matrices
+    acc = np.zeros(4)
+    for p in phis:
+        acc = compose4(acc, p)
+    assert np.allclose(pose4_matrix(acc), chained[-1], atol=1e-10)
+    assert np.allclose(compose4(invert4(phis[0]), phis[0]), 0, atol=1e-12)
+    # relative motions recovered from absolute poses chain back to them (eq. 4 then eq. 5)
+    T_abs = chained
+    rel2 = [np.linalg.inv(a) @ b for a, b in zip(T_abs[:-1], T_abs[1:])]
+    assert np.allclose(chain_poses(rel2, T_abs[0]), T_abs, atol=1e-10)
+
+
+def test_rig_to_left_maps_hand_poses_to_camera_poses(scene):
+    rig, T_HL, _ = scene
+    T_wh = np.stack([np.eye(4), syn.rig_pose(0.1, -0.05, 0.02, 0.3)])
+    T_wc = rig_to_left(T_wh, np.linalg.inv(T_HL))
+    # world = first left camera: T_wc = T_LH · T_wh · T_HL, and the first pose is the identity
+    assert np.allclose(T_wc[0], np.eye(4), atol=1e-12)
+    assert np.allclose(T_wc[1], np.linalg.inv(T_HL) @ T_wh[1] @ T_HL, atol=1e-12)
+
+
+def _path(n: int, step: float, turn: float = 0.0) -> np.ndarray:
+    k = np.arange(n)
+    return np.column_stack([k * step, 0.4 * k * step, 0.1 * k * step * 0, k * turn])
+
+
+def test_track_stereo_follows_a_rendered_path(scene, cfg, tmp_path):
+    rig, T_HL, sc = scene
+    path = _path(60, 0.0015, np.radians(0.15))
+    rng = np.random.default_rng(4)
+    pairs = [sc.render_pair(rig, T_HL, syn.rig_pose(*p), 1.5, rng) for p in path]
+    res = track_stereo([p[0] for p in pairs], [p[1] for p in pairs], rig, cfg, tmp_path)
+    assert all(s == "tracked" for s in res.state)
+    err = res.phi_world - (path - path[0])
+    assert np.abs(err[:, :3]).max() < 0.004
+    assert np.degrees(np.abs(err[:, 3]).max()) < 0.5
+    assert len(res.model_frames) >= 2          # the model was regenerated on the way
+    for name in ("trajectory.csv", "trajectory.tum", "rig_trajectory.csv", "map2d.png", "map.ply", "run.json"):
+        assert (tmp_path / name).is_file(), name
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["frames"]["total"] == 60 and run["tracker"] == "rt3dp"
+    from vbm.io.trajectory import read_trajectory
+    traj = read_trajectory(tmp_path / "trajectory.tum")
+    assert np.allclose(traj.poses(), res.T_wc, atol=1e-9)
+    # same input, same seed: the same trajectory, bit for bit
+    res2 = track_stereo([p[0] for p in pairs], [p[1] for p in pairs], rig, cfg, tmp_path / "again")
+    assert (tmp_path / "trajectory.csv").read_bytes() == (tmp_path / "again" / "trajectory.csv").read_bytes()
+    assert np.array_equal(res.T_wc, res2.T_wc)
+
+
+def test_bad_config_raises_config_error(scene, cfg):
+    rig, _, _ = scene
+    bad = json.loads(json.dumps(cfg))
+    bad["ga"]["population"] = 2
+    with pytest.raises(ConfigError):
+        track_stereo([np.zeros((480, 640, 3), np.uint8)], [np.zeros((480, 640, 3), np.uint8)], rig, bad, "/nonexistent")
+    bad = json.loads(json.dumps(cfg))
+    del bad["fitness"]
+    with pytest.raises(ConfigError):
+        track_stereo([], [], rig, bad, "/nonexistent")
