@@ -212,7 +212,7 @@ def _opencv_storage(path: Path, text: str):
 
     try:
         fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
-    except cv2.error as err:
+    except (cv2.error, SystemError) as err:  # OpenCV 5 raises SystemError on some parse failures
         detail = str(err).strip().splitlines()[-1] if str(err).strip() else "parse error"
         raise InputError(f"not a readable OpenCV FileStorage file ({detail})", path=path) from None
     if not fs.isOpened():
