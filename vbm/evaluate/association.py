@@ -117,7 +117,7 @@ def associate(est_stamps: np.ndarray, gt_stamps: np.ndarray, t_max_diff: float =
     if assoc.n_matched == 0:
         raise DataError(f"no matching timestamps between the {est_name} and the {gt_name} "
                         f"(t_max_diff {t_max_diff:g} s, t_offset {t_offset:g} s); "
-                        + timestamp_hint(est + t_offset, gt, t_max_diff), path=est_name,
+                        + timestamp_hint(est + t_offset, gt, t_max_diff, t_offset), path=est_name,
                         field="timestamp")
     return assoc
 
@@ -128,28 +128,32 @@ def _median_step(s: np.ndarray) -> float:
     return float(np.median(d)) if len(d) else 0.0
 
 
-def timestamp_hint(est: np.ndarray, gt: np.ndarray, t_max_diff: float) -> str:
-    """A guess at why two clocks do not line up: unit mismatch, a constant offset, or too tight a tolerance."""
+def timestamp_hint(est: np.ndarray, gt: np.ndarray, t_max_diff: float, t_offset: float = 0.0) -> str:
+    """A guess at why two clocks do not line up: unit mismatch, a constant offset, or too tight a tolerance.
+
+    ``est`` already includes ``t_offset``; a suggested offset is the total to pass instead.
+    """
     e0, e1, g0, g1 = float(est.min()), float(est.max()), float(gt.min()), float(gt.max())
-    ranges = f"estimate times {e0:.6g}..{e1:.6g} s, ground truth {g0:.6g}..{g1:.6g} s"
+    ranges = f"estimate times {e0:.3f}..{e1:.3f} s, ground truth {g0:.3f}..{g1:.3f} s"
     step_e, step_g = _median_step(est), _median_step(gt)
-    # Unit mismatch: the sampling steps (or spans) differ by a power of 1000.
-    for a, b, name_big in ((step_g, step_e, "ground truth"), (step_e, step_g, "estimate")):
-        if a > 0 and b > 0:
-            exp = np.log10(a / b)
-            k = int(round(exp / 3.0))
-            if k >= 1 and abs(exp - 3 * k) < 0.5:
-                unit = {1: "milliseconds", 2: "microseconds", 3: "nanoseconds"}.get(k, f"1e-{3 * k} s")
-                return (f"{ranges}; the {name_big}'s timestamps look like {unit}, not seconds "
-                        f"(sampling steps {a:.3g} vs {b:.3g}) — convert them, or name the format "
-                        f"(EuRoC files are read as nanoseconds with --format euroc)")
+    # Unit mismatch: the typical stamp, the span or the sampling step differ by a power of 1000.
+    pairs = {"stamps": (float(np.median(np.abs(gt))), float(np.median(np.abs(est)))),
+             "durations": (g1 - g0, e1 - e0), "sampling steps": (step_g, step_e)}
+    for k in (3, 2, 1):
+        unit = {1: "milliseconds", 2: "microseconds", 3: "nanoseconds"}[k]
+        for what, (g, e) in pairs.items():
+            for a, b, name_big in ((g, e, "ground truth"), (e, g, "estimate")):
+                if a > 0 and b > 0 and abs(np.log10(a / b) - 3 * k) < 0.5:
+                    return (f"{ranges}; the {name_big}'s timestamps look like {unit}, not seconds "
+                            f"({what} {a:.3g} vs {b:.3g}) — convert them to seconds (EuRoC files "
+                            f"with nanosecond stamps are converted when read as --format euroc)")
     overlap = min(e1, g1) - max(e0, g0)
     if overlap < 0:
-        offset = g0 - e0
+        offset = t_offset + (g0 - e0)
         return (f"{ranges}; they do not overlap — if the clocks differ by a constant, try "
                 f"--t-offset {offset:.6g} (aligns the starts)")
     step = max(step_e, step_g)
     if step > t_max_diff:
         return (f"{ranges}; they overlap but the poses are {step:.3g} s apart — try "
-                f"--t-max-diff {step / 2:.3g} or a --t-offset")
+                f"--t-max-diff {step / 2:.3g}, or a --t-offset")
     return f"{ranges}; they overlap but no pair is within t_max_diff — check --t-offset"

@@ -104,7 +104,7 @@ def plot_error_over_time(t: np.ndarray, signed: np.ndarray, radius: np.ndarray, 
     ax.set_title("Position error after alignment (estimate − ground truth)")
     ax2.plot(tt, rotation_deg[idx], "-", color="tab:purple", lw=0.9)
     ax2.set_ylabel("rotation error (deg)")
-    ax2.set_xlabel(f"time since {t[0]:.6g} s (s)")
+    ax2.set_xlabel(f"time since the first matched pose (s; that pose is at t = {t[0]:.3f} s)")
     ax2.grid(True, alpha=0.3)
     fig.tight_layout()
     return _save(fig, path, dpi)
