@@ -1,0 +1,294 @@
+"""Camera and stereo-rig calibration from board images, in air or under water.
+
+Entry point::
+
+    calibrate(inputs, board, model="auto", *, fix_aspect_ratio=False, in_air=None, water=None,
+              glass=None, glass_thickness=None, right=None, output=None, report_dir=None,
+              config=None, progress=None) -> CalibrationResult
+
+- ``inputs``: image files, folders, globs or videos (see ``frames.expand_inputs``).
+- ``board``: a ``Board`` (``board.make_board("9x6", "25mm")``), a board dict or a board.yaml path.
+- ``model``: ``auto`` (chosen by leave-images-out held-out error, ``model_choice``), ``pinhole``,
+  ``opencv``, ``rational``, ``fisheye`` or ``flatport``.
+- ``in_air``: images of the same lens out of the water; with ``flatport`` they fix the lens
+  intrinsics and only the housing (and board poses) is fitted from ``inputs``.
+- ``water``/``glass``: a preset name (``fresh``/``sea``, ``acrylic``/``glass``) or an index;
+  ``glass_thickness`` in metres. Any of these, or ``in_air``, marks the images as under water,
+  so ``auto`` also tries ``flatport``.
+- ``right``: the right camera's inputs, paired with ``inputs`` by position (or video frame);
+  the result then holds a ``StereoRig`` and ``output`` is written as rig.yaml.
+- ``output``: camera.yaml (or rig.yaml) written atomically with a ``calibration:`` block;
+  ``report_dir``: the report folder (``report.write_report``).
+- ``config``: overrides merged over ``configs/calibrate.yaml``.
+- ``progress(message)``: optional callback for long steps.
+
+Raises ``InputError`` (unreadable inputs), ``DataError`` (no board found, too few views) and
+``ConfigError`` (a wrong option value).
+"""
+from __future__ import annotations
+
+import datetime as _dt
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+import vbm
+from vbm.calibrate.board import Board, board_from_dict, make_board, parse_length
+from vbm.calibrate.detection import Detections, View
+from vbm.calibrate.fit_central import CENTRAL_MODELS, Fit, fit_central, pose_central
+from vbm.calibrate.frames import detect_inputs, expand_inputs
+from vbm.calibrate.model_choice import ModelChoice, choose_model
+from vbm.calibrate.report import quality_warnings, write_report
+from vbm.calibrate.stereo import StereoFit, calibrate_stereo, pair_views
+from vbm.errors import ConfigError
+
+MODELS = ("auto",) + CENTRAL_MODELS + ("flatport",)
+
+
+@dataclass
+class CalibrationResult:
+    """What ``calibrate`` found: the camera (or rig), the fit, why this model, and the evidence."""
+
+    camera: Any                        # vbm.camera.CameraModel (the left one for a rig)
+    fit: Fit
+    model: str
+    reason: str
+    board: Board
+    detections: Detections
+    image_size: tuple[int, int]
+    calibration: dict[str, Any]        # the camera.yaml ``calibration:`` block
+    choice: ModelChoice | None = None
+    warnings: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+    air_fit: Fit | None = None
+    stereo: StereoFit | None = None
+    rig: Any = None                    # vbm.camera.StereoRig
+    right_fit: Fit | None = None
+    right_detections: Detections | None = None
+    output: Path | None = None
+    report_dir: Path | None = None
+
+    @property
+    def views(self) -> list[View]:
+        return self.detections.views
+
+    @property
+    def rms(self) -> float:
+        return self.fit.rms
+
+
+def _index(value: str | float | None, presets: dict[str, float], default: str, field_name: str) -> float:
+    v = default if value is None else value
+    if isinstance(v, str) and v in presets:
+        return presets[v]
+    try:
+        n = float(v)
+    except (TypeError, ValueError):
+        raise ConfigError(f"expected one of {', '.join(presets)} or a refractive index, got '{v}'",
+                          field=field_name) from None
+    if not 1.0 <= n <= 3.0:
+        raise ConfigError(f"expected a refractive index between 1 and 3, got {n:g}", field=field_name)
+    return n
+
+
+def _board(board: Board | dict | str | Path) -> Board:
+    if isinstance(board, Board):
+        return board
+    if isinstance(board, dict):
+        return board_from_dict(board)
+    from vbm.config import load_yaml
+    return board_from_dict(load_yaml(board), path=board)
+
+
+def _length_mm_default(value: str | float | None, default_m: float) -> float:
+    """Glass thickness: a bare number is millimetres (the CLI's unit), else a length with a unit."""
+    if value is None:
+        return default_m
+    if isinstance(value, (int, float)):
+        return float(value)
+    text = str(value).strip()
+    try:
+        return float(text) * 1e-3
+    except ValueError:
+        return parse_length(text, "glass-thickness")
+
+
+def _pose_for(f: Fit, i: int, flipped: bool, brd: Board) -> tuple[np.ndarray, np.ndarray]:
+    """View i's board pose of fit f; for a view whose chessboard numbering was reversed, the pose
+    of the same board numbered the other way: p(n-1-k) = (W, H, 0) − p(k), i.e. R·Rz(π), t + R (W, H, 0)."""
+    import cv2
+    rv, tv = np.asarray(f.rvecs[i], float), np.asarray(f.tvecs[i], float)
+    if not flipped:
+        return rv, tv
+    R = cv2.Rodrigues(rv)[0]
+    W, H = (brd.cols - 1) * brd.square, (brd.rows - 1) * brd.square
+    R2 = R @ np.diag([-1.0, -1.0, 1.0])
+    return cv2.Rodrigues(R2)[0].ravel(), tv + R @ np.array([W, H, 0.0])
+
+
+def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, model: str = "auto", *,
+              fix_aspect_ratio: bool = False, in_air: Iterable[str | Path] | None = None,
+              water: str | float | None = None, glass: str | float | None = None,
+              glass_thickness: str | float | None = None, right: Iterable[str | Path] | None = None,
+              output: str | Path | None = None, report_dir: str | Path | None = None,
+              config: dict[str, Any] | None = None,
+              progress: Callable[[str], None] | None = None) -> CalibrationResult:
+    """Calibrate a camera (or a stereo rig with ``right``); see the module docstring."""
+    from vbm.camera import GLASS_INDEX, WATER_INDEX, StereoRig, camera_from_dict
+    from vbm.config import load_config, merge
+
+    cfg = merge(load_config("calibrate"), config or {})
+    say = progress or (lambda _m: None)
+    if model not in MODELS:
+        raise ConfigError(f"expected one of {', '.join(MODELS)}, got '{model}'", field="model")
+    brd = _board(board)
+    inputs = [str(i) for i in inputs]
+    right = [str(i) for i in right] if right else None
+    in_air = [str(i) for i in in_air] if in_air else None
+    fp = cfg.get("flatport", {})
+    underwater = model == "flatport" or any(v is not None for v in (water, glass, glass_thickness, in_air))
+    from vbm.calibrate.fit_flatport import HousingSpec
+    housing = HousingSpec(thickness=_length_mm_default(glass_thickness, float(fp.get("glass_thickness", 0.005))),
+                          n_air=float(fp.get("n_air", 1.0)),
+                          n_glass=_index(glass, GLASS_INDEX, str(fp.get("glass", "acrylic")), "glass"),
+                          n_water=_index(water, WATER_INDEX, str(fp.get("water", "sea")), "water"),
+                          free=tuple(fp.get("free", ())))
+    if housing.thickness < 0 or housing.thickness > 0.1:
+        raise ConfigError(f"expected a glass thickness between 0 and 100 mm, got {housing.thickness * 1e3:g} mm",
+                          field="glass-thickness")
+
+    say("searching the images for the board")
+    det = detect_inputs(inputs, brd, cfg, select=right is None)
+    size = det.image_size
+    notes = list(det.notes)
+
+    air_fit = None
+    lens_air = None
+    if in_air:
+        say("calibrating the lens from the in-air images")
+        air_det = detect_inputs(in_air, brd, cfg)
+        if air_det.image_size != size:
+            raise ConfigError(f"in-air images are {air_det.image_size[0]}x{air_det.image_size[1]}, the water "
+                              f"images {size[0]}x{size[1]}: they must come from the same camera setting",
+                              field="in-air")
+        lens_model = str(fp.get("lens_model", "opencv"))
+        air_fit = fit_central(air_det.views, brd, lens_model, size, fix_aspect_ratio=fix_aspect_ratio)
+        lens_air = air_fit.camera
+        notes.append(f"lens from {len(air_fit.view_names)} in-air views: {lens_model}, RMS {air_fit.rms:.3f} px")
+
+    full: dict[str, Fit] = {}   # the all-views flat-port fit, whose housing starts the folds' fits
+
+    def fit_model(m: str, views: list[View], reuse: bool = True) -> Fit:
+        crit = cfg.get("fit", {})
+        if m in CENTRAL_MODELS:
+            return fit_central(views, brd, m, size, fix_aspect_ratio=fix_aspect_ratio,
+                               iterations=int(crit.get("criteria_iterations", 100)),
+                               epsilon=float(crit.get("criteria_epsilon", 1e-12)))
+        from vbm.calibrate.fit_flatport import fit_flatport
+        d0 = tuple(float(d) for d in fp.get("initial_distances", (0.005, 0.02, 0.05)))
+        if reuse and "flatport" in full:  # cross-validation folds start from the all-views solution
+            d0 = (float(full["flatport"].camera["housing"]["distance"]),)
+        f = fit_flatport(views, brd, size, housing, lens=lens_air, lens_model=str(fp.get("lens_model", "opencv")),
+                         fix_aspect_ratio=fix_aspect_ratio, initial_distances=d0,
+                         max_distance=float(fp.get("max_distance", 0.5)), max_nfev=int(fp.get("max_nfev", 200)),
+                         ftol=float(fp.get("ftol", 1e-10)), xtol=float(fp.get("xtol", 1e-10)),
+                         loss=str(fp.get("loss", "linear")),
+                         init=fit_central(views, brd, "opencv", size, fix_aspect_ratio=fix_aspect_ratio))
+        if reuse and len(views) == len(det.views):
+            full["flatport"] = f
+        return f
+
+    def heldout(f: Fit, view: View) -> np.ndarray:
+        obj = brd.object_points()[view.ids]
+        if f.model == "flatport":
+            from vbm.calibrate.fit_flatport import pose_flatport
+            return pose_flatport(f.camera, obj, view.corners)[2]
+        return pose_central(f.camera, obj, view.corners)[2]
+
+    choice = None
+    mc = cfg.get("model_choice", {})
+    if model == "auto":
+        candidates = [str(c) for c in mc.get("candidates", ["pinhole", "opencv", "rational", "fisheye"])]
+        if underwater and "flatport" not in candidates:
+            candidates.append("flatport")
+        say(f"choosing the model by held-out error: {', '.join(candidates)}")
+        choice, fits = choose_model(det.views, candidates, fit_model, heldout, folds=int(mc.get("folds", 5)),
+                                    min_improvement=float(mc.get("min_improvement", 0.03)),
+                                    complexity=[str(c) for c in mc.get("complexity", [])] or None,
+                                    progress=lambda m: say(f"cross-validating {m}"))
+        chosen = choice.model
+        fit = fits[chosen]
+        reason = choice.reason
+    else:
+        say(f"fitting the {model} model")
+        fit = fit_model(model, det.views)
+        chosen = model
+        reason = f"as asked (--model {model})"
+    notes.extend(fit.notes)
+    camera = camera_from_dict(fit.camera)
+    warnings = quality_warnings(fit, det.views, size, cfg.get("report", {}))
+
+    calibration: dict[str, Any] = {
+        "rms_px": float(fit.rms),
+        "images_used": len(fit.view_names),
+        "images": [str(n) for n in fit.view_names],
+        "board": brd.to_dict(),
+        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "vbm_version": vbm.__version__,
+        "model_reason": reason,
+        "board_not_found": [str(n) for n in det.not_found],
+        "std": {k: float(v) for k, v in fit.std.items()},
+        "fix_aspect_ratio": bool(fix_aspect_ratio),
+    }
+    if air_fit is not None:
+        calibration["in_air"] = {"rms_px": float(air_fit.rms), "images_used": len(air_fit.view_names)}
+
+    stereo = rig = right_fit = right_det = None
+    if right:
+        say("calibrating the right camera")
+        right_det = detect_inputs(right, brd, cfg, select=False)
+        lkeys = {v.name: v.key for v in det.views}
+        rkeys = {v.name: v.key for v in right_det.views}
+        pairs = pair_views(det.views, right_det.views, lkeys, rkeys, brd)
+        right_fit = fit_model(chosen, right_det.views, reuse=False)
+        li = {n: i for i, n in enumerate(fit.view_names)}
+        ri = {n: i for i, n in enumerate(right_fit.view_names)}
+        pairs = [(a, b) for a, b in pairs if a.name in li and b.name in ri]
+        # Views whose numbering pair_views reversed: the right camera's pose of the board turns by 180°.
+        flipped = {b.name for a, b in pairs
+                   if not np.array_equal(b.corners, right_det.views[[v.name for v in right_det.views].index(b.name)].corners)}
+        say(f"fitting the rig on {len(pairs)} pairs")
+        stereo = calibrate_stereo(pairs, brd, fit.camera, right_fit.camera,
+                                  [(fit.rvecs[li[a.name]], fit.tvecs[li[a.name]]) for a, _ in pairs],
+                                  [_pose_for(right_fit, ri[b.name], b.name in flipped, brd) for _, b in pairs],
+                                  size, fix_aspect_ratio=fix_aspect_ratio)
+        notes.extend(stereo.notes)
+        rig = StereoRig(camera_from_dict(stereo.left), camera_from_dict(stereo.right), stereo.R, stereo.t)
+        camera = rig.left
+        if stereo.rms > float(cfg.get("report", {}).get("max_rms_px", 0.5)):
+            warnings.append(f"stereo RMS {stereo.rms:.3f} px is above "
+                            f"{float(cfg.get('report', {}).get('max_rms_px', 0.5)):g} px")
+        calibration.update({"stereo_rms_px": float(stereo.rms), "pairs_used": len(stereo.pair_names),
+                            "baseline_m": stereo.baseline, "right_rms_px": float(right_fit.rms),
+                            "right_images": [str(n) for n in right_fit.view_names],
+                            "stereo_rms_fixed_intrinsics_px": float(stereo.rms_fixed_intrinsics)})
+
+    result = CalibrationResult(camera, fit, chosen, reason, brd, det, size, calibration, choice, warnings, notes,
+                               air_fit, stereo, rig, right_fit, right_det)
+    if output is not None:
+        from vbm.io.camera_file import save_camera, save_rig
+        out = Path(output)
+        if rig is not None:
+            save_rig(out, rig, calibration)
+        else:
+            save_camera(out, camera, calibration)
+        result.output = out
+    if report_dir is not None:
+        result.report_dir = write_report(result, report_dir, cfg.get("report", {}))
+    return result
+
+
+__all__ = ["calibrate", "CalibrationResult", "Board", "make_board", "board_from_dict", "MODELS",
+           "expand_inputs"]

@@ -26,6 +26,7 @@ class View:
     sharpness: float = float("nan")
     frame: int | None = None
     detector: str = ""
+    key: int = -1        # position among the input images, or the video frame index (pairs stereo views)
 
 
 @dataclass

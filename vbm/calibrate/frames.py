@@ -145,8 +145,9 @@ def select_spread(views: list[View], board: Board, max_frames: int, weights: dic
 
 
 def detect_inputs(inputs: Iterable[str | Path], board: Board, cfg: dict[str, Any],
-                  progress: Callable[[int, int], None] | None = None) -> Detections:
-    """Search every input for the board; videos contribute a spread subset of their frames.
+                  progress: Callable[[int, int], None] | None = None, select: bool = True) -> Detections:
+    """Search every input for the board; videos contribute a spread subset of their frames
+    (all searched frames with the board when ``select`` is False, as for stereo pairing).
 
     Unreadable images are listed (not fatal); raises DataError when no view has the board and
     InputError when no input could be read at all, or images differ in size.
@@ -167,8 +168,10 @@ def detect_inputs(inputs: Iterable[str | Path], board: Board, cfg: dict[str, Any
                              f"image's {out.image_size[0]}x{out.image_size[1]}; calibrate one camera at a time",
                              path=view.name)
 
+    n_images = 0
     for k, (kind, path) in enumerate(items):
         if kind == "image":
+            n_images += 1
             try:
                 img = _read_image(path)
             except OSError:
@@ -186,6 +189,7 @@ def detect_inputs(inputs: Iterable[str | Path], board: Board, cfg: dict[str, Any
                     out.image_size = (img.shape[1], img.shape[0])
             else:
                 _size_check(view)
+                view.key = n_images - 1
                 out.views.append(view)
         else:
             vviews: list[View] = []
@@ -198,12 +202,16 @@ def detect_inputs(inputs: Iterable[str | Path], board: Board, cfg: dict[str, Any
                     out.not_found.append(f"{path}#{idx}")
                     continue
                 _size_check(view)
+                view.key = idx
                 vviews.append(view)
-            chosen, notes = select_spread(vviews, board, int(vid_cfg.get("max_frames", 30)),
-                                          dict(vid_cfg.get("weights", {})),
-                                          float(vid_cfg.get("min_sharpness_ratio", 0.5)))
-            out.views.extend(chosen)
-            out.notes.extend(f"{path}: {n}" for n in notes)
+            if select:
+                chosen, notes = select_spread(vviews, board, int(vid_cfg.get("max_frames", 30)),
+                                              dict(vid_cfg.get("weights", {})),
+                                              float(vid_cfg.get("min_sharpness_ratio", 0.5)))
+                out.views.extend(chosen)
+                out.notes.extend(f"{path}: {n}" for n in notes)
+            else:
+                out.views.extend(vviews)
         if progress:
             progress(k + 1, len(items))
     if first_image is None:
@@ -212,5 +220,6 @@ def detect_inputs(inputs: Iterable[str | Path], board: Board, cfg: dict[str, Any
     if not out.views:
         where = first_name if out.searched == 1 else f"{out.searched} images ({first_name}, ...)"
         raise DataError(f"the {board.describe()} was not found in {where}"
-                        f"{detector.size_hint(first_image)}", path=first_name, field="board")
+                        f"{detector.size_hint(first_image)}", path=first_name if out.searched == 1 else None,
+                        field="board")
     return out
