@@ -1,0 +1,101 @@
+# vbm track — monocular feature SLAM settings. Pixels (px) are of the undistorted lens model.
+seed: 0                         # OpenCV/numpy RNG seed: same input + config -> same output
+
+camera:
+  flatport_working_distance_m: 2.0   # flat port: distance (m) at which the central approximation is fitted
+
+frontend:
+  clahe:
+    enabled: true               # CLAHE on luminance: lifts low underwater contrast
+    clip_limit: 2.0             # contrast limit per tile (OpenCV default 40 is far too strong)
+    tiles: 8                    # tiles per image side
+  orb:
+    n_features: 1000            # keypoints kept per keyframe after grid bucketing
+    n_detect: 2500              # keypoints ORB detects before bucketing (more than kept, for an even spread)
+    scale_factor: 1.2           # pyramid scale step (ORB-SLAM's 1.2)
+    levels: 8                   # pyramid levels (ORB-SLAM's 8)
+    edge: 19                    # border / patch size in px (31 at full scale in ORB; 19 keeps more near the edge)
+    fast_threshold: 10          # FAST corner threshold; low, since underwater contrast is low
+    grid_cols: 8                # bucketing grid columns
+    grid_rows: 6                # bucketing grid rows
+
+klt:
+  window: 21                    # Lucas-Kanade window (px)
+  levels: 3                     # pyramid levels above the image (handles ~ 2^3 x window motion)
+  iterations: 20                # iterations per level
+  eps: 0.03                     # convergence threshold (px)
+  max_error: 30.0               # mean absolute patch difference above which a track fails
+  forward_backward_check: false # track back and compare: twice the cost; PnP-RANSAC already rejects outliers
+  forward_backward_px: 1.0      # allowed forward-backward discrepancy (px) when the check is on
+
+initializer:
+  n_features: 1000              # ORB keypoints on the reference frame
+  min_matches: 100              # tracks needed to attempt; fewer -> new reference frame
+  min_track_fraction: 0.5       # reset the reference when fewer of its features survive
+  max_frames: 90                # reset the reference after this many frames without success
+  min_flow_px: 12.0             # do not attempt before the median image motion reaches this
+  ransac_px: 1.5                # RANSAC threshold for H and E (px)
+  ransac_iterations: 500        # RANSAC iterations for H and E
+  ratio_h_threshold: 0.45       # choose the homography when S_H/(S_H+S_E) exceeds this (ORB-SLAM)
+  max_reproj_px: 2.0            # triangulated points must reproject within this in both views
+  min_point_parallax_deg: 0.5   # a point counts only with at least this parallax
+  min_triangulated: 80          # at least this many good points
+  ambiguity_ratio: 0.75         # refuse when the second-best motion hypothesis has this fraction of the best's points
+  min_good_fraction: 0.6        # of the RANSAC inliers, this fraction must triangulate well
+  min_median_parallax_deg: 1.5  # median parallax: the guard against pure rotation / tiny baselines
+
+tracking:
+  ransac_px: 2.5                # PnP-RANSAC inlier threshold (px)
+  ransac_iterations: 60         # PnP-RANSAC iterations (KLT outliers are few)
+  refine_iterations: 10         # LM iterations of the pose-only refinement
+  outlier_px: 2.5               # after refinement, residuals above this are outliers
+  min_inliers: 25               # fewer inliers -> lost
+
+keyframes:
+  min_gap: 2                    # frames between keyframes at least
+  max_gap: 20                   # and at most
+  tracked_ratio: 0.8            # new keyframe when tracked points < this x those at the last keyframe
+  min_tracked: 120              # or when fewer than this many are tracked
+  target_tracks: 700            # candidate + mapped tracks kept alive (new ones are added at keyframes)
+  min_feature_distance_px: 10.0 # a new candidate must be this far from existing tracks
+
+mapping:
+  min_parallax_deg: 1.0         # candidate tracks triangulate once their parallax reaches this
+  max_reproj_px: 2.0            # new points must reproject within this in both keyframes
+  search_radius_px: 12.0        # window for guided matching of projected local map points
+  max_hamming: 60               # ORB descriptor distance accepted in guided matching (of 256 bits)
+  match_ratio: 0.85             # best / second-best Hamming ratio in guided matching
+  window: 8                     # covisible keyframes optimised with the new one in local BA
+  min_covisible: 15             # shared points for a keyframe to enter the local window
+  ba_iterations: 8              # Ceres iterations of local BA
+  huber_px: 2.0                 # Huber loss scale (px)
+  ba_outlier_px: 3.0            # observations with residual above this after BA are removed
+  kf_redundancy: 0.9            # remove a keyframe when this fraction of its points is seen by >= 3 others
+
+place_recognition:
+  words: 2000                   # size of the online binary vocabulary (descriptors from the first keyframes)
+  min_word_distance: 40         # a new word must differ from existing ones by this many bits
+
+relocalization:
+  every_n_frames: 2             # try to relocalise every n-th lost frame (ORB extraction costs ~18 ms)
+  candidates: 6                 # keyframes proposed by place recognition
+  recent_keyframes: 3           # the most recent keyframes are always tried too
+  match_ratio: 0.8              # Lowe ratio for descriptor matching
+  max_hamming: 64               # descriptor distance accepted
+  ransac_iterations: 300        # PnP-RANSAC iterations (many outliers here)
+  min_inliers: 30               # inliers to accept a relocalisation
+  accept_inliers: 100           # stop trying more candidates once this many inliers are found
+  window: 8                     # covisible keyframes searched by projection after the first PnP
+  search_radius_px: 10.0        # projection-search window (px)
+  new_map_after_frames: 60      # lost this long -> start a new map segment
+
+global_ba:
+  enabled: true                 # bundle-adjust all keyframes at the end
+  iterations: 30                # Ceres iterations
+  huber_px: 2.0                 # Huber loss scale (px)
+  outlier_px: 3.0               # observations above this after global BA are removed
+
+outputs:
+  min_observations: 3           # map_filtered.ply keeps points seen by at least this many keyframes
+  sor_neighbors: 20             # statistical outlier removal: neighbours considered
+  sor_std_ratio: 2.0            # and the distance threshold in standard deviations

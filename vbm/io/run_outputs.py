@@ -1,0 +1,202 @@
+"""The run folder of ``vbm track`` (both the feature tracker and the stereo tracker write it).
+
+Call :func:`write_run_folder` with a :class:`RunData`; it writes, each file atomically:
+
+- ``trajectory.csv`` — one row per input frame (DESIGN.md columns; empty pose where none),
+- ``trajectory.tum`` — only frames with a pose, for evo and the TUM tools,
+- ``keyframes.csv`` — ``keyframe,frame,timestamp,x,y,z,qx,qy,qz,qw,n_points``,
+- ``map.ply`` — x y z, red green blue, ``n_observations``, ``reprojection_error`` (px),
+- ``map_filtered.ply`` — the same after dropping weakly observed points and Open3D's
+  statistical outlier removal (the seed paper's clouds were full of depth spikes),
+- ``colmap/cameras.txt, images.txt, points3D.txt`` — the keyframe map for COLMAP/OpenMVS,
+- ``run.json`` — settings, versions, per-stage timings, frame counts, camera file hash, notes.
+
+A stereo tracker fills the same fields (a metric map; ``colmap_camera`` may be the left camera).
+"""
+from __future__ import annotations
+
+import io
+import json
+import platform
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from vbm.geometry.quaternion import matrix_to_quat
+from vbm.io.atomic import atomic_write_text
+from vbm.io.ply import write_point_cloud
+from vbm.io.trajectory import Trajectory, trajectory_table, write_trajectory_csv, write_tum
+
+
+@dataclass
+class RunData:
+    """Everything a run folder holds. Arrays per frame have length N, per keyframe K, per point P.
+
+    ``T_wc`` [N,4,4] is camera-to-world with NaN for frames without a pose. ``kf_observations``
+    maps a keyframe index (0..K-1, position in the keyframe arrays) to (point indices into the
+    point arrays [M], undistorted pixel coordinates [M,2] of the ``colmap_camera``).
+    ``colmap_camera`` is ``(model, width, height, params)`` as COLMAP writes it, e.g.
+    ``("PINHOLE", 640, 480, [fx, fy, cx, cy])``.
+    """
+
+    frames: np.ndarray
+    timestamps: np.ndarray
+    T_wc: np.ndarray
+    states: list[str]
+    keyframe: np.ndarray
+    inliers: np.ndarray
+    kf_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    kf_frames: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    kf_timestamps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    kf_T_wc: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    points_xyz: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    points_rgb: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+    points_n_obs: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    points_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    kf_observations: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    colmap_camera: tuple[str, int, int, list[float]] | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def versions() -> dict[str, str]:
+    """Versions of vbm, Python and the numerical dependencies, for run.json."""
+    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+    for name in ("vbm", "numpy", "cv2", "scipy", "pandas", "open3d"):
+        mod = sys.modules.get(name)
+        if mod is None and name != "open3d":
+            try:
+                mod = __import__(name)
+            except ImportError:
+                continue
+        if mod is not None:
+            out[name if name != "cv2" else "opencv"] = str(getattr(mod, "__version__", "?"))
+    pc = sys.modules.get("pycolmap")
+    if pc is not None:
+        out["pycolmap"] = str(getattr(pc, "__version__", "?"))
+    return out
+
+
+def _keyframes_table(d: RunData) -> pd.DataFrame:
+    K = len(d.kf_ids)
+    T = np.asarray(d.kf_T_wc, float).reshape(K, 4, 4)
+    q = matrix_to_quat(T[:, :3, :3]) if K else np.zeros((0, 4))
+    n_pts = np.array([len(d.kf_observations.get(i, (np.zeros(0),))[0]) for i in range(K)], np.int64)
+    return pd.DataFrame({"keyframe": np.asarray(d.kf_ids, np.int64), "frame": np.asarray(d.kf_frames, np.int64),
+                         "timestamp": np.asarray(d.kf_timestamps, float),
+                         "x": T[:, 0, 3], "y": T[:, 1, 3], "z": T[:, 2, 3],
+                         "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3], "n_points": n_pts})
+
+
+def filter_map(xyz: np.ndarray, n_obs: np.ndarray, min_observations: int, neighbors: int,
+               std_ratio: float) -> np.ndarray:
+    """Indices of points kept by the observation-count filter and statistical outlier removal."""
+    keep = np.flatnonzero(np.asarray(n_obs) >= min_observations)
+    keep = keep[np.all(np.isfinite(xyz[keep]), axis=1)]
+    if len(keep) <= neighbors:
+        return keep
+    import open3d as o3d
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz[keep], np.float64)))
+    _, idx = pc.remove_statistical_outlier(nb_neighbors=int(neighbors), std_ratio=float(std_ratio))
+    return keep[np.sort(np.asarray(idx, np.int64))]
+
+
+def _colmap_texts(d: RunData) -> tuple[str, str, str]:
+    model, w, h, params = d.colmap_camera
+    cams = ("# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
+            f"# Number of cameras: 1\n1 {model} {int(w)} {int(h)} " + " ".join(repr(float(p)) for p in params) + "\n")
+    K = len(d.kf_ids)
+    T = np.asarray(d.kf_T_wc, float).reshape(K, 4, 4)
+    img = io.StringIO()
+    img.write("# Image list with two lines of data per image:\n"
+              "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)\n"
+              f"# Number of images: {K}\n")
+    tracks: dict[int, list[tuple[int, int]]] = {}
+    for i in range(K):
+        Rcw = T[i, :3, :3].T
+        tcw = -Rcw @ T[i, :3, 3]
+        q = matrix_to_quat(Rcw[None])[0]
+        img.write(f"{i + 1} {q[3]!r} {q[0]!r} {q[1]!r} {q[2]!r} {tcw[0]!r} {tcw[1]!r} {tcw[2]!r} 1 "
+                  f"frame_{int(d.kf_frames[i]):06d}.png\n")
+        pidx, uv = d.kf_observations.get(i, (np.zeros(0, np.int64), np.zeros((0, 2))))
+        if len(pidx):
+            rows = np.column_stack([uv, pidx + 1])
+            img.write(" ".join(f"{u:.3f} {v:.3f} {int(p)}" for u, v, p in rows.tolist()))
+            for j, p in enumerate(pidx.tolist()):
+                tracks.setdefault(p, []).append((i + 1, j))
+        img.write("\n")
+    pts = io.StringIO()
+    P = len(d.points_xyz)
+    pts.write("# 3D point list with one line of data per point:\n"
+              "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
+              f"# Number of points: {P}\n")
+    for p in range(P):
+        x, y, z = d.points_xyz[p]
+        r, g, b = (int(v) for v in d.points_rgb[p])
+        tr = " ".join(f"{a} {b_}" for a, b_ in tracks.get(p, []))
+        pts.write(f"{p + 1} {x!r} {y!r} {z!r} {r} {g} {b} {float(d.points_error[p]):.4f} {tr}\n")
+    return cams, img.getvalue(), pts.getvalue()
+
+
+def write_run_folder(out_dir: str | Path, d: RunData, sor_neighbors: int = 20, sor_std_ratio: float = 2.0,
+                     min_observations: int = 3) -> dict[str, Path]:
+    """Write the whole run folder (see module docstring); returns {name: path}. Each file is atomic.
+
+    ``run.json`` is written last, so its presence means every other file is complete.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    files: dict[str, Path] = {}
+    T = np.asarray(d.T_wc, float).reshape(-1, 4, 4)
+    table = trajectory_table(np.asarray(d.frames), np.asarray(d.timestamps), T, d.states,
+                             np.asarray(d.keyframe, bool), np.asarray(d.inliers, float))
+    files["trajectory.csv"] = write_trajectory_csv(out / "trajectory.csv", table)
+    posed = np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
+    traj = Trajectory.from_poses(np.asarray(d.timestamps, float)[posed], T[posed],
+                                 np.asarray(d.frames)[posed])
+    files["trajectory.tum"] = write_tum(out / "trajectory.tum", traj)
+    kt = _keyframes_table(d)
+    files["keyframes.csv"] = atomic_write_text(out / "keyframes.csv", kt.to_csv(index=False, float_format="%.9g"))
+    attrs = {"n_observations": np.asarray(d.points_n_obs, np.int32),
+             "reprojection_error": np.asarray(d.points_error, np.float32)}
+    files["map.ply"] = write_point_cloud(out / "map.ply", d.points_xyz, d.points_rgb, attrs)
+    keep = filter_map(d.points_xyz, d.points_n_obs, min_observations, sor_neighbors, sor_std_ratio)
+    files["map_filtered.ply"] = write_point_cloud(out / "map_filtered.ply", d.points_xyz[keep], d.points_rgb[keep],
+                                                  {k: v[keep] for k, v in attrs.items()})
+    if d.colmap_camera is not None:
+        cams, imgs, pts = _colmap_texts(d)
+        files["colmap/cameras.txt"] = atomic_write_text(out / "colmap" / "cameras.txt", cams)
+        files["colmap/images.txt"] = atomic_write_text(out / "colmap" / "images.txt", imgs)
+        files["colmap/points3D.txt"] = atomic_write_text(out / "colmap" / "points3D.txt", pts)
+    states = pd.Series(d.states)
+    counts = {"frames": int(len(d.frames)), "posed": int(posed.sum()),
+              **{s: int((states == s).sum()) for s in ("tracked", "lost", "relocalized", "initializing")},
+              "keyframes": int(len(d.kf_ids)), "map_points": int(len(d.points_xyz)),
+              "map_points_filtered": int(len(keep))}
+    info = {"counts": counts, **d.info, "settings": d.settings, "versions": versions(),
+            "files": sorted(files)}
+    files["run.json"] = atomic_write_text(out / "run.json", json.dumps(_jsonable(info), indent=2) + "\n")
+    return files
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        v = float(x)
+        return v if np.isfinite(v) else None
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    if isinstance(x, Path):
+        return str(x)
+    return x

@@ -1,0 +1,153 @@
+"""Front end: underwater enhancement, static-overlay mask, bucketed ORB and undistortion.
+
+CLAHE on the luminance (the grey image the tracker uses) lifts the low, blue-green contrast
+of underwater video; a user mask hides burnt-in overlays (timestamps, logos) that would
+otherwise be tracked as static features. ORB keypoints are spread evenly by keeping the
+strongest per grid cell (ORB-SLAM's octree distribution, Mur-Artal et al. 2015 §III).
+Pixels become undistorted normalised coordinates through the camera model; a flat-port
+camera is tracked through its central approximation at the scene's working distance.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from vbm.camera.base import CameraModel, CentralCamera
+from vbm.errors import ConfigError, InputError
+
+
+@dataclass
+class CameraInfo:
+    """How tracking sees the camera: the central model it uses and the approximation error."""
+
+    central: CentralCamera
+    model: str
+    approximation: str
+    approximation_rms_px: float
+
+
+def central_model(camera: CameraModel, working_distance: float) -> CameraInfo:
+    """The central camera used for tracking; for a flat port its approximation at ``working_distance`` m."""
+    name = getattr(camera, "model_name", type(camera).__name__)
+    if camera.is_central:
+        if not isinstance(camera, CentralCamera):
+            raise ConfigError(f"camera model '{name}' is not supported by the tracker", field="model")
+        return CameraInfo(camera, name, "exact (central camera)", 0.0)
+    approx = getattr(camera, "central_approximation", None)
+    if approx is None:
+        raise ConfigError(f"non-central camera '{name}' has no central approximation", field="model")
+    cam, rms = approx(float(working_distance))
+    return CameraInfo(cam, name, f"central approximation of the flat port at {working_distance:g} m "
+                                 f"(rays in water fitted by an OpenCV model)", float(rms))
+
+
+class Frontend:
+    """Image preparation and features for the tracker (one per run)."""
+
+    def __init__(self, camera: CentralCamera, cfg: dict[str, Any], mask: np.ndarray | None = None):
+        self.camera = camera
+        self.cfg = cfg
+        self.w, self.h = camera.width, camera.height
+        c = cfg["clahe"]
+        self.clahe = (cv2.createCLAHE(clipLimit=float(c["clip_limit"]), tileGridSize=(int(c["tiles"]),) * 2)
+                      if c["enabled"] else None)
+        o = cfg["orb"]
+        self.orb = cv2.ORB_create(nfeatures=int(o["n_detect"]), scaleFactor=float(o["scale_factor"]),
+                                  nlevels=int(o["levels"]), edgeThreshold=int(o["edge"]),
+                                  patchSize=int(o["edge"]), fastThreshold=int(o["fast_threshold"]))
+        self.grid = (int(o["grid_cols"]), int(o["grid_rows"]))
+        self.n_features = int(o["n_features"])
+        self.border = int(o["edge"]) + 1
+        self.mask = None
+        if mask is not None:
+            m = np.asarray(mask)
+            if m.ndim == 3:
+                m = m[..., 0]
+            if m.shape != (self.h, self.w):
+                raise InputError(f"mask is {m.shape[1]}×{m.shape[0]} px but the camera is {self.w}×{self.h}")
+            self.mask = np.where(m > 0, 255, 0).astype(np.uint8)
+        # normalised-coordinate scale: mean focal length, for thresholds given in pixels
+        self.f = 0.5 * (camera.fx + camera.fy)
+
+    def preprocess(self, bgr: np.ndarray) -> np.ndarray:
+        """Grey (luminance) image with CLAHE; raises InputError on a frame of the wrong size."""
+        if bgr.shape[0] != self.h or bgr.shape[1] != self.w:
+            raise InputError(f"video frames are {bgr.shape[1]}×{bgr.shape[0]} px but the camera file "
+                             f"says {self.w}×{self.h}")
+        g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
+        return self.clahe.apply(g) if self.clahe is not None else g
+
+    def detect(self, gray: np.ndarray, n: int | None = None, avoid: np.ndarray | None = None,
+               avoid_radius: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """ORB keypoints px [K,2] and descriptors [K,32], bucketed over a grid, away from ``avoid`` px."""
+        n = self.n_features if n is None else int(n)
+        mask = self.mask
+        if avoid is not None and len(avoid) and avoid_radius > 0:
+            mask = np.full((self.h, self.w), 255, np.uint8) if mask is None else mask.copy()
+            r = int(round(avoid_radius))
+            for x, y in np.round(avoid).astype(int).tolist():
+                cv2.circle(mask, (x, y), r, 0, -1)
+        kps = self.orb.detect(gray, mask)
+        if not kps:
+            return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
+        pts = np.array([k.pt for k in kps])
+        resp = np.array([k.response for k in kps])
+        gc, gr = self.grid
+        cell = (np.minimum((pts[:, 0] * gc / self.w).astype(int), gc - 1)
+                + gc * np.minimum((pts[:, 1] * gr / self.h).astype(int), gr - 1))
+        per_cell = max(1, int(np.ceil(n / (gc * gr))))
+        # rank inside each cell by response (stable, deterministic)
+        order = np.lexsort((-resp, cell))
+        cs = cell[order]
+        first = np.r_[0, np.flatnonzero(cs[1:] != cs[:-1]) + 1]
+        rank = np.arange(len(cs)) - np.repeat(first, np.diff(np.r_[first, len(cs)]))
+        keep = order[rank < per_cell]
+        if len(keep) > n:  # fill cells evenly, then drop the weakest overall
+            keep = keep[np.argsort(-resp[keep], kind="stable")[:n]]
+        keep = np.sort(keep)
+        sel = [kps[i] for i in keep.tolist()]
+        sel, desc = self.orb.compute(gray, sel)
+        if desc is None or not sel:
+            return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
+        return np.array([k.pt for k in sel], float), desc
+
+    def describe(self, gray: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """ORB descriptors at given positions: (descriptors [K,32], indices of px that got one)."""
+        if not len(px):
+            return np.zeros((0, 32), np.uint8), np.zeros(0, np.int64)
+        kps = [cv2.KeyPoint(float(x), float(y), 31.0, -1, 0, 0, i) for i, (x, y) in enumerate(px.tolist())]
+        kps, desc = self.orb.compute(gray, kps)
+        if desc is None or not kps:
+            return np.zeros((0, 32), np.uint8), np.zeros(0, np.int64)
+        return desc, np.array([k.class_id for k in kps], np.int64)
+
+    def normalize(self, px: np.ndarray) -> np.ndarray:
+        """Undistorted normalised coordinates [N,2] of pixels [N,2]."""
+        if not len(px):
+            return np.zeros((0, 2))
+        return self.camera.undistort(np.asarray(px, float).reshape(-1, 2))
+
+    def to_pixels(self, xn: np.ndarray) -> np.ndarray:
+        """Distorted pixels [N,2] of normalised coordinates [N,2]."""
+        if not len(xn):
+            return np.zeros((0, 2))
+        return self.camera.distort(np.asarray(xn, float).reshape(-1, 2))
+
+    def in_image(self, px: np.ndarray, margin: float) -> np.ndarray:
+        ok = np.all(np.isfinite(px), axis=1)
+        p = np.where(ok[:, None], px, -1e9)
+        return ok & (p[:, 0] >= margin) & (p[:, 0] <= self.w - 1 - margin) & \
+            (p[:, 1] >= margin) & (p[:, 1] <= self.h - 1 - margin)
+
+    def colors(self, bgr: np.ndarray, px: np.ndarray) -> np.ndarray:
+        """RGB uint8 [N,3] sampled at pixels (nearest)."""
+        if not len(px):
+            return np.zeros((0, 3), np.uint8)
+        xy = np.clip(np.round(px).astype(int), 0, [self.w - 1, self.h - 1])
+        c = bgr[xy[:, 1], xy[:, 0]]
+        if c.ndim == 1:
+            c = np.repeat(c[:, None], 3, 1)
+        return c[:, ::-1].astype(np.uint8)

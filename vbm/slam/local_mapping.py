@@ -1,0 +1,188 @@
+"""Local mapping at each keyframe: new points, guided search of the local map, local BA, culling.
+
+ORB-SLAM's local-mapping thread (Mur-Artal et al. 2015, §VI): (A) insert the keyframe and
+its observations, (B) cull recent points that are not re-observed, (C) triangulate new points
+— here candidate KLT tracks whose parallax between their birth keyframe and this one is now
+large enough, (D) local BA on the covisibility window through pycolmap, (E) cull keyframes
+whose points are ≥ 90 % seen by three other keyframes.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from vbm.geometry.triangulation import checked_triangulation
+from vbm.slam.frontend import Frontend
+from vbm.slam.map import KeyFrame, Map
+from vbm.slam.optimizer import BAResult, bundle_adjust
+from vbm.slam.tracking import Tracks, project
+
+_POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(1).astype(np.int32)
+
+
+def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise Hamming distances between binary descriptors a, b [N,32] uint8."""
+    return _POPCOUNT[np.bitwise_xor(a, b)].sum(-1)
+
+
+def triangulate_candidates(m: Map, tracks: Tracks, kf: KeyFrame, xn_cur: np.ndarray, f: float,
+                           cfg: dict[str, Any]) -> int:
+    """Turn candidate tracks with enough parallax into map points; drop inconsistent ones."""
+    cand = np.flatnonzero(tracks.pid < 0)
+    if not len(cand):
+        return 0
+    max_err = float(cfg["max_reproj_px"]) / f
+    min_par = np.deg2rad(float(cfg["min_parallax_deg"]))
+    drop = np.zeros(len(tracks), bool)
+    n_new = 0
+    for b in np.unique(tracks.birth_kf[cand]).tolist():
+        idx = cand[tracks.birth_kf[cand] == b]
+        if b == kf.id:
+            continue
+        if b not in m.keyframes:
+            drop[idx] = True
+            continue
+        kb = m.keyframes[b]
+        X, good, par = checked_triangulation(kb.T_cw, kf.T_cw, tracks.birth_xn[idx], xn_cur[idx], max_err, min_par)
+        # epipolar-inconsistent tracks (KLT drift) are dropped: both reprojections fit only when consistent
+        finite = np.all(np.isfinite(X), 1)
+        Xs = np.where(finite[:, None], X, 0)
+        x1, z1 = project(kb.T_cw, Xs)
+        x2, z2 = project(kf.T_cw, Xs)
+        e = np.maximum(np.linalg.norm(x1 - tracks.birth_xn[idx], axis=1),
+                       np.linalg.norm(x2 - xn_cur[idx], axis=1))
+        inconsistent = ~finite | ~(e < 3 * max_err) | ((par >= min_par) & ~good)
+        drop[idx[inconsistent & ~good]] = True
+        if good.any():
+            gi = idx[good]
+            ids = m.add_points(X[good], tracks.birth_desc[gi], tracks.birth_rgb[gi], kf.segment)
+            m.add_observations(kb, ids, tracks.birth_xn[gi])
+            m.add_observations(kf, ids, xn_cur[gi])
+            tracks.pid[gi] = ids
+            n_new += len(ids)
+    if drop.any():
+        tracks.keep(~drop)
+    return n_new
+
+
+def match_projected(px_proj: np.ndarray, desc_proj: np.ndarray, kp_px: np.ndarray, kp_desc: np.ndarray,
+                    radius: float, max_hamming: int, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """Guided matching by projection: (point index, keypoint index) pairs, one-to-one.
+
+    Each projected point takes the best keypoint within ``radius`` px if its Hamming distance
+    is ≤ ``max_hamming`` and below ``ratio`` times the second best (ORB-SLAM §V-D).
+    """
+    if not len(px_proj) or not len(kp_px):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    tree = cKDTree(kp_px)
+    k = min(8, len(kp_px))
+    d, j = tree.query(px_proj, k=k, distance_upper_bound=radius)
+    d = d.reshape(len(px_proj), k)
+    j = j.reshape(len(px_proj), k)
+    valid = np.isfinite(d)
+    jj = np.where(valid, j, 0)
+    hd = hamming(desc_proj[:, None, :], kp_desc[jj])
+    hd = np.where(valid, hd, 10_000)
+    order = np.argsort(hd, axis=1, kind="stable")
+    best = np.take_along_axis(hd, order[:, :1], 1)[:, 0]
+    second = np.take_along_axis(hd, order[:, 1:2], 1)[:, 0] if k > 1 else np.full(len(hd), 10_000)
+    bj = np.take_along_axis(jj, order[:, :1], 1)[:, 0]
+    ok = (best <= max_hamming) & (best < ratio * second)
+    pi = np.flatnonzero(ok)
+    if not len(pi):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    kj = bj[ok]
+    hb = best[ok]
+    # one-to-one: a keypoint claimed twice goes to the closest descriptor
+    o = np.lexsort((pi, hb, kj))
+    pi, kj = pi[o], kj[o]
+    first = np.r_[True, kj[1:] != kj[:-1]]
+    return pi[first], kj[first]
+
+
+def search_local_map(m: Map, tracks: Tracks, kf: KeyFrame, fe: Frontend, kp_px: np.ndarray,
+                     kp_desc: np.ndarray, cfg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Find untracked points of the local map among this keyframe's ORB keypoints.
+
+    Returns (keypoint indices, map point ids) that were matched and added as tracks.
+    """
+    window = [kf.id] + m.covisible(kf.id)[: int(cfg["window"])]
+    pts = m.local_points(window)
+    pts = np.setdiff1d(pts, tracks.pid[tracks.pid >= 0])
+    if not len(pts) or not len(kp_px):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    xn, z = project(kf.T_cw, m.xyz[pts])
+    front = z > 0
+    pts, xn = pts[front], xn[front]
+    px = fe.to_pixels(xn)
+    inside = fe.in_image(px, 2.0)
+    pts, px = pts[inside], px[inside]
+    pi, kj = match_projected(px, m.desc[pts], kp_px, kp_desc, float(cfg["search_radius_px"]),
+                             int(cfg["max_hamming"]), float(cfg["match_ratio"]))
+    if not len(pi):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pids = pts[pi]
+    xk = fe.normalize(kp_px[kj])
+    m.add_observations(kf, pids, xk)
+    tracks.append(kp_px[kj], pids, kf.id, xk, kp_desc[kj], m.color[pids])
+    return kj, pids
+
+
+def add_candidates(tracks: Tracks, kf: KeyFrame, fe: Frontend, bgr: np.ndarray, kp_px: np.ndarray,
+                   kp_desc: np.ndarray, used: np.ndarray, cfg: dict[str, Any]) -> int:
+    """New candidate tracks from keypoints away from existing tracks, up to the track budget."""
+    budget = int(cfg["target_tracks"]) - len(tracks)
+    if budget <= 0 or not len(kp_px):
+        return 0
+    free = ~used
+    if len(tracks):
+        d, _ = cKDTree(tracks.px).query(kp_px, k=1)
+        free &= d > float(cfg["min_feature_distance_px"])
+    idx = np.flatnonzero(free)[:budget]
+    if not len(idx):
+        return 0
+    tracks.append(kp_px[idx], np.full(len(idx), -1), kf.id, fe.normalize(kp_px[idx]), kp_desc[idx],
+                  fe.colors(bgr, kp_px[idx]))
+    return len(idx)
+
+
+def local_bundle_adjustment(m: Map, kf: KeyFrame, fe: Frontend, cfg: dict[str, Any]) -> BAResult | None:
+    """Local BA of the keyframe and its covisible window (pycolmap), fixing the rest."""
+    window = [kf.id] + m.covisible(kf.id, int(cfg["min_covisible"]))[: int(cfg["window"])]
+    cam = fe.camera
+    return bundle_adjust(m, window, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+                         huber_px=float(cfg["huber_px"]), max_iterations=int(cfg["ba_iterations"]),
+                         outlier_px=float(cfg["ba_outlier_px"]), min_fixed=2)
+
+
+def cull_keyframes(m: Map, kf: KeyFrame, protected: set[int], cfg: dict[str, Any]
+                   ) -> list[tuple[int, int, np.ndarray]]:
+    """Remove covisible keyframes whose points are ≥ ``redundancy`` seen by ≥ 3 other keyframes.
+
+    Returns (removed, parent, T_removed_parent) triples; the parent is the most covisible
+    remaining keyframe, so frames tracked against a removed keyframe can be re-expressed
+    through the relative pose (ORB-SLAM §VI-E, its spanning tree).
+    """
+    removed = []
+    red = float(cfg["kf_redundancy"])
+    for k in m.covisible(kf.id)[: int(cfg["window"])]:
+        if k in protected or k == kf.id or k not in m.keyframes:
+            continue
+        c = m.keyframes[k]
+        p = c.pids[m.alive[c.pids]]
+        if len(p) < 20:
+            continue
+        nobs = np.fromiter((len(m.point_kfs[q]) for q in p.tolist()), np.int64, len(p))
+        if np.mean(nobs - 1 >= 3) >= red:
+            parents = [q for q in m.covisible(k) if q != k and q in m.keyframes]
+            if not parents:
+                continue
+            T_k_parent = c.T_cw @ np.linalg.inv(m.keyframes[parents[0]].T_cw)
+            m.remove_keyframe(k)
+            # points left with a single view cannot be constrained any more
+            left = np.fromiter((len(m.point_kfs[q]) for q in p.tolist()), np.int64, len(p))
+            m.kill_points(p[left < 2])
+            removed.append((k, parents[0], T_k_parent))
+    return removed

@@ -1,0 +1,119 @@
+"""A quick planar-seabed clip with exact poses, for the tracker's tests and benches.
+
+A random multi-scale texture lies on the plane z = 0 (world z up); each frame is rendered
+exactly by the plane-induced homography H = K [r1 r2 t] A (Hartley & Zisserman §13.1), so
+tests need neither the full simulator nor files. The camera looks down (optical axis −z).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Iterator, NamedTuple
+
+import cv2
+import numpy as np
+
+from vbm.camera.pinhole import PinholeCamera
+from vbm.geometry.lie import so3_exp
+
+
+class SynthFrame(NamedTuple):
+    index: int
+    timestamp: float
+    image: np.ndarray
+
+
+def seabed_texture(size: int = 2048, seed: int = 0) -> np.ndarray:
+    """BGR uint8 texture: multi-octave noise plus random blobs and stones (good corners)."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((size, size), np.float32)
+    for octave, amp in ((8, 1.0), (32, 0.6), (128, 0.4), (512, 0.25)):
+        small = rng.random((octave, octave)).astype(np.float32)
+        img += amp * cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC)
+    img = (img - img.min()) / (img.max() - img.min())
+    img8 = (img * 170 + 40).astype(np.uint8)
+    for _ in range(size * size // 700):
+        c = rng.integers(0, size, 2)
+        r = int(rng.integers(2, 10))
+        v = int(rng.integers(0, 255))
+        if rng.random() < 0.3:
+            cv2.circle(img8, (int(c[0]), int(c[1])), r, v, -1, lineType=cv2.LINE_AA)
+        else:  # stones with corners: random triangles and quadrilaterals
+            k = int(rng.integers(3, 5))
+            pts = (c + rng.normal(0, r, (k, 2))).astype(np.int32)
+            cv2.fillPoly(img8, [pts], v, lineType=cv2.LINE_AA)
+    bgr = cv2.merge([np.clip(img8 * 1.0 + 20, 0, 255).astype(np.uint8), img8,
+                     (img8 * 0.6).astype(np.uint8)])
+    return cv2.GaussianBlur(bgr, (3, 3), 0.7)
+
+
+@dataclass
+class PlanarClip:
+    """Frames rendered from camera poses T_wc over a textured plane; iterate for frames."""
+
+    camera: PinholeCamera
+    T_wc: np.ndarray            # [N,4,4]
+    fps: float = 30.0
+    texture_size: int = 2048
+    metres_per_texel: float = 0.004
+    seed: int = 0
+    noise: float = 2.0
+    dark: Callable[[int], float] | None = None   # frame -> brightness factor (0 = black)
+
+    def __post_init__(self) -> None:
+        self.texture = seabed_texture(self.texture_size, self.seed)
+        self.failed: list[int] = []
+
+    def __len__(self) -> int:
+        return len(self.T_wc)
+
+    def render(self, i: int) -> np.ndarray:
+        T_cw = np.linalg.inv(self.T_wc[i])
+        s = self.metres_per_texel
+        o = self.texture_size * s / 2
+        A = np.array([[s, 0, -o], [0, s, -o], [0, 0, 1.0]])
+        H = self.camera.K @ np.column_stack([T_cw[:3, 0], T_cw[:3, 1], T_cw[:3, 3]]) @ A
+        img = cv2.warpPerspective(self.texture, H, self.camera.image_size, flags=cv2.INTER_LINEAR,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(60, 50, 20))
+        rng = np.random.default_rng(self.seed * 100003 + i)
+        f = 1.0 if self.dark is None else float(self.dark(i))
+        out = img.astype(np.float32) * f + rng.normal(0, self.noise, img.shape).astype(np.float32)
+        return np.clip(out, 0, 255).astype(np.uint8)
+
+    def __iter__(self) -> Iterator[SynthFrame]:
+        for i in range(len(self.T_wc)):
+            yield SynthFrame(i, i / self.fps, self.render(i))
+
+
+def look_down_pose(x: float, y: float, height: float, yaw: float = 0.0, roll: float = 0.0,
+                   pitch: float = 0.0) -> np.ndarray:
+    """T_wc of a camera at (x, y, height) looking straight down (then yawed/tilted, rad)."""
+    R_down = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # camera z -> world -z
+    R = so3_exp(np.array([0, 0, yaw])) @ R_down @ so3_exp(np.array([pitch, roll, 0]))
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = [x, y, height]
+    return T
+
+
+def survey_path(n: int, speed: float = 0.01, height: float = 1.5, wobble: float = 0.03) -> np.ndarray:
+    """A gently curving survey line: n poses, ``speed`` m/frame, small roll/pitch wobble."""
+    t = np.arange(n)
+    x = -1.5 + speed * t
+    y = 0.3 * np.sin(t / max(n, 1) * np.pi)
+    h = height + 0.1 * np.sin(t / 40.0)
+    return np.array([look_down_pose(x[i], y[i], h[i], yaw=0.1 * np.sin(t[i] / 50.0),
+                                    roll=wobble * np.sin(t[i] / 13.0), pitch=wobble * np.cos(t[i] / 17.0))
+                     for i in range(n)])
+
+
+def rotation_then_translation(n_rot: int, n_trans: int, height: float = 1.5, speed: float = 0.012) -> np.ndarray:
+    """Pure rotation (yaw about the optical centre) for n_rot frames, then a translation."""
+    poses = [look_down_pose(0.0, 0.0, height, yaw=0.004 * i, roll=0.003 * i) for i in range(n_rot)]
+    yaw0, roll0 = 0.004 * (n_rot - 1), 0.003 * (n_rot - 1)
+    poses += [look_down_pose(speed * (i + 1), 0.0, height, yaw=yaw0, roll=roll0) for i in range(n_trans)]
+    return np.array(poses)
+
+
+def default_camera() -> PinholeCamera:
+    """640×480 pinhole with a 70° horizontal field of view."""
+    return PinholeCamera(640, 480, 457.0, 457.0, 319.5, 239.5)

@@ -1,0 +1,400 @@
+"""The tracking loop over frames: initialise, track, make keyframes, map, relocalise, finish.
+
+One ``SlamSystem`` per run. ``process`` handles one frame and records its state; ``finish``
+runs the final global BA and re-expresses every frame's pose relative to its reference
+keyframe, so the trajectory carries the bundle-adjusted (and loop-corrected) poses.
+Map segments: when relocalisation fails for too long a new map is initialised; a segment
+that later relocalises against an earlier one is merged into it by a Sim(3).
+"""
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vbm.geometry.lie import pose_inverse
+from vbm.slam.bow import Vocabulary
+from vbm.slam.frontend import Frontend
+from vbm.slam.initializer import initialize
+from vbm.slam.local_mapping import (add_candidates, cull_keyframes, local_bundle_adjustment,
+                                    search_local_map, triangulate_candidates)
+from vbm.slam.map import KeyFrame, Map
+from vbm.slam.optimizer import bundle_adjust
+from vbm.slam.relocalizer import relocalize
+from vbm.slam.tracking import KLT, Tracks, estimate_pose, need_keyframe, predict_pose, project
+
+
+@dataclass
+class FrameRecord:
+    """What tracking decided for one frame; the pose is relative to a reference keyframe."""
+
+    index: int
+    timestamp: float
+    state: str
+    ref_kf: int = -1
+    T_c_ref: np.ndarray | None = None
+    inliers: float = float("nan")
+    keyframe: bool = False
+    segment: int = -1
+
+
+class Timer:
+    """Accumulated wall time per named stage."""
+
+    def __init__(self) -> None:
+        self.total: dict[str, float] = defaultdict(float)
+        self.count: dict[str, int] = defaultdict(int)
+
+    def __call__(self, name: str) -> "_Span":
+        return _Span(self, name)
+
+
+class _Span:
+    def __init__(self, timer: Timer, name: str):
+        self.timer, self.name = timer, name
+
+    def __enter__(self) -> None:
+        self.t0 = time.perf_counter()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.timer.total[self.name] += time.perf_counter() - self.t0
+        self.timer.count[self.name] += 1
+
+
+class SlamSystem:
+    """Monocular feature SLAM over a stream of frames (see module docstring)."""
+
+    def __init__(self, frontend: Frontend, cfg: dict[str, Any]):
+        self.fe = frontend
+        self.cfg = cfg
+        self.klt = KLT(cfg["klt"])
+        self.map = Map()
+        self.voc = Vocabulary(cfg["place_recognition"])
+        self._unindexed: list[int] = []
+        self.records: list[FrameRecord] = []
+        self.timer = Timer()
+        self.mode = "init"
+        self.segment = 0
+        self.segment_first_kf: dict[int, int] = {}
+        self.merged: dict[int, int] = {}          # segment -> segment it was merged into
+        self.removed_kf: dict[int, tuple[int, np.ndarray]] = {}   # removed id -> (parent, T_removed_parent)
+        self.tracks = Tracks()
+        self.prev_gray: np.ndarray | None = None
+        self.T_cw: np.ndarray | None = None
+        self.velocity: np.ndarray | None = None
+        self.last_kf: KeyFrame | None = None
+        self.frames_since_kf = 0
+        self.n_ref = 0
+        self.lost_since = -1
+        self.n_lost_frames = 0
+        self.init_attempts = 0
+        self.init_failures: dict[str, int] = defaultdict(int)
+        self.events: list[dict[str, Any]] = []
+        self._init: dict[str, Any] | None = None
+        self.ba_stats = {"local": 0, "local_outliers": 0, "global": 0}
+
+    # ------------------------------------------------------------------------------------
+    def process(self, index: int, timestamp: float, bgr: np.ndarray) -> FrameRecord:
+        """Track one frame and return its record."""
+        with self.timer("preprocess"):
+            gray = self.fe.preprocess(bgr)
+        rec = FrameRecord(index, float(timestamp), "initializing", segment=self.segment)
+        if self.mode == "init":
+            with self.timer("initialize"):
+                self._init_step(rec, gray, bgr)
+        elif self.mode == "tracking":
+            self._track_step(rec, gray, bgr, relocalized=False)
+        else:
+            with self.timer("relocalize"):
+                self._lost_step(rec, gray, bgr)
+        self.records.append(rec)
+        self.prev_gray = gray
+        return rec
+
+    @property
+    def n_map_points(self) -> int:
+        return self.map.n_alive
+
+    # -- initialisation ------------------------------------------------------------------
+    def _start_reference(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray) -> None:
+        px, desc = self.fe.detect(gray, int(self.cfg["initializer"]["n_features"]))
+        self._init = {"rec": len(self.records), "index": rec.index, "timestamp": rec.timestamp,
+                      "px0": px, "xn0": self.fe.normalize(px), "desc0": desc, "rgb0": self.fe.colors(bgr, px),
+                      "ids": np.arange(len(px)), "px": px.astype(np.float32), "history": []}
+
+    def _init_step(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray) -> None:
+        icfg = self.cfg["initializer"]
+        st = self._init
+        if st is None or self.prev_gray is None:
+            self._start_reference(rec, gray, bgr)
+            return
+        px, ok = self.klt.track(self.prev_gray, gray, st["px"])
+        ok &= self.fe.in_image(px, 1.0)
+        st["px"], st["ids"] = px[ok], st["ids"][ok]
+        st["history"].append((len(self.records), st["ids"].copy(), st["px"].copy()))
+        age = rec.index - st["index"]
+        if len(st["ids"]) < float(icfg["min_track_fraction"]) * len(st["px0"]) or \
+                len(st["ids"]) < int(icfg["min_matches"]) or age > int(icfg["max_frames"]):
+            self.init_failures["reference reset"] += 1
+            self._start_reference(rec, gray, bgr)
+            return
+        ids = st["ids"]
+        self.init_attempts += 1
+        res = initialize(st["xn0"][ids], self.fe.normalize(st["px"]), self.fe.f, icfg)
+        if not res.ok:
+            self.init_failures[res.reason.split(" ")[0].rstrip(":")] += 1
+            return
+        self._create_initial_map(rec, gray, bgr, res)
+
+    def _create_initial_map(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, res: Any) -> None:
+        st = self._init
+        m = self.map
+        ids = st["ids"]
+        good = res.good
+        kf0 = m.new_keyframe(st["index"], st["timestamp"], np.eye(4), self.segment)
+        kf1 = m.new_keyframe(rec.index, rec.timestamp, res.T_cw, self.segment)
+        self.segment_first_kf[self.segment] = kf0.id
+        gi = ids[good]
+        pids = m.add_points(res.X[good], st["desc0"][gi], st["rgb0"][gi], self.segment)
+        xn1 = self.fe.normalize(st["px"][good])
+        m.add_observations(kf0, pids, st["xn0"][gi])
+        m.add_observations(kf1, pids, xn1)
+        # KF0's features for relocalisation: its ORB keypoints, with the points they became
+        kp_pid = np.full(len(st["px0"]), -1, np.int64)
+        kp_pid[gi] = pids
+        kf0.kp_xn, kf0.desc, kf0.kp_pid = st["xn0"], st["desc0"], kp_pid
+        self._index_keyframe(kf0, st["desc0"])
+        cam = self.fe.camera
+        # BA of the two views; the second camera's distance is the gauge (TWO_CAMS fixing)
+        with self.timer("local_ba"):
+            bundle_adjust(m, [kf0.id, kf1.id], cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+                          huber_px=float(self.cfg["mapping"]["huber_px"]), max_iterations=20,
+                          outlier_px=float(self.cfg["mapping"]["ba_outlier_px"]), fixed_kfs=[kf0.id], min_fixed=1)
+        # re-impose median depth 1 after BA (ORB-SLAM §IV step 5)
+        alive = pids[m.alive[pids]]
+        _, z = project(np.eye(4), m.xyz[alive])
+        s = 1.0 / float(np.median(z))
+        m.xyz[alive] *= s
+        kf1.T_cw[:3, 3] *= s
+        self.tracks = Tracks()
+        keep = m.alive[pids]
+        self.tracks.append(st["px"][good][keep], pids[keep], kf0.id, st["xn0"][gi][keep], st["desc0"][gi][keep],
+                           st["rgb0"][gi][keep])
+        # frames between the two views: locate them with PnP on their KLT positions
+        pid_of = dict(zip(gi.tolist(), pids.tolist()))
+        ref_rec = self.records[st["rec"]] if st["rec"] < len(self.records) else None
+        if ref_rec is not None:
+            ref_rec.state, ref_rec.ref_kf, ref_rec.T_c_ref, ref_rec.keyframe = "tracked", kf0.id, np.eye(4), True
+            ref_rec.inliers = float(len(pids))
+        T_prev = np.eye(4)
+        for ri, hid, hpx in st["history"][:-1]:
+            sel = np.array([i in pid_of for i in hid.tolist()], bool)
+            if sel.sum() < 6:
+                continue
+            pp = np.array([pid_of[i] for i in hid[sel].tolist()], np.int64)
+            alive = m.alive[pp]
+            est = estimate_pose(m.xyz[pp[alive]], self.fe.normalize(hpx[sel][alive]), T_prev, self.fe.f,
+                                self.cfg["tracking"])
+            if est.ok:
+                r = self.records[ri]
+                r.state, r.ref_kf, r.T_c_ref, r.inliers = "tracked", kf0.id, est.T_cw, float(est.n_inliers)
+                T_prev = est.T_cw
+        self.events.append({"event": "initialized", "frame": rec.index, "reference_frame": st["index"],
+                            "model": res.model, "ratio_h": res.ratio_h, "points": int(keep.sum()),
+                            "median_parallax_deg": res.median_parallax_deg, "segment": self.segment})
+        self._init = None
+        self.mode = "tracking"
+        self.T_cw = kf1.T_cw.copy()
+        self.velocity = None
+        self.last_kf = kf0
+        rec.state = "tracked"
+        rec.inliers = float(keep.sum())
+        self._keyframe_tasks(rec, gray, bgr, kf1)
+
+    # -- tracking ------------------------------------------------------------------------
+    def _track_step(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, relocalized: bool) -> None:
+        m, tr, fe = self.map, self.tracks, self.fe
+        with self.timer("klt"):
+            T_pred = predict_pose(self.T_cw, self.velocity)
+            guess = tr.px.copy()
+            mapped = tr.pid >= 0
+            if mapped.any():
+                xn, z = project(T_pred, m.xyz[tr.pid[mapped]])
+                gp = fe.to_pixels(np.where((z > 0)[:, None], xn, 0.0))
+                okp = (z > 0) & np.all(np.isfinite(gp), 1)
+                gm = guess[mapped]
+                gm[okp] = gp[okp]
+                shift = np.median(gm - tr.px[mapped], axis=0) if okp.any() else np.zeros(2)
+                guess[mapped] = gm
+                guess[~mapped] += shift.astype(np.float32)
+            px, ok = self.klt.track(self.prev_gray, gray, tr.px, guess)
+            ok &= fe.in_image(px, 1.0)
+            tr.px = px
+            tr.keep(ok)
+            tr.keep((tr.pid < 0) | m.alive[np.maximum(tr.pid, 0)])
+        with self.timer("pose"):
+            mapped = tr.pid >= 0
+            xn = fe.normalize(tr.px)
+            est = estimate_pose(m.xyz[tr.pid[mapped]], xn[mapped], T_pred, fe.f, self.cfg["tracking"])
+        if not est.ok:
+            self._become_lost(rec)
+            return
+        inl = np.ones(len(tr), bool)
+        inl[np.flatnonzero(mapped)[~est.inliers]] = False
+        tr.keep(inl)
+        self.velocity = est.T_cw @ pose_inverse(self.T_cw)
+        self.T_cw = est.T_cw
+        self.frames_since_kf += 1
+        rec.state = "relocalized" if relocalized else "tracked"
+        rec.inliers = float(est.n_inliers)
+        rec.ref_kf = self.last_kf.id
+        rec.T_c_ref = self.T_cw @ pose_inverse(self.last_kf.T_cw)
+        if need_keyframe(est.n_inliers, self.n_ref, self.frames_since_kf, self.cfg["keyframes"]):
+            kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
+            self._keyframe_tasks(rec, gray, bgr, kf)
+
+    def _keyframe_tasks(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, kf: KeyFrame) -> None:
+        """Local mapping for a new keyframe (the ORB features are extracted here only)."""
+        m, tr, fe, mc = self.map, self.tracks, self.fe, self.cfg["mapping"]
+        with self.timer("mapping"):
+            xn = fe.normalize(tr.px)
+            mapped = tr.pid >= 0
+            have = set(kf.pids.tolist())
+            add = mapped & ~np.isin(tr.pid, list(have))
+            m.add_observations(kf, tr.pid[add], xn[add])
+            triangulate_candidates(m, tr, kf, fe.normalize(tr.px), fe.f, mc)
+        with self.timer("orb"):
+            kp_px, kp_desc = fe.detect(gray)
+        with self.timer("mapping"):
+            kj, mpids = search_local_map(m, tr, kf, fe, kp_px, kp_desc, mc)
+            used = np.zeros(len(kp_px), bool)
+            used[kj] = True
+            add_candidates(tr, kf, fe, bgr, kp_px, kp_desc, used, {**mc, **self.cfg["keyframes"]})
+            # features for relocalisation / place recognition: keypoints (with their points where
+            # known) plus descriptors at the tracked map points
+            kp_pid = np.full(len(kp_px), -1, np.int64)
+            kp_pid[kj] = mpids
+            tm = tr.pid >= 0
+            d_tr, ii = fe.describe(gray, tr.px[tm])
+            kf.kp_xn = np.concatenate([fe.normalize(kp_px), fe.normalize(tr.px[tm][ii])])
+            kf.desc = np.concatenate([kp_desc, d_tr])
+            kf.kp_pid = np.concatenate([kp_pid, tr.pid[tm][ii]])
+            self._index_keyframe(kf, kp_desc)
+        with self.timer("local_ba"):
+            r = local_bundle_adjustment(m, kf, fe, mc)
+            if r is not None:
+                self.ba_stats["local"] += 1
+                self.ba_stats["local_outliers"] += r.n_outliers
+        with self.timer("mapping"):
+            # tracks of points that BA rejected (dead, or no longer observed here) are dropped
+            seen = np.isin(tr.pid, kf.pids)
+            keep = (tr.pid < 0) | (m.alive[np.maximum(tr.pid, 0)] & seen)
+            tr.keep(keep)
+            protected = {self.segment_first_kf.get(kf.segment, -1), kf.id}
+            if self.last_kf is not None:
+                protected.add(self.last_kf.id)
+            for k, parent, T_k_parent in cull_keyframes(m, kf, protected, mc):
+                self.removed_kf[k] = (parent, T_k_parent)
+                self.voc.remove(k)
+        self.T_cw = kf.T_cw.copy()
+        self.last_kf = kf
+        self.frames_since_kf = 0
+        self.n_ref = int((tr.pid >= 0).sum())
+        rec.keyframe = True
+        rec.ref_kf = kf.id
+        rec.T_c_ref = np.eye(4)
+
+    def _index_keyframe(self, kf: KeyFrame, desc: np.ndarray) -> None:
+        if not self.voc.ready:
+            self.voc.train(desc)
+            self._unindexed.append(kf.id)
+            if not self.voc.ready:
+                return
+            for k in self._unindexed:
+                if k in self.map.keyframes:
+                    self.voc.add(k, self.map.keyframes[k].desc)
+            self._unindexed = []
+            return
+        self.voc.add(kf.id, desc)
+
+    # -- lost / relocalisation -----------------------------------------------------------
+    def _become_lost(self, rec: FrameRecord) -> None:
+        rec.state = "lost"
+        self.mode = "lost"
+        self.lost_since = rec.index
+        self.tracks = Tracks()
+        self.velocity = None
+        self.events.append({"event": "lost", "frame": rec.index, "segment": self.segment})
+
+    def _lost_step(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray) -> None:
+        rc = self.cfg["relocalization"]
+        rec.state = "lost"
+        self.n_lost_frames += 1
+        since = rec.index - self.lost_since
+        if since % max(1, int(rc["every_n_frames"])) == 0:
+            kp_px, kp_desc = self.fe.detect(gray)
+            r = relocalize(self.map, self.voc, self.fe, kp_px, kp_desc, rc, self.cfg["tracking"],
+                           segments={self.segment})
+            if r is not None:
+                self.T_cw = r.T_cw
+                self.velocity = None
+                self.tracks = Tracks()
+                xk = self.fe.normalize(kp_px[r.kp_idx])
+                self.tracks.append(kp_px[r.kp_idx], r.pids, r.kf_id, xk, kp_desc[r.kp_idx],
+                                   self.map.color[r.pids])
+                self.mode = "tracking"
+                rec.state = "relocalized"
+                rec.inliers = float(r.n_inliers)
+                self.events.append({"event": "relocalized", "frame": rec.index, "keyframe": r.kf_id,
+                                    "inliers": r.n_inliers, "lost_frames": since})
+                kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
+                self._keyframe_tasks(rec, gray, bgr, kf)
+                return
+        if since >= int(rc["new_map_after_frames"]):
+            # relocalisation keeps failing: start a new map segment from here
+            self.segment += 1
+            self.mode = "init"
+            self._init = None
+            self.tracks = Tracks()
+            self.events.append({"event": "new_segment", "frame": rec.index, "segment": self.segment})
+            self._start_reference(rec, gray, bgr)
+            rec.state = "initializing"
+            rec.segment = self.segment
+
+    # -- the end -------------------------------------------------------------------------
+    def finish(self, global_ba: bool = True) -> None:
+        """Final global BA per segment, fixing each segment's first keyframe."""
+        if not global_ba:
+            return
+        cam = self.fe.camera
+        gcfg = self.cfg["global_ba"]
+        with self.timer("global_ba"):
+            by_seg: dict[int, list[int]] = defaultdict(list)
+            for k, kf in self.map.keyframes.items():
+                by_seg[kf.segment].append(k)
+            for seg, kfs in sorted(by_seg.items()):
+                first = self.segment_first_kf.get(seg, min(kfs))
+                r = bundle_adjust(self.map, kfs, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+                                  huber_px=float(gcfg["huber_px"]), max_iterations=int(gcfg["iterations"]),
+                                  outlier_px=float(gcfg["outlier_px"]), fixed_kfs=[first], min_fixed=1)
+                if r is not None:
+                    self.ba_stats["global"] += 1
+
+    def keyframe_pose(self, k: int) -> tuple[np.ndarray, int] | None:
+        """World→camera pose of keyframe ``k`` (following removed keyframes to their parents)."""
+        T = np.eye(4)
+        seen = 0
+        while k not in self.map.keyframes:
+            if k not in self.removed_kf or seen > 10_000:
+                return None
+            parent, T_k_p = self.removed_kf[k]
+            if T_k_p is None:
+                return None
+            T = T @ T_k_p
+            k = parent
+            seen += 1
+        kf = self.map.keyframes[k]
+        return T @ kf.T_cw, kf.segment

@@ -1,0 +1,175 @@
+"""Frame-to-map tracking: constant-velocity prediction, KLT guided by projection, PnP, refinement.
+
+Each tracked feature carries the id of its map point (or −1 while it is still a candidate
+waiting for parallax). The predicted pose projects every map point into the new frame and
+that projection seeds the pyramidal Lucas–Kanade search (guided matching by projection,
+ORB-SLAM §V-B with KLT in place of the descriptor window search); PnP-RANSAC on the tracked
+map points rejects outliers and a Levenberg–Marquardt pose-only refinement follows (§V-B/C).
+Only keyframes pay for ORB extraction, which keeps tracking at video rate.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from vbm.geometry.lie import so3_exp, so3_log
+
+
+@dataclass
+class Tracks:
+    """Features followed frame to frame (struct of arrays, one row per track)."""
+
+    px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    pid: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    birth_kf: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    birth_xn: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    birth_desc: np.ndarray = field(default_factory=lambda: np.zeros((0, 32), np.uint8))
+    birth_rgb: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+
+    def __len__(self) -> int:
+        return len(self.pid)
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Keep only rows where ``mask`` is true."""
+        for name in ("px", "pid", "birth_kf", "birth_xn", "birth_desc", "birth_rgb"):
+            setattr(self, name, getattr(self, name)[mask])
+
+    def append(self, px: np.ndarray, pid: np.ndarray, birth_kf: int | np.ndarray, birth_xn: np.ndarray,
+               birth_desc: np.ndarray, birth_rgb: np.ndarray) -> None:
+        """Add rows."""
+        m = len(px)
+        self.px = np.concatenate([self.px, np.asarray(px, np.float32).reshape(-1, 2)])
+        self.pid = np.concatenate([self.pid, np.asarray(pid, np.int64).reshape(-1)])
+        self.birth_kf = np.concatenate([self.birth_kf, np.broadcast_to(np.asarray(birth_kf, np.int64), (m,))])
+        self.birth_xn = np.concatenate([self.birth_xn, np.asarray(birth_xn, float).reshape(-1, 2)])
+        self.birth_desc = np.concatenate([self.birth_desc, np.asarray(birth_desc, np.uint8).reshape(-1, 32)])
+        self.birth_rgb = np.concatenate([self.birth_rgb, np.asarray(birth_rgb, np.uint8).reshape(-1, 3)])
+
+    @property
+    def mapped(self) -> np.ndarray:
+        return self.pid >= 0
+
+
+def pose_to_rt(T_cw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV (rvec, tvec) of a world→camera pose."""
+    return so3_log(T_cw[:3, :3]).reshape(3, 1).copy(), T_cw[:3, 3].reshape(3, 1).copy()
+
+
+def rt_to_pose(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    """World→camera pose from OpenCV (rvec, tvec)."""
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(np.ravel(rvec))
+    T[:3, 3] = np.ravel(tvec)
+    return T
+
+
+def project(T_cw: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised coordinates [N,2] and depth [N] of world points in camera T_cw."""
+    P = X @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = P[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return P[:, :2] / z[:, None], z
+
+
+class KLT:
+    """Pyramidal Lucas–Kanade with settings from the ``klt`` config section."""
+
+    def __init__(self, cfg: dict[str, Any]):
+        w = int(cfg["window"])
+        self.win = (w, w)
+        self.levels = int(cfg["levels"])
+        self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(cfg["iterations"]), float(cfg["eps"]))
+        self.max_error = float(cfg["max_error"])
+        self.fb = bool(cfg["forward_backward_check"])
+        self.fb_px = float(cfg["forward_backward_px"])
+        self._pyr_prev = None
+
+    def track(self, prev: np.ndarray, cur: np.ndarray, pts: np.ndarray,
+              guess: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """New positions [N,2] float32 and a success mask [N]."""
+        if not len(pts):
+            return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+        p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
+        flags = 0
+        p1 = None
+        if guess is not None:
+            p1 = np.ascontiguousarray(guess, np.float32).reshape(-1, 1, 2).copy()
+            flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+        p1, st, err = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=self.win, maxLevel=self.levels,
+                                               criteria=self.criteria, flags=flags)
+        ok = (st.ravel() == 1) & (err.ravel() < self.max_error)
+        if self.fb and ok.any():
+            pb, stb, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=self.win,
+                                                  maxLevel=self.levels, criteria=self.criteria,
+                                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            ok &= (stb.ravel() == 1) & (np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < self.fb_px)
+        return p1.reshape(-1, 2), ok
+
+
+@dataclass
+class PoseEstimate:
+    """Result of locating one frame against the map."""
+
+    ok: bool
+    T_cw: np.ndarray
+    inliers: np.ndarray          # boolean over the correspondences given
+    n_inliers: int
+
+
+def estimate_pose(X: np.ndarray, xn: np.ndarray, T_guess: np.ndarray | None, f: float,
+                  cfg: dict[str, Any]) -> PoseEstimate:
+    """PnP-RANSAC then LM pose-only refinement on the inliers (normalised coordinates, K = I)."""
+    n = len(X)
+    min_inl = int(cfg["min_inliers"])
+    if n < max(6, min_inl):
+        return PoseEstimate(False, np.eye(4) if T_guess is None else T_guess, np.zeros(n, bool), 0)
+    Xc = np.ascontiguousarray(X, np.float64)
+    xc = np.ascontiguousarray(xn, np.float64)
+    I3 = np.eye(3)
+    thr = float(cfg["ransac_px"]) / f
+    if T_guess is not None:
+        rv, tv = pose_to_rt(T_guess)
+        ok, rv, tv, inl = cv2.solvePnPRansac(Xc, xc, I3, None, rv, tv, True, int(cfg["ransac_iterations"]),
+                                             thr, 0.999, None, cv2.SOLVEPNP_ITERATIVE)
+    else:
+        ok, rv, tv, inl = cv2.solvePnPRansac(Xc, xc, I3, None, iterationsCount=int(cfg["ransac_iterations"]),
+                                             reprojectionError=thr, confidence=0.999,
+                                             flags=cv2.SOLVEPNP_SQPNP)
+    if not ok or inl is None or len(inl) < min_inl:
+        return PoseEstimate(False, np.eye(4) if T_guess is None else T_guess, np.zeros(n, bool),
+                            0 if inl is None else len(inl))
+    mask = np.zeros(n, bool)
+    mask[inl.ravel()] = True
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(cfg["refine_iterations"]), 1e-10)
+    rv, tv = cv2.solvePnPRefineLM(Xc[mask], xc[mask], I3, None, rv, tv, crit)
+    T = rt_to_pose(rv, tv)
+    # re-classify all correspondences with the refined pose (ORB-SLAM's pose-optimisation pass)
+    xp, z = project(T, Xc)
+    err = np.linalg.norm(xp - xc, axis=1) * f
+    mask = (z > 0) & (err < float(cfg["outlier_px"]))
+    if mask.sum() < min_inl:
+        return PoseEstimate(False, T, mask, int(mask.sum()))
+    rv, tv = cv2.solvePnPRefineLM(Xc[mask], xc[mask], I3, None, rv, tv, crit)
+    T = rt_to_pose(rv, tv)
+    return PoseEstimate(True, T, mask, int(mask.sum()))
+
+
+def predict_pose(T_prev: np.ndarray, velocity: np.ndarray | None) -> np.ndarray:
+    """Constant-velocity motion model: T_k = V T_{k-1} with V = T_{k-1} T_{k-2}⁻¹ (ORB-SLAM §V-B)."""
+    return T_prev if velocity is None else velocity @ T_prev
+
+
+def need_keyframe(n_tracked: int, n_ref: int, frames_since: int, cfg: dict[str, Any]) -> bool:
+    """Keyframe decision (ORB-SLAM §V-E, simplified for KLT tracks).
+
+    Insert when the tracked map points fall below a fraction of those at the last keyframe or
+    below an absolute floor (after a minimum gap), or when the maximum gap is reached.
+    """
+    if frames_since >= int(cfg["max_gap"]):
+        return True
+    if frames_since < int(cfg["min_gap"]):
+        return False
+    return n_tracked < float(cfg["tracked_ratio"]) * n_ref or n_tracked < int(cfg["min_tracked"])
