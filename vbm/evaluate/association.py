@@ -137,8 +137,10 @@ def timestamp_hint(est: np.ndarray, gt: np.ndarray, t_max_diff: float, t_offset:
     ranges = f"estimate times {e0:.3f}..{e1:.3f} s, ground truth {g0:.3f}..{g1:.3f} s"
     step_e, step_g = _median_step(est), _median_step(gt)
     # Unit mismatch: the typical stamp, the span or the sampling step differ by a power of 1000.
-    pairs = {"stamps": (float(np.median(np.abs(gt))), float(np.median(np.abs(est)))),
-             "durations": (g1 - g0, e1 - e0), "sampling steps": (step_g, step_e)}
+    pairs = {"durations": (g1 - g0, e1 - e0), "sampling steps": (step_g, step_e)}
+    if min(abs(g0), abs(e0)) > 10.0 * max(g1 - g0, e1 - e0, 1e-300):
+        # epoch-like clocks (far from zero compared to their span): the stamps themselves compare
+        pairs["stamps"] = (float(np.median(np.abs(gt))), float(np.median(np.abs(est))))
     for k in (3, 2, 1):
         unit = {1: "milliseconds", 2: "microseconds", 3: "nanoseconds"}[k]
         for what, (g, e) in pairs.items():

@@ -1,0 +1,272 @@
+"""vbm evaluate: Sim(3) recovery (property tests), degenerate inputs, association reports and hints,
+report files, map accuracy, and the CLI's one-line errors."""
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from vbm.errors import ConfigError, DataError
+from vbm.evaluate import evaluate
+from vbm.evaluate._fastcsv import write_numeric_csv
+from vbm.evaluate.alignment import fit_alignment, select_fit_pairs
+from vbm.evaluate.association import associate, match_timestamps
+from vbm.evaluate import metrics as M
+from vbm.geometry.lie import so3_exp
+from vbm.geometry.quaternion import matrix_to_quat
+from vbm.io.trajectory import Trajectory, write_tum
+
+
+def _random_path(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:
+    p = np.cumsum(rng.normal(size=(n, 3)) * 0.05, axis=0)
+    R = so3_exp(np.cumsum(rng.normal(size=(n, 3)) * 0.02, axis=0))
+    return p, R
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), log_scale=st.floats(-3.0, 3.0), n=st.integers(3, 300))
+def test_random_sim3_is_recovered(seed, log_scale, n):
+    rng = np.random.default_rng(seed)
+    p, R = _random_path(rng, n)
+    if np.linalg.svd(p - p.mean(0), compute_uv=False)[1] < 1e-3:
+        return  # (nearly) collinear draw: covered by the degenerate test
+    Rs = so3_exp(rng.normal(size=3) * 2.0)
+    s = float(np.exp(log_scale))
+    t = rng.normal(size=3) * 10.0
+    gt_p = s * p @ Rs.T + t
+    gt_R = np.einsum("ij,njk->nik", Rs, R)
+    al = fit_alignment(p, gt_p, "sim3")
+    np.testing.assert_allclose(al.R, Rs, atol=1e-9)
+    assert abs(al.scale - s) <= 1e-9 * max(1.0, s)
+    np.testing.assert_allclose(al.t, t, atol=1e-9 * max(1.0, s) * 10)
+    res = M.ape(gt_p, gt_R, al.apply_points(p), al.apply_rotations(R))
+    assert res.radius.max() < 1e-9 * max(1.0, s) * 10
+    assert res.rotation_deg.max() < 1e-9
+
+
+def test_rigid_alignment_recovers_se3_and_scale_only_recovers_scale():
+    rng = np.random.default_rng(1)
+    p, _ = _random_path(rng, 100)
+    Rs = so3_exp(np.array([0.3, -1.0, 2.0]))
+    al = fit_alignment(p, p @ Rs.T + [1, 2, 3], "se3")
+    assert al.scale == 1.0
+    np.testing.assert_allclose(al.R, Rs, atol=1e-12)
+    al = fit_alignment(p, 2.5 * p, "scale")
+    np.testing.assert_allclose(al.R, np.eye(3))
+    assert abs(al.scale - 2.5) < 1e-12
+    al = fit_alignment(p, p + 1.0, "none")
+    assert al.scale == 1.0 and np.all(al.t == 0)
+
+
+@pytest.mark.parametrize("method", ["sim3", "se3", "scale"])
+def test_degenerate_inputs_raise_data_error(method):
+    same = np.tile([1.0, 2.0, 3.0], (50, 1))
+    line = np.outer(np.linspace(0, 1, 50), [1.0, 2.0, 0.5])
+    ok = np.random.default_rng(0).normal(size=(50, 3))
+    with pytest.raises(DataError, match="degenerate"):
+        fit_alignment(same, ok, method)
+    with pytest.raises(DataError, match="degenerate"):
+        fit_alignment(line, line * 2, method)
+    with pytest.raises(DataError, match="at least 3"):
+        fit_alignment(ok[:2], ok[:2], method)
+    with pytest.raises(DataError, match="degenerate"):  # ground truth all equal
+        fit_alignment(ok, same, method)
+
+
+def test_alignment_selection():
+    t = np.arange(100) * 0.1
+    idx, what = select_fit_pairs(100, t, frames=10)
+    assert list(idx) == list(range(10)) and "first 10" in what
+    idx, _ = select_fit_pairs(100, t, time_window=(1.0, 2.0))
+    assert t[idx].min() >= 1.0 and t[idx].max() <= 2.0 and len(idx) == 11
+    with pytest.raises(DataError, match="window"):
+        select_fit_pairs(100, t, time_window=(50.0, 60.0))
+    with pytest.raises(ConfigError):
+        select_fit_pairs(100, t, time_window=(2.0, 1.0))
+    with pytest.raises(ConfigError):
+        select_fit_pairs(100, t, frames=5, time_window=(0.0, 1.0))
+
+
+def test_fit_on_first_poses_is_applied_to_all():
+    """Fitted on the first 20 poses of a path that drifts later: the late error stays visible."""
+    rng = np.random.default_rng(3)
+    p, R = _random_path(rng, 200)
+    est = p.copy()
+    est[100:] += np.linspace(0, 0.5, 100)[:, None] * [1, 0, 0]  # drift after pose 100
+    al = fit_alignment(est, p, "sim3", np.arange(20))
+    res = M.ape(p, R, al.apply_points(est), al.apply_rotations(R))
+    assert res.radius[:100].max() < 1e-9
+    assert res.radius[-1] == pytest.approx(0.5, abs=1e-9)
+
+
+def test_statistics_are_evos():
+    e = np.array([1.0, -2.0, 3.0, 4.0])
+    s = M.statistics(e)
+    assert s == {"max": 4.0, "min": -2.0, "mean": 1.5, "rmse": np.sqrt(30 / 4), "std": float(np.std(e)),
+                 "median": 2.0, "n": 4}
+
+
+def test_rpe_path_windows_pick_nearest_length():
+    # a straight line at 1 m per pose: a 10 m window pairs i with i + 10
+    n = 50
+    p = np.column_stack([np.arange(n, dtype=float), np.sin(np.arange(n)) * 0.0, np.zeros(n)])
+    R = np.tile(np.eye(3), (n, 1, 1))
+    r = M.rpe_path(p, R, p * 1.01, R, 10.0, 0.1)
+    assert np.all(r.j - r.i == 10) and len(r.i) == n - 10
+    np.testing.assert_allclose(r.trans_pct, 1.0, atol=1e-9)  # 1 % scale drift
+    np.testing.assert_allclose(r.rot_deg_per_m, 0.0, atol=1e-12)
+    # rpg's brute-force definition on an irregular path
+    rng = np.random.default_rng(5)
+    q = np.cumsum(np.abs(rng.normal(size=(300, 3))) * 0.1, axis=0)
+    q[50:60] = q[50]  # standing still: ties go to the earliest pose
+    acc = M.path_lengths(q)
+    i, j = M.pairs_at_path_length(acc, 3.0, 0.3)
+    brute = {}
+    for a in range(len(acc)):
+        best, err = -1, 0.3
+        for b in range(a, len(acc)):
+            if abs(acc[b] - (acc[a] + 3.0)) < err:
+                best, err = b, abs(acc[b] - (acc[a] + 3.0))
+        if best >= 0:
+            brute[a] = best
+    assert dict(zip(i.tolist(), j.tolist())) == brute
+
+
+def test_rpe_too_few_poses():
+    p = np.zeros((3, 3))
+    R = np.tile(np.eye(3), (3, 1, 1))
+    with pytest.raises(DataError):
+        M.rpe_frames(p, R, p, R, 5)
+
+
+def test_association_reasons_and_offset():
+    gt = np.arange(0.0, 10.0, 0.1)
+    est = np.concatenate([[-5.0], np.arange(2.0, 4.0, 0.1) + 0.003, [4.55], [20.0]])
+    a = associate(est, gt, 0.01)
+    assert a.n_matched == 20
+    assert a.unmatched["before the other trajectory starts"] == 1
+    assert a.unmatched["after the other trajectory ends"] == 1
+    assert a.unmatched["in a gap (nearest pose further than t_max_diff)"] == 1
+    assert "matched 20 of 23" in a.describe()
+    b = associate(gt[20:40] + 100.0, gt, 0.01, t_offset=-100.0)
+    np.testing.assert_array_equal(b.gt_idx, np.arange(20, 40))
+    # unsorted stamps give the same pairs
+    perm = np.random.default_rng(0).permutation(len(gt))
+    i1, i2, _ = match_timestamps(est, gt[perm], 0.01)
+    np.testing.assert_allclose(gt[perm][i2], gt[a.gt_idx])
+
+
+@pytest.mark.parametrize("est_stamps,gt_stamps,expect", [
+    (np.arange(100) * 0.033 * 1e9 + 1.3e18, np.arange(300) * 0.01 + 1.3e9, "nanoseconds"),
+    (np.arange(100) * 33.0 + 5.0, np.arange(300) * 0.01, "milliseconds"),
+    (np.arange(100) * 0.033 + 500.0, np.arange(300) * 0.01, "--t-offset -500"),
+    (np.arange(100) * 1.0 + 0.5, np.arange(100) * 1.0, "--t-max-diff"),
+])
+def test_no_match_gives_a_hint(est_stamps, gt_stamps, expect):
+    with pytest.raises(DataError) as err:
+        associate(est_stamps, gt_stamps, 0.02)
+    assert "no matching timestamps" in str(err.value) and expect in str(err.value)
+
+
+def _write_pair(tmp_path, n=400, scale=0.5, seed=0, noise=0.0):
+    rng = np.random.default_rng(seed)
+    p, R = _random_path(rng, n)
+    t = np.arange(n) / 30.0
+    gt = Trajectory(t, p, matrix_to_quat(R))
+    Rs = so3_exp(np.array([0.1, 0.2, -0.3]))
+    # estimate = inverse similarity of the truth (plus optional noise)
+    est_p = ((p - [1.0, 2.0, 3.0]) @ Rs) / scale + rng.normal(size=p.shape) * noise
+    est = Trajectory(t + 0.001, est_p, matrix_to_quat(np.einsum("ji,njk->nik", Rs, R)))
+    write_tum(tmp_path / "gt.tum", gt)
+    run = tmp_path / "run"
+    run.mkdir()
+    write_tum(run / "trajectory.tum", est)
+    return run, tmp_path / "gt.tum", Rs
+
+
+def test_evaluate_writes_the_report(tmp_path):
+    run, gt, Rs = _write_pair(tmp_path, noise=0.002)
+    res = evaluate(run, gt, tmp_path / "report")
+    rep = tmp_path / "report"
+    for f in ("summary.csv", "errors.csv", "rpe.csv", "alignment.json", "report.md", "trajectory_top.png",
+              "trajectory_3d.png", "error_over_time.png", "error_histogram.png"):
+        assert (rep / f).is_file(), f
+    s = pd.read_csv(rep / "summary.csv", index_col=0)
+    assert list(s.index) == ["x", "y", "z", "radius", "rotation_deg"]
+    assert list(s.columns) == ["max", "min", "mean", "rmse", "std", "median", "n"]
+    assert s.loc["radius", "n"] == 400
+    # noise 2 mm per axis in the estimate, scaled by 0.5 into the truth: radius RMSE about sqrt(3) mm
+    assert 0.0013 < s.loc["radius", "rmse"] < 0.0022
+    al = json.loads((rep / "alignment.json").read_text())
+    assert al["scale"] == pytest.approx(0.5, rel=1e-3) and al["poses_used"] == 400
+    np.testing.assert_allclose(np.array(al["R"]), Rs, atol=1e-3)
+    e = pd.read_csv(rep / "errors.csv")
+    assert len(e) == 400
+    np.testing.assert_allclose(e["radius"], res.ape.radius, atol=1e-9)
+    assert "| radius (mm) |" in (rep / "report.md").read_text()
+
+
+def test_evaluate_no_match_keeps_existing_report(tmp_path):
+    run, gt, _ = _write_pair(tmp_path)
+    evaluate(run, gt, tmp_path / "report", plots=False)
+    before = (tmp_path / "report" / "summary.csv").read_bytes()
+    with pytest.raises(DataError, match="--t-offset"):
+        evaluate(run, gt, tmp_path / "report", t_offset=1000.0, plots=False)
+    assert (tmp_path / "report" / "summary.csv").read_bytes() == before
+
+
+def test_map_accuracy_against_a_plane(tmp_path):
+    """Map points 5 mm above a z = 0 plane mesh, in the estimate's frame: distance 5 mm after alignment."""
+    import open3d as o3d
+
+    from vbm.io.ply import write_point_cloud
+
+    run, gt, Rs = _write_pair(tmp_path, scale=0.5)
+    mesh = o3d.geometry.TriangleMesh.create_box(20.0, 20.0, 1e-6)
+    mesh.translate([-10.0, -10.0, -1e-6])  # top face at z = 0
+    o3d.io.write_triangle_mesh(str(tmp_path / "scene.ply"), mesh)
+    rng = np.random.default_rng(2)
+    world = np.column_stack([rng.uniform(-5, 5, 1000), rng.uniform(-5, 5, 1000), np.full(1000, 0.005)])
+    world[:100, 2] = 0.05  # 10 % outliers 5 cm off
+    est_pts = ((world - [1.0, 2.0, 3.0]) @ Rs) / 0.5
+    write_point_cloud(run / "map.ply", est_pts)
+    write_point_cloud(run / "map_filtered.ply", est_pts[100:])
+    res = evaluate(run, gt, tmp_path / "report", reference_surface=tmp_path / "scene.ply")
+    assert [m.name for m in res.maps] == ["map.ply", "map_filtered.ply"]
+    full, filt = (m.summary() for m in res.maps)
+    assert filt["mean"] == pytest.approx(0.005, abs=1e-5) and filt["within"] == 1.0
+    assert full["within"] == pytest.approx(0.9) and full["max"] == pytest.approx(0.05, abs=1e-5)
+    assert (tmp_path / "report" / "map_error.png").is_file()
+    assert (tmp_path / "report" / "map_accuracy.csv").is_file()
+
+
+def test_fast_csv_round_trip():
+    rng = np.random.default_rng(0)
+    cols = [rng.normal(size=1000) * 10.0 ** rng.integers(-6, 6, 1000), np.arange(1000.0),
+            np.where(rng.random(1000) < 0.1, np.nan, rng.normal(size=1000)), 1.4e9 + rng.random(1000)]
+    buf = io.BytesIO()
+    write_numeric_csv(buf, ["a", "b", "c", "d"], cols, [9, 0, 9, 9])
+    buf.seek(0)
+    df = pd.read_csv(buf)
+    for k, c in zip("abcd", cols):
+        np.testing.assert_allclose(df[k], c, rtol=0, atol=5.1e-10, equal_nan=True)
+
+
+def test_cli_prints_summary_and_fails_in_one_line(tmp_path, capsys):
+    from cli.main import main
+
+    run, gt, _ = _write_pair(tmp_path)
+    rc = main(["-q", "evaluate", str(run), "--ground-truth", str(gt), "-o", str(tmp_path / "rep"),
+               "--align-frames", "150", "--no-plots"])
+    out = capsys.readouterr()
+    assert rc == 0
+    assert "matched 400 of 400" in out.out and "radius (mm)" in out.out and "rotation (deg)" in out.out
+    assert "first 150 matched poses" in out.out
+    rc = main(["-q", "evaluate", str(run), "--ground-truth", str(gt), "-o", str(tmp_path / "rep2"),
+               "--t-offset", "3600"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "no matching timestamps" in err[0] and "--t-offset -0.001" in err[0]
