@@ -1,0 +1,86 @@
+"""``vbm track``: camera path, 3D map and COLMAP export from a dive video."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from cli.common import info, is_quiet, is_verbose
+
+
+@click.command("track", epilog="Example: vbm track dive.mp4 --camera camera.yaml -o run/")
+@click.argument("video", type=str)
+@click.option("--camera", "camera_path", type=click.Path(dir_okay=False), help="camera.yaml (vbm, OpenCV or COLMAP).")
+@click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
+              help="Tracker settings over configs/track.yaml (or configs/rt3dp.yaml for --method rt3dp).")
+@click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Run folder to write.")
+@click.option("--start", type=float, default=None, help="First frame index to use.")
+@click.option("--end", type=float, default=None, help="Stop before this frame index.")
+@click.option("--stride", type=int, default=1, show_default=True, help="Use every K-th frame.")
+@click.option("--mask", type=click.Path(dir_okay=False), default=None,
+              help="Static-overlay mask image: white = use, black = ignore (burnt-in timestamps).")
+@click.option("--method", type=click.Choice(["features", "rt3dp"]), default="features", show_default=True,
+              help="features: monocular ORB SLAM; rt3dp: stereo RT-3DP (needs --right and --rig).")
+@click.option("--right", type=str, default=None, help="Right video for --method rt3dp.")
+@click.option("--rig", "rig_path", type=click.Path(dir_okay=False), default=None, help="rig.yaml for --method rt3dp.")
+def command(video: str, camera_path: str | None, config_path: str | None, out_dir: str, start: float | None,
+            end: float | None, stride: int, mask: str | None, method: str, right: str | None,
+            rig_path: str | None) -> None:
+    """Track VIDEO (a file, an image folder or a glob) into a run folder.
+
+    Writes trajectory.csv / trajectory.tum (camera-to-world, metres at the map's scale),
+    keyframes.csv, map.ply, map_filtered.ply, colmap/ and run.json.
+    """
+    from vbm.errors import ConfigError
+
+    if method == "rt3dp":
+        if right is None or rig_path is None:
+            raise ConfigError("--method rt3dp needs --right RIGHT_VIDEO and --rig rig.yaml", field="method")
+        from vbm.config import load_yaml
+        from cli import track_rt3dp
+        config = load_yaml(config_path) if config_path else None
+        track_rt3dp.run(left=video, right=right, rig=rig_path, out_dir=out_dir, config=config,
+                        start=start, end=end, stride=stride)
+        return
+    if camera_path is None:
+        raise ConfigError("--camera camera.yaml is required", field="camera")
+    from vbm.config import load_yaml
+    from vbm.slam import track_video
+
+    config = load_yaml(config_path) if config_path else {}
+    show = not is_quiet() and sys.stderr.isatty()
+    bar = None
+    state = {"n": 0}
+    if show:
+        from tqdm import tqdm
+        bar = tqdm(desc="track", unit="frame", dynamic_ncols=True, leave=False)
+
+    def progress(index: int, st: str, n_points: int) -> None:
+        state["n"] += 1
+        if bar is not None:
+            bar.update(1)
+            if state["n"] % 10 == 0:
+                bar.set_postfix_str(f"frame {index} {st} map {n_points}")
+
+    try:
+        res = track_video(video, camera_path, config, out_dir,
+                          start=None if start is None else int(start), end=None if end is None else int(end),
+                          stride=stride, mask=mask, progress=progress)
+    except KeyboardInterrupt:
+        if bar is not None:
+            bar.close()
+        info(f"interrupted: what was tracked so far is in {Path(out_dir)}")
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    c = res.counts
+    info(f"{res.n_frames} frames: {c['tracked']} tracked, {c['relocalized']} relocalized, {c['lost']} lost, "
+         f"{c['initializing']} initializing; {res.n_posed} with a pose ({100 * res.posed_fraction:.1f} %)")
+    info(f"{res.n_keyframes} keyframes, {res.n_map_points} map points; {res.fps:.1f} frames/s; "
+         f"{res.n_failed_frames} undecodable frames skipped")
+    if is_verbose():
+        for k, v in res.timings.items():
+            info(f"  {k:12s} {v:8.3f} s")
+    info(f"wrote {Path(out_dir)}")
