@@ -103,6 +103,7 @@ class BoardDetector:
         self.subpix = ((w, w), (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT,
                                           int(cfg.get("subpix_iterations", 30)),
                                           float(cfg.get("subpix_epsilon", 1e-4))))
+        self.size_mismatch: dict[str, int] = {}   # image -> corners of a larger board found there
         self._charuco = None
         if board.kind == "charuco":
             self._charuco = cv2.aruco.CharucoDetector(board.charuco_board())
@@ -121,7 +122,14 @@ class BoardDetector:
             return View(name, corners, ids, size, sharpness(gray, corners), frame, "charuco")
         corners, used = None, ""
         if self.detector in ("auto", "sb"):
-            ok, c = cv2.findChessboardCornersSB(gray, self.board.pattern_size, flags=self.sb_flags)
+            # CALIB_CB_LARGER lets SB return the whole board when it is bigger than asked, which
+            # tells a wrong --board from a board that is not there (the classic detector would
+            # happily return a sub-grid of a larger board).
+            ok, c = cv2.findChessboardCornersSB(gray, self.board.pattern_size,
+                                                flags=self.sb_flags | cv2.CALIB_CB_LARGER)
+            if ok and len(c) != self.board.n_corners:
+                self.size_mismatch[name] = len(c)
+                return None
             if ok:
                 corners, used = c, "sb"
         if corners is None and self.detector in ("auto", "classic"):

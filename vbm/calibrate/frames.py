@@ -217,6 +217,15 @@ def detect_inputs(inputs: Iterable[str | Path], board: Board, cfg: dict[str, Any
     if first_image is None:
         raise InputError(f"none of the {len(out.unreadable)} input image(s) could be read "
                          "(not an image, or damaged)", path=out.unreadable[0] if out.unreadable else None)
+    if detector.size_mismatch:
+        n = sorted(set(detector.size_mismatch.values()))
+        out.notes.append(f"a larger board ({'/'.join(map(str, n))} inner corners, not {board.n_corners}) in "
+                         f"{len(detector.size_mismatch)} image(s): " + ", ".join(detector.size_mismatch))
+        if len(detector.size_mismatch) >= len(out.views):
+            raise DataError(f"wrong board size: the board in {len(detector.size_mismatch)} image(s) has "
+                            f"{'/'.join(map(str, n))} inner corners, not {board.cols}x{board.rows} = {board.n_corners}; "
+                            "--board counts inner corners (squares − 1 along each side)", field="board",
+                            path=next(iter(detector.size_mismatch)))
     if not out.views:
         where = first_name if out.searched == 1 else f"{out.searched} images ({first_name}, ...)"
         raise DataError(f"the {board.describe()} was not found in {where}"
