@@ -88,7 +88,10 @@ def initialize(x1: np.ndarray, x2: np.ndarray, f: float, cfg: dict[str, Any]) ->
     I3 = np.eye(3)
     H, mh = cv2.findHomography(x1, x2, cv2.RANSAC, thr, maxIters=int(cfg["ransac_iterations"]),
                                confidence=0.999)
-    E, me = cv2.findEssentialMat(x1, x2, I3, cv2.RANSAC, 0.999, thr, int(cfg["ransac_iterations"]))
+    try:
+        E, me = cv2.findEssentialMat(x1, x2, I3, cv2.RANSAC, 0.999, thr, int(cfg["ransac_iterations"]))
+    except cv2.error:  # degenerate input (e.g. exact pure rotation) can break the 5-point solver
+        E, me = None, None
     if E is not None and E.shape[0] > 3:  # several solutions: keep the first
         E = E[:3]
     sh = _score_h(H, x1, x2, f) if H is not None else 0.0

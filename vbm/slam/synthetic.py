@@ -110,7 +110,9 @@ def rotation_then_translation(n_rot: int, n_trans: int, height: float = 1.5, spe
     """Pure rotation (yaw about the optical centre) for n_rot frames, then a translation."""
     poses = [look_down_pose(0.0, 0.0, height, yaw=0.004 * i, roll=0.003 * i) for i in range(n_rot)]
     yaw0, roll0 = 0.004 * (n_rot - 1), 0.003 * (n_rot - 1)
-    poses += [look_down_pose(speed * (i + 1), 0.0, height, yaw=yaw0, roll=roll0) for i in range(n_trans)]
+    # the translation curves gently, so that a Sim(3) alignment of the path is well posed
+    poses += [look_down_pose(speed * (i + 1), 0.5 * speed * (i + 1) ** 2 / max(n_trans, 1), height,
+                             yaw=yaw0, roll=roll0) for i in range(n_trans)]
     return np.array(poses)
 
 

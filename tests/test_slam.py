@@ -1,0 +1,137 @@
+"""Unit tests of the SLAM building blocks: triangulation, two-view initialisation, BA, BoW, map."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vbm.geometry.lie import rotation_angle, se3_exp
+from vbm.geometry.triangulation import (camera_centre, checked_triangulation, parallax_angles,
+                                        triangulate_dlt, triangulate_midpoint)
+from vbm.slam import default_config
+from vbm.slam.initializer import initialize
+from vbm.slam.map import Map
+from vbm.slam.optimizer import bundle_adjust
+
+
+def _scene(n=400, seed=0, planar=False):
+    rng = np.random.default_rng(seed)
+    X = rng.uniform([-1.5, -1.0, 3.0], [1.5, 1.0, 5.0], (n, 3))
+    if planar:
+        X[:, 2] = 4.0 + 0.1 * X[:, 0]
+    return X
+
+
+def _proj(T, X):
+    P = X @ T[:3, :3].T + T[:3, 3]
+    return P[:, :2] / P[:, 2:3]
+
+
+def test_triangulation_recovers_points_and_parallax():
+    X = _scene()
+    T1 = np.eye(4)
+    T2 = se3_exp(np.array([-0.3, 0.02, 0.01, 0.01, -0.03, 0.02]))
+    Xt = triangulate_dlt(T1, T2, _proj(T1, X), _proj(T2, X))
+    assert np.max(np.abs(Xt - X)) < 1e-8
+    Xg, good, par = checked_triangulation(T1, T2, _proj(T1, X), _proj(T2, X), 1e-3, np.deg2rad(1.0))
+    assert good.all()
+    ref = parallax_angles(X, camera_centre(T1), camera_centre(T2))
+    assert np.allclose(par, ref)
+    # midpoint of exact rays is the point itself
+    C2 = camera_centre(T2)
+    d1 = X / np.linalg.norm(X, axis=1, keepdims=True)
+    d2 = (X - C2) / np.linalg.norm(X - C2, axis=1, keepdims=True)
+    assert np.allclose(triangulate_midpoint(np.zeros_like(X), d1, np.tile(C2, (len(X), 1)), d2), X)
+
+
+def test_triangulation_rejects_points_behind_and_low_parallax():
+    X = _scene(50)
+    T1 = np.eye(4)
+    T2 = se3_exp(np.array([-0.001, 0, 0, 0, 0, 0]))  # 1 mm baseline at 4 m: parallax ≈ 0.014°
+    _, good, _ = checked_triangulation(T1, T2, _proj(T1, X), _proj(T2, X), 1e-3, np.deg2rad(1.0))
+    assert not good.any()
+
+
+@pytest.mark.parametrize("planar", [False, True])
+def test_initializer_recovers_motion_up_to_scale(planar):
+    cfg = default_config()["initializer"]
+    X = _scene(500, planar=planar)
+    T2 = se3_exp(np.array([-0.4, 0.05, 0.02, 0.02, -0.05, 0.01]))
+    rng = np.random.default_rng(1)
+    x1 = _proj(np.eye(4), X) + rng.normal(0, 0.5 / 450, (len(X), 2))
+    x2 = _proj(T2, X) + rng.normal(0, 0.5 / 450, (len(X), 2))
+    res = initialize(x1, x2, 450.0, cfg)
+    assert res.ok, res.reason
+    assert res.model == ("homography" if planar else "essential")
+    # rotation exact, translation direction exact, median depth 1
+    assert np.rad2deg(rotation_angle(res.T_cw[:3, :3] @ T2[:3, :3].T)) < 2.0  # before BA: 5-point RANSAC model
+    t_dir = T2[:3, 3] / np.linalg.norm(T2[:3, 3])
+    assert np.dot(res.T_cw[:3, 3] / np.linalg.norm(res.T_cw[:3, 3]), t_dir) > 0.99
+    assert abs(np.median(res.X[res.good, 2]) - 1.0) < 1e-9
+    s = np.median(X[res.good, 2])
+    # structure right to a few per cent of the 4 m depth before BA (BA follows in the tracker)
+    assert np.median(np.linalg.norm(res.X[res.good] * s - X[res.good], axis=1)) < 0.15
+
+
+def test_initializer_refuses_pure_rotation():
+    cfg = default_config()["initializer"]
+    X = _scene(500)
+    T2 = se3_exp(np.array([0, 0, 0, 0.01, -0.06, 0.02]))   # ~3.6° rotation, no translation
+    res = initialize(_proj(np.eye(4), X), _proj(T2, X), 450.0, cfg)
+    assert not res.ok
+    assert res.model == "homography"
+
+
+def test_bundle_adjustment_reduces_error_and_rejects_outliers():
+    rng = np.random.default_rng(0)
+    X = _scene(600)
+    m = Map()
+    poses = [se3_exp(np.array([-0.15 * k, 0.01 * k, 0, 0, 0.01 * k, 0])) for k in range(5)]
+    Xn = X + rng.normal(0, 0.02, X.shape)
+    ids = m.add_points(Xn, np.zeros((len(X), 32), np.uint8), np.zeros((len(X), 3), np.uint8))
+    for k, T in enumerate(poses):
+        Tn = T if k < 2 else se3_exp(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.003, 3)]) @ T
+        kf = m.new_keyframe(k, k / 30, Tn)
+        x = _proj(T, X) + rng.normal(0, 0.3 / 450, (len(X), 2))
+        if k == 3:
+            x[:20] += 0.05  # gross outliers (22 px)
+        m.add_observations(kf, ids, x)
+    r = bundle_adjust(m, list(range(5)), 450, 450, 320, 240, 640, 480, fixed_kfs=[0, 1], min_fixed=2,
+                      max_iterations=50)
+    assert r is not None and r.final_cost < 0.1 * r.initial_cost
+    assert r.n_outliers >= 20
+    for k in (2, 3, 4):
+        assert np.linalg.norm(m.keyframes[k].T_cw[:3, 3] - poses[k][:3, 3]) < 0.01
+    before = np.median(np.linalg.norm(Xn - X, axis=1))
+    assert np.median(np.linalg.norm(m.xyz[ids] - X, axis=1)) < 0.7 * before
+    assert not np.isin(ids[:20], m.keyframes[3].pids).any()
+
+
+def test_map_covisibility_and_keyframe_removal():
+    m = Map(capacity=2)
+    ids = m.add_points(np.zeros((5, 3)), np.zeros((5, 32), np.uint8), np.zeros((5, 3), np.uint8))
+    k0, k1, k2 = (m.new_keyframe(i, 0.0, np.eye(4)) for i in range(3))
+    m.add_observations(k0, ids, np.zeros((5, 2)))
+    m.add_observations(k1, ids[:3], np.zeros((3, 2)))
+    m.add_observations(k2, ids[:1], np.zeros((1, 2)))
+    assert m.covisible(k0.id) == [k1.id, k2.id]
+    assert m.covis[k0.id][k1.id] == 3
+    m.remove_keyframe(k1.id)
+    assert m.covisible(k0.id) == [k2.id]
+    assert m.point(int(ids[1])).keyframes == (k0.id,)
+
+
+def test_vocabulary_finds_the_same_place():
+    from vbm.slam.bow import Vocabulary
+    rng = np.random.default_rng(0)
+    places = [rng.integers(0, 256, (300, 32), dtype=np.uint8) for _ in range(5)]
+    voc = Vocabulary({"words": 500, "min_word_distance": 20})
+    for p in places:
+        voc.train(p)
+    for k, p in enumerate(places):
+        voc.add(k, p)
+    # a noisy revisit of place 3: flip a few bits in most descriptors
+    q = places[3].copy()
+    flips = rng.integers(0, 32, (300, 2))
+    q[np.arange(300), flips[:, 0]] ^= np.uint8(1)
+    best = voc.query(voc.transform(q[:200]), top=2)
+    assert best[0][0] == 3
