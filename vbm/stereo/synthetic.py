@@ -104,3 +104,68 @@ def rig_pose(x: float, y: float, z: float, e3: float) -> np.ndarray:
     T[:3, :3] = rot_z(e3)
     T[:3, 3] = [x, y, z]
     return T
+
+
+def paper_path(background: str, fps: float = 30.0, speed_m_s: float = 0.05, turn_deg_s: float = 10.0,
+               hold_s: float = 0.5) -> np.ndarray:
+    """Rig-centre poses [N,4] = (x, y, z, ε3) of the paper's motions (§4.1), starting at the origin.
+
+    A: 250 mm +x, 150 mm +y, 250 mm −x, 150 mm −y; B: −20° then +40° about z, not moving.
+    Constant speed on each leg, with ``hold_s`` still at the start and the end.
+    """
+    if background.upper() == "A":
+        corners = [(0, 0, 0, 0), (0.25, 0, 0, 0), (0.25, 0.15, 0, 0), (0, 0.15, 0, 0), (0, 0, 0, 0)]
+        rate = speed_m_s
+    elif background.upper() == "B":
+        corners = [(0, 0, 0, 0), (0, 0, 0, np.radians(-20)), (0, 0, 0, np.radians(20))]
+        rate = np.radians(turn_deg_s)
+    else:
+        raise ValueError(f"background must be 'A' or 'B', got {background!r}")
+    hold = int(round(hold_s * fps))
+    out = [np.array(corners[0], float)] * (hold + 1)
+    for a, b in zip(corners[:-1], corners[1:]):
+        a, b = np.array(a, float), np.array(b, float)
+        length = np.linalg.norm(b[:3] - a[:3]) if background.upper() == "A" else abs(b[3] - a[3])
+        n = max(1, int(round(length / rate * fps)))
+        out += [a + (b - a) * k / n for k in range(1, n + 1)]
+    out += [out[-1]] * hold
+    return np.stack(out)
+
+
+def make_paper_dataset(out_dir, background: str, seed: int = 0, fps: float = 30.0, noise_sigma: float = 2.0,
+                       width: int = 640, height: int = 480) -> dict:
+    """Render the paper's experiment as a dataset folder like ``vbm simulate``'s: video.mp4 (left),
+    right.mp4, rig_true.yaml and ground_truth.csv (left-camera T_wc, world = the seabed frame
+    under the rig's start). Returns {"path", "frames", "rig"}.
+    """
+    from pathlib import Path
+
+    from vbm.io.camera_file import save_rig
+    from vbm.io.trajectory import trajectory_table, write_trajectory_csv
+    from vbm.io.video import VideoWriter
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    rig, T_HL, _ = paper_rig(width, height)
+    # background A: coarse, colourful cloth; B: a finer, greyer one
+    tex = seabed_texture(rng, 3000, 2200)
+    if background.upper() == "B":
+        tex = cv2.addWeighted(tex, 0.6, np.full_like(tex, 128), 0.4, 0)
+    path = paper_path(background, fps)
+    centre = (0.125, 0.075) if background.upper() == "A" else (0.0, 0.0)
+    scene = PlaneScene(tex, 0.0005, 0.8, centre_xy=centre)
+    T_wl = []
+    with VideoWriter(out / "video.mp4", fps, (width, height)) as wl, \
+            VideoWriter(out / "right.mp4", fps, (width, height)) as wr:
+        for p in path:
+            T_wh = rig_pose(*p)
+            left, right = scene.render_pair(rig, T_HL, T_wh, noise_sigma, rng, right_gain=0.95)
+            wl.write(left)
+            wr.write(right)
+            T_wl.append(T_wh @ T_HL)
+    save_rig(out / "rig_true.yaml", rig)
+    n = len(path)
+    table = trajectory_table(np.arange(n), np.arange(n) / fps, np.stack(T_wl), ["tracked"] * n)
+    write_trajectory_csv(out / "ground_truth.csv", table)
+    return {"path": out, "frames": n, "rig": rig}
