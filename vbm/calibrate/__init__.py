@@ -115,6 +115,55 @@ def _length_mm_default(value: str | float | None, default_m: float) -> float:
         return parse_length(text, "glass-thickness")
 
 
+class Fitter:
+    """Fits any model on a list of views with one set of options, and scores a held-out view;
+    what ``calibrate`` and ``--model auto`` use (and tests/bench on synthetic views)."""
+
+    def __init__(self, board: Board, image_size: tuple[int, int], cfg: dict[str, Any],
+                 fix_aspect_ratio: bool = False, housing: Any = None, lens_air: dict[str, Any] | None = None,
+                 n_views: int | None = None):
+        from vbm.calibrate.fit_flatport import HousingSpec
+        self.board, self.size, self.cfg = board, image_size, cfg
+        self.fix_aspect_ratio = fix_aspect_ratio
+        fp = cfg.get("flatport", {})
+        self.housing = housing or HousingSpec(float(fp.get("glass_thickness", 0.005)), float(fp.get("n_air", 1.0)),
+                                              1.49, 1.34)
+        self.lens_air = lens_air
+        self.n_views = n_views
+        self.full: dict[str, Fit] = {}   # the all-views flat-port fit, whose housing starts the folds' fits
+
+    def fit(self, model: str, views: list[View], reuse: bool = True) -> Fit:
+        """Fit ``model`` to ``views``; flat-port fits of cross-validation folds start from the full fit."""
+        crit = self.cfg.get("fit", {})
+        if model in CENTRAL_MODELS:
+            return fit_central(views, self.board, model, self.size, fix_aspect_ratio=self.fix_aspect_ratio,
+                               iterations=int(crit.get("criteria_iterations", 100)),
+                               epsilon=float(crit.get("criteria_epsilon", 1e-12)))
+        from vbm.calibrate.fit_flatport import fit_flatport
+        fp = self.cfg.get("flatport", {})
+        d0 = tuple(float(d) for d in fp.get("initial_distances", (0.005, 0.02, 0.05)))
+        if reuse and "flatport" in self.full:
+            d0 = (float(self.full["flatport"].camera["housing"]["distance"]),)
+        f = fit_flatport(views, self.board, self.size, self.housing, lens=self.lens_air,
+                         lens_model=str(fp.get("lens_model", "opencv")), fix_aspect_ratio=self.fix_aspect_ratio,
+                         initial_distances=d0, max_distance=float(fp.get("max_distance", 0.5)),
+                         max_nfev=int(fp.get("max_nfev", 200)), ftol=float(fp.get("ftol", 1e-10)),
+                         xtol=float(fp.get("xtol", 1e-10)), loss=str(fp.get("loss", "linear")),
+                         init=fit_central(views, self.board, "opencv", self.size,
+                                          fix_aspect_ratio=self.fix_aspect_ratio))
+        if reuse and "flatport" not in self.full and (self.n_views is None or len(views) == self.n_views):
+            self.full["flatport"] = f
+        return f
+
+    def heldout(self, f: Fit, view: View) -> np.ndarray:
+        """Residuals [n,2] of a view not used by ``f``, after fitting only its board pose."""
+        obj = self.board.object_points()[view.ids]
+        if f.model == "flatport":
+            from vbm.calibrate.fit_flatport import pose_flatport
+            return pose_flatport(f.camera, obj, view.corners)[2]
+        return pose_central(f.camera, obj, view.corners)[2]
+
+
 def _pose_for(f: Fit, i: int, flipped: bool, brd: Board) -> tuple[np.ndarray, np.ndarray]:
     """View i's board pose of fit f; for a view whose chessboard numbering was reversed, the pose
     of the same board numbered the other way: p(n-1-k) = (W, H, 0) − p(k), i.e. R·Rz(π), t + R (W, H, 0)."""
@@ -178,34 +227,8 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
         lens_air = air_fit.camera
         notes.append(f"lens from {len(air_fit.view_names)} in-air views: {lens_model}, RMS {air_fit.rms:.3f} px")
 
-    full: dict[str, Fit] = {}   # the all-views flat-port fit, whose housing starts the folds' fits
-
-    def fit_model(m: str, views: list[View], reuse: bool = True) -> Fit:
-        crit = cfg.get("fit", {})
-        if m in CENTRAL_MODELS:
-            return fit_central(views, brd, m, size, fix_aspect_ratio=fix_aspect_ratio,
-                               iterations=int(crit.get("criteria_iterations", 100)),
-                               epsilon=float(crit.get("criteria_epsilon", 1e-12)))
-        from vbm.calibrate.fit_flatport import fit_flatport
-        d0 = tuple(float(d) for d in fp.get("initial_distances", (0.005, 0.02, 0.05)))
-        if reuse and "flatport" in full:  # cross-validation folds start from the all-views solution
-            d0 = (float(full["flatport"].camera["housing"]["distance"]),)
-        f = fit_flatport(views, brd, size, housing, lens=lens_air, lens_model=str(fp.get("lens_model", "opencv")),
-                         fix_aspect_ratio=fix_aspect_ratio, initial_distances=d0,
-                         max_distance=float(fp.get("max_distance", 0.5)), max_nfev=int(fp.get("max_nfev", 200)),
-                         ftol=float(fp.get("ftol", 1e-10)), xtol=float(fp.get("xtol", 1e-10)),
-                         loss=str(fp.get("loss", "linear")),
-                         init=fit_central(views, brd, "opencv", size, fix_aspect_ratio=fix_aspect_ratio))
-        if reuse and len(views) == len(det.views):
-            full["flatport"] = f
-        return f
-
-    def heldout(f: Fit, view: View) -> np.ndarray:
-        obj = brd.object_points()[view.ids]
-        if f.model == "flatport":
-            from vbm.calibrate.fit_flatport import pose_flatport
-            return pose_flatport(f.camera, obj, view.corners)[2]
-        return pose_central(f.camera, obj, view.corners)[2]
+    fitter = Fitter(brd, size, cfg, fix_aspect_ratio, housing, lens_air, n_views=len(det.views))
+    fit_model, heldout = fitter.fit, fitter.heldout
 
     choice = None
     mc = cfg.get("model_choice", {})
@@ -290,5 +313,5 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
     return result
 
 
-__all__ = ["calibrate", "CalibrationResult", "Board", "make_board", "board_from_dict", "MODELS",
+__all__ = ["calibrate", "CalibrationResult", "Fitter", "Board", "make_board", "board_from_dict", "MODELS",
            "expand_inputs"]
