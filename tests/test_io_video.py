@@ -46,6 +46,17 @@ def test_video_start_end_stride(tiny_video):
     assert [abs(grey_level(f.image) - 10 * f.index) < 4 for f in frames] == [True] * 3
 
 
+def test_video_frame_index_range(tiny_video):
+    r = FrameReader(tiny_video, start_frame=5, end_frame=11, stride=2)
+    assert [f.index for f in r] == [5, 7, 9] and r.expected_frames == 3
+    # seconds and indices combine: the tighter bound wins
+    assert [f.index for f in FrameReader(tiny_video, start=0.8, start_frame=5, end_frame=10)] == [8, 9]
+    with pytest.raises(ConfigError, match="end_frame"):
+        FrameReader(tiny_video, start_frame=5, end_frame=5)
+    with pytest.raises(ConfigError, match="start_frame"):
+        FrameReader(tiny_video, start_frame=1.5)
+
+
 def test_video_seek_matches_decoding_forward(tmp_path, monkeypatch):
     import vbm.io.video as video
 
@@ -55,6 +66,9 @@ def test_video_seek_matches_decoding_forward(tmp_path, monkeypatch):
     forward = [(f.index, f.timestamp, round(grey_level(f.image))) for f in FrameReader(path, start=36.0, end=37.0)]
     assert [i for i, _, _ in seek] == list(range(360, 370))
     assert seek == forward
+    monkeypatch.setattr(video, "SEEK_MIN_FRAMES", 300)
+    by_index = [(f.index, f.timestamp, round(grey_level(f.image))) for f in FrameReader(path, start_frame=360, end_frame=370)]
+    assert by_index == forward
 
 
 def test_corrupt_frame_in_mp4_is_skipped_and_counted(tiny_video, tmp_path):
@@ -159,6 +173,7 @@ def test_folder_fps_start_end_stride(tmp_path):
     assert [f.index for f in frames] == [2, 4, 6, 8]
     assert [f.timestamp for f in frames] == [0.4, 0.8, 1.2, 1.6]
     assert r.expected_frames == 4
+    assert [f.index for f in FrameReader(folder, start_frame=9)] == [9, 10, 11]
 
 
 def test_glob_and_list_sources(tmp_path):

@@ -87,14 +87,16 @@ def read_image(path: str | Path) -> np.ndarray:
 class FrameReader:
     """Iterate the frames of a video, an image folder, a glob or a list of image paths.
 
-    ``start``/``end`` select ``start <= timestamp < end`` (seconds); ``stride`` keeps every
-    stride-th frame counted from the first selected one. ``fps`` gives image folders their
+    ``start``/``end`` select ``start <= timestamp < end`` (seconds); ``start_frame``/``end_frame``
+    select ``start_frame <= index < end_frame`` (both kinds may be combined); ``stride`` keeps
+    every stride-th frame counted from the first selected one. ``fps`` gives image folders their
     frame rate (default 30) and videos whose container has none. Each iteration reads the
     source again from the start and resets ``.failed``.
     """
 
     def __init__(self, source: str | Path | Sequence[str | Path], start: float | None = None,
-                 end: float | None = None, stride: int = 1, fps: float | None = None):
+                 end: float | None = None, stride: int = 1, fps: float | None = None,
+                 start_frame: int | None = None, end_frame: int | None = None):
         if isinstance(stride, bool) or int(stride) != stride or int(stride) < 1:
             raise ConfigError(f"expected a positive integer, got {stride!r}", field="stride")
         for name, v in (("start", start), ("end", end), ("fps", fps)):
@@ -104,7 +106,14 @@ class FrameReader:
             raise ConfigError(f"expected a positive frame rate, got {fps!r}", field="fps")
         if start is not None and end is not None and end <= start:
             raise ConfigError(f"end ({end} s) must be after start ({start} s)", field="end")
+        for name, v in (("start_frame", start_frame), ("end_frame", end_frame)):
+            if v is not None and (isinstance(v, bool) or not float(v).is_integer() or v < 0):
+                raise ConfigError(f"expected a frame index (integer >= 0), got {v!r}", field=name)
+        if start_frame is not None and end_frame is not None and end_frame <= start_frame:
+            raise ConfigError(f"end_frame ({end_frame}) must be after start_frame ({start_frame})", field="end_frame")
         self.start, self.end, self.stride = start, end, int(stride)
+        self.start_frame = None if start_frame is None else int(start_frame)
+        self.end_frame = None if end_frame is None else int(end_frame)
         self.failed: list[int] = []
         self._paths: list[Path] | None = None
         self._video: Path | None = None
@@ -165,8 +174,10 @@ class FrameReader:
         """How many frames iteration should yield (from frame_count, start, end, stride; an estimate)."""
         if self.frame_count is None:
             return None
-        first = 0 if self.start is None else math.ceil(self.start * self.fps - 1e-9)
+        first = max(0 if self.start is None else math.ceil(self.start * self.fps - 1e-9), self.start_frame or 0)
         last = self.frame_count if self.end is None else min(self.frame_count, math.ceil(self.end * self.fps - 1e-9))
+        if self.end_frame is not None:
+            last = min(last, self.end_frame)
         n = max(0, last - first)
         return (n + self.stride - 1) // self.stride
 
@@ -184,7 +195,7 @@ class FrameReader:
 
     def _selected(self, t: float, first_selected: list[int | None], index: int) -> bool:
         """Whether the frame at time t / index is in start/end/stride (first_selected is updated)."""
-        if self.start is not None and t < self.start:
+        if (self.start is not None and t < self.start) or (self.start_frame is not None and index < self.start_frame):
             return False
         if first_selected[0] is None:
             first_selected[0] = index
@@ -194,7 +205,7 @@ class FrameReader:
         first: list[int | None] = [None]
         for index, path in enumerate(self._paths):
             t = index / self.fps
-            if self.end is not None and t >= self.end:
+            if (self.end is not None and t >= self.end) or (self.end_frame is not None and index >= self.end_frame):
                 break
             if not self._selected(t, first, index):
                 continue
@@ -212,8 +223,9 @@ class FrameReader:
         try:
             index = -1  # index of the last frame grabbed or lost
             resync = False  # after a seek, the first frame time tells where we landed
-            if self.start is not None and self.start * self.fps > SEEK_MIN_FRAMES:
-                index = self._seek(cap, int(self.start * self.fps) - SEEK_MARGIN_FRAMES) - 1
+            first_wanted = max(0 if self.start is None else int(self.start * self.fps), self.start_frame or 0)
+            if first_wanted > SEEK_MIN_FRAMES:
+                index = self._seek(cap, first_wanted - SEEK_MARGIN_FRAMES) - 1
                 resync = index >= 0
             first: list[int | None] = [None]
             last_msec = -math.inf
@@ -250,7 +262,7 @@ class FrameReader:
                     pending = []
                 failures = 0
                 last_msec = msec if container_ok else last_msec
-                if self.end is not None and t >= self.end:
+                if (self.end is not None and t >= self.end) or (self.end_frame is not None and index >= self.end_frame):
                     return
                 if not self._selected(t, first, index):
                     continue
@@ -271,7 +283,9 @@ class FrameReader:
             if i >= before:
                 continue
             t = i / self.fps
-            if (self.start is None or t >= self.start) and (self.end is None or t < self.end):
+            if ((self.start is None or t >= self.start) and (self.end is None or t < self.end)
+                    and (self.start_frame is None or i >= self.start_frame)
+                    and (self.end_frame is None or i < self.end_frame)):
                 self.failed.append(i)
 
     def _seek(self, cap: "cv2.VideoCapture", frame: int) -> int:
@@ -288,7 +302,8 @@ class FrameReader:
     def __repr__(self) -> str:
         kind = "video" if self.is_video else "images"
         return (f"FrameReader({self.source!r}, {kind}, fps={self.fps:g}, frame_count={self.frame_count}, "
-                f"start={self.start}, end={self.end}, stride={self.stride})")
+                f"start={self.start}, end={self.end}, start_frame={self.start_frame}, "
+                f"end_frame={self.end_frame}, stride={self.stride})")
 
 
 class VideoWriter:
