@@ -1,0 +1,36 @@
+# vbm markers — defaults for fiducial detection and per-frame camera pose.
+
+detection:
+  # Sub-pixel corner refinement of ArUco/AprilTag corners: none | subpix | contour | apriltag.
+  # subpix (cv2.cornerSubPix on the marker corners) is the most accurate for printed markers.
+  corner_refinement: subpix
+  # Half window (px) of the sub-pixel corner search.
+  corner_refinement_win_size: 5
+  # Iterations and accuracy (px) of the sub-pixel search.
+  corner_refinement_max_iterations: 50
+  corner_refinement_min_accuracy: 0.01
+  # Smallest marker perimeter accepted, as a fraction of the image's larger side (OpenCV default 0.03).
+  min_marker_perimeter_rate: 0.03
+  # ChArUco: fewest adjacent markers that must confirm an interpolated chessboard corner (OpenCV default 2).
+  charuco_min_markers: 2
+  # ChArUco: re-find undetected board markers from the board geometry (OpenCV refineDetectedMarkers).
+  charuco_try_refine_markers: true
+
+pose:
+  # Fewest image points (marker corners + ChArUco corners) for a pose; one marker gives 4.
+  min_points: 4
+  # Frames whose final reprojection RMS (px) exceeds this get no pose (the RMS is still written).
+  max_reproj_rms_px: 3.0
+  # Lone marker / planar target: the two IPPE solutions are told apart when the worse one's
+  # reprojection RMS is at least this many times the better one's.
+  ambiguity_ratio: 3.0
+  # Otherwise the solution whose rotation is closest to the last pose (within this many frames) wins.
+  history_frames: 10
+  # With neither a clear ratio nor a recent pose: true = keep the lower-error solution, false = no pose.
+  keep_ambiguous: true
+  # Gauss-Newton / Levenberg-Marquardt refinement on pixel reprojection error through the camera model.
+  refine_iterations: 30
+  # Stop when the pose update is below this (rad and m).
+  refine_tolerance: 1.0e-10
+  # Step of the numerical Jacobian (rad / m).
+  jacobian_step: 1.0e-7
