@@ -1,0 +1,174 @@
+"""The whole chain on a dataset folder, as a new user's first run (``vbm demo``).
+
+calibrate (under-water board images, flat-port model) → track (the dive video with that
+camera) → markers (fiducial ground truth) → evaluate (Sim(3) alignment, APE/RPE, map error),
+plus an evaluation against the simulator's exact poses and a rendering of the point cloud.
+A step whose input is missing is reported, not faked; a failing step stops the steps that
+need its output and keeps everything already written.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import vbm
+from vbm.errors import InputError, VbmError
+
+
+@dataclass
+class DemoStep:
+    """One stage of the demo: ``ok``, ``failed`` or ``skipped`` (with why), its time and files."""
+
+    name: str
+    status: str
+    seconds: float = 0.0
+    detail: str = ""
+    files: list[Path] = field(default_factory=list)
+
+
+@dataclass
+class DemoResult:
+    """The steps run and the headline numbers the demo prints."""
+
+    data_dir: Path
+    out_dir: Path
+    steps: list[DemoStep] = field(default_factory=list)
+    numbers: dict[str, Any] = field(default_factory=dict)
+    evaluation: Any = None           # vbm.evaluate.EvaluationResult against the marker ground truth
+    exact_evaluation: Any = None     # ... against the simulator's exact poses
+
+    @property
+    def ok(self) -> bool:
+        return all(s.status == "ok" for s in self.steps)
+
+
+def sample_data_dir() -> Path:
+    """The repository's ``sample_data/`` (made by ``vbm simulate``; see its README)."""
+    return Path(vbm.__file__).resolve().parent.parent / "sample_data"
+
+
+def run_demo(data_dir: str | Path | None, out_dir: str | Path,
+             progress: Callable[[str], None] | None = None) -> DemoResult:
+    """Run calibrate → track → markers → evaluate on ``data_dir`` into ``out_dir``."""
+    data = Path(data_dir) if data_dir else sample_data_dir()
+    out = Path(out_dir)
+    say = progress or (lambda _m: None)
+    video = data / "video.mp4"
+    if not video.exists():
+        raise InputError("no video.mp4 here: expected a dataset made by `vbm simulate`", path=data)
+    out.mkdir(parents=True, exist_ok=True)
+    res = DemoResult(data_dir=data, out_dir=out)
+
+    def step(name: str, needs: list[Path], fn: Callable[[], tuple[str, list[Path]]]) -> bool:
+        missing = [p for p in needs if not p.exists()]
+        if missing:
+            res.steps.append(DemoStep(name, "skipped", detail="missing " + ", ".join(str(p) for p in missing)))
+            return False
+        say(f"{name} ...")
+        t0 = time.perf_counter()
+        try:
+            detail, files = fn()
+        except VbmError as err:
+            res.steps.append(DemoStep(name, "failed", time.perf_counter() - t0, str(err)))
+            return False
+        res.steps.append(DemoStep(name, "ok", time.perf_counter() - t0, detail, files))
+        return True
+
+    camera_yaml = out / "camera.yaml"
+
+    def do_calibrate() -> tuple[str, list[Path]]:
+        from vbm.calibrate import calibrate
+
+        air = data / "calib" / "air"
+        result = calibrate([data / "calib" / "water"], data / "calib" / "board.yaml", model="flatport",
+                           in_air=[air] if air.exists() else None, water=_dataset_water(data),
+                           output=camera_yaml, report_dir=out / "calibration")
+        res.numbers["calibration_rms_px"] = float(result.fit.rms)
+        res.numbers["calibration_images"] = len(result.fit.view_names)
+        h = getattr(result.camera, "housing", None)
+        extra = f", port {1e3 * h.distance:.1f} mm" if h is not None else ""
+        return (f"{result.model}, RMS {result.fit.rms:.3f} px on {len(result.fit.view_names)} images{extra}",
+                [camera_yaml, out / "calibration"])
+
+    calibrated = step("calibrate", [data / "calib" / "water", data / "calib" / "board.yaml"], do_calibrate)
+    if not calibrated:
+        # Without our own calibration the chain can still run on the dataset's true camera.
+        camera_yaml = data / "camera_true.yaml"
+
+    run_dir = out / "run"
+
+    def do_track() -> tuple[str, list[Path]]:
+        from vbm.config import load_config
+        from vbm.slam import track_video
+
+        r = track_video(video, camera_yaml, load_config("track"), run_dir)
+        info = json.loads((run_dir / "run.json").read_text())
+        frames = info.get("frames", {})
+        res.numbers.update(frames_total=frames.get("total", r.n_frames), frames_tracked=frames.get("tracked"),
+                           keyframes=frames.get("keyframes"), fps=info.get("fps"))
+        return (f"{res.numbers['frames_tracked']}/{res.numbers['frames_total']} frames with a pose, "
+                f"{res.numbers['keyframes']} keyframes, {res.numbers['fps']:.1f} frames/s",
+                [run_dir / "trajectory.csv", run_dir / "map_filtered.ply"])
+
+    tracked = step("track", [camera_yaml], do_track)
+
+    markers_csv = out / "markers.csv"
+
+    def do_markers() -> tuple[str, list[Path]]:
+        from vbm.markers import estimate_marker_poses
+
+        table = estimate_marker_poses(video, camera_yaml, data / "markers_layout.yaml", out_path=markers_csv)
+        posed = int(table["x"].notna().sum())
+        res.numbers["marker_poses"] = posed
+        return f"{posed}/{len(table)} frames with a marker pose", [markers_csv]
+
+    marked = step("markers", [camera_yaml, data / "markers_layout.yaml"], do_markers)
+
+    def do_evaluate() -> tuple[str, list[Path]]:
+        from vbm.evaluate import evaluate
+
+        surface = data / "scene.ply"
+        common = dict(reference_surface=surface if surface.exists() else None,
+                      map_path=run_dir / "map.ply" if surface.exists() else None)
+        res.evaluation = evaluate(run_dir, markers_csv, out / "report", **common)
+        s = res.evaluation.summary()
+        res.numbers["ate_rmse_m"] = s["radius"]["rmse"]
+        res.numbers["rmse_xyz_m"] = [s[a]["rmse"] for a in "xyz"]
+        files = [out / "report" / "report.md"]
+        if (data / "ground_truth.csv").exists():
+            res.exact_evaluation = evaluate(run_dir, data / "ground_truth.csv", out / "report_exact", **common)
+            res.numbers["ate_rmse_exact_m"] = res.exact_evaluation.summary()["radius"]["rmse"]
+            files.append(out / "report_exact" / "report.md")
+        return (f"ATE RMSE {1e3 * res.numbers['ate_rmse_m']:.2f} mm vs markers"
+                + (f", {1e3 * res.numbers['ate_rmse_exact_m']:.2f} mm vs exact truth"
+                   if "ate_rmse_exact_m" in res.numbers else ""), files)
+
+    if tracked and marked:
+        step("evaluate", [run_dir / "trajectory.csv", markers_csv], do_evaluate)
+    else:
+        res.steps.append(DemoStep("evaluate", "skipped", detail="needs track and markers"))
+
+    if tracked:
+        def do_render() -> tuple[str, list[Path]]:
+            from vbm.io.render import render_point_cloud
+
+            png = render_point_cloud(run_dir / "map_filtered.ply", out / "map.png")
+            return "point cloud rendered", [png]
+
+        step("render", [run_dir / "map_filtered.ply"], do_render)
+    return res
+
+
+def _dataset_water(data: Path) -> float | None:
+    """The water index the dataset says it was filmed in (dataset.json), if it says."""
+    try:
+        meta = json.loads((data / "dataset.json").read_text())
+    except (OSError, ValueError):
+        return None
+    for key in ("water_index", "n_water"):
+        if isinstance(meta.get(key), (int, float)):
+            return float(meta[key])
+    return None
