@@ -83,6 +83,14 @@ def test_trajectory_csv_roundtrip_with_missing_poses(tmp_path, rng):
     assert len(read_trajectory(path)) == keep.sum()
 
 
+def test_csv_with_pose_columns_in_other_order_is_sniffed(tmp_path):
+    p = tmp_path / "keyframes.csv"
+    p.write_text("keyframe,frame,timestamp,x,y,z,qx,qy,qz,qw,n_points\n0,5,0.5,1,2,3,0,0,0,1,100\n")
+    tr = read_trajectory(p)
+    assert tr.frames.tolist() == [5] and tr.extra["n_points"].tolist() == [100]
+    np.testing.assert_array_equal(tr.positions, [[1, 2, 3]])
+
+
 def test_trajectory_table_rejects_unknown_state(rng):
     with pytest.raises(ValueError, match="flying"):
         trajectory_table([0], [0.0], np.eye(4)[None], ["flying"])

@@ -7,6 +7,7 @@ Python's shortest round-trip repr, so a file read back gives bit-identical numbe
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -260,18 +261,47 @@ def _existing(path: str | Path) -> Path:
     return path
 
 
+def _data_line_numbers(path: Path) -> np.ndarray:
+    """One-based numbers of the lines that hold data (not blank, not a # or % comment)."""
+    text = path.read_text(encoding="utf-8-sig")
+    return np.array([no for no, line in enumerate(text.splitlines(), start=1)
+                     if line.strip() and not line.strip().startswith(("#", "%"))], dtype=np.int64)
+
+
+class _LazyLines:
+    """Line numbers of the data rows, computed only when an error message needs one."""
+
+    def __init__(self, path: Path):
+        self.path, self._numbers = path, None
+
+    def __getitem__(self, i: Any) -> Any:
+        if self._numbers is None:
+            self._numbers = _data_line_numbers(self.path)
+        return self._numbers[i]
+
+
 def _numeric_rows(path: Path, sep: str | None, ncols: Sequence[int] | int, what: str,
-                  min_cols: bool = False) -> tuple[np.ndarray, np.ndarray]:
+                  min_cols: bool = False) -> tuple[np.ndarray, Any]:
     """Parse the non-comment, non-blank lines of a numeric text file into a float matrix.
 
-    Returns (matrix[N,C], one-based line numbers[N]); InputError names the first bad line.
+    Returns (matrix[N,C], one-based line numbers indexable by row); InputError names the
+    first bad line. Well-formed files take numpy's C parser (exact, ~10× faster); anything
+    it rejects is parsed line by line to say where the problem is.
     """
+    allowed = (ncols,) if isinstance(ncols, int) else tuple(ncols)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # loadtxt warns on files without data
+            m = np.loadtxt(path, delimiter=sep, comments=("#", "%"), ndmin=2, dtype=float, encoding="utf-8-sig")
+        if len(m) and ((m.shape[1] >= allowed[0]) if min_cols else (m.shape[1] in allowed)):
+            return m, _LazyLines(path)
+    except (ValueError, OSError, UnicodeDecodeError):
+        pass
     try:
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(f"cannot read the file: {err}", path=path) from None
     rows, numbers = [], []
-    allowed = (ncols,) if isinstance(ncols, int) else tuple(ncols)
     width = None
     for no, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
@@ -341,16 +371,20 @@ def read_euroc(path: str | Path) -> Trajectory:
         names = [re.sub(r"\s*\[.*?\]\s*$", "", h.strip().lstrip("#").strip()) for h in first.split(",")]
         if all(n in names for n in _EUROC_NAMES):
             cols = [names.index(n) for n in _EUROC_NAMES]
-    # parse timestamps as integers: float64 cannot hold 19-digit nanosecond stamps exactly
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(f"cannot read the file: {err}", path=path) from None
     m, lines = _numeric_rows(path, ",", 8, "EuRoC", min_cols=True)
     if max(cols) >= m.shape[1]:
         raise InputError(f"EuRoC rows need {max(cols) + 1} columns, found {m.shape[1]}", path=path)
-    all_lines = text.splitlines()
-    ns = np.array([_ns(all_lines[i - 1].split(",")[0]) for i in lines], dtype=np.int64)
+    # parse timestamps as integers: float64 cannot hold 19-digit nanosecond stamps exactly
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ns = np.loadtxt(path, delimiter=",", comments=("#", "%"), usecols=0, dtype=np.int64,
+                            encoding="utf-8-sig", ndmin=1)
+        if len(ns) != len(m):
+            raise ValueError
+    except (ValueError, OverflowError):  # float-formatted stamps: take them as written
+        all_lines = path.read_text(encoding="utf-8-sig").splitlines()
+        ns = np.array([_ns(all_lines[lines[i] - 1].split(",")[0]) for i in range(len(m))], dtype=np.int64)
     # split into whole seconds and remainder so the division keeps sub-microsecond detail
     t = (ns // 1_000_000_000).astype(float) + (ns % 1_000_000_000).astype(float) * 1e-9
     p = m[:, cols[:3]]
@@ -420,7 +454,7 @@ def sniff_trajectory_format(path: str | Path) -> str:
         raise InputError("empty trajectory file", path=path)
     first = head[0].lstrip("\ufeff")
     header = [h.strip() for h in first.split(",")]
-    if header[:2] == ["frame", "timestamp"]:
+    if set(POSE_COLUMNS) <= set(header):  # trajectory.csv, markers.csv, keyframes.csv
         return "csv"
     if first.startswith("#") and ("p_RS_R_x" in first or "timestamp [ns]" in first):
         return "euroc"
