@@ -70,6 +70,7 @@ mapping:
   ba_iterations: 8              # Ceres iterations of local BA
   huber_px: 2.0                 # Huber loss scale (px)
   ba_outlier_px: 3.0            # observations with residual above this after BA are removed
+  attach_px: 2.0                # a keyframe ORB keypoint this close to a tracked map point gets its id
   kf_redundancy: 0.9            # remove a keyframe when this fraction of its points is seen by >= 3 others
 
 place_recognition:

@@ -61,6 +61,10 @@ def triangulate_candidates(m: Map, tracks: Tracks, kf: KeyFrame, xn_cur: np.ndar
             m.add_observations(kb, ids, tracks.birth_xn[gi])
             m.add_observations(kf, ids, xn_cur[gi])
             tracks.pid[gi] = ids
+            # the birth keyframe's ORB keypoint now has a 3D point (for relocalisation)
+            bk = tracks.birth_kp[gi]
+            has = (bk >= 0) & (bk < len(kb.kp_pid))
+            kb.kp_pid[bk[has]] = ids[has]
             n_new += len(ids)
     if drop.any():
         tracks.keep(~drop)
@@ -144,7 +148,7 @@ def add_candidates(tracks: Tracks, kf: KeyFrame, fe: Frontend, bgr: np.ndarray, 
     if not len(idx):
         return 0
     tracks.append(kp_px[idx], np.full(len(idx), -1), kf.id, fe.normalize(kp_px[idx]), kp_desc[idx],
-                  fe.colors(bgr, kp_px[idx]))
+                  fe.colors(bgr, kp_px[idx]), idx)
     return len(idx)
 
 

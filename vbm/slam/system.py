@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from vbm.geometry.lie import pose_inverse
 from vbm.slam.bow import Vocabulary
@@ -273,15 +274,18 @@ class SlamSystem:
             used = np.zeros(len(kp_px), bool)
             used[kj] = True
             add_candidates(tr, kf, fe, bgr, kp_px, kp_desc, used, {**mc, **self.cfg["keyframes"]})
-            # features for relocalisation / place recognition: keypoints (with their points where
-            # known) plus descriptors at the tracked map points
+            # features for relocalisation / place recognition: the ORB keypoints, each with the
+            # map point it shows where known (a guided match, or a tracked point within 2 px)
             kp_pid = np.full(len(kp_px), -1, np.int64)
             kp_pid[kj] = mpids
-            tm = tr.pid >= 0
-            d_tr, ii = fe.describe(gray, tr.px[tm])
-            kf.kp_xn = np.concatenate([fe.normalize(kp_px), fe.normalize(tr.px[tm][ii])])
-            kf.desc = np.concatenate([kp_desc, d_tr])
-            kf.kp_pid = np.concatenate([kp_pid, tr.pid[tm][ii]])
+            tm = np.flatnonzero(tr.pid >= 0)
+            if len(tm) and len(kp_px):
+                d, j = cKDTree(tr.px[tm]).query(kp_px, k=1, distance_upper_bound=float(mc["attach_px"]))
+                near = np.isfinite(d) & (kp_pid < 0)
+                kp_pid[near] = tr.pid[tm[j[near]]]
+            kf.kp_xn = fe.normalize(kp_px)
+            kf.desc = kp_desc
+            kf.kp_pid = kp_pid
             self._index_keyframe(kf, kp_desc)
         with self.timer("local_ba"):
             r = local_bundle_adjustment(m, kf, fe, mc)

@@ -28,19 +28,21 @@ class Tracks:
     birth_xn: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     birth_desc: np.ndarray = field(default_factory=lambda: np.zeros((0, 32), np.uint8))
     birth_rgb: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
+    birth_kp: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ORB keypoint index in the birth KF
 
     def __len__(self) -> int:
         return len(self.pid)
 
     def keep(self, mask: np.ndarray) -> None:
         """Keep only rows where ``mask`` is true."""
-        for name in ("px", "pid", "birth_kf", "birth_xn", "birth_desc", "birth_rgb"):
+        for name in ("px", "pid", "birth_kf", "birth_xn", "birth_desc", "birth_rgb", "birth_kp"):
             setattr(self, name, getattr(self, name)[mask])
 
     def append(self, px: np.ndarray, pid: np.ndarray, birth_kf: int | np.ndarray, birth_xn: np.ndarray,
-               birth_desc: np.ndarray, birth_rgb: np.ndarray) -> None:
+               birth_desc: np.ndarray, birth_rgb: np.ndarray, birth_kp: np.ndarray | int = -1) -> None:
         """Add rows."""
         m = len(px)
+        self.birth_kp = np.concatenate([self.birth_kp, np.broadcast_to(np.asarray(birth_kp, np.int64), (m,))])
         self.px = np.concatenate([self.px, np.asarray(px, np.float32).reshape(-1, 2)])
         self.pid = np.concatenate([self.pid, np.asarray(pid, np.int64).reshape(-1)])
         self.birth_kf = np.concatenate([self.birth_kf, np.broadcast_to(np.asarray(birth_kf, np.int64), (m,))])

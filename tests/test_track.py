@@ -1,0 +1,173 @@
+"""End-to-end tests of ``vbm track`` on short synthetic clips with exact ground truth."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from vbm.geometry.umeyama import umeyama_alignment
+from vbm.slam import track_video
+from vbm.slam.synthetic import PlanarClip, default_camera, rotation_then_translation, survey_path
+
+
+def _ate(run: Path, T_gt: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """(ATE RMSE after Sim(3) alignment, path length, posed mask) from trajectory.csv."""
+    df = pd.read_csv(run / "trajectory.csv")
+    ok = df["x"].notna().to_numpy()
+    est = df[["x", "y", "z"]].to_numpy()[ok]
+    gt = T_gt[df["frame"].to_numpy()[ok], :3, 3]
+    R, t, c = umeyama_alignment(est, gt, with_scale=True)
+    err = np.linalg.norm((c * (R @ est.T)).T + t - gt, axis=1)
+    length = float(np.sum(np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1)))
+    return float(np.sqrt(np.mean(err ** 2))), length, ok
+
+
+@pytest.fixture(scope="module")
+def survey_run(tmp_path_factory) -> tuple[Path, np.ndarray]:
+    cam = default_camera()
+    T = survey_path(150)
+    out = tmp_path_factory.mktemp("survey") / "run"
+    track_video(PlanarClip(cam, T), cam, {}, out)
+    return out, T
+
+
+def test_survey_clip_is_tracked_accurately(survey_run):
+    out, T = survey_run
+    ate, length, ok = _ate(out, T)
+    assert ok.mean() >= 0.99
+    assert ate <= 0.003 * length, f"ATE {ate:.4f} m on a {length:.2f} m path"
+    info = json.loads((out / "run.json").read_text())
+    assert info["counts"]["frames"] == 150
+    assert info["counts"]["keyframes"] >= 3
+    assert info["bundle_adjustment"]["local"] >= 1 and info["bundle_adjustment"]["global"] == 1
+    for stage in ("klt", "pose", "orb", "local_ba", "global_ba"):
+        assert stage in info["timings_s"]
+
+
+def test_outputs_are_readable_by_evo_pycolmap_and_ply(survey_run):
+    out, T = survey_run
+    from evo.tools import file_interface
+
+    traj = file_interface.read_tum_trajectory_file(str(out / "trajectory.tum"))
+    df = pd.read_csv(out / "trajectory.csv")
+    assert traj.num_poses == int(df["x"].notna().sum())
+    assert np.allclose(traj.positions_xyz, df[["x", "y", "z"]].dropna().to_numpy())
+    assert list(df.columns) == ["frame", "timestamp", "x", "y", "z", "qx", "qy", "qz", "qw", "state",
+                                "keyframe", "inliers"]
+    from vbm._pycolmap import pycolmap
+
+    rec = pycolmap.Reconstruction()
+    rec.read_text(str(out / "colmap"))
+    kfs = pd.read_csv(out / "keyframes.csv")
+    assert rec.num_images() == len(kfs) and rec.num_points3D() > 100
+    assert rec.compute_mean_reprojection_error() < 1.0   # px, after global BA
+    from vbm.io.ply import read_point_cloud
+
+    xyz, rgb, attrs = read_point_cloud(out / "map.ply")
+    xyz_f, _, _ = read_point_cloud(out / "map_filtered.ply")
+    assert len(xyz) == rec.num_points3D() and 0 < len(xyz_f) < len(xyz)
+    assert set(attrs) >= {"n_observations", "reprojection_error"}
+    # the map is the seabed plane: after aligning the camera path, points lie near z = 0
+    ok = df["x"].notna().to_numpy()
+    R, t, c = umeyama_alignment(df[["x", "y", "z"]].to_numpy()[ok], T[df["frame"].to_numpy()[ok], :3, 3])
+    z = ((c * (R @ xyz_f.T)).T + t)[:, 2]
+    assert np.median(np.abs(z)) < 0.01
+
+
+def test_same_input_gives_the_same_output(survey_run, tmp_path):
+    out, T = survey_run
+    cam = default_camera()
+    track_video(PlanarClip(cam, T), cam, {}, tmp_path / "again")
+    assert (tmp_path / "again" / "trajectory.csv").read_bytes() == (out / "trajectory.csv").read_bytes()
+
+
+def test_pure_rotation_fails_cleanly_then_initialises_on_translation(tmp_path):
+    cam = default_camera()
+    n_rot = 50
+    T = rotation_then_translation(n_rot, 90)
+    track_video(PlanarClip(cam, T), cam, {}, tmp_path / "run")
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    inits = [e for e in info["events"] if e["event"] == "initialized"]
+    assert len(inits) == 1 and inits[0]["frame"] > n_rot       # never initialised on the rotation alone
+    assert info["initialization"]["failures"]                    # and said why it refused
+    ate, length, ok = _ate(tmp_path / "run", T)
+    assert ok.mean() >= 0.95
+    assert ate < 0.01 * length
+
+
+def test_dark_stretch_gives_lost_then_relocalized(tmp_path):
+    cam = default_camera()
+    T = survey_path(160)
+    clip = PlanarClip(cam, T, dark=lambda i: 0.02 if 80 <= i < 92 else 1.0)
+    track_video(clip, cam, {}, tmp_path / "run")
+    df = pd.read_csv(tmp_path / "run" / "trajectory.csv")
+    lost = df[df["state"] == "lost"]
+    assert len(lost) >= 5 and lost["x"].isna().all()            # no made-up poses
+    assert (df["state"] == "relocalized").any()
+    assert df["x"].notna().iloc[-20:].all()
+    ate, length, ok = _ate(tmp_path / "run", T)
+    assert ate < 0.005 * length
+
+
+class _Interrupting:
+    """A frame source whose user presses Ctrl-C at frame ``at``."""
+
+    def __init__(self, clip, at):
+        self.clip, self.at, self.failed = clip, at, []
+
+    def __iter__(self):
+        for f in self.clip:
+            if f.index == self.at:
+                raise KeyboardInterrupt
+            yield f
+
+
+def test_ctrl_c_writes_what_it_has(tmp_path):
+    cam = default_camera()
+    T = survey_path(120)
+    with pytest.raises(KeyboardInterrupt):
+        track_video(_Interrupting(PlanarClip(cam, T), 60), cam, {}, tmp_path / "run")
+    df = pd.read_csv(tmp_path / "run" / "trajectory.csv")
+    assert len(df) == 60 and df["x"].notna().mean() > 0.9
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["interrupted"] is True and info["stopped_at_frame"] == 59
+
+
+def test_cli_runs_on_an_image_folder_with_a_corrupt_frame(tmp_path):
+    import cv2
+
+    from cli.main import main
+    from vbm.io.camera_file import save_camera
+
+    cam = default_camera()
+    T = survey_path(60)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for f in PlanarClip(cam, T):
+        cv2.imwrite(str(folder / f"f{f.index:04d}.png"), f.image)
+    (folder / "f0030.png").write_bytes(b"not a png")
+    save_camera(tmp_path / "camera.yaml", cam)
+    rc = main(["--quiet", "track", str(folder), "--camera", str(tmp_path / "camera.yaml"), "-o", str(tmp_path / "run")])
+    assert rc == 0
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["failed_frames"]["count"] == 1 and info["counts"]["frames"] == 59
+    assert len(info["camera"]["sha256"]) == 64
+
+
+def test_cli_bad_inputs_give_one_line_errors(tmp_path, capsys):
+    from cli.main import main
+    from vbm.io.camera_file import save_camera
+
+    cam = default_camera()
+    save_camera(tmp_path / "camera.yaml", cam)
+    rc = main(["track", str(tmp_path / "missing.mp4"), "--camera", str(tmp_path / "camera.yaml"), "-o",
+               str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "missing.mp4" in err[0]
+    (tmp_path / "bad.yaml").write_text("model: pinhole\nwidth: 640\n")
+    rc = main(["track", str(tmp_path / "missing.mp4"), "--camera", str(tmp_path / "bad.yaml"), "-o",
+               str(tmp_path / "run")])
+    assert rc == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
