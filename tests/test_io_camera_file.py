@@ -159,6 +159,42 @@ def test_vbm_yaml_errors_name_file_and_field(tmp_path):
         load_camera(tmp_path / "nothere.yaml")
 
 
+ROS_INFO = """image_width: 640
+image_height: 480
+camera_name: narrow_stereo
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [535.9, 0.0, 342.3, 0.0, 536.1, 235.6, 0.0, 0.0, 1.0]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [-0.266, -0.0386, 0.00178, -0.00028, 0.238]
+rectification_matrix:
+  rows: 3
+  cols: 3
+  data: [1, 0, 0, 0, 1, 0, 0, 0, 1]
+"""
+
+
+def test_ros_camera_info_yaml(tmp_path):
+    p = tmp_path / "ost.yaml"
+    p.write_text(ROS_INFO)
+    cam = load_camera(p)
+    assert isinstance(cam, OpenCVCamera)
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == (535.9, 536.1, 342.3, 235.6)
+    np.testing.assert_array_equal(cam.dist_coeffs, [-0.266, -0.0386, 0.00178, -0.00028, 0.238])
+    p.write_text(ROS_INFO.replace("plumb_bob", "equidistant").replace(", 0.238]", "]"))
+    assert isinstance(load_camera(p), FisheyeCamera)
+    p.write_text(ROS_INFO.replace("plumb_bob", "fancy"))
+    with pytest.raises(ConfigError, match=r"ost\.yaml: field 'distortion_model'"):
+        load_camera(p)
+    p.write_text(ROS_INFO.replace("image_width: 640", "image_width: wide"))
+    with pytest.raises(ConfigError, match=r"ost\.yaml: field 'image_width'"):
+        load_camera(p)
+
+
 # ---------------------------------------------------------------- COLMAP cameras.txt
 
 COLMAP_LINES = {

@@ -1,7 +1,7 @@
 """Camera and rig files: vbm's camera.yaml / rig.yaml, OpenCV FileStorage (YAML/XML/JSON) and COLMAP cameras.txt.
 
 ``load_camera`` sniffs the format from the content, not the name, so users keep the files
-they already have. Pixel convention: vbm (like OpenCV) puts (0, 0) at the centre of the
+they already have (ROS camera_info YAML is read too). Pixel convention: vbm (like OpenCV) puts (0, 0) at the centre of the
 top-left pixel; COLMAP puts it at the top-left image corner (pixel centre = 0.5), so COLMAP's
 principal point is vbm's + 0.5 px — the COLMAP readers/writers here shift it.
 """
@@ -111,7 +111,8 @@ def camera_file_hash(path: str | Path) -> str:
 
 
 def sniff_camera_format(text: str) -> str:
-    """``opencv`` (FileStorage YAML/XML/JSON), ``colmap`` (cameras.txt) or ``vbm`` (YAML), from content."""
+    """``opencv`` (FileStorage YAML/XML/JSON), ``colmap`` (cameras.txt) or ``vbm`` (YAML, which
+    also covers ROS camera_info files), from content."""
     head = text.lstrip()
     if head.startswith("%YAML:") or "!!opencv-matrix" in text or head.startswith("%YAML 1.2"):
         return "opencv"
@@ -146,8 +147,55 @@ def _yaml_mapping(path: Path, text: str) -> dict[str, Any]:
     return data
 
 
+# ROS camera_info YAML (camera_calibration_parsers) distortion models -> vbm central models
+_ROS_MODELS = {"plumb_bob": "opencv", "rational_polynomial": "rational", "equidistant": "fisheye",
+               "fisheye": "fisheye", "kannala_brandt": "fisheye", "none": "pinhole", "": "pinhole"}
+
+
+def _ros_matrix(path: Path, data: dict[str, Any], name: str, size: int | None) -> np.ndarray:
+    node = data.get(name)
+    values = node.get("data") if isinstance(node, dict) else node
+    try:
+        a = np.asarray(values, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise ConfigError("expected {rows, cols, data: [numbers]}", path=path, field=name) from None
+    if (size is not None and a.size != size) or not np.all(np.isfinite(a)):
+        raise ConfigError(f"expected {size} finite numbers, got {a.size}", path=path, field=name)
+    return a
+
+
+def _camera_from_ros_yaml(path: Path, data: dict[str, Any]) -> CameraModel:
+    """A camera from a ROS camera_info YAML (image_width, camera_matrix{data}, distortion_model, ...)."""
+    from vbm.camera import camera_from_opencv
+
+    model = str(data.get("distortion_model") or "").lower()
+    if model not in _ROS_MODELS:
+        raise ConfigError(f"expected one of {sorted(k for k in _ROS_MODELS if k)}, got {model!r}",
+                          path=path, field="distortion_model")
+    K = _ros_matrix(path, data, "camera_matrix", 9).reshape(3, 3)
+    dist = (_ros_matrix(path, data, "distortion_coefficients", None)
+            if data.get("distortion_coefficients") is not None else np.zeros(0))
+    sizes = {}
+    for key in ("image_width", "image_height"):
+        v = data.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise ConfigError(f"expected a positive integer, got {v!r}", path=path, field=key)
+        sizes[key] = v
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0 and K[0, 1] == 0):
+        raise ConfigError("expected [fx, 0, cx, 0, fy, cy, 0, 0, 1] with fx, fy > 0", path=path, field="camera_matrix")
+    try:
+        return camera_from_opencv(K, dist, sizes["image_width"], sizes["image_height"],
+                                  fisheye=_ROS_MODELS[model] == "fisheye")
+    except ValueError as err:
+        raise ConfigError(str(err), path=path, field="distortion_coefficients") from None
+    except ConfigError as err:
+        raise _with_path(err, path) from None
+
+
 def _camera_from_vbm_yaml(path: Path, data: dict[str, Any]) -> CameraModel:
     if "model" not in data:
+        if isinstance(data.get("camera_matrix"), dict):
+            return _camera_from_ros_yaml(path, data)
         if all(k in data for k in _RIG_KEYS):
             raise ConfigError("this is a stereo rig file (left, right, R, t); pass it as --rig / load_rig",
                               path=path, field="model")

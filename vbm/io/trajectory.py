@@ -167,7 +167,10 @@ def write_trajectory_csv(path: str | Path, table: pd.DataFrame) -> Path:
     if missing:
         raise ValueError(f"trajectory table lacks columns {missing}; it needs {POSE_COLUMNS} first")
     cols = POSE_COLUMNS + [c for c in table.columns if c not in POSE_COLUMNS]
-    out = table[cols]
+    out = table[cols].copy()
+    for c in out.columns:
+        if out[c].dtype == bool:  # True/False would not read back as a count
+            out[c] = out[c].astype(np.int64)
     # pandas writes floats with repr (shortest round-trip) by default; NaN as an empty field.
     with atomic_write(path, "w", newline="") as f:
         out.to_csv(f, index=False, na_rep="", lineterminator="\n")
