@@ -15,8 +15,8 @@ from cli.common import info, is_quiet, is_verbose
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
               help="Tracker settings over configs/track.yaml (or configs/rt3dp.yaml for --method rt3dp).")
 @click.option("-o", "--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Run folder to write.")
-@click.option("--start", type=float, default=None, help="First frame index to use.")
-@click.option("--end", type=float, default=None, help="Stop before this frame index.")
+@click.option("--start", type=float, default=None, help="Start at this time in the video (s).")
+@click.option("--end", type=float, default=None, help="Stop before this time in the video (s).")
 @click.option("--stride", type=int, default=1, show_default=True, help="Use every K-th frame.")
 @click.option("--mask", type=click.Path(dir_okay=False), default=None,
               help="Static-overlay mask image: white = use, black = ignore (burnt-in timestamps).")
@@ -64,8 +64,7 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
                 bar.set_postfix_str(f"frame {index} {st} map {n_points}")
 
     try:
-        res = track_video(video, camera_path, config, out_dir,
-                          start=None if start is None else int(start), end=None if end is None else int(end),
+        res = track_video(video, camera_path, config, out_dir, start=start, end=end,
                           stride=stride, mask=mask, progress=progress)
     except KeyboardInterrupt:
         if bar is not None:

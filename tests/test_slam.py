@@ -135,3 +135,15 @@ def test_vocabulary_finds_the_same_place():
     q[np.arange(300), flips[:, 0]] ^= np.uint8(1)
     best = voc.query(voc.transform(q[:200]), top=2)
     assert best[0][0] == 3
+
+
+def test_statistical_outlier_removal_matches_open3d():
+    import open3d as o3d
+
+    from vbm.io.run_outputs import statistical_outliers
+    rng = np.random.default_rng(3)
+    xyz = np.r_[rng.normal(0, 1, (2000, 3)), rng.uniform(-30, 30, (50, 3))]
+    keep = statistical_outliers(xyz, 20, 2.0)
+    _, idx = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)).remove_statistical_outlier(20, 2.0)
+    assert np.array_equal(np.flatnonzero(keep), np.sort(np.asarray(idx)))
+    assert keep[2000:].sum() < 5 and keep[:2000].mean() > 0.95

@@ -92,17 +92,31 @@ def _keyframes_table(d: RunData) -> pd.DataFrame:
                          "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3], "n_points": n_pts})
 
 
+def statistical_outliers(xyz: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
+    """Boolean inlier mask by statistical outlier removal, Open3D's definition.
+
+    For each point, the mean distance to its ``neighbors`` nearest neighbours; a point is kept
+    when that mean is at most (mean + std_ratio · std) over all points — as
+    ``open3d.geometry.PointCloud.remove_statistical_outlier``, with scipy's k-d tree instead of
+    importing Open3D (seconds of start-up for a few milliseconds of work).
+    """
+    from scipy.spatial import cKDTree
+
+    n = len(xyz)
+    if n <= neighbors:
+        return np.ones(n, bool)
+    d, _ = cKDTree(xyz).query(xyz, k=neighbors + 1)   # the first neighbour is the point itself
+    mean_d = d[:, 1:].mean(axis=1)
+    mu, sd = mean_d.mean(), mean_d.std(ddof=1)
+    return mean_d <= mu + std_ratio * sd
+
+
 def filter_map(xyz: np.ndarray, n_obs: np.ndarray, min_observations: int, neighbors: int,
                std_ratio: float) -> np.ndarray:
     """Indices of points kept by the observation-count filter and statistical outlier removal."""
     keep = np.flatnonzero(np.asarray(n_obs) >= min_observations)
     keep = keep[np.all(np.isfinite(xyz[keep]), axis=1)]
-    if len(keep) <= neighbors:
-        return keep
-    import open3d as o3d
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(xyz[keep], np.float64)))
-    _, idx = pc.remove_statistical_outlier(nb_neighbors=int(neighbors), std_ratio=float(std_ratio))
-    return keep[np.sort(np.asarray(idx, np.int64))]
+    return keep[statistical_outliers(xyz[keep], int(neighbors), float(std_ratio))]
 
 
 def _colmap_texts(d: RunData) -> tuple[str, str, str]:
@@ -119,7 +133,8 @@ def _colmap_texts(d: RunData) -> tuple[str, str, str]:
     for i in range(K):
         Rcw = T[i, :3, :3].T
         tcw = -Rcw @ T[i, :3, 3]
-        q = matrix_to_quat(Rcw[None])[0]
+        q = [float(v) for v in matrix_to_quat(Rcw[None])[0]]
+        tcw = [float(v) for v in tcw]
         img.write(f"{i + 1} {q[3]!r} {q[0]!r} {q[1]!r} {q[2]!r} {tcw[0]!r} {tcw[1]!r} {tcw[2]!r} 1 "
                   f"frame_{int(d.kf_frames[i]):06d}.png\n")
         pidx, uv = d.kf_observations.get(i, (np.zeros(0, np.int64), np.zeros((0, 2))))
@@ -135,7 +150,7 @@ def _colmap_texts(d: RunData) -> tuple[str, str, str]:
               "#   POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[] as (IMAGE_ID, POINT2D_IDX)\n"
               f"# Number of points: {P}\n")
     for p in range(P):
-        x, y, z = d.points_xyz[p]
+        x, y, z = (float(v) for v in d.points_xyz[p])
         r, g, b = (int(v) for v in d.points_rgb[p])
         tr = " ".join(f"{a} {b_}" for a, b_ in tracks.get(p, []))
         pts.write(f"{p + 1} {x!r} {y!r} {z!r} {r} {g} {b} {float(d.points_error[p]):.4f} {tr}\n")

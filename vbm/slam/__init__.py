@@ -66,7 +66,7 @@ def _load_mask(mask: Any, shape: tuple[int, int] | None = None) -> np.ndarray | 
     return img
 
 
-def _open_source(source: Any, start: int | None, end: int | None, stride: int) -> Any:
+def _open_source(source: Any, start: float | None, end: float | None, stride: int) -> Any:
     if isinstance(source, (str, Path)):
         from vbm.io.video import FrameReader
         return FrameReader(source, start=start, end=end, stride=stride)
@@ -74,10 +74,11 @@ def _open_source(source: Any, start: int | None, end: int | None, stride: int) -
 
 
 def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str, Any] | None, out_dir: str | Path,
-                start: int | None = None, end: int | None = None, stride: int = 1, mask: Any = None,
+                start: float | None = None, end: float | None = None, stride: int = 1, mask: Any = None,
                 progress: Callable[[int, str, int], None] | None = None) -> TrackResult:
     """Track a video (file, folder, glob or an iterable of frames) and write the run folder.
 
+    ``start``/``end`` select frames by time (s, as FrameReader), ``stride`` keeps every k-th.
     ``config`` is merged over configs/track.yaml. Corrupt frames are skipped and counted by the
     frame reader. On Ctrl-C or an error part-way the run folder is still written with what was
     computed (run.json says where it stopped) and the exception is re-raised.
