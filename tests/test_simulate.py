@@ -1,0 +1,263 @@
+"""vbm simulate: rendered geometry matches the camera model, OpenCV finds the targets,
+the image formation follows its formula, and the same seed gives the same bytes."""
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from vbm.errors import ConfigError, InputError
+from vbm.simulate import generate_dataset, load_scenario
+from vbm.simulate import scene as S
+from vbm.simulate import textures as TX
+from vbm.simulate.dataset import scenarios_dir
+from vbm.simulate.render import Renderer
+from vbm.simulate.scenarios import build
+from vbm.simulate.trajectory import LOOK_DOWN, rot_x, rot_y, rot_z
+from vbm.simulate.water import Medium, Sensor, load_water_presets
+
+
+@pytest.fixture(scope="module")
+def basin():
+    cfg, _ = load_scenario("basin")
+    presets = load_water_presets(scenarios_dir() / "water.yaml")
+    built = build(cfg, np.random.default_rng(0), presets, np.random.default_rng(1))
+    renderer = Renderer(built.scene, built.camera, built.medium, Sensor.from_config(cfg["sensor"]))
+    return cfg, built, renderer
+
+
+def look_down(x: float, y: float, z: float, yaw=0.0, tilt_x=0.0, tilt_y=0.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = rot_z(math.radians(yaw)) @ LOOK_DOWN @ rot_x(math.radians(tilt_x)) @ rot_y(math.radians(tilt_y))
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+def project_world(camera, T_wc: np.ndarray, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return camera.project((P - T_wc[:3, 3]) @ T_wc[:3, :3])
+
+
+def find_corners(grey: np.ndarray, pattern=(10, 6)) -> np.ndarray | None:
+    """findChessboardCornersSB to find the board, cornerSubPix (OpenCV's calibration sample) to refine.
+
+    SB alone occasionally leaves one corner ~0.6 px off on an oblique view; the saddle-point
+    refinement is the standard last step and brings every corner to < 0.1 px here.
+    """
+    ok, c = cv2.findChessboardCornersSB(grey, pattern, flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok:
+        return None
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+    return cv2.cornerSubPix(grey, c.astype(np.float32), (5, 5), (-1, -1), crit).reshape(-1, 2)
+
+
+@pytest.mark.parametrize("pose", [(0.134, 0.150, 0.33, 0, 0, 0), (0.120, 0.130, 0.30, 10, 12, 6),
+                                  (0.134, 0.150, 0.34, -25, -8, 6)])
+def test_checkerboard_corners_land_where_the_flatport_model_projects_them(basin, pose):
+    _, built, r = basin
+    T = look_down(*pose)
+    img = r.render(T[None], noise_key=7)
+    grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    board = built.boards[0]
+    found = find_corners(grey)
+    assert found is not None, "OpenCV did not find the rendered checkerboard"
+    px, valid = project_world(built.camera, T, board.corners)
+    assert valid.all()
+    d = np.linalg.norm(found[:, None] - px[None], axis=2)
+    err = d.min(axis=1)
+    assert len(set(d.argmin(axis=1))) == len(px)          # one-to-one
+    assert err.max() < 0.5, f"corner error max {err.max():.3f} px"
+    assert err.mean() < 0.1
+
+
+def test_markers_are_detected_at_their_projected_corners(basin):
+    """Every marker in view is found with its id; corners within 1 px and centres within 0.25 px.
+
+    ArUco's corner refinement (cornerSubPix on a convex corner) is biased inwards by the image
+    blur, ~0.4 px here for every corner alike, so the symmetric centre is the sharp check;
+    the exact-corner check is the ChArUco/checkerboard saddle points.
+    """
+    _, built, r = basin
+    by_id = {m.id: m for m in built.markers}
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), params)
+    checked = 0
+    for pose in [(0.30, 0.06, 0.165, 15, 5, 0), (0.42, 0.15, 0.17, 0, 0, 0), (0.58, 0.10, 0.20, 5, 3, 3),
+                 (0.42, 0.22, 0.17, -20, 4, 0)]:
+        T = look_down(*pose)
+        img = r.render(T[None], noise_key=3)
+        corners, ids, _ = det.detectMarkers(img)
+        found = {} if ids is None else {int(i): c.reshape(4, 2) for c, i in zip(corners, ids.ravel())}
+        for m in built.markers:
+            px, valid = project_world(built.camera, T, m.corners)
+            if not (valid.all() and built.camera.in_image(px, 10).all()):
+                continue
+            assert m.id in found, f"marker {m.id} in view but not detected"
+            err = np.linalg.norm(found[m.id] - px, axis=1)
+            assert err.max() < 1.0, f"marker {m.id}: corner error {err.max():.3f} px"
+            centre_err = np.linalg.norm(found[m.id].mean(axis=0) - px.mean(axis=0))
+            assert centre_err < 0.25, f"marker {m.id}: centre error {centre_err:.3f} px"
+            checked += 1
+        assert set(found) <= set(by_id)
+    assert checked >= 3
+
+
+def test_charuco_corners_land_where_the_model_projects_them():
+    from vbm.camera import OpenCVCamera
+    from vbm.camera.flatport import FlatPortCamera, FlatPortHousing
+    from vbm.simulate.scenarios import add_charuco, board_frame_on_floor
+    lens = OpenCVCamera(640, 480, 420.0, 420.0, 319.5, 239.5, -0.1, 0.02)
+    cam = FlatPortCamera(lens, FlatPortHousing(normal=(0.02, 0.0, 0.9998), distance=0.01, thickness=0.005))
+    sc = S.Scene()
+    floor = sc.add_texture(TX.make_texture({"kind": "sand", "texel_m": 0.001}, (1.0, 1.0), np.random.default_rng(0)))
+    sc.add(S.quad(np.array([-0.5, 0.5, 0.0]), np.array([1.0, 0, 0]), np.array([0, -1.0, 0]), floor))
+    T_wb = board_frame_on_floor(np.array([0.0, 0.0, 0.001]), 7, 5, 0.04, 20.0, origin="outer")
+    board = add_charuco(sc, T_wb, {"squares": [7, 5], "square": 0.04, "marker": 0.03}, "DICT_4X4_50")
+    med = Medium.from_config(load_water_presets(scenarios_dir() / "water.yaml")["coastal"],
+                             {"E0": [1, 1, 1], "ambient": 0.5}, np.array([0, 0, 1.0]), np.array([0, 0, 2.0]))
+    r = Renderer(sc, cam, med, Sensor(4000, 6, None, 0.8, 99.5, 0.6, 0.55))
+    T = look_down(0.02, -0.01, 0.45, yaw=5, tilt_x=10, tilt_y=-6)
+    img = r.render(T[None], noise_key=11)
+    cb = cv2.aruco.CharucoBoard((7, 5), 0.04, 0.03, cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50))
+    ch_corners, ch_ids, _, _ = cv2.aruco.CharucoDetector(cb).detectBoard(img)
+    assert ch_ids is not None and len(ch_ids) >= 18            # of the (7-1)×(5-1) corners
+    px, valid = project_world(cam, T, board.corners[ch_ids.ravel()])
+    err = np.linalg.norm(ch_corners.reshape(-1, 2) - px, axis=1)
+    assert valid.all()
+    assert err.max() < 0.5, f"ChArUco corner error max {err.max():.3f} px"
+
+
+def test_same_seed_same_pixels_different_seed_different(basin):
+    cfg, _, _ = basin
+    presets = load_water_presets(scenarios_dir() / "water.yaml")
+    imgs = []
+    for seed in (5, 5, 6):
+        b = build(cfg, np.random.default_rng(seed), presets, np.random.default_rng(seed + 1))
+        r = Renderer(b.scene, b.camera, b.medium, Sensor.from_config(cfg["sensor"]))
+        imgs.append(r.render(look_down(0.40, 0.14, 0.17)[None], noise_key=seed))
+    assert np.array_equal(imgs[0], imgs[1])
+    assert not np.array_equal(imgs[0], imgs[2])
+
+
+def _plane_scene(albedo: float, z_plane: float) -> S.Scene:
+    sc = S.Scene()
+    img = np.full((8, 8, 3), albedo, np.float32)
+    m = sc.add_texture(TX.Texture.from_linear(img, texel_m=1.0, wrap=True))
+    sc.add(S.quad(np.array([-50.0, 50.0, z_plane]), np.array([100.0, 0, 0]), np.array([0, -100.0, 0]), m,
+                  (100.0, 100.0)))
+    return sc
+
+
+def test_radiance_follows_the_revised_image_formation_model():
+    from vbm.camera import PinholeCamera
+    cam = PinholeCamera(64, 48, 50.0, 50.0, 32.0, 24.0)   # pixel (32, 24) looks straight down
+    beta_D, beta_B = np.array([0.8, 0.3, 0.2]), np.array([0.6, 0.25, 0.3])
+    B_inf, K_d, E0 = np.array([0.05, 0.3, 0.25]), np.array([0.5, 0.2, 0.3]), np.array([1.0, 0.9, 0.8])
+    surface_z, cam_z, plane_z, rho = 5.0, 4.0, 1.0, 0.4   # z up; camera 3 m above a plane 4 m deep
+    med = Medium(beta_D, beta_B, B_inf, K_d, E0, 0.3, np.array([0, 0, 1.0]), np.array([0, 0, surface_z]),
+                 np.zeros(3))
+    sensor = Sensor(1000, 0, 1.0, 0.8, 99, 0.0, 0.0)
+    r = Renderer(_plane_scene(rho, plane_z), cam, med, sensor)
+    lin, rng_img = r.radiance(look_down(0.0, 0.0, cam_z))
+    z = rng_img[24, 32]                                      # the ray through the principal point
+    assert z == pytest.approx(cam_z - plane_z, abs=1e-5)
+    E = E0 * np.exp(-K_d * (surface_z - plane_z))            # plane faces up: full sky term
+    B_cam = B_inf * E0 * np.exp(-K_d * (surface_z - cam_z))
+    expected = rho * E * np.exp(-beta_D * z) + B_cam * (1 - np.exp(-beta_B * z))
+    np.testing.assert_allclose(lin[24, 32], expected, rtol=2e-3)
+    # Oblique rays travel farther: less direct signal, more backscatter (red channel).
+    assert rng_img[0, 0] > z
+    assert lin[0, 0, 0] < lin[24, 32, 0]
+
+
+def test_texture_lookup_is_anti_aliased_at_a_distance():
+    """A fine checker seen from far averages to its mean albedo (mip-mapping), not to a moiré."""
+    from vbm.camera import PinholeCamera
+    cam = PinholeCamera(64, 48, 50.0, 50.0, 31.5, 23.5)
+    sc = S.Scene()
+    yy, xx = np.mgrid[0:256, 0:256]
+    chk = np.where((xx + yy) % 2 == 0, 0.1, 0.7).astype(np.float32)[..., None].repeat(3, 2)
+    m = sc.add_texture(TX.Texture.from_linear(chk, texel_m=0.001, wrap=True))
+    sc.add(S.quad(np.array([-5.0, 5.0, 0.0]), np.array([10.0, 0, 0]), np.array([0, -10.0, 0]), m,
+                  (10 / 0.256, 10 / 0.256)))
+    med = Medium.air({"E0": [1, 1, 1], "ambient": 1.0}, np.array([0, 0, 1.0]), [0, 0, 0])
+    r = Renderer(sc, cam, med, Sensor(1000, 0, 1.0, 0.8, 99, 0.0, 0.0))
+    lin, _ = r.radiance(look_down(0.0, 0.0, 3.0))
+    centre = lin[10:38, 14:50, 0]
+    assert abs(centre.mean() - 0.4) < 0.01
+    assert centre.std() < 0.02
+
+
+def test_generate_dataset_writes_everything_and_is_reproducible(tmp_path):
+    scen = {"extends": "basin", "duration_s": 1.0,
+            "calib": {"water": {"count": 3}, "air": {"count": 2}}}
+    a = generate_dataset(scen, tmp_path / "a", seed=3, frames=4)
+    b = generate_dataset(scen, tmp_path / "b", seed=3, frames=4)
+    for name in ("video.mp4", "ground_truth.csv", "camera_true.yaml", "markers_layout.yaml", "scene.ply",
+                 "dataset.json", "calib/board.yaml", "calib/water/0000.jpg", "calib/air/0001.jpg"):
+        assert (a / name).is_file(), name
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+    meta = json.loads((a / "dataset.json").read_text())
+    assert meta["frames"] == 4 and meta["seed"] == 3 and meta["fps"] == 30
+    # The decoded video frames match too.
+    ca, cb = cv2.VideoCapture(str(a / "video.mp4")), cv2.VideoCapture(str(b / "video.mp4"))
+    n = 0
+    while True:
+        oka, fa = ca.read()
+        okb, fb = cb.read()
+        assert oka == okb
+        if not oka:
+            break
+        assert np.array_equal(fa, fb)
+        n += 1
+    assert n == 4
+    from vbm.io.trajectory import read_trajectory
+    gt = read_trajectory(a / "ground_truth.csv")
+    assert len(gt) == 4
+    np.testing.assert_allclose(gt.timestamps, np.arange(4) / 30.0)
+    from vbm.io.camera_file import load_camera
+    cam = load_camera(a / "camera_true.yaml")
+    assert cam.model_name == "flatport" and cam.width == 640
+
+
+def test_calibration_images_show_the_board_where_the_true_pose_puts_it(tmp_path):
+    scen = {"extends": "basin", "duration_s": 0.1, "calib": {"water": {"count": 2}, "air": {"count": 2},
+                                                             "image_format": "png"}}
+    out = generate_dataset(scen, tmp_path / "c", seed=1, frames=1)
+    from vbm.io.camera_file import load_camera
+    from vbm.io.trajectory import read_trajectory
+    from vbm.simulate.calib import CalibBoard
+    cam = load_camera(out / "camera_true.yaml")
+    board = CalibBoard((11, 7), 0.0198)
+    for where, camera in (("water", cam), ("air", cam.lens)):
+        poses = read_trajectory(out / "calib" / f"{where}_poses.csv").poses()
+        for i, T in enumerate(poses):
+            img = cv2.imread(str(out / "calib" / where / f"{i:04d}.png"), cv2.IMREAD_GRAYSCALE)
+            c = find_corners(img)
+            assert c is not None, f"{where} {i}: board not found"
+            px, valid = project_world(camera, T, board.object_points())
+            err = np.linalg.norm(c[:, None] - px[None], axis=2).min(axis=1)
+            assert err.max() < 0.5, f"{where} {i}: {err.max():.3f} px"
+            dist = np.linalg.norm(np.linalg.inv(T)[:3, 3] + np.linalg.inv(T)[:3, :3] @ board.centre())
+            assert 0.2 <= dist <= 1.5
+
+
+def test_bad_scenarios_name_the_file_and_field(tmp_path):
+    with pytest.raises(InputError, match="no scenario named"):
+        load_scenario("no_such_scenario")
+    with pytest.raises(InputError, match="file not found"):
+        load_scenario(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("extends: basin\nwater: muddy\n")
+    with pytest.raises(ConfigError, match="water"):
+        generate_dataset(bad, tmp_path / "o", frames=1)
+    with pytest.raises(ConfigError, match="frames"):
+        generate_dataset({"extends": "basin", "duration_s": 0.1}, tmp_path / "o2", frames=50)
+
+
+def test_cli_missing_scenario_is_one_line_and_nonzero(tmp_path):
+    from cli.main import main
+    assert main(["simulate", str(tmp_path / "nope.yaml"), "-o", str(tmp_path / "x")]) == 2

@@ -1,0 +1,298 @@
+"""``generate_dataset``: a scenario config in, a complete dataset folder out.
+
+DATASET_DIR gets ``video.mp4`` (+ ``right.mp4`` for stereo), ``ground_truth.csv`` (exact T_wc
+per frame), ``camera_true.yaml`` / ``rig_true.yaml``, ``calib/water/*.png``, ``calib/air/*.png``,
+``calib/board.yaml``, ``markers_layout.yaml``, ``scene.ply`` and ``dataset.json`` (written last:
+its presence means the dataset is complete). Every file is written atomically; the same
+scenario and seed give the same bytes (the mp4 encoder permitting).
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+import yaml
+
+import vbm
+from vbm.config import configs_dir, load_yaml, merge
+from vbm.errors import ConfigError, InputError
+from vbm.io.atomic import atomic_write_text, write_image
+from vbm.simulate import calib as C
+from vbm.simulate.render import Renderer
+from vbm.simulate.scenarios import Built, build
+from vbm.simulate.water import Medium, Sensor, load_water_presets, resolve_water, timestamp_text
+
+Progress = Callable[[str, int, int], None]
+
+
+def scenarios_dir() -> Path:
+    return configs_dir() / "simulate"
+
+
+def load_scenario(scenario: str | Path | dict[str, Any]) -> tuple[dict[str, Any], str]:
+    """(config, source) of a YAML path, a bare name (``basin`` -> configs/simulate/basin.yaml) or a dict.
+
+    ``extends: NAME`` deep-merges the file over another scenario.
+    """
+    if isinstance(scenario, dict):
+        cfg, src = dict(scenario), "<dict>"
+    else:
+        p = Path(scenario)
+        if p.suffix.lower() not in (".yaml", ".yml") and not p.exists() and len(p.parts) == 1:
+            cand = scenarios_dir() / f"{p.name}.yaml"
+            if not cand.exists():
+                known = sorted(q.stem for q in scenarios_dir().glob("*.yaml") if q.stem != "water")
+                raise InputError(f"no scenario named '{p.name}' (known: {', '.join(known)})", path=str(scenario))
+            p = cand
+        cfg, src = load_yaml(p), str(p)
+    if "extends" in cfg:
+        base, _ = load_scenario(str(cfg["extends"]))
+        cfg = merge(base, {k: v for k, v in cfg.items() if k != "extends"})
+    if "scenario" not in cfg:
+        raise ConfigError("missing; expected basin, seafloor or survey", path=src, field="scenario")
+    return cfg, src
+
+
+def _noise_key(seed: int, stream: int, index: int) -> int:
+    return ((seed & 0xFFFFFFFF) << 32 | (stream & 0xFF) << 24 | (index & 0xFFFFFF)) & 0xFFFFFFFFFFFFFFFF
+
+
+def _overlay(img: np.ndarray, text: str) -> np.ndarray:
+    """Burn a webcam clock into the bottom-left corner (white with a dark outline)."""
+    org = (8, img.shape[0] - 10)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 3, cv2.LINE_AA)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (235, 235, 235), 1, cv2.LINE_AA)
+    return img
+
+
+def layout_dict(built: Built) -> dict[str, Any]:
+    """markers_layout.yaml (docs/internals.md): free markers and ChArUco boards with world corners."""
+    d: dict[str, Any] = {"dictionary": built.dictionary, "markers": []}
+    for m in built.markers:
+        d["markers"].append({"id": int(m.id), "size": float(m.size),
+                             "T_world_marker": np.round(m.T_world_marker, 12).tolist(),
+                             "corners": np.round(m.corners, 12).tolist()})
+    boards = [b for b in built.boards if b.kind == "charuco"]
+    if boards:
+        d["boards"] = [{"type": "charuco", "dictionary": b.dictionary, "squares": list(b.squares),
+                        "square": b.square, "marker": b.marker,
+                        "T_world_board": np.round(b.T_world_board, 12).tolist()} for b in boards]
+    return d
+
+
+def _versions() -> dict[str, str]:
+    import numba
+    import open3d
+    import scipy
+    return {"vbm": vbm.__version__, "numpy": np.__version__, "opencv": cv2.__version__,
+            "open3d": open3d.__version__, "numba": numba.__version__, "scipy": scipy.__version__}
+
+
+def generate_dataset(scenario: str | Path | dict[str, Any], out_dir: str | Path, seed: int = 0,
+                     frames: int | None = None, progress: Progress | None = None) -> Path:
+    """Render the dataset of ``scenario`` into ``out_dir``; returns ``out_dir``.
+
+    ``frames`` limits the video to its first N frames (default: the scenario's duration × fps).
+    ``progress(stage, done, total)`` is called as work proceeds (stages: scene, calib_water,
+    calib_air, video). A wrong setting raises ConfigError naming the scenario file and field.
+    """
+    cfg, src = load_scenario(scenario)
+    try:
+        return _generate(cfg, src, Path(out_dir), int(seed), frames, progress)
+    except ConfigError as e:
+        if e.path is not None:
+            raise
+        msg = str(e).split(": ", 1)[1] if e.field else str(e)
+        raise ConfigError(msg, path=src, field=e.field) from None
+
+
+def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int | None,
+              progress: Progress | None) -> Path:
+    t_start = time.perf_counter()
+    prog = progress or (lambda stage, done, total: None)
+    presets = load_water_presets(scenarios_dir() / "water.yaml")
+    seq = np.random.SeedSequence(int(seed))
+    rng_scene, rng_motion, rng_calib = (np.random.default_rng(s) for s in seq.spawn(3))
+    prog("scene", 0, 1)
+    built = build(cfg, rng_scene, presets, rng_motion)
+    prog("scene", 1, 1)
+
+    fps = float(cfg.get("fps", 30))
+    n_total = int(round(built.duration * fps))
+    n = n_total if frames is None else int(frames)
+    if n < 1 or n > n_total:
+        raise ConfigError(f"expected 1..{n_total} frames ({built.duration:g} s at {fps:g} fps), got {n}",
+                          field="frames")
+    sensor = Sensor.from_config(cfg.get("sensor", {}))
+    rcfg = cfg.get("render", {})
+
+    # Small files first.
+    out.mkdir(parents=True, exist_ok=True)
+    from vbm.io.camera_file import save_camera, save_rig
+    if built.rig is not None:
+        save_rig(out / "rig_true.yaml", built.rig, calibration={"source": "vbm simulate (ground truth)"})
+    else:
+        save_camera(out / "camera_true.yaml", built.camera, calibration={"source": "vbm simulate (ground truth)"})
+    atomic_write_text(out / "markers_layout.yaml",
+                      "# Fiducials of the simulated scene (world frame of the dataset), metres.\n"
+                      + yaml.safe_dump(layout_dict(built), sort_keys=False, default_flow_style=None))
+    V, F, *_ = built.scene.mesh_arrays()
+    from vbm.simulate.scene import write_mesh_ply
+    write_mesh_ply(out / "scene.ply", V, F, built.scene.vertex_colours())
+
+    t_grid = np.arange(n) / fps
+    poses = built.motion.poses(t_grid)
+    from vbm.io.trajectory import trajectory_table, write_trajectory_csv
+    write_trajectory_csv(out / "ground_truth.csv",
+                         trajectory_table(np.arange(n), t_grid, poses, ["tracked"] * n))
+    if built.rig is not None and built.body_motion is not None:
+        write_trajectory_csv(out / "ground_truth_rig.csv",
+                             trajectory_table(np.arange(n), t_grid, built.body_motion.poses(t_grid),
+                                              ["tracked"] * n))
+
+    calib_info = write_calibration(cfg, built, sensor, out, rng_calib, int(seed), presets, prog)
+
+    # The video(s).
+    from vbm.io.video import VideoWriter
+    vcfg = cfg.get("video", {})
+    fourcc = str(vcfg.get("fourcc", "mp4v"))
+    cams = [("video.mp4", built.camera, np.eye(4))]
+    if built.rig is not None:
+        cams.append(("right.mp4", built.rig.right, built.rig.T_left_right))
+    renderers = []
+    r0 = Renderer(built.scene, cams[0][1], built.medium, sensor, float(rcfg.get("lod_bias", 0.0)))
+    renderers.append(r0)
+    for _, cam, _ in cams[1:]:
+        renderers.append(Renderer(built.scene, cam, built.medium, sensor, float(rcfg.get("lod_bias", 0.0)),
+                                  packed=r0.packed, raycaster=r0.raycaster))
+    nsub = max(1, int(rcfg.get("motion_blur_subframes", 1)))
+    t_exp = float(rcfg.get("exposure_time_s", 0.0))
+    snow = _snow_params(rcfg, int(seed))
+    overlay = bool(rcfg.get("timestamp_overlay", False))
+    epoch = float(cfg.get("start_epoch", 0.0))
+    w, h = built.camera.image_size
+    writers = [VideoWriter(out / name, fps, (w, h), fourcc=fourcc) for name, _, _ in cams]
+    t_render = 0.0
+    try:
+        for k in range(n):
+            t = k / fps
+            ts = t + (np.linspace(-0.5, 0.5, nsub) * t_exp if nsub > 1 else np.zeros(1))
+            P = built.motion.poses(ts)
+            for ci, ((_, _, T_lc), r, wr) in enumerate(zip(cams, renderers, writers)):
+                t0 = time.perf_counter()
+                img = r.render(P @ T_lc, _noise_key(int(seed), ci, k), snow, t)
+                t_render += time.perf_counter() - t0
+                if ci > 0 and r.exposure is not None and renderers[0].exposure is not None:
+                    r.exposure = renderers[0].exposure     # one auto-exposure for the rig
+                if overlay:
+                    img = _overlay(img, timestamp_text(epoch, t))
+                wr.write(img)
+            prog("video", k + 1, n)
+        for wr in writers:
+            wr.close()
+    except BaseException:
+        for wr in writers:
+            wr.abort()
+        raise
+
+    info = {
+        "scenario": cfg["scenario"], "scenario_file": src, "seed": int(seed), "frames": n, "fps": fps,
+        "duration_s": n / fps, "image_size": [w, h], "versions": _versions(),
+        "camera": "rig_true.yaml" if built.rig is not None else "camera_true.yaml",
+        "videos": [name for name, _, _ in cams], "ground_truth": "ground_truth.csv",
+        "ground_truth_of": "left camera" if built.rig is not None else "camera",
+        "water": built.medium.name, "triangles": built.scene.n_triangles,
+        "markers": [int(m.id) for m in built.markers], "dictionary": built.dictionary,
+        "boards": [{"type": b.kind, "squares": list(b.squares), "square": b.square,
+                    "T_world_board": np.round(b.T_world_board, 12).tolist(),
+                    "corners": np.round(b.corners, 12).tolist()} for b in built.boards],
+        "calib": calib_info, "render_seconds": round(t_render, 3),
+        "total_seconds": round(time.perf_counter() - t_start, 3), **built.info,
+        "config": cfg,
+    }
+    # Timings vary run to run; keep them out of the bit-identical outputs.
+    timing = {"render_seconds": info.pop("render_seconds"), "total_seconds": info.pop("total_seconds")}
+    atomic_write_text(out / "dataset.json", json.dumps(info, indent=2, sort_keys=False) + "\n")
+    atomic_write_text(out / "timing.json", json.dumps(timing, indent=2) + "\n")
+    return out
+
+
+def _snow_params(rcfg: dict[str, Any], seed: int) -> dict[str, Any] | None:
+    s = rcfg.get("marine_snow")
+    if not s:
+        return None
+    if s is True:
+        s = {}
+    if not isinstance(s, dict):
+        raise ConfigError("expected false, true or a mapping of marine-snow settings", field="render.marine_snow")
+    p = {"density": 400.0, "cell": 0.25, "size": 0.0015, "brightness": 2.0, "defocus": 0.3, "min_range": 0.05,
+         "max_range": 1.5, "sink_speed": 0.01, **s, "seed": seed}
+    return p
+
+
+def write_calibration(cfg: dict[str, Any], built: Built, sensor: Sensor, out: Path, rng: np.random.Generator,
+                      seed: int, presets: dict[str, Any], prog: Progress) -> dict[str, Any]:
+    """calib/water/*.png, calib/air/*.png (stereo: left/ and right/ subfolders) and calib/board.yaml."""
+    cc = cfg.get("calib")
+    if not cc:
+        return {}
+    cb = cfg.get("checkerboard") or cc.get("board")
+    if not cb:
+        raise ConfigError("expected a checkerboard: block (squares, square) for the calibration images",
+                          field="checkerboard")
+    board = C.CalibBoard(tuple(int(v) for v in cb["squares"]), float(cb["square"]))
+    c_in, r_in = board.inner
+    atomic_write_text(out / "calib" / "board.yaml",
+                      "# The calibration board of calib/water and calib/air (vbm calibrate --board-file).\n"
+                      + yaml.safe_dump({"type": "chessboard", "squares": list(board.squares),
+                                        "inner_corners": [c_in, r_in], "square": board.square},
+                                       sort_keys=False, default_flow_style=None))
+    fmt = str(cc.get("image_format", "png")).lower()
+    if fmt not in ("png", "jpg"):
+        raise ConfigError(f"expected png or jpg, got {fmt!r}", field="calib.image_format")
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(cc.get("jpeg_quality", 95))] if fmt == "jpg" else \
+        [cv2.IMWRITE_PNG_COMPRESSION, 9]
+    info: dict[str, Any] = {"board": {"squares": list(board.squares), "square": board.square}}
+    from vbm.io.trajectory import trajectory_table, write_trajectory_csv
+    for stream, where in ((1, "water"), (2, "air")):
+        sub = cc.get(where)
+        if not sub:
+            continue
+        count = int(sub.get("count", 20))
+        bg = float(sub.get("background_m", 2.0))
+        sc = C.board_scene(board, cc, rng, bg, int(cc.get("square_px", 48)))
+        up = np.array([0.0, -1.0, 0.0])                  # the board stands upright: board y is down
+        if where == "water":
+            medium = Medium.from_config(resolve_water(cfg.get("water", "clear"), presets), cfg.get("light", {}),
+                                        up, np.array([0.0, -1.0, 0.0]))
+        else:
+            medium = Medium.air(cfg.get("light", {}), up, background=[0.3, 0.3, 0.3])
+        cams = [("", built.camera if where == "water" else _lens(built.camera))]
+        if built.rig is not None:
+            right = built.rig.right if where == "water" else _lens(built.rig.right)
+            cams = [("left/", cams[0][1]), ("right/", right)]
+        poses = C.sample_poses(cams[0][1], board, count, rng, tuple(sub.get("distance_m", [0.2, 1.5])),
+                               float(sub.get("max_tilt_deg", 40)), float(sub.get("max_roll_deg", 30)),
+                               float(cc.get("margin_px", 6)), f"calib.{where}")
+        for ci, (prefix, cam) in enumerate(cams):
+            T_lc = np.eye(4) if ci == 0 else built.rig.T_left_right
+
+            def save(i: int, img: np.ndarray, prefix=prefix) -> None:
+                write_image(out / "calib" / where / f"{prefix}{i:04d}.{fmt}", img, params)
+                prog(f"calib_{where}", i + 1 + ci * count, count * len(cams))
+            C.render_set(cam, medium, sensor, sc, poses @ T_lc, _noise_key(seed, 16 + stream * 4 + ci, 0) >> 24, save)
+        write_trajectory_csv(out / "calib" / f"{where}_poses.csv",
+                             trajectory_table(np.arange(count), np.arange(count, dtype=float), poses,
+                                              ["tracked"] * count))
+        info[where] = {"images": count, "distance_m": list(sub.get("distance_m", [0.2, 1.5])),
+                       "poses": f"calib/{where}_poses.csv (T_wc, world = board frame)"}
+    return info
+
+
+def _lens(camera):
+    return getattr(camera, "lens", camera)

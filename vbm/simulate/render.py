@@ -1,0 +1,339 @@
+"""Ray-cast renderer: each pixel's real (refracted) ray against the scene mesh, textured and shaded.
+
+Per camera, the camera-frame rays of all pixels come once from ``camera.unproject`` (for a
+flat port they start on the outer glass and are already refracted into the water, so the
+non-single-viewpoint geometry is exact); per frame they are only rotated and translated.
+Open3D's ``RaycastingScene`` (Embree) finds the hits; a numba kernel interpolates uv and
+normals from the barycentric coordinates, samples the albedo with trilinear mip-mapping
+(the level from the pixel's footprint on the surface), and applies ``water.py``'s image
+formation. The sensor stage adds vignetting, optical blur, noise and 8-bit sRGB encoding.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+
+import cv2
+import numba as nb
+import numpy as np
+
+from vbm.camera.base import CameraModel
+from vbm.simulate.scene import PackedScene, Scene
+from vbm.simulate.water import Medium, Sensor, snow_particles
+
+INVALID = np.uint32(0xFFFFFFFF)
+# numba falls back from an old TBB to its OpenMP/workqueue layer by itself; its notice about that is noise.
+warnings.filterwarnings("ignore", message=".*TBB threading layer requires", category=nb.NumbaWarning)
+
+
+# --- kernels ---------------------------------------------------------------------------------
+
+@nb.njit(parallel=True, cache=True)
+def _transform_rays(o_cam, d_cam, R, t, out):  # pragma: no cover - numba
+    """out[i] = (R o + t, R d) as float32 for Open3D."""
+    n = o_cam.shape[0]
+    for i in nb.prange(n):
+        for r in range(3):
+            out[i, r] = R[r, 0] * o_cam[i, 0] + R[r, 1] * o_cam[i, 1] + R[r, 2] * o_cam[i, 2] + t[r]
+            out[i, 3 + r] = R[r, 0] * d_cam[i, 0] + R[r, 1] * d_cam[i, 1] + R[r, 2] * d_cam[i, 2]
+
+
+@nb.njit(inline="always", cache=True)
+def _wrap_index(i, n, wrap):  # pragma: no cover - numba
+    if wrap:
+        i = i % n
+        if i < 0:
+            i += n
+        return i
+    if i < 0:
+        return 0
+    if i >= n:
+        return n - 1
+    return i
+
+
+@nb.njit(inline="always", cache=True)
+def _bilinear(tex, off, w, h, wrap, u, v, lut, c):  # pragma: no cover - numba
+    # Texel centres sit at (i + 0.5) / w: x = u w − 0.5.
+    x = u * w - 0.5
+    y = v * h - 0.5
+    x0 = math.floor(x)
+    y0 = math.floor(y)
+    fx = x - x0
+    fy = y - y0
+    xa = _wrap_index(int(x0), w, wrap)
+    xb = _wrap_index(int(x0) + 1, w, wrap)
+    ya = _wrap_index(int(y0), h, wrap)
+    yb = _wrap_index(int(y0) + 1, h, wrap)
+    a = lut[tex[off + (ya * w + xa) * 3 + c]]
+    b = lut[tex[off + (ya * w + xb) * 3 + c]]
+    cc = lut[tex[off + (yb * w + xa) * 3 + c]]
+    d = lut[tex[off + (yb * w + xb) * 3 + c]]
+    return (a * (1 - fx) + b * fx) * (1 - fy) + (cc * (1 - fx) + d * fx) * fy
+
+
+# Fast-math without nnan/ninf: misses are detected with isfinite.
+_FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
+
+@nb.njit(parallel=True, cache=True, fastmath=_FAST)
+def _shade(rays, t_hit, prim, bary, pix_angle, valid, faces, uv, normals, face_mat, tex, tex_off, tex_w, tex_h,
+           tex_levels, mat_texel, mat_wrap, lut, up, surface_d, E0, K_d, ambient, beta_D, beta_B, B_cam,
+           miss, lod_bias, out, depth_out):  # pragma: no cover - numba
+    """Linear radiance out[i, rgb] and in-water path length depth_out[i] of every pixel ray."""
+    n = t_hit.shape[0]
+    for i in nb.prange(n):
+        t = t_hit[i]
+        f = prim[i]
+        if not valid[i]:
+            for c in range(3):
+                out[i, c] = 0.0
+            depth_out[i] = np.inf
+            continue
+        if f == 0xFFFFFFFF or not np.isfinite(t):
+            for c in range(3):
+                out[i, c] = miss[c]
+            depth_out[i] = np.inf
+            continue
+        a = faces[f, 0]
+        b = faces[f, 1]
+        cidx = faces[f, 2]
+        bu = bary[i, 0]
+        bv = bary[i, 1]
+        w0 = 1.0 - bu - bv
+        tu = w0 * uv[a, 0] + bu * uv[b, 0] + bv * uv[cidx, 0]
+        tv = w0 * uv[a, 1] + bu * uv[b, 1] + bv * uv[cidx, 1]
+        nx = w0 * normals[a, 0] + bu * normals[b, 0] + bv * normals[cidx, 0]
+        ny = w0 * normals[a, 1] + bu * normals[b, 1] + bv * normals[cidx, 1]
+        nz = w0 * normals[a, 2] + bu * normals[b, 2] + bv * normals[cidx, 2]
+        nn = math.sqrt(nx * nx + ny * ny + nz * nz) + 1e-20
+        nx /= nn
+        ny /= nn
+        nz /= nn
+        dx = rays[i, 3]
+        dy = rays[i, 4]
+        dz = rays[i, 5]
+        cosi = nx * dx + ny * dy + nz * dz
+        if cosi > 0:  # we see the back of the surface: shade the side facing the camera
+            nx, ny, nz, cosi = -nx, -ny, -nz, -cosi
+        cosi = -cosi
+        # Footprint of the pixel on the surface (m) -> mip level (Williams, SIGGRAPH 1983).
+        foot = t * pix_angle[i] / max(cosi, 0.2)
+        m = face_mat[f]
+        lod = math.log2(max(foot / mat_texel[m], 1e-6)) + lod_bias
+        nl = tex_levels[m]
+        if lod < 0.0:
+            lod = 0.0
+        if lod > nl - 1:
+            lod = nl - 1.0
+        l0 = int(math.floor(lod))
+        l1 = min(l0 + 1, nl - 1)
+        fl = lod - l0
+        wrap = mat_wrap[m] != 0
+        px = rays[i, 0] + t * dx
+        py = rays[i, 1] + t * dy
+        pz = rays[i, 2] + t * dz
+        depth = surface_d - (px * up[0] + py * up[1] + pz * up[2])
+        if depth < 0.0:
+            depth = 0.0
+        nup = nx * up[0] + ny * up[1] + nz * up[2]
+        sky = ambient + (1.0 - ambient) * max(nup, 0.0)
+        for c in range(3):
+            # Per channel: albedo (trilinear), light at the point, then the water column.
+            alb = _bilinear(tex, tex_off[m, l0], tex_w[m, l0], tex_h[m, l0], wrap, tu, tv, lut, c)
+            if fl > 0.0:
+                alb2 = _bilinear(tex, tex_off[m, l1], tex_w[m, l1], tex_h[m, l1], wrap, tu, tv, lut, c)
+                alb = alb * (1.0 - fl) + alb2 * fl
+            E = E0[c] * math.exp(-K_d[c] * depth) * sky
+            # Akkaynak & Treibitz CVPR 2018, Eq. 1: direct signal + backscatter.
+            out[i, c] = alb * E * math.exp(-beta_D[c] * t) + B_cam[c] * (1.0 - math.exp(-beta_B[c] * t))
+        depth_out[i] = t
+
+
+@nb.njit(inline="always", cache=True)
+def _mix64(x):  # pragma: no cover - numba
+    # splitmix64 finaliser (Steele, Lea & Flood, OOPSLA 2014): counter -> well-mixed 64-bit word.
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
+
+
+# sRGB encoding through a table over linear values: 16384 steps keep the darkest codes within
+# 0.2 of the exact value (the sRGB curve's slope is 12.92 there).
+_ENC_N = 16384
+
+
+def _encode_table() -> np.ndarray:
+    v = np.arange(_ENC_N, dtype=np.float64) / (_ENC_N - 1)
+    s = np.where(v <= 0.0031308, 12.92 * v, 1.055 * np.power(v, 1 / 2.4) - 0.055)
+    return np.floor(s * 255.0 + 0.5).astype(np.uint8)
+
+
+ENCODE_LUT = _encode_table()
+
+
+@nb.njit(parallel=True, cache=True)
+def _sensor(lin, vignette, exposure, full_well, read_noise, key, enc, out):  # pragma: no cover - numba
+    """Linear radiance [H,W,3] -> noisy 8-bit sRGB BGR; the noise is a pure function of (key, pixel)."""
+    h, w = lin.shape[0], lin.shape[1]
+    nenc = enc.shape[0] - 1
+    rn2 = read_noise * read_noise
+    for y in nb.prange(h):
+        for x in range(w):
+            for c in range(3):
+                e = lin[y, x, c] * vignette[y, x] * exposure * full_well      # electrons
+                if e < 0.0:
+                    e = 0.0
+                r = _mix64(key ^ (np.uint64((y * w + x) * 3 + c) * np.uint64(0x9E3779B97F4A7C15)))
+                # Irwin–Hall: the sum of four 16-bit uniforms, centred and scaled to unit variance,
+                # is Gaussian to within 1 % in the body of the distribution and needs no log/cos.
+                s = 0.0
+                for k in range(4):
+                    s += float((r >> np.uint64(16 * k)) & np.uint64(0xFFFF))
+                g = (s / 65535.0 - 2.0) * 1.7320508075688772
+                # Shot noise (Poisson, variance = e) and read noise, Gaussian approximation.
+                e += g * math.sqrt(e + rn2)
+                v = e / full_well
+                if v < 0.0:
+                    v = 0.0
+                if v > 1.0:
+                    v = 1.0
+                out[y, x, 2 - c] = enc[int(v * nenc + 0.5)]
+
+
+# --- renderer --------------------------------------------------------------------------------
+
+def pixel_angles(camera: CameraModel, pixels: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Angular size of each pixel (rad, geometric mean of the u and v steps) of the (water) rays."""
+    _, du = camera.unproject(pixels + [1.0, 0.0])
+    _, dv = camera.unproject(pixels + [0.0, 1.0])
+    au = np.arccos(np.clip(np.sum(dirs * du, axis=1), -1.0, 1.0))
+    av = np.arccos(np.clip(np.sum(dirs * dv, axis=1), -1.0, 1.0))
+    a = np.sqrt(au * av)
+    return np.where(np.isfinite(a), a, np.nanmedian(a)).astype(np.float32)
+
+
+def lens_of(camera: CameraModel):
+    """The central lens (the camera itself, or a flat-port camera's lens)."""
+    return getattr(camera, "lens", camera)
+
+
+class Renderer:
+    """Renders frames of one camera in one scene; rays are computed once here."""
+
+    def __init__(self, scene: Scene, camera: CameraModel, medium: Medium, sensor: Sensor,
+                 lod_bias: float = 0.0, packed: PackedScene | None = None, raycaster=None):
+        import open3d.core as o3c
+
+        self._o3c = o3c
+        self.scene = scene
+        self.camera = camera
+        self.medium = medium
+        self.sensor = sensor
+        self.lod_bias = float(lod_bias)
+        self.packed = packed if packed is not None else scene.build()
+        self.raycaster = raycaster if raycaster is not None else scene.raycasting_scene()
+        w, h = camera.width, camera.height
+        px = camera.pixel_grid()
+        o, d = camera.unproject(px)
+        self.valid = np.all(np.isfinite(o), axis=1) & np.all(np.isfinite(d), axis=1)
+        self.o_cam = np.ascontiguousarray(np.where(self.valid[:, None], o, 0.0))
+        self.d_cam = np.ascontiguousarray(np.where(self.valid[:, None], d, [0.0, 0.0, 1.0]))
+        self.pix_angle = pixel_angles(camera, px, self.d_cam)
+        # Natural vignetting: cos⁴ of the chief-ray angle inside the lens (Ray, Applied
+        # Photographic Optics, ch. 31), scaled by ``sensor.vignetting``.
+        lens = lens_of(camera)
+        xy = lens.undistort(px)
+        cos4 = 1.0 / (1.0 + np.sum(xy * xy, axis=1)) ** 2
+        self.vignette = (1.0 - sensor.vignetting * (1.0 - cos4)).reshape(h, w).astype(np.float32)
+        self._rays = np.zeros((len(px), 6), np.float32)
+        self.exposure = sensor.exposure
+
+    # The two stages are public so that motion blur (several radiance images) and the
+    # calibration renders can share them.
+    def radiance(self, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Linear radiance [H,W,3] float32 and in-water ray length [H,W] (inf on a miss) at pose T_wc."""
+        T = np.asarray(T_wc, dtype=np.float64)
+        _transform_rays(self.o_cam, self.d_cam, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
+                        self._rays)
+        res = self.raycaster.cast_rays(self._o3c.Tensor.from_numpy(self._rays))
+        t_hit = res["t_hit"].numpy()
+        prim = res["primitive_ids"].numpy()
+        bary = res["primitive_uvs"].numpy()
+        p, m = self.packed, self.medium
+        n = len(t_hit)
+        out = np.empty((n, 3), np.float32)
+        depth = np.empty(n, np.float32)
+        B_cam = m.veiling_light(T[:3, 3])
+        miss = B_cam if m.in_water else m.miss_radiance
+        surface_d = float(np.dot(m.surface, m.up))
+        _shade(self._rays, t_hit, prim, bary, self.pix_angle, self.valid, p.faces, p.uv, p.normals,
+               p.face_material, p.tex_data, p.tex_offset, p.tex_w, p.tex_h, p.tex_levels, p.mat_texel,
+               p.mat_wrap, p.lut, m.up.astype(np.float64), surface_d, m.E0.astype(np.float64),
+               m.K_d.astype(np.float64), float(m.ambient), m.beta_D.astype(np.float64),
+               m.beta_B.astype(np.float64), B_cam.astype(np.float64), np.asarray(miss, np.float64),
+               self.lod_bias, out, depth)
+        h, w = self.camera.height, self.camera.width
+        return out.reshape(h, w, 3), depth.reshape(h, w)
+
+    def auto_exposure(self, lin: np.ndarray) -> float:
+        """Exposure that puts the ``ae_percentile`` of (vignetted) luminance at ``ae_target`` of full well."""
+        lum = (0.2126 * lin[..., 0] + 0.7152 * lin[..., 1] + 0.0722 * lin[..., 2]) * self.vignette
+        ref = float(np.percentile(lum, self.sensor.ae_percentile))
+        return self.sensor.ae_target / max(ref, 1e-9)
+
+    def expose(self, lin: np.ndarray, noise_key: int) -> np.ndarray:
+        """Optical blur, vignetting, exposure, sensor noise and sRGB encoding: BGR uint8 [H,W,3]."""
+        if self.exposure is None:
+            self.exposure = self.auto_exposure(lin)
+        if self.sensor.blur_sigma_px > 0:
+            lin = cv2.GaussianBlur(lin, (0, 0), self.sensor.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
+        out = np.empty(lin.shape, np.uint8)
+        _sensor(np.ascontiguousarray(lin, np.float32), self.vignette, float(self.exposure),
+                float(self.sensor.full_well), float(self.sensor.read_noise),
+                np.uint64(noise_key & 0xFFFFFFFFFFFFFFFF), ENCODE_LUT, out)
+        return out
+
+    def render(self, poses: np.ndarray, noise_key: int, snow: dict | None = None,
+               snow_time: float = 0.0) -> np.ndarray:
+        """A frame: the mean radiance over ``poses`` [k,4,4] (k > 1: motion blur), then the sensor."""
+        poses = np.asarray(poses, float).reshape(-1, 4, 4)
+        acc = None
+        for T in poses:
+            lin, depth = self.radiance(T)
+            acc = lin if acc is None else acc + lin
+        lin = acc / len(poses) if len(poses) > 1 else acc
+        if snow:
+            lin = lin.copy()
+            self.add_snow(lin, depth, poses[len(poses) // 2], snow, snow_time)
+        return self.expose(lin, noise_key)
+
+    def add_snow(self, lin: np.ndarray, depth: np.ndarray, T_wc: np.ndarray, p: dict, t: float) -> None:
+        """Marine snow: small bright particles lit by the ambient light, blurred when out of focus, in place."""
+        m = self.medium
+        centre = T_wc[:3, 3] + T_wc[:3, 2] * p["max_range"] / 2
+        P = snow_particles(centre, p["max_range"] / 2 + 0.05, p["cell"], p["density"], int(p["seed"]), t,
+                           p["sink_speed"], m.up)
+        if len(P) == 0:
+            return
+        Pc = (P - T_wc[:3, 3]) @ T_wc[:3, :3]
+        rng_ok = (Pc[:, 2] > p["min_range"]) & (np.linalg.norm(Pc, axis=1) < p["max_range"])
+        Pc = Pc[rng_ok]
+        px, ok = self.camera.project(Pc)
+        h, w = depth.shape
+        B = m.veiling_light(T_wc[:3, 3])
+        for (u, v), P1, good in zip(px, Pc, ok):
+            if not good or not (0 <= u < w and 0 <= v < h):
+                continue
+            r = float(np.linalg.norm(P1))
+            if depth[int(v), int(u)] < r:
+                continue
+            # Apparent radius: the particle size over range, spread by defocus near the port.
+            f = getattr(self.camera, "fx", 500.0)
+            rad = max(0.6, p["size"] * f / r + p["defocus"] * f / max(r, 1e-3) * 1e-3)
+            amp = p["brightness"] * np.exp(-m.beta_D * r) * B / max(B.max(), 1e-9) * float(B.max())
+            x0, x1 = int(max(0, u - 3 * rad)), int(min(w, u + 3 * rad + 1))
+            y0, y1 = int(max(0, v - 3 * rad)), int(min(h, v + 3 * rad + 1))
+            yy, xx = np.mgrid[y0:y1, x0:x1]
+            g = np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * rad * rad)).astype(np.float32)
+            lin[y0:y1, x0:x1] += g[..., None] * amp.astype(np.float32) / max(1.0, rad * rad / 4)

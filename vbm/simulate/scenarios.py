@@ -1,0 +1,375 @@
+"""The scenarios of ``configs/simulate/``: build the scene, the camera(s) and the motion from a config.
+
+``build(cfg, rng)`` dispatches on ``cfg['scenario']`` and returns a ``Built``: the scene, the
+true camera (or rig), the medium, the continuous motion, and the fiducials (markers, boards)
+with their world corners. All positions are metres in the scenario's world frame.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from vbm.camera import OpenCVCamera, camera_from_dict
+from vbm.camera.base import CameraModel
+from vbm.camera.rig import StereoRig
+from vbm.errors import ConfigError
+from vbm.simulate import scene as S
+from vbm.simulate import textures as TX
+from vbm.simulate.trajectory import (HandheldMotion, LawnmowerMotion, SegmentMotion, make_poses, rot_x, rot_y,
+                                     rot_z)
+from vbm.simulate.water import Medium
+
+
+@dataclass
+class Marker:
+    id: int
+    size: float
+    T_world_marker: np.ndarray
+    corners: np.ndarray        # [4,3] TL, TR, BR, BL (ArUco order)
+
+
+@dataclass
+class Board:
+    """A printed board: a checkerboard (``charuco`` is None) or a ChArUco board."""
+
+    kind: str                  # "checkerboard" | "charuco"
+    squares: tuple[int, int]
+    square: float
+    T_world_board: np.ndarray  # OpenCV board frame: x along a row, y down the board, z into it
+    corners: np.ndarray        # [n,3] world inner corners, row-major as OpenCV's object points
+    marker: float | None = None
+    dictionary: str | None = None
+
+
+@dataclass
+class Built:
+    scene: S.Scene
+    camera: CameraModel                     # the (left) camera
+    medium: Medium
+    motion: Any                             # .poses(t) -> T_wc of the (left) camera
+    duration: float
+    rig: StereoRig | None = None
+    markers: list[Marker] = field(default_factory=list)
+    boards: list[Board] = field(default_factory=list)
+    dictionary: str = "DICT_4X4_50"
+    info: dict[str, Any] = field(default_factory=dict)   # extra facts for dataset.json
+    body_motion: Any = None                 # stereo: the rig-centre frame's motion
+
+
+# --- config helpers --------------------------------------------------------------------------
+
+def get(d: dict[str, Any], key: str, prefix: str, kind: type | tuple = (int, float), default: Any = ...):
+    """d[key] checked for type; ConfigError names ``prefix.key``."""
+    if key not in d:
+        if default is ...:
+            raise ConfigError("missing", field=f"{prefix}.{key}" if prefix else key)
+        return default
+    v = d[key]
+    if kind == (int, float) and (isinstance(v, bool) or not isinstance(v, (int, float))):
+        raise ConfigError(f"expected a number, got {v!r}", field=f"{prefix}.{key}" if prefix else key)
+    if kind != (int, float) and not isinstance(v, kind):
+        name = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
+        raise ConfigError(f"expected a {name}, got {v!r}", field=f"{prefix}.{key}" if prefix else key)
+    return v
+
+
+def make_camera(cam: dict[str, Any], prefix: str = "camera") -> tuple[CameraModel, CameraModel]:
+    """(camera in its housing or in air, the bare lens) from a ``camera:`` block.
+
+    ``lens`` takes camera.yaml fields, or ``hfov_deg`` (fx = fy = (w/2)/tan(hfov/2), principal
+    point at the image centre), or ``focal_mm`` + ``pixel_um``. ``housing:`` (optional) puts the
+    lens behind a flat port.
+    """
+    if not isinstance(cam, dict) or "lens" not in cam:
+        raise ConfigError("expected a mapping with 'lens' (and optionally 'housing')", field=prefix)
+    lens_d = dict(cam["lens"])
+    w = int(get(lens_d, "width", f"{prefix}.lens"))
+    h = int(get(lens_d, "height", f"{prefix}.lens"))
+    if "hfov_deg" in lens_d:
+        f = (w / 2) / math.tan(math.radians(float(get(lens_d, "hfov_deg", f"{prefix}.lens"))) / 2)
+        lens_d.pop("hfov_deg")
+        lens_d.setdefault("fx", f)
+        lens_d.setdefault("fy", f)
+    if "focal_mm" in lens_d:
+        f = float(get(lens_d, "focal_mm", f"{prefix}.lens")) / (float(get(lens_d, "pixel_um", f"{prefix}.lens")) * 1e-3)
+        lens_d.pop("focal_mm")
+        lens_d.pop("pixel_um")
+        lens_d.setdefault("fx", f)
+        lens_d.setdefault("fy", f)
+    lens_d.setdefault("cx", (w - 1) / 2)
+    lens_d.setdefault("cy", (h - 1) / 2)
+    try:
+        lens = camera_from_dict(lens_d)
+    except ConfigError as e:
+        raise ConfigError(str(e).split(": ", 1)[-1], field=f"{prefix}.lens.{e.field}") from None
+    if cam.get("housing") is None:
+        return lens, lens
+    from vbm.camera.flatport import FlatPortCamera, FlatPortHousing
+    try:
+        housing = FlatPortHousing.from_dict(dict(cam["housing"]))
+    except ConfigError as e:
+        raise ConfigError(str(e).split(": ", 1)[-1], field=f"{prefix}.{e.field}") from None
+    return FlatPortCamera(lens, housing), lens
+
+
+def make_medium(cfg: dict[str, Any], presets: dict[str, Any], up: np.ndarray, surface: np.ndarray) -> Medium:
+    from vbm.simulate.water import resolve_water
+    return Medium.from_config(resolve_water(cfg.get("water", "clear"), presets), cfg.get("light", {}), up, surface)
+
+
+def tex(spec: dict[str, Any], size_m: tuple[float, float], rng: np.random.Generator, field_name: str,
+        wrap: bool = True) -> TX.Texture:
+    return TX.make_texture(spec, size_m, rng, field_name=field_name, wrap=wrap)
+
+
+# --- fiducials -------------------------------------------------------------------------------
+
+def frame_on_surface(centre: np.ndarray, normal: np.ndarray, yaw_deg: float) -> np.ndarray:
+    """A marker frame (x right, y up, z = surface normal) at ``centre``, x = world x turned by yaw in the plane."""
+    z = np.asarray(normal, float) / np.linalg.norm(normal)
+    a = math.radians(yaw_deg)
+    x0 = np.array([math.cos(a), math.sin(a), 0.0])
+    x = x0 - np.dot(x0, z) * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, centre
+    return T
+
+
+def add_marker(sc: S.Scene, T_wm: np.ndarray, mid: int, mk: dict[str, Any], dictionary: str) -> Marker:
+    """An ArUco marker quad (with its white quiet zone) at the marker frame T_wm; returns its world corners."""
+    size = float(mk["size"])
+    border = int(mk.get("border_modules", 1))
+    module_px = int(mk.get("module_px", 24))
+    t = TX.aruco_texture(dictionary, mid, module_px, border, size, float(mk.get("black", 0.04)),
+                         float(mk.get("white", 0.8)))
+    n_mod = TX.aruco_dictionary(dictionary).markerSize + 2
+    full = size * (n_mod + 2 * border) / n_mod
+    x, y, c = T_wm[:3, 0], T_wm[:3, 1], T_wm[:3, 3]
+    m = sc.add_texture(t)
+    sc.add(S.quad(c - x * full / 2 + y * full / 2, x * full, -y * full, m, name=f"marker{mid}"))
+    h = size / 2
+    corners = np.stack([c - x * h + y * h, c + x * h + y * h, c + x * h - y * h, c - x * h - y * h])
+    return Marker(mid, size, T_wm, corners)
+
+
+def add_checkerboard(sc: S.Scene, T_wb: np.ndarray, cb: dict[str, Any], black: float, white: float) -> Board:
+    """A printed checkerboard at the OpenCV board frame T_wb (origin at the first inner corner)."""
+    cols, rows = (int(v) for v in cb["squares"])
+    sq = float(cb["square"])
+    margin = float(cb.get("margin_squares", 0.5))
+    t = TX.checkerboard_texture((cols, rows), int(cb.get("square_px", 48)), margin, sq, black, white)
+    m = sc.add_texture(t)
+    x, y = T_wb[:3, 0], T_wb[:3, 1]
+    o = T_wb[:3, 3] + (x + y) * (-sq - margin * sq)
+    W, H = (cols + 2 * margin) * sq, (rows + 2 * margin) * sq
+    sc.add(S.quad(o, x * W, y * H, m, name="checkerboard"))
+    ij = np.mgrid[0:cols - 1, 0:rows - 1].T.reshape(-1, 2).astype(float) * sq
+    corners = T_wb[:3, 3] + ij[:, :1] * x + ij[:, 1:] * y
+    return Board("checkerboard", (cols, rows), sq, T_wb, corners)
+
+
+def add_charuco(sc: S.Scene, T_wb: np.ndarray, cb: dict[str, Any], dictionary: str) -> Board:
+    """A ChArUco board at the OpenCV CharucoBoard frame T_wb (origin at the outer top-left corner)."""
+    cols, rows = (int(v) for v in cb["squares"])
+    sq, mk = float(cb["square"]), float(cb["marker"])
+    margin = float(cb.get("margin_squares", 0.5))
+    t, board = TX.charuco_texture((cols, rows), sq, mk, dictionary, int(cb.get("square_px", 48)), margin,
+                                  float(cb.get("black", 0.04)), float(cb.get("white", 0.8)))
+    m = sc.add_texture(t)
+    x, y = T_wb[:3, 0], T_wb[:3, 1]
+    o = T_wb[:3, 3] - (x + y) * margin * sq
+    sc.add(S.quad(o, x * (cols + 2 * margin) * sq, y * (rows + 2 * margin) * sq, m, name="charuco"))
+    obj = np.asarray(board.getChessboardCorners(), float).reshape(-1, 3)
+    corners = T_wb[:3, 3] + obj[:, :1] * x + obj[:, 1:2] * y
+    return Board("charuco", (cols, rows), sq, T_wb, corners, marker=mk, dictionary=dictionary)
+
+
+def board_frame_on_floor(centre: np.ndarray, cols: int, rows: int, sq: float, yaw_deg: float,
+                         up: np.ndarray = np.array([0.0, 0.0, 1.0]), origin: str = "inner") -> np.ndarray:
+    """OpenCV board frame for a board lying face-up: z into the board (−up), x along yaw, y = z × x.
+
+    ``origin`` "inner": the first inner corner (checkerboard); "outer": the pattern's corner (ChArUco).
+    """
+    a = math.radians(yaw_deg)
+    z = -np.asarray(up, float)
+    x = np.array([math.cos(a), math.sin(a), 0.0])
+    y = np.cross(z, x)
+    half = np.array([cols * sq / 2, rows * sq / 2])
+    if origin == "inner":
+        half = half - sq
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = x, y, z
+    T[:3, 3] = np.asarray(centre, float) - x * half[0] - y * half[1]
+    return T
+
+
+# --- basin -----------------------------------------------------------------------------------
+
+def build_basin(cfg: dict[str, Any], rng: np.random.Generator, presets: dict[str, Any],
+                rng_motion: np.random.Generator) -> Built:
+    """Seed 001's basin: sand floor with a slope, toys, pebbles, ArUco markers and a checkerboard."""
+    b = cfg["basin"]
+    L, Wd, depth = (float(get(b, k, "basin")) for k in ("length", "width", "water_depth"))
+    res = float(get(b, "floor_resolution", "basin"))
+    sc = S.Scene()
+    up = np.array([0.0, 0.0, 1.0])
+
+    sl = b.get("slope", {})
+    x0, x1, sh = float(sl.get("x0", L)), float(sl.get("x1", L)), float(sl.get("height", 0.0))
+
+    def ground(x: np.ndarray) -> np.ndarray:
+        return np.clip((x - x0) / max(x1 - x0, 1e-9), 0.0, 1.0) * sh
+
+    nx, ny = int(round(L / res)) + 1, int(round(Wd / res)) + 1
+    xs, ys = np.linspace(0, L, nx), np.linspace(0, Wd, ny)
+    X, Y = np.meshgrid(xs, ys)
+    relief = TX.spectral_noise((ny, nx), rng, beta=2.0, min_wavelength=float(b.get("relief_wavelength_m", 0.03)) / res)
+    relief *= float(b.get("relief_m", 0.0015))
+
+    # Plates (markers, board) lie flat: fade the relief out around them.
+    mk = cfg.get("markers", {})
+    cb = cfg.get("checkerboard")
+    clear = float(b.get("plate_clearance_m", 0.012))
+    mask = np.ones_like(X)
+    n_mod = TX.aruco_dictionary(mk.get("dictionary", "DICT_4X4_50")).markerSize + 2 if mk else 6
+    plates = []
+    for it in mk.get("items", []):
+        full = float(mk["size"]) * (n_mod + 2 * int(mk.get("border_modules", 1))) / n_mod
+        plates.append((np.asarray(it["position"], float), full / 2 * math.sqrt(2)))
+    if cb:
+        cols, rows = cb["squares"]
+        half = np.array([cols, rows]) * float(cb["square"]) / 2 + float(cb["square"]) * float(cb.get("margin_squares", 0.5))
+        c = np.asarray(cb["position"], float)
+        dx = np.maximum(np.abs(X - c[0]) - half[0], 0)
+        dy = np.maximum(np.abs(Y - c[1]) - half[1], 0)
+        mask = np.minimum(mask, np.clip(np.hypot(dx, dy) / clear, 0, 1))
+    for c, r in plates:
+        d = np.maximum(np.hypot(X - c[0], Y - c[1]) - r, 0)
+        mask = np.minimum(mask, np.clip(d / clear, 0, 1))
+    Z = ground(X) + relief * mask ** 2
+    floor_tex = tex(b["floor_texture"], (L, Wd), rng, "basin.floor_texture", wrap=False)
+    fm = sc.add_texture(floor_tex)
+    sc.add(S.heightfield(0.0, 0.0, L / (nx - 1), Wd / (ny - 1), Z, fm, (L, Wd), name="floor"))
+
+    # Walls (inside faces), up past the water surface.
+    wall_h = float(b.get("wall_height", depth + 0.04))
+    wt = sc.add_texture(tex(b["wall_texture"], (max(L, Wd), wall_h), rng, "basin.wall_texture"))
+    ext = max(L, Wd)
+    for o, r in (([0, 0, wall_h], [L, 0, 0]), ([L, Wd, wall_h], [-L, 0, 0]),
+                 ([L, 0, wall_h], [0, Wd, 0]), ([0, Wd, wall_h], [0, -Wd, 0])):
+        rv = np.array(r, float)
+        sc.add(S.quad(np.array(o, float), rv, np.array([0, 0, -wall_h - 0.01]), wt,
+                      (np.linalg.norm(rv) / ext, (wall_h + 0.01) / wall_h), name="wall"))
+
+    def floor_normal(x: float) -> np.ndarray:
+        if x0 < x < x1:
+            g = sh / (x1 - x0)
+            n = np.array([-g, 0.0, 1.0])
+            return n / np.linalg.norm(n)
+        return up.copy()
+
+    # Markers.
+    dictionary = str(mk.get("dictionary", "DICT_4X4_50"))
+    markers = []
+    for i, it in enumerate(mk.get("items", [])):
+        p = np.asarray(it["position"], float)
+        if p.shape != (2,):
+            raise ConfigError("expected [x, y] in metres", field=f"markers.items[{i}].position")
+        n = floor_normal(p[0])
+        c = np.array([p[0], p[1], float(ground(np.array(p[0])))]) + n * float(mk.get("thickness", 0.0008))
+        markers.append(add_marker(sc, frame_on_surface(c, n, float(it.get("yaw", 0.0))), int(it["id"]), mk, dictionary))
+
+    boards = []
+    if cb:
+        cols, rows = (int(v) for v in cb["squares"])
+        c = np.array([*np.asarray(cb["position"], float), float(cb.get("thickness", 0.001))])
+        T_wb = board_frame_on_floor(c, cols, rows, float(cb["square"]), float(cb.get("yaw", 0.0)))
+        boards.append(add_checkerboard(sc, T_wb, cb, float(cb.get("black", 0.03)), float(cb.get("white", 0.82))))
+
+    # Toys.
+    toy_disks = []
+    for i, ob in enumerate(cfg.get("objects", [])):
+        toy_disks.append(add_object(sc, ob, rng, f"objects[{i}]", ground))
+
+    # Pebbles: half-buried squashed spheres, kept off the plates and the toys.
+    pb = b.get("pebbles")
+    if pb:
+        ptex = [sc.add_texture(tex(t, (0.03, 0.03), rng, f"basin.pebbles.textures[{i}]"))
+                for i, t in enumerate(pb["textures"])]
+        keep = float(pb.get("keep_out_m", 0.01))
+        placed = 0
+        for _ in range(int(pb["count"]) * 50):
+            if placed >= int(pb["count"]):
+                break
+            r = rng.uniform(*pb["radius_m"])
+            p = rng.uniform([r + 0.01, r + 0.01], [x0 - r, Wd - r - 0.01])
+            ok = all(np.hypot(*(p - c)) > rr + r + keep for c, rr in plates + toy_disks)
+            if cb:
+                cc = np.asarray(cb["position"], float)
+                ok &= not (abs(p[0] - cc[0]) < half[0] + r + keep and abs(p[1] - cc[1]) < half[1] + r + keep)
+            if not ok:
+                continue
+            squash = rng.uniform(0.35, 0.6)
+            sc.add(S.sphere(np.array([p[0], p[1], -0.25 * r * squash]), r, ptex[rng.integers(len(ptex))], 0.03,
+                            12, 24, squash, "pebble"))
+            toy_disks.append((p, r))
+            placed += 1
+
+    camera, lens = make_camera(cfg["camera"])
+    medium = make_medium(cfg, presets, up, np.array([0.0, 0.0, depth]))
+    m = cfg["motion"]
+    duration = float(get(cfg, "duration_s", ""))
+    motion = HandheldMotion(np.asarray(m["waypoints"], float), duration, rng_motion, float(m["pos_jitter_m"]),
+                            float(m["tilt_deg"]), float(m["yaw_deg"]), tuple(m["band_hz"]),
+                            float(m.get("start_yaw_deg", 0.0)))
+    return Built(sc, camera, medium, motion, duration, markers=markers, boards=boards, dictionary=dictionary,
+                 info={"world_frame": "basin floor corner; x along the 0.68 m side, y along the 0.28 m side, z up",
+                       "water_surface_z": depth, "lens": lens.to_dict()})
+
+
+def add_object(sc: S.Scene, ob: dict[str, Any], rng: np.random.Generator, prefix: str, ground) -> tuple[np.ndarray, float]:
+    """A toy (box, sphere, cylinder, cone) standing on the floor; returns its footprint (centre, radius)."""
+    kind = ob.get("type")
+    p = np.asarray(ob.get("position"), float)
+    if p.shape != (2,):
+        raise ConfigError("expected [x, y] in metres", field=f"{prefix}.position")
+    z0 = float(ground(np.array(p[0])))
+    m = sc.add_texture(tex(ob.get("texture", {"kind": "plastic"}), (0.05, 0.05), rng, f"{prefix}.texture"))
+    T = np.eye(4)
+    T[:3, :3] = rot_z(math.radians(float(ob.get("yaw", 0.0))))
+    T[:3, 3] = [p[0], p[1], z0]
+    if kind == "box":
+        s = [float(v) for v in ob["size"]]
+        sc.add(S.box(T, tuple(s), m, 0.05, "toy_box"))
+        return p, 0.5 * math.hypot(s[0], s[1])
+    if kind == "sphere":
+        r = float(ob["radius"])
+        sq = float(ob.get("squash", 1.0))
+        sc.add(S.sphere(np.array([p[0], p[1], z0 + r * sq * 0.9]), r, m, 0.05, 24, 48, sq, "toy_sphere"))
+        return p, r
+    if kind in ("cylinder", "cone"):
+        r = float(ob["radius"])
+        top = float(ob.get("top_radius", r)) if kind == "cone" else None
+        sc.add(S.cylinder(T, r, float(ob["height"]), m, 0.05, 48, top, f"toy_{kind}"))
+        return p, r
+    raise ConfigError(f"expected box, sphere, cylinder or cone, got {kind!r}", field=f"{prefix}.type")
+
+
+BUILDERS = {"basin": build_basin}
+
+
+def build(cfg: dict[str, Any], rng: np.random.Generator, presets: dict[str, Any],
+          rng_motion: np.random.Generator) -> Built:
+    """The scene, cameras and motion of ``cfg['scenario']``; the motion's jitter has its own random stream."""
+    name = cfg.get("scenario")
+    if name not in BUILDERS:
+        raise ConfigError(f"expected one of {', '.join(BUILDERS)}, got {name!r}", field="scenario")
+    try:
+        return BUILDERS[name](cfg, rng, presets, rng_motion)
+    except KeyError as e:
+        raise ConfigError("missing", field=str(e.args[0])) from None
