@@ -109,15 +109,20 @@ def run_background(background: str, folder: Path, runs: int, cfg: dict, work: Pa
         scale = np.array([1e3, 1e3, 1e3, np.degrees(1.0)])
         means.append(np.mean(np.abs(err), axis=0) * scale)
         stds.append(np.std(err, axis=0) * scale)
-        ms.append(res.ms_per_frame)
+        ms.append((res.ms_per_frame, res.steady_ms_per_frame, res.cpu_ms_per_frame,
+                   1e3 * res.timings["first_frame"]))
         lost.append(sum(s != "tracked" for s in res.state))
-        stage.append({k: 1e3 * v / len(res.frames) for k, v in res.timings.items()})
+        stage.append({k: 1e3 * res.timings[k] / len(res.frames) for k in ("prepare", "ga", "model")})
         print(f"#   {background} run {r}: mean |err| x {means[-1][0]:.2f} y {means[-1][1]:.2f} "
-              f"z {means[-1][2]:.2f} mm, ε3 {means[-1][3]:.3f}°; {res.ms_per_frame:.1f} ms/frame; "
+              f"z {means[-1][2]:.2f} mm, ε3 {means[-1][3]:.3f}°; {res.ms_per_frame:.1f} ms/frame "
+              f"({res.steady_ms_per_frame:.1f} after the first, CPU {res.cpu_ms_per_frame:.1f}); "
               f"{len(res.model_frames)} models; lost {lost[-1]}", file=sys.stderr)
     st = {k: float(np.mean([s.get(k, 0.0) for s in stage])) for k in stage[0]}
-    return {"mean": np.mean(means, axis=0), "std": np.mean(stds, axis=0), "ms": float(np.mean(ms)),
-            "ms_max": float(np.max(ms)), "lost": int(sum(lost)), "frames": len(truth), "stages": st,
+    ms = np.array(ms)
+    return {"mean": np.mean(means, axis=0), "std": np.mean(stds, axis=0), "ms": float(np.mean(ms[:, 0])),
+            "ms_max": float(np.max(ms[:, 0])), "steady": float(np.mean(ms[:, 1])),
+            "steady_max": float(np.max(ms[:, 1])), "cpu": float(np.mean(ms[:, 2])),
+            "first": float(np.mean(ms[:, 3])), "lost": int(sum(lost)), "frames": len(truth), "stages": st,
             "run_mean_max": np.max(means, axis=0)}
 
 
@@ -179,10 +184,11 @@ def main() -> int:
     print(f"errors no larger than the paper's Table 1: {'yes' if ok else 'NO'}")
     for bg in "AB":
         r = results[bg]
-        stages = ", ".join(f"{k} {v:.1f}" for k, v in r["stages"].items() if k != "total")
-        print(f"time per frame ({bg}): {r['ms']:.1f} ms mean over runs, worst run {r['ms_max']:.1f} ms "
-              f"({1e3 / r['ms']:.0f} frames/s; decode included; {r['frames']} frames; lost {r['lost']}); "
-              f"stages ms/frame: {stages}")
+        stages = ", ".join(f"{k} {v:.1f}" for k, v in r["stages"].items())
+        print(f"time per frame ({bg}, {r['frames']} frames, decode of both videos included): "
+              f"{r['ms']:.1f} ms wall ({1e3 / r['ms']:.0f} frames/s), {r['steady']:.1f} ms after the first frame "
+              f"(worst run {r['steady_max']:.1f}), CPU {r['cpu']:.1f} ms; first frame {r['first']:.0f} ms "
+              f"(kernel load + depth sweep); stages ms/frame: {stages}; lost frames {r['lost']}")
     for bg, line in mono.items():
         print(f"monocular feature tracker ({bg}, left video): {line}")
     print("timings: 2-core machine shared with other jobs, so pessimistic")

@@ -2,6 +2,8 @@
 # Units: metres, pixels, degrees where named. Every number the tracker uses lives here.
 
 fps: 30.0                    # frame rate given to image sequences without timestamps
+threads: 1                   # numba threads for the fitness: 1 is fastest on a shared 2-core machine
+                             # (decoding runs in its own thread meanwhile); more pays only on idle cores
 
 search_model:                # the evaluation-point grid around the left image centre (eq. 6)
   x_min_px: -120             # the paper's -120 ... +120 px across
@@ -18,6 +20,7 @@ fitness:                     # F = (F_H + F_B)/2, eq. 1-3, with mean (not summed
   brightness_scale: 6.0      # F_B = 1/(1 + mean|ΔB|/brightness_scale); brightness 0..255
   brightness_zero_mean: true # compare brightness after removing each camera's mean offset (gain, light)
   margin_px: 1.0             # a point closer than this to an image border counts as out of view
+  roi_margin_px: 24          # only image regions the GA can reach (+ this blur/safety border) are converted; 0 = whole images
 
 depth:                       # ẑ of a new model: its left rays placed on z_H = ẑ, matched in the right image
   search_min_m: 0.3          # the first model's sweep (uniform in inverse depth) from here ...

@@ -19,7 +19,7 @@ fitness blind to the gain differences between the two cameras and to global ligh
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -34,7 +34,11 @@ BRIGHT_MAX_DIFF = 255.0
 
 @dataclass
 class StereoImages:
-    """One stereo frame prepared for sampling: hue and brightness planes, float32, of both cameras."""
+    """One stereo frame prepared for sampling: hue and brightness planes, float32, of both cameras.
+
+    The planes may cover only a region of interest; ``left_origin``/``right_origin`` are the
+    (x, y) image pixel of the planes' (0, 0), subtracted from every projection.
+    """
 
     left_hue: np.ndarray
     left_bright: np.ndarray
@@ -42,6 +46,8 @@ class StereoImages:
     right_hue: np.ndarray
     right_bright: np.ndarray
     left_bgr: np.ndarray
+    left_origin: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    right_origin: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
 
 def prepare_planes(bgr: np.ndarray, blur_sigma_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -60,11 +66,25 @@ def prepare_planes(bgr: np.ndarray, blur_sigma_px: float) -> tuple[np.ndarray, n
     return hue, sat, bright
 
 
-def prepare_stereo(left_bgr: np.ndarray, right_bgr: np.ndarray, blur_sigma_px: float) -> StereoImages:
-    """Both cameras' planes for one frame (see :func:`prepare_planes`)."""
-    lh, ls, lb = prepare_planes(left_bgr, blur_sigma_px)
-    rh, _, rb = prepare_planes(right_bgr, blur_sigma_px)
-    return StereoImages(lh, lb, ls, rh, rb, left_bgr)
+def prepare_stereo(left_bgr: np.ndarray, right_bgr: np.ndarray, blur_sigma_px: float,
+                   roi_left: tuple[int, int, int, int] | None = None,
+                   roi_right: tuple[int, int, int, int] | None = None) -> StereoImages:
+    """Both cameras' planes for one frame (see :func:`prepare_planes`), optionally of ROIs (x0, y0, x1, y1).
+
+    Only the regions the model can project into are blurred and converted: at 640×480 this
+    halves the per-frame image work, which matters at 30 frames/s on two shared cores.
+    """
+    def crop(img: np.ndarray, roi) -> tuple[np.ndarray, np.ndarray]:
+        if roi is None:
+            return img, np.zeros(2)
+        x0, y0, x1, y1 = roi
+        return img[y0:y1, x0:x1], np.array([float(x0), float(y0)])
+
+    lc, lo = crop(left_bgr, roi_left)
+    rc, ro = crop(right_bgr, roi_right)
+    lh, ls, lb = prepare_planes(lc, blur_sigma_px)
+    rh, _, rb = prepare_planes(rc, blur_sigma_px)
+    return StereoImages(lh, lb, ls, rh, rb, left_bgr, lo, ro)
 
 
 @njit(cache=True, inline="always")
@@ -117,7 +137,7 @@ def sample_hue(img, u, v):
 
 
 @njit(cache=True)
-def _camera_terms(M, c, pts, mh, mb, mw, code, p, hue, bright, margin, dbuf, okbuf):
+def _camera_terms(M, c, pts, mh, mb, mw, code, p, hue, bright, origin, margin, dbuf, okbuf):
     """Hue and brightness difference sums of the model seen by one camera under X_cam = M X + c.
 
     Returns (sum |ΔH| w, sum w, sum |ΔB| (after the optional mean removal is done by the caller),
@@ -133,6 +153,8 @@ def _camera_terms(M, c, pts, mh, mb, mw, code, p, hue, bright, margin, dbuf, okb
         Y = M[1, 0] * pts[i, 0] + M[1, 1] * pts[i, 1] + M[1, 2] * pts[i, 2] + c[1]
         Z = M[2, 0] * pts[i, 0] + M[2, 1] * pts[i, 1] + M[2, 2] * pts[i, 2] + c[2]
         u, v, ok = project_dir(code, p, X, Y, Z)
+        u -= origin[0]
+        v -= origin[1]
         if ok:
             ok = u >= margin and v >= margin and u <= w - 1.0 - margin and v <= h - 1.0 - margin
         okbuf[i] = ok
@@ -193,7 +215,7 @@ def gene_transforms(genes: np.ndarray, R_LH: np.ndarray, t_LH: np.ndarray, R_RL:
 
 @njit(cache=True, parallel=True)
 def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, code_r, p_r, lh, lb, rh, rb,
-                              hue_scale, bright_scale, zero_mean, margin):
+                              lo, ro, hue_scale, bright_scale, zero_mean, margin):
     """F = (F_H + F_B)/2 (eq. 1) of P candidates given as per-camera transforms; (F[P], in-view fraction[P]).
 
     ``pts`` [N,3] are the model points in Σ_H(m), ``mh, mb, mw`` their hue, brightness and hue
@@ -206,9 +228,9 @@ def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, code
     dbuf = np.empty((P, n))
     okbuf = np.empty((P, n), dtype=np.bool_)
     for j in prange(P):
-        shl, swl, nl = _camera_terms(ML[j], cL[j], pts, mh, mb, mw, code_l, p_l, lh, lb, margin, dbuf[j], okbuf[j])
+        shl, swl, nl = _camera_terms(ML[j], cL[j], pts, mh, mb, mw, code_l, p_l, lh, lb, lo, margin, dbuf[j], okbuf[j])
         sbl = _brightness_sum(dbuf[j], okbuf[j], zero_mean)
-        shr, swr, nr = _camera_terms(MR[j], cR[j], pts, mh, mb, mw, code_r, p_r, rh, rb, margin, dbuf[j], okbuf[j])
+        shr, swr, nr = _camera_terms(MR[j], cR[j], pts, mh, mb, mw, code_r, p_r, rh, rb, ro, margin, dbuf[j], okbuf[j])
         sbr = _brightness_sum(dbuf[j], okbuf[j], zero_mean)
         sw = swl + swr
         dh = (shl + shr) / sw if sw > 0.0 else 0.0   # eq. 2, mean over S(φ)
@@ -221,16 +243,21 @@ def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, code
 
 
 def population_fitness(genes, pts, mh, mb, mw, R_LH, t_LH, R_RL, t_RL, code_l, p_l, code_r, p_r,
-                       lh, lb, rh, rb, hue_scale, bright_scale, zero_mean, margin):
-    """F of every gene [P,4] = (x, y, z, ε3) in one call; (F[P], in-view fraction[P])."""
+                       lh, lb, rh, rb, hue_scale, bright_scale, zero_mean, margin, lo=None, ro=None):
+    """F of every gene [P,4] = (x, y, z, ε3) in one call; (F[P], in-view fraction[P]).
+
+    ``lo``/``ro`` are the image pixels of the planes' origins when they cover only a ROI.
+    """
+    lo = np.zeros(2) if lo is None else np.asarray(lo, dtype=float)
+    ro = np.zeros(2) if ro is None else np.asarray(ro, dtype=float)
     ML, cL, MR, cR = gene_transforms(np.asarray(genes, dtype=float).reshape(-1, 4), R_LH, t_LH, R_RL, t_RL)
     return population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, code_r, p_r,
-                                     lh, lb, rh, rb, float(hue_scale), float(bright_scale),
+                                     lh, lb, rh, rb, lo, ro, float(hue_scale), float(bright_scale),
                                      bool(zero_mean), float(margin))
 
 
 @njit(cache=True, parallel=True)
-def depth_fitness(depths, A, B, mh, mb, mw, M_RH, c_RH, code_r, p_r, rh, rb,
+def depth_fitness(depths, A, B, mh, mb, mw, M_RH, c_RH, code_r, p_r, rh, rb, ro,
                   hue_scale, bright_scale, zero_mean, margin):
     """Fitness [K] of the model placed on the seabed plane z_H = depth for each candidate depth [K].
 
@@ -245,7 +272,7 @@ def depth_fitness(depths, A, B, mh, mb, mw, M_RH, c_RH, code_r, p_r, rh, rb,
         pts = A + B * depths[k]
         dbuf = np.empty(n)
         okbuf = np.empty(n, dtype=np.bool_)
-        sh, sw, _ = _camera_terms(M_RH, c_RH, pts, mh, mb, mw, code_r, p_r, rh, rb, margin, dbuf, okbuf)
+        sh, sw, _ = _camera_terms(M_RH, c_RH, pts, mh, mb, mw, code_r, p_r, rh, rb, ro, margin, dbuf, okbuf)
         sb = _brightness_sum(dbuf, okbuf, zero_mean)
         dh = sh / sw if sw > 0.0 else 0.0
         db = sb / n

@@ -87,6 +87,8 @@ def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig
                    "keyframes": len(result.model_frames), "model_updates": len(result.model_frames)},
         "timings_s": {k: round(v, 6) for k, v in result.timings.items()},
         "ms_per_frame": round(result.ms_per_frame, 3),
+        "steady_ms_per_frame": round(result.steady_ms_per_frame, 3),
+        "cpu_ms_per_frame": round(result.cpu_ms_per_frame, 3),
         "ga_evaluations": int(tracker.ga.evaluations),
         "model_depths_m": [round(d, 6) for d in result.depths],
         "frames_note": "trajectory.csv/.tum: left camera T_wc, world = first left-camera frame; "

@@ -90,10 +90,15 @@ def build_search_model(images: fit.StereoImages, geo: RigGeometry, depth: float,
     hue = np.empty(n)
     bright = np.empty(n)
     sat = np.empty(n)
+    local = pixels - images.left_origin  # the planes may cover only a ROI
+    ok_all = True
     for i in range(n):  # n ≈ 500: cheap, and the same samplers the fitness uses
-        hue[i], _ = fit.sample_hue(images.left_hue, pixels[i, 0], pixels[i, 1])
-        bright[i], _ = fit.sample_bilinear(images.left_bright, pixels[i, 0], pixels[i, 1])
-        sat[i], _ = fit.sample_bilinear(images.left_sat, pixels[i, 0], pixels[i, 1])
+        hue[i], ok1 = fit.sample_hue(images.left_hue, local[i, 0], local[i, 1])
+        bright[i], ok2 = fit.sample_bilinear(images.left_bright, local[i, 0], local[i, 1])
+        sat[i], ok3 = fit.sample_bilinear(images.left_sat, local[i, 0], local[i, 1])
+        ok_all &= ok1 and ok2 and ok3
+    if not ok_all:
+        raise ValueError("the left-image region of interest does not cover the search model grid")
     weight = (sat >= float(cfg["min_saturation"])).astype(float)
     ij = np.clip(np.rint(pixels).astype(int), 0, [cam.width - 1, cam.height - 1])
     bgr = images.left_bgr[ij[:, 1], ij[:, 0]].reshape(n, -1)

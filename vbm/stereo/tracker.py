@@ -61,6 +61,7 @@ class Settings:
     bright_scale: float
     zero_mean: bool
     margin: float
+    roi_margin: float
     depth_min: float
     depth_max: float
     depth_steps: int
@@ -78,6 +79,7 @@ class Settings:
     map_resolution: float
     map_margin_px: int
     fps: float
+    threads: int
 
     @classmethod
     def from_config(cls, cfg: dict) -> "Settings":
@@ -85,14 +87,15 @@ class Settings:
             sm, fc, dc = cfg["search_model"], cfg["fitness"], cfg["depth"]
             mu, tr, mp = cfg["model_update"], cfg["tracking"], cfg["maps"]
             s = cls(sm, float(fc["blur_sigma_px"]), float(fc["hue_scale"]), float(fc["brightness_scale"]),
-                    bool(fc["brightness_zero_mean"]), float(fc["margin_px"]),
+                    bool(fc["brightness_zero_mean"]), float(fc["margin_px"]), float(fc["roi_margin_px"]),
                     float(dc["search_min_m"]), float(dc["search_max_m"]), int(dc["search_steps"]),
                     float(dc["refine_half_range_m"]), int(dc["refine_steps"]),
                     None if dc.get("fixed_m") is None else float(dc["fixed_m"]),
                     GAParams.from_config(cfg["ga"]), int(cfg["ga"]["seed"]),
                     int(mu["every_frames"]), float(mu["max_shift_px"]), np.radians(float(mu["max_rotation_deg"])),
                     float(tr["min_fitness"]), bool(tr["constant_velocity"]), float(tr["velocity_smoothing"]),
-                    float(mp["map2d_resolution_m"]), int(mp["map2d_margin_px"]), float(cfg.get("fps", 30.0)))
+                    float(mp["map2d_resolution_m"]), int(mp["map2d_margin_px"]), float(cfg.get("fps", 30.0)),
+                    int(cfg.get("threads", 1)))
         except KeyError as err:
             raise ConfigError("missing", field=str(err.args[0])) from None
         except (TypeError, ValueError) as err:
@@ -134,6 +137,18 @@ class StereoResult:
         """Wall time per frame of the whole loop (decode included), ms."""
         n = max(len(self.frames), 1)
         return 1e3 * self.timings.get("total", 0.0) / n
+
+    @property
+    def steady_ms_per_frame(self) -> float:
+        """Wall ms per frame after the first (which also loads the numba kernels and sweeps the depth)."""
+        n = max(len(self.frames) - 1, 1)
+        return 1e3 * self.timings.get("steady_total", 0.0) / n
+
+    @property
+    def cpu_ms_per_frame(self) -> float:
+        """Process CPU time per frame (all threads, decode included), ms."""
+        n = max(len(self.frames), 1)
+        return 1e3 * self.timings.get("cpu", 0.0) / n
 
 
 # ---------------------------------------------------------------- frames
@@ -212,6 +227,7 @@ class RT3DPTracker:
         self.model_frames: list[int] = []
         self.depths: list[float] = []
         self.t = {"prepare": 0.0, "ga": 0.0, "model": 0.0}
+        self.frame_s: list[float] = []        # wall time of each frame, decode wait included
         self._images: fit.StereoImages | None = None
 
     # fitness of a batch of genes on the current frame, through the numba kernel
@@ -220,7 +236,7 @@ class RT3DPTracker:
         F, _ = fit.population_fitness(genes, self._pts, m.hue, m.bright, m.hue_weight, g.R_LH, g.t_LH,
                                       g.R_RL, g.t_RL, g.code_l, g.p_l, g.code_r, g.p_r, im.left_hue,
                                       im.left_bright, im.right_hue, im.right_bright, s.hue_scale,
-                                      s.bright_scale, s.zero_mean, s.margin)
+                                      s.bright_scale, s.zero_mean, s.margin, im.left_origin, im.right_origin)
         return F
 
     def measure_depth(self, model: SearchModel, guess: float | None) -> float:
@@ -230,7 +246,7 @@ class RT3DPTracker:
         def score(d: np.ndarray) -> np.ndarray:
             return fit.depth_fitness(np.ascontiguousarray(d), model.A, model.B, model.hue, model.bright,
                                      model.hue_weight, g.M_RH, g.c_RH, g.code_r, g.p_r, im.right_hue,
-                                     im.right_bright, s.hue_scale, s.bright_scale, s.zero_mean, s.margin)
+                                     im.right_bright, im.right_origin, s.hue_scale, s.bright_scale, s.zero_mean, s.margin)
 
         if s.depth_fixed is not None:
             return s.depth_fixed
@@ -269,7 +285,8 @@ class RT3DPTracker:
     def step(self, frame: int, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray | None, float, bool]:
         """Track one stereo pair: (ᵂT_n of Σ_H or None when lost, best fitness, model updated here)."""
         t0 = time.perf_counter()
-        self._images = fit.prepare_stereo(left, right, self.s.blur)
+        roi_l, roi_r = self._rois(left.shape, right.shape)
+        self._images = fit.prepare_stereo(left, right, self.s.blur, roi_l, roi_r)
         self.t["prepare"] += time.perf_counter() - t0
         if self.model is None:
             self._new_model(frame, None)
@@ -304,6 +321,48 @@ class RT3DPTracker:
             return T_wn, F, True
         return T_wn, F, False
 
+    def _rois(self, shape_l: tuple, shape_r: tuple) -> tuple[tuple | None, tuple | None]:
+        """Image regions (x0, y0, x1, y1) the model can reach this frame, or None for the whole image.
+
+        The model's grid corners under every pose the GA may try (the search box around the
+        predicted best), and a new model's grid at the image centre, at the depths a model update
+        may measure, all grown by ``roi_margin_px``. The first frame (depth sweep) uses whole images.
+        """
+        s = self.s
+        if self.model is None or s.roi_margin <= 0:
+            return None, None
+        m = self.model
+        corners = np.array([int(np.argmin(m.offsets[:, 0] + m.offsets[:, 1])),
+                            int(np.argmax(m.offsets[:, 0] + m.offsets[:, 1])),
+                            int(np.argmin(m.offsets[:, 0] - m.offsets[:, 1])),
+                            int(np.argmax(m.offsets[:, 0] - m.offsets[:, 1]))])
+        centre = compose4(self.ga.best, self.velocity) if s.velocity else self.ga.best
+        hw = s.ga.search_half_width
+        poses = centre + np.array([[a, b, c, d] for a in (-1, 1) for b in (-1, 1) for c in (-1, 1)
+                                   for d in (-1, 1)]) * hw
+        pts = (m.A[corners] + m.B[corners] * m.depth)
+        ML, cL, MR, cR = fit.gene_transforms(poses, self.geo.R_LH, self.geo.t_LH, self.geo.R_RL, self.geo.t_RL)
+        XL = np.einsum("pij,nj->pni", ML, pts) + cL[:, None, :]
+        XR = np.einsum("pij,nj->pni", MR, pts) + cR[:, None, :]
+        # a new model (grid at the image centre) at the depths a model update may measure
+        d = m.depth - centre[2] + np.array([-1.0, 1.0]) * (s.depth_refine_half + hw[2])
+        d = d[d > 1e-3]
+        new = (m.A[corners][None] + m.B[corners][None] * d[:, None, None]).reshape(-1, 3)
+        XR = np.concatenate([XR.reshape(-1, 3), new @ self.geo.M_RH.T + self.geo.c_RH])
+        XL = np.concatenate([XL.reshape(-1, 3), new @ self.geo.R_LH.T + self.geo.t_LH])
+        out = []
+        for cam, X, shape in ((self.geo.rig.left, XL, shape_l), (self.geo.rig.right, XR, shape_r)):
+            px, ok = cam.project(X)
+            if not ok.all():
+                out.append(None)
+                continue
+            h, w = shape[:2]
+            x0, y0 = np.floor(px.min(axis=0) - s.roi_margin).astype(int)
+            x1, y1 = np.ceil(px.max(axis=0) + s.roi_margin).astype(int) + 1
+            x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+            out.append(None if x1 - x0 < 8 or y1 - y0 < 8 else (int(x0), int(y0), int(x1), int(y1)))
+        return out[0], out[1]
+
     def _needs_update(self, frame: int, phi: np.ndarray) -> bool:
         s = self.s
         if s.every_frames and frame - self.model_frames[-1] >= s.every_frames:
@@ -329,10 +388,23 @@ def track_stereo(left_source: Any, right_source: Any, rig: StereoRig, config: di
         raise InputError("expected a StereoRig (vbm.io.camera_file.load_rig)", path="rig")
     s = Settings.from_config(config)
     out_dir = Path(out_dir)
+    import numba
+    threads_before = numba.get_num_threads()
+    numba.set_num_threads(max(1, min(s.threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        return _track(left_source, right_source, rig, config, s, out_dir, start, end, stride, progress, write)
+    finally:
+        numba.set_num_threads(threads_before)
+
+
+def _track(left_source: Any, right_source: Any, rig: StereoRig, config: dict, s: Settings, out_dir: Path,
+           start: float | None, end: float | None, stride: int, progress: ProgressFn | None,
+           write: bool) -> StereoResult:
     tracker = RT3DPTracker(rig, s)
     frames, stamps, poses, fits, states = [], [], [], [], []
     inview: list[int] = []
     t_start = time.perf_counter()
+    tracker.t["cpu_start"] = time.process_time()
     stopped: str | None = None
     try:
         lf = _as_frames(left_source, start, end, stride, s.fps)
@@ -343,6 +415,9 @@ def track_stereo(left_source: Any, right_source: Any, rig: StereoRig, config: di
                                  f"the rig says {rig.left.width}×{rig.left.height} / {rig.right.width}×{rig.right.height}",
                                  path="rig", field="width")
             T, F, updated = tracker.step(li, limg, rimg)
+            now = time.perf_counter()
+            tracker.frame_s.append(now - (tracker.t.get("last_end") or t_start))
+            tracker.t["last_end"] = now
             frames.append(li)
             stamps.append(lt)
             fits.append(F)
@@ -373,8 +448,12 @@ def _finish(tracker: RT3DPTracker, out_dir: Path, config: dict, frames: list, st
     ok = np.isfinite(T_wh[:, 0, 0])
     phi[ok, :3] = T_wh[ok, :3, 3]
     phi[ok, 3] = np.arctan2(T_wh[ok, 1, 0], T_wh[ok, 0, 0])
-    timings = dict(tracker.t)
+    timings = {k: v for k, v in tracker.t.items() if k in ("prepare", "ga", "model")}
     timings["total"] = time.perf_counter() - t_start
+    timings["cpu"] = time.process_time() - tracker.t["cpu_start"]
+    fs = np.array(tracker.frame_s)
+    timings["first_frame"] = float(fs[0]) if len(fs) else 0.0
+    timings["steady_total"] = float(fs[1:].sum()) if len(fs) > 1 else 0.0
     result = StereoResult(out_dir, np.array(frames), np.array(stamps), T_wh, T_wc, phi, np.array(fits),
                           list(states), list(tracker.model_frames), list(tracker.depths), timings, stopped)
     if write:
