@@ -171,10 +171,11 @@ def test_track_stereo_follows_a_rendered_path(scene, cfg, tmp_path):
     assert np.abs(err[:, :3]).max() < 0.004
     assert np.degrees(np.abs(err[:, 3]).max()) < 0.5
     assert len(res.model_frames) >= 2          # the model was regenerated on the way
-    for name in ("trajectory.csv", "trajectory.tum", "rig_trajectory.csv", "map2d.png", "map.ply", "run.json"):
+    for name in ("trajectory.csv", "trajectory.tum", "rig_trajectory.csv", "map2d.png", "map.ply",
+                 "map_filtered.ply", "keyframes.csv", "colmap/images.txt", "run.json"):
         assert (tmp_path / name).is_file(), name
     run = json.loads((tmp_path / "run.json").read_text())
-    assert run["frames"]["total"] == 60 and run["tracker"] == "rt3dp"
+    assert run["counts"]["frames"] == 60 and run["tracker"] == "rt3dp"
     from vbm.io.trajectory import read_trajectory
     traj = read_trajectory(tmp_path / "trajectory.tum")
     assert np.allclose(traj.poses(), res.T_wc, atol=1e-9)

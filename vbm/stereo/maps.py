@@ -23,10 +23,16 @@ class ModelMap:
         self._footprint: list[float] = []
         self._obs: list[int] = []
         self._fit: list[float] = []
+        self.pixels: list[np.ndarray] = []   # left-image pixels of each model's points
 
-    def add(self, xyz_world: np.ndarray, bgr: np.ndarray, footprint_m: float) -> None:
-        """Add one model's points [N,3] (in Σ_W) with their BGR colours and ground footprint (m)."""
+    @property
+    def sizes(self) -> list[int]:
+        return [len(x) for x in self._xyz]
+
+    def add(self, xyz_world: np.ndarray, bgr: np.ndarray, footprint_m: float, pixels: np.ndarray | None = None) -> None:
+        """Add one model's points [N,3] (in Σ_W) with their BGR colours, ground footprint (m), left pixels [N,2]."""
         self._xyz.append(np.asarray(xyz_world, dtype=float))
+        self.pixels.append(np.zeros((len(xyz_world), 2)) if pixels is None else np.asarray(pixels, dtype=float))
         self._bgr.append(np.asarray(bgr, dtype=np.uint8))
         self._footprint.append(float(footprint_m))
         self._obs.append(0)

@@ -1,15 +1,14 @@
 """The RT-3DP run folder: the same trajectory.csv / trajectory.tum / run.json as every vbm tracker,
-plus rig_trajectory.csv (the paper's Σ_H poses), map2d.png (eq. 6–7) and map.ply. All atomic.
+plus keyframes.csv, map_filtered.ply, colmap/, rig_trajectory.csv (the paper's Σ_H poses), map2d.png (eq. 6–7) and map.ply. All atomic.
 
-The shared run-folder writer ``vbm.io.run_outputs`` is used when it is there; until then the
-same files are written with ``vbm.io.trajectory``'s writers directly.
+The shared files (trajectory.*, keyframes.csv, map.ply, map_filtered.ply, colmap/, run.json)
+go through ``vbm.io.run_outputs.write_run_folder``, as for the feature tracker.
 """
 from __future__ import annotations
 
 import json
-import platform
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
@@ -17,18 +16,9 @@ import pandas as pd
 from vbm import __version__
 from vbm.camera.rig import StereoRig
 from vbm.io.atomic import atomic_write_text, write_image
-from vbm.io.ply import write_point_cloud
-from vbm.io.trajectory import Trajectory, trajectory_table, write_trajectory_csv, write_tum
 
 if TYPE_CHECKING:  # pragma: no cover
     from vbm.stereo.tracker import RT3DPTracker, StereoResult
-
-
-def _versions() -> dict[str, str]:
-    import cv2
-    import numba
-    return {"vbm": __version__, "python": platform.python_version(), "numpy": np.__version__,
-            "opencv": cv2.__version__, "numba": numba.__version__, "pandas": pd.__version__}
 
 
 def _rig_hash(rig: StereoRig) -> str:
@@ -37,22 +27,13 @@ def _rig_hash(rig: StereoRig) -> str:
 
 
 def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig: StereoRig) -> dict[str, str]:
-    """Write every file of the run folder; returns {name: path}."""
+    """Write every file of the run folder; returns {name: path}. run.json comes last (written = complete)."""
+    from vbm.io.run_outputs import RunData, write_run_folder
+
     out = Path(result.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, str] = {}
     keyframe = np.isin(result.frames, np.array(result.model_frames, dtype=int))
-    table = trajectory_table(result.frames, result.timestamps, result.T_wc, result.state, keyframe=keyframe,
-                             inliers=None)
-    table["fitness"] = result.fitness
-    ok = np.isfinite(result.T_wc[:, 0, 0])
-    traj = Trajectory.from_poses(result.timestamps[ok], result.T_wc[ok], frames=result.frames[ok])
-    run_outputs = _shared_writer()
-    if run_outputs is not None:
-        files.update(run_outputs(out, table, traj))
-    else:
-        files["trajectory.csv"] = str(write_trajectory_csv(out / "trajectory.csv", table))
-        files["trajectory.tum"] = str(write_tum(out / "trajectory.tum", traj))
     # the paper's own frame: Σ_H (rig centre) in Σ_W = Σ_H of the first frame, (x, y, z, ε3)
     rig_tab = pd.DataFrame({"frame": result.frames, "timestamp": result.timestamps,
                             "x": result.phi_world[:, 0], "y": result.phi_world[:, 1], "z": result.phi_world[:, 2],
@@ -60,31 +41,37 @@ def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig
                             "model_update": keyframe.astype(int)})
     files["rig_trajectory.csv"] = str(atomic_write_text(out / "rig_trajectory.csv",
                                                         rig_tab.to_csv(index=False, na_rep="", lineterminator="\n")))
+    mcfg = config["maps"]
+    map_origin = None
     if tracker.map.n_models:
-        img, origin = tracker.map.mosaic(float(config["maps"]["map2d_resolution_m"]),
-                                         int(config["maps"]["map2d_margin_px"]))
+        img, origin = tracker.map.mosaic(float(mcfg["map2d_resolution_m"]), int(mcfg["map2d_margin_px"]))
         files["map2d.png"] = str(write_image(out / "map2d.png", img))
-        xyz_w, rgb, obs, fitm = tracker.map.arrays()
-        # map.ply lives in the run's world, the first left-camera frame (DESIGN.md)
-        T_LH = tracker.geo.T_LH
-        xyz_l = xyz_w @ T_LH[:3, :3].T + T_LH[:3, 3]
-        files["map.ply"] = str(write_point_cloud(out / "map.ply", xyz_l, rgb,
-                                                 {"observations": obs.astype(np.int32),
-                                                  "fitness": fitm.astype(np.float32)},
-                                                 comment="vbm rt3dp: search-model points, first left-camera frame"))
         map_origin = origin.tolist()
-    else:
-        map_origin = None
+    xyz_w, rgb, obs, _ = tracker.map.arrays()
+    # map.ply lives in the run's world, the first left-camera frame (DESIGN.md)
+    T_LH = tracker.geo.T_LH
+    xyz_l = xyz_w @ T_LH[:3, :3].T + T_LH[:3, 3]
+    # keyframes = the frames where a model was made; their points are that model's grid
+    frame_pos = {int(f): i for i, f in enumerate(result.frames)}
+    kf_frames = np.array(result.model_frames, dtype=np.int64)
+    kf_pos = np.array([frame_pos[int(f)] for f in kf_frames], dtype=np.int64)
+    kf_obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    cam = rig.left
+    K = getattr(cam, "K", None)
+    first = 0
+    for i, (n, px) in enumerate(zip(tracker.map.sizes, tracker.map.pixels)):
+        uv = px
+        if K is not None and hasattr(cam, "undistort"):
+            xy = cam.undistort(px)
+            uv = xy @ K[:2, :2].T + K[:2, 2]
+        kf_obs[i] = (np.arange(first, first + n, dtype=np.int64), uv)
+        first += n
+    colmap_camera = ("PINHOLE", cam.width, cam.height, [cam.fx, cam.fy, cam.cx, cam.cy]) if K is not None else None
     n = len(result.frames)
-    run = {
+    info = {
         "tracker": "rt3dp",
-        "vbm_version": __version__,
-        "versions": _versions(),
-        "settings": config,
         "rig_sha256": _rig_hash(rig),
-        "frames": {"total": n, "tracked": int(sum(s == "tracked" for s in result.state)),
-                   "lost": int(sum(s == "lost" for s in result.state)),
-                   "keyframes": len(result.model_frames), "model_updates": len(result.model_frames)},
+        "model_updates": len(result.model_frames),
         "timings_s": {k: round(v, 6) for k, v in result.timings.items()},
         "ms_per_frame": round(result.ms_per_frame, 3),
         "steady_ms_per_frame": round(result.steady_ms_per_frame, 3),
@@ -93,38 +80,23 @@ def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig
         "model_depths_m": [round(d, 6) for d in result.depths],
         "frames_note": "trajectory.csv/.tum: left camera T_wc, world = first left-camera frame; "
                        "rig_trajectory.csv: rig centre Σ_H in Σ_W = Σ_H of the first frame (the paper's frames)",
-        "T_left_hand": T_LH_list(tracker),
-        "map2d": {"resolution_m": float(config["maps"]["map2d_resolution_m"]), "origin_xy_m": map_origin,
+        "map_note": "map.ply: the search-model points of every model update (n_observations = frames tracked "
+                    "against that model); RT-3DP matches photometrically, so reprojection_error is not "
+                    "defined and is written as 0",
+        "T_left_hand": np.round(T_LH, 12).tolist(),
+        "map2d": {"resolution_m": float(mcfg["map2d_resolution_m"]), "origin_xy_m": map_origin,
                   "frame": "Σ_W (rig centre of the first frame), x right, y down"},
         "stopped_early": result.stopped_early,
+        "vbm_version": __version__,
     }
-    files["run.json"] = str(atomic_write_text(out / "run.json", json.dumps(run, indent=2, default=_json_default) + "\n"))
+    d = RunData(frames=result.frames, timestamps=result.timestamps, T_wc=result.T_wc, states=list(result.state),
+                keyframe=keyframe, inliers=np.full(n, np.nan), kf_ids=np.arange(len(kf_frames), dtype=np.int64),
+                kf_frames=kf_frames, kf_timestamps=result.timestamps[kf_pos] if len(kf_pos) else np.zeros(0),
+                kf_T_wc=result.T_wc[kf_pos] if len(kf_pos) else np.zeros((0, 4, 4)),
+                points_xyz=xyz_l, points_rgb=rgb, points_n_obs=obs.astype(np.int64),
+                points_error=np.zeros(len(xyz_l)), kf_observations=kf_obs, colmap_camera=colmap_camera,
+                settings=config, info=info)
+    files.update({k: str(v) for k, v in write_run_folder(out, d).items()})
     return files
 
 
-def T_LH_list(tracker: "RT3DPTracker") -> list[list[float]]:
-    return np.round(tracker.geo.T_LH, 12).tolist()
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
-
-
-def _shared_writer():
-    """vbm.io.run_outputs' trajectory writer, when it has landed (same files as the feature tracker)."""
-    try:
-        from vbm.io import run_outputs  # noqa: F401
-    except ImportError:
-        return None
-    fn = getattr(run_outputs, "write_trajectory_files", None)
-    if fn is None:
-        return None
-
-    def call(out: Path, table: pd.DataFrame, traj: Trajectory) -> dict[str, str]:
-        res = fn(out, table, traj)
-        return {k: str(v) for k, v in res.items()} if isinstance(res, dict) else {}
-    return call

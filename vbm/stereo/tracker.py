@@ -277,7 +277,7 @@ class RT3DPTracker:
         f = self.geo.rig.left
         fpx = float(getattr(f, "fx", 800.0))
         step = max(float(self.s.model["e1_px"]), float(self.s.model["e2_px"]))
-        self.map.add(xyz_w, self.model.bgr, step * depth / fpx)
+        self.map.add(xyz_w, self.model.bgr, step * depth / fpx, self.model.pixels)
         self.model_frames.append(frame)
         self.depths.append(depth)
         self.t["model"] += time.perf_counter() - t0
