@@ -29,15 +29,18 @@ fit:
 
 flatport:
   lens_model: opencv         # central lens inside the housing: pinhole | opencv
+  # With --in-air: "joint" fits the lens to the air and the water views together (the air views
+  # pin the lens, the water views the housing); "fixed" takes the lens from the air views only.
+  air_mode: joint
   initial_distances: [0.005, 0.02, 0.05]   # m, lens centre -> inner glass; the best start is kept
   glass_thickness: 0.005     # m, default glass/acrylic thickness when --glass-thickness is not given
   water: sea                 # default water preset (vbm/camera/flatport.py WATER_INDEX)
   glass: acrylic             # default port material preset (GLASS_INDEX)
   n_air: 1.0                 # inside the housing
-  max_nfev: 200              # least-squares function evaluations (each is one Jacobian-free projection pass)
+  max_nfev: 100              # Levenberg–Marquardt iterations at most (each: one Jacobian, one or more steps)
   ftol: 1.0e-10              # relative cost change to stop
   xtol: 1.0e-10
-  loss: linear               # scipy least_squares loss; soft_l1 is more robust to a few bad corners
+  loss: linear               # squared pixel error (the Gaussian corner-noise maximum likelihood)
   max_distance: 0.5          # m, distances beyond this are clipped (a flat port farther than this is a tank wall)
 
 model_choice:

@@ -121,7 +121,7 @@ class Fitter:
 
     def __init__(self, board: Board, image_size: tuple[int, int], cfg: dict[str, Any],
                  fix_aspect_ratio: bool = False, housing: Any = None, lens_air: dict[str, Any] | None = None,
-                 n_views: int | None = None):
+                 n_views: int | None = None, air_views: list[View] | None = None, air_fit: Fit | None = None):
         from vbm.calibrate.fit_flatport import HousingSpec
         self.board, self.size, self.cfg = board, image_size, cfg
         self.fix_aspect_ratio = fix_aspect_ratio
@@ -129,6 +129,11 @@ class Fitter:
         self.housing = housing or HousingSpec(float(fp.get("glass_thickness", 0.005)), float(fp.get("n_air", 1.0)),
                                               1.49, 1.34)
         self.lens_air = lens_air
+        self.air_views, self.air_fit = air_views, air_fit
+        # "joint": lens from the air and water views together; "fixed": lens from the air views only
+        self.air_mode = str(fp.get("air_mode", "joint"))
+        if self.air_mode not in ("joint", "fixed"):
+            raise ConfigError(f"expected joint or fixed, got '{self.air_mode}'", field="flatport.air_mode")
         self.n_views = n_views
         self.full: dict[str, Fit] = {}   # the all-views flat-port fit, whose housing starts the folds' fits
 
@@ -144,10 +149,12 @@ class Fitter:
         d0 = tuple(float(d) for d in fp.get("initial_distances", (0.005, 0.02, 0.05)))
         if reuse and "flatport" in self.full:
             d0 = (float(self.full["flatport"].camera["housing"]["distance"]),)
-        f = fit_flatport(views, self.board, self.size, self.housing, lens=self.lens_air,
+        joint = self.air_mode == "joint" and self.air_views is not None and self.air_fit is not None
+        f = fit_flatport(views, self.board, self.size, self.housing, lens=None if joint else self.lens_air,
+                         air_views=self.air_views if joint else None, air_fit=self.air_fit if joint else None,
                          lens_model=str(fp.get("lens_model", "opencv")), fix_aspect_ratio=self.fix_aspect_ratio,
                          initial_distances=d0, max_distance=float(fp.get("max_distance", 0.5)),
-                         max_nfev=int(fp.get("max_nfev", 200)), ftol=float(fp.get("ftol", 1e-10)),
+                         max_nfev=int(fp.get("max_nfev", 100)), ftol=float(fp.get("ftol", 1e-10)),
                          xtol=float(fp.get("xtol", 1e-10)), loss=str(fp.get("loss", "linear")),
                          init=fit_central(views, self.board, "opencv", self.size,
                                           fix_aspect_ratio=self.fix_aspect_ratio))
@@ -225,9 +232,10 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
         lens_model = str(fp.get("lens_model", "opencv"))
         air_fit = fit_central(air_det.views, brd, lens_model, size, fix_aspect_ratio=fix_aspect_ratio)
         lens_air = air_fit.camera
-        notes.append(f"lens from {len(air_fit.view_names)} in-air views: {lens_model}, RMS {air_fit.rms:.3f} px")
+        notes.append(f"lens start from {len(air_fit.view_names)} in-air views: {lens_model}, RMS {air_fit.rms:.3f} px")
 
-    fitter = Fitter(brd, size, cfg, fix_aspect_ratio, housing, lens_air, n_views=len(det.views))
+    fitter = Fitter(brd, size, cfg, fix_aspect_ratio, housing, lens_air, n_views=len(det.views),
+                    air_views=air_det.views if in_air else None, air_fit=air_fit)
     fit_model, heldout = fitter.fit, fitter.heldout
 
     choice = None

@@ -1,9 +1,12 @@
 """Flat-port (refractive) calibration: a central lens behind a flat window, under water.
 
 Minimises the pixel reprojection error through the exact refractive projection
-(``FlatPortCamera.project``) with ``scipy.optimize.least_squares`` (trust-region reflective,
-finite differences on a block-sparse Jacobian: every residual depends on the shared camera
-and housing parameters and on its own view's 6 pose parameters only).
+(``FlatPortCamera.project``) by Levenberg–Marquardt on the block-sparse structure of bundle
+adjustment: every residual depends on the shared camera and housing parameters and on its own
+view's 6 pose parameters only, so the Jacobian costs (shared + 6) projection passes by finite
+differences and the normal equations are solved by the Schur complement on the shared block
+(Triggs et al., "Bundle adjustment — a modern synthesis", §6.1). A dense SVD of the whole
+Jacobian (what scipy's exact trust region does) is 100× slower here.
 
 Free parameters: the lens intrinsics (unless fixed from an in-air calibration), the housing's
 interface distance and the two tilt angles of its normal, and each view's board pose; glass
@@ -18,8 +21,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
 
 from vbm.calibrate.board import Board
 from vbm.calibrate.detection import View
@@ -60,18 +61,24 @@ class _Problem:
     """Packs/unpacks the parameter vector and evaluates the stacked residuals."""
 
     def __init__(self, views: list[View], board: Board, size: tuple[int, int], lens_model: str,
-                 lens_fixed: dict[str, Any] | None, housing: HousingSpec, fix_aspect_ratio: bool):
+                 lens_fixed: dict[str, Any] | None, housing: HousingSpec, fix_aspect_ratio: bool,
+                 air_views: list[View] | None = None):
         self.size = size
         self.lens_model = lens_model
         self.lens_fixed = lens_fixed
         self.housing = housing
         self.fix_aspect = fix_aspect_ratio
-        objs, imgs = view_points(views, board)
+        air_views = air_views or []
+        allv = list(views) + list(air_views)
+        objs, imgs = view_points(allv, board)
         self.objs = [o.astype(np.float64) for o in objs]
         self.obs = np.concatenate([i.reshape(-1, 2).astype(np.float64) for i in imgs])
         self.counts = np.array([len(o) for o in self.objs])
-        self.view_of_pt = np.repeat(np.arange(len(views)), self.counts)
+        self.view_of_pt = np.repeat(np.arange(len(allv)), self.counts)
         self.obj_all = np.concatenate(self.objs)
+        # Views seen through the housing (water) and, when given, through the bare lens (air).
+        self.n_water_views = len(views)
+        self.in_air = self.view_of_pt >= len(views)
         if lens_fixed is None:
             self.lens_names = ["fx"] + ([] if fix_aspect_ratio else ["fy"]) + ["cx", "cy"] + COEFFS[lens_model]
         else:
@@ -79,7 +86,7 @@ class _Problem:
         self.housing_names = ["distance", "alpha", "beta"] + list(housing.free)
         self.global_names = self.lens_names + self.housing_names
         self.n_global = len(self.global_names)
-        self.n_views = len(views)
+        self.n_views = len(allv)
 
     def lens_dict(self, x: np.ndarray) -> dict[str, Any]:
         if self.lens_fixed is not None:
@@ -111,50 +118,138 @@ class _Problem:
         return np.einsum("nij,nj->ni", R, self.obj_all) + tv[self.view_of_pt]
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
-        px, valid = self.camera(x).project(self.points_cam(x))
+        cam = self.camera(x)
+        P = self.points_cam(x)
+        if self.in_air.any():
+            px = np.empty((len(P), 2))
+            valid = np.empty(len(P), bool)
+            w = ~self.in_air
+            px[w], valid[w] = cam.project(P[w])
+            px[~w], valid[~w] = cam.lens.project(P[~w])
+        else:
+            px, valid = cam.project(P)
         r = self.obs - px
         r[~valid] = _INVALID_PX
         return r.ravel()
 
-    def jacobian(self, x: np.ndarray) -> np.ndarray:
-        """Dense Jacobian by forward differences that uses the block structure: one evaluation per
-        shared parameter, and six for all the poses (pose k of every view perturbed at once, since
-        a view's residuals do not depend on the other views' poses)."""
-        r0 = self.residuals(x)
-        J = np.zeros((len(r0), len(x)))
+    def jacobian(self, x: np.ndarray, r0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(J_shared [m, g], J_pose [m, 6]) by forward differences: one evaluation per shared
+        parameter and six for all the poses (pose k of every view perturbed at once, since a
+        view's residuals do not depend on the other views' poses). Row r of J_pose holds the
+        derivatives with respect to the pose of the view that residual r belongs to."""
+        r0 = self.residuals(x) if r0 is None else r0
+        m = len(r0)
+        Jg = np.empty((m, self.n_global))
         eps = np.sqrt(np.finfo(float).eps)
         for j in range(self.n_global):
             h = eps * max(abs(x[j]), 1e-2 if self.global_names[j] in ("distance", "alpha", "beta") else 1.0)
             xp = x.copy()
             xp[j] += h
-            J[:, j] = (self.residuals(xp) - r0) / h
-        rows = np.arange(len(r0))
+            Jg[:, j] = (self.residuals(xp) - r0) / h
+        Jp = np.empty((m, 6))
         vrow = np.repeat(self.view_of_pt, 2)
         for k in range(6):
             cols = self.n_global + 6 * np.arange(self.n_views) + k
             h = eps * np.maximum(np.abs(x[cols]), 1e-1)
             xp = x.copy()
             xp[cols] += h
-            J[rows, self.n_global + 6 * vrow + k] = (self.residuals(xp) - r0) / h[vrow]
+            Jp[:, k] = (self.residuals(xp) - r0) / h[vrow]
+        return Jg, Jp
+
+    def row_slices(self) -> list[slice]:
+        """Residual rows of each view (contiguous: points are stored view by view, 2 rows each)."""
+        ends = 2 * np.cumsum(self.counts)
+        starts = np.concatenate([[0], ends[:-1]])
+        return [slice(int(a), int(b)) for a, b in zip(starts, ends)]
+
+    def dense_jacobian(self, Jg: np.ndarray, Jp: np.ndarray) -> np.ndarray:
+        """The full [m, g + 6·views] Jacobian (for the covariance)."""
+        J = np.zeros((Jg.shape[0], self.n_global + 6 * self.n_views))
+        J[:, :self.n_global] = Jg
+        for i, sl in enumerate(self.row_slices()):
+            J[sl, self.n_global + 6 * i: self.n_global + 6 * i + 6] = Jp[sl]
         return J
 
-    def sparsity(self) -> lil_matrix:
-        m = 2 * len(self.obs)
-        S = lil_matrix((m, self.n_global + 6 * self.n_views), dtype=np.int8)
-        S[:, :self.n_global] = 1
-        rows = np.arange(m)
-        vrow = np.repeat(self.view_of_pt, 2)
-        for k in range(6):
-            S[rows, self.n_global + 6 * vrow + k] = 1
-        return S
+
+@dataclass
+class _LMResult:
+    x: np.ndarray
+    fun: np.ndarray
+    cost: float
+    Jg: np.ndarray
+    Jp: np.ndarray
+    nfev: int
+    success: bool
+    message: str
+
+
+def _solve_schur(Jg: np.ndarray, Jp: np.ndarray, r: np.ndarray, slices: list[slice], lam: float) -> np.ndarray:
+    """The damped Gauss–Newton step δ = −(JᵀJ + λD)⁻¹ Jᵀr, D = diag(JᵀJ) (Marquardt), by
+    eliminating the 6×6 pose blocks (Schur complement on the shared parameters)."""
+    g = Jg.shape[1]
+    A = Jg.T @ Jg
+    S = A + lam * np.diag(np.diag(A)) + 1e-12 * np.eye(g)
+    rhs = -Jg.T @ r
+    parts = []
+    for sl in slices:
+        Jpi = Jp[sl]
+        C = Jpi.T @ Jpi
+        Cinv = np.linalg.inv(C + lam * np.diag(np.diag(C)) + 1e-12 * np.eye(6))
+        B = Jg[sl].T @ Jpi
+        bp = -Jpi.T @ r[sl]
+        S -= B @ Cinv @ B.T
+        rhs -= B @ (Cinv @ bp)
+        parts.append((Cinv, B, bp))
+    dg = np.linalg.solve(S, rhs) if g else np.zeros(0)
+    return np.concatenate([dg] + [Ci @ (bp - B.T @ dg) for Ci, B, bp in parts])
+
+
+def _levenberg_marquardt(prob: "_Problem", x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, max_iter: int,
+                         ftol: float, xtol: float) -> _LMResult:
+    """Projected Levenberg–Marquardt (steps clipped to the bounds) with Schur-complement steps."""
+    slices = prob.row_slices()
+    x = np.clip(x0, lo, hi)
+    r = prob.residuals(x)
+    cost = 0.5 * float(r @ r)
+    Jg, Jp = prob.jacobian(x, r)
+    nfev = 1 + prob.n_global + 6
+    lam = 1e-3
+    success, message = False, "iteration limit reached"
+    for _ in range(max_iter):
+        dx = _solve_schur(Jg, Jp, r, slices, lam)
+        x_new = np.clip(x + dx, lo, hi)
+        r_new = prob.residuals(x_new)
+        nfev += 1
+        cost_new = 0.5 * float(r_new @ r_new)
+        if cost_new < cost:
+            step = np.linalg.norm(x_new - x)
+            rel = (cost - cost_new) / max(cost, 1e-300)
+            x, r, cost = x_new, r_new, cost_new
+            lam = max(lam / 3.0, 1e-9)
+            Jg, Jp = prob.jacobian(x, r)
+            nfev += prob.n_global + 6
+            if rel < ftol or step < xtol * (np.linalg.norm(x) + xtol):
+                success, message = True, "converged"
+                break
+        else:
+            lam *= 4.0
+            if lam > 1e12:
+                success, message = True, "no further decrease (damping limit)"
+                break
+    return _LMResult(x, r, cost, Jg, Jp, nfev, success, message)
 
 
 def fit_flatport(views: list[View], board: Board, image_size: tuple[int, int], housing: HousingSpec,
                  lens: dict[str, Any] | None = None, lens_model: str = "opencv",
                  fix_aspect_ratio: bool = False, initial_distances: tuple[float, ...] = (0.005, 0.02, 0.05),
                  max_distance: float = 0.5, max_nfev: int = 200, ftol: float = 1e-10, xtol: float = 1e-10,
-                 loss: str = "linear", init: Fit | None = None) -> Fit:
+                 loss: str = "linear", init: Fit | None = None, air_views: list[View] | None = None,
+                 air_fit: Fit | None = None) -> Fit:
     """Fit lens (unless ``lens`` — a central camera dict from in-air images — is given) and housing.
+
+    With ``air_views`` (and their central ``air_fit``), the lens is fitted jointly from the in-air
+    views (bare lens) and the water views (lens + housing), starting from ``air_fit``'s lens: the
+    air views pin the lens, the water views the housing, and neither absorbs the other's error.
 
     ``init`` is a central calibration of the same views (computed if absent). Returns a Fit whose
     ``camera`` is the flatport camera.yaml dict and ``std`` holds 1-sigma deviations of the free
@@ -174,12 +269,24 @@ def fit_flatport(views: list[View], board: Board, image_size: tuple[int, int], h
     tv0 = np.array([init.tvecs[idx[v.name]] for v in views])
     if lens is not None:
         lens_model = lens["model"]
-    prob = _Problem(views, board, image_size, lens_model, lens, housing, fix_aspect_ratio)
-    # Paraxial start: the central fit's focal length is the lens's × n_water / n_air.
-    m = housing.n_water / housing.n_air
-    c = init.camera
-    lens0 = {"fx": c["fx"] / m, "fy": c["fy"] / m, "cx": c["cx"], "cy": c["cy"]}
-    lens0.update({k: 0.0 for k in COEFFS[lens_model]})
+    air_views = [v for v in (air_views or []) if len(v.ids) >= 6] if lens is None else []
+    if air_views:
+        if air_fit is None:
+            raise ValueError("air_views need their central air_fit for the start")
+        lens_model = air_fit.model
+        aidx = {n: i for i, n in enumerate(air_fit.view_names)}
+        air_views = [v for v in air_views if v.name in aidx]
+        rv0 = np.concatenate([rv0, np.array([air_fit.rvecs[aidx[v.name]] for v in air_views]).reshape(-1, 3)])
+        tv0 = np.concatenate([tv0, np.array([air_fit.tvecs[aidx[v.name]] for v in air_views]).reshape(-1, 3)])
+    prob = _Problem(views, board, image_size, lens_model, lens, housing, fix_aspect_ratio, air_views)
+    if air_views:
+        lens0 = {k: float(air_fit.camera[k]) for k in ["fx", "fy", "cx", "cy"] + COEFFS[lens_model]}
+    else:
+        # Paraxial start: the central fit's focal length is the lens's × n_water / n_air.
+        m = housing.n_water / housing.n_air
+        c = init.camera
+        lens0 = {"fx": c["fx"] / m, "fy": c["fy"] / m, "cx": c["cx"], "cy": c["cy"]}
+        lens0.update({k: 0.0 for k in COEFFS[lens_model]})
     g_lens = np.array([lens0[n] for n in prob.lens_names])
     lo_l = np.array([0.2 * lens0[n] if n in ("fx", "fy") else -np.inf for n in prob.lens_names])
     hi_l = np.array([5.0 * lens0[n] if n in ("fx", "fy") else np.inf for n in prob.lens_names])
@@ -188,27 +295,29 @@ def fit_flatport(views: list[View], board: Board, image_size: tuple[int, int], h
     free_x0 = {"thickness": housing.thickness, "n_water": housing.n_water, "n_glass": housing.n_glass}
     lim = np.radians(60.0)
     lo = np.concatenate([lo_l, [0.0, -lim, -lim], [free_lo[f] for f in housing.free],
-                         np.full(6 * len(views), -np.inf)])
+                         np.full(6 * prob.n_views, -np.inf)])
     hi = np.concatenate([hi_l, [max_distance, lim, lim], [free_hi[f] for f in housing.free],
-                         np.full(6 * len(views), np.inf)])
+                         np.full(6 * prob.n_views, np.inf)])
     best = None
+    # Several starts for the interface distance (the cost is not convex in it); each start gets a
+    # few iterations and only the best one is run to convergence.
     for d0 in initial_distances:
         x0 = np.concatenate([g_lens, [min(d0, max_distance * 0.99), 0.0, 0.0], [free_x0[f] for f in housing.free],
                              np.concatenate([rv0, tv0], axis=1).ravel()])
-        x0 = np.clip(x0, np.where(np.isfinite(lo), lo + 1e-9, lo), np.where(np.isfinite(hi), hi - 1e-9, hi))
-        sol = least_squares(prob.residuals, x0, jac=prob.jacobian, bounds=(lo, hi), method="trf",
-                            tr_solver="exact", x_scale="jac", loss=loss, ftol=ftol, xtol=xtol, gtol=1e-12,
-                            max_nfev=max_nfev)
+        sol = _levenberg_marquardt(prob, x0, lo, hi, 8 if len(initial_distances) > 1 else max_nfev, ftol, xtol)
         if best is None or sol.cost < best.cost:
             best = sol
+    if len(initial_distances) > 1:
+        best = _levenberg_marquardt(prob, best.x, lo, hi, max_nfev, ftol, xtol)
     x = best.x
     cam = prob.camera(x)
     r = best.fun.reshape(-1, 2)
     splits = np.cumsum(prob.counts)[:-1]
-    res = np.split(r, splits)
+    res_all = np.split(r, splits)
+    res = res_all[:prob.n_water_views]          # the water views are the calibration's result
     rms, per = rms_of(res)
-    J = best.jac.toarray() if hasattr(best.jac, "toarray") else np.asarray(best.jac)
-    # least_squares' Jacobian is of the residual as returned (obs − px); the sign does not matter here.
+    air_rms = rms_of(res_all[prob.n_water_views:])[0] if air_views else float("nan")
+    J = prob.dense_jacobian(best.Jg, best.Jp)
     cov = covariance_from_jacobian(J, best.fun, prob.n_global)
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
     std = {n: float(s) for n, s in zip(prob.global_names, sd)}
@@ -227,11 +336,15 @@ def fit_flatport(views: list[View], board: Board, image_size: tuple[int, int], h
     else:
         std["tilt"] = float(np.sqrt(max(cov[ia, ia] + cov[ib, ib], 0.0)))
     rv, tv = prob.poses(x)
+    rv, tv = rv[:prob.n_water_views], tv[:prob.n_water_views]
     notes = []
     if not best.success:
         notes.append(f"flat-port least squares stopped early: {best.message}")
+    if loss != "linear":
+        notes.append(f"loss '{loss}' is not supported by the flat-port solver; used linear")
     extra = {"tilt_rad": tilt, "alpha": float(a), "beta": float(b), "nfev": int(best.nfev),
-             "lens_from_air": lens is not None, "cost": float(best.cost)}
+             "lens_from_air": lens is not None, "joint_air_views": len(air_views), "air_rms": air_rms,
+             "cost": float(best.cost)}
     return Fit("flatport", cam.to_dict(), rms, per, list(rv), list(tv), res, std, [v.name for v in views],
                notes, extra)
 
