@@ -73,6 +73,9 @@ class Settings:
     every_frames: int
     max_shift_px: float
     max_rotation: float
+    min_fitness_ratio: float
+    hard_factor: float
+    polish_generations: int
     min_fitness: float
     velocity: bool
     velocity_smoothing: float
@@ -93,6 +96,7 @@ class Settings:
                     None if dc.get("fixed_m") is None else float(dc["fixed_m"]),
                     GAParams.from_config(cfg["ga"]), int(cfg["ga"]["seed"]),
                     int(mu["every_frames"]), float(mu["max_shift_px"]), np.radians(float(mu["max_rotation_deg"])),
+                    float(mu["min_fitness_ratio"]), float(mu["hard_limit_factor"]), int(mu["polish_generations"]),
                     float(tr["min_fitness"]), bool(tr["constant_velocity"]), float(tr["velocity_smoothing"]),
                     float(mp["map2d_resolution_m"]), int(mp["map2d_margin_px"]), float(cfg.get("fps", 30.0)),
                     int(cfg.get("threads", 1)))
@@ -229,6 +233,7 @@ class RT3DPTracker:
         self.t = {"prepare": 0.0, "ga": 0.0, "model": 0.0}
         self.frame_s: list[float] = []        # wall time of each frame, decode wait included
         self._images: fit.StereoImages | None = None
+        self._fit_ema: float | None = None     # recent best fitness against the current model
 
     # fitness of a batch of genes on the current frame, through the numba kernel
     def _evaluate(self, genes: np.ndarray) -> np.ndarray:
@@ -294,8 +299,13 @@ class RT3DPTracker:
             self.ga.evolve(self._evaluate, generations=0)
             return self.T_wm.copy(), self.ga.best_fitness, True
         t0 = time.perf_counter()
-        if self.s.velocity:  # constant-velocity prediction of the whole population (body frame)
+        if self.s.velocity:
+            # constant-velocity prediction of the population (body frame); the best few also stay
+            # where they were (replacing the worst), so a sudden stop or reversal is not lost
+            keep = self.ga.genes[np.argsort(-self.ga.fitness, kind="stable")[:self.s.ga.elites]].copy()
             self.ga.transform(lambda g: compose4(g, self.velocity))
+            if len(keep):
+                self.ga.genes[-len(keep):] = keep
         else:
             self.ga.transform(lambda g: g)
         phi = self.ga.evolve(self._evaluate)
@@ -304,13 +314,22 @@ class RT3DPTracker:
         if F < self.s.min_fitness:
             return None, F, False
         self.map.observe(F)
+        self._fit_ema = F if self._fit_ema is None else 0.8 * self._fit_ema + 0.2 * F
         v = compose4(invert4(self.prev_phi), phi)
         a = self.s.velocity_smoothing
         self.velocity = a * self.velocity + (1 - a) * v
         self.prev_phi = phi
         T_mn = pose4_matrix(phi)                  # eq. 4
         T_wn = self.T_wm @ T_mn                   # eq. 5 (the chain so far times the current motion)
-        if self._needs_update(frame, phi):
+        if self._needs_update(frame, phi, F):
+            if self.s.polish_generations:  # the motion is frozen into the chain now: make it the best we can
+                t0 = time.perf_counter()
+                phi = self.ga.evolve(self._evaluate, generations=self.s.polish_generations)
+                F = self.ga.best_fitness
+                self.t["ga"] += time.perf_counter() - t0
+                T_mn = pose4_matrix(phi)
+                T_wn = self.T_wm @ T_mn
+            self._fit_ema = None
             self.relative.append(T_mn)
             self.T_wm = T_wn
             depth_guess = self.model.depth - float(phi[2])  # the seabed is z_H = ẑ; moving by z brings it closer
@@ -363,7 +382,10 @@ class RT3DPTracker:
             out.append(None if x1 - x0 < 8 or y1 - y0 < 8 else (int(x0), int(y0), int(x1), int(y1)))
         return out[0], out[1]
 
-    def _needs_update(self, frame: int, phi: np.ndarray) -> bool:
+    def _needs_update(self, frame: int, phi: np.ndarray, F: float) -> bool:
+        """Regenerate the model now? Every N frames, or once it has slid or turned too far — but a
+        motion-triggered update waits while this frame's fitness is below the recent level (the GA
+        has not converged, e.g. right after a reversal), unless the model is about to leave the view."""
         s = self.s
         if s.every_frames and frame - self.model_frames[-1] >= s.every_frames:
             return True
@@ -373,7 +395,11 @@ class RT3DPTracker:
         radius = np.hypot(max(abs(float(s.model["x_min_px"])), abs(float(s.model["x_max_px"]))),
                           max(abs(float(s.model["y_min_px"])), abs(float(s.model["y_max_px"]))))
         shift += abs(phi[3]) * radius
-        return bool(shift > s.max_shift_px or abs(phi[3]) > s.max_rotation)
+        if not (shift > s.max_shift_px or abs(phi[3]) > s.max_rotation):
+            return False
+        converged = self._fit_ema is None or F >= s.min_fitness_ratio * self._fit_ema
+        hard = shift > s.hard_factor * s.max_shift_px or abs(phi[3]) > s.hard_factor * s.max_rotation
+        return bool(converged or hard)
 
 
 def track_stereo(left_source: Any, right_source: Any, rig: StereoRig, config: dict, out_dir: str | Path,
