@@ -14,7 +14,8 @@ import numpy as np
 from vbm.markers.layout import MarkerLayout, aruco_dictionary
 
 _REFINE = {"none": "CORNER_REFINE_NONE", "subpix": "CORNER_REFINE_SUBPIX",
-           "contour": "CORNER_REFINE_CONTOUR", "apriltag": "CORNER_REFINE_APRILTAG"}
+           "contour": "CORNER_REFINE_CONTOUR", "apriltag": "CORNER_REFINE_APRILTAG",
+           "edges": "CORNER_REFINE_SUBPIX"}  # edges: OpenCV's subpix, then vbm's edge-line fit
 
 
 @dataclass
@@ -35,11 +36,75 @@ class Observations:
         return len(self.groups) == 1 and self.groups[0][2] == 4
 
 
+def _fit_lines(P: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted total-least-squares lines through point sets P [...,K,2]: (centroid [...,2], unit direction [...,2])."""
+    ws = np.maximum(w.sum(-1, keepdims=True), 1e-12)
+    c = (P * w[..., None]).sum(-2) / ws
+    d = P - c[..., None, :]
+    sxx = (w * d[..., 0] ** 2).sum(-1)
+    syy = (w * d[..., 1] ** 2).sum(-1)
+    sxy = (w * d[..., 0] * d[..., 1]).sum(-1)
+    ang = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # principal axis of the 2×2 scatter
+    return c, np.stack([np.cos(ang), np.sin(ang)], -1)
+
+
+def refine_marker_corners(gray: np.ndarray, corners: np.ndarray, n_modules: float, samples: int = 10,
+                          profile: int = 15, passes: int = 2, max_shift_px: float = 2.0) -> np.ndarray:
+    """Unbiased sub-pixel marker corners [M,4,2]: intersections of lines fitted to the marker's edges.
+
+    cv2.cornerSubPix is biased on the convex corners of a marker (about 0.15 px towards the
+    marker's centre even on an ideal image: it is a saddle-point detector), which shrinks the
+    marker and puts a 1 m pose ~3 mm too far. Here each edge is located at ``samples`` points
+    per half edge by the centroid of the intensity gradient along its normal (unbiased for a
+    symmetric blur), a line is fitted to the half next to each corner (so lens distortion's
+    curvature matters little), and adjacent lines are intersected. Corners that move more
+    than ``max_shift_px`` keep their input position. Corner order TL, TR, BR, BL (clockwise).
+    """
+    import cv2
+
+    img = np.ascontiguousarray(gray, dtype=np.float32)
+    C = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
+    A, B = C, np.roll(C, -1, axis=1)
+    L = np.linalg.norm(B - A, axis=-1)
+    tdir = (B - A) / np.maximum(L, 1e-9)[..., None]
+    nrm = np.stack([tdir[..., 1], -tdir[..., 0]], -1)   # outward for clockwise (image) corner order
+    half = np.clip(0.45 * L / n_modules, 1.0, 4.0)       # stay inside the black border
+    t = np.concatenate([np.linspace(0.06, 0.46, samples), np.linspace(0.54, 0.94, samples)])  # two halves
+    s = np.linspace(-1.0, 1.0, profile)
+    base = A[:, :, None, :] + (t[None, None, :, None] * L[..., None, None]) * tdir[:, :, None, :]  # [M,4,2K,2]
+    off = np.zeros(base.shape[:-1])
+    for _ in range(passes):
+        S = off[..., None] + s * half[..., None, None]                 # [M,4,2K,P]
+        pts = base[..., None, :] + S[..., None] * nrm[:, :, None, None, :]
+        flat = pts.reshape(1, -1, 2).astype(np.float32)
+        vals = cv2.remap(img, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR).reshape(S.shape)
+        g = np.clip(np.diff(vals, axis=-1), 0, None)                   # dark inside -> bright outside
+        sm = 0.5 * (S[..., 1:] + S[..., :-1])
+        wsum = g.sum(-1)
+        off = np.where(wsum > 0, (g * sm).sum(-1) / np.maximum(wsum, 1e-12), off)
+    E = base + off[..., None] * nrm[:, :, None, :]
+    w = wsum
+    K = samples
+    # corner k: the half of edge k-1 that ends at k, and the half of edge k that starts at k
+    prevE, prevW = np.roll(E, 1, axis=1)[:, :, K:], np.roll(w, 1, axis=1)[:, :, K:]
+    nextE, nextW = E[:, :, :K], w[:, :, :K]
+    c1, d1 = _fit_lines(prevE, prevW)
+    c2, d2 = _fit_lines(nextE, nextW)
+    # intersect c1 + a d1 = c2 + b d2
+    den = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
+    r = c2 - c1
+    a = (r[..., 0] * d2[..., 1] - r[..., 1] * d2[..., 0]) / np.where(np.abs(den) > 1e-6, den, np.nan)
+    out = c1 + a[..., None] * d1
+    bad = ~np.all(np.isfinite(out), -1) | (np.linalg.norm(out - C, axis=-1) > max_shift_px)
+    out[bad] = C[bad]
+    return out
+
+
 def _detector_parameters(cfg: dict[str, Any]):
     import cv2
 
     p = cv2.aruco.DetectorParameters()
-    method = str(cfg.get("corner_refinement", "subpix")).lower()
+    method = str(cfg.get("corner_refinement", "edges")).lower()
     if method not in _REFINE:
         from vbm.errors import ConfigError
         raise ConfigError(f"expected one of {sorted(_REFINE)}, got {method!r}", field="detection.corner_refinement")
@@ -59,8 +124,11 @@ class MarkerDetector:
 
         cfg = cfg or {}
         self.layout = layout
+        self._edges = str(cfg.get("corner_refinement", "edges")).lower() == "edges"
+        self._border_bits = int(cfg.get("marker_border_bits", 1))
         params = _detector_parameters(cfg)
-        self._aruco = [(d, cv2.aruco.ArucoDetector(aruco_dictionary(d), params)) for d in layout.dictionaries]
+        self._aruco = [(d, cv2.aruco.ArucoDetector(aruco_dictionary(d), params),
+                        aruco_dictionary(d).markerSize + 2 * self._border_bits) for d in layout.dictionaries]
         self._boards = []
         for b in layout.boards:
             cp = cv2.aruco.CharucoParameters()
@@ -78,10 +146,13 @@ class MarkerDetector:
         groups: list[tuple[str, int, int]] = []
         n_markers = 0
         start = 0
-        for dname, det in self._aruco:
+        for dname, det, n_modules in self._aruco:
             corners, ids, _ = det.detectMarkers(gray)
-            if ids is None:
+            if ids is None or len(ids) == 0:
                 continue
+            corners = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
+            if self._edges:
+                corners = refine_marker_corners(gray, corners, n_modules)
             for c, i in zip(corners, np.asarray(ids).ravel()):
                 key = (dname, int(i))
                 if key not in self.layout.markers:
