@@ -81,6 +81,15 @@ def test_load_config_by_bare_name():
     assert load_config(names[0]) == load_yaml(configs_dir() / f"{names[0]}.yaml")
 
 
+def test_bare_name_is_not_shadowed_by_a_local_folder(tmp_path, monkeypatch):
+    names = sorted(q.stem for q in configs_dir().glob("*.yaml"))
+    if not names:
+        pytest.skip("no configs/*.yaml yet")
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / names[0]).mkdir()  # e.g. a run folder called "track" in the working directory
+    assert load_config(names[0]) == load_yaml(configs_dir() / f"{names[0]}.yaml")
+
+
 def test_load_config_unknown_name_lists_known():
     with pytest.raises(ConfigError, match="no config named 'surely_not_a_config'"):
         load_config("surely_not_a_config")

@@ -68,7 +68,7 @@ def merge(base: Mapping[str, Any], override: Mapping[str, Any] | None) -> dict[s
 
 def _resolve(name_or_path: str | Path) -> Path:
     p = Path(name_or_path)
-    if p.suffix.lower() in (".yaml", ".yml") or p.exists() or len(p.parts) > 1:
+    if p.suffix.lower() in (".yaml", ".yml") or p.is_file() or len(p.parts) > 1:
         return p
     # A bare name such as "track" means configs/track.yaml.
     candidate = configs_dir() / f"{p.name}.yaml"
