@@ -289,3 +289,32 @@ def test_real_files_read_like_evo():
     # KITTI rotations are printed to 7 digits: the quaternion is the nearest rotation's
     np.testing.assert_allclose(ours.poses(), np.array(ev.poses_se3), atol=2e-6)
     assert ours.timestamps[1] == pytest.approx(0.1037359)
+
+
+# ---------------------------------------------------------------- any float survives a round trip
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from hypothesis.extra.numpy import arrays  # noqa: E402
+
+_any_float = st.floats(allow_nan=False, allow_infinity=False, width=64)
+
+
+@settings(max_examples=40, deadline=None)
+@given(arrays(np.float64, (5, 4), elements=_any_float), arrays(np.float64, (5, 4), elements=st.floats(-1, 1)))
+def test_tum_and_csv_keep_every_bit_of_any_float(tmp_path_factory, vals, qraw):
+    q = qraw + np.array([0, 0, 0, 2.0])  # keep away from zero norm
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    ts = np.sort(vals[:, 0])
+    tr = Trajectory(ts, vals[:, 1:], q, frames=np.arange(5))
+    d = tmp_path_factory.mktemp("rt")
+    back = read_tum(write_tum(d / "t.tum", tr))
+    np.testing.assert_array_equal(back.timestamps, ts)
+    np.testing.assert_array_equal(back.positions, vals[:, 1:])
+    np.testing.assert_array_equal(back.quaternions, q)
+    table = pd.DataFrame({"frame": np.arange(5), "timestamp": ts, "x": vals[:, 1], "y": vals[:, 2], "z": vals[:, 3],
+                          "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3]})
+    csv = read_trajectory_csv(write_trajectory_csv(d / "t.csv", table))
+    np.testing.assert_array_equal(csv.positions, vals[:, 1:])
+    np.testing.assert_array_equal(csv.quaternions, q)
+    np.testing.assert_array_equal(csv.timestamps, ts)
