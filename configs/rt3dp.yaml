@@ -63,3 +63,4 @@ tracking:
 maps:
   map2d_resolution_m: 0.001  # R_map of eq. 6: metres per map2d.png pixel
   map2d_margin_px: 20        # black border around the mosaic
+  dense_mosaic: true         # also map2d_dense.png: the left image under each model warped onto the seabed

@@ -47,6 +47,9 @@ def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig
         img, origin = tracker.map.mosaic(float(mcfg["map2d_resolution_m"]), int(mcfg["map2d_margin_px"]))
         files["map2d.png"] = str(write_image(out / "map2d.png", img))
         map_origin = origin.tolist()
+    dense = tracker.dense.image(int(mcfg["map2d_margin_px"])) if tracker.dense is not None else None
+    if dense is not None:
+        files["map2d_dense.png"] = str(write_image(out / "map2d_dense.png", dense[0]))
     xyz_w, rgb, obs, _ = tracker.map.arrays()
     # map.ply lives in the run's world, the first left-camera frame (DESIGN.md)
     T_LH = tracker.geo.T_LH
@@ -86,6 +89,9 @@ def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig
         "T_left_hand": np.round(T_LH, 12).tolist(),
         "map2d": {"resolution_m": float(mcfg["map2d_resolution_m"]), "origin_xy_m": map_origin,
                   "frame": "Σ_W (rig centre of the first frame), x right, y down"},
+        "map2d_dense": None if dense is None else {
+            "resolution_m": tracker.dense.R, "origin_xy_m": dense[1].tolist(),
+            "truncated": tracker.dense.truncated, "frame": "Σ_W, x right, y down"},
         "stopped_early": result.stopped_early,
         "vbm_version": __version__,
     }

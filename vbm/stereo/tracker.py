@@ -24,7 +24,7 @@ from vbm.camera.rig import StereoRig
 from vbm.errors import ConfigError, DataError, InputError
 from vbm.stereo import fitness as fit
 from vbm.stereo.ga import GAParams, GeneticSearch, compose4, invert4, pose4_matrix
-from vbm.stereo.maps import ModelMap
+from vbm.stereo.maps import DenseMosaic, ModelMap
 from vbm.stereo.rig_frame import RigGeometry
 from vbm.stereo.search_model import SearchModel, build_search_model
 
@@ -81,6 +81,7 @@ class Settings:
     velocity_smoothing: float
     map_resolution: float
     map_margin_px: int
+    dense_map: bool
     fps: float
     threads: int
 
@@ -98,7 +99,7 @@ class Settings:
                     int(mu["every_frames"]), float(mu["max_shift_px"]), np.radians(float(mu["max_rotation_deg"])),
                     float(mu["min_fitness_ratio"]), float(mu["hard_limit_factor"]), int(mu["polish_generations"]),
                     float(tr["min_fitness"]), bool(tr["constant_velocity"]), float(tr["velocity_smoothing"]),
-                    float(mp["map2d_resolution_m"]), int(mp["map2d_margin_px"]), float(cfg.get("fps", 30.0)),
+                    float(mp["map2d_resolution_m"]), int(mp["map2d_margin_px"]), bool(mp["dense_mosaic"]), float(cfg.get("fps", 30.0)),
                     int(cfg.get("threads", 1)))
         except KeyError as err:
             raise ConfigError("missing", field=str(err.args[0])) from None
@@ -228,6 +229,7 @@ class RT3DPTracker:
         self.velocity = np.zeros(4)            # per-frame motion, 4-DOF, smoothed
         self.prev_phi = np.zeros(4)
         self.map = ModelMap()
+        self.dense = DenseMosaic(settings.map_resolution) if settings.dense_map else None
         self.model_frames: list[int] = []
         self.depths: list[float] = []
         self.t = {"prepare": 0.0, "ga": 0.0, "model": 0.0}
@@ -283,6 +285,8 @@ class RT3DPTracker:
         fpx = float(getattr(f, "fx", 800.0))
         step = max(float(self.s.model["e1_px"]), float(self.s.model["e2_px"]))
         self.map.add(xyz_w, self.model.bgr, step * depth / fpx, self.model.pixels)
+        if self.dense is not None:
+            self.dense.add(self._images.left_bgr, self.model.pixels, xyz_w[:, :2])
         self.model_frames.append(frame)
         self.depths.append(depth)
         self.t["model"] += time.perf_counter() - t0
