@@ -40,6 +40,8 @@ def command(scenario: str, out_dir: Path, seed: int, frames: int | None) -> None
 
     t0 = time.perf_counter()
     out = generate_dataset(scenario, out_dir, seed=seed, frames=frames, progress=progress)
+    from vbm.simulate.dataset import LAST_TIMING
+    fps_rendered = LAST_TIMING.get("frames", 0) / max(LAST_TIMING.get("render_seconds", 0.0), 1e-9)
     if show:
         click.echo("", err=True)
     import json
@@ -48,4 +50,4 @@ def command(scenario: str, out_dir: Path, seed: int, frames: int | None) -> None
     info(f"vbm simulate: wrote {out}/ — {videos} ({meta['frames']} frames, {meta['fps']:g} fps), "
          f"ground_truth.csv, {meta['camera']}, calib/ ({meta.get('calib', {}).get('water', {}).get('images', 0)} water + "
          f"{meta.get('calib', {}).get('air', {}).get('images', 0)} air images), markers_layout.yaml, scene.ply, "
-         f"dataset.json in {time.perf_counter() - t0:.1f} s")
+         f"dataset.json in {time.perf_counter() - t0:.1f} s ({fps_rendered:.1f} video frames rendered/s)")

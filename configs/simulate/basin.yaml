@@ -58,7 +58,10 @@ basin:
   relief_wavelength_m: 0.03  # shortest relief wavelength, m
   plate_clearance_m: 0.012   # the relief fades to flat within this distance of markers and the board
   floor_texture: {kind: sand, texel_m: 0.00025, colour: [0.42, 0.36, 0.26], ripple_m: 0.04,
-                  pebbles_per_m2: 2500, pebble_radius_m: [0.0008, 0.005]}
+                  detail_contrast: 0.22, grain_contrast: 0.15, pebbles_per_m2: 6000,
+                  pebble_radius_m: [0.0006, 0.004],
+                  pebble_colours: [[0.30, 0.27, 0.23], [0.12, 0.11, 0.10], [0.50, 0.44, 0.36],
+                                   [0.24, 0.17, 0.12], [0.60, 0.57, 0.52]]}
   wall_texture: {kind: plastic, texel_m: 0.001, colour: [0.70, 0.72, 0.72], pattern: speckle,
                  pattern_colour: [0.55, 0.58, 0.60], pattern_m: 0.01}
   slope:                     # a ramp across the basin: flat floor until x0, rising to `height` at x1

@@ -75,8 +75,12 @@ def board_scene(board: CalibBoard, cfg: dict[str, Any], rng: np.random.Generator
 
 def sample_poses(camera: CameraModel, board: CalibBoard, n: int, rng: np.random.Generator,
                  distance: tuple[float, float], max_tilt_deg: float, max_roll_deg: float,
-                 margin_px: float, field: str) -> np.ndarray:
-    """``n`` camera poses T_wc (world = board frame) with the whole pattern inside the image."""
+                 margin_px: float, field: str, second: CameraModel | None = None,
+                 T_first_second: np.ndarray | None = None) -> np.ndarray:
+    """``n`` camera poses T_wc (world = board frame) with the whole pattern inside the image.
+
+    With ``second`` (a stereo partner at ``T_first_second``), the board must be inside both images.
+    """
     w, h = camera.width, camera.height
     out = []
     tries = 0
@@ -102,6 +106,11 @@ def sample_poses(camera: CameraModel, board: CalibBoard, n: int, rng: np.random.
         uv, ok = camera.project(P)
         if not np.all(ok) or not np.all(camera.in_image(uv, margin_px)):
             continue
+        if second is not None:
+            T_sf = np.linalg.inv(T_first_second)
+            uv2, ok2 = second.project(P @ T_sf[:3, :3].T + T_sf[:3, 3])
+            if not np.all(ok2) or not np.all(second.in_image(uv2, margin_px)):
+                continue
         T_cb = np.eye(4)
         T_cb[:3, :3], T_cb[:3, 3] = R_cb, t_cb
         out.append(np.linalg.inv(T_cb))

@@ -29,6 +29,9 @@ from vbm.simulate.water import Medium, Sensor, load_water_presets, resolve_water
 
 Progress = Callable[[str, int, int], None]
 
+# Seconds spent rendering video frames / in total, and frames rendered, by the last generate_dataset call.
+LAST_TIMING: dict[str, float] = {}
+
 
 def scenarios_dir() -> Path:
     return configs_dir() / "simulate"
@@ -211,14 +214,12 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
         "boards": [{"type": b.kind, "squares": list(b.squares), "square": b.square,
                     "T_world_board": np.round(b.T_world_board, 12).tolist(),
                     "corners": np.round(b.corners, 12).tolist()} for b in built.boards],
-        "calib": calib_info, "render_seconds": round(t_render, 3),
-        "total_seconds": round(time.perf_counter() - t_start, 3), **built.info,
-        "config": cfg,
+        "calib": calib_info, **built.info, "config": cfg,
     }
-    # Timings vary run to run; keep them out of the bit-identical outputs.
-    timing = {"render_seconds": info.pop("render_seconds"), "total_seconds": info.pop("total_seconds")}
+    # Timings vary from run to run, so they stay out of the (bit-identical) files.
+    LAST_TIMING.clear()
+    LAST_TIMING.update(render_seconds=t_render, total_seconds=time.perf_counter() - t_start, frames=n * len(cams))
     atomic_write_text(out / "dataset.json", json.dumps(info, indent=2, sort_keys=False) + "\n")
-    atomic_write_text(out / "timing.json", json.dumps(timing, indent=2) + "\n")
     return out
 
 
@@ -278,7 +279,9 @@ def write_calibration(cfg: dict[str, Any], built: Built, sensor: Sensor, out: Pa
             cams = [("left/", cams[0][1]), ("right/", right)]
         poses = C.sample_poses(cams[0][1], board, count, rng, tuple(sub.get("distance_m", [0.2, 1.5])),
                                float(sub.get("max_tilt_deg", 40)), float(sub.get("max_roll_deg", 30)),
-                               float(cc.get("margin_px", 6)), f"calib.{where}")
+                               float(cc.get("margin_px", 6)), f"calib.{where}",
+                               cams[1][1] if len(cams) > 1 else None,
+                               built.rig.T_left_right if len(cams) > 1 else None)
         for ci, (prefix, cam) in enumerate(cams):
             T_lc = np.eye(4) if ci == 0 else built.rig.T_left_right
 

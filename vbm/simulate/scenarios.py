@@ -360,7 +360,87 @@ def add_object(sc: S.Scene, ob: dict[str, Any], rng: np.random.Generator, prefix
     raise ConfigError(f"expected box, sphere, cylinder or cone, got {kind!r}", field=f"{prefix}.type")
 
 
-BUILDERS = {"basin": build_basin}
+# --- seafloor (stereo, seed 000) -------------------------------------------------------------
+
+def transform_scene(sc: S.Scene, T: np.ndarray) -> None:
+    """Move every part of the scene by the rigid transform T (4×4), in place."""
+    sc.parts = [S.transform_part(p, T) for p in sc.parts]
+
+
+def rig_from_config(rc: dict[str, Any], camera: CameraModel) -> tuple[np.ndarray, np.ndarray]:
+    """(T_body_left, T_body_right): cameras ±baseline/2 along the body x axis, each turned inwards by
+    ``toe_in_deg`` about its y axis (y down, so +angle turns the optical axis towards +x)."""
+    b = float(get(rc, "baseline", "rig"))
+    a = math.radians(float(get(rc, "toe_in_deg", "rig")))
+    TL, TR = np.eye(4), np.eye(4)
+    TL[:3, :3], TL[:3, 3] = rot_y(a), [-b / 2, 0, 0]
+    TR[:3, :3], TR[:3, 3] = rot_y(-a), [b / 2, 0, 0]
+    return TL, TR
+
+
+def build_seafloor(cfg: dict[str, Any], rng: np.random.Generator, presets: dict[str, Any],
+                   rng_motion: np.random.Generator) -> Built:
+    """Seed 000's experiment: a toed-in stereo rig on a manipulator 0.8 m above a seabed-like cloth.
+
+    The scene is built in a seabed frame (z up, cloth at z = 0) and then expressed in the paper's
+    world frame Σ_W: the rig (hand) frame at the start — x right, y down the image, z towards the cloth.
+    """
+    bg_name = str(cfg.get("background", "A"))
+    bgs = cfg.get("backgrounds", {})
+    if bg_name not in bgs:
+        raise ConfigError(f"expected one of {', '.join(map(str, bgs))}, got {bg_name!r}", field="background")
+    bg = bgs[bg_name]
+    cl = cfg["cloth"]
+    size = [float(v) for v in cl["size_m"]]
+    centre = [float(v) for v in cl.get("centre_m", [0.0, 0.0])]
+    res = float(cl.get("resolution_m", 0.005))
+    sc = S.Scene()
+    nx, ny = int(round(size[0] / res)) + 1, int(round(size[1] / res)) + 1
+    wr = TX.spectral_noise((ny, nx), rng, beta=2.5, min_wavelength=float(cl.get("wrinkle_wavelength_m", 0.05)) / res)
+    Z = wr * float(cl.get("wrinkle_m", 0.002))
+    x0, y0 = centre[0] - size[0] / 2, centre[1] - size[1] / 2
+    m = sc.add_texture(tex(bg["texture"], tuple(size), rng, f"backgrounds.{bg_name}.texture", wrap=False))
+    sc.add(S.heightfield(x0, y0, size[0] / (nx - 1), size[1] / (ny - 1), Z, m, tuple(size), name="cloth"))
+    # The tank floor around the cloth, so wide rays hit something.
+    fl = sc.add_texture(tex(cfg["tank_floor_texture"], (1.0, 1.0), rng, "tank_floor_texture"))
+    big = 8.0
+    sc.add(S.quad(np.array([-big / 2, big / 2, -0.01]), np.array([big, 0, 0]), np.array([0, -big, 0]), fl,
+                  (big, big), name="tank_floor"))
+
+    def ground(x: np.ndarray) -> np.ndarray:
+        return np.zeros_like(np.asarray(x, float))
+
+    for i, ob in enumerate(bg.get("objects", [])):          # the "marine biological models"
+        add_object(sc, ob, rng, f"backgrounds.{bg_name}.objects[{i}]", ground)
+
+    height = float(get(cfg["rig"], "height", "rig"))
+    T_S_H0 = np.eye(4)
+    T_S_H0[:3, :3] = rot_z(math.radians(float(cfg["rig"].get("yaw_deg", 0.0)))) @ np.diag([1.0, -1.0, -1.0])
+    T_S_H0[:3, 3] = [0.0, 0.0, height]
+    T_W_S = np.linalg.inv(T_S_H0)
+    transform_scene(sc, T_W_S)
+    up = T_W_S[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    surface = T_W_S[:3, :3] @ np.array([0.0, 0.0, float(cfg.get("water_depth", 1.2))]) + T_W_S[:3, 3]
+
+    left, lens = make_camera(cfg["camera"])
+    right, _ = make_camera(cfg.get("right_camera", cfg["camera"]), "right_camera")
+    TL, TR = rig_from_config(cfg["rig"], left)
+    T_R_L = np.linalg.inv(TR) @ TL
+    rig = StereoRig(left, right, T_R_L[:3, :3], T_R_L[:3, 3])
+    medium = make_medium(cfg, presets, up, surface)
+    mo = bg["motion"]
+    body = SegmentMotion(np.eye(4), mo["segments"], None, float(mo.get("start_dwell", 1.0)))
+    motion = SegmentMotion(np.eye(4), mo["segments"], TL, float(mo.get("start_dwell", 1.0)))
+    duration = body.duration + float(mo.get("end_dwell", 1.0))
+    return Built(sc, left, medium, motion, duration, rig=rig, body_motion=body,
+                 info={"world_frame": "rig (hand) frame at the start (paper's Σ_W): x right, y down, z to the cloth",
+                       "background": bg_name, "T_world_seabed": np.round(T_W_S, 12).tolist(),
+                       "T_rig_left": TL.tolist(), "T_rig_right": TR.tolist(),
+                       "rig_ground_truth": "ground_truth_rig.csv (T_world_rig: the rig centre frame Σ_H)",
+                       "lens": lens.to_dict()})
+
+
+BUILDERS = {"basin": build_basin, "seafloor": build_seafloor}
 
 
 def build(cfg: dict[str, Any], rng: np.random.Generator, presets: dict[str, Any],

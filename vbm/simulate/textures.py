@@ -162,7 +162,7 @@ def sand(shape: tuple[int, int], texel_m: float, p: dict[str, Any], rng: np.rand
     h, w = shape
     base = _colour(p.get("colour", [0.42, 0.36, 0.25]), "colour")
     patches = spectral_noise(shape, rng, beta=1.8, min_wavelength=8, max_wavelength=0.5 / texel_m)
-    mid = spectral_noise(shape, rng, beta=1.2, min_wavelength=2, max_wavelength=0.02 / texel_m)
+    mid = spectral_noise(shape, rng, beta=1.0, min_wavelength=3, max_wavelength=0.01 / texel_m)
     grain = rng.standard_normal(shape).astype(np.float32)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     lam = float(p.get("ripple_m", 0.08)) / texel_m
