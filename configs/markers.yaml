@@ -5,6 +5,9 @@ detection:
   # edges (default): OpenCV's subpix, then lines fitted to the marker's edges and intersected —
   # unbiased, where cv2.cornerSubPix alone pulls a marker's corners ~0.15 px inwards (≈3 mm at 1 m).
   corner_refinement: edges
+  # How 8-bit pixel codes map to light for the edge fit: srgb (cameras blur in linear light, then
+  # gamma-encode: an encoded edge sits ~0.2-0.5 px inside the black square) or none (linear data).
+  linearize: srgb
   # Width of the marker's black border in modules (cv2.aruco default 1); sets how far edge profiles reach.
   marker_border_bits: 1
   # Half window (px) of the sub-pixel corner search.

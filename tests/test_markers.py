@@ -94,8 +94,11 @@ def _render(camera, T_wc: np.ndarray, quads: list[tuple[np.ndarray, np.ndarray]]
         tex[k, :t.shape[0], :t.shape[1]] = t
     out = np.empty(len(px))
     _cast(ow, dw, C[:, 0], C[:, 1] - C[:, 0], C[:, 3] - C[:, 0], tex, shapes, out)
-    img = out.reshape(h, w, ss, ss).mean(axis=(2, 3))
-    return np.clip(np.round(img), 0, 255).astype(np.uint8)
+    # the textures are black and white, so 0..255 is linear light; average in linear light and
+    # encode as sRGB, as a camera does (vbm markers linearises sRGB before its edge fit)
+    lin = out.reshape(h, w, ss, ss).mean(axis=(2, 3)) / 255.0
+    enc = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+    return np.clip(np.round(255.0 * enc), 0, 255).astype(np.uint8)
 
 
 def _marker_quads(layout: dict) -> list[tuple[np.ndarray, np.ndarray]]:

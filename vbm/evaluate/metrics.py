@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from vbm.errors import DataError
@@ -125,17 +126,63 @@ def path_lengths(positions: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
+@numba.njit(cache=True)
+def _relative_kernel(gp, gR, ep, eR, ii, jj, trans, angle):  # pragma: no cover - compiled
+    """Per pair k: |t_E| and angle(R_E) of E = (Q_i⁻¹ Q_j)⁻¹ (P_i⁻¹ P_j), without temporaries.
+
+    One pass over the pairs: numpy's batched 3×3 products allocate and loop ~10× slower.
+    """
+    for k in range(ii.shape[0]):
+        i, j = ii[k], jj[k]
+        RQ = np.empty((3, 3))
+        RP = np.empty((3, 3))
+        dq = np.empty(3)
+        dp = np.empty(3)
+        for a in range(3):
+            dq[a] = gp[j, a] - gp[i, a]
+            dp[a] = ep[j, a] - ep[i, a]
+        tQ = np.zeros(3)
+        tP = np.zeros(3)
+        for a in range(3):
+            for b in range(3):
+                sq = 0.0
+                sp = 0.0
+                for c in range(3):
+                    sq += gR[i, c, a] * gR[j, c, b]
+                    sp += eR[i, c, a] * eR[j, c, b]
+                RQ[a, b] = sq
+                RP[a, b] = sp
+                tQ[a] += gR[i, b, a] * dq[b]
+                tP[a] += eR[i, b, a] * dp[b]
+        # E = (RQᵀ RP, RQᵀ (tP − tQ)); only its translation norm and rotation angle are needed
+        tn = 0.0
+        tr = 0.0
+        m = np.empty((3, 3))
+        for a in range(3):
+            v = 0.0
+            for b in range(3):
+                v += RQ[b, a] * (tP[b] - tQ[b])
+                x = 0.0
+                for c in range(3):
+                    x += RQ[c, a] * RP[c, b]
+                m[a, b] = x
+            tn += v * v
+            tr += m[a, a]
+        sx = m[2, 1] - m[1, 2]
+        sy = m[0, 2] - m[2, 0]
+        sz = m[1, 0] - m[0, 1]
+        trans[k] = np.sqrt(tn)
+        angle[k] = np.arctan2(0.5 * np.sqrt(sx * sx + sy * sy + sz * sz), 0.5 * (tr - 1.0))
+
+
 def _relative_errors(gt_p, gt_R, est_p, est_R, i, j) -> tuple[np.ndarray, np.ndarray]:
     """Translation norm and angle (deg) of E = (Q_i⁻¹ Q_j)⁻¹ (P_i⁻¹ P_j), as evo's ``rpe_base``."""
-    # Q_rel = (Rq_iᵀ Rq_j, Rq_iᵀ (tq_j - tq_i)); the same for P; E = (RQᵀ RP, RQᵀ (tP - tQ))
-    RQ = _mtm(gt_R[i], gt_R[j])
-    tQ = _mtv(gt_R[i], gt_p[j] - gt_p[i])
-    RP = _mtm(est_R[i], est_R[j])
-    tP = _mtv(est_R[i], est_p[j] - est_p[i])
-    tE = _mtv(RQ, tP - tQ)
-    trans = np.sqrt(np.einsum("ij,ij->i", tE, tE))
-    rot = np.degrees(_rel_angle(RQ, RP))
-    return trans, rot
+    trans = np.empty(len(i))
+    ang = np.empty(len(i))
+    _relative_kernel(np.ascontiguousarray(gt_p, dtype=float), np.ascontiguousarray(gt_R, dtype=float),
+                     np.ascontiguousarray(est_p, dtype=float), np.ascontiguousarray(est_R, dtype=float),
+                     np.ascontiguousarray(i, dtype=np.int64), np.ascontiguousarray(j, dtype=np.int64), trans, ang)
+    return trans, np.degrees(ang)
 
 
 def rpe_frames(gt_positions: np.ndarray, gt_rotations: np.ndarray, est_positions: np.ndarray,

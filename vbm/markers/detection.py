@@ -48,8 +48,15 @@ def _fit_lines(P: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return c, np.stack([np.cos(ang), np.sin(ang)], -1)
 
 
+def srgb_to_linear_lut() -> np.ndarray:
+    """[256] float32: 8-bit sRGB code -> linear intensity (IEC 61966-2-1)."""
+    x = np.arange(256) / 255.0
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
 def refine_marker_corners(gray: np.ndarray, corners: np.ndarray, n_modules: float, samples: int = 10,
-                          profile: int = 15, passes: int = 2, max_shift_px: float = 2.0) -> np.ndarray:
+                          profile: int = 15, passes: int = 2, max_shift_px: float = 2.0,
+                          lut: np.ndarray | None = None) -> np.ndarray:
     """Unbiased sub-pixel marker corners [M,4,2]: intersections of lines fitted to the marker's edges.
 
     cv2.cornerSubPix is biased on the convex corners of a marker (about 0.15 px towards the
@@ -59,10 +66,12 @@ def refine_marker_corners(gray: np.ndarray, corners: np.ndarray, n_modules: floa
     symmetric blur), a line is fitted to the half next to each corner (so lens distortion's
     curvature matters little), and adjacent lines are intersected. Corners that move more
     than ``max_shift_px`` keep their input position. Corner order TL, TR, BR, BL (clockwise).
+    ``lut`` maps 8-bit codes to linear light first: cameras blur in linear light and then
+    gamma-encode, which moves an encoded edge ~0.2–0.5 px into the dark side.
     """
     import cv2
 
-    img = np.ascontiguousarray(gray, dtype=np.float32)
+    img = np.ascontiguousarray(lut[gray] if lut is not None else gray, dtype=np.float32)
     C = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
     A, B = C, np.roll(C, -1, axis=1)
     L = np.linalg.norm(B - A, axis=-1)
@@ -126,6 +135,11 @@ class MarkerDetector:
         self.layout = layout
         self._edges = str(cfg.get("corner_refinement", "edges")).lower() == "edges"
         self._border_bits = int(cfg.get("marker_border_bits", 1))
+        lin = str(cfg.get("linearize", "srgb")).lower()
+        if lin not in ("srgb", "none"):
+            from vbm.errors import ConfigError
+            raise ConfigError(f"expected srgb or none, got {lin!r}", field="detection.linearize")
+        self._lut = srgb_to_linear_lut() if lin == "srgb" else None
         params = _detector_parameters(cfg)
         self._aruco = [(d, cv2.aruco.ArucoDetector(aruco_dictionary(d), params),
                         aruco_dictionary(d).markerSize + 2 * self._border_bits) for d in layout.dictionaries]
@@ -152,7 +166,7 @@ class MarkerDetector:
                 continue
             corners = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
             if self._edges:
-                corners = refine_marker_corners(gray, corners, n_modules)
+                corners = refine_marker_corners(gray, corners, n_modules, lut=self._lut if gray.dtype == np.uint8 else None)
             for c, i in zip(corners, np.asarray(ids).ravel()):
                 key = (dname, int(i))
                 if key not in self.layout.markers:
