@@ -35,16 +35,17 @@ def hand_frame(rig: StereoRig) -> np.ndarray:
     return T
 
 
-def kernel_camera(cam: CameraModel) -> tuple[int, np.ndarray]:
+def kernel_camera(cam: CameraModel, approx_distance_m: float = 1.0) -> tuple[int, np.ndarray]:
     """(model code, parameter vector) of a camera for ``_lens_kernels.project_dir``.
 
-    Flat-port (non-central) cameras are replaced by their best central approximation at 1 m,
-    which is what a per-point projection inside the GA loop can afford.
+    Flat-port (non-central) cameras are replaced by their best central approximation for points
+    at ``approx_distance_m`` (the tracker passes the measured seabed distance): ~1e-5 px there,
+    and what a per-point projection inside the GA loop can afford.
     """
     if hasattr(cam, "kernel_params"):
         return cam.kernel_params()
     if hasattr(cam, "central_approximation"):
-        approx, _ = cam.central_approximation(1.0)
+        approx, _ = cam.central_approximation(float(approx_distance_m))
         return approx.kernel_params()
     raise ConfigError(f"camera model '{getattr(cam, 'model_name', type(cam).__name__)}' "
                       "is not supported by rt3dp", field="model")
@@ -63,10 +64,14 @@ class RigGeometry:
     code_r: int
     p_r: np.ndarray
 
+    @property
+    def is_central(self) -> bool:
+        return bool(self.rig.left.is_central and self.rig.right.is_central)
+
     @classmethod
-    def from_rig(cls, rig: StereoRig) -> "RigGeometry":
-        cl, pl = kernel_camera(rig.left)
-        cr, pr = kernel_camera(rig.right)
+    def from_rig(cls, rig: StereoRig, approx_distance_m: float = 1.0) -> "RigGeometry":
+        cl, pl = kernel_camera(rig.left, approx_distance_m)
+        cr, pr = kernel_camera(rig.right, approx_distance_m)
         return cls(rig, hand_frame(rig), np.ascontiguousarray(rig.R, dtype=float),
                    np.ascontiguousarray(rig.t, dtype=float), int(cl), np.ascontiguousarray(pl, dtype=float),
                    int(cr), np.ascontiguousarray(pr, dtype=float))

@@ -278,6 +278,11 @@ class RT3DPTracker:
         t0 = time.perf_counter()
         m0 = build_search_model(self._images, self.geo, depth_guess or 1.0, frame, self.s.model)
         depth = self.measure_depth(m0, depth_guess)
+        if depth_guess is None and not self.geo.is_central:
+            # flat ports: redo the central approximation for points at the seabed's distance, measure again
+            self.geo = RigGeometry.from_rig(self.geo.rig, approx_distance_m=self._camera_distance(depth))
+            m0 = build_search_model(self._images, self.geo, depth, frame, self.s.model)
+            depth = self.measure_depth(m0, depth)
         self.model = m0.at_depth(depth)
         self._pts = self.model.points
         xyz_w = self._pts @ self.T_wm[:3, :3].T + self.T_wm[:3, 3]
@@ -290,6 +295,12 @@ class RT3DPTracker:
         self.model_frames.append(frame)
         self.depths.append(depth)
         self.t["model"] += time.perf_counter() - t0
+
+    def _camera_distance(self, depth: float) -> float:
+        """Distance along the left optical axis to the seabed plane z_H = ``depth``."""
+        z_axis_in_H = self.geo.T_HL[:3, 2]
+        c = self.geo.T_HL[:3, 3]
+        return float((depth - c[2]) / max(z_axis_in_H[2], 1e-6))
 
     def step(self, frame: int, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray | None, float, bool]:
         """Track one stereo pair: (ᵂT_n of Σ_H or None when lost, best fitness, model updated here)."""
