@@ -74,7 +74,7 @@ mapping:
   kf_redundancy: 0.9            # remove a keyframe when this fraction of its points is seen by >= 3 others
 
 place_recognition:
-  words: 2000                   # size of the online binary vocabulary (descriptors from the first keyframes)
+  words: 1000                   # size of the online binary vocabulary (descriptors from the first keyframes)
   min_word_distance: 40         # a new word must differ from existing ones by this many bits
 
 relocalization:
@@ -100,3 +100,16 @@ outputs:
   min_observations: 3           # map_filtered.ply keeps points seen by at least this many keyframes
   sor_neighbors: 20             # statistical outlier removal: neighbours considered
   sor_std_ratio: 2.0            # and the distance threshold in standard deviations
+
+loop_closing:
+  enabled: true                 # detect loops / older map segments at keyframes
+  candidates: 3                 # keyframes proposed by place recognition
+  min_score: 0.05               # and their bag-of-words score at least this (besides beating the covisible ones)
+  min_keyframe_gap: 20          # keyframes this close in id are never loops
+  min_keyframes_between_loops: 10  # after a correction, wait this many keyframes before the next
+  match_ratio: 0.8              # Lowe ratio for descriptor matching between the two keyframes
+  max_hamming: 64               # descriptor distance accepted
+  ransac_iterations: 200        # Sim(3) RANSAC iterations
+  sim3_px: 3.0                  # 3D inlier threshold, as a reprojection tolerance (px) at the point's depth
+  min_inliers: 40               # point pairs supporting the Sim(3)
+  ba_iterations: 15             # global BA iterations right after a correction

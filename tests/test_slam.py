@@ -147,3 +147,17 @@ def test_statistical_outlier_removal_matches_open3d():
     _, idx = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz)).remove_statistical_outlier(20, 2.0)
     assert np.array_equal(np.flatnonzero(keep), np.sort(np.asarray(idx)))
     assert keep[2000:].sum() < 5 and keep[:2000].mean() > 0.95
+
+
+def test_sim3_keyframe_correction_keeps_projections():
+    from vbm.geometry.lie import sim3_exp
+    from vbm.slam.loop_closing import apply_sim3_to_keyframe
+    from vbm.slam.map import KeyFrame
+    X = _scene(50)
+    T = se3_exp(np.array([0.1, -0.2, 0.3, 0.05, 0.02, -0.1]))
+    kf = KeyFrame(0, 0, 0.0, T.copy())
+    S = sim3_exp(np.array([0.3, 0.1, -0.2, 0.1, -0.05, 0.2, np.log(1.7)]))
+    s = apply_sim3_to_keyframe(kf, S)
+    Xs = X @ S[:3, :3].T + S[:3, 3]
+    assert abs(s - 1.7) < 1e-12
+    assert np.allclose(_proj(kf.T_cw, Xs), _proj(T, X))   # the image of the moved scene is unchanged

@@ -171,3 +171,18 @@ def test_cli_bad_inputs_give_one_line_errors(tmp_path, capsys):
     rc = main(["track", str(tmp_path / "missing.mp4"), "--camera", str(tmp_path / "bad.yaml"), "-o",
                str(tmp_path / "run")])
     assert rc == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_loop_closure_corrects_drift(tmp_path):
+    from vbm.slam.synthetic import loop_path
+    cam = default_camera()
+    T = loop_path(500)
+    runs = {}
+    for name, cfg in (("loop", {}), ("open", {"loop_closing": {"enabled": False}})):
+        track_video(PlanarClip(cam, T, metres_per_texel=0.0015), cam, cfg, tmp_path / name)
+        runs[name] = _ate(tmp_path / name, T)
+    info = json.loads((tmp_path / "loop" / "run.json").read_text())
+    assert any(e["event"] == "loop_closed" for e in info["events"])
+    assert runs["loop"][0] < 0.7 * runs["open"][0]
+    assert runs["loop"][0] < 0.003 * runs["loop"][1]

@@ -194,8 +194,10 @@ def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any) -> tuple[Any, dict[str
         kp = cache[r.ref_kf]
         if kp is None:
             continue
-        T_kf, seg = kp
-        T_wc[i] = pose_inverse(r.T_c_ref @ T_kf)
+        T_kf, seg, scale_now = kp
+        T_rel = r.T_c_ref.copy()
+        T_rel[:3, 3] *= scale_now / r.ref_scale    # Sim(3) corrections since the frame was tracked
+        T_wc[i] = pose_inverse(T_rel @ T_kf)
         seg_of[i] = seg
     # one world frame per file: the segment with the most posed frames (the first on ties)
     segs, cnt = np.unique(seg_of[seg_of >= 0], return_counts=True)

@@ -119,3 +119,10 @@ def rotation_then_translation(n_rot: int, n_trans: int, height: float = 1.5, spe
 def default_camera() -> PinholeCamera:
     """640×480 pinhole with a 70° horizontal field of view."""
     return PinholeCamera(640, 480, 457.0, 457.0, 319.5, 239.5)
+
+
+def loop_path(n: int, radius: float = 1.0, height: float = 1.2, turns: float = 1.15) -> np.ndarray:
+    """A circle flown ``turns`` times (> 1 revisits the start: a loop to close), heading along the path."""
+    a = np.linspace(0, 2 * np.pi * turns, n)
+    return np.array([look_down_pose(radius * np.cos(t), radius * np.sin(t), height + 0.05 * np.sin(3 * t),
+                                    yaw=t + np.pi / 2, roll=0.02 * np.sin(5 * t)) for t in a])

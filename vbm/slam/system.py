@@ -20,6 +20,7 @@ from vbm.geometry.lie import pose_inverse
 from vbm.slam.bow import Vocabulary
 from vbm.slam.frontend import Frontend
 from vbm.slam.initializer import initialize
+from vbm.slam.loop_closing import apply_sim3_to_keyframe, correct_loop, detect_candidates, fuse_points, verify
 from vbm.slam.local_mapping import (add_candidates, cull_keyframes, local_bundle_adjustment,
                                     search_local_map, triangulate_candidates)
 from vbm.slam.map import KeyFrame, Map
@@ -40,6 +41,7 @@ class FrameRecord:
     inliers: float = float("nan")
     keyframe: bool = False
     segment: int = -1
+    ref_scale: float = 1.0       # the reference keyframe's accumulated Sim(3) scale when recorded
 
 
 class Timer:
@@ -81,7 +83,9 @@ class SlamSystem:
         self.segment = 0
         self.segment_first_kf: dict[int, int] = {}
         self.merged: dict[int, int] = {}          # segment -> segment it was merged into
-        self.removed_kf: dict[int, tuple[int, np.ndarray]] = {}   # removed id -> (parent, T_removed_parent)
+        self.removed_kf: dict[int, tuple[int, np.ndarray, float]] = {}  # id -> (parent, T_removed_parent, parent scale)
+        self.kf_scale: dict[int, float] = {}      # accumulated scale of Sim(3) corrections per keyframe
+        self.last_loop_kf = -10**9
         self.tracks = Tracks()
         self.prev_gray: np.ndarray | None = None
         self.T_cw: np.ndarray | None = None
@@ -253,6 +257,7 @@ class SlamSystem:
         rec.inliers = float(est.n_inliers)
         rec.ref_kf = self.last_kf.id
         rec.T_c_ref = self.T_cw @ pose_inverse(self.last_kf.T_cw)
+        rec.ref_scale = self.kf_scale.get(self.last_kf.id, 1.0)
         if need_keyframe(est.n_inliers, self.n_ref, self.frames_since_kf, self.cfg["keyframes"]):
             kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
             self._keyframe_tasks(rec, gray, bgr, kf)
@@ -301,8 +306,9 @@ class SlamSystem:
             if self.last_kf is not None:
                 protected.add(self.last_kf.id)
             for k, parent, T_k_parent in cull_keyframes(m, kf, protected, mc):
-                self.removed_kf[k] = (parent, T_k_parent)
+                self.removed_kf[k] = (parent, T_k_parent, self.kf_scale.get(parent, 1.0))
                 self.voc.remove(k)
+        self._close_loops(kf)
         self.T_cw = kf.T_cw.copy()
         self.last_kf = kf
         self.frames_since_kf = 0
@@ -310,6 +316,70 @@ class SlamSystem:
         rec.keyframe = True
         rec.ref_kf = kf.id
         rec.T_c_ref = np.eye(4)
+        rec.ref_scale = self.kf_scale.get(kf.id, 1.0)
+
+    # -- loops and merges ----------------------------------------------------------------
+    def _close_loops(self, kf: KeyFrame) -> None:
+        """Detect a loop (or an older segment) at this keyframe; correct, fuse and run global BA."""
+        lc = self.cfg["loop_closing"]
+        m = self.map
+        if not lc["enabled"] or not self.voc.ready or kf.id not in self.voc.vectors or kf.id not in m.keyframes:
+            return
+        if kf.id - self.last_loop_kf < int(lc["min_keyframes_between_loops"]):
+            return
+        with self.timer("loop_closing"):
+            for c in detect_candidates(m, self.voc, kf, lc):
+                cand = m.keyframes[c]
+                loop = verify(m, kf, cand, self.fe.f, lc, seed=int(self.cfg["seed"]) + kf.id)
+                if loop is None:
+                    continue
+                merged = cand.segment != kf.segment
+                if merged:
+                    old, new = cand.segment, kf.segment
+                    S = loop.S
+                    side = sorted(k for k, x in m.keyframes.items() if x.segment == new)
+                    pts = np.flatnonzero(m.alive[: m.n_points] & (m.segment[: m.n_points] == new))
+                    m.xyz[pts] = m.xyz[pts] @ S[:3, :3].T + S[:3, 3]
+                    m.segment[pts] = old
+                    for k in side:
+                        sc = apply_sim3_to_keyframe(m.keyframes[k], S)
+                        self.kf_scale[k] = self.kf_scale.get(k, 1.0) * sc
+                        m.keyframes[k].segment = old
+                    fuse_points(m, loop.pairs)
+                    self.merged[new] = old
+                    self.segment = old
+                else:
+                    side = sorted(k for k, x in m.keyframes.items() if x.segment == kf.segment and k > c)
+                    correct_loop(m, loop, side, c, self.kf_scale)
+                # tracks follow fused points
+                remap = dict(loop.pairs.tolist())
+                tr = self.tracks
+                if len(tr):
+                    tr.pid = np.array([remap.get(p, p) for p in tr.pid.tolist()], np.int64)
+                    tr.keep((tr.pid < 0) | m.alive[np.maximum(tr.pid, 0)])
+                self._global_ba(kf.segment, int(lc["ba_iterations"]))
+                self.T_cw = kf.T_cw.copy()
+                self.velocity = None
+                self.last_loop_kf = kf.id
+                self.events.append({"event": "segment_merged" if merged else "loop_closed", "frame": kf.frame,
+                                    "keyframe": kf.id, "loop_keyframe": c, "inliers": loop.n_inliers,
+                                    "scale": float(np.cbrt(np.linalg.det(loop.S[:3, :3]))),
+                                    "translation": float(np.linalg.norm(loop.S[:3, 3]))})
+                break
+
+    def _global_ba(self, segment: int, iterations: int) -> None:
+        cam = self.fe.camera
+        gcfg = self.cfg["global_ba"]
+        kfs = [k for k, x in self.map.keyframes.items() if x.segment == segment]
+        first = self.segment_first_kf.get(segment, min(kfs))
+        if first not in self.map.keyframes:
+            first = min(kfs)
+        with self.timer("global_ba"):
+            r = bundle_adjust(self.map, kfs, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+                              huber_px=float(gcfg["huber_px"]), max_iterations=iterations,
+                              outlier_px=float(gcfg["outlier_px"]), fixed_kfs=[first], min_fixed=1)
+        if r is not None:
+            self.ba_stats["global"] += 1
 
     def _index_keyframe(self, kf: KeyFrame, desc: np.ndarray) -> None:
         if not self.voc.ready:
@@ -373,32 +443,26 @@ class SlamSystem:
         """Final global BA per segment, fixing each segment's first keyframe."""
         if not global_ba:
             return
-        cam = self.fe.camera
-        gcfg = self.cfg["global_ba"]
-        with self.timer("global_ba"):
-            by_seg: dict[int, list[int]] = defaultdict(list)
-            for k, kf in self.map.keyframes.items():
-                by_seg[kf.segment].append(k)
-            for seg, kfs in sorted(by_seg.items()):
-                first = self.segment_first_kf.get(seg, min(kfs))
-                r = bundle_adjust(self.map, kfs, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
-                                  huber_px=float(gcfg["huber_px"]), max_iterations=int(gcfg["iterations"]),
-                                  outlier_px=float(gcfg["outlier_px"]), fixed_kfs=[first], min_fixed=1)
-                if r is not None:
-                    self.ba_stats["global"] += 1
+        for seg in sorted({kf.segment for kf in self.map.keyframes.values()}):
+            self._global_ba(seg, int(self.cfg["global_ba"]["iterations"]))
 
-    def keyframe_pose(self, k: int) -> tuple[np.ndarray, int] | None:
-        """World→camera pose of keyframe ``k`` (following removed keyframes to their parents)."""
+    def keyframe_pose(self, k: int) -> tuple[np.ndarray, int, float] | None:
+        """(world→camera pose, segment, accumulated scale) of keyframe ``k``.
+
+        A removed keyframe follows its parent: T_k = T_k_parent · T_parent, the translation of
+        T_k_parent rescaled by the Sim(3) corrections the parent received since the removal.
+        """
         T = np.eye(4)
         seen = 0
+        scale_k = None
         while k not in self.map.keyframes:
             if k not in self.removed_kf or seen > 10_000:
                 return None
-            parent, T_k_p = self.removed_kf[k]
-            if T_k_p is None:
-                return None
+            parent, T_k_p, s_at = self.removed_kf[k]
+            T_k_p = T_k_p.copy()
+            T_k_p[:3, 3] *= self.kf_scale.get(parent, 1.0) / s_at
             T = T @ T_k_p
             k = parent
             seen += 1
         kf = self.map.keyframes[k]
-        return T @ kf.T_cw, kf.segment
+        return T @ kf.T_cw, kf.segment, self.kf_scale.get(k, 1.0)

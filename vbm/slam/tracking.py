@@ -15,7 +15,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from vbm.geometry.lie import so3_exp, so3_log
 
 
 @dataclass
@@ -57,13 +56,14 @@ class Tracks:
 
 def pose_to_rt(T_cw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """OpenCV (rvec, tvec) of a world→camera pose."""
-    return so3_log(T_cw[:3, :3]).reshape(3, 1).copy(), T_cw[:3, 3].reshape(3, 1).copy()
+    rv, _ = cv2.Rodrigues(np.ascontiguousarray(T_cw[:3, :3]))
+    return rv, T_cw[:3, 3].reshape(3, 1).copy()
 
 
 def rt_to_pose(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
     """World→camera pose from OpenCV (rvec, tvec)."""
     T = np.eye(4)
-    T[:3, :3] = so3_exp(np.ravel(rvec))
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))[0]
     T[:3, 3] = np.ravel(tvec)
     return T
 

@@ -1,0 +1,185 @@
+"""Loop closing and map merging: place recognition, Sim(3) from matched points, correction, fusion.
+
+ORB-SLAM §VII, simplified: (A) candidates are keyframes that are not covisible with the new
+one and score at least as high in the bag of words as its least similar covisible neighbour;
+(B) ORB descriptors of the two keyframes are matched where both carry map points, and a
+Sim(3) between the two sets of 3D points is found by RANSAC over Umeyama fits (Horn's
+closed form in ORB-SLAM), then checked by reprojection in both keyframes; (C) the correction
+is spread over the keyframes between the loop ends along the Sim(3) geodesic (exp(w·log S),
+a first-order stand-in for the essential-graph optimisation), matched points are fused, and
+the global bundle adjustment (pycolmap) that follows does the rest. The same Sim(3) merges a
+newer map segment into an older one when the places meet.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from vbm.errors import DataError
+from vbm.geometry.lie import sim3_exp, sim3_log
+from vbm.geometry.umeyama import umeyama_alignment
+from vbm.slam.bow import Vocabulary
+from vbm.slam.map import KeyFrame, Map
+from vbm.slam.relocalizer import match_descriptors
+from vbm.slam.tracking import project
+
+
+@dataclass
+class LoopCandidate:
+    """A verified loop: S maps coordinates on the current side to the loop side (X_l = S X_c)."""
+
+    kf_current: int
+    kf_loop: int
+    S: np.ndarray
+    pairs: np.ndarray        # [M,2] (current-side point id, loop-side point id) inliers
+    n_inliers: int
+
+
+def detect_candidates(m: Map, voc: Vocabulary, kf: KeyFrame, cfg: dict[str, Any]) -> list[int]:
+    """Keyframes that look like ``kf`` but are far from it in the covisibility graph."""
+    v = voc.vectors.get(kf.id)
+    if not v:
+        return []
+    neigh = set(m.covisible(kf.id)) | {kf.id}
+    # keyframes close in time are never loops
+    recent = {k for k in m.keyframes if abs(k - kf.id) <= int(cfg["min_keyframe_gap"])}
+    min_score = min((voc.score(v, voc.vectors[k]) for k in neigh if k in voc.vectors and k != kf.id),
+                    default=0.0)
+    res = voc.query(v, int(cfg["candidates"]), exclude=neigh | recent)
+    return [k for k, s in res if s >= max(min_score, float(cfg["min_score"]))]
+
+
+def _sim3_ransac(A: np.ndarray, B: np.ndarray, iters: int, thr: np.ndarray, rng: np.random.Generator
+                 ) -> tuple[np.ndarray | None, np.ndarray]:
+    """Sim(3) with B ≈ s R A + t by RANSAC over 3-point Umeyama fits; per-pair thresholds ``thr``."""
+    n = len(A)
+    best, best_in = None, np.zeros(n, bool)
+    for _ in range(iters):
+        idx = rng.choice(n, 3, replace=False)
+        try:
+            R, t, s = umeyama_alignment(A[idx], B[idx], with_scale=True)
+        except DataError:
+            continue
+        e = np.linalg.norm((s * (A @ R.T)) + t - B, axis=1)
+        inl = e < thr
+        if inl.sum() > best_in.sum():
+            best_in = inl
+            best = (R, t, s)
+    if best is None or best_in.sum() < 3:
+        return None, best_in
+    R, t, s = umeyama_alignment(A[best_in], B[best_in], with_scale=True)
+    S = np.eye(4)
+    S[:3, :3] = s * R
+    S[:3, 3] = t
+    return S, best_in
+
+
+def verify(m: Map, kf: KeyFrame, cand: KeyFrame, f: float, cfg: dict[str, Any], seed: int = 0) -> LoopCandidate | None:
+    """Geometric check of a loop candidate: matched points, Sim(3) RANSAC, reprojection."""
+    a = np.flatnonzero((kf.kp_pid >= 0) & m.alive[np.maximum(kf.kp_pid, 0)])
+    b = np.flatnonzero((cand.kp_pid >= 0) & m.alive[np.maximum(cand.kp_pid, 0)])
+    if len(a) < int(cfg["min_inliers"]) or len(b) < int(cfg["min_inliers"]):
+        return None
+    qi, ti = match_descriptors(kf.desc[a], cand.desc[b], float(cfg["match_ratio"]), int(cfg["max_hamming"]))
+    if len(qi) < int(cfg["min_inliers"]):
+        return None
+    pc = kf.kp_pid[a[qi]]
+    pl = cand.kp_pid[b[ti]]
+    keep = pc != pl
+    pc, pl = pc[keep], pl[keep]
+    if len(pc) < int(cfg["min_inliers"]):
+        return None
+    Xc, Xl = m.xyz[pc], m.xyz[pl]
+    # distance threshold proportional to depth: ~ the reprojection tolerance at that depth
+    _, zl = project(cand.T_cw, Xl)
+    thr = np.maximum(zl, 1e-6) * float(cfg["sim3_px"]) / f
+    S, inl = _sim3_ransac(Xc, Xl, int(cfg["ransac_iterations"]), thr, np.random.default_rng(seed))
+    if S is None or inl.sum() < int(cfg["min_inliers"]):
+        return None
+    # reprojection check in the loop keyframe of the corrected current-side points
+    Xs = Xc[inl] @ S[:3, :3].T + S[:3, 3]
+    x, z = project(cand.T_cw, Xs)
+    x0, _ = project(cand.T_cw, Xl[inl])
+    ok = (z > 0) & (np.linalg.norm(x - x0, axis=1) * f < 2 * float(cfg["sim3_px"]))
+    if ok.sum() < int(cfg["min_inliers"]):
+        return None
+    pairs = np.column_stack([pc[inl][ok], pl[inl][ok]])
+    return LoopCandidate(kf.id, cand.id, S, pairs, int(ok.sum()))
+
+
+def apply_sim3_to_keyframe(kf: KeyFrame, S: np.ndarray) -> float:
+    """Move a keyframe by the world similarity S (X' = s R X + t); returns s.
+
+    Camera coordinates scale by s with the world, so R_cw' = R_cw Rᵀ, t_cw' = s t_cw − R_cw' t.
+    """
+    sR = S[:3, :3]
+    s = float(np.cbrt(np.linalg.det(sR)))
+    R = sR / s
+    Rn = kf.T_cw[:3, :3] @ R.T
+    tn = s * kf.T_cw[:3, 3] - Rn @ S[:3, 3]
+    kf.T_cw = np.eye(4)
+    kf.T_cw[:3, :3] = Rn
+    kf.T_cw[:3, 3] = tn
+    return s
+
+
+def correct_loop(m: Map, loop: LoopCandidate, side: list[int], first: int, scales: dict[int, float]) -> int:
+    """Spread S over the keyframes ``side`` (ordered from the loop end to the current one).
+
+    Keyframe j gets exp(w_j log S) with w_j rising linearly from 0 after ``first`` to 1 at the
+    current keyframe; each point moves with the keyframe that created it. Matched point pairs
+    are then fused (the current side's observations move to the loop side's point).
+    Returns the number of fused points. ``scales`` accumulates each keyframe's applied scale.
+    """
+    xi = sim3_log(loop.S)
+    n = len(side)
+    S_of = {k: sim3_exp((i + 1) / n * xi) for i, k in enumerate(side)}
+    move_points(m, S_of)
+    for k in side:
+        s = apply_sim3_to_keyframe(m.keyframes[k], S_of[k])
+        scales[k] = scales.get(k, 1.0) * s
+    return fuse_points(m, loop.pairs)
+
+
+def move_points(m: Map, S_of: dict[int, np.ndarray]) -> int:
+    """Move points seen only by corrected keyframes with their earliest observer's similarity.
+
+    Points also seen by a keyframe outside ``S_of`` are anchored there and stay.
+    """
+    moved = set()
+    for k in S_of:
+        for p in m.keyframes[k].pids.tolist():
+            if p in moved or not m.alive[p]:
+                continue
+            obs = [q for q in m.point_kfs[p] if q in m.keyframes]
+            if not obs or any(q not in S_of for q in obs):
+                continue
+            S = S_of[min(obs)]
+            m.xyz[p] = S[:3, :3] @ m.xyz[p] + S[:3, 3]
+            moved.add(p)
+    return len(moved)
+
+
+def fuse_points(m: Map, pairs: np.ndarray) -> int:
+    """Replace each current-side point by its loop-side twin in every keyframe that sees it."""
+    n = 0
+    for pc, pl in pairs.tolist():
+        if pc == pl or not (m.alive[pc] and m.alive[pl]):
+            continue
+        for k in list(m.point_kfs[pc]):
+            kf = m.keyframes.get(k)
+            if kf is None:
+                continue
+            sel = kf.pids == pc
+            if not sel.any():
+                continue
+            xn = kf.xn[sel][:1]
+            m.remove_observation(kf, np.array([pc]))
+            if k not in m.point_kfs[pl]:
+                m.add_observations(kf, np.array([pl]), xn)
+            kf.kp_pid[kf.kp_pid == pc] = pl
+        m.kill_points(np.array([pc]))
+        n += 1
+    return n
