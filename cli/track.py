@@ -37,10 +37,8 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
     if method == "rt3dp":
         if right is None or rig_path is None:
             raise ConfigError("--method rt3dp needs --right RIGHT_VIDEO and --rig rig.yaml", field="method")
-        from vbm.config import load_yaml
         from cli import track_rt3dp
-        config = load_yaml(config_path) if config_path else None
-        track_rt3dp.run(left=video, right=right, rig=rig_path, out_dir=out_dir, config=config,
+        track_rt3dp.run(left=video, right=right, rig=rig_path, out_dir=out_dir, config=config_path,
                         start=start, end=end, stride=stride)
         return
     if camera_path is None:

@@ -126,3 +126,28 @@ def loop_path(n: int, radius: float = 1.0, height: float = 1.2, turns: float = 1
     a = np.linspace(0, 2 * np.pi * turns, n)
     return np.array([look_down_pose(radius * np.cos(t), radius * np.sin(t), height + 0.05 * np.sin(3 * t),
                                     yaw=t + np.pi / 2, roll=0.02 * np.sin(5 * t)) for t in a])
+
+
+def lawnmower_path(n: int, speed: float = 0.01, height: float = 1.5, line_m: float = 5.0,
+                   spacing_m: float = 0.7, lines: int = 6) -> np.ndarray:
+    """Back-and-forth survey lines (constant heading, as a crabbing ROV), repeated as needed.
+
+    The pattern covers ``lines`` lines of ``line_m`` m, ``spacing_m`` apart, then flies back
+    over them, so a long run keeps revisiting the same seabed (bounded map, loop closures).
+    """
+    seg = []  # corner points of one pass up and back
+    for i in range(lines):
+        y = -spacing_m * (lines - 1) / 2 + i * spacing_m
+        xs = (-line_m / 2, line_m / 2) if i % 2 == 0 else (line_m / 2, -line_m / 2)
+        seg += [(xs[0], y), (xs[1], y)]
+    seg += seg[::-1][1:]
+    pts = np.array(seg)
+    d = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s = np.r_[0, np.cumsum(d)]
+    t = (np.arange(n) * speed) % s[-1]
+    x = np.interp(t, s, pts[:, 0])
+    y = np.interp(t, s, pts[:, 1])
+    k = np.arange(n)
+    return np.array([look_down_pose(x[i], y[i], height + 0.05 * np.sin(k[i] / 60), yaw=0.0,
+                                    roll=0.02 * np.sin(k[i] / 23), pitch=0.02 * np.cos(k[i] / 29))
+                     for i in range(n)])

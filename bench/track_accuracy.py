@@ -1,0 +1,214 @@
+"""Accuracy and cost of ``vbm track`` next to COLMAP's incremental mapper on simulated dives.
+
+For each scenario (and water preset) a dataset is rendered with ``vbm.simulate`` (cached),
+tracked by vbm and — on the same frames — reconstructed by pycolmap's incremental mapper
+(SIFT, sequential matching, the true central intrinsics held fixed). Each method runs in its
+own subprocess so that its peak memory is its own. Printed side by side: ATE RMSE after Sim(3)
+alignment (m and % of path length), per-axis RMSE (mm), % frames posed, wall and CPU time,
+fps, peak memory.
+
+    .venv/bin/python bench/track_accuracy.py --scenarios basin survey --frames 600
+    .venv/bin/python bench/track_accuracy.py --scenarios survey --water clear coastal turbid --no-colmap
+
+Wall times on a shared 2-core machine are pessimistic; CPU-time fps is printed too.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+
+def dataset(scenario: str, water: str | None, frames: int, seed: int, root: Path) -> Path:
+    """Render (or reuse) a dataset folder."""
+    name = f"{scenario}{'_' + water if water else ''}_{frames}_s{seed}"
+    out = root / name
+    if (out / "dataset.json").is_file():
+        return out
+    from vbm.simulate import generate_dataset, load_scenario
+    cfg, _ = load_scenario(scenario)
+    if water:
+        cfg["water"] = water
+    generate_dataset(cfg, out, seed=seed, frames=frames)
+    return out
+
+
+def working_distance(ds: Path) -> float:
+    """Median camera height over the scene (m): where the flat-port approximation is fitted."""
+    from vbm.io.trajectory import read_trajectory
+    gt = read_trajectory(ds / "ground_truth.csv")
+    return float(max(0.05, np.median(gt.positions[:, 2])))
+
+
+def worker_vbm(ds: Path, out: Path, config: dict) -> dict:
+    from vbm.slam import track_video
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = track_video(ds / "video.mp4", ds / "camera_true.yaml", config, out)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"wall_s": wall, "cpu_s": cpu, "frames": res.n_frames, "fps": res.fps}
+
+
+def _central_camera(ds: Path, wd: float):
+    from vbm.io.camera_file import load_camera
+    from vbm.slam.frontend import central_model
+    return central_model(load_camera(ds / "camera_true.yaml"), wd)
+
+
+def worker_colmap(ds: Path, out: Path, wd: float) -> dict:
+    import cv2
+
+    from vbm._pycolmap import pycolmap
+    from vbm.io.video import FrameReader
+    img_dir = out / "images"
+    img_dir.mkdir(parents=True, exist_ok=True)
+    names = []
+    for fr in FrameReader(ds / "video.mp4"):
+        name = f"{fr.index:06d}.png"
+        if not (img_dir / name).exists():
+            cv2.imwrite(str(img_dir / name), fr.image)
+        names.append(name)
+    info = _central_camera(ds, wd)
+    cam = info.central
+    d = cam.to_dict()
+    params = [cam.fx, cam.fy, cam.cx, cam.cy, d.get("k1", 0.0), d.get("k2", 0.0), d.get("p1", 0.0), d.get("p2", 0.0)]
+    db = out / "database.db"
+    if db.exists():
+        db.unlink()
+    t0, c0 = time.perf_counter(), time.process_time()
+    ro = pycolmap.ImageReaderOptions()
+    ro.camera_model = "OPENCV"
+    ro.camera_params = ",".join(repr(float(p)) for p in params)
+    pycolmap.extract_features(db, img_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ro)
+    pycolmap.match_sequential(db)
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.ba_refine_focal_length = False
+    opts.ba_refine_extra_params = False
+    opts.ba_refine_principal_point = False
+    opts.random_seed = 0
+    sparse = out / "sparse"
+    sparse.mkdir(exist_ok=True)
+    recs = pycolmap.incremental_mapping(db, img_dir, sparse, opts)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    rows = []
+    if recs:
+        rec = max(recs.values(), key=lambda r: r.num_reg_images())
+        for im in rec.images.values():
+            if not im.has_pose:
+                continue
+            cw = im.cam_from_world()
+            R = cw.rotation.matrix()
+            C = -R.T @ cw.translation
+            rows.append([int(Path(im.name).stem), *C.tolist()])
+    rows.sort()
+    np.savetxt(out / "positions.txt", np.array(rows).reshape(-1, 4))
+    return {"wall_s": wall, "cpu_s": cpu, "frames": len(names), "fps": len(names) / wall}
+
+
+def evaluate(positions: np.ndarray, frames: np.ndarray, ds: Path) -> dict:
+    """ATE after Sim(3) alignment (Umeyama, as evo) and per-axis RMSE against ground truth."""
+    from vbm.geometry.umeyama import umeyama_alignment
+    from vbm.io.trajectory import read_trajectory_table
+    gt = read_trajectory_table(ds / "ground_truth.csv")
+    gpos = gt[["x", "y", "z"]].to_numpy(float)
+    gframe = gt["frame"].to_numpy(int)
+    idx = {f: i for i, f in enumerate(gframe.tolist())}
+    sel = np.array([f in idx for f in frames.tolist()], bool)
+    est = positions[sel]
+    ref = gpos[[idx[f] for f in frames[sel].tolist()]]
+    length = float(np.sum(np.linalg.norm(np.diff(gpos, axis=0), axis=1)))
+    out = {"posed_pct": 100.0 * len(est) / len(gframe), "path_m": length}
+    if len(est) < 3:
+        return {**out, "ate_m": float("nan"), "ate_pct": float("nan"), "axis_mm": [float("nan")] * 3}
+    R, t, c = umeyama_alignment(est, ref, with_scale=True)
+    e = (c * (R @ est.T)).T + t - ref
+    ate = float(np.sqrt(np.mean(np.sum(e ** 2, 1))))
+    return {**out, "ate_m": ate, "ate_pct": 100 * ate / length,
+            "axis_mm": (1000 * np.sqrt(np.mean(e ** 2, 0))).tolist()}
+
+
+def run_worker(kind: str, ds: Path, out: Path, extra: dict) -> dict:
+    cmd = [sys.executable, __file__, "--worker", kind, "--dataset", str(ds), "--out", str(out),
+           "--extra", json.dumps(extra)]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        return {"error": (p.stderr.strip().splitlines() or ["?"])[-1]}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenarios", nargs="+", default=["basin", "survey"])
+    ap.add_argument("--water", nargs="*", default=[None], help="water presets (configs/simulate/water.yaml)")
+    ap.add_argument("--frames", type=int, default=600)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--data", type=Path, default=Path("/tmp/vbm_bench"))
+    ap.add_argument("--no-colmap", action="store_true")
+    ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--dataset", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--extra", default="{}", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.worker:
+        extra = json.loads(a.extra)
+        r = worker_vbm(a.dataset, a.out, extra.get("config", {})) if a.worker == "vbm" else \
+            worker_colmap(a.dataset, a.out, float(extra["wd"]))
+        r["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        print(json.dumps(r))
+        return
+    rows = []
+    for sc in a.scenarios:
+        for water in a.water:
+            try:
+                ds = dataset(sc, water, a.frames, a.seed, a.data)
+            except Exception as err:  # a scenario that does not exist yet
+                print(f"{sc}: cannot render ({type(err).__name__}: {err})", file=sys.stderr)
+                continue
+            wd = working_distance(ds)
+            label = f"{sc}{'/' + water if water else ''}"
+            cfg = {"camera": {"flatport_working_distance_m": wd}}
+            r = run_worker("vbm", ds, ds / "run_vbm", {"config": cfg})
+            if "error" not in r:
+                from vbm.io.trajectory import read_trajectory_table
+                t = read_trajectory_table(ds / "run_vbm" / "trajectory.csv")
+                ok = t["x"].notna().to_numpy()
+                r.update(evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], ds))
+                info = json.loads((ds / "run_vbm" / "run.json").read_text())
+                r["approx_rms_px"] = info["camera"]["central_approximation_rms_px"]
+            rows.append((label, "vbm", r))
+            if not a.no_colmap:
+                c = run_worker("colmap", ds, ds / "colmap", {"wd": wd})
+                if "error" not in c:
+                    P = np.loadtxt(ds / "colmap" / "positions.txt").reshape(-1, 4)
+                    c.update(evaluate(P[:, 1:], P[:, 0].astype(int), ds))
+                rows.append((label, "colmap", c))
+    print(f"{'dataset':18s} {'method':7s} {'ATE mm':>8s} {'ATE %':>7s} {'x/y/z RMSE mm':>20s} {'posed %':>8s} "
+          f"{'wall s':>8s} {'cpu s':>7s} {'fps':>6s} {'cpu fps':>7s} {'peak MB':>8s}")
+    for label, meth, r in rows:
+        if "error" in r:
+            print(f"{label:18s} {meth:7s} error: {r['error']}")
+            continue
+        ax = "/".join(f"{v:.2f}" for v in r["axis_mm"])
+        print(f"{label:18s} {meth:7s} {1000 * r['ate_m']:8.2f} {r['ate_pct']:7.3f} {ax:>20s} {r['posed_pct']:8.1f} "
+              f"{r['wall_s']:8.1f} {r['cpu_s']:7.1f} {r['frames'] / r['wall_s']:6.1f} {r['frames'] / r['cpu_s']:7.1f} "
+              f"{r['peak_mb']:8.0f}")
+    by = {}
+    for label, meth, r in rows:
+        by.setdefault(label, {})[meth] = r
+    for label, d in by.items():
+        if "vbm" in d and "colmap" in d and "error" not in d["vbm"] and "error" not in d["colmap"]:
+            print(f"{label}: vbm is {d['colmap']['wall_s'] / d['vbm']['wall_s']:.1f}x faster than COLMAP (wall), "
+                  f"{d['colmap']['cpu_s'] / d['vbm']['cpu_s']:.1f}x (CPU)")
+
+
+if __name__ == "__main__":
+    main()
