@@ -77,15 +77,20 @@ def run_demo(data_dir: str | Path | None, out_dir: str | Path,
         res.steps.append(DemoStep(name, "ok", time.perf_counter() - t0, detail, files))
         return True
 
+    from vbm.config import load_config
+
+    settings = load_config("demo")
     camera_yaml = out / "camera.yaml"
 
     def do_calibrate() -> tuple[str, list[Path]]:
         from vbm.calibrate import calibrate
 
         air = data / "calib" / "air"
-        result = calibrate([data / "calib" / "water"], data / "calib" / "board.yaml", model="flatport",
-                           in_air=[air] if air.exists() else None, water=_dataset_water(data),
-                           output=camera_yaml, report_dir=out / "calibration")
+        c = settings.get("calibrate", {})
+        result = calibrate([data / "calib" / "water"], data / "calib" / "board.yaml", model=c.get("model", "flatport"),
+                           in_air=[air] if air.exists() else None, water=c.get("water"), glass=c.get("glass"),
+                           glass_thickness=c.get("glass_thickness"), output=camera_yaml,
+                           report_dir=out / "calibration")
         res.numbers["calibration_rms_px"] = float(result.fit.rms)
         res.numbers["calibration_images"] = len(result.fit.view_names)
         h = getattr(result.camera, "housing", None)
@@ -101,14 +106,15 @@ def run_demo(data_dir: str | Path | None, out_dir: str | Path,
     run_dir = out / "run"
 
     def do_track() -> tuple[str, list[Path]]:
-        from vbm.config import load_config
+        from vbm.config import merge
         from vbm.slam import track_video
 
-        r = track_video(video, camera_yaml, load_config("track"), run_dir)
+        track_video(video, camera_yaml, merge(load_config("track"), settings.get("track")), run_dir)
         info = json.loads((run_dir / "run.json").read_text())
-        frames = info.get("frames", {})
-        res.numbers.update(frames_total=frames.get("total", r.n_frames), frames_tracked=frames.get("tracked"),
-                           keyframes=frames.get("keyframes"), fps=info.get("fps"))
+        counts = info["counts"]
+        res.numbers.update(frames_total=counts["frames"], frames_tracked=counts["posed"],
+                           keyframes=counts["keyframes"], map_points=counts.get("map_points_filtered"),
+                           fps=info["fps"])
         return (f"{res.numbers['frames_tracked']}/{res.numbers['frames_total']} frames with a pose, "
                 f"{res.numbers['keyframes']} keyframes, {res.numbers['fps']:.1f} frames/s",
                 [run_dir / "trajectory.csv", run_dir / "map_filtered.ply"])
@@ -155,20 +161,18 @@ def run_demo(data_dir: str | Path | None, out_dir: str | Path,
         def do_render() -> tuple[str, list[Path]]:
             from vbm.io.render import render_point_cloud
 
-            png = render_point_cloud(run_dir / "map_filtered.ply", out / "map.png")
-            return "point cloud rendered", [png]
+            import numpy as np
+            import pandas as pd
+
+            path = pd.read_csv(run_dir / "trajectory.csv")[["x", "y", "z"]].to_numpy(float)
+            if res.evaluation is not None:  # draw in the marker (world) frame, metric, z up
+                T, up, unit = res.evaluation.alignment.matrix(), "z", "cm"
+            else:                           # the tracker's own frame: first camera, arbitrary scale
+                T, up, unit = np.eye(4), "-z", "m"
+            png = render_point_cloud(run_dir / "map_filtered.ply", out / "map.png", path, transform=T, up=up,
+                                     unit=unit, title="sample dive: filtered map and camera path")
+            return "point cloud and camera path rendered", [png]
 
         step("render", [run_dir / "map_filtered.ply"], do_render)
     return res
 
-
-def _dataset_water(data: Path) -> float | None:
-    """The water index the dataset says it was filmed in (dataset.json), if it says."""
-    try:
-        meta = json.loads((data / "dataset.json").read_text())
-    except (OSError, ValueError):
-        return None
-    for key in ("water_index", "n_water"):
-        if isinstance(meta.get(key), (int, float)):
-            return float(meta[key])
-    return None

@@ -1,8 +1,9 @@
 """Point-cloud renderings to PNG without a display.
 
 Open3D's OffscreenRenderer needs a GPU/EGL or Vulkan stack that headless machines (and this
-project's CI) lack, so this draws with matplotlib (Agg): an oblique 3D view and a top view,
-points in their own colours, optionally with the camera path.
+project's CI) lack, so this draws with matplotlib (Agg): a top view in the points' own
+colours and an oblique 3D view coloured by height, optionally with the camera path, in any
+frame the caller chooses (e.g. the ground-truth world after Sim(3) alignment).
 """
 from __future__ import annotations
 
@@ -15,12 +16,18 @@ from vbm.io.atomic import atomic_write_bytes
 from vbm.io.ply import read_point_cloud
 
 
-def render_point_cloud(ply_path: str | Path, png_path: str | Path, trajectory_xyz: np.ndarray | None = None,
-                       max_points: int = 60000, title: str | None = None) -> Path:
-    """Write a two-panel PNG (oblique 3D view, top view) of a PLY point cloud; returns the path.
+def _apply(T: np.ndarray | None, pts: np.ndarray) -> np.ndarray:
+    return pts if T is None or not len(pts) else pts @ np.asarray(T)[:3, :3].T + np.asarray(T)[:3, 3]
 
-    Points are subsampled evenly (deterministically) to ``max_points`` for speed; axes are
-    equal so shapes are not distorted; the camera path, if given, is drawn in red.
+
+def render_point_cloud(ply_path: str | Path, png_path: str | Path, trajectory_xyz: np.ndarray | None = None,
+                       transform: np.ndarray | None = None, up: str = "-z", unit: str = "m",
+                       max_points: int = 60000, title: str | None = None) -> Path:
+    """Write a two-panel PNG (top view in RGB, oblique view by height) of a PLY point cloud.
+
+    ``transform`` (4×4 SE(3)/Sim(3)) maps the cloud and the path into the frame to draw in;
+    ``up`` names the axis pointing up in that frame (``-z`` for a camera frame looking down,
+    ``z`` for a world frame with z up). Points are subsampled evenly (deterministically).
     """
     import matplotlib
     matplotlib.use("Agg")
@@ -29,42 +36,48 @@ def render_point_cloud(ply_path: str | Path, png_path: str | Path, trajectory_xy
     xyz, rgb, _ = read_point_cloud(ply_path)
     if len(xyz) > max_points:
         keep = np.linspace(0, len(xyz) - 1, max_points).astype(int)
-        xyz = xyz[keep]
-        rgb = rgb[keep] if rgb is not None else None
-    colours = (np.asarray(rgb, float) / 255.0) if rgb is not None else None
-    fig = plt.figure(figsize=(11, 5), dpi=110)
-    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
-    ax2 = fig.add_subplot(1, 2, 2)
+        xyz, rgb = xyz[keep], (rgb[keep] if rgb is not None else None)
+    xyz = _apply(transform, np.asarray(xyz, float))
+    path = None
+    if trajectory_xyz is not None:
+        path = np.asarray(trajectory_xyz, float)
+        path = _apply(transform, path[np.all(np.isfinite(path), axis=1)])
+    axis = "xyz".index(up[-1])
+    sign = -1.0 if up.startswith("-") else 1.0
+    height = sign * xyz[:, axis] if len(xyz) else np.zeros(0)
+    plane = [k for k in range(3) if k != axis]
+    scale = {"m": 1.0, "cm": 100.0, "mm": 1000.0}[unit]
+
+    fig = plt.figure(figsize=(12, 5.2), dpi=110)
+    ax2 = fig.add_subplot(1, 2, 1)
+    ax3 = fig.add_subplot(1, 2, 2, projection="3d")
+    ax2.set_facecolor("#202428")
     if len(xyz):
-        c = colours if colours is not None else xyz[:, 2]
-        ax3.scatter(xyz[:, 0], xyz[:, 1], xyz[:, 2], c=c, s=0.6, depthshade=False, linewidths=0)
-        ax2.scatter(xyz[:, 0], xyz[:, 1], c=c, s=0.8, linewidths=0)
-    if trajectory_xyz is not None and len(trajectory_xyz):
-        t = np.asarray(trajectory_xyz, float)
-        t = t[np.all(np.isfinite(t), axis=1)]
-        ax3.plot(t[:, 0], t[:, 1], t[:, 2], "r-", lw=1.0, label="camera path")
-        ax2.plot(t[:, 0], t[:, 1], "r-", lw=1.0, label="camera path")
+        colours = np.asarray(rgb, float) / 255.0 if rgb is not None else None
+        order = np.argsort(height)  # draw low points first so the top surface shows
+        a, b = scale * xyz[order][:, plane[0]], scale * xyz[order][:, plane[1]]
+        ax2.scatter(a, b, c=colours[order] if colours is not None else height[order], s=4, linewidths=0)
+        lo, hi = np.percentile(height, [2, 98])
+        sc = ax3.scatter(a, b, scale * height[order], c=scale * height[order], cmap="viridis", s=2,
+                         vmin=scale * lo, vmax=scale * hi, depthshade=False, linewidths=0)
+        fig.colorbar(sc, ax=ax3, shrink=0.6, pad=0.1, label=f"height ({unit})")
+        zlo, zhi = np.percentile(height, [0.5, 99.5])
+        ax3.set_zlim(scale * zlo, scale * zhi + scale * 0.5 * (zhi - zlo))
+    if path is not None and len(path):
+        pa, pb, ph = (scale * path[:, plane[0]], scale * path[:, plane[1]], scale * sign * path[:, axis])
+        ax2.plot(pa, pb, "-", color="#ff4040", lw=1.2, label="camera path")
         ax2.legend(loc="upper right", fontsize=8)
-        pts = np.vstack([xyz, t]) if len(xyz) else t
-    else:
-        pts = xyz
-    if len(pts):
-        lo, hi = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
-        centre, half = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 1e-6)
-        for setter, k in ((ax3.set_xlim, 0), (ax3.set_ylim, 1), (ax3.set_zlim, 2)):
-            setter(centre[k] - half, centre[k] + half)
-        ax3.invert_zaxis()  # camera frame: z forward (down into the seabed for a downward camera)
-        ax3.view_init(elev=-60, azim=-90)
-    ax3.set_xlabel("x")
-    ax3.set_ylabel("y")
-    ax3.set_zlabel("z")
-    ax3.set_title("oblique view")
+        ax3.plot(pa, pb, ph, "-", color="#ff4040", lw=1.2)
+    names = "xyz"
     ax2.set_aspect("equal", adjustable="datalim")
-    ax2.invert_yaxis()  # image-like: y down
-    ax2.set_xlabel("x")
-    ax2.set_ylabel("y")
-    ax2.set_title("top view")
-    fig.suptitle(title or f"{Path(ply_path).name}: {len(xyz)} points shown")
+    ax2.set_xlabel(f"{names[plane[0]]} ({unit})")
+    ax2.set_ylabel(f"{names[plane[1]]} ({unit})")
+    ax2.set_title("top view, point colours")
+    ax3.set_xlabel(f"{names[plane[0]]} ({unit})")
+    ax3.set_ylabel(f"{names[plane[1]]} ({unit})")
+    ax3.set_title("oblique view, coloured by height")
+    ax3.view_init(elev=35, azim=-60)
+    fig.suptitle(title or f"{Path(ply_path).name}: {len(xyz)} points")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
