@@ -30,3 +30,17 @@ def test_markers_on_simulated_basin_video(tmp_path):
     da = np.degrees(rotation_angle(np.swapaxes(Rm, 1, 2) @ Rg))
     assert dp.max() < 0.002 and da.max() < 0.2, (dp, da)
     assert df["reproj_rmse_px"].to_numpy()[ok].max() < 0.5
+
+
+def test_evaluate_markers_against_simulated_truth(tmp_path):
+    """The chain markers -> evaluate on a simulated dive: no alignment needed, errors in mm."""
+    simulate = pytest.importorskip("vbm.simulate")
+    from vbm.evaluate import evaluate
+    from vbm.markers import estimate_marker_poses
+
+    ds = simulate.generate_dataset("basin", tmp_path / "ds", seed=0, frames=60)
+    estimate_marker_poses(ds / "video.mp4", ds / "camera_true.yaml", ds / "markers_layout.yaml",
+                          out_path=tmp_path / "markers.csv")
+    res = evaluate(tmp_path / "markers.csv", ds / "ground_truth.csv", tmp_path / "report", align="none")
+    assert res.association.est_unposed > 0 and "had no pose" in res.association.describe()
+    assert res.summary()["radius"]["max"] < 0.002 and res.summary()["rotation_deg"]["max"] < 0.2

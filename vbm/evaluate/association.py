@@ -27,6 +27,7 @@ class Association:
     t_offset: float
     unmatched: dict[str, int] = field(default_factory=dict)  # reason -> count (of the shorter side)
     shorter: str = "estimate"    # which side's poses were each looked up in the other
+    est_unposed: int = 0         # estimate frames without a pose (not in n_est), when the file says so
 
     @property
     def n_matched(self) -> int:
@@ -39,6 +40,8 @@ class Association:
         reasons = [f"{n} {why}" for why, n in self.unmatched.items() if n]
         if reasons:
             s += f"; {self.shorter} poses without a partner: " + ", ".join(reasons)
+        if self.est_unposed:
+            s += f"; {self.est_unposed} estimate frames had no pose"
         return s
 
 

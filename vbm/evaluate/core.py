@@ -106,6 +106,18 @@ def _find_maps(estimate: Path, map_path: str | Path | None) -> list[Path]:
     return maps
 
 
+def _unposed_rows(path: Path, n_posed: int) -> int:
+    """Frames of a trajectory.csv / markers.csv that have no pose (lost, no marker seen)."""
+    from vbm.io.trajectory import read_trajectory_table, sniff_trajectory_format
+
+    try:
+        if sniff_trajectory_format(path) != "csv":
+            return 0
+        return max(len(read_trajectory_table(path)) - n_posed, 0)
+    except Exception:  # counting is informative only; the trajectory itself was read fine
+        return 0
+
+
 def _parse_window(align_time: Any) -> tuple[float, float] | None:
     if align_time is None:
         return None
@@ -160,12 +172,14 @@ def evaluate(estimate_path: str | Path, ground_truth_path: str | Path, out_dir: 
         raise InputError("expected a ground-truth trajectory file, found a folder", path=gt_path)
     est = read_trajectory(est_file, estimate_format)
     gt = read_trajectory(gt_path, fmt, **(gt_kwargs or {}))
+    est_unposed = _unposed_rows(est_file, len(est)) if estimate_format in ("auto", "csv") else 0
     timings["read"] = time.perf_counter() - t0
 
     note("associating")
     t1 = time.perf_counter()
     assoc = associate(est.timestamps, gt.timestamps, t_max_diff, t_offset,
                       est_name=str(est_file), gt_name=str(gt_path))
+    assoc.est_unposed = est_unposed
     ei, gi = assoc.est_idx, assoc.gt_idx
     est_times = est.timestamps[ei] + t_offset
     est_p, gt_p = est.positions[ei], gt.positions[gi]
@@ -251,7 +265,7 @@ def make_plots(result: EvaluationResult, pcfg: dict, window: tuple[float, float]
     mp, dpi = int(pcfg.get("max_line_points", 20000)), int(pcfg.get("dpi", 120))
     files: dict[str, Path] = {}
     p2, p3 = P.plot_trajectories(result.gt_positions, result.est_positions, out / "trajectory_top.png",
-                                 out / "trajectory_3d.png", result.alignment.used, mp, dpi)
+                                 out / "trajectory_3d.png", result.alignment.used, mp, dpi, t=result.est_times)
     files["trajectory_top.png"], files["trajectory_3d.png"] = p2, p3
     al = result.alignment
     fit = None

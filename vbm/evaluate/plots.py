@@ -36,6 +36,19 @@ def _save(fig, path: Path, dpi: int) -> Path:
     return path
 
 
+def break_gaps(t: np.ndarray, P: np.ndarray, factor: float = 5.0) -> np.ndarray:
+    """P [N,k] with a NaN row inserted wherever time jumps by > ``factor`` × the median step,
+    so a plotted line does not draw a straight chord across a stretch with no matched poses."""
+    if len(t) < 3:
+        return P
+    dt = np.diff(t)
+    med = np.median(dt[dt > 0]) if np.any(dt > 0) else 0.0
+    gaps = np.flatnonzero(dt > factor * med) + 1 if med > 0 else np.zeros(0, int)
+    if len(gaps) == 0:
+        return P
+    return np.insert(np.asarray(P, float), gaps, np.nan, axis=0)
+
+
 def plane_axes(gt_positions: np.ndarray) -> tuple[int, int]:
     """The two world axes with the largest ground-truth extent: a 'top view' for a survey path."""
     ext = np.ptp(gt_positions, axis=0) if len(gt_positions) else np.ones(3)
@@ -45,19 +58,25 @@ def plane_axes(gt_positions: np.ndarray) -> tuple[int, int]:
 
 def plot_trajectories(gt: np.ndarray, est: np.ndarray, path_2d: Path, path_3d: Path,
                       used: np.ndarray | None = None, max_points: int = 20000, dpi: int = 120,
-                      title: str = "") -> list[Path]:
+                      title: str = "", t: np.ndarray | None = None) -> list[Path]:
     """Top view and 3D view of the ground truth and the aligned estimate (metres)."""
     plt = _plt()
-    idx = _decimate(len(gt), max_points)
+    from matplotlib.ticker import MaxNLocator
+
     a, b = plane_axes(gt)
+    idx = _decimate(len(gt), max_points)
+    gt_all, used_all = gt, used
+    if t is not None:  # lines break where no poses matched, instead of drawing chords
+        both = break_gaps(t[idx], np.hstack([gt[idx], est[idx]]))
+        gt, est, idx = both[:, :3], both[:, 3:], np.arange(len(both))
     names = "xyz"
     fig, ax = plt.subplots(figsize=(7, 6))
     ax.plot(gt[idx, a], gt[idx, b], "-", color="0.2", lw=1.5, label="ground truth")
     ax.plot(est[idx, a], est[idx, b], "-", color="tab:blue", lw=1.0, label="estimate (aligned)")
-    if used is not None and 0 < len(used) < len(gt):
-        u = used[_decimate(len(used), max_points)]
-        ax.plot(gt[u, a], gt[u, b], ".", color="tab:orange", ms=3, label="poses used for alignment")
-    ax.plot(gt[0, a], gt[0, b], "o", color="tab:green", label="start")
+    if used_all is not None and 0 < len(used_all) < len(gt_all):
+        u = used_all[_decimate(len(used_all), max_points)]
+        ax.plot(gt_all[u, a], gt_all[u, b], ".", color="tab:orange", ms=3, label="poses used for alignment")
+    ax.plot(gt_all[0, a], gt_all[0, b], "o", color="tab:green", label="start")
     ax.set_xlabel(f"{names[a]} (m)")
     ax.set_ylabel(f"{names[b]} (m)")
     ax.set_aspect("equal", adjustable="datalim")
@@ -74,8 +93,12 @@ def plot_trajectories(gt: np.ndarray, est: np.ndarray, path_2d: Path, path_3d: P
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
-    lo, hi = np.min(np.vstack([gt, est]), axis=0), np.max(np.vstack([gt, est]), axis=0)
-    ax.set_box_aspect(np.maximum(hi - lo, 1e-3 * max(np.max(hi - lo), 1e-9)))
+    lo, hi = np.nanmin(np.vstack([gt, est]), axis=0), np.nanmax(np.vstack([gt, est]), axis=0)
+    ext = hi - lo
+    # true proportions, but no axis flatter than 15 % of the largest (its ticks would overlap)
+    ax.set_box_aspect(np.maximum(ext, 0.15 * max(np.max(ext), 1e-9)))
+    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
+        axis.set_major_locator(MaxNLocator(5))
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title("Trajectory, 3D")
     fig.tight_layout()
@@ -89,7 +112,9 @@ def plot_error_over_time(t: np.ndarray, signed: np.ndarray, radius: np.ndarray, 
     """Signed x, y, z error and the radius over time (mm), and the rotation error (deg): the seed's Fig. 7."""
     plt = _plt()
     idx = _decimate(len(t), max_points)
-    tt = t[idx] - t[0]
+    cols = break_gaps(t[idx], np.column_stack([t[idx], signed[idx], radius[idx], rotation_deg[idx]]))
+    tt, signed, radius, rotation_deg = cols[:, 0] - t[0], cols[:, 1:4], cols[:, 4], cols[:, 5]
+    idx = np.arange(len(cols))
     fig, (ax, ax2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     for k, (name, col) in enumerate(zip("xyz", ("tab:red", "tab:green", "tab:blue"))):
         ax.plot(tt, 1000.0 * signed[idx, k], "-", color=col, lw=0.9, label=name)
@@ -135,7 +160,7 @@ def plot_map_error(points: np.ndarray, distance: np.ndarray, path: Path, gt_posi
     rng = np.random.default_rng(0)  # seeded: the same report every run
     idx = np.arange(len(points)) if len(points) <= max_points else \
         np.sort(rng.choice(len(points), max_points, replace=False))
-    a, b = plane_axes(gt_positions if len(gt_positions) >= 2 else points)
+    a, b = plane_axes(points)  # the map's own plane: a seabed map is wide in two axes
     names = "xyz"
     d_mm = 1000.0 * distance[idx]
     vmax = float(np.percentile(d_mm, 95)) if len(d_mm) else 1.0
