@@ -1,0 +1,49 @@
+"""The run-folder writer shared by both trackers (vbm.io.run_outputs)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+
+from vbm.geometry.lie import se3_exp
+from vbm.io.run_outputs import RunData, write_run_folder
+
+
+def _data(n=6):
+    T = np.array([se3_exp(np.array([0.1 * i, 0, 0, 0, 0.01 * i, 0])) for i in range(n)])
+    T[2] = np.nan  # a frame without a pose
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(0, 1, (40, 3)) + [0, 0, 5]
+    kf_T = T[[0, 4]]
+    obs = {0: (np.arange(40), rng.uniform(0, 600, (40, 2))), 1: (np.arange(0, 40, 2), rng.uniform(0, 600, (20, 2)))}
+    n_obs = np.where(np.arange(40) % 2 == 0, 3, 1)
+    return RunData(frames=np.arange(n), timestamps=np.arange(n) / 30.0, T_wc=T,
+                   states=["tracked", "tracked", "lost", "relocalized", "tracked", "tracked"],
+                   keyframe=np.array([1, 0, 0, 0, 1, 0], bool), inliers=np.array([100, 90, np.nan, 40, 80, 70]),
+                   kf_ids=np.array([0, 1]), kf_frames=np.array([0, 4]), kf_timestamps=np.array([0, 4 / 30]),
+                   kf_T_wc=kf_T, points_xyz=xyz, points_rgb=np.zeros((40, 3), np.uint8), points_n_obs=n_obs,
+                   points_error=np.full(40, 0.5), kf_observations=obs,
+                   colmap_camera=("PINHOLE", 640, 480, [500.0, 500.0, 320.0, 240.0]),
+                   settings={"a": 1}, info={"timings_s": {"x": 1.0}, "nan": float("nan")})
+
+
+def test_run_folder_files_and_contents(tmp_path):
+    files = write_run_folder(tmp_path, _data(), sor_neighbors=5, sor_std_ratio=2.0, min_observations=3)
+    assert set(files) == {"trajectory.csv", "trajectory.tum", "keyframes.csv", "map.ply", "map_filtered.ply",
+                          "colmap/cameras.txt", "colmap/images.txt", "colmap/points3D.txt", "run.json"}
+    df = pd.read_csv(tmp_path / "trajectory.csv")
+    assert len(df) == 6 and df.loc[2, ["x", "qw"]].isna().all() and df.loc[2, "state"] == "lost"
+    tum = np.loadtxt(tmp_path / "trajectory.tum")
+    assert tum.shape == (5, 8)
+    info = json.loads((tmp_path / "run.json").read_text())
+    assert info["counts"]["posed"] == 5 and info["counts"]["relocalized"] == 1
+    assert info["counts"]["map_points_filtered"] <= 20 and info["nan"] is None
+    assert "numpy" in info["versions"] and info["settings"] == {"a": 1}
+    from vbm._pycolmap import pycolmap
+    rec = pycolmap.Reconstruction()
+    rec.read_text(str(tmp_path / "colmap"))
+    assert rec.num_images() == 2 and rec.num_points3D() == 40
+    # the COLMAP pose is world->camera of the keyframe
+    im = rec.image(2)
+    assert np.allclose(im.projection_center(), _data().kf_T_wc[1][:3, 3])
