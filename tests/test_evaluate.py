@@ -134,6 +134,11 @@ def test_rpe_path_windows_pick_nearest_length():
         if best >= 0:
             brute[a] = best
     assert dict(zip(i.tolist(), j.tolist())) == brute
+    # thinned windows (max_pairs) are a subset of the full set, spread over the path
+    R = np.tile(np.eye(3), (len(q), 1, 1))
+    thin = M.rpe_path(q, R, q, R, 3.0, 0.1, max_pairs=20, accum=acc)
+    assert 15 <= len(thin.i) <= 20 and all(brute[a] == b for a, b in zip(thin.i.tolist(), thin.j.tolist()))
+    assert thin.i.max() > 0.8 * max(brute)
 
 
 def test_rpe_too_few_poses():

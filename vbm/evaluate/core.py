@@ -201,16 +201,21 @@ def evaluate(estimate_path: str | Path, ground_truth_path: str | Path, out_dir: 
     step_t = np.full(len(ei), np.nan)
     step_r = np.full(len(ei), np.nan)
     if len(ei) >= 2:
+        all_pairs = bool(rcfg.get("all_pairs", False))
+        step = None
         for d in rcfg.get("deltas_frames", [1]) or []:
             if int(d) < len(ei):
-                rpes.append(rpe_frames(gt_p, gt_R, est_pa, est_Ra, int(d), bool(rcfg.get("all_pairs", False))))
-        step = rpe_frames(gt_p, gt_R, est_pa, est_Ra, 1, all_pairs=True)
+                rpes.append(rpe_frames(gt_p, gt_R, est_pa, est_Ra, int(d), all_pairs))
+                if int(d) == 1:
+                    step = rpes[-1]  # consecutive pairs (i, i+1): the per-pose step errors
+        if step is None:
+            step = rpe_frames(gt_p, gt_R, est_pa, est_Ra, 1, all_pairs=True)
         step_t[1:], step_r[1:] = step.trans_m, step.rot_deg
-        total = path_lengths(gt_p)[-1]
-        if total > 0:
+        acc = path_lengths(gt_p)
+        if acc[-1] > 0:
             for frac in rcfg.get("window_fractions", []) or []:
-                r = rpe_path(gt_p, gt_R, est_pa, est_Ra, float(frac) * total,
-                             float(rcfg.get("window_tolerance", 0.1)), rcfg.get("window_max_pairs"))
+                r = rpe_path(gt_p, gt_R, est_pa, est_Ra, float(frac) * acc[-1],
+                             float(rcfg.get("window_tolerance", 0.1)), rcfg.get("window_max_pairs"), acc)
                 if len(r.i):
                     r.label = f"window {100 * float(frac):g} % of path ({r.delta:.3g} m)"
                     rpes.append(r)

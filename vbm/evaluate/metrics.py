@@ -209,47 +209,53 @@ def rpe_frames(gt_positions: np.ndarray, gt_rotations: np.ndarray, est_positions
                      label=f"delta {delta} frame{'s' if delta != 1 else ''}")
 
 
-def pairs_at_path_length(accum: np.ndarray, dist: float, max_dist_diff: float
-                         ) -> tuple[np.ndarray, np.ndarray]:
-    """For every start i, the first j ≥ i whose path length from i is nearest to ``dist``
-    and within ``max_dist_diff`` (rpg_trajectory_evaluation's ``compute_comparison_indices_length``)."""
+def pairs_at_path_length(accum: np.ndarray, dist: float, max_dist_diff: float,
+                         starts: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """For every start i (all poses, or ``starts``), the first j ≥ i whose path length from i is
+    nearest to ``dist`` and within ``max_dist_diff`` (rpg_trajectory_evaluation's
+    ``compute_comparison_indices_length``)."""
     acc = np.asarray(accum, dtype=float)
     n = len(acc)
-    target = acc + dist
+    i = np.arange(n) if starts is None else np.asarray(starts, dtype=np.int64)
+    target = acc[i] + dist
     k = np.searchsorted(acc, target, side="left")          # first index with acc >= target
     hi = np.minimum(k, n - 1)
     # the last value below the target, taken at its first occurrence (rpg keeps the earliest of ties)
     lo_val = acc[np.maximum(k - 1, 0)]
     lo = np.searchsorted(acc, lo_val, side="left")
-    lo = np.maximum(lo, np.arange(n))
+    lo = np.maximum(lo, i)
     err_hi = np.where(k < n, np.abs(acc[hi] - target), np.inf)
     err_lo = np.where(k > 0, np.abs(acc[lo] - target), np.inf)
     use_lo = err_lo <= err_hi  # ties go to the earlier index, as rpg's strict "<" scan does
     j = np.where(use_lo, lo, hi)
     err = np.where(use_lo, err_lo, err_hi)
-    i = np.arange(n)
     ok = (err < max_dist_diff) & (j >= i)
     return i[ok], j[ok]
 
 
 def rpe_path(gt_positions: np.ndarray, gt_rotations: np.ndarray, est_positions: np.ndarray,
              est_rotations: np.ndarray, dist: float, rel_tol: float = 0.1,
-             max_pairs: int | None = None) -> RPEResult:
+             max_pairs: int | None = None, accum: np.ndarray | None = None) -> RPEResult:
     """Relative error over ground-truth path-length windows of ``dist`` metres (rpg style).
 
     Every matched pose starts a window; its end is the pose whose ground-truth path length
     from the start is nearest to ``dist``, within ``rel_tol · dist``. With ``max_pairs``,
-    longer lists of windows are thinned to that many evenly spaced ones (overlapping windows
-    of a long trajectory carry little extra information).
+    only that many evenly spaced poses start windows (overlapping windows of a long
+    trajectory carry little extra information). ``accum`` = ``path_lengths(gt_positions)``
+    if already computed.
     """
     if not dist > 0:
         raise DataError(f"RPE path window must be positive, got {dist} m", field="rpe_windows")
     gp, gR = np.asarray(gt_positions, float), np.asarray(gt_rotations, float)
-    acc = path_lengths(gp)
-    i, j = pairs_at_path_length(acc, dist, rel_tol * dist)
-    if max_pairs is not None and len(i) > max_pairs > 0:
-        keep = np.unique(np.linspace(0, len(i) - 1, int(max_pairs)).round().astype(np.int64))
-        i, j = i[keep], j[keep]
+    acc = path_lengths(gp) if accum is None else np.asarray(accum, float)
+    tol = rel_tol * dist
+    starts = None
+    if max_pairs is not None and max_pairs > 0:
+        # only poses with at least dist - tol of path left can start a window (acc is monotone)
+        last = int(np.searchsorted(acc, acc[-1] - dist + tol, side="right"))
+        if last > max_pairs:
+            starts = np.unique(np.linspace(0, last - 1, int(max_pairs)).round().astype(np.int64))
+    i, j = pairs_at_path_length(acc, dist, tol, starts)
     trans, rot = _relative_errors(gp, gR, np.asarray(est_positions, float),
                                   np.asarray(est_rotations, float), i, j)
     return RPEResult("path", float(dist), i, j, trans, rot, acc[j] - acc[i],
