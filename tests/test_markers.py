@@ -318,3 +318,34 @@ def test_layout_corners_from_pose():
     lay = parse_layout({"markers": [{"id": 3, "size": 0.2, "T_world_marker": _pose(np.eye(3), np.array([1, 2, 0])).tolist()}]})
     np.testing.assert_allclose(lay.markers[("DICT_4X4_50", 3)],
                                [[0.9, 2.1, 0], [1.1, 2.1, 0], [1.1, 1.9, 0], [0.9, 1.9, 0]])
+
+
+def test_apriltag_dictionary(tmp_path):
+    cam = OpenCVCamera(640, 480, 600.0, 600.0, 320.0, 240.0)
+    layout = _marker_layout(GRID[:12], 0.10, dictionary="DICT_APRILTAG_36h11")
+    truth = _camera_poses(1, seed=7, tilt=0.05, centre=(0.0, 0.11))
+    df = _run(tmp_path, cam, layout, truth, _marker_quads(layout))
+    assert df["x"].notna().all() and df["markers"][0] >= 6
+    dp, da = _errors(df, truth)
+    assert dp.max() < 0.002 and da.max() < 0.2, (dp, da)
+
+
+def test_interrupted_run_keeps_frames_done(tmp_path):
+    cam = OpenCVCamera(320, 240, 300.0, 300.0, 160.0, 120.0)
+    layout = _marker_layout([(7, (0.0, 0.0))], 0.1)
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    img = _render(cam, _pose(DOWN, np.array([0.0, 0.0, 0.5])), _marker_quads(layout))
+    for k in range(4):
+        cv2.imwrite(str(folder / f"{k:04d}.png"), img)
+    (tmp_path / "layout.yaml").write_text(yaml.safe_dump(layout))
+
+    def stop_after_two(done, posed, index):
+        if done == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        estimate_marker_poses(folder, cam, tmp_path / "layout.yaml", progress=stop_after_two,
+                              out_path=tmp_path / "markers.csv")
+    rows = (tmp_path / "markers.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[1].startswith("0,") and rows[2].startswith("1,")
