@@ -136,16 +136,18 @@ def run_monocular(folder: Path, work: Path) -> str:
         return f"not available ({err})"
     try:
         cam = _lr(folder / "rig_true.yaml").left
-        cfg = load_config("track")
         out = work / f"mono_{folder.name}"
         t0 = time.perf_counter()
-        res = track_video(folder / "video.mp4", cam, cfg, out)
+        res = track_video(folder / "video.mp4", cam, None, out)
         dt = time.perf_counter() - t0
         ev = evaluate(out, folder / "ground_truth.csv", None, plots=False)
         s = ev.summary()
         n = getattr(res, "n_frames", None) or 1
-        return (f"APE (Sim(3)-aligned) rmse {1e3 * s['radius']['rmse']:.1f} mm, "
-                f"rotation rmse {s['rotation_deg']['rmse']:.2f}°, {1e3 * dt / n:.1f} ms/frame")
+        mae = 1e3 * np.mean(np.abs(ev.ape.signed), axis=0)
+        return (f"{getattr(res, 'n_posed', '?')}/{n} frames posed; after Sim(3) alignment mean |err| "
+                f"x {mae[0]:.1f} y {mae[1]:.1f} z {mae[2]:.1f} mm, APE rmse {1e3 * s['radius']['rmse']:.1f} mm, "
+                f"rotation rmse {s['rotation_deg']['rmse']:.2f}°, scale error {ev.scale_error_pct:+.2f} %; "
+                f"{1e3 * dt / n:.1f} ms/frame")
     except Exception as err:  # noqa: BLE001 - the comparison must not hide the stereo results
         return f"failed ({type(err).__name__}: {str(err)[:160]})"
 

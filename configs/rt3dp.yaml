@@ -29,6 +29,13 @@ depth:                       # ẑ of a new model: its left rays placed on z_H =
   refine_half_range_m: 0.04  # later models: ± this around the chained depth, then a finer pass
   refine_steps: 21           # samples of each refinement pass (then a parabolic peak)
   fixed_m: null              # a number here skips the stereo measurement (a known altitude)
+  per_point: true            # beyond the paper: each model point gets its own depth by a stereo plane sweep
+  per_point_half_range_m: 0.08  # ± this around ẑ (objects and relief on the seabed)
+  per_point_steps: 25        # depth samples of the sweep (6.7 mm apart at ±80 mm), then a parabolic peak
+  patch_radius_px: 3         # a (2r+1)² patch of left pixels is matched in the right image ...
+  patch_step_px: 2.0         # ... with its pixels this far apart (a 13 px wide footprint)
+  min_distinctiveness: 1.2   # keep a point's depth only if the second-best cost is this × the best
+  min_cost_contrast: 2.0     # and that second-best cost is at least this (grey levels): no flat patches
 
 ga:                          # real-coded genes (x, y, z, ε3): the pose of the current rig in the model's
   seed: 0                    # numpy Generator seed: same seed, same run

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-from vbm.camera._lens_kernels import project_dir
+from vbm.camera._lens_kernels import project_dir, unproject_pix
 
 HUE_LEVELS = 256.0  # cv2.COLOR_BGR2HSV_FULL: hue 0..255 for 0..360°
 HUE_MAX_DIFF = 128.0  # the largest circular hue difference, in those units
@@ -280,3 +280,109 @@ def depth_fitness(depths, A, B, mh, mb, mw, M_RH, c_RH, code_r, p_r, rh, rb, ro,
         fb = 1.0 / (1.0 + db / bright_scale)
         F[k] = 0.5 * (fh + fb) if sw > 0.0 else fb
     return F
+
+
+@njit(cache=True, parallel=True)
+def point_depths(depths, A, B, px_l, lb, lo, M_RH, c_RH, R_HL, t_HL, code_l, p_l, code_r, p_r,
+                 rb, ro, radius, step, margin):
+    """Per-point plane sweep: for each model point the depth [K candidates] whose small patch
+    (a (2r+1)² grid of left pixels, ``step`` px apart, carried to the plane z_H = d through its
+    ray and into the right image) matches best by zero-mean SAD of brightness.
+
+    Returns (best depth [N] (NaN where no candidate was in view), cost at the best [N],
+    second-best cost away from the best's neighbours [N]) for a distinctiveness test.
+    ``px_l`` [N,2] are left pixels; A, B their plane rays (X_H = A + B d) in Σ_H.
+    """
+    n = A.shape[0]
+    K = depths.shape[0]
+    w = 2 * radius + 1
+    best_d = np.full(n, np.nan)
+    best_c = np.full(n, np.inf)
+    second_c = np.full(n, np.inf)
+    for i in prange(n):
+        # left patch: values, and the patch pixels' rays in Σ_H. One exact unprojection for the
+        # centre; its neighbours a few px away use the local pinhole step (du/fx, dv/fy), which
+        # is exact to well under 0.01 px for any lens that is smooth over the patch
+        vals = np.empty(w * w)
+        rays = np.empty((w * w, 3))
+        ok_l = True
+        dxr, dyr, dzr, okr = unproject_pix(code_l, p_l, px_l[i, 0], px_l[i, 1])
+        if not okr:
+            continue
+        x0 = dxr / dzr
+        y0 = dyr / dzr
+        k = 0
+        for dy in range(-radius, radius + 1):
+            for dx in range(-radius, radius + 1):
+                u = px_l[i, 0] + dx * step
+                v = px_l[i, 1] + dy * step
+                b, ok = sample_bilinear(lb, u - lo[0], v - lo[1])
+                if not ok:
+                    ok_l = False
+                vals[k] = b
+                xc = x0 + dx * step / p_l[0]
+                yc = y0 + dy * step / p_l[1]
+                rays[k, 0] = R_HL[0, 0] * xc + R_HL[0, 1] * yc + R_HL[0, 2]
+                rays[k, 1] = R_HL[1, 0] * xc + R_HL[1, 1] * yc + R_HL[1, 2]
+                rays[k, 2] = R_HL[2, 0] * xc + R_HL[2, 1] * yc + R_HL[2, 2]
+                k += 1
+        if not ok_l:
+            continue
+        mean_l = vals.mean()
+        costs = np.full(K, np.inf)
+        for j in range(K):
+            d = depths[j]
+            if not (d > t_HL[2]):
+                continue
+            s = 0.0
+            rv = np.empty(w * w)
+            good = True
+            for q in range(w * w):
+                if rays[q, 2] <= 1e-9:
+                    good = False
+                    break
+                lam = (d - t_HL[2]) / rays[q, 2]
+                X = t_HL[0] + lam * rays[q, 0]
+                Y = t_HL[1] + lam * rays[q, 1]
+                Z = d
+                XR = M_RH[0, 0] * X + M_RH[0, 1] * Y + M_RH[0, 2] * Z + c_RH[0]
+                YR = M_RH[1, 0] * X + M_RH[1, 1] * Y + M_RH[1, 2] * Z + c_RH[1]
+                ZR = M_RH[2, 0] * X + M_RH[2, 1] * Y + M_RH[2, 2] * Z + c_RH[2]
+                u, v, ok = project_dir(code_r, p_r, XR, YR, ZR)
+                if not ok:
+                    good = False
+                    break
+                b, ok = sample_bilinear(rb, u - ro[0], v - ro[1])
+                if not ok:
+                    good = False
+                    break
+                rv[q] = b
+            if not good:
+                continue
+            mean_r = rv.mean()
+            for q in range(w * w):
+                s += abs((vals[q] - mean_l) - (rv[q] - mean_r))
+            costs[j] = s / (w * w)
+        jb = -1
+        cb = np.inf
+        for j in range(K):
+            if costs[j] < cb:
+                cb = costs[j]
+                jb = j
+        if jb < 0:
+            continue
+        c2 = np.inf
+        for j in range(K):
+            if abs(j - jb) > 1 and costs[j] < c2:
+                c2 = costs[j]
+        d = depths[jb]
+        if 0 < jb < K - 1 and np.isfinite(costs[jb - 1]) and np.isfinite(costs[jb + 1]):
+            den = costs[jb - 1] - 2.0 * costs[jb] + costs[jb + 1]
+            if den > 0:
+                d += 0.5 * (costs[jb - 1] - costs[jb + 1]) / den * (depths[1] - depths[0])
+        best_d[i] = d
+        best_c[i] = cb
+        second_c[i] = c2
+    return best_d, best_c, second_c
+
+

@@ -30,16 +30,18 @@ class SearchModel:
     bright: np.ndarray      # [N] 0..255
     hue_weight: np.ndarray  # [N] 1 where saturated enough for hue to mean something, else 0
     bgr: np.ndarray         # [N,3] uint8, for the maps
+    point_depth: np.ndarray | None = None  # [N] per-point z_H from the stereo plane sweep (None: all at ẑ)
 
     @property
     def points(self) -> np.ndarray:
-        """[N,3] model points in Σ_H(m) at the model depth."""
-        return np.ascontiguousarray(self.A + self.B * self.depth)
+        """[N,3] model points in Σ_H(m): at their own stereo depths if measured, else on the plane z_H = ẑ."""
+        d = self.depth if self.point_depth is None else self.point_depth[:, None]
+        return np.ascontiguousarray(self.A + self.B * d)
 
-    def at_depth(self, depth: float) -> "SearchModel":
-        """The same model placed at another depth."""
+    def at_depth(self, depth: float, point_depth: np.ndarray | None = None) -> "SearchModel":
+        """The same model placed at another depth (and optionally per-point depths)."""
         return SearchModel(self.frame, float(depth), self.offsets, self.pixels, self.A, self.B, self.hue,
-                           self.bright, self.hue_weight, self.bgr)
+                           self.bright, self.hue_weight, self.bgr, point_depth)
 
     def __len__(self) -> int:
         return len(self.hue)
@@ -71,6 +73,22 @@ def plane_rays(geo: RigGeometry, pixels: np.ndarray) -> tuple[np.ndarray, np.nda
     B = d / dz[:, None]
     A = o - B * o[:, 2:3]
     return A, B, ok
+
+
+def grid_median(offsets: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """3×3 median of ``values`` [N] over the evaluation grid (NaN ignored), to drop isolated outliers."""
+    xs, xi = np.unique(offsets[:, 0], return_inverse=True)
+    ys, yi = np.unique(offsets[:, 1], return_inverse=True)
+    G = np.full((len(ys) + 2, len(xs) + 2), np.nan)
+    G[yi + 1, xi + 1] = values
+    stack = np.stack([G[1 + dy:G.shape[0] - 1 + dy, 1 + dx:G.shape[1] - 1 + dx]
+                      for dy in (-1, 0, 1) for dx in (-1, 0, 1)])
+    with np.errstate(all="ignore"):
+        import warnings
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            med = np.nanmedian(stack, axis=0)
+    return med[yi, xi]
 
 
 def build_search_model(images: fit.StereoImages, geo: RigGeometry, depth: float, frame: int,

@@ -26,7 +26,7 @@ from vbm.stereo import fitness as fit
 from vbm.stereo.ga import GAParams, GeneticSearch, compose4, invert4, pose4_matrix
 from vbm.stereo.maps import DenseMosaic, ModelMap
 from vbm.stereo.rig_frame import RigGeometry
-from vbm.stereo.search_model import SearchModel, build_search_model
+from vbm.stereo.search_model import SearchModel, build_search_model, grid_median
 
 ProgressFn = Callable[[int, str, int], None]
 
@@ -68,6 +68,13 @@ class Settings:
     depth_refine_half: float
     depth_refine_steps: int
     depth_fixed: float | None
+    per_point: bool
+    pp_half: float
+    pp_steps: int
+    pp_radius: int
+    pp_step: float
+    pp_distinct: float
+    pp_min_contrast: float
     ga: GAParams
     seed: int
     every_frames: int
@@ -95,6 +102,9 @@ class Settings:
                     float(dc["search_min_m"]), float(dc["search_max_m"]), int(dc["search_steps"]),
                     float(dc["refine_half_range_m"]), int(dc["refine_steps"]),
                     None if dc.get("fixed_m") is None else float(dc["fixed_m"]),
+                    bool(dc["per_point"]), float(dc["per_point_half_range_m"]), int(dc["per_point_steps"]),
+                    int(dc["patch_radius_px"]), float(dc["patch_step_px"]), float(dc["min_distinctiveness"]),
+                    float(dc["min_cost_contrast"]),
                     GAParams.from_config(cfg["ga"]), int(cfg["ga"]["seed"]),
                     int(mu["every_frames"]), float(mu["max_shift_px"]), np.radians(float(mu["max_rotation_deg"])),
                     float(mu["min_fitness_ratio"]), float(mu["hard_limit_factor"]), int(mu["polish_generations"]),
@@ -283,7 +293,7 @@ class RT3DPTracker:
             self.geo = RigGeometry.from_rig(self.geo.rig, approx_distance_m=self._camera_distance(depth))
             m0 = build_search_model(self._images, self.geo, depth, frame, self.s.model)
             depth = self.measure_depth(m0, depth)
-        self.model = m0.at_depth(depth)
+        self.model = m0.at_depth(depth, self._point_depths(m0, depth))
         self._pts = self.model.points
         xyz_w = self._pts @ self.T_wm[:3, :3].T + self.T_wm[:3, 3]
         f = self.geo.rig.left
@@ -295,6 +305,24 @@ class RT3DPTracker:
         self.model_frames.append(frame)
         self.depths.append(depth)
         self.t["model"] += time.perf_counter() - t0
+
+    def _point_depths(self, model: SearchModel, depth: float) -> np.ndarray | None:
+        """Per-point seabed depths by a stereo plane sweep around ẑ (beyond the paper, whose model is
+        flat): points on rocks or objects then project right in both cameras. Points whose patch is
+        flat or whose match is not distinctive keep ẑ; a 3×3 grid median removes outliers."""
+        s, g, im = self.s, self.geo, self._images
+        if not s.per_point:
+            return None
+        cand = depth + np.linspace(-s.pp_half, s.pp_half, s.pp_steps)
+        d, c1, c2 = fit.point_depths(np.ascontiguousarray(cand), model.A, model.B,
+                                     np.ascontiguousarray(model.pixels), im.left_bright, im.left_origin,
+                                     g.M_RH, g.c_RH, np.ascontiguousarray(g.T_HL[:3, :3]),
+                                     np.ascontiguousarray(g.T_HL[:3, 3]), g.code_l, g.p_l, g.code_r, g.p_r,
+                                     im.right_bright, im.right_origin, s.pp_radius, s.pp_step, s.margin)
+        good = np.isfinite(d) & (c2 > s.pp_distinct * c1) & (c2 > s.pp_min_contrast)
+        d = np.where(good, d, np.nan)
+        d = grid_median(model.offsets, d)
+        return np.where(np.isfinite(d), d, depth)
 
     def _camera_distance(self, depth: float) -> float:
         """Distance along the left optical axis to the seabed plane z_H = ``depth``."""
