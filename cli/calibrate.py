@@ -101,6 +101,8 @@ def command(inputs: tuple[str, ...], board: str, square: str | None, board_type:
         info(f"vbm calibrate: {line}")
     if det.not_found:
         click.echo(f"board not found in {len(det.not_found)} image(s): " + ", ".join(det.not_found))
+    if det.rejected:
+        click.echo(f"rejected as misdetections: {len(det.rejected)} view(s): " + ", ".join(det.rejected))
     if det.unreadable:
         click.echo(f"unreadable: {len(det.unreadable)} image(s): " + ", ".join(det.unreadable))
     if any(v.frame is not None for v in det.views):

@@ -1,13 +1,17 @@
 # Defaults of `vbm calibrate` (vbm/calibrate/). Units: metres, pixels, radians unless named.
 
 detection:
-  # "auto": findChessboardCornersSB first (sub-pixel accurate on its own), then the classic
-  # findChessboardCorners + cornerSubPix if SB finds nothing. "classic" reproduces OpenCV's
-  # calibration sample exactly; "sb" never falls back.
+  # "auto": findChessboardCornersSB first, then the classic findChessboardCorners if SB finds
+  # nothing; corners refined by cornerSubPix with a window kept inside one square. "classic"
+  # reproduces OpenCV's calibration sample exactly (fixed 23×23 px window, which on small squares
+  # latches onto neighbouring corners: its left02.jpg has 1.2 px RMS); "sb" never falls back.
   detector: auto
   sb_flags: [NORMALIZE_IMAGE, EXHAUSTIVE, ACCURACY]    # cv2.CALIB_CB_* names for findChessboardCornersSB
+  # Refine SB's corners with cornerSubPix (window kept inside one square): on rendered boards this
+  # halves the corner error (0.09 -> 0.047 px RMS) and removes a 1 mm bias of the flat-port distance.
+  refine_sb: true
   classic_flags: [ADAPTIVE_THRESH, NORMALIZE_IMAGE, FAST_CHECK]   # as OpenCV's calibration sample
-  subpix_window: 11          # cornerSubPix winSize (half-width; the search window is 2·11+1 px), as OpenCV's sample
+  subpix_window: 11          # cornerSubPix winSize (half-width; window 2·11+1 px) as OpenCV's sample; shrunk to 0.4 × the square in px
   subpix_iterations: 30      # cornerSubPix TermCriteria COUNT (OpenCV sample: 30)
   subpix_epsilon: 0.0001     # cornerSubPix TermCriteria EPS (OpenCV sample: 1e-4 px)
   charuco_min_corners: 6     # fewer ChArUco corners than this in a view: treated as "not found"
@@ -22,6 +26,11 @@ video:
   # Feature weights of the greedy farthest-point choice: board centre x, y (image fractions),
   # log of board area (distance proxy) and the two board tilt angles (rad).
   weights: {x: 1.0, y: 1.0, log_area: 0.7, tilt_x: 1.0, tilt_y: 1.0}
+
+screening:                   # drop misdetected views before fitting (mirror-numbered grids, stray corners)
+  enabled: true
+  factor: 4.0                # a view is rejected when its RMS in an opencv screening fit > factor × median ...
+  min_px: 0.75               # ... and > this many px (never reject views that are merely a bit worse)
 
 fit:
   criteria_iterations: 100   # calibrateCamera TermCriteria COUNT (OpenCV default 30; more is cheap here)

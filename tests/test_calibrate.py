@@ -37,7 +37,8 @@ def test_reproduces_opencv_sample_calibration(chess: Path, tmp_path: Path) -> No
     ref = _opencv_reference(chess / "left_intrinsics.yml")
     assert ref["flags"] & cv2.CALIB_FIX_ASPECT_RATIO          # the reference was made with -a
     res = calibrate([str(chess / "left*.jpg")], make_board("9x6", "25mm"), "opencv", fix_aspect_ratio=True,
-                    output=tmp_path / "camera.yaml", config={"detection": {"detector": "classic"}})
+                    output=tmp_path / "camera.yaml",
+                    config={"detection": {"detector": "classic"}, "screening": {"enabled": False}})
     cam = res.fit.camera
     assert len(res.fit.view_names) == 13 and not res.detections.not_found
     assert abs(cam["fx"] / ref["fx"] - 1) < 0.005
@@ -46,6 +47,11 @@ def test_reproduces_opencv_sample_calibration(chess: Path, tmp_path: Path) -> No
     assert abs(cam["cx"] - ref["cx"]) < 1.0 and abs(cam["cy"] - ref["cy"]) < 1.0
     # uncertainties reported and plausible (OpenCV's standard deviations, px)
     assert 0 < res.fit.std["fx"] < 5 and 0 < res.fit.std["cx"] < 5
+    # vbm's own default (SB + cornerSubPix with a window that stays inside a square, screening)
+    # does better than the sample on the same images: its fixed 23-px window spoils left02.jpg.
+    own = calibrate([str(chess / "left*.jpg")], make_board("9x6", "25mm"), "opencv", fix_aspect_ratio=True)
+    assert own.rms < 0.25 < ref["rms"]
+    assert abs(own.fit.camera["fx"] / ref["fx"] - 1) < 0.01
     camera, calib = load_camera_with_calibration(tmp_path / "camera.yaml")
     assert camera.model_name == "opencv" and camera.fx == pytest.approx(cam["fx"])
     assert calib["rms_px"] == pytest.approx(res.rms) and calib["images_used"] == 13
@@ -160,7 +166,7 @@ def test_some_images_without_board_are_listed(chess: Path, tmp_path: Path, capsy
         shutil.copy(chess / n, tmp_path / n)
     cv2.imwrite(str(tmp_path / "left99_blank.png"), np.full((480, 640), 90, np.uint8))
     rc = main(["-q", "calibrate", str(tmp_path), "--board", "9x6", "--square", "25mm", "--model", "opencv",
-               "--detector", "classic", "-o", str(tmp_path / "c.yaml")])
+               "-o", str(tmp_path / "c.yaml")])
     out = capsys.readouterr().out
     assert rc == 0
     assert "board not found in 1 image(s)" in out and "left99_blank.png" in out
@@ -185,9 +191,12 @@ def test_video_input_chooses_spread_frames(chess: Path, tmp_path: Path, capsys) 
     m = re.search(r"video frames used: ([0-9, ]+)", out)
     assert m, out
     frames = [int(x) for x in m.group(1).split(",")]
-    assert len(frames) == 10
-    # spread: the 10 frames come from 10 different board views (no near-duplicate pair)
-    assert len({f // 3 for f in frames}) == 10
+    # 10 chosen; the classic detector's fixed window may spoil one (left02), which screening rejects
+    rejected = len(re.findall(r"board\.avi#\d+", out.split("rejected as misdetections")[1].splitlines()[0])) \
+        if "rejected as misdetections" in out else 0
+    assert len(frames) + rejected == 10 and rejected <= 1
+    # spread: the frames come from different board views (no near-duplicate pair)
+    assert len({f // 3 for f in frames}) == len(frames)
 
 
 def _cfg(tmp_path: Path, max_frames: int) -> Path:

@@ -37,7 +37,7 @@ import numpy as np
 import vbm
 from vbm.calibrate.board import Board, board_from_dict, make_board, parse_length
 from vbm.calibrate.detection import Detections, View
-from vbm.calibrate.fit_central import CENTRAL_MODELS, Fit, fit_central, pose_central
+from vbm.calibrate.fit_central import CENTRAL_MODELS, Fit, fit_central, pose_central, screen_views
 from vbm.calibrate.frames import detect_inputs, expand_inputs
 from vbm.calibrate.model_choice import ModelChoice, choose_model
 from vbm.calibrate.report import quality_warnings, write_report
@@ -171,6 +171,21 @@ class Fitter:
         return pose_central(f.camera, obj, view.corners)[2]
 
 
+def _screen(det: Detections, brd: Board, cfg: dict[str, Any], notes: list[str]) -> Detections:
+    """Remove misdetected views (``fit_central.screen_views``); they join the 'rejected' list."""
+    sc = cfg.get("screening", {})
+    if not sc.get("enabled", True):
+        return det
+    kept, rejected = screen_views(det.views, brd, det.image_size, float(sc.get("factor", 4.0)),
+                                  float(sc.get("min_px", 0.75)))
+    if rejected:
+        notes.append("views rejected as misdetections (per-view RMS of a screening fit): "
+                     + ", ".join(f"{n} ({r:.2f} px)" for n, r in rejected))
+        det.views = kept
+        det.rejected = [n for n, _ in rejected]
+    return det
+
+
 def _pose_for(f: Fit, i: int, flipped: bool, brd: Board) -> tuple[np.ndarray, np.ndarray]:
     """View i's board pose of fit f; for a view whose chessboard numbering was reversed, the pose
     of the same board numbered the other way: p(n-1-k) = (W, H, 0) − p(k), i.e. R·Rz(π), t + R (W, H, 0)."""
@@ -219,12 +234,13 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
     det = detect_inputs(inputs, brd, cfg, select=right is None)
     size = det.image_size
     notes = list(det.notes)
+    det = _screen(det, brd, cfg, notes)
 
     air_fit = None
     lens_air = None
     if in_air:
         say("calibrating the lens from the in-air images")
-        air_det = detect_inputs(in_air, brd, cfg)
+        air_det = _screen(detect_inputs(in_air, brd, cfg), brd, cfg, notes)
         if air_det.image_size != size:
             raise ConfigError(f"in-air images are {air_det.image_size[0]}x{air_det.image_size[1]}, the water "
                               f"images {size[0]}x{size[1]}: they must come from the same camera setting",
@@ -270,6 +286,7 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
         "vbm_version": vbm.__version__,
         "model_reason": reason,
         "board_not_found": [str(n) for n in det.not_found],
+        "views_rejected": [str(n) for n in det.rejected],
         "std": {k: float(v) for k, v in fit.std.items()},
         "fix_aspect_ratio": bool(fix_aspect_ratio),
     }
@@ -279,7 +296,7 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
     stereo = rig = right_fit = right_det = None
     if right:
         say("calibrating the right camera")
-        right_det = detect_inputs(right, brd, cfg, select=False)
+        right_det = _screen(detect_inputs(right, brd, cfg, select=False), brd, cfg, notes)
         lkeys = {v.name: v.key for v in det.views}
         rkeys = {v.name: v.key for v in right_det.views}
         pairs = pair_views(det.views, right_det.views, lkeys, rkeys, brd)

@@ -36,6 +36,7 @@ class Detections:
     views: list[View] = field(default_factory=list)
     not_found: list[str] = field(default_factory=list)
     unreadable: list[str] = field(default_factory=list)
+    rejected: list[str] = field(default_factory=list)   # found, but dropped as misdetections
     image_size: tuple[int, int] | None = None
     searched: int = 0
     notes: list[str] = field(default_factory=list)
@@ -66,10 +67,18 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 
 
 def _orient_chessboard(corners: np.ndarray, board: Board) -> np.ndarray:
-    """Put the first corner towards the image top-left, so left and right views of a stereo pair
-    (and views of one camera) number the corners the same way; a rectangular chessboard is
-    symmetric under a 180° turn, so the detectors may return either order."""
+    """Undo mirror-image numberings, then put the first corner towards the image top-left, so left
+    and right views of a stereo pair (and views of one camera) number the corners the same way; a
+    rectangular chessboard is symmetric under a 180° turn, so the detectors may return either order."""
     c = corners.reshape(board.rows, board.cols, 2)
+    # A board is always seen from its printed side, so board x (along a row) × board y (down a
+    # column) points into the image (z > 0, image y down). A numbering that gives the opposite
+    # sign is a mirror image (the classic detector returns such orders for even×even boards) and
+    # no rigid pose can explain it: reverse the rows.
+    a = c[0, -1] - c[0, 0]
+    b = c[-1, 0] - c[0, 0]
+    if a[0] * b[1] - a[1] * b[0] < 0:
+        c = c[::-1]
     d = c[-1, -1] - c[0, 0]
     if d[0] + d[1] < 0:
         c = c[::-1, ::-1]
@@ -103,6 +112,7 @@ class BoardDetector:
         self.subpix = ((w, w), (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT,
                                           int(cfg.get("subpix_iterations", 30)),
                                           float(cfg.get("subpix_epsilon", 1e-4))))
+        self.refine_sb = bool(cfg.get("refine_sb", True))
         self.size_mismatch: dict[str, int] = {}   # image -> corners of a larger board found there
         self._charuco = None
         if board.kind == "charuco":
@@ -134,12 +144,27 @@ class BoardDetector:
                 corners, used = c, "sb"
         if corners is None and self.detector in ("auto", "classic"):
             ok, c = cv2.findChessboardCorners(gray, self.board.pattern_size, flags=self.classic_flags)
-            if ok:
+            if ok and self.detector == "classic":
+                # OpenCV's calibration sample exactly: a fixed window (11 → 23×23 px)
                 corners, used = cv2.cornerSubPix(gray, c, *self.subpix), "classic"
+            elif ok:
+                corners, used = self._subpix(gray, c), "classic+subpix"
+        elif corners is not None and self.refine_sb:
+            corners, used = self._subpix(gray, corners), "sb+subpix"
         if corners is None:
             return None
         corners = _orient_chessboard(corners.reshape(-1, 2).astype(np.float64), self.board)
         return View(name, corners, np.arange(self.board.n_corners), size, sharpness(gray, corners), frame, used)
+
+    def _subpix(self, gray: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """cornerSubPix with a search window that stays inside one square: half-width ≤ 0.4 × the
+        smallest corner spacing (a wider window latches onto the neighbouring corner)."""
+        win, zero, crit = self.subpix
+        g = c.reshape(self.board.rows, self.board.cols, 2)
+        spacing = min(np.linalg.norm(np.diff(g, axis=0), axis=2).min(),
+                      np.linalg.norm(np.diff(g, axis=1), axis=2).min())
+        w = int(max(2, min(win[0], np.floor(0.4 * spacing))))
+        return cv2.cornerSubPix(gray, np.ascontiguousarray(c, dtype=np.float32).reshape(-1, 1, 2), (w, w), zero, crit)
 
     def size_hint(self, image: np.ndarray) -> str:
         """A hint when the board is found nowhere: does a neighbouring size match (squares vs corners)?"""

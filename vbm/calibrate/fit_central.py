@@ -251,3 +251,28 @@ def pose_central(cam: dict[str, Any], obj: np.ndarray, img: np.ndarray) -> tuple
     else:
         ok, rvec, tvec = cv2.solvePnP(obj.astype(np.float64), pts, K, dist)
     return refine_pose(lambda o, r, t: project_central(cam, o, r, t), obj, img, rvec.ravel(), tvec.ravel())
+
+
+def screen_views(views: list[View], board: Board, image_size: tuple[int, int], factor: float = 4.0,
+                 min_px: float = 0.75, rounds: int = 2) -> tuple[list[View], list[tuple[str, float]]]:
+    """Drop views that a screening fit (opencv model) cannot explain: per-view RMS above
+    max(factor × median, min_px). Such views are misdetections (a corner grid numbered as a mirror
+    image, a corner latched onto the background), which would bias every parameter.
+
+    Returns the kept views and (name, RMS px) of the rejected ones."""
+    kept = list(views)
+    rejected: list[tuple[str, float]] = []
+    for _ in range(rounds):
+        if len(kept) < 5:
+            break
+        try:
+            f = fit_central(kept, board, "opencv", image_size)
+        except (DataError, cv2.error):
+            break
+        lim = max(factor * float(np.median(f.per_view_rms)), min_px)
+        bad = {n for n, r in zip(f.view_names, f.per_view_rms) if r > lim}
+        if not bad or len(kept) - len(bad) < 3:
+            break
+        rejected += [(n, float(r)) for n, r in zip(f.view_names, f.per_view_rms) if n in bad]
+        kept = [v for v in kept if v.name not in bad]
+    return kept, rejected
