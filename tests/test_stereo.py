@@ -15,6 +15,16 @@ from vbm.stereo.rig_frame import RigGeometry, hand_frame
 from vbm.stereo.search_model import build_search_model, grid_offsets
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_numba_thread():
+    """The tracker runs its kernels on one thread (configs/rt3dp.yaml threads: 1); so do the tests."""
+    import numba
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    yield
+    numba.set_num_threads(before)
+
+
 @pytest.fixture(scope="module")
 def cfg() -> dict:
     return load_yaml(configs_dir() / "rt3dp.yaml")
@@ -116,12 +126,15 @@ def test_ga_converges_to_a_known_offset(scene, cfg):
     err = best - true
     assert np.all(np.abs(err[:3]) < [0.0015, 0.0015, 0.003]), err
     assert abs(np.degrees(err[3])) < 0.25
-    # deterministic: the same seed gives the same answer
-    ga2 = GeneticSearch(params, np.random.default_rng(11))
-    ga2.reset(np.zeros(4))
-    for _ in range(40):
-        best2 = ga2.evolve(F)
-    assert np.array_equal(best, best2)
+    # deterministic: the same seed gives the same population
+    runs = []
+    for _ in range(2):
+        g = GeneticSearch(params, np.random.default_rng(11))
+        g.reset(np.zeros(4))
+        for _ in range(5):
+            g.evolve(F)
+        runs.append(g.genes.copy())
+    assert np.array_equal(runs[0], runs[1])
 
 
 def test_pose_chain_eq5_matches_direct_composition():
@@ -162,7 +175,7 @@ def _path(n: int, step: float, turn: float = 0.0) -> np.ndarray:
 
 def test_track_stereo_follows_a_rendered_path(scene, cfg, tmp_path):
     rig, T_HL, sc = scene
-    path = _path(60, 0.0015, np.radians(0.15))
+    path = _path(45, 0.002, np.radians(0.2))
     rng = np.random.default_rng(4)
     pairs = [sc.render_pair(rig, T_HL, syn.rig_pose(*p), 1.5, rng) for p in path]
     res = track_stereo([p[0] for p in pairs], [p[1] for p in pairs], rig, cfg, tmp_path)
@@ -175,7 +188,7 @@ def test_track_stereo_follows_a_rendered_path(scene, cfg, tmp_path):
                  "map_filtered.ply", "keyframes.csv", "colmap/images.txt", "run.json"):
         assert (tmp_path / name).is_file(), name
     run = json.loads((tmp_path / "run.json").read_text())
-    assert run["counts"]["frames"] == 60 and run["tracker"] == "rt3dp"
+    assert run["counts"]["frames"] == 45 and run["tracker"] == "rt3dp"
     from vbm.io.trajectory import read_trajectory
     traj = read_trajectory(tmp_path / "trajectory.tum")
     assert np.allclose(traj.poses(), res.T_wc, atol=1e-9)
