@@ -112,6 +112,10 @@ def test_depth_measurement_by_stereo(scene, cfg):
     l0, r0 = sc.render_pair(rig, T_HL, syn.rig_pose(0, 0, 0.03, 0), 1.0, np.random.default_rng(1))
     tr.step(0, l0, r0)
     assert tr.depths[0] == pytest.approx(0.77, abs=0.002)
+    # the per-point plane sweep puts (nearly) every model point on that plane too
+    pd_ = tr.model.point_depth
+    assert pd_ is not None and np.median(np.abs(pd_ - 0.77)) < 0.002
+    assert np.mean(np.abs(pd_ - 0.77) < 0.005) > 0.9
 
 
 def test_ga_converges_to_a_known_offset(scene, cfg):
