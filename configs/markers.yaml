@@ -5,6 +5,12 @@ detection:
   # edges (default): OpenCV's subpix, then lines fitted to the marker's edges and intersected —
   # unbiased, where cv2.cornerSubPix alone pulls a marker's corners ~0.15 px inwards (≈3 mm at 1 m).
   corner_refinement: edges
+  # Edge fit of `edges`: quadratic (each whole edge's offset from its chord as a parabola — lens
+  # distortion and refraction bend straight edges — corners from the tangents) or line (a line per
+  # half edge). On the simulated basin dive quadratic gave 0.09 deg median rotation error, line 0.11.
+  edge_model: quadratic
+  # Edge positions sampled per half edge (each from the gradient centroid across the edge).
+  edge_samples: 24
   # How 8-bit pixel codes map to light for the edge fit: srgb (cameras blur in linear light, then
   # gamma-encode: an encoded edge sits ~0.2-0.5 px inside the black square) or none (linear data).
   linearize: srgb

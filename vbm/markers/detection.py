@@ -54,17 +54,19 @@ def srgb_to_linear_lut() -> np.ndarray:
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
-def refine_marker_corners(gray: np.ndarray, corners: np.ndarray, n_modules: float, samples: int = 10,
+def refine_marker_corners(gray: np.ndarray, corners: np.ndarray, n_modules: float, samples: int = 24,
                           profile: int = 15, passes: int = 2, max_shift_px: float = 2.0,
-                          lut: np.ndarray | None = None) -> np.ndarray:
+                          lut: np.ndarray | None = None, edge_model: str = "quadratic") -> np.ndarray:
     """Unbiased sub-pixel marker corners [M,4,2]: intersections of lines fitted to the marker's edges.
 
     cv2.cornerSubPix is biased on the convex corners of a marker (about 0.15 px towards the
     marker's centre even on an ideal image: it is a saddle-point detector), which shrinks the
     marker and puts a 1 m pose ~3 mm too far. Here each edge is located at ``samples`` points
     per half edge by the centroid of the intensity gradient along its normal (unbiased for a
-    symmetric blur), a line is fitted to the half next to each corner (so lens distortion's
-    curvature matters little), and adjacent lines are intersected. Corners that move more
+    symmetric blur). ``edge_model="quadratic"`` fits each whole edge's offset from its chord
+    with a parabola (lens distortion and refraction bend straight edges) and intersects the
+    tangents of adjacent edges at their shared corner; ``"line"`` fits a line to the half of
+    each edge next to the corner and intersects those. Corners that move more
     than ``max_shift_px`` keep their input position. Corner order TL, TR, BR, BL (clockwise).
     ``lut`` maps 8-bit codes to linear light first: cameras blur in linear light and then
     gamma-encode, which moves an encoded edge ~0.2–0.5 px into the dark side.
@@ -85,20 +87,34 @@ def refine_marker_corners(gray: np.ndarray, corners: np.ndarray, n_modules: floa
     for _ in range(passes):
         S = off[..., None] + s * half[..., None, None]                 # [M,4,2K,P]
         pts = base[..., None, :] + S[..., None] * nrm[:, :, None, None, :]
-        flat = pts.reshape(1, -1, 2).astype(np.float32)
-        vals = cv2.remap(img, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR).reshape(S.shape)
+        flat = pts.reshape(-1, profile, 2).astype(np.float32)  # one row per profile (remap wants < 32767 cols)
+        vals = cv2.remap(img, np.ascontiguousarray(flat[..., 0]), np.ascontiguousarray(flat[..., 1]),
+                         cv2.INTER_LINEAR).reshape(S.shape)
         g = np.clip(np.diff(vals, axis=-1), 0, None)                   # dark inside -> bright outside
         sm = 0.5 * (S[..., 1:] + S[..., :-1])
         wsum = g.sum(-1)
         off = np.where(wsum > 0, (g * sm).sum(-1) / np.maximum(wsum, 1e-12), off)
-    E = base + off[..., None] * nrm[:, :, None, :]
     w = wsum
     K = samples
-    # corner k: the half of edge k-1 that ends at k, and the half of edge k that starts at k
-    prevE, prevW = np.roll(E, 1, axis=1)[:, :, K:], np.roll(w, 1, axis=1)[:, :, K:]
-    nextE, nextW = E[:, :, :K], w[:, :, :K]
-    c1, d1 = _fit_lines(prevE, prevW)
-    c2, d2 = _fit_lines(nextE, nextW)
+    if edge_model == "quadratic":
+        # off(t) ≈ a + b t + c t² along each edge (t = 0 at its first corner, 1 at its second)
+        X = np.stack([np.ones_like(t), t, t * t], -1)                    # [2K,3]
+        XtW = X.T[None, None] * w[:, :, None, :]                           # [M,4,3,2K]
+        coef = np.linalg.solve(XtW @ X + 1e-12 * np.eye(3), XtW @ off[..., None])[..., 0]
+        a, b, c = coef[..., 0], coef[..., 1], coef[..., 2]
+        Ls = np.maximum(L, 1e-9)
+        # tangent line of the previous edge (k-1 -> k) at t = 1, and of edge k at t = 0
+        c1 = np.roll(B + (a + b + c)[..., None] * nrm, 1, axis=1)
+        d1 = np.roll(tdir + ((b + 2 * c) / Ls)[..., None] * nrm, 1, axis=1)
+        c2 = A + a[..., None] * nrm
+        d2 = tdir + (b / Ls)[..., None] * nrm
+    else:
+        E = base + off[..., None] * nrm[:, :, None, :]
+        # corner k: the half of edge k-1 that ends at k, and the half of edge k that starts at k
+        prevE, prevW = np.roll(E, 1, axis=1)[:, :, K:], np.roll(w, 1, axis=1)[:, :, K:]
+        nextE, nextW = E[:, :, :K], w[:, :, :K]
+        c1, d1 = _fit_lines(prevE, prevW)
+        c2, d2 = _fit_lines(nextE, nextW)
     # intersect c1 + a d1 = c2 + b d2
     den = d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]
     r = c2 - c1
@@ -140,6 +156,11 @@ class MarkerDetector:
             from vbm.errors import ConfigError
             raise ConfigError(f"expected srgb or none, got {lin!r}", field="detection.linearize")
         self._lut = srgb_to_linear_lut() if lin == "srgb" else None
+        self._edge_model = str(cfg.get("edge_model", "quadratic")).lower()
+        if self._edge_model not in ("quadratic", "line"):
+            from vbm.errors import ConfigError
+            raise ConfigError(f"expected quadratic or line, got {self._edge_model!r}", field="detection.edge_model")
+        self._edge_samples = int(cfg.get("edge_samples", 24))
         params = _detector_parameters(cfg)
         self._aruco = [(d, cv2.aruco.ArucoDetector(aruco_dictionary(d), params),
                         aruco_dictionary(d).markerSize + 2 * self._border_bits) for d in layout.dictionaries]
@@ -166,7 +187,9 @@ class MarkerDetector:
                 continue
             corners = np.asarray(corners, dtype=float).reshape(-1, 4, 2)
             if self._edges:
-                corners = refine_marker_corners(gray, corners, n_modules, lut=self._lut if gray.dtype == np.uint8 else None)
+                corners = refine_marker_corners(gray, corners, n_modules, samples=self._edge_samples,
+                                                lut=self._lut if gray.dtype == np.uint8 else None,
+                                                edge_model=self._edge_model)
             for c, i in zip(corners, np.asarray(ids).ravel()):
                 key = (dname, int(i))
                 if key not in self.layout.markers:
