@@ -10,10 +10,11 @@ from cli.common import info, warn
 EPILOG = """\b
 Examples:
   vbm calibrate 'left*.jpg' --board 9x6 --square 25mm --fix-aspect-ratio -o camera.yaml
+  vbm calibrate sim/calib/water --board-file sim/calib/board.yaml --in-air sim/calib/air --water fresh -o camera.yaml
   vbm calibrate calib/water/ --board 9x6 --square 60mm --model flatport --in-air calib/air/ \\
                 --water sea --glass acrylic --glass-thickness 8 -o camera.yaml --report calib_report/
   vbm calibrate 'left*.jpg' --right 'right*.jpg' --board 9x6 --square 25mm -o rig.yaml
-  vbm calibrate board_video.mp4 --board 7x5 --board-type charuco --square 40mm --marker 30mm -o camera.yaml
+  vbm calibrate board_video.mp4 --board 6x4 --board-type charuco --square 40mm --marker 30mm -o camera.yaml
 
 \b
 INPUT is any mix of image files, folders (their images, sorted by name), quoted globs and
@@ -29,13 +30,16 @@ coverage.png.
 @click.command("calibrate", epilog=EPILOG,
                short_help="Calibrate a camera or stereo rig from board images, in air or under water.")
 @click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
-@click.option("--board", required=True, metavar="COLSxROWS|board.yaml",
+@click.option("--board", default=None, metavar="COLSxROWS|board.yaml",
               help="Inner corners of the board (a 10×7-square chessboard is 9x6), or a board.yaml "
                    "(type, inner_corners or squares, square, marker, dictionary) as vbm simulate writes.")
+@click.option("--board-file", default=None, type=click.Path(dir_okay=False, path_type=str),
+              help="A board.yaml (as calib/board.yaml of vbm simulate); the same as --board FILE.")
 @click.option("--square", default=None, metavar="LENGTH",
               help="Side of one board square, e.g. 25mm, 2.5cm, 0.025m (required unless --board is a file).")
 @click.option("--board-type", type=click.Choice(["chessboard", "charuco"]), default="chessboard",
-              show_default=True, help="Plain chessboard or ChArUco board (--board still counts inner corners).")
+              show_default=True, help="Plain chessboard or ChArUco board (--board still counts inner corners: a 7×5-square "
+                   "ChArUco board is 6x4).")
 @click.option("--marker", default=None, metavar="LENGTH",
               help="ChArUco only: ArUco marker side.  [default: 0.75 × square]")
 @click.option("--dictionary", default=None, metavar="NAME",
@@ -47,7 +51,8 @@ coverage.png.
 @click.option("--fix-aspect-ratio", is_flag=True, help="Keep fx = fy (OpenCV's CALIB_FIX_ASPECT_RATIO, as its sample's -a).")
 @click.option("--in-air", "in_air", multiple=True, metavar="AIR_INPUT",
               help="Board images of the same lens out of the water (repeatable; globs/folders/videos): "
-                   "fixes the lens of the flat-port model, so only the housing is fitted under water.")
+                   "they pin the lens of the flat-port model, fitted together with the water images "
+                   "(flatport.air_mode: joint; 'fixed' takes the lens from them alone).")
 @click.option("--water", default=None, metavar="fresh|sea|INDEX",
               help="Water refractive index or preset (fresh 1.333, sea 1.340).  [default: sea]")
 @click.option("--glass", default=None, metavar="acrylic|glass|INDEX",
@@ -66,7 +71,7 @@ coverage.png.
               help="Folder for the calibration report (created).")
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False, path_type=str),
               help="YAML overrides of configs/calibrate.yaml.")
-def command(inputs: tuple[str, ...], board: str, square: str | None, board_type: str, marker: str | None,
+def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, square: str | None, board_type: str, marker: str | None,
             dictionary: str | None, model: str, fix_aspect_ratio: bool, in_air: tuple[str, ...],
             water: str | None, glass: str | None, glass_thickness: str | None, right: tuple[str, ...],
             detector: str | None, output: str, report_dir: str | None, config_path: str | None) -> None:
@@ -84,6 +89,11 @@ def command(inputs: tuple[str, ...], board: str, square: str | None, board_type:
     cfg = load_yaml(config_path) if config_path else {}
     if detector:
         cfg.setdefault("detection", {})["detector"] = detector
+    if board_file and board:
+        raise click.UsageError("give --board or --board-file, not both")
+    board = board or board_file
+    if not board:
+        raise click.UsageError("missing --board COLSxROWS (inner corners) or --board-file board.yaml")
     if Path(board).suffix.lower() in (".yaml", ".yml"):
         brd = board
     else:

@@ -16,7 +16,7 @@ from scipy.optimize import least_squares
 
 from vbm.calibrate.board import Board
 from vbm.calibrate.detection import View
-from vbm.calibrate.fit_central import COEFFS, K_dist, camera_dict, rms_of
+from vbm.calibrate.fit_central import K_dist, camera_dict
 from vbm.camera import camera_from_dict
 from vbm.errors import DataError
 from vbm.geometry.lie import so3_exp
@@ -216,4 +216,4 @@ def _stereo_generic(pairs, board, left_cam, right_cam, left_poses, right_poses, 
                       "refractive projections"])
 
 
-__all__ = ["StereoFit", "pair_views", "calibrate_stereo", "COEFFS", "rms_of"]
+__all__ = ["StereoFit", "pair_views", "calibrate_stereo"]
