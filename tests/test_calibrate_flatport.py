@@ -128,3 +128,58 @@ def test_model_choice_prefers_simple_model_in_air() -> None:
     assert choice.model == "opencv", choice.reason
     assert s["rational"].train_rms <= s["opencv"].train_rms + 1e-9
     assert s["pinhole"].heldout_rms > 2 * s["opencv"].heldout_rms
+
+
+@pytest.mark.parametrize("model", ["flatport", "fisheye"])
+def test_stereo_rig_synthetic(model: str) -> None:
+    """A known rig (8 cm baseline, 3° toe-in) is recovered from paired synthetic views, for a
+    flat-port pair (least squares through the refraction) and a fisheye pair (cv2.fisheye)."""
+    import cv2
+    from vbm.calibrate.stereo import calibrate_stereo, pair_views
+    from vbm.camera import FisheyeCamera
+    from vbm.geometry.lie import so3_exp
+    rng = np.random.default_rng(5)
+    R = so3_exp(np.array([0.0, np.radians(-3.0), 0.0]))
+    t = np.array([-0.08, 0.002, 0.001])
+    if model == "flatport":
+        left, right = _true_camera((1.0, 0.5), 0.02), _true_camera((-0.5, 1.0), 0.025)
+        board = make_board("9x6", "60mm")
+        dist = (0.6, 2.0)
+    else:
+        left = FisheyeCamera(*SIZE, 500.0, 500.0, 640.0, 360.0, 0.05, -0.01, 0.002, 0.0)
+        right = FisheyeCamera(*SIZE, 505.0, 505.0, 635.0, 362.0, 0.04, -0.008, 0.001, 0.0)
+        board = make_board("9x6", "25mm")
+        dist = (0.25, 0.7)
+    poses_l = random_board_poses(left, board, 40, dist, 35, rng)
+    obj = board.object_points()
+    keep_l, keep_r = [], []
+    for rv, tv in poses_l:
+        Rl = so3_exp(rv)
+        Rr, tr = R @ Rl, R @ tv + t
+        q, ok = right.project(obj @ Rr.T + tr)
+        if ok.all() and right.in_image(q, 5).all():
+            keep_l.append((rv, tv))
+            keep_r.append((cv2.Rodrigues(Rr)[0].ravel(), tr))
+        if len(keep_l) == 12:
+            break
+    assert len(keep_l) >= 8
+    vl = synthetic_views(left, board, keep_l, 0.1, rng, "L")
+    vr = synthetic_views(right, board, keep_r, 0.1, rng, "R")
+    for i, (a, b) in enumerate(zip(vl, vr)):
+        a.key = b.key = i
+    pairs = pair_views(vl, vr, {v.name: v.key for v in vl}, {v.name: v.key for v in vr}, board)
+    if model == "flatport":
+        cams = (left.to_dict(), right.to_dict())
+        # each camera's own board poses, perturbed (as a per-camera calibration would give them)
+        pl = [(r + rng.normal(0, 1e-3, 3), tt + rng.normal(0, 1e-3, 3)) for r, tt in keep_l]
+        pr = [(r + rng.normal(0, 1e-3, 3), tt + rng.normal(0, 1e-3, 3)) for r, tt in keep_r]
+    else:
+        fl = fit_central(vl, board, "fisheye", SIZE)
+        fr = fit_central(vr, board, "fisheye", SIZE)
+        cams = (fl.camera, fr.camera)
+        pl, pr = list(zip(fl.rvecs, fl.tvecs)), list(zip(fr.rvecs, fr.tvecs))
+    st = calibrate_stereo(pairs, board, cams[0], cams[1], pl, pr, SIZE)
+    assert st.rms < 0.3
+    assert st.baseline == pytest.approx(np.linalg.norm(t), rel=0.01)
+    assert np.degrees(np.linalg.norm(cv2.Rodrigues(st.R @ R.T)[0])) < 0.1
+    assert np.linalg.norm(st.t - t) < 2e-3

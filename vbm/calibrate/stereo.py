@@ -204,7 +204,7 @@ def _stereo_generic(pairs, board, left_cam, right_cam, left_poses, right_poses, 
 
     rv0 = cv2.Rodrigues(R0)[0].ravel()
     x0 = np.concatenate([rv0, t0] + [np.concatenate([r, t]) for r, t in left_poses])
-    sol = least_squares(fun, x0, method="trf", x_scale="jac", ftol=1e-12, xtol=1e-12, max_nfev=100)
+    sol = least_squares(fun, x0, method="lm", x_scale="jac", ftol=1e-12, xtol=1e-12, max_nfev=4000)
     res = sol.fun
     R, t = so3_exp(sol.x[:3]), sol.x[3:6]
     sizes = [2 * (len(o) + len(o)) for o, _, _ in data]
