@@ -122,5 +122,5 @@ def render_set(camera: CameraModel, medium: Medium, sensor: Sensor, sc: S.Scene,
     """Render each pose and hand (index, BGR image) to ``on_image``; exposure is auto per image (as a camera does)."""
     r = Renderer(sc, camera, medium, sensor)
     for i, T in enumerate(poses):
-        r.exposure = sensor.exposure
+        r.exposure, r.white_balance = sensor.exposure, None
         on_image(i, r.render(T[None], noise_key=key * 1_000_003 + i))

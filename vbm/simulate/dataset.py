@@ -187,11 +187,11 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
             ts = t + (np.linspace(-0.5, 0.5, nsub) * t_exp if nsub > 1 else np.zeros(1))
             P = built.motion.poses(ts)
             for ci, ((_, _, T_lc), r, wr) in enumerate(zip(cams, renderers, writers)):
+                if ci > 0:       # a rig shares one auto-exposure and white balance (set by the left camera)
+                    r.exposure, r.white_balance = renderers[0].exposure, renderers[0].white_balance
                 t0 = time.perf_counter()
                 img = r.render(P @ T_lc, _noise_key(int(seed), ci, k), snow, t)
                 t_render += time.perf_counter() - t0
-                if ci > 0 and r.exposure is not None and renderers[0].exposure is not None:
-                    r.exposure = renderers[0].exposure     # one auto-exposure for the rig
                 if overlay:
                     img = _overlay(img, timestamp_text(epoch, t))
                 wr.write(img)

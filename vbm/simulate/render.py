@@ -22,6 +22,7 @@ from vbm.simulate.scene import PackedScene, Scene
 from vbm.simulate.water import Medium, Sensor, snow_particles
 
 INVALID = np.uint32(0xFFFFFFFF)
+LUMA = np.array([0.2126, 0.7152, 0.0722])      # Rec. 709 luminance of linear RGB
 # numba falls back from an old TBB to its OpenMP/workqueue layer by itself; its notice about that is noise.
 warnings.filterwarnings("ignore", message=".*TBB threading layer requires", category=nb.NumbaWarning)
 
@@ -53,7 +54,8 @@ def _wrap_index(i, n, wrap):  # pragma: no cover - numba
 
 
 @nb.njit(inline="always", cache=True)
-def _bilinear(tex, off, w, h, wrap, u, v, lut, c):  # pragma: no cover - numba
+def _bilinear_rgb(tex, off, w, h, wrap, u, v, lut, weight):  # pragma: no cover - numba
+    """weight × the bilinear linear-RGB albedo at (u, v) of one mip level, as (r, g, b)."""
     # Texel centres sit at (i + 0.5) / w: x = u w − 0.5.
     x = u * w - 0.5
     y = v * h - 0.5
@@ -65,11 +67,30 @@ def _bilinear(tex, off, w, h, wrap, u, v, lut, c):  # pragma: no cover - numba
     xb = _wrap_index(int(x0) + 1, w, wrap)
     ya = _wrap_index(int(y0), h, wrap)
     yb = _wrap_index(int(y0) + 1, h, wrap)
-    a = lut[tex[off + (ya * w + xa) * 3 + c]]
-    b = lut[tex[off + (ya * w + xb) * 3 + c]]
-    cc = lut[tex[off + (yb * w + xa) * 3 + c]]
-    d = lut[tex[off + (yb * w + xb) * 3 + c]]
-    return (a * (1 - fx) + b * fx) * (1 - fy) + (cc * (1 - fx) + d * fx) * fy
+    w00 = (1 - fx) * (1 - fy) * weight
+    w10 = fx * (1 - fy) * weight
+    w01 = (1 - fx) * fy * weight
+    w11 = fx * fy * weight
+    i00 = off + (ya * w + xa) * 3
+    i10 = off + (ya * w + xb) * 3
+    i01 = off + (yb * w + xa) * 3
+    i11 = off + (yb * w + xb) * 3
+    r = w00 * lut[tex[i00]] + w10 * lut[tex[i10]] + w01 * lut[tex[i01]] + w11 * lut[tex[i11]]
+    g = w00 * lut[tex[i00 + 1]] + w10 * lut[tex[i10 + 1]] + w01 * lut[tex[i01 + 1]] + w11 * lut[tex[i11 + 1]]
+    b = w00 * lut[tex[i00 + 2]] + w10 * lut[tex[i10 + 2]] + w01 * lut[tex[i01 + 2]] + w11 * lut[tex[i11 + 2]]
+    return r, g, b
+
+
+@nb.njit(inline="always", cache=True)
+def _table(tab, c, x, scale):  # pragma: no cover - numba
+    """Linear interpolation in a uniformly sampled table tab[c, :] at x ≥ 0 (x·scale = sample index)."""
+    f = x * scale
+    n = tab.shape[1] - 1
+    if f >= n:
+        return tab[c, n]
+    k = int(f)
+    r = f - k
+    return tab[c, k] * (1.0 - r) + tab[c, k + 1] * r
 
 
 # Fast-math without nnan/ninf: misses are detected with isfinite.
@@ -78,9 +99,14 @@ _FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 
 @nb.njit(parallel=True, cache=True, fastmath=_FAST)
 def _shade(rays, t_hit, prim, bary, pix_angle, valid, faces, uv, normals, face_mat, tex, tex_off, tex_w, tex_h,
-           tex_levels, mat_texel, mat_wrap, lut, up, surface_d, E0, K_d, ambient, beta_D, beta_B, B_cam,
-           miss, lod_bias, out, depth_out):  # pragma: no cover - numba
-    """Linear radiance out[i, rgb] and in-water path length depth_out[i] of every pixel ray."""
+           tex_levels, mat_texel, mat_wrap, lut, up, surface_d, ambient, att_D, back_B, t_scale, light_E,
+           d_scale, miss, lod_bias, out, depth_out):  # pragma: no cover - numba
+    """Linear radiance out[i, rgb] and in-water path length depth_out[i] of every pixel ray.
+
+    att_D[c, k] = exp(−β^D_c t_k), back_B[c, k] = B_c (1 − exp(−β^B_c t_k)) at t_k = k / t_scale and
+    light_E[c, k] = E0_c exp(−K_d,c d_k) at depth d_k = k / d_scale: the exponentials of the image
+    formation model, tabulated per frame (linear interpolation: relative error < 1e-5).
+    """
     n = t_hit.shape[0]
     for i in nb.prange(n):
         t = t_hit[i]
@@ -130,6 +156,12 @@ def _shade(rays, t_hit, prim, bary, pix_angle, valid, faces, uv, normals, face_m
         l1 = min(l0 + 1, nl - 1)
         fl = lod - l0
         wrap = mat_wrap[m] != 0
+        ar, ag, ab = _bilinear_rgb(tex, tex_off[m, l0], tex_w[m, l0], tex_h[m, l0], wrap, tu, tv, lut, 1.0 - fl)
+        if fl > 0.0:
+            br, bg, bb = _bilinear_rgb(tex, tex_off[m, l1], tex_w[m, l1], tex_h[m, l1], wrap, tu, tv, lut, fl)
+            ar += br
+            ag += bg
+            ab += bb
         px = rays[i, 0] + t * dx
         py = rays[i, 1] + t * dy
         pz = rays[i, 2] + t * dz
@@ -139,14 +171,10 @@ def _shade(rays, t_hit, prim, bary, pix_angle, valid, faces, uv, normals, face_m
         nup = nx * up[0] + ny * up[1] + nz * up[2]
         sky = ambient + (1.0 - ambient) * max(nup, 0.0)
         for c in range(3):
-            # Per channel: albedo (trilinear), light at the point, then the water column.
-            alb = _bilinear(tex, tex_off[m, l0], tex_w[m, l0], tex_h[m, l0], wrap, tu, tv, lut, c)
-            if fl > 0.0:
-                alb2 = _bilinear(tex, tex_off[m, l1], tex_w[m, l1], tex_h[m, l1], wrap, tu, tv, lut, c)
-                alb = alb * (1.0 - fl) + alb2 * fl
-            E = E0[c] * math.exp(-K_d[c] * depth) * sky
-            # Akkaynak & Treibitz CVPR 2018, Eq. 1: direct signal + backscatter.
-            out[i, c] = alb * E * math.exp(-beta_D[c] * t) + B_cam[c] * (1.0 - math.exp(-beta_B[c] * t))
+            alb = ar if c == 0 else (ag if c == 1 else ab)
+            # Akkaynak & Treibitz CVPR 2018, Eq. 1: direct signal + backscatter, with J = ρ E(depth).
+            E = _table(light_E, c, depth, d_scale) * sky
+            out[i, c] = alb * E * _table(att_D, c, t, t_scale) + _table(back_B, c, t, t_scale)
         depth_out[i] = t
 
 
@@ -181,7 +209,7 @@ def _sensor(lin, vignette, exposure, full_well, read_noise, key, enc, out):  # p
     for y in nb.prange(h):
         for x in range(w):
             for c in range(3):
-                e = lin[y, x, c] * vignette[y, x] * exposure * full_well      # electrons
+                e = lin[y, x, c] * vignette[y, x] * exposure[c] * full_well      # electrons
                 if e < 0.0:
                     e = 0.0
                 r = _mix64(key ^ (np.uint64((y * w + x) * 3 + c) * np.uint64(0x9E3779B97F4A7C15)))
@@ -247,7 +275,16 @@ class Renderer:
         cos4 = 1.0 / (1.0 + np.sum(xy * xy, axis=1)) ** 2
         self.vignette = (1.0 - sensor.vignetting * (1.0 - cos4)).reshape(h, w).astype(np.float32)
         self._rays = np.zeros((len(px), 6), np.float32)
+        # Ray lengths and depths are tabulated over the scene's extent (a longer ray counts as
+        # that long: its direct signal is gone and its backscatter saturated long before).
+        V = self.packed.vertices
+        span = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) + 1.0
+        depth_span = span + max(0.0, float(np.max((medium.surface - V) @ medium.up)))
+        self._n_tab = 8192
+        self._t_scale = (self._n_tab - 1) / (2.0 * span)
+        self._d_scale = (self._n_tab - 1) / depth_span
         self.exposure = sensor.exposure
+        self.white_balance: np.ndarray | None = None    # per-channel gains, set with the exposure
 
     # The two stages are public so that motion blur (several radiance images) and the
     # calibration renders can share them.
@@ -267,29 +304,47 @@ class Renderer:
         B_cam = m.veiling_light(T[:3, 3])
         miss = B_cam if m.in_water else m.miss_radiance
         surface_d = float(np.dot(m.surface, m.up))
+        att_D, back_B, light_E = self._tables(B_cam)
         _shade(self._rays, t_hit, prim, bary, self.pix_angle, self.valid, p.faces, p.uv, p.normals,
                p.face_material, p.tex_data, p.tex_offset, p.tex_w, p.tex_h, p.tex_levels, p.mat_texel,
-               p.mat_wrap, p.lut, m.up.astype(np.float64), surface_d, m.E0.astype(np.float64),
-               m.K_d.astype(np.float64), float(m.ambient), m.beta_D.astype(np.float64),
-               m.beta_B.astype(np.float64), B_cam.astype(np.float64), np.asarray(miss, np.float64),
-               self.lod_bias, out, depth)
+               p.mat_wrap, p.lut, m.up.astype(np.float64), surface_d, float(m.ambient), att_D, back_B,
+               self._t_scale, light_E, self._d_scale, np.asarray(miss, np.float64), self.lod_bias, out, depth)
         h, w = self.camera.height, self.camera.width
         return out.reshape(h, w, 3), depth.reshape(h, w)
 
+    def _tables(self, B_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per-channel tables of the model's exponentials over ray length and depth (see ``_shade``)."""
+        m = self.medium
+        t = np.arange(self._n_tab) / self._t_scale
+        d = np.arange(self._n_tab) / self._d_scale
+        att_D = np.exp(-np.outer(m.beta_D, t))
+        back_B = B_cam[:, None] * (1.0 - np.exp(-np.outer(m.beta_B, t)))
+        light_E = m.E0[:, None] * np.exp(-np.outer(m.K_d, d))
+        return att_D, back_B, light_E
+
+    def auto_white_balance(self, lin: np.ndarray) -> np.ndarray:
+        """Per-channel gains (grey-world, Buchsbaum 1980) raised to ``sensor.awb_strength``; luminance kept."""
+        mean = np.maximum(lin.reshape(-1, 3).mean(axis=0), 1e-9)
+        lum = float(LUMA @ mean)
+        gains = (lum / mean) ** self.sensor.awb_strength
+        return gains * lum / float(LUMA @ (gains * mean))
+
     def auto_exposure(self, lin: np.ndarray) -> float:
         """Exposure that puts the ``ae_percentile`` of (vignetted) luminance at ``ae_target`` of full well."""
-        lum = (0.2126 * lin[..., 0] + 0.7152 * lin[..., 1] + 0.0722 * lin[..., 2]) * self.vignette
+        lum = (lin @ LUMA.astype(np.float32)) * self.vignette
         ref = float(np.percentile(lum, self.sensor.ae_percentile))
         return self.sensor.ae_target / max(ref, 1e-9)
 
     def expose(self, lin: np.ndarray, noise_key: int) -> np.ndarray:
         """Optical blur, vignetting, exposure, sensor noise and sRGB encoding: BGR uint8 [H,W,3]."""
+        if self.white_balance is None:
+            self.white_balance = (self.auto_white_balance(lin) if self.sensor.awb_strength > 0 else np.ones(3))
         if self.exposure is None:
-            self.exposure = self.auto_exposure(lin)
+            self.exposure = self.auto_exposure(lin * self.white_balance.astype(np.float32))
         if self.sensor.blur_sigma_px > 0:
             lin = cv2.GaussianBlur(lin, (0, 0), self.sensor.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
         out = np.empty(lin.shape, np.uint8)
-        _sensor(np.ascontiguousarray(lin, np.float32), self.vignette, float(self.exposure),
+        _sensor(np.ascontiguousarray(lin, np.float32), self.vignette, float(self.exposure) * self.white_balance,
                 float(self.sensor.full_well), float(self.sensor.read_noise),
                 np.uint64(noise_key & 0xFFFFFFFFFFFFFFFF), ENCODE_LUT, out)
         return out

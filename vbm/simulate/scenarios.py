@@ -440,7 +440,121 @@ def build_seafloor(cfg: dict[str, Any], rng: np.random.Generator, presets: dict[
                        "lens": lens.to_dict()})
 
 
-BUILDERS = {"basin": build_basin, "seafloor": build_seafloor}
+# --- survey (AUV lawn-mower over a reef) -----------------------------------------------------
+
+def reef_heightfield(t: dict[str, Any], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(X, Y, Z) of a rugged reef: fractal relief (1/f^β), coral heads (domes) and fine roughness."""
+    L, W = (float(v) for v in t["size_m"])
+    res = float(t["resolution_m"])
+    nx, ny = int(round(L / res)) + 1, int(round(W / res)) + 1
+    X, Y = np.meshgrid(np.linspace(0, L, nx), np.linspace(0, W, ny))
+    Z = TX.spectral_noise((ny, nx), rng, beta=2.4, min_wavelength=float(t["relief_min_wavelength_m"]) / res) \
+        * float(t["relief_m"])
+    Z += TX.spectral_noise((ny, nx), rng, beta=1.5, min_wavelength=2.0,
+                           max_wavelength=float(t["roughness_max_wavelength_m"]) / res) * float(t["roughness_m"])
+    heads = t.get("coral_heads", {})
+    for _ in range(int(heads.get("count", 0))):
+        cx, cy = rng.uniform(0, L), rng.uniform(0, W)
+        r = rng.uniform(*heads["radius_m"])
+        h = rng.uniform(*heads["height_m"])
+        d2 = ((X - cx) ** 2 + (Y - cy) ** 2) / (r * r)
+        Z = Z + h * np.exp(-d2 ** 1.5)           # a flat-topped mound grown on the local relief
+    return X, Y, Z
+
+
+def reef_texture(X: np.ndarray, Y: np.ndarray, Z: np.ndarray, tx: dict[str, Any], rng: np.random.Generator,
+                 size_m: tuple[float, float]) -> TX.Texture:
+    """A texture baked over the whole reef: sand in the hollows, rock and coral on the highs, weed patches."""
+    texel = float(tx.get("texel_m", 0.005))
+    h, w = int(round(size_m[1] / texel)), int(round(size_m[0] / texel))
+    import cv2
+    zt = cv2.resize(Z.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    k = max(3, int(float(tx.get("hollow_scale_m", 1.5)) / texel) | 1)
+    local = cv2.blur(zt, (k, k), borderType=cv2.BORDER_REFLECT)
+    hi = zt - local                                          # > 0 on bumps and ridges
+    gy, gx = np.gradient(zt, texel)
+    slope = np.hypot(gx, gy)
+    sand = TX.sand((h, w), texel, tx.get("sand", {}), rng)
+    rock = TX.rock((h, w), texel, {"cracks": "ridged", **tx.get("rock", {})}, rng)
+    tile = float(tx.get("weed_tile_m", 2.0))
+    th = max(8, int(round(tile / texel)))
+    weed = TX.weed((th, th), texel, tx.get("weed", {}), rng)
+    weed = np.tile(weed, (h // th + 1, w // th + 1, 1))[:h, :w]
+    jitter = TX.spectral_noise((h, w), rng, beta=2.0, min_wavelength=8) * float(tx.get("mask_noise_m", 0.05))
+    a_rock = np.clip((hi + jitter - float(tx.get("rock_above_m", 0.02))) / 0.05 + slope * 0.8, 0, 1)
+    wm = TX.spectral_noise((h, w), rng, beta=2.5, min_wavelength=0.5 / texel)
+    a_weed = np.clip((wm - float(tx.get("weed_threshold", 0.9))) * 2.0, 0, 1) * a_rock
+    img = sand * (1 - a_rock)[..., None] + rock * (a_rock - a_weed)[..., None] + weed * a_weed[..., None]
+    return TX.Texture.from_linear(img, texel_m=texel, wrap=False, name="reef")
+
+
+def build_survey(cfg: dict[str, Any], rng: np.random.Generator, presets: dict[str, Any],
+                 rng_motion: np.random.Generator) -> Built:
+    """An AUV lawn-mower survey over a reef height field, with reference markers and a ChArUco board."""
+    t = cfg["terrain"]
+    L, W = (float(v) for v in t["size_m"])
+    res = float(t["resolution_m"])
+    X, Y, Z = reef_heightfield(t, rng)
+    # Reference targets lie on flattened patches (divers clear a spot and weigh them down).
+    mk = cfg.get("markers", {})
+    ch = cfg.get("charuco")
+    targets = [(np.asarray(it["position"], float), float(mk["size"]) * 1.0) for it in mk.get("items", [])]
+    if ch:
+        half = np.array(ch["squares"], float) * float(ch["square"]) / 2
+        targets.append((np.asarray(ch["position"], float), float(np.hypot(*half)) + 0.05))
+    flat_z = []
+    for c, r in targets:
+        d = np.hypot(X - c[0], Y - c[1])
+        z0 = float(np.median(Z[d < r])) if np.any(d < r) else 0.0
+        a = np.clip((d - r) / max(0.3, r), 0, 1) ** 2
+        Z = z0 * (1 - a) + Z * a
+        flat_z.append(z0)
+    sc = S.Scene()
+    m = sc.add_texture(reef_texture(X, Y, Z, cfg["texture"], rng, (L, W)))
+    sc.add(S.heightfield(0.0, 0.0, L / (X.shape[1] - 1), W / (X.shape[0] - 1), Z, m, (L, W), name="reef"))
+    up = np.array([0.0, 0.0, 1.0])
+    dictionary = str(mk.get("dictionary", "DICT_4X4_50"))
+    markers = []
+    for (c, _), z0, it in zip(targets, flat_z, mk.get("items", [])):
+        centre = np.array([c[0], c[1], z0 + float(mk.get("thickness", 0.003))])
+        markers.append(add_marker(sc, frame_on_surface(centre, up, float(it.get("yaw", 0.0))), int(it["id"]), mk,
+                                  dictionary))
+    boards = []
+    if ch:
+        c = np.asarray(ch["position"], float)
+        T_wb = board_frame_on_floor(np.array([c[0], c[1], flat_z[-1] + 0.005]), int(ch["squares"][0]),
+                                    int(ch["squares"][1]), float(ch["square"]), float(ch.get("yaw", 0.0)),
+                                    origin="outer")
+        boards.append(add_charuco(sc, T_wb, ch, str(ch.get("dictionary", dictionary))))
+
+    camera, lens = make_camera(cfg["camera"])
+    medium = make_medium(cfg, presets, up, np.array([0.0, 0.0, float(cfg["water_depth"])]))
+    mo = cfg["motion"]
+    lines = mo["lines"]
+    y0, dy, n_lines = float(lines["y0"]), float(lines["spacing"]), int(lines["count"])
+    xa, xb = (float(v) for v in lines["x_range"])
+    wp = []
+    for i in range(n_lines):
+        y = y0 + i * dy
+        wp += [[xa, y], [xb, y]] if i % 2 == 0 else [[xb, y], [xa, y]]
+    for p in mo.get("then", []):                  # cross lines back over the pattern
+        wp.append([float(v) for v in p])
+    from scipy.interpolate import RegularGridInterpolator
+    interp = RegularGridInterpolator((Y[:, 0], X[0]), Z, bounds_error=False, fill_value=float(np.median(Z)))
+
+    def ground(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return interp(np.column_stack([y, x]))
+
+    motion = LawnmowerMotion(np.asarray(wp), float(mo["speed"]), ground, tuple(mo["altitude_m"]),
+                             float(mo["altitude_period_s"]), rng_motion, float(mo["turn_radius_m"]),
+                             float(mo["tilt_deg"]), tuple(mo["band_hz"]), float(mo["follow_window_m"]))
+    return Built(sc, camera, medium, motion, motion.duration, markers=markers, boards=boards, dictionary=dictionary,
+                 info={"world_frame": "reef corner; x along the track lines, y across, z up; mean seabed near z = 0",
+                       "water_surface_z": float(cfg["water_depth"]), "path_length_m": float(motion.s[-1]),
+                       "lens": lens.to_dict()})
+
+
+BUILDERS = {"basin": build_basin, "seafloor": build_seafloor, "survey": build_survey}
 
 
 def build(cfg: dict[str, Any], rng: np.random.Generator, presets: dict[str, Any],

@@ -188,14 +188,24 @@ def sand(shape: tuple[int, int], texel_m: float, p: dict[str, Any], rng: np.rand
 
 
 def rock(shape: tuple[int, int], texel_m: float, p: dict[str, Any], rng: np.random.Generator) -> np.ndarray:
-    """Rock: Worley-cell slabs with dark cracks, fractal shading and encrusting patches (coralline, sponge)."""
+    """Rock: slabs with dark cracks, fractal shading and encrusting patches (coralline, sponge).
+
+    ``cracks``: ``worley`` (polygonal slabs, Worley 1996) or ``ridged`` (the zero set of
+    band-limited noise: a meandering crack network, FFT-fast for very large textures).
+    """
     base = _colour(p.get("colour", [0.30, 0.27, 0.24]), "colour")
     cell = float(p.get("cell_m", 0.15)) / texel_m
-    (d1, edge), cell_id = worley(shape, rng, cell)
-    crack = 1.0 - np.exp(-edge / max(1.0, 0.04 * cell))          # 0 on the cell borders
-    cell_tone = rng.normal(1.0, 0.18, size=cell_id.max() + 1).astype(np.float32)[cell_id]
     fbm = spectral_noise(shape, rng, beta=1.4, min_wavelength=2)
-    lum = cell_tone * (0.55 + 0.45 * crack) * (1.0 + 0.22 * fbm)
+    if p.get("cracks", "worley") == "ridged":
+        n = spectral_noise(shape, rng, beta=1.0, min_wavelength=cell / 4, max_wavelength=cell * 2)
+        crack = 1.0 - np.exp(-np.abs(n) / 0.08)
+        slab = spectral_noise(shape, rng, beta=2.0, min_wavelength=cell / 2, max_wavelength=cell * 4)
+        lum = (1.0 + 0.15 * slab) * (0.55 + 0.45 * crack) * (1.0 + 0.22 * fbm)
+    else:
+        (d1, edge), cell_id = worley(shape, rng, cell)
+        crack = 1.0 - np.exp(-edge / max(1.0, 0.04 * cell))          # 0 on the cell borders
+        cell_tone = rng.normal(1.0, 0.18, size=cell_id.max() + 1).astype(np.float32)[cell_id]
+        lum = cell_tone * (0.55 + 0.45 * crack) * (1.0 + 0.22 * fbm)
     img = base[None, None, :] * lum[..., None]
     for enc in p.get("encrusting", [{"colour": [0.55, 0.25, 0.30], "cover": 0.15},
                                     {"colour": [0.55, 0.45, 0.12], "cover": 0.08}]):

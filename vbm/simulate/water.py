@@ -101,6 +101,7 @@ class Sensor:
     ae_percentile: float
     vignetting: float          # 0: none, 1: the full cos⁴ law of the lens
     blur_sigma_px: float       # optical point spread (Gaussian σ, px); also anti-aliases silhouettes
+    awb_strength: float = 0.0  # auto white balance: 0 none, 1 full grey-world correction (locked after frame 0)
 
     @classmethod
     def from_config(cls, d: dict[str, Any]) -> "Sensor":
@@ -115,7 +116,8 @@ class Sensor:
         return cls(full_well=f("full_well", 1.0), read_noise=f("read_noise"),
                    exposure=None if exp == "auto" else float(exp), ae_target=f("ae_target", 1e-3),
                    ae_percentile=f("ae_percentile"), vignetting=f("vignetting"),
-                   blur_sigma_px=f("blur_sigma_px"))
+                   blur_sigma_px=f("blur_sigma_px"),
+                   awb_strength=f("awb_strength") if "awb_strength" in d else 0.0)
 
 
 def load_water_presets(path) -> dict[str, dict[str, Any]]:
