@@ -275,3 +275,26 @@ def test_cli_prints_summary_and_fails_in_one_line(tmp_path, capsys):
                "--t-offset", "3600"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "no matching timestamps" in err[0] and "--t-offset -0.001" in err[0]
+
+
+def test_kitti_ground_truth_pairs_by_frame(tmp_path):
+    """KITTI has no times: an estimate at 30 fps must pair frame k with KITTI row k, not second k."""
+    from vbm.io.trajectory import trajectory_table, write_trajectory_csv
+
+    rng = np.random.default_rng(4)
+    p, R = _random_path(rng, 120)
+    T = np.tile(np.eye(4), (120, 1, 1))
+    T[:, :3, :3], T[:, :3, 3] = R, p
+    np.savetxt(tmp_path / "gt.txt", T[:, :3, :].reshape(120, 12))
+    keep = np.arange(10, 120, 2)  # the estimate has poses for every other frame from 10 on
+    Te = np.full((120, 4, 4), np.nan)
+    Te[keep] = T[keep]
+    write_trajectory_csv(tmp_path / "trajectory.csv",
+                         trajectory_table(np.arange(120), np.arange(120) / 30.0, Te, ["tracked"] * 120))
+    res = evaluate(tmp_path / "trajectory.csv", tmp_path / "gt.txt", None, align="none")
+    assert res.association.n_matched == len(keep) and res.association.by_frame
+    assert res.summary()["radius"]["max"] < 1e-6
+    np.savetxt(tmp_path / "gt_short.txt", T[:50, :3, :].reshape(50, 12))
+    write_tum(tmp_path / "est.tum", Trajectory(np.arange(120) / 30.0, p, matrix_to_quat(R)))
+    with pytest.raises(DataError, match="--gt-times"):
+        evaluate(tmp_path / "est.tum", tmp_path / "gt_short.txt", None)

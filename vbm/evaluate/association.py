@@ -28,6 +28,7 @@ class Association:
     unmatched: dict[str, int] = field(default_factory=dict)  # reason -> count (of the shorter side)
     shorter: str = "estimate"    # which side's poses were each looked up in the other
     est_unposed: int = 0         # estimate frames without a pose (not in n_est), when the file says so
+    by_frame: bool = False       # paired by frame number (KITTI ground truth without timestamps)
 
     @property
     def n_matched(self) -> int:
@@ -35,8 +36,10 @@ class Association:
 
     def describe(self) -> str:
         """One sentence: how many poses matched and why the others did not."""
+        how = ("by frame number" if self.by_frame else
+               f"t_max_diff {self.t_max_diff:g} s, t_offset {self.t_offset:g} s")
         s = (f"matched {self.n_matched} of {self.n_est} estimate poses with {self.n_gt} ground-truth "
-             f"poses (t_max_diff {self.t_max_diff:g} s, t_offset {self.t_offset:g} s)")
+             f"poses ({how})")
         reasons = [f"{n} {why}" for why, n in self.unmatched.items() if n]
         if reasons:
             s += f"; {self.shorter} poses without a partner: " + ", ".join(reasons)

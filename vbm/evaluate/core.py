@@ -177,8 +177,27 @@ def evaluate(estimate_path: str | Path, ground_truth_path: str | Path, out_dir: 
 
     note("associating")
     t1 = time.perf_counter()
-    assoc = associate(est.timestamps, gt.timestamps, t_max_diff, t_offset,
-                      est_name=str(est_file), gt_name=str(gt_path))
+    from vbm.io.trajectory import sniff_trajectory_format
+
+    gt_fmt = sniff_trajectory_format(gt_path) if fmt == "auto" else fmt
+    if gt_fmt == "kitti" and not (gt_kwargs or {}).get("times") and not (gt_kwargs or {}).get("fps"):
+        # KITTI poses carry no time, only their row: pair by video frame (as evo pairs KITTI files
+        # pose by pose), never by comparing seconds with row numbers
+        if est.frames is None:
+            if len(est) != len(gt):
+                raise DataError(f"the KITTI ground truth has no timestamps and the estimate has no frame numbers "
+                                f"({len(est)} vs {len(gt)} poses); give --gt-times times.txt", path=gt_path,
+                                field="timestamp")
+            est_keys = np.arange(len(est), dtype=float)
+        else:
+            est_keys = est.frames.astype(float)
+        assoc = associate(est_keys, gt.frames.astype(float), 0.0, 0.0,
+                          est_name=str(est_file), gt_name=str(gt_path))
+        assoc.t_max_diff, assoc.t_offset = 0.0, 0.0
+        assoc.by_frame = True
+    else:
+        assoc = associate(est.timestamps, gt.timestamps, t_max_diff, t_offset,
+                          est_name=str(est_file), gt_name=str(gt_path))
     assoc.est_unposed = est_unposed
     ei, gi = assoc.est_idx, assoc.gt_idx
     est_times = est.timestamps[ei] + t_offset
