@@ -271,6 +271,13 @@ def test_cli_prints_summary_and_fails_in_one_line(tmp_path, capsys):
     assert rc == 0
     assert "matched 400 of 400" in out.out and "radius (mm)" in out.out and "rotation (deg)" in out.out
     assert "first 150 matched poses" in out.out
+    rc = main(["-q", "evaluate", str(run), "--ground-truth", str(gt), "-o", str(tmp_path / "rep_t"),
+               "--align-time", "1:5", "--align", "se3", "--no-plots"])
+    out = capsys.readouterr()
+    assert rc == 0 and "alignment se3 on 120 matched poses in 1..5 s" in out.out
+    rc = main(["-q", "evaluate", str(run), "--ground-truth", str(gt), "-o", str(tmp_path / "rep_t"),
+               "--align-time", "5-1"])
+    assert rc == 2 and "T0:T1" in capsys.readouterr().err
     rc = main(["-q", "evaluate", str(run), "--ground-truth", str(gt), "-o", str(tmp_path / "rep2"),
                "--t-offset", "3600"])
     err = capsys.readouterr().err.strip().splitlines()
