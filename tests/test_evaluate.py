@@ -305,3 +305,22 @@ def test_kitti_ground_truth_pairs_by_frame(tmp_path):
     write_tum(tmp_path / "est.tum", Trajectory(np.arange(120) / 30.0, p, matrix_to_quat(R)))
     with pytest.raises(DataError, match="--gt-times"):
         evaluate(tmp_path / "est.tum", tmp_path / "gt_short.txt", None)
+
+
+@pytest.mark.parametrize("kind", ["equal", "collinear", "two"])
+def test_degenerate_estimate_end_to_end(tmp_path, kind, capsys):
+    from cli.main import main
+
+    n = 2 if kind == "two" else 50
+    t = np.arange(n) / 30.0
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    gt_p = np.random.default_rng(0).normal(size=(n, 3))
+    est_p = {"equal": np.zeros((n, 3)), "collinear": np.outer(t, [1.0, 0.5, 0.0]), "two": gt_p}[kind]
+    write_tum(tmp_path / "gt.tum", Trajectory(t, gt_p, q))
+    write_tum(tmp_path / "est.tum", Trajectory(t, est_p, q))
+    with pytest.raises(DataError, match="degenerate|at least 3"):
+        evaluate(tmp_path / "est.tum", tmp_path / "gt.tum", tmp_path / "rep")
+    assert not (tmp_path / "rep" / "summary.csv").exists()  # no half report, no wrong number
+    rc = main(["-q", "evaluate", str(tmp_path / "est.tum"), "-g", str(tmp_path / "gt.tum"), "-o", str(tmp_path / "rep")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "alignment" in err[0]
