@@ -65,6 +65,7 @@ mapping:
   search_radius_px: 12.0        # window for guided matching of projected local map points
   max_hamming: 60               # ORB descriptor distance accepted in guided matching (of 256 bits)
   match_ratio: 0.85             # best / second-best Hamming ratio in guided matching
+  async_ba: true                # local BA in a child process beside tracking (collected at the next keyframe: deterministic)
   window: 8                     # covisible keyframes optimised with the new one in local BA
   min_covisible: 15             # shared points for a keyframe to enter the local window
   ba_iterations: 8              # Ceres iterations of local BA

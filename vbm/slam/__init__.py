@@ -108,8 +108,12 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     cv2.setRNGSeed(seed)
     np.random.seed(seed)
     fe = Frontend(cinfo.central, cfg["frontend"], _load_mask(mask))
-    slam = SlamSystem(fe, cfg)
     reader = _open_source(source, start, end, stride)
+    worker = None
+    if bool(cfg["mapping"]["async_ba"]):
+        from vbm.slam.optimizer import BAWorker
+        worker = BAWorker()
+    slam = SlamSystem(fe, cfg, worker)
     interrupted = False
     error: BaseException | None = None
     t_loop = time.perf_counter()
@@ -136,6 +140,9 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         slam.finish(global_ba=bool(cfg["global_ba"]["enabled"]) and not interrupted)
     except KeyboardInterrupt as err:
         interrupted, error = True, err
+    finally:
+        if worker is not None:
+            worker.close()
     failed = list(getattr(reader, "failed", []) or [])
     data, counts = _run_data(slam, cfg, cinfo)
     wall = time.perf_counter() - t_start

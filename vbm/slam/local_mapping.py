@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 from vbm.geometry.triangulation import checked_triangulation
 from vbm.slam.frontend import Frontend
 from vbm.slam.map import KeyFrame, Map
-from vbm.slam.optimizer import BAResult, bundle_adjust
+from vbm.slam.optimizer import BAProblem, BAResult, build_problem, bundle_adjust
 from vbm.slam.tracking import Tracks, project
 
 _POPCOUNT = np.unpackbits(np.arange(256, dtype=np.uint8)[:, None], axis=1).sum(1).astype(np.int32)
@@ -159,6 +159,14 @@ def local_bundle_adjustment(m: Map, kf: KeyFrame, fe: Frontend, cfg: dict[str, A
     return bundle_adjust(m, window, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
                          huber_px=float(cfg["huber_px"]), max_iterations=int(cfg["ba_iterations"]),
                          outlier_px=float(cfg["ba_outlier_px"]), min_fixed=2)
+
+
+def local_ba_problem(m: Map, kf: KeyFrame, fe: Frontend, cfg: dict[str, Any]) -> BAProblem | None:
+    """The local BA of ``local_bundle_adjustment`` as a problem to solve elsewhere."""
+    window = [kf.id] + m.covisible(kf.id, int(cfg["min_covisible"]))[: int(cfg["window"])]
+    cam = fe.camera
+    return build_problem(m, window, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+                         huber_px=float(cfg["huber_px"]), max_iterations=int(cfg["ba_iterations"]), min_fixed=2)
 
 
 def cull_keyframes(m: Map, kf: KeyFrame, protected: set[int], cfg: dict[str, Any]

@@ -4,14 +4,23 @@ The map is copied into a throw-away ``pycolmap.Reconstruction`` with one PINHOLE
 *undistorted* pixel units (observations are normalised coordinates times f plus c, so the
 robust loss scale is in pixels), optimised with a Huber loss, and copied back. Ceres runs
 single-threaded so that the result is bit-for-bit reproducible.
+
+A BA is three steps so that it can run beside tracking: ``build_problem`` (reads the map into
+plain arrays), ``solve_problem`` (pure: arrays in, arrays out — may run in another process,
+since pycolmap's solver holds the GIL), ``apply_solution`` (writes back, rejects outliers).
+``BAWorker`` runs ``solve_problem`` in a child process; the tracker always collects the result
+at the next keyframe, so the output does not depend on timing.
 """
 from __future__ import annotations
 
+import os
+import pickle
+import subprocess
+import sys
 from dataclasses import dataclass
 
 import numpy as np
 
-from vbm._pycolmap import pycolmap
 from vbm.slam.map import Map
 
 
@@ -29,17 +38,39 @@ class BAResult:
     n_points_culled: int
 
 
-def bundle_adjust(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: float, cy: float,
+@dataclass
+class BAProblem:
+    """A BA as plain arrays: keyframe poses, points and observations (picklable)."""
+
+    kfs: np.ndarray          # [K] keyframe ids
+    fixed: np.ndarray        # [K] bool: pose held constant
+    T_cw: np.ndarray         # [K,4,4]
+    pids: np.ndarray         # [P] point ids
+    xyz: np.ndarray          # [P,3]
+    obs_kf: np.ndarray       # [O] index into kfs
+    obs_pt: np.ndarray       # [O] index into pids
+    obs_uv: np.ndarray       # [O,2] undistorted pixels
+    camera: tuple[float, float, float, float, int, int]   # fx fy cx cy width height
+    huber_px: float
+    max_iterations: int
+
+
+@dataclass
+class BASolution:
+    T_cw: np.ndarray
+    xyz: np.ndarray
+    initial_cost: float
+    final_cost: float
+
+
+def build_problem(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: float, cy: float,
                   width: int, height: int, huber_px: float = 2.0, max_iterations: int = 20,
-                  outlier_px: float = 2.45, fixed_kfs: list[int] | None = None,
-                  min_fixed: int = 1) -> BAResult | None:
-    """Refine the poses of ``variable_kfs`` and all alive points they see.
+                  fixed_kfs: list[int] | None = None, min_fixed: int = 1) -> BAProblem | None:
+    """Collect the BA of ``variable_kfs``: their points, and as constants the other observers.
 
     Keyframes outside the set that see those points enter as constant poses (ORB-SLAM's local
     BA, Mur-Artal et al. 2015 §VI-D). If fewer than ``min_fixed`` are constant, the oldest
-    variable ones are held fixed to pin the gauge (7 DoF for monocular). After the solve,
-    observations with reprojection error above ``outlier_px`` are removed and points left with
-    fewer than two observations are culled.
+    variable ones are held fixed to pin the gauge (7 DoF for monocular).
     """
     var = sorted(k for k in set(variable_kfs) if k in m.keyframes)
     if not var:
@@ -47,9 +78,8 @@ def bundle_adjust(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: flo
     pts = m.local_points(var)
     if len(pts) < 10:
         return None
-    observers = sorted({k for p in pts.tolist() for k in m.point_kfs[p]} & set(m.keyframes))
-    fixed = sorted(set(observers) - set(var)) + sorted(set(fixed_kfs or []) & set(m.keyframes))
-    fixed = sorted(set(fixed))
+    observers = {k for p in pts.tolist() for k in m.point_kfs[p]} & set(m.keyframes)
+    fixed = sorted((observers - set(var)) | (set(fixed_kfs or []) & set(m.keyframes)))
     var = [k for k in var if k not in fixed]
     if len(fixed) < min_fixed:
         need = min_fixed - len(fixed)
@@ -57,96 +87,200 @@ def bundle_adjust(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: flo
         var = var[need:]
     if not var:
         return None
-    kfs = sorted(set(var) | set(fixed))
-
-    rec = pycolmap.Reconstruction()
-    cam = pycolmap.Camera(model="PINHOLE", width=width, height=height, params=[fx, fy, cx, cy], camera_id=1)
-    rec.add_camera_with_trivial_rig(cam)
+    kfs = np.array(sorted(set(var) | set(fixed)), np.int64)
+    in_set = np.full(m.n_points, -1, np.int64)
+    in_set[pts] = np.arange(len(pts))
     f = np.array([fx, fy])
     c = np.array([cx, cy])
-    in_set = np.zeros(m.n_points, bool)
-    in_set[pts] = True
-    # per keyframe: its observations of points in the set, in pycolmap's point2D order
-    per_kf: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for k in kfs:
+    ok_, opt_, uv_ = [], [], []
+    for i, k in enumerate(kfs.tolist()):
         kf = m.keyframes[k]
-        sel = in_set[kf.pids] if len(kf.pids) else np.zeros(0, bool)
-        pids_k, xn_k = kf.pids[sel], kf.xn[sel]
-        per_kf[k] = (pids_k, xn_k)
-        R = kf.T_cw[:3, :3]
-        t = kf.T_cw[:3, 3]
-        img = pycolmap.Image(name=str(k), keypoints=xn_k * f + c, camera_id=1, image_id=k + 1)
-        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(R), t))
-    # tracks: group (image_id, point2D_idx) by point id
-    img_ids = np.concatenate([np.full(len(per_kf[k][0]), k + 1) for k in kfs])
-    p2d = np.concatenate([np.arange(len(per_kf[k][0])) for k in kfs])
-    pid_all = np.concatenate([per_kf[k][0] for k in kfs])
-    order = np.lexsort((img_ids, pid_all))
-    pid_s, img_s, p2d_s = pid_all[order], img_ids[order], p2d[order]
-    starts = np.flatnonzero(np.r_[True, pid_s[1:] != pid_s[:-1]])
-    ends = np.r_[starts[1:], len(pid_s)]
-    colmap_id: dict[int, int] = {}
-    n_obs = 0
-    for s, e in zip(starts.tolist(), ends.tolist()):
-        if e - s < 2:
-            continue
-        tr = pycolmap.Track()
-        for i, j in zip(img_s[s:e].tolist(), p2d_s[s:e].tolist()):
-            tr.add_element(i, j)
-        p = int(pid_s[s])
-        colmap_id[p] = rec.add_point3D(m.xyz[p], tr)
-        n_obs += e - s
-    if len(colmap_id) < 10:
+        j = in_set[kf.pids] if len(kf.pids) else np.zeros(0, np.int64)
+        sel = j >= 0
+        ok_.append(np.full(int(sel.sum()), i))
+        opt_.append(j[sel])
+        uv_.append(kf.xn[sel] * f + c)
+    obs_kf, obs_pt, obs_uv = np.concatenate(ok_), np.concatenate(opt_), np.concatenate(uv_)
+    # points need two observations to be constrained
+    cnt = np.bincount(obs_pt, minlength=len(pts))
+    keep_pt = cnt >= 2
+    if keep_pt.sum() < 10:
         return None
+    remap = np.cumsum(keep_pt) - 1
+    so = keep_pt[obs_pt]
+    return BAProblem(kfs, np.isin(kfs, fixed), np.array([m.keyframes[k].T_cw for k in kfs.tolist()]),
+                     pts[keep_pt], m.xyz[pts[keep_pt]].copy(), obs_kf[so], remap[obs_pt[so]], obs_uv[so],
+                     (fx, fy, cx, cy, width, height), float(huber_px), int(max_iterations))
 
+
+def solve_problem(pb: BAProblem) -> BASolution:
+    """Run pycolmap's bundle adjuster on the problem (no access to the map)."""
+    from vbm._pycolmap import pycolmap
+
+    fx, fy, cx, cy, w, h = pb.camera
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=int(w), height=int(h),
+                                                    params=[fx, fy, cx, cy], camera_id=1))
+    order = np.lexsort((pb.obs_pt, pb.obs_kf))
+    okf, opt, ouv = pb.obs_kf[order], pb.obs_pt[order], pb.obs_uv[order]
+    starts = np.searchsorted(okf, np.arange(len(pb.kfs)))
+    ends = np.searchsorted(okf, np.arange(len(pb.kfs)), side="right")
+    p2d = np.arange(len(okf)) - starts[okf]
+    for i in range(len(pb.kfs)):
+        T = pb.T_cw[i]
+        img = pycolmap.Image(name=str(i), keypoints=ouv[starts[i]:ends[i]], camera_id=1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(img, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
+    o2 = np.lexsort((okf, opt))
+    pt_s, kf_s, p2_s = opt[o2], okf[o2], p2d[o2]
+    bounds = np.searchsorted(pt_s, np.arange(len(pb.pids) + 1))
+    cid = np.zeros(len(pb.pids), np.int64)
+    for j in range(len(pb.pids)):
+        tr = pycolmap.Track()
+        for a, b in zip(kf_s[bounds[j]:bounds[j + 1]].tolist(), p2_s[bounds[j]:bounds[j + 1]].tolist()):
+            tr.add_element(a + 1, b)
+        cid[j] = rec.add_point3D(pb.xyz[j], tr)
     cfg = pycolmap.BundleAdjustmentConfig()
-    for k in kfs:
-        cfg.add_image(k + 1)
-    for k in fixed:
-        cfg.set_constant_rig_from_world_pose(k + 1)
+    for i in range(len(pb.kfs)):
+        cfg.add_image(i + 1)
+        if pb.fixed[i]:
+            cfg.set_constant_rig_from_world_pose(i + 1)
     cfg.set_constant_cam_intrinsics(1)
-    opt = pycolmap.BundleAdjustmentOptions()
-    opt.print_summary = False
-    opt.refine_focal_length = False
-    opt.refine_principal_point = False
-    opt.refine_extra_params = False
-    opt.ceres.loss_function_type = pycolmap.LossFunctionType.HUBER
-    opt.ceres.loss_function_scale = float(huber_px)
-    so = opt.ceres.solver_options
+    opt_ = pycolmap.BundleAdjustmentOptions()
+    opt_.print_summary = False
+    opt_.refine_focal_length = False
+    opt_.refine_principal_point = False
+    opt_.refine_extra_params = False
+    opt_.ceres.loss_function_type = pycolmap.LossFunctionType.HUBER
+    opt_.ceres.loss_function_scale = pb.huber_px
+    so = opt_.ceres.solver_options
     so.num_threads = 1
-    so.max_num_iterations = int(max_iterations)
-    ba = pycolmap.create_default_bundle_adjuster(opt, cfg, rec)
-    summary = ba.solve()
-    cs = summary.ceres_summary if hasattr(summary, "ceres_summary") else None
-    init_cost = float(getattr(cs, "initial_cost", np.nan)) if cs is not None else np.nan
-    final_cost = float(getattr(cs, "final_cost", np.nan)) if cs is not None else np.nan
-
-    for k in var:
-        cw = rec.image(k + 1).cam_from_world()
-        T = np.eye(4)
-        T[:3, :3] = cw.rotation.matrix()
-        T[:3, 3] = cw.translation
-        m.keyframes[k].T_cw = T
-    ids = np.fromiter(colmap_id.keys(), np.int64, len(colmap_id))
-    m.xyz[ids] = np.array([rec.point3D(colmap_id[p]).xyz for p in ids.tolist()])
-
-    # reject observations that still do not fit (chi² 95 % for 2 DoF: 5.991 px² at σ = 1)
-    n_out = 0
-    thr = outlier_px
-    for k in kfs:
-        kf = m.keyframes[k]
-        pk, xk = per_kf[k]
-        if not len(pk):
+    so.max_num_iterations = pb.max_iterations
+    summary = pycolmap.create_default_bundle_adjuster(opt_, cfg, rec).solve()
+    cs = getattr(summary, "ceres_summary", None)
+    T_out = pb.T_cw.copy()
+    for i in range(len(pb.kfs)):
+        if pb.fixed[i]:
             continue
+        cw = rec.image(i + 1).cam_from_world()
+        T_out[i, :3, :3] = cw.rotation.matrix()
+        T_out[i, :3, 3] = cw.translation
+    xyz = np.array([rec.point3D(int(q)).xyz for q in cid.tolist()]).reshape(-1, 3)
+    return BASolution(T_out, xyz, float(getattr(cs, "initial_cost", np.nan)), float(getattr(cs, "final_cost", np.nan)))
+
+
+def apply_solution(m: Map, pb: BAProblem, sol: BASolution, outlier_px: float) -> BAResult:
+    """Write a solution back (keyframes/points that vanished meanwhile are skipped), then reject
+    observations whose residual exceeds ``outlier_px`` and cull points left with < 2 views."""
+    for i, k in enumerate(pb.kfs.tolist()):
+        if not pb.fixed[i] and k in m.keyframes:
+            m.keyframes[k].T_cw = sol.T_cw[i].copy()
+    live = m.alive[pb.pids]
+    m.xyz[pb.pids[live]] = sol.xyz[live]
+    fx, fy, cx, cy = pb.camera[:4]
+    f = np.array([fx, fy])
+    in_set = np.zeros(m.n_points, bool)
+    in_set[pb.pids] = True
+    n_out = 0
+    for k in pb.kfs.tolist():
+        kf = m.keyframes.get(k)
+        if kf is None or not len(kf.pids):
+            continue
+        sel = in_set[kf.pids]
+        pk, xk = kf.pids[sel], kf.xn[sel]
         P = m.xyz[pk] @ kf.T_cw[:3, :3].T + kf.T_cw[:3, 3]
         z = P[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             err = np.linalg.norm((P[:, :2] / z[:, None] - xk) * f, axis=1)
-        bad = ~(err < thr) | ~(z > 0)
+        # chi² test at σ = 1 px: residual above outlier_px (or behind the camera) is rejected
+        bad = ~(err < outlier_px) | ~(z > 0)
         if bad.any():
             m.remove_observation(kf, pk[bad])
             n_out += int(bad.sum())
-    nob = np.fromiter((len(m.point_kfs[p]) for p in ids.tolist()), np.int64, len(ids))
-    dead = ids[nob < 2]
+    nob = np.fromiter((len(m.point_kfs[p]) for p in pb.pids.tolist()), np.int64, len(pb.pids))
+    dead = pb.pids[(nob < 2) & m.alive[pb.pids]]
     m.kill_points(dead)
-    return BAResult(len(var), len(fixed), len(colmap_id), n_obs, init_cost, final_cost, n_out, len(dead))
+    return BAResult(int((~pb.fixed).sum()), int(pb.fixed.sum()), len(pb.pids), len(pb.obs_kf),
+                    sol.initial_cost, sol.final_cost, n_out, len(dead))
+
+
+def bundle_adjust(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: float, cy: float,
+                  width: int, height: int, huber_px: float = 2.0, max_iterations: int = 20,
+                  outlier_px: float = 2.45, fixed_kfs: list[int] | None = None,
+                  min_fixed: int = 1) -> BAResult | None:
+    """Build, solve and apply a BA in this process (see ``build_problem`` for the set-up)."""
+    pb = build_problem(m, variable_kfs, fx, fy, cx, cy, width, height, huber_px, max_iterations,
+                       fixed_kfs, min_fixed)
+    if pb is None:
+        return None
+    return apply_solution(m, pb, solve_problem(pb), outlier_px)
+
+
+def _serve(fd_in: int, fd_out: int) -> None:  # pragma: no cover - runs in the child process
+    """Child-process loop: read pickled problems, write pickled solutions (None ends it)."""
+    with os.fdopen(fd_in, "rb") as fin, os.fdopen(fd_out, "wb") as fout:
+        while True:
+            try:
+                pb = pickle.load(fin)
+            except EOFError:
+                break
+            if pb is None:
+                break
+            try:
+                out: object = solve_problem(pb)
+            except Exception as err:  # report, keep serving
+                out = RuntimeError(f"{type(err).__name__}: {err}")
+            pickle.dump(out, fout, protocol=pickle.HIGHEST_PROTOCOL)
+            fout.flush()
+
+
+class BAWorker:
+    """``solve_problem`` in a child process (local mapping beside tracking on another core).
+
+    A plain ``python -c`` child on two pipes, not multiprocessing, so that user scripts need no
+    ``if __name__ == "__main__"`` guard.
+    """
+
+    def __init__(self) -> None:
+        r1, w1 = os.pipe()   # parent -> child
+        r2, w2 = os.pipe()   # child -> parent
+        code = f"from vbm.slam.optimizer import _serve; _serve({r1}, {w2})"
+        self._proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(r1, w2),
+                                      stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        os.close(r1)
+        os.close(w2)
+        self._out = os.fdopen(w1, "wb")
+        self._in = os.fdopen(r2, "rb")
+        self.pending: BAProblem | None = None
+
+    def submit(self, pb: BAProblem) -> None:
+        if self.pending is not None:
+            raise RuntimeError("collect the previous BA first")
+        pickle.dump(pb, self._out, protocol=pickle.HIGHEST_PROTOCOL)
+        self._out.flush()
+        self.pending = pb
+
+    def collect(self) -> tuple[BAProblem, BASolution] | None:
+        """Block until the pending BA is solved; None if nothing was pending."""
+        if self.pending is None:
+            return None
+        pb, self.pending = self.pending, None
+        try:
+            sol = pickle.load(self._in)
+        except EOFError:
+            raise RuntimeError("the bundle-adjustment worker process died") from None
+        if isinstance(sol, Exception):
+            raise sol
+        return pb, sol
+
+    def close(self) -> None:
+        try:
+            pickle.dump(None, self._out)
+            self._out.close()
+        except (OSError, ValueError):
+            pass
+        try:
+            self._proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            self._proc.wait()
+        self._in.close()

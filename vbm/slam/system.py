@@ -21,10 +21,10 @@ from vbm.slam.bow import Vocabulary
 from vbm.slam.frontend import Frontend
 from vbm.slam.initializer import initialize
 from vbm.slam.loop_closing import apply_sim3_to_keyframe, correct_loop, detect_candidates, fuse_points, verify
-from vbm.slam.local_mapping import (add_candidates, cull_keyframes, local_bundle_adjustment,
+from vbm.slam.local_mapping import (add_candidates, cull_keyframes, local_ba_problem, local_bundle_adjustment,
                                     search_local_map, triangulate_candidates)
 from vbm.slam.map import KeyFrame, Map
-from vbm.slam.optimizer import bundle_adjust
+from vbm.slam.optimizer import BAWorker, apply_solution, bundle_adjust
 from vbm.slam.relocalizer import relocalize
 from vbm.slam.tracking import KLT, Tracks, estimate_pose, need_keyframe, predict_pose, project
 
@@ -70,8 +70,9 @@ class _Span:
 class SlamSystem:
     """Monocular feature SLAM over a stream of frames (see module docstring)."""
 
-    def __init__(self, frontend: Frontend, cfg: dict[str, Any]):
+    def __init__(self, frontend: Frontend, cfg: dict[str, Any], ba_worker: BAWorker | None = None):
         self.fe = frontend
+        self.ba_worker = ba_worker
         self.cfg = cfg
         self.klt = KLT(cfg["klt"])
         self.map = Map()
@@ -155,6 +156,7 @@ class SlamSystem:
         self._create_initial_map(rec, gray, bgr, res)
 
     def _create_initial_map(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, res: Any) -> None:
+        self._collect_ba()
         st = self._init
         m = self.map
         ids = st["ids"]
@@ -265,6 +267,13 @@ class SlamSystem:
     def _keyframe_tasks(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, kf: KeyFrame) -> None:
         """Local mapping for a new keyframe (the ORB features are extracted here only)."""
         m, tr, fe, mc = self.map, self.tracks, self.fe, self.cfg["mapping"]
+        if self.ba_worker is not None and self.ba_worker.pending is not None:
+            # the previous keyframe's local BA lands now; this keyframe keeps its pose relative to it
+            last = self.last_kf if self.last_kf is not None and self.last_kf.id in m.keyframes else None
+            T_last_old = last.T_cw.copy() if last is not None else None
+            self._collect_ba()
+            if last is not None and last.id != kf.id:
+                kf.T_cw = kf.T_cw @ pose_inverse(T_last_old) @ last.T_cw
         with self.timer("mapping"):
             xn = fe.normalize(tr.px)
             mapped = tr.pid >= 0
@@ -292,16 +301,7 @@ class SlamSystem:
             kf.desc = kp_desc
             kf.kp_pid = kp_pid
             self._index_keyframe(kf, kp_desc)
-        with self.timer("local_ba"):
-            r = local_bundle_adjustment(m, kf, fe, mc)
-            if r is not None:
-                self.ba_stats["local"] += 1
-                self.ba_stats["local_outliers"] += r.n_outliers
         with self.timer("mapping"):
-            # tracks of points that BA rejected (dead, or no longer observed here) are dropped
-            seen = np.isin(tr.pid, kf.pids)
-            keep = (tr.pid < 0) | (m.alive[np.maximum(tr.pid, 0)] & seen)
-            tr.keep(keep)
             protected = {self.segment_first_kf.get(kf.segment, -1), kf.id}
             if self.last_kf is not None:
                 protected.add(self.last_kf.id)
@@ -309,6 +309,20 @@ class SlamSystem:
                 self.removed_kf[k] = (parent, T_k_parent, self.kf_scale.get(parent, 1.0))
                 self.voc.remove(k)
         self._close_loops(kf)
+        if self.ba_worker is not None:
+            with self.timer("local_ba"):
+                pb = local_ba_problem(m, kf, fe, mc)
+                if pb is not None:
+                    self.ba_worker.submit(pb)
+        else:
+            with self.timer("local_ba"):
+                r = local_bundle_adjustment(m, kf, fe, mc)
+                if r is not None:
+                    self.ba_stats["local"] += 1
+                    self.ba_stats["local_outliers"] += r.n_outliers
+            # tracks of points that BA rejected (dead, or no longer observed here) are dropped
+            seen = np.isin(tr.pid, kf.pids)
+            tr.keep((tr.pid < 0) | (m.alive[np.maximum(tr.pid, 0)] & seen))
         self.T_cw = kf.T_cw.copy()
         self.last_kf = kf
         self.frames_since_kf = 0
@@ -317,6 +331,21 @@ class SlamSystem:
         rec.ref_kf = kf.id
         rec.T_c_ref = np.eye(4)
         rec.ref_scale = self.kf_scale.get(kf.id, 1.0)
+
+    def _collect_ba(self) -> None:
+        """Apply the pending local BA from the worker (always at a keyframe: deterministic)."""
+        if self.ba_worker is None or self.ba_worker.pending is None:
+            return
+        with self.timer("local_ba_wait"):
+            got = self.ba_worker.collect()
+        if got is None:
+            return
+        with self.timer("local_ba"):
+            r = apply_solution(self.map, got[0], got[1], float(self.cfg["mapping"]["ba_outlier_px"]))
+        self.ba_stats["local"] += 1
+        self.ba_stats["local_outliers"] += r.n_outliers
+        tr = self.tracks
+        tr.keep((tr.pid < 0) | self.map.alive[np.maximum(tr.pid, 0)])
 
     # -- loops and merges ----------------------------------------------------------------
     def _close_loops(self, kf: KeyFrame) -> None:
@@ -441,6 +470,7 @@ class SlamSystem:
     # -- the end -------------------------------------------------------------------------
     def finish(self, global_ba: bool = True) -> None:
         """Final global BA per segment, fixing each segment's first keyframe."""
+        self._collect_ba()
         if not global_ba:
             return
         for seg in sorted({kf.segment for kf in self.map.keyframes.values()}):
