@@ -9,6 +9,7 @@ fps, peak memory.
 
     .venv/bin/python bench/track_accuracy.py --scenarios basin survey --frames 600
     .venv/bin/python bench/track_accuracy.py --scenarios survey --water clear coastal turbid --no-colmap
+    .venv/bin/python bench/track_accuracy.py --scenarios planar-survey   # fast stand-in (vbm.slam.synthetic)
 
 Wall times on a shared 2-core machine are pessimistic; CPU-time fps is printed too.
 """
@@ -35,6 +36,9 @@ def dataset(scenario: str, water: str | None, frames: int, seed: int, root: Path
     out = root / name
     if (out / "dataset.json").is_file():
         return out
+    if scenario == "planar-survey":  # stand-in survey: lawnmower lines over a textured plane
+        from vbm.slam.synthetic import lawnmower_path, write_dataset
+        return write_dataset(out, lawnmower_path(frames), seed=seed)
     from vbm.simulate import generate_dataset, load_scenario
     cfg, _ = load_scenario(scenario)
     if water:

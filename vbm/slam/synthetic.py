@@ -151,3 +151,31 @@ def lawnmower_path(n: int, speed: float = 0.01, height: float = 1.5, line_m: flo
     return np.array([look_down_pose(x[i], y[i], height + 0.05 * np.sin(k[i] / 60), yaw=0.0,
                                     roll=0.02 * np.sin(k[i] / 23), pitch=0.02 * np.cos(k[i] / 29))
                      for i in range(n)])
+
+
+def write_dataset(out_dir, T_wc: np.ndarray, camera: PinholeCamera | None = None, fps: float = 30.0,
+                  **clip_options) -> "Path":
+    """Write a planar clip as a dataset folder like ``vbm simulate``'s: video.mp4,
+    camera_true.yaml, ground_truth.csv (trajectory.csv columns) and dataset.json."""
+    import json
+    from pathlib import Path
+
+    from vbm.io.atomic import atomic_write_text
+    from vbm.io.camera_file import save_camera
+    from vbm.io.trajectory import trajectory_table, write_trajectory_csv
+    from vbm.io.video import VideoWriter
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cam = camera or default_camera()
+    clip = PlanarClip(cam, T_wc, fps=fps, **clip_options)
+    with VideoWriter(out / "video.mp4", fps, cam.image_size) as w:
+        for f in clip:
+            w.write(f.image)
+    save_camera(out / "camera_true.yaml", cam)
+    n = len(T_wc)
+    write_trajectory_csv(out / "ground_truth.csv",
+                         trajectory_table(np.arange(n), np.arange(n) / fps, T_wc, ["tracked"] * n))
+    atomic_write_text(out / "dataset.json", json.dumps({"scenario": "planar-survey (vbm.slam.synthetic)",
+                                                        "frames": n, "fps": fps}) + "\n")
+    return out
