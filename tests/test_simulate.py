@@ -20,6 +20,12 @@ from vbm.simulate.trajectory import LOOK_DOWN, rot_x, rot_y, rot_z
 from vbm.simulate.water import Medium, Sensor, load_water_presets
 
 
+# A lighter basin for the end-to-end tests: coarser floor mesh and texture, few calibration views.
+LIGHT_BASIN = {"extends": "basin", "duration_s": 1.0,
+               "basin": {"floor_resolution": 0.004, "floor_texture": {"texel_m": 0.0005}},
+               "calib": {"water": {"count": 3}, "air": {"count": 2}}}
+
+
 @pytest.fixture(scope="module")
 def basin():
     cfg, _ = load_scenario("basin")
@@ -130,8 +136,8 @@ def test_charuco_corners_land_where_the_model_projects_them():
     assert err.max() < 0.5, f"ChArUco corner error max {err.max():.3f} px"
 
 
-def test_same_seed_same_pixels_different_seed_different(basin):
-    cfg, _, _ = basin
+def test_same_seed_same_pixels_different_seed_different():
+    cfg, _ = load_scenario(LIGHT_BASIN)
     presets = load_water_presets(scenarios_dir() / "water.yaml")
     imgs = []
     for seed in (5, 5, 6):
@@ -192,8 +198,7 @@ def test_texture_lookup_is_anti_aliased_at_a_distance():
 
 
 def test_generate_dataset_writes_everything_and_is_reproducible(tmp_path):
-    scen = {"extends": "basin", "duration_s": 1.0,
-            "calib": {"water": {"count": 3}, "air": {"count": 2}}}
+    scen = LIGHT_BASIN
     a = generate_dataset(scen, tmp_path / "a", seed=3, frames=4)
     b = generate_dataset(scen, tmp_path / "b", seed=3, frames=4)
     for name in ("video.mp4", "ground_truth.csv", "camera_true.yaml", "markers_layout.yaml", "scene.ply",
@@ -224,8 +229,8 @@ def test_generate_dataset_writes_everything_and_is_reproducible(tmp_path):
 
 
 def test_calibration_images_show_the_board_where_the_true_pose_puts_it(tmp_path):
-    scen = {"extends": "basin", "duration_s": 0.1, "calib": {"water": {"count": 2}, "air": {"count": 2},
-                                                             "image_format": "png"}}
+    scen = {**LIGHT_BASIN, "duration_s": 0.1,
+            "calib": {"water": {"count": 2}, "air": {"count": 2}, "image_format": "png"}}
     out = generate_dataset(scen, tmp_path / "c", seed=1, frames=1)
     from vbm.io.camera_file import load_camera
     from vbm.io.trajectory import read_trajectory
@@ -255,9 +260,88 @@ def test_bad_scenarios_name_the_file_and_field(tmp_path):
     with pytest.raises(ConfigError, match="water"):
         generate_dataset(bad, tmp_path / "o", frames=1)
     with pytest.raises(ConfigError, match="frames"):
-        generate_dataset({"extends": "basin", "duration_s": 0.1}, tmp_path / "o2", frames=50)
+        generate_dataset({**LIGHT_BASIN, "duration_s": 0.1}, tmp_path / "o2", frames=50)
 
 
 def test_cli_missing_scenario_is_one_line_and_nonzero(tmp_path):
     from cli.main import main
     assert main(["simulate", str(tmp_path / "nope.yaml"), "-o", str(tmp_path / "x")]) == 2
+
+
+def test_seafloor_rig_matches_the_paper_and_moves_as_background_a(tmp_path):
+    scen = {"extends": "seafloor", "cloth": {"resolution_m": 0.02},
+            "backgrounds": {"A": {"texture": {"texel_m": 0.003}}},
+            "calib": {"water": {"count": 1}, "air": {"count": 1}}}
+    out = generate_dataset(scen, tmp_path / "sf", seed=0, frames=2)
+    from vbm.io.camera_file import load_rig
+    from vbm.io.trajectory import read_trajectory
+    rig = load_rig(out / "rig_true.yaml")
+    assert rig.baseline == pytest.approx(0.3234, abs=1e-9)
+    axis_angle = math.degrees(math.acos(np.clip(rig.R[2, 2], -1, 1)))
+    assert axis_angle == pytest.approx(28.0, abs=1e-6)                # 14° toe-in each
+    assert rig.left.lens.fx == pytest.approx(4.2 / 5.365e-3)
+    assert (out / "right.mp4").is_file() and (out / "calib/water/right/0000.png").is_file()
+    # The rig centre follows the paper's path (background A) in Σ_W = the start rig frame.
+    from vbm.simulate.scenarios import build
+    cfg, _ = load_scenario(scen)
+    b = build(cfg, np.random.default_rng(0), load_water_presets(scenarios_dir() / "water.yaml"),
+              np.random.default_rng(1))
+    t_end = [1 + 5, 1 + 5 + 1 + 3, 1 + 5 + 1 + 3 + 1 + 5, b.duration]
+    P = b.body_motion.body_poses(np.array(t_end))[:, :3, 3]
+    np.testing.assert_allclose(P, [[0.25, 0, 0], [0.25, 0.15, 0], [0, 0.15, 0], [0, 0, 0]], atol=1e-12)
+    gt = read_trajectory(out / "ground_truth.csv").poses()
+    np.testing.assert_allclose(gt[0][:3, 3], [-0.3234 / 2, 0, 0], atol=1e-12)   # the left camera
+    # The cloth is 0.8 m in front of the rig.
+    from vbm.io.ply import read_triangle_mesh
+    mesh = read_triangle_mesh(out / "scene.ply")
+    z = np.asarray(mesh.vertices)[:, 2]
+    assert np.median(z) == pytest.approx(0.8, abs=0.01)
+
+
+def test_seafloor_background_b_turns_about_z_without_moving():
+    cfg, _ = load_scenario("seafloor_b")
+    mo = cfg["backgrounds"]["B"]["motion"]
+    from vbm.simulate.trajectory import SegmentMotion
+    m = SegmentMotion(np.eye(4), mo["segments"], None, mo["start_dwell"])
+    T = m.body_poses(np.array([1 + 4, m.duration]))
+    np.testing.assert_allclose(T[:, :3, 3], 0, atol=1e-12)
+    yaw = np.degrees(np.arctan2(T[:, 1, 0], T[:, 0, 0]))
+    np.testing.assert_allclose(yaw, [-20, 20], atol=1e-9)
+
+
+def test_survey_is_long_and_crosses_its_own_track():
+    cfg, _ = load_scenario("survey")
+    from vbm.simulate.trajectory import LawnmowerMotion
+    mo = cfg["motion"]
+    lines = mo["lines"]
+    wp = []
+    for i in range(lines["count"]):
+        y = lines["y0"] + i * lines["spacing"]
+        wp += [[lines["x_range"][0], y], [lines["x_range"][1], y]][:: 1 if i % 2 == 0 else -1]
+    wp += mo["then"]
+    m = LawnmowerMotion(np.asarray(wp, float), mo["speed"], lambda x, y: 0.3 * np.sin(x) * np.cos(y),
+                        tuple(mo["altitude_m"]), mo["altitude_period_s"], np.random.default_rng(0),
+                        mo["turn_radius_m"], mo["tilt_deg"], tuple(mo["band_hz"]), mo["follow_window_m"])
+    assert m.duration >= 180
+    t = np.arange(0, m.duration, 1.0)
+    P = m.poses(t)[:, :3, 3]
+    alt = P[:, 2] - 0.3 * np.sin(P[:, 0]) * np.cos(P[:, 1])
+    assert alt.min() >= 0.9 and alt.max() <= 3.0
+    # Revisits: a point at least 60 s later within 0.5 m (horizontally) of an earlier one.
+    d = np.linalg.norm(P[:, None, :2] - P[None, :, :2], axis=2)
+    later = (t[None, :] - t[:, None]) > 60
+    assert np.sum((d < 0.5) & later) >= 3
+
+
+def test_survey_dataset_has_markers_and_a_charuco_board(tmp_path):
+    scen = {"extends": "survey", "terrain": {"size_m": [26.0, 12.0], "resolution_m": 0.2,
+                                              "coral_heads": {"count": 5}},
+            "texture": {"texel_m": 0.03}, "calib": {"water": {"count": 1}, "air": {"count": 1}}}
+    out = generate_dataset(scen, tmp_path / "sv", seed=0, frames=2)
+    import yaml
+    layout = yaml.safe_load((out / "markers_layout.yaml").read_text())
+    assert [m["id"] for m in layout["markers"]] == [10, 11, 12, 13]
+    assert layout["boards"][0]["type"] == "charuco" and layout["boards"][0]["squares"] == [5, 4]
+    for m in layout["markers"]:
+        c = np.asarray(m["corners"])
+        assert np.linalg.norm(c[0] - c[1]) == pytest.approx(0.20, abs=1e-9)

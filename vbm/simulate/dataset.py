@@ -121,6 +121,7 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
     presets = load_water_presets(scenarios_dir() / "water.yaml")
     seq = np.random.SeedSequence(int(seed))
     rng_scene, rng_motion, rng_calib = (np.random.default_rng(s) for s in seq.spawn(3))
+    resolve_water(cfg.get("water", "clear"), presets)        # a wrong preset fails before any work
     prog("scene", 0, 1)
     built = build(cfg, rng_scene, presets, rng_motion)
     prog("scene", 1, 1)
