@@ -43,6 +43,9 @@ class Association:
         reasons = [f"{n} {why}" for why, n in self.unmatched.items() if n]
         if reasons:
             s += f"; {self.shorter} poses without a partner: " + ", ".join(reasons)
+        unpaired = self.n_est - len(np.unique(self.est_idx))
+        if self.shorter != "estimate" and unpaired:
+            s += f"; {unpaired} estimate poses have no ground-truth pose within t_max_diff"
         if self.est_unposed:
             s += f"; {self.est_unposed} estimate frames had no pose"
         return s

@@ -97,8 +97,9 @@ def plot_trajectories(gt: np.ndarray, est: np.ndarray, path_2d: Path, path_3d: P
     ext = hi - lo
     # true proportions, but no axis flatter than 15 % of the largest (its ticks would overlap)
     ax.set_box_aspect(np.maximum(ext, 0.15 * max(np.max(ext), 1e-9)))
-    for axis in (ax.xaxis, ax.yaxis, ax.zaxis):
-        axis.set_major_locator(MaxNLocator(5))
+    for axis, e in zip((ax.xaxis, ax.yaxis, ax.zaxis), ext):
+        # short axes get fewer ticks, or their labels run into each other
+        axis.set_major_locator(MaxNLocator(5 if e > 0.4 * max(np.max(ext), 1e-12) else 3))
     ax.legend(loc="upper left", fontsize=8)
     ax.set_title("Trajectory, 3D")
     fig.tight_layout()
@@ -125,8 +126,10 @@ def plot_error_over_time(t: np.ndarray, signed: np.ndarray, radius: np.ndarray, 
                    label="alignment poses")
     ax.set_ylabel("position error (mm)")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper left", ncol=5, fontsize=8)
-    ax.set_title("Position error after alignment (estimate − ground truth)")
+    # legend above the axes, beside a left-aligned title: it never hides a curve
+    ax.legend(loc="lower right", bbox_to_anchor=(1.0, 1.0), ncol=5, fontsize=8, frameon=False,
+              borderaxespad=0.2)
+    ax.set_title("Position error after alignment (estimate − ground truth)", loc="left", fontsize=10)
     ax2.plot(tt, rotation_deg[idx], "-", color="tab:purple", lw=0.9)
     ax2.set_ylabel("rotation error (deg)")
     ax2.set_xlabel(f"time since the first matched pose (s; that pose is at t = {t[0]:.3f} s)")
