@@ -161,13 +161,14 @@ calib:                       # checkerboard images for `vbm calibrate`
     max_roll_deg: 30
     background_m: 2.0        # pool-tile wall behind the board
   air:
-    count: 12
+    count: 16
     distance_m: [0.2, 1.5]
     max_tilt_deg: 45
     max_roll_deg: 30
   image_format: jpg          # jpg (webcam-like, ~70 kB) or png (lossless, ~500 kB with sensor noise)
   jpeg_quality: 95
   margin_px: 6               # every board corner at least this far inside the image
+  min_square_px: 9           # views where a square looks smaller are not kept (detectors miss them)
   board_black: 0.03
   board_white: 0.82
   square_px: 48

@@ -120,7 +120,8 @@ calib:                       # stereo pairs: calib/water/left/*.png + right/*.pn
     max_tilt_deg: 40
     max_roll_deg: 25
   image_format: png
-  margin_px: 6
+  margin_px: 6               # every board corner at least this far inside the image
+  min_square_px: 9           # views where a square looks smaller are not kept (detectors miss them)
   board_black: 0.03
   board_white: 0.82
   square_px: 40

@@ -76,10 +76,12 @@ def board_scene(board: CalibBoard, cfg: dict[str, Any], rng: np.random.Generator
 def sample_poses(camera: CameraModel, board: CalibBoard, n: int, rng: np.random.Generator,
                  distance: tuple[float, float], max_tilt_deg: float, max_roll_deg: float,
                  margin_px: float, field: str, second: CameraModel | None = None,
-                 T_first_second: np.ndarray | None = None) -> np.ndarray:
+                 T_first_second: np.ndarray | None = None, min_square_px: float = 0.0) -> np.ndarray:
     """``n`` camera poses T_wc (world = board frame) with the whole pattern inside the image.
 
-    With ``second`` (a stereo partner at ``T_first_second``), the board must be inside both images.
+    Squares must look at least ``min_square_px`` wide (smaller boards are not detected, so a
+    user would not keep such a view). With ``second`` (a stereo partner at ``T_first_second``),
+    the board must be inside both images.
     """
     w, h = camera.width, camera.height
     out = []
@@ -92,7 +94,7 @@ def sample_poses(camera: CameraModel, board: CalibBoard, n: int, rng: np.random.
             raise ConfigError(f"could not place the board fully in view {n} times; widen the distance range "
                               f"{distance} m or lower max_tilt_deg", field=field)
         d = math.exp(rng.uniform(math.log(distance[0]), math.log(distance[1])))
-        px = rng.uniform([0.15 * w, 0.15 * h], [0.85 * w, 0.85 * h])[None]
+        px = rng.uniform([0.05 * w, 0.05 * h], [0.95 * w, 0.95 * h])[None]
         o, dirs = camera.unproject(px)
         if not np.all(np.isfinite(dirs)):
             continue
@@ -106,6 +108,8 @@ def sample_poses(camera: CameraModel, board: CalibBoard, n: int, rng: np.random.
         uv, ok = camera.project(P)
         if not np.all(ok) or not np.all(camera.in_image(uv, margin_px)):
             continue
+        if min_square_px > 0 and _min_square(uv[len(outline):], board) < min_square_px:
+            continue
         if second is not None:
             T_sf = np.linalg.inv(T_first_second)
             uv2, ok2 = second.project(P @ T_sf[:3, :3].T + T_sf[:3, 3])
@@ -115,6 +119,15 @@ def sample_poses(camera: CameraModel, board: CalibBoard, n: int, rng: np.random.
         T_cb[:3, :3], T_cb[:3, 3] = R_cb, t_cb
         out.append(np.linalg.inv(T_cb))
     return np.asarray(out)
+
+
+def _min_square(corners_px: np.ndarray, board: CalibBoard) -> float:
+    """Smallest image distance between neighbouring inner corners (px)."""
+    c, r = board.inner
+    g = corners_px.reshape(r, c, 2)
+    dx = np.linalg.norm(np.diff(g, axis=1), axis=2)
+    dy = np.linalg.norm(np.diff(g, axis=0), axis=2)
+    return float(min(dx.min(), dy.min()))
 
 
 def render_set(camera: CameraModel, medium: Medium, sensor: Sensor, sc: S.Scene, poses: np.ndarray,

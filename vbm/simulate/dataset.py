@@ -282,7 +282,8 @@ def write_calibration(cfg: dict[str, Any], built: Built, sensor: Sensor, out: Pa
                                float(sub.get("max_tilt_deg", 40)), float(sub.get("max_roll_deg", 30)),
                                float(cc.get("margin_px", 6)), f"calib.{where}",
                                cams[1][1] if len(cams) > 1 else None,
-                               built.rig.T_left_right if len(cams) > 1 else None)
+                               built.rig.T_left_right if len(cams) > 1 else None,
+                               float(cc.get("min_square_px", 0.0)))
         for ci, (prefix, cam) in enumerate(cams):
             T_lc = np.eye(4) if ci == 0 else built.rig.T_left_right
 
