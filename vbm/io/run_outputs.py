@@ -170,7 +170,7 @@ def write_run_folder(out_dir: str | Path, d: RunData, sor_neighbors: int = 20, s
     table = trajectory_table(np.asarray(d.frames), np.asarray(d.timestamps), T, d.states,
                              np.asarray(d.keyframe, bool), np.asarray(d.inliers, float))
     files["trajectory.csv"] = write_trajectory_csv(out / "trajectory.csv", table)
-    posed = np.all(np.isfinite(T.reshape(len(T), -1)), axis=1)
+    posed = np.all(np.isfinite(T.reshape(len(T), 16)), axis=1)
     traj = Trajectory.from_poses(np.asarray(d.timestamps, float)[posed], T[posed],
                                  np.asarray(d.frames)[posed])
     files["trajectory.tum"] = write_tum(out / "trajectory.tum", traj)

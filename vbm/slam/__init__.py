@@ -252,7 +252,7 @@ def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any) -> tuple[Any, dict[str
         colmap_camera=("PINHOLE", cam.width, cam.height, [cam.fx, cam.fy, cam.cx, cam.cy]),
         info={"segments": {"main": main, "posed_frames_per_segment": segments_info,
                            "note": "frames of other segments are written as 'lost' (different world frame)"}})
-    posed = int(np.all(np.isfinite(T_wc.reshape(N, -1)), axis=1).sum()) if N else 0
+    posed = int(np.all(np.isfinite(T_wc.reshape(N, 16)), axis=1).sum()) if N else 0
     counts = {"posed": posed, "keyframes": K, "map_points": len(alive),
               **{s: states.count(s) for s in ("tracked", "lost", "relocalized", "initializing")}}
     return data, counts

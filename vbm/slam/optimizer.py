@@ -217,6 +217,8 @@ def bundle_adjust(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: flo
 
 def _serve(fd_in: int, fd_out: int) -> None:  # pragma: no cover - runs in the child process
     """Child-process loop: read pickled problems, write pickled solutions (None ends it)."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
     with os.fdopen(fd_in, "rb") as fin, os.fdopen(fd_out, "wb") as fout:
         while True:
             try:

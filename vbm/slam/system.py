@@ -337,7 +337,13 @@ class SlamSystem:
         if self.ba_worker is None or self.ba_worker.pending is None:
             return
         with self.timer("local_ba_wait"):
-            got = self.ba_worker.collect()
+            try:
+                got = self.ba_worker.collect()
+            except (RuntimeError, OSError, EOFError) as err:
+                # the worker is gone (killed, out of memory): carry on with BA in this process
+                self.events.append({"event": "ba_worker_failed", "error": str(err)})
+                self.ba_worker = None
+                return
         if got is None:
             return
         with self.timer("local_ba"):
