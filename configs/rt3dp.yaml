@@ -10,8 +10,8 @@ search_model:                # the evaluation-point grid around the left image c
   x_max_px: 120
   y_min_px: -110             # and -110 ... +110 px down
   y_max_px: 110
-  e1_px: 10                  # e1: grid step in x (px); 25 × 23 = 575 points at 10 px
-  e2_px: 10                  # e2: grid step in y (px)
+  e1_px: 12                  # e1: grid step in x (px); 21 × 19 = 399 points at 12 px
+  e2_px: 12                  # e2: grid step in y (px)
   min_saturation: 0.08       # hue is ignored on points greyer than this (0..1): hue is undefined on grey
 
 fitness:                     # F = (F_H + F_B)/2, eq. 1-3, with mean (not summed) differences
@@ -39,8 +39,8 @@ depth:                       # ẑ of a new model: its left rays placed on z_H =
 
 ga:                          # real-coded genes (x, y, z, ε3): the pose of the current rig in the model's
   seed: 0                    # numpy Generator seed: same seed, same run
-  population: 32             # individuals, kept from frame to frame ("1-step GA")
-  generations_per_frame: 5   # generations evolved on each video frame
+  population: 24             # individuals, kept from frame to frame ("1-step GA")
+  generations_per_frame: 4   # generations evolved on each video frame
   elites: 2                  # best individuals copied unchanged into the next generation
   tournament: 3              # tournament size of the parent selection
   blend_alpha: 0.3           # BLX-α crossover: children uniform in the parents' box widened by α

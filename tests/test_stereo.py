@@ -71,7 +71,7 @@ def test_grid_matches_the_paper(cfg):
     off = grid_offsets(cfg["search_model"])
     assert off[:, 0].min() == -120 and off[:, 0].max() == 120
     assert off[:, 1].min() == -110 and off[:, 1].max() == 110
-    assert len(off) == 25 * 23
+    assert len(off) == len(np.arange(-120, 121, cfg["search_model"]["e1_px"])) * len(np.arange(-110, 111, cfg["search_model"]["e2_px"]))
 
 
 def test_fitness_peaks_at_the_true_pose(scene, cfg):
@@ -97,10 +97,10 @@ def test_fitness_peaks_at_the_true_pose(scene, cfg):
 
 def test_fitness_hue_is_circular():
     # a hue of 250 against 5 (of 256) is 11 apart, not 245
-    img = np.full((4, 4), 250.0, np.float32)
+    img = np.full((4, 4), 250, np.uint8)
     v, ok = fit.sample_hue(img, 1.5, 1.5)
     assert ok and v == pytest.approx(250.0)
-    img[:, 2:] = 5.0
+    img[:, 2:] = 5
     v, _ = fit.sample_hue(img, 1.5, 1.0)  # halfway between 250 and 5 (= 261) on the circle
     assert v == pytest.approx((250.0 + 11.0 / 2) % 256)
 

@@ -34,7 +34,7 @@ BRIGHT_MAX_DIFF = 255.0
 
 @dataclass
 class StereoImages:
-    """One stereo frame prepared for sampling: hue and brightness planes, float32, of both cameras.
+    """One stereo frame prepared for sampling: hue, saturation and brightness planes (uint8) of both cameras.
 
     The planes may cover only a region of interest; ``left_origin``/``right_origin`` are the
     (x, y) image pixel of the planes' (0, 0), subtracted from every projection.
@@ -51,19 +51,18 @@ class StereoImages:
 
 
 def prepare_planes(bgr: np.ndarray, blur_sigma_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Hue (0..256 circular), saturation (0..1) and brightness (0..255) planes of a BGR image.
+    """Hue (0..256 circular), saturation and brightness (0..255) planes (uint8 views) of a BGR image.
 
     The BGR image is blurred *before* the HSV conversion because averaging hue itself is wrong
     at the 0/360° seam; the blur widens the fitness basin so that the GA sees a slope from afar.
+    The planes stay uint8 (the samplers interpolate in float): no per-frame conversions.
     """
     img = bgr if bgr.ndim == 3 else cv2.cvtColor(bgr, cv2.COLOR_GRAY2BGR)
     if blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
     hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV_FULL)
-    hue = hsv[..., 0].astype(np.float32)
-    sat = hsv[..., 1].astype(np.float32) * np.float32(1.0 / 255.0)
-    bright = hsv[..., 2].astype(np.float32)
-    return hue, sat, bright
+    planes = cv2.split(hsv)
+    return planes[0], planes[1], planes[2]
 
 
 def prepare_stereo(left_bgr: np.ndarray, right_bgr: np.ndarray, blur_sigma_px: float,
@@ -107,8 +106,12 @@ def sample_bilinear(img, u, v):
     y0 = min(int(v), h - 2)
     ax = u - x0
     ay = v - y0
-    a = img[y0, x0] + ax * (img[y0, x0 + 1] - img[y0, x0])
-    b = img[y0 + 1, x0] + ax * (img[y0 + 1, x0 + 1] - img[y0 + 1, x0])
+    i00 = float(img[y0, x0])
+    i01 = float(img[y0, x0 + 1])
+    i10 = float(img[y0 + 1, x0])
+    i11 = float(img[y0 + 1, x0 + 1])
+    a = i00 + ax * (i01 - i00)
+    b = i10 + ax * (i11 - i10)
     return a + ay * (b - a), True
 
 
@@ -122,10 +125,10 @@ def sample_hue(img, u, v):
     y0 = min(int(v), h - 2)
     ax = u - x0
     ay = v - y0
-    h00 = img[y0, x0]
-    h01 = h00 + _wrap_hue(img[y0, x0 + 1] - h00)
-    h10 = h00 + _wrap_hue(img[y0 + 1, x0] - h00)
-    h11 = h00 + _wrap_hue(img[y0 + 1, x0 + 1] - h00)
+    h00 = float(img[y0, x0])
+    h01 = h00 + _wrap_hue(float(img[y0, x0 + 1]) - h00)
+    h10 = h00 + _wrap_hue(float(img[y0 + 1, x0]) - h00)
+    h11 = h00 + _wrap_hue(float(img[y0 + 1, x0 + 1]) - h00)
     a = h00 + ax * (h01 - h00)
     b = h10 + ax * (h11 - h10)
     val = a + ay * (b - a)

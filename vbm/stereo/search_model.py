@@ -117,7 +117,7 @@ def build_search_model(images: fit.StereoImages, geo: RigGeometry, depth: float,
         ok_all &= ok1 and ok2 and ok3
     if not ok_all:
         raise ValueError("the left-image region of interest does not cover the search model grid")
-    weight = (sat >= float(cfg["min_saturation"])).astype(float)
+    weight = (sat >= 255.0 * float(cfg["min_saturation"])).astype(float)  # the plane is 0..255
     ij = np.clip(np.rint(pixels).astype(int), 0, [cam.width - 1, cam.height - 1])
     bgr = images.left_bgr[ij[:, 1], ij[:, 0]].reshape(n, -1)
     if bgr.shape[1] == 1:
