@@ -20,7 +20,7 @@ frontend:
     grid_rows: 6                # bucketing grid rows
 
 klt:
-  window: 21                    # Lucas-Kanade window (px)
+  window: 17                    # Lucas-Kanade window (px): 17 is as accurate as 21 on the basin and ~35 % cheaper
   levels: 3                     # pyramid levels above the image (handles ~ 2^3 x window motion)
   iterations: 20                # iterations per level
   eps: 0.03                     # convergence threshold (px)
