@@ -83,7 +83,8 @@ def command(estimate: str, ground_truth: str, out_dir: str, align: str | None, a
         click.echo(f"RPE {r.label}: translation RMSE {1000 * s['trans_m']['rmse']:.2f} mm"
                    + (f", mean {s['trans_pct']['mean']:.2f} %" if r.kind == "path" else "")
                    + f"; rotation RMSE {s['rot_deg']['rmse']:.3f} deg"
-                   + (f", mean {s['rot_deg_per_m']['mean']:.3f} deg/m" if r.kind == "path" else "")
+                   + (f", mean {s['rot_deg_per_m']['mean']:.3f} deg/m; scale drift {s['scale_pct']['mean']:+.2f} %"
+                      if r.kind == "path" else "")
                    + f" (n = {s['trans_m']['n']})")
     for m in res.maps:
         s = m.summary()

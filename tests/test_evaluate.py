@@ -118,6 +118,7 @@ def test_rpe_path_windows_pick_nearest_length():
     r = M.rpe_path(p, R, p * 1.01, R, 10.0, 0.1)
     assert np.all(r.j - r.i == 10) and len(r.i) == n - 10
     np.testing.assert_allclose(r.trans_pct, 1.0, atol=1e-9)  # 1 % scale drift
+    np.testing.assert_allclose(r.scale_pct, 1.0, atol=1e-9)
     np.testing.assert_allclose(r.rot_deg_per_m, 0.0, atol=1e-12)
     # rpg's brute-force definition on an irregular path
     rng = np.random.default_rng(5)

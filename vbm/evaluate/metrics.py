@@ -97,6 +97,16 @@ class RPEResult:
     rot_deg: np.ndarray
     path_m: np.ndarray      # ground-truth path length between i and j
     label: str = ""
+    est_path_m: np.ndarray | None = None  # the aligned estimate's path length between i and j
+
+    @property
+    def scale_pct(self) -> np.ndarray:
+        """Scale drift per pair: estimate path length / ground-truth path length − 1, in %
+        (rpg_trajectory_evaluation's scale error; NaN for zero-length pairs)."""
+        if self.est_path_m is None:
+            return np.full(len(self.i), np.nan)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(self.path_m > 0, 100.0 * (self.est_path_m / self.path_m - 1.0), np.nan)
 
     @property
     def trans_pct(self) -> np.ndarray:
@@ -116,6 +126,9 @@ class RPEResult:
         tp, rp = self.trans_pct, self.rot_deg_per_m
         out["trans_pct"] = statistics(tp[np.isfinite(tp)])
         out["rot_deg_per_m"] = statistics(rp[np.isfinite(rp)])
+        if self.kind == "path":
+            sp = self.scale_pct
+            out["scale_pct"] = statistics(sp[np.isfinite(sp)])
         return out
 
 
@@ -258,5 +271,6 @@ def rpe_path(gt_positions: np.ndarray, gt_rotations: np.ndarray, est_positions: 
     i, j = pairs_at_path_length(acc, dist, tol, starts)
     trans, rot = _relative_errors(gp, gR, np.asarray(est_positions, float),
                                   np.asarray(est_rotations, float), i, j)
+    acc_est = path_lengths(np.asarray(est_positions, float))
     return RPEResult("path", float(dist), i, j, trans, rot, acc[j] - acc[i],
-                     label=f"window {dist:.4g} m")
+                     label=f"window {dist:.4g} m", est_path_m=acc_est[j] - acc_est[i])

@@ -34,7 +34,7 @@ def summary_frame(result: "EvaluationResult") -> pd.DataFrame:
 
 def rpe_frame(result: "EvaluationResult") -> pd.DataFrame:
     """rpe.csv's table: one row per (pair set, quantity) with units, and the statistics."""
-    units = {"trans_m": "m", "trans_pct": "%", "rot_deg": "deg", "rot_deg_per_m": "deg/m"}
+    units = {"trans_m": "m", "trans_pct": "%", "rot_deg": "deg", "rot_deg_per_m": "deg/m", "scale_pct": "%"}
     recs = []
     for r in result.rpe:
         for q, stats in r.summary().items():
@@ -106,14 +106,17 @@ def summary_text(result: "EvaluationResult") -> str:
 def _rpe_markdown(result: "EvaluationResult") -> str:
     if not result.rpe:
         return "_No relative error: too few matched poses._\n"
-    lines = ["| pairs | n | trans. RMSE (mm) | trans. mean (%) | rot. RMSE (deg) | rot. mean (deg/m) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| pairs | n | trans. RMSE (mm) | trans. mean (%) | rot. RMSE (deg) | rot. mean (deg/m) | scale drift mean (%) |",
+             "|---|---|---|---|---|---|---|"]
     for r in result.rpe:
         s = r.summary()
         lines.append(f"| {r.label} | {s['trans_m']['n']} | {_fmt(s['trans_m']['rmse'], 1000.0)} | "
                      f"{_fmt(s['trans_pct']['mean'])} | {_fmt(s['rot_deg']['rmse'], 1.0, 3)} | "
-                     f"{_fmt(s['rot_deg_per_m']['mean'], 1.0, 3)} |")
-    return "\n".join(lines) + "\n"
+                     f"{_fmt(s['rot_deg_per_m']['mean'], 1.0, 3)} | "
+                     f"{_fmt(s['scale_pct']['mean']) if 'scale_pct' in s else '–'} |")
+    return "\n".join(lines) + ("\n\nPath lengths (windows, %, deg/m, scale drift) are summed along the ground truth; "
+                               "a jittery ground truth (marker poses of a slow camera) lengthens them, which "
+                               "shows up as a negative scale drift.\n")
 
 
 def _map_markdown(result: "EvaluationResult") -> str:
