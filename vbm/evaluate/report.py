@@ -110,9 +110,10 @@ def _rpe_markdown(result: "EvaluationResult") -> str:
              "|---|---|---|---|---|---|---|"]
     for r in result.rpe:
         s = r.summary()
+        path = r.kind == "path"  # % and deg/m of single frame steps are noise over ~zero length
         lines.append(f"| {r.label} | {s['trans_m']['n']} | {_fmt(s['trans_m']['rmse'], 1000.0)} | "
-                     f"{_fmt(s['trans_pct']['mean'])} | {_fmt(s['rot_deg']['rmse'], 1.0, 3)} | "
-                     f"{_fmt(s['rot_deg_per_m']['mean'], 1.0, 3)} | "
+                     f"{_fmt(s['trans_pct']['mean']) if path else '–'} | {_fmt(s['rot_deg']['rmse'], 1.0, 3)} | "
+                     f"{_fmt(s['rot_deg_per_m']['mean'], 1.0, 3) if path else '–'} | "
                      f"{_fmt(s['scale_pct']['mean']) if 'scale_pct' in s else '–'} |")
     return "\n".join(lines) + ("\n\nPath lengths (windows, %, deg/m, scale drift) are summed along the ground truth; "
                                "a jittery ground truth (marker poses of a slow camera) lengthens them, which "
