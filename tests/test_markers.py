@@ -349,3 +349,26 @@ def test_interrupted_run_keeps_frames_done(tmp_path):
                               out_path=tmp_path / "markers.csv")
     rows = (tmp_path / "markers.csv").read_text().splitlines()
     assert len(rows) == 3 and rows[1].startswith("0,") and rows[2].startswith("1,")
+
+
+@pytest.mark.parametrize("flat_port", [False, True])
+def test_non_planar_markers_sqpnp_then_lm(flat_port):
+    """Markers on two planes (a floor and a 30° slope): SQPnP start, LM through the model; with
+    0.05 px corner noise the pose is within 1 mm / 0.05° at 1 m, and exact without noise."""
+    lens = OpenCVCamera(640, 480, 600.0, 600.0, 320.0, 240.0, k1=-0.08)
+    cam = FlatPortCamera(lens, FlatPortHousing((0.0, 0.0, 1.0), 0.01, 0.005, 1.0, 1.49, 1.333)) if flat_port else lens
+    h = 0.05
+    sq = np.array([[-h, h, 0], [h, h, 0], [h, -h, 0], [-h, -h, 0]])
+    slope = so3_exp(np.array([np.radians(30), 0, 0]))
+    world = np.vstack([sq + [-0.2, 0.1, 0], sq + [0.2, 0.1, 0], sq @ slope.T + [0.0, -0.15, 0.05],
+                       sq @ slope.T + [0.25, -0.2, 0.05]])
+    from vbm.markers.pose import is_planar
+    assert not is_planar(world)
+    T = _pose(DOWN @ so3_exp(np.array([0.1, -0.05, 0.4])), np.array([0.02, -0.03, 1.0]))
+    px, ok = cam.project((world - T[:3, 3]) @ T[:3, :3])
+    assert ok.all()
+    exact = estimate_pose(cam, world, px)
+    assert np.linalg.norm(exact.T_wc[:3, 3] - T[:3, 3]) < 1e-7 and exact.rms_px < 1e-6
+    noisy = estimate_pose(cam, world, px + np.random.default_rng(0).normal(size=px.shape) * 0.05)
+    assert np.linalg.norm(noisy.T_wc[:3, 3] - T[:3, 3]) < 0.001
+    assert np.degrees(rotation_angle(noisy.T_wc[:3, :3].T @ T[:3, :3])) < 0.05
