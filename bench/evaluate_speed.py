@@ -63,15 +63,17 @@ def main() -> None:
         e2, g2 = make_pair(small, 1000)
         evaluate(e2, g2, small / "report")
         for plots in (False, True):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = evaluate(est, gt, folder / f"report_plots_{plots}", plots=plots)
-            total = time.perf_counter() - t0
+            total, cpu = time.perf_counter() - t0, time.process_time() - c0
             stages = ", ".join(f"{k} {v:.2f} s" for k, v in res.timings.items() if k != "total")
-            print(f"evaluate {'with' if plots else 'without'} plots: {total:.2f} s for "
+            print(f"evaluate {'with' if plots else 'without'} plots: {total:.2f} s wall, {cpu:.2f} s CPU for "
                   f"{res.association.n_matched:,} matched poses ({stages})")
         s = res.summary()["radius"]
         print(f"APE radius RMSE {1000 * s['rmse']:.2f} mm, scale {res.alignment.scale:.6f}; "
-              f"target < 10 s: {'met' if total < 10 else 'NOT met'} (shared 2-core machine: pessimistic)")
+              f"target < 10 s: {'met' if total < 10 else 'NOT met'} in wall time, "
+              f"{'met' if cpu < 10 else 'NOT met'} in CPU time (shared machine: wall time is pessimistic; "
+              f"CPU time includes BLAS threads)")
     finally:
         if args.keep is None:
             shutil.rmtree(folder, ignore_errors=True)
