@@ -69,8 +69,11 @@ def test_hand_frame_is_the_rig_centre(scene):
 
 def test_grid_matches_the_paper(cfg):
     off = grid_offsets(cfg["search_model"])
-    assert off[:, 0].min() == -120 and off[:, 0].max() == 120
-    assert off[:, 1].min() == -110 and off[:, 1].max() == 110
+    e1, e2 = cfg["search_model"]["e1_px"], cfg["search_model"]["e2_px"]
+    # eq. 6: −120 + i·e1, −110 + j·e2, as far as the ±120 × ±110 px window reaches
+    assert off[:, 0].min() == -120 and 120 - e1 < off[:, 0].max() <= 120
+    assert off[:, 1].min() == -110 and 110 - e2 < off[:, 1].max() <= 110
+    assert np.allclose(np.diff(np.unique(off[:, 0])), e1) and np.allclose(np.diff(np.unique(off[:, 1])), e2)
     assert len(off) == len(np.arange(-120, 121, cfg["search_model"]["e1_px"])) * len(np.arange(-110, 111, cfg["search_model"]["e2_px"]))
 
 
