@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 CACHE = Path(os.environ.get("VBM_TEST_CACHE", Path.home() / ".cache" / "vbm-test")) / "evo"
+_FAILED: list[str] = []  # a failed download is not retried by every test of the session
 
 
 def _evo_version() -> str:
@@ -35,7 +36,7 @@ def evo_data_dir() -> Path:
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         cmd = [sys.executable, "-m", "pip", "download", "--no-deps", "--no-binary", ":all:",
                "--quiet", "--disable-pip-version-check", "-d", tmp, f"evo=={version}"]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         archives = list(Path(tmp).glob("evo-*.tar.gz"))
         if proc.returncode != 0 or not archives:
             raise RuntimeError(f"pip download of evo=={version} failed: {proc.stderr.strip()[-300:]}")
@@ -55,7 +56,10 @@ def evo_data_dir() -> Path:
 
 def require_evo_data() -> Path:
     """evo_data_dir(), or skip the calling test with the reason when it cannot be fetched."""
+    if _FAILED:
+        pytest.skip(_FAILED[0])
     try:
         return evo_data_dir()
     except Exception as err:  # no registry, no network, no pip: skip rather than fail
-        pytest.skip(f"evo's test data unavailable (needs `pip download evo` from the registry): {err}")
+        _FAILED.append(f"evo's test data unavailable (needs `pip download evo` from the registry): {err}")
+        pytest.skip(_FAILED[0])
