@@ -117,6 +117,7 @@ def run_background(background: str, folder: Path, runs: int, cfg: dict, work: Pa
               f"z {means[-1][2]:.2f} mm, ε3 {means[-1][3]:.3f}°; {res.ms_per_frame:.1f} ms/frame "
               f"({res.steady_ms_per_frame:.1f} after the first, CPU {res.cpu_ms_per_frame:.1f}); "
               f"{len(res.model_frames)} models; lost {lost[-1]}", file=sys.stderr)
+    plot_run(background, work / f"run_{background}_0", gt_t, truth, work / f"rt3dp_{background}.png")
     st = {k: float(np.mean([s.get(k, 0.0) for s in stage])) for k in stage[0]}
     ms = np.array(ms)
     return {"mean": np.mean(means, axis=0), "std": np.mean(stds, axis=0), "ms": float(np.mean(ms[:, 0])),
@@ -124,6 +125,29 @@ def run_background(background: str, folder: Path, runs: int, cfg: dict, work: Pa
             "steady_max": float(np.max(ms[:, 1])), "cpu": float(np.mean(ms[:, 2])),
             "first": float(np.mean(ms[:, 3])), "lost": int(sum(lost)), "frames": len(truth), "stages": st,
             "run_mean_max": np.max(means, axis=0)}
+
+
+def plot_run(background: str, run_dir: Path, gt_t: np.ndarray, truth: np.ndarray, out: Path) -> None:
+    """The paper's Fig. 10/11 for one run: x, y, z (mm) and ε3 (°) of Σ_H, estimate against truth."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import pandas as pd
+
+    est = pd.read_csv(run_dir / "rig_trajectory.csv")
+    fig, axes = plt.subplots(4, 1, figsize=(8, 9), sharex=True)
+    scale = (1e3, 1e3, 1e3, np.degrees(1.0))
+    for k, (ax, name, unit) in enumerate(zip(axes, ("x", "y", "z", "ε3"), ("mm", "mm", "mm", "°"))):
+        ax.plot(gt_t, truth[:, k] * scale[k], "r-", lw=1.5, label="true")
+        ax.plot(est["timestamp"], est[["x", "y", "z", "e3"][k]] * scale[k], "k-", lw=0.8, label="RT-3DP")
+        ax.set_ylabel(f"{name} [{unit}]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper right")
+    axes[0].set_title(f"background {background}: rig centre Σ_H in Σ_W (GA seed 0)")
+    axes[-1].set_xlabel("time [s]")
+    fig.tight_layout()
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
 
 
 def run_monocular(folder: Path, work: Path) -> str:
@@ -193,6 +217,7 @@ def main() -> int:
               f"(kernel load + depth sweep); stages ms/frame: {stages}; lost frames {r['lost']}")
     for bg, line in mono.items():
         print(f"monocular feature tracker ({bg}, left video): {line}")
+    print(f"plots (the paper's Fig. 10/11): {a.work / 'rt3dp_A.png'}, {a.work / 'rt3dp_B.png'}")
     print("timings: 2-core machine shared with other jobs, so pessimistic")
     return 0
 
