@@ -186,3 +186,18 @@ def test_loop_closure_corrects_drift(tmp_path):
     assert any(e["event"] == "loop_closed" for e in info["events"])
     assert runs["loop"][0] < 0.7 * runs["open"][0]
     assert runs["loop"][0] < 0.003 * runs["loop"][1]
+
+
+@pytest.mark.slow
+def test_long_loss_starts_a_new_segment_that_merges_back(tmp_path):
+    cam = default_camera()
+    T = survey_path(260, speed=0.006)
+    clip = PlanarClip(cam, T, dark=lambda i: 0.02 if 80 <= i < 150 else 1.0)
+    track_video(clip, cam, {}, tmp_path / "run")
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    kinds = [e["event"] for e in info["events"]]
+    assert "new_segment" in kinds and "segment_merged" in kinds
+    ate, length, ok = _ate(tmp_path / "run", T)
+    df = pd.read_csv(tmp_path / "run" / "trajectory.csv")
+    assert df["x"].notna().iloc[-30:].all()          # the merged segment's frames are in the world frame
+    assert ate < 0.005 * length

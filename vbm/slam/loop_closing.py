@@ -44,7 +44,9 @@ def detect_candidates(m: Map, voc: Vocabulary, kf: KeyFrame, cfg: dict[str, Any]
         return []
     neigh = set(m.covisible(kf.id)) | {kf.id}
     # keyframes close in time are never loops
-    recent = {k for k in m.keyframes if abs(k - kf.id) <= int(cfg["min_keyframe_gap"])}
+    # (within one map segment: an older segment may be met again at any time)
+    recent = {k for k, x in m.keyframes.items()
+              if x.segment == kf.segment and abs(k - kf.id) <= int(cfg["min_keyframe_gap"])}
     min_score = min((voc.score(v, voc.vectors[k]) for k in neigh if k in voc.vectors and k != kf.id),
                     default=0.0)
     res = voc.query(v, int(cfg["candidates"]), exclude=neigh | recent)
