@@ -36,6 +36,9 @@ pose:
   # Lone marker / planar target: the two IPPE solutions are told apart when the worse one's
   # reprojection RMS is at least this many times the better one's.
   ambiguity_ratio: 3.0
+  # ... measured against at least this RMS (px), the corner noise floor, so that two near-perfect
+  # fits (0.01 vs 0.04 px) do not count as a clear winner.
+  ambiguity_floor_px: 0.1
   # Otherwise the solution whose rotation is closest to the last pose (within this many frames) wins.
   history_frames: 10
   # With neither a clear ratio nor a recent pose: true = keep the lower-error solution, false = no pose.
