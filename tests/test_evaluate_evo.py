@@ -165,3 +165,17 @@ def test_kitti_translation_ape_matches_evo_on_raw_files(est_name):
         res = M.ape(gt_v.positions, quat_to_matrix(gt_v.quaternions), al.apply_points(est_v.positions),
                     al.apply_rotations(quat_to_matrix(est_v.quaternions)))
         np.testing.assert_allclose(res.radius, m.error, rtol=0, atol=TOL)
+
+
+def test_association_with_offset_matches_evo():
+    """--t-offset is evo's t_offset (added to the estimate's stamps), with either trajectory shorter."""
+    gt_e, est_e, gt_v, est_v = _load("freiburg1_xyz-groundtruth.txt", "freiburg1_xyz-rgbdslam.txt", "tum")
+    for offset, max_diff in ((0.35, 0.01), (-1.2, 0.02)):
+        ref, est = sync.associate_trajectories(gt_e, est_e, max_diff=max_diff, offset_2=offset)
+        a = associate(est_v.timestamps, gt_v.timestamps, max_diff, offset)
+        np.testing.assert_array_equal(gt_v.timestamps[a.gt_idx], ref.timestamps)
+        np.testing.assert_array_equal(est_v.timestamps[a.est_idx], est.timestamps)
+        # the other way round: the estimate is the longer trajectory
+        est2, ref2 = sync.associate_trajectories(est_e, gt_e, max_diff=max_diff, offset_2=-offset)
+        b = associate(gt_v.timestamps, est_v.timestamps, max_diff, -offset)
+        np.testing.assert_array_equal(est_v.timestamps[b.gt_idx], est2.timestamps)
