@@ -345,3 +345,38 @@ def test_survey_dataset_has_markers_and_a_charuco_board(tmp_path):
     for m in layout["markers"]:
         c = np.asarray(m["corners"])
         assert np.linalg.norm(c[0] - c[1]) == pytest.approx(0.20, abs=1e-9)
+
+
+def test_motion_blur_smears_along_the_motion_only():
+    from vbm.camera import PinholeCamera
+    cam = PinholeCamera(96, 72, 80.0, 80.0, 47.5, 35.5)
+    sc = S.Scene()
+    yy, xx = np.mgrid[0:64, 0:64]
+    chk = np.where(((xx // 8) + (yy // 8)) % 2 == 0, 0.1, 0.7).astype(np.float32)[..., None].repeat(3, 2)
+    m = sc.add_texture(TX.Texture.from_linear(chk, texel_m=0.005, wrap=True))
+    sc.add(S.quad(np.array([-5.0, 5.0, 0.0]), np.array([10.0, 0, 0]), np.array([0, -10.0, 0]), m,
+                  (10 / 0.32, 10 / 0.32)))
+    med = Medium.air({"E0": [1, 1, 1], "ambient": 1.0}, np.array([0, 0, 1.0]), [0, 0, 0])
+    r = Renderer(sc, cam, med, Sensor(1e9, 0, 1.0, 0.8, 99, 0.0, 0.0))
+    still = np.stack([look_down(0.0, 0.0, 0.3)] * 5)           # 4 cm squares: 10.7 px
+    moving = np.stack([look_down(x, 0.0, 0.3) for x in np.linspace(-0.006, 0.006, 5)])   # 3.2 px of travel
+    sharp, same, blurred = (r.render(P, noise_key=0).astype(float) for P in (still[:1], still, moving))
+    assert np.abs(sharp - same).max() <= 1                 # averaging identical poses changes nothing
+    gx = lambda im: (np.diff(im[..., 1], axis=1) ** 2).mean()    # gradient energy (not total variation,
+    gy = lambda im: (np.diff(im[..., 1], axis=0) ** 2).mean()    # which blur preserves)
+    assert gx(blurred) < 0.8 * gx(sharp)                   # edges across the motion are smeared
+    assert gy(blurred) / gy(sharp) > gx(blurred) / gx(sharp) + 0.2   # far less across it
+
+
+def test_timestamp_overlay_and_marine_snow_are_drawn(tmp_path):
+    scen = {**LIGHT_BASIN, "water": "coastal",
+            "render": {"timestamp_overlay": True,
+                       "marine_snow": {"density": 3000, "max_range": 0.15, "min_range": 0.01, "size": 0.001}}}
+    a = generate_dataset(scen, tmp_path / "a", seed=0, frames=2)
+    b = generate_dataset({**scen, "render": {}}, tmp_path / "b", seed=0, frames=2)
+    fa = cv2.VideoCapture(str(a / "video.mp4")).read()[1].astype(float)
+    fb = cv2.VideoCapture(str(b / "video.mp4")).read()[1].astype(float)
+    diff = np.abs(fa - fb).sum(axis=2)
+    h = fa.shape[0]
+    assert diff[h - 30:, :250].mean() > 10                # the clock in the bottom-left corner
+    assert (diff[: h - 40] > 30).sum() > 50               # bright particles elsewhere
