@@ -89,7 +89,7 @@ def refine_marker_corners(gray: np.ndarray, corners: np.ndarray, n_modules: floa
         pts = base[..., None, :] + S[..., None] * nrm[:, :, None, None, :]
         flat = pts.reshape(-1, profile, 2).astype(np.float32)  # one row per profile (remap wants < 32767 cols)
         vals = cv2.remap(img, np.ascontiguousarray(flat[..., 0]), np.ascontiguousarray(flat[..., 1]),
-                         cv2.INTER_LINEAR).reshape(S.shape)
+                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(S.shape)
         g = np.clip(np.diff(vals, axis=-1), 0, None)                   # dark inside -> bright outside
         sm = 0.5 * (S[..., 1:] + S[..., :-1])
         wsum = g.sum(-1)
