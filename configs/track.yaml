@@ -43,6 +43,7 @@ initializer:
   ambiguity_ratio: 0.75         # refuse when the second-best motion hypothesis has this fraction of the best's points
   min_good_fraction: 0.6        # of the RANSAC inliers, this fraction must triangulate well
   min_median_parallax_deg: 1.5  # median parallax: the guard against pure rotation / tiny baselines
+  ba_iterations: 20             # Ceres iterations of the two-view BA after initialisation
 
 tracking:
   ransac_px: 2.5                # PnP-RANSAC inlier threshold (px)
@@ -72,6 +73,9 @@ mapping:
   huber_px: 2.0                 # Huber loss scale (px)
   ba_outlier_px: 3.0            # observations with residual above this after BA are removed
   attach_px: 2.0                # a keyframe ORB keypoint this close to a tracked map point gets its id
+  drop_reproj_factor: 3.0       # a candidate reprojecting worse than this x max_reproj_px is a bad KLT track: dropped
+  kf_cull_min_points: 20        # keyframes with fewer points are never culled
+  kf_redundant_observers: 3     # a point is redundant in a keyframe when this many other keyframes see it (ORB-SLAM)
   kf_redundancy: 0.9            # remove a keyframe when this fraction of its points is seen by >= 3 others
 
 place_recognition:
@@ -89,6 +93,7 @@ relocalization:
   accept_inliers: 100           # stop trying more candidates once this many inliers are found
   window: 8                     # covisible keyframes searched by projection after the first PnP
   search_radius_px: 10.0        # projection-search window (px)
+  projection_ratio: 0.9         # best / second-best Hamming ratio in that projection search
   new_map_after_frames: 60      # lost this long -> start a new map segment
 
 global_ba:

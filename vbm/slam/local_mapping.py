@@ -53,7 +53,7 @@ def triangulate_candidates(m: Map, tracks: Tracks, kf: KeyFrame, xn_cur: np.ndar
         x2, z2 = project(kf.T_cw, Xs)
         e = np.maximum(np.linalg.norm(x1 - tracks.birth_xn[idx], axis=1),
                        np.linalg.norm(x2 - xn_cur[idx], axis=1))
-        inconsistent = ~finite | ~(e < 3 * max_err) | ((par >= min_par) & ~good)
+        inconsistent = ~finite | ~(e < float(cfg["drop_reproj_factor"]) * max_err) | ((par >= min_par) & ~good)
         drop[idx[inconsistent & ~good]] = True
         if good.any():
             gi = idx[good]
@@ -184,10 +184,10 @@ def cull_keyframes(m: Map, kf: KeyFrame, protected: set[int], cfg: dict[str, Any
             continue
         c = m.keyframes[k]
         p = c.pids[m.alive[c.pids]]
-        if len(p) < 20:
+        if len(p) < int(cfg["kf_cull_min_points"]):
             continue
         nobs = np.fromiter((len(m.point_kfs[q]) for q in p.tolist()), np.int64, len(p))
-        if np.mean(nobs - 1 >= 3) >= red:
+        if np.mean(nobs - 1 >= int(cfg["kf_redundant_observers"])) >= red:
             parents = [q for q in m.covisible(k) if q != k and q in m.keyframes]
             if not parents:
                 continue

@@ -95,7 +95,7 @@ def relocalize(m: Map, voc: Vocabulary, fe: Frontend, kp_px: np.ndarray, kp_desc
             free[kp_idx] = False
             fidx = np.flatnonzero(free)
             pi, kj = match_projected(px, m.desc[lp], kp_px[fidx], kp_desc[fidx], float(cfg["search_radius_px"]),
-                                     int(cfg["max_hamming"]), 0.9)
+                                     int(cfg["max_hamming"]), float(cfg["projection_ratio"]))
             if len(pi):
                 kp_all = np.r_[kp_idx, fidx[kj]]
                 pid_all = np.r_[pids, lp[pi]]

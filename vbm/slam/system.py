@@ -178,7 +178,8 @@ class SlamSystem:
         # BA of the two views; the second camera's distance is the gauge (TWO_CAMS fixing)
         with self.timer("local_ba"):
             bundle_adjust(m, [kf0.id, kf1.id], cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
-                          huber_px=float(self.cfg["mapping"]["huber_px"]), max_iterations=20,
+                          huber_px=float(self.cfg["mapping"]["huber_px"]),
+                          max_iterations=int(self.cfg["initializer"]["ba_iterations"]),
                           outlier_px=float(self.cfg["mapping"]["ba_outlier_px"]), fixed_kfs=[kf0.id], min_fixed=1)
         # re-impose median depth 1 after BA (ORB-SLAM §IV step 5)
         alive = pids[m.alive[pids]]
