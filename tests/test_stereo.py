@@ -215,3 +215,41 @@ def test_bad_config_raises_config_error(scene, cfg):
     del bad["fitness"]
     with pytest.raises(ConfigError):
         track_stereo([], [], rig, bad, "/nonexistent")
+
+
+def test_tracker_survives_blank_frames(scene, cfg, tmp_path):
+    # a few black frames (a camera dropout) mid-run: 'lost' with no pose, then tracking resumes
+    rig, T_HL, sc = scene
+    path = _path(30, 0.0015)
+    rng = np.random.default_rng(6)
+    pairs = [sc.render_pair(rig, T_HL, syn.rig_pose(*p), 1.5, rng) for p in path]
+    for k in (12, 13, 14):
+        pairs[k] = (np.zeros_like(pairs[k][0]), np.zeros_like(pairs[k][1]))
+    res = track_stereo([p[0] for p in pairs], [p[1] for p in pairs], rig, cfg, tmp_path)
+    assert [res.state[k] for k in (12, 13, 14)] == ["lost"] * 3
+    assert np.all(np.isnan(res.T_wc[12:15]))
+    assert all(s == "tracked" for s in res.state[15:])
+    err = res.phi_world[15:] - (path[15:] - path[0])
+    assert np.abs(err[:, :3]).max() < 0.004
+    table = (tmp_path / "trajectory.csv").read_text().splitlines()
+    assert table[13 + 1].split(",")[2] == ""     # frame 13: empty pose fields, never a made-up pose
+
+
+@pytest.mark.slow
+def test_seafloor_scenario_within_the_papers_table(tmp_path):
+    """The first 75 frames (1 s still, then moving +x) of `vbm simulate seafloor`, errors vs Table 1 (A)."""
+    from vbm.io.camera_file import load_rig
+    from vbm.io.trajectory import read_trajectory
+    from vbm.simulate import generate_dataset
+
+    data = generate_dataset("seafloor", tmp_path / "data", seed=0, frames=75)
+    rig = load_rig(data / "rig_true.yaml")
+    res = track_stereo(data / "video.mp4", data / "right.mp4", rig, load_yaml(configs_dir() / "rt3dp.yaml"),
+                       tmp_path / "run")
+    T_LH = hand_frame(rig)
+    T_wh = read_trajectory(data / "ground_truth.csv").poses() @ T_LH
+    T = np.linalg.inv(T_wh[0]) @ T_wh
+    truth = np.column_stack([T[:, :3, 3], np.arctan2(T[:, 1, 0], T[:, 0, 0])])
+    err = np.abs(res.phi_world - truth[:len(res.phi_world)])
+    mean = err.mean(axis=0) * [1e3, 1e3, 1e3, np.degrees(1)]
+    assert np.all(mean <= [15.5, 10.6, 20.7, 2.9]), mean
