@@ -55,9 +55,16 @@ flatport:
 model_choice:
   candidates: [pinhole, opencv, rational, fisheye]   # --model auto tries these (flatport added when under water)
   folds: 5                   # leave-images-out folds (leave-one-out if there are fewer images)
+  # "distance": each fold holds out a block of board distances (tests extrapolation in depth, where
+  # refraction absorbed into distortion fails); "interleaved": view i in fold i mod k.
+  folds_by: distance
   # A more complex model must lower the held-out RMS by this fraction to beat a simpler one.
   min_improvement: 0.03
   complexity: [pinhole, fisheye, opencv, rational, flatport]   # simplest first
+  # Under water (--water/--glass/--glass-thickness/--in-air given), flatport wins a tie (within
+  # min_improvement of the best held-out error): boards cover a few distances, and only the
+  # refractive model holds beyond them (bench/calibration_depth.py).
+  prefer_flatport_under_water: true
 
 stereo:
   max_pair_rms_px: 5.0       # pairs with a per-view stereo RMS above this are reported as suspect

@@ -261,10 +261,19 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
         if underwater and "flatport" not in candidates:
             candidates.append("flatport")
         say(f"choosing the model by held-out error: {', '.join(candidates)}")
+        distances = None
+        if str(mc.get("folds_by", "distance")) == "distance":
+            # board distance per view from a quick central fit (any model orders the views alike)
+            f0 = fit_central(det.views, brd, "opencv", size, fix_aspect_ratio=fix_aspect_ratio)
+            byname = {n: float(np.linalg.norm(t)) for n, t in zip(f0.view_names, f0.tvecs)}
+            distances = np.array([byname.get(v.name, np.nan) for v in det.views])
+            distances = np.where(np.isfinite(distances), distances, np.nanmedian(distances))
         choice, fits = choose_model(det.views, candidates, fit_model, heldout, folds=int(mc.get("folds", 5)),
                                     min_improvement=float(mc.get("min_improvement", 0.03)),
                                     complexity=[str(c) for c in mc.get("complexity", [])] or None,
-                                    progress=lambda m: say(f"cross-validating {m}"))
+                                    progress=lambda m: say(f"cross-validating {m}"), distances=distances,
+                                    preferred="flatport" if underwater and mc.get("prefer_flatport_under_water",
+                                                                                  True) else None)
         chosen = choice.model
         fit = fits[chosen]
         reason = choice.reason

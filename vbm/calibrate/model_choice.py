@@ -41,28 +41,40 @@ class ModelChoice:
                  "heldout_points": s.n_heldout_points, "error": s.error} for s in self.scores]
 
 
-def fold_indices(n: int, folds: int) -> list[np.ndarray]:
-    """Interleaved folds (view i in fold i mod k), so each fold spans the whole sequence; leave-one-out
-    when there are fewer views than folds."""
+def fold_indices(n: int, folds: int, order: np.ndarray | None = None) -> list[np.ndarray]:
+    """k folds of view indices; leave-one-out when there are fewer views than folds.
+
+    Without ``order``: interleaved (view i in fold i mod k). With ``order`` (the views sorted by
+    board distance): contiguous blocks of it, so each fold holds out a range of distances that the
+    training views do not cover — the test of a model's extrapolation in depth, which is where
+    absorbing refraction into lens distortion fails.
+    """
     k = max(2, min(folds, n))
-    return [np.arange(j, n, k) for j in range(k)]
+    if order is None:
+        return [np.arange(j, n, k) for j in range(k)]
+    return [np.asarray(b, dtype=int) for b in np.array_split(np.asarray(order), k)]
 
 
 def choose_model(views: list[View], candidates: list[str], fit: Callable[[str, list[View]], Fit],
                  heldout: Callable[[Fit, View], np.ndarray], folds: int = 5, min_improvement: float = 0.03,
-                 complexity: list[str] | None = None,
-                 progress: Callable[[str], None] | None = None) -> tuple[ModelChoice, dict[str, Fit]]:
+                 complexity: list[str] | None = None, progress: Callable[[str], None] | None = None,
+                 distances: np.ndarray | None = None,
+                 preferred: str | None = None) -> tuple[ModelChoice, dict[str, Fit]]:
     """Cross-validate every candidate; returns the choice and the full-data fits (by model).
 
     ``fit(model, views) -> Fit``; ``heldout(fit, view) -> residuals [n,2]`` after re-estimating the
-    view's pose with ``fit``'s camera.
+    view's pose with ``fit``'s camera. ``distances`` (board distance per view, m) makes the folds
+    distance blocks (see ``fold_indices``) instead of interleaved. ``preferred`` wins ties: when it
+    is within ``min_improvement`` of the best held-out error it is chosen over simpler models
+    (under water: flatport, the physically right model, which also holds beyond the boards' distances).
     """
     if len(views) < 4:
         raise DataError(f"--model auto needs at least 4 views to hold some out, got {len(views)}; "
                         "name a model with --model", field="model")
     complexity = complexity or list(candidates)
     order = {m: i for i, m in enumerate(complexity)}
-    splits = fold_indices(len(views), folds)
+    by_dist = None if distances is None else np.argsort(np.asarray(distances, float), kind="stable")
+    splits = fold_indices(len(views), folds, by_dist)
     scores: list[ModelScore] = []
     fits: dict[str, Fit] = {}
     for model in candidates:
@@ -100,19 +112,30 @@ def choose_model(views: list[View], candidates: list[str], fit: Callable[[str, l
     # The simplest model within min_improvement of the best held-out error wins.
     good = [s for s in ok if s.heldout_rms <= best.heldout_rms * (1 + min_improvement)]
     chosen = min(good, key=lambda s: order.get(s.model, len(order)))
+    tie_break = ""
+    if preferred is not None and any(s.model == preferred for s in good) and chosen.model != preferred:
+        simplest = chosen
+        chosen = next(s for s in good if s.model == preferred)
+        tie_break = (f"; {preferred} is preferred because it is within {100 * min_improvement:g}% of the best "
+                     f"held-out error (simplest such model: {simplest.model} {simplest.heldout_rms:.3f} px) "
+                     "and models the refraction, so it also holds away from the boards' distances")
     others = ", ".join(f"{s.model} {s.heldout_rms:.3f}" for s in sorted(ok, key=lambda s: s.heldout_rms)
                        if s is not chosen)
-    reason = (f"lowest held-out reprojection error over {len(splits)} leave-images-out folds: "
+    how = "distance-block" if distances is not None else "interleaved"
+    lead = "lowest held-out reprojection error" if chosen is best else "held-out reprojection error"
+    reason = (f"{lead} over {len(splits)} {how} leave-images-out folds: "
               f"{chosen.model} {chosen.heldout_rms:.3f} px (training {chosen.train_rms:.3f} px)")
-    if chosen is not best:
+    reason += tie_break
+    if chosen is not best and not tie_break:
         reason += (f"; {best.model} was {100 * (1 - best.heldout_rms / chosen.heldout_rms):.1f}% lower, "
                    f"under the {100 * min_improvement:g}% a more complex model must gain")
     if others:
         reason += f"; others (held-out px): {others}"
-    lower_train = [s for s in ok if s.train_rms < chosen.train_rms - 1e-9 and s is not chosen]
+    lower_train = [s for s in ok if s.train_rms < chosen.train_rms - 1e-9 and s is not chosen
+                   and s.heldout_rms >= chosen.heldout_rms]
     if lower_train:
-        reason += (f"; {', '.join(s.model for s in lower_train)} fit the training images better but did not "
-                   "generalise better")
+        reason += (f"; {', '.join(s.model for s in lower_train)} fit the training images better but did worse "
+                   "on held-out images")
     failed = [s for s in scores if s.error]
     if failed:
         reason += "; failed: " + ", ".join(f"{s.model} ({s.error})" for s in failed)
