@@ -43,7 +43,8 @@ class Association:
         reasons = [f"{n} {why}" for why, n in self.unmatched.items() if n]
         if reasons:
             s += f"; {self.shorter} poses without a partner: " + ", ".join(reasons)
-        unpaired = self.n_est - len(np.unique(self.est_idx))
+        # distinct estimate poses used (bincount: O(N), np.unique sorts a million pairs)
+        unpaired = self.n_est - int(np.count_nonzero(np.bincount(self.est_idx, minlength=self.n_est)))
         if self.shorter != "estimate" and unpaired:
             s += f"; {unpaired} estimate poses have no ground-truth pose within t_max_diff"
         if self.est_unposed:

@@ -69,11 +69,16 @@ class APEResult:
     rotation_deg: np.ndarray  # [N]
 
     def summary(self) -> dict[str, dict[str, float]]:
-        """Rows x, y, z, radius (m) and rotation_deg (deg) of statistics, DESIGN.md's summary.csv."""
-        rows = {ax: statistics(self.signed[:, k]) for k, ax in enumerate("xyz")}
-        rows["radius"] = statistics(self.radius)
-        rows["rotation_deg"] = statistics(self.rotation_deg)
-        return rows
+        """Rows x, y, z, radius (m) and rotation_deg (deg) of statistics, DESIGN.md's summary.csv.
+
+        Computed once (medians of a million errors are not free); the arrays are not meant to change.
+        """
+        if getattr(self, "_summary", None) is None:
+            rows = {ax: statistics(self.signed[:, k]) for k, ax in enumerate("xyz")}
+            rows["radius"] = statistics(self.radius)
+            rows["rotation_deg"] = statistics(self.rotation_deg)
+            self._summary = rows
+        return {k: dict(v) for k, v in self._summary.items()}
 
 
 def ape(gt_positions: np.ndarray, gt_rotations: np.ndarray,
@@ -122,6 +127,11 @@ class RPEResult:
 
     def summary(self) -> dict[str, dict[str, float]]:
         """Statistics of each quantity (NaN entries, e.g. zero-length pairs, are left out of % and deg/m)."""
+        if getattr(self, "_summary", None) is None:
+            self._summary = self._compute_summary()
+        return {k: dict(v) for k, v in self._summary.items()}
+
+    def _compute_summary(self) -> dict[str, dict[str, float]]:
         out = {"trans_m": statistics(self.trans_m), "rot_deg": statistics(self.rot_deg)}
         tp, rp = self.trans_pct, self.rot_deg_per_m
         out["trans_pct"] = statistics(tp[np.isfinite(tp)])
