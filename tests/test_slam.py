@@ -161,3 +161,27 @@ def test_sim3_keyframe_correction_keeps_projections():
     Xs = X @ S[:3, :3].T + S[:3, 3]
     assert abs(s - 1.7) < 1e-12
     assert np.allclose(_proj(kf.T_cw, Xs), _proj(T, X))   # the image of the moved scene is unchanged
+
+
+def test_ba_worker_process_gives_the_in_process_solution():
+    from vbm.slam.optimizer import BAWorker, build_problem, solve_problem
+    rng = np.random.default_rng(0)
+    X = _scene(200)
+    m = Map()
+    ids = m.add_points(X + rng.normal(0, 0.02, X.shape), np.zeros((len(X), 32), np.uint8),
+                       np.zeros((len(X), 3), np.uint8))
+    for k in range(4):
+        T = se3_exp(np.array([-0.15 * k, 0, 0, 0, 0.01 * k, 0]))
+        kf = m.new_keyframe(k, 0.0, se3_exp(np.r_[rng.normal(0, 0.01, 3), 0, 0, 0]) @ T if k > 1 else T)
+        m.add_observations(kf, ids, _proj(T, X))
+    pb = build_problem(m, [0, 1, 2, 3], 450, 450, 320, 240, 640, 480, fixed_kfs=[0, 1], min_fixed=2)
+    local = solve_problem(pb)
+    w = BAWorker()
+    try:
+        w.submit(pb)
+        got_pb, remote = w.collect()
+    finally:
+        w.close()
+    assert got_pb is pb
+    assert np.array_equal(local.T_cw, remote.T_cw) and np.array_equal(local.xyz, remote.xyz)
+    assert remote.final_cost < remote.initial_cost
