@@ -62,6 +62,8 @@ coverage.png.
 @click.option("--right", multiple=True, metavar="RIGHT_INPUT",
               help="The right camera's images (repeatable; paired with INPUT by position or video frame): "
                    "calibrates both cameras and the rig and writes rig.yaml.")
+@click.option("--in-air-right", "in_air_right", multiple=True, metavar="AIR_INPUT",
+              help="With --right and --in-air: the right camera's in-air board images (repeatable).")
 @click.option("--detector", type=click.Choice(["auto", "sb", "classic"]), default=None,
               help="Chessboard detector: auto = findChessboardCornersSB then the classic one; classic = "
                    "findChessboardCorners + cornerSubPix exactly as OpenCV's calibration sample.  [default: auto]")
@@ -71,10 +73,11 @@ coverage.png.
               help="Folder for the calibration report (created).")
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False, path_type=str),
               help="YAML overrides of configs/calibrate.yaml.")
-def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, square: str | None, board_type: str, marker: str | None,
-            dictionary: str | None, model: str, fix_aspect_ratio: bool, in_air: tuple[str, ...],
-            water: str | None, glass: str | None, glass_thickness: str | None, right: tuple[str, ...],
-            detector: str | None, output: str, report_dir: str | None, config_path: str | None) -> None:
+def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, square: str | None,
+            board_type: str, marker: str | None, dictionary: str | None, model: str, fix_aspect_ratio: bool,
+            in_air: tuple[str, ...], water: str | None, glass: str | None, glass_thickness: str | None,
+            right: tuple[str, ...], in_air_right: tuple[str, ...], detector: str | None, output: str,
+            report_dir: str | None, config_path: str | None) -> None:
     """Calibrate a camera (or with --right a stereo rig) from views of a chessboard or ChArUco board.
 
     Prints the RMS reprojection error (px), the model chosen and why, the images where the
@@ -104,7 +107,7 @@ def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, 
                          marker_ratio=float(dcfg.get("charuco_marker_ratio", 0.75)))
     res = calibrate(list(inputs), brd, model, fix_aspect_ratio=fix_aspect_ratio, in_air=list(in_air) or None,
                     water=water, glass=glass, glass_thickness=glass_thickness, right=list(right) or None,
-                    output=output, report_dir=report_dir, config=cfg,
+                    in_air_right=list(in_air_right) or None, output=output, report_dir=report_dir, config=cfg,
                     progress=lambda m: info(f"vbm calibrate: {m}..."))
     det = res.detections
     for line in res.notes:

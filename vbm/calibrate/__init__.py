@@ -3,8 +3,8 @@
 Entry point::
 
     calibrate(inputs, board, model="auto", *, fix_aspect_ratio=False, in_air=None, water=None,
-              glass=None, glass_thickness=None, right=None, output=None, report_dir=None,
-              config=None, progress=None) -> CalibrationResult
+              glass=None, glass_thickness=None, right=None, in_air_right=None, output=None,
+              report_dir=None, config=None, progress=None) -> CalibrationResult
 
 - ``inputs``: image files, folders, globs or videos (see ``frames.expand_inputs``).
 - ``board``: a ``Board`` (``board.make_board("9x6", "25mm")``), a board dict or a board.yaml path.
@@ -16,7 +16,8 @@ Entry point::
   ``glass_thickness`` in metres. Any of these, or ``in_air``, marks the images as under water,
   so ``auto`` also tries ``flatport``.
 - ``right``: the right camera's inputs, paired with ``inputs`` by position (or video frame);
-  the result then holds a ``StereoRig`` and ``output`` is written as rig.yaml.
+  the result then holds a ``StereoRig`` and ``output`` is written as rig.yaml; ``in_air_right``
+  are the right camera's in-air images (required with ``right`` and ``in_air``).
 - ``output``: camera.yaml (or rig.yaml) written atomically with a ``calibration:`` block;
   ``report_dir``: the report folder (``report.write_report``).
 - ``config``: overrides merged over ``configs/calibrate.yaml``.
@@ -203,8 +204,8 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
               fix_aspect_ratio: bool = False, in_air: Iterable[str | Path] | None = None,
               water: str | float | None = None, glass: str | float | None = None,
               glass_thickness: str | float | None = None, right: Iterable[str | Path] | None = None,
-              output: str | Path | None = None, report_dir: str | Path | None = None,
-              config: dict[str, Any] | None = None,
+              in_air_right: Iterable[str | Path] | None = None, output: str | Path | None = None,
+              report_dir: str | Path | None = None, config: dict[str, Any] | None = None,
               progress: Callable[[str], None] | None = None) -> CalibrationResult:
     """Calibrate a camera (or a stereo rig with ``right``); see the module docstring."""
     from vbm.camera import GLASS_INDEX, WATER_INDEX, StereoRig, camera_from_dict
@@ -236,22 +237,29 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
     notes = list(det.notes)
     det = _screen(det, brd, cfg, notes)
 
-    air_fit = None
-    lens_air = None
-    if in_air:
-        say("calibrating the lens from the in-air images")
-        air_det = _screen(detect_inputs(in_air, brd, cfg), brd, cfg, notes)
-        if air_det.image_size != size:
-            raise ConfigError(f"in-air images are {air_det.image_size[0]}x{air_det.image_size[1]}, the water "
+    if right and in_air and not in_air_right:
+        raise ConfigError("with --right and --in-air, give the right camera's in-air images too "
+                          "(--in-air-right)", field="in-air-right")
+
+    def air_lens(paths: list[str] | None, side: str) -> tuple[Detections | None, Fit | None]:
+        """Detections and central lens fit of one camera's in-air images (None without them)."""
+        if not paths:
+            return None, None
+        say(f"calibrating the {side}lens from the in-air images")
+        a_det = _screen(detect_inputs(paths, brd, cfg), brd, cfg, notes)
+        if a_det.image_size != size:
+            raise ConfigError(f"in-air images are {a_det.image_size[0]}x{a_det.image_size[1]}, the water "
                               f"images {size[0]}x{size[1]}: they must come from the same camera setting",
                               field="in-air")
         lens_model = str(fp.get("lens_model", "opencv"))
-        air_fit = fit_central(air_det.views, brd, lens_model, size, fix_aspect_ratio=fix_aspect_ratio)
-        lens_air = air_fit.camera
-        notes.append(f"lens start from {len(air_fit.view_names)} in-air views: {lens_model}, RMS {air_fit.rms:.3f} px")
+        a_fit = fit_central(a_det.views, brd, lens_model, size, fix_aspect_ratio=fix_aspect_ratio)
+        notes.append(f"{side}lens start from {len(a_fit.view_names)} in-air views: {lens_model}, "
+                     f"RMS {a_fit.rms:.3f} px")
+        return a_det, a_fit
 
-    fitter = Fitter(brd, size, cfg, fix_aspect_ratio, housing, lens_air, n_views=len(det.views),
-                    air_views=air_det.views if in_air else None, air_fit=air_fit)
+    air_det, air_fit = air_lens(in_air, "")
+    fitter = Fitter(brd, size, cfg, fix_aspect_ratio, housing, air_fit.camera if air_fit else None,
+                    n_views=len(det.views), air_views=air_det.views if air_det else None, air_fit=air_fit)
     fit_model, heldout = fitter.fit, fitter.heldout
 
     choice = None
@@ -309,7 +317,11 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
         lkeys = {v.name: v.key for v in det.views}
         rkeys = {v.name: v.key for v in right_det.views}
         pairs = pair_views(det.views, right_det.views, lkeys, rkeys, brd)
-        right_fit = fit_model(chosen, right_det.views, reuse=False)
+        r_air_det, r_air_fit = air_lens([str(i) for i in in_air_right] if in_air_right else None, "right ")
+        right_fitter = Fitter(brd, size, cfg, fix_aspect_ratio, housing,
+                              r_air_fit.camera if r_air_fit else None, n_views=len(right_det.views),
+                              air_views=r_air_det.views if r_air_det else None, air_fit=r_air_fit)
+        right_fit = right_fitter.fit(chosen, right_det.views, reuse=False)
         li = {n: i for i, n in enumerate(fit.view_names)}
         ri = {n: i for i, n in enumerate(right_fit.view_names)}
         pairs = [(a, b) for a, b in pairs if a.name in li and b.name in ri]
