@@ -151,7 +151,14 @@ def write_report(result: "CalibrationResult", out_dir: str | Path, cfg: dict[str
              f"- views used: {len(fit.view_names)} of {result.detections.searched} searched; "
              f"board not found in {len(result.detections.not_found)}, unreadable {len(result.detections.unreadable)}",
              f"- RMS reprojection error: **{fit.rms:.4f} px** over {fit.n_points} corners",
-             f"- model: {fit.model} — {result.reason}", ""]
+             f"- model: {fit.model} — {result.reason}"]
+    h = fit.camera.get("housing")
+    if isinstance(h, dict):
+        lines.append(f"- housing: interface distance **{1e3 * h['distance']:.2f} ± "
+                     f"{1e3 * fit.std.get('distance', np.nan):.2f} mm**, window tilt **"
+                     f"{np.degrees(fit.extra.get('tilt_rad', np.nan)):.3f} ± {np.degrees(fit.std.get('tilt', np.nan)):.3f}°**"
+                     f" (1-sigma); glass {1e3 * h['thickness']:g} mm, n_glass {h['n_glass']:g}, n_water {h['n_water']:g}")
+    lines.append("")
     if result.stereo is not None:
         s = result.stereo
         lines += [f"- stereo: {len(s.pair_names)} pairs, baseline **{1e3 * s.baseline:.2f} mm**, "
@@ -166,7 +173,8 @@ def write_report(result: "CalibrationResult", out_dir: str | Path, cfg: dict[str
         lines.append("")
     lines += ["## Parameters (1-sigma)", "", "| name | value | std | unit |", "|---|---|---|---|"]
     for _, r in params.iterrows():
-        lines.append(f"| {r['name']} | {r['value']:.6g} | {r['std']:.2g} | {r['unit']} |")
+        sd = "fixed" if not np.isfinite(r["std"]) else f"{r['std']:.2g}"
+        lines.append(f"| {r['name']} | {r['value']:.6g} | {sd} | {r['unit']} |")
     lines += ["", "## Per-image RMS", "", "| image | RMS (px) | corners |", "|---|---|---|"]
     for _, r in per.iterrows():
         lines.append(f"| {Path(str(r['image'])).name} | {r['rms_px']:.4f} | {r['corners']} |")
