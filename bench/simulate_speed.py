@@ -3,7 +3,8 @@
     .venv/bin/python bench/simulate_speed.py [--frames 60] [--scenarios basin,seafloor,survey]
 
 Prints, per scenario: scene build time, triangles, and frames rendered per second (one camera;
-ray transform + Open3D cast + numba shading + sensor), split into cast and the rest. Writes
+ray transform + Open3D cast + numba shading + sensor), the cast alone, the cores the process
+really got, CPU ms per frame and the frame rate that CPU time allows on 2 free cores. Writes
 bench/out/simulate_contact_sheet.png: rows of frames of each scenario, then one survey view under
 each turbidity preset. Timings on a shared machine are pessimistic: they say how many cores the
 process really got (CPU time / wall time).
@@ -66,7 +67,8 @@ def bench_scenario(name: str, n_frames: int, presets: dict) -> tuple[list[np.nda
     wall = time.perf_counter() - w0
     cpu = time.process_time() - c0
     stats = {"build_s": t_build, "triangles": built.scene.n_triangles, "fps": n_frames / wall,
-             "cast_ms": t_cast * 1e3, "frame_ms": wall / n_frames * 1e3, "cores_used": cpu / wall}
+             "cast_ms": t_cast * 1e3, "frame_ms": wall / n_frames * 1e3, "cores_used": cpu / wall,
+             "cpu_ms": cpu / n_frames * 1e3}
     sheet = [label(frames[i], f"{name} t={idx[i] / fps:.1f}s") for i in np.linspace(0, n_frames - 1, 4).astype(int)]
     if built.rig is not None:
         rr = Renderer(built.scene, built.rig.right, built.medium, sensor, packed=r.packed, raycaster=r.raycaster)
@@ -87,13 +89,16 @@ def main() -> None:
     print(f"vbm simulate rendering speed, 640x480, {os.cpu_count()} cores shared with other work "
           f"(load average {os.getloadavg()[0]:.1f})")
     print(f"{'scenario':12s} {'build s':>8s} {'triangles':>10s} {'cast ms':>8s} {'frame ms':>9s} "
-          f"{'frames/s':>9s} {'cores':>6s}")
+          f"{'frames/s':>9s} {'cores':>6s} {'CPU ms':>7s} {'2-core est':>10s}")
     last = None
     for name in args.scenarios.split(","):
         sheet, st = bench_scenario(name, args.frames, presets)
         rows.append(np.hstack(sheet))
+        # CPU time per frame is far less sensitive to other processes than wall time; with both
+        # cores free the frame rate would be about 2 cores / CPU time (an upper estimate).
         print(f"{name:12s} {st['build_s']:8.1f} {st['triangles']:10d} {st['cast_ms']:8.1f} {st['frame_ms']:9.1f} "
-              f"{st['fps']:9.1f} {st['cores_used']:6.2f}", flush=True)
+              f"{st['fps']:9.1f} {st['cores_used']:6.2f} {st['cpu_ms']:7.1f} {2000.0 / st['cpu_ms']:10.1f}",
+              flush=True)
         last = st if name == "survey" else last or st
     # Turbidity: one view of the last scenario under every preset.
     built, r, cfg, T = last["built"], last["renderer"], last["cfg"], last["pose"]
