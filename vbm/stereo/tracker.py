@@ -10,7 +10,6 @@ the GA keeps its state. The paper's frames: Σ_W = Σ_H of the first frame, Σ_H
 """
 from __future__ import annotations
 
-import json
 import queue
 import threading
 import time
