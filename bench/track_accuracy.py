@@ -59,6 +59,8 @@ def worker_vbm(ds: Path, out: Path, config: dict) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     res = track_video(ds / "video.mp4", ds / "camera_true.yaml", config, out)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)   # the BA worker process, after it exited
+    cpu += ch.ru_utime + ch.ru_stime
     return {"wall_s": wall, "cpu_s": cpu, "frames": res.n_frames, "fps": res.fps}
 
 

@@ -7,7 +7,7 @@
 Length runs use a fast planar-seabed renderer (``vbm.slam.synthetic``) written to an mp4 first,
 so decoding is part of the measurement and rendering is not. Each run is a fresh subprocess
 (its own peak RSS). On this shared 2-core machine wall-clock fps is pessimistic; CPU-time fps
-(process time, all threads) is printed next to it. Profile with ``--profile`` (pyinstrument).
+(process time of all threads plus the BA worker process) is printed next to it. Profile with ``--profile`` (pyinstrument).
 """
 from __future__ import annotations
 
@@ -52,6 +52,8 @@ def worker(video: Path, camera: Path, out: Path, profile: bool) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
     res = track_video(video, camera, {}, out)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)   # the BA worker process, after it exited
+    cpu += ch.ru_utime + ch.ru_stime
     if prof is not None:
         prof.stop()
         (out / "profile.txt").write_text(prof.output_text(unicode=False, color=False))
