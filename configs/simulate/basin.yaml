@@ -57,6 +57,8 @@ basin:
   relief_m: 0.0015           # rms height of the sand relief, m
   relief_wavelength_m: 0.03  # shortest relief wavelength, m
   plate_clearance_m: 0.012   # the relief fades to flat within this distance of markers and the board
+  # Floor: sand. For a repetitive floor that stresses matching use e.g.
+  #   floor_texture: {kind: pool_tiles, texel_m: 0.0005, tile_m: 0.025, colour: [0.35, 0.55, 0.65]}
   floor_texture: {kind: sand, texel_m: 0.00025, colour: [0.42, 0.36, 0.26], ripple_m: 0.04,
                   detail_contrast: 0.22, grain_contrast: 0.15, pebbles_per_m2: 6000,
                   pebble_radius_m: [0.0006, 0.004],
