@@ -185,3 +185,22 @@ def test_ba_worker_process_gives_the_in_process_solution():
     assert got_pb is pb
     assert np.array_equal(local.T_cw, remote.T_cw) and np.array_equal(local.xyz, remote.xyz)
     assert remote.final_cost < remote.initial_cost
+
+
+def test_frontend_mask_hides_overlay_and_checks_size():
+    from vbm.errors import InputError
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
+    cam = default_camera()
+    cfg = default_config()["frontend"]
+    img = PlanarClip(cam, survey_path(1)).render(0)
+    mask = np.full((480, 640), 255, np.uint8)
+    mask[400:, :300] = 0          # a burnt-in timestamp box
+    fe = Frontend(cam, cfg, mask)
+    px, desc = fe.detect(fe.preprocess(img))
+    assert len(px) > 300 and len(desc) == len(px)
+    assert not np.any((px[:, 1] >= 400) & (px[:, 0] < 300))
+    with pytest.raises(InputError):
+        Frontend(cam, cfg, np.zeros((100, 100), np.uint8))
+    with pytest.raises(InputError):
+        fe.preprocess(np.zeros((240, 320, 3), np.uint8))
