@@ -56,7 +56,7 @@ ga:                          # real-coded genes (x, y, z, ε3): the pose of the 
 
 model_update:                # when the search model is regenerated from the current frame
   every_frames: 0            # 1 = the paper (every 33 ms frame); 0 = only when the model has moved:
-  max_shift_px: 35           # the model has slid this far in the left image (translation + turn at the grid corner)
+  max_shift_px: 60           # the model has slid this far in the left image (translation + turn at the grid corner)
   max_rotation_deg: 4.0      # or turned this much about the viewing axis
   min_fitness_ratio: 0.97    # ... and the GA has converged: best F >= this × its recent mean (else wait)
   hard_limit_factor: 1.6     # but never wait beyond this × the shift/turn limits (the model leaves the view)

@@ -60,6 +60,9 @@ def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig
     kf_pos = np.array([frame_pos[int(f)] for f in kf_frames], dtype=np.int64)
     kf_obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     cam = rig.left
+    if not cam.is_central and hasattr(cam, "central_approximation") and result.depths:
+        # COLMAP needs a central camera: the flat port's best one at the seabed distance
+        cam, _ = cam.central_approximation(tracker._camera_distance(result.depths[0]))
     K = getattr(cam, "K", None)
     first = 0
     for i, (n, px) in enumerate(zip(tracker.map.sizes, tracker.map.pixels)):

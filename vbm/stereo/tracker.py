@@ -295,8 +295,7 @@ class RT3DPTracker:
         self.model = m0.at_depth(depth, self._point_depths(m0, depth))
         self._pts = self.model.points
         xyz_w = self._pts @ self.T_wm[:3, :3].T + self.T_wm[:3, 3]
-        f = self.geo.rig.left
-        fpx = float(getattr(f, "fx", 800.0))
+        fpx = float(self.geo.p_l[0])  # the focal length the kernels use (under water, of the flat port)
         step = max(float(self.s.model["e1_px"]), float(self.s.model["e2_px"]))
         self.map.add(xyz_w, self.model.bgr, step * depth / fpx, self.model.pixels)
         if self.dense is not None:
@@ -431,7 +430,7 @@ class RT3DPTracker:
         s = self.s
         if s.every_frames and frame - self.model_frames[-1] >= s.every_frames:
             return True
-        fpx = float(getattr(self.geo.rig.left, "fx", 800.0))
+        fpx = float(self.geo.p_l[0])
         shift = np.hypot(phi[0], phi[1]) * fpx / max(self.model.depth, 1e-6)
         # a turn by ε3 moves the grid's corners by ε3 × the grid radius
         radius = np.hypot(max(abs(float(s.model["x_min_px"])), abs(float(s.model["x_max_px"]))),
