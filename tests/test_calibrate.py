@@ -250,3 +250,26 @@ def test_charuco_synthetic_images(tmp_path: Path) -> None:
     with pytest.raises(DataError):
         calibrate([str(tmp_path / "ch*.png")], make_board("6x4", "40mm", "charuco", "30mm", "DICT_5X5_100"),
                   "pinhole")
+
+
+def test_stereo_from_two_videos(chess: Path, tmp_path: Path, capsys) -> None:
+    """Left and right videos: frames pair by index, a spread subset of pairs is used, rig as from images."""
+    for side in ("left", "right"):
+        w = cv2.VideoWriter(str(tmp_path / f"{side}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (640, 480))
+        assert w.isOpened()
+        for f in sorted(chess.glob(f"{side}*.jpg")):
+            img = cv2.imread(str(f))
+            for _ in range(2):
+                w.write(img)
+        w.release()
+    cfg = tmp_path / "cal.yaml"
+    cfg.write_text("video:\n  max_frames: 10\n")
+    rc = main(["-q", "calibrate", str(tmp_path / "left.avi"), "--right", str(tmp_path / "right.avi"),
+               "--board", "9x6", "--square", "25mm", "--model", "opencv", "--config", str(cfg),
+               "-o", str(tmp_path / "rig.yaml")])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    m = re.search(r"stereo: (\d+) pairs, baseline ([0-9.]+) mm, RMS ([0-9.]+) px", out)
+    assert m, out
+    assert int(m.group(1)) == 10
+    assert 75 < float(m.group(2)) < 92 and float(m.group(3)) < 0.5

@@ -187,6 +187,23 @@ def _screen(det: Detections, brd: Board, cfg: dict[str, Any], notes: list[str]) 
     return det
 
 
+def _select_pairs(left: Detections, right: Detections, brd: Board, cfg: dict[str, Any], notes: list[str]) -> None:
+    """From video inputs (views with a frame index), keep a spread subset of the frames whose board
+    both cameras see (the left views judge spread); image inputs are kept whole."""
+    if not any(v.frame is not None for v in left.views):
+        return
+    from vbm.calibrate.frames import select_spread
+    vid = cfg.get("video", {})
+    rkeys = {v.key for v in right.views}
+    both = [v for v in left.views if v.key in rkeys]
+    chosen, sel_notes = select_spread(both, brd, int(vid.get("max_frames", 30)), dict(vid.get("weights", {})),
+                                      float(vid.get("min_sharpness_ratio", 0.5)))
+    keys = {v.key for v in chosen}
+    left.views = [v for v in left.views if v.key in keys]
+    right.views = [v for v in right.views if v.key in keys]
+    notes.extend(f"stereo video: {n}" for n in sel_notes)
+
+
 def _pose_for(f: Fit, i: int, flipped: bool, brd: Board) -> tuple[np.ndarray, np.ndarray]:
     """View i's board pose of fit f; for a view whose chessboard numbering was reversed, the pose
     of the same board numbered the other way: p(n-1-k) = (W, H, 0) − p(k), i.e. R·Rz(π), t + R (W, H, 0)."""
@@ -236,6 +253,12 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
     size = det.image_size
     notes = list(det.notes)
     det = _screen(det, brd, cfg, notes)
+    right_det = None
+    if right:
+        # Detect the right camera now, so that video pairs can be chosen for spread together.
+        say("searching the right camera's images for the board")
+        right_det = _screen(detect_inputs(right, brd, cfg, select=False), brd, cfg, notes)
+        _select_pairs(det, right_det, brd, cfg, notes)
 
     if right and in_air and not in_air_right:
         raise ConfigError("with --right and --in-air, give the right camera's in-air images too "
@@ -310,10 +333,9 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
     if air_fit is not None:
         calibration["in_air"] = {"rms_px": float(air_fit.rms), "images_used": len(air_fit.view_names)}
 
-    stereo = rig = right_fit = right_det = None
+    stereo = rig = right_fit = None
     if right:
         say("calibrating the right camera")
-        right_det = _screen(detect_inputs(right, brd, cfg, select=False), brd, cfg, notes)
         lkeys = {v.name: v.key for v in det.views}
         rkeys = {v.name: v.key for v in right_det.views}
         pairs = pair_views(det.views, right_det.views, lkeys, rkeys, brd)
