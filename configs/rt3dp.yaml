@@ -2,6 +2,7 @@
 # Units: metres, pixels, degrees where named. Every number the tracker uses lives here.
 
 fps: 30.0                    # frame rate given to image sequences without timestamps
+decode_queue: 4              # stereo pairs decoded ahead in a background thread (overlaps decoding and the GA)
 threads: 1                   # numba threads for the fitness: 1 is fastest on a shared 2-core machine
                              # (decoding runs in its own thread meanwhile); more pays only on idle cores
 
@@ -59,6 +60,7 @@ model_update:                # when the search model is regenerated from the cur
   max_shift_px: 60           # the model has slid this far in the left image (translation + turn at the grid corner)
   max_rotation_deg: 4.0      # or turned this much about the viewing axis
   min_fitness_ratio: 0.97    # ... and the GA has converged: best F >= this × its recent mean (else wait)
+  fitness_smoothing: 0.8     # "recent mean" above: F_mean ← b·F_mean + (1-b)·F each tracked frame
   hard_limit_factor: 1.6     # but never wait beyond this × the shift/turn limits (the model leaves the view)
   polish_generations: 4      # extra generations on the update frame: its motion is frozen into the chain
 
@@ -70,4 +72,5 @@ tracking:
 maps:
   map2d_resolution_m: 0.001  # R_map of eq. 6: metres per map2d.png pixel
   map2d_margin_px: 20        # black border around the mosaic
+  max_side_px: 8000          # largest side of either mosaic; a larger map is drawn coarser (eq. 6) or cut (dense)
   dense_mosaic: true         # also map2d_dense.png: the left image under each model warped onto the seabed

@@ -44,7 +44,8 @@ def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig
     mcfg = config["maps"]
     map_origin = None
     if tracker.map.n_models:
-        img, origin = tracker.map.mosaic(float(mcfg["map2d_resolution_m"]), int(mcfg["map2d_margin_px"]))
+        img, origin = tracker.map.mosaic(float(mcfg["map2d_resolution_m"]), int(mcfg["map2d_margin_px"]),
+                                         int(mcfg["max_side_px"]))
         files["map2d.png"] = str(write_image(out / "map2d.png", img))
         map_origin = origin.tolist()
     dense = tracker.dense.image(int(mcfg["map2d_margin_px"])) if tracker.dense is not None else None

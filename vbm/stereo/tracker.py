@@ -80,6 +80,7 @@ class Settings:
     max_shift_px: float
     max_rotation: float
     min_fitness_ratio: float
+    fitness_smoothing: float
     hard_factor: float
     polish_generations: int
     min_fitness: float
@@ -88,6 +89,8 @@ class Settings:
     map_resolution: float
     map_margin_px: int
     dense_map: bool
+    map_max_side: int
+    decode_queue: int
     fps: float
     threads: int
 
@@ -106,9 +109,10 @@ class Settings:
                     float(dc["min_cost_contrast"]),
                     GAParams.from_config(cfg["ga"]), int(cfg["ga"]["seed"]),
                     int(mu["every_frames"]), float(mu["max_shift_px"]), np.radians(float(mu["max_rotation_deg"])),
-                    float(mu["min_fitness_ratio"]), float(mu["hard_limit_factor"]), int(mu["polish_generations"]),
+                    float(mu["min_fitness_ratio"]), float(mu["fitness_smoothing"]), float(mu["hard_limit_factor"]), int(mu["polish_generations"]),
                     float(tr["min_fitness"]), bool(tr["constant_velocity"]), float(tr["velocity_smoothing"]),
-                    float(mp["map2d_resolution_m"]), int(mp["map2d_margin_px"]), bool(mp["dense_mosaic"]), float(cfg.get("fps", 30.0)),
+                    float(mp["map2d_resolution_m"]), int(mp["map2d_margin_px"]), bool(mp["dense_mosaic"]), int(mp["max_side_px"]),
+                    int(cfg.get("decode_queue", 4)), float(cfg.get("fps", 30.0)),
                     int(cfg.get("threads", 1)))
         except KeyError as err:
             raise ConfigError("missing", field=str(err.args[0])) from None
@@ -238,7 +242,7 @@ class RT3DPTracker:
         self.velocity = np.zeros(4)            # per-frame motion, 4-DOF, smoothed
         self.prev_phi = np.zeros(4)
         self.map = ModelMap()
-        self.dense = DenseMosaic(settings.map_resolution) if settings.dense_map else None
+        self.dense = DenseMosaic(settings.map_resolution, settings.map_max_side) if settings.dense_map else None
         self.model_frames: list[int] = []
         self.depths: list[float] = []
         self.t = {"prepare": 0.0, "ga": 0.0, "model": 0.0}
@@ -355,7 +359,8 @@ class RT3DPTracker:
         if F < self.s.min_fitness:
             return None, F, False
         self.map.observe(F)
-        self._fit_ema = F if self._fit_ema is None else 0.8 * self._fit_ema + 0.2 * F
+        b = self.s.fitness_smoothing
+        self._fit_ema = F if self._fit_ema is None else b * self._fit_ema + (1 - b) * F
         v = compose4(invert4(self.prev_phi), phi)
         a = self.s.velocity_smoothing
         self.velocity = a * self.velocity + (1 - a) * v
@@ -476,7 +481,7 @@ def _track(left_source: Any, right_source: Any, rig: StereoRig, config: dict, s:
     try:
         lf = _as_frames(left_source, start, end, stride, s.fps)
         rf = _as_frames(right_source, start, end, stride, s.fps)
-        for (li, lt, limg), (ri, rt, rimg) in _paired(lf, rf):
+        for (li, lt, limg), (ri, rt, rimg) in _paired(lf, rf, max(1, s.decode_queue)):
             if limg.shape[:2] != (rig.left.height, rig.left.width) or rimg.shape[:2] != (rig.right.height, rig.right.width):
                 raise InputError(f"frame {li} is {limg.shape[1]}×{limg.shape[0]} / {rimg.shape[1]}×{rimg.shape[0]}, "
                                  f"the rig says {rig.left.width}×{rig.left.height} / {rig.right.width}×{rig.right.height}",
