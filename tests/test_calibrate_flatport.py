@@ -183,3 +183,24 @@ def test_stereo_rig_synthetic(model: str) -> None:
     assert st.baseline == pytest.approx(np.linalg.norm(t), rel=0.01)
     assert np.degrees(np.linalg.norm(cv2.Rodrigues(st.R @ R.T)[0])) < 0.1
     assert np.linalg.norm(st.t - t) < 2e-3
+
+
+def test_select_spread_drops_blur_and_spreads() -> None:
+    """Video frame choice: blurred frames go, and a camera held still for 40 frames contributes
+    one or two of them, not a dozen near-duplicates."""
+    from vbm.calibrate.frames import select_spread
+    rng = np.random.default_rng(2)
+    lens = OpenCVCamera(*SIZE, 900.0, 900.0, 645.0, 355.0, -0.12, 0.03, 0.0, 0.0, 0.0)
+    board = make_board("9x6", "25mm")
+    diverse = random_board_poses(lens, board, 20, (0.25, 0.9), 40, rng)
+    poses = [diverse[0]] * 40 + diverse[1:]
+    views = synthetic_views(lens, board, poses, 0.1, rng)
+    for i, v in enumerate(views):
+        v.sharpness = 10.0 if i % 7 == 3 else 100.0 + i      # some frames blurred
+        v.frame = i
+    chosen, notes = select_spread(views, board, 12, {}, 0.5)
+    assert len(chosen) == 12
+    assert all(v.sharpness > 50 for v in chosen)
+    assert any("blurred" in n for n in notes)
+    assert [v.frame for v in chosen] == sorted(v.frame for v in chosen)
+    assert sum(v.frame < 40 for v in chosen) <= 2
