@@ -369,7 +369,7 @@ def test_motion_blur_smears_along_the_motion_only():
 
 
 def test_timestamp_overlay_and_marine_snow_are_drawn(tmp_path):
-    scen = {**LIGHT_BASIN, "water": "coastal",
+    scen = {**LIGHT_BASIN, "water": "coastal", "calib": None,        # no calibration images needed here
             "render": {"timestamp_overlay": True,
                        "marine_snow": {"density": 3000, "max_range": 0.15, "min_range": 0.01, "size": 0.001}}}
     a = generate_dataset(scen, tmp_path / "a", seed=0, frames=2)
