@@ -43,3 +43,22 @@ def test_flatport_on_rendered_water_images(tilted_dataset: Path, capsys) -> None
     assert tilt_err < 0.5
     m = re.search(r"interface distance ([0-9.]+) ± ([0-9.]+) mm, tilt ([0-9.]+)", text)
     assert m and float(m.group(1)) == pytest.approx(1e3 * fit.housing.distance, abs=0.01)
+
+
+@pytest.mark.slow
+def test_flatport_on_sample_data(tmp_path: Path, capsys) -> None:
+    """The same on sample_data/ (the basin scenario as shipped: 20 water + 16 air boards)."""
+    ds = Path(__file__).resolve().parent.parent / "sample_data"
+    if not (ds / "calib" / "water").is_dir():
+        pytest.skip("sample_data/calib not present")
+    out = tmp_path / "camera_fit.yaml"
+    rc = main(["-q", "calibrate", str(ds / "calib" / "water"), "--board-file", str(ds / "calib" / "board.yaml"),
+               "--model", "flatport", "--in-air", str(ds / "calib" / "air"), "--water", "fresh",
+               "--glass", "acrylic", "--glass-thickness", "3", "-o", str(out)])
+    assert rc == 0, capsys.readouterr().out
+    fit, calib = load_camera_with_calibration(out)
+    true, _ = load_camera_with_calibration(ds / "camera_true.yaml")
+    assert calib["rms_px"] <= 0.3
+    assert abs(fit.housing.distance - true.housing.distance) < 1e-3
+    tilt_err = math.degrees(math.acos(min(1.0, float(np.dot(fit.housing.normal_array, true.housing.normal_array)))))
+    assert tilt_err < 0.5
