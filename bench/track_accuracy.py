@@ -159,6 +159,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data", type=Path, default=Path("/tmp/vbm_bench"))
     ap.add_argument("--no-colmap", action="store_true")
+    ap.add_argument("--rerun-colmap", action="store_true", help="ignore a cached COLMAP run of the dataset")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--dataset", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
@@ -192,7 +193,13 @@ def main() -> None:
                 r["approx_rms_px"] = info["camera"]["central_approximation_rms_px"]
             rows.append((label, "vbm", r))
             if not a.no_colmap:
-                c = run_worker("colmap", ds, ds / "colmap", {"wd": wd})
+                cached = ds / "colmap" / "result.json"
+                if cached.is_file() and not a.rerun_colmap:   # COLMAP takes ~200x longer: reuse its run
+                    c = json.loads(cached.read_text())
+                else:
+                    c = run_worker("colmap", ds, ds / "colmap", {"wd": wd})
+                    if "error" not in c:
+                        cached.write_text(json.dumps(c))
                 if "error" not in c:
                     P = np.loadtxt(ds / "colmap" / "positions.txt").reshape(-1, 4)
                     c.update(evaluate(P[:, 1:], P[:, 0].astype(int), ds))
