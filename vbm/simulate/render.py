@@ -383,10 +383,13 @@ class Renderer:
             r = float(np.linalg.norm(P1))
             if depth[int(v), int(u)] < r:
                 continue
-            # Apparent radius: the particle size over range, spread by defocus near the port.
+            # Apparent radius: the particle's size over range plus a defocus blur that grows as the
+            # particle nears the port (blur circle ∝ aperture/range for a lens focused far away).
             f = getattr(self.camera, "fx", 500.0)
             rad = max(0.6, p["size"] * f / r + p["defocus"] * f / max(r, 1e-3) * 1e-3)
-            amp = p["brightness"] * np.exp(-m.beta_D * r) * B / max(B.max(), 1e-9) * float(B.max())
+            # A particle scatters the ambient light (∝ the veiling light B) towards the camera,
+            # attenuated like any direct signal on the way.
+            amp = p["brightness"] * B * np.exp(-m.beta_D * r)
             x0, x1 = int(max(0, u - 3 * rad)), int(min(w, u + 3 * rad + 1))
             y0, y1 = int(max(0, v - 3 * rad)), int(min(h, v + 3 * rad + 1))
             yy, xx = np.mgrid[y0:y1, x0:x1]
