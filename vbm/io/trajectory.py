@@ -292,6 +292,16 @@ def _numeric_rows(path: Path, sep: str | None, ncols: Sequence[int] | int, what:
     it rejects is parsed line by line to say where the problem is.
     """
     allowed = (ncols,) if isinstance(ncols, int) else tuple(ncols)
+    # pandas' C parser: ~6x faster than loadtxt on million-line files, and exact (pandas >= 3
+    # parses floats round-trip by default; the TUM round-trip property test checks it).
+    try:
+        m = pd.read_csv(path, sep=r"\s+" if sep is None else sep, comment="#", header=None, dtype=float,
+                        engine="c", skip_blank_lines=True,
+                        encoding="utf-8-sig").to_numpy()
+        if len(m) and np.isfinite(m).all() and ((m.shape[1] >= allowed[0]) if min_cols else (m.shape[1] in allowed)):
+            return m, _LazyLines(path)
+    except (ValueError, OSError, UnicodeDecodeError, pd.errors.ParserError, pd.errors.EmptyDataError):
+        pass
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # loadtxt warns on files without data
