@@ -49,7 +49,7 @@ def bench_scenario(name: str, n_frames: int, presets: dict) -> tuple[list[np.nda
     snow = None
     if cfg.get("render", {}).get("marine_snow"):
         from vbm.simulate.dataset import _snow_params
-        snow = _snow_params(cfg["render"], 0)
+        snow = _snow_params(cfg["render"], 0, cfg.get("snow_defaults", {}))
     # Time the cast alone, then whole frames.
     import open3d.core as o3c
     t_cast = 0.0

@@ -50,33 +50,41 @@ class CalibBoard:
 
 
 def board_scene(board: CalibBoard, cfg: dict[str, Any], rng: np.random.Generator, background_m: float,
-                square_px: int) -> S.Scene:
-    """The board (at the board frame's origin) and a tiled wall ``background_m`` behind it."""
+                square_px: int, scene: dict[str, Any] | None = None) -> S.Scene:
+    """The board (at the board frame's origin) on a backing plate, and a tiled wall ``background_m`` behind it.
+
+    ``scene`` is the ``calib_scene:`` block of defaults.yaml (plate and wall settings).
+    """
+    sc_cfg = scene or {}
     sc = S.Scene()
     t = TX.checkerboard_texture(board.squares, square_px, 0.5, board.square, float(cfg.get("board_black", 0.03)),
                                 float(cfg.get("board_white", 0.82)))
     m = sc.add_texture(t)
     s = board.square
     c, r = board.squares
-    o = np.array([-1.5 * s, -1.5 * s, 0.0])
+    o = np.array([-1.5 * s, -1.5 * s, 0.0])          # the print: pattern plus a half-square margin
     sc.add(S.quad(o, np.array([(c + 1) * s, 0, 0]), np.array([0, (r + 1) * s, 0]), m, name="board"))
-    # A backing plate slightly larger than the print, so the board has a visible edge.
-    plate = sc.add_texture(TX.make_texture({"kind": "plastic", "texel_m": 0.002, "colour": [0.25, 0.25, 0.27]},
+    pm = float(sc_cfg.get("plate_margin_m", 0.02))
+    plate = sc.add_texture(TX.make_texture({"kind": "plastic", "texel_m": 0.002,
+                                            "colour": sc_cfg.get("plate_colour", [0.25, 0.25, 0.27])},
                                            (0.4, 0.4), rng, wrap=True))
-    sc.add(S.quad(o - [0.02, 0.02, -0.004], np.array([(c + 1) * s + 0.04, 0, 0]),
-                  np.array([0, (r + 1) * s + 0.04, 0]), plate, (2.0, 2.0), name="plate"))
-    wall = sc.add_texture(TX.make_texture({"kind": "pool_tiles", "texel_m": 0.002, "tile_m": 0.1},
-                                          (2.0, 2.0), rng, wrap=True))
-    size = 12.0
+    sc.add(S.quad(o - [pm, pm, -float(sc_cfg.get("plate_offset_m", 0.004))],
+                  np.array([(c + 1) * s + 2 * pm, 0, 0]), np.array([0, (r + 1) * s + 2 * pm, 0]), plate, (2.0, 2.0),
+                  name="plate"))
+    tile = float(sc_cfg.get("wall_tile_m", 0.1))
+    wall = sc.add_texture(TX.make_texture({"kind": "pool_tiles", "texel_m": 0.002, "tile_m": tile},
+                                          (20 * tile, 20 * tile), rng, wrap=True))
+    size = float(sc_cfg.get("wall_size_m", 12.0))
     sc.add(S.quad(np.array([-size / 2, -size / 2, background_m]), np.array([size, 0, 0]), np.array([0, size, 0]),
-                  wall, (size / 2, size / 2), name="wall"))
+                  wall, (size / (20 * tile), size / (20 * tile)), name="wall"))
     return sc
 
 
 def sample_poses(camera: CameraModel, board: CalibBoard, n: int, rng: np.random.Generator,
                  distance: tuple[float, float], max_tilt_deg: float, max_roll_deg: float,
                  margin_px: float, field: str, second: CameraModel | None = None,
-                 T_first_second: np.ndarray | None = None, min_square_px: float = 0.0) -> np.ndarray:
+                 T_first_second: np.ndarray | None = None, min_square_px: float = 0.0,
+                 target_band: tuple[float, float] = (0.05, 0.95)) -> np.ndarray:
     """``n`` camera poses T_wc (world = board frame) with the whole pattern inside the image.
 
     Squares must look at least ``min_square_px`` wide (smaller boards are not detected, so a
@@ -94,7 +102,8 @@ def sample_poses(camera: CameraModel, board: CalibBoard, n: int, rng: np.random.
             raise ConfigError(f"could not place the board fully in view {n} times; widen the distance range "
                               f"{distance} m or lower max_tilt_deg", field=field)
         d = math.exp(rng.uniform(math.log(distance[0]), math.log(distance[1])))
-        px = rng.uniform([0.05 * w, 0.05 * h], [0.95 * w, 0.95 * h])[None]
+        lo, hi = target_band
+        px = rng.uniform([lo * w, lo * h], [hi * w, hi * h])[None]
         o, dirs = camera.unproject(px)
         if not np.all(np.isfinite(dirs)):
             continue

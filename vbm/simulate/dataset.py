@@ -40,8 +40,16 @@ def scenarios_dir() -> Path:
 def load_scenario(scenario: str | Path | dict[str, Any]) -> tuple[dict[str, Any], str]:
     """(config, source) of a YAML path, a bare name (``basin`` -> configs/simulate/basin.yaml) or a dict.
 
-    ``extends: NAME`` deep-merges the file over another scenario.
+    ``extends: NAME`` deep-merges the file over another scenario; everything is merged over
+    ``configs/simulate/defaults.yaml``.
     """
+    cfg, src = _load_raw(scenario)
+    if "scenario" not in cfg:
+        raise ConfigError("missing; expected basin, seafloor or survey", path=src, field="scenario")
+    return merge(load_yaml(scenarios_dir() / "defaults.yaml"), cfg), src
+
+
+def _load_raw(scenario: str | Path | dict[str, Any]) -> tuple[dict[str, Any], str]:
     if isinstance(scenario, dict):
         cfg, src = dict(scenario), "<dict>"
     else:
@@ -49,15 +57,13 @@ def load_scenario(scenario: str | Path | dict[str, Any]) -> tuple[dict[str, Any]
         if p.suffix.lower() not in (".yaml", ".yml") and not p.exists() and len(p.parts) == 1:
             cand = scenarios_dir() / f"{p.name}.yaml"
             if not cand.exists():
-                known = sorted(q.stem for q in scenarios_dir().glob("*.yaml") if q.stem != "water")
+                known = sorted(q.stem for q in scenarios_dir().glob("*.yaml") if q.stem not in ("water", "defaults"))
                 raise InputError(f"no scenario named '{p.name}' (known: {', '.join(known)})", path=str(scenario))
             p = cand
         cfg, src = load_yaml(p), str(p)
     if "extends" in cfg:
-        base, _ = load_scenario(str(cfg["extends"]))
+        base, _ = _load_raw(str(cfg["extends"]))
         cfg = merge(base, {k: v for k, v in cfg.items() if k != "extends"})
-    if "scenario" not in cfg:
-        raise ConfigError("missing; expected basin, seafloor or survey", path=src, field="scenario")
     return cfg, src
 
 
@@ -176,7 +182,7 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
                                   packed=r0.packed, raycaster=r0.raycaster))
     nsub = max(1, int(rcfg.get("motion_blur_subframes", 1)))
     t_exp = float(rcfg.get("exposure_time_s", 0.0))
-    snow = _snow_params(rcfg, int(seed))
+    snow = _snow_params(rcfg, int(seed), cfg.get("snow_defaults", {}))
     overlay = bool(rcfg.get("timestamp_overlay", False))
     epoch = float(cfg.get("start_epoch", 0.0))
     w, h = built.camera.image_size
@@ -224,7 +230,8 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
     return out
 
 
-def _snow_params(rcfg: dict[str, Any], seed: int) -> dict[str, Any] | None:
+def _snow_params(rcfg: dict[str, Any], seed: int, defaults: dict[str, Any]) -> dict[str, Any] | None:
+    """Marine-snow settings: ``render.marine_snow`` over ``snow_defaults`` (defaults.yaml), or None when off."""
     s = rcfg.get("marine_snow")
     if not s:
         return None
@@ -232,8 +239,11 @@ def _snow_params(rcfg: dict[str, Any], seed: int) -> dict[str, Any] | None:
         s = {}
     if not isinstance(s, dict):
         raise ConfigError("expected false, true or a mapping of marine-snow settings", field="render.marine_snow")
-    p = {"density": 400.0, "cell": 0.25, "size": 0.0015, "brightness": 2.0, "defocus": 0.3, "min_range": 0.05,
-         "max_range": 1.5, "sink_speed": 0.01, **s, "seed": seed}
+    p = {**defaults, **s, "seed": seed}
+    for k in ("density", "cell", "size", "brightness", "defocus", "min_range", "max_range", "sink_speed"):
+        if isinstance(p.get(k), bool) or not isinstance(p.get(k), (int, float)):
+            raise ConfigError(f"expected a number, got {p.get(k)!r}", field=f"render.marine_snow.{k}")
+        p[k] = float(p[k])
     return p
 
 
@@ -267,13 +277,14 @@ def write_calibration(cfg: dict[str, Any], built: Built, sensor: Sensor, out: Pa
             continue
         count = int(sub.get("count", 20))
         bg = float(sub.get("background_m", 2.0))
-        sc = C.board_scene(board, cc, rng, bg, int(cc.get("square_px", 48)))
+        scene_cfg = cfg.get("calib_scene", {})
+        sc = C.board_scene(board, cc, rng, bg, int(cc.get("square_px", 48)), scene_cfg)
         up = np.array([0.0, -1.0, 0.0])                  # the board stands upright: board y is down
         if where == "water":
             medium = Medium.from_config(resolve_water(cfg.get("water", "clear"), presets), cfg.get("light", {}),
                                         up, np.array([0.0, -1.0, 0.0]))
         else:
-            medium = Medium.air(cfg.get("light", {}), up, background=[0.3, 0.3, 0.3])
+            medium = Medium.air(cfg.get("light", {}), up, background=scene_cfg.get("air_background", [0.3] * 3))
         cams = [("", built.camera if where == "water" else _lens(built.camera))]
         if built.rig is not None:
             right = built.rig.right if where == "water" else _lens(built.rig.right)
@@ -283,7 +294,8 @@ def write_calibration(cfg: dict[str, Any], built: Built, sensor: Sensor, out: Pa
                                float(cc.get("margin_px", 6)), f"calib.{where}",
                                cams[1][1] if len(cams) > 1 else None,
                                built.rig.T_left_right if len(cams) > 1 else None,
-                               float(cc.get("min_square_px", 0.0)))
+                               float(cc.get("min_square_px", 0.0)),
+                               tuple(scene_cfg.get("target_band", (0.05, 0.95))))
         for ci, (prefix, cam) in enumerate(cams):
             T_lc = np.eye(4) if ci == 0 else built.rig.T_left_right
 
