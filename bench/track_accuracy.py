@@ -30,6 +30,19 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory (MB): VmHWM, which unlike ru_maxrss does not
+    inherit the high-water mark of a large parent across fork/exec (Linux)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def dataset(scenario: str, water: str | None, frames: int, seed: int, root: Path) -> Path:
     """Render (or reuse) a dataset folder."""
     name = f"{scenario}{'_' + water if water else ''}_{frames}_s{seed}"
@@ -169,7 +182,7 @@ def main() -> None:
         extra = json.loads(a.extra)
         r = worker_vbm(a.dataset, a.out, extra.get("config", {})) if a.worker == "vbm" else \
             worker_colmap(a.dataset, a.out, float(extra["wd"]))
-        r["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        r["peak_mb"] = peak_rss_mb()
         print(json.dumps(r))
         return
     rows = []

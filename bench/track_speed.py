@@ -23,6 +23,19 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory (MB): VmHWM, which unlike ru_maxrss does not
+    inherit the high-water mark of a large parent across fork/exec (Linux)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def make_long_video(minutes: float, root: Path, fps: float = 30.0) -> Path:
     out = root / f"lawnmower_{minutes:g}min"
     if (out / "done").is_file():
@@ -61,7 +74,7 @@ def worker(video: Path, camera: Path, out: Path, profile: bool) -> dict:
     return {"frames": res.n_frames, "wall_s": wall, "cpu_s": cpu, "loop_s": info["loop_time_s"],
             "posed_pct": 100 * res.posed_fraction, "keyframes": res.n_keyframes, "points": res.n_map_points,
             "ms_per_frame": info["timings_ms_per_frame"],
-            "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "peak_mb": peak_rss_mb()}
 
 
 def run(video: Path, camera: Path, out: Path, profile: bool) -> dict:

@@ -51,6 +51,18 @@ def default_config() -> dict[str, Any]:
     return load_config("track")
 
 
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this process (MB); VmHWM on Linux (not inherited from a parent)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def _load_mask(mask: Any, shape: tuple[int, int] | None = None) -> np.ndarray | None:
     if mask is None:
         return None
@@ -166,7 +178,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         "interrupted": interrupted,
         "error": None if error is None or interrupted else f"{type(error).__name__}: {error}",
         "stopped_at_frame": slam.records[-1].index if slam.records else None,
-        "peak_memory_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "peak_memory_mb": round(_peak_rss_mb(), 1),
         "colmap_note": "PINHOLE camera of the undistorted lens model; points2D are undistorted pixels",
     })
     data.settings = cfg
