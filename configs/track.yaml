@@ -9,6 +9,14 @@ frontend:
     enabled: true               # CLAHE on luminance: lifts low underwater contrast
     clip_limit: 2.0             # contrast limit per tile (OpenCV default 40 is far too strong)
     tiles: 8                    # tiles per image side
+  auto_mask:                    # find burnt-in overlays (timestamps) when no --mask is given
+    enabled: true
+    frames: 20                  # frames sampled in a pre-pass over the start of the video
+    every: 5                    # sample every n-th frame (the scene must move under the overlay)
+    max_range: 15               # grey levels: a pixel varying less than this is static (video codecs add ~10)
+    max_static_fraction: 0.2    # more static than this: a still camera, give up (no mask)
+    dilate_px: 6                # grow each overlay text line by this margin (px)
+    extend: 0.5                 # and sideways by this x its width: the changing digits never look static
   orb:
     n_features: 1000            # keypoints kept per keyframe after grid bucketing
     n_detect: 2500              # keypoints ORB detects before bucketing (more than kept, for an even spread)

@@ -204,3 +204,24 @@ def test_frontend_mask_hides_overlay_and_checks_size():
         Frontend(cam, cfg, np.zeros((100, 100), np.uint8))
     with pytest.raises(InputError):
         fe.preprocess(np.zeros((240, 320, 3), np.uint8))
+
+
+def test_static_overlay_is_found_and_masked():
+    import cv2
+
+    from vbm.slam.frontend import detect_static_overlay
+    from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
+    clip = PlanarClip(default_camera(), survey_path(100))
+    grays = []
+    for i in range(0, 100, 5):
+        img = clip.render(i)
+        cv2.putText(img, f"2020-07-01 08:00:{i // 30:02d}.{(i * 33) % 1000:03d}", (5, 470),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        grays.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    m = detect_static_overlay(grays, 15, 0.2, 6, 0.5)
+    assert m is not None
+    ys, xs = np.nonzero(m == 0)
+    assert ys.min() >= 440 and xs.max() < 330          # only the text line is hidden ...
+    assert (m[455:472, 5:230] == 0).mean() > 0.95     # ... and all of it, changing digits included
+    # a still camera: everything is static, nothing can be told apart
+    assert detect_static_overlay([grays[0]] * 5, 15, 0.2, 6, 0.5) is None

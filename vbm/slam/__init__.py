@@ -78,6 +78,28 @@ def _load_mask(mask: Any, shape: tuple[int, int] | None = None) -> np.ndarray | 
     return img
 
 
+def _auto_mask(reader: Any, am: dict[str, Any]) -> tuple[np.ndarray | None, dict[str, Any]]:
+    """Static-overlay mask from a pre-pass over the first frames (only for re-iterable readers)."""
+    import cv2
+
+    from vbm.slam.frontend import detect_static_overlay
+    if not hasattr(reader, "expected_frames") and not hasattr(reader, "render"):
+        return None, {"used": False, "reason": "source cannot be read twice"}
+    grays = []
+    n, every = int(am["frames"]), int(am["every"])
+    for i, fr in enumerate(reader):
+        if i % every == 0:
+            img = fr.image
+            grays.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
+        if len(grays) >= n:
+            break
+    m = detect_static_overlay(grays, int(am["max_range"]), float(am["max_static_fraction"]), int(am["dilate_px"]),
+                              float(am["extend"]))
+    if m is None:
+        return None, {"used": False, "frames": len(grays)}
+    return m, {"used": True, "frames": len(grays), "masked_fraction": float(np.mean(m == 0))}
+
+
 def _open_source(source: Any, start: float | None, end: float | None, stride: int) -> Any:
     if isinstance(source, (str, Path)):
         from vbm.io.video import FrameReader
@@ -119,8 +141,13 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     seed = int(cfg["seed"])
     cv2.setRNGSeed(seed)
     np.random.seed(seed)
-    fe = Frontend(cinfo.central, cfg["frontend"], _load_mask(mask))
     reader = _open_source(source, start, end, stride)
+    user_mask = _load_mask(mask)
+    auto_mask_info = None
+    am = cfg["frontend"]["auto_mask"]
+    if user_mask is None and bool(am["enabled"]):
+        user_mask, auto_mask_info = _auto_mask(reader, am)
+    fe = Frontend(cinfo.central, cfg["frontend"], user_mask)
     worker = None
     if bool(cfg["mapping"]["async_ba"]):
         from vbm.slam.optimizer import BAWorker
@@ -179,6 +206,8 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         "error": None if error is None or interrupted else f"{type(error).__name__}: {error}",
         "stopped_at_frame": slam.records[-1].index if slam.records else None,
         "peak_memory_mb": round(_peak_rss_mb(), 1),
+        "static_overlay_mask": auto_mask_info if auto_mask_info is not None else
+        {"used": mask is not None, "source": "user" if mask is not None else "none"},
         "colmap_note": "PINHOLE camera of the undistorted lens model; points2D are undistorted pixels",
     })
     data.settings = cfg

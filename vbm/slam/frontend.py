@@ -44,6 +44,41 @@ def central_model(camera: CameraModel, working_distance: float) -> CameraInfo:
                                  f"(rays in water fitted by an OpenCV model)", float(rms))
 
 
+def detect_static_overlay(grays: list[np.ndarray], max_range: int, max_fraction: float,
+                          dilate_px: int, extend: float = 0.5) -> np.ndarray | None:
+    """A mask (255 = use) hiding pixels that stay constant while the scene moves, or None.
+
+    Burnt-in overlays (timestamps, logos, depth read-outs) keep their pixels while the seabed
+    slides under them: their temporal range over the sampled frames is ~0 where the scene's is
+    not. Static pixels are grouped into text lines whose boxes are grown by ``dilate_px`` and
+    sideways by ``extend`` × their width, to cover the changing digits next to the fixed ones.
+    None when too much is static (a still camera, a black video): then nothing can be told apart.
+    """
+    if len(grays) < 3:
+        return None
+    stack = np.stack(grays)
+    rng = stack.max(0).astype(np.int16) - stack.min(0).astype(np.int16)
+    static = rng <= max_range
+    # flat static areas (black borders) hold no features either way; only textured ones matter
+    texture = cv2.morphologyEx(grays[0], cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 20
+    overlay = static & texture
+    if static.mean() > max_fraction or overlay.sum() < 20:
+        return None
+    # characters -> text lines: close horizontal gaps, then take each line's bounding box
+    k = 2 * int(dilate_px) + 1
+    lines = cv2.morphologyEx(overlay.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((k, 4 * k), np.uint8))
+    n, _, stats, _ = cv2.connectedComponentsWithStats(lines)
+    mask = np.full(overlay.shape, 255, np.uint8)
+    h, w = overlay.shape
+    for x, y, bw, bh, area in stats[1:].tolist():
+        if area < 20:
+            continue
+        # the changing digits (seconds, milliseconds) never look static: extend the line sideways
+        ext = max(int(dilate_px), int(round(extend * bw)))
+        mask[max(0, y - dilate_px):min(h, y + bh + dilate_px), max(0, x - ext):min(w, x + bw + ext)] = 0
+    return mask
+
+
 class Frontend:
     """Image preparation and features for the tracker (one per run)."""
 
