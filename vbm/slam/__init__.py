@@ -83,7 +83,7 @@ def _auto_mask(reader: Any, am: dict[str, Any]) -> tuple[np.ndarray | None, dict
     import cv2
 
     from vbm.slam.frontend import detect_static_overlay
-    if not hasattr(reader, "expected_frames") and not hasattr(reader, "render"):
+    if not hasattr(reader, "expected_frames"):   # a FrameReader: can be read twice
         return None, {"used": False, "reason": "source cannot be read twice"}
     grays = []
     n, every = int(am["frames"]), int(am["every"])
