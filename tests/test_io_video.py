@@ -220,3 +220,21 @@ def test_video_writer_atomic(tmp_path):
         w.write(np.zeros((10, 10, 3), np.uint8))
     w.abort()
     assert not (tmp_path / "x.mp4").exists()
+
+
+def test_video_writer_output_has_normal_permissions(tmp_path) -> None:
+    """The finished mp4 gets the permissions open() would give (mkstemp's 0600 would hide it from others)."""
+    import os
+
+    import numpy as np
+
+    from vbm.io.video import VideoWriter
+
+    umask = os.umask(0o022)
+    try:
+        w = VideoWriter(tmp_path / "v.mp4", 10.0, (32, 24))
+        w.write(np.zeros((24, 32, 3), np.uint8))
+        path = w.close()
+    finally:
+        os.umask(umask)
+    assert (path.stat().st_mode & 0o777) == 0o644

@@ -60,16 +60,20 @@ def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-
             yield f
             f.flush()
             os.fsync(f.fileno())
-        # mkstemp creates 0600; give the result the permissions a normal open() would.
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
+        publish(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         raise
     _fsync_dir(folder)
+
+
+def publish(tmp: str | Path, path: str | Path) -> None:
+    """Give a finished temp file the permissions a normal ``open()`` would, then rename it into place."""
+    umask = os.umask(0)  # mkstemp creates 0600; read the umask without changing it
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
 
 
 def atomic_write_text(path: str | Path, text: str, encoding: str = "utf-8") -> Path:

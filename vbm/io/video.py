@@ -18,6 +18,7 @@ from typing import Iterator, NamedTuple, Sequence
 import numpy as np
 
 from vbm.errors import ConfigError, InputError
+from vbm.io.atomic import publish
 
 # FFmpeg (inside OpenCV) logs decode errors to stderr; vbm never prints, it counts failures.
 # AV_LOG_QUIET = -8. Set before cv2 opens the first video; a user's own setting wins.
@@ -355,7 +356,7 @@ class VideoWriter:
             self._closed = True
             with open(self._tmp, "rb+") as f:
                 os.fsync(f.fileno())
-            os.replace(self._tmp, self.path)
+            publish(self._tmp, self.path)
         return self.path
 
     def abort(self) -> None:
