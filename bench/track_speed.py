@@ -108,7 +108,8 @@ def main() -> None:
     if not a.dataset and not a.minutes:
         a.minutes = [1.0]
     for ds in a.dataset:
-        show(ds.name, run(ds / "video.mp4", ds / "camera_true.yaml", ds / "run_speed", a.profile))
+        show(ds.name, run(ds / "video.mp4", ds / "camera_true.yaml", a.data / f"speed_{ds.resolve().name}",
+                          a.profile))
     curve = []
     for mnt in a.minutes:
         d = make_long_video(mnt, a.data)
