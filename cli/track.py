@@ -20,17 +20,22 @@ from cli.common import info, is_quiet, is_verbose
 @click.option("--stride", type=int, default=1, show_default=True, help="Use every K-th frame.")
 @click.option("--mask", type=click.Path(dir_okay=False), default=None,
               help="Static-overlay mask image: white = use, black = ignore (burnt-in timestamps).")
+@click.option("--working-distance", type=click.FloatRange(min=0.01), default=None, metavar="METRES",
+              help="Flat-port cameras: typical camera-to-scene distance, where the central approximation "
+                   "used for tracking is fitted (default: camera.flatport_working_distance_m of the config, 2 m).")
 @click.option("--method", type=click.Choice(["features", "rt3dp"]), default="features", show_default=True,
               help="features: monocular ORB SLAM; rt3dp: stereo RT-3DP (needs --right and --rig).")
 @click.option("--right", type=str, default=None, help="Right video for --method rt3dp.")
 @click.option("--rig", "rig_path", type=click.Path(dir_okay=False), default=None, help="rig.yaml for --method rt3dp.")
 def command(video: str, camera_path: str | None, config_path: str | None, out_dir: str, start: float | None,
-            end: float | None, stride: int, mask: str | None, method: str, right: str | None,
-            rig_path: str | None) -> None:
+            end: float | None, stride: int, mask: str | None, working_distance: float | None, method: str,
+            right: str | None, rig_path: str | None) -> None:
     """Track VIDEO (a file, an image folder or a glob) into a run folder.
 
     Writes trajectory.csv / trajectory.tum (camera-to-world, metres at the map's scale),
-    keyframes.csv, map.ply, map_filtered.ply, colmap/ and run.json.
+    keyframes.csv, map.ply, map_filtered.ply, colmap/ and run.json. A flat-port camera is
+    tracked through its central approximation at --working-distance (run.json gives its
+    error); set it to your typical altitude over the seabed.
     """
     from vbm.errors import ConfigError
 
@@ -47,6 +52,8 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
     from vbm.slam import track_video
 
     config = load_yaml(config_path) if config_path else {}
+    if working_distance is not None:
+        config.setdefault("camera", {})["flatport_working_distance_m"] = working_distance
     show = not is_quiet() and sys.stderr.isatty()
     bar = None
     state = {"n": 0}
