@@ -28,18 +28,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
+from vbm.slam import peak_rss_mb  # noqa: E402  (VmHWM: a child's own peak, not its parent's)
 
-def peak_rss_mb() -> float:
-    """This process's peak resident memory (MB): VmHWM, which unlike ru_maxrss does not
-    inherit the high-water mark of a large parent across fork/exec (Linux)."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
 
 
 def dataset(scenario: str, water: str | None, frames: int, seed: int, root: Path) -> Path:

@@ -51,7 +51,7 @@ def default_config() -> dict[str, Any]:
     return load_config("track")
 
 
-def _peak_rss_mb() -> float:
+def peak_rss_mb() -> float:
     """Peak resident memory of this process (MB); VmHWM on Linux (not inherited from a parent)."""
     try:
         with open("/proc/self/status") as f:
@@ -205,7 +205,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         "interrupted": interrupted,
         "error": None if error is None or interrupted else f"{type(error).__name__}: {error}",
         "stopped_at_frame": slam.records[-1].index if slam.records else None,
-        "peak_memory_mb": round(_peak_rss_mb(), 1),
+        "peak_memory_mb": round(peak_rss_mb(), 1),
         "static_overlay_mask": auto_mask_info if auto_mask_info is not None else
         {"used": mask is not None, "source": "user" if mask is not None else "none"},
         "colmap_note": "PINHOLE camera of the undistorted lens model; points2D are undistorted pixels",
