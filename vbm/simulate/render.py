@@ -186,6 +186,40 @@ def _mix64(x):  # pragma: no cover - numba
     return x ^ (x >> np.uint64(31))
 
 
+@nb.njit(cache=True)
+def _splat_snow(lin, depth, px, ok, pc, f, size, defocus, brightness, B, beta_D):  # pragma: no cover - numba
+    """Adds one Gaussian spot per visible particle (camera-frame ``pc``, pixel ``px``) to ``lin``, in place."""
+    h, w = depth.shape
+    amp = np.empty(3, np.float32)
+    # Serial on purpose: overlapping spots must be summed in the same order every run (bit-identical
+    # frames); ~100 small spots a frame cost far less than a thread launch. Rounding to float32 at the
+    # spot weight, the amplitude and the quotient keeps frames bit-identical to those already rendered.
+    for i in range(px.shape[0]):
+        u, v = px[i, 0], px[i, 1]
+        if not ok[i] or not (0.0 <= u < w and 0.0 <= v < h):
+            continue
+        r = math.sqrt(pc[i, 0] * pc[i, 0] + pc[i, 1] * pc[i, 1] + pc[i, 2] * pc[i, 2])
+        if depth[int(v), int(u)] < r:
+            continue
+        # Apparent radius: the particle's size over range plus a defocus blur that grows as the
+        # particle nears the port (blur circle ∝ aperture/range for a lens focused far away).
+        rad = max(0.6, size * f / r + defocus * f / max(r, 1e-3) * 1e-3)
+        # A particle scatters the ambient light (∝ the veiling light B) towards the camera,
+        # attenuated like any direct signal on the way.
+        for c in range(3):
+            amp[c] = np.float32(brightness * B[c] * math.exp(-beta_D[c] * r))
+        norm = np.float32(max(1.0, rad * rad / 4))
+        x0, x1 = int(max(0.0, u - 3 * rad)), int(min(float(w), u + 3 * rad + 1))
+        y0, y1 = int(max(0.0, v - 3 * rad)), int(min(float(h), v + 3 * rad + 1))
+        two_r2 = 2 * rad * rad
+        for y in range(y0, y1):
+            dy2 = (y - v) ** 2
+            for x in range(x0, x1):
+                g = np.float32(math.exp(-((x - u) ** 2 + dy2) / two_r2))
+                for c in range(3):
+                    lin[y, x, c] += (g * amp[c]) / norm
+
+
 # sRGB encoding through a table over linear values: 16384 steps keep the darkest codes within
 # 0.2 of the exact value (the sRGB curve's slope is 12.92 there).
 _ENC_N = 16384
@@ -359,7 +393,7 @@ class Renderer:
             acc = lin if acc is None else acc + lin
         lin = acc / len(poses) if len(poses) > 1 else acc
         if snow:
-            lin = lin.copy()
+            # radiance() allocates its image on every call, so no copy is needed to draw into it.
             self.add_snow(lin, depth, poses[len(poses) // 2], snow, snow_time)
         return self.expose(lin, noise_key)
 
@@ -375,23 +409,8 @@ class Renderer:
         rng_ok = (Pc[:, 2] > p["min_range"]) & (np.linalg.norm(Pc, axis=1) < p["max_range"])
         Pc = Pc[rng_ok]
         px, ok = self.camera.project(Pc)
-        h, w = depth.shape
-        B = m.veiling_light(T_wc[:3, 3])
-        for (u, v), P1, good in zip(px, Pc, ok):
-            if not good or not (0 <= u < w and 0 <= v < h):
-                continue
-            r = float(np.linalg.norm(P1))
-            if depth[int(v), int(u)] < r:
-                continue
-            # Apparent radius: the particle's size over range plus a defocus blur that grows as the
-            # particle nears the port (blur circle ∝ aperture/range for a lens focused far away).
-            f = getattr(self.camera, "fx", 500.0)
-            rad = max(0.6, p["size"] * f / r + p["defocus"] * f / max(r, 1e-3) * 1e-3)
-            # A particle scatters the ambient light (∝ the veiling light B) towards the camera,
-            # attenuated like any direct signal on the way.
-            amp = p["brightness"] * B * np.exp(-m.beta_D * r)
-            x0, x1 = int(max(0, u - 3 * rad)), int(min(w, u + 3 * rad + 1))
-            y0, y1 = int(max(0, v - 3 * rad)), int(min(h, v + 3 * rad + 1))
-            yy, xx = np.mgrid[y0:y1, x0:x1]
-            g = np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * rad * rad)).astype(np.float32)
-            lin[y0:y1, x0:x1] += g[..., None] * amp.astype(np.float32) / max(1.0, rad * rad / 4)
+        _splat_snow(lin, np.ascontiguousarray(depth, np.float32), np.ascontiguousarray(px, np.float64),
+                    np.ascontiguousarray(ok), np.ascontiguousarray(Pc, np.float64),
+                    float(getattr(self.camera, "fx", 500.0)), float(p["size"]), float(p["defocus"]),
+                    float(p["brightness"]), np.asarray(m.veiling_light(T_wc[:3, 3]), np.float64),
+                    np.asarray(m.beta_D, np.float64))
