@@ -71,7 +71,10 @@ def _sim3_ransac(A: np.ndarray, B: np.ndarray, iters: int, thr: np.ndarray, rng:
             best = (R, t, s)
     if best is None or best_in.sum() < 3:
         return None, best_in
-    R, t, s = umeyama_alignment(A[best_in], B[best_in], with_scale=True)
+    try:
+        R, t, s = umeyama_alignment(A[best_in], B[best_in], with_scale=True)
+    except DataError:  # inliers on a line (or one point matched many times): no unique Sim(3), no loop
+        return None, np.zeros(n, bool)
     S = np.eye(4)
     S[:3, :3] = s * R
     S[:3, 3] = t
