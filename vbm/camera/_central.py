@@ -67,6 +67,23 @@ def intrinsics_from_dict(d: dict[str, Any]) -> dict[str, Any]:
 INTRINSIC_KEYS = frozenset({"width", "height", "fx", "fy", "cx", "cy"})
 
 
+
+def _first_fold(slope, grid: np.ndarray) -> float | None:
+    """Where ``slope`` first stops being positive on the increasing ``grid``, refined by
+    bisection to machine precision (the last argument where it is still positive); None if never."""
+    bad = np.nonzero(slope(grid) <= 0)[0]
+    if len(bad) == 0:
+        return None
+    i = bad[0]
+    lo, hi = (0.0 if i == 0 else grid[i - 1]), grid[i]
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if slope(np.array([mid]))[0] > 0:
+            lo = mid
+        else:
+            hi = mid
+    return float(lo)
+
 def radtan_fold_r2(k: np.ndarray) -> float:
     """Largest normalised radius² below which r·radial(r) increases (OpenCV/rational models).
 
@@ -87,19 +104,8 @@ def radtan_fold_r2(k: np.ndarray) -> float:
 
     if not any((k1, k2, k3, k4, k5, k6)):
         return math.inf
-    r = np.geomspace(1e-4, 1e3, 6000)
-    bad = np.nonzero(slope(r) <= 0)[0]
-    if len(bad) == 0:
-        return math.inf
-    i = bad[0]
-    lo, hi = (0.0 if i == 0 else r[i - 1]), r[i]
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if slope(np.array([mid]))[0] > 0:
-            lo = mid
-        else:
-            hi = mid
-    return lo * lo
+    r = _first_fold(slope, np.geomspace(1e-4, 1e3, 6000))
+    return math.inf if r is None else r * r
 
 
 def kb_fold_theta(k: np.ndarray) -> float:
@@ -110,19 +116,8 @@ def kb_fold_theta(k: np.ndarray) -> float:
         t2 = t * t
         return 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
 
-    t = np.linspace(0, math.pi, 20001)[1:]
-    bad = np.nonzero(slope(t) <= 0)[0]
-    if len(bad) == 0:
-        return math.pi
-    i = bad[0]
-    lo, hi = (0.0 if i == 0 else t[i - 1]), t[i]
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if slope(np.array([mid]))[0] > 0:
-            lo = mid
-        else:
-            hi = mid
-    return lo
+    t = _first_fold(slope, np.linspace(0, math.pi, 20001)[1:])
+    return math.pi if t is None else t
 
 
 class KernelCamera(CentralCamera):
