@@ -39,6 +39,7 @@ from vbm.calibrate.fit_central import project_central, refine_pose  # noqa: E402
 from vbm.calibrate.fit_flatport import flatport_project_fn  # noqa: E402
 from vbm.camera import camera_from_dict  # noqa: E402
 from vbm.config import load_yaml  # noqa: E402
+from vbm.geometry.triangulation import triangulate_midpoint  # noqa: E402
 
 DEPTHS = (0.3, 0.5, 1.0, 2.0, 3.0)
 BASELINE = 0.10   # m, second viewpoint for triangulation
@@ -81,18 +82,7 @@ def triangulation_error(cam, true_cam, px1: np.ndarray, X: np.ndarray) -> tuple[
     ok = ok2 & true_cam.in_image(np.nan_to_num(px2, nan=-1e9))
     o1, d1 = cam.unproject(px1[ok])
     o2, d2 = cam.unproject(px2[ok])
-    o2 = o2 + off
-    # closest points of the two rays (midpoint method)
-    w0 = o1 - o2
-    a = np.sum(d1 * d1, 1)
-    b = np.sum(d1 * d2, 1)
-    c = np.sum(d2 * d2, 1)
-    d = np.sum(d1 * w0, 1)
-    e = np.sum(d2 * w0, 1)
-    den = a * c - b * b
-    s = (b * e - c * d) / den
-    t = (a * e - b * d) / den
-    P = 0.5 * ((o1 + s[:, None] * d1) + (o2 + t[:, None] * d2))
+    P = triangulate_midpoint(o1, d1, o2 + off, d2)  # closest points of the two rays
     err = np.linalg.norm(P - X[ok], axis=1)
     err = err[np.isfinite(err)]
     return float(np.sqrt(np.mean(err ** 2))), int(len(err))
