@@ -96,16 +96,23 @@ def _wrap_hue(d):
     return d
 
 
+@njit(cache=True, inline="always")
+def _bilinear_cell(h, w, u, v):
+    """Top-left corner and fractions of the bilinear cell holding pixel (u, v); ok False outside."""
+    if not (u >= 0.0 and v >= 0.0 and u <= w - 1.0 and v <= h - 1.0):
+        return 0, 0, 0.0, 0.0, False
+    x0 = min(int(u), w - 2)
+    y0 = min(int(v), h - 2)
+    return x0, y0, u - x0, v - y0, True
+
+
 @njit(cache=True)
 def sample_bilinear(img, u, v):
     """Bilinear sample of a float plane at pixel (u, v); (value, ok)."""
     h, w = img.shape
-    if not (u >= 0.0 and v >= 0.0 and u <= w - 1.0 and v <= h - 1.0):
+    x0, y0, ax, ay, ok = _bilinear_cell(h, w, u, v)
+    if not ok:
         return 0.0, False
-    x0 = min(int(u), w - 2)
-    y0 = min(int(v), h - 2)
-    ax = u - x0
-    ay = v - y0
     i00 = float(img[y0, x0])
     i01 = float(img[y0, x0 + 1])
     i10 = float(img[y0 + 1, x0])
@@ -119,12 +126,9 @@ def sample_bilinear(img, u, v):
 def sample_hue(img, u, v):
     """Bilinear sample of the circular hue plane: corners unwrapped around the top-left one."""
     h, w = img.shape
-    if not (u >= 0.0 and v >= 0.0 and u <= w - 1.0 and v <= h - 1.0):
+    x0, y0, ax, ay, ok = _bilinear_cell(h, w, u, v)
+    if not ok:
         return 0.0, False
-    x0 = min(int(u), w - 2)
-    y0 = min(int(v), h - 2)
-    ax = u - x0
-    ay = v - y0
     h00 = float(img[y0, x0])
     h01 = h00 + _wrap_hue(float(img[y0, x0 + 1]) - h00)
     h10 = h00 + _wrap_hue(float(img[y0 + 1, x0]) - h00)
