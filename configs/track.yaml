@@ -35,6 +35,10 @@ klt:
   max_error: 30.0               # mean absolute patch difference above which a track fails
   forward_backward_check: false # track back and compare: twice the cost; PnP-RANSAC already rejects outliers
   forward_backward_px: 1.0      # allowed forward-backward discrepancy (px) when the check is on
+  keyframe_refine: true         # at a keyframe, re-track features from an earlier keyframe's image (bounds KLT drift)
+  keyframe_refine_from: first   # first: the track's first keyframe still in memory; last: the previous keyframe
+  keyframe_refine_images: 5     # keyframe images kept for it (grey, 0.3 MB each at 640x480)
+  keyframe_refine_max_px: 2.0   # a refinement moving a feature further than this is ignored
 
 initializer:
   n_features: 1000              # ORB keypoints on the reference frame

@@ -89,6 +89,7 @@ class SlamSystem:
         self.last_loop_kf = -10**9
         self.tracks = Tracks()
         self.prev_gray: np.ndarray | None = None
+        self.anchor_images: dict[int, np.ndarray] = {}   # recent keyframes' images, for ``KLT.refine``
         self.T_cw: np.ndarray | None = None
         self.velocity: np.ndarray | None = None
         self.last_kf: KeyFrame | None = None
@@ -275,6 +276,14 @@ class SlamSystem:
             self._collect_ba()
             if last is not None and last.id != kf.id:
                 kf.T_cw = kf.T_cw @ pose_inverse(T_last_old) @ last.T_cw
+        kc = self.cfg["klt"]
+        if kc.get("keyframe_refine", False) and len(tr):
+            with self.timer("klt"):
+                for k in np.unique(tr.anchor_kf).tolist():
+                    a = np.flatnonzero(tr.anchor_kf == k)
+                    if k in self.anchor_images:
+                        tr.px[a] = self.klt.refine(self.anchor_images[k], gray, tr.anchor_px[a], tr.px[a],
+                                                   float(kc["keyframe_refine_max_px"]))
         with self.timer("mapping"):
             xn = fe.normalize(tr.px)
             mapped = tr.pid >= 0
@@ -326,6 +335,18 @@ class SlamSystem:
             tr.keep((tr.pid < 0) | (m.alive[np.maximum(tr.pid, 0)] & seen))
         self.T_cw = kf.T_cw.copy()
         self.last_kf = kf
+        # anchors: "last" re-anchors every track here; "first" keeps a track's first keyframe while
+        # its image is among the ``keyframe_refine_images`` most recent ones
+        kc = self.cfg["klt"]
+        self.anchor_images[kf.id] = gray
+        keep_n = int(kc.get("keyframe_refine_images", 1))
+        while len(self.anchor_images) > keep_n:
+            self.anchor_images.pop(next(iter(self.anchor_images)))
+        re = (tr.anchor_kf < 0) | ~np.isin(tr.anchor_kf, list(self.anchor_images))
+        if kc.get("keyframe_refine_from", "last") == "last":
+            re[:] = True
+        tr.anchor_px[re] = tr.px[re]
+        tr.anchor_kf[re] = kf.id
         self.frames_since_kf = 0
         self.n_ref = int((tr.pid >= 0).sum())
         rec.keyframe = True

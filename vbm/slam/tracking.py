@@ -28,13 +28,15 @@ class Tracks:
     birth_desc: np.ndarray = field(default_factory=lambda: np.zeros((0, 32), np.uint8))
     birth_rgb: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.uint8))
     birth_kp: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ORB keypoint index in the birth KF
+    anchor_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float32))  # position in keyframe anchor_kf (NaN: none)
+    anchor_kf: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # keyframe of anchor_px (−1: none)
 
     def __len__(self) -> int:
         return len(self.pid)
 
     def keep(self, mask: np.ndarray) -> None:
         """Keep only rows where ``mask`` is true."""
-        for name in ("px", "pid", "birth_kf", "birth_xn", "birth_desc", "birth_rgb", "birth_kp"):
+        for name in ("px", "pid", "birth_kf", "birth_xn", "birth_desc", "birth_rgb", "birth_kp", "anchor_px", "anchor_kf"):
             setattr(self, name, getattr(self, name)[mask])
 
     def append(self, px: np.ndarray, pid: np.ndarray, birth_kf: int | np.ndarray, birth_xn: np.ndarray,
@@ -48,6 +50,8 @@ class Tracks:
         self.birth_xn = np.concatenate([self.birth_xn, np.asarray(birth_xn, float).reshape(-1, 2)])
         self.birth_desc = np.concatenate([self.birth_desc, np.asarray(birth_desc, np.uint8).reshape(-1, 32)])
         self.birth_rgb = np.concatenate([self.birth_rgb, np.asarray(birth_rgb, np.uint8).reshape(-1, 3)])
+        self.anchor_px = np.concatenate([self.anchor_px, np.full((m, 2), np.nan, np.float32)])
+        self.anchor_kf = np.concatenate([self.anchor_kf, np.full(m, -1, np.int64)])
 
     @property
     def mapped(self) -> np.ndarray:
@@ -109,6 +113,26 @@ class KLT:
                                                   flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
             ok &= (stb.ravel() == 1) & (np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < self.fb_px)
         return p1.reshape(-1, 2), ok
+
+    def refine(self, anchor_img: np.ndarray, cur: np.ndarray, anchor_px: np.ndarray, px: np.ndarray,
+               max_shift_px: float) -> np.ndarray:
+        """Positions ``px`` re-tracked from the last keyframe's image (``anchor_img``, ``anchor_px``).
+
+        Frame-to-frame KLT drifts like a random walk (its error grows with √frames); one
+        keyframe-to-frame step starting at the chained result removes that drift, so a track's
+        error grows per keyframe instead of per frame. Rows that fail or move more than
+        ``max_shift_px`` keep their chained position.
+        """
+        if not len(px):
+            return px
+        p0 = np.ascontiguousarray(anchor_px, np.float32).reshape(-1, 1, 2)
+        p1 = np.ascontiguousarray(px, np.float32).reshape(-1, 1, 2).copy()
+        p1, st, err = cv2.calcOpticalFlowPyrLK(anchor_img, cur, p0, p1, winSize=self.win, maxLevel=1,
+                                               criteria=self.criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        p1 = p1.reshape(-1, 2)
+        ok = (st.ravel() == 1) & (err.ravel() < self.max_error) & \
+            (np.linalg.norm(p1 - px, axis=1) < max_shift_px)
+        return np.where(ok[:, None], p1, px).astype(np.float32)
 
 
 @dataclass
