@@ -11,6 +11,7 @@ formation. The sensor stage adds vignetting, optical blur, noise and 8-bit sRGB 
 from __future__ import annotations
 
 import math
+import os
 import warnings
 
 import cv2
@@ -23,6 +24,13 @@ from numba.extending import intrinsic
 from vbm.camera.base import CameraModel
 from vbm.simulate.scene import PackedScene, Scene
 from vbm.simulate.water import Medium, Sensor, snow_particles
+
+# numba's parallel kernels run on libgomp (its TBB is too old here), whose idle workers spin for
+# milliseconds after each kernel by default. Here they spun through the Open3D (TBB) cast that follows,
+# taking a core from Embree: ~15 % of the CPU per frame. Passive idle threads sleep instead. libgomp reads this
+# when the first numba parallel call of the process loads it (importing numba does not); a setting
+# made by the user is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 INVALID = np.uint32(0xFFFFFFFF)
 LUMA = np.array([0.2126, 0.7152, 0.0722])      # Rec. 709 luminance of linear RGB
