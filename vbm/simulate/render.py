@@ -97,6 +97,10 @@ def _texel_pair(u, n, wrap):  # pragma: no cover - numba
     return a, b, f
 
 
+_U1 = np.uint64(1)
+_U2 = np.uint64(2)
+
+
 @nb.njit(inline="always", cache=True)
 def _bilinear_rgb(tex, off, w, h, wrap, u, v, lut, weight):  # pragma: no cover - numba
     """weight × the bilinear linear-RGB albedo at (u, v) of one mip level, as (r, g, b)."""
@@ -106,13 +110,14 @@ def _bilinear_rgb(tex, off, w, h, wrap, u, v, lut, weight):  # pragma: no cover 
     w10 = fx * (1 - fy) * weight
     w01 = (1 - fx) * fy * weight
     w11 = fx * fy * weight
-    i00 = off + (ya * w + xa) * 3
-    i10 = off + (ya * w + xb) * 3
-    i01 = off + (yb * w + xa) * 3
-    i11 = off + (yb * w + xb) * 3
+    # Unsigned indices: numba then skips its negative-index wraparound on each of the 12 loads (−8 %).
+    i00 = np.uint64(off + (ya * w + xa) * 3)
+    i10 = np.uint64(off + (ya * w + xb) * 3)
+    i01 = np.uint64(off + (yb * w + xa) * 3)
+    i11 = np.uint64(off + (yb * w + xb) * 3)
     r = w00 * lut[tex[i00]] + w10 * lut[tex[i10]] + w01 * lut[tex[i01]] + w11 * lut[tex[i11]]
-    g = w00 * lut[tex[i00 + 1]] + w10 * lut[tex[i10 + 1]] + w01 * lut[tex[i01 + 1]] + w11 * lut[tex[i11 + 1]]
-    b = w00 * lut[tex[i00 + 2]] + w10 * lut[tex[i10 + 2]] + w01 * lut[tex[i01 + 2]] + w11 * lut[tex[i11 + 2]]
+    g = w00 * lut[tex[i00 + _U1]] + w10 * lut[tex[i10 + _U1]] + w01 * lut[tex[i01 + _U1]] + w11 * lut[tex[i11 + _U1]]
+    b = w00 * lut[tex[i00 + _U2]] + w10 * lut[tex[i10 + _U2]] + w01 * lut[tex[i01 + _U2]] + w11 * lut[tex[i11 + _U2]]
     return r, g, b
 
 
