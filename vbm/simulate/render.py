@@ -342,7 +342,7 @@ def _sensor(lin, vignette, exposure, full_well, read_noise, key, enc, out):  # p
                     v = 0.0
                 if v > 1.0:
                     v = 1.0
-                out[y, x, 2 - c] = enc[int(v * nenc + 0.5)]
+                out[y, x, 2 - c] = enc[np.uint64(v * nenc + 0.5)]    # unsigned: no wraparound test
 
 
 # --- renderer --------------------------------------------------------------------------------
