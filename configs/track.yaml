@@ -123,6 +123,9 @@ loop_closing:
   enabled: true                 # detect loops / older map segments at keyframes
   candidates: 3                 # keyframes proposed by place recognition
   min_score: 0.05               # and their bag-of-words score at least this (besides beating the covisible ones)
+  proximity_candidates: 2       # plus the nearest keyframes by tracked pose (revisits from a side-step)
+  proximity_radius: 0.5         # camera centres closer than this x the scene depth
+  proximity_max_angle_deg: 30   # and optical axes within this angle
   min_keyframe_gap: 20          # keyframes this close in id are never loops
   min_keyframes_between_loops: 10  # after a correction, wait this many keyframes before the next
   match_ratio: 0.8              # Lowe ratio for descriptor matching between the two keyframes
@@ -130,4 +133,8 @@ loop_closing:
   ransac_iterations: 200        # Sim(3) RANSAC iterations
   sim3_px: 3.0                  # 3D inlier threshold, as a reprojection tolerance (px) at the point's depth
   min_inliers: 40               # point pairs supporting the Sim(3)
+  min_initial_inliers: 15       # fewer from descriptor matching alone: no loop; else grow by projection
+  projection_window: 5          # loop keyframe + this many covisible ones: points projected into the current keyframe
+  projection_radius_px: 10.0    # search window around each projection
+  projection_ratio: 0.9         # best / second-best Hamming ratio in that search
   ba_iterations: 15             # global BA iterations right after a correction

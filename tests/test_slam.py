@@ -225,3 +225,29 @@ def test_static_overlay_is_found_and_masked():
     assert (m[455:472, 5:230] == 0).mean() > 0.95     # ... and all of it, changing digits included
     # a still camera: everything is static, nothing can be told apart
     assert detect_static_overlay([grays[0]] * 5, 15, 0.2, 6, 0.5) is None
+
+
+def test_keyframe_refinement_removes_accumulated_klt_drift():
+    """A feature whose chained KLT position has drifted 0.8 px is put back where the keyframe's
+    patch is, to a small fraction of a pixel; a refinement that would jump too far is refused."""
+    import cv2
+
+    from vbm.slam.tracking import KLT
+
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 2.0)
+    anchor = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    shift = np.array([7.3, -4.6])                        # the scene moved by this since the keyframe
+    M = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    cur = cv2.warpAffine(anchor, M, (640, 480), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    a_px = np.column_stack([rng.uniform(100, 540, 50), rng.uniform(100, 380, 50)]).astype(np.float32)
+    truth = a_px + shift
+    drift = rng.normal(size=(50, 2))
+    drift = 0.8 * drift / np.linalg.norm(drift, axis=1, keepdims=True)
+    chained = (truth + drift).astype(np.float32)
+    klt = KLT(default_config()["klt"])
+    out = klt.refine(anchor, cur, a_px, chained, max_shift_px=2.0)
+    err = np.linalg.norm(out - truth, axis=1)
+    assert np.median(err) < 0.05 and err.max() < 0.2
+    far = (truth + 3.0).astype(np.float32)              # a 4.2 px jump is not a drift correction
+    assert np.array_equal(klt.refine(anchor, cur, a_px, far, max_shift_px=2.0), far)

@@ -18,3 +18,102 @@ def test_loop_sim3_ransac_rejects_collinear_inliers_instead_of_raising() -> None
     A2 = np.random.default_rng(1).normal(size=(40, 3))
     S2, inl2 = _sim3_ransac(A2, 2.0 * A2 + 0.3, 50, np.full(40, 0.01), np.random.default_rng(0))
     assert S2 is not None and inl2.all() and abs(np.cbrt(np.linalg.det(S2[:3, :3])) - 2.0) < 1e-9
+
+
+def _down_looking(c: "np.ndarray") -> "np.ndarray":
+    """T_cw of a camera at centre c looking along world −z (x right, y down in the image)."""
+    import numpy as np
+
+    R = np.diag([1.0, -1.0, -1.0])          # camera axes in world: x, −y, −z
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ c
+    return T
+
+
+def test_nearby_keyframes_finds_the_side_step_revisit_and_skips_the_excluded() -> None:
+    import numpy as np
+
+    from vbm.slam.loop_closing import nearby_keyframes
+    from vbm.slam.map import Map
+
+    m = Map()
+    rng = np.random.default_rng(0)
+    ground = np.column_stack([rng.uniform(-5, 5, 400), rng.uniform(-5, 5, 400), np.zeros(400)])
+    ids = m.add_points(ground, np.zeros((400, 32), np.uint8), np.zeros((400, 3), np.uint8))
+    centres = [(0, 0, 2), (1.2, 0, 2), (0.3, 0.2, 2), (3, 0, 2), (0.1, 0.1, 2)]
+    kfs = [m.new_keyframe(i, float(i), _down_looking(np.array(c, float))) for i, c in enumerate(centres)]
+    for kf in kfs:
+        m.add_observations(kf, ids, np.zeros((400, 2)))
+    cur = m.new_keyframe(9, 9.0, _down_looking(np.array([0.05, 0.0, 2.0])))
+    m.add_observations(cur, ids, np.zeros((400, 2)))
+    # scene depth 2 m, radius 0.5 × 2 m: kf 0 (0.05 m), 4, 2 are near; 1 (1.15 m) and 3 (2.95 m) are not
+    assert nearby_keyframes(m, cur, set(), 0.5, 30.0, 5) == [0, 4, 2]
+    assert nearby_keyframes(m, cur, {0}, 0.5, 30.0, 2) == [4, 2]
+    # a camera at the same place looking sideways is not a revisit of the same view
+    tilted = _down_looking(np.array([0.0, 0.05, 2.0]))
+    a = np.deg2rad(60.0)
+    tilted[:3, :3] = tilted[:3, :3] @ np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    tilted[:3, 3] = -tilted[:3, :3] @ np.array([0.0, 0.05, 2.0])
+    kt = m.new_keyframe(10, 10.0, tilted)
+    m.add_observations(kt, ids, np.zeros((400, 2)))
+    assert kt.id not in nearby_keyframes(m, cur, set(), 0.5, 30.0, 10)
+
+
+def test_loop_verification_grows_a_thin_match_set_by_projection() -> None:
+    """Two keyframes sharing only 20 descriptor matches (a side-step revisit) still close the loop
+    once the loop side's map is projected through the tentative Sim(3); without that step they do not."""
+    import numpy as np
+
+    from vbm.geometry.lie import so3_exp
+    from vbm.slam import default_config
+    from vbm.slam.loop_closing import verify
+    from vbm.slam.map import Map
+    from vbm.slam.tracking import project
+
+    rng = np.random.default_rng(3)
+    n = 120
+    Xc = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-0.7, 0.7, n), rng.uniform(1.5, 2.5, n)])
+    R = so3_exp(np.array([0.02, -0.03, 0.05]))
+    s, t = 1.1, np.array([0.3, -0.1, 0.05])
+    Xl = s * Xc @ R.T + t                                  # the loop side: drifted by a Sim(3)
+    desc = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+    m = Map()
+    lid = m.add_points(Xl, desc, np.zeros((n, 3), np.uint8))
+    cid = m.add_points(Xc, desc, np.zeros((n, 3), np.uint8))
+    T_c = np.eye(4)
+    T_c[:3, :3] = R.T
+    T_c[:3, 3] = -R.T @ t                                   # sees Xl as s·Xc
+    cand = m.new_keyframe(0, 0.0, T_c)
+    xl, _ = project(T_c, Xl)
+    m.add_observations(cand, lid, xl)
+    cand.kp_xn, cand.desc, cand.kp_pid = xl[:20], desc[:20], lid[:20]   # only 20 keypoints described
+    cur = m.new_keyframe(50, 5.0, np.eye(4))
+    xc, _ = project(np.eye(4), Xc)
+    m.add_observations(cur, cid, xc)
+    cur.kp_xn, cur.desc, cur.kp_pid = xc, desc, cid
+    cfg = dict(default_config()["loop_closing"])
+    loop = verify(m, cur, cand, 500.0, cfg)
+    assert loop is not None and loop.n_inliers >= 0.95 * n
+    scale = np.cbrt(np.linalg.det(loop.S[:3, :3]))
+    assert abs(scale - s) < 1e-6 and np.allclose(loop.S[:3, 3], t, atol=1e-6)
+    assert set(map(tuple, loop.pairs.tolist())) <= set(zip(cid.tolist(), lid.tolist()))
+    assert verify(m, cur, cand, 500.0, {**cfg, "min_initial_inliers": cfg["min_inliers"]}) is None
+
+
+def test_batched_minimal_sim3_equals_umeyama_per_sample() -> None:
+    import numpy as np
+
+    from vbm.geometry.umeyama import umeyama_alignment
+    from vbm.slam.loop_closing import _distinct_triples, _minimal_sim3_batch
+
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(60, 3))
+    B = 0.7 * A @ np.linalg.qr(rng.normal(size=(3, 3)))[0].T + 1.0 + 0.05 * rng.normal(size=(60, 3))
+    idx = _distinct_triples(60, 40, rng)
+    assert idx.shape == (40, 3) and np.all((idx[:, 0] != idx[:, 1]) & (idx[:, 1] != idx[:, 2]) & (idx[:, 0] != idx[:, 2]))
+    R, t, s = _minimal_sim3_batch(A, B, idx)
+    assert len(s) == 40
+    for k in range(40):
+        R1, t1, s1 = umeyama_alignment(A[idx[k]], B[idx[k]], with_scale=True)
+        assert np.allclose(R[k], R1, atol=1e-9) and np.allclose(t[k], t1, atol=1e-9) and abs(s[k] - s1) < 1e-9

@@ -50,7 +50,40 @@ def detect_candidates(m: Map, voc: Vocabulary, kf: KeyFrame, cfg: dict[str, Any]
     min_score = min((voc.score(v, voc.vectors[k]) for k in neigh if k in voc.vectors and k != kf.id),
                     default=0.0)
     res = voc.query(v, int(cfg["candidates"]), exclude=neigh | recent)
-    return [k for k, s in res if s >= max(min_score, float(cfg["min_score"]))]
+    out = [k for k, s in res if s >= max(min_score, float(cfg["min_score"]))]
+    near = nearby_keyframes(m, kf, neigh | recent | set(out), float(cfg["proximity_radius"]),
+                            float(cfg["proximity_max_angle_deg"]), int(cfg["proximity_candidates"]))
+    return out + near
+
+
+def nearby_keyframes(m: Map, kf: KeyFrame, exclude: set[int], radius: float, max_angle_deg: float,
+                     n: int) -> list[int]:
+    """Keyframes of the same segment whose camera is within ``radius`` × the scene depth of ``kf``'s.
+
+    Place recognition by appearance misses revisits seen from a side-step (a survey's adjacent
+    lines); the tracked pose, whose drift is a small fraction of the distance travelled, still
+    puts the camera near where it was. Candidates also look the same way (optical axes within
+    ``max_angle_deg``); the nearest ``n`` are returned, to be verified geometrically like any other.
+    """
+    if n <= 0 or not len(kf.pids):
+        return []
+    ids = [k for k, x in m.keyframes.items() if x.segment == kf.segment and k not in exclude and k != kf.id]
+    if not ids:
+        return []
+    _, z = project(kf.T_cw, m.xyz[kf.pids[m.alive[kf.pids]]])
+    z = z[np.isfinite(z) & (z > 0)]
+    if not len(z):
+        return []
+    depth = float(np.median(z))
+    T = np.array([m.keyframes[k].T_cw for k in ids])
+    C = -np.einsum("kji,kj->ki", T[:, :3, :3], T[:, :3, 3])          # camera centres −Rᵀt
+    axes = T[:, 2, :3]                                                 # optical axes in the world
+    c0 = -kf.T_cw[:3, :3].T @ kf.T_cw[:3, 3]
+    d = np.linalg.norm(C - c0, axis=1)
+    cosang = axes @ kf.T_cw[2, :3]
+    ok = (d < radius * depth) & (cosang > np.cos(np.deg2rad(max_angle_deg)))
+    order = np.flatnonzero(ok)[np.argsort(d[ok], kind="stable")]
+    return [ids[i] for i in order[:n].tolist()]
 
 
 def _sim3_ransac(A: np.ndarray, B: np.ndarray, iters: int, thr: np.ndarray, rng: np.random.Generator
@@ -58,17 +91,14 @@ def _sim3_ransac(A: np.ndarray, B: np.ndarray, iters: int, thr: np.ndarray, rng:
     """Sim(3) with B ≈ s R A + t by RANSAC over 3-point Umeyama fits; per-pair thresholds ``thr``."""
     n = len(A)
     best, best_in = None, np.zeros(n, bool)
-    for _ in range(iters):
-        idx = rng.choice(n, 3, replace=False)
-        try:
-            R, t, s = umeyama_alignment(A[idx], B[idx], with_scale=True)
-        except DataError:
-            continue
-        e = np.linalg.norm((s * (A @ R.T)) + t - B, axis=1)
-        inl = e < thr
-        if inl.sum() > best_in.sum():
-            best_in = inl
-            best = (R, t, s)
+    if n >= 3 and iters > 0:
+        R, t, s = _minimal_sim3_batch(A, B, _distinct_triples(n, iters, rng))
+        if len(s):
+            # residuals of every hypothesis on every pair, in one go: [K, n]
+            e = np.linalg.norm(s[:, None, None] * np.einsum("kij,nj->kni", R, A) + t[:, None, :] - B[None], axis=2)
+            inl = e < thr[None, :]
+            k = int(np.argmax(inl.sum(1)))      # the first of the best, as a sequential loop would pick
+            best, best_in = (R[k], t[k], s[k]), inl[k]
     if best is None or best_in.sum() < 3:
         return None, best_in
     try:
@@ -81,28 +111,67 @@ def _sim3_ransac(A: np.ndarray, B: np.ndarray, iters: int, thr: np.ndarray, rng:
     return S, best_in
 
 
+def _distinct_triples(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
+    """k random index triples [k,3] of three different indices below n."""
+    out = np.zeros((0, 3), np.int64)
+    while len(out) < k:
+        c = rng.integers(0, n, (2 * k, 3))
+        c = c[(c[:, 0] != c[:, 1]) & (c[:, 0] != c[:, 2]) & (c[:, 1] != c[:, 2])]
+        out = np.concatenate([out, c])
+    return out[:k]
+
+
+def _minimal_sim3_batch(A: np.ndarray, B: np.ndarray, idx: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Umeyama's closed form (PAMI 1991, Eqs. 40–42) for many 3-point samples at once.
+
+    Returns R [K,3,3], t [K,3], s [K] of the non-degenerate samples (three points not on a line).
+    """
+    a, b = A[idx], B[idx]                                   # [K,3,3]: sample, point, xyz
+    ma, mb = a.mean(1), b.mean(1)
+    ac, bc = a - ma[:, None], b - mb[:, None]
+    var_a = (ac ** 2).sum((1, 2)) / 3.0
+    cov = np.einsum("kpi,kpj->kij", bc, ac) / 3.0
+    U, D, Vt = np.linalg.svd(cov)
+    ok = (var_a > 1e-12) & (D[:, 1] > 1e-9 * np.maximum(D[:, 0], 1e-300))
+    sign = np.where(np.linalg.det(U) * np.linalg.det(Vt) < 0, -1.0, 1.0)
+    Sd = np.ones((len(idx), 3))
+    Sd[:, 2] = sign
+    R = np.einsum("kij,kj,kjl->kil", U, Sd, Vt)
+    s = (D * Sd).sum(1) / np.where(ok, var_a, 1.0)
+    t = mb - s[:, None] * np.einsum("kij,kj->ki", R, ma)
+    return R[ok], t[ok], s[ok]
+
+
 def verify(m: Map, kf: KeyFrame, cand: KeyFrame, f: float, cfg: dict[str, Any], seed: int = 0) -> LoopCandidate | None:
     """Geometric check of a loop candidate: matched points, Sim(3) RANSAC, reprojection."""
+    n0 = int(cfg["min_initial_inliers"])   # enough to start; the Sim(3) must reach min_inliers in the end
     a = np.flatnonzero((kf.kp_pid >= 0) & m.alive[np.maximum(kf.kp_pid, 0)])
     b = np.flatnonzero((cand.kp_pid >= 0) & m.alive[np.maximum(cand.kp_pid, 0)])
-    if len(a) < int(cfg["min_inliers"]) or len(b) < int(cfg["min_inliers"]):
+    if len(a) < n0 or len(b) < n0:
         return None
     qi, ti = match_descriptors(kf.desc[a], cand.desc[b], float(cfg["match_ratio"]), int(cfg["max_hamming"]))
-    if len(qi) < int(cfg["min_inliers"]):
+    if len(qi) < n0:
         return None
     pc = kf.kp_pid[a[qi]]
     pl = cand.kp_pid[b[ti]]
     keep = pc != pl
     pc, pl = pc[keep], pl[keep]
-    if len(pc) < int(cfg["min_inliers"]):
+    if len(pc) < n0:
         return None
     Xc, Xl = m.xyz[pc], m.xyz[pl]
     # distance threshold proportional to depth: ~ the reprojection tolerance at that depth
     _, zl = project(cand.T_cw, Xl)
     thr = np.maximum(zl, 1e-6) * float(cfg["sim3_px"]) / f
     S, inl = _sim3_ransac(Xc, Xl, int(cfg["ransac_iterations"]), thr, np.random.default_rng(seed))
-    if S is None or inl.sum() < int(cfg["min_inliers"]):
+    if S is None or inl.sum() < int(cfg["min_initial_inliers"]):
         return None
+    if inl.sum() < int(cfg["min_inliers"]):
+        # too few descriptor matches between the two keyframes alone: with the Sim(3) in hand,
+        # look for more among the loop side's local map by projection (ORB-SLAM §VII-B), refit
+        pc, pl, Xc, Xl, thr, inl, S = _grow_by_projection(m, kf, cand, S, pc[inl], pl[inl], f, cfg)
+        if S is None or inl.sum() < int(cfg["min_inliers"]):
+            return None
     # reprojection check in the loop keyframe of the corrected current-side points
     Xs = Xc[inl] @ S[:3, :3].T + S[:3, 3]
     x, z = project(cand.T_cw, Xs)
@@ -112,6 +181,54 @@ def verify(m: Map, kf: KeyFrame, cand: KeyFrame, f: float, cfg: dict[str, Any], 
         return None
     pairs = np.column_stack([pc[inl][ok], pl[inl][ok]])
     return LoopCandidate(kf.id, cand.id, S, pairs, int(ok.sum()))
+
+
+def _grow_by_projection(m: Map, kf: KeyFrame, cand: KeyFrame, S: np.ndarray, pc0: np.ndarray, pl0: np.ndarray,
+                        f: float, cfg: dict[str, Any]):
+    """More (current, loop) point pairs for a tentative loop S: the loop side's local map projected
+    into ``kf`` through S⁻¹ and matched to its keypoints; then S refitted on all pairs it explains."""
+    from vbm.slam.local_mapping import match_projected
+
+    win = [cand.id] + m.covisible(cand.id)[: int(cfg["projection_window"])]
+    pl_all = m.local_points(win)
+    Si = np.linalg.inv(S)
+    Xc_est = m.xyz[pl_all] @ Si[:3, :3].T + Si[:3, 3]
+    xn, z = project(kf.T_cw, Xc_est)
+    front = (z > 0) & np.all(np.isfinite(xn), 1)
+    kp = np.flatnonzero((kf.kp_pid >= 0) & m.alive[np.maximum(kf.kp_pid, 0)])
+    pi, kj = match_projected(xn[front] * f, m.desc[pl_all[front]], kf.kp_xn[kp] * f, kf.desc[kp],
+                             float(cfg["projection_radius_px"]), int(cfg["max_hamming"]),
+                             float(cfg["projection_ratio"]))
+    pc = np.concatenate([pc0, kf.kp_pid[kp[kj]]])
+    pl = np.concatenate([pl0, pl_all[front][pi]])
+    pairs = np.unique(np.column_stack([pc, pl]), axis=0)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    pc, pl = pairs[:, 0], pairs[:, 1]
+    Xc, Xl = m.xyz[pc], m.xyz[pl]
+    _, zl = project(cand.T_cw, Xl)
+    thr = np.maximum(zl, 1e-6) * float(cfg["sim3_px"]) / f
+    inl = np.zeros(len(pc), bool)
+    for _ in range(3):   # refit on the pairs S explains, then re-select (a small IRLS)
+        e = np.linalg.norm(Xc @ S[:3, :3].T + S[:3, 3] - Xl, axis=1)
+        inl = e < thr
+        if inl.sum() < 3:
+            return pc, pl, Xc, Xl, thr, inl, None
+        try:
+            R, t, s = umeyama_alignment(Xc[inl], Xl[inl], with_scale=True)
+        except DataError:
+            return pc, pl, Xc, Xl, thr, inl, None
+        S = np.eye(4)
+        S[:3, :3] = s * R
+        S[:3, 3] = t
+    e = np.linalg.norm(Xc @ S[:3, :3].T + S[:3, 3] - Xl, axis=1)
+    inl = e < thr
+    # one partner per point: the pair S explains best wins
+    order = np.argsort(np.where(inl, e, np.inf), kind="stable")
+    first_c = np.zeros(len(pc), bool)
+    first_l = np.zeros(len(pc), bool)
+    first_c[order[np.unique(pc[order], return_index=True)[1]]] = True
+    first_l[order[np.unique(pl[order], return_index=True)[1]]] = True
+    return pc, pl, Xc, Xl, thr, inl & first_c & first_l, S
 
 
 def apply_sim3_to_keyframe(kf: KeyFrame, S: np.ndarray) -> float:
