@@ -1,10 +1,14 @@
 """Loop closing and map merging: place recognition, Sim(3) from matched points, correction, fusion.
 
 ORB-SLAM §VII, simplified: (A) candidates are keyframes that are not covisible with the new
-one and score at least as high in the bag of words as its least similar covisible neighbour;
-(B) ORB descriptors of the two keyframes are matched where both carry map points, and a
-Sim(3) between the two sets of 3D points is found by RANSAC over Umeyama fits (Horn's
-closed form in ORB-SLAM), then checked by reprojection in both keyframes; (C) the correction
+one and score at least as high in the bag of words as its least similar covisible neighbour,
+plus the keyframes nearest to it by tracked pose (a survey's neighbouring lines are revisits
+seen from a side-step, which appearance alone rarely proposes); (B) ORB descriptors of the two
+keyframes are matched where both carry map points, and a Sim(3) between the two sets of 3D
+points is found by RANSAC over Umeyama fits (Horn's closed form in ORB-SLAM); when the
+descriptor matches alone are too few, the loop side's local map is projected through that
+Sim(3) into the new keyframe for more (ORB-SLAM's search by projection), the Sim(3) is refitted,
+then checked by reprojection in both keyframes; (C) the correction
 is spread over the keyframes between the loop ends along the Sim(3) geodesic (exp(w·log S),
 a first-order stand-in for the essential-graph optimisation), matched points are fused, and
 the global bundle adjustment (pycolmap) that follows does the rest. The same Sim(3) merges a

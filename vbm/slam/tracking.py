@@ -5,7 +5,9 @@ waiting for parallax). The predicted pose projects every map point into the new 
 that projection seeds the pyramidal Lucas–Kanade search (guided matching by projection,
 ORB-SLAM §V-B with KLT in place of the descriptor window search); PnP-RANSAC on the tracked
 map points rejects outliers and a Levenberg–Marquardt pose-only refinement follows (§V-B/C).
-Only keyframes pay for ORB extraction, which keeps tracking at video rate.
+Only keyframes pay for ORB extraction, which keeps tracking at video rate. Chained
+frame-to-frame KLT drifts like a random walk; at each keyframe every feature is re-tracked
+from the image of its first keyframe still in memory (``KLT.refine``), which bounds that drift.
 """
 from __future__ import annotations
 
