@@ -111,6 +111,7 @@ relocalization:
 global_ba:
   enabled: true                 # bundle-adjust all keyframes at the end
   iterations: 30                # Ceres iterations
+  max_keyframes: 400            # larger maps are adjusted in windows of this many (bounded memory on long dives)
   huber_px: 2.0                 # Huber loss scale (px)
   outlier_px: 3.0               # observations above this after global BA are removed
 

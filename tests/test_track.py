@@ -201,3 +201,17 @@ def test_long_loss_starts_a_new_segment_that_merges_back(tmp_path):
     df = pd.read_csv(tmp_path / "run" / "trajectory.csv")
     assert df["x"].notna().iloc[-30:].all()          # the merged segment's frames are in the world frame
     assert ate < 0.005 * length
+
+
+def test_windowed_global_ba_keeps_the_accuracy_of_the_full_one(survey_run, tmp_path):
+    """A map larger than ``global_ba.max_keyframes`` is adjusted in overlapping windows (bounded
+    memory on hour-long dives); on the survey clip that must stay as accurate as one full BA."""
+    out, T = survey_run
+    full, length, _ = _ate(out, T)
+    cam = default_camera()
+    track_video(PlanarClip(cam, T), cam, {"global_ba": {"max_keyframes": 4}}, tmp_path / "win")
+    win, _, ok = _ate(tmp_path / "win", T)
+    info = json.loads((tmp_path / "win" / "run.json").read_text())
+    n_kf = info["counts"]["keyframes"]
+    assert n_kf > 4 and info["bundle_adjustment"]["global"] >= (n_kf - 4) // 2 + 1   # several windows ran
+    assert ok.mean() >= 0.99 and win <= 1.25 * full + 1e-4 and win <= 0.003 * length

@@ -4,14 +4,28 @@ The vocabulary is a flat set of ORB descriptors sampled from the first keyframes
 (no file to ship, adapted to the dive's own seabed); each descriptor maps to its nearest word
 by Hamming distance. Keyframes are tf-idf vectors scored with DBoW2's L1 similarity
 s = 1 − ½ |v₁/|v₁| − v₂/|v₂||₁ (Gálvez-López & Tardós 2012), found via an inverted index.
+Vectors are sorted word/weight arrays and the index holds 32-bit keyframe ids, ~5 KB per
+keyframe (Python dicts and sets took ~66 KB: 0.5 GB over an hour of keyframes).
 """
 from __future__ import annotations
 
-from collections import defaultdict
+from array import array
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
 import numpy as np
+
+
+@dataclass(frozen=True)
+class BowVector:
+    """A sparse L1-normalised tf-idf vector: sorted word ids and their weights."""
+
+    words: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    weights: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+
+    def __len__(self) -> int:
+        return len(self.words)
 
 
 class Vocabulary:
@@ -22,8 +36,8 @@ class Vocabulary:
         self.min_word_distance = int(cfg["min_word_distance"])
         self.words = np.zeros((0, 32), np.uint8)
         self.matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
-        self.inverted: dict[int, set[int]] = defaultdict(set)
-        self.vectors: dict[int, dict[int, float]] = {}
+        self.inverted: dict[int, array] = {}      # word -> ids of the keyframes that have it
+        self.vectors: dict[int, BowVector] = {}
         self.n_docs = 0
         self.df = np.zeros(self.size, np.int64)
 
@@ -51,54 +65,59 @@ class Vocabulary:
             return np.zeros(0, np.int64)
         return np.array([x.trainIdx for x in self.matcher.match(desc, self.words)], np.int64)
 
-    def transform(self, desc: np.ndarray) -> dict[int, float]:
+    def transform(self, desc: np.ndarray) -> BowVector:
         """Sparse L1-normalised tf-idf vector of a descriptor set."""
         w = self.quantize(desc)
         if not len(w):
-            return {}
+            return BowVector()
         u, c = np.unique(w, return_counts=True)
         idf = np.log((self.n_docs + 1) / (self.df[u] + 1)) + 1e-3
         v = c / c.sum() * idf
         v /= v.sum()
-        return dict(zip(u.tolist(), v.tolist()))
+        return BowVector(u.astype(np.int32), v.astype(np.float32))
 
-    def add(self, kf_id: int, desc: np.ndarray) -> dict[int, float]:
+    def add(self, kf_id: int, desc: np.ndarray) -> BowVector:
         """Index a keyframe's descriptors; returns its vector."""
         v = self.transform(desc)
-        for w in v:
-            self.inverted[w].add(kf_id)
-            self.df[w] += 1
+        for w in v.words.tolist():
+            self.inverted.setdefault(w, array("i")).append(kf_id)
+        self.df[v.words] += 1
         self.n_docs += 1
         self.vectors[kf_id] = v
         return v
 
     def remove(self, kf_id: int) -> None:
-        for w in self.vectors.pop(kf_id, {}):
-            self.inverted[w].discard(kf_id)
-            self.df[w] -= 1
+        v = self.vectors.pop(kf_id, None)
+        if v is None:
+            return
+        for w in v.words.tolist():
+            lst = self.inverted.get(w)
+            if lst is not None and kf_id in lst:
+                lst.remove(kf_id)
+        self.df[v.words] -= 1
 
     @staticmethod
-    def score(a: dict[int, float], b: dict[int, float]) -> float:
+    def score(a: BowVector, b: BowVector) -> float:
         """DBoW2 L1 score in [0, 1]; for L1-normalised vectors it is Σ over shared words of
         |a|+|b|−|a−b|, halved."""
-        s = 0.0
-        for w, x in a.items():
-            y = b.get(w)
-            if y is not None:
-                s += abs(x) + abs(y) - abs(x - y)
-        return 0.5 * s
+        _, ia, ib = np.intersect1d(a.words, b.words, assume_unique=True, return_indices=True)
+        x = a.weights[ia].astype(np.float64)
+        y = b.weights[ib].astype(np.float64)
+        return float(0.5 * np.sum(np.abs(x) + np.abs(y) - np.abs(x - y)))
 
-    def query(self, v: dict[int, float], top: int, exclude: set[int] | None = None) -> list[tuple[int, float]]:
+    def query(self, v: BowVector, top: int, exclude: set[int] | None = None) -> list[tuple[int, float]]:
         """Best ``top`` (kf_id, score) by shared words then L1 score, deterministic order."""
-        exclude = exclude or set()
-        cand: dict[int, int] = defaultdict(int)
-        for w in v:
-            for k in self.inverted.get(w, ()):
-                if k not in exclude:
-                    cand[k] += 1
-        if not cand:
+        lists = [np.frombuffer(self.inverted[w], np.int32) for w in v.words.tolist()
+                 if w in self.inverted and len(self.inverted[w])]
+        if not lists:
             return []
-        max_common = max(cand.values())
-        keep = [k for k, n in cand.items() if n >= 0.6 * max_common]  # DBoW2/ORB-SLAM pre-filter
-        scored = sorted(((k, self.score(v, self.vectors[k])) for k in keep), key=lambda t: (-t[1], t[0]))
+        ids, n_common = np.unique(np.concatenate(lists), return_counts=True)
+        if exclude:
+            keep = ~np.isin(ids, np.fromiter(exclude, np.int64, len(exclude)))
+            ids, n_common = ids[keep], n_common[keep]
+        if not len(ids):
+            return []
+        ids = ids[n_common >= 0.6 * n_common.max()]      # DBoW2/ORB-SLAM pre-filter
+        scored = sorted(((int(k), self.score(v, self.vectors[int(k)])) for k in ids.tolist()),
+                        key=lambda t: (-t[1], t[0]))
         return scored[:top]

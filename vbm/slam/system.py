@@ -173,7 +173,7 @@ class SlamSystem:
         # KF0's features for relocalisation: its ORB keypoints, with the points they became
         kp_pid = np.full(len(st["px0"]), -1, np.int64)
         kp_pid[gi] = pids
-        kf0.kp_xn, kf0.desc, kf0.kp_pid = st["xn0"], st["desc0"], kp_pid
+        kf0.kp_xn, kf0.desc, kf0.kp_pid = st["xn0"].astype(np.float32), st["desc0"], kp_pid
         self._index_keyframe(kf0, st["desc0"])
         cam = self.fe.camera
         # BA of the two views; the second camera's distance is the gauge (TWO_CAMS fixing)
@@ -307,7 +307,7 @@ class SlamSystem:
                 d, j = cKDTree(tr.px[tm]).query(kp_px, k=1, distance_upper_bound=float(mc["attach_px"]))
                 near = np.isfinite(d) & (kp_pid < 0)
                 kp_pid[near] = tr.pid[tm[j[near]]]
-            kf.kp_xn = fe.normalize(kp_px)
+            kf.kp_xn = fe.normalize(kp_px).astype(np.float32)   # for relocalisation / loops: float32 is ample
             kf.desc = kp_desc
             kf.kp_pid = kp_pid
             self._index_keyframe(kf, kp_desc)
@@ -414,7 +414,7 @@ class SlamSystem:
                 if len(tr):
                     tr.pid = np.array([remap.get(p, p) for p in tr.pid.tolist()], np.int64)
                     tr.keep((tr.pid < 0) | m.alive[np.maximum(tr.pid, 0)])
-                self._global_ba(kf.segment, int(lc["ba_iterations"]))
+                self._global_ba(kf.segment, int(lc["ba_iterations"]), around=[kf.id, c])
                 self.T_cw = kf.T_cw.copy()
                 self.velocity = None
                 self.last_loop_kf = kf.id
@@ -424,19 +424,43 @@ class SlamSystem:
                                     "translation": float(np.linalg.norm(loop.S[:3, 3]))})
                 break
 
-    def _global_ba(self, segment: int, iterations: int) -> None:
+    def _global_ba(self, segment: int, iterations: int, around: list[int] | None = None) -> None:
+        """BA of a segment's keyframes, fixing its first; large maps in windows of bounded size.
+
+        A map with more than ``global_ba.max_keyframes`` keyframes is adjusted in windows of that
+        many (keyframes outside a window that see its points enter as constants), so the memory
+        and time of one solve stay bounded however long the dive: after a loop, the keyframes
+        nearest in time to the loop's two ends (``around``); at the end, overlapping windows
+        over the whole segment.
+        """
         cam = self.fe.camera
         gcfg = self.cfg["global_ba"]
-        kfs = [k for k, x in self.map.keyframes.items() if x.segment == segment]
+        kfs = sorted(k for k, x in self.map.keyframes.items() if x.segment == segment)
         first = self.segment_first_kf.get(segment, min(kfs))
         if first not in self.map.keyframes:
             first = min(kfs)
+        n_max = max(2, int(gcfg["max_keyframes"]))
+        if len(kfs) <= n_max:
+            windows = [kfs]
+        elif around:
+            per = n_max // len(around)
+            arr = np.array(kfs)
+            sel: set[int] = set()
+            for a in around:
+                c = int(np.searchsorted(arr, a))
+                lo = max(0, min(c - per // 2, len(arr) - per))
+                sel.update(arr[lo:lo + per].tolist())
+            windows = [sorted(sel)]
+        else:
+            step = max(1, n_max // 2)
+            windows = [kfs[i:i + n_max] for i in range(0, max(1, len(kfs) - n_max + step), step)]
         with self.timer("global_ba"):
-            r = bundle_adjust(self.map, kfs, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
-                              huber_px=float(gcfg["huber_px"]), max_iterations=iterations,
-                              outlier_px=float(gcfg["outlier_px"]), fixed_kfs=[first], min_fixed=1)
-        if r is not None:
-            self.ba_stats["global"] += 1
+            for win in windows:
+                r = bundle_adjust(self.map, win, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
+                                  huber_px=float(gcfg["huber_px"]), max_iterations=iterations,
+                                  outlier_px=float(gcfg["outlier_px"]), fixed_kfs=[first], min_fixed=1)
+                if r is not None:
+                    self.ba_stats["global"] += 1
 
     def _index_keyframe(self, kf: KeyFrame, desc: np.ndarray) -> None:
         if not self.voc.ready:
