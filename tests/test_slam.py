@@ -251,3 +251,45 @@ def test_keyframe_refinement_removes_accumulated_klt_drift():
     assert np.median(err) < 0.05 and err.max() < 0.2
     far = (truth + 3.0).astype(np.float32)              # a 4.2 px jump is not a drift correction
     assert np.array_equal(klt.refine(anchor, cur, a_px, far, max_shift_px=2.0), far)
+
+
+def test_windowed_global_ba_recovers_poses_like_the_full_one():
+    """Global BA of a 14-keyframe strip in windows of 6 (the bounded-memory path of long dives)
+    pulls keyframes perturbed by ~17 mm back to within a few mm of the truth. It is a block
+    coordinate descent, so it converges less far than one BA over all of them (measured here:
+    2.4 mm vs 0.8 mm with the default two sweeps): the price of bounded memory."""
+    from vbm.geometry.umeyama import umeyama_alignment
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.synthetic import default_camera
+    from vbm.slam.system import SlamSystem
+
+    cam = default_camera()
+    f = 0.5 * (cam.fx + cam.fy)
+    rng = np.random.default_rng(4)
+    X = rng.uniform([-1.5, -1.0, 3.0], [3.6, 1.0, 4.5], (1500, 3))
+    poses = [se3_exp(np.array([-0.15 * k, 0.05 * np.sin(k), 0.05 * np.cos(k), 0, 0.01 * np.sin(k), 0]))
+             for k in range(14)]
+    errors = {}
+    for name, n_max in (("full", 100), ("windows", 6)):
+        m = Map()
+        ids = m.add_points(X + rng.normal(0, 0.01, X.shape), np.zeros((len(X), 32), np.uint8),
+                           np.zeros((len(X), 3), np.uint8))
+        r2 = np.random.default_rng(5)
+        for k, T in enumerate(poses):
+            Tn = T if k == 0 else se3_exp(np.r_[r2.normal(0, 0.01, 3), r2.normal(0, 0.003, 3)]) @ T
+            kf = m.new_keyframe(k, k / 30, Tn)
+            x = _proj(T, X)
+            seen = np.all(np.abs(x) < [0.55, 0.4], axis=1)       # a strip: each point in a few views
+            m.add_observations(kf, ids[seen], x[seen] + r2.normal(0, 0.3 / f, (int(seen.sum()), 2)))
+        cfg = default_config()
+        cfg["global_ba"]["max_keyframes"] = n_max
+        s = SlamSystem(Frontend(cam, cfg["frontend"]), cfg)
+        s.map, s.segment_first_kf = m, {0: 0}
+        s._global_ba(0, 30)
+        C = np.array([m.keyframes[k].T_wc[:3, 3] for k in range(14)])
+        Ct = np.array([np.linalg.inv(T)[:3, 3] for T in poses])
+        R, t, c = umeyama_alignment(C, Ct, with_scale=True)
+        errors[name] = (np.sqrt(np.mean(np.sum(((c * C @ R.T) + t - Ct) ** 2, 1))), s.ba_stats["global"])
+    assert errors["windows"][1] >= 6 and errors["full"][1] == 1    # two sweeps of 3+ windows ran
+    assert errors["full"][0] < 1.5e-3
+    assert errors["windows"][0] < 3.5e-3

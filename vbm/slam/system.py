@@ -452,8 +452,13 @@ class SlamSystem:
                 sel.update(arr[lo:lo + per].tolist())
             windows = [sorted(sel)]
         else:
+            # overlapping windows, swept forth and back (block coordinate descent: each sweep
+            # lets a correction travel past the constants at a window's edges)
             step = max(1, n_max // 2)
-            windows = [kfs[i:i + n_max] for i in range(0, max(1, len(kfs) - n_max + step), step)]
+            sweep = [kfs[i:i + n_max] for i in range(0, max(1, len(kfs) - n_max + step), step)]
+            windows = []
+            for k in range(max(1, int(gcfg.get("window_sweeps", 1)))):
+                windows += sweep if k % 2 == 0 else sweep[::-1]
         with self.timer("global_ba"):
             for win in windows:
                 r = bundle_adjust(self.map, win, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
