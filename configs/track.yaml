@@ -112,7 +112,7 @@ global_ba:
   enabled: true                 # bundle-adjust all keyframes at the end
   iterations: 30                # Ceres iterations
   max_keyframes: 400            # larger maps are adjusted in windows of this many (bounded memory on long dives)
-  window_sweeps: 2              # passes over those windows (forth, back): each lets corrections travel further
+  window_sweeps: 1              # passes over those windows (forth, back, ...): each lets corrections travel further, and costs as much
   huber_px: 2.0                 # Huber loss scale (px)
   outlier_px: 3.0               # observations above this after global BA are removed
 

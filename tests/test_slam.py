@@ -257,7 +257,7 @@ def test_windowed_global_ba_recovers_poses_like_the_full_one():
     """Global BA of a 14-keyframe strip in windows of 6 (the bounded-memory path of long dives)
     pulls keyframes perturbed by ~17 mm back to within a few mm of the truth. It is a block
     coordinate descent, so it converges less far than one BA over all of them (measured here:
-    2.4 mm vs 0.8 mm with the default two sweeps): the price of bounded memory."""
+    4.1 mm with one sweep, 2.4 mm with two, 0.8 mm for the full BA): the price of bounded memory."""
     from vbm.geometry.umeyama import umeyama_alignment
     from vbm.slam.frontend import Frontend
     from vbm.slam.synthetic import default_camera
@@ -270,7 +270,7 @@ def test_windowed_global_ba_recovers_poses_like_the_full_one():
     poses = [se3_exp(np.array([-0.15 * k, 0.05 * np.sin(k), 0.05 * np.cos(k), 0, 0.01 * np.sin(k), 0]))
              for k in range(14)]
     errors = {}
-    for name, n_max in (("full", 100), ("windows", 6)):
+    for name, n_max, sweeps in (("full", 100, 1), ("windows", 6, 1), ("windows2", 6, 2)):
         m = Map()
         ids = m.add_points(X + rng.normal(0, 0.01, X.shape), np.zeros((len(X), 32), np.uint8),
                            np.zeros((len(X), 3), np.uint8))
@@ -283,6 +283,7 @@ def test_windowed_global_ba_recovers_poses_like_the_full_one():
             m.add_observations(kf, ids[seen], x[seen] + r2.normal(0, 0.3 / f, (int(seen.sum()), 2)))
         cfg = default_config()
         cfg["global_ba"]["max_keyframes"] = n_max
+        cfg["global_ba"]["window_sweeps"] = sweeps
         s = SlamSystem(Frontend(cam, cfg["frontend"]), cfg)
         s.map, s.segment_first_kf = m, {0: 0}
         s._global_ba(0, 30)
@@ -290,6 +291,6 @@ def test_windowed_global_ba_recovers_poses_like_the_full_one():
         Ct = np.array([np.linalg.inv(T)[:3, 3] for T in poses])
         R, t, c = umeyama_alignment(C, Ct, with_scale=True)
         errors[name] = (np.sqrt(np.mean(np.sum(((c * C @ R.T) + t - Ct) ** 2, 1))), s.ba_stats["global"])
-    assert errors["windows"][1] >= 6 and errors["full"][1] == 1    # two sweeps of 3+ windows ran
+    assert errors["full"][1] == 1 and errors["windows"][1] >= 3 and errors["windows2"][1] == 2 * errors["windows"][1]
     assert errors["full"][0] < 1.5e-3
-    assert errors["windows"][0] < 3.5e-3
+    assert errors["windows"][0] < 5e-3 and errors["windows2"][0] < 3.5e-3
