@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 import sys
-from typing import Iterable, Iterator, TypeVar
+from contextlib import contextmanager
+from typing import Any, Iterable, Iterator, TypeVar
 
 import click
 
@@ -42,3 +43,18 @@ def progress(iterable: Iterable[T], total: int | None = None, desc: str = "",
         return iter(iterable)
     from tqdm import tqdm
     return tqdm(iterable, total=total, desc=desc, unit=unit, dynamic_ncols=True, leave=False)
+
+
+@contextmanager
+def frame_bar(desc: str, unit: str = "frame") -> Iterator[Any]:
+    """A tqdm bar updated by a library's progress callback (None under --quiet or off a TTY);
+    closed on the way out, Ctrl-C included, so the message that follows starts on a clean line."""
+    bar = None
+    if not is_quiet() and sys.stderr.isatty():
+        from tqdm import tqdm
+        bar = tqdm(desc=desc, unit=unit, dynamic_ncols=True, leave=False)
+    try:
+        yield bar
+    finally:
+        if bar is not None:
+            bar.close()

@@ -5,7 +5,7 @@ import time
 
 import click
 
-from cli.common import info, is_quiet
+from cli.common import frame_bar, info
 
 EPILOG = """\b
 Examples:
@@ -52,29 +52,19 @@ def command(video: str, camera: str, layout: str, output: str, start: float | No
 
     overrides = load_yaml(config_path) if config_path else None
     t0 = time.perf_counter()
-    bar = None
-    if not is_quiet():
-        import sys
-        if sys.stderr.isatty():
-            from tqdm import tqdm
-            bar = tqdm(desc="vbm markers", unit="frame", dynamic_ncols=True, leave=False)
-
-    def progress(done: int, posed: int, index: int) -> None:
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix_str(f"{posed} with a pose")
-
     info(f"vbm markers: {video}")
     try:
-        df = estimate_marker_poses(video, camera, layout, start=start, end=end, stride=stride,
-                                   config=overrides, progress=progress, out_path=output)
+        with frame_bar("vbm markers") as bar:
+            def progress(done: int, posed: int, index: int) -> None:
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix_str(f"{posed} with a pose")
+
+            df = estimate_marker_poses(video, camera, layout, start=start, end=end, stride=stride,
+                                       config=overrides, progress=progress, out_path=output)
     except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
         info(f"vbm markers: interrupted; the frames done so far are in {output}")
         raise
-    if bar is not None:
-        bar.close()
     n = len(df)
     posed = int(df["x"].notna().sum())
     dt = time.perf_counter() - t0

@@ -1,12 +1,11 @@
 """``vbm track``: camera path, 3D map and COLMAP export from a dive video."""
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import click
 
-from cli.common import info, is_quiet, is_verbose
+from cli.common import frame_bar, info, is_verbose
 
 
 @click.command("track", epilog="Example: vbm track dive.mp4 --camera camera.yaml -o run/")
@@ -54,31 +53,21 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
     config = load_yaml(config_path) if config_path else {}
     if working_distance is not None:
         config.setdefault("camera", {})["flatport_working_distance_m"] = working_distance
-    show = not is_quiet() and sys.stderr.isatty()
-    bar = None
     state = {"n": 0}
-    if show:
-        from tqdm import tqdm
-        bar = tqdm(desc="track", unit="frame", dynamic_ncols=True, leave=False)
-
-    def progress(index: int, st: str, n_points: int) -> None:
-        state["n"] += 1
-        if bar is not None:
-            bar.update(1)
-            if state["n"] % 10 == 0:
-                bar.set_postfix_str(f"frame {index} {st} map {n_points}")
-
     try:
-        res = track_video(video, camera_path, config, out_dir, start=start, end=end,
-                          stride=stride, mask=mask, progress=progress)
+        with frame_bar("track") as bar:
+            def progress(index: int, st: str, n_points: int) -> None:
+                state["n"] += 1
+                if bar is not None:
+                    bar.update(1)
+                    if state["n"] % 10 == 0:
+                        bar.set_postfix_str(f"frame {index} {st} map {n_points}")
+
+            res = track_video(video, camera_path, config, out_dir, start=start, end=end,
+                              stride=stride, mask=mask, progress=progress)
     except KeyboardInterrupt:
-        if bar is not None:
-            bar.close()
         info(f"interrupted: what was tracked so far is in {Path(out_dir)}")
         raise
-    finally:
-        if bar is not None:
-            bar.close()
     c = res.counts
     info(f"{res.n_frames} frames: {c['tracked']} tracked, {c['relocalized']} relocalized, {c['lost']} lost, "
          f"{c['initializing']} initializing; {res.n_posed} with a pose ({100 * res.posed_fraction:.1f} %)")
