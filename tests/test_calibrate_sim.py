@@ -25,12 +25,10 @@ def tilted_dataset(tmp_path_factory) -> Path:
     return generate_dataset(sc, out, seed=2, frames=1)
 
 
-@pytest.mark.slow
-def test_flatport_on_rendered_water_images(tilted_dataset: Path, capsys) -> None:
-    """RMS ≤ 0.3 px, interface distance within 1 mm, tilt within 0.5° of the rendering camera."""
-    ds = tilted_dataset
-    out = ds / "camera_fit.yaml"
-    rc = main(["-q", "calibrate", str(ds / "calib" / "water"), "--board", str(ds / "calib" / "board.yaml"),
+def _fit_flatport_and_check(ds: Path, out: Path, board_option: str, capsys) -> tuple:
+    """`vbm calibrate --model flatport` on ds/calib, then RMS ≤ 0.3 px, interface distance within
+    1 mm and port tilt within 0.5° of ds/camera_true.yaml; returns (fitted camera, printed text)."""
+    rc = main(["-q", "calibrate", str(ds / "calib" / "water"), board_option, str(ds / "calib" / "board.yaml"),
                "--model", "flatport", "--in-air", str(ds / "calib" / "air"), "--water", "fresh",
                "--glass", "acrylic", "--glass-thickness", "3", "-o", str(out)])
     text = capsys.readouterr().out
@@ -41,6 +39,13 @@ def test_flatport_on_rendered_water_images(tilted_dataset: Path, capsys) -> None
     assert abs(fit.housing.distance - true.housing.distance) < 1e-3
     tilt_err = math.degrees(math.acos(min(1.0, float(np.dot(fit.housing.normal_array, true.housing.normal_array)))))
     assert tilt_err < 0.5
+    return fit, text
+
+
+@pytest.mark.slow
+def test_flatport_on_rendered_water_images(tilted_dataset: Path, capsys) -> None:
+    """RMS ≤ 0.3 px, interface distance within 1 mm, tilt within 0.5° of the rendering camera."""
+    fit, text = _fit_flatport_and_check(tilted_dataset, tilted_dataset / "camera_fit.yaml", "--board", capsys)
     m = re.search(r"interface distance ([0-9.]+) ± ([0-9.]+) mm, tilt ([0-9.]+)", text)
     assert m and float(m.group(1)) == pytest.approx(1e3 * fit.housing.distance, abs=0.01)
 
@@ -51,14 +56,4 @@ def test_flatport_on_sample_data(tmp_path: Path, capsys) -> None:
     ds = Path(__file__).resolve().parent.parent / "sample_data"
     if not (ds / "calib" / "water").is_dir():
         pytest.skip("sample_data/calib not present")
-    out = tmp_path / "camera_fit.yaml"
-    rc = main(["-q", "calibrate", str(ds / "calib" / "water"), "--board-file", str(ds / "calib" / "board.yaml"),
-               "--model", "flatport", "--in-air", str(ds / "calib" / "air"), "--water", "fresh",
-               "--glass", "acrylic", "--glass-thickness", "3", "-o", str(out)])
-    assert rc == 0, capsys.readouterr().out
-    fit, calib = load_camera_with_calibration(out)
-    true, _ = load_camera_with_calibration(ds / "camera_true.yaml")
-    assert calib["rms_px"] <= 0.3
-    assert abs(fit.housing.distance - true.housing.distance) < 1e-3
-    tilt_err = math.degrees(math.acos(min(1.0, float(np.dot(fit.housing.normal_array, true.housing.normal_array)))))
-    assert tilt_err < 0.5
+    _fit_flatport_and_check(ds, tmp_path / "camera_fit.yaml", "--board-file", capsys)
