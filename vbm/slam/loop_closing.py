@@ -23,6 +23,7 @@ import numpy as np
 
 from vbm.errors import DataError
 from vbm.geometry.lie import sim3_exp, sim3_log
+from vbm.geometry.triangulation import camera_centre
 from vbm.geometry.umeyama import umeyama_alignment
 from vbm.slam.bow import Vocabulary
 from vbm.slam.map import KeyFrame, Map
@@ -80,10 +81,8 @@ def nearby_keyframes(m: Map, kf: KeyFrame, exclude: set[int], radius: float, max
         return []
     depth = float(np.median(z))
     T = np.array([m.keyframes[k].T_cw for k in ids])
-    C = -np.einsum("kji,kj->ki", T[:, :3, :3], T[:, :3, 3])          # camera centres −Rᵀt
     axes = T[:, 2, :3]                                                 # optical axes in the world
-    c0 = -kf.T_cw[:3, :3].T @ kf.T_cw[:3, 3]
-    d = np.linalg.norm(C - c0, axis=1)
+    d = np.linalg.norm(camera_centre(T) - camera_centre(kf.T_cw), axis=1)
     cosang = axes @ kf.T_cw[2, :3]
     ok = (d < radius * depth) & (cosang > np.cos(np.deg2rad(max_angle_deg)))
     order = np.flatnonzero(ok)[np.argsort(d[ok], kind="stable")]
@@ -105,14 +104,38 @@ def _sim3_ransac(A: np.ndarray, B: np.ndarray, iters: int, thr: np.ndarray, rng:
             best, best_in = (R[k], t[k], s[k]), inl[k]
     if best is None or best_in.sum() < 3:
         return None, best_in
-    try:
-        R, t, s = umeyama_alignment(A[best_in], B[best_in], with_scale=True)
-    except DataError:  # inliers on a line (or one point matched many times): no unique Sim(3), no loop
+    S = _fit_sim3(A[best_in], B[best_in])
+    if S is None:  # inliers on a line (or one point matched many times): no unique Sim(3), no loop
         return None, np.zeros(n, bool)
+    return S, best_in
+
+
+def _fit_sim3(A: np.ndarray, B: np.ndarray) -> np.ndarray | None:
+    """The 4×4 similarity S with B ≈ S·A (Umeyama), or None when the points admit no unique one."""
+    try:
+        R, t, s = umeyama_alignment(A, B, with_scale=True)
+    except DataError:
+        return None
     S = np.eye(4)
     S[:3, :3] = s * R
     S[:3, 3] = t
-    return S, best_in
+    return S
+
+
+def _sim3_errors(S: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Distances |S·A − B| per point pair."""
+    return np.linalg.norm(A @ S[:3, :3].T + S[:3, 3] - B, axis=1)
+
+
+def _pair_thresholds(cand: KeyFrame, Xl: np.ndarray, f: float, cfg: dict[str, Any]) -> np.ndarray:
+    """3D inlier distance per pair, proportional to depth: ~ the ``sim3_px`` reprojection tolerance there."""
+    _, zl = project(cand.T_cw, Xl)
+    return np.maximum(zl, 1e-6) * float(cfg["sim3_px"]) / f
+
+
+def _mapped_keypoints(m: Map, kf: KeyFrame) -> np.ndarray:
+    """Indices of the keyframe's ORB keypoints that show an alive map point."""
+    return np.flatnonzero((kf.kp_pid >= 0) & m.alive[np.maximum(kf.kp_pid, 0)])
 
 
 def _distinct_triples(n: int, k: int, rng: np.random.Generator) -> np.ndarray:
@@ -150,8 +173,7 @@ def _minimal_sim3_batch(A: np.ndarray, B: np.ndarray, idx: np.ndarray
 def verify(m: Map, kf: KeyFrame, cand: KeyFrame, f: float, cfg: dict[str, Any], seed: int = 0) -> LoopCandidate | None:
     """Geometric check of a loop candidate: matched points, Sim(3) RANSAC, reprojection."""
     n0 = int(cfg["min_initial_inliers"])   # enough to start; the Sim(3) must reach min_inliers in the end
-    a = np.flatnonzero((kf.kp_pid >= 0) & m.alive[np.maximum(kf.kp_pid, 0)])
-    b = np.flatnonzero((cand.kp_pid >= 0) & m.alive[np.maximum(cand.kp_pid, 0)])
+    a, b = _mapped_keypoints(m, kf), _mapped_keypoints(m, cand)
     if len(a) < n0 or len(b) < n0:
         return None
     qi, ti = match_descriptors(kf.desc[a], cand.desc[b], float(cfg["match_ratio"]), int(cfg["max_hamming"]))
@@ -164,11 +186,9 @@ def verify(m: Map, kf: KeyFrame, cand: KeyFrame, f: float, cfg: dict[str, Any], 
     if len(pc) < n0:
         return None
     Xc, Xl = m.xyz[pc], m.xyz[pl]
-    # distance threshold proportional to depth: ~ the reprojection tolerance at that depth
-    _, zl = project(cand.T_cw, Xl)
-    thr = np.maximum(zl, 1e-6) * float(cfg["sim3_px"]) / f
+    thr = _pair_thresholds(cand, Xl, f, cfg)
     S, inl = _sim3_ransac(Xc, Xl, int(cfg["ransac_iterations"]), thr, np.random.default_rng(seed))
-    if S is None or inl.sum() < int(cfg["min_initial_inliers"]):
+    if S is None or inl.sum() < n0:
         return None
     if inl.sum() < int(cfg["min_inliers"]):
         # too few descriptor matches between the two keyframes alone: with the Sim(3) in hand,
@@ -199,7 +219,7 @@ def _grow_by_projection(m: Map, kf: KeyFrame, cand: KeyFrame, S: np.ndarray, pc0
     Xc_est = m.xyz[pl_all] @ Si[:3, :3].T + Si[:3, 3]
     xn, z = project(kf.T_cw, Xc_est)
     front = (z > 0) & np.all(np.isfinite(xn), 1)
-    kp = np.flatnonzero((kf.kp_pid >= 0) & m.alive[np.maximum(kf.kp_pid, 0)])
+    kp = _mapped_keypoints(m, kf)
     pi, kj = match_projected(xn[front] * f, m.desc[pl_all[front]], kf.kp_xn[kp] * f, kf.desc[kp],
                              float(cfg["projection_radius_px"]), int(cfg["max_hamming"]),
                              float(cfg["projection_ratio"]))
@@ -209,22 +229,13 @@ def _grow_by_projection(m: Map, kf: KeyFrame, cand: KeyFrame, S: np.ndarray, pc0
     pairs = pairs[pairs[:, 0] != pairs[:, 1]]
     pc, pl = pairs[:, 0], pairs[:, 1]
     Xc, Xl = m.xyz[pc], m.xyz[pl]
-    _, zl = project(cand.T_cw, Xl)
-    thr = np.maximum(zl, 1e-6) * float(cfg["sim3_px"]) / f
-    inl = np.zeros(len(pc), bool)
+    thr = _pair_thresholds(cand, Xl, f, cfg)
     for _ in range(3):   # refit on the pairs S explains, then re-select (a small IRLS)
-        e = np.linalg.norm(Xc @ S[:3, :3].T + S[:3, 3] - Xl, axis=1)
-        inl = e < thr
-        if inl.sum() < 3:
+        inl = _sim3_errors(S, Xc, Xl) < thr
+        S = _fit_sim3(Xc[inl], Xl[inl]) if inl.sum() >= 3 else None
+        if S is None:
             return pc, pl, Xc, Xl, thr, inl, None
-        try:
-            R, t, s = umeyama_alignment(Xc[inl], Xl[inl], with_scale=True)
-        except DataError:
-            return pc, pl, Xc, Xl, thr, inl, None
-        S = np.eye(4)
-        S[:3, :3] = s * R
-        S[:3, 3] = t
-    e = np.linalg.norm(Xc @ S[:3, :3].T + S[:3, 3] - Xl, axis=1)
+    e = _sim3_errors(S, Xc, Xl)
     inl = e < thr
     # one partner per point: the pair S explains best wins
     order = np.argsort(np.where(inl, e, np.inf), kind="stable")

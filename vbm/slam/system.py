@@ -277,7 +277,7 @@ class SlamSystem:
             if last is not None and last.id != kf.id:
                 kf.T_cw = kf.T_cw @ pose_inverse(T_last_old) @ last.T_cw
         kc = self.cfg["klt"]
-        if kc.get("keyframe_refine", False) and len(tr):
+        if kc["keyframe_refine"] and len(tr):
             with self.timer("klt"):
                 for k in np.unique(tr.anchor_kf).tolist():
                     a = np.flatnonzero(tr.anchor_kf == k)
@@ -337,16 +337,15 @@ class SlamSystem:
         self.last_kf = kf
         # anchors: "last" re-anchors every track here; "first" keeps a track's first keyframe while
         # its image is among the ``keyframe_refine_images`` most recent ones
-        kc = self.cfg["klt"]
         self.anchor_images[kf.id] = gray
-        keep_n = int(kc.get("keyframe_refine_images", 1))
-        while len(self.anchor_images) > keep_n:
+        while len(self.anchor_images) > int(kc["keyframe_refine_images"]):
             self.anchor_images.pop(next(iter(self.anchor_images)))
-        re = (tr.anchor_kf < 0) | ~np.isin(tr.anchor_kf, list(self.anchor_images))
-        if kc.get("keyframe_refine_from", "last") == "last":
-            re[:] = True
-        tr.anchor_px[re] = tr.px[re]
-        tr.anchor_kf[re] = kf.id
+        if kc["keyframe_refine_from"] == "last":
+            reanchor = np.ones(len(tr), bool)
+        else:
+            reanchor = ~np.isin(tr.anchor_kf, list(self.anchor_images))   # new tracks (−1) included
+        tr.anchor_px[reanchor] = tr.px[reanchor]
+        tr.anchor_kf[reanchor] = kf.id
         self.frames_since_kf = 0
         self.n_ref = int((tr.pid >= 0).sum())
         rec.keyframe = True
@@ -457,7 +456,7 @@ class SlamSystem:
             step = max(1, n_max // 2)
             sweep = [kfs[i:i + n_max] for i in range(0, max(1, len(kfs) - n_max + step), step)]
             windows = []
-            for k in range(max(1, int(gcfg.get("window_sweeps", 1)))):
+            for k in range(max(1, int(gcfg["window_sweeps"]))):
                 windows += sweep if k % 2 == 0 else sweep[::-1]
         with self.timer("global_ba"):
             for win in windows:

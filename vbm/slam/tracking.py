@@ -118,7 +118,7 @@ class KLT:
 
     def refine(self, anchor_img: np.ndarray, cur: np.ndarray, anchor_px: np.ndarray, px: np.ndarray,
                max_shift_px: float) -> np.ndarray:
-        """Positions ``px`` re-tracked from the last keyframe's image (``anchor_img``, ``anchor_px``).
+        """Positions ``px`` re-tracked from an earlier keyframe's image (``anchor_img``, ``anchor_px``).
 
         Frame-to-frame KLT drifts like a random walk (its error grows with √frames); one
         keyframe-to-frame step starting at the chained result removes that drift, so a track's
