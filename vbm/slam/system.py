@@ -4,7 +4,7 @@ One ``SlamSystem`` per run. ``process`` handles one frame and records its state;
 runs the final global BA and re-expresses every frame's pose relative to its reference
 keyframe, so the trajectory carries the bundle-adjusted (and loop-corrected) poses.
 Map segments: when relocalisation fails for too long a new map is initialised; a segment
-that later relocalises against an earlier one is merged into it by a Sim(3).
+that later meets an earlier one is merged into it by a Sim(3) (the bookkeeping is ``atlas``).
 """
 from __future__ import annotations
 
@@ -20,7 +20,8 @@ from vbm.geometry.lie import pose_inverse
 from vbm.slam.bow import Vocabulary
 from vbm.slam.frontend import Frontend
 from vbm.slam.initializer import initialize
-from vbm.slam.loop_closing import apply_sim3_to_keyframe, correct_loop, detect_candidates, fuse_points, verify
+from vbm.slam.atlas import Atlas
+from vbm.slam.loop_closing import correct_loop, detect_candidates, verify
 from vbm.slam.local_mapping import (add_candidates, cull_keyframes, local_ba_problem, local_bundle_adjustment,
                                     search_local_map, triangulate_candidates)
 from vbm.slam.map import KeyFrame, Map
@@ -75,17 +76,13 @@ class SlamSystem:
         self.ba_worker = ba_worker
         self.cfg = cfg
         self.klt = KLT(cfg["klt"])
-        self.map = Map()
+        self.atlas = Atlas(Map())
         self.voc = Vocabulary(cfg["place_recognition"])
         self._unindexed: list[int] = []
         self.records: list[FrameRecord] = []
         self.timer = Timer()
         self.mode = "init"
         self.segment = 0
-        self.segment_first_kf: dict[int, int] = {}
-        self.merged: dict[int, int] = {}          # segment -> segment it was merged into
-        self.removed_kf: dict[int, tuple[int, np.ndarray, float]] = {}  # id -> (parent, T_removed_parent, parent scale)
-        self.kf_scale: dict[int, float] = {}      # accumulated scale of Sim(3) corrections per keyframe
         self.last_loop_kf = -10**9
         self.tracks = Tracks()
         self.prev_gray: np.ndarray | None = None
@@ -120,6 +117,14 @@ class SlamSystem:
         self.records.append(rec)
         self.prev_gray = gray
         return rec
+
+    @property
+    def map(self) -> Map:
+        return self.atlas.map
+
+    @map.setter
+    def map(self, m: Map) -> None:
+        self.atlas.map = m
 
     @property
     def n_map_points(self) -> int:
@@ -164,7 +169,7 @@ class SlamSystem:
         good = res.good
         kf0 = m.new_keyframe(st["index"], st["timestamp"], np.eye(4), self.segment)
         kf1 = m.new_keyframe(rec.index, rec.timestamp, res.T_cw, self.segment)
-        self.segment_first_kf[self.segment] = kf0.id
+        self.atlas.segment_first_kf[self.segment] = kf0.id
         gi = ids[good]
         pids = m.add_points(res.X[good], st["desc0"][gi], st["rgb0"][gi], self.segment)
         xn1 = self.fe.normalize(st["px"][good])
@@ -261,7 +266,7 @@ class SlamSystem:
         rec.inliers = float(est.n_inliers)
         rec.ref_kf = self.last_kf.id
         rec.T_c_ref = self.T_cw @ pose_inverse(self.last_kf.T_cw)
-        rec.ref_scale = self.kf_scale.get(self.last_kf.id, 1.0)
+        rec.ref_scale = self.atlas.kf_scale.get(self.last_kf.id, 1.0)
         if need_keyframe(est.n_inliers, self.n_ref, self.frames_since_kf, self.cfg["keyframes"]):
             kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
             self._keyframe_tasks(rec, gray, bgr, kf)
@@ -312,11 +317,11 @@ class SlamSystem:
             kf.kp_pid = kp_pid
             self._index_keyframe(kf, kp_desc)
         with self.timer("mapping"):
-            protected = {self.segment_first_kf.get(kf.segment, -1), kf.id}
+            protected = {self.atlas.segment_first_kf.get(kf.segment, -1), kf.id}
             if self.last_kf is not None:
                 protected.add(self.last_kf.id)
             for k, parent, T_k_parent in cull_keyframes(m, kf, protected, mc):
-                self.removed_kf[k] = (parent, T_k_parent, self.kf_scale.get(parent, 1.0))
+                self.atlas.keyframe_removed(k, parent, T_k_parent)
                 self.voc.remove(k)
         self._close_loops(kf)
         if self.ba_worker is not None:
@@ -351,7 +356,7 @@ class SlamSystem:
         rec.keyframe = True
         rec.ref_kf = kf.id
         rec.T_c_ref = np.eye(4)
-        rec.ref_scale = self.kf_scale.get(kf.id, 1.0)
+        rec.ref_scale = self.atlas.kf_scale.get(kf.id, 1.0)
 
     def _collect_ba(self) -> None:
         """Apply the pending local BA from the worker (always at a keyframe: deterministic)."""
@@ -391,22 +396,12 @@ class SlamSystem:
                     continue
                 merged = cand.segment != kf.segment
                 if merged:
-                    old, new = cand.segment, kf.segment
-                    S = loop.S
-                    side = sorted(k for k, x in m.keyframes.items() if x.segment == new)
-                    pts = np.flatnonzero(m.alive[: m.n_points] & (m.segment[: m.n_points] == new))
-                    m.xyz[pts] = m.xyz[pts] @ S[:3, :3].T + S[:3, 3]
-                    m.segment[pts] = old
-                    for k in side:
-                        sc = apply_sim3_to_keyframe(m.keyframes[k], S)
-                        self.kf_scale[k] = self.kf_scale.get(k, 1.0) * sc
-                        m.keyframes[k].segment = old
-                    fuse_points(m, loop.pairs)
-                    self.merged[new] = old
+                    old = cand.segment
+                    self.atlas.merge(kf.segment, old, loop.S, loop.pairs)
                     self.segment = old
                 else:
                     side = sorted(k for k, x in m.keyframes.items() if x.segment == kf.segment and k > c)
-                    correct_loop(m, loop, side, c, self.kf_scale)
+                    correct_loop(m, loop, side, c, self.atlas.kf_scale)
                 # tracks follow fused points
                 remap = dict(loop.pairs.tolist())
                 tr = self.tracks
@@ -435,7 +430,7 @@ class SlamSystem:
         cam = self.fe.camera
         gcfg = self.cfg["global_ba"]
         kfs = sorted(k for k, x in self.map.keyframes.items() if x.segment == segment)
-        first = self.segment_first_kf.get(segment, min(kfs))
+        first = self.atlas.segment_first_kf.get(segment, min(kfs))
         if first not in self.map.keyframes:
             first = min(kfs)
         n_max = max(2, int(gcfg["max_keyframes"]))
@@ -533,22 +528,5 @@ class SlamSystem:
             self._global_ba(seg, int(self.cfg["global_ba"]["iterations"]))
 
     def keyframe_pose(self, k: int) -> tuple[np.ndarray, int, float] | None:
-        """(world→camera pose, segment, accumulated scale) of keyframe ``k``.
-
-        A removed keyframe follows its parent: T_k = T_k_parent · T_parent, the translation of
-        T_k_parent rescaled by the Sim(3) corrections the parent received since the removal.
-        """
-        T = np.eye(4)
-        seen = 0
-        scale_k = None
-        while k not in self.map.keyframes:
-            if k not in self.removed_kf or seen > 10_000:
-                return None
-            parent, T_k_p, s_at = self.removed_kf[k]
-            T_k_p = T_k_p.copy()
-            T_k_p[:3, 3] *= self.kf_scale.get(parent, 1.0) / s_at
-            T = T @ T_k_p
-            k = parent
-            seen += 1
-        kf = self.map.keyframes[k]
-        return T @ kf.T_cw, kf.segment, self.kf_scale.get(k, 1.0)
+        """(world→camera pose, segment, accumulated scale) of keyframe ``k`` (see ``Atlas.keyframe_pose``)."""
+        return self.atlas.keyframe_pose(k)

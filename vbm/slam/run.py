@@ -1,0 +1,297 @@
+"""The run: ``track_video`` feeds a frame source through ``SlamSystem`` and writes the run folder.
+
+Opening the source (file, folder, glob or an iterable of frames), the user or automatic
+static-overlay mask, timings and memory, and turning the system's records into ``RunData``
+(final poses relative to the bundle-adjusted keyframes) for ``vbm.io.run_outputs``.
+"""
+from __future__ import annotations
+
+import resource
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from vbm.camera.base import CameraModel
+from vbm.errors import ConfigError, InputError
+
+__all__ = ["track_video", "TrackResult", "default_config", "peak_rss_mb"]
+
+
+@dataclass
+class TrackResult:
+    """Summary of a ``vbm track`` run (the files hold the details)."""
+
+    out_dir: Path
+    n_frames: int
+    n_posed: int
+    counts: dict[str, int]
+    n_keyframes: int
+    n_map_points: int
+    n_failed_frames: int
+    wall_time_s: float
+    fps: float
+    interrupted: bool
+    timings: dict[str, float]
+    files: dict[str, Path] = field(default_factory=dict)
+    stopped_at: int | None = None
+
+    @property
+    def posed_fraction(self) -> float:
+        return self.n_posed / self.n_frames if self.n_frames else 0.0
+
+
+def default_config() -> dict[str, Any]:
+    """configs/track.yaml as a dict."""
+    from vbm.config import load_config
+    return load_config("track")
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process (MB); VmHWM on Linux (not inherited from a parent)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def _load_mask(mask: Any, shape: tuple[int, int] | None = None) -> np.ndarray | None:
+    if mask is None:
+        return None
+    if isinstance(mask, np.ndarray):
+        return mask
+    import cv2
+    p = Path(mask)
+    if not p.is_file():
+        raise InputError("mask image not found", path=p)
+    img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise InputError("cannot read the mask image (expected PNG/JPEG, white = use, black = ignore)", path=p)
+    return img
+
+
+def _auto_mask(reader: Any, am: dict[str, Any]) -> tuple[np.ndarray | None, dict[str, Any]]:
+    """Static-overlay mask from a pre-pass over the first frames (only for re-iterable readers)."""
+    import cv2
+
+    from vbm.slam.frontend import detect_static_overlay
+    if not hasattr(reader, "expected_frames"):   # a FrameReader: can be read twice
+        return None, {"used": False, "reason": "source cannot be read twice"}
+    grays = []
+    n, every = int(am["frames"]), int(am["every"])
+    for i, fr in enumerate(reader):
+        if i % every == 0:
+            img = fr.image
+            grays.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
+        if len(grays) >= n:
+            break
+    m = detect_static_overlay(grays, int(am["max_range"]), float(am["max_static_fraction"]), int(am["dilate_px"]),
+                              float(am["extend"]))
+    if m is None:
+        return None, {"used": False, "frames": len(grays)}
+    return m, {"used": True, "frames": len(grays), "masked_fraction": float(np.mean(m == 0))}
+
+
+def _open_source(source: Any, start: float | None, end: float | None, stride: int) -> Any:
+    if isinstance(source, (str, Path)):
+        from vbm.io.video import FrameReader
+        return FrameReader(source, start=start, end=end, stride=stride)
+    return source  # an iterable of frames with .index, .timestamp, .image (tests, the stereo tracker)
+
+
+def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str, Any] | None, out_dir: str | Path,
+                start: float | None = None, end: float | None = None, stride: int = 1, mask: Any = None,
+                progress: Callable[[int, str, int], None] | None = None) -> TrackResult:
+    """Track a video (file, folder, glob or an iterable of frames) and write the run folder.
+
+    ``start``/``end`` select frames by time (s, as FrameReader), ``stride`` keeps every k-th.
+    ``config`` is merged over configs/track.yaml. Corrupt frames are skipped and counted by the
+    frame reader. On Ctrl-C or an error part-way the run folder is still written with what was
+    computed (run.json says where it stopped) and the exception is re-raised.
+    """
+    import cv2
+
+    from vbm.config import merge
+    from vbm.io.run_outputs import write_run_folder
+    from vbm.slam.frontend import Frontend, central_model
+    from vbm.slam.system import SlamSystem
+
+    t_start = time.perf_counter()
+    cfg = merge(default_config(), config or {})
+    camera_hash = None
+    camera_path = None
+    if isinstance(camera, (str, Path)):
+        from vbm.io.camera_file import camera_file_hash, load_camera
+        camera_path = Path(camera)
+        cam_model = load_camera(camera_path)
+        camera_hash = camera_file_hash(camera_path)
+    else:
+        cam_model = camera
+    if stride < 1:
+        raise ConfigError("stride must be ≥ 1", field="stride")
+    cinfo = central_model(cam_model, float(cfg["camera"]["flatport_working_distance_m"]))
+    seed = int(cfg["seed"])
+    cv2.setRNGSeed(seed)
+    np.random.seed(seed)
+    reader = _open_source(source, start, end, stride)
+    user_mask = _load_mask(mask)
+    auto_mask_info = None
+    am = cfg["frontend"]["auto_mask"]
+    if user_mask is None and bool(am["enabled"]):
+        user_mask, auto_mask_info = _auto_mask(reader, am)
+    fe = Frontend(cinfo.central, cfg["frontend"], user_mask)
+    worker = None
+    if bool(cfg["mapping"]["async_ba"]):
+        from vbm.slam.optimizer import BAWorker
+        worker = BAWorker()
+    slam = SlamSystem(fe, cfg, worker)
+    interrupted = False
+    error: BaseException | None = None
+    t_loop = time.perf_counter()
+    n = 0
+    try:
+        it = iter(reader)
+        while True:
+            t0 = time.perf_counter()
+            try:
+                fr = next(it)
+            except StopIteration:
+                break
+            slam.timer.total["decode"] += time.perf_counter() - t0
+            rec = slam.process(int(fr.index), float(fr.timestamp), fr.image)
+            n += 1
+            if progress is not None:
+                progress(rec.index, rec.state, slam.n_map_points)
+    except KeyboardInterrupt as err:
+        interrupted, error = True, err
+    except Exception as err:  # keep what we have, then let the caller see the error
+        error = err
+    loop_time = time.perf_counter() - t_loop
+    try:
+        slam.finish(global_ba=bool(cfg["global_ba"]["enabled"]) and not interrupted)
+    except KeyboardInterrupt as err:
+        interrupted, error = True, err
+    finally:
+        if worker is not None:
+            worker.close()
+    failed = list(getattr(reader, "failed", []) or [])
+    data, counts = _run_data(slam, cfg, cinfo)
+    wall = time.perf_counter() - t_start
+    timings = {k: round(v, 4) for k, v in sorted(slam.timer.total.items())}
+    data.info.update({
+        "source": str(source) if isinstance(source, (str, Path)) else type(source).__name__,
+        "range": {"start": start, "end": end, "stride": stride},
+        "camera": {"file": str(camera_path) if camera_path else None, "sha256": camera_hash,
+                   "model": cinfo.model, "tracking_model": cinfo.approximation,
+                   "central_approximation_rms_px": cinfo.approximation_rms_px,
+                   "working_distance_m": float(cfg["camera"]["flatport_working_distance_m"])
+                   if not cam_model.is_central else None},
+        "timings_s": timings,
+        "timings_ms_per_frame": {k: round(1000 * v / max(1, n), 3) for k, v in sorted(slam.timer.total.items())},
+        "loop_time_s": round(loop_time, 3), "wall_time_s": round(wall, 3),
+        "fps": round(n / loop_time, 2) if loop_time > 0 else None,
+        "failed_frames": {"count": len(failed), "indices": failed[:1000]},
+        "events": slam.events[:1000],
+        "initialization": {"attempts": slam.init_attempts, "failures": dict(slam.init_failures)},
+        "bundle_adjustment": slam.ba_stats,
+        "interrupted": interrupted,
+        "error": None if error is None or interrupted else f"{type(error).__name__}: {error}",
+        "stopped_at_frame": slam.records[-1].index if slam.records else None,
+        "peak_memory_mb": round(peak_rss_mb(), 1),
+        "static_overlay_mask": auto_mask_info if auto_mask_info is not None else
+        {"used": mask is not None, "source": "user" if mask is not None else "none"},
+        "colmap_note": "PINHOLE camera of the undistorted lens model; points2D are undistorted pixels",
+    })
+    data.settings = cfg
+    oc = cfg["outputs"]
+    files = write_run_folder(out_dir, data, int(oc["sor_neighbors"]), float(oc["sor_std_ratio"]),
+                             int(oc["min_observations"]))
+    result = TrackResult(Path(out_dir), len(slam.records), counts["posed"], counts, counts["keyframes"],
+                         counts["map_points"], len(failed), wall, n / loop_time if loop_time > 0 else 0.0,
+                         interrupted, timings, files, slam.records[-1].index if slam.records else None)
+    if error is not None:
+        raise error
+    return result
+
+
+def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any) -> tuple[Any, dict[str, int]]:
+    """Final poses (relative to keyframes after BA), keyframes, points and observations."""
+    from vbm.geometry.lie import pose_inverse
+    from vbm.io.run_outputs import RunData
+
+    m = slam.map
+    recs = slam.records
+    N = len(recs)
+    T_wc = np.full((N, 4, 4), np.nan)
+    seg_of = np.full(N, -1)
+    states = [r.state for r in recs]
+    cache: dict[int, Any] = {}
+    for i, r in enumerate(recs):
+        if r.T_c_ref is None or r.ref_kf < 0:
+            continue
+        if r.ref_kf not in cache:
+            cache[r.ref_kf] = slam.keyframe_pose(r.ref_kf)
+        kp = cache[r.ref_kf]
+        if kp is None:
+            continue
+        T_kf, seg, scale_now = kp
+        T_rel = r.T_c_ref.copy()
+        T_rel[:3, 3] *= scale_now / r.ref_scale    # Sim(3) corrections since the frame was tracked
+        T_wc[i] = pose_inverse(T_rel @ T_kf)
+        seg_of[i] = seg
+    # one world frame per file: the segment with the most posed frames (the first on ties)
+    segs, cnt = np.unique(seg_of[seg_of >= 0], return_counts=True)
+    main = int(segs[np.argmax(cnt)]) if len(segs) else 0
+    other = (seg_of >= 0) & (seg_of != main)
+    segments_info = {int(s): int(c) for s, c in zip(segs, cnt)}
+    for i in np.flatnonzero(other):
+        T_wc[i] = np.nan
+        states[i] = "lost"
+    kfs = [k for k in sorted(m.keyframes) if m.keyframes[k].segment == main]
+    K = len(kfs)
+    kf_T = np.array([m.keyframes[k].T_wc for k in kfs]).reshape(K, 4, 4)
+    # points of the main segment with ≥ 2 observations; per-point mean reprojection error (px)
+    n_obs_all = m.n_observations()
+    alive = np.flatnonzero(m.alive[: m.n_points] & (n_obs_all >= 2) & (m.segment[: m.n_points] == main))
+    index_of = np.full(m.n_points, -1, np.int64)
+    index_of[alive] = np.arange(len(alive))
+    err_sum = np.zeros(len(alive))
+    err_n = np.zeros(len(alive))
+    cam = cinfo.central
+    f = np.array([cam.fx, cam.fy])
+    c = np.array([cam.cx, cam.cy])
+    obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for i, k in enumerate(kfs):
+        kf = m.keyframes[k]
+        sel = index_of[kf.pids] >= 0 if len(kf.pids) else np.zeros(0, bool)
+        pid, xn = kf.pids[sel], kf.xn[sel]
+        P = m.xyz[pid] @ kf.T_cw[:3, :3].T + kf.T_cw[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.linalg.norm((P[:, :2] / P[:, 2:3] - xn) * f, axis=1)
+        j = index_of[pid]
+        np.add.at(err_sum, j, np.nan_to_num(e, nan=0.0, posinf=0.0))
+        np.add.at(err_n, j, 1)
+        obs[i] = (j, xn * f + c)
+    err = np.where(err_n > 0, err_sum / np.maximum(err_n, 1), np.nan)
+    rec_frames = np.array([r.index for r in recs], np.int64)
+    data = RunData(
+        frames=rec_frames, timestamps=np.array([r.timestamp for r in recs]), T_wc=T_wc, states=states,
+        keyframe=np.array([r.keyframe and r.ref_kf in m.keyframes for r in recs], bool),
+        inliers=np.array([r.inliers for r in recs]),
+        kf_ids=np.array(kfs, np.int64), kf_frames=np.array([m.keyframes[k].frame for k in kfs], np.int64),
+        kf_timestamps=np.array([m.keyframes[k].timestamp for k in kfs]), kf_T_wc=kf_T,
+        points_xyz=m.xyz[alive].copy(), points_rgb=m.color[alive].copy(),
+        points_n_obs=n_obs_all[alive], points_error=err, kf_observations=obs,
+        colmap_camera=("PINHOLE", cam.width, cam.height, [cam.fx, cam.fy, cam.cx, cam.cy]),
+        info={"segments": {"main": main, "posed_frames_per_segment": segments_info,
+                           "note": "frames of other segments are written as 'lost' (different world frame)"}})
+    posed = int(np.all(np.isfinite(T_wc.reshape(N, 16)), axis=1).sum()) if N else 0
+    counts = {"posed": posed, "keyframes": K, "map_points": len(alive),
+              **{s: states.count(s) for s in ("tracked", "lost", "relocalized", "initializing")}}
+    return data, counts
