@@ -86,10 +86,10 @@ def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, 
     """
     from vbm.calibrate import calibrate
     from vbm.calibrate.board import make_board
-    from vbm.config import load_yaml
+    from vbm.config import load_user_config
     from vbm.errors import ConfigError
 
-    cfg = load_yaml(config_path) if config_path else {}
+    cfg = load_user_config("calibrate", config_path)
     if detector:
         cfg.setdefault("detection", {})["detector"] = detector
     if board_file and board:

@@ -47,10 +47,10 @@ def command(video: str, camera: str, layout: str, output: str, start: float | No
     marker's planar-ambiguity flip is rejected by reprojection error and by the previous pose.
     VIDEO may be a video file, an image folder or a glob.
     """
-    from vbm.config import load_yaml
+    from vbm.config import load_user_config
     from vbm.markers import estimate_marker_poses
 
-    overrides = load_yaml(config_path) if config_path else None
+    overrides = load_user_config("markers", config_path) or None
     t0 = time.perf_counter()
     info(f"vbm markers: {video}")
     try:

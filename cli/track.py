@@ -47,10 +47,10 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
         return
     if camera_path is None:
         raise ConfigError("--camera camera.yaml is required", field="camera")
-    from vbm.config import load_yaml
+    from vbm.config import load_user_config
     from vbm.slam import track_video
 
-    config = load_yaml(config_path) if config_path else {}
+    config = load_user_config("track", config_path)
     if working_distance is not None:
         config.setdefault("camera", {})["flatport_working_distance_m"] = working_distance
     state = {"n": 0}

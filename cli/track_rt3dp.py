@@ -11,7 +11,7 @@ from typing import Any
 
 from cli.common import info, is_quiet
 from vbm.camera.rig import StereoRig
-from vbm.config import load_config, load_yaml, merge
+from vbm.config import check_settings, load_config, load_user_config, merge
 
 
 def load_rt3dp_config(config: str | Path | dict | None) -> dict[str, Any]:
@@ -20,8 +20,9 @@ def load_rt3dp_config(config: str | Path | dict | None) -> dict[str, Any]:
     if config is None:
         return base
     if isinstance(config, dict):
+        check_settings(base, config)
         return merge(base, config)
-    return merge(base, load_yaml(config))
+    return merge(base, load_user_config("rt3dp", config))
 
 
 def run(left: str | Path, right: str | Path, rig: str | Path | StereoRig, out_dir: str | Path,

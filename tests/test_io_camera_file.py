@@ -153,7 +153,7 @@ def test_vbm_yaml_errors_name_file_and_field(tmp_path):
     with pytest.raises(ConfigError, match=r"cam\.yaml: field 'cy': missing"):
         load_camera(p)
     p.write_text("model: pinhole\nwidth: [640\n")
-    with pytest.raises(InputError, match=r"cam\.yaml: line \d+: invalid YAML"):
+    with pytest.raises(InputError, match=r"cam\.yaml: line \d+(, column \d+)?: invalid YAML"):
         load_camera(p)
     with pytest.raises(InputError, match=r"nothere\.yaml: file not found"):
         load_camera(tmp_path / "nothere.yaml")

@@ -9,10 +9,9 @@ import copy
 from pathlib import Path
 from typing import Any, Mapping
 
-import yaml
-
 import vbm
 from vbm.errors import ConfigError, InputError
+from vbm.io.yaml_text import parse_yaml
 
 
 def configs_dir() -> Path:
@@ -21,7 +20,7 @@ def configs_dir() -> Path:
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
-    """Parse a YAML file with ``yaml.safe_load``; an empty file gives ``{}``.
+    """Parse a YAML file with ``vbm.io.yaml_text.parse_yaml``; an empty file gives ``{}``.
 
     Raises InputError when the file is missing, unreadable, not YAML (naming the line), or
     its top level is not a mapping.
@@ -35,15 +34,7 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
         raise InputError("expected a YAML file, found a folder", path=path) from None
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(f"cannot read the file: {err}", path=path) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.MarkedYAMLError as err:
-        mark = err.problem_mark or err.context_mark
-        where = f"line {mark.line + 1}, column {mark.column + 1}: " if mark is not None else ""
-        problem = err.problem or err.context or "invalid YAML"
-        raise InputError(f"{where}invalid YAML ({problem})", path=path) from None
-    except yaml.YAMLError as err:
-        raise InputError(f"invalid YAML ({err})", path=path) from None
+    data = parse_yaml(text, path)
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -82,3 +73,79 @@ def _resolve(name_or_path: str | Path) -> Path:
 def load_config(name_or_path: str | Path, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Load a config by bare name (``track`` -> ``configs/track.yaml``) or path, deep-merging ``overrides``."""
     return merge(load_yaml(_resolve(name_or_path)), overrides)
+
+
+def _kind(value: Any) -> str | None:
+    """The type a setting must keep when overridden (None: anything goes)."""
+    if isinstance(value, bool):
+        return "true or false"
+    if isinstance(value, (int, float)):
+        return "a number"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, list):
+        return "a list"
+    if isinstance(value, Mapping):
+        return "a mapping"
+    return None
+
+
+def _matches(kind: str, value: Any) -> bool:
+    if value is None:           # null keeps a default's meaning of "not set" / "automatic"
+        return True
+    return {"true or false": lambda v: isinstance(v, bool),
+            "a number": lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+            "a string": lambda v: isinstance(v, str),
+            "a list": lambda v: isinstance(v, list),
+            "a mapping": lambda v: isinstance(v, Mapping)}[kind](value)
+
+
+def check_settings(defaults: Mapping[str, Any], overrides: Mapping[str, Any] | None,
+                   source: str | Path | None = None, prefix: str = "") -> None:
+    """Refuse an override key that the defaults do not have, or a value of another type.
+
+    A misspelt key (``trackng:``) would otherwise be accepted and silently ignored, and a string
+    where a number belongs would fail deep inside the run. Keys are named dotted
+    (``tracking.min_inliers``); ``source`` is the file the overrides came from.
+    """
+    if overrides is None:
+        return
+    if not isinstance(overrides, Mapping):
+        raise ConfigError(f"expected a mapping of settings, got {_value_text(overrides)}", path=source,
+                          field=prefix.rstrip(".") or None)
+    for key, value in overrides.items():
+        name = f"{prefix}{key}"
+        if key not in defaults:
+            known = ", ".join(sorted(str(k) for k in defaults))
+            where = f"section '{prefix.rstrip('.')}'" if prefix else "the top level"
+            raise ConfigError(f"unknown setting; {where} has: {known}", path=source, field=name)
+        base = defaults[key]
+        kind = _kind(base)
+        if kind is None:
+            continue
+        if not _matches(kind, value):
+            raise ConfigError(f"expected {kind} (default {_value_text(base)}), got {_value_text(value)}",
+                              path=source, field=name)
+        if kind == "a mapping" and value is not None:
+            check_settings(base, value, source, prefix=f"{name}.")
+
+
+def _value_text(value: Any) -> str:
+    if isinstance(value, Mapping):
+        return "a mapping"
+    if isinstance(value, list):
+        return "a list"
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def load_user_config(name: str, path: str | Path | None) -> dict[str, Any]:
+    """A user's ``--config`` file for configs/NAME.yaml (``{}`` without one), checked by ``check_settings``.
+
+    Returns only the user's settings (the caller merges them over the defaults).
+    """
+    if path is None:
+        return {}
+    data = load_yaml(path)
+    check_settings(load_config(name), data, source=path)
+    return data

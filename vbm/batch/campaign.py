@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from vbm.config import load_yaml
+from vbm.config import check_settings, load_config, load_yaml, merge
 from vbm.errors import ConfigError
 
 _DIVE_KEYS = {"name", "video", "camera", "config", "ground_truth", "layout", "overrides",
@@ -92,6 +92,8 @@ def load_campaign(path: str | Path) -> Campaign:
         overrides = merged.get("overrides") or {}
         if not isinstance(overrides, dict):
             raise ConfigError("expected a mapping of tracker settings", path=path, field=f"{where}.overrides")
+        config = _resolve(merged.get("config"), base, path, f"{where}.config")
+        _check_overrides(config, overrides, path, where)
         stride = merged.get("stride", 1)
         if not isinstance(stride, int) or stride < 1:
             raise ConfigError("expected a whole number >= 1", path=path, field=f"{where}.stride")
@@ -99,9 +101,22 @@ def load_campaign(path: str | Path) -> Campaign:
             name=name,
             video=_resolve(merged["video"], base, path, f"{where}.video"),
             camera=_resolve(merged["camera"], base, path, f"{where}.camera"),
-            config=_resolve(merged.get("config"), base, path, f"{where}.config"),
+            config=config,
             ground_truth=_resolve(merged.get("ground_truth"), base, path, f"{where}.ground_truth"),
             layout=_resolve(merged.get("layout"), base, path, f"{where}.layout"),
             overrides=overrides, start=merged.get("start"), end=merged.get("end"), stride=stride,
         ))
     return Campaign(path=str(path), dives=tuple(dives))
+
+
+def _check_overrides(config: str | None, overrides: dict[str, Any], path: Path, where: str) -> None:
+    """Refuse unknown or mistyped tracker settings now, not when the dive runs (perhaps hours later)."""
+    defaults = load_config("track")
+    if config is not None and "://" not in config and Path(config).is_file():
+        user = load_yaml(config)
+        check_settings(defaults, user, source=config)
+        defaults = merge(defaults, user)
+    try:
+        check_settings(defaults, overrides, source=path, prefix="")
+    except ConfigError as err:
+        raise ConfigError(f"{where}.overrides: {err.args[0].split(': ', 1)[1]}", path=path) from None

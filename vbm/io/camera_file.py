@@ -21,6 +21,7 @@ from vbm.camera.base import CameraModel, CentralCamera
 from vbm.camera.rig import StereoRig
 from vbm.errors import ConfigError, InputError, VbmError
 from vbm.io.atomic import atomic_write_text
+from vbm.io.yaml_text import parse_yaml
 
 COLMAP_PIXEL_OFFSET = 0.5  # COLMAP principal point = vbm/OpenCV principal point + 0.5 px
 
@@ -134,14 +135,7 @@ def sniff_camera_format(text: str) -> str:
 # ---------------------------------------------------------------- vbm camera.yaml
 
 def _yaml_mapping(path: Path, text: str) -> dict[str, Any]:
-    try:
-        data = yaml.safe_load(text)
-    except yaml.MarkedYAMLError as err:
-        mark = err.problem_mark
-        where = f"line {mark.line + 1}: " if mark is not None else ""
-        raise InputError(f"{where}invalid YAML ({err.problem or 'parse error'})", path=path) from None
-    except yaml.YAMLError as err:
-        raise InputError(f"invalid YAML ({err})", path=path) from None
+    data = parse_yaml(text, path)
     if not isinstance(data, dict):
         raise InputError("expected a YAML mapping of camera fields (model, width, height, fx, ...)", path=path)
     return data

@@ -1,0 +1,122 @@
+"""Bad input from the hardening probe (issue 18): each case gets one ``vbm: error:`` line and a
+non-zero exit, never a traceback, a hang, a silent wrong result or a lost file."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from cli import main as cli_main
+
+REPO = Path(__file__).resolve().parent.parent
+SAMPLE = REPO / "sample_data"
+
+
+def vbm(capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str]:
+    """Run ``vbm ARGS`` in this process; (exit code, stderr)."""
+    rc = cli_main.main([str(a) for a in args])
+    return rc, capsys.readouterr().err
+
+
+def one_error_line(err: str) -> str:
+    """The single ``vbm: error:`` line of ``err`` (asserting there is exactly one and no traceback)."""
+    assert "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if ln.startswith("vbm: error:")]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def alias_bomb(depth: int = 8, width: int = 9) -> str:
+    """A ~1 KB YAML whose aliases expand to width**depth values."""
+    lines = [f"a0: &a0 [{', '.join(['x'] * width)}]"]
+    for i in range(1, depth + 1):
+        lines.append(f"a{i}: &a{i} [{', '.join([f'*a{i - 1}'] * width)}]")
+    return "\n".join(lines) + f"\ntracking: {{bomb: *a{depth}}}\n"
+
+
+# ------------------------------------------------------------------ 1. config alias bomb, unknown keys
+
+def test_track_refuses_an_alias_bomb_config(tmp_path, capsys):
+    cfg = tmp_path / "bomb.yaml"
+    cfg.write_text(alias_bomb())
+    rc, err = vbm(capsys, "track", SAMPLE / "video.mp4", "--camera", SAMPLE / "camera_true.yaml",
+                  "--config", cfg, "-o", tmp_path / "run")
+    assert rc == 2
+    assert "expands to more than" in one_error_line(err)
+    assert not (tmp_path / "run").exists()
+
+
+def test_batch_refuses_an_alias_bomb_in_overrides(tmp_path, capsys):
+    camp = tmp_path / "campaign.yaml"
+    camp.write_text(alias_bomb().replace("tracking:", "x:") + "dives:\n  - {name: d1, video: v.mp4, "
+                    "camera: c.yaml, overrides: {tracking: *a8}}\n")
+    rc, err = vbm(capsys, "batch", camp, "-o", tmp_path / "out")
+    assert rc == 2 and "expands to more than" in one_error_line(err)
+
+
+@pytest.mark.parametrize("override, expected", [
+    ("trackng: {min_inliers: 3}", "field 'trackng': unknown setting"),
+    ("tracking: {min_inlier: 3}", "field 'tracking.min_inlier': unknown setting"),
+    ("tracking: {min_inliers: abc}", "field 'tracking.min_inliers': expected a number (default 25), got 'abc'"),
+    ("tracking: 3", "field 'tracking': expected a mapping"),
+])
+def test_track_config_and_batch_overrides_refuse_unknown_or_mistyped_settings(tmp_path, capsys, override,
+                                                                             expected):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text(override + "\n")
+    rc, err = vbm(capsys, "track", SAMPLE / "video.mp4", "--camera", SAMPLE / "camera_true.yaml",
+                  "--config", cfg, "-o", tmp_path / "run")
+    assert rc == 2 and expected in one_error_line(err)
+    camp = tmp_path / "campaign.yaml"
+    camp.write_text(f"dives:\n  - name: d1\n    video: {SAMPLE / 'video.mp4'}\n"
+                    f"    camera: {SAMPLE / 'camera_true.yaml'}\n    overrides: {{{override}}}\n")
+    rc, err = vbm(capsys, "batch", camp, "-o", tmp_path / "out")
+    line = one_error_line(err)
+    assert rc == 2 and "dives[0].overrides" in line and expected.split(": ", 1)[1] in line
+    assert not (tmp_path / "out" / "d1").exists()
+
+
+@pytest.mark.parametrize("command", ["markers", "calibrate"])
+def test_markers_and_calibrate_configs_refuse_unknown_sections(tmp_path, capsys, command):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("detecton: {}\n")
+    if command == "markers":
+        args = ["markers", SAMPLE / "video.mp4", "--camera", SAMPLE / "camera_true.yaml",
+                "--layout", SAMPLE / "markers_layout.yaml", "-o", tmp_path / "m.csv"]
+    else:
+        args = ["calibrate", SAMPLE / "calib" / "water", "--board-file", SAMPLE / "calib" / "board.yaml",
+                "-o", tmp_path / "cam.yaml"]
+    rc, err = vbm(capsys, *args, "--config", cfg)
+    assert rc == 2 and "field 'detecton': unknown setting" in one_error_line(err)
+
+
+# ------------------------------------------------------------------ 5. deeply nested YAML, 11. duplicate keys
+
+def _yaml_inputs(tmp_path: Path, text: str) -> list[list]:
+    """One command line per YAML reader, each reading ``text`` as that file."""
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    return [
+        ["track", SAMPLE / "video.mp4", "--camera", f, "-o", tmp_path / "r1"],                      # camera
+        ["track", SAMPLE / "video.mp4", "--camera", SAMPLE / "camera_true.yaml", "--config", f,
+         "-o", tmp_path / "r2"],                                                                  # config
+        ["markers", SAMPLE / "video.mp4", "--camera", SAMPLE / "camera_true.yaml", "--layout", f,
+         "-o", tmp_path / "m.csv"],                                                               # layout
+        ["simulate", f, "-o", tmp_path / "sim"],                                    # scenario
+        ["batch", f, "-o", tmp_path / "b"],                                                       # campaign
+        ["calibrate", SAMPLE / "calib" / "water", "--board-file", f, "-o", tmp_path / "c.yaml"],  # board
+    ]
+
+
+@pytest.mark.parametrize("reader", range(6))
+def test_every_yaml_reader_refuses_deep_nesting(tmp_path, capsys, reader):
+    args = _yaml_inputs(tmp_path, "a: " + "[" * 3000 + "]" * 3000 + "\n")[reader]
+    rc, err = vbm(capsys, *args)
+    assert rc == 2 and "nested deeper than" in one_error_line(err)
+
+
+@pytest.mark.parametrize("reader", range(6))
+def test_every_yaml_reader_refuses_duplicate_keys(tmp_path, capsys, reader):
+    args = _yaml_inputs(tmp_path, "fx: 500\nfx: 600\n")[reader]
+    rc, err = vbm(capsys, *args)
+    assert rc == 2 and "line 2: duplicate key 'fx' (also on line 1)" in one_error_line(err)
