@@ -16,6 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("cli.calibrate", "Calibrate a camera or stereo rig from board images, in air or under water."),
     "track": ("cli.track", "Track a dive video: camera path, 3D map, COLMAP export."),
     "markers": ("cli.markers", "Fiducial-marker camera poses (ground truth) from a video."),
+    "map": ("cli.map", "Dense cloud, mesh, orthomosaic, DEM and rugosity of a tracked run."),
     "evaluate": ("cli.evaluate", "Align a trajectory to ground truth (Sim(3)) and report APE, RPE, drift, map error."),
     "demo": ("cli.demo", "Run the whole chain on sample_data/ and print the results."),
     "batch": ("cli.batch", "Run a campaign of many dives, locally or on a Dask cluster."),

@@ -91,6 +91,9 @@ def _find_maps(estimate: Path, map_path: str | Path | None) -> list[Path]:
         if not mp.is_file():
             raise InputError("map file not found", path=mp, field="map")
         maps = [mp]
+        if mp.name in ("dense.ply", "mesh.ply"):     # a `vbm map` folder: measure both of its surfaces
+            other = mp.with_name("mesh.ply" if mp.name == "dense.ply" else "dense.ply")
+            return maps + ([other] if other.is_file() else [])
         sibling = mp.with_name("map_filtered.ply")
         if mp.name == "map.ply" and sibling.is_file():
             maps.append(sibling)
@@ -275,9 +278,48 @@ def evaluate(estimate_path: str | Path, ground_truth_path: str | Path, out_dir: 
         note("writing")
         t1 = time.perf_counter()
         result.files = {**write_report(result, plot_files), **plot_files}
+        result.files.update(write_aligned(result, est_file, estimate_format, map_path))
         timings["write"] = time.perf_counter() - t1
     timings["total"] = time.perf_counter() - t0
     return result
+
+
+def write_aligned(result: EvaluationResult, est_file: Path, estimate_format: str,
+                  map_path: str | Path | None) -> dict[str, Path]:
+    """trajectory_aligned.tum / .csv (every estimated pose, in the ground truth's frame) and
+    map_aligned.ply (the run's sparse map, likewise), so the aligned results need no more glue."""
+    import pandas as pd
+
+    from vbm.geometry.quaternion import matrix_to_quat
+    from vbm.io.ply import read_point_cloud, write_point_cloud
+    from vbm.io.trajectory import Trajectory, read_trajectory, write_tum
+
+    out = Path(result.out_dir)
+    al = result.alignment
+    files: dict[str, Path] = {}
+    est = read_trajectory(est_file, estimate_format)
+    R = al.apply_rotations(quat_to_matrix(est.quaternions))
+    P = al.apply_points(est.positions)
+    q = matrix_to_quat(R)
+    files["trajectory_aligned.tum"] = write_tum(out / "trajectory_aligned.tum",
+                                                Trajectory(est.timestamps, P, q, est.frames, None))
+    table = pd.DataFrame({"frame": est.frames if est.frames is not None else np.arange(len(est)),
+                          "timestamp": est.timestamps, "x": P[:, 0], "y": P[:, 1], "z": P[:, 2],
+                          "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3]})
+    from vbm.io.atomic import atomic_write_text
+    files["trajectory_aligned.csv"] = atomic_write_text(out / "trajectory_aligned.csv",
+                                                        table.to_csv(index=False, float_format="%.9g"))
+    src = None
+    if map_path is not None and Path(map_path).is_file() and Path(map_path).name.startswith("map"):
+        src = Path(map_path)
+    elif est_file.parent.joinpath("map.ply").is_file() and est_file.name in RUN_TRAJECTORIES:
+        src = est_file.parent / "map.ply"
+    if src is not None:
+        xyz, rgb, attrs = read_point_cloud(src)
+        files["map_aligned.ply"] = write_point_cloud(out / "map_aligned.ply", al.apply_points(xyz), rgb, attrs,
+                                                     comment="vbm sparse map in the ground truth's frame "
+                                                             f"(alignment.json: {al.method})")
+    return files
 
 
 def make_plots(result: EvaluationResult, pcfg: dict, window: tuple[float, float] | None) -> dict[str, Path]:

@@ -89,17 +89,54 @@ class ReferenceSurface:
         return self._tree.query(P, k=1, workers=-1)[0]
 
 
-def map_accuracy(map_path: str | Path, surface: ReferenceSurface, transform,
-                 within_threshold_m: float = 0.01, percentile: float = 95.0) -> MapAccuracy:
-    """Distances of a map.ply's points, mapped by ``transform`` (an Alignment), to ``surface``."""
-    from vbm.io.ply import read_point_cloud
+def map_points(map_path: str | Path) -> tuple[np.ndarray, str]:
+    """The points of a map file and what they are: a cloud's points, or for a mesh (mesh.ply of
+    ``vbm map``) points sampled uniformly over its surface (area-weighted, a fixed seed), so that
+    the whole surface is measured rather than its vertices."""
+    from vbm.io.ply import read_point_cloud, read_triangle_mesh
 
     map_path = Path(map_path)
-    xyz = read_point_cloud(map_path)[0]
+    mesh = None
+    try:
+        mesh = read_triangle_mesh(map_path)
+    except InputError:
+        mesh = None
+    if mesh is not None and len(mesh.triangles) > 0:
+        import open3d as o3d
+
+        o3d.utility.random.seed(0)
+        n = max(len(mesh.vertices), 100_000)
+        return np.asarray(mesh.sample_points_uniformly(number_of_points=n).points), "mesh surface samples"
+    return read_point_cloud(map_path)[0], "points"
+
+
+def map_frame(map_path: str | Path) -> str:
+    """The frame a map file is in: "markers" for a ``vbm map`` product made in the markers' frame
+    (its map.json says so), else "run" (the tracker's frame, which the trajectory alignment maps)."""
+    import json
+
+    mj = Path(map_path).with_name("map.json")
+    if mj.is_file():
+        try:
+            return str(json.loads(mj.read_text()).get("frame", {}).get("name", "run"))
+        except (json.JSONDecodeError, AttributeError):
+            return "run"
+    return "run"
+
+
+def map_accuracy(map_path: str | Path, surface: ReferenceSurface, transform,
+                 within_threshold_m: float = 0.01, percentile: float = 95.0) -> MapAccuracy:
+    """Distances of a map's points to ``surface``: map.ply / dense.ply points, mesh.ply surface samples.
+
+    Points in the run's frame are mapped by ``transform`` (the trajectory's Alignment); a
+    ``vbm map`` product already in the markers' frame is compared as it is.
+    """
+    map_path = Path(map_path)
+    xyz, _kind = map_points(map_path)
     xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
     if len(xyz) == 0:
         raise DataError("the map has no points to compare with the reference surface", path=map_path)
-    P = transform.apply_points(xyz)
+    P = xyz if map_frame(map_path) == "markers" else transform.apply_points(xyz)
     d = surface.distance(P)
     return MapAccuracy(map_path.name, str(map_path), P, d, float(within_threshold_m), float(percentile),
                        surface.kind)

@@ -1,0 +1,40 @@
+# `vbm map`: dense depth per keyframe, TSDF fusion, mesh, orthomosaic, DEM and rugosity.
+# Distances in metres unless named otherwise; "px" are pixels of the depth images.
+depth:
+  scale: 0.5                 # depth images at this fraction of the video resolution (1 = full)
+  neighbours: 2              # posed frames matched against each keyframe (half before it, half after)
+  neighbours_from: keyframes # keyframes (bundle-adjusted poses) or frames (every posed frame)
+  baseline_ratio: 0.12       # wanted baseline / scene depth of a neighbour (parallax ~7 deg: precise, still alike)
+  min_baseline_ratio: 0.04   # below this a neighbour adds no depth information and is not used
+  max_frame_gap_s: 4.0       # neighbours are searched this far in time from the keyframe
+  range_percentiles: [2, 98] # scene depth range from the sparse points the keyframe sees ...
+  range_margin: 0.35         # ... widened by this fraction of the depth on each side
+  plane_step_px: 0.75        # inverse-depth planes spaced for at most this disparity step (widest neighbour)
+  max_planes: 192            # cap on plane-sweep hypotheses per keyframe
+  window_px: 7               # ZNCC window side (pixels of the depth image)
+  min_zncc: 0.6              # a pixel's best mean ZNCC below this has no trusted depth
+  min_texture: 2.0           # grey-level std (0..255) in the window below this: no texture, no depth
+  consistency_planes: 1.5    # each neighbour's own best plane must lie this close to the joint one (multi-view check)
+  border_px: 4               # pixels at the image border get no depth
+  max_keyframes: null        # cap on keyframes used (evenly spread); null = all
+fusion:
+  voxel_gsd: 1.0             # TSDF voxel = this × the GSD
+  truncation_voxels: 4.0     # TSDF truncation distance in voxels
+  max_surface_voxels: 4000000    # voxel grows so that seabed area / voxel² stays below this (~500 B each: ≤ 2 GB)
+  min_weight: 2.0            # surface kept where at least this many keyframe views were fused (trims to the observed area)
+  max_depth_factor: 3.0      # depths beyond this × the keyframe's median depth are not integrated
+  min_component_triangles: 200   # mesh pieces with fewer triangles are dropped (floating TSDF debris)
+gsd:
+  auto_factor: 1.0           # default GSD = this × the median footprint of a depth-image pixel on the seabed
+  min_m: 0.0002              # never finer than this ...
+  max_m: 0.05                # ... nor coarser than this
+raster:
+  max_pixels: 40000000       # ortho/DEM grid cap; the GSD is coarsened (and map.json says so) beyond it
+  scale_bar_fraction: 0.2    # the scale bar spans about this fraction of the ortho's width
+rugosity:
+  cell_m: 1.0                # rugosity per cell of this side (the 1 m² chain-and-tape convention)
+  resolution_gsd: 4.0        # the surface is measured on the DEM averaged to this × GSD (a chain link; finer counts noise as roughness)
+  min_cell_coverage: 0.5     # cells with less mapped area than this fraction get no value
+alignment:
+  method: sim3               # --markers: fit this alignment of the trajectory to the marker poses
+  t_max_diff: 0.02           # s, pose association tolerance (as vbm evaluate)

@@ -1,0 +1,82 @@
+"""Fusing keyframe depth maps into one surface: an Open3D TSDF voxel-block grid.
+
+Each depth map is integrated as an RGB-D image of the virtual pinhole camera, posed in the
+*map frame* (the markers' metric frame after a Sim(3), else the run's): a Sim(3) with scale s
+turns camera-frame depth z into s·z and the pose into (R_a R_wc, s R_a t_wc + t_a). The
+signed-distance average over many views removes most per-view noise (Curless & Levoy 1996).
+Only voxel blocks near an observed surface are allocated, so memory follows the seabed area,
+and the voxel grows when that area would exceed ``max_surface_voxels`` (see ``voxel_size``).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def voxel_size(gsd: float, area: float, cfg: dict[str, Any]) -> float:
+    """The TSDF voxel: ``voxel_gsd`` × GSD, grown so that area / voxel² ≤ ``max_surface_voxels``."""
+    v = float(cfg.get("voxel_gsd", 1.0)) * gsd
+    cap = float(cfg.get("max_surface_voxels", 4e6))
+    return max(v, float(np.sqrt(max(area, 0.0) / cap)))
+
+
+def camera_in_map(T_wc: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, float]:
+    """The rigid camera-to-map pose and the depth scale for a Sim(3) ``S`` (map ≈ S · run)."""
+    sR = S[:3, :3]
+    s = float(np.cbrt(np.linalg.det(sR)))
+    R = sR / s
+    T = np.eye(4)
+    T[:3, :3] = R @ T_wc[:3, :3]
+    T[:3, 3] = sR @ T_wc[:3, 3] + S[:3, 3]
+    return T, s
+
+
+class Fusion:
+    """A TSDF voxel-block grid (Open3D tensor API) that keyframe RGB-D images are integrated into."""
+
+    def __init__(self, voxel: float, truncation_voxels: float, K: np.ndarray, width: int, height: int,
+                 expected_blocks: int = 20000):
+        import open3d as o3d
+        import open3d.core as o3c
+
+        self._o3d, self._o3c = o3d, o3c
+        self.voxel = float(voxel)
+        self.trunc = float(truncation_voxels) * self.voxel
+        self.grid = o3d.t.geometry.VoxelBlockGrid(
+            attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+            attr_channels=(1, 1, 3), voxel_size=self.voxel, block_resolution=8,
+            block_count=int(max(expected_blocks, 1000)), device=o3c.Device("CPU:0"))
+        self.K = o3c.Tensor(np.asarray(K, float), o3c.float64)
+        self.width, self.height = int(width), int(height)
+        self.integrated = 0
+
+    def integrate(self, colour_bgr: np.ndarray, depth: np.ndarray, T_map_cam: np.ndarray, depth_scale: float,
+                  max_depth: float) -> None:
+        """Add one view: colour [h,w,3] BGR uint8, depth [h,w] (NaN = none, camera units), camera-to-map pose."""
+        o3d, o3c = self._o3d, self._o3c
+        d = np.ascontiguousarray(np.where(np.isfinite(depth), depth * depth_scale, 0.0), np.float32)
+        if not np.any(d > 0):
+            return
+        rgb = np.ascontiguousarray(colour_bgr[:, :, ::-1], np.float32) / np.float32(255.0)
+        dimg = o3d.t.geometry.Image(o3c.Tensor(d))
+        cimg = o3d.t.geometry.Image(o3c.Tensor(rgb))
+        ext = o3c.Tensor(np.linalg.inv(T_map_cam), o3c.float64)
+        trunc = float(max_depth * depth_scale)
+        blocks = self.grid.compute_unique_block_coordinates(dimg, self.K, ext, 1.0, trunc, self.trunc / self.voxel)
+        self.grid.integrate(blocks, dimg, cimg, self.K, self.K, ext, 1.0, trunc, self.trunc / self.voxel)
+        self.integrated += 1
+
+    def mesh(self, min_weight: float, min_component_triangles: int):
+        """Marching-cubes mesh where at least ``min_weight`` views agree, small floating pieces removed
+        (a legacy open3d TriangleMesh with vertex colours and normals)."""
+        m = self.grid.extract_triangle_mesh(weight_threshold=float(min_weight)).to_legacy()
+        if len(m.triangles) == 0:
+            return m
+        clusters, counts, _ = m.cluster_connected_triangles()
+        clusters, counts = np.asarray(clusters), np.asarray(counts)
+        m.remove_triangles_by_mask(counts[clusters] < int(min_component_triangles))
+        m.remove_unreferenced_vertices()
+        m.remove_degenerate_triangles()
+        m.compute_vertex_normals()
+        return m

@@ -1,0 +1,38 @@
+"""map.md: the map's numbers for people (mm / cm where small, the frame named first)."""
+from __future__ import annotations
+
+from typing import Any
+
+
+def _len(v: float | None, metric: bool) -> str:
+    if v is None:
+        return "—"
+    if not metric:
+        return f"{v:.4g} run units"
+    return f"{1000 * v:.2f} mm" if abs(v) < 1 else f"{v:.3f} m"
+
+
+def map_markdown(n: dict[str, Any], files: list[str]) -> str:
+    """The report text of a map.json dictionary ``n``."""
+    metric = n["frame"]["metric"]
+    area_unit = "m²" if metric else "run units²"
+    r = n["rugosity"]
+    lines = [
+        "# vbm map", "",
+        f"Frame: {n['frame']['description']}.", f"Ground plane: {n['ground']['kind']}.", "",
+        "| measure | value |", "|---|---|",
+        f"| covered area | {n.get('covered_area_m2', 0):.4g} {area_unit} |",
+        f"| GSD (ortho / DEM pixel) | {_len(n['gsd_m'], metric)} |",
+        f"| TSDF voxel | {_len(n['voxel_m'], metric)} |",
+        f"| height range (1–99 %) | {_len(n.get('height_range_m'), metric)} "
+        f"({_len(n.get('height_p1_m'), metric)} … {_len(n.get('height_p99_m'), metric)}) |",
+        f"| rugosity, whole map (3D / planar area at {_len(r['resolution_m'], metric)}) | {r['whole_map']:.4f} |",
+        f"| rugosity per {r['cell_m']:g} {'m' if metric else 'run-unit'} cell (min … max, {r['cells']} cells) | "
+        + (f"{r['cell_min']:.3f} … {r['cell_max']:.3f} |" if r["cells"] else "— |"),
+        f"| dense points / sparse points | {n['dense_points']} / {n['sparse_points']} |",
+        f"| mesh | {n['mesh_vertices']} vertices, {n['mesh_triangles']} triangles |",
+        f"| keyframes with depth | {n['keyframes']['with_depth']} of {n['keyframes']['in_run']} |",
+        f"| time (wall / CPU) | {n['timings_s']['total']:.1f} s / {n['timings_s']['cpu_total']:.1f} s |",
+        "", "Files: " + ", ".join(f"`{f}`" for f in files + ["map.md"]), "",
+    ]
+    return "\n".join(lines)
