@@ -164,6 +164,7 @@ class FrameReader:
             self.fps_from_container = False
             self.frame_count = len(self._paths)
             self.width = self.height = None  # known once a frame is read
+            self._size_from: Path | None = None
 
     @property
     def is_video(self) -> bool:
@@ -217,6 +218,11 @@ class FrameReader:
                 continue
             if self.width is None:
                 self.height, self.width = img.shape[:2]
+                self._size_from = path
+            elif img.shape[1::-1] != (self.width, self.height):
+                # one camera model describes every frame: a mixed folder would be posed with the wrong one
+                raise InputError(f"image is {img.shape[1]}×{img.shape[0]} px but {self._size_from.name} is "
+                                 f"{self.width}×{self.height} px; every frame must have the same size", path=path)
             yield Frame(index, t, img)
 
     def _iter_video(self) -> Iterator[Frame]:
@@ -232,6 +238,7 @@ class FrameReader:
             last_msec = -math.inf
             use_container_time = True
             failures = 0
+            first_size: tuple[int, tuple[int, int]] | None = None
             pending: list[int] = []  # indices of failed grabs not yet known to be before a good frame
             while True:
                 if not cap.grab():
@@ -271,6 +278,12 @@ class FrameReader:
                 if not ok or img is None:
                     self.failed.append(index)
                     continue
+                if first_size is None:
+                    first_size = (index, img.shape[1::-1])
+                elif img.shape[1::-1] != first_size[1]:
+                    raise InputError(f"frame {index} is {img.shape[1]}×{img.shape[0]} px but frame {first_size[0]} "
+                                     f"is {first_size[1][0]}×{first_size[1][1]} px; every frame must have the "
+                                     "same size", path=self._video)
                 yield Frame(index, t, _to_bgr8(img))
             # the stream ended: lost grabs count as failed frames only up to the container's count
             if self.frame_count is not None:
