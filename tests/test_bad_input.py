@@ -120,3 +120,46 @@ def test_every_yaml_reader_refuses_duplicate_keys(tmp_path, capsys, reader):
     args = _yaml_inputs(tmp_path, "fx: 500\nfx: 600\n")[reader]
     rc, err = vbm(capsys, *args)
     assert rc == 2 and "line 2: duplicate key 'fx' (also on line 1)" in one_error_line(err)
+
+
+# ------------------------------------------------------------------ 2. mixed frame sizes in a folder
+
+@pytest.fixture
+def mixed_folder(tmp_path: Path) -> Path:
+    """Six sample_data frames, the fourth shrunk to 320×240."""
+    import cv2
+
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    cap = cv2.VideoCapture(str(SAMPLE / "video.mp4"))
+    for i in range(6):
+        ok, img = cap.read()
+        assert ok
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), cv2.resize(img, (320, 240)) if i == 3 else img)
+    cap.release()
+    return folder
+
+
+@pytest.mark.parametrize("command", ["markers", "track"])
+def test_a_frame_of_another_size_is_refused(tmp_path, capsys, mixed_folder, command):
+    out = tmp_path / ("m.csv" if command == "markers" else "run")
+    extra = ["--layout", SAMPLE / "markers_layout.yaml"] if command == "markers" else []
+    rc, err = vbm(capsys, command, mixed_folder, "--camera", SAMPLE / "camera_true.yaml", *extra, "-o", out)
+    assert rc == 2
+    assert "f003.png: image is 320×240 px but f000.png is 640×480 px" in one_error_line(err)
+
+
+# ------------------------------------------------------------------ 3. degenerate ground truth
+
+@pytest.mark.parametrize("constant", ["ground truth", "estimate"])
+def test_evaluate_refuses_a_trajectory_whose_positions_are_all_equal(tmp_path, capsys, constant):
+    lines = (SAMPLE / "ground_truth.csv").read_text().splitlines()
+    rows = [ln.split(",") for ln in lines[1:]]
+    for r in rows:
+        r[2:5] = ["1.0", "2.0", "3.0"]
+    flat = tmp_path / "flat.csv"
+    flat.write_text("\n".join([lines[0]] + [",".join(r) for r in rows]) + "\n")
+    est, gt = (SAMPLE / "ground_truth.csv", flat) if constant == "ground truth" else (flat, SAMPLE / "ground_truth.csv")
+    rc, err = vbm(capsys, "evaluate", est, "-g", gt, "-o", tmp_path / "report")
+    side = "ground-truth" if constant == "ground truth" else "estimated"
+    assert rc == 2 and f"the {side} positions are all equal" in one_error_line(err)

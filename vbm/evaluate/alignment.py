@@ -106,7 +106,8 @@ def fit_alignment(est_positions: np.ndarray, gt_positions: np.ndarray, method: s
         raise DataError(f"{method} alignment needs at least 3 matched poses, got {len(src)} "
                         f"({selection})", field="align")
     try:
-        R, t, c = umeyama_alignment(src, dst, with_scale=method in ("sim3", "scale"))
+        R, t, c = umeyama_alignment(src, dst, with_scale=method in ("sim3", "scale"),
+                                    names=("estimated", "ground-truth"))
     except DataError as err:
         raise DataError(f"{method} alignment on {selection}: {err} — the rotation is not "
                         f"determined; use --align none or more/other poses", field="align") from None
