@@ -89,6 +89,14 @@ def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, 
     from vbm.config import load_user_config
     from vbm.errors import ConfigError
 
+    from vbm.io.paths import check_output_file, check_output_folder
+
+    inputs = {"board image": list(inputs), "--in-air image": list(in_air), "--right image": list(right),
+              "--in-air-right image": list(in_air_right), "--board-file": board_file or board,
+              "--config": config_path}
+    check_output_file(output, inputs)
+    if report_dir:
+        check_output_folder(report_dir, inputs)
     cfg = load_user_config("calibrate", config_path)
     if detector:
         cfg.setdefault("detection", {})["detector"] = detector

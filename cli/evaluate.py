@@ -1,6 +1,8 @@
 """``vbm evaluate``: align a trajectory to ground truth and write the accuracy report."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import click
 
 from cli.common import info
@@ -61,6 +63,12 @@ def command(estimate: str, ground_truth: str, out_dir: str, align: str | None, a
     metres (rotations in degrees); the printed table is in millimetres and degrees.
     """
     from vbm.evaluate import evaluate
+    from vbm.io.paths import check_output_folder
+
+    # the estimate may be the run folder holding OUTPUT (run/report/): only its files count
+    check_output_folder(out_dir, {"--ground-truth": ground_truth, "--reference-surface": reference_surface,
+                                  "ESTIMATE": estimate if Path(estimate).is_file() else None,
+                                  "--map": map_path})
     from vbm.evaluate.report import summary_text
 
     if align_frames is not None and align_time is not None:

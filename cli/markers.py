@@ -50,6 +50,9 @@ def command(video: str, camera: str, layout: str, output: str, start: float | No
     from vbm.config import load_user_config
     from vbm.markers import estimate_marker_poses
 
+    from vbm.io.paths import check_output_file
+
+    check_output_file(output, {"VIDEO": video, "--camera": camera, "--layout": layout, "--config": config_path})
     overrides = load_user_config("markers", config_path) or None
     t0 = time.perf_counter()
     info(f"vbm markers: {video}")

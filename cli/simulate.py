@@ -24,7 +24,10 @@ def command(scenario: str, out_dir: Path, seed: int, frames: int | None) -> None
 
     Example: vbm simulate configs/simulate/basin.yaml -o basin_ds --seed 0 --frames 300
     """
+    from vbm.io.paths import check_output_folder
     from vbm.simulate import generate_dataset
+
+    check_output_folder(out_dir, {"SCENARIO": scenario})
 
     show = not is_quiet() and sys.stderr.isatty()
     state = {"stage": None, "t0": time.perf_counter()}

@@ -38,6 +38,10 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
     """
     from vbm.errors import ConfigError
 
+    from vbm.io.paths import check_output_folder
+
+    check_output_folder(out_dir, {"VIDEO": video, "--camera": camera_path, "--config": config_path,
+                                  "--mask": mask, "--right": right, "--rig": rig_path})
     if method == "rt3dp":
         if right is None or rig_path is None:
             raise ConfigError("--method rt3dp needs --right RIGHT_VIDEO and --rig rig.yaml", field="method")
