@@ -42,12 +42,14 @@ class ReferenceSurface:
     """A reference mesh or point cloud that answers unsigned point distances, vectorised."""
 
     def __init__(self, path: str | Path):
-        from vbm.io.ply import read_point_cloud, read_triangle_mesh
+        from vbm.io.ply import check_ply_complete, read_point_cloud, read_triangle_mesh
 
         self.path = Path(path)
         self._scene = None
         self._tree = None
         mesh = None
+        if self.path.suffix.lower() == ".ply" and self.path.is_file():
+            check_ply_complete(self.path)  # a truncated mesh must not pass as its vertex cloud
         try:
             mesh = read_triangle_mesh(self.path)
         except InputError:

@@ -188,6 +188,61 @@ def read_point_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, d
     return xyz, rgb, attributes
 
 
+def check_ply_complete(path: Path) -> None:
+    """Refuse a PLY whose data is shorter than its header promises (truncated, or header only).
+
+    Open3D reads such a file without complaint, filling the missing vertices with zeros, so
+    a half-copied reference surface would give confident but wrong map errors. Binary files
+    are checked against the least size the elements can take (a list property: its count,
+    and 3 indices for ``vertex_indices`` of a face); ascii files by their number of rows.
+    """
+    with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            return  # not a PLY: Open3D decides by the extension and content
+        fmt, sizes, rows = None, [], 0
+        while True:
+            line = f.readline()
+            if not line:
+                raise InputError("PLY header has no 'end_header'", path=path)
+            words = line.decode("ascii", errors="replace").split()
+            if not words or words[0] in ("comment", "obj_info"):
+                continue
+            if words[0] == "end_header":
+                break
+            if words[0] == "format" and len(words) > 1:
+                fmt = words[1]
+            elif words[0] == "element" and len(words) == 3:
+                try:
+                    count = int(words[2])
+                except ValueError:
+                    raise InputError(f"bad PLY element line {line.strip()!r}", path=path) from None
+                if count < 0:
+                    raise InputError(f"negative PLY element count {line.strip()!r}", path=path)
+                sizes.append([words[1], count, 0])
+                rows += count
+            elif words[0] == "property" and sizes:
+                types = words[1:-1]
+                if types and types[0] == "list" and len(types) == 3:
+                    n_items = 3 if words[-1] in ("vertex_indices", "vertex_index") else 0
+                    sizes[-1][2] += (np.dtype(_PLY_TO_NP.get(types[1], "u1")).itemsize
+                                     + n_items * np.dtype(_PLY_TO_NP.get(types[2], "i4")).itemsize)
+                elif len(types) == 1 and types[0] in _PLY_TO_NP:
+                    sizes[-1][2] += np.dtype(_PLY_TO_NP[types[0]]).itemsize
+        body = f.read()
+    if not rows:
+        raise InputError("the PLY file holds no elements (no vertices)", path=path)
+    if fmt == "ascii":
+        have = sum(1 for ln in body.splitlines() if ln.strip())
+        if have < rows:
+            raise InputError(f"PLY file is truncated: its header promises {rows} rows, the file has {have}",
+                             path=path)
+    elif fmt in ("binary_little_endian", "binary_big_endian"):
+        need = sum(count * size for _, count, size in sizes)
+        if len(body) < need:
+            raise InputError(f"PLY file is truncated: its header needs at least {need} bytes of data, "
+                             f"the file has {len(body)}", path=path)
+
+
 def read_triangle_mesh(path: str | Path):
     """An ``open3d.geometry.TriangleMesh`` from a PLY/OBJ/STL/OFF/GLB file; InputError when empty or unreadable."""
     import open3d as o3d
@@ -196,6 +251,8 @@ def read_triangle_mesh(path: str | Path):
     if not path.is_file():
         raise InputError("file not found" if not path.exists() else "expected a mesh file, found a folder",
                          path=path)
+    if path.suffix.lower() == ".ply":
+        check_ply_complete(path)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         mesh = o3d.io.read_triangle_mesh(str(path))
     if len(mesh.vertices) == 0:
