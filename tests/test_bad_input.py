@@ -163,3 +163,93 @@ def test_evaluate_refuses_a_trajectory_whose_positions_are_all_equal(tmp_path, c
     rc, err = vbm(capsys, "evaluate", est, "-g", gt, "-o", tmp_path / "report")
     side = "ground-truth" if constant == "ground truth" else "estimated"
     assert rc == 2 and f"the {side} positions are all equal" in one_error_line(err)
+
+
+# ------------------------------------------------------------------ 4. an output that is an input
+
+def test_markers_refuses_to_write_over_its_video_or_layout(tmp_path, capsys):
+    import shutil
+
+    video = tmp_path / "dive.mp4"
+    layout = tmp_path / "layout.yaml"
+    shutil.copy(SAMPLE / "video.mp4", video)
+    shutil.copy(SAMPLE / "markers_layout.yaml", layout)
+    before = video.stat().st_size, layout.read_bytes()
+    for target, name in ((video, "VIDEO"), (layout, "--layout")):
+        rc, err = vbm(capsys, "markers", video, "--camera", SAMPLE / "camera_true.yaml", "--layout", layout,
+                      "-o", target)
+        assert rc == 2 and f"the output is the {name} input" in one_error_line(err)
+    assert (video.stat().st_size, layout.read_bytes()) == before
+
+
+def test_calibrate_refuses_to_write_over_a_board_image(tmp_path, capsys):
+    import shutil
+
+    images = tmp_path / "water"
+    shutil.copytree(SAMPLE / "calib" / "water", images)
+    first = sorted(images.iterdir())[0]
+    data = first.read_bytes()
+    rc, err = vbm(capsys, "calibrate", images, "--board-file", SAMPLE / "calib" / "board.yaml", "-o", first)
+    assert rc == 2 and "the output is the board image input" in one_error_line(err)
+    assert first.read_bytes() == data
+
+
+def test_evaluate_refuses_a_report_folder_holding_the_ground_truth(tmp_path, capsys):
+    report = tmp_path / "report"
+    report.mkdir()
+    gt = report / "summary.csv"   # the name of a report file
+    gt.write_bytes((SAMPLE / "ground_truth.csv").read_bytes())
+    rc, err = vbm(capsys, "evaluate", SAMPLE / "ground_truth.csv", "-g", gt, "-o", report, "--no-plots")
+    assert rc == 2 and "holds the --ground-truth input" in one_error_line(err)
+    assert gt.read_bytes() == (SAMPLE / "ground_truth.csv").read_bytes()
+
+
+@pytest.mark.parametrize("command", ["track", "simulate"])
+def test_track_and_simulate_refuse_an_output_folder_holding_an_input(tmp_path, capsys, command):
+    import shutil
+
+    shutil.copy(SAMPLE / "camera_true.yaml", tmp_path / "camera.yaml")
+    (tmp_path / "scenario.yaml").write_text("frames: 3\n")
+    if command == "track":
+        args = ["track", SAMPLE / "video.mp4", "--camera", tmp_path / "camera.yaml", "-o", tmp_path]
+    else:
+        args = ["simulate", tmp_path / "scenario.yaml", "-o", tmp_path]
+    rc, err = vbm(capsys, *args)
+    assert rc == 2 and "the output folder holds the" in one_error_line(err)
+
+
+# ------------------------------------------------------------------ 8. PLY reference surfaces, 11. stale map table
+
+def _mesh_and_points(tmp_path: Path) -> tuple[Path, Path]:
+    import numpy as np
+    import open3d as o3d
+
+    from vbm.io.ply import write_point_cloud
+
+    mesh = tmp_path / "mesh.ply"
+    o3d.io.write_triangle_mesh(str(mesh), o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 0.1))
+    pts = tmp_path / "map.ply"
+    write_point_cloud(pts, np.random.default_rng(0).uniform(0.0, 1.0, (50, 3)))
+    return mesh, pts
+
+
+@pytest.mark.parametrize("cut", ["header only", "half the vertices", "last face"])
+def test_evaluate_refuses_a_truncated_reference_surface(tmp_path, capsys, cut):
+    mesh, pts = _mesh_and_points(tmp_path)
+    data = mesh.read_bytes()
+    body = data.index(b"end_header\n") + len(b"end_header\n")
+    end = {"header only": body, "half the vertices": body + 100, "last face": len(data) - 20}[cut]
+    mesh.write_bytes(data[:end])
+    rc, err = vbm(capsys, "evaluate", SAMPLE / "ground_truth.csv", "-g", SAMPLE / "ground_truth.csv",
+                  "--map", pts, "--reference-surface", mesh, "--no-plots", "-o", tmp_path / "report")
+    assert rc == 2 and "PLY file is truncated" in one_error_line(err)
+
+
+def test_a_reused_report_folder_drops_the_earlier_map_table(tmp_path, capsys):
+    mesh, pts = _mesh_and_points(tmp_path)
+    common = ["evaluate", SAMPLE / "ground_truth.csv", "-g", SAMPLE / "ground_truth.csv", "--no-plots",
+              "-o", tmp_path / "report"]
+    assert vbm(capsys, *common, "--map", pts, "--reference-surface", mesh)[0] == 0
+    assert (tmp_path / "report" / "map_accuracy.csv").is_file()
+    assert vbm(capsys, *common)[0] == 0
+    assert not (tmp_path / "report" / "map_accuracy.csv").exists()

@@ -150,6 +150,8 @@ def write_report(result: "EvaluationResult", plots: dict[str, Path]) -> dict[str
         with atomic_write(out / "map_accuracy.csv", "w", newline="") as f:
             map_frame(result).to_csv(f, index=False, lineterminator="\n")
         files["map_accuracy.csv"] = out / "map_accuracy.csv"
+    else:  # a reused report folder must not keep an earlier run's map table beside this run's numbers
+        (out / "map_accuracy.csv").unlink(missing_ok=True)
     atomic_write_text(out / "alignment.json", json.dumps(result.alignment_json(), indent=2) + "\n")
     files["alignment.json"] = out / "alignment.json"
     atomic_write_text(out / "report.md", report_markdown(result, plots))
