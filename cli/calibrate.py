@@ -91,12 +91,12 @@ def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, 
 
     from vbm.io.paths import check_output_file, check_output_folder
 
-    inputs = {"board image": list(inputs), "--in-air image": list(in_air), "--right image": list(right),
+    given = {"board image": list(inputs), "--in-air image": list(in_air), "--right image": list(right),
               "--in-air-right image": list(in_air_right), "--board-file": board_file or board,
               "--config": config_path}
-    check_output_file(output, inputs)
+    check_output_file(output, given)
     if report_dir:
-        check_output_folder(report_dir, inputs)
+        check_output_folder(report_dir, given)
     cfg = load_user_config("calibrate", config_path)
     if detector:
         cfg.setdefault("detection", {})["detector"] = detector
