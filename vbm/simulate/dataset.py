@@ -46,7 +46,28 @@ def load_scenario(scenario: str | Path | dict[str, Any]) -> tuple[dict[str, Any]
     cfg, src = _load_raw(scenario)
     if "scenario" not in cfg:
         raise ConfigError("missing; expected basin, seafloor or survey", path=src, field="scenario")
-    return merge(load_yaml(scenarios_dir() / "defaults.yaml"), cfg), src
+    cfg = merge(load_yaml(scenarios_dir() / "defaults.yaml"), cfg)
+    _check_numbers(cfg, src)
+    return cfg, src
+
+
+def _check_numbers(cfg: dict[str, Any], src: str) -> None:
+    """Every number finite (``.nan`` would render nothing and write a bare NaN into dataset.json);
+    the frame rate and duration positive numbers (they size the video)."""
+    stack: list[tuple[str, Any]] = [("", cfg)]
+    while stack:
+        name, v = stack.pop()
+        if isinstance(v, dict):
+            stack += [(f"{name}.{k}" if name else str(k), x) for k, x in v.items()]
+        elif isinstance(v, list):
+            stack += [(f"{name}[{i}]", x) for i, x in enumerate(v)]
+        elif isinstance(v, float) and not math.isfinite(v):
+            raise ConfigError(f"expected a finite number, got {v}", path=src, field=name)
+    for key in ("fps", "duration_s"):
+        if key in cfg:
+            v = cfg[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ConfigError(f"expected a number > 0, got {v!r}", path=src, field=key)
 
 
 def _load_raw(scenario: str | Path | dict[str, Any]) -> tuple[dict[str, Any], str]:
@@ -118,6 +139,10 @@ def generate_dataset(scenario: str | Path | dict[str, Any], out_dir: str | Path,
             raise
         msg = str(e).split(": ", 1)[1] if e.field else str(e)
         raise ConfigError(msg, path=src, field=e.field) from None
+    except KeyError as e:  # a required setting the scenario builders index directly
+        raise ConfigError(f"missing setting {e}", path=src) from None
+    except (TypeError, ValueError) as e:  # float("abc"), int([1]) ... deep in a builder
+        raise ConfigError(f"a setting has the wrong type or value ({e})", path=src) from None
 
 
 def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int | None,
@@ -226,7 +251,7 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
     # Timings vary from run to run, so they stay out of the (bit-identical) files.
     LAST_TIMING.clear()
     LAST_TIMING.update(render_seconds=t_render, total_seconds=time.perf_counter() - t_start, frames=n * len(cams))
-    atomic_write_text(out / "dataset.json", json.dumps(info, indent=2, sort_keys=False) + "\n")
+    atomic_write_text(out / "dataset.json", json.dumps(info, indent=2, sort_keys=False, allow_nan=False) + "\n")
     return out
 
 
