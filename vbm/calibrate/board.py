@@ -101,8 +101,15 @@ def parse_board_size(text: str, field: str = "board") -> tuple[int, int]:
     if not m:
         raise ConfigError(f"expected inner corners as COLSxROWS such as 9x6, got '{text}'", field=field)
     cols, rows = int(m.group(1)), int(m.group(2))
-    if cols < 2 or rows < 2:
-        raise ConfigError(f"a board needs at least 2x2 inner corners, got '{text}'", field=field)
+    return check_corners(cols, rows, field, f"'{text}'")
+
+
+def check_corners(cols: int, rows: int, field: str = "board", given: str | None = None,
+                  path: str | Path | None = None) -> tuple[int, int]:
+    """(cols, rows) when both are at least 3 (OpenCV's chessboard finders need more than 2)."""
+    if cols < 3 or rows < 3:
+        raise ConfigError(f"a board needs at least 3x3 inner corners, got {given or f'{cols}x{rows}'}",
+                          path=path, field=field)
     return cols, rows
 
 
@@ -110,7 +117,7 @@ def make_board(size: str | tuple[int, int], square: str | float, kind: str = "ch
                marker: str | float | None = None, dictionary: str | None = None,
                marker_ratio: float = 0.75, default_dictionary: str = "DICT_4X4_50") -> Board:
     """Build a Board from CLI-style values (``"9x6"``, ``"25mm"``)."""
-    cols, rows = parse_board_size(size) if isinstance(size, str) else (int(size[0]), int(size[1]))
+    cols, rows = parse_board_size(size) if isinstance(size, str) else check_corners(int(size[0]), int(size[1]))
     sq = parse_length(square, "square")
     if kind not in ("chessboard", "charuco"):
         raise ConfigError(f"expected chessboard or charuco, got '{kind}'", field="board-type")
@@ -147,6 +154,8 @@ def board_from_dict(d: dict[str, Any], path: str | Path | None = None) -> Board:
                              path=path, field="inner_corners")
     except (TypeError, ValueError):
         raise InputError("expected two integers", path=path, field="inner_corners") from None
+    check_corners(cols, rows, "inner_corners" if "inner_corners" in d else "squares" if "squares" in d
+                  else "cols", path=path)
     if "square" not in d:
         raise InputError("missing the square side (m)", path=path, field="square")
     square = parse_length(d["square"], "square")
