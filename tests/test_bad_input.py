@@ -253,3 +253,42 @@ def test_a_reused_report_folder_drops_the_earlier_map_table(tmp_path, capsys):
     assert (tmp_path / "report" / "map_accuracy.csv").is_file()
     assert vbm(capsys, *common)[0] == 0
     assert not (tmp_path / "report" / "map_accuracy.csv").exists()
+
+
+# ------------------------------------------------------------------ 8. other tracebacks, 11. NaN in a scenario
+
+@pytest.mark.parametrize("setting, expected", [
+    ("fps: abc", "field 'fps': expected a number > 0, got 'abc'"),
+    ("duration_s: 0", "field 'duration_s': expected a number > 0, got 0"),
+    ("water_depth: .nan", "field 'water_depth': expected a finite number, got nan"),
+    ("motion: {waypoints: abc}", "a setting has the wrong type or value"),
+])
+def test_simulate_refuses_bad_scenario_numbers(tmp_path, capsys, setting, expected):
+    scenario = tmp_path / "scenario.yaml"
+    scenario.write_text(f"extends: basin\n{setting}\n")
+    rc, err = vbm(capsys, "simulate", scenario, "-o", tmp_path / "sim", "--frames", "2")
+    assert rc == 2 and expected in one_error_line(err)
+    assert not (tmp_path / "sim" / "dataset.json").exists()
+
+
+@pytest.mark.parametrize("board", ["--board 2x2", "inner_corners: [1, 0]", "squares: [3, 2]"])
+def test_calibrate_refuses_a_board_too_small_to_detect(tmp_path, capsys, board):
+    if board.startswith("--"):
+        args = ["--board", "2x2", "--square", "25mm"]
+    else:
+        f = tmp_path / "board.yaml"
+        f.write_text(f"type: chessboard\n{board}\nsquare: 0.02\n")
+        args = ["--board-file", f]
+    rc, err = vbm(capsys, "calibrate", SAMPLE / "calib" / "water", *args, "-o", tmp_path / "cam.yaml")
+    assert rc == 2 and "a board needs at least 3x3 inner corners" in one_error_line(err)
+
+
+def test_a_filestorage_matrix_with_the_wrong_number_of_values_is_refused(tmp_path, capsys):
+    cam = tmp_path / "cam.yml"
+    cam.write_text("%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\n"
+                   "camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n"
+                   "   data: [ 500., 0., 320., 500., 240. ]\n"
+                   "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n"
+                   "   data: [ 0., 0., 0., 0., 0. ]\n")
+    rc, err = vbm(capsys, "track", SAMPLE / "video.mp4", "--camera", cam, "-o", tmp_path / "run")
+    assert rc == 2 and "field 'camera_matrix': an !!opencv-matrix whose data" in one_error_line(err)

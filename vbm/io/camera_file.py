@@ -263,10 +263,16 @@ def _opencv_storage(path: Path, text: str):
 
 
 def _fs_matrix(fs, path: Path, name: str, shapes: tuple[tuple[int, ...], ...] | None = None) -> np.ndarray:
+    import cv2
+
     node = fs.getNode(name)
     if node.isNone():
         raise ConfigError("missing; expected an !!opencv-matrix", path=path, field=name)
-    m = node.mat() if not node.isSeq() else np.array([node.at(i).real() for i in range(node.size())])
+    try:
+        m = node.mat() if not node.isSeq() else np.array([node.at(i).real() for i in range(node.size())])
+    except (cv2.error, SystemError):  # data: with another count than rows × cols
+        raise ConfigError("an !!opencv-matrix whose data has another number of values than rows × cols",
+                          path=path, field=name) from None
     if m is None:
         raise ConfigError("expected an !!opencv-matrix (rows, cols, dt, data)", path=path, field=name)
     m = np.asarray(m, dtype=float)
