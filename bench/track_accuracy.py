@@ -57,10 +57,10 @@ def working_distance(ds: Path) -> float:
     return float(max(0.05, np.median(gt.positions[:, 2])))
 
 
-def worker_vbm(ds: Path, out: Path, config: dict) -> dict:
+def worker_vbm(ds: Path, out: Path, config: dict, stride: int = 1) -> dict:
     from vbm.slam import track_video
     t0, c0 = time.perf_counter(), time.process_time()
-    res = track_video(ds / "video.mp4", ds / "camera_true.yaml", config, out)
+    res = track_video(ds / "video.mp4", ds / "camera_true.yaml", config, out, stride=stride)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ch = resource.getrusage(resource.RUSAGE_CHILDREN)   # the BA worker process, after it exited
     cpu += ch.ru_utime + ch.ru_stime
@@ -154,6 +154,43 @@ def run_worker(kind: str, ds: Path, out: Path, extra: dict) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def fps_sweep(scenario: str, seconds: float, seed: int, root: Path, rates: list[float]) -> None:
+    """Frame-rate sweep: one dataset rendered at the highest rate, tracked with ``--stride`` for the others.
+
+    Prints, per rate: frames tracked, % posed (of the frames given to the tracker), ATE (mm and %
+    of the path), keyframes, how many frames were located by descriptors (wide baseline), and
+    CPU ms per frame.
+    """
+    from vbm.io.trajectory import read_trajectory_table
+    from vbm.simulate import generate_dataset, load_scenario
+    base = max(rates)
+    frames = int(round(seconds * base))
+    out = root / f"{scenario}_{base:g}fps_{frames}_s{seed}"
+    if not (out / "dataset.json").is_file():
+        cfg, _ = load_scenario(scenario)
+        cfg["fps"] = base
+        generate_dataset(cfg, out, seed=seed, frames=frames)
+    wd = working_distance(out)
+    print(f"frame-rate sweep: {scenario}, {frames} frames rendered at {base:g} fps (seed {seed})")
+    print(f"{'fps':>6s} {'stride':>6s} {'frames':>6s} {'posed %':>8s} {'ATE mm':>8s} {'ATE %':>7s} {'KFs':>5s} "
+          f"{'wide':>5s} {'cpu ms/fr':>9s} {'wall s':>7s}")
+    for rate in sorted(rates, reverse=True):
+        stride = max(1, int(round(base / rate)))
+        run = out / f"run_vbm_stride{stride}"
+        r = run_worker("vbm", out, run, {"config": {"camera": {"flatport_working_distance_m": wd}}, "stride": stride})
+        if "error" in r:
+            print(f"{base / stride:6.2f} {stride:6d} error: {r['error']}")
+            continue
+        t = read_trajectory_table(run / "trajectory.csv")
+        ok = t["x"].notna().to_numpy()
+        ev = evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], out)
+        info = json.loads((run / "run.json").read_text())
+        n_kf = int(t["keyframe"].astype(bool).sum())
+        wide = info.get("wide_baseline", {}).get("frames", 0)
+        print(f"{base / stride:6.2f} {stride:6d} {len(t):6d} {100 * ok.mean():8.1f} {1000 * ev['ate_m']:8.2f} "
+              f"{ev['ate_pct']:7.3f} {n_kf:5d} {wide:5d} {1000 * r['cpu_s'] / max(1, len(t)):9.1f} {r['wall_s']:7.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", nargs="+", default=["basin", "survey"])
@@ -167,13 +204,20 @@ def main() -> None:
     ap.add_argument("--dataset", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--extra", default="{}", help=argparse.SUPPRESS)
+    ap.add_argument("--fps-sweep", action="store_true",
+                    help="frame-rate sweep (--rates) of the first scenario instead of the comparison")
+    ap.add_argument("--rates", type=float, nargs="+", default=[30, 10, 3, 1], help="frame rates of the sweep")
+    ap.add_argument("--seconds", type=float, default=40.0, help="length of the sweep's dive (s)")
     a = ap.parse_args()
     if a.worker:
         extra = json.loads(a.extra)
-        r = worker_vbm(a.dataset, a.out, extra.get("config", {})) if a.worker == "vbm" else \
+        r = worker_vbm(a.dataset, a.out, extra.get("config", {}), int(extra.get("stride", 1))) if a.worker == "vbm" else \
             worker_colmap(a.dataset, a.out, float(extra["wd"]))
         r["peak_mb"] = peak_rss_mb()
         print(json.dumps(r))
+        return
+    if a.fps_sweep:
+        fps_sweep(a.scenarios[0], a.seconds, a.seed, a.data, a.rates)
         return
     rows = []
     for sc in a.scenarios:

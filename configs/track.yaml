@@ -64,6 +64,28 @@ tracking:
   outlier_px: 2.5               # after refinement, residuals above this are outliers
   min_inliers: 25               # fewer inliers -> lost
 
+wide_baseline:                  # ORB descriptor tracking when KLT cannot follow (stills, low frame rates, --stride)
+  enabled: true
+  klt_min_inliers: 60           # KLT+PnP with fewer inliers than this (or than the fraction below) is "thin"
+  klt_thin_fraction: 0.3        # ... or fewer than this x the map points tracked at the last keyframe
+  window: 10                    # last keyframe + this many covisible ones: the local map searched
+  search_radius_px: 80.0        # guided search window around the predicted projection (px): ~0.15 x a 640 px image
+  match_ratio: 0.8              # best / second-best Hamming ratio in that wide window
+  guided_enough: 80             # fewer PnP inliers from the guided search -> also try unguided matching
+  unguided_ratio: 0.8           # Lowe ratio for unguided descriptor matching against the local map
+  max_hamming: 64               # descriptor distance accepted (of 256 bits)
+  ransac_iterations: 300        # PnP-RANSAC iterations (descriptor matches hold many outliers)
+  min_inliers: 30               # PnP inliers to accept a wide-baseline pose
+  refine_radius_px: 10.0        # TrackLocalMap: search window around each point projected by the found pose (px)
+  refine_ratio: 0.9             # its best / second-best Hamming ratio
+  epipolar_px: 2.0              # candidate tracks re-found within this distance of their epipolar line (px)
+  epipolar_ratio: 0.8           # best / second-best Hamming ratio among the keypoints near that line
+  keyframe_min_gap: 1           # a wide-baseline frame may become a keyframe right after the last one
+  init_ratio: 0.8               # Lowe ratio for reference <-> frame matching at initialisation
+  init_max_frames: 30           # frames a reference is kept while KLT is dead but descriptors still match it
+  cull_min_visible: 6           # found/visible culling: judge a point once it should have been seen this often
+  cull_found_ratio: 0.25        # and kill it when found in fewer than this fraction of those frames (ORB-SLAM)
+
 keyframes:
   min_gap: 2                    # frames between keyframes at least
   max_gap: 20                   # and at most

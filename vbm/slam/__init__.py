@@ -3,7 +3,8 @@
 Modules: ``run`` (``track_video``: source, mask, the run folder), ``frontend`` (enhancement,
 mask, bucketed ORB, undistortion), ``initializer`` (two-view H/E), ``map`` (keyframes, points,
 covisibility), ``tracking`` (prediction, KLT by projection, PnP, keyframe decision),
-``local_mapping`` (triangulation, guided search, local BA, culling), ``optimizer`` (pycolmap BA),
+``local_mapping`` (triangulation, guided search, local BA, culling), ``wide_baseline`` (ORB
+descriptor tracking when KLT cannot follow), ``optimizer`` (pycolmap BA),
 ``bow`` / ``relocalizer`` / ``loop_closing`` (place recognition, relocalisation, loop
 correction), ``atlas`` (map segments, their merges, keyframe poses through removals),
 ``system`` (the loop over frames).

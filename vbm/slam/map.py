@@ -74,6 +74,9 @@ class Map:
         self.color = np.zeros((capacity, 3), np.uint8)
         self.alive = np.zeros(capacity, bool)
         self.segment = np.zeros(capacity, np.int32)
+        # frames in which a point should have been seen / was matched (ORB-SLAM's found ratio)
+        self.n_visible = np.zeros(capacity, np.int32)
+        self.n_found = np.zeros(capacity, np.int32)
         self.point_kfs: list[list[int]] = []
         self.covis: dict[int, Counter] = {}
         self._next_kf = 0
@@ -93,7 +96,7 @@ class Map:
         if need <= cap:
             return
         new = max(need, 2 * cap)
-        for name in ("xyz", "desc", "color", "alive", "segment"):
+        for name in ("xyz", "desc", "color", "alive", "segment", "n_visible", "n_found"):
             a = getattr(self, name)
             b = np.zeros((new,) + a.shape[1:], a.dtype)
             b[:cap] = a
@@ -109,6 +112,8 @@ class Map:
         self.color[ids] = color
         self.alive[ids] = True
         self.segment[ids] = segment
+        self.n_visible[ids] = 1
+        self.n_found[ids] = 1
         self.point_kfs.extend([] for _ in range(m))
         self._n += m
         return ids

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -26,8 +26,9 @@ from vbm.slam.local_mapping import (add_candidates, cull_keyframes, local_ba_pro
                                     search_local_map, triangulate_candidates)
 from vbm.slam.map import KeyFrame, Map
 from vbm.slam.optimizer import BAWorker, apply_solution, bundle_adjust
-from vbm.slam.relocalizer import relocalize
+from vbm.slam.relocalizer import Relocalization, match_descriptors, relocalize
 from vbm.slam.tracking import KLT, Tracks, estimate_pose, need_keyframe, predict_pose, project
+from vbm.slam.wide_baseline import local_window, match_epipolar, track_wide
 
 
 @dataclass
@@ -94,11 +95,15 @@ class SlamSystem:
         self.n_ref = 0
         self.lost_since = -1
         self.n_lost_frames = 0
+        self.lost_frames = 0
         self.init_attempts = 0
         self.init_failures: dict[str, int] = defaultdict(int)
         self.events: list[dict[str, Any]] = []
         self._init: dict[str, Any] | None = None
         self.ba_stats = {"local": 0, "local_outliers": 0, "global": 0}
+        self.wide_stats: dict[str, int] = defaultdict(int)   # wide-baseline (descriptor) tracking counts
+        self._frame_features: tuple[int, np.ndarray, np.ndarray] | None = None   # this frame's ORB, if extracted
+        self._wide_est: Any = None
 
     # ------------------------------------------------------------------------------------
     def process(self, index: int, timestamp: float, bgr: np.ndarray) -> FrameRecord:
@@ -147,9 +152,18 @@ class SlamSystem:
         ok &= self.fe.in_image(px, 1.0)
         st["px"], st["ids"] = px[ok], st["ids"][ok]
         st["history"].append((len(self.records), st["ids"].copy(), st["px"].copy()))
+        st["age"] = st.get("age", 0) + 1
+        klt_thin = len(st["ids"]) < float(icfg["min_track_fraction"]) * len(st["px0"]) or \
+            len(st["ids"]) < int(icfg["min_matches"])
+        wc = self.cfg["wide_baseline"]
+        if klt_thin and bool(wc["enabled"]):
+            # KLT cannot follow (stills, low frame rate): match the reference's ORB descriptors
+            if self._init_by_descriptors(rec, gray, bgr):
+                return
+            if st.get("desc_matches", 0) >= int(icfg["min_matches"]) and st["age"] <= int(wc["init_max_frames"]):
+                return       # the reference still overlaps this frame: keep it, the baseline may grow
         age = rec.index - st["index"]
-        if len(st["ids"]) < float(icfg["min_track_fraction"]) * len(st["px0"]) or \
-                len(st["ids"]) < int(icfg["min_matches"]) or age > int(icfg["max_frames"]):
+        if klt_thin or age > int(icfg["max_frames"]):
             self.init_failures["reference reset"] += 1
             self._start_reference(rec, gray, bgr)
             return
@@ -160,6 +174,27 @@ class SlamSystem:
             self.init_failures[res.reason.split(" ")[0].rstrip(":")] += 1
             return
         self._create_initial_map(rec, gray, bgr, res)
+
+    def _init_by_descriptors(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray) -> bool:
+        """Initialise from ORB matches between the reference and this frame (any baseline)."""
+        icfg, wc, st = self.cfg["initializer"], self.cfg["wide_baseline"], self._init
+        px, desc = self.fe.detect(gray, int(icfg["n_features"]))
+        qi, ti = match_descriptors(st["desc0"], desc, float(wc["init_ratio"]), int(wc["max_hamming"]))
+        st["desc_matches"] = len(qi)
+        if len(qi) < int(icfg["min_matches"]):
+            self.init_failures["descriptor matches"] += 1
+            return False
+        self.init_attempts += 1
+        res = initialize(st["xn0"][qi], self.fe.normalize(px[ti]), self.fe.f, icfg)
+        if not res.ok:
+            self.init_failures[res.reason.split(" ")[0].rstrip(":")] += 1
+            return False
+        # the matched reference features become the "tracked" ones; KLT history (earlier
+        # frames) keeps its reference ids and is posed as usual
+        st["ids"], st["px"] = qi, px[ti].astype(np.float32)
+        self.wide_stats["init_by_descriptors"] += 1
+        self._create_initial_map(rec, gray, bgr, res)
+        return True
 
     def _create_initial_map(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, res: Any) -> None:
         self._collect_ba()
@@ -231,6 +266,7 @@ class SlamSystem:
     # -- tracking ------------------------------------------------------------------------
     def _track_step(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, relocalized: bool) -> None:
         m, tr, fe = self.map, self.tracks, self.fe
+        tracks_before = replace(tr)
         with self.timer("klt"):
             T_pred = predict_pose(self.T_cw, self.velocity)
             guess = tr.px.copy()
@@ -253,12 +289,24 @@ class SlamSystem:
             mapped = tr.pid >= 0
             xn = fe.normalize(tr.px)
             est = estimate_pose(m.xyz[tr.pid[mapped]], xn[mapped], T_pred, fe.f, self.cfg["tracking"])
+        wc = self.cfg["wide_baseline"]
+        wide = False
+        if bool(wc["enabled"]) and (not est.ok or est.n_inliers < max(int(wc["klt_min_inliers"]),
+                                                                      float(wc["klt_thin_fraction"]) * self.n_ref)):
+            # KLT alone is thin or failed: descriptors against the local map (wide baseline)
+            with self.timer("wide"):
+                wide = self._wide_step(rec, gray, tracks_before, est.T_cw if est.ok else T_pred,
+                                       est.n_inliers if est.ok else 0)
+            if wide:
+                est, tr = self._wide_est, self.tracks
         if not est.ok:
             self._become_lost(rec)
             return
-        inl = np.ones(len(tr), bool)
-        inl[np.flatnonzero(mapped)[~est.inliers]] = False
-        tr.keep(inl)
+        if not wide:
+            inl = np.ones(len(tr), bool)
+            inl[np.flatnonzero(mapped)[~est.inliers]] = False
+            tr.keep(inl)
+            self._count_found(tracks_before.pid, tr.pid)
         self.velocity = est.T_cw @ pose_inverse(self.T_cw)
         self.T_cw = est.T_cw
         self.frames_since_kf += 1
@@ -267,9 +315,76 @@ class SlamSystem:
         rec.ref_kf = self.last_kf.id
         rec.T_c_ref = self.T_cw @ pose_inverse(self.last_kf.T_cw)
         rec.ref_scale = self.atlas.kf_scale.get(self.last_kf.id, 1.0)
-        if need_keyframe(est.n_inliers, self.n_ref, self.frames_since_kf, self.cfg["keyframes"]):
+        kcfg = self.cfg["keyframes"]
+        if wide:    # a wide-baseline frame sees new ground: it may be a keyframe at once
+            kcfg = {**kcfg, "min_gap": int(wc["keyframe_min_gap"])}
+        if need_keyframe(est.n_inliers, self.n_ref, self.frames_since_kf, kcfg):
             kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
             self._keyframe_tasks(rec, gray, bgr, kf)
+
+    def _orb(self, index: int, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """This frame's ORB keypoints and descriptors, extracted once per frame."""
+        ff = self._frame_features
+        if ff is None or ff[0] != index:
+            with self.timer("orb"):
+                ff = (index, *self.fe.detect(gray))
+            self._frame_features = ff
+        return ff[1], ff[2]
+
+    def _wide_step(self, rec: FrameRecord, gray: np.ndarray, tracks_before: Tracks, T_guess: np.ndarray,
+                   n_klt: int) -> bool:
+        """Locate the frame by ORB descriptors against the local map (``vbm.slam.wide_baseline``).
+
+        On success the tracks are rebuilt from the matches: mapped tracks at the matched
+        keypoints, candidate tracks re-found along their epipolar lines; ``self._wide_est``
+        holds the pose. False (and nothing changed) when it finds no more support than KLT.
+        """
+        m, fe, wc = self.map, self.fe, self.cfg["wide_baseline"]
+        if self.last_kf is None or self.last_kf.id not in m.keyframes:
+            return False
+        kp_px, kp_desc = self._orb(rec.index, gray)
+        ref = self.last_kf.id
+        lp = m.local_points(local_window(m, ref, int(wc["window"])))
+        tb = tracks_before
+        lp = np.union1d(lp, tb.pid[tb.pid >= 0])
+        lp = lp[m.alive[lp]]
+        r = track_wide(m, fe, kp_px, kp_desc, lp, T_guess, wc, self.cfg["tracking"],
+                       seed=int(self.cfg["seed"]) + rec.index)
+        if r is None or r.est.n_inliers <= n_klt:
+            return False
+        np.add.at(m.n_visible, r.visible_pids, 1)
+        np.add.at(m.n_found, r.pids, 1)
+        kp_xn = fe.normalize(kp_px)
+        tr = Tracks()
+        tr.append(kp_px[r.kp_idx], r.pids, ref, kp_xn[r.kp_idx], kp_desc[r.kp_idx], m.color[r.pids])
+        free = np.ones(len(kp_px), bool)
+        free[r.kp_idx] = False
+        ti, kj = match_epipolar(tb, np.flatnonzero(tb.pid < 0), m, r.est.T_cw, kp_xn, kp_desc, free, fe.f, wc)
+        if len(ti):
+            tr.append(kp_px[kj], np.full(len(ti), -1), tb.birth_kf[ti], tb.birth_xn[ti], tb.birth_desc[ti],
+                      tb.birth_rgb[ti], tb.birth_kp[ti])
+        self.tracks = tr
+        self._wide_est = r.est
+        self.wide_stats["frames"] += 1
+        self.wide_stats[r.method] += 1
+        return True
+
+    def _count_found(self, before: np.ndarray, after: np.ndarray) -> None:
+        """Found/visible counters of a KLT frame: the points tracked into it were visible, the survivors found."""
+        m = self.map
+        b = before[before >= 0]
+        np.add.at(m.n_visible, b[m.alive[b]], 1)
+        np.add.at(m.n_found, after[after >= 0], 1)
+
+    def _cull_unfound_points(self) -> None:
+        """Kill points found in too few of the frames they should have been seen in (ORB-SLAM's found ratio)."""
+        wc, m = self.cfg["wide_baseline"], self.map
+        n = m.n_points
+        vis, found = m.n_visible[:n], m.n_found[:n]
+        bad = m.alive[:n] & (vis >= int(wc["cull_min_visible"])) & (found < float(wc["cull_found_ratio"]) * vis)
+        if bad.any():
+            m.kill_points(np.flatnonzero(bad))
+            self.wide_stats["culled_points"] += int(bad.sum())
 
     def _keyframe_tasks(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, kf: KeyFrame) -> None:
         """Local mapping for a new keyframe (the ORB features are extracted here only)."""
@@ -296,9 +411,10 @@ class SlamSystem:
             add = mapped & ~np.isin(tr.pid, list(have))
             m.add_observations(kf, tr.pid[add], xn[add])
             triangulate_candidates(m, tr, kf, fe.normalize(tr.px), fe.f, mc)
-        with self.timer("orb"):
-            kp_px, kp_desc = fe.detect(gray)
+        kp_px, kp_desc = self._orb(rec.index, gray)
         with self.timer("mapping"):
+            self._cull_unfound_points()
+            tr.keep((tr.pid < 0) | m.alive[np.maximum(tr.pid, 0)])
             kj, mpids = search_local_map(m, tr, kf, fe, kp_px, kp_desc, mc)
             used = np.zeros(len(kp_px), bool)
             used[kj] = True
@@ -479,6 +595,7 @@ class SlamSystem:
         rec.state = "lost"
         self.mode = "lost"
         self.lost_since = rec.index
+        self.lost_frames = 0
         self.tracks = Tracks()
         self.velocity = None
         self.events.append({"event": "lost", "frame": rec.index, "segment": self.segment})
@@ -487,11 +604,15 @@ class SlamSystem:
         rc = self.cfg["relocalization"]
         rec.state = "lost"
         self.n_lost_frames += 1
-        since = rec.index - self.lost_since
+        # counted in frames processed, not video frames: with --stride or stills each one counts
+        self.lost_frames += 1
+        since = self.lost_frames
         if since % max(1, int(rc["every_n_frames"])) == 0:
-            kp_px, kp_desc = self.fe.detect(gray)
-            r = relocalize(self.map, self.voc, self.fe, kp_px, kp_desc, rc, self.cfg["tracking"],
-                           segments={self.segment})
+            kp_px, kp_desc = self._orb(rec.index, gray)
+            r = self._relocalize_wide(rec, kp_px, kp_desc)
+            if r is None:
+                r = relocalize(self.map, self.voc, self.fe, kp_px, kp_desc, rc, self.cfg["tracking"],
+                               segments={self.segment})
             if r is not None:
                 self.T_cw = r.T_cw
                 self.velocity = None
@@ -517,6 +638,19 @@ class SlamSystem:
             self._start_reference(rec, gray, bgr)
             rec.state = "initializing"
             rec.segment = self.segment
+
+    def _relocalize_wide(self, rec: FrameRecord, kp_px: np.ndarray, kp_desc: np.ndarray) -> Relocalization | None:
+        """Relocalisation against the local map where tracking was lost (all its points, not one keyframe's)."""
+        wc, rc, m = self.cfg["wide_baseline"], self.cfg["relocalization"], self.map
+        if not bool(wc["enabled"]) or self.last_kf is None or self.last_kf.id not in m.keyframes or self.T_cw is None:
+            return None
+        lp = m.local_points(local_window(m, self.last_kf.id, int(wc["window"])))
+        r = track_wide(m, self.fe, kp_px, kp_desc, lp, self.T_cw, {**wc, "min_inliers": int(rc["min_inliers"])},
+                       self.cfg["tracking"], seed=int(self.cfg["seed"]) + rec.index)
+        if r is None:
+            return None
+        self.wide_stats["relocalized"] += 1
+        return Relocalization(r.est.T_cw, r.kp_idx, r.pids, self.last_kf.id, r.est.n_inliers)
 
     # -- the end -------------------------------------------------------------------------
     def finish(self, global_ba: bool = True) -> None:

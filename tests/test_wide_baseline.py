@@ -1,0 +1,75 @@
+"""Wide-baseline tracking: low frame rates / stills, and recovery after a gap KLT cannot bridge."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+
+from vbm.geometry.umeyama import umeyama_alignment
+from vbm.slam import track_video
+from vbm.slam.synthetic import PlanarClip, SynthFrame, default_camera, look_down_pose, survey_path
+
+
+class _Frames:
+    """The frames ``indices`` of a planar clip (a strided video, or one with a gap)."""
+
+    def __init__(self, clip: PlanarClip, indices: list[int]):
+        self.clip, self.indices, self.failed = clip, indices, []
+
+    def __iter__(self):
+        for i in self.indices:
+            yield SynthFrame(i, i / self.clip.fps, self.clip.render(i))
+
+
+def _ate(run, T_gt):
+    df = pd.read_csv(run / "trajectory.csv")
+    ok = df["x"].notna().to_numpy()
+    est = df[["x", "y", "z"]].to_numpy()[ok]
+    gt = T_gt[df["frame"].to_numpy()[ok], :3, 3]
+    R, t, c = umeyama_alignment(est, gt, with_scale=True)
+    err = np.linalg.norm((c * (R @ est.T)).T + t - gt, axis=1)
+    length = float(np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1)))
+    return float(np.sqrt(np.mean(err ** 2))), length, ok, df
+
+
+def _stills_path(n: int = 24, step: float = 0.22, height: float = 1.5) -> np.ndarray:
+    """Photo-mode stills along a curving line: ``step`` m apart (~70 px of image motion), wobbling."""
+    k = np.arange(n)
+    return np.array([look_down_pose(-2.5 + step * i, 0.4 * np.sin(i / 6.0), height + 0.1 * np.sin(i / 5.0),
+                                    yaw=0.15 * np.sin(i / 7.0), roll=0.04 * np.sin(i / 3.0),
+                                    pitch=0.04 * np.cos(i / 4.0)) for i in k])
+
+
+def test_stills_initialise_and_stay_tracked(tmp_path):
+    cam = default_camera()
+    T = _stills_path()
+    clip = PlanarClip(cam, T, fps=1.0)
+    track_video(_Frames(clip, list(range(len(T)))), cam, {}, tmp_path / "run")
+    ate, length, ok, df = _ate(tmp_path / "run", T)
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert info["wide_baseline"]["init_by_descriptors"] == 1     # KLT could not initialise on its own
+    assert info["wide_baseline"]["frames"] >= 1      # (afterwards KLT guided by the predicted pose mostly follows)
+    assert ok.mean() >= 0.95, df["state"].tolist()
+    assert (df["state"] != "lost").all()
+    assert ate < 0.005 * length, f"ATE {ate:.4f} m on a {length:.2f} m path"
+    # the same stills without descriptor tracking never get going: what this test guards
+    track_video(_Frames(clip, list(range(len(T)))), cam, {"wide_baseline": {"enabled": False}}, tmp_path / "klt")
+    assert pd.read_csv(tmp_path / "klt" / "trajectory.csv")["x"].notna().mean() < 0.5
+
+
+def test_descriptor_tracking_recovers_after_a_klt_gap(tmp_path):
+    cam = default_camera()
+    T = survey_path(200)
+    clip = PlanarClip(cam, T)
+    gap = (70, 110)         # 40 frames (0.4 m, ~120 px) missing: KLT cannot bridge it
+    idx = [i for i in range(len(T)) if not gap[0] <= i < gap[1]]
+    track_video(_Frames(clip, idx), cam, {}, tmp_path / "run")
+    ate, length, ok, df = _ate(tmp_path / "run", T)
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    after = df[df["frame"] == gap[1]].iloc[0]
+    assert after["state"] == "tracked" and np.isfinite(after["x"])    # not lost: found by descriptors
+    assert info["wide_baseline"]["frames"] >= 1
+    assert not [e for e in info["events"] if e["event"] == "lost"]
+    assert ok.mean() >= 0.99
+    assert ate < 0.003 * length, f"ATE {ate:.4f} m on a {length:.2f} m path"
