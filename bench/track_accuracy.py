@@ -169,6 +169,7 @@ def fps_sweep(scenario: str, seconds: float, seed: int, root: Path, rates: list[
     if not (out / "dataset.json").is_file():
         cfg, _ = load_scenario(scenario)
         cfg["fps"] = base
+        cfg["calib"] = None           # the sweep needs no calibration images
         generate_dataset(cfg, out, seed=seed, frames=frames)
     wd = working_distance(out)
     print(f"frame-rate sweep: {scenario}, {frames} frames rendered at {base:g} fps (seed {seed})")

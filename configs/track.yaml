@@ -63,6 +63,7 @@ tracking:
   refine_iterations: 10         # LM iterations of the pose-only refinement
   outlier_px: 2.5               # after refinement, residuals above this are outliers
   min_inliers: 25               # fewer inliers -> lost
+  max_velocity_time_ratio: 10.0 # constant-velocity prediction over uneven frame gaps: extrapolate at most this x the last gap
 
 wide_baseline:                  # ORB descriptor tracking when KLT cannot follow (stills, low frame rates, --stride)
   enabled: true

@@ -60,9 +60,9 @@ def test_stills_initialise_and_stay_tracked(tmp_path):
 
 def test_descriptor_tracking_recovers_after_a_klt_gap(tmp_path):
     cam = default_camera()
-    T = survey_path(200)
+    T = survey_path(150)
     clip = PlanarClip(cam, T)
-    gap = (70, 110)         # 40 frames (0.4 m, ~120 px) missing: KLT cannot bridge it
+    gap = (60, 100)         # 40 frames (0.4 m, ~120 px) missing: KLT cannot bridge it
     idx = [i for i in range(len(T)) if not gap[0] <= i < gap[1]]
     track_video(_Frames(clip, idx), cam, {}, tmp_path / "run")
     ate, length, ok, df = _ate(tmp_path / "run", T)

@@ -90,6 +90,8 @@ class SlamSystem:
         self.anchor_images: dict[int, np.ndarray] = {}   # recent keyframes' images, for ``KLT.refine``
         self.T_cw: np.ndarray | None = None
         self.velocity: np.ndarray | None = None
+        self.velocity_dt = 0.0                   # time (s) over which ``velocity`` was measured
+        self.last_timestamp: float | None = None
         self.last_kf: KeyFrame | None = None
         self.frames_since_kf = 0
         self.n_ref = 0
@@ -121,7 +123,15 @@ class SlamSystem:
                 self._lost_step(rec, gray, bgr)
         self.records.append(rec)
         self.prev_gray = gray
+        self.last_timestamp = rec.timestamp
         return rec
+
+    def _time_ratio(self, timestamp: float) -> float:
+        """Δt to this frame over the Δt the velocity was measured on (1 when unknown), clipped."""
+        if self.last_timestamp is None or not self.velocity_dt > 0:
+            return 1.0
+        r = (timestamp - self.last_timestamp) / self.velocity_dt
+        return float(np.clip(r, 0.0, float(self.cfg["tracking"]["max_velocity_time_ratio"]))) if np.isfinite(r) else 1.0
 
     @property
     def map(self) -> Map:
@@ -268,7 +278,7 @@ class SlamSystem:
         m, tr, fe = self.map, self.tracks, self.fe
         tracks_before = replace(tr)
         with self.timer("klt"):
-            T_pred = predict_pose(self.T_cw, self.velocity)
+            T_pred = predict_pose(self.T_cw, self.velocity, self._time_ratio(rec.timestamp))
             guess = tr.px.copy()
             mapped = tr.pid >= 0
             if mapped.any():
@@ -308,6 +318,7 @@ class SlamSystem:
             tr.keep(inl)
             self._count_found(tracks_before.pid, tr.pid)
         self.velocity = est.T_cw @ pose_inverse(self.T_cw)
+        self.velocity_dt = rec.timestamp - self.last_timestamp if self.last_timestamp is not None else 0.0
         self.T_cw = est.T_cw
         self.frames_since_kf += 1
         rec.state = "relocalized" if relocalized else "tracked"
@@ -607,7 +618,7 @@ class SlamSystem:
         # counted in frames processed, not video frames: with --stride or stills each one counts
         self.lost_frames += 1
         since = self.lost_frames
-        if since % max(1, int(rc["every_n_frames"])) == 0:
+        if (since - 1) % max(1, int(rc["every_n_frames"])) == 0:    # from the first lost frame on
             kp_px, kp_desc = self._orb(rec.index, gray)
             r = self._relocalize_wide(rec, kp_px, kp_desc)
             if r is None:

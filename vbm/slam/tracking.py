@@ -185,9 +185,18 @@ def estimate_pose(X: np.ndarray, xn: np.ndarray, T_guess: np.ndarray | None, f: 
     return PoseEstimate(True, T, mask, int(mask.sum()))
 
 
-def predict_pose(T_prev: np.ndarray, velocity: np.ndarray | None) -> np.ndarray:
-    """Constant-velocity motion model: T_k = V T_{k-1} with V = T_{k-1} T_{k-2}⁻¹ (ORB-SLAM §V-B)."""
-    return T_prev if velocity is None else velocity @ T_prev
+def predict_pose(T_prev: np.ndarray, velocity: np.ndarray | None, time_ratio: float = 1.0) -> np.ndarray:
+    """Constant-velocity motion model: T_k = V T_{k-1} with V = T_{k-1} T_{k-2}⁻¹ (ORB-SLAM §V-B).
+
+    ``time_ratio`` = Δt_k / Δt_{k-1}: when frames are unevenly spaced (stills, dropped frames)
+    the motion is extrapolated over the actual interval, V^r = exp(r log V).
+    """
+    if velocity is None:
+        return T_prev
+    if abs(time_ratio - 1.0) > 1e-6:
+        from vbm.geometry.lie import se3_exp, se3_log
+        velocity = se3_exp(time_ratio * se3_log(velocity))
+    return velocity @ T_prev
 
 
 def need_keyframe(n_tracked: int, n_ref: int, frames_since: int, cfg: dict[str, Any]) -> bool:
