@@ -123,8 +123,12 @@ def worker_colmap(ds: Path, out: Path, wd: float) -> dict:
     return {"wall_s": wall, "cpu_s": cpu, "frames": len(names), "fps": len(names) / wall}
 
 
-def evaluate(positions: np.ndarray, frames: np.ndarray, ds: Path) -> dict:
-    """ATE after Sim(3) alignment (Umeyama, as evo) and per-axis RMSE against ground truth."""
+def evaluate(positions: np.ndarray, frames: np.ndarray, ds: Path, segments: np.ndarray | None = None) -> dict:
+    """ATE after Sim(3) alignment (Umeyama, as evo) and per-axis RMSE against ground truth.
+
+    With ``segments`` (vbm's maps, each in its own world frame) every map is aligned on its own
+    and the errors of all of them pooled; maps of fewer than 3 poses count as posed, not in the ATE.
+    """
     from vbm.geometry.umeyama import umeyama_alignment
     from vbm.io.trajectory import read_trajectory_table
     gt = read_trajectory_table(ds / "ground_truth.csv")
@@ -134,12 +138,19 @@ def evaluate(positions: np.ndarray, frames: np.ndarray, ds: Path) -> dict:
     sel = np.array([f in idx for f in frames.tolist()], bool)
     est = positions[sel]
     ref = gpos[[idx[f] for f in frames[sel].tolist()]]
+    seg = np.zeros(len(est), int) if segments is None else np.asarray(segments)[sel]
     length = float(np.sum(np.linalg.norm(np.diff(gpos, axis=0), axis=1)))
-    out = {"posed_pct": 100.0 * len(est) / len(gframe), "path_m": length}
-    if len(est) < 3:
+    out = {"posed_pct": 100.0 * len(est) / len(gframe), "path_m": length, "maps": len(np.unique(seg)),
+           "main_posed_pct": 100.0 * float(np.sum(seg == 0)) / len(gframe)}
+    errs = []
+    for k in np.unique(seg):
+        a = seg == k
+        if a.sum() >= 3:
+            R, t, c = umeyama_alignment(est[a], ref[a], with_scale=True)
+            errs.append((c * (R @ est[a].T)).T + t - ref[a])
+    if not errs:
         return {**out, "ate_m": float("nan"), "ate_pct": float("nan"), "axis_mm": [float("nan")] * 3}
-    R, t, c = umeyama_alignment(est, ref, with_scale=True)
-    e = (c * (R @ est.T)).T + t - ref
+    e = np.concatenate(errs)
     ate = float(np.sqrt(np.mean(np.sum(e ** 2, 1))))
     return {**out, "ate_m": ate, "ate_pct": 100 * ate / length,
             "axis_mm": (1000 * np.sqrt(np.mean(e ** 2, 0))).tolist()}
@@ -236,7 +247,8 @@ def main() -> None:
                 from vbm.io.trajectory import read_trajectory_table
                 t = read_trajectory_table(ds / "run_vbm" / "trajectory.csv")
                 ok = t["x"].notna().to_numpy()
-                r.update(evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], ds))
+                r.update(evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], ds,
+                                  t["segment"].to_numpy(int, na_value=-1)[ok]))
                 info = json.loads((ds / "run_vbm" / "run.json").read_text())
                 r["approx_rms_px"] = info["camera"]["central_approximation_rms_px"]
             rows.append((label, "vbm", r))
@@ -261,7 +273,8 @@ def main() -> None:
         ax = "/".join(f"{v:.2f}" for v in r["axis_mm"])
         print(f"{label:18s} {meth:7s} {1000 * r['ate_m']:8.2f} {r['ate_pct']:7.3f} {ax:>20s} {r['posed_pct']:8.1f} "
               f"{r['wall_s']:8.1f} {r['cpu_s']:7.1f} {r['frames'] / r['wall_s']:6.1f} {r['frames'] / r['cpu_s']:7.1f} "
-              f"{r['peak_mb']:8.0f}")
+              f"{r['peak_mb']:8.0f}" + (f"  {r['maps']} maps, main {r['main_posed_pct']:.1f} % posed"
+                                        if r.get("maps", 1) > 1 else ""))
     by = {}
     for label, meth, r in rows:
         by.setdefault(label, {})[meth] = r

@@ -163,3 +163,9 @@ loop_closing:
   projection_radius_px: 10.0    # search window around each projection
   projection_ratio: 0.9         # best / second-best Hamming ratio in that search
   ba_iterations: 15             # global BA iterations right after a correction
+  final_merge: true             # at the end, try every remaining pair of maps (newer into older) by place recognition
+  pose_graph:                   # essential-graph optimisation of the keyframes' Sim(3) before the global BA
+    enabled: true               # false: only spread the loop's Sim(3) along the keyframes since the loop end
+    min_shared: 100             # covisibility edges need this many shared points (ORB-SLAM's 100)
+    loop_window: 5              # loop edges: the current and loop keyframes with this many covisible ones each
+    iterations: 20              # Levenberg-Marquardt iterations (it stops earlier when the cost settles)

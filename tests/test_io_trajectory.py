@@ -59,14 +59,17 @@ def test_trajectory_csv_roundtrip_with_missing_poses(tmp_path, rng):
     inliers = rng.integers(20, 300, n).astype(float)
     inliers[[3, 4, 9]] = np.nan
     ts = np.arange(n) / 30.0
-    table = trajectory_table(np.arange(n), ts, T, state, keyframe=np.arange(n) % 4 == 0, inliers=inliers)
+    segment = np.r_[np.zeros(7), np.full(5, 2)]
+    table = trajectory_table(np.arange(n), ts, T, state, keyframe=np.arange(n) % 4 == 0, inliers=inliers,
+                             segment=segment)
     assert list(table.columns) == TRAJECTORY_COLUMNS
     path = write_trajectory_csv(tmp_path / "trajectory.csv", table)
     lines = path.read_text().splitlines()
     assert lines[0] == ",".join(TRAJECTORY_COLUMNS)
     assert len(lines) == n + 1
     # a frame without a pose has empty pose fields, never a made-up pose
-    assert lines[4] == f"3,{float(ts[3])!r},,,,,,,,lost,0,"
+    assert lines[4] == f"3,{float(ts[3])!r},,,,,,,,lost,0,,"
+    assert lines[7].endswith(",0") and lines[8].endswith(",2")
     back = read_trajectory_table(path)
     assert len(back) == n
     assert back["inliers"].dtype == "Int64" and back["inliers"].isna().sum() == 3
@@ -78,9 +81,20 @@ def test_trajectory_csv_roundtrip_with_missing_poses(tmp_path, rng):
     np.testing.assert_array_equal(traj.frames, np.flatnonzero(keep))
     np.testing.assert_array_equal(traj.positions, T[keep, :3, 3])
     np.testing.assert_array_equal(traj.quaternions, matrix_to_quat(T[keep, :3, :3]))
-    assert list(traj.extra.columns) == ["state", "keyframe", "inliers"]
+    assert list(traj.extra.columns) == ["state", "keyframe", "inliers", "segment"]
+    assert back["segment"].dtype == "Int64" and back["segment"].isna().sum() == 3
+    np.testing.assert_array_equal(traj.extra["segment"].to_numpy(int), segment[keep])
     assert sniff_trajectory_format(path) == "csv"
     assert len(read_trajectory(path)) == keep.sum()
+
+
+def test_trajectory_csv_without_segment_column_reads_as_one_map(tmp_path):
+    p = tmp_path / "old.csv"
+    p.write_text("frame,timestamp,x,y,z,qx,qy,qz,qw,state,keyframe,inliers\n"
+                 "0,0.0,0,0,0,0,0,0,1,tracked,1,100\n1,0.1,,,,,,,,lost,0,\n2,0.2,1,0,0,0,0,0,1,tracked,0,90\n")
+    back = read_trajectory_table(p)
+    assert back["segment"].tolist()[0] == 0 and back["segment"].isna().tolist() == [False, True, False]
+    assert read_trajectory_csv(p).extra["segment"].tolist() == [0, 0]
 
 
 def test_csv_with_pose_columns_in_other_order_is_sniffed(tmp_path):

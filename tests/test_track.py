@@ -56,7 +56,8 @@ def test_outputs_are_readable_by_evo_pycolmap_and_ply(survey_run):
     assert traj.num_poses == int(df["x"].notna().sum())
     assert np.allclose(traj.positions_xyz, df[["x", "y", "z"]].dropna().to_numpy())
     assert list(df.columns) == ["frame", "timestamp", "x", "y", "z", "qx", "qy", "qz", "qw", "state",
-                                "keyframe", "inliers"]
+                                "keyframe", "inliers", "segment"]
+    assert (df["segment"].dropna() == 0).all() and df["segment"].notna().sum() == traj.num_poses
     from vbm._pycolmap import pycolmap
 
     rec = pycolmap.Reconstruction()

@@ -28,6 +28,7 @@ class Association:
     unmatched: dict[str, int] = field(default_factory=dict)  # reason -> count (of the shorter side)
     shorter: str = "estimate"    # which side's poses were each looked up in the other
     est_unposed: int = 0         # estimate frames without a pose (not in n_est), when the file says so
+    est_other_maps: int = 0      # estimate poses of maps other than the main one (own world frames), left out
     by_frame: bool = False       # paired by frame number (KITTI ground truth without timestamps)
 
     @property
@@ -49,6 +50,9 @@ class Association:
             s += f"; {unpaired} estimate poses have no ground-truth pose within t_max_diff"
         if self.est_unposed:
             s += f"; {self.est_unposed} estimate frames had no pose"
+        if self.est_other_maps:
+            s += (f"; {self.est_other_maps} estimate poses of other maps (segment ≠ 0, their own world frames) "
+                  "were left out")
         return s
 
 

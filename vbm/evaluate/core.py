@@ -121,6 +121,17 @@ def _unposed_rows(path: Path, n_posed: int) -> int:
         return 0
 
 
+def main_map_poses(est: Any) -> tuple[Any, int]:
+    """The poses of the main map (segment 0) of a trajectory.csv with a ``segment`` column, and
+    how many poses of other maps were left out: each map has its own world frame and scale, so
+    one alignment over all of them would mix frames (DESIGN.md)."""
+    if est.extra is None or "segment" not in est.extra.columns:
+        return est, 0
+    seg = est.extra["segment"].to_numpy(dtype=float, na_value=0.0)
+    main = seg == 0
+    return (est, 0) if main.all() else (est.subset(main), int((~main).sum()))
+
+
 def _parse_window(align_time: Any) -> tuple[float, float] | None:
     if align_time is None:
         return None
@@ -176,6 +187,7 @@ def evaluate(estimate_path: str | Path, ground_truth_path: str | Path, out_dir: 
     est = read_trajectory(est_file, estimate_format)
     gt = read_trajectory(gt_path, fmt, **(gt_kwargs or {}))
     est_unposed = _unposed_rows(est_file, len(est)) if estimate_format in ("auto", "csv") else 0
+    est, est_other_maps = main_map_poses(est)
     timings["read"] = time.perf_counter() - t0
 
     note("associating")
@@ -202,6 +214,7 @@ def evaluate(estimate_path: str | Path, ground_truth_path: str | Path, out_dir: 
         assoc = associate(est.timestamps, gt.timestamps, t_max_diff, t_offset,
                           est_name=str(est_file), gt_name=str(gt_path))
     assoc.est_unposed = est_unposed
+    assoc.est_other_maps = est_other_maps
     ei, gi = assoc.est_idx, assoc.gt_idx
     est_times = est.timestamps[ei] + t_offset
     est_p, gt_p = est.positions[ei], gt.positions[gi]

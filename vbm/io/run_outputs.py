@@ -3,7 +3,10 @@
 Call :func:`write_run_folder` with a :class:`RunData`; it writes, each file atomically:
 
 - ``trajectory.csv`` — one row per input frame (DESIGN.md columns; empty pose where none),
-- ``trajectory.tum`` — only frames with a pose, for evo and the TUM tools,
+  ``segment`` the map each pose belongs to (0 the main map, others their own world frames),
+- ``trajectory.tum`` — only frames with a pose in the main map (segment 0), for evo and the TUM tools,
+- ``trajectory_segment_<k>.tum``, ``map_segment_<k>.ply`` — the same for each other map ``k``
+  that never merged with the main one (its own world frame and scale),
 - ``keyframes.csv`` — ``keyframe,frame,timestamp,x,y,z,qx,qy,qz,qw,n_points``,
 - ``map.ply`` — x y z, red green blue, ``n_observations``, ``reprojection_error`` (px),
 - ``map_filtered.ply`` — the same after dropping weakly observed points and Open3D's
@@ -41,6 +44,9 @@ class RunData:
     point arrays [M], undistorted pixel coordinates [M,2] of the ``colmap_camera``).
     ``colmap_camera`` is ``(model, width, height, params)`` as COLMAP writes it, e.g.
     ``("PINHOLE", 640, 480, [fx, fy, cx, cy])``.
+    ``segment`` [N] names the map of each posed frame (0 = the main map, the one the keyframe,
+    point and COLMAP arrays describe; None = all 0); ``segment_maps`` holds the point clouds of
+    the other maps by segment number.
     """
 
     frames: np.ndarray
@@ -59,8 +65,20 @@ class RunData:
     points_error: np.ndarray = field(default_factory=lambda: np.zeros(0))
     kf_observations: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     colmap_camera: tuple[str, int, int, list[float]] | None = None
+    segment: np.ndarray | None = None
+    segment_maps: dict[int, "MapCloud"] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class MapCloud:
+    """The points of one map: xyz [P,3], rgb [P,3] uint8, observation counts and mean reprojection error (px)."""
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    n_obs: np.ndarray
+    error: np.ndarray
 
 
 def versions() -> dict[str, str]:
@@ -167,13 +185,26 @@ def write_run_folder(out_dir: str | Path, d: RunData, sor_neighbors: int = 20, s
     out.mkdir(parents=True, exist_ok=True)
     files: dict[str, Path] = {}
     T = np.asarray(d.T_wc, float).reshape(-1, 4, 4)
-    table = trajectory_table(np.asarray(d.frames), np.asarray(d.timestamps), T, d.states,
-                             np.asarray(d.keyframe, bool), np.asarray(d.inliers, float))
-    files["trajectory.csv"] = write_trajectory_csv(out / "trajectory.csv", table)
     posed = np.all(np.isfinite(T.reshape(len(T), 16)), axis=1)
-    traj = Trajectory.from_poses(np.asarray(d.timestamps, float)[posed], T[posed],
-                                 np.asarray(d.frames)[posed])
-    files["trajectory.tum"] = write_tum(out / "trajectory.tum", traj)
+    seg = np.zeros(len(T), np.int64) if d.segment is None else np.asarray(d.segment, np.int64).reshape(-1)
+    table = trajectory_table(np.asarray(d.frames), np.asarray(d.timestamps), T, d.states,
+                             np.asarray(d.keyframe, bool), np.asarray(d.inliers, float), seg)
+    files["trajectory.csv"] = write_trajectory_csv(out / "trajectory.csv", table)
+    ts, frames = np.asarray(d.timestamps, float), np.asarray(d.frames)
+    segment_files: dict[int, list[str]] = {}
+    for k in sorted(set(seg[posed].tolist()) | {0} | set(d.segment_maps)):
+        sel = posed & (seg == k)
+        name = "trajectory.tum" if k == 0 else f"trajectory_segment_{k}.tum"
+        files[name] = write_tum(out / name, Trajectory.from_poses(ts[sel], T[sel], frames[sel]))
+        if k != 0:
+            segment_files[k] = [name]
+        if k in d.segment_maps and k != 0:
+            c = d.segment_maps[k]
+            ply = f"map_segment_{k}.ply"
+            files[ply] = write_point_cloud(out / ply, c.xyz, c.rgb,
+                                           {"n_observations": np.asarray(c.n_obs, np.int32),
+                                            "reprojection_error": np.asarray(c.error, np.float32)})
+            segment_files[k].append(ply)
     kt = _keyframes_table(d)
     files["keyframes.csv"] = atomic_write_text(out / "keyframes.csv", kt.to_csv(index=False, float_format="%.9g"))
     attrs = {"n_observations": np.asarray(d.points_n_obs, np.int32),
@@ -188,12 +219,12 @@ def write_run_folder(out_dir: str | Path, d: RunData, sor_neighbors: int = 20, s
         files["colmap/images.txt"] = atomic_write_text(out / "colmap" / "images.txt", imgs)
         files["colmap/points3D.txt"] = atomic_write_text(out / "colmap" / "points3D.txt", pts)
     states = pd.Series(d.states)
-    counts = {"frames": int(len(d.frames)), "posed": int(posed.sum()),
+    counts = {"frames": int(len(d.frames)), "posed": int(posed.sum()), "posed_main_map": int((posed & (seg == 0)).sum()),
               **{s: int((states == s).sum()) for s in ("tracked", "lost", "relocalized", "initializing")},
               "keyframes": int(len(d.kf_ids)), "map_points": int(len(d.points_xyz)),
               "map_points_filtered": int(len(keep))}
-    info = {"counts": counts, **d.info, "settings": d.settings, "versions": versions(),
-            "files": sorted(files)}
+    info = {"counts": counts, **d.info, "segment_files": segment_files, "settings": d.settings,
+            "versions": versions(), "files": sorted(files)}
     files["run.json"] = atomic_write_text(out / "run.json", json.dumps(_jsonable(info), indent=2) + "\n")
     return files
 

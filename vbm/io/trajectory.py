@@ -20,7 +20,7 @@ from vbm.geometry.quaternion import matrix_to_quat, quat_to_matrix
 from vbm.io.atomic import atomic_write, atomic_write_text
 
 POSE_COLUMNS = ["frame", "timestamp", "x", "y", "z", "qx", "qy", "qz", "qw"]
-TRAJECTORY_COLUMNS = POSE_COLUMNS + ["state", "keyframe", "inliers"]
+TRAJECTORY_COLUMNS = POSE_COLUMNS + ["state", "keyframe", "inliers", "segment"]
 MARKERS_COLUMNS = POSE_COLUMNS + ["markers", "reproj_rmse_px"]
 TRACKING_STATES = ("tracked", "lost", "relocalized", "initializing")
 FORMATS = ("csv", "tum", "euroc", "kitti")
@@ -125,11 +125,13 @@ def _nullable_int(values: Any, n: int, name: str) -> pd.Series:
 
 def trajectory_table(frames: np.ndarray, timestamps: np.ndarray, T_wc: np.ndarray,
                      state: Sequence[str], keyframe: np.ndarray | None = None,
-                     inliers: np.ndarray | None = None) -> pd.DataFrame:
+                     inliers: np.ndarray | None = None, segment: np.ndarray | None = None) -> pd.DataFrame:
     """The trajectory.csv table, one row per input frame; frames whose T_wc has NaN get empty pose fields.
 
     ``state`` is one of ``tracked, lost, relocalized, initializing`` per frame; ``keyframe``
-    booleans become 0/1; ``inliers`` may be NaN where there was no tracking.
+    booleans become 0/1; ``inliers`` may be NaN where there was no tracking. ``segment`` names
+    the map (world frame) of each pose, 0 the main one; it is empty where there is no pose,
+    and 0 for every pose when not given.
     """
     df = _pose_frame(frames, timestamps, T_wc)
     n = len(df)
@@ -145,6 +147,11 @@ def trajectory_table(frames: np.ndarray, timestamps: np.ndarray, T_wc: np.ndarra
         raise ValueError(f"keyframe has {len(kf)} values for {n} frames")
     df["keyframe"] = kf.astype(np.int64)
     df["inliers"] = _nullable_int(inliers, n, "inliers")
+    posed = np.all(np.isfinite(np.asarray(T_wc, dtype=float).reshape(n, 16)), axis=1)
+    seg = np.zeros(n) if segment is None else np.asarray(segment, dtype=float).reshape(-1)
+    if len(seg) != n:
+        raise ValueError(f"segment has {len(seg)} values for {n} frames")
+    df["segment"] = _nullable_int(np.where(posed, seg, np.nan), n, "segment")
     return df
 
 
@@ -186,7 +193,10 @@ def write_markers_csv(path: str | Path, table: pd.DataFrame) -> Path:
 
 
 def read_trajectory_table(path: str | Path) -> pd.DataFrame:
-    """The whole trajectory.csv / markers.csv as a DataFrame, including frames without a pose (NaN)."""
+    """The whole trajectory.csv / markers.csv as a DataFrame, including frames without a pose (NaN).
+
+    A trajectory.csv without a ``segment`` column (older files) reads as one map: segment 0.
+    """
     path = _existing(path)
     try:
         df = pd.read_csv(path, skipinitialspace=True, comment=None)
@@ -210,7 +220,11 @@ def read_trajectory_table(path: str | Path) -> pd.DataFrame:
         raise InputError(f"line {row}: every row needs a frame and a timestamp", path=path,
                          field="frame" if df["frame"].isna().any() else "timestamp")
     df["frame"] = df["frame"].astype(np.int64)
-    for c in ("keyframe", "inliers", "markers"):
+    if "segment" not in df.columns and "state" in df.columns:
+        # a trajectory.csv written before the atlas of maps: one world frame (DESIGN.md)
+        posed = df[["x", "y", "z"]].notna().all(axis=1).tolist()
+        df["segment"] = pd.array([0 if p else pd.NA for p in posed], dtype="Int64")
+    for c in ("keyframe", "inliers", "markers", "segment"):
         # counts come back as float when some rows are empty; keep them integer (nullable)
         if c in df.columns and pd.api.types.is_numeric_dtype(df[c]):
             v = df[c].to_numpy(dtype=float)

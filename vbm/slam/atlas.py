@@ -9,6 +9,8 @@ keyframes); a segment is the label ``KeyFrame.segment`` / ``Map.segment``.
 """
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from vbm.slam.loop_closing import apply_sim3_to_keyframe, fuse_points
@@ -24,16 +26,52 @@ class Atlas:
         self.merged: dict[int, int] = {}          # segment -> segment it was merged into
         self.removed_kf: dict[int, tuple[int, np.ndarray, float]] = {}  # id -> (parent, T_removed_parent, parent scale)
         self.kf_scale: dict[int, float] = {}      # accumulated scale of Sim(3) corrections per keyframe
+        self.merges: list[dict[str, Any]] = []    # what each merge joined, where and how (for run.json)
+        self.loop_edges: set[tuple[int, int]] = set()   # (keyframe, keyframe) of every loop and merge, for the pose graph
+        self._next_label = 1                      # the first map is 0
+
+    def new_segment(self) -> int:
+        """Label for a new map (never one in use, even after tracking returned to an older map)."""
+        self._next_label += 1
+        return self._next_label - 1
 
     def keyframe_removed(self, k: int, parent: int, T_k_parent: np.ndarray) -> None:
         """Remember where culled keyframe ``k`` sat relative to ``parent`` (its frames follow it)."""
         self.removed_kf[k] = (parent, T_k_parent, self.kf_scale.get(parent, 1.0))
 
-    def merge(self, new: int, old: int, S: np.ndarray, pairs: np.ndarray) -> None:
+    def segments(self) -> list[int]:
+        """Labels of the maps that hold keyframes, oldest first."""
+        return sorted({kf.segment for kf in self.map.keyframes.values()})
+
+    def keyframes_of(self, segment: int) -> list[int]:
+        """Ids of the keyframes of one map, in order."""
+        return sorted(k for k, x in self.map.keyframes.items() if x.segment == segment)
+
+    def merged_into(self, segment: int) -> set[int]:
+        """Labels of every map merged (directly or through others) into ``segment``."""
+        out: set[int] = set()
+        todo = [segment]
+        while todo:
+            s = todo.pop()
+            for new, old in self.merged.items():
+                if old == s and new not in out:
+                    out.add(new)
+                    todo.append(new)
+        return out
+
+    def merges_report(self, number: dict[int, int]) -> list[dict[str, Any]]:
+        """The merges for run.json; ``into_segment`` is the file segment number of where the map ended."""
+        def root(s: int) -> int:
+            while s in self.merged:
+                s = self.merged[s]
+            return s
+        return [{**r, "into_segment": number.get(root(r["into"]))} for r in self.merges]
+
+    def merge(self, new: int, old: int, S: np.ndarray, pairs: np.ndarray, info: dict[str, Any] | None = None) -> None:
         """Move segment ``new`` into ``old``'s world frame by the similarity S (X_old = S X_new).
 
         Its points and keyframes take the label ``old``; matched point pairs (new id, old id)
-        are fused into the old map's points.
+        are fused into the old map's points. ``info`` (where the merge was found) is kept for run.json.
         """
         m = self.map
         side = sorted(k for k, x in m.keyframes.items() if x.segment == new)
@@ -46,6 +84,11 @@ class Atlas:
             m.keyframes[k].segment = old
         fuse_points(m, pairs)
         self.merged[new] = old
+        if info and "keyframe" in info and "loop_keyframe" in info:
+            self.loop_edges.add((int(info["keyframe"]), int(info["loop_keyframe"])))
+        self.merges.append({"map": int(new), "into": int(old), "keyframes": len(side),
+                            "scale": float(np.cbrt(np.linalg.det(S[:3, :3]))), "fused_points": int(len(pairs)),
+                            **(info or {})})
 
     def keyframe_pose(self, k: int) -> tuple[np.ndarray, int, float] | None:
         """(world→camera pose, segment, accumulated scale) of keyframe ``k``.

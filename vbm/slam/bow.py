@@ -105,8 +105,12 @@ class Vocabulary:
         y = b.weights[ib].astype(np.float64)
         return float(0.5 * np.sum(np.abs(x) + np.abs(y) - np.abs(x - y)))
 
-    def query(self, v: BowVector, top: int, exclude: set[int] | None = None) -> list[tuple[int, float]]:
-        """Best ``top`` (kf_id, score) by shared words then L1 score, deterministic order."""
+    def query(self, v: BowVector, top: int, exclude: set[int] | None = None,
+              only: set[int] | None = None) -> list[tuple[int, float]]:
+        """Best ``top`` (kf_id, score) by shared words then L1 score, deterministic order.
+
+        ``exclude`` keyframes are never returned; with ``only``, only those are (one map's).
+        """
         lists = [np.frombuffer(self.inverted[w], np.int32) for w in v.words.tolist()
                  if w in self.inverted and len(self.inverted[w])]
         if not lists:
@@ -114,6 +118,9 @@ class Vocabulary:
         ids, n_common = np.unique(np.concatenate(lists), return_counts=True)
         if exclude:
             keep = ~np.isin(ids, np.fromiter(exclude, np.int64, len(exclude)))
+            ids, n_common = ids[keep], n_common[keep]
+        if only is not None:
+            keep = np.isin(ids, np.fromiter(only, np.int64, len(only)))
             ids, n_common = ids[keep], n_common[keep]
         if not len(ids):
             return []

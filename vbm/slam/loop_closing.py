@@ -8,11 +8,13 @@ keyframes are matched where both carry map points, and a Sim(3) between the two 
 points is found by RANSAC over Umeyama fits (Horn's closed form in ORB-SLAM); when the
 descriptor matches alone are too few, the loop side's local map is projected through that
 Sim(3) into the new keyframe for more (ORB-SLAM's search by projection), the Sim(3) is refitted,
-then checked by reprojection in both keyframes; (C) the correction
-is spread over the keyframes between the loop ends along the Sim(3) geodesic (exp(w·log S),
-a first-order stand-in for the essential-graph optimisation), matched points are fused, and
-the global bundle adjustment (pycolmap) that follows does the rest. The same Sim(3) merges a
-newer map segment into an older one when the places meet.
+then checked by reprojection in both keyframes; (C) the correction is spread over the
+keyframes between the loop ends along the Sim(3) geodesic (exp(w·log S)), which starts the
+essential-graph optimisation (``pose_graph``: spanning tree, strong covisibility and every loop
+edge so far, Sim(3) per keyframe) that moves every keyframe of the map; points follow their
+first observer, matched points are fused, and the global bundle adjustment (pycolmap) that
+follows does the rest. The same Sim(3) merges a newer map segment into an older one when the
+places meet (``atlas``).
 """
 from __future__ import annotations
 
@@ -27,6 +29,7 @@ from vbm.geometry.triangulation import camera_centre
 from vbm.geometry.umeyama import umeyama_alignment
 from vbm.slam.bow import Vocabulary
 from vbm.slam.map import KeyFrame, Map
+from vbm.slam.pose_graph import essential_graph, optimize_pose_graph
 from vbm.slam.relocalizer import match_descriptors
 from vbm.slam.tracking import project
 
@@ -262,22 +265,68 @@ def apply_sim3_to_keyframe(kf: KeyFrame, S: np.ndarray) -> float:
     return s
 
 
-def correct_loop(m: Map, loop: LoopCandidate, side: list[int], first: int, scales: dict[int, float]) -> int:
-    """Spread S over the keyframes ``side`` (ordered from the loop end to the current one).
+def correct_loop(m: Map, loop: LoopCandidate, side: list[int], first: int, scales: dict[int, float],
+                 loop_edges: set[tuple[int, int]] | None = None, cfg: dict[str, Any] | None = None) -> int:
+    """Correct a verified loop in its map; returns the number of fused points.
 
-    Keyframe j gets exp(w_j log S) with w_j rising linearly from 0 after ``first`` to 1 at the
-    current keyframe; each point moves with the keyframe that created it. Matched point pairs
-    are then fused (the current side's observations move to the loop side's point).
-    Returns the number of fused points. ``scales`` accumulates each keyframe's applied scale.
+    ``side`` are the keyframes after the loop end ``first`` up to the current one (in order).
+    Keyframe j of ``side`` first gets exp(w_j log S), w_j rising linearly from 0 after ``first``
+    to 1 at the current keyframe. With ``cfg["pose_graph"]["enabled"]`` that is only the start
+    of the essential-graph optimisation over every keyframe of the map, holding ``first`` and
+    the map's first keyframe (``cfg["fixed"]``) and the earlier ``loop_edges`` (the new one is
+    added). Points move with their first observer; matched pairs are then fused (the current
+    side's observations move to the loop side's point). ``scales`` accumulates each keyframe's
+    applied scale.
     """
     xi = sim3_log(loop.S)
     n = len(side)
     S_of = {k: sim3_exp((i + 1) / n * xi) for i, k in enumerate(side)}
-    move_points(m, S_of)
-    for k in side:
+    pg = (cfg or {}).get("pose_graph", {})
+    if pg.get("enabled", False):
+        S_of = _pose_graph_correction(m, loop, S_of, first, loop_edges if loop_edges is not None else set(),
+                                      pg, cfg.get("fixed", []))
+        move_points_with_first_observer(m, S_of)
+    else:
+        move_points(m, S_of)
+    for k in S_of:
         s = apply_sim3_to_keyframe(m.keyframes[k], S_of[k])
         scales[k] = scales.get(k, 1.0) * s
+    if loop_edges is not None:
+        loop_edges.add((loop.kf_current, loop.kf_loop))
     return fuse_points(m, loop.pairs)
+
+
+def _pose_graph_correction(m: Map, loop: LoopCandidate, S_start: dict[int, np.ndarray], first: int,
+                           loop_edges: set[tuple[int, int]], pg: dict[str, Any], fixed: list[int]
+                           ) -> dict[int, np.ndarray]:
+    """World corrections X' = W_k X for every keyframe of the loop's map, from the essential graph.
+
+    Edges keep the relative similarities of the poses before the correction; the new loop's
+    edges (the current keyframe and its covisible ones to the loop keyframe and its covisible
+    ones, ORB-SLAM's loop connections) take the corrected ones. The start is the geodesic spread
+    ``S_start``; the loop keyframe and ``fixed`` keyframes hold still.
+    """
+    seg = m.keyframes[loop.kf_current].segment
+    kfs = sorted(k for k, x in m.keyframes.items() if x.segment == seg)
+    index = {k: i for i, k in enumerate(kfs)}
+    T = np.array([m.keyframes[k].T_cw for k in kfs])
+    S0 = np.array([T[index[k]] @ np.linalg.inv(S_start[k]) if k in S_start else T[index[k]] for k in kfs])
+    edges = essential_graph(kfs, m.covis, int(pg["min_shared"]), loop_edges)
+    meas = T[edges[:, 0]] @ np.linalg.inv(T[edges[:, 1]])
+    w = int(pg["loop_window"])
+    cur = [loop.kf_current] + [k for k in m.covisible(loop.kf_current)[:w] if k in S_start]
+    old = [loop.kf_loop] + [k for k in m.covisible(loop.kf_loop)[:w] if k in index and k not in S_start]
+    Si = np.linalg.inv(loop.S)
+    new_e = np.array([(index[a], index[b]) for a in cur for b in old if a != b], np.int64).reshape(-1, 2)
+    new_m = np.array([T[a] @ Si @ np.linalg.inv(T[b]) for a, b in new_e.tolist()]).reshape(-1, 4, 4)
+    fix = np.zeros(len(kfs), bool)
+    for k in [first, loop.kf_loop, *fixed]:
+        if k in index:
+            fix[index[k]] = True
+    r = optimize_pose_graph(S0, np.concatenate([edges, new_e]), np.concatenate([meas, new_m]), fix,
+                            int(pg["iterations"]))
+    # X_new = S_k⁻¹ x_cam = S_k⁻¹ T_k X_old
+    return {k: np.linalg.inv(r.S[index[k]]) @ T[index[k]] for k in kfs}
 
 
 def move_points(m: Map, S_of: dict[int, np.ndarray]) -> int:
@@ -297,6 +346,22 @@ def move_points(m: Map, S_of: dict[int, np.ndarray]) -> int:
             m.xyz[p] = S[:3, :3] @ m.xyz[p] + S[:3, 3]
             moved.add(p)
     return len(moved)
+
+
+def move_points_with_first_observer(m: Map, S_of: dict[int, np.ndarray]) -> int:
+    """Move every alive point seen by a keyframe of ``S_of`` with its first observer's similarity."""
+    ref = np.full(m.n_points, -1, np.int64)
+    for k in sorted(S_of):
+        p = m.keyframes[k].pids
+        p = p[(ref[p] < 0) & m.alive[p]]
+        ref[p] = k
+    pts = np.flatnonzero(ref >= 0)
+    order = pts[np.argsort(ref[pts], kind="stable")]
+    ks, starts = np.unique(ref[order], return_index=True)
+    for k, group in zip(ks.tolist(), np.split(order, starts[1:])):
+        S = S_of[k]
+        m.xyz[group] = m.xyz[group] @ S[:3, :3].T + S[:3, 3]
+    return len(pts)
 
 
 def fuse_points(m: Map, pairs: np.ndarray) -> int:

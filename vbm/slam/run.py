@@ -221,10 +221,57 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     return result
 
 
+def output_segments(seg_of: np.ndarray) -> dict[int, int]:
+    """File segment number of each map label: the map with the most posed frames is 0 (the
+    first on ties); the map labelled 0 inside the run then takes that one's number; all other
+    maps keep their own."""
+    segs, cnt = np.unique(seg_of[seg_of >= 0], return_counts=True)
+    out = {int(s): int(s) for s in segs}
+    if len(segs):
+        main = int(segs[np.argmax(cnt)])
+        if main != 0:
+            out[main] = 0
+            if 0 in out:
+                out[0] = main
+    return out
+
+
+def _observations(m: Any, kfs: list[int], label: int, cam: Any) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Points of map ``label`` with ≥ 2 observations, their mean reprojection error (px) and
+    the keyframes' observations {keyframe index: (point index, undistorted pixels)}."""
+    n_obs_all = m.n_observations()
+    alive = np.flatnonzero(m.alive[: m.n_points] & (n_obs_all >= 2) & (m.segment[: m.n_points] == label))
+    index_of = np.full(m.n_points, -1, np.int64)
+    index_of[alive] = np.arange(len(alive))
+    err_sum = np.zeros(len(alive))
+    err_n = np.zeros(len(alive))
+    f = np.array([cam.fx, cam.fy])
+    c = np.array([cam.cx, cam.cy])
+    obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for i, k in enumerate(kfs):
+        kf = m.keyframes[k]
+        sel = index_of[kf.pids] >= 0 if len(kf.pids) else np.zeros(0, bool)
+        pid, xn = kf.pids[sel], kf.xn[sel]
+        P = m.xyz[pid] @ kf.T_cw[:3, :3].T + kf.T_cw[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.linalg.norm((P[:, :2] / P[:, 2:3] - xn) * f, axis=1)
+        j = index_of[pid]
+        np.add.at(err_sum, j, np.nan_to_num(e, nan=0.0, posinf=0.0))
+        np.add.at(err_n, j, 1)
+        obs[i] = (j, xn * f + c)
+    err = np.where(err_n > 0, err_sum / np.maximum(err_n, 1), np.nan)
+    return alive, err, obs
+
+
 def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any) -> tuple[Any, dict[str, int]]:
-    """Final poses (relative to keyframes after BA), keyframes, points and observations."""
+    """Final poses (relative to keyframes after BA), keyframes, points and observations.
+
+    Every map of the atlas is written: each frame keeps the pose in the map it was tracked in
+    (``segment``; see ``output_segments`` for the numbering); the keyframes, points and COLMAP
+    model are those of the main map, the other maps' points go to ``map_segment_<k>.ply``.
+    """
     from vbm.geometry.lie import pose_inverse
-    from vbm.io.run_outputs import RunData
+    from vbm.io.run_outputs import MapCloud, RunData
 
     m = slam.map
     recs = slam.records
@@ -246,40 +293,29 @@ def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any) -> tuple[Any, dict[str
         T_rel[:3, 3] *= scale_now / r.ref_scale    # Sim(3) corrections since the frame was tracked
         T_wc[i] = pose_inverse(T_rel @ T_kf)
         seg_of[i] = seg
-    # one world frame per file: the segment with the most posed frames (the first on ties)
-    segs, cnt = np.unique(seg_of[seg_of >= 0], return_counts=True)
-    main = int(segs[np.argmax(cnt)]) if len(segs) else 0
-    other = (seg_of >= 0) & (seg_of != main)
-    segments_info = {int(s): int(c) for s, c in zip(segs, cnt)}
-    for i in np.flatnonzero(other):
-        T_wc[i] = np.nan
-        states[i] = "lost"
+    number = output_segments(seg_of)
+    main = next((s for s, k in number.items() if k == 0), 0)
+    cam = cinfo.central
     kfs = [k for k in sorted(m.keyframes) if m.keyframes[k].segment == main]
     K = len(kfs)
     kf_T = np.array([m.keyframes[k].T_wc for k in kfs]).reshape(K, 4, 4)
-    # points of the main segment with ≥ 2 observations; per-point mean reprojection error (px)
     n_obs_all = m.n_observations()
-    alive = np.flatnonzero(m.alive[: m.n_points] & (n_obs_all >= 2) & (m.segment[: m.n_points] == main))
-    index_of = np.full(m.n_points, -1, np.int64)
-    index_of[alive] = np.arange(len(alive))
-    err_sum = np.zeros(len(alive))
-    err_n = np.zeros(len(alive))
-    cam = cinfo.central
-    f = np.array([cam.fx, cam.fy])
-    c = np.array([cam.cx, cam.cy])
-    obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for i, k in enumerate(kfs):
-        kf = m.keyframes[k]
-        sel = index_of[kf.pids] >= 0 if len(kf.pids) else np.zeros(0, bool)
-        pid, xn = kf.pids[sel], kf.xn[sel]
-        P = m.xyz[pid] @ kf.T_cw[:3, :3].T + kf.T_cw[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            e = np.linalg.norm((P[:, :2] / P[:, 2:3] - xn) * f, axis=1)
-        j = index_of[pid]
-        np.add.at(err_sum, j, np.nan_to_num(e, nan=0.0, posinf=0.0))
-        np.add.at(err_n, j, 1)
-        obs[i] = (j, xn * f + c)
-    err = np.where(err_n > 0, err_sum / np.maximum(err_n, 1), np.nan)
+    alive, err, obs = _observations(m, kfs, main, cam)
+    others: dict[int, MapCloud] = {}
+    segments = []
+    for label, k in sorted(number.items(), key=lambda t: t[1]):
+        skf = [j for j in sorted(m.keyframes) if m.keyframes[j].segment == label]
+        if k == 0:
+            n_pts = len(alive)
+        else:
+            a, e, _ = _observations(m, skf, label, cam)
+            others[k] = MapCloud(m.xyz[a].copy(), m.color[a].copy(), n_obs_all[a], e)
+            n_pts = len(a)
+        fr = np.flatnonzero(seg_of == label)
+        segments.append({"segment": k, "posed_frames": len(fr), "keyframes": len(skf), "map_points": n_pts,
+                         "first_frame": int(recs[fr[0]].index), "last_frame": int(recs[fr[-1]].index),
+                         "merged_maps": sorted(slam.atlas.merged_into(label))})
+    seg_out = np.array([number.get(int(s), -1) for s in seg_of], np.int64)
     rec_frames = np.array([r.index for r in recs], np.int64)
     data = RunData(
         frames=rec_frames, timestamps=np.array([r.timestamp for r in recs]), T_wc=T_wc, states=states,
@@ -290,8 +326,11 @@ def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any) -> tuple[Any, dict[str
         points_xyz=m.xyz[alive].copy(), points_rgb=m.color[alive].copy(),
         points_n_obs=n_obs_all[alive], points_error=err, kf_observations=obs,
         colmap_camera=("PINHOLE", cam.width, cam.height, [cam.fx, cam.fy, cam.cx, cam.cy]),
-        info={"segments": {"main": main, "posed_frames_per_segment": segments_info,
-                           "note": "frames of other segments are written as 'lost' (different world frame)"}})
+        segment=seg_out, segment_maps=others,
+        info={"segments": segments, "merges": slam.atlas.merges_report(number),
+              "segments_note": "segment 0 is the main map (most posed frames): keyframes.csv, map.ply, colmap/ "
+                               "and trajectory.tum; every other map keeps its own world frame and scale in "
+                               "trajectory_segment_<k>.tum and map_segment_<k>.ply"})
     posed = int(np.all(np.isfinite(T_wc.reshape(N, 16)), axis=1).sum()) if N else 0
     counts = {"posed": posed, "keyframes": K, "map_points": len(alive),
               **{s: states.count(s) for s in ("tracked", "lost", "relocalized", "initializing")}}

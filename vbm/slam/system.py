@@ -522,15 +522,25 @@ class SlamSystem:
                 if loop is None:
                     continue
                 merged = cand.segment != kf.segment
-                if merged:
+                remap = dict(loop.pairs.tolist())      # current-side point -> its loop-side twin
+                where = {"frame": kf.frame, "keyframe": kf.id, "loop_keyframe": c, "inliers": loop.n_inliers,
+                         "found": "tracking"}
+                if merged and cand.segment < kf.segment:
+                    # the newer map (this one) moves into the older one's world frame
                     old = cand.segment
-                    self.atlas.merge(kf.segment, old, loop.S, loop.pairs)
+                    self.atlas.merge(kf.segment, old, loop.S, loop.pairs, where)
                     self.segment = old
+                elif merged:
+                    # tracking went back to an older map (relocalised there) and now meets a newer
+                    # one: that one moves, by S⁻¹, and its points fuse into this map's
+                    self.atlas.merge(cand.segment, kf.segment, np.linalg.inv(loop.S), loop.pairs[:, ::-1], where)
+                    remap = {}
                 else:
                     side = sorted(k for k, x in m.keyframes.items() if x.segment == kf.segment and k > c)
-                    correct_loop(m, loop, side, c, self.atlas.kf_scale)
+                    correct_loop(m, loop, side, c, self.atlas.kf_scale, self.atlas.loop_edges,
+                                 {"pose_graph": lc["pose_graph"],
+                                  "fixed": [self.atlas.segment_first_kf.get(kf.segment, -1)]})
                 # tracks follow fused points
-                remap = dict(loop.pairs.tolist())
                 tr = self.tracks
                 if len(tr):
                     tr.pid = np.array([remap.get(p, p) for p in tr.pid.tolist()], np.int64)
@@ -622,9 +632,10 @@ class SlamSystem:
             kp_px, kp_desc = self._orb(rec.index, gray)
             r = self._relocalize_wide(rec, kp_px, kp_desc)
             if r is None:
-                r = relocalize(self.map, self.voc, self.fe, kp_px, kp_desc, rc, self.cfg["tracking"],
-                               segments={self.segment})
+                # every map of the atlas is searched: the place may be one an older map has seen
+                r = relocalize(self.map, self.voc, self.fe, kp_px, kp_desc, rc, self.cfg["tracking"])
             if r is not None:
+                self.segment = self.map.keyframes[r.kf_id].segment
                 self.T_cw = r.T_cw
                 self.velocity = None
                 self.tracks = Tracks()
@@ -635,13 +646,13 @@ class SlamSystem:
                 rec.state = "relocalized"
                 rec.inliers = float(r.n_inliers)
                 self.events.append({"event": "relocalized", "frame": rec.index, "keyframe": r.kf_id,
-                                    "inliers": r.n_inliers, "lost_frames": since})
+                                    "inliers": r.n_inliers, "lost_frames": since, "segment": self.segment})
                 kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
                 self._keyframe_tasks(rec, gray, bgr, kf)
                 return
         if since >= int(rc["new_map_after_frames"]):
             # relocalisation keeps failing: start a new map segment from here
-            self.segment += 1
+            self.segment = self.atlas.new_segment()
             self.mode = "init"
             self._init = None
             self.tracks = Tracks()
@@ -665,12 +676,47 @@ class SlamSystem:
 
     # -- the end -------------------------------------------------------------------------
     def finish(self, global_ba: bool = True) -> None:
-        """Final global BA per segment, fixing each segment's first keyframe."""
+        """Merge the maps that overlap, then a final global BA per map, fixing each one's first keyframe."""
         self._collect_ba()
+        if self.cfg["loop_closing"]["enabled"] and bool(self.cfg["loop_closing"]["final_merge"]):
+            with self.timer("final_merge"):
+                while self._merge_one_pair():
+                    pass
         if not global_ba:
             return
-        for seg in sorted({kf.segment for kf in self.map.keyframes.values()}):
+        for seg in self.atlas.segments():
             self._global_ba(seg, int(self.cfg["global_ba"]["iterations"]))
+
+    def _merge_one_pair(self) -> bool:
+        """Try every pair of maps (newer into older) by place recognition and Sim(3) verification;
+        merge the first pair that holds and adjust the joined map. True if a merge happened."""
+        lc = self.cfg["loop_closing"]
+        m = self.map
+        if not self.voc.ready:
+            return False
+        segs = self.atlas.segments()
+        for i, old in enumerate(segs):
+            old_kfs = set(self.atlas.keyframes_of(old))
+            for new in segs[i + 1:]:
+                for k in self.atlas.keyframes_of(new):
+                    v = self.voc.vectors.get(k)
+                    if not v:
+                        continue
+                    kf = m.keyframes[k]
+                    for c, score in self.voc.query(v, int(lc["candidates"]), only=old_kfs):
+                        if score < float(lc["min_score"]):
+                            continue
+                        loop = verify(m, kf, m.keyframes[c], self.fe.f, lc, seed=int(self.cfg["seed"]) + k)
+                        if loop is None:
+                            continue
+                        self.atlas.merge(new, old, loop.S, loop.pairs,
+                                         {"frame": kf.frame, "keyframe": k, "loop_keyframe": c,
+                                          "inliers": loop.n_inliers, "found": "finish"})
+                        self._global_ba(old, int(lc["ba_iterations"]), around=[k, c])
+                        self.events.append({"event": "segment_merged", "frame": kf.frame, "keyframe": k,
+                                            "loop_keyframe": c, "inliers": loop.n_inliers, "at": "finish"})
+                        return True
+        return False
 
     def keyframe_pose(self, k: int) -> tuple[np.ndarray, int, float] | None:
         """(world→camera pose, segment, accumulated scale) of keyframe ``k`` (see ``Atlas.keyframe_pose``)."""
