@@ -1,0 +1,94 @@
+"""The atlas of maps end to end, on small (320×240) synthetic clips: a few seconds of CPU each.
+
+A long loss starts a new map; one that overlaps an older map merges into it; one that never
+overlaps is kept as a map of its own (never rewritten as lost); a loop is closed.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from vbm.camera.pinhole import PinholeCamera
+from vbm.geometry.umeyama import umeyama_alignment
+from vbm.io.ply import read_point_cloud
+from vbm.io.trajectory import read_tum
+from vbm.slam import track_video
+from vbm.slam.synthetic import PlanarClip, SynthFrame, loop_path, survey_path
+
+CAM = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
+FAST_NEW_MAP = {"relocalization": {"new_map_after_frames": 8}}
+
+
+def _ate_per_map(run: Path, T_gt: np.ndarray) -> dict[int, tuple[float, int]]:
+    """{segment: (ATE after its own Sim(3) alignment, poses)} from trajectory.csv."""
+    df = pd.read_csv(run / "trajectory.csv")
+    out = {}
+    for k, g in df[df["x"].notna()].groupby("segment"):
+        est, gt = g[["x", "y", "z"]].to_numpy(), T_gt[g["frame"].to_numpy(), :3, 3]
+        R, t, c = umeyama_alignment(est, gt, with_scale=True)
+        out[int(k)] = (float(np.sqrt(np.mean(np.sum(((c * est @ R.T) + t - gt) ** 2, 1)))), len(g))
+    return out
+
+
+def test_a_new_map_after_a_long_loss_merges_into_the_old_one(tmp_path):
+    T = survey_path(130, speed=0.008)
+    clip = PlanarClip(CAM, T, texture_size=1024, dark=lambda i: 0.02 if 40 <= i < 62 else 1.0)
+    track_video(clip, CAM, FAST_NEW_MAP, tmp_path / "run")
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    kinds = [e["event"] for e in info["events"]]
+    assert "new_segment" in kinds and "segment_merged" in kinds
+    assert [s["segment"] for s in info["segments"]] == [0] and info["segments"][0]["merged_maps"] == [1]
+    assert info["merges"][0]["map"] == 1 and info["merges"][0]["into_segment"] == 0
+    ate = _ate_per_map(tmp_path / "run", T)
+    assert list(ate) == [0] and ate[0][1] >= 100                 # both maps' frames, in one world frame
+    length = float(np.sum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
+    assert ate[0][0] < 0.005 * length
+
+
+class _TwoPlaces:
+    """Frames over one seabed, a dark stretch, then frames over an unrelated seabed."""
+
+    def __init__(self, T: np.ndarray, switch: int, dark_until: int):
+        self.a, self.b = PlanarClip(CAM, T, texture_size=1024, seed=0), PlanarClip(CAM, T, texture_size=1024, seed=5)
+        self.n, self.switch, self.dark_until = len(T), switch, dark_until
+        self.failed: list[int] = []
+
+    def __iter__(self):
+        for i in range(self.n):
+            img = self.a.render(i) if i < self.switch else self.b.render(i)
+            if self.switch <= i < self.dark_until:
+                img = (img * 0.02).astype(np.uint8)
+            yield SynthFrame(i, i / 30.0, img)
+
+
+def test_maps_that_never_meet_are_each_kept_with_their_own_files(tmp_path):
+    T = survey_path(120, speed=0.008)
+    track_video(_TwoPlaces(T, 55, 70), CAM, FAST_NEW_MAP, tmp_path / "run")
+    run = tmp_path / "run"
+    info = json.loads((run / "run.json").read_text())
+    assert [s["segment"] for s in info["segments"]] == [0, 1] and info["merges"] == []
+    df = pd.read_csv(run / "trajectory.csv")
+    posed = df["x"].notna()
+    assert (df.loc[~posed, "segment"].isna()).all() and set(df.loc[posed, "segment"]) == {0, 1}
+    assert not ((df["state"] == "lost") & posed).any()
+    assert posed.sum() >= 100 and info["counts"]["posed"] == posed.sum()
+    # main map (more posed frames) is 0 and fills trajectory.tum / map.ply; the other has its own files
+    n0, n1 = int((df["segment"] == 0).sum()), int((df["segment"] == 1).sum())
+    assert n0 >= n1 and len(read_tum(run / "trajectory.tum")) == n0
+    assert len(read_tum(run / "trajectory_segment_1.tum")) == n1
+    assert info["segment_files"] == {"1": ["trajectory_segment_1.tum", "map_segment_1.ply"]}
+    assert len(read_point_cloud(run / "map_segment_1.ply")[0]) == info["segments"][1]["map_points"] > 100
+    ate = _ate_per_map(run, T)
+    length = float(np.sum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
+    assert ate[0][0] < 0.005 * length and ate[1][0] < 0.005 * length
+    # vbm evaluate takes the main map only (one world frame), and says what it left out
+    from vbm.evaluate import evaluate
+    gt = tmp_path / "gt.csv"
+    from vbm.io.trajectory import trajectory_table, write_trajectory_csv
+    write_trajectory_csv(gt, trajectory_table(np.arange(len(T)), np.arange(len(T)) / 30.0, T, ["tracked"] * len(T)))
+    res = evaluate(run, gt, None, plots=False)
+    assert res.association.n_matched == n0 and res.association.est_other_maps == n1
+    assert res.summary()["radius"]["rmse"] < 0.005 * length
