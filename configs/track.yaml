@@ -151,6 +151,8 @@ loop_closing:
   proximity_candidates: 2       # plus the nearest keyframes by tracked pose (revisits from a side-step)
   proximity_radius: 0.5         # camera centres closer than this x the scene depth
   proximity_max_angle_deg: 30   # and optical axes within this angle
+  time_candidates: 2            # plus the keyframes of other maps nearest in time (a new map starts where the old one was lost)
+  time_window_s: 10.0           # within this many seconds
   min_keyframe_gap: 20          # keyframes this close in id are never loops
   min_keyframes_between_loops: 10  # after a correction, wait this many keyframes before the next
   match_ratio: 0.8              # Lowe ratio for descriptor matching between the two keyframes

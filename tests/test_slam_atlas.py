@@ -92,3 +92,15 @@ def test_maps_that_never_meet_are_each_kept_with_their_own_files(tmp_path):
     res = evaluate(run, gt, None, plots=False)
     assert res.association.n_matched == n0 and res.association.est_other_maps == n1
     assert res.summary()["radius"]["rmse"] < 0.005 * length
+
+
+def test_a_loop_is_closed_and_the_circle_stays_accurate(tmp_path):
+    T = loop_path(150, radius=0.6)
+    clip = PlanarClip(CAM, T, texture_size=1024, metres_per_texel=0.003)
+    track_video(clip, CAM, {"loop_closing": {"min_keyframe_gap": 8}}, tmp_path / "run")
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    loops = [e for e in info["events"] if e["event"] == "loop_closed"]
+    assert loops and loops[0]["loop_keyframe"] == 0              # back at the start
+    ate = _ate_per_map(tmp_path / "run", T)
+    length = float(np.sum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
+    assert list(ate) == [0] and ate[0][1] == 150 and ate[0][0] < 0.003 * length   # measured 7.6 mm on 4.3 m

@@ -61,7 +61,26 @@ def detect_candidates(m: Map, voc: Vocabulary, kf: KeyFrame, cfg: dict[str, Any]
     out = [k for k, s in res if s >= max(min_score, float(cfg["min_score"]))]
     near = nearby_keyframes(m, kf, neigh | recent | set(out), float(cfg["proximity_radius"]),
                             float(cfg["proximity_max_angle_deg"]), int(cfg["proximity_candidates"]))
-    return out + near
+    when = other_maps_near_in_time(m, kf, neigh | set(out) | set(near), float(cfg["time_window_s"]),
+                                   int(cfg["time_candidates"]))
+    return out + near + when
+
+
+def other_maps_near_in_time(m: Map, kf: KeyFrame, exclude: set[int], window_s: float, n: int,
+                            segment: int | None = None) -> list[int]:
+    """Keyframes of other maps (or of map ``segment``) within ``window_s`` of ``kf`` in time, nearest first.
+
+    A map started after a loss usually begins where the last one ended (the camera moved on a
+    little while the view was bad), so the old map's last keyframes are worth a geometric check
+    even when place recognition, in poor water, does not propose them.
+    """
+    if n <= 0:
+        return []
+    ids = [k for k, x in m.keyframes.items() if k not in exclude and
+           (x.segment == segment if segment is not None else x.segment != kf.segment)]
+    dt = np.array([abs(m.keyframes[k].timestamp - kf.timestamp) for k in ids])
+    order = np.argsort(dt, kind="stable")
+    return [ids[i] for i in order[:n].tolist() if dt[i] <= window_s]
 
 
 def nearby_keyframes(m: Map, kf: KeyFrame, exclude: set[int], radius: float, max_angle_deg: float,

@@ -21,7 +21,7 @@ from vbm.slam.bow import Vocabulary
 from vbm.slam.frontend import Frontend
 from vbm.slam.initializer import initialize
 from vbm.slam.atlas import Atlas
-from vbm.slam.loop_closing import correct_loop, detect_candidates, verify
+from vbm.slam.loop_closing import correct_loop, detect_candidates, other_maps_near_in_time, verify
 from vbm.slam.local_mapping import (add_candidates, cull_keyframes, local_ba_problem, local_bundle_adjustment,
                                     search_local_map, triangulate_candidates)
 from vbm.slam.map import KeyFrame, Map
@@ -703,9 +703,11 @@ class SlamSystem:
                     if not v:
                         continue
                     kf = m.keyframes[k]
-                    for c, score in self.voc.query(v, int(lc["candidates"]), only=old_kfs):
-                        if score < float(lc["min_score"]):
-                            continue
+                    cands = [c for c, score in self.voc.query(v, int(lc["candidates"]), only=old_kfs)
+                             if score >= float(lc["min_score"])]
+                    cands += other_maps_near_in_time(m, kf, set(cands), float(lc["time_window_s"]),
+                                                     int(lc["time_candidates"]), segment=old)
+                    for c in cands:
                         loop = verify(m, kf, m.keyframes[c], self.fe.f, lc, seed=int(self.cfg["seed"]) + k)
                         if loop is None:
                             continue
