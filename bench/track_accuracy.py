@@ -203,6 +203,110 @@ def fps_sweep(scenario: str, seconds: float, seed: int, root: Path, rates: list[
               f"{ev['ate_pct']:7.3f} {n_kf:5d} {wide:5d} {1000 * r['cpu_s'] / max(1, len(t)):9.1f} {r['wall_s']:7.1f}")
 
 
+def housing_dataset(name: str, housing: dict | None, frames: int, seed: int, root: Path,
+                    altitude: tuple[float, float], texture: str | None) -> Path:
+    """The survey behind one housing (or none), altitude swept over ``altitude`` in the clip.
+
+    No port: the same lens with its focal length × n_water (sea), i.e. the field of view it has
+    behind a port, so that only the refraction differs. The altitude sinusoid has the clip's
+    duration as its period, so every clip spans the whole band whatever its phase.
+    """
+    from vbm.simulate import generate_dataset, load_scenario
+    out = root / f"housings_{name}{'_' + texture if texture else ''}_{frames}_s{seed}"
+    if (out / "dataset.json").is_file():
+        return out
+    cfg, _ = load_scenario("survey")
+    fps = float(cfg["fps"])
+    cfg["motion"]["altitude_m"] = list(altitude)
+    cfg["motion"]["altitude_period_s"] = frames / fps
+    if texture == "sand":   # a case not tuned on: sand and weed only, no rock texture
+        cfg["texture"]["rock_above_m"] = 10.0
+    if housing is None:
+        lens = cfg["camera"]["lens"]
+        f = (lens["width"] / 2) / np.tan(np.radians(lens.pop("hfov_deg")) / 2) * 1.340
+        lens["fx"] = lens["fy"] = f
+        cfg["camera"]["housing"] = None
+    else:
+        cfg["camera"]["housing"] = housing
+    generate_dataset(cfg, out, seed=seed, frames=frames)
+    return out
+
+
+def start_altitude(ds: Path) -> float:
+    """Median camera-to-scene depth over the first frame (m), from the true pose and scene mesh:
+    what an altimeter would give at initialisation (``scale.altitude_m``)."""
+    import open3d as o3d
+
+    from vbm.io.camera_file import load_camera
+    from vbm.io.ply import read_triangle_mesh
+    from vbm.io.trajectory import read_trajectory
+    cam = load_camera(ds / "camera_true.yaml")
+    T = read_trajectory(ds / "ground_truth.csv").poses()[0]
+    o, d = cam.unproject(cam.pixel_grid(16).astype(float))
+    ok = np.all(np.isfinite(d), axis=1)
+    o, d = o[ok], d[ok]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(read_triangle_mesh(ds / "scene.ply")))
+    rays = np.hstack([o @ T[:3, :3].T + T[:3, 3], d @ T[:3, :3].T]).astype(np.float32)
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    z = (o + t[:, None] * d)[:, 2]     # camera-frame depth of each hit
+    return float(np.median(z[np.isfinite(z)]))
+
+
+def housings_main(a: argparse.Namespace) -> None:
+    """``--housings``: the survey behind every preset housing and behind no port, tracked with the
+    one-plane model, the depth-range model and exact refraction (metric scale from the altitude)."""
+    from vbm.camera.flatport import housing_presets
+    from vbm.io.trajectory import read_trajectory_table
+    lo, hi = a.altitude
+    cases: list[tuple[str, dict | None]] = [("no_port", None)]
+    cases += [(k, h.to_dict()) for k, h in housing_presets().items() if not a.only or k in a.only]
+    rows = []
+    for name, housing in cases:
+        ds = housing_dataset(name, housing, a.frames, a.seed, a.data, (lo, hi), a.texture)
+        wd = working_distance(ds)
+        alt = start_altitude(ds)
+        base = {"flatport_working_distance_m": wd, "flatport_depth_range_m": [lo, hi]}
+        fits = [("none", {"camera": base})] if housing is None else \
+            [("one_plane", {"camera": {**base, "flatport_fit": "one_plane"}}),
+             ("depth_range", {"camera": {**base, "flatport_fit": "depth_range"}}),
+             ("exact", {"camera": {**base, "flatport_fit": "exact"}, "scale": {"altitude_m": alt}})]
+        if housing is None:
+            fits.append(("metric", {"camera": base, "scale": {"altitude_m": alt}}))
+        for fit, cfg in fits:
+            out = ds / f"run_{fit}"
+            r = run_worker("vbm", ds, out, {"config": cfg})
+            if "error" not in r:
+                t = read_trajectory_table(out / "trajectory.csv")
+                ok = t["x"].notna().to_numpy()
+                r.update(evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], ds))
+                info = json.loads((out / "run.json").read_text())["camera"]
+                r["approx"] = (info.get("central_approximation_rms_px") or 0.0, info.get("central_approximation_max_px")
+                               or 0.0, 1000 * (info.get("axial_offset_m") or 0.0))
+            rows.append((name, fit, alt, r))
+            print(name, fit, json.dumps({k: v for k, v in r.items() if k in ("ate_m", "posed_pct", "error")}),
+                  file=sys.stderr, flush=True)
+    print(f"survey, {a.frames} frames, altitude {lo:g}-{hi:g} m{', texture ' + a.texture if a.texture else ''}; "
+          "ATE after Sim(3) alignment")
+    print(f"{'housing':22s} {'fit':12s} {'ATE mm':>8s} {'posed %':>8s} {'approx rms/max px':>18s} {'offset mm':>9s} "
+          f"{'cpu fps':>7s} {'vs no port':>10s}")
+    ref = {f: r["ate_m"] for n, f, _, r in rows if n == "no_port" and "error" not in r}
+    base_ate = ref.get("none")
+    for name, fit, alt, r in rows:
+        if "error" in r:
+            print(f"{name:22s} {fit:12s} error: {r['error']}")
+            continue
+        ap = r.get("approx", (0, 0, 0))
+        rel = f"{r['ate_m'] / base_ate:10.2f}" if base_ate else f"{'-':>10s}"
+        print(f"{name:22s} {fit:12s} {1000 * r['ate_m']:8.2f} {r['posed_pct']:8.1f} {ap[0]:8.2f}/{ap[1]:<9.2f} "
+              f"{ap[2]:9.2f} {r['frames'] / r['cpu_s']:7.1f} {rel}")
+    if base_ate:
+        for fit, goal in (("exact", 1.10), ("depth_range", 1.50)):
+            worst = max((r["ate_m"] / base_ate for n, f, _, r in rows if f == fit and "error" not in r), default=np.nan)
+            print(f"{fit}: worst housing / no port = {worst:.2f} (goal <= {goal:.2f}): "
+                  f"{'met' if worst <= goal else 'NOT met'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", nargs="+", default=["basin", "survey"])
@@ -220,7 +324,16 @@ def main() -> None:
                     help="frame-rate sweep (--rates) of the first scenario instead of the comparison")
     ap.add_argument("--rates", type=float, nargs="+", default=[30, 10, 3, 1], help="frame rates of the sweep")
     ap.add_argument("--seconds", type=float, default=40.0, help="length of the sweep's dive (s)")
+    ap.add_argument("--housings", action="store_true",
+                    help="the survey behind each preset housing and no port: one-plane / depth-range / exact ATE")
+    ap.add_argument("--only", nargs="*", default=None, help="--housings: only these presets")
+    ap.add_argument("--altitude", nargs=2, type=float, default=[0.5, 3.0], metavar=("MIN", "MAX"),
+                    help="--housings: altitude band swept during the clip (m)")
+    ap.add_argument("--texture", default=None, choices=["sand"], help="--housings: another seabed (not tuned on)")
     a = ap.parse_args()
+    if a.housings and not a.worker:
+        housings_main(a)
+        return
     if a.worker:
         extra = json.loads(a.extra)
         r = worker_vbm(a.dataset, a.out, extra.get("config", {}), int(extra.get("stride", 1))) if a.worker == "vbm" else \

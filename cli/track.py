@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from cli.common import frame_bar, info, is_verbose
+from cli.common import frame_bar, info, is_verbose, warn
 
 
 @click.command("track", epilog="Example: vbm track dive.mp4 --camera camera.yaml -o run/")
@@ -22,19 +22,31 @@ from cli.common import frame_bar, info, is_verbose
 @click.option("--working-distance", type=click.FloatRange(min=0.01), default=None, metavar="METRES",
               help="Flat-port cameras: typical camera-to-scene distance, where the central approximation "
                    "used for tracking is fitted (default: camera.flatport_working_distance_m of the config, 2 m).")
+@click.option("--depth-range", type=str, default=None, metavar="MIN:MAX",
+              help="Flat-port cameras: camera-to-scene distances the dive spans (m), over which the central "
+                   "model is fitted (default: 0.5x-2x the working distance).")
+@click.option("--refraction", type=click.Choice(["auto", "depth-range", "one-plane", "exact"]), default=None,
+              help="Flat-port cameras: auto (default) = exact refraction when the scale is metric (--altitude), "
+                   "else the central model over the depth range; one-plane = fitted at the working distance only.")
+@click.option("--altitude", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="METRES",
+              help="Known camera-to-seabed distance at initialisation (the first keyframe's median scene "
+                   "depth, e.g. from an altimeter): the outputs are in metres, and a flat port is tracked "
+                   "through its exact refraction.")
 @click.option("--method", type=click.Choice(["features", "rt3dp"]), default="features", show_default=True,
               help="features: monocular ORB SLAM; rt3dp: stereo RT-3DP (needs --right and --rig).")
 @click.option("--right", type=str, default=None, help="Right video for --method rt3dp.")
 @click.option("--rig", "rig_path", type=click.Path(dir_okay=False), default=None, help="rig.yaml for --method rt3dp.")
 def command(video: str, camera_path: str | None, config_path: str | None, out_dir: str, start: float | None,
-            end: float | None, stride: int, mask: str | None, working_distance: float | None, method: str,
+            end: float | None, stride: int, mask: str | None, working_distance: float | None,
+            depth_range: str | None, refraction: str | None, altitude: float | None, method: str,
             right: str | None, rig_path: str | None) -> None:
     """Track VIDEO (a file, an image folder or a glob) into a run folder.
 
     Writes trajectory.csv / trajectory.tum (camera-to-world, metres at the map's scale),
     keyframes.csv, map.ply, map_filtered.ply, colmap/ and run.json. A flat-port camera is
-    tracked through its central approximation at --working-distance (run.json gives its
-    error); set it to your typical altitude over the seabed.
+    tracked through its best central model over --depth-range (or 0.5x-2x --working-distance;
+    run.json gives its error over that range), and through its exact refraction once the scale
+    is metric (--altitude). Poses are of the lens centre.
     """
     from vbm.errors import ConfigError
 
@@ -57,6 +69,19 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
     config = load_user_config("track", config_path)
     if working_distance is not None:
         config.setdefault("camera", {})["flatport_working_distance_m"] = working_distance
+    if depth_range is not None:
+        try:
+            lo, hi = (float(v) for v in depth_range.split(":"))
+        except ValueError:
+            raise ConfigError(f"expected MIN:MAX in metres, e.g. 0.5:3, got {depth_range!r}",
+                              field="--depth-range") from None
+        if not (0 < lo <= hi):
+            raise ConfigError(f"expected 0 < MIN <= MAX, got {depth_range!r}", field="--depth-range")
+        config.setdefault("camera", {})["flatport_depth_range_m"] = [lo, hi]
+    if refraction is not None:
+        config.setdefault("camera", {})["flatport_fit"] = refraction.replace("-", "_")
+    if altitude is not None:
+        config.setdefault("scale", {})["altitude_m"] = altitude
     state = {"n": 0}
     try:
         with frame_bar("track") as bar:
@@ -72,6 +97,8 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
     except KeyboardInterrupt:
         info(f"interrupted: what was tracked so far is in {Path(out_dir)}")
         raise
+    for w in res.warnings:
+        warn(w)
     c = res.counts
     info(f"{res.n_frames} frames: {c['tracked']} tracked, {c['relocalized']} relocalized, {c['lost']} lost, "
          f"{c['initializing']} initializing; {res.n_posed} with a pose ({100 * res.posed_fraction:.1f} %)")

@@ -2,7 +2,16 @@
 seed: 0                         # OpenCV/numpy RNG seed: same input + config -> same output
 
 camera:
-  flatport_working_distance_m: 2.0   # flat port: distance (m) at which the central approximation is fitted
+  flatport_working_distance_m: 2.0   # flat port: typical camera-to-scene distance (m); --working-distance
+  flatport_depth_range_factors: [0.5, 2.0]   # the dive's depths, as factors of it (the issue's 4x altitude range)
+  flatport_depth_range_m: null       # or [min, max] in m (--depth-range MIN:MAX), over the factors
+  flatport_fit: auto                 # auto: exact refraction when the scale is metric, else depth_range;
+                                     # depth_range: central model over the range, centre free on the axis;
+                                     # one_plane: fitted at the working distance only (the old model)
+
+scale:
+  altitude_m: null              # known camera-to-scene distance at initialisation (m, the first keyframe's
+                                # median point depth, e.g. from an altimeter): makes the map metric (--altitude)
 
 frontend:
   clahe:
@@ -62,6 +71,7 @@ tracking:
   ransac_iterations: 60         # PnP-RANSAC iterations (KLT outliers are few)
   refine_iterations: 10         # LM iterations of the pose-only refinement
   outlier_px: 2.5               # after refinement, residuals above this are outliers
+  refraction_passes: 2          # exact refraction: re-linearisations of the corrections in pose refinement
   min_inliers: 25               # fewer inliers -> lost
   max_velocity_time_ratio: 10.0 # constant-velocity prediction over uneven frame gaps: extrapolate at most this x the last gap
 

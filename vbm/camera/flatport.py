@@ -227,6 +227,87 @@ class FlatPortCamera(CameraModel):
         u, v = np.meshgrid(np.linspace(0, self.width - 1, nx), np.linspace(0, self.height - 1, ny))
         return np.stack([u.ravel(), v.ravel()], axis=1)
 
+    def range_errors(self, central: CameraModel, depths_m: np.ndarray, axial_offset_m: float = 0.0,
+                     pixels: np.ndarray | None = None) -> np.ndarray:
+        """Pixel errors [D,N] of ``central`` (projection centre at ``axial_offset_m`` on the lens
+        axis) used in place of this camera, for the grid pixels' water points at each depth.
+
+        NaN where a pixel's ray never reaches the depth (not part of the image there), inf where
+        ``central`` cannot project the point.
+        """
+        px = self.approximation_grid() if pixels is None else np.asarray(pixels, dtype=float).reshape(-1, 2)
+        out = np.full((len(depths_m), len(px)), np.nan)
+        for i, z in enumerate(np.asarray(depths_m, dtype=float).tolist()):
+            X, ok = self.points_at_depth(px, z)
+            Xv = X[ok] - np.array([0.0, 0.0, axial_offset_m])
+            q, qv = central.project(Xv)
+            out[i, ok] = np.where(qv, np.linalg.norm(q - px[ok], axis=1), np.inf)
+        return out
+
+    def central_approximation_range(self, depth_min_m: float, depth_max_m: float, tangential: bool = True,
+                                    grid: tuple[int, int] = (41, 31), fit_depths: int = 7,
+                                    check_depths: int = 15) -> "CentralApproximation":
+        """The best OpenCV camera for points anywhere between two depths, its centre moved along the axis.
+
+        A flat port's water rays do not meet in one point, but paraxially they meet near a point
+        on the axis behind the lens (apparent depth: z/n); the best single viewpoint for a whole
+        depth range is there, not at the lens centre. Least squares over fx fy cx cy k1 k2 k3
+        (p1 p2 if ``tangential``) and the axial offset c of the projection centre, of the pixel
+        error of the true water points on ``fit_depths`` planes spaced geometrically (equal
+        ratios: the error grows with the ratio to the fitted depth, not the difference) over
+        [depth_min_m, depth_max_m]. The error is then measured on ``check_depths`` planes over
+        the same range (not only the fitted ones). A camera at the lens centre is ``c = 0``;
+        tracked poses are of the projection centre at (0, 0, c) in the lens frame.
+        """
+        from scipy.optimize import least_squares
+
+        for v, name in ((depth_min_m, "depth_min_m"), (depth_max_m, "depth_max_m")):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"expected a depth > 0 in metres, got {v!r}", field=name)
+        if depth_max_m < depth_min_m:
+            raise ConfigError(f"expected depth_max_m >= depth_min_m, got {depth_min_m!r}:{depth_max_m!r}",
+                              field="depth_range")
+        depths = np.geomspace(depth_min_m, depth_max_m, max(2, fit_depths)) if depth_max_m > depth_min_m \
+            else np.array([float(depth_min_m)])
+        px_all = self.approximation_grid(*grid)
+        pxs, Xs = [], []
+        for z in depths.tolist():
+            X, ok = self.points_at_depth(px_all, z)
+            pxs.append(px_all[ok])
+            Xs.append(X[ok])
+        px, X = np.concatenate(pxs), np.concatenate(Xs)
+        if len(px) < 12:
+            raise ConfigError("too few pixels see points in this depth range", field="depth_range")
+        single = len(depths) == 1   # one plane: the offset is not observable, keep it at the lens
+
+        def unpack(q: np.ndarray) -> tuple[np.ndarray, float]:
+            fx, fy, cx, cy, k1, k2, k3 = q[:7]
+            p1, p2 = (q[7], q[8]) if tangential else (0.0, 0.0)
+            c = 0.0 if single else q[-1]
+            return np.array([fx, fy, cx, cy, k1, k2, p1, p2, k3]), c
+
+        def residuals(q: np.ndarray) -> np.ndarray:
+            (fx, fy, cx, cy, k1, k2, p1, p2, k3), c = unpack(q)
+            z = X[:, 2] - c
+            xn, yn = X[:, 0] / z, X[:, 1] / z
+            r2 = xn * xn + yn * yn
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+            yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+            return np.concatenate([fx * xd + cx - px[:, 0], fy * yd + cy - px[:, 1]])
+
+        m = self.housing.n_water / self.housing.n_air
+        q0 = np.array([self.lens.fx * m, self.lens.fy * m, self.lens.cx, self.lens.cy, 0.0, 0.0, 0.0]
+                      + ([0.0, 0.0] if tangential else []) + ([] if single else [0.0]))
+        sol = least_squares(residuals, q0, method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=4000)
+        (fx, fy, cx, cy, k1, k2, p1, p2, k3), c = unpack(sol.x)
+        cam = OpenCVCamera(self.width, self.height, fx, fy, cx, cy, k1, k2, p1, p2, k3)
+        check = np.geomspace(depth_min_m, depth_max_m, max(2, check_depths)) if not single else depths
+        e = self.range_errors(cam, check, c, self.approximation_grid(*grid))
+        e = e[~np.isnan(e)]
+        return CentralApproximation(cam, float(c), (float(depth_min_m), float(depth_max_m)),
+                                    float(np.sqrt(np.mean(e ** 2))), float(np.max(e)))
+
     def central_approximation(self, distance_m: float, tangential: bool = True,
                               grid: tuple[int, int] = (41, 31)) -> tuple[OpenCVCamera, float]:
         """The best OpenCV (k1 k2 p1 p2 k3) camera for points at depth ``distance_m``, and its RMS px error.
@@ -269,6 +350,29 @@ class FlatPortCamera(CameraModel):
         e = e[~np.isnan(e)]  # pixels whose ray never reaches the depth are not part of the image
         rms = float(np.sqrt(np.mean(e ** 2)))  # inf if the central model cannot project some point
         return cam, rms
+
+
+@dataclass(frozen=True)
+class CentralApproximation:
+    """A central camera standing in for a flat-port camera over a depth range.
+
+    ``camera`` projects points given relative to its own projection centre, which sits at
+    (0, 0, ``axial_offset_m``) in the lens frame (same axes): X_central = X_lens − c·e_z.
+    ``rms_px`` / ``max_px``: its error over the whole ``depth_range_m`` (camera-frame z, m).
+    """
+
+    camera: OpenCVCamera
+    axial_offset_m: float
+    depth_range_m: tuple[float, float]
+    rms_px: float
+    max_px: float
+
+    def lens_from_central(self, metres_per_unit: float = 1.0) -> np.ndarray:
+        """4×4 pose of the central frame in the lens frame, for a map whose unit is
+        ``metres_per_unit`` m: X_lens = T · X_central (a pure shift along the axis)."""
+        T = np.eye(4)
+        T[2, 3] = self.axial_offset_m / float(metres_per_unit)
+        return T
 
 
 def housing_presets() -> dict[str, FlatPortHousing]:

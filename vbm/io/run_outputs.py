@@ -46,7 +46,9 @@ class RunData:
     ``("PINHOLE", 640, 480, [fx, fy, cx, cy])``.
     ``segment`` [N] names the map of each posed frame (0 = the main map, the one the keyframe,
     point and COLMAP arrays describe; None = all 0); ``segment_maps`` holds the point clouds of
-    the other maps by segment number.
+    the other maps by segment number. ``colmap_kf_T_wc`` [K,4,4], when set, are the
+    keyframe poses of the colmap camera's own centre, if it differs from the camera the poses
+    describe (a flat port's central model, whose centre is shifted along the axis).
     """
 
     frames: np.ndarray
@@ -67,6 +69,7 @@ class RunData:
     colmap_camera: tuple[str, int, int, list[float]] | None = None
     segment: np.ndarray | None = None
     segment_maps: dict[int, "MapCloud"] = field(default_factory=dict)
+    colmap_kf_T_wc: np.ndarray | None = None
     settings: dict[str, Any] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
 
@@ -142,7 +145,7 @@ def _colmap_texts(d: RunData) -> tuple[str, str, str]:
     cams = ("# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n"
             f"# Number of cameras: 1\n1 {model} {int(w)} {int(h)} " + " ".join(repr(float(p)) for p in params) + "\n")
     K = len(d.kf_ids)
-    T = np.asarray(d.kf_T_wc, float).reshape(K, 4, 4)
+    T = np.asarray(d.kf_T_wc if d.colmap_kf_T_wc is None else d.colmap_kf_T_wc, float).reshape(K, 4, 4)
     img = io.StringIO()
     img.write("# Image list with two lines of data per image:\n"
               "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n#   POINTS2D[] as (X, Y, POINT3D_ID)\n"

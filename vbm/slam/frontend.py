@@ -9,7 +9,7 @@ camera is tracked through its central approximation at the scene's working dista
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import cv2
@@ -21,27 +21,61 @@ from vbm.errors import ConfigError, InputError
 
 @dataclass
 class CameraInfo:
-    """How tracking sees the camera: the central model it uses and the approximation error."""
+    """How tracking sees the camera: the central model it uses and the approximation error.
+
+    For a flat port, ``approx`` is the central model with its projection centre on the axis
+    (``vbm.slam.refraction``); ``approximation_rms_px`` / ``approximation_max_px`` are its
+    error over the whole ``depth_range_m`` (not only where it was fitted).
+    """
 
     central: CentralCamera
     model: str
     approximation: str
     approximation_rms_px: float
+    approximation_max_px: float = 0.0
+    approx: Any = None
+    depth_range_m: tuple[float, float] | None = None
+    fit: str = "exact"
 
 
-def central_model(camera: CameraModel, working_distance: float) -> CameraInfo:
-    """The central camera used for tracking; for a flat port its approximation at ``working_distance`` m."""
+FLATPORT_FITS = ("one_plane", "depth_range", "exact")
+
+
+def central_model(camera: CameraModel, working_distance: float, depth_range: tuple[float, float] | None = None,
+                  fit: str = "depth_range") -> CameraInfo:
+    """The central camera used for tracking.
+
+    A central camera is used as it is. A flat port is replaced by its best central model:
+    ``fit="one_plane"`` fits it on the plane at ``working_distance`` m with the centre at the
+    lens (the old behaviour); ``"depth_range"`` and ``"exact"`` fit it over ``depth_range``
+    (default 0.5×–2× the working distance) with the centre free along the axis (``"exact"``
+    then adds exact corrections once the scale is metric, see ``vbm.slam.refraction``). The
+    reported error is measured over the depth range for every fit.
+    """
     name = getattr(camera, "model_name", type(camera).__name__)
     if camera.is_central:
         if not isinstance(camera, CentralCamera):
             raise ConfigError(f"camera model '{name}' is not supported by the tracker", field="model")
         return CameraInfo(camera, name, "exact (central camera)", 0.0)
-    approx = getattr(camera, "central_approximation", None)
-    if approx is None:
+    if not hasattr(camera, "central_approximation_range"):
         raise ConfigError(f"non-central camera '{name}' has no central approximation", field="model")
-    cam, rms = approx(float(working_distance))
-    return CameraInfo(cam, name, f"central approximation of the flat port at {working_distance:g} m "
-                                 f"(rays in water fitted by an OpenCV model)", float(rms))
+    if fit not in FLATPORT_FITS:
+        raise ConfigError(f"expected one of {list(FLATPORT_FITS)}, got {fit!r}", field="camera.flatport_fit")
+    wd = float(working_distance)
+    lo, hi = depth_range if depth_range is not None else (0.5 * wd, 2.0 * wd)
+    if fit == "one_plane":
+        approx = camera.central_approximation_range(wd, wd)
+        e = camera.range_errors(approx.camera, np.geomspace(lo, hi, 15), 0.0)
+        e = e[~np.isnan(e)]
+        approx = replace(approx, depth_range_m=(lo, hi), rms_px=float(np.sqrt(np.mean(e ** 2))),
+                         max_px=float(np.max(e)))
+        text = f"central approximation of the flat port fitted on the plane at {wd:g} m"
+    else:
+        approx = camera.central_approximation_range(lo, hi)
+        text = (f"central approximation of the flat port fitted over {lo:g}-{hi:g} m, projection centre "
+                f"{1000 * approx.axial_offset_m:+.2f} mm along the axis")
+    return CameraInfo(approx.camera, name, text + " (rays in water fitted by an OpenCV model)",
+                      approx.rms_px, approx.max_px, approx, (lo, hi), fit)
 
 
 def detect_static_overlay(grays: list[np.ndarray], max_range: int, max_fraction: float,
@@ -106,6 +140,8 @@ class Frontend:
             self.mask = np.where(m > 0, 255, 0).astype(np.uint8)
         # normalised-coordinate scale: mean focal length, for thresholds given in pixels
         self.f = 0.5 * (camera.fx + camera.fy)
+        # flat port with a metric map: exact-refraction corrections (vbm.slam.refraction), else None
+        self.refraction: Any = None
 
     def preprocess(self, bgr: np.ndarray) -> np.ndarray:
         """Grey (luminance) image with CLAHE; raises InputError on a frame of the wrong size."""

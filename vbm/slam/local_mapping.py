@@ -28,8 +28,12 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def triangulate_candidates(m: Map, tracks: Tracks, kf: KeyFrame, xn_cur: np.ndarray, f: float,
-                           cfg: dict[str, Any]) -> int:
-    """Turn candidate tracks with enough parallax into map points; drop inconsistent ones."""
+                           cfg: dict[str, Any], refraction=None) -> int:
+    """Turn candidate tracks with enough parallax into map points; drop inconsistent ones.
+
+    With ``refraction`` (metric map, flat port) the triangulation is repeated on observations
+    corrected at the first estimate, so points and their checks use exact flat-port residuals.
+    """
     cand = np.flatnonzero(tracks.pid < 0)
     if not len(cand):
         return 0
@@ -45,14 +49,18 @@ def triangulate_candidates(m: Map, tracks: Tracks, kf: KeyFrame, xn_cur: np.ndar
             drop[idx] = True
             continue
         kb = m.keyframes[b]
-        X, good, par = checked_triangulation(kb.T_cw, kf.T_cw, tracks.birth_xn[idx], xn_cur[idx], max_err, min_par)
+        xb, xc = tracks.birth_xn[idx], xn_cur[idx]
+        X, good, par = checked_triangulation(kb.T_cw, kf.T_cw, xb, xc, max_err, min_par)
+        for _ in range(2 if refraction is not None else 0):
+            xb = refraction.correct_keyframe(kb.T_cw, X, tracks.birth_xn[idx])
+            xc = refraction.correct_keyframe(kf.T_cw, X, xn_cur[idx])
+            X, good, par = checked_triangulation(kb.T_cw, kf.T_cw, xb, xc, max_err, min_par)
         # epipolar-inconsistent tracks (KLT drift) are dropped: both reprojections fit only when consistent
         finite = np.all(np.isfinite(X), 1)
         Xs = np.where(finite[:, None], X, 0)
         x1, z1 = project(kb.T_cw, Xs)
         x2, z2 = project(kf.T_cw, Xs)
-        e = np.maximum(np.linalg.norm(x1 - tracks.birth_xn[idx], axis=1),
-                       np.linalg.norm(x2 - xn_cur[idx], axis=1))
+        e = np.maximum(np.linalg.norm(x1 - xb, axis=1), np.linalg.norm(x2 - xc, axis=1))
         inconsistent = ~finite | ~(e < float(cfg["drop_reproj_factor"]) * max_err) | ((par >= min_par) & ~good)
         drop[idx[inconsistent & ~good]] = True
         if good.any():
@@ -158,7 +166,7 @@ def local_bundle_adjustment(m: Map, kf: KeyFrame, fe: Frontend, cfg: dict[str, A
     cam = fe.camera
     return bundle_adjust(m, window, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
                          huber_px=float(cfg["huber_px"]), max_iterations=int(cfg["ba_iterations"]),
-                         outlier_px=float(cfg["ba_outlier_px"]), min_fixed=2)
+                         outlier_px=float(cfg["ba_outlier_px"]), min_fixed=2, refraction=fe.refraction)
 
 
 def local_ba_problem(m: Map, kf: KeyFrame, fe: Frontend, cfg: dict[str, Any]) -> BAProblem | None:
@@ -166,7 +174,8 @@ def local_ba_problem(m: Map, kf: KeyFrame, fe: Frontend, cfg: dict[str, Any]) ->
     window = [kf.id] + m.covisible(kf.id, int(cfg["min_covisible"]))[: int(cfg["window"])]
     cam = fe.camera
     return build_problem(m, window, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
-                         huber_px=float(cfg["huber_px"]), max_iterations=int(cfg["ba_iterations"]), min_fixed=2)
+                         huber_px=float(cfg["huber_px"]), max_iterations=int(cfg["ba_iterations"]), min_fixed=2,
+                         refraction=fe.refraction)
 
 
 def cull_keyframes(m: Map, kf: KeyFrame, protected: set[int], cfg: dict[str, Any]

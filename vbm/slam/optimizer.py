@@ -65,8 +65,12 @@ class BASolution:
 
 def build_problem(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: float, cy: float,
                   width: int, height: int, huber_px: float = 2.0, max_iterations: int = 20,
-                  fixed_kfs: list[int] | None = None, min_fixed: int = 1) -> BAProblem | None:
+                  fixed_kfs: list[int] | None = None, min_fixed: int = 1, refraction=None) -> BAProblem | None:
     """Collect the BA of ``variable_kfs``: their points, and as constants the other observers.
+
+    ``refraction`` (a ``vbm.slam.refraction.ExactRefraction``, metric maps behind a flat port)
+    corrects each observation at the current estimate so that the BA's residuals are the exact
+    flat-port ones (re-linearised at every BA).
 
     Keyframes outside the set that see those points enter as constant poses (ORB-SLAM's local
     BA, Mur-Artal et al. 2015 §VI-D). If fewer than ``min_fixed`` are constant, the oldest
@@ -99,7 +103,9 @@ def build_problem(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: flo
         sel = j >= 0
         ok_.append(np.full(int(sel.sum()), i))
         opt_.append(j[sel])
-        uv_.append(kf.xn[sel] * f + c)
+        xn = kf.xn[sel] if refraction is None else refraction.correct_keyframe(kf.T_cw, m.xyz[kf.pids[sel]],
+                                                                                kf.xn[sel])
+        uv_.append(xn * f + c)
     obs_kf, obs_pt, obs_uv = np.concatenate(ok_), np.concatenate(opt_), np.concatenate(uv_)
     # points need two observations to be constrained
     cnt = np.bincount(obs_pt, minlength=len(pts))
@@ -168,9 +174,10 @@ def solve_problem(pb: BAProblem) -> BASolution:
     return BASolution(T_out, xyz, float(getattr(cs, "initial_cost", np.nan)), float(getattr(cs, "final_cost", np.nan)))
 
 
-def apply_solution(m: Map, pb: BAProblem, sol: BASolution, outlier_px: float) -> BAResult:
+def apply_solution(m: Map, pb: BAProblem, sol: BASolution, outlier_px: float, refraction=None) -> BAResult:
     """Write a solution back (keyframes/points that vanished meanwhile are skipped), then reject
-    observations whose residual exceeds ``outlier_px`` and cull points left with < 2 views."""
+    observations whose residual (exact with ``refraction``) exceeds ``outlier_px`` and cull
+    points left with < 2 views."""
     for i, k in enumerate(pb.kfs.tolist()):
         if not pb.fixed[i] and k in m.keyframes:
             m.keyframes[k].T_cw = sol.T_cw[i].copy()
@@ -187,6 +194,8 @@ def apply_solution(m: Map, pb: BAProblem, sol: BASolution, outlier_px: float) ->
             continue
         sel = in_set[kf.pids]
         pk, xk = kf.pids[sel], kf.xn[sel]
+        if refraction is not None:
+            xk = refraction.correct_keyframe(kf.T_cw, m.xyz[pk], xk)
         P = m.xyz[pk] @ kf.T_cw[:3, :3].T + kf.T_cw[:3, 3]
         z = P[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -206,13 +215,13 @@ def apply_solution(m: Map, pb: BAProblem, sol: BASolution, outlier_px: float) ->
 def bundle_adjust(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: float, cy: float,
                   width: int, height: int, huber_px: float = 2.0, max_iterations: int = 20,
                   outlier_px: float = 2.45, fixed_kfs: list[int] | None = None,
-                  min_fixed: int = 1) -> BAResult | None:
+                  min_fixed: int = 1, refraction=None) -> BAResult | None:
     """Build, solve and apply a BA in this process (see ``build_problem`` for the set-up)."""
     pb = build_problem(m, variable_kfs, fx, fy, cx, cy, width, height, huber_px, max_iterations,
-                       fixed_kfs, min_fixed)
+                       fixed_kfs, min_fixed, refraction)
     if pb is None:
         return None
-    return apply_solution(m, pb, solve_problem(pb), outlier_px)
+    return apply_solution(m, pb, solve_problem(pb), outlier_px, refraction)
 
 
 def _serve(fd_in: int, fd_out: int) -> None:  # pragma: no cover - runs in the child process

@@ -37,6 +37,7 @@ class TrackResult:
     timings: dict[str, float]
     files: dict[str, Path] = field(default_factory=dict)
     stopped_at: int | None = None
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def posed_fraction(self) -> float:
@@ -119,7 +120,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
 
     from vbm.config import merge
     from vbm.io.run_outputs import write_run_folder
-    from vbm.slam.frontend import Frontend, central_model
+    from vbm.slam.frontend import Frontend
     from vbm.slam.system import SlamSystem
 
     t_start = time.perf_counter()
@@ -135,7 +136,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         cam_model = camera
     if stride < 1:
         raise ConfigError("stride must be ≥ 1", field="stride")
-    cinfo = central_model(cam_model, float(cfg["camera"]["flatport_working_distance_m"]))
+    cinfo, refraction = _tracking_camera(cam_model, cfg)
     seed = int(cfg["seed"])
     cv2.setRNGSeed(seed)
     np.random.seed(seed)
@@ -146,6 +147,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     if user_mask is None and bool(am["enabled"]):
         user_mask, auto_mask_info = _auto_mask(reader, am)
     fe = Frontend(cinfo.central, cfg["frontend"], user_mask)
+    fe.refraction = refraction
     worker = None
     if bool(cfg["mapping"]["async_ba"]):
         from vbm.slam.optimizer import BAWorker
@@ -182,6 +184,8 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
             worker.close()
     failed = list(getattr(reader, "failed", []) or [])
     data, counts = _run_data(slam, cfg, cinfo)
+    refraction_info = _to_lens_frame(data, cam_model, cinfo, cfg, refraction)
+    warnings = _approximation_warnings(cinfo, cfg, refraction)
     wall = time.perf_counter() - t_start
     timings = {k: round(v, 4) for k, v in sorted(slam.timer.total.items())}
     data.info.update({
@@ -190,8 +194,12 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         "camera": {"file": str(camera_path) if camera_path else None, "sha256": camera_hash,
                    "model": cinfo.model, "tracking_model": cinfo.approximation,
                    "central_approximation_rms_px": cinfo.approximation_rms_px,
+                   "central_approximation_max_px": cinfo.approximation_max_px,
                    "working_distance_m": float(cfg["camera"]["flatport_working_distance_m"])
-                   if not cam_model.is_central else None},
+                   if not cam_model.is_central else None,
+                   **refraction_info},
+        "scale": _scale_info(cfg),
+        "warnings": warnings,
         "timings_s": timings,
         "timings_ms_per_frame": {k: round(1000 * v / max(1, n), 3) for k, v in sorted(slam.timer.total.items())},
         "loop_time_s": round(loop_time, 3), "wall_time_s": round(wall, 3),
@@ -215,7 +223,8 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
                              int(oc["min_observations"]))
     result = TrackResult(Path(out_dir), len(slam.records), counts["posed"], counts, counts["keyframes"],
                          counts["map_points"], len(failed), wall, n / loop_time if loop_time > 0 else 0.0,
-                         interrupted, timings, files, slam.records[-1].index if slam.records else None)
+                         interrupted, timings, files, slam.records[-1].index if slam.records else None,
+                         warnings)
     if error is not None:
         raise error
     return result
@@ -261,6 +270,91 @@ def _observations(m: Any, kfs: list[int], label: int, cam: Any) -> tuple[np.ndar
         obs[i] = (j, xn * f + c)
     err = np.where(err_n > 0, err_sum / np.maximum(err_n, 1), np.nan)
     return alive, err, obs
+
+
+def _scale_info(cfg: dict[str, Any]) -> dict[str, Any]:
+    """run.json's ``scale``: whether the outputs are in metres, and where that came from."""
+    alt = cfg["scale"].get("altitude_m")
+    if alt is not None:
+        return {"metric": True, "source": "altitude", "altitude_m": float(alt),
+                "note": "map and trajectory in metres: the first keyframe's median point depth was set to "
+                        "the known altitude (monocular scale may still drift along the dive)"}
+    return {"metric": False, "source": None,
+            "note": "monocular: arbitrary units (the first keyframe's median point depth is 1)"}
+
+
+def _tracking_camera(cam_model: CameraModel, cfg: dict[str, Any]) -> tuple[Any, Any]:
+    """(CameraInfo of the central model the tracker runs on, ExactRefraction or None).
+
+    ``camera.flatport_fit``: ``auto`` tracks through exact refraction when the scale is metric
+    (``scale.altitude_m``) and through the depth-range central model otherwise.
+    """
+    from vbm.slam.frontend import central_model
+    from vbm.slam.refraction import ExactRefraction, depth_range
+
+    ccfg = cfg["camera"]
+    wd = float(ccfg["flatport_working_distance_m"])
+    if cam_model.is_central:
+        return central_model(cam_model, wd), None
+    fit = str(ccfg.get("flatport_fit", "auto"))
+    if fit not in ("auto", "one_plane", "depth_range", "exact"):
+        raise ConfigError(f"expected auto, one_plane, depth_range or exact, got {fit!r}", field="camera.flatport_fit")
+    metric = cfg["scale"].get("altitude_m") is not None
+    if fit == "exact" and not metric:
+        raise ConfigError("exact refraction needs the metric scale: give the altitude at initialisation "
+                          "(--altitude, scale.altitude_m)", field="camera.flatport_fit")
+    exact = fit == "exact" or (fit == "auto" and metric)
+    cinfo = central_model(cam_model, wd, depth_range(ccfg), "one_plane" if fit == "one_plane" else "depth_range")
+    if exact:
+        cinfo.fit = "exact"
+        cinfo.approximation += "; exact refraction (per-observation corrections in pose refinement and BA)"
+        return cinfo, ExactRefraction(cam_model, cinfo.approx, 1.0)
+    return cinfo, None
+
+
+def _approximation_warnings(cinfo: Any, cfg: dict[str, Any], refraction: Any) -> list[str]:
+    """A warning when the central model's error over the depth range exceeds the outlier gates
+    (new points, tracking outliers, BA outliers): observations would be rejected or bend the map."""
+    if cinfo.approx is None:
+        return []
+    gate = min(float(cfg["mapping"]["max_reproj_px"]), float(cfg["tracking"]["outlier_px"]),
+               float(cfg["mapping"]["ba_outlier_px"]))
+    if cinfo.approximation_max_px <= gate:
+        return []
+    lo, hi = cinfo.depth_range_m
+    fix = ("the exact-refraction corrections remove it once the points are mapped" if refraction is not None
+           else "give the metric scale (--altitude) for exact refraction, or narrow --depth-range")
+    return [f"the flat port's central model is off by up to {cinfo.approximation_max_px:.2f} px "
+            f"(RMS {cinfo.approximation_rms_px:.2f} px) over {lo:g}-{hi:g} m, above the {gate:g} px outlier "
+            f"gates: {fix}"]
+
+
+def _to_lens_frame(data: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str, Any], refraction: Any
+                   ) -> dict[str, Any]:
+    """Poses of the central model's centre → poses of the lens (in place); run.json's camera fields.
+
+    COLMAP's export keeps the central centre's poses (its PINHOLE camera is that model's).
+    Without a metric scale the offset is converted to map units with the first keyframe's
+    median depth (1 unit) taken as the geometric mean of the depth range, an estimate.
+    """
+    from vbm.slam.refraction import to_lens_frame
+
+    if cam_model.is_central or cinfo.approx is None:
+        return {}
+    lo, hi = cinfo.depth_range_m
+    alt = cfg["scale"].get("altitude_m")
+    mpu = 1.0 if alt is not None else float(np.sqrt(lo * hi))
+    data.colmap_kf_T_wc = data.kf_T_wc.copy()
+    data.T_wc = to_lens_frame(data.T_wc, cinfo.approx, mpu)
+    data.kf_T_wc = to_lens_frame(data.kf_T_wc, cinfo.approx, mpu)
+    return {"flatport_fit": cinfo.fit, "depth_range_m": [lo, hi],
+            "axial_offset_m": cinfo.approx.axial_offset_m,
+            "approximation_note": "central_approximation_rms_px / max_px: error of the central model over the "
+                                  "whole depth range (15 planes), before any exact-refraction correction",
+            "pose_reference": "lens centre: poses of the central model's centre shifted back by axial_offset_m "
+                              + ("(metric map)" if alt is not None else
+                                 f"(offset in map units estimated with 1 unit = {mpu:.4g} m)")
+                              + "; colmap/ keeps the central model's centre"}
 
 
 def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any) -> tuple[Any, dict[str, int]]:

@@ -232,10 +232,10 @@ class SlamSystem:
                           huber_px=float(self.cfg["mapping"]["huber_px"]),
                           max_iterations=int(self.cfg["initializer"]["ba_iterations"]),
                           outlier_px=float(self.cfg["mapping"]["ba_outlier_px"]), fixed_kfs=[kf0.id], min_fixed=1)
-        # re-impose median depth 1 after BA (ORB-SLAM §IV step 5)
+        # re-impose median depth 1 after BA (ORB-SLAM §IV step 5); a known altitude makes it metric
         alive = pids[m.alive[pids]]
         _, z = project(np.eye(4), m.xyz[alive])
-        s = 1.0 / float(np.median(z))
+        s = float(self.cfg["scale"].get("altitude_m") or 1.0) / float(np.median(z))
         m.xyz[alive] *= s
         kf1.T_cw[:3, 3] *= s
         self.tracks = Tracks()
@@ -299,6 +299,10 @@ class SlamSystem:
             mapped = tr.pid >= 0
             xn = fe.normalize(tr.px)
             est = estimate_pose(m.xyz[tr.pid[mapped]], xn[mapped], T_pred, fe.f, self.cfg["tracking"])
+            if est.ok and fe.refraction is not None:   # metric map behind a flat port: exact residuals
+                tc = self.cfg["tracking"]
+                est.T_cw = fe.refraction.refine_pose(est.T_cw, m.xyz[tr.pid[mapped]], xn[mapped], est.inliers,
+                                                     int(tc["refine_iterations"]), int(tc["refraction_passes"]))
         wc = self.cfg["wide_baseline"]
         wide = False
         if bool(wc["enabled"]) and (not est.ok or est.n_inliers < max(int(wc["klt_min_inliers"]),
@@ -421,7 +425,7 @@ class SlamSystem:
             have = set(kf.pids.tolist())
             add = mapped & ~np.isin(tr.pid, list(have))
             m.add_observations(kf, tr.pid[add], xn[add])
-            triangulate_candidates(m, tr, kf, fe.normalize(tr.px), fe.f, mc)
+            triangulate_candidates(m, tr, kf, fe.normalize(tr.px), fe.f, mc, fe.refraction)
         kp_px, kp_desc = self._orb(rec.index, gray)
         with self.timer("mapping"):
             self._cull_unfound_points()
@@ -500,7 +504,8 @@ class SlamSystem:
         if got is None:
             return
         with self.timer("local_ba"):
-            r = apply_solution(self.map, got[0], got[1], float(self.cfg["mapping"]["ba_outlier_px"]))
+            r = apply_solution(self.map, got[0], got[1], float(self.cfg["mapping"]["ba_outlier_px"]),
+                               self.fe.refraction)
         self.ba_stats["local"] += 1
         self.ba_stats["local_outliers"] += r.n_outliers
         tr = self.tracks
@@ -594,7 +599,8 @@ class SlamSystem:
             for win in windows:
                 r = bundle_adjust(self.map, win, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
                                   huber_px=float(gcfg["huber_px"]), max_iterations=iterations,
-                                  outlier_px=float(gcfg["outlier_px"]), fixed_kfs=[first], min_fixed=1)
+                                  outlier_px=float(gcfg["outlier_px"]), fixed_kfs=[first], min_fixed=1,
+                                  refraction=self.fe.refraction)
                 if r is not None:
                     self.ba_stats["global"] += 1
 

@@ -1,0 +1,142 @@
+"""Flat-port refraction in tracking: the depth-range central model, exact corrections, metric outputs."""
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from vbm.camera.flatport import FlatPortCamera, housing_preset
+from vbm.camera.pinhole import PinholeCamera
+from vbm.slam.synthetic import PlanarClip, look_down_pose
+
+
+def tube_camera(width: int = 480, height: int = 360, hfov_deg: float = 70.0) -> FlatPortCamera:
+    f = (width / 2) / np.tan(np.radians(hfov_deg) / 2)
+    lens = PinholeCamera(width, height, f, f, (width - 1) / 2, (height - 1) / 2)
+    return FlatPortCamera(lens, housing_preset("tube_housing_acrylic"))
+
+
+class FlatPortPlanarClip(PlanarClip):
+    """``PlanarClip`` seen through a flat port: every pixel's exact water ray meets the plane z = 0."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        w, h = self.camera.image_size
+        u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        self._o, self._d = self.camera.unproject(np.stack([u.ravel(), v.ravel()], 1))
+
+    def render(self, i: int) -> np.ndarray:
+        T = self.T_wc[i]
+        O = self._o @ T[:3, :3].T + T[:3, 3]
+        D = self._d @ T[:3, :3].T
+        X = O - (O[:, 2] / D[:, 2])[:, None] * D
+        s, o = self.metres_per_texel, self.texture_size * self.metres_per_texel / 2
+        w, h = self.camera.image_size
+        mx = ((X[:, 0] + o) / s).reshape(h, w).astype(np.float32)
+        my = ((X[:, 1] + o) / s).reshape(h, w).astype(np.float32)
+        img = cv2.remap(self.texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=(60, 50, 20))
+        rng = np.random.default_rng(self.seed * 100003 + i)
+        out = img.astype(np.float32) + rng.normal(0, self.noise, img.shape).astype(np.float32)
+        return np.clip(out, 0, 255).astype(np.uint8)
+
+
+def rising_path(n: int, h0: float, h1: float, speed: float) -> np.ndarray:
+    """Forward along x while the altitude grows from h0 to h1 (smoothly), small wobble."""
+    t = np.arange(n) / max(n - 1, 1)
+    h = h0 + (h1 - h0) * (3 * t ** 2 - 2 * t ** 3)
+    return np.array([look_down_pose(-0.6 + speed * k, 0.05 * np.sin(k / 40), h[k], yaw=0.05 * np.sin(k / 60),
+                                    roll=0.02 * np.sin(k / 17), pitch=0.02 * np.cos(k / 23)) for k in range(n)])
+
+
+def test_depth_range_model_beats_one_plane_and_is_behind_the_lens():
+    cam = tube_camera()
+    one = cam.central_approximation_range(1.2, 1.2)
+    rng = cam.central_approximation_range(0.6, 2.4)
+    depths = np.geomspace(0.6, 2.4, 9)
+    e_one = cam.range_errors(one.camera, depths, 0.0)
+    e_rng = cam.range_errors(rng.camera, depths, rng.axial_offset_m)
+    assert one.axial_offset_m == 0.0 and one.rms_px < 1e-3     # exact on its own plane
+    e_one, e_rng = e_one[np.isfinite(e_one)], e_rng[np.isfinite(e_rng)]
+    assert np.max(e_rng) < 0.2 * np.max(e_one)
+    assert rng.max_px == pytest.approx(np.max(e_rng), rel=0.1) and rng.rms_px > 0
+    # paraxially the water rays meet (n_w − 1)·d + (1 − n_w/n_g)·t behind the lens centre
+    h = cam.housing
+    paraxial = -((h.n_water - 1) * h.distance + (1 - h.n_water / h.n_glass) * h.thickness)
+    assert rng.axial_offset_m == pytest.approx(paraxial, rel=0.25)
+
+
+def test_exact_correction_makes_central_residuals_exact():
+    from vbm.slam.refraction import ExactRefraction
+    cam = tube_camera()
+    approx = cam.central_approximation_range(0.6, 2.4)
+    ex = ExactRefraction(cam, approx, 1.0)
+    rng = np.random.default_rng(0)
+    px = rng.uniform([10, 10], [470, 350], (200, 2))
+    X, ok = cam.points_at_depth(px, 0.7)
+    Xv = X[ok] - [0, 0, approx.axial_offset_m]            # central frame
+    xn_obs = approx.camera.undistort(px[ok])                # what the tracker measures
+    xn = ex.correct(xn_obs, Xv)
+    # the corrected observation is what the central model predicts for the true point
+    np.testing.assert_allclose(xn, Xv[:, :2] / Xv[:, 2:3], atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def tube_dive(tmp_path_factory):
+    """A dive behind the 30 mm tube housing, its altitude rising 4x (0.6 -> 2.4 m), tracked with
+    the altitude known at initialisation (exact refraction) and without (depth-range model)."""
+    from vbm.slam import track_video
+    cam = tube_camera()
+    T = rising_path(210, 0.6, 2.4, 0.0045)
+    root = tmp_path_factory.mktemp("tube")
+    runs = {}
+    for name, cfg in (("exact", {"scale": {"altitude_m": 0.6}}), ("depth_range", {})):
+        cfg = {**cfg, "camera": {"flatport_working_distance_m": 1.2}, "global_ba": {"iterations": 15}}
+        clip = FlatPortPlanarClip(cam, T, fps=30.0, seed=3)
+        res = track_video(clip, cam, cfg, root / name)
+        runs[name] = res
+    return cam, T, runs
+
+
+def _aligned_map_error(run_dir, T_gt):
+    """Sim(3)-align the trajectory to the truth; relative distance of map points to the plane z = 0."""
+    from vbm.geometry.umeyama import umeyama_alignment
+    from vbm.io.ply import read_point_cloud
+    from vbm.io.trajectory import read_trajectory_table
+    t = read_trajectory_table(run_dir / "trajectory.csv")
+    ok = t["x"].notna().to_numpy()
+    est = t[["x", "y", "z"]].to_numpy(float)[ok]
+    ref = T_gt[t["frame"].to_numpy(int)[ok], :3, 3]
+    R, tt, c = umeyama_alignment(est, ref, with_scale=True)
+    xyz, _, _ = read_point_cloud(run_dir / "map_filtered.ply")
+    P = c * xyz @ R.T + tt
+    # each point's distance to the nearest true camera centre ~ the depth it was seen at
+    d = np.min(np.linalg.norm(P[:, None, :] - T_gt[None, ::5, :3, 3], axis=2), axis=1)
+    return np.abs(P[:, 2]) / d, c
+
+
+def test_tube_dive_exact_refraction_keeps_frames_and_surface(tube_dive):
+    cam, T, runs = tube_dive
+    res = runs["exact"]
+    assert res.posed_fraction >= 0.99
+    rel, c = _aligned_map_error(res.out_dir, T)
+    assert len(rel) > 200
+    assert np.median(rel) < 0.01
+    info = json.loads((res.out_dir / "run.json").read_text())
+    assert info["scale"]["metric"] and info["scale"]["source"] == "altitude"
+    assert info["camera"]["flatport_fit"] == "exact"
+    assert c == pytest.approx(1.0, abs=0.05)                # the outputs are in metres
+
+
+def test_tube_dive_depth_range_reports_error_over_the_range(tube_dive):
+    cam, T, runs = tube_dive
+    res = runs["depth_range"]
+    assert res.posed_fraction >= 0.99
+    info = json.loads((res.out_dir / "run.json").read_text())["camera"]
+    assert info["flatport_fit"] == "depth_range" and info["depth_range_m"] == [0.6, 2.4]
+    # measured over the range: non-zero for a flat port (a one-plane fit is ~0 on its own plane)
+    assert 0.01 < info["central_approximation_rms_px"] <= info["central_approximation_max_px"] < 2.0
+    assert info["axial_offset_m"] < 0
+    assert not json.loads((res.out_dir / "run.json").read_text())["scale"]["metric"]
