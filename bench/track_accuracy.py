@@ -219,6 +219,7 @@ def housing_dataset(name: str, housing: dict | None, frames: int, seed: int, roo
     fps = float(cfg["fps"])
     cfg["motion"]["altitude_m"] = list(altitude)
     cfg["motion"]["altitude_period_s"] = frames / fps
+    cfg["calib"] = None     # no calibration images: the true camera is used
     if texture == "sand":   # a case not tuned on: sand and weed only, no rock texture
         cfg["texture"]["rock_above_m"] = 10.0
     if housing is None:

@@ -237,6 +237,7 @@ class RT3DPTracker:
         self.s = settings
         self.ga = GeneticSearch(settings.ga, np.random.default_rng(settings.seed))
         self.model: SearchModel | None = None
+        self._approx_depth: float | None = None   # seabed depth the flat-port approximation was fitted at
         self.T_wm = np.eye(4)                  # ᵂT_m: Σ_H of the model frame in Σ_W
         self.relative: list[np.ndarray] = []   # eq. 4's ᵐ⁻¹T_m of every model update
         self.velocity = np.zeros(4)            # per-frame motion, 4-DOF, smoothed
@@ -291,9 +292,13 @@ class RT3DPTracker:
         t0 = time.perf_counter()
         m0 = build_search_model(self._images, self.geo, depth_guess or 1.0, frame, self.s.model)
         depth = self.measure_depth(m0, depth_guess)
-        if depth_guess is None and not self.geo.is_central:
-            # flat ports: redo the central approximation for points at the seabed's distance, measure again
+        tol = float(self.s.model["flatport_refit_fraction"])
+        if not self.geo.is_central and (self._approx_depth is None
+                                        or abs(depth - self._approx_depth) > tol * self._approx_depth):
+            # flat ports: redo the central approximation for points at the seabed's distance, measure
+            # again — at every model whose seabed moved away from the last fit (the altitude changes)
             self.geo = RigGeometry.from_rig(self.geo.rig, approx_distance_m=self._camera_distance(depth))
+            self._approx_depth = depth
             m0 = build_search_model(self._images, self.geo, depth, frame, self.s.model)
             depth = self.measure_depth(m0, depth)
         self.model = m0.at_depth(depth, self._point_depths(m0, depth))
