@@ -204,7 +204,7 @@ def fps_sweep(scenario: str, seconds: float, seed: int, root: Path, rates: list[
 
 
 def housing_dataset(name: str, housing: dict | None, frames: int, seed: int, root: Path,
-                    altitude: tuple[float, float], texture: str | None) -> Path:
+                    altitude: tuple[float, float], texture: str | None, size: tuple[int, int]) -> Path:
     """The survey behind one housing (or none), altitude swept over ``altitude`` in the clip.
 
     No port: the same lens with its focal length × n_water (sea), i.e. the field of view it has
@@ -212,7 +212,7 @@ def housing_dataset(name: str, housing: dict | None, frames: int, seed: int, roo
     duration as its period, so every clip spans the whole band whatever its phase.
     """
     from vbm.simulate import generate_dataset, load_scenario
-    out = root / f"housings_{name}{'_' + texture if texture else ''}_{frames}_s{seed}"
+    out = root / f"housings_{name}{'_' + texture if texture else ''}_{size[0]}x{size[1]}_{frames}_s{seed}"
     if (out / "dataset.json").is_file():
         return out
     cfg, _ = load_scenario("survey")
@@ -220,6 +220,7 @@ def housing_dataset(name: str, housing: dict | None, frames: int, seed: int, roo
     cfg["motion"]["altitude_m"] = list(altitude)
     cfg["motion"]["altitude_period_s"] = frames / fps
     cfg["calib"] = None     # no calibration images: the true camera is used
+    cfg["camera"]["lens"]["width"], cfg["camera"]["lens"]["height"] = size   # same field of view
     if texture == "sand":   # a case not tuned on: sand and weed only, no rock texture
         cfg["texture"]["rock_above_m"] = 10.0
     if housing is None:
@@ -260,11 +261,11 @@ def housings_main(a: argparse.Namespace) -> None:
     from vbm.camera.flatport import housing_presets
     from vbm.io.trajectory import read_trajectory_table
     lo, hi = a.altitude
-    cases: list[tuple[str, dict | None]] = [("no_port", None)]
+    cases: list[tuple[str, dict | None]] = [("no_port", None)] if not a.only or "no_port" in a.only else []
     cases += [(k, h.to_dict()) for k, h in housing_presets().items() if not a.only or k in a.only]
     rows = []
     for name, housing in cases:
-        ds = housing_dataset(name, housing, a.frames, a.seed, a.data, (lo, hi), a.texture)
+        ds = housing_dataset(name, housing, a.frames, a.seed, a.data, (lo, hi), a.texture, tuple(a.size))
         wd = working_distance(ds)
         alt = start_altitude(ds)
         base = {"flatport_working_distance_m": wd, "flatport_depth_range_m": [lo, hi]}
@@ -276,6 +277,10 @@ def housings_main(a: argparse.Namespace) -> None:
             fits.append(("metric", {"camera": base, "scale": {"altitude_m": alt}}))
         for fit, cfg in fits:
             out = ds / f"run_{fit}"
+            cached = ds / f"result_{fit}.json"     # tracking runs are reused: the table can be re-printed
+            if cached.is_file() and not a.rerun:
+                rows.append((name, fit, alt, json.loads(cached.read_text())))
+                continue
             r = run_worker("vbm", ds, out, {"config": cfg})
             if "error" not in r:
                 t = read_trajectory_table(out / "trajectory.csv")
@@ -285,9 +290,11 @@ def housings_main(a: argparse.Namespace) -> None:
                 r["approx"] = (info.get("central_approximation_rms_px") or 0.0, info.get("central_approximation_max_px")
                                or 0.0, 1000 * (info.get("axial_offset_m") or 0.0))
             rows.append((name, fit, alt, r))
+            if "error" not in r:
+                cached.write_text(json.dumps(r))
             print(name, fit, json.dumps({k: v for k, v in r.items() if k in ("ate_m", "posed_pct", "error")}),
                   file=sys.stderr, flush=True)
-    print(f"survey, {a.frames} frames, altitude {lo:g}-{hi:g} m{', texture ' + a.texture if a.texture else ''}; "
+    print(f"survey, {a.frames} frames of {a.size[0]}x{a.size[1]}, altitude {lo:g}-{hi:g} m{', texture ' + a.texture if a.texture else ''}; "
           "ATE after Sim(3) alignment")
     print(f"{'housing':22s} {'fit':12s} {'ATE mm':>8s} {'posed %':>8s} {'approx rms/max px':>18s} {'offset mm':>9s} "
           f"{'cpu fps':>7s} {'vs no port':>10s}")
@@ -327,9 +334,12 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=40.0, help="length of the sweep's dive (s)")
     ap.add_argument("--housings", action="store_true",
                     help="the survey behind each preset housing and no port: one-plane / depth-range / exact ATE")
-    ap.add_argument("--only", nargs="*", default=None, help="--housings: only these presets")
+    ap.add_argument("--only", nargs="*", default=None, help="--housings: only these presets (no_port: the baseline)")
+    ap.add_argument("--rerun", action="store_true", help="--housings: track again even when a result is cached")
     ap.add_argument("--altitude", nargs=2, type=float, default=[0.5, 3.0], metavar=("MIN", "MAX"),
                     help="--housings: altitude band swept during the clip (m)")
+    ap.add_argument("--size", nargs=2, type=int, default=[640, 480], metavar=("W", "H"),
+                    help="--housings: image size (the survey lens' field of view is kept)")
     ap.add_argument("--texture", default=None, choices=["sand"], help="--housings: another seabed (not tuned on)")
     a = ap.parse_args()
     if a.housings and not a.worker:

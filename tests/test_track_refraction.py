@@ -94,23 +94,6 @@ def test_exact_correction_makes_central_residuals_exact():
     np.testing.assert_allclose(xn, Xv[:, :2] / Xv[:, 2:3], atol=1e-9)
 
 
-@pytest.fixture(scope="module")
-def tube_dive(tmp_path_factory):
-    """A dive behind the 30 mm tube housing, its altitude rising 4x (0.6 -> 2.4 m), tracked with
-    the altitude known at initialisation (exact refraction) and without (depth-range model)."""
-    from vbm.slam import track_video
-    cam = tube_camera()
-    T = rising_path(210, 0.6, 2.4, 0.0045)
-    root = tmp_path_factory.mktemp("tube")
-    runs = {}
-    for name, cfg in (("exact", {"scale": {"altitude_m": 0.6}}), ("depth_range", {})):
-        cfg = {**cfg, "camera": {"flatport_working_distance_m": 1.2}, "global_ba": {"iterations": 15}}
-        clip = RayPlanarClip(cam, T, fps=30.0, seed=3)
-        res = track_video(clip, cam, cfg, root / name)
-        runs[name] = res
-    return cam, T, runs
-
-
 def local_depth_errors(run_dir, T_gt, max_tan: float) -> np.ndarray:
     """Relative depth errors of map points [M], seen from each keyframe (no global alignment).
 
@@ -147,24 +130,53 @@ def _dive_checks(res, T_gt, cam):
     return rel
 
 
-def test_tube_dive_exact_refraction_keeps_frames_and_surface(tube_dive):
-    cam, T, runs = tube_dive
-    res = runs["exact"]
+def track_tube_dive(root, n: int, size: tuple[int, int], fits: tuple[str, ...]):
+    """A dive behind the 30 mm tube housing over a plane, its altitude rising 4x (0.6 -> 2.4 m);
+    ``exact``: tracked with the altitude known at initialisation, ``depth_range``: without."""
+    from vbm.slam import track_video
+    cam = tube_camera(*size)
+    T = rising_path(n, 0.6, 2.4, 1.2 / n)
+    runs = {}
+    for fit in fits:
+        cfg = {"camera": {"flatport_working_distance_m": 1.2}}
+        if fit == "exact":
+            cfg["scale"] = {"altitude_m": 0.6}
+        clip = RayPlanarClip(cam, T, fps=30.0, seed=3, metres_per_texel=0.002, texture_size=4096)
+        runs[fit] = track_video(clip, cam, cfg, root / fit)
+    return cam, T, runs
+
+
+def check_exact(cam, T, res):
     rel = _dive_checks(res, T, cam)
     assert np.median(rel) < 0.01
     info = json.loads((res.out_dir / "run.json").read_text())
     assert info["scale"]["metric"] and info["scale"]["source"] == "altitude"
-    assert info["camera"]["flatport_fit"] == "exact"
-
-
-def test_tube_dive_depth_range_reports_error_over_the_range(tube_dive):
-    cam, T, runs = tube_dive
-    res = runs["depth_range"]
-    rel = _dive_checks(res, T, cam)
-    assert np.median(rel) < 0.01
-    info = json.loads((res.out_dir / "run.json").read_text())["camera"]
-    assert info["flatport_fit"] == "depth_range" and info["depth_range_m"] == [0.6, 2.4]
+    c = info["camera"]
+    assert c["flatport_fit"] == "exact" and c["depth_range_m"] == [0.6, 2.4]
     # measured over the range: non-zero for a flat port (a one-plane fit is ~0 on its own plane)
-    assert 0.01 < info["central_approximation_rms_px"] <= info["central_approximation_max_px"] < 2.0
-    assert info["axial_offset_m"] < 0
-    assert not json.loads((res.out_dir / "run.json").read_text())["scale"]["metric"]
+    assert 0.01 < c["central_approximation_rms_px"] <= c["central_approximation_max_px"] < 2.0
+    assert c["axial_offset_m"] < 0
+    # metric outputs: the first keyframe's lens centre sits |c| in front of the world origin
+    # (the central model's centre), and the path has the true length
+    kf = np.loadtxt(res.out_dir / "keyframes.csv", delimiter=",", skiprows=1)
+    assert kf[0, 5] == pytest.approx(-c["axial_offset_m"], rel=1e-6)
+    t = np.genfromtxt(res.out_dir / "trajectory.csv", delimiter=",", names=True)
+    ok = np.isfinite(t["x"])
+    P = np.stack([t["x"], t["y"], t["z"]], 1)[ok]
+    true_len = np.sum(np.linalg.norm(np.diff(T[t["frame"][ok].astype(int), :3, 3], axis=0), axis=1))
+    assert np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1)) == pytest.approx(true_len, rel=0.05)
+
+
+def test_tube_dive_exact_refraction_short(tmp_path):
+    cam, T, runs = track_tube_dive(tmp_path, 120, (320, 240), ("exact",))
+    check_exact(cam, T, runs["exact"])
+
+
+@pytest.mark.slow
+def test_tube_dive_full(tmp_path):
+    cam, T, runs = track_tube_dive(tmp_path, 240, (480, 360), ("exact", "depth_range"))
+    check_exact(cam, T, runs["exact"])
+    res = runs["depth_range"]
+    assert np.median(_dive_checks(res, T, cam)) < 0.01
+    info = json.loads((res.out_dir / "run.json").read_text())
+    assert info["camera"]["flatport_fit"] == "depth_range" and not info["scale"]["metric"]

@@ -10,8 +10,9 @@ machinery and makes it exact in two steps:
    lens). The tracker's camera frame is that centre: ``X_central = X_lens − c·e_z``. Outputs
    are converted back to the lens frame (``to_lens_frame``), so trajectories mean what they
    mean for a central camera. When the map has no metric scale, ``c`` in map units is
-   estimated with the working distance (the initial map has median depth 1, and the user says
-   the scene is at the working distance): exact up to the scale's error, a few % of ``c``.
+   estimated with the geometric mean of the depth range, by default the working distance (the
+   initial map has median depth 1 unit, and the user says the scene is at about that
+   distance): exact up to that estimate's error, i.e. to a fraction of ``c`` (mm).
 2. **Exact refraction once the scale is metric** (``ExactRefraction``): every observation
    ``xn`` of a point ``X`` (camera frame) is replaced by ``xn + (π_c(X) − π_c⁻¹(π_exact(X)))``,
    the central model's prediction minus the exact pixel expressed in central coordinates. The

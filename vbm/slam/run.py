@@ -274,7 +274,7 @@ def _observations(m: Any, kfs: list[int], label: int, cam: Any) -> tuple[np.ndar
 
 def _scale_info(cfg: dict[str, Any]) -> dict[str, Any]:
     """run.json's ``scale``: whether the outputs are in metres, and where that came from."""
-    alt = cfg["scale"].get("altitude_m")
+    alt = cfg["scale"]["altitude_m"]
     if alt is not None:
         return {"metric": True, "source": "altitude", "altitude_m": float(alt),
                 "note": "map and trajectory in metres: the first keyframe's median point depth was set to "
@@ -296,10 +296,10 @@ def _tracking_camera(cam_model: CameraModel, cfg: dict[str, Any]) -> tuple[Any, 
     wd = float(ccfg["flatport_working_distance_m"])
     if cam_model.is_central:
         return central_model(cam_model, wd), None
-    fit = str(ccfg.get("flatport_fit", "auto"))
+    fit = str(ccfg["flatport_fit"])
     if fit not in ("auto", "one_plane", "depth_range", "exact"):
         raise ConfigError(f"expected auto, one_plane, depth_range or exact, got {fit!r}", field="camera.flatport_fit")
-    metric = cfg["scale"].get("altitude_m") is not None
+    metric = cfg["scale"]["altitude_m"] is not None
     if fit == "exact" and not metric:
         raise ConfigError("exact refraction needs the metric scale: give the altitude at initialisation "
                           "(--altitude, scale.altitude_m)", field="camera.flatport_fit")
@@ -342,7 +342,7 @@ def _to_lens_frame(data: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str,
     if cam_model.is_central or cinfo.approx is None:
         return {}
     lo, hi = cinfo.depth_range_m
-    alt = cfg["scale"].get("altitude_m")
+    alt = cfg["scale"]["altitude_m"]
     mpu = 1.0 if alt is not None else float(np.sqrt(lo * hi))
     data.colmap_kf_T_wc = data.kf_T_wc.copy()
     data.T_wc = to_lens_frame(data.T_wc, cinfo.approx, mpu)

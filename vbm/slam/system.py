@@ -235,7 +235,7 @@ class SlamSystem:
         # re-impose median depth 1 after BA (ORB-SLAM §IV step 5); a known altitude makes it metric
         alive = pids[m.alive[pids]]
         _, z = project(np.eye(4), m.xyz[alive])
-        s = float(self.cfg["scale"].get("altitude_m") or 1.0) / float(np.median(z))
+        s = float(self.cfg["scale"]["altitude_m"] or 1.0) / float(np.median(z))
         m.xyz[alive] *= s
         kf1.T_cw[:3, 3] *= s
         self.tracks = Tracks()
