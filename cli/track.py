@@ -26,12 +26,13 @@ from cli.common import frame_bar, info, is_verbose, warn
               help="Flat-port cameras: camera-to-scene distances the dive spans (m), over which the central "
                    "model is fitted (default: 0.5x-2x the working distance).")
 @click.option("--refraction", type=click.Choice(["auto", "depth-range", "one-plane", "exact"]), default=None,
-              help="Flat-port cameras: auto (default) = exact refraction when the scale is metric (--altitude), "
-                   "else the central model over the depth range; one-plane = fitted at the working distance only.")
+              help="Flat-port cameras: depth-range (default) = the central model over the depth range; exact = "
+                   "plus exact-refraction corrections (needs --altitude; experimental); auto = exact when the scale "
+                   "is metric; one-plane = fitted at the working distance only.")
 @click.option("--altitude", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="METRES",
               help="Known camera-to-seabed distance at initialisation (the first keyframe's median scene "
-                   "depth, e.g. from an altimeter): the outputs are in metres, and a flat port is tracked "
-                   "through its exact refraction.")
+                   "depth, e.g. from an altimeter): the outputs are in metres (and --refraction exact "
+                   "becomes possible).")
 @click.option("--method", type=click.Choice(["features", "rt3dp"]), default="features", show_default=True,
               help="features: monocular ORB SLAM; rt3dp: stereo RT-3DP (needs --right and --rig).")
 @click.option("--right", type=str, default=None, help="Right video for --method rt3dp.")
@@ -45,8 +46,8 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
     Writes trajectory.csv / trajectory.tum (camera-to-world, metres at the map's scale),
     keyframes.csv, map.ply, map_filtered.ply, colmap/ and run.json. A flat-port camera is
     tracked through its best central model over --depth-range (or 0.5x-2x --working-distance;
-    run.json gives its error over that range), and through its exact refraction once the scale
-    is metric (--altitude). Poses are of the lens centre.
+    run.json gives its error over that range); with a metric scale (--altitude) also through its
+    exact refraction if asked (--refraction exact). Poses are of the lens centre.
     """
     from vbm.errors import ConfigError
 

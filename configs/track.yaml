@@ -5,8 +5,10 @@ camera:
   flatport_working_distance_m: 2.0   # flat port: typical camera-to-scene distance (m); --working-distance
   flatport_depth_range_factors: [0.5, 2.0]   # the dive's depths, as factors of it (the issue's 4x altitude range)
   flatport_depth_range_m: null       # or [min, max] in m (--depth-range MIN:MAX), over the factors
-  flatport_fit: auto                 # auto: exact refraction when the scale is metric, else depth_range;
-                                     # depth_range: central model over the range, centre free on the axis;
+  flatport_fit: depth_range          # depth_range: central model over the range, centre free on the axis;
+                                     # exact: plus exact-refraction corrections (needs scale.altitude_m; on the
+                                     # housings bench it was worse than depth_range: see docs/internals.md);
+                                     # auto: exact when the scale is metric, else depth_range;
                                      # one_plane: fitted at the working distance only (the old model)
 
 scale:

@@ -141,6 +141,7 @@ def track_tube_dive(root, n: int, size: tuple[int, int], fits: tuple[str, ...]):
         cfg = {"camera": {"flatport_working_distance_m": 1.2}}
         if fit == "exact":
             cfg["scale"] = {"altitude_m": 0.6}
+            cfg["camera"]["flatport_fit"] = "exact"
         clip = RayPlanarClip(cam, T, fps=30.0, seed=3, metres_per_texel=0.002, texture_size=4096)
         runs[fit] = track_video(clip, cam, cfg, root / fit)
     return cam, T, runs
