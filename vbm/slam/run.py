@@ -323,7 +323,7 @@ def _approximation_warnings(cinfo: Any, cfg: dict[str, Any], refraction: Any) ->
         return []
     lo, hi = cinfo.depth_range_m
     fix = ("the exact-refraction corrections remove it once the points are mapped" if refraction is not None
-           else "give the metric scale (--altitude) for exact refraction, or narrow --depth-range")
+           else "narrow --depth-range, or give --altitude with --refraction exact")
     return [f"the flat port's central model is off by up to {cinfo.approximation_max_px:.2f} px "
             f"(RMS {cinfo.approximation_rms_px:.2f} px) over {lo:g}-{hi:g} m, above the {gate:g} px outlier "
             f"gates: {fix}"]
