@@ -91,6 +91,7 @@ wide_baseline:                  # ORB descriptor tracking when KLT cannot follow
   min_inliers: 30               # PnP inliers to accept a wide-baseline pose
   refine_radius_px: 10.0        # TrackLocalMap: search window around each point projected by the found pose (px)
   refine_ratio: 0.9             # its best / second-best Hamming ratio
+  min_added: 10                 # a thin KLT frame keeps its KLT tracks when TrackLocalMap re-finds fewer points than this
   epipolar_px: 2.0              # candidate tracks re-found within this distance of their epipolar line (px)
   epipolar_ratio: 0.8           # best / second-best Hamming ratio among the keypoints near that line
   keyframe_min_gap: 1           # a wide-baseline frame may become a keyframe right after the last one

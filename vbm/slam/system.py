@@ -28,7 +28,7 @@ from vbm.slam.map import KeyFrame, Map
 from vbm.slam.optimizer import BAWorker, apply_solution, bundle_adjust
 from vbm.slam.relocalizer import Relocalization, match_descriptors, relocalize
 from vbm.slam.tracking import KLT, Tracks, estimate_pose, need_keyframe, predict_pose, project
-from vbm.slam.wide_baseline import local_window, match_epipolar, track_wide
+from vbm.slam.wide_baseline import local_window, match_epipolar, search_by_projection, track_wide
 
 
 @dataclass
@@ -309,8 +309,10 @@ class SlamSystem:
                                                                       float(wc["klt_thin_fraction"]) * self.n_ref)):
             # KLT alone is thin or failed: descriptors against the local map (wide baseline)
             with self.timer("wide"):
-                wide = self._wide_step(rec, gray, tracks_before, est.T_cw if est.ok else T_pred,
-                                       est.n_inliers if est.ok else 0)
+                wide = est.ok and self._klt_plus_local_map(rec, gray, est, tracks_before)
+                if not wide:
+                    wide = self._wide_step(rec, gray, tracks_before, est.T_cw if est.ok else T_pred,
+                                           est.n_inliers if est.ok else 0)
             if wide:
                 est, tr = self._wide_est, self.tracks
         if not est.ok:
@@ -345,6 +347,42 @@ class SlamSystem:
                 ff = (index, *self.fe.detect(gray))
             self._frame_features = ff
         return ff[1], ff[2]
+
+    def _klt_plus_local_map(self, rec: FrameRecord, gray: np.ndarray, est: Any, tracks_before: Tracks) -> bool:
+        """TrackLocalMap on top of a thin KLT pose: the local points KLT does not follow, searched by
+        descriptor around their projection, join the KLT inliers in one pose refinement.
+
+        On success the KLT inliers stay tracks and the re-found points are added as tracks;
+        ``self._wide_est`` holds the pose. False (nothing changed) when it adds no support.
+        """
+        m, fe, wc, tr = self.map, self.fe, self.cfg["wide_baseline"], self.tracks
+        if self.last_kf is None or self.last_kf.id not in m.keyframes:
+            return False
+        mapped = np.flatnonzero(tr.pid >= 0)
+        inl = mapped[est.inliers]                      # KLT inliers (rows of tr)
+        kp_px, kp_desc = self._orb(rec.index, gray)
+        lp = m.local_points(local_window(m, self.last_kf.id, int(wc["window"])))
+        lp = np.setdiff1d(lp, tr.pid[mapped])
+        kj, pj, vis = search_by_projection(m, fe, est.T_cw, lp, kp_px, kp_desc, float(wc["refine_radius_px"]),
+                                           int(wc["max_hamming"]), float(wc["refine_ratio"]))
+        if len(kj) < int(wc["min_added"]):
+            return False
+        kp_xn = fe.normalize(kp_px[kj])
+        X = np.r_[m.xyz[tr.pid[inl]], m.xyz[pj]]
+        x = np.r_[fe.normalize(tr.px[inl]), kp_xn]
+        est2 = estimate_pose(X, x, est.T_cw, fe.f, self.cfg["tracking"])
+        if not est2.ok or est2.n_inliers <= est.n_inliers:
+            return False
+        keep = tr.pid < 0                              # candidates stay
+        keep[inl[est2.inliers[:len(inl)]]] = True
+        tr.keep(keep)
+        new = est2.inliers[len(inl):]
+        tr.append(kp_px[kj[new]], pj[new], self.last_kf.id, kp_xn[new], kp_desc[kj[new]], m.color[pj[new]])
+        self._count_found(tracks_before.pid, tr.pid)
+        np.add.at(m.n_visible, vis, 1)
+        self._wide_est = est2
+        self.wide_stats["klt_plus_local_map"] += 1
+        return True
 
     def _wide_step(self, rec: FrameRecord, gray: np.ndarray, tracks_before: Tracks, T_guess: np.ndarray,
                    n_klt: int) -> bool:
