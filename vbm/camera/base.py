@@ -61,6 +61,51 @@ class CameraModel(ABC):
                            np.arange(0, self.height, step, dtype=float))
         return np.stack([u.ravel(), v.ravel()], axis=1)
 
+    def resized(self, width: int, height: int) -> "CameraModel":
+        """The same camera for its images resampled to ``width`` × ``height`` pixels.
+
+        Focal lengths scale by s = new/old size per axis and the principal point as a pixel
+        centre, c' = (c + 0.5) s − 0.5 (pixel (0, 0) is the centre of the top-left pixel, as
+        in ``cv2.resize``). Distortion is in normalised coordinates and a flat-port housing is
+        in metres, so both stay as they are.
+        """
+        width, height = int(width), int(height)
+        if width <= 0 or height <= 0:
+            raise ValueError(f"expected a positive image size, got {width}×{height}")
+        sx, sy = width / self.width, height / self.height
+        d = self.to_dict()
+        d.update(width=width, height=height, fx=d["fx"] * sx, fy=d["fy"] * sy,
+                 cx=(d["cx"] + 0.5) * sx - 0.5, cy=(d["cy"] + 0.5) * sy - 0.5)
+        return type(self).from_dict(d)
+
+    def scaled(self, factor: float) -> "CameraModel":
+        """The camera for its images scaled by ``factor`` (size rounded to whole pixels)."""
+        if not factor > 0:
+            raise ValueError(f"expected a positive scale factor, got {factor!r}")
+        return self.resized(max(1, round(self.width * factor)), max(1, round(self.height * factor)))
+
+    def fitted_to(self, width: int, height: int, aspect_tolerance: float) -> tuple["CameraModel", str | None]:
+        """This camera for images of ``width`` × ``height``: (camera, a one-line note or None).
+
+        A camera calibrated at one size serves every size with the same field of view (a
+        GoPro's 4K, 2.7K and 1080p modes): a uniform scale — width and height ratios equal
+        within ``aspect_tolerance`` (relative) — gives ``resized``; a change of aspect ratio
+        (a crop, another sensor mode) cannot be told from the file and raises ConfigError
+        naming both sizes.
+        """
+        from vbm.errors import ConfigError
+        width, height = int(width), int(height)
+        if (width, height) == (self.width, self.height):
+            return self, None
+        sx, sy = width / self.width, height / self.height
+        if abs(sx / sy - 1.0) > aspect_tolerance:
+            raise ConfigError(f"the images are {width}×{height} px but the camera is {self.width}×{self.height}: "
+                              "a different aspect ratio (a crop or another sensor mode); calibrate at this size",
+                              field="width")
+        note = (f"camera {self.width}×{self.height} scaled ×{sx:.4g} to the images' {width}×{height} "
+                "(same aspect ratio: intrinsics scaled, distortion and housing kept)")
+        return self.resized(width, height), note
+
     def __repr__(self) -> str:
         fields = ", ".join(f"{k}={v!r}" for k, v in self.to_dict().items() if k != "model")
         return f"{type(self).__name__}({fields})"

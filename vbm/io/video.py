@@ -1,9 +1,10 @@
-"""Frames from a video file, an image folder, a glob or a list of images; mp4 writing.
+"""Frames from videos (one file or chapters), image folders, globs, lists and ROS bags; mp4 writing.
 
 ``FrameReader`` yields ``Frame(index, timestamp, image)``: ``index`` is the frame's position
 in the whole source (not in the selection), ``timestamp`` is seconds from the start — the
-container's frame time for videos when it has one, else ``index / fps`` — and ``image`` is
-BGR uint8. Frames that fail to decode are skipped and their indices kept in ``.failed``.
+container's frame time for videos when it has one (continued across chapter files), EXIF
+times for stills that have them, header stamps for bags, else ``index / fps`` — and ``image``
+is BGR uint8. Frames that fail to decode are skipped and their indices kept in ``.failed``.
 """
 from __future__ import annotations
 
@@ -12,8 +13,10 @@ import math
 import os
 import re
 import tempfile
+from dataclasses import dataclass
+from datetime import datetime, timedelta, timezone
 from pathlib import Path
-from typing import Iterator, NamedTuple, Sequence
+from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
 import numpy as np
 
@@ -30,6 +33,7 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", "
                     ".jp2", ".exr", ".hdr", ".pfm", ".sr", ".ras", ".pbm")
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv", ".webm", ".mts",
                     ".m2ts", ".ts", ".3gp", ".flv", ".ogv", ".mjpeg", ".mjpg", ".h264", ".h265", ".hevc")
+BAG_EXTENSIONS = (".bag", ".db3", ".mcap")
 DEFAULT_FPS = 30.0  # image folders and globs have no frame times; index / fps, 30 unless told
 # A failed grab before the container's frame count is a corrupt frame; this many in a row means
 # the rest of the file is unreadable (truncated), so stop instead of grabbing to the end.
@@ -85,19 +89,114 @@ def read_image(path: str | Path) -> np.ndarray:
     return _to_bgr8(img)
 
 
+@dataclass
+class VideoFile:
+    """One file of a (possibly multi-file) video: its container's frame rate, size and count."""
+
+    path: Path
+    fps: float | None
+    frame_count: int | None
+    width: int
+    height: int
+    creation_time: datetime | None
+
+    @classmethod
+    def probe(cls, path: Path) -> "VideoFile":
+        cap = _open_video(path)
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        count = cap.get(cv2.CAP_PROP_FRAME_COUNT)
+        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        cap.release()
+        good_fps = math.isfinite(fps) and 0 < fps < 10000
+        return cls(path, float(fps) if good_fps else None,
+                   int(count) if math.isfinite(count) and count > 0 else None, w, h, mp4_creation_time(path))
+
+
+def _open_video(path: Path) -> "cv2.VideoCapture":
+    cap = cv2.VideoCapture(str(path), cv2.CAP_ANY)
+    if not cap.isOpened():
+        cap.release()
+        raise InputError("cannot open the video (unsupported, corrupt, or truncated before its index)", path=path)
+    # 10-bit HEVC / ProRes decode to 16-bit frames unless asked; the tracker works in 8 bit
+    cap.set(cv2.CAP_PROP_CONVERT_RGB, 1)
+    return cap
+
+
+def is_bag(path: str | Path) -> bool:
+    """A ROS 1 bag (.bag), a ROS 2 storage file (.db3, .mcap) or a ROS 2 bag folder (metadata.yaml)."""
+    p = Path(path)
+    if p.is_file():
+        return p.suffix.lower() in BAG_EXTENSIONS
+    return p.is_dir() and (p / "metadata.yaml").is_file()
+
+
+def _classify(source: str | Path | Sequence[str | Path]) -> tuple[str, list[Path]]:
+    """("videos" | "images" | "bag", paths) of a source; InputError when it is none of them."""
+    if isinstance(source, (list, tuple)):
+        paths = [Path(p) for p in source]
+        if not paths:
+            raise InputError("empty list of files", path="frames")
+        missing = [p for p in paths if not p.is_file() and not is_bag(p)]
+        if missing:
+            raise InputError("not found", path=missing[0])
+        if len(paths) == 1:
+            return _classify(paths[0])
+        videos = [p for p in paths if p.suffix.lower() not in IMAGE_EXTENSIONS]
+        if videos and len(videos) != len(paths):
+            raise InputError("a mix of videos and images; give the video files (chapters of one dive) or the "
+                             "images, not both", path=videos[0])
+        if any(is_bag(p) for p in paths):
+            raise InputError("one ROS bag at a time (with --topic)", path=paths[0])
+        return ("videos", paths) if videos else ("images", paths)
+    p = Path(source)
+    if is_bag(p):
+        return "bag", [p]
+    if p.is_dir():
+        imgs = sorted((q for q in p.iterdir() if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS),
+                      key=lambda q: natural_key(q.name))
+        if not imgs:
+            raise InputError(f"folder has no images ({', '.join(IMAGE_EXTENSIONS[:6])}, ...)", path=p)
+        return "images", imgs
+    if p.is_file():
+        return ("images", [p]) if p.suffix.lower() in IMAGE_EXTENSIONS else ("videos", [p])
+    if _is_glob(str(source)):
+        matches = sorted((Path(m) for m in _glob.glob(str(source), recursive=True) if Path(m).is_file()),
+                         key=lambda q: natural_key(str(q)))
+        imgs = [m for m in matches if m.suffix.lower() in IMAGE_EXTENSIONS]
+        vids = [m for m in matches if m.suffix.lower() in VIDEO_EXTENSIONS]
+        if imgs and vids:
+            raise InputError(f"pattern matches {len(vids)} videos and {len(imgs)} images; make it match one kind",
+                             path=source)
+        if vids:
+            return "videos", vids
+        if imgs:
+            return "images", imgs
+        raise InputError("pattern matches no images or videos", path=source)
+    raise InputError("not found (expected a video file, an image folder, a glob or a ROS bag)", path=p)
+
+
 class FrameReader:
-    """Iterate the frames of a video, an image folder, a glob or a list of image paths.
+    """Iterate the frames of a video (one file or several chapters), images, or a ROS bag topic.
+
+    Sources: a video file; a list or glob of video files, read in order as one dive (the
+    chapters a camera splits a recording into: same size and frame rate, timestamps continue
+    across files); an image folder, a glob or a list of images (times from EXIF
+    DateTimeOriginal + SubSecTimeOriginal when every image has them, else index / fps); a ROS 1
+    or ROS 2 bag with ``topic`` (sensor_msgs/Image or CompressedImage; times from the headers).
 
     ``start``/``end`` select ``start <= timestamp < end`` (seconds); ``start_frame``/``end_frame``
     select ``start_frame <= index < end_frame`` (both kinds may be combined); ``stride`` keeps
     every stride-th frame counted from the first selected one. ``fps`` gives image folders their
     frame rate (default 30) and videos whose container has none. Each iteration reads the
-    source again from the start and resets ``.failed``.
+    source again from the start and resets ``.failed``. ``.width``/``.height`` are known on
+    construction; ``.start_time`` is the absolute time of timestamp 0 when the source records
+    one (the first file's container creation time, the first EXIF time, the first header
+    stamp), else None.
     """
 
     def __init__(self, source: str | Path | Sequence[str | Path], start: float | None = None,
                  end: float | None = None, stride: int = 1, fps: float | None = None,
-                 start_frame: int | None = None, end_frame: int | None = None):
+                 start_frame: int | None = None, end_frame: int | None = None, topic: str | None = None):
         if isinstance(stride, bool) or int(stride) != stride or int(stride) < 1:
             raise ConfigError(f"expected a positive integer, got {stride!r}", field="stride")
         for name, v in (("start", start), ("end", end), ("fps", fps)):
@@ -116,60 +215,84 @@ class FrameReader:
         self.start_frame = None if start_frame is None else int(start_frame)
         self.end_frame = None if end_frame is None else int(end_frame)
         self.failed: list[int] = []
+        self.kind, paths = _classify(source)
+        self.source = (f"{len(source)} files" if isinstance(source, (list, tuple)) and len(source) > 1
+                       else str(source[0] if isinstance(source, (list, tuple)) else source))
+        self.start_time: datetime | None = None
+        self.timestamps_from = "index / fps"
         self._paths: list[Path] | None = None
-        self._video: Path | None = None
-        if isinstance(source, (list, tuple)):
-            self.source = f"{len(source)} images"
-            self._paths = [Path(p) for p in source]
-            if not self._paths:
-                raise InputError("empty list of images", path="frames")
-            missing = [p for p in self._paths if not p.is_file()]
-            if missing:
-                raise InputError("image not found", path=missing[0])
-        else:
-            self.source = str(source)
-            p = Path(source)
-            if p.is_dir():
-                self._paths = sorted((q for q in p.iterdir()
-                                      if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS),
-                                     key=lambda q: natural_key(q.name))
-                if not self._paths:
-                    raise InputError(f"folder has no images ({', '.join(IMAGE_EXTENSIONS[:6])}, ...)", path=p)
-            elif p.is_file():
-                if p.suffix.lower() in IMAGE_EXTENSIONS:
-                    self._paths = [p]
-                else:
-                    self._video = p
-            elif _is_glob(str(source)):
-                matches = [Path(m) for m in _glob.glob(str(source), recursive=True)]
-                self._paths = sorted((m for m in matches if m.is_file() and m.suffix.lower() in IMAGE_EXTENSIONS),
-                                     key=lambda q: natural_key(str(q)))
-                if not self._paths:
-                    raise InputError("pattern matches no images", path=source)
-            else:
-                raise InputError("not found (expected a video file, an image folder or a glob)", path=p)
-        if self._video is not None:
-            cap = self._open()
-            container_fps = cap.get(cv2.CAP_PROP_FPS)
-            count = cap.get(cv2.CAP_PROP_FRAME_COUNT)
-            self.width = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
-            self.height = int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
-            cap.release()
-            good_fps = math.isfinite(container_fps) and 0 < container_fps < 10000
-            self.fps = float(container_fps) if good_fps else float(fps or DEFAULT_FPS)
-            self.fps_from_container = good_fps
-            self.frame_count: int | None = int(count) if math.isfinite(count) and count > 0 else None
-        else:
+        self._videos: list[VideoFile] = []
+        self._bag = None
+        if topic is not None and self.kind != "bag":
+            raise ConfigError(f"--topic is for ROS bags; {self.source} is not one", field="topic")
+        if self.kind == "videos":
+            self._open_chapters(paths, fps)
+        elif self.kind == "images":
+            self._paths = paths
             self.fps = float(fps or DEFAULT_FPS)
             self.fps_from_container = False
-            self.frame_count = len(self._paths)
-            self.width = self.height = None  # known once a frame is read
-            self._size_from: Path | None = None
+            self.frame_count = len(paths)
+            first = read_image(paths[0])
+            self.height, self.width = first.shape[:2]
+            self._times = self._exif_times()
+        else:
+            from vbm.io.rosbag import BagTopic
+            self._bag = BagTopic(paths[0], topic)
+            self.frame_count = self._bag.count
+            self.fps = float(fps or self._bag.fps or DEFAULT_FPS)
+            self.fps_from_container = self._bag.fps is not None
+            self.width, self.height = self._bag.width, self._bag.height
+            self.start_time = self._bag.start_time
+            self.timestamps_from = "message header stamps"
+
+    # -- construction --------------------------------------------------------------------
+    def _open_chapters(self, paths: list[Path], fps: float | None) -> None:
+        self._videos = [VideoFile.probe(p) for p in paths]
+        a = self._videos[0]
+        for b in self._videos[1:]:
+            same_fps = (a.fps is None) == (b.fps is None) and (a.fps is None or abs(a.fps - b.fps) <= 1e-3 * a.fps)
+            if (b.width, b.height) != (a.width, a.height) or not same_fps:
+                raise InputError(f"chapters differ: {a.path.name} is {a.width}×{a.height} at {_fps_text(a.fps)}, "
+                                 f"{b.path.name} is {b.width}×{b.height} at {_fps_text(b.fps)}; "
+                                 "a dive's files must share size and frame rate", path=b.path)
+        self.fps = a.fps if a.fps is not None else float(fps or DEFAULT_FPS)
+        self.fps_from_container = a.fps is not None
+        counts = [v.frame_count for v in self._videos]
+        self.frame_count = None if any(c is None for c in counts) else int(sum(counts))
+        self.width, self.height = a.width, a.height
+        self.start_time = a.creation_time
+        self.timestamps_from = "container frame times" if self.fps_from_container else "index / fps"
+        # each file's first frame index in the dive (container counts; corrected as files are read)
+        self._first_index = [0]
+        for c in counts[:-1]:
+            self._first_index.append(self._first_index[-1] + (c or 0))
+
+    def _exif_times(self) -> list[float] | None:
+        """Seconds since the first image from EXIF, when every image has an increasing time; else None."""
+        times = []
+        for p in self._paths:
+            t = exif_time(p)
+            if t is None or (times and t <= times[-1]):
+                return None
+            times.append(t)
+        self.start_time = times[0]
+        self.timestamps_from = "EXIF DateTimeOriginal + SubSecTimeOriginal"
+        return [(t - times[0]).total_seconds() for t in times]
 
     @property
     def is_video(self) -> bool:
-        """True for a video file, False for images."""
-        return self._video is not None
+        """True for video files (one or several), False for images and bags."""
+        return self.kind == "videos"
+
+    @property
+    def chapters(self) -> list[dict[str, Any]]:
+        """Each video file's path, first frame index and frame count (container's), for run.json."""
+        out = []
+        for v, first in zip(self._videos, self._first_index):
+            out.append({"file": str(v.path), "first_frame": int(first), "frames": v.frame_count,
+                        "start_s": round(first / self.fps, 6),
+                        "creation_time": v.creation_time.isoformat() if v.creation_time else None})
+        return out
 
     @property
     def expected_frames(self) -> int | None:
@@ -183,17 +306,11 @@ class FrameReader:
         n = max(0, last - first)
         return (n + self.stride - 1) // self.stride
 
-    def _open(self) -> "cv2.VideoCapture":
-        cap = cv2.VideoCapture(str(self._video), cv2.CAP_ANY)
-        if not cap.isOpened():
-            cap.release()
-            raise InputError("cannot open the video (unsupported, corrupt, or truncated before its index)",
-                             path=self._video)
-        return cap
-
     def __iter__(self) -> Iterator[Frame]:
         self.failed = []
-        return self._iter_video() if self._video is not None else self._iter_images()
+        if self.kind == "videos":
+            return self._iter_videos()
+        return self._iter_items()
 
     def _selected(self, t: float, first_selected: list[int | None], index: int) -> bool:
         """Whether the frame at time t / index is in start/end/stride (first_selected is updated)."""
@@ -203,38 +320,73 @@ class FrameReader:
             first_selected[0] = index
         return (index - first_selected[0]) % self.stride == 0
 
-    def _iter_images(self) -> Iterator[Frame]:
-        first: list[int | None] = [None]
+    def _past_end(self, t: float, index: int) -> bool:
+        return (self.end is not None and t >= self.end) or (self.end_frame is not None and index >= self.end_frame)
+
+    # -- images and bags: one item per frame, decoded only when selected -------------------
+    def _items(self) -> Iterator[tuple[int, float, Callable[[], np.ndarray | None]]]:
+        if self._bag is not None:
+            yield from self._bag.items()
+            return
         for index, path in enumerate(self._paths):
-            t = index / self.fps
-            if (self.end is not None and t >= self.end) or (self.end_frame is not None and index >= self.end_frame):
+            t = self._times[index] if self._times is not None else index / self.fps
+
+            def load(path: Path = path) -> np.ndarray | None:
+                try:
+                    return read_image(path)
+                except InputError:
+                    return None
+            yield index, t, load
+
+    def _iter_items(self) -> Iterator[Frame]:
+        first: list[int | None] = [None]
+        first_size: tuple[int, tuple[int, int]] | None = None
+        for index, t, load in self._items():
+            if self._past_end(t, index):
                 break
             if not self._selected(t, first, index):
                 continue
-            try:
-                img = read_image(path)
-            except InputError:
+            img = load()
+            if img is None:
                 self.failed.append(index)
                 continue
-            if self.width is None:
-                self.height, self.width = img.shape[:2]
-                self._size_from = path
-            elif img.shape[1::-1] != (self.width, self.height):
+            if first_size is None:
+                first_size = (index, img.shape[1::-1])
+            elif img.shape[1::-1] != first_size[1]:
                 # one camera model describes every frame: a mixed folder would be posed with the wrong one
-                raise InputError(f"image is {img.shape[1]}×{img.shape[0]} px but {self._size_from.name} is "
-                                 f"{self.width}×{self.height} px; every frame must have the same size", path=path)
+                what = self._paths[first_size[0]].name if self._paths is not None else f"frame {first_size[0]}"
+                raise InputError(f"image is {img.shape[1]}×{img.shape[0]} px but {what} is "
+                                 f"{first_size[1][0]}×{first_size[1][1]} px; every frame must have the same size",
+                                 path=self._paths[index] if self._paths is not None else self._bag.path)
             yield Frame(index, t, img)
 
-    def _iter_video(self) -> Iterator[Frame]:
-        cap = self._open()
+    # -- videos ----------------------------------------------------------------------------
+    def _iter_videos(self) -> Iterator[Frame]:
+        first: list[int | None] = [None]
+        for k, v in enumerate(self._videos):
+            base = self._first_index[k]
+            n, finished = yield from self._iter_video(v, base, first)
+            if k + 1 < len(self._videos) and v.frame_count is None:
+                self._first_index[k + 1] = base + n   # the file's real length, now known
+            if finished:
+                return
+
+    def _iter_video(self, v: VideoFile, base: int, first: list[int | None]) -> Iterator[Frame]:
+        """Frames of one file whose first frame is ``base`` in the dive.
+
+        Returns (frames the file held, whether the selection ended inside it)."""
+        fps_known = v.fps is not None
+        first_wanted = max(0 if self.start is None else int(self.start * self.fps), self.start_frame or 0) - base
+        if v.frame_count is not None and first_wanted >= v.frame_count:
+            return v.frame_count, False   # the whole file is before the selection
+        t0 = base / self.fps
+        cap = _open_video(v.path)
         try:
-            index = -1  # index of the last frame grabbed or lost
+            index = -1  # index (in this file) of the last frame grabbed or lost
             resync = False  # after a seek, the first frame time tells where we landed
-            first_wanted = max(0 if self.start is None else int(self.start * self.fps), self.start_frame or 0)
             if first_wanted > SEEK_MIN_FRAMES:
-                index = self._seek(cap, first_wanted - SEEK_MARGIN_FRAMES) - 1
+                index = self._seek(cap, v.path, first_wanted - SEEK_MARGIN_FRAMES) - 1
                 resync = index >= 0
-            first: list[int | None] = [None]
             last_msec = -math.inf
             use_container_time = True
             failures = 0
@@ -245,8 +397,8 @@ class FrameReader:
                     failures += 1
                     index += 1
                     pending.append(index)
-                    at_end = self.frame_count is not None and index >= self.frame_count
-                    limit = MAX_CONSECUTIVE_FAILURES if self.frame_count is not None else UNKNOWN_COUNT_FAILURES
+                    at_end = v.frame_count is not None and index >= v.frame_count
+                    limit = MAX_CONSECUTIVE_FAILURES if v.frame_count is not None else UNKNOWN_COUNT_FAILURES
                     if at_end or failures >= limit:
                         break
                     continue
@@ -256,9 +408,9 @@ class FrameReader:
                 if index > 0 and not container_ok:
                     use_container_time = False  # e.g. a backend that reports 0 for every frame
                 t = msec / 1000.0 if (container_ok and use_container_time) else index / self.fps
-                if resync and container_ok and self.fps_from_container:
+                if resync and container_ok and fps_known:
                     index = int(round(t * self.fps))
-                elif failures and container_ok and self.fps_from_container:
+                elif failures and container_ok and fps_known:
                     # a failed grab may have swallowed several frames: trust the frame time
                     index = max(index, int(round(t * self.fps)))
                     pending.extend(range(pending[-1] + 1 if pending else index, index))
@@ -266,28 +418,32 @@ class FrameReader:
                 if abs(t - index / self.fps) < 1e-6:
                     t = index / self.fps  # container time in float ms carries rounding noise
                 if pending:
-                    self._record_failed(pending, index)
+                    self._record_failed([base + i for i in pending], base + index)
                     pending = []
                 failures = 0
                 last_msec = msec if container_ok else last_msec
-                if (self.end is not None and t >= self.end) or (self.end_frame is not None and index >= self.end_frame):
-                    return
-                if not self._selected(t, first, index):
+                g, tg = base + index, t0 + t
+                if self._past_end(tg, g):
+                    return index, True
+                if not self._selected(tg, first, g):
                     continue
                 ok, img = cap.retrieve()
                 if not ok or img is None:
-                    self.failed.append(index)
+                    self.failed.append(g)
                     continue
                 if first_size is None:
-                    first_size = (index, img.shape[1::-1])
+                    first_size = (g, img.shape[1::-1])
                 elif img.shape[1::-1] != first_size[1]:
-                    raise InputError(f"frame {index} is {img.shape[1]}×{img.shape[0]} px but frame {first_size[0]} "
+                    raise InputError(f"frame {g} is {img.shape[1]}×{img.shape[0]} px but frame {first_size[0]} "
                                      f"is {first_size[1][0]}×{first_size[1][1]} px; every frame must have the "
-                                     "same size", path=self._video)
-                yield Frame(index, t, _to_bgr8(img))
+                                     "same size", path=v.path)
+                yield Frame(g, tg, _to_bgr8(img))
             # the stream ended: lost grabs count as failed frames only up to the container's count
-            if self.frame_count is not None:
-                self._record_failed(list(range(index - len(pending) + 1, self.frame_count)), self.frame_count)
+            n = v.frame_count if v.frame_count is not None else index - len(pending) + 1
+            if v.frame_count is not None:
+                self._record_failed([base + i for i in range(index - len(pending) + 1, v.frame_count)],
+                                    base + v.frame_count)
+            return n, False
         finally:
             cap.release()
 
@@ -302,7 +458,7 @@ class FrameReader:
                     and (self.end_frame is None or i < self.end_frame)):
                 self.failed.append(i)
 
-    def _seek(self, cap: "cv2.VideoCapture", frame: int) -> int:
+    def _seek(self, cap: "cv2.VideoCapture", path: Path, frame: int) -> int:
         """Seek to about ``frame``; returns the index of the next frame grab() will give."""
         frame = max(0, frame)
         if cap.set(cv2.CAP_PROP_POS_FRAMES, frame):
@@ -310,14 +466,92 @@ class FrameReader:
             if math.isfinite(pos) and 0 <= pos <= frame + 1:
                 return int(pos)
         # seeking not supported: reopen and decode forward from the start
-        cap.open(str(self._video))
+        cap.open(str(path))
         return 0
 
     def __repr__(self) -> str:
-        kind = "video" if self.is_video else "images"
-        return (f"FrameReader({self.source!r}, {kind}, fps={self.fps:g}, frame_count={self.frame_count}, "
+        return (f"FrameReader({self.source!r}, {self.kind}, fps={self.fps:g}, frame_count={self.frame_count}, "
                 f"start={self.start}, end={self.end}, start_frame={self.start_frame}, "
                 f"end_frame={self.end_frame}, stride={self.stride})")
+
+
+def _fps_text(fps: float | None) -> str:
+    return f"{fps:g} fps" if fps is not None else "an unknown frame rate"
+
+
+def mp4_creation_time(path: str | Path) -> datetime | None:
+    """The movie header's creation time of an MP4/MOV file (UTC), or None when absent or unset.
+
+    ISO/IEC 14496-12 §8.2.2: the 'mvhd' box inside 'moov' holds creation_time as seconds
+    since 1904-01-01 00:00 UTC (32 bits in version 0, 64 in version 1). Cameras write moov
+    at the start or the end of the file; only box headers are read, never the media.
+    """
+    try:
+        with open(path, "rb") as f:
+            moov = _find_box(f, 0, os.fstat(f.fileno()).st_size, b"moov")
+            mvhd = _find_box(f, *moov, b"mvhd") if moov else None
+            if mvhd is None:
+                return None
+            f.seek(mvhd[0])
+            head = f.read(12)
+    except OSError:
+        return None
+    if len(head) < 12:
+        return None
+    secs = int.from_bytes(head[4:12] if head[0] == 1 else head[4:8], "big")
+    if secs == 0:
+        return None
+    try:
+        return datetime(1904, 1, 1, tzinfo=timezone.utc) + timedelta(seconds=secs)
+    except OverflowError:
+        return None
+
+
+def _find_box(f: Any, start: int, end: int, name: bytes) -> tuple[int, int] | None:
+    """(payload start, box end) of the first box called ``name`` between ``start`` and ``end``."""
+    pos = start
+    while pos + 8 <= end:
+        f.seek(pos)
+        h = f.read(8)
+        if len(h) < 8:
+            return None
+        size, hlen = int.from_bytes(h[:4], "big"), 8
+        if size == 1:
+            ext = f.read(8)
+            if len(ext) < 8:
+                return None
+            size, hlen = int.from_bytes(ext, "big"), 16
+        elif size == 0:
+            size = end - pos   # the box runs to the end of its parent
+        if size < hlen:
+            return None
+        if h[4:8] == name:
+            return pos + hlen, min(pos + size, end)
+        pos += size
+    return None
+
+
+def exif_time(path: str | Path) -> datetime | None:
+    """EXIF DateTimeOriginal + SubSecTimeOriginal of an image (naive local time), or None.
+
+    Pillow reads only the header; formats without EXIF (PNG from most tools) give None.
+    """
+    try:
+        from PIL import Image
+        with Image.open(path) as im:
+            exif = im.getexif()
+            sub = exif.get_ifd(0x8769)       # the Exif IFD
+            text, subsec = sub.get(36867), sub.get(37521)   # DateTimeOriginal, SubSecTimeOriginal
+    except Exception:   # not an image Pillow knows, or a broken EXIF block: no time
+        return None
+    if not isinstance(text, str):
+        return None
+    try:
+        t = datetime.strptime(text.strip().rstrip("\x00"), "%Y:%m:%d %H:%M:%S")
+    except ValueError:
+        return None
+    digits = "".join(ch for ch in str(subsec or "") if ch.isdigit())
+    return t + timedelta(seconds=float("0." + digits)) if digits else t
 
 
 class VideoWriter:

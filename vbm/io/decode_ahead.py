@@ -1,0 +1,85 @@
+"""Decode ahead: frames read (and optionally resized) in a background thread.
+
+OpenCV's decoders and ``cv2.resize`` release the GIL, so a thread that decodes the next
+frames while the tracker works on the current one overlaps the two on a second core. The
+queue is bounded (``depth`` frames) so memory stays a few frames' worth; an error in the
+thread is re-raised in the consumer at the frame where it happened.
+"""
+from __future__ import annotations
+
+import queue
+import threading
+from typing import Any, Callable, Iterable, Iterator
+
+_END = object()
+
+
+class _Failure:
+    """An exception raised in the thread, carried to the consumer."""
+
+    def __init__(self, err: BaseException):
+        self.err = err
+
+
+class DecodeAhead:
+    """Iterate ``frames`` (any iterable of objects with ``.image``) from a background thread.
+
+    ``transform(frame) -> frame`` runs in the thread too (e.g. resizing to the processing
+    size). Each iteration starts a new pass over ``frames``; leaving the loop early (break,
+    an exception, Ctrl-C) stops the thread within one frame.
+    """
+
+    def __init__(self, frames: Iterable[Any], transform: Callable[[Any], Any] | None = None, depth: int = 8):
+        if int(depth) < 1:
+            raise ValueError(f"expected a queue depth >= 1, got {depth!r}")
+        self.frames = frames
+        self.transform = transform
+        self.depth = int(depth)
+
+    def __getattr__(self, name: str) -> Any:   # .failed, .fps, .source ... of the wrapped reader
+        if name in ("frames", "transform", "depth"):
+            raise AttributeError(name)
+        return getattr(self.frames, name)
+
+    def __iter__(self) -> Iterator[Any]:
+        q: queue.Queue = queue.Queue(maxsize=self.depth)
+        stop = threading.Event()
+
+        def put(item: Any) -> bool:
+            while not stop.is_set():
+                try:
+                    q.put(item, timeout=0.1)
+                    return True
+                except queue.Full:
+                    continue
+            return False
+
+        def work() -> None:
+            try:
+                for fr in self.frames:
+                    if self.transform is not None:
+                        fr = self.transform(fr)
+                    if not put(fr):
+                        return
+                put(_END)
+            except BaseException as err:  # handed to the consumer, raised there
+                put(_Failure(err))
+
+        t = threading.Thread(target=work, name="vbm-decode-ahead", daemon=True)
+        t.start()
+        try:
+            while True:
+                item = q.get()
+                if item is _END:
+                    return
+                if isinstance(item, _Failure):
+                    raise item.err
+                yield item
+        finally:
+            stop.set()
+            while True:   # unblock a producer waiting on a full queue
+                try:
+                    q.get_nowait()
+                except queue.Empty:
+                    break
+            t.join(timeout=5.0)

@@ -1,0 +1,114 @@
+"""Processing size: frames scaled once on decode, the camera and the pixel settings with them.
+
+Tracking cost grows with the pixel count while the accuracy of a pose hardly does past
+~1000 px of width (features are localised to a fraction of a pixel either way), so large
+inputs are tracked at ``frontend.process_width`` (auto: ``auto_width`` for inputs wider than
+``auto_min_ratio`` × it). The frame is resized in the decode thread (``cv2.INTER_AREA``:
+an average, no aliasing); the camera is resized with it (``CameraModel.resized``: a flat
+port's lens intrinsics scale, its housing in metres stays). Every setting named ``*_px`` in
+configs/track.yaml is given at ``pixel_reference_width`` and is multiplied by processing
+width / that, once, here — so one config serves 640×480 and 4K alike.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from vbm.camera.base import CameraModel
+from vbm.errors import ConfigError
+
+
+def processing_width(input_width: int, fcfg: dict[str, Any]) -> int:
+    """The width frames are tracked at, from ``frontend.process_width`` (auto, native or pixels)."""
+    pw = fcfg.get("process_width", "auto")
+    if pw in (None, "native", 0):
+        return int(input_width)
+    if pw == "auto":
+        target = int(fcfg["auto_width"])
+        return target if input_width > float(fcfg["auto_min_ratio"]) * target else int(input_width)
+    if isinstance(pw, bool) or not isinstance(pw, (int, float)) or int(pw) != pw or pw < 64:
+        raise ConfigError(f"expected 'auto', 'native' or a width in pixels >= 64, got {pw!r}",
+                          field="frontend.process_width")
+    return min(int(pw), int(input_width))   # never upsampled: that adds cost, not detail
+
+
+def scale_pixel_settings(cfg: dict[str, Any], factor: float) -> dict[str, Any]:
+    """A copy of ``cfg`` with every ``*_px`` setting multiplied by ``factor`` (ints stay ints)."""
+    out = copy.deepcopy(cfg)
+
+    def walk(d: dict[str, Any]) -> None:
+        for k, v in d.items():
+            if isinstance(v, dict):
+                walk(v)
+            elif k.endswith("_px") and isinstance(v, (int, float)) and not isinstance(v, bool):
+                d[k] = max(1, int(round(v * factor))) if isinstance(v, int) else float(v) * factor
+
+    if factor != 1.0:
+        walk(out)
+    return out
+
+
+@dataclass
+class Processing:
+    """How one run sees its input: the camera at the input size and at the processing size."""
+
+    camera: CameraModel            # at the processing size: what the tracker uses
+    input_camera: CameraModel      # at the input's size (the camera file, scaled when the input is)
+    pixel_factor: float            # processing width / pixel_reference_width: the *_px settings' scale
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        return self.input_camera.image_size
+
+    @property
+    def size(self) -> tuple[int, int]:
+        return self.camera.image_size
+
+    @property
+    def resizes(self) -> bool:
+        return self.size != self.input_size
+
+    def resize(self, image: np.ndarray) -> np.ndarray:
+        """An input frame at the processing size (area averaging)."""
+        if not self.resizes or image.shape[1::-1] != self.input_size:
+            return image   # a frame of another size is reported by the front end
+        return cv2.resize(image, self.size, interpolation=cv2.INTER_AREA)
+
+    def resize_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
+        """A user mask given at the input size, at the processing size (nearest: stays binary)."""
+        if mask is None or not self.resizes or mask.shape[1::-1] != self.input_size:
+            return mask
+        return cv2.resize(mask, self.size, interpolation=cv2.INTER_NEAREST)
+
+    def info(self) -> dict[str, Any]:
+        """run.json's record of the two sizes."""
+        return {"input_size": list(self.input_size), "processing_size": list(self.size),
+                "scale": round(self.size[0] / self.input_size[0], 6),
+                "pixel_settings_scale": round(self.pixel_factor, 6), "notes": self.notes}
+
+
+def plan_processing(camera: CameraModel, input_size: tuple[int, int] | None, fcfg: dict[str, Any]) -> Processing:
+    """The processing plan for ``camera`` and frames of ``input_size`` (None: the camera's size).
+
+    A camera file of another size with the same aspect ratio is scaled to the input (one note
+    says so); another aspect ratio raises ConfigError naming both sizes.
+    """
+    notes = []
+    cam = camera
+    if input_size is not None:
+        cam, note = camera.fitted_to(input_size[0], input_size[1], float(fcfg["aspect_tolerance"]))
+        if note:
+            notes.append(note)
+    W, H = cam.image_size
+    pw = processing_width(W, fcfg)
+    proc_cam = cam
+    if pw != W:
+        proc_cam = cam.resized(pw, max(1, int(round(H * pw / W))))
+        notes.append(f"tracking at {proc_cam.width}×{proc_cam.height} (frames of {W}×{H} scaled ×{pw / W:.4g} "
+                     f"on decode); outputs in the {W}×{H} camera's terms")
+    return Processing(proc_cam, cam, pw / float(fcfg["pixel_reference_width"]), notes)
