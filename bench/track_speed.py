@@ -46,7 +46,25 @@ def make_long_video(minutes: float, root: Path, fps: float = 30.0) -> Path:
     return out
 
 
-def worker(video: Path, camera: Path, out: Path, profile: bool) -> dict:
+SWEEP_SIZES = ((640, 480), (1280, 720), (1920, 1080), (3840, 2160))
+
+
+def sweep_dataset(size: tuple[int, int], frames: int, root: Path, seed: int = 0) -> Path:
+    """The ``survey`` scenario rendered at ``size`` (same 70° horizontal field of view), cached."""
+    w, h = size
+    out = root / f"survey_{w}x{h}_{frames}_s{seed}"
+    if (out / "dataset.json").is_file():
+        return out
+    from vbm.simulate import generate_dataset, load_scenario
+    cfg, _ = load_scenario("survey")
+    cfg["camera"]["lens"].update(width=w, height=h)
+    for k in ("water", "air"):   # the sweep tracks the video only: a token calibration set
+        cfg["calib"][k]["count"] = 1
+    generate_dataset(cfg, out, seed=seed, frames=frames)
+    return out
+
+
+def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | None = None) -> dict:
     from vbm.slam import track_video
     prof = None
     if profile:

@@ -138,7 +138,8 @@ def _classify(source: str | Path | Sequence[str | Path]) -> tuple[str, list[Path
             raise InputError("empty list of files", path="frames")
         missing = [p for p in paths if not p.is_file() and not is_bag(p)]
         if missing:
-            raise InputError("not found", path=missing[0])
+            kind = "image" if missing[0].suffix.lower() in IMAGE_EXTENSIONS else "file"
+            raise InputError(f"{kind} not found", path=missing[0])
         if len(paths) == 1:
             return _classify(paths[0])
         videos = [p for p in paths if p.suffix.lower() not in IMAGE_EXTENSIONS]
@@ -232,8 +233,13 @@ class FrameReader:
             self.fps = float(fps or DEFAULT_FPS)
             self.fps_from_container = False
             self.frame_count = len(paths)
-            first = read_image(paths[0])
-            self.height, self.width = first.shape[:2]
+            self.width = self.height = None   # from the first decodable image (corrupt ones are skipped)
+            for p in paths:
+                try:
+                    self.height, self.width = read_image(p).shape[:2]
+                    break
+                except InputError:
+                    continue
             self._times = self._exif_times()
         else:
             from vbm.io.rosbag import BagTopic

@@ -113,13 +113,35 @@ def detect_static_overlay(grays: list[np.ndarray], max_range: int, max_fraction:
     return mask
 
 
+def downscale(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``gray`` resampled to ``size`` (w, h) by area averaging, fast for any factor.
+
+    OpenCV's INTER_AREA is a cheap block mean for integer factors but slow otherwise (27 ms
+    for 2704 -> 960 px): take the largest whole factor k that divides the image by block
+    means first, then the remaining factor (between k/(k+1) and 1, mild) bilinearly. Both
+    keep cv2.resize's pixel-centre convention, so ``CameraModel.resized`` stays exact.
+    """
+    H, W = gray.shape[:2]
+    w, h = size
+    k = min(W // w, H // h)
+    if k >= 2 and W % k == 0 and H % k == 0:
+        gray = cv2.resize(gray, (W // k, H // k), interpolation=cv2.INTER_AREA)
+        if (W // k, H // k) == (w, h):
+            return gray
+        return cv2.resize(gray, (w, h), interpolation=cv2.INTER_LINEAR)
+    return cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA)
+
+
 class Frontend:
     """Image preparation and features for the tracker (one per run)."""
 
-    def __init__(self, camera: CentralCamera, cfg: dict[str, Any], mask: np.ndarray | None = None):
+    def __init__(self, camera: CentralCamera, cfg: dict[str, Any], mask: np.ndarray | None = None,
+                 input_size: tuple[int, int] | None = None):
         self.camera = camera
         self.cfg = cfg
         self.w, self.h = camera.width, camera.height
+        # frames arrive at input_size and are tracked at the camera's (processing) size
+        self.input_size = (int(input_size[0]), int(input_size[1])) if input_size else (self.w, self.h)
         c = cfg["clahe"]
         self.clahe = (cv2.createCLAHE(clipLimit=float(c["clip_limit"]), tileGridSize=(int(c["tiles"]),) * 2)
                       if c["enabled"] else None)
@@ -144,11 +166,17 @@ class Frontend:
         self.refraction: Any = None
 
     def preprocess(self, bgr: np.ndarray) -> np.ndarray:
-        """Grey (luminance) image with CLAHE; raises InputError on a frame of the wrong size."""
-        if bgr.shape[0] != self.h or bgr.shape[1] != self.w:
+        """Grey (luminance) image at the processing size, with CLAHE; InputError on a frame of the wrong size.
+
+        Grey first, then scaled: a third of the pixels to resample (colours are sampled from
+        the input frame itself, see ``colors``).
+        """
+        if (bgr.shape[1], bgr.shape[0]) != self.input_size:
             raise InputError(f"video frames are {bgr.shape[1]}×{bgr.shape[0]} px but the camera file "
-                             f"says {self.w}×{self.h}")
+                             f"says {self.input_size[0]}×{self.input_size[1]}")
         g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
+        if self.input_size != (self.w, self.h):
+            g = downscale(g, (self.w, self.h))
         return self.clahe.apply(g) if self.clahe is not None else g
 
     def detect(self, gray: np.ndarray, n: int | None = None, avoid: np.ndarray | None = None,
@@ -214,10 +242,17 @@ class Frontend:
             (p[:, 1] >= margin) & (p[:, 1] <= self.h - 1 - margin)
 
     def colors(self, bgr: np.ndarray, px: np.ndarray) -> np.ndarray:
-        """RGB uint8 [N,3] sampled at pixels (nearest)."""
+        """RGB uint8 [N,3] sampled (nearest) at processing-size pixels ``px`` of ``bgr``.
+
+        ``bgr`` may be the input frame at its own size: pixel centres map as
+        u_in = (u + 0.5) W_in / w - 0.5, so map colours keep the input's full detail.
+        """
         if not len(px):
             return np.zeros((0, 3), np.uint8)
-        xy = np.clip(np.round(px).astype(int), 0, [self.w - 1, self.h - 1])
+        H, W = bgr.shape[:2]
+        if (W, H) != (self.w, self.h):
+            px = (np.asarray(px, float) + 0.5) * np.array([W / self.w, H / self.h]) - 0.5
+        xy = np.clip(np.round(px).astype(int), 0, [W - 1, H - 1])
         c = bgr[xy[:, 1], xy[:, 0]]
         if c.ndim == 1:
             c = np.repeat(c[:, None], 3, 1)

@@ -3,8 +3,8 @@
 Tracking cost grows with the pixel count while the accuracy of a pose hardly does past
 ~1000 px of width (features are localised to a fraction of a pixel either way), so large
 inputs are tracked at ``frontend.process_width`` (auto: ``auto_width`` for inputs wider than
-``auto_min_ratio`` × it). The frame is resized in the decode thread (``cv2.INTER_AREA``:
-an average, no aliasing); the camera is resized with it (``CameraModel.resized``: a flat
+``auto_min_ratio`` × it). The grey frame is scaled in the decode thread by area averaging
+(``frontend.downscale``); the camera is resized with it (``CameraModel.resized``: a flat
 port's lens intrinsics scale, its housing in metres stays). Every setting named ``*_px`` in
 configs/track.yaml is given at ``pixel_reference_width`` and is multiplied by processing
 width / that, once, here — so one config serves 640×480 and 4K alike.
@@ -12,14 +12,16 @@ width / that, once, here — so one config serves 640×480 and 4K alike.
 from __future__ import annotations
 
 import copy
+import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Iterator, NamedTuple
 
 import cv2
 import numpy as np
 
 from vbm.camera.base import CameraModel
 from vbm.errors import ConfigError
+from vbm.io.decode_ahead import DecodeAhead
 
 
 def processing_width(input_width: int, fcfg: dict[str, Any]) -> int:
@@ -73,12 +75,6 @@ class Processing:
     def resizes(self) -> bool:
         return self.size != self.input_size
 
-    def resize(self, image: np.ndarray) -> np.ndarray:
-        """An input frame at the processing size (area averaging)."""
-        if not self.resizes or image.shape[1::-1] != self.input_size:
-            return image   # a frame of another size is reported by the front end
-        return cv2.resize(image, self.size, interpolation=cv2.INTER_AREA)
-
     def resize_mask(self, mask: np.ndarray | None) -> np.ndarray | None:
         """A user mask given at the input size, at the processing size (nearest: stays binary)."""
         if mask is None or not self.resizes or mask.shape[1::-1] != self.input_size:
@@ -112,3 +108,50 @@ def plan_processing(camera: CameraModel, input_size: tuple[int, int] | None, fcf
         notes.append(f"tracking at {proc_cam.width}×{proc_cam.height} (frames of {W}×{H} scaled ×{pw / W:.4g} "
                      f"on decode); outputs in the {W}×{H} camera's terms")
     return Processing(proc_cam, cam, pw / float(fcfg["pixel_reference_width"]), notes)
+
+
+class PreparedFrame(NamedTuple):
+    """A frame ready for tracking: source index, time (s), the input BGR frame, its grey image at processing size."""
+
+    index: int
+    timestamp: float
+    image: np.ndarray
+    gray: np.ndarray
+
+
+class PreparedFrames:
+    """Frames of ``source`` turned grey, scaled and enhanced (``Frontend.preprocess``) in a decode-ahead thread.
+
+    The tracker's own thread then only tracks; ``cpu_ms_per_frame`` is the decode thread's
+    CPU time for its share (decoding; grey, scaling and CLAHE). ``image`` stays the input
+    frame (map colours are sampled from it at full detail).
+    """
+
+    def __init__(self, source: Any, proc: Processing, frontend: Any, depth: int):
+        self.proc, self.frontend = proc, frontend
+        self.cpu = {"decode": 0.0, "preprocess": 0.0}
+        self.n = 0
+        self._last = 0.0
+        self._ahead = DecodeAhead(source, self._prepare, depth)
+
+    def _prepare(self, fr: Any) -> PreparedFrame:
+        t0 = time.thread_time()
+        self.cpu["decode"] += t0 - self._last   # since the previous frame was handed over: its decoding
+        gray = self.frontend.preprocess(fr.image)
+        t1 = time.thread_time()
+        self.cpu["preprocess"] += t1 - t0
+        self.n += 1
+        self._last = t1
+        return PreparedFrame(int(fr.index), float(fr.timestamp), fr.image, gray)
+
+    def __iter__(self) -> Iterator[PreparedFrame]:
+        self._last = 0.0   # thread_time of the new decode thread starts near 0
+        return iter(self._ahead)
+
+    def cpu_ms_per_frame(self) -> dict[str, float]:
+        return {k: round(1000 * v / max(1, self.n), 3) for k, v in self.cpu.items()}
+
+
+def prepared_frames(source: Any, proc: Processing, frontend: Any, depth: int) -> PreparedFrames:
+    """``source``'s frames, prepared for tracking in a background thread (see PreparedFrames)."""
+    return PreparedFrames(source, proc, frontend, depth)

@@ -99,19 +99,23 @@ def _auto_mask(reader: Any, am: dict[str, Any]) -> tuple[np.ndarray | None, dict
     return m, {"used": True, "frames": len(grays), "masked_fraction": float(np.mean(m == 0))}
 
 
-def _open_source(source: Any, start: float | None, end: float | None, stride: int) -> Any:
-    if isinstance(source, (str, Path)):
+def _open_source(source: Any, start: float | None, end: float | None, stride: int, topic: str | None) -> Any:
+    if isinstance(source, (str, Path)) or (isinstance(source, (list, tuple)) and source
+                                           and all(isinstance(s, (str, Path)) for s in source)):
         from vbm.io.video import FrameReader
-        return FrameReader(source, start=start, end=end, stride=stride)
+        return FrameReader(source, start=start, end=end, stride=stride, topic=topic)
     return source  # an iterable of frames with .index, .timestamp, .image (tests, the stereo tracker)
 
 
 def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str, Any] | None, out_dir: str | Path,
                 start: float | None = None, end: float | None = None, stride: int = 1, mask: Any = None,
-                progress: Callable[[int, str, int], None] | None = None) -> TrackResult:
-    """Track a video (file, folder, glob or an iterable of frames) and write the run folder.
+                progress: Callable[[int, str, int], None] | None = None, topic: str | None = None) -> TrackResult:
+    """Track a video (file, chapter files, folder, glob, ROS bag or an iterable of frames) and write the run folder.
 
-    ``start``/``end`` select frames by time (s, as FrameReader), ``stride`` keeps every k-th.
+    ``start``/``end`` select frames by time (s, as FrameReader), ``stride`` keeps every k-th;
+    ``topic`` is the image topic of a ROS bag. Frames are decoded ahead in a thread that also
+    makes their grey image at the processing size (``frontend.process_width``, see
+    ``vbm.slam.processing``).
     ``config`` is merged over configs/track.yaml. Corrupt frames are skipped and counted by the
     frame reader. On Ctrl-C or an error part-way the run folder is still written with what was
     computed (run.json says where it stopped) and the exception is re-raised.
@@ -121,6 +125,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     from vbm.config import merge
     from vbm.io.run_outputs import write_run_folder
     from vbm.slam.frontend import Frontend
+    from vbm.slam.processing import plan_processing, prepared_frames, scale_pixel_settings
     from vbm.slam.system import SlamSystem
 
     t_start = time.perf_counter()
@@ -136,18 +141,22 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         cam_model = camera
     if stride < 1:
         raise ConfigError("stride must be ≥ 1", field="stride")
-    cinfo, refraction = _tracking_camera(cam_model, cfg)
+    reader = _open_source(source, start, end, stride, topic)
+    input_size = (reader.width, reader.height) if getattr(reader, "width", None) else None
+    proc = plan_processing(cam_model, input_size, cfg["frontend"])
+    cfg = scale_pixel_settings(cfg, proc.pixel_factor)
+    cinfo, refraction = _tracking_camera(proc.camera, cfg)
     seed = int(cfg["seed"])
     cv2.setRNGSeed(seed)
     np.random.seed(seed)
-    reader = _open_source(source, start, end, stride)
     user_mask = _load_mask(mask)
     auto_mask_info = None
     am = cfg["frontend"]["auto_mask"]
     if user_mask is None and bool(am["enabled"]):
         user_mask, auto_mask_info = _auto_mask(reader, am)
-    fe = Frontend(cinfo.central, cfg["frontend"], user_mask)
+    fe = Frontend(cinfo.central, cfg["frontend"], proc.resize_mask(user_mask), proc.input_size)
     fe.refraction = refraction
+    frames = prepared_frames(reader, proc, fe, int(cfg["frontend"]["decode_ahead"]))
     worker = None
     if bool(cfg["mapping"]["async_ba"]):
         from vbm.slam.optimizer import BAWorker
@@ -158,7 +167,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     t_loop = time.perf_counter()
     n = 0
     try:
-        it = iter(reader)
+        it = iter(frames)
         while True:
             t0 = time.perf_counter()
             try:
@@ -166,7 +175,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
             except StopIteration:
                 break
             slam.timer.total["decode"] += time.perf_counter() - t0
-            rec = slam.process(int(fr.index), float(fr.timestamp), fr.image)
+            rec = slam.process(int(fr.index), float(fr.timestamp), fr.image, fr.gray)
             n += 1
             if progress is not None:
                 progress(rec.index, rec.state, slam.n_map_points)
@@ -183,14 +192,17 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         if worker is not None:
             worker.close()
     failed = list(getattr(reader, "failed", []) or [])
-    data, counts = _run_data(slam, cfg, cinfo)
-    refraction_info = _to_lens_frame(data, cam_model, cinfo, cfg, refraction)
+    data, counts = _run_data(slam, cfg, cinfo, cinfo.central.resized(*proc.input_size))
+    refraction_info = _to_lens_frame(data, proc.camera, cinfo, cfg, refraction)
     warnings = _approximation_warnings(cinfo, cfg, refraction)
     wall = time.perf_counter() - t_start
     timings = {k: round(v, 4) for k, v in sorted(slam.timer.total.items())}
     data.info.update({
         "source": str(source) if isinstance(source, (str, Path)) else type(source).__name__,
         "range": {"start": start, "end": end, "stride": stride},
+        "input": _input_info(reader, topic),
+        "processing": proc.info(),
+        "timings_decode_thread_cpu_ms_per_frame": frames.cpu_ms_per_frame(),
         "camera": {"file": str(camera_path) if camera_path else None, "sha256": camera_hash,
                    "model": cinfo.model, "tracking_model": cinfo.approximation,
                    "central_approximation_rms_px": cinfo.approximation_rms_px,
@@ -357,12 +369,28 @@ def _to_lens_frame(data: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str,
                               + "; colmap/ keeps the central model's centre"}
 
 
-def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any) -> tuple[Any, dict[str, int]]:
+def _input_info(reader: Any, topic: str | None) -> dict[str, Any]:
+    """run.json's record of the input: its kind, size, files (each one's frame range) and absolute start."""
+    st = getattr(reader, "start_time", None)
+    info = {"kind": getattr(reader, "kind", type(reader).__name__),
+            "size": [reader.width, reader.height] if getattr(reader, "width", None) else None,
+            "fps": getattr(reader, "fps", None), "timestamps": getattr(reader, "timestamps_from", None),
+            "start_time": st.isoformat() if st is not None else None}
+    if getattr(reader, "kind", None) == "videos":
+        info["files"] = reader.chapters
+    if topic is not None or getattr(reader, "kind", None) == "bag":
+        info["topic"] = getattr(getattr(reader, "_bag", None), "topic", topic)
+    return info
+
+
+def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any, cam: Any) -> tuple[Any, dict[str, int]]:
     """Final poses (relative to keyframes after BA), keyframes, points and observations.
 
     Every map of the atlas is written: each frame keeps the pose in the map it was tracked in
     (``segment``; see ``output_segments`` for the numbering); the keyframes, points and COLMAP
     model are those of the main map, the other maps' points go to ``map_segment_<k>.ply``.
+    ``cam`` is the tracking camera at the input's size: COLMAP's camera and the keyframe
+    observations are written in the input's pixels whatever the processing size was.
     """
     from vbm.geometry.lie import pose_inverse
     from vbm.io.run_outputs import MapCloud, RunData
@@ -389,7 +417,6 @@ def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any) -> tuple[Any, dict[str
         seg_of[i] = seg
     number = output_segments(seg_of)
     main = next((s for s, k in number.items() if k == 0), 0)
-    cam = cinfo.central
     kfs = [k for k in sorted(m.keyframes) if m.keyframes[k].segment == main]
     K = len(kfs)
     kf_T = np.array([m.keyframes[k].T_wc for k in kfs]).reshape(K, 4, 4)

@@ -108,10 +108,11 @@ class SlamSystem:
         self._wide_est: Any = None
 
     # ------------------------------------------------------------------------------------
-    def process(self, index: int, timestamp: float, bgr: np.ndarray) -> FrameRecord:
-        """Track one frame and return its record."""
-        with self.timer("preprocess"):
-            gray = self.fe.preprocess(bgr)
+    def process(self, index: int, timestamp: float, bgr: np.ndarray, gray: np.ndarray | None = None) -> FrameRecord:
+        """Track one frame and return its record (``gray``: its ``fe.preprocess``, when done already)."""
+        if gray is None:
+            with self.timer("preprocess"):
+                gray = self.fe.preprocess(bgr)
         rec = FrameRecord(index, float(timestamp), "initializing", segment=self.segment)
         if self.mode == "init":
             with self.timer("initialize"):
