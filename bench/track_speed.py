@@ -1,6 +1,9 @@
-"""Speed and memory of ``vbm track`` at 640×480: per-stage costs, and time/memory vs video length.
+"""Speed and memory of ``vbm track``: per-stage costs, time/memory vs video length, and vs resolution.
 
     .venv/bin/python bench/track_speed.py --dataset /tmp/vbm_bench/basin_600_s0    # a simulated dive
+    .venv/bin/python bench/track_speed.py --sweep 300      # 640×480 .. 3840×2160 at auto and 640 px processing
+    .venv/bin/python bench/track_speed.py --video ../shared/data/real_underwater_clips/aqualoc_snippet.mp4 \
+        ../shared/data/real_underwater_clips/aqualoc_camera.yaml
     .venv/bin/python bench/track_speed.py --minutes 1 2 5                          # length scaling
     .venv/bin/python bench/track_speed.py --minutes 5 20 60                        # the issue's curve (long)
 
@@ -49,30 +52,105 @@ def make_long_video(minutes: float, root: Path, fps: float = 30.0) -> Path:
 SWEEP_SIZES = ((640, 480), (1280, 720), (1920, 1080), (3840, 2160))
 
 
-def sweep_dataset(size: tuple[int, int], frames: int, root: Path, seed: int = 0) -> Path:
-    """The ``survey`` scenario rendered at ``size`` (same 70° horizontal field of view), cached."""
+def sweep_dataset(size: tuple[int, int], frames: int, root: Path) -> Path:
+    """One planar lawn-mower survey rendered at ``size``, cached (``vbm.slam.synthetic``'s scene).
+
+    The same seabed (a 4096² texture, 2 mm texels), path and 70° horizontal field of view at
+    every size, so sizes differ only in pixels. Frames are the plane-induced homography of
+    ``PlanarClip`` plus sensor noise drawn once per size (drawing fresh 4K noise per frame
+    would dominate the rendering); written with vbm's mp4 writer (MPEG-4 part 2: OpenCV's
+    wheels carry no H.264 encoder), so decoding is part of the measurement.
+    """
+    import math
+
+    import numpy as np
+
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.io.atomic import atomic_write_text
+    from vbm.io.camera_file import save_camera
+    from vbm.io.trajectory import trajectory_table, write_trajectory_csv
+    from vbm.io.video import VideoWriter
+    from vbm.slam.synthetic import PlanarClip, lawnmower_path
     w, h = size
-    out = root / f"survey_{w}x{h}_{frames}_s{seed}"
+    out = root / f"planar_survey_{w}x{h}_{frames}"
     if (out / "dataset.json").is_file():
         return out
-    from vbm.simulate import generate_dataset, load_scenario
-    cfg, _ = load_scenario("survey")
-    cfg["camera"]["lens"].update(width=w, height=h)
-    for k in ("water", "air"):   # the sweep tracks the video only: a token calibration set
-        cfg["calib"][k]["count"] = 1
-    generate_dataset(cfg, out, seed=seed, frames=frames)
+    out.mkdir(parents=True, exist_ok=True)
+    f = (w / 2) / math.tan(math.radians(70 / 2))
+    cam = PinholeCamera(w, h, f, f, (w - 1) / 2, (h - 1) / 2)
+    # 2 cm/frame at 30 fps (0.6 m/s), lines 4 m long and 0.7 m apart: a turn within 300 frames
+    T = lawnmower_path(frames, speed=0.02, line_m=4.0)
+    clip = PlanarClip(cam, T, texture_size=4096, metres_per_texel=0.002, noise=0.0)
+    rng = np.random.default_rng(0)
+    noise = [rng.normal(0, 2.0, (h, w, 3)).astype(np.int16) for _ in range(7)]
+    with VideoWriter(out / "video.mp4", 30.0, (w, h)) as wr:
+        for i in range(frames):
+            img = clip.render(i).astype(np.int16) + noise[i % 7]
+            wr.write(np.clip(img, 0, 255).astype(np.uint8))
+    save_camera(out / "camera_true.yaml", cam)
+    write_trajectory_csv(out / "ground_truth.csv",
+                         trajectory_table(np.arange(frames), np.arange(frames) / 30.0, T, ["tracked"] * frames))
+    atomic_write_text(out / "dataset.json", json.dumps({"scenario": "planar lawn-mower survey", "frames": frames,
+                                                        "size": [w, h]}) + "\n")
     return out
 
 
+def ate_mm(run: Path, ds: Path) -> tuple[float, float]:
+    """(ATE RMSE after Sim(3) alignment in mm, % frames posed) against the rendered poses."""
+    import numpy as np
+    import pandas as pd
+
+    from vbm.geometry.umeyama import umeyama_alignment
+    est = pd.read_csv(run / "trajectory.csv")
+    gt = pd.read_csv(ds / "ground_truth.csv").set_index("frame")
+    ok = est["x"].notna().to_numpy()
+    P = est[["x", "y", "z"]].to_numpy()[ok]
+    G = gt.loc[est["frame"].to_numpy()[ok], ["x", "y", "z"]].to_numpy()
+    R, t, c = umeyama_alignment(P, G, with_scale=True)
+    err = np.linalg.norm((c * (R @ P.T)).T + t - G, axis=1)
+    return 1000 * float(np.sqrt(np.mean(err ** 2))), 100 * float(ok.mean())
+
+
+def sweep(frames: int, root: Path, sizes: list[tuple[int, int]]) -> None:
+    """Each size tracked at the auto processing width and at 640 px ("640×480-equivalent detail")."""
+    rows = []
+    for size in sizes:
+        ds = sweep_dataset(size, frames, root)
+        for label, pw in (("auto", None), ("640", 640)):
+            if pw is not None and size[0] <= 640:
+                continue
+            cfg = {} if pw is None else {"frontend": {"process_width": pw}}
+            r = run(ds / "video.mp4", ds / "camera_true.yaml", root / f"run_{size[0]}x{size[1]}_{label}", False, cfg)
+            r["ate_mm"], r["posed_pct"] = ate_mm(root / f"run_{size[0]}x{size[1]}_{label}", ds)
+            show(f"{size[0]}×{size[1]} at process width {label} ({r['processing'][0]}×{r['processing'][1]})", r)
+            rows.append((size, label, r))
+    print()
+    print("Machine load during the sweep: see `uptime`; wall fps are pessimistic on a shared machine, "
+          "CPU ms/frame is the cost. 'main' = the tracking thread's CPU, 'decode' = the decode-ahead thread's.")
+    print(f"{'input':>10s} {'process':>9s} {'posed %':>8s} {'ATE mm':>7s} {'ATE/640':>8s} {'fps wall':>9s} "
+          f"{'fps loop':>9s} {'CPU ms/f':>9s} {'main ms/f':>10s} {'decode ms/f':>12s}")
+    ref = {s: r["ate_mm"] for s, lab, r in rows if lab == "640" or s[0] <= 640}
+    for size, label, r in rows:
+        ratio = r["ate_mm"] / ref[size] if ref.get(size) else float("nan")
+        print(f"{size[0]:>5d}×{size[1]:<4d} {r['processing'][0]:>5d}×{r['processing'][1]:<4d}{r['posed_pct']:7.1f} "
+              f"{r['ate_mm']:7.2f} {ratio:8.2f} {r['frames'] / r['wall_s']:9.1f} {r['frames'] / r['loop_s']:9.1f} "
+              f"{1000 * r['cpu_s'] / r['frames']:9.1f} {r['main_cpu_ms']:10.1f} {sum(r['decode_ms'].values()):12.1f}")
+
+
 def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | None = None) -> dict:
+    import types
+
+    import vbm.slam.system as system
     from vbm.slam import track_video
+    # the stage timers count the tracking thread's CPU time, not wall time (the machine is shared)
+    system.time = types.SimpleNamespace(perf_counter=time.thread_time)
     prof = None
     if profile:
         from pyinstrument import Profiler
         prof = Profiler()
         prof.start()
     t0, c0 = time.perf_counter(), time.process_time()
-    res = track_video(video, camera, {}, out)
+    res = track_video(video, camera, config or {}, out)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ch = resource.getrusage(resource.RUSAGE_CHILDREN)   # the BA worker process, after it exited
     cpu += ch.ru_utime + ch.ru_stime
@@ -83,11 +161,15 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
     return {"frames": res.n_frames, "wall_s": wall, "cpu_s": cpu, "loop_s": info["loop_time_s"],
             "posed_pct": 100 * res.posed_fraction, "keyframes": res.n_keyframes, "points": res.n_map_points,
             "ms_per_frame": info["timings_ms_per_frame"],
+            "main_cpu_ms": sum(v for k, v in info["timings_ms_per_frame"].items() if k not in ("decode", "global_ba")),
+            "decode_ms": info["timings_decode_thread_cpu_ms_per_frame"],
+            "processing": info["processing"]["processing_size"],
             "peak_mb": peak_rss_mb()}
 
 
-def run(video: Path, camera: Path, out: Path, profile: bool) -> dict:
-    p = subprocess.run([sys.executable, __file__, "--worker", str(video), str(camera), str(out)]
+def run(video: Path, camera: Path, out: Path, profile: bool, config: dict | None = None) -> dict:
+    p = subprocess.run([sys.executable, __file__, "--worker", str(video), str(camera), str(out),
+                        "--worker-config", json.dumps(config or {})]
                        + (["--profile"] if profile else []), capture_output=True, text=True)
     if p.returncode != 0:
         raise SystemExit(p.stderr)
@@ -100,7 +182,9 @@ def show(label: str, r: dict) -> None:
     print(f"  wall {r['wall_s']:.1f} s ({r['frames'] / r['wall_s']:.1f} fps end to end, "
           f"{r['frames'] / r['loop_s']:.1f} fps in the frame loop); CPU {r['cpu_s']:.1f} s "
           f"({r['frames'] / r['cpu_s']:.1f} fps); peak memory {r['peak_mb']:.0f} MB")
-    print("  ms/frame: " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["ms_per_frame"].items(), key=lambda kv: -kv[1])))
+    print(f"  tracking thread CPU {r['main_cpu_ms']:.1f} ms/frame in the loop; decode-ahead thread CPU "
+          + ", ".join(f"{k} {v:.1f}" for k, v in r["decode_ms"].items()) + " ms/frame")
+    print("  stage ms/frame (tracking-thread CPU; decode = wall time waiting for a frame): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["ms_per_frame"].items(), key=lambda kv: -kv[1])))
 
 
 def main() -> None:
@@ -109,12 +193,24 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, nargs="*", default=[], help="synthetic dive lengths")
     ap.add_argument("--data", type=Path, default=Path("/tmp/vbm_bench"))
     ap.add_argument("--profile", action="store_true")
+    ap.add_argument("--sweep", type=int, default=0, metavar="FRAMES",
+                    help="resolution sweep: a planar survey of FRAMES frames at 640x480, 1280x720, 1920x1080, 3840x2160")
+    ap.add_argument("--sizes", nargs="*", default=None, help="sweep sizes as WxH (default: the four above)")
+    ap.add_argument("--video", nargs=2, metavar=("VIDEO", "CAMERA"), help="one video and its camera file")
     ap.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--worker-config", default="{}", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.worker:
-        print(json.dumps(worker(Path(a.worker[0]), Path(a.worker[1]), Path(a.worker[2]), a.profile)))
+        print(json.dumps(worker(Path(a.worker[0]), Path(a.worker[1]), Path(a.worker[2]), a.profile,
+                                json.loads(a.worker_config))))
         return
-    if not a.dataset and not a.minutes:
+    if a.video:
+        v = Path(a.video[0])
+        show(v.name, run(v, Path(a.video[1]), a.data / f"speed_{v.stem}", a.profile))
+    if a.sweep:
+        sizes = [tuple(int(x) for x in s.lower().split("x")) for s in a.sizes] if a.sizes else list(SWEEP_SIZES)
+        sweep(a.sweep, a.data, sizes)
+    if not a.dataset and not a.minutes and not a.sweep and not a.video:
         a.minutes = [1.0]
     for ds in a.dataset:
         show(ds.name, run(ds / "video.mp4", ds / "camera_true.yaml", a.data / f"speed_{ds.resolve().name}",

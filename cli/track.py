@@ -8,8 +8,26 @@ import click
 from cli.common import frame_bar, info, is_verbose, warn
 
 
-@click.command("track", epilog="Example: vbm track dive.mp4 --camera camera.yaml -o run/")
-@click.argument("video", type=str)
+EPILOG = """\b
+Examples:
+  vbm track dive.mp4 --camera camera.yaml -o run/
+  vbm track GX010123.MP4 GX020123.MP4 --camera gopro.yaml -o run/      (chapters of one dive)
+  vbm track 'GX0*0123.MP4' --camera gopro.yaml -o run/                   (the same, as a glob)
+  vbm track dive.bag --topic /camera/image_raw/compressed --camera camera.yaml -o run/
+  vbm track dive4k.mp4 --camera camera.yaml --process-width 1280 -o run/
+"""
+
+
+def _process_width(value: str | None) -> str | int | None:
+    if value is None or value in ("auto", "native"):
+        return value
+    if value.isdigit() and int(value) >= 64:
+        return int(value)
+    raise click.BadParameter(f"expected 'auto', 'native' or a width in pixels >= 64, got {value!r}")
+
+
+@click.command("track", epilog=EPILOG)
+@click.argument("video", type=str, nargs=-1, required=True)
 @click.option("--camera", "camera_path", type=click.Path(dir_okay=False), help="camera.yaml (vbm, OpenCV or COLMAP).")
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), default=None,
               help="Tracker settings over configs/track.yaml (or configs/rt3dp.yaml for --method rt3dp).")
@@ -37,11 +55,18 @@ from cli.common import frame_bar, info, is_verbose, warn
               help="features: monocular ORB SLAM; rt3dp: stereo RT-3DP (needs --right and --rig).")
 @click.option("--right", type=str, default=None, help="Right video for --method rt3dp.")
 @click.option("--rig", "rig_path", type=click.Path(dir_okay=False), default=None, help="rig.yaml for --method rt3dp.")
-def command(video: str, camera_path: str | None, config_path: str | None, out_dir: str, start: float | None,
-            end: float | None, stride: int, mask: str | None, working_distance: float | None,
+@click.option("--topic", type=str, default=None,
+              help="ROS bag input: the image topic (sensor_msgs/Image or CompressedImage); "
+                   "optional when the bag has one image topic.")
+@click.option("--process-width", "process_width", type=str, default=None, metavar="PX|auto|native",
+              help="Width frames are tracked at (scaled once on decode; outputs stay in the input's pixels). "
+                   "[default: frontend.process_width of the config: auto = 960 for inputs wider than 1200 px]")
+def command(video: tuple[str, ...], camera_path: str | None, config_path: str | None, out_dir: str,
+            start: float | None, end: float | None, stride: int, mask: str | None, working_distance: float | None,
             depth_range: str | None, refraction: str | None, altitude: float | None, method: str,
-            right: str | None, rig_path: str | None) -> None:
-    """Track VIDEO (a file, an image folder or a glob) into a run folder.
+            right: str | None, rig_path: str | None, topic: str | None, process_width: str | None) -> None:
+    """Track VIDEO into a run folder: a video file, several files (the chapters of one dive, in
+    order, with continuous times), an image folder, a glob, or a ROS 1 / ROS 2 bag (--topic).
 
     Writes trajectory.csv / trajectory.tum (camera-to-world, metres at the map's scale),
     keyframes.csv, map.ply, map_filtered.ply, colmap/ and run.json. A flat-port camera is
@@ -59,7 +84,9 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
         if right is None or rig_path is None:
             raise ConfigError("--method rt3dp needs --right RIGHT_VIDEO and --rig rig.yaml", field="method")
         from cli import track_rt3dp
-        track_rt3dp.run(left=video, right=right, rig=rig_path, out_dir=out_dir, config=config_path,
+        if len(video) != 1:
+            raise ConfigError("--method rt3dp takes one left video", field="method")
+        track_rt3dp.run(left=video[0], right=right, rig=rig_path, out_dir=out_dir, config=config_path,
                         start=start, end=end, stride=stride)
         return
     if camera_path is None:
@@ -83,6 +110,9 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
         config.setdefault("camera", {})["flatport_fit"] = refraction.replace("-", "_")
     if altitude is not None:
         config.setdefault("scale", {})["altitude_m"] = altitude
+    pw = _process_width(process_width)
+    if pw is not None:
+        config.setdefault("frontend", {})["process_width"] = pw
     state = {"n": 0}
     try:
         with frame_bar("track") as bar:
@@ -93,8 +123,10 @@ def command(video: str, camera_path: str | None, config_path: str | None, out_di
                     if state["n"] % 10 == 0:
                         bar.set_postfix_str(f"frame {index} {st} map {n_points}")
 
-            res = track_video(video, camera_path, config, out_dir, start=start, end=end,
-                              stride=stride, mask=mask, progress=progress)
+            source = video[0] if len(video) == 1 else list(video)
+            res = track_video(source, camera_path, config, out_dir, start=start, end=end,
+                              stride=stride, mask=mask, progress=progress, topic=topic,
+                              on_note=info)
     except KeyboardInterrupt:
         info(f"interrupted: what was tracked so far is in {Path(out_dir)}")
         raise

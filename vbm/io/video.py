@@ -42,6 +42,9 @@ MAX_CONSECUTIVE_FAILURES = 250
 # early and decode forward so the first frame is exact even when seeking is keyframe-coarse.
 UNKNOWN_COUNT_FAILURES = 25  # without a frame count, this many failed grabs in a row end the stream
 SEEK_MIN_FRAMES = 300
+# A container frame time within this of index / fps is that frame time, rounded by the container
+# (MKV and AVI store whole milliseconds); a variable frame rate differs by far more.
+CONTAINER_TIME_SNAP_S = 1e-3
 SEEK_MARGIN_FRAMES = 60
 
 
@@ -421,8 +424,8 @@ class FrameReader:
                     index = max(index, int(round(t * self.fps)))
                     pending.extend(range(pending[-1] + 1 if pending else index, index))
                 resync = False
-                if abs(t - index / self.fps) < 1e-6:
-                    t = index / self.fps  # container time in float ms carries rounding noise
+                if abs(t - index / self.fps) <= CONTAINER_TIME_SNAP_S:
+                    t = index / self.fps  # container times are rounded (float ms; whole ms in MKV/AVI)
                 if pending:
                     self._record_failed([base + i for i in pending], base + index)
                     pending = []

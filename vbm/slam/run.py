@@ -109,11 +109,13 @@ def _open_source(source: Any, start: float | None, end: float | None, stride: in
 
 def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str, Any] | None, out_dir: str | Path,
                 start: float | None = None, end: float | None = None, stride: int = 1, mask: Any = None,
-                progress: Callable[[int, str, int], None] | None = None, topic: str | None = None) -> TrackResult:
+                progress: Callable[[int, str, int], None] | None = None, topic: str | None = None,
+                on_note: Callable[[str], None] | None = None) -> TrackResult:
     """Track a video (file, chapter files, folder, glob, ROS bag or an iterable of frames) and write the run folder.
 
     ``start``/``end`` select frames by time (s, as FrameReader), ``stride`` keeps every k-th;
-    ``topic`` is the image topic of a ROS bag. Frames are decoded ahead in a thread that also
+    ``topic`` is the image topic of a ROS bag; ``on_note(line)`` hears how the camera was
+    fitted to the input and the processing size, before tracking starts. Frames are decoded ahead in a thread that also
     makes their grey image at the processing size (``frontend.process_width``, see
     ``vbm.slam.processing``).
     ``config`` is merged over configs/track.yaml. Corrupt frames are skipped and counted by the
@@ -145,6 +147,8 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     input_size = (reader.width, reader.height) if getattr(reader, "width", None) else None
     proc = plan_processing(cam_model, input_size, cfg["frontend"])
     cfg = scale_pixel_settings(cfg, proc.pixel_factor)
+    for note in proc.notes if on_note is not None else ():
+        on_note(note)
     cinfo, refraction = _tracking_camera(proc.camera, cfg)
     seed = int(cfg["seed"])
     cv2.setRNGSeed(seed)

@@ -1,0 +1,108 @@
+"""`vbm track` on other containers gives the mp4's trajectory: ROS 1 / ROS 2 bags (raw and compressed
+images) and a dive split into two chapter files; other sizes through a scaled camera; bad inputs
+as one line and exit 2."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from cli.main import main as vbm_main
+from test_io_sources import lossless_video, write_bag
+from vbm.io.video import FrameReader
+from vbm.slam import track_video
+
+REPO = Path(__file__).resolve().parent.parent
+VIDEO = REPO / "sample_data" / "video.mp4"
+CAMERA = REPO / "sample_data" / "camera_true.yaml"
+N = 90   # frames of sample_data used: initialisation, a dozen keyframes and local BA happen in them
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    """The first N decoded frames of sample_data/video.mp4, its fps, and the mp4's own run on them."""
+    r = FrameReader(VIDEO, end_frame=N)
+    frames = [f.image for f in r]
+    root = tmp_path_factory.mktemp("inputs")
+    ref = root / "mp4"
+    track_video(VIDEO, CAMERA, {}, ref, end=N / r.fps)
+    return frames, r.fps, root, pd.read_csv(ref / "trajectory.csv")
+
+
+def same_trajectory(run: Path, ref: pd.DataFrame) -> pd.DataFrame:
+    df = pd.read_csv(run / "trajectory.csv")
+    assert len(df) == len(ref) == N
+    assert np.array_equal(df["frame"], ref["frame"])
+    assert np.allclose(df["timestamp"], ref["timestamp"], atol=1e-6)
+    assert list(df["state"]) == list(ref["state"])
+    cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    assert df["x"].notna().mean() > 0.9
+    assert np.allclose(df[cols].to_numpy(), ref[cols].to_numpy(), atol=1e-9, equal_nan=True)
+    return df
+
+
+@pytest.mark.parametrize("ros,storage,topic", [(1, "sqlite3", "/cam/image_raw"),
+                                               (2, "mcap", "/cam/image_raw/compressed")])
+def test_bag_gives_the_mp4_trajectory(clip, ros, storage, topic):
+    frames, fps, root, ref = clip
+    bag = write_bag(root / f"dive{ros}{'.bag' if ros == 1 else ''}", frames, fps, ros, storage=storage)
+    out = root / f"bag{ros}"
+    track_video(bag, CAMERA, {}, out, topic=topic)
+    same_trajectory(out, ref)
+    info = json.loads((out / "run.json").read_text())
+    assert info["input"]["kind"] == "bag" and info["input"]["topic"] == topic
+    assert info["input"]["timestamps"] == "message header stamps"
+    assert info["input"]["start_time"].startswith("2023-11-14T22:13:20")
+
+
+def test_two_chapter_files_give_the_mp4_trajectory_with_continuous_times(clip):
+    frames, fps, root, ref = clip
+    a = lossless_video(root / "GX010001.mkv", frames[:40], fps)
+    b = lossless_video(root / "GX020001.mkv", frames[40:], fps)
+    out = root / "chapters"
+    assert vbm_main(["-q", "track", str(a), str(b), "--camera", str(CAMERA), "-o", str(out)]) == 0
+    df = same_trajectory(out, ref)
+    assert np.allclose(df["timestamp"], np.arange(N) / fps, atol=1e-6)
+    files = json.loads((out / "run.json").read_text())["input"]["files"]
+    assert [(Path(f["file"]).name, f["first_frame"], f["frames"]) for f in files] == \
+        [("GX010001.mkv", 0, 40), ("GX020001.mkv", 40, N - 40)]
+
+
+def test_uniformly_larger_video_uses_the_scaled_camera_and_reports_both_sizes(clip, capsys):
+    frames, fps, root, _ = clip
+    big = lossless_video(root / "big.mkv", [cv2.resize(f, (1280, 960), interpolation=cv2.INTER_CUBIC)
+                                            for f in frames[:40]], fps)
+    out = root / "big"
+    assert vbm_main(["track", str(big), "--camera", str(CAMERA), "-o", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "camera 640×480 scaled ×2 to the images' 1280×960" in err
+    assert "tracking at 960×720" in err
+    info = json.loads((out / "run.json").read_text())
+    assert info["processing"]["input_size"] == [1280, 960] and info["processing"]["processing_size"] == [960, 720]
+    assert info["processing"]["pixel_settings_scale"] == 1.5
+    cams = (out / "colmap" / "cameras.txt").read_text().split("\n")
+    line = [c for c in cams if c and not c.startswith("#")][0].split()
+    assert line[1:4] == ["PINHOLE", "1280", "960"]   # COLMAP sees the input's camera
+
+
+def test_bad_inputs_are_one_line_and_exit_2(clip, capsys, tmp_path):
+    frames, fps, root, _ = clip
+    bag = write_bag(tmp_path / "d.bag", frames[:2], fps, 1)
+    wide = lossless_video(tmp_path / "wide.mkv", [cv2.resize(f, (640, 360)) for f in frames[:2]], fps)
+    other_rate = lossless_video(tmp_path / "b.mkv", frames[:2], fps / 2)
+    a = lossless_video(tmp_path / "a.mkv", frames[:2], fps)
+    cases = [
+        (["track", str(bag), "--topic", "/camera/left"], "no topic /camera/left; its image topics: "
+                                                          "/cam/image_raw, /cam/image_raw/compressed"),
+        (["track", str(a), str(wide)], "chapters differ: a.mkv is 640×480 at"),
+        (["track", str(a), str(other_rate)], "b.mkv is 640×480 at"),
+        (["track", str(wide)], "the images are 640×360 px but the camera is 640×480: a different aspect ratio"),
+    ]
+    for args, msg in cases:
+        assert vbm_main([*args, "--camera", str(CAMERA), "-o", str(tmp_path / "run")]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("vbm: error: ") and msg in err and "\n" not in err, err
