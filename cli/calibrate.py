@@ -73,11 +73,13 @@ coverage.png.
               help="Folder for the calibration report (created).")
 @click.option("--config", "config_path", default=None, type=click.Path(dir_okay=False, path_type=str),
               help="YAML overrides of configs/calibrate.yaml.")
+@click.option("--topic", default=None, metavar="TOPIC",
+              help="ROS bag inputs: the image topic (optional when a bag has one image topic).")
 def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, square: str | None,
             board_type: str, marker: str | None, dictionary: str | None, model: str, fix_aspect_ratio: bool,
             in_air: tuple[str, ...], water: str | None, glass: str | None, glass_thickness: str | None,
             right: tuple[str, ...], in_air_right: tuple[str, ...], detector: str | None, output: str,
-            report_dir: str | None, config_path: str | None) -> None:
+            report_dir: str | None, config_path: str | None, topic: str | None) -> None:
     """Calibrate a camera (or with --right a stereo rig) from views of a chessboard or ChArUco board.
 
     Prints the RMS reprojection error (px), the model chosen and why, the images where the
@@ -98,6 +100,8 @@ def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, 
     if report_dir:
         check_output_folder(report_dir, given)
     cfg = load_user_config("calibrate", config_path)
+    if topic is not None:
+        cfg.setdefault("video", {})["topic"] = topic
     if detector:
         cfg.setdefault("detection", {})["detector"] = detector
     if board_file and board:

@@ -15,6 +15,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("cli.simulate", "Render a synthetic underwater dataset with exact ground truth."),
     "calibrate": ("cli.calibrate", "Calibrate a camera or stereo rig from board images, in air or under water."),
     "track": ("cli.track", "Track a dive video: camera path, 3D map, COLMAP export."),
+    "rescale-camera": ("cli.rescale_camera", "Write a camera file for another image size (same field of view)."),
     "markers": ("cli.markers", "Fiducial-marker camera poses (ground truth) from a video."),
     "map": ("cli.map", "Dense cloud, mesh, orthomosaic, DEM and rugosity of a tracked run."),
     "evaluate": ("cli.evaluate", "Align a trajectory to ground truth (Sim(3)) and report APE, RPE, drift, map error."),

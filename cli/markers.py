@@ -37,15 +37,17 @@ Detection and pose settings: configs/markers.yaml.
               help="Process every N-th frame.")
 @click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False, path_type=str), default=None,
               help="YAML deep-merged over configs/markers.yaml (detection and pose settings).")
+@click.option("--topic", type=str, default=None,
+              help="ROS bag input: the image topic (optional when the bag has one image topic).")
 def command(video: str, camera: str, layout: str, output: str, start: float | None, end: float | None,
-            stride: int, config_path: str | None) -> None:
+            stride: int, config_path: str | None, topic: str | None) -> None:
     """Detect the fiducials of LAYOUT in every frame of VIDEO and write the camera pose of each frame.
 
     One pose per frame from all visible marker corners jointly (ArUco, AprilTag and ChArUco,
     OpenCV dictionaries): PnP, then Levenberg–Marquardt on the pixel reprojection error
     through the camera model itself, so refractive (flatport) housings are exact. A lone
     marker's planar-ambiguity flip is rejected by reprojection error and by the previous pose.
-    VIDEO may be a video file, an image folder or a glob.
+    VIDEO may be a video file, an image folder, a glob or a ROS 1 / ROS 2 bag (--topic).
     """
     from vbm.config import load_user_config
     from vbm.markers import estimate_marker_poses
@@ -64,7 +66,7 @@ def command(video: str, camera: str, layout: str, output: str, start: float | No
                     bar.set_postfix_str(f"{posed} with a pose")
 
             df = estimate_marker_poses(video, camera, layout, start=start, end=end, stride=stride,
-                                       config=overrides, progress=progress, out_path=output)
+                                       config=overrides, progress=progress, out_path=output, topic=topic)
     except KeyboardInterrupt:
         info(f"vbm markers: interrupted; the frames done so far are in {output}")
         raise

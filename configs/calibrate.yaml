@@ -20,6 +20,7 @@ detection:
 
 video:
   candidate_frames: 150      # at most this many evenly spaced frames of a video are searched for the board
+  topic: null                # ROS bag inputs: the image topic (--topic); null = the bag's only image topic
   max_frames: 30             # at most this many of them are used for the fit
   min_sharpness_ratio: 0.5   # drop frames whose board-region variance of Laplacian < ratio × median
   coverage_grid: [4, 3]      # board centre binned on this grid (cols, rows) for the spread score

@@ -16,7 +16,7 @@ scale:
                                 # median point depth, e.g. from an altimeter): makes the map metric (--altitude)
 
 frontend:
-  process_width: auto           # tracking width (px): auto = auto_width for inputs wider than auto_min_ratio x it; native; or a number
+  process_width: null           # tracking width (px); null = auto: auto_width for inputs wider than auto_min_ratio x it; native; or a number
   auto_width: 960               # auto's width: past ~1000 px more pixels cost time, not pose accuracy (bench/track_speed.py --sweep)
   auto_min_ratio: 1.25          # auto leaves inputs up to this x auto_width as they are (a 968 px clip is not resampled)
   pixel_reference_width: 640    # every *_px setting in this file is given at this width; scaled by processing width / this

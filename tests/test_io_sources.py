@@ -218,3 +218,31 @@ def test_camera_resized_is_the_camera_of_the_resampled_image():
     assert lens.fitted_to(640, 480, 0.01) == (lens, None)
     with pytest.raises(ConfigError, match=r"1920×1080 px but the camera is 640×480: a different aspect ratio"):
         lens.fitted_to(1920, 1080, 0.01)
+
+
+def test_markers_and_calibrate_read_bags_like_videos(tmp_path):
+    """`vbm markers` and `vbm calibrate` take a bag (and --topic) wherever they take a video."""
+    from vbm.calibrate.frames import _video_frames, expand_inputs
+    from vbm.markers.core import estimate_marker_poses
+
+    frames = random_frames(5)
+    bag = write_bag(tmp_path / "b.bag", frames, 10.0, 1)
+    assert expand_inputs([bag]) == [("video", bag)]
+    got = list(_video_frames(bag, 150, "/cam/image_raw/compressed"))
+    assert [i for i, _ in got] == [0, 1, 2, 3, 4] and np.array_equal(got[3][1], frames[3])
+    with pytest.raises(InputError, match="no topic /x"):
+        sd = Path(__file__).resolve().parent.parent / "sample_data"
+        estimate_marker_poses(bag, sd / "camera_true.yaml", sd / "markers_layout.yaml", topic="/x")
+
+
+def test_rescale_camera_command_writes_the_scaled_camera(tmp_path, capsys):
+    from cli.main import main as vbm_main
+    from vbm.io.camera_file import load_camera
+
+    sd = Path(__file__).resolve().parent.parent / "sample_data"
+    out = tmp_path / "cam2x.yaml"
+    assert vbm_main(["rescale-camera", str(sd / "camera_true.yaml"), "--size", "1280x960", "-o", str(out)]) == 0
+    a, b = load_camera(sd / "camera_true.yaml"), load_camera(out)
+    assert b.image_size == (1280, 960) and b.fx == pytest.approx(2 * a.fx) and b.housing == a.housing
+    assert vbm_main(["rescale-camera", str(sd / "camera_true.yaml"), "--size", "1920x1080", "-o", str(out)]) == 2
+    assert "a different aspect ratio" in capsys.readouterr().err

@@ -25,10 +25,13 @@ def expand_inputs(inputs: Iterable[str | Path]) -> list[tuple[str, Path]]:
     """(kind, path) pairs, kind ``image`` or ``video``: folders give their images sorted by name,
     globs are expanded; raises InputError for a path that matches nothing."""
     out: list[tuple[str, Path]] = []
+    from vbm.io.video import is_bag
     for item in inputs:
         text = str(item)
         p = Path(text)
-        if p.is_dir():
+        if is_bag(p):   # a ROS 1 / ROS 2 bag: its image topic is read like a video
+            out.append(("video", p))
+        elif p.is_dir():
             files = sorted(f for f in p.iterdir() if f.suffix.lower() in IMAGE_EXTS)
             if not files:
                 vids = sorted(f for f in p.iterdir() if f.suffix.lower() in VIDEO_EXTS)
@@ -55,35 +58,14 @@ def _read_image(path: Path) -> np.ndarray | None:
     return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
 
 
-def _video_frames(path: Path, max_candidates: int) -> Iterable[tuple[int, np.ndarray]]:
-    """Up to ``max_candidates`` evenly spaced (index, BGR image) frames of a video."""
-    try:
-        from vbm.io.video import FrameReader  # the project's reader, when present
-    except ImportError:  # pragma: no cover - only while vbm.io.video is being written
-        FrameReader = None
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise InputError("cannot open this video (unknown format or damaged file)", path=path)
-    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-    cap.release()
+def _video_frames(path: Path, max_candidates: int, topic: str | None = None) -> Iterable[tuple[int, np.ndarray]]:
+    """Up to ``max_candidates`` evenly spaced (index, BGR image) frames of a video or a bag's ``topic``."""
+    from vbm.io.video import FrameReader
+
+    n = FrameReader(path, topic=topic).frame_count or 0
     stride = max(1, int(np.ceil(n / max_candidates))) if n > 0 else 1
-    if FrameReader is not None:
-        reader = FrameReader(str(path), stride=stride)
-        for fr in reader:
-            yield fr.index, fr.image
-        return
-    cap = cv2.VideoCapture(str(path))
-    idx = 0
-    while True:
-        ok = cap.grab()
-        if not ok:
-            break
-        if idx % stride == 0:
-            ok, img = cap.retrieve()
-            if ok:
-                yield idx, img
-        idx += 1
-    cap.release()
+    for fr in FrameReader(path, stride=stride, topic=topic):
+        yield fr.index, fr.image
 
 
 def _board_features(view: View, board: Board) -> np.ndarray:
@@ -193,7 +175,7 @@ def detect_inputs(inputs: Iterable[str | Path], board: Board, cfg: dict[str, Any
                 out.views.append(view)
         else:
             vviews: list[View] = []
-            for idx, img in _video_frames(path, int(vid_cfg.get("candidate_frames", 150))):
+            for idx, img in _video_frames(path, int(vid_cfg.get("candidate_frames", 150)), vid_cfg.get("topic")):
                 out.searched += 1
                 if first_image is None:
                     first_image, first_name = img, f"{path}#{idx}"

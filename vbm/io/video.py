@@ -120,7 +120,8 @@ def _open_video(path: Path) -> "cv2.VideoCapture":
     if not cap.isOpened():
         cap.release()
         raise InputError("cannot open the video (unsupported, corrupt, or truncated before its index)", path=path)
-    # 10-bit HEVC / ProRes decode to 16-bit frames unless asked; the tracker works in 8 bit
+    # FFmpeg frames (10-bit HEVC included) are converted to 8-bit BGR (OpenCV's default, made explicit);
+    # a 16-bit frame from another backend is cut to 8 bit by _to_bgr8
     cap.set(cv2.CAP_PROP_CONVERT_RGB, 1)
     return cap
 

@@ -26,10 +26,10 @@ from vbm.io.decode_ahead import DecodeAhead
 
 def processing_width(input_width: int, fcfg: dict[str, Any]) -> int:
     """The width frames are tracked at, from ``frontend.process_width`` (auto, native or pixels)."""
-    pw = fcfg.get("process_width", "auto")
-    if pw in (None, "native", 0):
+    pw = fcfg.get("process_width")
+    if pw in ("native", 0):
         return int(input_width)
-    if pw == "auto":
+    if pw in (None, "auto"):
         target = int(fcfg["auto_width"])
         return target if input_width > float(fcfg["auto_min_ratio"]) * target else int(input_width)
     if isinstance(pw, bool) or not isinstance(pw, (int, float)) or int(pw) != pw or pw < 64:
