@@ -202,7 +202,9 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     wall = time.perf_counter() - t_start
     timings = {k: round(v, 4) for k, v in sorted(slam.timer.total.items())}
     data.info.update({
-        "source": str(source) if isinstance(source, (str, Path)) else type(source).__name__,
+        # one path (a video, folder, glob or bag); several files are listed in input.files
+        "source": str(source) if isinstance(source, (str, Path)) else
+        (None if isinstance(source, (list, tuple)) else type(source).__name__),
         "range": {"start": start, "end": end, "stride": stride},
         "input": _input_info(reader, topic),
         "processing": proc.info(),
