@@ -108,6 +108,7 @@ wide_baseline:                  # ORB descriptor tracking when KLT cannot follow
 
 keyframes:
   min_gap: 2                    # frames between keyframes at least
+  min_gap_s: 0.25               # ... unless the last keyframe is this old (s): below ~8 fps every frame may be one
   max_gap: 20                   # and at most
   tracked_ratio: 0.8            # new keyframe when tracked points < this x those at the last keyframe
   min_tracked: 120              # or when fewer than this many are tracked

@@ -334,7 +334,9 @@ class SlamSystem:
         rec.T_c_ref = self.T_cw @ pose_inverse(self.last_kf.T_cw)
         rec.ref_scale = self.atlas.kf_scale.get(self.last_kf.id, 1.0)
         kcfg = self.cfg["keyframes"]
-        if wide:    # a wide-baseline frame sees new ground: it may be a keyframe at once
+        # a wide-baseline frame sees new ground, and at low frame rates (stills, --stride) one
+        # frame is a long way: either may be a keyframe right after the last one
+        if wide or rec.timestamp - self.last_kf.timestamp >= float(kcfg["min_gap_s"]):
             kcfg = {**kcfg, "min_gap": int(wc["keyframe_min_gap"])}
         if need_keyframe(est.n_inliers, self.n_ref, self.frames_since_kf, kcfg):
             kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
