@@ -380,3 +380,21 @@ def test_timestamp_overlay_and_marine_snow_are_drawn(tmp_path):
     h = fa.shape[0]
     assert diff[h - 30:, :250].mean() > 10                # the clock in the bottom-left corner
     assert (diff[: h - 40] > 30).sum() > 50               # bright particles elsewhere
+
+
+def test_corner_vignetting_and_grey_level_noise_are_what_the_sensor_says():
+    """``vignetting_corner`` loses that fraction of light at the darkest corner; ``noise_dn`` adds σ grey levels."""
+    from vbm.camera import PinholeCamera
+    cam = PinholeCamera(160, 120, 115.0, 115.0, 79.5, 59.5)
+    med = Medium.air({"E0": [1, 1, 1], "ambient": 1.0}, np.array([0, 0, 1.0]), [0, 0, 0])
+    sc = _plane_scene(0.3, 0.0)
+    base = dict(full_well=1e9, read_noise=0.0, exposure=1.0, ae_target=0.8, ae_percentile=99, vignetting=0.0,
+                blur_sigma_px=0.0)
+    r = Renderer(sc, cam, med, Sensor(**base, vignetting_corner=0.35))
+    assert r.vignette.min() == pytest.approx(0.65, abs=1e-4) and r.vignette.max() > 0.999
+    flat = np.full((120, 160, 3), 0.2, np.float32)
+    clean = Renderer(sc, cam, med, Sensor(**base)).expose(flat, 7).astype(float)
+    noisy = Renderer(sc, cam, med, Sensor(**base, noise_dn=3.0)).expose(flat, 7).astype(float)
+    assert clean.std() == 0.0
+    assert abs(float((noisy - clean).std()) - 3.0) < 0.15
+    assert abs(float((noisy - clean).mean())) < 0.1

@@ -322,8 +322,12 @@ ENCODE_LUT = _encode_table()
 
 
 @nb.njit(parallel=True, cache=True)
-def _sensor(lin, vignette, exposure, full_well, read_noise, key, enc, out):  # pragma: no cover - numba
-    """Linear radiance [H,W,3] -> noisy 8-bit sRGB BGR; the noise is a pure function of (key, pixel)."""
+def _sensor(lin, vignette, exposure, full_well, read_noise, noise_dn, key, enc, out):  # pragma: no cover - numba
+    """Linear radiance [H,W,3] -> noisy 8-bit sRGB BGR; the noise is a pure function of (key, pixel).
+
+    ``noise_dn`` > 0 adds Gaussian noise of that σ (grey levels) after encoding: the noise floor
+    of cheap cameras (ADC, fixed pattern, codec) that does not scale with the signal.
+    """
     h, w = lin.shape[0], lin.shape[1]
     nenc = enc.shape[0] - 1
     rn2 = read_noise * read_noise
@@ -347,7 +351,15 @@ def _sensor(lin, vignette, exposure, full_well, read_noise, key, enc, out):  # p
                     v = 0.0
                 if v > 1.0:
                     v = 1.0
-                out[y, x, 2 - c] = enc[np.uint64(v * nenc + 0.5)]    # unsigned: no wraparound test
+                q = enc[np.uint64(v * nenc + 0.5)]    # unsigned: no wraparound test
+                if noise_dn > 0.0:
+                    r2 = _mix64(r ^ np.uint64(0xD1B54A32D192ED03))
+                    s2 = 0.0
+                    for k in range(4):
+                        s2 += float((r2 >> np.uint64(16 * k)) & np.uint64(0xFFFF))
+                    qf = float(q) + (s2 / 65535.0 - 2.0) * 1.7320508075688772 * noise_dn
+                    q = np.uint8(min(255.0, max(0.0, qf + 0.5)))
+                out[y, x, 2 - c] = q
 
 
 # --- renderer --------------------------------------------------------------------------------
@@ -394,7 +406,10 @@ class Renderer:
         lens = lens_of(camera)
         xy = lens.undistort(px)
         cos4 = 1.0 / (1.0 + np.sum(xy * xy, axis=1)) ** 2
-        self.vignette = (1.0 - sensor.vignetting * (1.0 - cos4)).reshape(h, w).astype(np.float32)
+        strength = sensor.vignetting
+        if sensor.vignetting_corner is not None:   # the strength that loses that fraction at the darkest corner
+            strength = sensor.vignetting_corner / max(1e-9, 1.0 - float(np.min(cos4)))
+        self.vignette = (1.0 - strength * (1.0 - cos4)).reshape(h, w).astype(np.float32)
         self._rays = np.zeros((len(px), 6), np.float32)
         # Ray lengths and depths are tabulated over the scene's extent (a longer ray counts as
         # that long: its direct signal is gone and its backscatter saturated long before).
@@ -468,7 +483,7 @@ class Renderer:
             lin = cv2.GaussianBlur(lin, (0, 0), self.sensor.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
         out = np.empty(lin.shape, np.uint8)
         _sensor(np.ascontiguousarray(lin, np.float32), self.vignette, float(self.exposure) * self.white_balance,
-                float(self.sensor.full_well), float(self.sensor.read_noise),
+                float(self.sensor.full_well), float(self.sensor.read_noise), float(self.sensor.noise_dn),
                 np.uint64(noise_key & 0xFFFFFFFFFFFFFFFF), ENCODE_LUT, out)
         return out
 

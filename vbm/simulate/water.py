@@ -102,6 +102,8 @@ class Sensor:
     vignetting: float          # 0: none, 1: the full cos⁴ law of the lens
     blur_sigma_px: float       # optical point spread (Gaussian σ, px); also anti-aliases silhouettes
     awb_strength: float = 0.0  # auto white balance: 0 none, 1 full grey-world correction (locked after frame 0)
+    vignetting_corner: float | None = None  # light lost at the image corner (0.35: 35 %); overrides ``vignetting``
+    noise_dn: float = 0.0      # extra Gaussian noise σ in 8-bit grey levels after encoding (ADC, codec, fixed-pattern)
 
     @classmethod
     def from_config(cls, d: dict[str, Any]) -> "Sensor":
@@ -117,7 +119,9 @@ class Sensor:
                    exposure=None if exp == "auto" else float(exp), ae_target=f("ae_target", 1e-3),
                    ae_percentile=f("ae_percentile"), vignetting=f("vignetting"),
                    blur_sigma_px=f("blur_sigma_px"),
-                   awb_strength=f("awb_strength") if "awb_strength" in d else 0.0)
+                   awb_strength=f("awb_strength") if "awb_strength" in d else 0.0,
+                   vignetting_corner=f("vignetting_corner") if "vignetting_corner" in d else None,
+                   noise_dn=f("noise_dn") if "noise_dn" in d else 0.0)
 
 
 def load_water_presets(path) -> dict[str, dict[str, Any]]:
