@@ -1,11 +1,25 @@
 # Defaults of `vbm calibrate` (vbm/calibrate/). Units: metres, pixels, radians unless named.
 
 detection:
-  # "auto": findChessboardCornersSB first, then the classic findChessboardCorners if SB finds
-  # nothing; corners refined by cornerSubPix with a window kept inside one square. "classic"
-  # reproduces OpenCV's calibration sample exactly (fixed 23×23 px window, which on small squares
-  # latches onto neighbouring corners: its left02.jpg has 1.2 px RMS); "sb" never falls back.
+  # "auto": three detectors on every image — findChessboardCornersSB allowed to grow past a
+  # minimum (CALIB_CB_LARGER: the whole board, a part of it, or more), SB at the asked size, and
+  # the classic findChessboardCorners — each grid refined by cornerSubPix (window kept inside one
+  # square) and verified (verification: below); the verified grid with the most corners, then the
+  # lowest lattice-fit residual, wins. "sb": the two SB calls only. "classic" reproduces OpenCV's
+  # calibration sample exactly (fixed 23×23 px window, which on small squares latches onto
+  # neighbouring corners: its left02.jpg has 1.2 px RMS), its grids still verified.
   detector: auto
+  workers: 2                 # processes searching images in parallel (1: in this process)
+  # Boards are searched on a copy downscaled so its longer side is at most this (SB's time grows
+  # with the pixel count: 6.5 s per 2704×1520 image, 1.3 s at half size); corners are then refined
+  # at full resolution. An image where nothing is found is searched again at full resolution.
+  detect_max_side: 1000
+  full_resolution_retry: true
+  # A verified part of the board (out of the image, under a hand) is used when it has at least
+  # this fraction of the inner corners (and 3×3); not for stereo rigs, whose two views must
+  # number the corners alike.
+  partial: true
+  partial_min_fraction: 0.3
   sb_flags: [NORMALIZE_IMAGE, EXHAUSTIVE, ACCURACY]    # cv2.CALIB_CB_* names for findChessboardCornersSB
   # Refine SB's corners with cornerSubPix (window kept inside one square): on rendered boards this
   # halves the corner error (0.09 -> 0.047 px RMS) and removes a 1 mm bias of the flat-port distance.
@@ -17,6 +31,21 @@ detection:
   charuco_min_corners: 6     # fewer ChArUco corners than this in a view: treated as "not found"
   charuco_dictionary: DICT_4X4_50   # default ArUco dictionary of ChArUco boards (the simulator's)
   charuco_marker_ratio: 0.75 # marker side / square side when --marker is not given
+
+verification:                # every grid a detector returns is checked before use (vbm/calibrate/verify.py)
+  enabled: true
+  # colour: the four squares around a corner (3×3-sample patches at ± half the neighbour vectors)
+  min_contrast: 6.0          # grey levels between the dark and the bright diagonal, at least
+  min_contrast_ratio: 0.35   # ... and this fraction of the grid's median contrast (shadows, backscatter)
+  max_spread_ratio: 0.6      # the two squares of one diagonal differ by at most this × the contrast
+  # saddle: the ring around a corner crosses its mid level exactly 4 times
+  ring_radius: 0.3           # ring radius as a fraction of the corner spacing ...
+  ring_min_px: 2.0           # ... and at least this many px
+  ring_samples: 24
+  # geometry: homography of the lattice + one radial term about the image centre (soft-L1 fit)
+  max_residual_ratio: 0.08   # a corner further from the fit than this × its spacing fails ...
+  max_residual_min_px: 0.75  # ... unless it is within this many px
+  geometry_fscale_px: 1.0    # soft-L1 scale of the fit (px)
 
 video:
   candidate_frames: 150      # at most this many evenly spaced frames of a video are searched for the board

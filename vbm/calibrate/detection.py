@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from vbm.calibrate.board import Board
+from vbm.calibrate.verify import failure_text, geometry_check, grid_shape, verify_grid
 from vbm.errors import ConfigError
 
 
@@ -36,7 +37,10 @@ class Detections:
     views: list[View] = field(default_factory=list)
     not_found: list[str] = field(default_factory=list)
     unreadable: list[str] = field(default_factory=list)
-    rejected: list[str] = field(default_factory=list)   # found, but dropped as misdetections
+    rejected: list[str] = field(default_factory=list)   # found and verified, dropped by the robust fit
+    failed_verification: list[tuple[str, str]] = field(default_factory=list)   # (image, why) grids not verified
+    larger: list[tuple[str, tuple[int, int] | None]] = field(default_factory=list)  # a verified larger grid
+    detectors: dict[str, int] = field(default_factory=dict)   # views won by each detector
     image_size: tuple[int, int] | None = None
     searched: int = 0
     notes: list[str] = field(default_factory=list)
@@ -66,11 +70,12 @@ def to_gray(image: np.ndarray) -> np.ndarray:
     return img
 
 
-def _orient_chessboard(corners: np.ndarray, board: Board) -> np.ndarray:
+def _orient_grid(g: np.ndarray) -> np.ndarray:
     """Undo mirror-image numberings, then put the first corner towards the image top-left, so left
     and right views of a stereo pair (and views of one camera) number the corners the same way; a
-    rectangular chessboard is symmetric under a 180° turn, so the detectors may return either order."""
-    c = corners.reshape(board.rows, board.cols, 2)
+    rectangular chessboard is symmetric under a 180° turn, so the detectors may return either order.
+    ``g`` is [rows, cols, 2]."""
+    c = g
     # A board is always seen from its printed side, so board x (along a row) × board y (down a
     # column) points into the image (z > 0, image y down). A numbering that gives the opposite
     # sign is a mirror image (the classic detector returns such orders for even×even boards) and
@@ -82,7 +87,12 @@ def _orient_chessboard(corners: np.ndarray, board: Board) -> np.ndarray:
     d = c[-1, -1] - c[0, 0]
     if d[0] + d[1] < 0:
         c = c[::-1, ::-1]
-    return c.reshape(-1, 2)
+    return np.ascontiguousarray(c)
+
+
+def _orient_chessboard(corners: np.ndarray, board: Board) -> np.ndarray:
+    """``_orient_grid`` of a full board's corner list [n, 2] (row-major)."""
+    return _orient_grid(corners.reshape(board.rows, board.cols, 2)).reshape(-1, 2)
 
 
 def sharpness(gray: np.ndarray, corners: np.ndarray | None = None) -> float:
@@ -97,12 +107,47 @@ def sharpness(gray: np.ndarray, corners: np.ndarray | None = None) -> float:
     return float(cv2.Laplacian(gray, cv2.CV_64F).var())
 
 
-class BoardDetector:
-    """Finds one board in images according to the ``detection:`` section of configs/calibrate.yaml."""
+@dataclass
+class Outcome:
+    """What searching one image gave: the view used (or None) and why.
 
-    def __init__(self, board: Board, cfg: dict[str, Any]):
+    ``status``: ``found``, ``not_found`` (no detector returned a grid), ``rejected`` (every grid
+    failed verification; ``reason`` says which check), ``larger`` (a verified grid larger than the
+    board: the asked size is wrong, or another board is in view). ``grid`` is the (cols, rows)
+    of the largest verified grid (any size), ``tried`` each detector's result.
+    """
+
+    view: View | None
+    status: str
+    reason: str = ""
+    grid: tuple[int, int] | None = None
+    tried: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class _Candidate:
+    detector: str
+    grid: np.ndarray          # [r, c, 2] verified corners, full resolution
+    residual: float
+
+
+class BoardDetector:
+    """Finds one board in images according to the ``detection:`` and ``verification:`` sections of
+    configs/calibrate.yaml.
+
+    Chessboards: several detectors are run (on a copy downscaled to ``detect_max_side`` px,
+    corners then refined at full resolution), every grid they return is verified
+    (``verify.verify_grid``: saddle, alternating colours, smooth lattice), and the verified grid
+    with the most corners, then the lowest lattice-fit residual, is kept; the winner is recorded
+    in ``View.detector``. With ``partial`` a verified part of the board (running out of the image,
+    under a hand) is used too, its corners numbered on the board lattice from its first corner.
+    """
+
+    def __init__(self, board: Board, cfg: dict[str, Any], verification: dict[str, Any] | None = None,
+                 partial: bool | None = None):
         self.board = board
         self.cfg = cfg
+        self.vcfg = dict(verification or {})
         self.detector = str(cfg.get("detector", "auto"))
         if self.detector not in ("auto", "sb", "classic"):
             raise ConfigError(f"expected auto, sb or classic, got '{self.detector}'", field="detection.detector")
@@ -113,56 +158,178 @@ class BoardDetector:
                                           int(cfg.get("subpix_iterations", 30)),
                                           float(cfg.get("subpix_epsilon", 1e-4))))
         self.refine_sb = bool(cfg.get("refine_sb", True))
-        self.size_mismatch: dict[str, int] = {}   # image -> corners of a larger board found there
+        self.partial = bool(cfg.get("partial", True)) if partial is None else bool(partial)
+        self.partial_fraction = float(cfg.get("partial_min_fraction", 0.3))
+        self.max_side = int(cfg.get("detect_max_side", 1000))
+        self.full_retry = bool(cfg.get("full_resolution_retry", True))
+        self.verify = bool(self.vcfg.get("enabled", True))
         self._charuco = None
         if board.kind == "charuco":
             self._charuco = cv2.aruco.CharucoDetector(board.charuco_board())
             self.min_charuco = int(cfg.get("charuco_min_corners", 6))
 
+    # ----------------------------------------------------------------------------------------
     def detect(self, image: np.ndarray, name: str = "", frame: int | None = None) -> View | None:
         """The board's corners in ``image`` (BGR or grey), or None when it is not found."""
+        return self.search(image, name, frame).view
+
+    def search(self, image: np.ndarray, name: str = "", frame: int | None = None) -> Outcome:
+        """Search ``image`` for the board: every detector, every grid verified; see the class docstring."""
         gray = to_gray(image)
         size = (gray.shape[1], gray.shape[0])
         if self._charuco is not None:
             ch_corners, ch_ids, _, _ = self._charuco.detectBoard(gray)
             if ch_ids is None or len(ch_ids) < self.min_charuco:
-                return None
+                return Outcome(None, "not_found", tried={"charuco": "none"})
             corners = ch_corners.reshape(-1, 2).astype(np.float64)
             ids = ch_ids.ravel().astype(np.int64)
-            return View(name, corners, ids, size, sharpness(gray, corners), frame, "charuco")
-        corners, used = None, ""
-        if self.detector in ("auto", "sb"):
-            # CALIB_CB_LARGER lets SB return the whole board when it is bigger than asked, which
-            # tells a wrong --board from a board that is not there (the classic detector would
-            # happily return a sub-grid of a larger board).
-            ok, c = cv2.findChessboardCornersSB(gray, self.board.pattern_size,
-                                                flags=self.sb_flags | cv2.CALIB_CB_LARGER)
-            if ok and len(c) != self.board.n_corners:
-                self.size_mismatch[name] = len(c)
-                return None
-            if ok:
-                corners, used = c, "sb"
-        if corners is None and self.detector in ("auto", "classic"):
-            ok, c = cv2.findChessboardCorners(gray, self.board.pattern_size, flags=self.classic_flags)
-            if ok and self.detector == "classic":
-                # OpenCV's calibration sample exactly: a fixed window (11 → 23×23 px)
-                corners, used = cv2.cornerSubPix(gray, c, *self.subpix), "classic"
-            elif ok:
-                corners, used = self._subpix(gray, c), "classic+subpix"
-        elif corners is not None and self.refine_sb:
-            corners, used = self._subpix(gray, corners), "sb+subpix"
-        if corners is None:
-            return None
-        corners = _orient_chessboard(corners.reshape(-1, 2).astype(np.float64), self.board)
-        return View(name, corners, np.arange(self.board.n_corners), size, sharpness(gray, corners), frame, used)
+            view = View(name, corners, ids, size, sharpness(gray, corners), frame, "charuco")
+            return Outcome(view, "found", tried={"charuco": f"{len(ids)} corners"})
+        if self.detector == "classic":
+            return self._classic_sample(gray, name, frame)
+        scale = min(1.0, self.max_side / float(max(size)))
+        tried: dict[str, str] = {}
+        raw = self._raw_grids(gray, scale, tried)
+        if not raw and scale < 1.0 and self.full_retry:
+            # a small board may only be found at full resolution
+            raw = self._raw_grids(gray, 1.0, tried, suffix="@full")
+        if not raw:
+            return Outcome(None, "not_found", tried=tried)
+        return self._choose(gray, raw, tried, name, frame)
 
-    def _subpix(self, gray: np.ndarray, c: np.ndarray) -> np.ndarray:
+    # ----------------------------------------------------------------------------------------
+    def _min_pattern(self) -> tuple[int, int]:
+        c, r = self.board.pattern_size
+        if not self.partial:
+            return c, r
+        f = self.partial_fraction ** 0.5
+        return max(3, int(np.ceil(f * c))), max(3, int(np.ceil(f * r)))
+
+    def _raw_grids(self, gray: np.ndarray, scale: float, tried: dict[str, str],
+                   suffix: str = "") -> list[tuple[str, np.ndarray]]:
+        """Unverified grids [r, c, 2] (full-resolution px, before refinement) from each detector."""
+        small = gray if scale >= 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+
+        def up(c: np.ndarray) -> np.ndarray:   # pixel centres: x_full = (x_small + ½)/s − ½
+            return (c.reshape(-1, 2).astype(np.float64) + 0.5) / scale - 0.5 if scale < 1.0 else \
+                c.reshape(-1, 2).astype(np.float64)
+
+        out: list[tuple[str, np.ndarray]] = []
+        cols, rows = self.board.pattern_size
+        # SB allowed to grow past the minimum: the whole board, a part of it, or more than it
+        # (hallucinated rows along a plate's edge, or a larger board than asked)
+        ok, c = cv2.findChessboardCornersSB(small, self._min_pattern(), flags=self.sb_flags | cv2.CALIB_CB_LARGER)
+        larger_full = False
+        if ok and c is not None:
+            shape = grid_shape(c)
+            if shape is not None:
+                out.append(("sb+larger" + suffix, up(c).reshape(shape[1], shape[0], 2)))
+                larger_full = shape in ((cols, rows), (rows, cols))
+                tried["sb+larger" + suffix] = f"{shape[0]}x{shape[1]}"
+        else:
+            tried["sb+larger" + suffix] = "none"
+        if not larger_full:
+            # SB at the asked size exactly (the same call as above when that found just the board)
+            ok, c = cv2.findChessboardCornersSB(small, (cols, rows), flags=self.sb_flags)
+            tried["sb" + suffix] = "found" if ok else "none"
+            if ok:
+                out.append(("sb" + suffix, up(c).reshape(rows, cols, 2)))
+        if self.detector == "auto":
+            ok, c = cv2.findChessboardCorners(small, (cols, rows), flags=self.classic_flags)
+            tried["classic" + suffix] = "found" if ok else "none"
+            if ok:
+                out.append(("classic" + suffix, up(c).reshape(rows, cols, 2)))
+        return out
+
+    def _fit_board(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(corners [n,2], board ids [n]) of a verified grid that fits the board (transposed if need
+        be), numbered on the board lattice from its first corner; None when it is larger than the board."""
+        cols, rows = self.board.pattern_size
+        for cand in (g, g.transpose(1, 0, 2)):
+            r, c = cand.shape[:2]
+            if c <= cols and r <= rows and ((r, c) == (rows, cols) or self.partial):
+                o = _orient_grid(cand)          # reverses rows and/or columns: the shape stays
+                jj, ii = np.meshgrid(np.arange(c), np.arange(r))
+                return o.reshape(-1, 2), (ii * cols + jj).ravel().astype(np.int64)
+        return None
+
+    def _choose(self, gray: np.ndarray, raw: list[tuple[str, np.ndarray]], tried: dict[str, str],
+                name: str, frame: int | None) -> Outcome:
+        size = (gray.shape[1], gray.shape[0])
+        cands: list[_Candidate] = []
+        reasons: list[str] = []
+        largest: tuple[int, int] | None = None
+        min_corners = max(9, int(np.ceil(self.partial_fraction * self.board.n_corners))) if self.partial \
+            else self.board.n_corners
+        for det, g in raw:
+            g = self._refine(gray, g, det)
+            if self.verify:
+                chk = verify_grid(gray, g, self.vcfg)
+                if chk.grid is None:
+                    tried[det] += f": rejected ({chk.reason}; failed {failure_text(chk.failed)})"
+                    reasons.append(f"{det}: {chk.reason} (failed {failure_text(chk.failed)})")
+                    continue
+                vg, res = chk.grid, chk.residual
+                if vg.shape != g.shape:
+                    tried[det] += f": trimmed to {vg.shape[1]}x{vg.shape[0]}"
+            else:
+                vg, res = g, geometry_check(g, size, self.vcfg)[1]
+            shape = (vg.shape[1], vg.shape[0])
+            if largest is None or shape[0] * shape[1] > largest[0] * largest[1]:
+                largest = shape
+            if vg.shape[0] * vg.shape[1] < min_corners:
+                reasons.append(f"{det}: only {vg.shape[0] * vg.shape[1]} verified corners")
+                continue
+            tried[det] += f": verified, residual {res:.3f} px"
+            cands.append(_Candidate(det, vg, res))
+        fitting = [(cd, self._fit_board(cd.grid)) for cd in cands]
+        bigger = [cd for cd, f in fitting if f is None]
+        fitting = [(cd, f) for cd, f in fitting if f is not None]
+        if bigger:
+            # a verified grid larger than the board: its corners would be numbered arbitrarily
+            g = max(bigger, key=lambda cd: cd.grid.size).grid
+            return Outcome(None, "larger", f"a verified {g.shape[1]}x{g.shape[0]} grid", largest, tried)
+        if not fitting:
+            return Outcome(None, "rejected", "; ".join(reasons), largest, tried)
+        # most corners first (the whole board beats a part of it), then the lowest residual
+        cd, (corners, ids) = min(fitting, key=lambda t: (-len(t[1][1]), t[0].residual))
+        view = View(name, corners, ids, size, sharpness(gray, corners), frame, cd.detector)
+        return Outcome(view, "found", grid=largest, tried=tried)
+
+    def _refine(self, gray: np.ndarray, g: np.ndarray, det: str) -> np.ndarray:
+        """cornerSubPix at full resolution (window kept inside one square); SB's own corners are
+        kept as they are with ``refine_sb: false`` when they were found at full resolution."""
+        r, c = g.shape[:2]
+        if det.startswith("sb") and not self.refine_sb and (det.endswith("@full") or self.max_side >= max(gray.shape)):
+            return g
+        return self._subpix(gray, g.reshape(-1, 2), (r, c)).reshape(r, c, 2).astype(np.float64)
+
+    def _classic_sample(self, gray: np.ndarray, name: str, frame: int | None) -> Outcome:
+        """OpenCV's calibration sample exactly: classic detector at full resolution, a fixed
+        window (11 → 23×23 px); the grid is still verified."""
+        size = (gray.shape[1], gray.shape[0])
+        ok, c = cv2.findChessboardCorners(gray, self.board.pattern_size, flags=self.classic_flags)
+        if not ok:
+            return Outcome(None, "not_found", tried={"classic": "none"})
+        c = cv2.cornerSubPix(gray, c, *self.subpix).reshape(self.board.rows, self.board.cols, 2).astype(np.float64)
+        if self.verify:
+            chk = verify_grid(gray, c, self.vcfg)
+            if chk.grid is None or chk.grid.shape != c.shape:
+                why = chk.reason or "border corners fail"
+                return Outcome(None, "rejected", f"classic: {why} (failed {failure_text(chk.failed)})",
+                               tried={"classic": "rejected"})
+        corners = _orient_grid(c).reshape(-1, 2)
+        view = View(name, corners, np.arange(self.board.n_corners), size, sharpness(gray, corners), frame, "classic")
+        return Outcome(view, "found", grid=self.board.pattern_size, tried={"classic": "verified"})
+
+    def _subpix(self, gray: np.ndarray, c: np.ndarray, shape: tuple[int, int] | None = None) -> np.ndarray:
         """cornerSubPix with a search window that stays inside one square: half-width ≤ 0.4 × the
         smallest corner spacing (a wider window latches onto the neighbouring corner)."""
         win, zero, crit = self.subpix
-        g = c.reshape(self.board.rows, self.board.cols, 2)
-        spacing = min(np.linalg.norm(np.diff(g, axis=0), axis=2).min(),
-                      np.linalg.norm(np.diff(g, axis=1), axis=2).min())
+        r, cc = shape or (self.board.rows, self.board.cols)
+        g = c.reshape(r, cc, 2)
+        d = [np.linalg.norm(np.diff(g, axis=a), axis=2).min() for a in (0, 1) if g.shape[a] > 1]
+        spacing = min(d) if d else 2 * win[0]
         w = int(max(2, min(win[0], np.floor(0.4 * spacing))))
         return cv2.cornerSubPix(gray, np.ascontiguousarray(c, dtype=np.float32).reshape(-1, 1, 2), (w, w), zero, crit)
 

@@ -7,6 +7,8 @@ dropped (variance of the Laplacian), so that the fit sees the whole field and al
 from __future__ import annotations
 
 import glob as globmod
+import re
+from collections import Counter
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -14,7 +16,8 @@ import cv2
 import numpy as np
 
 from vbm.calibrate.board import Board
-from vbm.calibrate.detection import BoardDetector, Detections, View
+from vbm.calibrate.detection import Detections, Outcome, View
+from vbm.calibrate.search import Result, detector_for, read_image, search_all
 from vbm.errors import DataError, InputError
 
 IMAGE_EXTS = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
@@ -49,13 +52,6 @@ def expand_inputs(inputs: Iterable[str | Path]) -> list[tuple[str, Path]]:
         else:
             raise InputError("file not found", path=text)
     return out
-
-
-def _read_image(path: Path) -> np.ndarray | None:
-    data = np.fromfile(str(path), dtype=np.uint8) if path.stat().st_size else np.zeros(0, np.uint8)
-    if data.size == 0:
-        return None
-    return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
 
 
 def _video_frames(path: Path, max_candidates: int, topic: str | None = None) -> Iterable[tuple[int, np.ndarray]]:
@@ -126,91 +122,161 @@ def select_spread(views: list[View], board: Board, max_frames: int, weights: dic
     return [cand[i] for i in chosen], notes
 
 
+def _same_size(a: tuple[int, int], b: tuple[int, int]) -> bool:
+    return tuple(a) == tuple(b)
+
+
 def detect_inputs(inputs: Iterable[str | Path], board: Board, cfg: dict[str, Any],
-                  progress: Callable[[int, int], None] | None = None, select: bool = True) -> Detections:
+                  progress: Callable[[int, int], None] | None = None, select: bool = True,
+                  partial: bool | None = None) -> Detections:
     """Search every input for the board; videos contribute a spread subset of their frames
     (all searched frames with the board when ``select`` is False, as for stereo pairing).
 
-    Unreadable images are listed (not fatal); raises DataError when no view has the board and
-    InputError when no input could be read at all, or images differ in size.
+    Images are searched in ``detection.workers`` processes. Unreadable images are listed (not
+    fatal). Raises InputError when no input could be read at all or images differ in size, and
+    DataError when no view has the board: "wrong board size" only when a verified grid of another
+    size is in most views and the asked size in none; "every detection rejected" (with the checks
+    that failed) when grids were found but none passed verification.
     """
-    det_cfg = cfg.get("detection", {})
+    det_cfg = dict(cfg.get("detection", {}))
+    ver_cfg = dict(cfg.get("verification", {}))
     vid_cfg = cfg.get("video", {})
-    detector = BoardDetector(board, det_cfg)
+    workers = int(det_cfg.get("workers", 2))
+    if partial is None:
+        partial = bool(det_cfg.get("partial", True))
     items = expand_inputs(inputs)
     out = Detections()
-    first_image: np.ndarray | None = None
-    first_name = ""
+    first_image: str | None = None
+    outcomes: list[tuple[str, Outcome]] = []
 
-    def _size_check(view: View) -> None:
+    def _size_check(name: str, size: tuple[int, int]) -> None:
         if out.image_size is None:
-            out.image_size = view.image_size
-        elif view.image_size != out.image_size:
-            raise InputError(f"image size {view.image_size[0]}x{view.image_size[1]} differs from the first "
+            out.image_size = size
+        elif not _same_size(size, out.image_size):
+            raise InputError(f"image size {size[0]}x{size[1]} differs from the first "
                              f"image's {out.image_size[0]}x{out.image_size[1]}; calibrate one camera at a time",
-                             path=view.name)
+                             path=name)
 
-    n_images = 0
-    for k, (kind, path) in enumerate(items):
-        if kind == "image":
-            n_images += 1
-            try:
-                img = _read_image(path)
-            except OSError:
-                img = None
-            out.searched += 1
-            if img is None:
-                out.unreadable.append(str(path))
-                continue
-            if first_image is None:
-                first_image, first_name = img, str(path)
-            view = detector.detect(img, str(path))
-            if view is None:
-                out.not_found.append(str(path))
-                if out.image_size is None:
-                    out.image_size = (img.shape[1], img.shape[0])
-            else:
-                _size_check(view)
-                view.key = n_images - 1
-                out.views.append(view)
+    def _take(name: str, res: Result, key: int, bucket: list[View]) -> None:
+        nonlocal first_image
+        size, oc = res
+        out.searched += 1
+        if oc is None:
+            out.unreadable.append(name)
+            return
+        if first_image is None:
+            first_image = name
+        _size_check(name, size)
+        outcomes.append((name, oc))
+        if oc.status == "found":
+            oc.view.key = key
+            bucket.append(oc.view)
+        elif oc.status == "not_found":
+            out.not_found.append(name)
+        elif oc.status == "larger":
+            out.larger.append((name, oc.grid))
         else:
-            vviews: list[View] = []
-            for idx, img in _video_frames(path, int(vid_cfg.get("candidate_frames", 150)), vid_cfg.get("topic")):
-                out.searched += 1
-                if first_image is None:
-                    first_image, first_name = img, f"{path}#{idx}"
-                view = detector.detect(img, f"{path}#{idx}", frame=idx)
-                if view is None:
-                    out.not_found.append(f"{path}#{idx}")
-                    continue
-                _size_check(view)
-                view.key = idx
-                vviews.append(view)
-            if select:
-                chosen, notes = select_spread(vviews, board, int(vid_cfg.get("max_frames", 30)),
-                                              dict(vid_cfg.get("weights", {})),
-                                              float(vid_cfg.get("min_sharpness_ratio", 0.5)))
-                out.views.extend(chosen)
-                out.notes.extend(f"{path}: {n}" for n in notes)
-            else:
-                out.views.extend(vviews)
+            out.failed_verification.append((name, oc.reason))
+
+    images = [(i, p) for i, (kind, p) in enumerate(items) if kind == "image"]
+    n_items = len(items)
+    done = 0
+    if images:
+        tasks = [(str(p), str(p), None) for _, p in images]
+        for n, ((_, p), res) in enumerate(zip(images, search_all(tasks, board, det_cfg, ver_cfg, partial, workers,
+                                                                 n_tasks=len(tasks)))):
+            _take(str(p), res, n, out.views)
+            done += 1
+            if progress:
+                progress(done, n_items)
+    for kind, path in items:
+        if kind != "video":
+            continue
+        vviews: list[View] = []
+        frames = ((img, f"{path}#{idx}", idx) for idx, img in _video_frames(path, int(vid_cfg.get("candidate_frames", 150)),
+                                                                     vid_cfg.get("topic")))
+        # the frame index is the pairing key of stereo video views
+        for (_, name, idx), res in _zip_tasks(frames, board, det_cfg, ver_cfg, partial, workers):
+            _take(name, res, idx, vviews)
+        if select:
+            chosen, notes = select_spread(vviews, board, int(vid_cfg.get("max_frames", 30)),
+                                          dict(vid_cfg.get("weights", {})),
+                                          float(vid_cfg.get("min_sharpness_ratio", 0.5)))
+            out.views.extend(chosen)
+            out.notes.extend(f"{path}: {n}" for n in notes)
+        else:
+            out.views.extend(vviews)
+        done += 1
         if progress:
-            progress(k + 1, len(items))
+            progress(done, n_items)
     if first_image is None:
         raise InputError(f"none of the {len(out.unreadable)} input image(s) could be read "
                          "(not an image, or damaged)", path=out.unreadable[0] if out.unreadable else None)
-    if detector.size_mismatch:
-        n = sorted(set(detector.size_mismatch.values()))
-        out.notes.append(f"a larger board ({'/'.join(map(str, n))} inner corners, not {board.n_corners}) in "
-                         f"{len(detector.size_mismatch)} image(s): " + ", ".join(detector.size_mismatch))
-        if len(detector.size_mismatch) >= len(out.views):
-            raise DataError(f"wrong board size: the board in {len(detector.size_mismatch)} image(s) has "
-                            f"{'/'.join(map(str, n))} inner corners, not {board.cols}x{board.rows} = {board.n_corners}; "
-                            "--board counts inner corners (squares − 1 along each side)", field="board",
-                            path=next(iter(detector.size_mismatch)))
-    if not out.views:
-        where = first_name if out.searched == 1 else f"{out.searched} images ({first_name}, ...)"
-        raise DataError(f"the {board.describe()} was not found in {where}"
-                        f"{detector.size_hint(first_image)}", path=first_name if out.searched == 1 else None,
-                        field="board")
+    out.detectors = dict(Counter(v.detector for v in out.views))
+    _check_board_size(out, outcomes, board, first_image, cfg)
     return out
+
+
+def _zip_tasks(frames, board, det_cfg, ver_cfg, partial, workers):
+    """(task, result) pairs of a frame generator, searched in the worker pool in order."""
+    buf: list = []
+
+    def tasks():
+        for t in frames:
+            buf.append(t)
+            yield t
+
+    for res in search_all(tasks(), board, det_cfg, ver_cfg, partial, workers):
+        yield buf.pop(0), res
+
+
+def _size_text(s: tuple[int, int]) -> str:
+    return f"{s[0]}x{s[1]}"
+
+
+def _check_board_size(out: Detections, outcomes: list[tuple[str, Outcome]], board: Board, first: str,
+                      cfg: dict[str, Any]) -> None:
+    """The errors of a search that found nothing usable, and the note on larger grids."""
+    asked = {board.pattern_size, board.pattern_size[::-1]}
+    full = sum(1 for v in out.views if len(v.ids) == board.n_corners)
+    verified = [oc.grid for _, oc in outcomes if oc.grid is not None]
+    other = Counter(tuple(sorted(g, reverse=True)) for g in verified if tuple(g) not in asked)
+    if board.kind == "chessboard" and full == 0 and other:
+        size, n = other.most_common(1)[0]
+        if n > 0.5 * len(outcomes):
+            raise DataError(f"wrong board size: a verified {_size_text(size)} grid of inner corners is in {n} of "
+                            f"{len(outcomes)} image(s) and the {board.cols}x{board.rows} board in none; --board counts "
+                            f"inner corners (squares − 1 along each side): try --board {_size_text(size)}",
+                            field="board")
+    if out.larger:
+        sizes = sorted({_size_text(g) for _, g in out.larger if g is not None})
+        out.notes.append(f"a verified grid larger than {board.cols}x{board.rows} ({', '.join(sizes)}) in "
+                         f"{len(out.larger)} image(s), not used: " + ", ".join(n for n, _ in out.larger))
+    if out.views:
+        return
+    searched = len(outcomes)
+    where = first if searched == 1 else f"{searched} images ({first}, ...)"
+    if out.failed_verification or out.larger:
+        reasons = Counter()
+        for _, r in out.failed_verification:
+            for part in r.split("; "):
+                m = re.search(r"failed ([a-z ,0-9]+)\)", part)
+                if m:
+                    for kv in m.group(1).split(", "):
+                        k, _, v = kv.partition(" ")
+                        if v.isdigit():
+                            reasons[k] += int(v)
+                elif "only" in part:
+                    reasons["too few corners"] += 1
+        why = ", ".join(f"{k} ({v})" for k, v in reasons.most_common()) or "verification"
+        extra = f"; {len(out.larger)} showed a larger verified grid" if out.larger else ""
+        raise DataError(f"every detection was rejected: the grids found in {len(out.failed_verification)} of "
+                        f"{searched} image(s) failed verification (corners failing: {why}){extra} — no grid is a "
+                        f"plausible view of the {board.describe()}", field="board",
+                        path=first if searched == 1 else None)
+    hint = ""
+    img = read_image(Path(first)) if "#" not in first else None
+    if img is not None:
+        hint = detector_for(board, cfg, True).size_hint(img)
+    raise DataError(f"the {board.describe()} was not found in {where}{hint}",
+                    path=first if searched == 1 else None, field="board")

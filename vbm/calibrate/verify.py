@@ -1,0 +1,231 @@
+"""Is a grid of detected corners a plausible view of a chessboard? Checks that do not trust the detector.
+
+A detector (SB with ``CALIB_CB_LARGER`` in particular) can return rows of "corners" in the middle
+of squares or along the edge of the plate the board is taped to. Each corner of a candidate grid
+[rows, cols, 2] is checked three ways:
+
+- **colour pattern**: the four squares around the corner (sampled at corner ± ½ the vectors to
+  its neighbours) are two dark and two bright on the diagonals, with a contrast comparable to
+  the rest of the board, and the dark diagonal alternates from corner to corner ((i + j) parity);
+- **saddle**: on a small ring around the corner the intensity crosses its mid level exactly four
+  times (an X-junction; a corner of one square, an edge or a flat patch give 2 or 0);
+- **geometry**: the grid is a homography of the board lattice plus one radial distortion term
+  about the image centre; each corner's residual must be a small fraction of the local spacing,
+  and rows and columns must run in one direction without folding.
+
+Corners that fail are trimmed from the grid's border rows/columns (a board running out of the
+image or under a hand); a failure left inside the grid rejects the whole detection.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+
+@dataclass
+class GridCheck:
+    """Outcome of ``verify_grid``: the kept sub-grid (or None), where it sits in the input grid,
+    the lattice-fit residual (px RMS) and, when rejected, why."""
+
+    grid: np.ndarray | None                 # [r', c', 2] verified corners, or None
+    offset: tuple[int, int] = (0, 0)        # (row, col) of grid[0, 0] in the input grid
+    residual: float = float("inf")          # RMS of the homography + radial fit, px
+    reason: str = ""                        # why the detection (or its trimmed part) was rejected
+    failed: dict[str, int] = field(default_factory=dict)   # corners failing each check
+
+
+def grid_shape(corners: np.ndarray, min_side: int = 2) -> tuple[int, int] | None:
+    """(cols, rows) of a row-major corner list whose shape the detector did not say (SB with
+    ``CALIB_CB_LARGER`` returns only the corners): the factorisation whose rows and columns are
+    smoothest (smallest second differences relative to the spacing)."""
+    c = np.asarray(corners, dtype=np.float64).reshape(-1, 2)
+    n = len(c)
+    best, best_score = None, np.inf
+    for cols in range(min_side, n // min_side + 1):
+        if n % cols:
+            continue
+        rows = n // cols
+        if rows < min_side:
+            continue
+        g = c.reshape(rows, cols, 2)
+        step = np.median(np.linalg.norm(np.diff(g, axis=1), axis=2))
+        if not step > 0:
+            continue
+        d2 = [np.linalg.norm(np.diff(g, 2, axis=1), axis=2).max() if cols >= 3 else 0.0,
+              np.linalg.norm(np.diff(g, 2, axis=0), axis=2).max() if rows >= 3 else 0.0]
+        score = max(d2) / step
+        if score < best_score:
+            best, best_score = (cols, rows), score
+    return best
+
+
+def _neighbour_vectors(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-corner vectors to the next corner along a row (u) and down a column (v): central
+    differences inside, one-sided on the border."""
+    u = np.gradient(g, axis=1) if g.shape[1] > 1 else np.zeros_like(g)
+    v = np.gradient(g, axis=0) if g.shape[0] > 1 else np.zeros_like(g)
+    return u, v
+
+
+def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bilinear intensities of ``gray`` at pts [..., 2] (px; outside the image: NaN)."""
+    p = pts.reshape(-1, 1, 2).astype(np.float32)
+    vals = cv2.remap(gray, p[..., 0], p[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=-1.0).astype(np.float64).reshape(pts.shape[:-1])
+    return np.where(vals < 0, np.nan, vals)
+
+
+def colour_check(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Per corner: (passes the alternating-colour test, signed contrast dark/bright diagonals)."""
+    u, v = _neighbour_vectors(g)
+    # quadrant centres corner + ½(±u ± v), each the mean of a 3×3 patch spanning ±0.15 of a square
+    offs = np.array([-0.15, 0.0, 0.15])
+    vals = {}
+    for s in (1, -1):
+        for t in (1, -1):
+            q = g + 0.5 * (s * u + t * v)
+            pts = q[:, :, None, None, :] + offs[None, None, :, None, None] * u[:, :, None, None, :] \
+                + offs[None, None, None, :, None] * v[:, :, None, None, :]
+            vals[(s, t)] = np.nanmean(_sample(gray, pts).reshape(*g.shape[:2], -1), axis=2)
+    d1 = 0.5 * (vals[(1, 1)] + vals[(-1, -1)])
+    d2 = 0.5 * (vals[(1, -1)] + vals[(-1, 1)])
+    contrast = d1 - d2
+    spread = 0.5 * (np.abs(vals[(1, 1)] - vals[(-1, -1)]) + np.abs(vals[(1, -1)] - vals[(-1, 1)]))
+    ii, jj = np.mgrid[0:g.shape[0], 0:g.shape[1]]
+    parity = np.where((ii + jj) % 2 == 0, 1.0, -1.0)
+    signed = contrast * parity
+    finite = np.isfinite(signed)
+    major = np.sign(np.nanmedian(signed)) if finite.any() else 1.0
+    mag = np.abs(contrast)
+    ref = float(np.nanmedian(mag)) if finite.any() else 0.0
+    ok = (finite & (np.sign(signed) == major)
+          & (mag >= float(cfg.get("min_contrast_ratio", 0.35)) * ref)
+          & (mag >= float(cfg.get("min_contrast", 6.0)))
+          & (spread <= float(cfg.get("max_spread_ratio", 0.6)) * mag))
+    return ok, contrast
+
+
+def saddle_check(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> np.ndarray:
+    """Per corner: the ring around it crosses its mid level four times (an X-junction)."""
+    u, v = _neighbour_vectors(g)
+    spacing = np.minimum(np.linalg.norm(u, axis=2), np.linalg.norm(v, axis=2))
+    radius = np.maximum(float(cfg.get("ring_radius", 0.3)) * spacing, float(cfg.get("ring_min_px", 2.0)))
+    n = int(cfg.get("ring_samples", 24))
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = g[:, :, None, :] + radius[:, :, None, None] * np.stack([np.cos(a), np.sin(a)], axis=1)[None, None]
+    vals = _sample(gray, ring)
+    lo, hi = np.nanmin(vals, axis=2), np.nanmax(vals, axis=2)
+    mid = 0.5 * (lo + hi)
+    b = vals > mid[:, :, None]
+    crossings = np.sum(b != np.roll(b, 1, axis=2), axis=2)
+    return np.all(np.isfinite(vals), axis=2) & (crossings == 4)
+
+
+def _lattice_model(p: np.ndarray, X: np.ndarray, centre: np.ndarray, scale: float) -> np.ndarray:
+    H = np.append(p[:8], 1.0).reshape(3, 3)
+    h = X @ H.T
+    uv = h[:, :2] / h[:, 2:3]
+    d = (uv - centre) / scale
+    return centre + (uv - centre) * (1.0 + p[8] * np.sum(d * d, axis=1, keepdims=True))
+
+
+def geometry_check(g: np.ndarray, image_size: tuple[int, int], cfg: dict[str, Any]) -> tuple[np.ndarray, float]:
+    """Per corner: close to a homography + one radial term fit of the lattice, on a grid that runs
+    one way along rows and columns without folding; and the fit's RMS residual (px)."""
+    r, c = g.shape[:2]
+    jj, ii = np.meshgrid(np.arange(c, dtype=float), np.arange(r, dtype=float))
+    X = np.column_stack([jj.ravel(), ii.ravel(), np.ones(r * c)])
+    x = g.reshape(-1, 2)
+    H, _ = cv2.findHomography(X[:, :2], x, 0)
+    if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+        return np.zeros((r, c), bool), float("inf")
+    H = H / H[2, 2]
+    w, h = image_size
+    centre = np.array([w / 2.0, h / 2.0])
+    scale = 0.5 * float(np.hypot(w, h))
+    p0 = np.append(H.ravel()[:8], 0.0)
+    try:
+        sol = least_squares(lambda p: (_lattice_model(p, X, centre, scale) - x).ravel(), p0,
+                            loss="soft_l1", f_scale=float(cfg.get("geometry_fscale_px", 1.0)), max_nfev=200)
+        res = (_lattice_model(sol.x, X, centre, scale) - x).reshape(r, c, 2)
+    except (ValueError, np.linalg.LinAlgError):
+        return np.zeros((r, c), bool), float("inf")
+    err = np.linalg.norm(res, axis=2)
+    u, v = _neighbour_vectors(g)
+    spacing = np.minimum(np.linalg.norm(u, axis=2), np.linalg.norm(v, axis=2))
+    ok = err <= np.maximum(float(cfg.get("max_residual_ratio", 0.08)) * spacing,
+                           float(cfg.get("max_residual_min_px", 0.75)))
+    # monotonic: every step along a row/column points the way of that row's/column's mean step,
+    # and every cell has the same handedness (no fold)
+    if c > 1:
+        du = np.diff(g, axis=1)
+        along = np.sum(du * du.mean(axis=1, keepdims=True), axis=2) > 0
+        bad = ~along
+        ok[:, 1:] &= ~bad
+        ok[:, :-1] &= ~bad
+    if r > 1:
+        dv = np.diff(g, axis=0)
+        along = np.sum(dv * dv.mean(axis=0, keepdims=True), axis=2) > 0
+        bad = ~along
+        ok[1:, :] &= ~bad
+        ok[:-1, :] &= ~bad
+    if r > 1 and c > 1:
+        a = g[:-1, 1:] - g[:-1, :-1]
+        b = g[1:, :-1] - g[:-1, :-1]
+        cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+        hand = np.sign(np.median(cross))
+        bad = np.sign(cross) != hand
+        for di in (0, 1):
+            for dj in (0, 1):
+                ok[di:r - 1 + di, dj:c - 1 + dj] &= ~bad
+    return ok, float(np.sqrt(np.mean(np.sum(res ** 2, axis=2))))
+
+
+def _check_all(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> tuple[np.ndarray, dict[str, np.ndarray], float]:
+    size = (gray.shape[1], gray.shape[0])
+    col, _ = colour_check(gray, g, cfg)
+    sad = saddle_check(gray, g, cfg)
+    geo, rms = geometry_check(g, size, cfg)
+    return col & sad & geo, {"colour": ~col, "saddle": ~sad, "geometry": ~geo}, rms
+
+
+def verify_grid(gray: np.ndarray, grid: np.ndarray, cfg: dict[str, Any], min_cols: int = 3,
+                min_rows: int = 3) -> GridCheck:
+    """Verify a corner grid [rows, cols, 2] (px, full resolution) against ``gray`` (uint8); trim
+    failing border rows/columns. ``cfg`` is the ``verification:`` section of configs/calibrate.yaml."""
+    g = np.asarray(grid, dtype=np.float64)
+    r0, c0 = 0, 0
+    first_failed: dict[str, int] = {}
+    for _ in range(g.shape[0] + g.shape[1]):
+        if g.shape[0] < min_rows or g.shape[1] < min_cols:
+            return GridCheck(None, reason="too few verified rows/columns", failed=first_failed)
+        ok, why, rms = _check_all(gray, g, cfg)
+        if not first_failed:
+            first_failed = {k: int(v.sum()) for k, v in why.items() if v.any()}
+        if ok.all():
+            return GridCheck(g, (r0, c0), rms, failed=first_failed)
+        bad = ~ok
+        # the border line with the largest share of failures goes first
+        lines = {"top": bad[0].mean(), "bottom": bad[-1].mean(), "left": bad[:, 0].mean(), "right": bad[:, -1].mean()}
+        side = max(lines, key=lines.get)
+        if lines[side] == 0:
+            worst = max(first_failed, key=first_failed.get) if first_failed else "geometry"
+            return GridCheck(None, reason=f"corners inside the grid fail the {worst} check", failed=first_failed)
+        if side == "top":
+            g, r0 = g[1:], r0 + 1
+        elif side == "bottom":
+            g = g[:-1]
+        elif side == "left":
+            g, c0 = g[:, 1:], c0 + 1
+        else:
+            g = g[:, :-1]
+    return GridCheck(None, reason="no verified corners", failed=first_failed)
+
+
+def failure_text(failed: dict[str, int]) -> str:
+    """'colour 12, saddle 7' — how many corners failed each check."""
+    return ", ".join(f"{k} {v}" for k, v in sorted(failed.items(), key=lambda kv: -kv[1])) or "none"
