@@ -7,7 +7,7 @@ detection:
   # square) and verified (verification: below); the verified grid with the most corners, then the
   # lowest lattice-fit residual, wins. "sb": the two SB calls only. "classic" reproduces OpenCV's
   # calibration sample exactly (fixed 23×23 px window, which on small squares latches onto
-  # neighbouring corners: its left02.jpg has 1.2 px RMS), its grids still verified.
+  # neighbouring corners: its left02.jpg has 1.2 px RMS), unverified as the sample is.
   detector: auto
   workers: 2                 # processes searching images in parallel (1: in this process)
   # Boards are searched on a copy downscaled so its longer side is at most this (SB's time grows
@@ -38,14 +38,24 @@ verification:                # every grid a detector returns is checked before u
   min_contrast: 6.0          # grey levels between the dark and the bright diagonal, at least
   min_contrast_ratio: 0.35   # ... and this fraction of the grid's median contrast (shadows, backscatter)
   max_spread_ratio: 0.6      # the two squares of one diagonal differ by at most this × the contrast
+  # edges: each segment between neighbouring corners is dark on one side, bright on the other
+  edge_offset: 0.25          # samples this fraction of the segment length to either side of it ...
+  edge_span: [0.2, 0.8]      # ... at edge_samples points over this part of it (a thin white margin
+  edge_samples: 7            #     at the end of a grown segment must be hit)
   # saddle: the ring around a corner crosses its mid level exactly 4 times
   ring_radius: 0.3           # ring radius as a fraction of the corner spacing ...
   ring_min_px: 2.0           # ... and at least this many px
   ring_samples: 24
-  # geometry: homography of the lattice + one radial term about the image centre (soft-L1 fit)
-  max_residual_ratio: 0.08   # a corner further from the fit than this × its spacing fails ...
+  # geometry: homography of the lattice + radial k1 r² + k2 r⁴ about the image centre (soft-L1 fit)
+  max_residual_ratio: 0.08   # a corner further from the fit than this × its spacing ...
+  max_residual_median_factor: 4.0   # ... and than this × the grid's median residual fails ...
   max_residual_min_px: 0.75  # ... unless it is within this many px
   geometry_fscale_px: 1.0    # soft-L1 scale of the fit (px)
+  # A verified grid larger than the board counts as a larger board only if its lattice fit is not
+  # this many times worse than that of a board-sized grid verified in the same image (rows grown
+  # along a plate's edge sit a fraction of a square off the lattice) ...
+  larger_residual_ratio: 3.0
+  larger_residual_floor_px: 0.1   # ... nor above this many px (× the ratio) when that grid fits very well
 
 video:
   candidate_frames: 150      # at most this many evenly spaced frames of a video are searched for the board

@@ -238,6 +238,9 @@ class BoardDetector:
             ok, c = cv2.findChessboardCorners(small, (cols, rows), flags=self.classic_flags)
             tried["classic" + suffix] = "found" if ok else "none"
             if ok:
+                # the classic corners are whole-pixel: refine them on the copy they were found in
+                # first, so that the full-resolution refinement starts within its window
+                c = self._subpix(small, c.reshape(-1, 2), (rows, cols)) if scale < 1.0 else c
                 out.append(("classic" + suffix, up(c).reshape(rows, cols, 2)))
         return out
 
@@ -285,6 +288,19 @@ class BoardDetector:
         fitting = [(cd, self._fit_board(cd.grid)) for cd in cands]
         bigger = [cd for cd, f in fitting if f is None]
         fitting = [(cd, f) for cd, f in fitting if f is not None]
+        if bigger and fitting:
+            # Rows grown along a plate's edge or over tape are off the lattice by a fraction of a
+            # square: the larger grid's lattice fit is much worse than that of the board-sized grid
+            # another detector verified. A truly larger board fits as well as its sub-grid.
+            best = min(cd.residual for cd, _ in fitting)
+            ratio = float(self.vcfg.get("larger_residual_ratio", 3.0))
+            floor = float(self.vcfg.get("larger_residual_floor_px", 0.1))
+            for cd in bigger:
+                if cd.residual > ratio * max(best, floor / ratio):
+                    tried[cd.detector] += f"; ignored: lattice residual {cd.residual:.3f} px > {ratio:g} × {best:.3f} px"
+            bigger = [cd for cd in bigger if cd.residual <= ratio * max(best, floor / ratio)]
+            largest = max(((cd.grid.shape[1], cd.grid.shape[0]) for cd, _ in fitting), key=lambda t: t[0] * t[1]) \
+                if not bigger else largest
         if bigger:
             # a verified grid larger than the board: its corners would be numbered arbitrarily
             g = max(bigger, key=lambda cd: cd.grid.size).grid
@@ -305,22 +321,17 @@ class BoardDetector:
         return self._subpix(gray, g.reshape(-1, 2), (r, c)).reshape(r, c, 2).astype(np.float64)
 
     def _classic_sample(self, gray: np.ndarray, name: str, frame: int | None) -> Outcome:
-        """OpenCV's calibration sample exactly: classic detector at full resolution, a fixed
-        window (11 → 23×23 px); the grid is still verified."""
+        """OpenCV's calibration sample exactly: the classic detector at full resolution and a fixed
+        cornerSubPix window (11 → 23×23 px). Not verified: this mode reproduces the sample, whose
+        window latches onto neighbouring corners on small squares (the verification would drop them)."""
         size = (gray.shape[1], gray.shape[0])
         ok, c = cv2.findChessboardCorners(gray, self.board.pattern_size, flags=self.classic_flags)
         if not ok:
             return Outcome(None, "not_found", tried={"classic": "none"})
         c = cv2.cornerSubPix(gray, c, *self.subpix).reshape(self.board.rows, self.board.cols, 2).astype(np.float64)
-        if self.verify:
-            chk = verify_grid(gray, c, self.vcfg)
-            if chk.grid is None or chk.grid.shape != c.shape:
-                why = chk.reason or "border corners fail"
-                return Outcome(None, "rejected", f"classic: {why} (failed {failure_text(chk.failed)})",
-                               tried={"classic": "rejected"})
         corners = _orient_grid(c).reshape(-1, 2)
         view = View(name, corners, np.arange(self.board.n_corners), size, sharpness(gray, corners), frame, "classic")
-        return Outcome(view, "found", grid=self.board.pattern_size, tried={"classic": "verified"})
+        return Outcome(view, "found", grid=self.board.pattern_size, tried={"classic": "found"})
 
     def _subpix(self, gray: np.ndarray, c: np.ndarray, shape: tuple[int, int] | None = None) -> np.ndarray:
         """cornerSubPix with a search window that stays inside one square: half-width ≤ 0.4 × the

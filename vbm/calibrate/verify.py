@@ -7,10 +7,12 @@ of squares or along the edge of the plate the board is taped to. Each corner of 
 - **colour pattern**: the four squares around the corner (sampled at corner ± ½ the vectors to
   its neighbours) are two dark and two bright on the diagonals, with a contrast comparable to
   the rest of the board, and the dark diagonal alternates from corner to corner ((i + j) parity);
+- **edges**: every segment between neighbouring corners is a square's edge, dark on one side and
+  bright on the other along its whole length (not across a white margin);
 - **saddle**: on a small ring around the corner the intensity crosses its mid level exactly four
   times (an X-junction; a corner of one square, an edge or a flat patch give 2 or 0);
-- **geometry**: the grid is a homography of the board lattice plus one radial distortion term
-  about the image centre; each corner's residual must be a small fraction of the local spacing,
+- **geometry**: the grid is a homography of the board lattice plus radial distortion about the
+  image centre (k1 r² + k2 r⁴: one term leaves 2-3 px of smooth misfit on a GoPro's wide lens); each corner's residual must be a small fraction of the local spacing,
   and rows and columns must run in one direction without folding.
 
 Corners that fail are trimmed from the grid's border rows/columns (a board running out of the
@@ -125,16 +127,55 @@ def saddle_check(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> np.nda
     return np.all(np.isfinite(vals), axis=2) & (crossings == 4)
 
 
+def edge_check(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> np.ndarray:
+    """Per corner: every grid segment to a neighbour is a square's edge — dark on one side, bright
+    on the other all along it (``edge_samples`` points over ``edge_span`` of it, ± ``edge_offset`` ×
+    its length across: the ends are left to the corners' own checks).
+    A segment through a board's white margin (a row grown onto the plate or the tape beyond the
+    print) is bright on both sides where it crosses the margin, and fails with both its corners."""
+    off = float(cfg.get("edge_offset", 0.25))
+    fr = np.linspace(*cfg.get("edge_span", (0.12, 0.88)), int(cfg.get("edge_samples", 9)))
+    ok = np.ones(g.shape[:2], bool)
+    diffs = []
+    for axis in (0, 1):
+        if g.shape[axis] < 2:
+            diffs.append(None)
+            continue
+        p = g[:-1] if axis == 0 else g[:, :-1]
+        e = np.diff(g, axis=axis)
+        nrm = np.stack([-e[..., 1], e[..., 0]], axis=-1) * off
+        pts = p[..., None, :] + fr[:, None] * e[..., None, :]
+        a = _sample(gray, pts + nrm[..., None, :])
+        b = _sample(gray, pts - nrm[..., None, :])
+        diffs.append(a - b)
+    mags = np.concatenate([np.abs(d).ravel() for d in diffs if d is not None])
+    ref = float(np.nanmedian(mags)) if mags.size and np.isfinite(mags).any() else 0.0
+    lim = max(float(cfg.get("min_contrast_ratio", 0.35)) * ref, float(cfg.get("min_contrast", 6.0)))
+    for axis, d in enumerate(diffs):
+        if d is None:
+            continue
+        same = (np.all(d > lim, axis=-1) | np.all(d < -lim, axis=-1))
+        bad = ~same
+        if axis == 0:
+            ok[:-1] &= ~bad
+            ok[1:] &= ~bad
+        else:
+            ok[:, :-1] &= ~bad
+            ok[:, 1:] &= ~bad
+    return ok
+
+
 def _lattice_model(p: np.ndarray, X: np.ndarray, centre: np.ndarray, scale: float) -> np.ndarray:
     H = np.append(p[:8], 1.0).reshape(3, 3)
     h = X @ H.T
     uv = h[:, :2] / h[:, 2:3]
     d = (uv - centre) / scale
-    return centre + (uv - centre) * (1.0 + p[8] * np.sum(d * d, axis=1, keepdims=True))
+    r2 = np.sum(d * d, axis=1, keepdims=True)
+    return centre + (uv - centre) * (1.0 + p[8] * r2 + p[9] * r2 * r2)
 
 
 def geometry_check(g: np.ndarray, image_size: tuple[int, int], cfg: dict[str, Any]) -> tuple[np.ndarray, float]:
-    """Per corner: close to a homography + one radial term fit of the lattice, on a grid that runs
+    """Per corner: close to a homography + radial (r², r⁴) fit of the lattice, on a grid that runs
     one way along rows and columns without folding; and the fit's RMS residual (px)."""
     r, c = g.shape[:2]
     jj, ii = np.meshgrid(np.arange(c, dtype=float), np.arange(r, dtype=float))
@@ -147,7 +188,7 @@ def geometry_check(g: np.ndarray, image_size: tuple[int, int], cfg: dict[str, An
     w, h = image_size
     centre = np.array([w / 2.0, h / 2.0])
     scale = 0.5 * float(np.hypot(w, h))
-    p0 = np.append(H.ravel()[:8], 0.0)
+    p0 = np.append(H.ravel()[:8], [0.0, 0.0])
     try:
         sol = least_squares(lambda p: (_lattice_model(p, X, centre, scale) - x).ravel(), p0,
                             loss="soft_l1", f_scale=float(cfg.get("geometry_fscale_px", 1.0)), max_nfev=200)
@@ -157,8 +198,12 @@ def geometry_check(g: np.ndarray, image_size: tuple[int, int], cfg: dict[str, An
     err = np.linalg.norm(res, axis=2)
     u, v = _neighbour_vectors(g)
     spacing = np.minimum(np.linalg.norm(u, axis=2), np.linalg.norm(v, axis=2))
-    ok = err <= np.maximum(float(cfg.get("max_residual_ratio", 0.08)) * spacing,
-                           float(cfg.get("max_residual_min_px", 0.75)))
+    # a corner is off the lattice when it is further from the fit than a fraction of its spacing
+    # and than a multiple of the grid's median residual (a wide lens leaves a smooth misfit that one
+    # radial term cannot take up; a grown row along a plate's edge stands out against it)
+    lim = np.minimum(float(cfg.get("max_residual_ratio", 0.08)) * spacing,
+                     float(cfg.get("max_residual_median_factor", 4.0)) * float(np.median(err)))
+    ok = err <= np.maximum(lim, float(cfg.get("max_residual_min_px", 0.75)))
     # monotonic: every step along a row/column points the way of that row's/column's mean step,
     # and every cell has the same handedness (no fold)
     if c > 1:
@@ -188,9 +233,10 @@ def geometry_check(g: np.ndarray, image_size: tuple[int, int], cfg: dict[str, An
 def _check_all(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> tuple[np.ndarray, dict[str, np.ndarray], float]:
     size = (gray.shape[1], gray.shape[0])
     col, _ = colour_check(gray, g, cfg)
+    edge = edge_check(gray, g, cfg)
     sad = saddle_check(gray, g, cfg)
     geo, rms = geometry_check(g, size, cfg)
-    return col & sad & geo, {"colour": ~col, "saddle": ~sad, "geometry": ~geo}, rms
+    return col & edge & sad & geo, {"colour": ~col, "edge": ~edge, "saddle": ~sad, "geometry": ~geo}, rms
 
 
 def verify_grid(gray: np.ndarray, grid: np.ndarray, cfg: dict[str, Any], min_cols: int = 3,

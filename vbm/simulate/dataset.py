@@ -320,14 +320,20 @@ def write_calibration(cfg: dict[str, Any], built: Built, sensor: Sensor, out: Pa
                                cams[1][1] if len(cams) > 1 else None,
                                built.rig.T_left_right if len(cams) > 1 else None,
                                float(cc.get("min_square_px", 0.0)),
-                               tuple(scene_cfg.get("target_band", (0.05, 0.95))))
+                               tuple(scene_cfg.get("target_band", (0.05, 0.95))), cc.get("outside"))
         for ci, (prefix, cam) in enumerate(cams):
             T_lc = np.eye(4) if ci == 0 else built.rig.T_left_right
 
             def save(i: int, img: np.ndarray, prefix=prefix) -> None:
                 write_image(out / "calib" / where / f"{prefix}{i:04d}.{fmt}", img, params)
                 prog(f"calib_{where}", i + 1 + ci * count, count * len(cams))
-            C.render_set(cam, medium, sensor, sc, poses @ T_lc, _noise_key(seed, 16 + stream * 4 + ci, 0) >> 24, save)
+            visible = C.render_targets(cam, medium, sensor, board, cc, sc, poses @ T_lc,
+                                       _noise_key(seed, 16 + stream * 4 + ci, 0) >> 24,
+                                       _noise_key(seed, 16 + stream * 4, 0) >> 24, save)
+            if ci == 0:
+                atomic_write_text(out / "calib" / f"{where}_visible.csv",
+                                  "image,visible_corners,corners\n" + "".join(
+                                      f"{i:04d}.{fmt},{v},{c_in * r_in}\n" for i, v in enumerate(visible)))
         write_trajectory_csv(out / "calib" / f"{where}_poses.csv",
                              trajectory_table(np.arange(count), np.arange(count, dtype=float), poses,
                                               ["tracked"] * count))
