@@ -30,8 +30,9 @@ coverage.png.
 @click.command("calibrate", epilog=EPILOG,
                short_help="Calibrate a camera or stereo rig from board images, in air or under water.")
 @click.argument("inputs", nargs=-1, required=True, metavar="INPUT...")
-@click.option("--board", default=None, metavar="COLSxROWS|board.yaml",
-              help="Inner corners of the board (a 10×7-square chessboard is 9x6), or a board.yaml "
+@click.option("--board", default=None, metavar="COLSxROWS|auto|board.yaml",
+              help="Inner corners of the board (a 10×7-square chessboard is 9x6), auto (found from the "
+                   "images: the verified grid size in most of them), or a board.yaml "
                    "(type, inner_corners or squares, square, marker, dictionary) as vbm simulate writes.")
 @click.option("--board-file", default=None, type=click.Path(dir_okay=False, path_type=str),
               help="A board.yaml (as calib/board.yaml of vbm simulate); the same as --board FILE.")
@@ -109,6 +110,12 @@ def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, 
     board = board or board_file
     if not board:
         raise click.UsageError("missing --board COLSxROWS (inner corners) or --board-file board.yaml")
+    if board.strip().lower() == "auto":
+        from vbm.calibrate.frames import find_board_size
+        from vbm.config import load_config, merge
+        (c, r), n, searched = find_board_size(list(inputs), merge(load_config("calibrate"), cfg))
+        click.echo(f"board: {c}x{r} inner corners (a verified grid of that size in {n} of {searched} images searched)")
+        board = f"{c}x{r}"
     if Path(board).suffix.lower() in (".yaml", ".yml"):
         brd = board
     else:
@@ -126,8 +133,14 @@ def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, 
         info(f"vbm calibrate: {line}")
     if det.not_found:
         click.echo(f"board not found in {len(det.not_found)} image(s): " + ", ".join(det.not_found))
+    if det.failed_verification:
+        click.echo(f"rejected by verification: {len(det.failed_verification)} image(s): "
+                   + ", ".join(n for n, _ in det.failed_verification))
     if det.rejected:
-        click.echo(f"rejected as misdetections: {len(det.rejected)} view(s): " + ", ".join(det.rejected))
+        click.echo(f"dropped by the robust fit (RMS outliers): {len(det.rejected)} view(s): "
+                   + ", ".join(f"{n} ({det.rejected_rms.get(n, float('nan')):.2f} px)" for n in det.rejected))
+    if det.detectors:
+        click.echo("detector per view: " + ", ".join(f"{k} {v}" for k, v in sorted(det.detectors.items())))
     if det.unreadable:
         click.echo(f"unreadable: {len(det.unreadable)} image(s): " + ", ".join(det.unreadable))
     if any(v.frame is not None for v in det.views):

@@ -20,6 +20,7 @@ detection:
   # number the corners alike.
   partial: true
   partial_min_fraction: 0.3
+  auto_images: 12            # --board auto searches this many evenly spaced images for the grid size
   sb_flags: [NORMALIZE_IMAGE, EXHAUSTIVE, ACCURACY]    # cv2.CALIB_CB_* names for findChessboardCornersSB
   # Refine SB's corners with cornerSubPix (window kept inside one square): on rendered boards this
   # halves the corner error (0.09 -> 0.047 px RMS) and removes a 1 mm bias of the flat-port distance.
@@ -67,10 +68,10 @@ video:
   # log of board area (distance proxy) and the two board tilt angles (rad).
   weights: {x: 1.0, y: 1.0, log_area: 0.7, tilt_x: 1.0, tilt_y: 1.0}
 
-screening:                   # drop misdetected views before fitting (mirror-numbered grids, stray corners)
+screening:                   # robust fit: drop outlier views, then re-fit (report: per-view RMS before/after)
   enabled: true
-  factor: 4.0                # a view is rejected when its RMS in an opencv screening fit > factor × median ...
-  min_px: 0.75               # ... and > this many px (never reject views that are merely a bit worse)
+  factor: 3.0                # a view is dropped when its RMS in a first opencv fit > factor × median ...
+  min_px: 0.5                # ... and > this many px (never drop views that are merely a bit worse)
 
 fit:
   criteria_iterations: 100   # calibrateCamera TermCriteria COUNT (OpenCV default 30; more is cheap here)

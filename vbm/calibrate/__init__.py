@@ -177,13 +177,15 @@ def _screen(det: Detections, brd: Board, cfg: dict[str, Any], notes: list[str]) 
     sc = cfg.get("screening", {})
     if not sc.get("enabled", True):
         return det
-    kept, rejected = screen_views(det.views, brd, det.image_size, float(sc.get("factor", 4.0)),
-                                  float(sc.get("min_px", 0.75)))
+    factor, min_px = float(sc.get("factor", 3.0)), float(sc.get("min_px", 0.5))
+    kept, rejected = screen_views(det.views, brd, det.image_size, factor, min_px, first_rms=det.first_rms)
     if rejected:
-        notes.append("views rejected as misdetections (per-view RMS of a screening fit): "
+        notes.append(f"robust fit: views dropped as outliers (RMS > {factor:g} × the median and > {min_px:g} px "
+                     "in a first opencv fit), model re-fitted without them: "
                      + ", ".join(f"{n} ({r:.2f} px)" for n, r in rejected))
         det.views = kept
         det.rejected = [n for n, _ in rejected]
+        det.rejected_rms = {n: r for n, r in rejected}
     return det
 
 
@@ -327,6 +329,8 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
         "model_reason": reason,
         "board_not_found": [str(n) for n in det.not_found],
         "views_rejected": [str(n) for n in det.rejected],
+        "views_failed_verification": [str(n) for n, _ in det.failed_verification],
+        "detectors": {str(k): int(v) for k, v in det.detectors.items()},
         "std": {k: float(v) for k, v in fit.std.items()},
         "fix_aspect_ratio": bool(fix_aspect_ratio),
     }

@@ -41,6 +41,8 @@ class Detections:
     failed_verification: list[tuple[str, str]] = field(default_factory=list)   # (image, why) grids not verified
     larger: list[tuple[str, tuple[int, int] | None]] = field(default_factory=list)  # a verified larger grid
     detectors: dict[str, int] = field(default_factory=dict)   # views won by each detector
+    first_rms: dict[str, float] = field(default_factory=dict)  # per-view RMS of the robust fit's first pass
+    rejected_rms: dict[str, float] = field(default_factory=dict)  # ... of the views it dropped
     image_size: tuple[int, int] | None = None
     searched: int = 0
     notes: list[str] = field(default_factory=list)

@@ -254,12 +254,14 @@ def pose_central(cam: dict[str, Any], obj: np.ndarray, img: np.ndarray) -> tuple
 
 
 def screen_views(views: list[View], board: Board, image_size: tuple[int, int], factor: float = 4.0,
-                 min_px: float = 0.75, rounds: int = 2) -> tuple[list[View], list[tuple[str, float]]]:
+                 min_px: float = 0.75, rounds: int = 2,
+                 first_rms: dict[str, float] | None = None) -> tuple[list[View], list[tuple[str, float]]]:
     """Drop views that a screening fit (opencv model) cannot explain: per-view RMS above
     max(factor × median, min_px). Such views are misdetections (a corner grid numbered as a mirror
     image, a corner latched onto the background), which would bias every parameter.
 
-    Returns the kept views and (name, RMS px) of the rejected ones."""
+    Returns the kept views and (name, RMS px) of the rejected ones; ``first_rms`` (if given) is
+    filled with every view's RMS in the first fit."""
     kept = list(views)
     rejected: list[tuple[str, float]] = []
     for _ in range(rounds):
@@ -269,6 +271,8 @@ def screen_views(views: list[View], board: Board, image_size: tuple[int, int], f
             f = fit_central(kept, board, "opencv", image_size)
         except (DataError, cv2.error):
             break
+        if first_rms is not None and not first_rms:
+            first_rms.update({n: float(r) for n, r in zip(f.view_names, f.per_view_rms)})
         lim = max(factor * float(np.median(f.per_view_rms)), min_px)
         bad = {n for n, r in zip(f.view_names, f.per_view_rms) if r > lim}
         if not bad or len(kept) - len(bad) < 3:

@@ -280,3 +280,54 @@ def _check_board_size(out: Detections, outcomes: list[tuple[str, Outcome]], boar
         hint = detector_for(board, cfg, True).size_hint(img)
     raise DataError(f"the {board.describe()} was not found in {where}{hint}",
                     path=first if searched == 1 else None, field="board")
+
+
+def find_board_size(inputs: Iterable[str | Path], cfg: dict[str, Any]) -> tuple[tuple[int, int], int, int]:
+    """``--board auto``: the inner-corner count (cols ≥ rows) of the chessboard in the images.
+
+    Up to ``detection.auto_images`` evenly spaced images are searched with SB grown from a 3×3
+    minimum (``CALIB_CB_LARGER``), each grid verified; the size verified in most of the images
+    with a grid wins, if it is in more than half of them. Returns (size, images with that size,
+    images searched); raises DataError when no size is seen in most views.
+    """
+    import cv2
+
+    from vbm.calibrate.board import Board
+    from vbm.calibrate.detection import BoardDetector, to_gray
+    from vbm.calibrate.verify import grid_shape, verify_grid
+
+    det_cfg, ver_cfg = dict(cfg.get("detection", {})), dict(cfg.get("verification", {}))
+    paths = [p for kind, p in expand_inputs(inputs) if kind == "image"]
+    if not paths:
+        raise InputError("--board auto needs image files (give --board COLSxROWS for videos)", field="board")
+    k = int(det_cfg.get("auto_images", 12))
+    pick = [paths[i] for i in sorted(set(np.linspace(0, len(paths) - 1, min(k, len(paths))).round().astype(int)))]
+    det = BoardDetector(Board("chessboard", 3, 3, 1.0), det_cfg, ver_cfg, partial=False)
+    sizes: Counter = Counter()
+    searched = 0
+    for p in pick:
+        img = read_image(p)
+        if img is None:
+            continue
+        searched += 1
+        gray = to_gray(img)
+        scale = min(1.0, det.max_side / float(max(gray.shape)))
+        small = gray if scale >= 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        ok, c = cv2.findChessboardCornersSB(small, (3, 3), flags=det.sb_flags | cv2.CALIB_CB_LARGER)
+        if not ok or c is None or grid_shape(c) is None:
+            continue
+        cc, rr = grid_shape(c)
+        c = (c.reshape(-1, 2).astype(np.float64) + 0.5) / scale - 0.5 if scale < 1.0 else c.reshape(-1, 2).astype(float)
+        g = det._refine(gray, c.reshape(rr, cc, 2), "sb")
+        chk = verify_grid(gray, g, ver_cfg)
+        if chk.grid is not None:
+            sizes[tuple(sorted((chk.grid.shape[1], chk.grid.shape[0]), reverse=True))] += 1
+    if not sizes:
+        raise DataError(f"--board auto: no verified chessboard grid in {searched} image(s); give --board COLSxROWS",
+                        field="board")
+    size, n = sizes.most_common(1)[0]
+    if n <= 0.5 * sum(sizes.values()):
+        seen = ", ".join(f"{a}x{b} in {m}" for (a, b), m in sizes.most_common(4))
+        raise DataError(f"--board auto: no grid size is seen in most views ({seen} of {searched} images); "
+                        "give --board COLSxROWS", field="board")
+    return size, n, searched

@@ -135,10 +135,22 @@ def write_report(result: "CalibrationResult", out_dir: str | Path, cfg: dict[str
     size = result.image_size
     grid = tuple(cfg.get("coverage_grid", (8, 6)))
     byname = {v.name: v for v in views}
+    d = result.detections
     per = pd.DataFrame({"image": fit.view_names, "rms_px": fit.per_view_rms,
+                        "rms_first_fit_px": [d.first_rms.get(n, np.nan) for n in fit.view_names],
                         "corners": [len(r) for r in fit.residuals],
                         "detector": [byname[n].detector for n in fit.view_names],
-                        "sharpness": [byname[n].sharpness for n in fit.view_names]})
+                        "sharpness": [byname[n].sharpness for n in fit.view_names],
+                        "status": "used"})
+    dropped = [{"image": n, "rms_px": np.nan, "rms_first_fit_px": d.first_rms.get(n, d.rejected_rms.get(n, np.nan)),
+                "corners": 0, "detector": "", "sharpness": np.nan, "status": "dropped: RMS outlier of the first fit"}
+               for n in d.rejected]
+    dropped += [{"image": n, "rms_px": np.nan, "rms_first_fit_px": np.nan, "corners": 0, "detector": "",
+                 "sharpness": np.nan, "status": f"rejected by verification: {why}"} for n, why in d.failed_verification]
+    dropped += [{"image": n, "rms_px": np.nan, "rms_first_fit_px": np.nan, "corners": 0, "detector": "",
+                 "sharpness": np.nan, "status": f"larger verified grid {g}"} for n, g in d.larger]
+    if dropped:
+        per = pd.concat([per, pd.DataFrame(dropped)], ignore_index=True)
     atomic_write_text(out / "per_image.csv", per.to_csv(index=False))
     params = parameter_table(fit)
     atomic_write_text(out / "parameters.csv", params.to_csv(index=False))
@@ -175,9 +187,11 @@ def write_report(result: "CalibrationResult", out_dir: str | Path, cfg: dict[str
     for _, r in params.iterrows():
         sd = "fixed" if not np.isfinite(r["std"]) else f"{r['std']:.2g}"
         lines.append(f"| {r['name']} | {r['value']:.6g} | {sd} | {r['unit']} |")
-    lines += ["", "## Per-image RMS", "", "| image | RMS (px) | corners |", "|---|---|---|"]
+    lines += ["", "## Per-image RMS (first fit → final fit)", "",
+              "| image | first fit RMS (px) | final RMS (px) | corners | detector | status |", "|---|---|---|---|---|---|"]
     for _, r in per.iterrows():
-        lines.append(f"| {Path(str(r['image'])).name} | {r['rms_px']:.4f} | {r['corners']} |")
+        lines.append(f"| {Path(str(r['image'])).name} | {r['rms_first_fit_px']:.4f} | {r['rms_px']:.4f} | "
+                     f"{r['corners']} | {r['detector']} | {r['status']} |")
     lines += ["", "![residuals](residuals.png)", "", "![coverage](coverage.png)", ""]
     atomic_write_text(out / "report.md", "\n".join(lines))
     return out
