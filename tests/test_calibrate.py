@@ -191,9 +191,9 @@ def test_video_input_chooses_spread_frames(chess: Path, tmp_path: Path, capsys) 
     m = re.search(r"video frames used: ([0-9, ]+)", out)
     assert m, out
     frames = [int(x) for x in m.group(1).split(",")]
-    # 10 chosen; the classic detector's fixed window may spoil one (left02), which screening rejects
-    rejected = len(re.findall(r"board\.avi#\d+", out.split("rejected as misdetections")[1].splitlines()[0])) \
-        if "rejected as misdetections" in out else 0
+    # 10 chosen; the classic detector's fixed window may spoil one (left02), which the robust fit drops
+    key = "dropped by the robust fit"
+    rejected = len(re.findall(r"board\.avi#\d+", out.split(key)[1].splitlines()[0])) if key in out else 0
     assert len(frames) + rejected == 10 and rejected <= 1
     # spread: the frames come from different board views (no near-duplicate pair)
     assert len({f // 3 for f in frames}) == len(frames)
