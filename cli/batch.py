@@ -32,7 +32,10 @@ def command(campaign: Path, out_dir: Path, workers: int | None, scheduler: str |
     """
     from vbm.batch import load_campaign, run_campaign
 
+    from vbm.io.atomic import check_writable
+
     plan = load_campaign(campaign)
+    check_writable(out_dir)
     where = scheduler or f"a local Dask cluster ({workers or 'one worker per core'})"
     info(f"vbm batch: {len(plan.dives)} dives on {where}")
 

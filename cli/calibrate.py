@@ -103,6 +103,10 @@ def command(inputs: tuple[str, ...], board: str | None, board_file: str | None, 
     cfg = load_user_config("calibrate", config_path)
     if topic is not None:
         cfg.setdefault("video", {})["topic"] = topic
+    from vbm.io.atomic import check_writable
+    check_writable(Path(output).parent)
+    if report_dir:
+        check_writable(report_dir)
     if detector:
         cfg.setdefault("detection", {})["detector"] = detector
     if board_file and board:

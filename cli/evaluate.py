@@ -73,6 +73,8 @@ def command(estimate: str, ground_truth: str, out_dir: str, align: str | None, a
 
     if align_frames is not None and align_time is not None:
         raise click.UsageError("give either --align-frames or --align-time, not both")
+    from vbm.io.atomic import check_writable
+    check_writable(out_dir)
     res = evaluate(estimate, ground_truth, out_dir, align=align, align_frames=align_frames,
                    align_time=align_time, t_max_diff=t_max_diff, t_offset=t_offset, fmt=fmt,
                    reference_surface=reference_surface, map_path=map_path, plots=not no_plots,

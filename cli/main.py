@@ -2,6 +2,7 @@
 so ``vbm --help`` is fast and a broken optional part cannot break the others."""
 from __future__ import annotations
 
+import errno
 import importlib
 import sys
 
@@ -90,6 +91,16 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         click.echo("vbm: interrupted", err=True)
         return 130
+    except OSError as err:
+        # a writer outside vbm.io.atomic (a video, an image, a plot) that hit the disk's limits
+        if err.errno in (errno.ENOSPC, errno.EDQUOT):
+            click.echo(f"vbm: error: disk full at {err.filename or 'an output file'} (no space left on the device)",
+                       err=True)
+            return 2
+        if err.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
+            click.echo(f"vbm: error: {err.filename or 'an output file'}: cannot write ({err.strerror})", err=True)
+            return 2
+        raise
     return rv if isinstance(rv, int) else 0
 
 

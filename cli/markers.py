@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import click
 
@@ -56,6 +57,8 @@ def command(video: str, camera: str, layout: str, output: str, start: float | No
 
     check_output_file(output, {"VIDEO": video, "--camera": camera, "--layout": layout, "--config": config_path})
     overrides = load_user_config("markers", config_path) or None
+    from vbm.io.atomic import check_writable
+    check_writable(Path(output).parent)
     t0 = time.perf_counter()
     info(f"vbm markers: {video}")
     try:

@@ -28,6 +28,10 @@ def command(scenario: str, out_dir: Path, seed: int, frames: int | None) -> None
     from vbm.simulate import generate_dataset
 
     check_output_folder(out_dir, {"SCENARIO": scenario})
+    from vbm.simulate.dataset import load_scenario
+    load_scenario(scenario)   # a bad scenario is reported before the output folder is created
+    from vbm.io.atomic import check_writable
+    check_writable(out_dir)
 
     show = not is_quiet() and sys.stderr.isatty()
     state = {"stage": None, "t0": time.perf_counter()}

@@ -86,6 +86,8 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
         from cli import track_rt3dp
         if len(video) != 1:
             raise ConfigError("--method rt3dp takes one left video", field="method")
+        from vbm.io.atomic import check_writable
+        check_writable(out_dir)
         track_rt3dp.run(left=video[0], right=right, rig=rig_path, out_dir=out_dir, config=config_path,
                         start=start, end=end, stride=stride)
         return
@@ -113,6 +115,8 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
     pw = _process_width(process_width)
     if pw is not None:
         config.setdefault("frontend", {})["process_width"] = pw
+    from vbm.io.atomic import check_writable
+    check_writable(out_dir)   # a read-only folder fails now, not after the whole dive is tracked
     state = {"n": 0}
     try:
         with frame_bar("track") as bar:

@@ -292,3 +292,61 @@ def test_a_filestorage_matrix_with_the_wrong_number_of_values_is_refused(tmp_pat
                    "   data: [ 0., 0., 0., 0., 0. ]\n")
     rc, err = vbm(capsys, "track", SAMPLE / "video.mp4", "--camera", cam, "-o", tmp_path / "run")
     assert rc == 2 and "field 'camera_matrix': an !!opencv-matrix whose data" in one_error_line(err)
+
+
+# ------------------------------------------------------------------ 6. disk full, 7. read-only output folder
+
+def _fail_writes_under(monkeypatch, folder: Path, err: int) -> None:
+    """Make fsync (every atomic write) and mkstemp fail with ``err`` for files under ``folder``."""
+    import errno as _errno
+    import os
+    import tempfile
+
+    real_fsync, real_mkstemp = os.fsync, tempfile.mkstemp
+
+    def fsync(fd: int) -> None:
+        if os.readlink(f"/proc/self/fd/{fd}").startswith(str(folder)):
+            raise OSError(err, os.strerror(err))
+        real_fsync(fd)
+
+    def mkstemp(*args, dir=None, **kwargs):
+        if err != _errno.ENOSPC and dir is not None and str(Path(dir).resolve()).startswith(str(folder)):
+            raise OSError(err, os.strerror(err), str(dir))
+        return real_mkstemp(*args, dir=dir, **kwargs)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+
+
+def test_disk_full_is_one_line_and_keeps_the_earlier_report(tmp_path, capsys, monkeypatch):
+    import errno
+
+    report = tmp_path / "report"
+    args = ["evaluate", SAMPLE / "ground_truth.csv", "-g", SAMPLE / "ground_truth.csv", "--no-plots", "-o", report]
+    assert vbm(capsys, *args)[0] == 0
+    before = {p.name: p.read_bytes() for p in report.iterdir()}
+    _fail_writes_under(monkeypatch, report.resolve(), errno.ENOSPC)
+    rc, err = vbm(capsys, *args, "--align", "se3")
+    assert rc == 2 and f"disk full at {report.resolve()}" in one_error_line(err)
+    assert {p.name: p.read_bytes() for p in report.iterdir()} == before   # no temp files left either
+
+
+@pytest.mark.parametrize("command", ["track", "markers", "evaluate"])
+def test_a_read_only_output_folder_fails_before_any_work(tmp_path, capsys, monkeypatch, command):
+    import errno
+
+    out = tmp_path / "ro"
+    out.mkdir()
+    _fail_writes_under(monkeypatch, out.resolve(), errno.EROFS)
+    import vbm.io.video as video
+
+    def no_reading(*a, **k):
+        raise AssertionError("the input was read before the output folder was checked")
+    monkeypatch.setattr(video.FrameReader, "__iter__", no_reading)
+    args = {"track": ["track", SAMPLE / "video.mp4", "--camera", SAMPLE / "camera_true.yaml", "-o", out / "run"],
+            "markers": ["markers", SAMPLE / "video.mp4", "--camera", SAMPLE / "camera_true.yaml",
+                        "--layout", SAMPLE / "markers_layout.yaml", "-o", out / "m.csv"],
+            "evaluate": ["evaluate", SAMPLE / "ground_truth.csv", "-g", SAMPLE / "ground_truth.csv",
+                         "-o", out / "report"]}[command]
+    rc, err = vbm(capsys, *args)
+    assert rc == 2 and "cannot write in the output folder: Read-only file system" in one_error_line(err)

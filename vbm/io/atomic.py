@@ -7,6 +7,7 @@ writer raises, the temporary file is removed and any previous file at the target
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import tempfile
 from pathlib import Path
@@ -61,11 +62,46 @@ def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-
             f.flush()
             os.fsync(f.fileno())
         publish(tmp, path)
-    except BaseException:
+    except BaseException as err:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+        if isinstance(err, OSError) and err.errno in DISK_FULL:
+            raise disk_full(path) from None
         raise
     _fsync_dir(folder)
+
+
+# "No space left on device" and "Disk quota exceeded"
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+
+
+def disk_full(path: str | Path) -> InputError:
+    """The one-line error for a write that ran out of space (the partial file is already removed)."""
+    return InputError(f"disk full at {Path(path).resolve()} (no space left on the device); "
+                      "free some space and run again — earlier files are unchanged")
+
+
+def check_writable(folder: str | Path) -> None:
+    """Refuse an output folder that cannot be written, before any work is done.
+
+    Creates the folder (and parents) if needed, then creates and removes a probe file in it,
+    so a read-only mount, a missing permission or a full disk are reported up front.
+    """
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise InputError("exists and is not a folder", path=folder) from None
+    except OSError as err:
+        raise InputError(f"cannot create the output folder: {err.strerror}", path=folder) from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".vbm-write-check.", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        if err.errno in DISK_FULL:
+            raise disk_full(folder) from None
+        raise InputError(f"cannot write in the output folder: {err.strerror}", path=folder) from None
 
 
 def publish(tmp: str | Path, path: str | Path) -> None:
