@@ -77,6 +77,9 @@ def vbm(ctx: click.Context, quiet: bool, verbose: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``vbm`` console script: user errors become one line and exit 2."""
+    from vbm.interrupts import install_sigterm_as_interrupt
+
+    install_sigterm_as_interrupt()   # a scheduler's SIGTERM stops a run as Ctrl-C does: partial results kept
     try:
         rv = vbm.main(args=argv, prog_name="vbm", standalone_mode=False)
     except click.exceptions.Abort:

@@ -350,3 +350,64 @@ def test_a_read_only_output_folder_fails_before_any_work(tmp_path, capsys, monke
                          "-o", out / "report"]}[command]
     rc, err = vbm(capsys, *args)
     assert rc == 2 and "cannot write in the output folder: Read-only file system" in one_error_line(err)
+
+
+# ------------------------------------------------------------------ 9. interrupts
+
+def test_sigterm_stops_track_like_ctrl_c_and_keeps_the_partial_run(tmp_path):
+    import json
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    exe = Path(sys.executable).parent / "vbm"
+    proc = subprocess.Popen([str(exe), "track", str(SAMPLE / "video.mp4"), "--camera",
+                             str(SAMPLE / "camera_true.yaml"), "-o", str(out)],
+                            stderr=subprocess.PIPE, text=True, cwd=REPO)
+    # the local-BA child process starts just before the loop over frames (pycolmap imported by then)
+    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+    while proc.poll() is None and not children.read_text().strip():
+        time.sleep(0.2)
+    time.sleep(3.0)   # a few frames tracked
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 130, err
+    assert "vbm: interrupted" in err and "Traceback" not in err and "SIGTERM" not in err.replace(
+        "signal SIGTERM", ""), err
+    run = json.loads((out / "run.json").read_text())
+    assert run["interrupted"] is True
+    assert (out / "trajectory.csv").is_file()
+
+
+def test_a_second_interrupt_during_the_partial_save_still_writes_run_json(tmp_path, monkeypatch):
+    import os
+    import signal
+
+    import cv2
+
+    import vbm.io.run_outputs as run_outputs
+    from vbm.slam import track_video
+
+    cap = cv2.VideoCapture(str(SAMPLE / "video.mp4"))
+
+    def frames():
+        from types import SimpleNamespace
+        for i in range(5):
+            ok, img = cap.read()
+            yield SimpleNamespace(index=i, timestamp=i / 30.0, image=img)
+        raise KeyboardInterrupt   # the first Ctrl-C
+
+    real = run_outputs.write_run_folder
+
+    def write_with_second_interrupt(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)   # the impatient second Ctrl-C, while saving
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(run_outputs, "write_run_folder", write_with_second_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        track_video(frames(), SAMPLE / "camera_true.yaml", {"frontend": {"auto_mask": {"enabled": False}}},
+                    tmp_path / "run")
+    assert (tmp_path / "run" / "run.json").is_file()
+    assert (tmp_path / "run" / "trajectory.csv").read_text().count("\n") == 6

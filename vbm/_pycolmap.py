@@ -14,6 +14,18 @@ except ImportError:  # pragma: no cover
     pass
 import cv2  # noqa: F401,E402  (OpenCV's libpng also before pycolmap)
 
+import signal  # noqa: E402
+
+# pycolmap's glog installs a SIGTERM handler that prints a native stack dump and exits without
+# vbm's partial save; keep whatever handlers the process had (the CLI's: SIGTERM acts as Ctrl-C).
+_handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
 import pycolmap  # noqa: E402
+
+for _sig, _handler in _handlers.items():
+    if _handler is not None:
+        try:
+            signal.signal(_sig, _handler)
+        except ValueError:  # pragma: no cover  (imported outside the main thread: nothing to restore)
+            pass
 
 __all__ = ["pycolmap"]

@@ -101,7 +101,9 @@ def estimate_marker_poses(source: Any, camera: CameraModel | str | Path, layout_
                 progress(len(frames), posed, fr.index)
     except BaseException:
         if out_path is not None and frames:
-            write_markers_csv(out_path, table())
+            from vbm.interrupts import deferred_interrupts
+            with deferred_interrupts():   # a second Ctrl-C must not cut the partial table short
+                write_markers_csv(out_path, table())
         raise
     df = table()
     if out_path is not None:

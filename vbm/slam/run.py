@@ -237,8 +237,10 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     })
     data.settings = cfg
     oc = cfg["outputs"]
-    files = write_run_folder(out_dir, data, int(oc["sor_neighbors"]), float(oc["sor_std_ratio"]),
-                             int(oc["min_observations"]))
+    from vbm.interrupts import deferred_interrupts
+    with deferred_interrupts():   # a second Ctrl-C (or SIGTERM) waits until run.json is written
+        files = write_run_folder(out_dir, data, int(oc["sor_neighbors"]), float(oc["sor_std_ratio"]),
+                                 int(oc["min_observations"]))
     result = TrackResult(Path(out_dir), len(slam.records), counts["posed"], counts, counts["keyframes"],
                          counts["map_points"], len(failed), wall, n / loop_time if loop_time > 0 else 0.0,
                          interrupted, timings, files, slam.records[-1].index if slam.records else None,
