@@ -132,7 +132,12 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
                               stride=stride, mask=mask, progress=progress, topic=topic,
                               on_note=info)
     except KeyboardInterrupt:
-        info(f"interrupted: what was tracked so far is in {Path(out_dir)}")
+        beside = Path(out_dir) / "interrupted"
+        if beside.is_dir():
+            info(f"interrupted: what was tracked so far is in {beside} (the earlier complete run in "
+                 f"{Path(out_dir)} is kept)")
+        else:
+            info(f"interrupted: what was tracked so far is in {Path(out_dir)}")
         raise
     for w in res.warnings:
         warn(w)

@@ -411,3 +411,47 @@ def test_a_second_interrupt_during_the_partial_save_still_writes_run_json(tmp_pa
                     tmp_path / "run")
     assert (tmp_path / "run" / "run.json").is_file()
     assert (tmp_path / "run" / "trajectory.csv").read_text().count("\n") == 6
+
+
+def _sample_frames(n: int, interrupt: bool = False):
+    """The first ``n`` sample_data frames as a frame source; then a Ctrl-C if ``interrupt``."""
+    from types import SimpleNamespace
+
+    import cv2
+
+    cap = cv2.VideoCapture(str(SAMPLE / "video.mp4"))
+    for i in range(n):
+        ok, img = cap.read()
+        yield SimpleNamespace(index=i, timestamp=i / 30.0, image=img)
+    cap.release()
+    if interrupt:
+        raise KeyboardInterrupt
+
+
+NO_AUTO_MASK = {"frontend": {"auto_mask": {"enabled": False}}}
+
+
+def test_an_interrupted_or_failed_rerun_keeps_the_earlier_complete_run(tmp_path, monkeypatch):
+    import errno
+    import json
+
+    from vbm.errors import InputError
+    from vbm.slam import track_video
+
+    run = tmp_path / "run"
+    track_video(_sample_frames(6), SAMPLE / "camera_true.yaml", NO_AUTO_MASK, run)
+    complete = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    with pytest.raises(KeyboardInterrupt):   # Ctrl-C on the re-run
+        track_video(_sample_frames(3, interrupt=True), SAMPLE / "camera_true.yaml", NO_AUTO_MASK, run)
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == complete
+    assert json.loads((run / "interrupted" / "run.json").read_text())["interrupted"] is True
+    assert (run / "interrupted" / "trajectory.csv").read_text().count("\n") == 4
+    _fail_writes_under(monkeypatch, run.resolve(), errno.ENOSPC)   # the disk fills on the next re-run
+    with pytest.raises(InputError, match="disk full at"):
+        track_video(_sample_frames(4), SAMPLE / "camera_true.yaml", NO_AUTO_MASK, run)
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()} == complete
+    assert sorted(p.name for p in run.iterdir() if p.is_dir()) == ["colmap", "interrupted"]  # no staging left
+    monkeypatch.undo()
+    track_video(_sample_frames(4), SAMPLE / "camera_true.yaml", NO_AUTO_MASK, run)   # a complete re-run
+    assert (run / "trajectory.csv").read_text().count("\n") == 5
+    assert not (run / "interrupted").exists()

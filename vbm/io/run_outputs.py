@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import platform
 import sys
 from dataclasses import dataclass, field
@@ -180,12 +181,68 @@ def _colmap_texts(d: RunData) -> tuple[str, str, str]:
 
 def write_run_folder(out_dir: str | Path, d: RunData, sor_neighbors: int = 20, sor_std_ratio: float = 2.0,
                      min_observations: int = 3) -> dict[str, Path]:
-    """Write the whole run folder (see module docstring); returns {name: path}. Each file is atomic.
+    """Write the whole run folder (see module docstring); returns {name: path}.
 
-    ``run.json`` is written last, so its presence means every other file is complete.
+    The files are first written into a hidden staging folder inside ``out_dir``; only when all
+    of them are complete are they moved into place (renames), ``run.json`` last — so a run
+    that fails part-way (disk full, a second error) leaves the earlier run as it was, never a
+    folder that mixes two runs, and the presence of ``run.json`` means every file is of the same
+    run. An interrupted or failed run never replaces an earlier complete one: it is kept
+    beside it in ``out_dir/interrupted/``. Files of the earlier run that this one does not
+    write (e.g. ``colmap/``) are removed.
     """
+    import shutil
+    import tempfile
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=".vbm-run-partial-", dir=out))
+    try:
+        staged = _write_files(stage, d, sor_neighbors, sor_std_ratio, min_observations)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
+    stopped_early = bool(d.info.get("interrupted")) or d.info.get("error") is not None
+    if stopped_early and _is_complete_run(out / "run.json"):
+        beside = out / "interrupted"
+        shutil.rmtree(beside, ignore_errors=True)
+        os.replace(stage, beside)
+        return {name: beside / name for name in staged}
+    old_files = _listed_files(out / "run.json")
+    (out / "run.json").unlink(missing_ok=True)   # from here until the last rename: not a complete run
+    for name in staged:
+        if name != "run.json":
+            (out / name).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(stage / name, out / name)
+    for name in old_files - set(staged):
+        if ".." not in Path(name).parts:
+            (out / name).unlink(missing_ok=True)
+    os.replace(stage / "run.json", out / "run.json")
+    shutil.rmtree(stage, ignore_errors=True)
+    if not stopped_early:
+        shutil.rmtree(out / "interrupted", ignore_errors=True)   # an older partial run is now stale
+    return {name: out / name for name in staged}
+
+
+def _is_complete_run(run_json: Path) -> bool:
+    try:
+        info = json.loads(run_json.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(info, dict) and not info.get("interrupted") and info.get("error") is None
+
+
+def _listed_files(run_json: Path) -> set[str]:
+    try:
+        info = json.loads(run_json.read_text())
+        return {str(f) for f in info.get("files", [])} if isinstance(info, dict) else set()
+    except (OSError, ValueError, TypeError, AttributeError):
+        return set()
+
+
+def _write_files(out: Path, d: RunData, sor_neighbors: int, sor_std_ratio: float,
+                 min_observations: int) -> list[str]:
+    """Every run file into ``out`` (run.json last); returns their names relative to ``out``."""
     files: dict[str, Path] = {}
     T = np.asarray(d.T_wc, float).reshape(-1, 4, 4)
     posed = np.all(np.isfinite(T.reshape(len(T), 16)), axis=1)
@@ -229,7 +286,7 @@ def write_run_folder(out_dir: str | Path, d: RunData, sor_neighbors: int = 20, s
     info = {"counts": counts, **d.info, "segment_files": segment_files, "settings": d.settings,
             "versions": versions(), "files": sorted(files)}
     files["run.json"] = atomic_write_text(out / "run.json", json.dumps(_jsonable(info), indent=2) + "\n")
-    return files
+    return list(files)
 
 
 def _jsonable(x: Any) -> Any:
