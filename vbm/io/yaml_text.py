@@ -116,7 +116,10 @@ def parse_yaml(text: str, path: str | Path | None = None) -> Any:
 
     Raises InputError naming ``path`` and, where known, the line.
     """
-    loader = _StrictLoader(text)
+    try:
+        loader = _StrictLoader(text)   # the reader refuses control characters here already
+    except yaml.YAMLError as err:
+        raise InputError(f"invalid YAML ({str(err).splitlines()[0]})", path=path) from None
     try:
         node = loader.get_single_node()
         if node is None:
