@@ -2,8 +2,9 @@
 
 association:
   # Largest time difference (s) between an estimate pose and its ground-truth partner.
-  # 0.02 s is a little over half a frame at 30 fps (evo's default is 0.01 s).
-  t_max_diff: 0.02
+  # evo's default (evo_ape --t_max_diff 0.01), so the same command gives the same number as
+  # evo_ape; frames of one video share their timestamps with markers.csv, so 0.01 s loses none.
+  t_max_diff: 0.01
   # Seconds added to the estimate's timestamps before matching (evo's --t_offset).
   t_offset: 0.0
 
