@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import importlib
+import os
 import sys
 
 import click
@@ -77,6 +78,13 @@ def vbm(ctx: click.Context, quiet: bool, verbose: bool) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``vbm`` console script: user errors become one line and exit 2."""
+    args = sys.argv[1:] if argv is None else argv
+    if not {"-v", "--verbose"} & set(args):
+        # OpenCV's and FFmpeg's own [WARN]/[ERROR] lines (a corrupt frame, a codec note) would
+        # interleave with vbm's one-line messages; vbm reports what matters itself. Read once by
+        # OpenCV at import (cv2 is imported lazily, after this), so a user's setting still wins.
+        os.environ.setdefault("OPENCV_LOG_LEVEL", "SILENT")
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
     from vbm.interrupts import install_sigterm_as_interrupt
 
     install_sigterm_as_interrupt()   # a scheduler's SIGTERM stops a run as Ctrl-C does: partial results kept
