@@ -42,7 +42,7 @@ class ReferenceSurface:
     """A reference mesh or point cloud that answers unsigned point distances, vectorised."""
 
     def __init__(self, path: str | Path):
-        from vbm.io.ply import check_ply_complete, read_point_cloud, read_triangle_mesh
+        from vbm.io.ply import check_ply_complete, check_ply_faces, read_point_cloud, read_triangle_mesh
 
         self.path = Path(path)
         self._scene = None
@@ -50,6 +50,7 @@ class ReferenceSurface:
         mesh = None
         if self.path.suffix.lower() == ".ply" and self.path.is_file():
             check_ply_complete(self.path)  # a truncated mesh must not pass as its vertex cloud
+            check_ply_faces(self.path)     # nor one whose faces name missing vertices (Open3D crashes)
         try:
             mesh = read_triangle_mesh(self.path)
         except InputError:

@@ -243,6 +243,47 @@ def check_ply_complete(path: Path) -> None:
                              f"the file has {len(body)}", path=path)
 
 
+def check_ply_faces(path: Path) -> None:
+    """Refuse a PLY mesh whose faces name vertices it does not have (Open3D crashes on them).
+
+    Checks the common layouts: ascii, and binary triangles as ``list uchar int`` (or uint);
+    other binary face layouts are left to Open3D.
+    """
+    with open(path, "rb") as f:
+        fmt, elements = _parse_header(path, f)
+        if len(elements) < 2 or elements[0][0] != "vertex" or elements[1][0] != "face":
+            return
+        n_vertices, n_faces = elements[0][1], elements[1][1]
+        vprops = elements[0][2]
+        if vprops is None:
+            return
+        if fmt == "ascii":
+            for _ in range(n_vertices):
+                f.readline()
+            for k in range(n_faces):
+                words = f.readline().split()
+                try:
+                    values = [int(w) for w in words]
+                except ValueError:
+                    raise InputError(f"face {k}: expected whole numbers, got {b' '.join(words)[:40]!r}",
+                                     path=path) from None
+                if not values or values[0] != len(values) - 1 or values[0] < 3 or \
+                        min(values[1:]) < 0 or max(values[1:]) >= n_vertices:
+                    raise InputError(f"face {k} is not a list of at least 3 indices below the "
+                                     f"{n_vertices} vertices", path=path)
+            return
+        order = ">" if fmt == "binary_big_endian" else "<"
+        vsize = np.dtype([(p, order + _PLY_TO_NP[t]) for p, t in vprops]).itemsize
+        f.seek(n_vertices * vsize, 1)
+        face = np.dtype([("n", "u1"), ("i", order + "i4", 3)])
+        data = f.read(n_faces * face.itemsize)
+    if len(data) < n_faces * face.itemsize:
+        return
+    faces = np.frombuffer(data, face, n_faces)
+    if np.all(faces["n"] == 3) and (np.any(faces["i"] < 0) or np.any(faces["i"] >= n_vertices)):
+        raise InputError(f"a face names a vertex beyond the {n_vertices} vertices", path=path)
+
+
 def read_triangle_mesh(path: str | Path):
     """An ``open3d.geometry.TriangleMesh`` from a PLY/OBJ/STL/OFF/GLB file; InputError when empty or unreadable."""
     import open3d as o3d
@@ -253,6 +294,7 @@ def read_triangle_mesh(path: str | Path):
                          path=path)
     if path.suffix.lower() == ".ply":
         check_ply_complete(path)
+        check_ply_faces(path)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         mesh = o3d.io.read_triangle_mesh(str(path))
     if len(mesh.vertices) == 0:
