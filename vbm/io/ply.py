@@ -250,6 +250,9 @@ def check_ply_faces(path: Path) -> None:
     other binary face layouts are left to Open3D.
     """
     with open(path, "rb") as f:
+        if f.readline().strip() != b"ply":
+            return  # not a PLY: Open3D decides by the extension and content
+        f.seek(0)
         fmt, elements = _parse_header(path, f)
         if len(elements) < 2 or elements[0][0] != "vertex" or elements[1][0] != "face":
             return
