@@ -182,6 +182,10 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
 
     t_grid = np.arange(n) / fps
     poses = built.motion.poses(t_grid)
+    ortho_gsd = orthophoto_gsd(cfg, built, poses)
+    if ortho_gsd is not None:
+        from vbm.simulate.orthophoto import write_orthophoto
+        write_orthophoto(out, built.scene, ortho_gsd)
     from vbm.io.trajectory import trajectory_table, write_trajectory_csv
     write_trajectory_csv(out / "ground_truth.csv",
                          trajectory_table(np.arange(n), t_grid, poses, ["tracked"] * n))
@@ -253,6 +257,42 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
     LAST_TIMING.update(render_seconds=t_render, total_seconds=time.perf_counter() - t_start, frames=n * len(cams))
     atomic_write_text(out / "dataset.json", json.dumps(info, indent=2, sort_keys=False, allow_nan=False) + "\n")
     return out
+
+
+def orthophoto_gsd(cfg: dict[str, Any], built: Built, poses: np.ndarray) -> float | None:
+    """Pixel size (m) of the true orthophoto: ``orthophoto.gsd_m`` of the scenario, else the camera's
+    median footprint (height over the scene's median z / focal length in water); None when the
+    world is not z-up (the orthophoto looks down the world's z)."""
+    up = np.asarray(built.medium.up, float)
+    if abs(up[2]) < 0.99:
+        return None
+    o = cfg.get("orthophoto", {}) or {}
+    if o.get("gsd_m") is not None:
+        return float(o["gsd_m"])
+    V = built.scene.mesh_arrays()[0]
+    height = float(np.median(poses[:, 2, 3]) - np.median(V[:, 2]))
+    lens = getattr(built.camera, "lens", built.camera)
+    n = getattr(getattr(built.camera, "housing", None), "n_water", 1.0)
+    f = float(lens.fx) * float(n)
+    return max(height / f, 1e-4) if height > 0 else None
+
+
+def write_orthophoto_only(scenario: str | Path | dict[str, Any], out_dir: str | Path, seed: int = 0,
+                          frames: int | None = None, gsd: float | None = None, png: bool = True) -> dict[str, Path]:
+    """The true orthophoto of a scenario's scene (same seed → the same scene as ``generate_dataset``),
+    without rendering the video: for datasets made before vbm simulate wrote one."""
+    from vbm.simulate.orthophoto import write_orthophoto
+
+    cfg, _ = load_scenario(scenario)
+    presets = load_water_presets(scenarios_dir() / "water.yaml")
+    rng_scene, rng_motion, _ = (np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(3))
+    built = build(cfg, rng_scene, presets, rng_motion)
+    fps = float(cfg.get("fps", 30))
+    n = int(round(built.duration * fps)) if frames is None else int(frames)
+    auto = orthophoto_gsd(cfg, built, built.motion.poses(np.arange(n) / fps))
+    if auto is None:
+        raise ConfigError("this scenario's world is not z-up: no orthophoto", field="orthophoto")
+    return write_orthophoto(out_dir, built.scene, float(gsd or auto), png=png)
 
 
 def _snow_params(rcfg: dict[str, Any], seed: int, defaults: dict[str, Any]) -> dict[str, Any] | None:
