@@ -8,3 +8,6 @@ calibrate:
 track:                       # deep-merged over configs/track.yaml
   camera:
     flatport_working_distance_m: 0.15   # the camera is ~15 cm above the basin floor
+map:                         # deep-merged over configs/map.yaml
+  rugosity:
+    cell_m: 0.05             # the basin is 28 x 68 cm: rugosity per 5 cm cell instead of per 1 m²

@@ -1,7 +1,8 @@
 """The whole chain on a dataset folder, as a new user's first run (``vbm demo``).
 
 calibrate (under-water board images, flat-port model) → track (the dive video with that
-camera) → markers (fiducial ground truth) → evaluate (Sim(3) alignment, APE/RPE, map error),
+camera) → markers (fiducial ground truth) → evaluate (Sim(3) alignment, APE/RPE, map error)
+→ map (dense cloud, mesh, orthomosaic, DEM in the markers' frame, checked against the truth),
 plus an evaluation against the simulator's exact poses and a rendering of the point cloud.
 A step whose input is missing is reported, not faked; a failing step stops the steps that
 need its output and keeps everything already written.
@@ -156,6 +157,49 @@ def run_demo(data_dir: str | Path | None, out_dir: str | Path,
         step("evaluate", [run_dir / "trajectory.csv", markers_csv], do_evaluate)
     else:
         res.steps.append(DemoStep("evaluate", "skipped", detail="needs track and markers"))
+
+    alignment = out / "report" / "alignment.json"
+
+    def do_map() -> tuple[str, list[Path]]:
+        from vbm.dense import build_map
+
+        m = build_map(run_dir, out / "map", align=alignment if alignment.exists() else None,
+                      camera=camera_yaml, video=video, config=settings.get("map"))
+        n = m.numbers
+        res.numbers.update(map_dense_points=n["dense_points"], map_covered_area_m2=n.get("covered_area_m2"),
+                           map_gsd_m=n["gsd_m"], map_rugosity=n["rugosity"]["whole_map"],
+                           map_seconds=n["timings_s"]["total"], map_cpu_s=n["timings_s"]["cpu_total"])
+        detail = (f"{n['dense_points']} dense points, GSD {1e3 * n['gsd_m']:.2f} mm, "
+                  f"area {1e4 * n.get('covered_area_m2', 0):.0f} cm², rugosity {n['rugosity']['whole_map']:.3f}"
+                  if n["frame"]["metric"] else f"{n['dense_points']} dense points (run frame)")
+        if (data / "scene.ply").exists() and n["frame"]["metric"]:
+            from vbm.evaluate.map_accuracy import ReferenceSurface, map_accuracy
+
+            surface = ReferenceSurface(data / "scene.ply")
+            for name in ("dense.ply", "mesh.ply"):
+                acc = map_accuracy(out / "map" / name, surface, None)
+                res.numbers[f"map_{name.split('.')[0]}_rmse_m"] = acc.summary()["rmse"]
+            detail += (f"; RMSE to the true surface: dense {1e3 * res.numbers['map_dense_rmse_m']:.2f} mm, "
+                       f"mesh {1e3 * res.numbers['map_mesh_rmse_m']:.2f} mm")
+        if (data / "orthophoto.tif").exists() and n["frame"]["metric"]:
+            from vbm.evaluate.ortho import register_orthophoto
+
+            reg = register_orthophoto(out / "map" / "ortho.tif", data / "orthophoto.tif").summary()
+            if reg.get("tiles"):
+                res.numbers["map_ortho_offset_rms_px"] = reg["rms_px"]
+                detail += f"; ortho within {reg['rms_px']:.2f} px RMS of the true orthophoto"
+        if (data / "orthophoto_height.tif").exists() and n["frame"]["metric"]:
+            from vbm.evaluate.dem import compare_dem
+
+            dem = compare_dem(out / "map" / "dem.tif", data / "orthophoto_height.tif",
+                              n["rugosity"]["resolution_m"])
+            res.numbers.update(map_dem_rmse_m=dem["height_rmse_m"], map_rugosity_true=dem["rugosity_true"])
+            detail += (f"; DEM RMSE {1e3 * dem['height_rmse_m']:.2f} mm, rugosity {dem['rugosity_estimate']:.3f} "
+                       f"vs true {dem['rugosity_true']:.3f}")
+        return detail, [out / "map" / f for f in ("map.md", "ortho.png", "dem.png", "mesh.png")]
+
+    if tracked:
+        step("map", [run_dir / "run.json"], do_map)
 
     if tracked:
         def do_render() -> tuple[str, list[Path]]:

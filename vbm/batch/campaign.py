@@ -32,6 +32,7 @@ class Dive:
     start: float | None = None
     end: float | None = None
     stride: int = 1
+    map: bool = False                # also run `vbm map` (dense cloud, mesh, ortho, DEM) into <dive>/map/
 
 
 @dataclass(frozen=True)
@@ -105,8 +106,15 @@ def load_campaign(path: str | Path) -> Campaign:
             ground_truth=_resolve(merged.get("ground_truth"), base, path, f"{where}.ground_truth"),
             layout=_resolve(merged.get("layout"), base, path, f"{where}.layout"),
             overrides=overrides, start=merged.get("start"), end=merged.get("end"), stride=stride,
+            map=_flag(merged.get("map", False), path, f"{where}.map"),
         ))
     return Campaign(path=str(path), dives=tuple(dives))
+
+
+def _flag(value: Any, path: Path, field: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"expected true or false, got {value!r}", path=path, field=field)
+    return value
 
 
 def _check_overrides(config: str | None, overrides: dict[str, Any], path: Path, where: str) -> None:

@@ -133,6 +133,12 @@ def _run(dive: Dive, run_dir: Path) -> DiveOutcome:
 
             result = evaluate(str(run_dir), ground_truth, run_dir / "report")
             ate = _ate_rmse(run_dir / "report" / "summary.csv", result)
+        if dive.map:
+            from vbm.dense import build_map
+
+            alignment = run_dir / "report" / "alignment.json"
+            build_map(run_dir, run_dir / "map", align=alignment if ground_truth is not None else None,
+                      camera=camera_path, video=video)
     return DiveOutcome(dive=dive.name, status="ok", ate_m=ate, **row)
 
 

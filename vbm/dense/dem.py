@@ -52,7 +52,7 @@ def drape(vertices_map: np.ndarray, triangles: np.ndarray, colours: np.ndarray |
     H, W = grid.height, grid.width
     height = np.full((H, W), np.nan, np.float32)
     rgb = None if colours is None else np.zeros((H, W, 3), np.uint8)
-    C = None if colours is None else np.asarray(colours, float)
+    C = None if colours is None else np.clip(np.asarray(colours, float), 0.0, 1.0)
     rows = max(1, band_pixels // max(W, 1))
     for r0 in range(0, H, rows):
         r1 = min(H, r0 + rows)
@@ -74,7 +74,7 @@ def drape(vertices_map: np.ndarray, triangles: np.ndarray, colours: np.ndarray |
             col = ((1 - uv[:, 0] - uv[:, 1])[:, None] * C[tri[:, 0]] + uv[:, 0:1] * C[tri[:, 1]]
                    + uv[:, 1:2] * C[tri[:, 2]])
             band = np.zeros((n, 3), np.uint8)
-            band[hit] = np.clip(np.round(col * 255.0 if C.max() <= 1.0 else col), 0, 255).astype(np.uint8)
+            band[hit] = np.clip(np.round(col * 255.0), 0, 255).astype(np.uint8)   # open3d colours are 0..1
             rgb[r0:r1] = band.reshape(r1 - r0, W, 3)
     return height, rgb
 

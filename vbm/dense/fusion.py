@@ -79,4 +79,6 @@ class Fusion:
         m.remove_unreferenced_vertices()
         m.remove_degenerate_triangles()
         m.compute_vertex_normals()
+        # the TSDF's colour average can overshoot 1 by rounding; keep colours in 0..1
+        m.vertex_colors = self._o3d.utility.Vector3dVector(np.clip(np.asarray(m.vertex_colors), 0.0, 1.0))
         return m
