@@ -37,3 +37,23 @@ def test_demo_runs_the_whole_chain_within_the_documented_bounds(tmp_path: Path, 
         assert summary.loc[axis, "rmse"] <= 1e-3, summary
     exact = pd.read_csv(out / "report_exact" / "summary.csv", index_col=0)
     assert exact.loc["radius", "rmse"] <= 1.5e-3
+    # Mapping (issue 17): in the markers' frame, checked against sample_data's true surface and orthophoto.
+    assert "  map        ok" in printed, printed
+    import json
+    m = json.loads((out / "map" / "map.json").read_text())
+    assert m["frame"]["name"] == "markers" and m["frame"]["metric"]
+    for f in ("dense.ply", "mesh.ply", "ortho.png", "ortho.tif", "ortho.pgw", "dem.png", "dem.tif", "dem.tfw",
+              "rugosity.png", "map.md"):
+        assert (out / "map" / f).exists(), f
+    assert m["dense_points"] >= 50 * m["sparse_points"]
+    from vbm.evaluate.dem import compare_dem
+    from vbm.evaluate.map_accuracy import ReferenceSurface, map_accuracy
+    from vbm.evaluate.ortho import register_orthophoto
+    surface = ReferenceSurface(sample_data_dir() / "scene.ply")
+    assert map_accuracy(out / "map" / "dense.ply", surface, None).summary()["rmse"] <= 1.5e-3
+    assert map_accuracy(out / "map" / "mesh.ply", surface, None).summary()["rmse"] <= 2e-3
+    reg = register_orthophoto(out / "map" / "ortho.tif", sample_data_dir() / "orthophoto.tif").summary()
+    assert reg["tiles"] >= 5 and reg["rms_px"] <= 2.0, reg
+    dem = compare_dem(out / "map" / "dem.tif", sample_data_dir() / "orthophoto_height.tif",
+                      m["rugosity"]["resolution_m"])
+    assert abs(dem["rugosity_error_pct"]) <= 5.0, dem
