@@ -18,7 +18,7 @@ depth:
   border_px: 4               # pixels at the image border get no depth
   max_keyframes: null        # cap on keyframes used (evenly spread); null = all
 fusion:
-  voxel_gsd: 1.0             # TSDF voxel = this × the GSD
+  voxel_gsd: 0.8             # TSDF voxel = this × the GSD (finer than the pixels: the fused surface averages many views)
   truncation_voxels: 4.0     # TSDF truncation distance in voxels
   max_surface_voxels: 4000000    # voxel grows so that seabed area / voxel² stays below this (~500 B each: ≤ 2 GB)
   min_weight: 2.0            # surface kept where at least this many keyframe views were fused (trims to the observed area)
