@@ -457,13 +457,3 @@ def test_an_interrupted_or_failed_rerun_keeps_the_earlier_complete_run(tmp_path,
     assert not (run / "interrupted").exists()
 
 
-# ------------------------------------------------------------------ 11. conflicting ground truth
-
-def test_two_different_ground_truth_poses_at_one_timestamp_are_refused(tmp_path, capsys):
-    lines = (SAMPLE / "ground_truth.csv").read_text().splitlines()
-    row = lines[5].split(",")
-    row[2] = str(float(row[2]) + 0.05)        # the same frame and time, another position
-    gt = tmp_path / "gt.csv"
-    gt.write_text("\n".join(lines[:6] + [",".join(row)] + lines[6:]) + "\n")
-    rc, err = vbm(capsys, "evaluate", SAMPLE / "ground_truth.csv", "-g", gt, "--no-plots", "-o", tmp_path / "r")
-    assert rc == 2 and "two different poses at timestamp" in one_error_line(err)

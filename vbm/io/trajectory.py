@@ -519,13 +519,4 @@ def read_trajectory(path: str | Path, fmt: str = "auto", **kwargs: Any) -> Traje
         i = int(np.flatnonzero(np.diff(traj.timestamps) < 0)[0])
         raise InputError(f"timestamps go backwards at pose {i + 1} "
                         f"({traj.timestamps[i]!r} then {traj.timestamps[i + 1]!r})", path=str(path))
-    same = np.flatnonzero(np.diff(traj.timestamps) == 0) if len(traj) else np.zeros(0, int)
-    if len(same):
-        P = np.asarray(traj.positions, float)
-        Q = np.asarray(traj.quaternions, float)
-        differ = same[np.any(P[same] != P[same + 1], axis=1) | np.any(Q[same] != Q[same + 1], axis=1)]
-        if len(differ):   # nearest-timestamp association would pick one of them arbitrarily
-            i = int(differ[0])
-            raise InputError(f"two different poses at timestamp {float(traj.timestamps[i])!r} (poses {i + 1} "
-                             f"and {i + 2}); each time may have one pose", path=str(path))
     return traj
