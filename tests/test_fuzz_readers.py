@@ -25,6 +25,9 @@ REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / "sample_data"
 
 EXAMPLES = int(os.environ.get("VBM_FUZZ_EXAMPLES", "10"))
+# the default run draws the same cases every time (CI must not fail at random); a long run
+# (VBM_FUZZ_EXAMPLES set) explores new ones
+DERANDOMIZE = "VBM_FUZZ_EXAMPLES" not in os.environ
 
 
 def _seed_files() -> dict[str, tuple[str, bytes]]:
@@ -144,7 +147,7 @@ def _check(reader: Callable[[Path], object], name: str, content: bytes) -> None:
 
 
 @pytest.mark.parametrize("kind", list(READERS))
-@settings(max_examples=EXAMPLES, deadline=timedelta(seconds=60), suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=EXAMPLES, derandomize=DERANDOMIZE, deadline=timedelta(seconds=60), suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_reader_survives_mutations_of_a_valid_file(kind, data):
     name, reader = READERS[kind]
@@ -152,7 +155,7 @@ def test_reader_survives_mutations_of_a_valid_file(kind, data):
 
 
 @pytest.mark.parametrize("kind", list(READERS))
-@settings(max_examples=max(5, EXAMPLES // 2), deadline=timedelta(seconds=60), suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=max(5, EXAMPLES // 2), derandomize=DERANDOMIZE, deadline=timedelta(seconds=60), suppress_health_check=[HealthCheck.too_slow])
 @given(content=st.binary(max_size=400))
 def test_reader_survives_random_bytes(kind, content):
     name, reader = READERS[kind]
@@ -167,3 +170,27 @@ def test_the_unmutated_seed_is_read(kind):
         p = Path(tmp) / name
         p.write_bytes(SEEDS[name][1])
         reader(p)
+
+
+# inputs a long fuzz run found to crash the process or raise a non-vbm error (kept as fixed cases)
+CRASHERS = {
+    "FileStorage whose top level is a sequence (OpenCV assertion in getNode)":
+        ("camera FileStorage", SEEDS["cv.yml"][1].replace(b"%YAML:1.0\n", b"%YAML:1.0\n-\x00-\n", 1)),
+    "FileStorage matrix whose data is not numbers":
+        ("camera FileStorage", SEEDS["cv.yml"][1].replace(b"data: [ 520.", b"data: [ {a: 1}, 520.", 1)),
+    "PLY with a property named twice":
+        ("PLY point cloud", SEEDS["map.ply"][1].replace(b"property double x\n", b"property double x\n" * 2, 1)),
+    "PLY mesh whose face list runs past the file (Open3D segfault)":
+        ("PLY reference surface", SEEDS["mesh.ply"][1].replace(b"3 0 1 2", b"200 0 1 2")),
+    "binary PLY mesh with a face count far beyond its data":
+        ("PLY reference surface", b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+         b"property float y\nproperty float z\nelement face 1000000\nproperty list uchar int vertex_indices\n"
+         b"end_header\n" + np.zeros(9, np.float32).tobytes() + b"\x03" + np.array([0, 1, 2], np.int32).tobytes()),
+}
+
+
+@pytest.mark.parametrize("case", list(CRASHERS))
+def test_reader_refuses_inputs_that_once_crashed_it(case):
+    kind, content = CRASHERS[case]
+    name, reader = READERS[kind]
+    _check(reader, name, content)

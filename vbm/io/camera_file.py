@@ -259,23 +259,42 @@ def _opencv_storage(path: Path, text: str):
         raise InputError(f"not a readable OpenCV FileStorage file ({detail})", path=path) from None
     if not fs.isOpened():
         raise InputError("not a readable OpenCV FileStorage file", path=path)
+    if not fs.root().isMap():  # getNode() on a sequence root is a C++ assertion, not a None node
+        fs.release()
+        raise InputError("not an OpenCV camera file: its top level is not a set of named entries", path=path)
     return fs
 
 
 def _fs_matrix(fs, path: Path, name: str, shapes: tuple[tuple[int, ...], ...] | None = None) -> np.ndarray:
-    import cv2
+    """An ``!!opencv-matrix`` (or a plain sequence) read element by element.
 
+    ``FileNode.mat()`` is not used: on a malformed matrix (e.g. ``data`` of another length
+    or type than ``rows × cols`` of ``dt``) OpenCV 5 can abort the process from C++ instead
+    of raising, so the fields are checked here before any value is read.
+    """
     node = fs.getNode(name)
     if node.isNone():
         raise ConfigError("missing; expected an !!opencv-matrix", path=path, field=name)
-    try:
-        m = node.mat() if not node.isSeq() else np.array([node.at(i).real() for i in range(node.size())])
-    except (cv2.error, SystemError):  # data: with another count than rows × cols
-        raise ConfigError("an !!opencv-matrix whose data has another number of values than rows × cols",
-                          path=path, field=name) from None
-    if m is None:
+    if node.isSeq():
+        data = node
+        rows, cols = node.size(), 1
+    elif node.isMap():
+        r, c, data = node.getNode("rows"), node.getNode("cols"), node.getNode("data")
+        if not (r.isInt() and c.isInt() and data.isSeq()):
+            raise ConfigError("expected an !!opencv-matrix (rows, cols, dt, data)", path=path, field=name)
+        rows, cols = int(r.real()), int(c.real())
+        if not (0 < rows <= 64 and 0 < cols <= 64) or data.size() != rows * cols:
+            raise ConfigError("an !!opencv-matrix whose data has another number of values than rows × cols",
+                              path=path, field=name)
+    else:
         raise ConfigError("expected an !!opencv-matrix (rows, cols, dt, data)", path=path, field=name)
-    m = np.asarray(m, dtype=float)
+    values = []
+    for i in range(data.size()):
+        item = data.at(i)
+        if not (item.isInt() or item.isReal()):
+            raise ConfigError("expected numbers in the matrix data", path=path, field=name)
+        values.append(item.real())
+    m = np.asarray(values, dtype=float).reshape(rows, cols)
     if not np.all(np.isfinite(m)):
         raise ConfigError("expected finite numbers", path=path, field=name)
     return m

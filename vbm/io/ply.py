@@ -97,8 +97,12 @@ def write_point_cloud(path: str | Path, xyz: np.ndarray, rgb: np.ndarray | None 
     return Path(path)
 
 
-def _parse_header(path: Path, f) -> tuple[str, list[tuple[str, int, list[tuple[str, str]] | None]]]:
-    """(format, [(element name, count, [(property, type)] or None if it has list properties)])."""
+def _parse_header(path: Path, f, keep_lists: bool = False
+                  ) -> tuple[str, list[tuple[str, int, list[tuple[str, str]] | None]]]:
+    """(format, [(element name, count, [(property, type)] or None if it has list properties)]).
+
+    With ``keep_lists`` a list property is kept as ``(name, "list count_type item_type")``.
+    """
     magic = f.readline()
     if magic.strip() != b"ply":
         raise InputError("not a PLY file (first line is not 'ply')", path=path)
@@ -120,12 +124,21 @@ def _parse_header(path: Path, f) -> tuple[str, list[tuple[str, int, list[tuple[s
                 elements.append([words[1], int(words[2]), []])
             except ValueError:
                 raise InputError(f"bad PLY element line {line.strip()!r}", path=path) from None
+            if elements[-1][1] < 0:
+                raise InputError(f"negative PLY element count {line.strip()!r}", path=path)
         elif words[0] == "property" and elements:
             if len(words) >= 2 and words[1] == "list":
-                elements[-1][2] = None
+                if keep_lists and elements[-1][2] is not None and len(words) == 5 \
+                        and words[2] in _PLY_TO_NP and words[3] in _PLY_TO_NP:
+                    elements[-1][2].append((words[4], f"list {words[2]} {words[3]}"))
+                else:
+                    elements[-1][2] = None
             elif len(words) == 3 and elements[-1][2] is not None:
                 if words[1] not in _PLY_TO_NP:
                     raise InputError(f"unknown PLY property type '{words[1]}'", path=path)
+                if any(words[2] == name for name, _ in elements[-1][2]):
+                    raise InputError(f"PLY element '{elements[-1][0]}' has property '{words[2]}' twice",
+                                     path=path)
                 elements[-1][2].append((words[2], words[1]))
         else:
             raise InputError(f"bad PLY header line {line.strip()!r}", path=path)
@@ -287,8 +300,145 @@ def check_ply_faces(path: Path) -> None:
         raise InputError(f"a face names a vertex beyond the {n_vertices} vertices", path=path)
 
 
+def _read_ply_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices[N,3] float64, triangles[M,3] int32) of a PLY mesh, read and checked here.
+
+    Open3D's PLY reader crashes the process (segmentation fault) on some malformed files, so
+    PLY meshes are parsed by vbm: a ``vertex`` element of scalar properties first, then an
+    optional ``face`` element whose list property ``vertex_indices`` (or ``vertex_index``)
+    holds polygons; polygons of more than 3 corners are split into fans.
+    """
+    with open(path, "rb") as f:
+        fmt, elements = _parse_header(path, f, keep_lists=True)
+        if not elements or elements[0][0] != "vertex" or elements[0][2] is None:
+            raise InputError("PLY mesh has no 'vertex' element of scalar properties first", path=path)
+        _, n, vprops = elements[0]
+        if any(t.startswith("list") for _, t in vprops):
+            raise InputError("PLY vertex element has list properties, which vbm does not read", path=path)
+        names = [p for p, _ in vprops]
+        if any(c not in names for c in "xyz"):
+            raise InputError("PLY vertex element lacks x, y or z", path=path)
+        order = ">" if fmt == "binary_big_endian" else "<"
+        faces_el = elements[1] if len(elements) > 1 and elements[1][0] == "face" else None
+        if faces_el is not None and faces_el[2] is None:
+            raise InputError("PLY face element has a property vbm cannot read", path=path)
+        if fmt == "ascii":
+            lines = f.read().decode("ascii", errors="replace").splitlines()
+            lines = [ln for ln in lines if ln.strip()]
+            if len(lines) < n:
+                raise InputError(f"PLY file is truncated: its header promises {n} vertices", path=path)
+            try:
+                table = np.loadtxt(lines[:n], ndmin=2) if n else np.zeros((0, len(vprops)))
+            except ValueError as err:
+                raise InputError(f"bad ascii PLY vertex data ({err})", path=path) from None
+            if table.shape != (n, len(vprops)):
+                raise InputError(f"expected {n} vertex rows of {len(vprops)} numbers", path=path)
+            xyz = table[:, [names.index(c) for c in "xyz"]]
+            polygons = _ascii_polygons(path, lines[n:], faces_el)
+        else:
+            dt = np.dtype([(p, order + _PLY_TO_NP[t]) for p, t in vprops])
+            data = f.read(n * dt.itemsize)
+            if len(data) < n * dt.itemsize:
+                raise InputError(f"PLY file is truncated: header says {n} vertices", path=path)
+            rec = np.frombuffer(data, dtype=dt, count=n)
+            xyz = np.column_stack([rec[c].astype(np.float64) for c in "xyz"]) if n else np.zeros((0, 3))
+            polygons = _binary_polygons(path, f, faces_el, order)
+    triangles = [[p[0], p[k], p[k + 1]] for p in polygons for k in range(1, len(p) - 1)]
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    if tri.size and (tri.min() < 0 or tri.max() >= n):
+        raise InputError(f"a face names a vertex beyond the {n} vertices", path=path)
+    if not np.all(np.isfinite(xyz)):
+        raise InputError("PLY vertices hold non-finite coordinates", path=path)
+    return xyz.astype(np.float64), tri.astype(np.int32)
+
+
+def _face_layout(path: Path, faces_el) -> tuple[int, list[tuple[str, str]]]:
+    props = faces_el[2]
+    idx = [i for i, (p, t) in enumerate(props) if t.startswith("list") and p in ("vertex_indices", "vertex_index")]
+    if not idx:
+        raise InputError("PLY face element has no 'vertex_indices' list", path=path)
+    return idx[0], props
+
+
+def _ascii_polygons(path: Path, lines: list[str], faces_el) -> list[list[int]]:
+    if faces_el is None:
+        return []
+    which, props = _face_layout(path, faces_el)
+    n_faces = faces_el[1]
+    if len(lines) < n_faces:
+        raise InputError(f"PLY file is truncated: its header promises {n_faces} faces", path=path)
+    polygons = []
+    for k in range(n_faces):
+        words = lines[k].split()
+        pos, poly = 0, None
+        try:
+            for i, (_, t) in enumerate(props):
+                if t.startswith("list"):
+                    count = int(words[pos])
+                    if count < 0 or pos + 1 + count > len(words):
+                        raise ValueError
+                    items = [int(float(w)) for w in words[pos + 1:pos + 1 + count]]
+                    pos += 1 + count
+                    if i == which:
+                        poly = items
+                else:
+                    float(words[pos])
+                    pos += 1
+        except (ValueError, IndexError):
+            raise InputError(f"face {k}: not a list of vertex indices", path=path) from None
+        if poly is None or len(poly) < 3:
+            raise InputError(f"face {k} has fewer than 3 corners", path=path)
+        polygons.append(poly)
+    return polygons
+
+
+def _binary_polygons(path: Path, f, faces_el, order: str) -> list[list[int]] | np.ndarray:
+    if faces_el is None:
+        return []
+    which, props = _face_layout(path, faces_el)
+    n_faces = faces_el[1]
+    body = f.read()
+    # fast path: the usual single "list uchar int vertex_indices" of triangles is a fixed record
+    if len(props) == 1:
+        _, ctype, itype = props[0][1].split()
+        rec = np.dtype([("n", order + _PLY_TO_NP[ctype]), ("i", order + _PLY_TO_NP[itype], 3)])
+        if len(body) >= n_faces * rec.itemsize:
+            tri = np.frombuffer(body, rec, n_faces)
+            if np.all(tri["n"] == 3):
+                return tri["i"].astype(np.int64)
+    polygons, pos = [], 0
+    for k in range(n_faces):
+        poly = None
+        for i, (_, t) in enumerate(props):
+            try:
+                if t.startswith("list"):
+                    _, ctype, itype = t.split()
+                    cdt, idt = np.dtype(order + _PLY_TO_NP[ctype]), np.dtype(order + _PLY_TO_NP[itype])
+                    count = int(np.frombuffer(body, cdt, 1, pos)[0])
+                    pos += cdt.itemsize
+                    if count < 0 or pos + count * idt.itemsize > len(body):
+                        raise ValueError
+                    items = np.frombuffer(body, idt, count, pos).astype(np.int64).tolist()
+                    pos += count * idt.itemsize
+                    if i == which:
+                        poly = items
+                else:
+                    pos += np.dtype(_PLY_TO_NP[t]).itemsize
+                    if pos > len(body):
+                        raise ValueError
+            except ValueError:
+                raise InputError(f"PLY file is truncated or malformed at face {k}", path=path) from None
+        if poly is None or len(poly) < 3:
+            raise InputError(f"face {k} has fewer than 3 corners", path=path)
+        polygons.append(poly)
+    return polygons
+
+
 def read_triangle_mesh(path: str | Path):
-    """An ``open3d.geometry.TriangleMesh`` from a PLY/OBJ/STL/OFF/GLB file; InputError when empty or unreadable."""
+    """An ``open3d.geometry.TriangleMesh`` from a PLY/OBJ/STL/OFF/GLB file; InputError when empty or unreadable.
+
+    PLY is parsed by vbm (see ``_read_ply_mesh``); other formats go to Open3D's readers.
+    """
     import open3d as o3d
 
     path = Path(path)
@@ -296,10 +446,15 @@ def read_triangle_mesh(path: str | Path):
         raise InputError("file not found" if not path.exists() else "expected a mesh file, found a folder",
                          path=path)
     if path.suffix.lower() == ".ply":
-        check_ply_complete(path)
-        check_ply_faces(path)
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(str(path))
+        with open(path, "rb") as f:
+            is_ply = f.readline().strip() == b"ply"
+        if not is_ply:
+            raise InputError("not a PLY file (first line is not 'ply')", path=path)
+        xyz, tri = _read_ply_mesh(path)
+        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(xyz), o3d.utility.Vector3iVector(tri))
+    else:
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            mesh = o3d.io.read_triangle_mesh(str(path))
     if len(mesh.vertices) == 0:
         raise InputError("no mesh could be read (unsupported format or no vertices)", path=path)
     return mesh
