@@ -20,6 +20,10 @@ frontend:
   auto_width: 960               # auto's width: past ~1000 px more pixels cost time, not pose accuracy (bench/track_speed.py --sweep)
   auto_min_ratio: 1.25          # auto leaves inputs up to this x auto_width as they are (a 968 px clip is not resampled)
   pixel_reference_width: 640    # every *_px setting in this file is given at this width; scaled by processing width / this
+  pixel_noise_settings: [ransac_px, outlier_px, max_reproj_px, huber_px, ba_outlier_px, sim3_px, attach_px,
+                         epipolar_px, forward_backward_px, keyframe_refine_max_px, fuse_px]
+                                # of those, the tolerances of feature-localisation noise: scaled up with the width
+                                # but never below their value here (noise stays ~1 px on small images; windows scale both ways)
   aspect_tolerance: 0.01        # camera file vs frames: width and height ratios this close (relative) are one uniform scale
   decode_ahead: 6               # frames decoded (and resized) ahead in a background thread
   clahe:
@@ -31,7 +35,7 @@ frontend:
     frames: 20                  # frames sampled in a pre-pass over the start of the video
     every: 5                    # sample every n-th frame (the scene must move under the overlay)
     max_range: 15               # grey levels: a pixel varying less than this is static (video codecs add ~10)
-    max_static_fraction: 0.2    # more static than this: a still camera, give up (no mask)
+    max_static_fraction: 0.2    # a mask hiding more than this of the image: a still camera, give up (no mask)
     dilate_px: 6                # grow each overlay text line by this margin (px)
     extend: 0.5                 # and sideways by this x its width: the changing digits never look static
   orb:

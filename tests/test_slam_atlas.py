@@ -95,7 +95,6 @@ def test_maps_that_never_meet_are_each_kept_with_their_own_files(tmp_path):
     assert res.summary()["radius"]["rmse"] < 0.005 * length
 
 
-@pytest.mark.xfail(reason="on the merged main (atlas + wide-baseline tracking) no loop is detected on this clip; passed on the atlas branch alone (issue 14 open)", strict=False)
 def test_a_loop_is_closed_and_the_circle_stays_accurate(tmp_path):
     T = loop_path(150, radius=0.6)
     clip = PlanarClip(CAM, T, texture_size=1024, metres_per_texel=0.003)

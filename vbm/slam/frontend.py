@@ -86,17 +86,23 @@ def detect_static_overlay(grays: list[np.ndarray], max_range: int, max_fraction:
     slides under them: their temporal range over the sampled frames is ~0 where the scene's is
     not. Static pixels are grouped into text lines whose boxes are grown by ``dilate_px`` and
     sideways by ``extend`` × their width, to cover the changing digits next to the fixed ones.
-    None when too much is static (a still camera, a black video): then nothing can be told apart.
+    None when the mask would hide more than ``max_fraction`` of the image (a still camera: its
+    static texture is everywhere) or nothing textured is static (a black video). Flat static
+    pixels do not count: in turbid water most of a hazy frame varies by less than ``max_range``
+    while the seabed moves, and the overlay is then all the more the one strong feature left.
     """
     if len(grays) < 3:
         return None
     stack = np.stack(grays)
     rng = stack.max(0).astype(np.int16) - stack.min(0).astype(np.int16)
     static = rng <= max_range
-    # flat static areas (black borders) hold no features either way; only textured ones matter
-    texture = cv2.morphologyEx(grays[0], cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 20
+    # flat static areas (black borders) hold no features either way; only textured ones matter,
+    # textured in every sampled frame (an overlay's edges are; a seabed spot that happened to stay
+    # within ``max_range`` in low-contrast water is not)
+    kernel = np.ones((3, 3), np.uint8)
+    texture = np.logical_and.reduce([cv2.morphologyEx(g, cv2.MORPH_GRADIENT, kernel) > 20 for g in grays])
     overlay = static & texture
-    if static.mean() > max_fraction or overlay.sum() < 20:
+    if overlay.sum() < 20:
         return None
     # characters -> text lines: close horizontal gaps, then take each line's bounding box
     k = 2 * int(dilate_px) + 1
@@ -110,6 +116,8 @@ def detect_static_overlay(grays: list[np.ndarray], max_range: int, max_fraction:
         # the changing digits (seconds, milliseconds) never look static: extend the line sideways
         ext = max(int(dilate_px), int(round(extend * bw)))
         mask[max(0, y - dilate_px):min(h, y + bh + dilate_px), max(0, x - ext):min(w, x + bw + ext)] = 0
+    if np.mean(mask == 0) > max_fraction:
+        return None
     return mask
 
 

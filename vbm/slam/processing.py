@@ -7,7 +7,12 @@ inputs are tracked at ``frontend.process_width`` (auto: ``auto_width`` for input
 (``frontend.downscale``); the camera is resized with it (``CameraModel.resized``: a flat
 port's lens intrinsics scale, its housing in metres stays). Every setting named ``*_px`` in
 configs/track.yaml is given at ``pixel_reference_width`` and is multiplied by processing
-width / that, once, here — so one config serves 640×480 and 4K alike.
+width / that, once, here — so one config serves 640×480 and 4K alike. Search windows and
+image distances scale both ways (image motion in pixels is proportional to the width);
+tolerances of feature-localisation noise (``frontend.pixel_noise_settings``: RANSAC, outlier
+and reprojection gates) scale up only: a corner or a KLT track is not localised much better
+than about a pixel on a small image, so halving a 2.5 px gate at 320 px rejected good tracks
+(twice the keyframes, and the Sim(3) check of a loop fell below its inlier count).
 """
 from __future__ import annotations
 
@@ -39,15 +44,21 @@ def processing_width(input_width: int, fcfg: dict[str, Any]) -> int:
 
 
 def scale_pixel_settings(cfg: dict[str, Any], factor: float) -> dict[str, Any]:
-    """A copy of ``cfg`` with every ``*_px`` setting multiplied by ``factor`` (ints stay ints)."""
+    """A copy of ``cfg`` with every ``*_px`` setting multiplied by ``factor`` (ints stay ints).
+
+    Settings named in ``frontend.pixel_noise_settings`` (noise tolerances) are multiplied by
+    ``max(1, factor)``: never tighter than at the reference width (see the module docstring).
+    """
     out = copy.deepcopy(cfg)
+    noise = set((cfg.get("frontend") or {}).get("pixel_noise_settings") or ())
 
     def walk(d: dict[str, Any]) -> None:
         for k, v in d.items():
             if isinstance(v, dict):
                 walk(v)
             elif k.endswith("_px") and isinstance(v, (int, float)) and not isinstance(v, bool):
-                d[k] = max(1, int(round(v * factor))) if isinstance(v, int) else float(v) * factor
+                f = max(1.0, factor) if k in noise else factor
+                d[k] = max(1, int(round(v * f))) if isinstance(v, int) else float(v) * f
 
     if factor != 1.0:
         walk(out)
