@@ -94,7 +94,11 @@ def main(argv: list[str] | None = None) -> int:
         click.echo("vbm: interrupted", err=True)
         return 130
     except click.ClickException as err:
-        err.show()
+        # one line, like every other vbm error: click's own usage block spans three or four
+        message = " ".join(err.format_message().split()).rstrip(".")
+        ctx = getattr(err, "ctx", None)
+        hint = f" (see '{ctx.command_path} --help')" if isinstance(err, click.UsageError) and ctx else ""
+        click.echo(f"vbm: error: {message}{hint}", err=True)
         return err.exit_code
     except VbmError as err:
         click.echo(f"vbm: error: {err}", err=True)

@@ -101,3 +101,10 @@ def command(video: str, camera: str, layout: str, output: str, start: float | No
     elif len(ok):
         click.echo(f"reprojection RMS: median {ok.reproj_rmse_px.median():.3f} px, max {ok.reproj_rmse_px.max():.3f} px")
     click.echo(f"wrote {output}")
+    if posed == 0:
+        from vbm.errors import DataError
+        why = ("no frames in the selected range" if n == 0 else
+               "no marker of the layout was seen in any frame" if int((df['markers'].fillna(0) == 0).sum()) == n
+               else "no frame's markers gave a pose within the reprojection limit")
+        raise DataError(f"no ground truth: {why} (check --layout's dictionary and marker size, and --camera)",
+                        path=video)

@@ -74,7 +74,7 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
     run.json gives its error over that range); with a metric scale (--altitude) also through its
     exact refraction if asked (--refraction exact). Poses are of the lens centre.
     """
-    from vbm.errors import ConfigError
+    from vbm.errors import ConfigError, VbmError
 
     from vbm.io.paths import check_output_folder
 
@@ -116,6 +116,7 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
     if pw is not None:
         config.setdefault("frontend", {})["process_width"] = pw
     from vbm.io.atomic import check_writable
+    existed = Path(out_dir).exists()
     check_writable(out_dir)   # a read-only folder fails now, not after the whole dive is tracked
     state = {"n": 0}
     try:
@@ -131,6 +132,10 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
             res = track_video(source, camera_path, config, out_dir, start=start, end=end,
                               stride=stride, mask=mask, progress=progress, topic=topic,
                               on_note=info)
+    except VbmError:
+        if not existed and Path(out_dir).is_dir() and not any(Path(out_dir).iterdir()):
+            Path(out_dir).rmdir()   # no run: leave no empty folder that looks like one
+        raise
     except KeyboardInterrupt:
         beside = Path(out_dir) / "interrupted"
         if beside.is_dir():
@@ -150,3 +155,7 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
         for k, v in res.timings.items():
             info(f"  {k:12s} {v:8.3f} s")
     info(f"wrote {Path(out_dir)}")
+    if res.n_posed == 0 and not res.interrupted:
+        from vbm.errors import DataError
+        raise DataError(f"no frame could be given a pose ({res.n_frames} frames read; see run.json's "
+                        "initialization failures); the run folder is kept for inspection", path=out_dir)

@@ -457,3 +457,59 @@ def test_an_interrupted_or_failed_rerun_keeps_the_earlier_complete_run(tmp_path,
     assert not (run / "interrupted").exists()
 
 
+
+
+# ------------------------------------------------------------------ 10. empty results, 12. one-line usage errors
+
+@pytest.fixture
+def blank_video(tmp_path: Path) -> Path:
+    """Twelve frames of flat grey at the sample camera's size: nothing to track, no marker."""
+    import cv2
+    import numpy as np
+
+    path = tmp_path / "blank.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 15.0, (640, 480))
+    for _ in range(12):
+        w.write(np.full((480, 640, 3), 90, np.uint8))
+    w.release()
+    return path
+
+
+def test_track_with_no_frame_in_the_selected_range_fails_and_writes_nothing(tmp_path, capsys):
+    rc, err = vbm(capsys, "track", SAMPLE / "video.mp4", "--camera", SAMPLE / "camera_true.yaml",
+                  "--start", "100", "-o", tmp_path / "run")
+    assert rc == 2 and "no frame to track" in one_error_line(err)
+    assert not (tmp_path / "run").exists()
+
+
+def test_track_with_no_pose_fails_but_keeps_the_run_for_inspection(tmp_path, capsys, blank_video):
+    rc, err = vbm(capsys, "track", blank_video, "--camera", SAMPLE / "camera_true.yaml", "-o", tmp_path / "run")
+    assert rc == 2 and "no frame could be given a pose" in one_error_line(err)
+    assert (tmp_path / "run" / "run.json").is_file()
+
+
+def test_markers_that_see_no_marker_fail(tmp_path, capsys, blank_video):
+    rc, err = vbm(capsys, "markers", blank_video, "--camera", SAMPLE / "camera_true.yaml",
+                  "--layout", SAMPLE / "markers_layout.yaml", "-o", tmp_path / "gt.csv")
+    assert rc == 2 and "no marker of the layout was seen" in one_error_line(err)
+
+
+def test_a_dive_with_no_pose_is_failed_in_the_campaign(tmp_path, blank_video):
+    import pandas as pd
+
+    from vbm.batch.campaign import load_campaign
+    from vbm.batch.dive import run_dive
+
+    (tmp_path / "c.yaml").write_text(f"defaults: {{camera: {SAMPLE / 'camera_true.yaml'}}}\n"
+                                     f"dives:\n  - {{name: grey, video: {blank_video}}}\n")
+    dive = load_campaign(tmp_path / "c.yaml").dives[0]
+    outcome = run_dive(dive, tmp_path / "out")
+    assert outcome.status == "failed" and "no frame could be given a pose" in outcome.error
+    assert isinstance(pd.read_csv(tmp_path / "out" / "grey" / "trajectory.csv"), pd.DataFrame)
+
+
+@pytest.mark.parametrize("args", [["track", "x.mp4", "-c", "cam.yaml"], ["trak"], ["track"],
+                                  ["calibrate", "--board"]])
+def test_usage_errors_are_one_line(capsys, args):
+    rc, err = vbm(capsys, *args)
+    assert rc == 2 and one_error_line(err) and len(err.strip().splitlines()) == 1

@@ -8,21 +8,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from run_ate import run_ate
 from vbm.geometry.umeyama import umeyama_alignment
 from vbm.slam import track_video
 from vbm.slam.synthetic import PlanarClip, default_camera, rotation_then_translation, survey_path
 
 
 def _ate(run: Path, T_gt: np.ndarray) -> tuple[float, float, np.ndarray]:
-    """(ATE RMSE after Sim(3) alignment, path length, posed mask) from trajectory.csv."""
-    df = pd.read_csv(run / "trajectory.csv")
-    ok = df["x"].notna().to_numpy()
-    est = df[["x", "y", "z"]].to_numpy()[ok]
-    gt = T_gt[df["frame"].to_numpy()[ok], :3, 3]
-    R, t, c = umeyama_alignment(est, gt, with_scale=True)
-    err = np.linalg.norm((c * (R @ est.T)).T + t - gt, axis=1)
-    length = float(np.sum(np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1)))
-    return float(np.sqrt(np.mean(err ** 2))), length, ok
+    """(ATE RMSE after Sim(3) alignment, true path length, posed mask) from trajectory.csv."""
+    return run_ate(run, T_gt)[:3]
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pandas as pd
 
-from vbm.geometry.umeyama import umeyama_alignment
+from run_ate import run_ate
 from vbm.slam import track_video
 from vbm.slam.synthetic import PlanarClip, SynthFrame, default_camera, look_down_pose, survey_path
 
@@ -23,14 +23,7 @@ class _Frames:
 
 
 def _ate(run, T_gt):
-    df = pd.read_csv(run / "trajectory.csv")
-    ok = df["x"].notna().to_numpy()
-    est = df[["x", "y", "z"]].to_numpy()[ok]
-    gt = T_gt[df["frame"].to_numpy()[ok], :3, 3]
-    R, t, c = umeyama_alignment(est, gt, with_scale=True)
-    err = np.linalg.norm((c * (R @ est.T)).T + t - gt, axis=1)
-    length = float(np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1)))
-    return float(np.sqrt(np.mean(err ** 2))), length, ok, df
+    return run_ate(run, T_gt, length_of="posed")
 
 
 def _stills_path(n: int = 24, step: float = 0.22, height: float = 1.5) -> np.ndarray:

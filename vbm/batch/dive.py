@@ -119,6 +119,10 @@ def _run(dive: Dive, run_dir: Path) -> DiveOutcome:
         config = merge(load_config(dive.config or "track"), dive.overrides)
         track_video(video, camera, config, run_dir, start=dive.start, end=dive.end, stride=dive.stride)
         row = summarise_run(run_dir)
+        if not row["tracked_pct"]:
+            # the run folder is kept for inspection, but a dive with no pose is not a result
+            return DiveOutcome(dive=dive.name, status="failed", error=f"no frame could be given a pose "
+                               f"({row['frames']} frames read; see {run_dir / 'run.json'})", **row)
         ate = None
         ground_truth = _localise(dive.ground_truth, cache) if dive.ground_truth else None
         if ground_truth is None and dive.layout:

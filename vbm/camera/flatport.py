@@ -44,6 +44,16 @@ def _index(d: dict[str, Any], key: str, presets: dict[str, float], default: floa
         raise ConfigError(str(e).split(": ", 1)[1], field=f"housing.{key}") from None
 
 
+def _opencv_residuals(xn: np.ndarray, yn: np.ndarray, px: np.ndarray, fx: float, fy: float, cx: float,
+                      cy: float, k1: float, k2: float, p1: float, p2: float, k3: float) -> np.ndarray:
+    """Stacked (u, v) pixel residuals of normalised points through OpenCV's k1 k2 p1 p2 k3 model."""
+    r2 = xn * xn + yn * yn
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+    yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+    return np.concatenate([fx * xd + cx - px[:, 0], fy * yd + cy - px[:, 1]])
+
+
 @dataclass(frozen=True)
 class FlatPortHousing:
     """A flat window in front of the lens.
@@ -289,12 +299,7 @@ class FlatPortCamera(CameraModel):
         def residuals(q: np.ndarray) -> np.ndarray:
             (fx, fy, cx, cy, k1, k2, p1, p2, k3), c = unpack(q)
             z = X[:, 2] - c
-            xn, yn = X[:, 0] / z, X[:, 1] / z
-            r2 = xn * xn + yn * yn
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
-            yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
-            return np.concatenate([fx * xd + cx - px[:, 0], fy * yd + cy - px[:, 1]])
+            return _opencv_residuals(X[:, 0] / z, X[:, 1] / z, px, fx, fy, cx, cy, k1, k2, p1, p2, k3)
 
         m = self.housing.n_water / self.housing.n_air
         q0 = np.array([self.lens.fx * m, self.lens.fy * m, self.lens.cx, self.lens.cy, 0.0, 0.0, 0.0]
@@ -332,12 +337,7 @@ class FlatPortCamera(CameraModel):
             return np.array([fx, fy, cx, cy, k1, k2, p1, p2, k3])
 
         def residuals(q: np.ndarray) -> np.ndarray:
-            fx, fy, cx, cy, k1, k2, p1, p2, k3 = unpack(q)
-            r2 = xn * xn + yn * yn
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
-            yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
-            return np.concatenate([fx * xd + cx - px[:, 0], fy * yd + cy - px[:, 1]])
+            return _opencv_residuals(xn, yn, px, *unpack(q))
 
         # Start from the paraxial camera: focal length magnified by n_water / n_air.
         m = self.housing.n_water / self.housing.n_air

@@ -42,20 +42,22 @@ class ReferenceSurface:
     """A reference mesh or point cloud that answers unsigned point distances, vectorised."""
 
     def __init__(self, path: str | Path):
-        from vbm.io.ply import check_ply_complete, check_ply_faces, read_point_cloud, read_triangle_mesh
+        from vbm.io.ply import read_point_cloud, read_triangle_mesh
 
         self.path = Path(path)
         self._scene = None
         self._tree = None
         mesh = None
-        if self.path.suffix.lower() == ".ply" and self.path.is_file():
-            check_ply_complete(self.path)  # a truncated mesh must not pass as its vertex cloud
-            check_ply_faces(self.path)     # nor one whose faces name missing vertices (Open3D crashes)
-        try:
+        if self.path.suffix.lower() == ".ply":
+            # vbm's PLY parser refuses a truncated file or faces naming missing vertices, so a
+            # damaged mesh never passes as its vertex cloud; a PLY without faces is a point cloud
             mesh = read_triangle_mesh(self.path)
-        except InputError:
-            if not self.path.is_file():
-                raise
+        else:
+            try:
+                mesh = read_triangle_mesh(self.path)
+            except InputError:
+                if not self.path.is_file():
+                    raise
         if mesh is not None and len(mesh.triangles) > 0:
             import open3d as o3d
 

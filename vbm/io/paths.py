@@ -59,23 +59,23 @@ def _flatten(inputs: InputPaths) -> list[tuple[str, Path]]:
     return out
 
 
-def check_output_file(output: str | Path, inputs: InputPaths) -> None:
-    """Refuse ``output`` when it is the same file as any input (named by its option in the message)."""
+def _refuse_clash(output: str | Path, inputs: InputPaths, clash, message: str) -> None:
+    """Raise InputError(message with the input's option name and file) for the first input that clashes."""
     out = Path(output).expanduser()
     if not out.exists():
         return
     for name, f in _flatten(inputs):
-        if _same(out, f):
-            raise InputError(f"the output is the {name} input ({f}); writing it would destroy the input — "
-                             "choose another output path", path=output)
+        if clash(out, f):
+            raise InputError(message.format(name=name, file=f), path=output)
+
+
+def check_output_file(output: str | Path, inputs: InputPaths) -> None:
+    """Refuse ``output`` when it is the same file as any input (named by its option in the message)."""
+    _refuse_clash(output, inputs, _same, "the output is the {name} input ({file}); writing it would destroy "
+                  "the input — choose another output path")
 
 
 def check_output_folder(folder: str | Path, inputs: InputPaths) -> None:
     """Refuse an output folder that is, or contains, an input (its files are replaced by the run's)."""
-    out = Path(folder).expanduser()
-    if not out.exists():
-        return
-    for name, f in _flatten(inputs):
-        if _inside(f, out):
-            raise InputError(f"the output folder holds the {name} input ({f}); its files are replaced "
-                             "by the outputs — choose another output folder", path=folder)
+    _refuse_clash(folder, inputs, lambda out, f: _inside(f, out), "the output folder holds the {name} input "
+                  "({file}); its files are replaced by the outputs — choose another output folder")

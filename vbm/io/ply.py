@@ -201,105 +201,6 @@ def read_point_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, d
     return xyz, rgb, attributes
 
 
-def check_ply_complete(path: Path) -> None:
-    """Refuse a PLY whose data is shorter than its header promises (truncated, or header only).
-
-    Open3D reads such a file without complaint, filling the missing vertices with zeros, so
-    a half-copied reference surface would give confident but wrong map errors. Binary files
-    are checked against the least size the elements can take (a list property: its count,
-    and 3 indices for ``vertex_indices`` of a face); ascii files by their number of rows.
-    """
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            return  # not a PLY: Open3D decides by the extension and content
-        fmt, sizes, rows = None, [], 0
-        while True:
-            line = f.readline()
-            if not line:
-                raise InputError("PLY header has no 'end_header'", path=path)
-            words = line.decode("ascii", errors="replace").split()
-            if not words or words[0] in ("comment", "obj_info"):
-                continue
-            if words[0] == "end_header":
-                break
-            if words[0] == "format" and len(words) > 1:
-                fmt = words[1]
-            elif words[0] == "element" and len(words) == 3:
-                try:
-                    count = int(words[2])
-                except ValueError:
-                    raise InputError(f"bad PLY element line {line.strip()!r}", path=path) from None
-                if count < 0:
-                    raise InputError(f"negative PLY element count {line.strip()!r}", path=path)
-                sizes.append([words[1], count, 0])
-                rows += count
-            elif words[0] == "property" and sizes:
-                types = words[1:-1]
-                if types and types[0] == "list" and len(types) == 3:
-                    n_items = 3 if words[-1] in ("vertex_indices", "vertex_index") else 0
-                    sizes[-1][2] += (np.dtype(_PLY_TO_NP.get(types[1], "u1")).itemsize
-                                     + n_items * np.dtype(_PLY_TO_NP.get(types[2], "i4")).itemsize)
-                elif len(types) == 1 and types[0] in _PLY_TO_NP:
-                    sizes[-1][2] += np.dtype(_PLY_TO_NP[types[0]]).itemsize
-        body = f.read()
-    if not rows:
-        raise InputError("the PLY file holds no elements (no vertices)", path=path)
-    if fmt == "ascii":
-        have = sum(1 for ln in body.splitlines() if ln.strip())
-        if have < rows:
-            raise InputError(f"PLY file is truncated: its header promises {rows} rows, the file has {have}",
-                             path=path)
-    elif fmt in ("binary_little_endian", "binary_big_endian"):
-        need = sum(count * size for _, count, size in sizes)
-        if len(body) < need:
-            raise InputError(f"PLY file is truncated: its header needs at least {need} bytes of data, "
-                             f"the file has {len(body)}", path=path)
-
-
-def check_ply_faces(path: Path) -> None:
-    """Refuse a PLY mesh whose faces name vertices it does not have (Open3D crashes on them).
-
-    Checks the common layouts: ascii, and binary triangles as ``list uchar int`` (or uint);
-    other binary face layouts are left to Open3D.
-    """
-    with open(path, "rb") as f:
-        if f.readline().strip() != b"ply":
-            return  # not a PLY: Open3D decides by the extension and content
-        f.seek(0)
-        fmt, elements = _parse_header(path, f)
-        if len(elements) < 2 or elements[0][0] != "vertex" or elements[1][0] != "face":
-            return
-        n_vertices, n_faces = elements[0][1], elements[1][1]
-        vprops = elements[0][2]
-        if vprops is None:
-            return
-        if fmt == "ascii":
-            for _ in range(n_vertices):
-                f.readline()
-            for k in range(n_faces):
-                words = f.readline().split()
-                try:
-                    values = [int(w) for w in words]
-                except ValueError:
-                    raise InputError(f"face {k}: expected whole numbers, got {b' '.join(words)[:40]!r}",
-                                     path=path) from None
-                if not values or values[0] != len(values) - 1 or values[0] < 3 or \
-                        min(values[1:]) < 0 or max(values[1:]) >= n_vertices:
-                    raise InputError(f"face {k} is not a list of at least 3 indices below the "
-                                     f"{n_vertices} vertices", path=path)
-            return
-        order = ">" if fmt == "binary_big_endian" else "<"
-        vsize = np.dtype([(p, order + _PLY_TO_NP[t]) for p, t in vprops]).itemsize
-        f.seek(n_vertices * vsize, 1)
-        face = np.dtype([("n", "u1"), ("i", order + "i4", 3)])
-        data = f.read(n_faces * face.itemsize)
-    if len(data) < n_faces * face.itemsize:
-        return
-    faces = np.frombuffer(data, face, n_faces)
-    if np.all(faces["n"] == 3) and (np.any(faces["i"] < 0) or np.any(faces["i"] >= n_vertices)):
-        raise InputError(f"a face names a vertex beyond the {n_vertices} vertices", path=path)
-
-
 def _read_ply_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(vertices[N,3] float64, triangles[M,3] int32) of a PLY mesh, read and checked here.
 
@@ -449,7 +350,7 @@ def read_triangle_mesh(path: str | Path):
         with open(path, "rb") as f:
             is_ply = f.readline().strip() == b"ply"
         if not is_ply:
-            raise InputError("not a PLY file (first line is not 'ply')", path=path)
+            raise InputError("no mesh could be read (not a PLY file: its first line is not 'ply')", path=path)
         xyz, tri = _read_ply_mesh(path)
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(xyz), o3d.utility.Vector3iVector(tri))
     else:

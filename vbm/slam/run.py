@@ -196,6 +196,13 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         if worker is not None:
             worker.close()
     failed = list(getattr(reader, "failed", []) or [])
+    if n == 0 and error is None and not interrupted:
+        # an empty run folder would read as a result; say why there is none instead
+        from vbm.errors import DataError
+        why = (f"all {len(failed)} frames in range failed to decode" if failed else
+               "the --start/--end/--stride selection holds no frame of the input" if (start or end) else
+               "the input holds no frames")
+        raise DataError(f"no frame to track: {why}", path=str(source) if isinstance(source, (str, Path)) else None)
     data, counts = _run_data(slam, cfg, cinfo, cinfo.central.resized(*proc.input_size))
     refraction_info = _to_lens_frame(data, proc.camera, cinfo, cfg, refraction)
     warnings = _approximation_warnings(cinfo, cfg, refraction)

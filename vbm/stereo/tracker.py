@@ -10,8 +10,6 @@ the GA keeps its state. The paper's frames: Σ_W = Σ_H of the first frame, Σ_H
 """
 from __future__ import annotations
 
-import queue
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -194,37 +192,9 @@ def _as_frames(source: Any, start: float | None, end: float | None, stride: int,
 
 def _paired(left: Iterable, right: Iterable, depth: int = 4) -> Iterator[tuple[tuple, tuple]]:
     """Pairs of (left, right) frames, decoded in a background thread so decoding overlaps the GA."""
-    q: queue.Queue = queue.Queue(maxsize=depth)
-    done = object()
-    stop = threading.Event()
+    from vbm.io.decode_ahead import DecodeAhead
 
-    def work() -> None:
-        try:
-            for pair in zip(left, right):
-                while not stop.is_set():
-                    try:
-                        q.put(pair, timeout=0.1)
-                        break
-                    except queue.Full:
-                        continue
-                if stop.is_set():
-                    return
-            q.put(done)
-        except BaseException as err:  # re-raised in the consumer
-            q.put(err)
-
-    th = threading.Thread(target=work, name="rt3dp-decode", daemon=True)
-    th.start()
-    try:
-        while True:
-            item = q.get()
-            if item is done:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
-    finally:
-        stop.set()
+    return iter(DecodeAhead(zip(left, right), depth=depth))
 
 
 # ---------------------------------------------------------------- the tracker
