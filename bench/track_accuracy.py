@@ -10,6 +10,14 @@ fps, peak memory.
     .venv/bin/python bench/track_accuracy.py --scenarios basin survey --frames 600
     .venv/bin/python bench/track_accuracy.py --scenarios survey --water clear coastal turbid --no-colmap
     .venv/bin/python bench/track_accuracy.py --scenarios planar-survey   # fast stand-in (vbm.slam.synthetic)
+    .venv/bin/python bench/track_accuracy.py --scenarios reef_lens --frames 450   # not tuned on: bare lens, noise
+
+vbm runs twice: as ``vbm track`` does by default (with the offline refinement) and with
+``--no-refine``; the refinement line gives the time it adds and the ATE before and after.
+Mean track length (keyframes per map point) and keyframe count come from run.json. COLMAP is
+given the true lens (OPENCV model, held fixed) on central cameras, and on flat-port scenes the
+same one-plane central approximation vbm tracks with. Datasets and COLMAP's (slow) results are
+cached in bench/out/ (gitignored).
 
 Wall times on a shared 2-core machine are pessimistic; CPU-time fps is printed too.
 """
@@ -89,13 +97,18 @@ def worker_colmap(ds: Path, out: Path, wd: float) -> dict:
     info = _central_camera(ds, wd)
     cam = info.central
     d = cam.to_dict()
+    # the true lens of a bare (no-port) camera, or the central approximation vbm tracks a flat port with
     params = [cam.fx, cam.fy, cam.cx, cam.cy, d.get("k1", 0.0), d.get("k2", 0.0), d.get("p1", 0.0), d.get("p2", 0.0)]
+    model = "OPENCV"
+    extra = [float(d.get(k, 0.0)) for k in ("k3", "k4", "k5", "k6")]
+    if any(extra):                      # COLMAP's OPENCV model stops at k2: the full one has k3..k6
+        model, params = "FULL_OPENCV", params + extra
     db = out / "database.db"
     if db.exists():
         db.unlink()
     t0, c0 = time.perf_counter(), time.process_time()
     ro = pycolmap.ImageReaderOptions()
-    ro.camera_model = "OPENCV"
+    ro.camera_model = model
     ro.camera_params = ",".join(repr(float(p)) for p in params)
     pycolmap.extract_features(db, img_dir, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ro)
     pycolmap.match_sequential(db)
@@ -154,6 +167,22 @@ def evaluate(positions: np.ndarray, frames: np.ndarray, ds: Path, segments: np.n
     ate = float(np.sqrt(np.mean(np.sum(e ** 2, 1))))
     return {**out, "ate_m": ate, "ate_pct": 100 * ate / length,
             "axis_mm": (1000 * np.sqrt(np.mean(e ** 2, 0))).tolist()}
+
+
+def vbm_figures(run_dir: Path, ds: Path) -> dict:
+    """ATE of a vbm run folder, its keyframe count, mean track length and refinement figures."""
+    from vbm.io.trajectory import read_trajectory_table
+    t = read_trajectory_table(run_dir / "trajectory.csv")
+    ok = t["x"].notna().to_numpy()
+    r = evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], ds,
+                 t["segment"].to_numpy(int, na_value=-1)[ok])
+    info = json.loads((run_dir / "run.json").read_text())
+    r["approx_rms_px"] = info["camera"]["central_approximation_rms_px"]
+    ms = info.get("map_statistics", {})
+    r["keyframes"] = ms.get("keyframes", info["counts"].get("keyframes"))
+    r["track_len"] = ms.get("mean_track_length_keyframes", float("nan"))
+    r["refinement"] = info.get("refinement", {})
+    return r
 
 
 def run_worker(kind: str, ds: Path, out: Path, extra: dict) -> dict:
@@ -315,13 +344,33 @@ def housings_main(a: argparse.Namespace) -> None:
                   f"{'met' if worst <= goal else 'NOT met'}")
 
 
+def print_refinement(label: str, d: dict) -> None:
+    """The refinement pass of one dataset: time it added and ATE / map figures before and after."""
+    a, b = d.get("vbm"), d.get("vbm-noref")
+    if not a or not b or "error" in a or "error" in b:
+        return
+    ref = a.get("refinement", {})
+    if not ref.get("enabled"):
+        print(f"{label}: refinement not run ({ref.get('reason', '?')})")
+        return
+    bf, af = ref["before"], ref["after"]
+    print(f"{label}: refinement {ref['time_s']:.1f} s wall / {ref['cpu_s']:.1f} s CPU "
+          f"(run: {a['cpu_s'] - b['cpu_s']:+.1f} s CPU); ATE {1000 * b['ate_m']:.2f} -> {1000 * a['ate_m']:.2f} mm; "
+          f"reprojection RMS {bf['reprojection_rms_px']:.3f} -> {af['reprojection_rms_px']:.3f} px; "
+          f"observations {bf['keyframe_observations']} -> {af['keyframe_observations']} in keyframes "
+          f"+ {af['frame_observations']} in {ref['frames_with_stored_observations']} other frames; "
+          f"track length {bf['mean_track_length_keyframes']:.2f} -> {af['mean_track_length_keyframes']:.2f} "
+          f"keyframes ({af.get('mean_track_length_frames', float('nan')):.1f} frames); "
+          f"{ref['points_fused']} points fused")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenarios", nargs="+", default=["basin", "survey"])
     ap.add_argument("--water", nargs="*", default=[None], help="water presets (configs/simulate/water.yaml)")
     ap.add_argument("--frames", type=int, default=600)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--data", type=Path, default=Path("/tmp/vbm_bench"))
+    ap.add_argument("--data", type=Path, default=REPO / "bench" / "out", help="dataset cache (gitignored)")
     ap.add_argument("--no-colmap", action="store_true")
     ap.add_argument("--rerun-colmap", action="store_true", help="ignore a cached COLMAP run of the dataset")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
@@ -365,17 +414,13 @@ def main() -> None:
                 continue
             wd = working_distance(ds)
             label = f"{sc}{'/' + water if water else ''}"
-            cfg = {"camera": {"flatport_working_distance_m": wd}}
-            r = run_worker("vbm", ds, ds / "run_vbm", {"config": cfg})
-            if "error" not in r:
-                from vbm.io.trajectory import read_trajectory_table
-                t = read_trajectory_table(ds / "run_vbm" / "trajectory.csv")
-                ok = t["x"].notna().to_numpy()
-                r.update(evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], ds,
-                                  t["segment"].to_numpy(int, na_value=-1)[ok]))
-                info = json.loads((ds / "run_vbm" / "run.json").read_text())
-                r["approx_rms_px"] = info["camera"]["central_approximation_rms_px"]
-            rows.append((label, "vbm", r))
+            for meth, refine in (("vbm", True), ("vbm-noref", False)):
+                cfg = {"camera": {"flatport_working_distance_m": wd}, "refinement": {"enabled": refine}}
+                run_dir = ds / ("run_vbm" if refine else "run_vbm_noref")
+                r = run_worker("vbm", ds, run_dir, {"config": cfg})
+                if "error" not in r:
+                    r.update(vbm_figures(run_dir, ds))
+                rows.append((label, meth, r))
             if not a.no_colmap:
                 cached = ds / "colmap" / "result.json"
                 if cached.is_file() and not a.rerun_colmap:   # COLMAP takes ~200x longer: reuse its run
@@ -388,21 +433,25 @@ def main() -> None:
                     P = np.loadtxt(ds / "colmap" / "positions.txt").reshape(-1, 4)
                     c.update(evaluate(P[:, 1:], P[:, 0].astype(int), ds))
                 rows.append((label, "colmap", c))
-    print(f"{'dataset':18s} {'method':7s} {'ATE mm':>8s} {'ATE %':>7s} {'x/y/z RMSE mm':>20s} {'posed %':>8s} "
-          f"{'wall s':>8s} {'cpu s':>7s} {'fps':>6s} {'cpu fps':>7s} {'peak MB':>8s}")
+    print(f"{'dataset':18s} {'method':9s} {'ATE mm':>8s} {'ATE %':>7s} {'x/y/z RMSE mm':>20s} {'posed %':>8s} "
+          f"{'wall s':>8s} {'cpu s':>7s} {'fps':>6s} {'cpu fps':>7s} {'peak MB':>8s} {'KFs':>5s} {'track':>6s}")
     for label, meth, r in rows:
         if "error" in r:
-            print(f"{label:18s} {meth:7s} error: {r['error']}")
+            print(f"{label:18s} {meth:9s} error: {r['error']}")
             continue
         ax = "/".join(f"{v:.2f}" for v in r["axis_mm"])
-        print(f"{label:18s} {meth:7s} {1000 * r['ate_m']:8.2f} {r['ate_pct']:7.3f} {ax:>20s} {r['posed_pct']:8.1f} "
+        kf = f"{r['keyframes']:5d}" if r.get("keyframes") is not None else f"{'-':>5s}"
+        tl = f"{r['track_len']:6.2f}" if r.get("track_len") is not None else f"{'-':>6s}"
+        print(f"{label:18s} {meth:9s} {1000 * r['ate_m']:8.2f} {r['ate_pct']:7.3f} {ax:>20s} {r['posed_pct']:8.1f} "
               f"{r['wall_s']:8.1f} {r['cpu_s']:7.1f} {r['frames'] / r['wall_s']:6.1f} {r['frames'] / r['cpu_s']:7.1f} "
-              f"{r['peak_mb']:8.0f}" + (f"  {r['maps']} maps, main {r['main_posed_pct']:.1f} % posed"
-                                        if r.get("maps", 1) > 1 else ""))
+              f"{r['peak_mb']:8.0f} {kf} {tl}" + (f"  {r['maps']} maps, main {r['main_posed_pct']:.1f} % posed"
+                                                 if r.get("maps", 1) > 1 else ""))
+    print("(KFs: keyframes in the map; track: mean keyframes observing a map point)")
     by = {}
     for label, meth, r in rows:
         by.setdefault(label, {})[meth] = r
     for label, d in by.items():
+        print_refinement(label, d)
         if "vbm" in d and "colmap" in d and "error" not in d["vbm"] and "error" not in d["colmap"]:
             print(f"{label}: vbm is {d['colmap']['wall_s'] / d['vbm']['wall_s']:.1f}x faster than COLMAP (wall), "
                   f"{d['colmap']['cpu_s'] / d['vbm']['cpu_s']:.1f}x (CPU)")

@@ -51,6 +51,9 @@ def _process_width(value: str | None) -> str | int | None:
               help="Known camera-to-seabed distance at initialisation (the first keyframe's median scene "
                    "depth, e.g. from an altimeter): the outputs are in metres (and --refraction exact "
                    "becomes possible).")
+@click.option("--refine/--no-refine", default=True, show_default=True,
+              help="After the last frame, re-match every frame against the final map, bundle-adjust with "
+                   "those observations and refine every pose (offline; recorded input only).")
 @click.option("--method", type=click.Choice(["features", "rt3dp"]), default="features", show_default=True,
               help="features: monocular ORB SLAM; rt3dp: stereo RT-3DP (needs --right and --rig).")
 @click.option("--right", type=str, default=None, help="Right video for --method rt3dp.")
@@ -63,7 +66,8 @@ def _process_width(value: str | None) -> str | int | None:
                    "[default: frontend.process_width of the config: auto = 960 for inputs wider than 1200 px]")
 def command(video: tuple[str, ...], camera_path: str | None, config_path: str | None, out_dir: str,
             start: float | None, end: float | None, stride: int, mask: str | None, working_distance: float | None,
-            depth_range: str | None, refraction: str | None, altitude: float | None, method: str,
+            depth_range: str | None, refraction: str | None, altitude: float | None, refine: bool,
+            method: str,
             right: str | None, rig_path: str | None, topic: str | None, process_width: str | None) -> None:
     """Track VIDEO into a run folder: a video file, several files (the chapters of one dive, in
     order, with continuous times), an image folder, a glob, or a ROS 1 / ROS 2 bag (--topic).
@@ -118,6 +122,8 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
     from vbm.io.atomic import check_writable
     existed = Path(out_dir).exists()
     check_writable(out_dir)   # a read-only folder fails now, not after the whole dive is tracked
+    if not refine:
+        config.setdefault("refinement", {})["enabled"] = False
     state = {"n": 0}
     try:
         with frame_bar("track") as bar:

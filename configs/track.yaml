@@ -163,6 +163,27 @@ global_ba:
   huber_px: 2.0                 # Huber loss scale (px)
   outlier_px: 3.0               # observations above this after global BA are removed
 
+refinement:                     # offline pass after the last frame, for recorded input (vbm track --no-refine skips it)
+  enabled: true
+  reference_keyframes: 4        # keyframe images kept: a frame is searched for the points of the nearest of them
+  reference: nearest            # search a point from the nearest of them in time that sees it, or the oldest (first)
+  keyframes_ahead: 1            # of which this many come after the frame (frames wait for them in a queue)
+  max_pending_frames: 60        # frames waiting in that queue at most (bounds memory between far-apart keyframes)
+  max_points_per_frame: 0       # a non-keyframe searches at most this many points, spread over the ORB grid (0: all)
+  search_radius_px: 4.0         # a re-found point must lie this close to its projection
+  margin_px: 8.0                # projections nearer the image border are not searched (KLT window)
+  klt_levels: 2                 # pyramid levels of keyframe-to-frame KLT (seeded at the projection: motion is small)
+  fuse_px: 1.5                  # a re-found point this close to another point's observation in a keyframe is that point
+  outlier_px: 2.0               # after the frame's pose is refined, observations above this are dropped
+  retry_radius_factor: 3.0      # a frame with too few finds is searched again this many times wider, then re-located
+  min_observations: 15          # a frame with fewer re-found points keeps its tracked pose
+  max_stored_frames: 5000       # frames whose observations are kept for the last pose refinement (evenly spread; ~10 MB per 1000)
+  ba_max_frames: 150            # non-keyframes in the global BA beside all keyframes (evenly spread; bounds its size)
+  ba_frame_observations: 1000   # of each such frame's observations, an even subset of at most this many
+  ba_iterations: 20             # Ceres iterations of that BA
+  huber_px: 2.0                 # Huber loss scale (px)
+  ba_outlier_px: 3.0            # keyframe observations above this after the BA are removed
+
 outputs:
   min_observations: 3           # map_filtered.ply keeps points seen by at least this many keyframes
   sor_neighbors: 20             # statistical outlier removal: neighbours considered

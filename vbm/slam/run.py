@@ -128,6 +128,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     from vbm.io.run_outputs import write_run_folder
     from vbm.slam.frontend import Frontend
     from vbm.slam.processing import plan_processing, prepared_frames, scale_pixel_settings
+    from vbm.slam.refinement import map_statistics
     from vbm.slam.system import SlamSystem
 
     t_start = time.perf_counter()
@@ -195,7 +196,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     finally:
         if worker is not None:
             worker.close()
-    failed = list(getattr(reader, "failed", []) or [])
+    failed = list(getattr(reader, "failed", []) or [])   # before the reader is read again
     if n == 0 and error is None and not interrupted:
         # an empty run folder would read as a result; say why there is none instead
         from vbm.errors import DataError
@@ -203,6 +204,11 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
                "the --start/--end/--stride selection holds no frame of the input" if (start or end) else
                "the input holds no frames")
         raise DataError(f"no frame to track: {why}", path=str(source) if isinstance(source, (str, Path)) else None)
+    try:
+        refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None)
+    except KeyboardInterrupt as err:   # the tracked run is kept; poses are written back only at the pass's end
+        interrupted, error = True, err
+        refinement = {"enabled": True, "interrupted": True}
     data, counts = _run_data(slam, cfg, cinfo, cinfo.central.resized(*proc.input_size))
     refraction_info = _to_lens_frame(data, proc.camera, cinfo, cfg, refraction)
     warnings = _approximation_warnings(cinfo, cfg, refraction)
@@ -234,6 +240,8 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         "initialization": {"attempts": slam.init_attempts, "failures": dict(slam.init_failures)},
         "bundle_adjustment": slam.ba_stats,
         "wide_baseline": dict(slam.wide_stats),
+        "refinement": refinement,
+        "map_statistics": map_statistics(slam.map, slam.fe.f),
         "interrupted": interrupted,
         "error": None if error is None or interrupted else f"{type(error).__name__}: {error}",
         "stopped_at_frame": slam.records[-1].index if slam.records else None,
@@ -396,6 +404,32 @@ def _input_info(reader: Any, topic: str | None) -> dict[str, Any]:
     if topic is not None or getattr(reader, "kind", None) == "bag":
         info["topic"] = getattr(getattr(reader, "_bag", None), "topic", topic)
     return info
+
+
+def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: bool) -> dict[str, Any]:
+    """The offline refinement (``vbm.slam.refinement``) when the input can be read again.
+
+    A FrameReader (file, chapters, folder, glob, bag) or a container of frames is read once
+    more, through the same decode-ahead preparation as tracking; a one-shot iterator (live
+    input) cannot be, and is not refined.
+    """
+    rc = cfg["refinement"]
+    if not bool(rc["enabled"]):
+        return {"enabled": False, "reason": "switched off (--no-refine or refinement.enabled)"}
+    if stopped:
+        return {"enabled": False, "reason": "tracking stopped early"}
+    if not (hasattr(reader, "expected_frames") or iter(reader) is not reader):
+        return {"enabled": False, "reason": "live input (cannot be read twice)"}
+    if not slam.map.keyframes:
+        return {"enabled": False, "reason": "no map"}
+    if slam.fe.refraction is not None:
+        return {"enabled": False, "reason": "exact refraction: the refinement's BA and pose refinement have no "
+                                            "refraction corrections yet"}
+    from vbm.slam.processing import prepared_frames
+    from vbm.slam.refinement import refine_offline
+    frames = prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
+    with slam.timer("refinement"):
+        return refine_offline(slam, frames, rc)
 
 
 def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any, cam: Any) -> tuple[Any, dict[str, int]]:

@@ -1,0 +1,125 @@
+"""The offline refinement (vbm.slam.refinement): re-matching every frame, one BA, every pose refined."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vbm.geometry.lie import pose_inverse, so3_exp
+from vbm.geometry.umeyama import umeyama_alignment
+from vbm.slam import default_config, track_video
+from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
+
+
+def _ate(est: np.ndarray, gt: np.ndarray) -> float:
+    R, t, c = umeyama_alignment(est, gt, with_scale=True)
+    return float(np.sqrt(np.mean(np.sum(((c * (R @ est.T)).T + t - gt) ** 2, axis=1))))
+
+
+def _centres(slam) -> tuple[np.ndarray, np.ndarray]:
+    from vbm.slam.refinement import frame_poses
+    poses, _ = frame_poses(slam)
+    idx = np.array([i for i, T in enumerate(poses) if T is not None])
+    return idx, np.array([pose_inverse(poses[i])[:3, 3] for i in idx])
+
+
+@pytest.fixture(scope="module")
+def tracked():
+    """A finished SlamSystem on a 60-frame planar survey at 320×240 (no refinement yet) and its clip."""
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.system import SlamSystem
+    cam = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
+    clip = PlanarClip(cam, survey_path(60, speed=0.008), texture_size=1024)
+    from vbm.slam.processing import scale_pixel_settings
+    cfg = scale_pixel_settings(default_config(), 0.5)     # *_px settings are given at 640 px width
+    cfg["mapping"]["async_ba"] = False
+    slam = SlamSystem(Frontend(cam, cfg["frontend"]), cfg, None)
+    for fr in clip:
+        slam.process(fr.index, fr.timestamp, fr.image)
+    slam.finish()
+    return slam, clip, cfg
+
+
+def test_refinement_pulls_perturbed_frame_poses_back_and_lengthens_tracks(tracked):
+    from vbm.slam.refinement import refine_offline
+    slam, clip, cfg = tracked
+    gt = clip.T_wc[:, :3, 3]
+    idx, c = _centres(slam)
+    ate_tracked = _ate(c, gt[idx])
+    # knock every non-keyframe pose off by ~2-3 px (within the search radius: refinement is not relocalisation)
+    rng = np.random.default_rng(3)
+    kf_frames = {kf.frame for kf in slam.map.keyframes.values()}
+    for r in slam.records:
+        if r.T_c_ref is not None and r.index not in kf_frames:
+            D = np.eye(4)
+            D[:3, :3] = so3_exp(rng.normal(0, np.radians(0.15), 3))
+            D[:3, 3] = rng.normal(0, 0.006, 3)
+            r.T_c_ref = D @ r.T_c_ref
+    idx, c = _centres(slam)
+    ate_perturbed = _ate(c, gt[idx])
+    rep = refine_offline(slam, clip, cfg["refinement"])
+    idx2, c2 = _centres(slam)
+    ate_refined = _ate(c2, gt[idx2])
+    assert len(idx2) == len(idx)
+    assert ate_perturbed > 5 * ate_tracked
+    assert ate_refined < 0.2 * ate_perturbed, (ate_tracked, ate_perturbed, ate_refined)
+    assert ate_refined < 1.2 * ate_tracked, (ate_tracked, ate_refined)
+    b, a = rep["before"], rep["after"]
+    assert a["keyframe_observations"] > b["keyframe_observations"]
+    assert a["mean_track_length_keyframes"] > b["mean_track_length_keyframes"]
+    assert a["frame_observations"] > 20 * len(idx)
+    assert rep["frame_poses_refined"] >= 0.95 * len(idx)
+    assert a["reprojection_rms_px"] < 1.0
+
+
+class _TwoSeabeds:
+    """A re-readable clip: one seabed, a dark stretch, then an unrelated seabed (two maps that never meet)."""
+
+    def __init__(self, cam, T: np.ndarray, switch: int, dark_until: int):
+        self.a = PlanarClip(cam, T, texture_size=1024, seed=0)
+        self.b = PlanarClip(cam, T, texture_size=1024, seed=5)
+        self.n, self.switch, self.dark_until = len(T), switch, dark_until
+
+    def __iter__(self):
+        from vbm.slam.synthetic import SynthFrame
+        for i in range(self.n):
+            img = self.a.render(i) if i < self.switch else self.b.render(i)
+            if self.switch <= i < self.dark_until:
+                img = (img * 0.02).astype(np.uint8)
+            yield SynthFrame(i, i / 30.0, img)
+
+
+def test_refinement_is_on_by_default_refines_each_map_and_no_refine_skips_it(tmp_path):
+    import pandas as pd
+
+    from vbm.camera.pinhole import PinholeCamera
+    cam = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
+    T = survey_path(90, speed=0.008)
+    track_video(_TwoSeabeds(cam, T, 40, 50), cam, {"relocalization": {"new_map_after_frames": 6}}, tmp_path / "on")
+    on = json.loads((tmp_path / "on" / "run.json").read_text())
+    ref = on["refinement"]
+    assert ref["enabled"] and ref["time_s"] > 0 and "refinement" in on["timings_s"]
+    for k in ("reprojection_rms_px", "keyframe_observations", "mean_track_length_keyframes"):
+        assert k in ref["before"] and k in ref["after"]
+    # two maps, each refined against its own points; no posed frame loses its pose
+    assert len(on["segments"]) == 2 and ref["maps"] == 2 and ref["maps_with_refined_frames"] == 2
+    df = pd.read_csv(tmp_path / "on" / "trajectory.csv")
+    posed = df["x"].notna()
+    assert posed.sum() == on["counts"]["posed"] == ref["frames_rematched"] >= 70
+    assert not ((df["state"] == "lost") & posed).any()
+    assert ref["frame_poses_refined"] >= 0.9 * ref["frames_rematched"]
+    for k in range(2):
+        g = df[posed & (df["segment"] == k)]
+        est, gt = g[["x", "y", "z"]].to_numpy(), T[g["frame"].to_numpy(), :3, 3]
+        assert _ate(est, gt) < 0.005 * float(np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1)))
+    # switched off: recorded as such (a few frames suffice, it is decided before any work)
+    few = PlanarClip(cam, T[:8], texture_size=1024)
+    track_video(few, cam, {"refinement": {"enabled": False}}, tmp_path / "off")
+    off = json.loads((tmp_path / "off" / "run.json").read_text())
+    assert off["refinement"]["enabled"] is False and "refinement" not in off["timings_s"]
+    # a generator cannot be read twice: tracked, not refined
+    track_video((fr for fr in few), cam, {}, tmp_path / "live")
+    live = json.loads((tmp_path / "live" / "run.json").read_text())
+    assert live["refinement"]["enabled"] is False and "live" in live["refinement"]["reason"]

@@ -1,0 +1,468 @@
+"""Offline refinement after the last frame: long tracks from a re-matching pass, one BA, every pose refined.
+
+Tracking keeps a point only in the keyframes where KLT happened to follow it, so tracks are
+short (a few keyframes) and the non-keyframes, which saw the same points, add nothing to the
+map. Recorded input can be read again, so after the last frame (COLMAP-style, offline):
+
+1. every frame — keyframes and the frames between them — is re-read and every map point seen
+   by a nearby keyframe is projected into it with the frame's tracked pose and searched there
+   by Lucas–Kanade from that keyframe's image, seeded at the projection (guided search;
+   ORB-SLAM's SearchByProjection with KLT in place of the descriptor window). A find far from
+   the projection is rejected; so is one the refined frame pose does not explain;
+2. a point re-found in a keyframe at another point's observation is the same point: the two are
+   fused (ORB-SLAM's Fuse);
+3. one global BA (pycolmap) over all keyframes with all their observations plus an evenly
+   spread subset of the non-keyframes with theirs (bounded problem size on long dives);
+4. every frame's pose is refined against the final map (motion-only LM on its observations).
+
+Each map of the atlas is refined on its own: a frame is searched only from the keyframes of
+the map its pose is in (after merges), with that map's points, and each map's first keyframe
+holds its gauge in the BA. A frame the pass cannot re-locate keeps its tracked pose — a posed
+frame never becomes unposed.
+
+Memory stays bounded: the pass keeps a few keyframe images and the frames waiting for the
+next keyframe (per map); observations of at most ``max_stored_frames`` frames are kept (evenly spread).
+"""
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from vbm.geometry.lie import pose_inverse
+from vbm.slam.loop_closing import fuse_points
+from vbm.slam.map import Map
+from vbm.slam.optimizer import BAProblem, apply_solution, solve_problem
+from vbm.slam.tracking import pose_to_rt, project, rt_to_pose
+
+
+@dataclass
+class _Item:
+    """A frame waiting to be re-matched."""
+
+    rec: int                 # index into the records
+    frame: int               # video frame index
+    gray: np.ndarray
+    T_cw: np.ndarray
+    kf: int                  # keyframe id, or −1
+    segment: int             # the map the frame's pose is in (its reference keyframe's, after merges)
+
+
+def frame_poses(slam: Any) -> tuple[list[np.ndarray | None], np.ndarray]:
+    """World→camera pose of every record (None without one) and its segment (−1 without a pose).
+
+    As tracking recorded it: relative to the reference keyframe, whose pose has since moved with
+    BA and loop corrections (translation rescaled by the Sim(3) scale gained since).
+    """
+    out: list[np.ndarray | None] = []
+    seg = np.full(len(slam.records), -1)
+    for i, r in enumerate(slam.records):
+        kp = slam.keyframe_pose(r.ref_kf) if (r.T_c_ref is not None and r.ref_kf >= 0) else None
+        if kp is None:
+            out.append(None)
+            continue
+        T_kf, s, scale_now = kp
+        T_rel = r.T_c_ref.copy()
+        T_rel[:3, 3] *= scale_now / r.ref_scale
+        out.append(T_rel @ T_kf)
+        seg[i] = s
+    return out, seg
+
+
+def map_statistics(m: Map, f: float, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+                   frame_T: dict[int, np.ndarray] | None = None) -> dict[str, float]:
+    """Reprojection RMS (px), observation counts and mean track length of the map (and frames).
+
+    Track length: keyframes observing an alive point with ≥ 2 observations, averaged over those
+    points; with frame observations also the frames (keyframes included) that observe it.
+    """
+    n_obs = m.n_observations()
+    alive = m.alive[: m.n_points] & (n_obs >= 2)
+    sq, n_kf_obs = 0.0, 0
+    for kf in m.keyframes.values():
+        if not len(kf.pids):
+            continue
+        sel = alive[kf.pids]
+        xp, z = project(kf.T_cw, m.xyz[kf.pids[sel]])
+        e = np.sum(((xp - kf.xn[sel]) * f) ** 2, axis=1)
+        e = e[np.isfinite(e) & (z > 0)]
+        sq += float(e.sum())
+        n_kf_obs += len(e)
+    out = {"keyframes": len(m.keyframes), "points": int(alive.sum()), "keyframe_observations": n_kf_obs,
+           "mean_track_length_keyframes": round(n_kf_obs / max(1, int(alive.sum())), 3)}
+    n_fr = 0
+    if frame_obs:
+        per_point = np.zeros(m.n_points, np.int64)
+        for i, (pid, xn) in frame_obs.items():
+            T = frame_T.get(i) if frame_T else None
+            sel = alive[pid]
+            per_point[pid[sel]] += 1
+            n_fr += int(sel.sum())
+            if T is not None:
+                xp, z = project(T, m.xyz[pid[sel]])
+                e = np.sum(((xp - xn[sel]) * f) ** 2, axis=1)
+                e = e[np.isfinite(e) & (z > 0)]
+                sq += float(e.sum())
+        out["frame_observations"] = n_fr
+        out["mean_track_length_frames"] = round(float(per_point[alive].mean()) if alive.any() else 0.0, 3)
+    else:
+        out["frame_observations"] = 0
+    out["reprojection_rms_px"] = round(float(np.sqrt(sq / max(1, n_kf_obs + n_fr))), 4)
+    return out
+
+
+class _Matcher:
+    """Guided KLT search of map points from nearby keyframe images into a frame."""
+
+    def __init__(self, slam: Any, cfg: dict[str, Any]):
+        self.m: Map = slam.map
+        self.fe = slam.fe
+        k = slam.cfg["klt"]
+        w = int(k["window"])
+        self.win = (w, w)
+        self.levels = int(cfg["klt_levels"])
+        self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(k["iterations"]), float(k["eps"]))
+        self.max_error = float(k["max_error"])
+        self.radius = float(cfg["search_radius_px"])
+        self.margin = float(cfg["margin_px"])
+        self.f = float(self.fe.f)
+        self.reference = str(cfg["reference"])
+        self.max_points = int(cfg["max_points_per_frame"])
+        self.grid = (int(slam.cfg["frontend"]["orb"]["grid_cols"]), int(slam.cfg["frontend"]["orb"]["grid_rows"]))
+        if self.reference not in ("first", "nearest"):
+            from vbm.errors import ConfigError
+            raise ConfigError(f"expected first or nearest, got {self.reference!r}", field="refinement.reference")
+
+    def match(self, item: _Item, refs: list[tuple[int, int, np.ndarray]],
+              radius_factor: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        """(point ids, normalised coordinates) re-found in ``item``; refs are (kf id, frame, grey image)."""
+        m = self.m
+        own = set(m.keyframes[item.kf].pids.tolist()) if item.kf >= 0 and item.kf in m.keyframes else set()
+        taken = np.zeros(m.n_points, bool)
+        if own:
+            taken[np.fromiter(own, np.int64, len(own))] = True
+        # each point is searched once, from one keyframe image: the oldest in memory that sees it
+        # (the anchor tracking's KLT refinement used too, so all of a point's observations measure
+        # the same patch) or the nearest in time (the least change of viewpoint)
+        order = (lambda r: r[1]) if self.reference == "first" else (lambda r: (abs(r[1] - item.frame), r[1]))
+        cand = []                                   # (ref image, point ids, ref px, predicted px)
+        for k, frame, img in sorted(refs, key=order):
+            kf = m.keyframes.get(k)
+            if kf is None or k == item.kf or not len(kf.pids) or kf.segment != item.segment:
+                continue
+            # points of the frame's own map only: another map has its own world frame and scale
+            sel = m.alive[kf.pids] & ~taken[kf.pids] & (m.segment[kf.pids] == item.segment)
+            pid, xn_ref = kf.pids[sel], kf.xn[sel]
+            if not len(pid):
+                continue
+            taken[pid] = True
+            xp, z = project(item.T_cw, m.xyz[pid])
+            front = z > 0
+            pred = np.full((len(pid), 2), np.nan)
+            pred[front] = self.fe.to_pixels(xp[front])
+            ok = front & self.fe.in_image(pred, self.margin)
+            if ok.any():
+                cand.append((img, pid[ok], xn_ref[ok], pred[ok]))
+        if not cand:
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        if item.kf < 0 and self.max_points > 0:     # a non-keyframe: an even spread of points is enough
+            keep = self._spread(np.concatenate([c[3] for c in cand]), np.concatenate([c[1] for c in cand]))
+            bounds = np.cumsum([0] + [len(c[1]) for c in cand])
+            cand = [(img, pid[keep[a:b]], xr[keep[a:b]], pr[keep[a:b]])
+                    for (img, pid, xr, pr), a, b in zip(cand, bounds[:-1], bounds[1:])]
+        pids_out, px_out = [], []
+        for img, pid, xn_ref, pred in cand:
+            if not len(pid):
+                continue
+            p0 = self.fe.to_pixels(xn_ref)
+            p1, st, err = cv2.calcOpticalFlowPyrLK(img, item.gray, np.ascontiguousarray(p0, np.float32).reshape(-1, 1, 2),
+                                                   np.ascontiguousarray(pred, np.float32).reshape(-1, 1, 2).copy(),
+                                                   winSize=self.win, maxLevel=self.levels, criteria=self.criteria,
+                                                   flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            p1 = p1.reshape(-1, 2).astype(float)
+            good = (st.ravel() == 1) & (err.ravel() < self.max_error) & \
+                (np.linalg.norm(p1 - pred, axis=1) < self.radius * radius_factor) & self.fe.in_image(p1, 1.0)
+            pids_out.append(pid[good])
+            px_out.append(p1[good])
+        if not pids_out:
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        return np.concatenate(pids_out), self.fe.normalize(np.concatenate(px_out))
+
+    def _spread(self, px: np.ndarray, pid: np.ndarray) -> np.ndarray:
+        """Mask keeping at most ``max_points`` over a grid, the most-observed points of each cell first."""
+        n = len(px)
+        if n <= self.max_points:
+            return np.ones(n, bool)
+        gc, gr = self.grid
+        cell = (np.minimum((px[:, 0] * gc / self.fe.w).astype(int), gc - 1)
+                + gc * np.minimum((px[:, 1] * gr / self.fe.h).astype(int), gr - 1))
+        n_obs = np.fromiter((len(self.m.point_kfs[p]) for p in pid.tolist()), np.int64, n)
+        order = np.lexsort((pid, -n_obs, cell))
+        cs = cell[order]
+        first = np.r_[0, np.flatnonzero(cs[1:] != cs[:-1]) + 1]
+        rank = np.arange(n) - np.repeat(first, np.diff(np.r_[first, n]))
+        per_cell = max(1, int(np.ceil(self.max_points / (gc * gr))))
+        keep = np.zeros(n, bool)
+        keep[order[rank < per_cell]] = True
+        return keep
+
+
+def refine_pose(T_cw: np.ndarray, X: np.ndarray, xn: np.ndarray, f: float, outlier_px: float,
+                iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Motion-only LM refinement with one outlier re-classification: (pose, inlier mask)."""
+    if len(X) < 6:
+        return T_cw, np.zeros(len(X), bool)
+    Xc = np.ascontiguousarray(X, np.float64)
+    xc = np.ascontiguousarray(xn, np.float64)
+    I3 = np.eye(3)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(iterations), 1e-10)
+    rv, tv = pose_to_rt(T_cw)
+    mask = np.ones(len(X), bool)
+    for _ in range(2):
+        rv, tv = cv2.solvePnPRefineLM(Xc[mask], xc[mask], I3, None, rv, tv, crit)
+        T = rt_to_pose(rv, tv)
+        xp, z = project(T, Xc)
+        mask = (z > 0) & (np.linalg.norm(xp - xc, axis=1) * f < outlier_px)
+        if mask.sum() < 6:
+            return T_cw, mask
+    return T, mask
+
+
+def _fuse_in_keyframe(m: Map, k: int, pid: np.ndarray, xn: np.ndarray, f: float,
+                      fuse_px: float) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
+    """Split new keyframe observations into (kept ids, their xn) and duplicate pairs (drop, keep).
+
+    A re-found point landing on another point's observation in the keyframe is that point.
+    The one with fewer observations is fused into the other.
+    """
+    kf = m.keyframes[k]
+    if not len(kf.pids) or not len(pid):
+        return pid, xn, []
+    tree = cKDTree(kf.xn * f)
+    d, j = tree.query(xn * f, distance_upper_bound=fuse_px)
+    hit = np.isfinite(d)
+    pairs = []
+    n_obs = m.n_observations()
+    for a, b in zip(pid[hit].tolist(), kf.pids[j[hit]].tolist()):
+        if a != b and m.alive[a] and m.alive[b]:
+            pairs.append((a, b) if n_obs[a] <= n_obs[b] else (b, a))
+    return pid[~hit], xn[~hit], pairs
+
+
+def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dict[str, Any]:
+    """Run the offline refinement on a finished ``SlamSystem`` over the frames read again.
+
+    ``frames`` yields objects with ``.index`` and ``.image`` (the same frames as tracking).
+    Keyframes, points and the records' poses are updated in place; returns the figures for
+    run.json (time, before/after reprojection RMS, observation counts, track lengths).
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    m: Map = slam.map
+    f = float(slam.fe.f)
+    before = map_statistics(m, f)
+    poses, seg_of = frame_poses(slam)
+    recs = slam.records
+    rec_of = {r.index: i for i, r in enumerate(recs) if poses[i] is not None}
+    kf_of_frame = {kf.frame: k for k, kf in m.keyframes.items()}
+    n_posed = len(rec_of)
+    store_every = max(1, int(np.ceil(n_posed / max(1, int(cfg["max_stored_frames"])))))
+    posed_order = {i: n for n, i in enumerate(sorted(rec_of.values()))}
+    n_refs, ahead = int(cfg["reference_keyframes"]), int(cfg["keyframes_ahead"])
+    max_pending = int(cfg["max_pending_frames"])
+    outlier_px = float(cfg["outlier_px"])
+    fuse_px = float(cfg["fuse_px"])
+    min_obs = int(cfg["min_observations"])
+    retry_factor = float(cfg["retry_radius_factor"])
+    matcher = _Matcher(slam, cfg)
+
+    # keyframe images per map: a frame is searched only from keyframes of the map its pose is in
+    refs: dict[int, deque[tuple[int, int, np.ndarray]]] = {}
+    pending: deque[_Item] = deque()
+    frame_obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # record -> (pids, xn float32)
+    n_new_kf_obs = 0
+    alias: dict[int, int] = {}                                  # fused point -> its surviving twin
+    start_T: dict[int, np.ndarray] = {}                         # frame poses refined on the tracked map
+    n_fused = 0
+    t_match = 0.0
+
+    def process(item: _Item) -> None:
+        nonlocal n_new_kf_obs, n_fused
+        own = list(refs.get(item.segment, ()))
+        pid, xn = matcher.match(item, own)
+        T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px)
+        if inl.sum() < min_obs:
+            # the tracked pose is off by more than the search radius: search wider, locate the
+            # frame on those finds (looser outlier test), then search again at the normal radius
+            pid, xn = matcher.match(item, own, radius_factor=retry_factor)
+            T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px * retry_factor)
+            if inl.sum() < min_obs:
+                return
+            item.T_cw = T
+            pid, xn = matcher.match(item, own)
+            T, inl = refine_pose(T, m.xyz[pid], xn, f, outlier_px)
+            if inl.sum() < min_obs:
+                return
+        pid, xn = pid[inl], xn[inl]
+        if item.kf >= 0 and item.kf in m.keyframes:
+            pid, xn, pairs = _fuse_in_keyframe(m, item.kf, pid, xn, f, fuse_px)
+            for a, b in pairs:
+                if fuse_points(m, np.array([[a, b]])):
+                    alias[a] = b
+                    n_fused += 1
+            keep = m.alive[pid]
+            m.add_observations(m.keyframes[item.kf], pid[keep], xn[keep])
+            n_new_kf_obs += int(keep.sum())
+        elif posed_order[item.rec] % store_every == 0:
+            frame_obs[item.rec] = (pid.astype(np.int64), xn.astype(np.float32))
+            start_T[item.rec] = T
+
+    def ready(item: _Item) -> bool:
+        later = sum(1 for _, fr, _ in refs.get(item.segment, ()) if fr > item.frame)
+        return later >= ahead
+
+    for fr in frames:
+        i = rec_of.get(int(fr.index))
+        if i is None:
+            continue
+        gray = getattr(fr, "gray", None)        # prepared like tracking's (vbm.slam.processing)
+        if gray is None:
+            gray = slam.fe.preprocess(fr.image)
+        k = kf_of_frame.get(int(fr.index), -1)
+        seg = int(seg_of[i])
+        if k >= 0 and k in m.keyframes and m.keyframes[k].segment == seg:
+            refs.setdefault(seg, deque(maxlen=n_refs)).append((k, int(fr.index), gray))
+        pending.append(_Item(i, int(fr.index), gray, poses[i], k, seg))
+        ts = time.perf_counter()
+        while pending and (ready(pending[0]) or len(pending) > max_pending):
+            process(pending.popleft())
+        t_match += time.perf_counter() - ts
+    ts = time.perf_counter()
+    while pending:
+        process(pending.popleft())
+    t_match += time.perf_counter() - ts
+
+    # fused points: their frame observations follow the surviving twin
+    if alias:
+        to = np.arange(m.n_points)
+        for a in alias:
+            b = a
+            while b in alias:
+                b = alias[b]
+            to[a] = b
+        for i, (pid, xn) in list(frame_obs.items()):
+            frame_obs[i] = _dedupe(to[pid], xn)
+
+    t_ba0 = time.perf_counter()
+    ba = _global_ba(slam, frame_obs, start_T, cfg)
+    t_ba = time.perf_counter() - t_ba0
+
+    # every frame's pose against the final map
+    ts = time.perf_counter()
+    refined: dict[int, np.ndarray] = dict(ba.pop("frame_T"))
+    for i, (pid, xn) in frame_obs.items():
+        if i in refined:
+            continue
+        ok = m.alive[pid]
+        T, inl = refine_pose(start_T[i], m.xyz[pid[ok]], xn[ok].astype(float), f, outlier_px)
+        if inl.sum() >= min_obs:
+            refined[i] = T
+    for k, kf in m.keyframes.items():      # keyframes' own records take the keyframe pose
+        i = rec_of.get(kf.frame)
+        if i is not None:
+            refined[i] = kf.T_cw.copy()
+    n_written = _write_back(slam, refined)
+    t_pose = time.perf_counter() - ts
+    after = map_statistics(m, f, frame_obs, refined)
+    return {"enabled": True, "time_s": round(time.perf_counter() - t0, 3),
+            "cpu_s": round(time.process_time() - c0, 3),
+            "timings_s": {"rematch": round(t_match, 3), "bundle_adjustment": round(t_ba, 3),
+                          "pose_refinement": round(t_pose, 3)},
+            "frames_rematched": n_posed, "frames_with_stored_observations": len(frame_obs),
+            "frames_in_ba": ba["frames"], "ba_observations": ba["observations"],
+            "ba_outliers_removed": ba["outliers"], "new_keyframe_observations": n_new_kf_obs,
+            "points_fused": n_fused, "frame_poses_refined": n_written,
+            "maps": len({int(seg_of[i]) for i in rec_of.values()}),
+            "maps_with_refined_frames": len({int(seg_of[i]) for i in refined}), "before": before, "after": after}
+
+
+def _dedupe(pid: np.ndarray, xn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    _, first = np.unique(pid, return_index=True)
+    first.sort()
+    return pid[first], xn[first]
+
+
+def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], poses: dict[int, np.ndarray],
+               cfg: dict[str, Any]) -> dict[str, Any]:
+    """One BA over all keyframes (each segment's first fixed) and a spread subset of frames."""
+    m = slam.map
+    cam = slam.fe.camera
+    kfs = sorted(m.keyframes)
+    frames = sorted(frame_obs)
+    n_max = int(cfg["ba_max_frames"])
+    if len(frames) > n_max:
+        frames = [frames[j] for j in np.unique(np.linspace(0, len(frames) - 1, n_max).round().astype(int))]
+    n_obs = m.n_observations()
+    pts = np.flatnonzero(m.alive[: m.n_points] & (n_obs >= 2))
+    if len(kfs) < 2 or len(pts) < 10:
+        return {"frames": 0, "observations": 0, "outliers": 0, "frame_T": {}}
+    index_of = np.full(m.n_points, -1, np.int64)
+    index_of[pts] = np.arange(len(pts))
+    f = np.array([cam.fx, cam.fy])
+    c = np.array([cam.cx, cam.cy])
+    ids, Ts, ok_, opt_, uv_ = [], [], [], [], []
+    for k in kfs:
+        kf = m.keyframes[k]
+        j = index_of[kf.pids] if len(kf.pids) else np.zeros(0, np.int64)
+        sel = j >= 0
+        ok_.append(np.full(int(sel.sum()), len(ids)))
+        opt_.append(j[sel])
+        uv_.append(kf.xn[sel] * f + c)
+        ids.append(k)
+        Ts.append(kf.T_cw)
+    n_per = int(cfg["ba_frame_observations"])
+    for i in frames:
+        pid, xn = frame_obs[i]
+        j = index_of[pid]
+        sel = np.flatnonzero(j >= 0)
+        if len(sel) > n_per:               # an even subset: the frame's pose needs no more, the BA stays small
+            sel = sel[np.linspace(0, len(sel) - 1, n_per).round().astype(int)]
+        ok_.append(np.full(len(sel), len(ids)))
+        opt_.append(j[sel])
+        uv_.append(xn[sel].astype(float) * f + c)
+        ids.append(-1 - i)                 # negative: not a keyframe (apply_solution skips it)
+        Ts.append(poses[i])
+    fixed_ids = set()                      # each segment's gauge: its first keyframe held
+    for s in {m.keyframes[k].segment for k in kfs}:
+        seg_kfs = [k for k in kfs if m.keyframes[k].segment == s]
+        k0 = slam.atlas.segment_first_kf.get(s)
+        fixed_ids.add(k0 if k0 in seg_kfs else seg_kfs[0])
+    kfs_arr = np.array(ids, np.int64)
+    pb = BAProblem(kfs_arr, np.isin(kfs_arr, list(fixed_ids)), np.array(Ts), pts, m.xyz[pts].copy(),
+                   np.concatenate(ok_), np.concatenate(opt_), np.concatenate(uv_),
+                   (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height), float(cfg["huber_px"]),
+                   int(cfg["ba_iterations"]))
+    sol = solve_problem(pb)
+    res = apply_solution(m, pb, sol, float(cfg["ba_outlier_px"]))
+    frame_T = {-1 - int(k): sol.T_cw[n] for n, k in enumerate(ids) if k < 0}
+    return {"frames": len(frames), "observations": int(len(pb.obs_kf)), "outliers": res.n_outliers,
+            "frame_T": frame_T}
+
+
+def _write_back(slam: Any, refined: dict[int, np.ndarray]) -> int:
+    """Store refined world→camera poses in the records, relative to their reference keyframes."""
+    n = 0
+    for i, T_cw in refined.items():
+        r = slam.records[i]
+        kp = slam.keyframe_pose(r.ref_kf)
+        if kp is None:
+            continue
+        T_kf, _, scale_now = kp
+        r.T_c_ref = T_cw @ pose_inverse(T_kf)
+        r.ref_scale = scale_now
+        n += 1
+    return n
