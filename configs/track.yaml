@@ -180,7 +180,8 @@ refinement:                     # offline pass after the last frame, for recorde
   max_stored_frames: 5000       # frames whose observations are kept for the last pose refinement (evenly spread; ~10 MB per 1000)
   ba_max_frames: 150            # non-keyframes in the global BA beside all keyframes (evenly spread; bounds its size)
   ba_frame_observations: 1000   # of each such frame's observations, an even subset of at most this many
-  ba_iterations: 20             # Ceres iterations of that BA
+  ba_iterations: 6              # Ceres iterations of that BA (it starts near the optimum: on basin 300 frames the cost
+                                # after 5 iterations is within 1e-7 of 20 iterations, at 7 vs 25 s CPU)
   huber_px: 2.0                 # Huber loss scale (px)
   ba_outlier_px: 3.0            # keyframe observations above this after the BA are removed
 
