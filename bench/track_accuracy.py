@@ -214,7 +214,7 @@ def fps_sweep(scenario: str, seconds: float, seed: int, root: Path, rates: list[
     wd = working_distance(out)
     print(f"frame-rate sweep: {scenario}, {frames} frames rendered at {base:g} fps (seed {seed})")
     print(f"{'fps':>6s} {'stride':>6s} {'frames':>6s} {'posed %':>8s} {'ATE mm':>8s} {'ATE %':>7s} {'KFs':>5s} "
-          f"{'wide':>5s} {'cpu ms/fr':>9s} {'wall s':>7s}")
+          f"{'wide':>5s} {'cpu ms/fr':>9s} {'wall s':>7s} {'refine cpu s':>12s}")
     for rate in sorted(rates, reverse=True):
         stride = max(1, int(round(base / rate)))
         run = out / f"run_vbm_stride{stride}"
@@ -229,7 +229,9 @@ def fps_sweep(scenario: str, seconds: float, seed: int, root: Path, rates: list[
         n_kf = int(t["keyframe"].astype(bool).sum())
         wide = info.get("wide_baseline", {}).get("frames", 0)
         print(f"{base / stride:6.2f} {stride:6d} {len(t):6d} {100 * ok.mean():8.1f} {1000 * ev['ate_m']:8.2f} "
-              f"{ev['ate_pct']:7.3f} {n_kf:5d} {wide:5d} {1000 * r['cpu_s'] / max(1, len(t)):9.1f} {r['wall_s']:7.1f}")
+              f"{ev['ate_pct']:7.3f} {n_kf:5d} {wide:5d} {1000 * r['cpu_s'] / max(1, len(t)):9.1f} {r['wall_s']:7.1f} "
+              f"{info.get('refinement', {}).get('cpu_s', float('nan')):12.1f}")
+    print("(the ATE is after the offline refinement; refine cpu s: its part of the run's CPU time)")
 
 
 def housing_dataset(name: str, housing: dict | None, frames: int, seed: int, root: Path,
