@@ -15,13 +15,21 @@ detection:
   # at full resolution. An image where nothing is found is searched again at full resolution.
   detect_max_side: 1000
   full_resolution_retry: true
+  # The classic detector (0.08 s CPU per image at 1000 px, SB 0.2-0.9 s) runs first at the asked
+  # size; when its grid is the whole board, passes verification and the pattern does not go on
+  # beyond it (verification.continue_fraction), SB is not run. Otherwise (no grid, a rejected or
+  # trimmed one, or a larger board than asked) the SB detectors cross-check as described above.
+  classic_first: true
   # A verified part of the board (out of the image, under a hand) is used when it has at least
   # this fraction of the inner corners (and 3×3); not for stereo rigs, whose two views must
   # number the corners alike.
   partial: true
   partial_min_fraction: 0.3
   auto_images: 12            # --board auto searches this many evenly spaced images for the grid size
-  sb_flags: [NORMALIZE_IMAGE, EXHAUSTIVE, ACCURACY]    # cv2.CALIB_CB_* names for findChessboardCornersSB
+  # cv2.CALIB_CB_* names for findChessboardCornersSB. No ACCURACY: it upsamples the image (3.5x the
+  # time: 0.68 -> 0.20 s CPU per GoPro image at 1000 px) for a sub-pixel accuracy that cornerSubPix
+  # at full resolution gives anyway (refine_sb), with the same boards found on both real sets.
+  sb_flags: [NORMALIZE_IMAGE, EXHAUSTIVE]
   # Refine SB's corners with cornerSubPix (window kept inside one square): on rendered boards this
   # halves the corner error (0.09 -> 0.047 px RMS) and removes a 1 mm bias of the flat-port distance.
   refine_sb: true
@@ -52,6 +60,9 @@ verification:                # every grid a detector returns is checked before u
   max_residual_median_factor: 4.0   # ... and than this × the grid's median residual fails ...
   max_residual_min_px: 0.75  # ... unless it is within this many px
   geometry_fscale_px: 1.0    # soft-L1 scale of the fit (px)
+  # A full classic grid is a larger board's sub-grid (SB then cross-checks) when at least this
+  # fraction of the corners extrapolated one step beyond one of its sides pass colour or saddle.
+  continue_fraction: 0.75     # (rendered boards with a white margin: saddle passes at up to 0.67 of the corners beyond)
   # A verified grid larger than the board counts as a larger board only if its lattice fit is not
   # this many times worse than that of a board-sized grid verified in the same image (rows grown
   # along a plate's edge sit a fraction of a square off the lattice) ...
@@ -72,6 +83,12 @@ screening:                   # robust fit: drop outlier views, then re-fit (repo
   enabled: true
   factor: 3.0                # a view is dropped when its RMS in a first opencv fit > factor × median ...
   min_px: 0.5                # ... and > this many px (never drop views that are merely a bit worse)
+  # ... unless the view's own grid is regular: its verification lattice fit (homography + radial,
+  # per view) within this factor of the views' median. Its corners are right; what the camera fit
+  # misses is the view itself (a video frame in motion: rolling shutter), which OpenCV keeps too
+  # (gopro_chessboard_air frame820: 1.20 px against a 0.38 px median, lattice 0.37 px against
+  # 0.33 px). null: drop every outlier.
+  lattice_factor: 2.0
 
 fit:
   criteria_iterations: 100   # calibrateCamera TermCriteria COUNT (OpenCV default 30; more is cheap here)

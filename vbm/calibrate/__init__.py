@@ -178,7 +178,14 @@ def _screen(det: Detections, brd: Board, cfg: dict[str, Any], notes: list[str]) 
     if not sc.get("enabled", True):
         return det
     factor, min_px = float(sc.get("factor", 3.0)), float(sc.get("min_px", 0.5))
-    kept, rejected = screen_views(det.views, brd, det.image_size, factor, min_px, first_rms=det.first_rms)
+    lf = sc.get("lattice_factor", 2.0)
+    spared: list[tuple[str, float, float]] = []
+    kept, rejected = screen_views(det.views, brd, det.image_size, factor, min_px, first_rms=det.first_rms,
+                                  lattice_factor=None if lf is None else float(lf), kept_notes=spared)
+    if spared:
+        notes.append(f"robust fit: kept view(s) with RMS > {factor:g} × the median whose own corner grid is "
+                     f"regular (lattice fit within {float(lf):g} × the median; motion or rolling shutter?): "
+                     + ", ".join(f"{n} ({r:.2f} px, lattice {lr:.2f} px)" for n, r, lr in spared))
     if rejected:
         notes.append(f"robust fit: views dropped as outliers (RMS > {factor:g} × the median and > {min_px:g} px "
                      "in a first opencv fit), model re-fitted without them: "

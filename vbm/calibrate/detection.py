@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from vbm.calibrate.board import Board
-from vbm.calibrate.verify import failure_text, geometry_check, grid_shape, verify_grid
+from vbm.calibrate.verify import board_continues, failure_text, geometry_check, grid_shape, verify_grid
 from vbm.errors import ConfigError
 
 
@@ -28,6 +28,7 @@ class View:
     frame: int | None = None
     detector: str = ""
     key: int = -1        # position among the input images, or the video frame index (pairs stereo views)
+    lattice_rms: float = float("nan")   # px, RMS of the verification's homography + radial fit of this grid
 
 
 @dataclass
@@ -127,6 +128,14 @@ class Outcome:
 
 
 @dataclass
+class _Checked:
+    detector: str
+    grid: np.ndarray | None   # [r, c, 2] verified (possibly trimmed) corners, or None when rejected
+    residual: float
+    why: str = ""             # why it was rejected
+
+
+@dataclass
 class _Candidate:
     detector: str
     grid: np.ndarray          # [r, c, 2] verified corners, full resolution
@@ -164,6 +173,7 @@ class BoardDetector:
         self.partial_fraction = float(cfg.get("partial_min_fraction", 0.3))
         self.max_side = int(cfg.get("detect_max_side", 1000))
         self.full_retry = bool(cfg.get("full_resolution_retry", True))
+        self.early_stop = bool(cfg.get("classic_first", True))
         self.verify = bool(self.vcfg.get("enabled", True))
         self._charuco = None
         if board.kind == "charuco":
@@ -191,13 +201,35 @@ class BoardDetector:
             return self._classic_sample(gray, name, frame)
         scale = min(1.0, self.max_side / float(max(size)))
         tried: dict[str, str] = {}
-        raw = self._raw_grids(gray, scale, tried)
-        if not raw and scale < 1.0 and self.full_retry:
+        small = gray if scale >= 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        verified: list[_Checked] = []
+        if self.detector == "auto":
+            for det, g in self._classic_grids(small, scale, tried):
+                g = self._refine(gray, g, det)
+                verified.append(self._verified(gray, g, det, tried))
+                vg = verified[-1].grid
+                if self.early_stop and vg is not None and vg.shape == g.shape:
+                    # The classic detector returns the asked size only; its full, verified grid is
+                    # the board unless the chessboard goes on beyond it (a larger board than asked):
+                    # then, and whenever classic fails, the SB detectors cross-check.
+                    beyond = board_continues(gray, vg, self.vcfg)
+                    if not beyond:
+                        out = self._choose(gray, verified, tried, name, frame)
+                        tried[det] += "; the pattern ends at the grid: SB not needed"
+                        return out
+                    tried[det] += f"; the pattern goes on beyond the grid ({', '.join(beyond)}): cross-checked with SB"
+        raw = self._sb_grids(small, scale, tried)
+        if not raw and not verified and scale < 1.0 and self.full_retry:
             # a small board may only be found at full resolution
-            raw = self._raw_grids(gray, 1.0, tried, suffix="@full")
-        if not raw:
+            raw = self._sb_grids(gray, 1.0, tried, suffix="@full")
+            if self.detector == "auto":
+                raw += self._classic_grids(gray, 1.0, tried, suffix="@full")
+        if not raw and not verified:
             return Outcome(None, "not_found", tried=tried)
-        return self._choose(gray, raw, tried, name, frame)
+        for det, g in raw:
+            g = self._refine(gray, g, det)
+            verified.append(self._verified(gray, g, det, tried))
+        return self._choose(gray, verified, tried, name, frame)
 
     # ----------------------------------------------------------------------------------------
     def _min_pattern(self) -> tuple[int, int]:
@@ -207,15 +239,17 @@ class BoardDetector:
         f = self.partial_fraction ** 0.5
         return max(3, int(np.ceil(f * c))), max(3, int(np.ceil(f * r)))
 
-    def _raw_grids(self, gray: np.ndarray, scale: float, tried: dict[str, str],
-                   suffix: str = "") -> list[tuple[str, np.ndarray]]:
-        """Unverified grids [r, c, 2] (full-resolution px, before refinement) from each detector."""
-        small = gray if scale >= 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    @staticmethod
+    def _up(c: np.ndarray, scale: float) -> np.ndarray:
+        """Corners found on the copy downscaled by ``scale`` in full-resolution px (pixel centres:
+        x_full = (x_small + ½)/s − ½)."""
+        c = c.reshape(-1, 2).astype(np.float64)
+        return (c + 0.5) / scale - 0.5 if scale < 1.0 else c
 
-        def up(c: np.ndarray) -> np.ndarray:   # pixel centres: x_full = (x_small + ½)/s − ½
-            return (c.reshape(-1, 2).astype(np.float64) + 0.5) / scale - 0.5 if scale < 1.0 else \
-                c.reshape(-1, 2).astype(np.float64)
-
+    def _sb_grids(self, small: np.ndarray, scale: float, tried: dict[str, str],
+                  suffix: str = "") -> list[tuple[str, np.ndarray]]:
+        """Unverified SB grids [r, c, 2] (full-resolution px, before refinement) of ``small`` (the
+        image downscaled by ``scale``)."""
         out: list[tuple[str, np.ndarray]] = []
         cols, rows = self.board.pattern_size
         # SB allowed to grow past the minimum: the whole board, a part of it, or more than it
@@ -225,7 +259,7 @@ class BoardDetector:
         if ok and c is not None:
             shape = grid_shape(c)
             if shape is not None:
-                out.append(("sb+larger" + suffix, up(c).reshape(shape[1], shape[0], 2)))
+                out.append(("sb+larger" + suffix, self._up(c, scale).reshape(shape[1], shape[0], 2)))
                 larger_full = shape in ((cols, rows), (rows, cols))
                 tried["sb+larger" + suffix] = f"{shape[0]}x{shape[1]}"
         else:
@@ -235,16 +269,21 @@ class BoardDetector:
             ok, c = cv2.findChessboardCornersSB(small, (cols, rows), flags=self.sb_flags)
             tried["sb" + suffix] = "found" if ok else "none"
             if ok:
-                out.append(("sb" + suffix, up(c).reshape(rows, cols, 2)))
-        if self.detector == "auto":
-            ok, c = cv2.findChessboardCorners(small, (cols, rows), flags=self.classic_flags)
-            tried["classic" + suffix] = "found" if ok else "none"
-            if ok:
-                # the classic corners are whole-pixel: refine them on the copy they were found in
-                # first, so that the full-resolution refinement starts within its window
-                c = self._subpix(small, c.reshape(-1, 2), (rows, cols)) if scale < 1.0 else c
-                out.append(("classic" + suffix, up(c).reshape(rows, cols, 2)))
+                out.append(("sb" + suffix, self._up(c, scale).reshape(rows, cols, 2)))
         return out
+
+    def _classic_grids(self, small: np.ndarray, scale: float, tried: dict[str, str],
+                       suffix: str = "") -> list[tuple[str, np.ndarray]]:
+        """The classic detector's grid at the asked size (none or one), as ``_sb_grids``."""
+        cols, rows = self.board.pattern_size
+        ok, c = cv2.findChessboardCorners(small, (cols, rows), flags=self.classic_flags)
+        tried["classic" + suffix] = "found" if ok else "none"
+        if not ok:
+            return []
+        # the classic corners are whole-pixel: refine them on the copy they were found in
+        # first, so that the full-resolution refinement starts within its window
+        c = self._subpix(small, c.reshape(-1, 2), (rows, cols)) if scale < 1.0 else c
+        return [("classic" + suffix, self._up(c, scale).reshape(rows, cols, 2))]
 
     def _fit_board(self, g: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """(corners [n,2], board ids [n]) of a verified grid that fits the board (transposed if need
@@ -258,27 +297,32 @@ class BoardDetector:
                 return o.reshape(-1, 2), (ii * cols + jj).ravel().astype(np.int64)
         return None
 
-    def _choose(self, gray: np.ndarray, raw: list[tuple[str, np.ndarray]], tried: dict[str, str],
-                name: str, frame: int | None) -> Outcome:
+    def _verified(self, gray: np.ndarray, g: np.ndarray, det: str, tried: dict[str, str]) -> _Checked:
+        """The verification of a refined grid ``g`` of detector ``det`` (noted in ``tried[det]``)."""
+        if not self.verify:
+            return _Checked(det, g, geometry_check(g, (gray.shape[1], gray.shape[0]), self.vcfg)[1])
+        chk = verify_grid(gray, g, self.vcfg)
+        if chk.grid is None:
+            tried[det] += f": rejected ({chk.reason}; failed {failure_text(chk.failed)})"
+            return _Checked(det, None, float("inf"), f"{det}: {chk.reason} (failed {failure_text(chk.failed)})")
+        if chk.grid.shape != g.shape:
+            tried[det] += f": trimmed to {chk.grid.shape[1]}x{chk.grid.shape[0]}"
+        return _Checked(det, chk.grid, chk.residual)
+
+    def _choose(self, gray: np.ndarray, verified: list[_Checked], tried: dict[str, str], name: str,
+                frame: int | None) -> Outcome:
+        """The outcome of one image from its verified detector grids."""
         size = (gray.shape[1], gray.shape[0])
         cands: list[_Candidate] = []
         reasons: list[str] = []
         largest: tuple[int, int] | None = None
         min_corners = max(9, int(np.ceil(self.partial_fraction * self.board.n_corners))) if self.partial \
             else self.board.n_corners
-        for det, g in raw:
-            g = self._refine(gray, g, det)
-            if self.verify:
-                chk = verify_grid(gray, g, self.vcfg)
-                if chk.grid is None:
-                    tried[det] += f": rejected ({chk.reason}; failed {failure_text(chk.failed)})"
-                    reasons.append(f"{det}: {chk.reason} (failed {failure_text(chk.failed)})")
-                    continue
-                vg, res = chk.grid, chk.residual
-                if vg.shape != g.shape:
-                    tried[det] += f": trimmed to {vg.shape[1]}x{vg.shape[0]}"
-            else:
-                vg, res = g, geometry_check(g, size, self.vcfg)[1]
+        for ck in verified:
+            det, vg, res = ck.detector, ck.grid, ck.residual
+            if vg is None:
+                reasons.append(ck.why)
+                continue
             shape = (vg.shape[1], vg.shape[0])
             if largest is None or shape[0] * shape[1] > largest[0] * largest[1]:
                 largest = shape
@@ -311,7 +355,8 @@ class BoardDetector:
             return Outcome(None, "rejected", "; ".join(reasons), largest, tried)
         # most corners first (the whole board beats a part of it), then the lowest residual
         cd, (corners, ids) = min(fitting, key=lambda t: (-len(t[1][1]), t[0].residual))
-        view = View(name, corners, ids, size, sharpness(gray, corners), frame, cd.detector)
+        view = View(name, corners, ids, size, sharpness(gray, corners), frame, cd.detector,
+                    lattice_rms=float(cd.residual))
         return Outcome(view, "found", grid=largest, tried=tried)
 
     def _refine(self, gray: np.ndarray, g: np.ndarray, det: str) -> np.ndarray:
@@ -344,7 +389,11 @@ class BoardDetector:
         d = [np.linalg.norm(np.diff(g, axis=a), axis=2).min() for a in (0, 1) if g.shape[a] > 1]
         spacing = min(d) if d else 2 * win[0]
         w = int(max(2, min(win[0], np.floor(0.4 * spacing))))
-        return cv2.cornerSubPix(gray, np.ascontiguousarray(c, dtype=np.float32).reshape(-1, 1, 2), (w, w), zero, crit)
+        # a corner scaled up from the downscaled copy may land just outside the image, which
+        # cornerSubPix refuses: start it on the border (verification then trims it off)
+        h_, w_ = gray.shape[:2]
+        p = np.clip(np.asarray(c, dtype=np.float64).reshape(-1, 2), 0.0, [w_ - 1.0, h_ - 1.0])
+        return cv2.cornerSubPix(gray, np.ascontiguousarray(p, dtype=np.float32).reshape(-1, 1, 2), (w, w), zero, crit)
 
     def size_hint(self, image: np.ndarray) -> str:
         """A hint when the board is found nowhere: does a neighbouring size match (squares vs corners)?"""

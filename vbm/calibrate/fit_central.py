@@ -254,16 +254,28 @@ def pose_central(cam: dict[str, Any], obj: np.ndarray, img: np.ndarray) -> tuple
 
 
 def screen_views(views: list[View], board: Board, image_size: tuple[int, int], factor: float = 4.0,
-                 min_px: float = 0.75, rounds: int = 2,
-                 first_rms: dict[str, float] | None = None) -> tuple[list[View], list[tuple[str, float]]]:
+                 min_px: float = 0.75, rounds: int = 2, first_rms: dict[str, float] | None = None,
+                 lattice_factor: float | None = None,
+                 kept_notes: list[tuple[str, float, float]] | None = None) -> tuple[list[View], list[tuple[str, float]]]:
     """Drop views that a screening fit (opencv model) cannot explain: per-view RMS above
     max(factor × median, min_px). Such views are misdetections (a corner grid numbered as a mirror
     image, a corner latched onto the background), which would bias every parameter.
+
+    With ``lattice_factor``, an outlier view whose own grid is self-consistent — its verification
+    lattice fit (homography + radial terms, ``View.lattice_rms``) is within ``lattice_factor`` ×
+    the views' median — is kept: its corners are where a board's corners would be, and what the
+    camera fit misses is the view, not the detection (a video frame taken in motion: rolling
+    shutter, or a lens beyond the screening model). Such views are listed in ``kept_notes`` as
+    (name, RMS px, lattice RMS px). A misdetected corner is off its grid's lattice too.
 
     Returns the kept views and (name, RMS px) of the rejected ones; ``first_rms`` (if given) is
     filled with every view's RMS in the first fit."""
     kept = list(views)
     rejected: list[tuple[str, float]] = []
+    lat = np.array([v.lattice_rms for v in views], float)
+    lat_med = float(np.nanmedian(lat)) if np.isfinite(lat).any() else float("nan")
+    by_name = {v.name: v for v in views}
+    spared: dict[str, tuple[float, float]] = {}
     for _ in range(rounds):
         if len(kept) < 5:
             break
@@ -274,9 +286,19 @@ def screen_views(views: list[View], board: Board, image_size: tuple[int, int], f
         if first_rms is not None and not first_rms:
             first_rms.update({n: float(r) for n, r in zip(f.view_names, f.per_view_rms)})
         lim = max(factor * float(np.median(f.per_view_rms)), min_px)
-        bad = {n for n, r in zip(f.view_names, f.per_view_rms) if r > lim}
+        bad = set()
+        for n, r in zip(f.view_names, f.per_view_rms):
+            if r <= lim:
+                continue
+            lr = by_name[n].lattice_rms
+            if lattice_factor is not None and np.isfinite(lr) and np.isfinite(lat_med) and lr <= lattice_factor * lat_med:
+                spared[n] = (float(r), float(lr))
+                continue
+            bad.add(n)
         if not bad or len(kept) - len(bad) < 3:
             break
         rejected += [(n, float(r)) for n, r in zip(f.view_names, f.per_view_rms) if n in bad]
         kept = [v for v in kept if v.name not in bad]
+    if kept_notes is not None:
+        kept_notes.extend((n, r, lr) for n, (r, lr) in spared.items() if n not in {m for m, _ in rejected})
     return kept, rejected

@@ -174,6 +174,36 @@ def _lattice_model(p: np.ndarray, X: np.ndarray, centre: np.ndarray, scale: floa
     return centre + (uv - centre) * (1.0 + p[8] * r2 + p[9] * r2 * r2)
 
 
+def _lattice_jacobian(p: np.ndarray, X: np.ndarray, centre: np.ndarray, scale: float) -> np.ndarray:
+    """d(model)/d(p) [2n, 10] of ``_lattice_model`` (rows x0, y0, x1, y1, ...): analytic, so the
+    soft-L1 fit needs one model evaluation per step instead of eleven (finite differences)."""
+    H = np.append(p[:8], 1.0).reshape(3, 3)
+    h = X @ H.T
+    w = h[:, 2]
+    uv = h[:, :2] / w[:, None]
+    q = uv - centre
+    d = q / scale
+    r2 = np.sum(d * d, axis=1)
+    k1, k2 = p[8], p[9]
+    f = 1.0 + k1 * r2 + k2 * r2 * r2
+    dfdr2 = k1 + 2.0 * k2 * r2
+    # d(model)/d(uv) = f·I + q ⊗ (df/dr2 · 2 d / scale)
+    g = (2.0 * dfdr2 / scale)[:, None] * d
+    A = f[:, None, None] * np.eye(2)[None] + q[:, :, None] * g[:, None, :]          # [n, 2, 2]
+    # d(uv)/d(h0..h7): u = (h0 X + h1 Y + h2)/w, v = (h3 X + h4 Y + h5)/w, w = h6 X + h7 Y + 1
+    n = len(X)
+    B = np.zeros((n, 2, 8))
+    B[:, 0, 0:3] = X / w[:, None]
+    B[:, 1, 3:6] = X / w[:, None]
+    B[:, 0, 6:8] = -(uv[:, 0] / w)[:, None] * X[:, :2]
+    B[:, 1, 6:8] = -(uv[:, 1] / w)[:, None] * X[:, :2]
+    J = np.empty((n, 2, 10))
+    J[:, :, :8] = A @ B
+    J[:, :, 8] = q * r2[:, None]
+    J[:, :, 9] = q * (r2 * r2)[:, None]
+    return J.reshape(2 * n, 10)
+
+
 def geometry_check(g: np.ndarray, image_size: tuple[int, int], cfg: dict[str, Any]) -> tuple[np.ndarray, float]:
     """Per corner: close to a homography + radial (r², r⁴) fit of the lattice, on a grid that runs
     one way along rows and columns without folding; and the fit's RMS residual (px)."""
@@ -191,7 +221,7 @@ def geometry_check(g: np.ndarray, image_size: tuple[int, int], cfg: dict[str, An
     p0 = np.append(H.ravel()[:8], [0.0, 0.0])
     try:
         sol = least_squares(lambda p: (_lattice_model(p, X, centre, scale) - x).ravel(), p0,
-                            loss="soft_l1", f_scale=float(cfg.get("geometry_fscale_px", 1.0)), max_nfev=200)
+                            jac=lambda p: _lattice_jacobian(p, X, centre, scale), loss="soft_l1", f_scale=float(cfg.get("geometry_fscale_px", 1.0)), max_nfev=200)
         res = (_lattice_model(sol.x, X, centre, scale) - x).reshape(r, c, 2)
     except (ValueError, np.linalg.LinAlgError):
         return np.zeros((r, c), bool), float("inf")
@@ -275,3 +305,32 @@ def verify_grid(gray: np.ndarray, grid: np.ndarray, cfg: dict[str, Any], min_col
 def failure_text(failed: dict[str, int]) -> str:
     """'colour 12, saddle 7' — how many corners failed each check."""
     return ", ".join(f"{k} {v}" for k, v in sorted(failed.items(), key=lambda kv: -kv[1])) or "none"
+
+
+def board_continues(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> list[str]:
+    """Sides (``top``, ``bottom``, ``left``, ``right`` of the grid's rows/columns) beyond which the
+    chessboard goes on: on the line of corners extrapolated one lattice step outwards (2·edge −
+    next line), at least ``continue_fraction`` of the points pass the colour or the saddle check.
+
+    Past a board's last inner corners lie the outer squares' outer edges (print margin, plate or
+    tape beyond): two of the four quadrants there are the same colour and the ring crosses its
+    mid level twice, so the checks fail. On a larger board than the grid they pass: the grid is
+    a sub-grid and a detector that can grow (SB with ``CALIB_CB_LARGER``) must cross-check it."""
+    frac = float(cfg.get("continue_fraction", 0.75))
+    out = []
+    for side, axis, first in (("top", 0, True), ("bottom", 0, False), ("left", 1, True), ("right", 1, False)):
+        if g.shape[axis] < 2:
+            continue
+        m = np.moveaxis(g, axis, 0)
+        ext = 2 * m[0] - m[1] if first else 2 * m[-1] - m[-2]
+        e = np.concatenate([ext[None], m], axis=0) if first else np.concatenate([m, ext[None]], axis=0)
+        e = np.moveaxis(e, 0, axis)
+        col, _ = colour_check(gray, e, cfg)
+        sad = saddle_check(gray, e, cfg)
+        k = 0 if first else -1
+        # either check suffices: a lit board's margin or a cluttered background beyond it can fail
+        # the colour check on real squares (opencv_stereo_chessboard left02: the 9th column of its
+        # 9x6 board, sought as 8x6); a false "goes on" only costs the SB cross-check
+        if max(np.moveaxis(col, axis, 0)[k].mean(), np.moveaxis(sad, axis, 0)[k].mean()) >= frac:
+            out.append(side)
+    return out
