@@ -56,3 +56,32 @@ def test_wrong_board_size_only_from_verified_grids(taped: Path) -> None:
     with pytest.raises(DataError, match="wrong board size.*8x6"):
         calibrate([str(taped / "*.png")], make_board("7x5", "30mm"), "opencv",
                   config={"detection": {"partial": False}})
+
+
+def test_robust_fit_keeps_regular_outlier_views_drops_misdetections() -> None:
+    """screen_views: a view stretched along x by 8 % (a rolling-shutter frame panned sideways: a
+    homography explains it, no rigid pose does) is an RMS outlier but a regular grid, and is kept;
+    a view with two corners latched 3 px off is dropped."""
+    from vbm.calibrate.fit_central import screen_views
+    from vbm.calibrate.synthetic import synthetic_views
+    from vbm.calibrate.verify import geometry_check
+    cam = camera_from_dict(TRUE)
+    board = make_board("8x6", "30mm")
+    rng = np.random.default_rng(4)
+    views = synthetic_views(cam, board, random_board_poses(cam, board, 12, (0.4, 0.8), 35, rng, margin_px=30),
+                            noise_px=0.05, rng=rng)
+    sheared = views[3].corners.copy()
+    sheared[:, 0] += 0.08 * (sheared[:, 0] - sheared[:, 0].mean())
+    views[3].corners = sheared
+    bad = views[7].corners.copy()
+    bad[[10, 21]] += [3.0, -2.0]
+    views[7].corners = bad
+    for v in views:
+        g = v.corners.reshape(board.rows, board.cols, 2)
+        v.lattice_rms = geometry_check(g, cam.image_size, {})[1]
+    spared: list = []
+    kept, rejected = screen_views(views, board, cam.image_size, 3.0, 0.3, lattice_factor=2.0, kept_notes=spared)
+    assert [n for n, _ in rejected] == [views[7].name]
+    assert [n for n, _, _ in spared] == [views[3].name]
+    _, rejected_all = screen_views(views, board, cam.image_size, 3.0, 0.3, lattice_factor=None)
+    assert {n for n, _ in rejected_all} == {views[3].name, views[7].name}
