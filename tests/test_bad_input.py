@@ -513,3 +513,23 @@ def test_a_dive_with_no_pose_is_failed_in_the_campaign(tmp_path, blank_video):
 def test_usage_errors_are_one_line(capsys, args):
     rc, err = vbm(capsys, *args)
     assert rc == 2 and one_error_line(err) and len(err.strip().splitlines()) == 1
+
+
+# ------------------------------------------------------------------ 11. conflicting poses at one timestamp
+
+@pytest.mark.parametrize("jump, refused", [(0.015, False), (2.0, True)])
+def test_a_timestamp_with_two_far_apart_poses_is_refused(tmp_path, capsys, jump, refused):
+    import numpy as np
+
+    def row(i: int, dx: float = 0.0) -> str:   # a wavy path, ~1 cm between poses
+        return f"{0.1 * i:.3f} {0.01 * i + dx:.5f} {0.05 * np.sin(i / 8):.5f} {0.02 * np.cos(i / 6):.5f} 0 0 0 1"
+
+    rows = [row(i) for i in range(50)]
+    rows.insert(21, row(20, jump))   # timestamp 2.0 s twice
+    (tmp_path / "gt.tum").write_text("\n".join(rows) + "\n")
+    rc, err = vbm(capsys, "evaluate", tmp_path / "gt.tum", "-g", tmp_path / "gt.tum", "--no-plots",
+                  "-o", tmp_path / "report")
+    if refused:
+        assert rc == 2 and "two different poses at timestamp 2.0" in one_error_line(err)
+    else:   # real ground truth (TUM fr2_desk) has such near-duplicates from timestamp rounding
+        assert rc == 0, err

@@ -18,7 +18,7 @@ from vbm.evaluate.metrics import STAT_NAMES
 from vbm.io.atomic import atomic_write, atomic_write_text
 
 if TYPE_CHECKING:
-    from vbm.evaluate.core import EvaluationResult
+    from vbm.evaluate.result import EvaluationResult
 
 SUMMARY_ROWS = ("x", "y", "z", "radius", "rotation_deg")
 

@@ -40,7 +40,7 @@ def _stamp_ns(msg: Any, record_ns: int) -> int:
 def _to_bgr(msg: Any, msgtype: str) -> np.ndarray:
     from rosbags.image import ImageConversionError, compressed_image_to_cvimage, image_to_cvimage
 
-    from vbm.io.video import _to_bgr8
+    from vbm.io.pixels import to_bgr8 as _to_bgr8
     if msgtype.endswith("CompressedImage"):
         return _to_bgr8(np.asarray(compressed_image_to_cvimage(msg)))
     if str(msg.encoding).lower().startswith("mono"):   # grey stays grey (16 bit is cut to 8 below)

@@ -519,4 +519,32 @@ def read_trajectory(path: str | Path, fmt: str = "auto", **kwargs: Any) -> Traje
         i = int(np.flatnonzero(np.diff(traj.timestamps) < 0)[0])
         raise InputError(f"timestamps go backwards at pose {i + 1} "
                         f"({traj.timestamps[i]!r} then {traj.timestamps[i + 1]!r})", path=str(path))
+    _refuse_conflicting_poses(traj, path)
     return traj
+
+
+def _refuse_conflicting_poses(traj: Trajectory, path: str | Path) -> None:
+    """Refuse two poses at one timestamp that lie far apart (e.g. two trajectories in one file).
+
+    Real ground truth has equal timestamps with slightly different poses (TUM fr2_desk: 1.2 mm
+    apart, 1.6 median steps, from timestamp rounding), so only a jump far beyond the trajectory's
+    own motion counts: more than 20 median steps between distinct timestamps. Nearest-timestamp
+    association would otherwise pick one of two different places arbitrarily.
+    """
+    if len(traj) < 3:
+        return
+    dt = np.diff(traj.timestamps)
+    same = np.flatnonzero(dt == 0)
+    if not len(same):
+        return
+    P = np.asarray(traj.positions, float)
+    steps = np.linalg.norm(np.diff(P, axis=0), axis=1)
+    moving = steps[(dt > 0) & np.isfinite(steps)]
+    typical = float(np.median(moving)) if len(moving) else 0.0
+    gap = steps[same]
+    bad = same[gap > max(20.0 * typical, 1e-9)]
+    if len(bad):
+        i = int(bad[0])
+        raise InputError(f"two different poses at timestamp {float(traj.timestamps[i])!r} (poses {i + 1} and "
+                         f"{i + 2}, {gap[same == i][0]:.4g} apart where consecutive poses move "
+                         f"{typical:.3g}); each time may have one pose", path=str(path))

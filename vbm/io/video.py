@@ -20,6 +20,7 @@ from typing import Any, Callable, Iterator, NamedTuple, Sequence
 
 import numpy as np
 
+from vbm.io.pixels import to_bgr8 as _to_bgr8
 from vbm.errors import ConfigError, InputError
 from vbm.io.atomic import publish
 
@@ -63,21 +64,6 @@ def natural_key(s: str) -> list:
 
 def _is_glob(s: str) -> bool:
     return any(c in s for c in "*?[")
-
-
-def _to_bgr8(img: np.ndarray) -> np.ndarray:
-    if img.dtype != np.uint8:
-        if img.dtype == np.uint16:
-            img = (img >> 8).astype(np.uint8)
-        else:  # float images (EXR/HDR): clip to [0, 1]
-            img = np.clip(np.nan_to_num(img.astype(np.float32)) * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    if img.ndim == 2:
-        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    if img.shape[2] == 4:
-        return cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
-    if img.shape[2] == 1:
-        return cv2.cvtColor(img[:, :, 0], cv2.COLOR_GRAY2BGR)
-    return img
 
 
 def read_image(path: str | Path) -> np.ndarray:

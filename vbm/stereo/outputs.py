@@ -18,7 +18,7 @@ from vbm.camera.rig import StereoRig
 from vbm.io.atomic import atomic_write_text, write_image
 
 if TYPE_CHECKING:  # pragma: no cover
-    from vbm.stereo.tracker import RT3DPTracker, StereoResult
+    from vbm.stereo.result import StereoResult, TrackerSnapshot
 
 
 def _rig_hash(rig: StereoRig) -> str:
@@ -26,7 +26,7 @@ def _rig_hash(rig: StereoRig) -> str:
     return hashlib.sha256(json.dumps(rig.to_dict(), sort_keys=True).encode()).hexdigest()
 
 
-def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig: StereoRig) -> dict[str, str]:
+def write_run(result: "StereoResult", tracker: "TrackerSnapshot", config: dict, rig: StereoRig) -> dict[str, str]:
     """Write every file of the run folder; returns {name: path}. run.json comes last (written = complete)."""
     from vbm.io.run_outputs import RunData, write_run_folder
 
@@ -53,7 +53,7 @@ def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig
         files["map2d_dense.png"] = str(write_image(out / "map2d_dense.png", dense[0]))
     xyz_w, rgb, obs, _ = tracker.map.arrays()
     # map.ply lives in the run's world, the first left-camera frame (DESIGN.md)
-    T_LH = tracker.geo.T_LH
+    T_LH = tracker.T_LH
     xyz_l = xyz_w @ T_LH[:3, :3].T + T_LH[:3, 3]
     # keyframes = the frames where a model was made; their points are that model's grid
     frame_pos = {int(f): i for i, f in enumerate(result.frames)}
@@ -61,9 +61,9 @@ def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig
     kf_pos = np.array([frame_pos[int(f)] for f in kf_frames], dtype=np.int64)
     kf_obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     cam = rig.left
-    if not cam.is_central and hasattr(cam, "central_approximation") and result.depths:
+    if not cam.is_central and hasattr(cam, "central_approximation") and tracker.camera_distance_m is not None:
         # COLMAP needs a central camera: the flat port's best one at the seabed distance
-        cam, _ = cam.central_approximation(tracker._camera_distance(result.depths[0]))
+        cam, _ = cam.central_approximation(tracker.camera_distance_m)
     K = getattr(cam, "K", None)
     first = 0
     for i, (n, px) in enumerate(zip(tracker.map.sizes, tracker.map.pixels)):
@@ -83,7 +83,7 @@ def write_run(result: "StereoResult", tracker: "RT3DPTracker", config: dict, rig
         "ms_per_frame": round(result.ms_per_frame, 3),
         "steady_ms_per_frame": round(result.steady_ms_per_frame, 3),
         "cpu_ms_per_frame": round(result.cpu_ms_per_frame, 3),
-        "ga_evaluations": int(tracker.ga.evaluations),
+        "ga_evaluations": tracker.ga_evaluations,
         "model_depths_m": [round(d, 6) for d in result.depths],
         "frames_note": "trajectory.csv/.tum: left camera T_wc, world = first left-camera frame; "
                        "rig_trajectory.csv: rig centre Σ_H in Σ_W = Σ_H of the first frame (the paper's frames)",

@@ -11,7 +11,7 @@ the GA keeps its state. The paper's frames: Σ_W = Σ_H of the first frame, Σ_H
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
@@ -22,6 +22,7 @@ from vbm.errors import ConfigError, DataError, InputError
 from vbm.stereo import fitness as fit
 from vbm.stereo.ga import GAParams, GeneticSearch, compose4, invert4, pose4_matrix
 from vbm.stereo.maps import DenseMosaic, ModelMap
+from vbm.stereo.result import StereoResult, TrackerSnapshot
 from vbm.stereo.rig_frame import RigGeometry
 from vbm.stereo.search_model import SearchModel, build_search_model, grid_median
 
@@ -129,43 +130,6 @@ class Settings:
 
 
 # ---------------------------------------------------------------- results
-
-@dataclass
-class StereoResult:
-    """What ``track_stereo`` computed and where it wrote it."""
-
-    out_dir: Path
-    frames: np.ndarray            # source frame indices
-    timestamps: np.ndarray        # s
-    T_wh: np.ndarray              # [N,4,4] rig-centre poses in Σ_W = Σ_H(0) (NaN when lost)
-    T_wc: np.ndarray              # [N,4,4] left-camera poses in the first left-camera frame (NaN when lost)
-    phi_world: np.ndarray         # [N,4] (x, y, z, ε3) of Σ_H in Σ_W (m, rad)
-    fitness: np.ndarray           # [N] best F of each frame
-    state: list[str]
-    model_frames: list[int]       # frames where a model was made
-    depths: list[float]           # ẑ of each model
-    timings: dict[str, float]     # seconds per stage, totals
-    stopped_early: str | None = None
-    files: dict[str, str] = field(default_factory=dict)
-
-    @property
-    def ms_per_frame(self) -> float:
-        """Wall time per frame of the whole loop (decode included), ms."""
-        n = max(len(self.frames), 1)
-        return 1e3 * self.timings.get("total", 0.0) / n
-
-    @property
-    def steady_ms_per_frame(self) -> float:
-        """Wall ms per frame after the first (which also loads the numba kernels and sweeps the depth)."""
-        n = max(len(self.frames) - 1, 1)
-        return 1e3 * self.timings.get("steady_total", 0.0) / n
-
-    @property
-    def cpu_ms_per_frame(self) -> float:
-        """Process CPU time per frame (all threads, decode included), ms."""
-        n = max(len(self.frames), 1)
-        return 1e3 * self.timings.get("cpu", 0.0) / n
-
 
 # ---------------------------------------------------------------- frames
 
@@ -506,6 +470,8 @@ def _finish(tracker: RT3DPTracker, out_dir: Path, config: dict, frames: list, st
     if write:
         from vbm.stereo.outputs import write_run
         t0 = time.perf_counter()
-        result.files = write_run(result, tracker, config, rig)
+        snapshot = TrackerSnapshot(tracker.map, tracker.dense, tracker.geo.T_LH, int(tracker.ga.evaluations),
+                                   tracker._camera_distance(result.depths[0]) if result.depths else None)
+        result.files = write_run(result, snapshot, config, rig)
         result.timings["write"] = time.perf_counter() - t0
     return result
