@@ -294,3 +294,13 @@ def test_windowed_global_ba_recovers_poses_like_the_full_one():
     assert errors["full"][1] == 1 and errors["windows"][1] >= 3 and errors["windows2"][1] == 2 * errors["windows"][1]
     assert errors["full"][0] < 1.5e-3
     assert errors["windows"][0] < 5e-3 and errors["windows2"][0] < 3.5e-3
+
+
+def test_ba_worker_pipe_carries_no_pickle():
+    """The local-BA child reads and writes .npy arrays only (issue 18): nothing executable crosses."""
+    import inspect
+
+    from vbm.slam import optimizer
+
+    src = inspect.getsource(optimizer)
+    assert "pickle" not in src.replace("allow_pickle=False", "")

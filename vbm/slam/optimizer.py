@@ -14,7 +14,6 @@ at the next keyframe, so the output does not depend on timing.
 from __future__ import annotations
 
 import os
-import pickle
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -40,7 +39,7 @@ class BAResult:
 
 @dataclass
 class BAProblem:
-    """A BA as plain arrays: keyframe poses, points and observations (picklable)."""
+    """A BA as plain arrays: keyframe poses, points and observations (sent to the worker as .npy arrays)."""
 
     kfs: np.ndarray          # [K] keyframe ids
     fixed: np.ndarray        # [K] bool: pose held constant
@@ -224,24 +223,74 @@ def bundle_adjust(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: flo
     return apply_solution(m, pb, solve_problem(pb), outlier_px, refraction)
 
 
+# The worker's wire format: numpy arrays in .npy format (allow_pickle=False) one after another
+# on the pipe, led by a message code; nothing executable ever crosses it.
+_END, _PROBLEM, _SOLUTION, _ERROR = 0, 1, 2, 3
+_PROBLEM_FIELDS = ("kfs", "fixed", "T_cw", "pids", "xyz", "obs_kf", "obs_pt", "obs_uv")
+
+
+def _write_arrays(f, code: int, arrays: list[np.ndarray]) -> None:
+    """One message: its byte length (8 bytes, little-endian), then the .npy arrays (a pipe cannot
+    seek, so the arrays are framed in memory first)."""
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array(buf, np.array([code, len(arrays)], np.int64), allow_pickle=False)
+    for a in arrays:
+        np.lib.format.write_array(buf, np.ascontiguousarray(a), allow_pickle=False)
+    data = buf.getvalue()
+    f.write(len(data).to_bytes(8, "little"))
+    f.write(data)
+    f.flush()
+
+
+def _read_arrays(f) -> tuple[int, list[np.ndarray]]:
+    """(code, arrays) of the next message; EOFError when the other side has gone."""
+    import io
+
+    size = f.read(8)
+    if len(size) < 8:
+        raise EOFError("the pipe closed")
+    data = f.read(int.from_bytes(size, "little"))
+    buf = io.BytesIO(data)
+    try:
+        head = np.lib.format.read_array(buf, allow_pickle=False)
+        return int(head[0]), [np.lib.format.read_array(buf, allow_pickle=False) for _ in range(int(head[1]))]
+    except ValueError as err:   # a message cut short: the other side died while writing
+        raise EOFError(str(err)) from None
+
+
+def _send_problem(f, pb: BAProblem) -> None:
+    _write_arrays(f, _PROBLEM, [getattr(pb, k) for k in _PROBLEM_FIELDS]
+                  + [np.array(pb.camera, np.float64), np.array([pb.huber_px, pb.max_iterations], np.float64)])
+
+
+def _problem_from(arrays: list[np.ndarray]) -> BAProblem:
+    fields = dict(zip(_PROBLEM_FIELDS, arrays))
+    cam, (huber, iters) = arrays[len(_PROBLEM_FIELDS)], arrays[len(_PROBLEM_FIELDS) + 1]
+    camera = (float(cam[0]), float(cam[1]), float(cam[2]), float(cam[3]), int(cam[4]), int(cam[5]))
+    return BAProblem(**fields, camera=camera, huber_px=float(huber), max_iterations=int(iters))
+
+
 def _serve(fd_in: int, fd_out: int) -> None:  # pragma: no cover - runs in the child process
-    """Child-process loop: read pickled problems, write pickled solutions (None ends it)."""
+    """Child-process loop: read problems, write solutions, as arrays (an end message or EOF stops it)."""
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
     with os.fdopen(fd_in, "rb") as fin, os.fdopen(fd_out, "wb") as fout:
         while True:
             try:
-                pb = pickle.load(fin)
+                code, arrays = _read_arrays(fin)
             except EOFError:
                 break
-            if pb is None:
+            if code != _PROBLEM:
                 break
             try:
-                out: object = solve_problem(pb)
+                sol = solve_problem(_problem_from(arrays))
+                _write_arrays(fout, _SOLUTION, [sol.T_cw, sol.xyz,
+                                                np.array([sol.initial_cost, sol.final_cost], np.float64)])
             except Exception as err:  # report, keep serving
-                out = RuntimeError(f"{type(err).__name__}: {err}")
-            pickle.dump(out, fout, protocol=pickle.HIGHEST_PROTOCOL)
-            fout.flush()
+                msg = f"{type(err).__name__}: {err}".encode("utf-8", "replace")
+                _write_arrays(fout, _ERROR, [np.frombuffer(msg, np.uint8)])
 
 
 class BAWorker:
@@ -266,8 +315,7 @@ class BAWorker:
     def submit(self, pb: BAProblem) -> None:
         if self.pending is not None:
             raise RuntimeError("collect the previous BA first")
-        pickle.dump(pb, self._out, protocol=pickle.HIGHEST_PROTOCOL)
-        self._out.flush()
+        _send_problem(self._out, pb)
         self.pending = pb
 
     def collect(self) -> tuple[BAProblem, BASolution] | None:
@@ -276,16 +324,17 @@ class BAWorker:
             return None
         pb, self.pending = self.pending, None
         try:
-            sol = pickle.load(self._in)
+            code, arrays = _read_arrays(self._in)
         except EOFError:
             raise RuntimeError("the bundle-adjustment worker process died") from None
-        if isinstance(sol, Exception):
-            raise sol
-        return pb, sol
+        if code == _ERROR:
+            raise RuntimeError(arrays[0].tobytes().decode("utf-8", "replace"))
+        T_cw, xyz, costs = arrays
+        return pb, BASolution(T_cw, xyz, float(costs[0]), float(costs[1]))
 
     def close(self) -> None:
         try:
-            pickle.dump(None, self._out)
+            _write_arrays(self._out, _END, [])
             self._out.close()
         except (OSError, ValueError):
             pass
