@@ -114,3 +114,25 @@ def test_resume_skips_complete_dives_and_redoes_incomplete_ones(tmp_path: Path) 
     # A half-written marker does not count as complete.
     (out / "done" / COMPLETE_MARKER).write_text("{not json")
     assert not dive_is_complete(out / "done")
+
+
+def test_ctrl_c_after_the_dives_finished_still_writes_campaign_csv(tmp_path: Path) -> None:
+    import json
+
+    camp = tmp_path / "c.yaml"
+    camp.write_text(yaml.safe_dump({"dives": [{"name": n, "video": "v.mp4", "camera": "c.yaml"}
+                                              for n in ("a", "b")]}))
+    out = tmp_path / "out"
+    for n in ("a", "b"):
+        (out / n).mkdir(parents=True)
+        (out / n / COMPLETE_MARKER).write_text(json.dumps(
+            {"dive": n, "status": "ok", "frames": 10, "tracked_pct": 90.0, "fps": 40.0, "ate_m": 0.002}))
+
+    def interrupt_at_the_last(outcome, done, total):
+        if done == total:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_campaign(load_campaign(camp), out, resume=True, client=object(), on_update=interrupt_at_the_last)
+    assert pd.read_csv(out / "campaign.csv")["status"].tolist() == ["skipped", "skipped"]
+    assert "2 dives" in (out / "campaign_report.md").read_text()

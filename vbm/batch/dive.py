@@ -30,7 +30,7 @@ class DiveOutcome:
     """A campaign.csv row: how one dive went."""
 
     dive: str
-    status: str                # ok, failed or skipped (already complete, with --resume)
+    status: str                # ok, failed, skipped (already complete, with --resume) or interrupted
     frames: int | None = None
     tracked_pct: float | None = None
     fps: float | None = None

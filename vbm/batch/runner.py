@@ -55,13 +55,34 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
     total = len(campaign.dives)
     outcomes: dict[str, DiveOutcome] = {}
     todo = []
-    for dive in campaign.dives:
-        if resume and dive_is_complete(out / dive.name):
-            outcomes[dive.name] = read_completed_outcome(out / dive.name)
-            if on_update:
-                on_update(outcomes[dive.name], len(outcomes), total)
-        else:
-            todo.append(dive)
+    try:
+        for dive in campaign.dives:
+            if resume and dive_is_complete(out / dive.name):
+                outcomes[dive.name] = read_completed_outcome(out / dive.name)
+                if on_update:
+                    on_update(outcomes[dive.name], len(outcomes), total)
+            else:
+                todo.append(dive)
+        _run_todo(todo, out, workers, scheduler, outcomes, total, on_update, client)
+    except KeyboardInterrupt:
+        # the dives that finished are results: write their table before stopping
+        partial = [outcomes.get(d.name) or DiveOutcome(dive=d.name, status="interrupted",
+                                                       error="not finished when the campaign was interrupted")
+                   for d in campaign.dives]
+        from vbm.interrupts import deferred_interrupts
+        with deferred_interrupts():   # a second Ctrl-C waits until the table is written
+            write_campaign_table(out / "campaign.csv", partial)
+            write_campaign_report(out, partial)
+        raise
+    ordered = [outcomes[d.name] for d in campaign.dives]
+    write_campaign_table(out / "campaign.csv", ordered)
+    write_campaign_report(out, ordered)
+    return ordered
+
+
+def _run_todo(todo: list, out: Path, workers: int | None, scheduler: str | None,
+              outcomes: dict[str, DiveOutcome], total: int, on_update: Update | None, client) -> None:
+    """Run the dives of ``todo`` on Dask, filling ``outcomes`` as each one finishes."""
     if todo:
         own = client is None
         cluster = None
@@ -88,10 +109,6 @@ def run_campaign(campaign: Campaign, out_dir: str | Path, workers: int | None = 
                 client.close()
                 if cluster is not None:
                     cluster.close()
-    ordered = [outcomes[d.name] for d in campaign.dives]
-    write_campaign_table(out / "campaign.csv", ordered)
-    write_campaign_report(out, ordered)
-    return ordered
 
 
 def write_campaign_table(path: Path, outcomes: list[DiveOutcome]) -> pd.DataFrame:
@@ -103,11 +120,12 @@ def write_campaign_table(path: Path, outcomes: list[DiveOutcome]) -> pd.DataFram
 
 def write_campaign_report(out: Path, outcomes: list[DiveOutcome]) -> None:
     """campaign_report.md and ate_histogram.png: counts and the ATE distribution across dives."""
-    counts = {s: sum(o.status == s for o in outcomes) for s in ("ok", "failed", "skipped")}
+    counts = {s: sum(o.status == s for o in outcomes) for s in ("ok", "failed", "skipped", "interrupted")}
     ate = np.array([o.ate_m for o in outcomes if o.ate_m is not None], dtype=float)
     lines = ["# Campaign report", "",
              f"{len(outcomes)} dives: {counts['ok']} ok, {counts['skipped']} skipped (already complete), "
-             f"{counts['failed']} failed.", ""]
+             f"{counts['failed']} failed" + (f", {counts['interrupted']} not finished (interrupted)"
+                                              if counts["interrupted"] else "") + ".", ""]
     if ate.size:
         lines += ["## ATE RMSE across dives (after Sim(3) alignment)", "",
                   "| dives | min (mm) | median (mm) | mean (mm) | max (mm) |", "|---|---|---|---|---|",
