@@ -227,6 +227,42 @@ def test_static_overlay_is_found_and_masked():
     assert detect_static_overlay([grays[0]] * 5, 15, 0.2, 6, 0.5) is None
 
 
+def test_static_overlay_is_found_in_hazy_low_contrast_frames():
+    """In turbid water most of a frame varies by less than max_range while the seabed moves;
+    that is not a still camera, and the timestamp must still be hidden."""
+    import cv2
+
+    from vbm.slam.frontend import detect_static_overlay
+    from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
+    clip = PlanarClip(default_camera(), survey_path(100), noise=0.5)
+    grays = []
+    for i in range(0, 100, 5):
+        img = (clip.render(i).astype(np.float32) * 0.08 + 180).astype(np.uint8)   # haze: ~1/12 of the contrast
+        cv2.putText(img, f"2020-07-01 08:00:{i // 30:02d}.{(i * 33) % 1000:03d}", (5, 470),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (20, 20, 20), 1, cv2.LINE_AA)
+        grays.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    stack = np.stack(grays)
+    assert np.mean(stack.max(0) - stack.min(0) <= 15) > 0.5          # most pixels look "static"
+    m = detect_static_overlay(grays, 15, 0.2, 6, 0.5)
+    assert m is not None
+    ys, xs = np.nonzero(m == 0)
+    assert ys.min() >= 440 and xs.max() < 330 and (m[455:472, 5:230] == 0).mean() > 0.95
+
+
+def test_pixel_noise_tolerances_are_not_scaled_below_the_reference_width():
+    from vbm.config import load_config
+    from vbm.slam.processing import scale_pixel_settings
+    cfg = load_config("track")
+    small, big = scale_pixel_settings(cfg, 0.5), scale_pixel_settings(cfg, 1.5)
+    for section, key in (("tracking", "ransac_px"), ("tracking", "outlier_px"), ("loop_closing", "sim3_px"),
+                         ("mapping", "ba_outlier_px")):
+        assert small[section][key] == cfg[section][key]                 # noise: never tighter
+        assert big[section][key] == pytest.approx(1.5 * cfg[section][key])
+    for section, key in (("wide_baseline", "search_radius_px"), ("initializer", "min_flow_px")):
+        assert small[section][key] == pytest.approx(0.5 * cfg[section][key])   # windows: both ways
+        assert big[section][key] == pytest.approx(1.5 * cfg[section][key])
+
+
 def test_keyframe_refinement_removes_accumulated_klt_drift():
     """A feature whose chained KLT position has drifted 0.8 px is put back where the keyframe's
     patch is, to a small fraction of a pixel; a refinement that would jump too far is refused."""
