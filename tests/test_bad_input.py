@@ -533,3 +533,26 @@ def test_a_timestamp_with_two_far_apart_poses_is_refused(tmp_path, capsys, jump,
         assert rc == 2 and "two different poses at timestamp 2.0" in one_error_line(err)
     else:   # real ground truth (TUM fr2_desk) has such near-duplicates from timestamp rounding
         assert rc == 0, err
+
+
+# ------------------------------------------------------------------ 12. messages that name the right thing
+
+def test_messages_name_the_field_and_the_real_problem(tmp_path, capsys):
+    from vbm.camera import camera_from_dict
+    from vbm.errors import ConfigError
+    from vbm.markers.layout import load_layout
+
+    with pytest.raises(ConfigError, match="housing needs 'model: flatport'"):
+        camera_from_dict({"model": "opencv", "width": 640, "height": 480, "fx": 500, "fy": 500, "cx": 320,
+                          "cy": 240, "housing": {"distance": 0.01}})
+    with pytest.raises(ConfigError, match="flat-port camera .*lens_model 'opencv'"):
+        camera_from_dict({"model": "flatport", "lens_model": "opencv", "width": 640, "height": 480, "fx": 500,
+                          "fy": 500, "cx": 320, "cy": 240, "foo": 1, "housing": {"distance": 0.01}})
+    text = (SAMPLE / "markers_layout.yaml").read_text().replace("  - [0.11, 0.056, 0.0008]",
+                                                                 "  - [.nan, 0.056, 0.0008]", 1)
+    (tmp_path / "layout.yaml").write_text(text)
+    with pytest.raises(ConfigError, match="1 NaN or infinite"):
+        load_layout(tmp_path / "layout.yaml")
+    (tmp_path / "s.yaml").write_text("extends: basin\ncamera:\n  lens:\n    hfov_deg: 200\nduration_s: 1\n")
+    rc, err = vbm(capsys, "simulate", tmp_path / "s.yaml", "-o", tmp_path / "out")
+    assert rc == 2 and "camera.lens.hfov_deg" in one_error_line(err)

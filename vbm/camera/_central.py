@@ -54,6 +54,8 @@ def check_dict(d: Any, model: str, allowed: set[str] | frozenset[str]) -> dict[s
     unknown = set(d) - set(allowed) - {"model"} - EXTRA_KEYS
     if unknown:
         key = sorted(map(str, unknown))[0]
+        if "housing" in unknown:
+            raise ConfigError(f"a housing needs 'model: flatport' with 'lens_model: {model}'", field="housing")
         raise ConfigError(f"unknown field for model '{model}'; expected one of {sorted(allowed)}", field=key)
     return d
 

@@ -203,7 +203,15 @@ class FlatPortCamera(CameraModel):
             raise ConfigError("missing; expected {normal, distance, thickness, n_air, n_glass, n_water}",
                               field="housing")
         lens_d = {k: v for k, v in d.items() if k not in ("model", "lens_model", "housing") and k not in EXTRA_KEYS}
-        lens = CAMERA_MODELS[lens_model].from_dict({"model": lens_model, **lens_d})
+        try:
+            lens = CAMERA_MODELS[lens_model].from_dict({"model": lens_model, **lens_d})
+        except ConfigError as err:
+            if "unknown field for model" not in str(err):
+                raise
+            # say what a flat-port file may hold, not what a bare lens may
+            hint = str(err).split("expected one of ", 1)[-1]
+            raise ConfigError(f"unknown field for a flat-port camera (lens_model '{lens_model}'); expected "
+                              f"model, lens_model, housing and the lens fields {hint}", field=err.field) from None
         return cls(lens, FlatPortHousing.from_dict(d["housing"]))
 
     # --- the central approximation -------------------------------------------------------

@@ -92,9 +92,12 @@ def _matrix(v: Any, shape: tuple[int, ...], where: str, path: str) -> np.ndarray
         a = np.asarray(v, dtype=float)
     except (TypeError, ValueError):
         raise ConfigError(f"expected a {'×'.join(map(str, shape))} list of numbers", path=path, field=where) from None
-    if a.shape != shape or not np.all(np.isfinite(a)):
-        raise ConfigError(f"expected a {'×'.join(map(str, shape))} list of finite numbers, got shape {a.shape}",
+    if a.shape != shape:
+        raise ConfigError(f"expected a {'×'.join(map(str, shape))} list of numbers, got shape {a.shape}",
                           path=path, field=where)
+    if not np.all(np.isfinite(a)):
+        raise ConfigError(f"expected finite numbers, got {np.count_nonzero(~np.isfinite(a))} NaN or infinite "
+                          f"value(s)", path=path, field=where)
     return a
 
 

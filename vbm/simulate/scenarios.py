@@ -89,7 +89,11 @@ def make_camera(cam: dict[str, Any], prefix: str = "camera") -> tuple[CameraMode
     w = int(get(lens_d, "width", f"{prefix}.lens"))
     h = int(get(lens_d, "height", f"{prefix}.lens"))
     if "hfov_deg" in lens_d:
-        f = (w / 2) / math.tan(math.radians(float(get(lens_d, "hfov_deg", f"{prefix}.lens"))) / 2)
+        hfov = float(get(lens_d, "hfov_deg", f"{prefix}.lens"))
+        if not 0.0 < hfov < 180.0:   # a pinhole sees less than a half-space; wider needs a fisheye lens
+            raise ConfigError(f"expected a horizontal field of view in (0, 180) degrees, got {hfov:g}",
+                              field=f"{prefix}.lens.hfov_deg")
+        f = (w / 2) / math.tan(math.radians(hfov) / 2)
         lens_d.pop("hfov_deg")
         lens_d.setdefault("fx", f)
         lens_d.setdefault("fy", f)
