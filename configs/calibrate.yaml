@@ -34,6 +34,11 @@ detection:
   # halves the corner error (0.09 -> 0.047 px RMS) and removes a 1 mm bias of the flat-port distance.
   refine_sb: true
   classic_flags: [ADAPTIVE_THRESH, NORMALIZE_IMAGE, FAST_CHECK]   # as OpenCV's calibration sample
+  # The classic detector of detector "auto": without NORMALIZE_IMAGE it finds more boards, faster
+  # (CPU s per image at 1000 px; boards found): vbm simulate dome_board 74 views 0.43 s / 40 with the
+  # sample's flags, 0.20 s / 52 without; gopro_chessboard_air 0.078 s / 17 vs 0.048 s / 18 of 20;
+  # opencv_stereo_chessboard 13 of 13 either way.
+  auto_classic_flags: [ADAPTIVE_THRESH, FAST_CHECK]
   subpix_window: 11          # cornerSubPix winSize (half-width; window 2·11+1 px) as OpenCV's sample; shrunk to 0.4 × the square in px
   subpix_iterations: 30      # cornerSubPix TermCriteria COUNT (OpenCV sample: 30)
   subpix_epsilon: 0.0001     # cornerSubPix TermCriteria EPS (OpenCV sample: 1e-4 px)

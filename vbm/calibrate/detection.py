@@ -164,6 +164,7 @@ class BoardDetector:
             raise ConfigError(f"expected auto, sb or classic, got '{self.detector}'", field="detection.detector")
         self.sb_flags = _flags(cfg.get("sb_flags", []))
         self.classic_flags = _flags(cfg.get("classic_flags", []))
+        self.auto_classic_flags = _flags(cfg.get("auto_classic_flags", cfg.get("classic_flags", [])))
         w = int(cfg.get("subpix_window", 11))
         self.subpix = ((w, w), (-1, -1), (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT,
                                           int(cfg.get("subpix_iterations", 30)),
@@ -276,7 +277,7 @@ class BoardDetector:
                        suffix: str = "") -> list[tuple[str, np.ndarray]]:
         """The classic detector's grid at the asked size (none or one), as ``_sb_grids``."""
         cols, rows = self.board.pattern_size
-        ok, c = cv2.findChessboardCorners(small, (cols, rows), flags=self.classic_flags)
+        ok, c = cv2.findChessboardCorners(small, (cols, rows), flags=self.auto_classic_flags)
         tried["classic" + suffix] = "found" if ok else "none"
         if not ok:
             return []
