@@ -148,7 +148,12 @@ def test_cli_runs_on_an_image_folder_with_a_corrupt_frame(tmp_path):
     rc = main(["--quiet", "track", str(folder), "--camera", str(tmp_path / "camera.yaml"), "-o", str(tmp_path / "run")])
     assert rc == 0
     info = json.loads((tmp_path / "run" / "run.json").read_text())
-    assert info["failed_frames"]["count"] == 1 and info["counts"]["frames"] == 59
+    assert info["failed_frames"]["count"] == 1 and info["counts"]["frames"] == 60
+    df = pd.read_csv(tmp_path / "run" / "trajectory.csv")   # one row per input frame (DESIGN.md)
+    assert df["frame"].tolist() == list(range(60))
+    bad = df[df["frame"] == 30].iloc[0]
+    t = df.set_index("frame")["timestamp"]
+    assert bad["state"] == "lost" and np.isnan(bad["x"]) and t[29] < bad["timestamp"] < t[31]
     assert len(info["camera"]["sha256"]) == 64
 
 

@@ -210,6 +210,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         interrupted, error = True, err
         refinement = {"enabled": True, "interrupted": True}
     data, counts = _run_data(slam, cfg, cinfo, cinfo.central.resized(*proc.input_size))
+    _add_undecodable_rows(data, failed)
     refraction_info = _to_lens_frame(data, proc.camera, cinfo, cfg, refraction)
     warnings = _approximation_warnings(cinfo, cfg, refraction)
     wall = time.perf_counter() - t_start
@@ -430,6 +431,35 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
     frames = prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
     with slam.timer("refinement"):
         return refine_offline(slam, frames, rc)
+
+
+def _add_undecodable_rows(data: Any, failed: list[int]) -> None:
+    """Give every frame that could not be decoded its row (state ``lost``, no pose), in frame order.
+
+    trajectory.csv has one row per input frame (DESIGN.md), so a skipped frame must not vanish
+    from it; its timestamp is the tracked frames' time interpolated (or extrapolated linearly)
+    at its index.
+    """
+    fr = np.asarray(data.frames, np.int64)
+    miss = np.array(sorted(set(int(i) for i in failed) - set(fr.tolist())), np.int64)
+    if not len(miss):
+        return
+    ts = np.asarray(data.timestamps, float)
+    if len(fr) >= 2:
+        a, b = np.polyfit(fr.astype(float), ts, 1)
+        t_miss = np.where((miss > fr.min()) & (miss < fr.max()), np.interp(miss, fr, ts), a * miss + b)
+    else:
+        t_miss = np.full(len(miss), np.nan)
+    order = np.argsort(np.concatenate([fr, miss]), kind="stable")
+    n = len(miss)
+    data.frames = np.concatenate([fr, miss])[order]
+    data.timestamps = np.concatenate([ts, t_miss])[order]
+    data.T_wc = np.concatenate([np.asarray(data.T_wc, float).reshape(-1, 4, 4), np.full((n, 4, 4), np.nan)])[order]
+    data.states = [(list(data.states) + ["lost"] * n)[i] for i in order]
+    data.keyframe = np.concatenate([np.asarray(data.keyframe, bool), np.zeros(n, bool)])[order]
+    data.inliers = np.concatenate([np.asarray(data.inliers, float), np.full(n, np.nan)])[order]
+    if data.segment is not None:
+        data.segment = np.concatenate([np.asarray(data.segment, np.int64), np.full(n, -1, np.int64)])[order]
 
 
 def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any, cam: Any) -> tuple[Any, dict[str, int]]:
