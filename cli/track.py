@@ -64,11 +64,14 @@ def _process_width(value: str | None) -> str | int | None:
 @click.option("--process-width", "process_width", type=str, default=None, metavar="PX|auto|native",
               help="Width frames are tracked at (scaled once on decode; outputs stay in the input's pixels). "
                    "[default: frontend.process_width of the config: auto = 960 for inputs wider than 1200 px]")
+@click.option("--no-colmap-images", "no_colmap_images", is_flag=True,
+              help="Do not write colmap/images/ (the keyframes undistorted to colmap/cameras.txt's camera).")
 def command(video: tuple[str, ...], camera_path: str | None, config_path: str | None, out_dir: str,
             start: float | None, end: float | None, stride: int, mask: str | None, working_distance: float | None,
             depth_range: str | None, refraction: str | None, altitude: float | None, refine: bool,
             method: str,
-            right: str | None, rig_path: str | None, topic: str | None, process_width: str | None) -> None:
+            right: str | None, rig_path: str | None, topic: str | None, process_width: str | None,
+            no_colmap_images: bool) -> None:
     """Track VIDEO into a run folder: a video file, several files (the chapters of one dive, in
     order, with continuous times), an image folder, a glob, or a ROS 1 / ROS 2 bag (--topic).
 
@@ -117,6 +120,8 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
     if altitude is not None:
         config.setdefault("scale", {})["altitude_m"] = altitude
     pw = _process_width(process_width)
+    if no_colmap_images:
+        config.setdefault("outputs", {})["colmap_images"] = False
     if pw is not None:
         config.setdefault("frontend", {})["process_width"] = pw
     from vbm.io.atomic import check_writable

@@ -189,6 +189,9 @@ outputs:
   min_observations: 3           # map_filtered.ply keeps points seen by at least this many keyframes
   sor_neighbors: 20             # statistical outlier removal: neighbours considered
   sor_std_ratio: 2.0            # and the distance threshold in standard deviations
+  colmap_images: true           # write colmap/images/: each keyframe undistorted to the PINHOLE camera of
+                                # colmap/cameras.txt, so COLMAP / OpenMVS can densify the export as it is
+                                # (one more decode pass; file inputs only; --no-colmap-images skips it)
 
 loop_closing:
   enabled: true                 # detect loops / older map segments at keyframes

@@ -215,3 +215,41 @@ def test_windowed_global_ba_keeps_the_accuracy_of_the_full_one(survey_run, tmp_p
     n_kf = info["counts"]["keyframes"]
     assert n_kf > 4 and info["bundle_adjustment"]["global"] >= (n_kf - 4) // 2 + 1   # several windows ran
     assert ok.mean() >= 0.99 and win <= 1.25 * full + 1e-4 and win <= 0.003 * length
+
+
+def test_colmap_export_writes_its_keyframe_images_undistorted(tmp_path):
+    """colmap/images/ holds every image images.txt names, undistorted to cameras.txt's PINHOLE
+    camera: a patch around each points2D entry matches the original frame at the lens pixel."""
+    import cv2
+
+    from cli.main import main
+    from vbm.io.camera_file import load_camera
+
+    sample = Path(__file__).resolve().parent.parent / "sample_data"
+    args = ["--quiet", "track", str(sample / "video.mp4"), "--camera", str(sample / "camera_true.yaml"), "--end", "2"]
+    assert main(args + ["-o", str(tmp_path / "run")]) == 0
+    lines = [ln for ln in (tmp_path / "run" / "colmap" / "images.txt").read_text().splitlines()
+             if not ln.startswith("#")]
+    names = [ln.split()[-1] for ln in lines[0::2]]
+    assert names and sorted(names) == sorted(p.name for p in (tmp_path / "run" / "colmap" / "images").iterdir())
+    fx, fy, cx, cy = (float(v) for v in (tmp_path / "run" / "colmap" / "cameras.txt").read_text()
+                      .splitlines()[-1].split()[4:8])
+    # the tracking camera: the flat port's central model over run.json's depth range
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    lens = load_camera(sample / "camera_true.yaml").central_approximation_range(*run["camera"]["depth_range_m"]).camera
+    np.testing.assert_allclose([fx, fy, cx, cy], [lens.fx, lens.fy, lens.cx, lens.cy], rtol=1e-6)
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    dist = np.array([lens.k1, lens.k2, lens.p1, lens.p2, lens.k3])
+    frame = int(names[-1][6:12])
+    cap = cv2.VideoCapture(str(sample / "video.mp4"))
+    for _ in range(frame + 1):
+        ok, original = cap.read()
+    expected = cv2.undistort(original, K, dist, None, K)   # OpenCV's own undistortion of that camera
+    mine = cv2.imread(str(tmp_path / "run" / "colmap" / "images" / names[-1]))
+    inside = (expected.sum(axis=2) > 0) & (mine.sum(axis=2) > 0)
+    inside = cv2.erode(inside.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    diff = np.abs(expected.astype(float) - mine.astype(float))[inside]
+    assert inside.mean() > 0.7 and np.median(diff) <= 2.0 and np.percentile(diff, 99) < 25, \
+        (inside.mean(), np.median(diff), np.percentile(diff, 99))
+    assert main(args + ["--no-colmap-images", "-o", str(tmp_path / "plain")]) == 0
+    assert not (tmp_path / "plain" / "colmap" / "images").exists()

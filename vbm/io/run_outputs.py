@@ -25,7 +25,7 @@ import platform
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pandas as pd
@@ -73,6 +73,9 @@ class RunData:
     colmap_kf_T_wc: np.ndarray | None = None
     settings: dict[str, Any] = field(default_factory=dict)
     info: dict[str, Any] = field(default_factory=dict)
+    # writes the keyframes' undistorted images (the COLMAP camera's) into a folder: (folder,
+    # keyframe frame numbers) -> file names written; None = images.txt names images not written
+    colmap_images: Callable[[Path, np.ndarray], list[str]] | None = None
 
 
 @dataclass
@@ -278,6 +281,9 @@ def _write_files(out: Path, d: RunData, sor_neighbors: int, sor_std_ratio: float
         files["colmap/cameras.txt"] = atomic_write_text(out / "colmap" / "cameras.txt", cams)
         files["colmap/images.txt"] = atomic_write_text(out / "colmap" / "images.txt", imgs)
         files["colmap/points3D.txt"] = atomic_write_text(out / "colmap" / "points3D.txt", pts)
+        if d.colmap_images is not None and len(d.kf_frames):
+            for name in d.colmap_images(out / "colmap" / "images", np.asarray(d.kf_frames, np.int64)):
+                files[f"colmap/images/{name}"] = out / "colmap" / "images" / name
     states = pd.Series(d.states)
     counts = {"frames": int(len(d.frames)), "posed": int(posed.sum()), "posed_main_map": int((posed & (seg == 0)).sum()),
               **{s: int((states == s).sum()) for s in ("tracked", "lost", "relocalized", "initializing")},

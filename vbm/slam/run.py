@@ -249,10 +249,15 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         "peak_memory_mb": round(peak_rss_mb(), 1),
         "static_overlay_mask": auto_mask_info if auto_mask_info is not None else
         {"used": mask is not None, "source": "user" if mask is not None else "none"},
-        "colmap_note": "PINHOLE camera of the undistorted lens model; points2D are undistorted pixels",
+        "colmap_note": "PINHOLE camera of the undistorted lens model; points2D are undistorted pixels; "
+                       "colmap/images/ holds the keyframes undistorted to that camera (unless --no-colmap-images)",
     })
     data.settings = cfg
     oc = cfg["outputs"]
+    file_input = isinstance(source, (str, Path)) or (isinstance(source, (list, tuple)) and bool(source))
+    if bool(oc["colmap_images"]) and file_input and not interrupted and error is None:
+        data.colmap_images = _keyframe_image_writer(source, start, end, stride, topic,
+                                                    cinfo.central.resized(*proc.input_size))
     from vbm.interrupts import deferred_interrupts
     with deferred_interrupts():   # a second Ctrl-C (or SIGTERM) waits until run.json is written
         files = write_run_folder(out_dir, data, int(oc["sor_neighbors"]), float(oc["sor_std_ratio"]),
@@ -431,6 +436,40 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
     frames = prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
     with slam.timer("refinement"):
         return refine_offline(slam, frames, rc)
+
+
+def _keyframe_image_writer(source: Any, start: float | None, end: float | None, stride: int,
+                           topic: str | None, cam: Any) -> Any:
+    """A ``RunData.colmap_images`` writer: one more pass over the input that saves each keyframe
+    undistorted to the COLMAP PINHOLE camera (``cam``'s fx fy cx cy, at the input's size) as PNG.
+
+    A second decode pass costs ~1 ms per 640×480 frame and keeps no image in memory during
+    tracking; only file inputs (video, folder, glob, bag) can be read twice.
+    """
+    import cv2
+
+    def write(folder: Path, kf_frames: np.ndarray) -> list[str]:
+        wanted = set(int(f) for f in kf_frames.tolist())
+        u, v = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
+        xn = np.column_stack([(u.ravel() - cam.cx) / cam.fx, (v.ravel() - cam.cy) / cam.fy])
+        # pinhole pixel -> normalised ray -> the lens's (distorted) pixel, sampled by remap
+        src = cam.distort(xn).reshape(cam.height, cam.width, 2).astype(np.float32)
+        folder.mkdir(parents=True, exist_ok=True)
+        names = []
+        for fr in _open_source(source, start, end, stride, topic):
+            if int(fr.index) not in wanted:
+                continue
+            img = cv2.remap(fr.image, src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            name = f"frame_{int(fr.index):06d}.png"
+            if not cv2.imwrite(str(folder / name), img):
+                raise OSError(f"cannot write {folder / name}")
+            names.append(name)
+            wanted.discard(int(fr.index))
+            if not wanted:
+                break
+        return names
+
+    return write
 
 
 def _add_undecodable_rows(data: Any, failed: list[int]) -> None:
