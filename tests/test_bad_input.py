@@ -23,6 +23,7 @@ def one_error_line(err: str) -> str:
     assert "Traceback" not in err, err
     lines = [ln for ln in err.splitlines() if ln.startswith("vbm: error:")]
     assert len(lines) == 1, err
+    assert "np.float" not in lines[0] and "np.int" not in lines[0], lines[0]   # numbers as a user writes them
     return lines[0]
 
 

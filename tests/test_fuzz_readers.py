@@ -143,6 +143,7 @@ def _check(reader: Callable[[Path], object], name: str, content: bytes) -> None:
         except VbmError as err:
             assert "\n" not in str(err), f"a multi-line message: {err!r}"
             assert str(err).strip(), "an empty message"
+            assert "np.float" not in str(err) and "np.int" not in str(err), f"a numpy repr in: {err}"
         assert p.read_bytes() == content, "the reader changed its input file"
 
 

@@ -518,7 +518,7 @@ def read_trajectory(path: str | Path, fmt: str = "auto", **kwargs: Any) -> Traje
     if len(traj) and np.any(np.diff(traj.timestamps) < 0):
         i = int(np.flatnonzero(np.diff(traj.timestamps) < 0)[0])
         raise InputError(f"timestamps go backwards at pose {i + 1} "
-                        f"({traj.timestamps[i]!r} then {traj.timestamps[i + 1]!r})", path=str(path))
+                        f"({float(traj.timestamps[i])!r} then {float(traj.timestamps[i + 1])!r})", path=str(path))
     _refuse_conflicting_poses(traj, path)
     return traj
 
