@@ -33,7 +33,7 @@ from typing import Any
 # The names are loaded on first use (PEP 562): the board-search worker processes import
 # vbm.calibrate.detection, which runs this file, and need none of the fitting, report (pandas,
 # matplotlib) or camera (numba) modules: importing them cost each worker ~3 s CPU.
-_WHERE = {"calibrate": "pipeline", "CalibrationResult": "pipeline", "Fitter": "pipeline", "MODELS": "pipeline",
+_WHERE = {"calibrate": "pipeline", "CalibrationResult": "result", "Fitter": "pipeline", "MODELS": "pipeline",
           "Board": "board", "make_board": "board", "board_from_dict": "board", "expand_inputs": "frames"}
 
 __all__ = list(_WHERE)

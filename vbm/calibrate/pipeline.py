@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as _dt
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -14,44 +13,13 @@ from vbm.calibrate.board import Board, board_from_dict, make_board, parse_length
 from vbm.calibrate.detection import Detections, View
 from vbm.calibrate.fit_central import CENTRAL_MODELS, Fit, fit_central, pose_central, screen_views
 from vbm.calibrate.frames import detect_inputs, expand_inputs
-from vbm.calibrate.model_choice import ModelChoice, choose_model
+from vbm.calibrate.model_choice import choose_model
 from vbm.calibrate.report import quality_warnings, write_report
-from vbm.calibrate.stereo import StereoFit, calibrate_stereo, pair_views
+from vbm.calibrate.result import CalibrationResult
+from vbm.calibrate.stereo import calibrate_stereo, pair_views
 from vbm.errors import ConfigError
 
 MODELS = ("auto",) + CENTRAL_MODELS + ("flatport",)
-
-
-@dataclass
-class CalibrationResult:
-    """What ``calibrate`` found: the camera (or rig), the fit, why this model, and the evidence."""
-
-    camera: Any                        # vbm.camera.CameraModel (the left one for a rig)
-    fit: Fit
-    model: str
-    reason: str
-    board: Board
-    detections: Detections
-    image_size: tuple[int, int]
-    calibration: dict[str, Any]        # the camera.yaml ``calibration:`` block
-    choice: ModelChoice | None = None
-    warnings: list[str] = field(default_factory=list)
-    notes: list[str] = field(default_factory=list)
-    air_fit: Fit | None = None
-    stereo: StereoFit | None = None
-    rig: Any = None                    # vbm.camera.StereoRig
-    right_fit: Fit | None = None
-    right_detections: Detections | None = None
-    output: Path | None = None
-    report_dir: Path | None = None
-
-    @property
-    def views(self) -> list[View]:
-        return self.detections.views
-
-    @property
-    def rms(self) -> float:
-        return self.fit.rms
 
 
 def _index(value: str | float | None, presets: dict[str, float], default: str, field_name: str) -> float:

@@ -14,7 +14,7 @@ from vbm.calibrate.fit_central import Fit
 from vbm.io.atomic import atomic_write_bytes, atomic_write_text
 
 if TYPE_CHECKING:  # pragma: no cover
-    from vbm.calibrate.pipeline import CalibrationResult
+    from vbm.calibrate.result import CalibrationResult
 
 
 def coverage(views: list[View], image_size: tuple[int, int], grid: tuple[int, int]) -> tuple[np.ndarray, float]:
