@@ -336,7 +336,8 @@ def test_survey_is_long_and_crosses_its_own_track():
 def test_survey_dataset_has_markers_and_a_charuco_board(tmp_path):
     scen = {"extends": "survey", "terrain": {"size_m": [26.0, 12.0], "resolution_m": 0.2,
                                               "coral_heads": {"count": 5}},
-            "texture": {"texel_m": 0.03}, "calib": {"water": {"count": 1}, "air": {"count": 1}}}
+            "texture": {"texel_m": 0.03}, "calib": {"water": {"count": 1}, "air": {"count": 1}},
+            "orthophoto": {"gsd_m": 0.05}}   # the true orthophoto at the survey's own GSD takes minutes
     out = generate_dataset(scen, tmp_path / "sv", seed=0, frames=2)
     import yaml
     layout = yaml.safe_load((out / "markers_layout.yaml").read_text())
