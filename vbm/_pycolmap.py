@@ -18,14 +18,21 @@ import signal  # noqa: E402
 
 # pycolmap's glog installs a SIGTERM handler that prints a native stack dump and exits without
 # vbm's partial save; keep whatever handlers the process had (the CLI's: SIGTERM acts as Ctrl-C).
+# A SIGTERM that arrives *during* the import (the library takes a second or more to load) would
+# meet glog's handler before it is replaced, so SIGINT/SIGTERM are blocked in this thread until
+# vbm's handlers are back; one that came meanwhile is delivered then, to vbm's handler.
 _handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-import pycolmap  # noqa: E402
+_blocked = signal.pthread_sigmask(signal.SIG_BLOCK, set(_handlers))
+try:
+    import pycolmap  # noqa: E402
 
-for _sig, _handler in _handlers.items():
-    if _handler is not None:
-        try:
-            signal.signal(_sig, _handler)
-        except ValueError:  # pragma: no cover  (imported outside the main thread: nothing to restore)
-            pass
+    for _sig, _handler in _handlers.items():
+        if _handler is not None:
+            try:
+                signal.signal(_sig, _handler)
+            except ValueError:  # pragma: no cover  (imported outside the main thread: nothing to restore)
+                pass
+finally:
+    signal.pthread_sigmask(signal.SIG_SETMASK, _blocked)
 
 __all__ = ["pycolmap"]

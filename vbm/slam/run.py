@@ -162,6 +162,9 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     fe = Frontend(cinfo.central, cfg["frontend"], proc.resize_mask(user_mask), proc.input_size)
     fe.refraction = refraction
     frames = prepared_frames(reader, proc, fe, int(cfg["frontend"]["decode_ahead"]))
+    # pycolmap (BA, refinement, export) is loaded here, before any thread or child starts: its
+    # import takes a second or more and replaces signal handlers (see vbm/_pycolmap.py)
+    import vbm._pycolmap  # noqa: F401
     worker = None
     if bool(cfg["mapping"]["async_ba"]):
         from vbm.slam.optimizer import BAWorker
