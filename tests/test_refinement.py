@@ -6,6 +6,7 @@ import json
 import numpy as np
 import pytest
 
+from two_seabeds import TwoSeabeds
 from vbm.geometry.lie import pose_inverse, so3_exp
 from vbm.geometry.umeyama import umeyama_alignment
 from vbm.slam import default_config, track_video
@@ -74,30 +75,13 @@ def test_refinement_pulls_perturbed_frame_poses_back_and_lengthens_tracks(tracke
     assert a["reprojection_rms_px"] < 1.0
 
 
-class _TwoSeabeds:
-    """A re-readable clip: one seabed, a dark stretch, then an unrelated seabed (two maps that never meet)."""
-
-    def __init__(self, cam, T: np.ndarray, switch: int, dark_until: int):
-        self.a = PlanarClip(cam, T, texture_size=1024, seed=0)
-        self.b = PlanarClip(cam, T, texture_size=1024, seed=5)
-        self.n, self.switch, self.dark_until = len(T), switch, dark_until
-
-    def __iter__(self):
-        from vbm.slam.synthetic import SynthFrame
-        for i in range(self.n):
-            img = self.a.render(i) if i < self.switch else self.b.render(i)
-            if self.switch <= i < self.dark_until:
-                img = (img * 0.02).astype(np.uint8)
-            yield SynthFrame(i, i / 30.0, img)
-
-
 def test_refinement_is_on_by_default_refines_each_map_and_no_refine_skips_it(tmp_path):
     import pandas as pd
 
     from vbm.camera.pinhole import PinholeCamera
     cam = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
     T = survey_path(90, speed=0.008)
-    track_video(_TwoSeabeds(cam, T, 40, 50), cam, {"relocalization": {"new_map_after_frames": 6}}, tmp_path / "on")
+    track_video(TwoSeabeds(cam, T, 40, 50), cam, {"relocalization": {"new_map_after_frames": 6}}, tmp_path / "on")
     on = json.loads((tmp_path / "on" / "run.json").read_text())
     ref = on["refinement"]
     assert ref["enabled"] and ref["time_s"] > 0 and "refinement" in on["timings_s"]

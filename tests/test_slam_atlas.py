@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 import pandas as pd
 
+from two_seabeds import TwoSeabeds
 from vbm.camera.pinhole import PinholeCamera
 from vbm.geometry.umeyama import umeyama_alignment
 from vbm.io.ply import read_point_cloud
 from vbm.io.trajectory import read_tum
 from vbm.slam import track_video
-from vbm.slam.synthetic import PlanarClip, SynthFrame, loop_path, survey_path
+from vbm.slam.synthetic import PlanarClip, loop_path, survey_path
 
 CAM = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
 FAST_NEW_MAP = {"relocalization": {"new_map_after_frames": 8}}
@@ -49,25 +50,9 @@ def test_a_new_map_after_a_long_loss_merges_into_the_old_one(tmp_path):
     assert ate[0][0] < 0.005 * length
 
 
-class _TwoPlaces:
-    """Frames over one seabed, a dark stretch, then frames over an unrelated seabed."""
-
-    def __init__(self, T: np.ndarray, switch: int, dark_until: int):
-        self.a, self.b = PlanarClip(CAM, T, texture_size=1024, seed=0), PlanarClip(CAM, T, texture_size=1024, seed=5)
-        self.n, self.switch, self.dark_until = len(T), switch, dark_until
-        self.failed: list[int] = []
-
-    def __iter__(self):
-        for i in range(self.n):
-            img = self.a.render(i) if i < self.switch else self.b.render(i)
-            if self.switch <= i < self.dark_until:
-                img = (img * 0.02).astype(np.uint8)
-            yield SynthFrame(i, i / 30.0, img)
-
-
 def test_maps_that_never_meet_are_each_kept_with_their_own_files(tmp_path):
     T = survey_path(120, speed=0.008)
-    track_video(_TwoPlaces(T, 55, 70), CAM, FAST_NEW_MAP, tmp_path / "run")
+    track_video(TwoSeabeds(CAM, T, 55, 70), CAM, FAST_NEW_MAP, tmp_path / "run")
     run = tmp_path / "run"
     info = json.loads((run / "run.json").read_text())
     assert [s["segment"] for s in info["segments"]] == [0, 1] and info["merges"] == []
