@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import click
 
@@ -95,7 +96,11 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
             raise ConfigError("--method rt3dp takes one left video", field="method")
         from vbm.io.atomic import check_writable
         check_writable(out_dir)
-        track_rt3dp.run(left=video[0], right=right, rig=rig_path, out_dir=out_dir, config=config_path,
+        rt_config: Any = config_path
+        if no_colmap_images:
+            rt_config = track_rt3dp.load_rt3dp_config(config_path)
+            rt_config["maps"]["colmap_images"] = False
+        track_rt3dp.run(left=video[0], right=right, rig=rig_path, out_dir=out_dir, config=rt_config,
                         start=start, end=end, stride=stride)
         return
     if camera_path is None:

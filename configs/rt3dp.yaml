@@ -76,3 +76,5 @@ maps:
   map2d_margin_px: 20        # black border around the mosaic
   max_side_px: 8000          # largest side of either mosaic; a larger map is drawn coarser (eq. 6) or cut (dense)
   dense_mosaic: true         # also map2d_dense.png: the left image under each model warped onto the seabed
+  colmap_images: true        # write colmap/images/: each model frame's left image undistorted to colmap/cameras.txt's
+                             # camera, so COLMAP / OpenMVS / vbm map can densify the export (one more decode pass)

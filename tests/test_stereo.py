@@ -196,6 +196,22 @@ def test_track_stereo_follows_a_rendered_path(scene, cfg, tmp_path):
         assert (tmp_path / name).is_file(), name
     run = json.loads((tmp_path / "run.json").read_text())
     assert run["counts"]["frames"] == 45 and run["tracker"] == "rt3dp"
+    # colmap/images/ holds every image images.txt names: the left frame undistorted to cameras.txt
+    lines = [ln for ln in (tmp_path / "colmap" / "images.txt").read_text().splitlines() if not ln.startswith("#")]
+    names = [ln.split()[-1] for ln in lines[0::2]]
+    assert len(names) == len(res.model_frames)
+    assert sorted(names) == sorted(p.name for p in (tmp_path / "colmap" / "images").iterdir())
+    import cv2
+    fx, fy, cx, cy = (float(v) for v in (tmp_path / "colmap" / "cameras.txt").read_text().splitlines()[-1].split()[4:8])
+    left = rig.left
+    K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
+    dist = np.array([getattr(left, k, 0.0) for k in ("k1", "k2", "p1", "p2", "k3")])   # the paper rig: pinhole
+    frame = int(names[-1][6:12])
+    expected = cv2.undistort(pairs[frame][0], K, dist, None, K)
+    mine = cv2.imread(str(tmp_path / "colmap" / "images" / names[-1]))
+    inside = cv2.erode(((expected.sum(axis=2) > 0) & (mine.sum(axis=2) > 0)).astype(np.uint8), np.ones((5, 5))) > 0
+    diff = np.abs(expected.astype(float) - mine.astype(float))[inside]
+    assert inside.mean() > 0.7 and np.median(diff) <= 2.0, (inside.mean(), np.median(diff))
     from vbm.io.trajectory import read_trajectory
     traj = read_trajectory(tmp_path / "trajectory.tum")
     assert np.allclose(traj.poses(), res.T_wc, atol=1e-9)
@@ -253,3 +269,5 @@ def test_seafloor_scenario_within_the_papers_table(tmp_path):
     err = np.abs(res.phi_world - truth[:len(res.phi_world)])
     mean = err.mean(axis=0) * [1e3, 1e3, 1e3, np.degrees(1)]
     assert np.all(mean <= [15.5, 10.6, 20.7, 2.9]), mean
+    # a video input is read a second time for colmap/images/: one image per model update
+    assert len(list((tmp_path / "run" / "colmap" / "images").glob("frame_*.png"))) == len(res.model_frames) > 0

@@ -443,36 +443,11 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
 
 def _keyframe_image_writer(source: Any, start: float | None, end: float | None, stride: int,
                            topic: str | None, cam: Any) -> Any:
-    """A ``RunData.colmap_images`` writer: one more pass over the input that saves each keyframe
-    undistorted to the COLMAP PINHOLE camera (``cam``'s fx fy cx cy, at the input's size) as PNG.
-
-    A second decode pass costs ~1 ms per 640×480 frame and keeps no image in memory during
-    tracking; only file inputs (video, folder, glob, bag) can be read twice.
-    """
-    import cv2
-
-    def write(folder: Path, kf_frames: np.ndarray) -> list[str]:
-        wanted = set(int(f) for f in kf_frames.tolist())
-        u, v = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
-        xn = np.column_stack([(u.ravel() - cam.cx) / cam.fx, (v.ravel() - cam.cy) / cam.fy])
-        # pinhole pixel -> normalised ray -> the lens's (distorted) pixel, sampled by remap
-        src = cam.distort(xn).reshape(cam.height, cam.width, 2).astype(np.float32)
-        folder.mkdir(parents=True, exist_ok=True)
-        names = []
-        for fr in _open_source(source, start, end, stride, topic):
-            if int(fr.index) not in wanted:
-                continue
-            img = cv2.remap(fr.image, src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            name = f"frame_{int(fr.index):06d}.png"
-            if not cv2.imwrite(str(folder / name), img):
-                raise OSError(f"cannot write {folder / name}")
-            names.append(name)
-            wanted.discard(int(fr.index))
-            if not wanted:
-                break
-        return names
-
-    return write
+    """A ``RunData.colmap_images`` writer: one more decode pass over the input (~1 ms per 640×480
+    frame; nothing kept in memory while tracking) that saves each keyframe undistorted to ``cam``."""
+    from vbm.io.colmap_images import keyframe_image_writer
+    return keyframe_image_writer(lambda: ((fr.index, fr.image) for fr in _open_source(source, start, end, stride, topic)),
+                                 cam)
 
 
 def _add_undecodable_rows(data: Any, failed: list[int]) -> None:

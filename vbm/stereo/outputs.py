@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable, Iterable
 
 import numpy as np
 import pandas as pd
@@ -26,8 +26,14 @@ def _rig_hash(rig: StereoRig) -> str:
     return hashlib.sha256(json.dumps(rig.to_dict(), sort_keys=True).encode()).hexdigest()
 
 
-def write_run(result: "StereoResult", tracker: "TrackerSnapshot", config: dict, rig: StereoRig) -> dict[str, str]:
-    """Write every file of the run folder; returns {name: path}. run.json comes last (written = complete)."""
+def write_run(result: "StereoResult", tracker: "TrackerSnapshot", config: dict, rig: StereoRig,
+              left_frames: Callable[[], Iterable[tuple[int, np.ndarray]]] | None = None) -> dict[str, str]:
+    """Write every file of the run folder; returns {name: path}. run.json comes last (written = complete).
+
+    ``left_frames`` (index, left image from the input's start) lets colmap/images/ hold the model
+    frames that colmap/images.txt names, undistorted to its PINHOLE camera; without it (an input
+    read once, or an interrupted run) that folder is not written and run.json says so.
+    """
     from vbm.io.run_outputs import RunData, write_run_folder
 
     out = Path(result.out_dir)
@@ -96,6 +102,10 @@ def write_run(result: "StereoResult", tracker: "TrackerSnapshot", config: dict, 
         "map2d_dense": None if dense is None else {
             "resolution_m": tracker.dense.R, "origin_xy_m": dense[1].tolist(),
             "truncated": tracker.dense.truncated, "frame": "Σ_W, x right, y down"},
+        "colmap_note": "PINHOLE camera of the left lens undistorted (a flat port: its central model at the "
+                       "seabed distance); points2D are undistorted pixels; colmap/images/ holds the model frames "
+                       "undistorted to that camera when the input could be read twice (not for an interrupted run "
+                       "or maps.colmap_images: false)",
         "stopped_early": result.stopped_early,
         "vbm_version": __version__,
     }
@@ -106,6 +116,9 @@ def write_run(result: "StereoResult", tracker: "TrackerSnapshot", config: dict, 
                 points_xyz=xyz_l, points_rgb=rgb, points_n_obs=obs.astype(np.int64),
                 points_error=np.zeros(len(xyz_l)), kf_observations=kf_obs, colmap_camera=colmap_camera,
                 settings=config, info=info)
+    if colmap_camera is not None and left_frames is not None and hasattr(cam, "distort"):
+        from vbm.io.colmap_images import keyframe_image_writer
+        d.colmap_images = keyframe_image_writer(left_frames, cam)
     files.update({k: str(v) for k, v in write_run_folder(out, d).items()})
     return files
 

@@ -154,6 +154,13 @@ def _as_frames(source: Any, start: float | None, end: float | None, stride: int,
         k += 1
 
 
+def _rereadable(source: Any) -> bool:
+    """A path, a list of paths or a list of images can be read a second time; an iterator cannot."""
+    if isinstance(source, (str, Path)):
+        return True
+    return isinstance(source, (list, tuple)) and len(source) > 0
+
+
 def _paired(left: Iterable, right: Iterable, depth: int = 4) -> Iterator[tuple[tuple, tuple]]:
     """Pairs of (left, right) frames, decoded in a background thread so decoding overlaps the GA."""
     from vbm.io.decode_ahead import DecodeAhead
@@ -447,12 +454,19 @@ def _track(left_source: Any, right_source: Any, rig: StereoRig, config: dict, s:
         raise
     if not frames:
         raise DataError("no stereo frames were read", path=str(left_source) if isinstance(left_source, (str, Path)) else None)
-    return _finish(tracker, out_dir, config, frames, stamps, poses, fits, states, t_start, None, rig, write)
+    left_frames = None
+    if bool(config["maps"]["colmap_images"]) and _rereadable(left_source):
+        def left_frames() -> Iterator[tuple[int, np.ndarray]]:
+            return ((i, img) for i, _, img in _as_frames(left_source, start, end, stride, s.fps))
+    return _finish(tracker, out_dir, config, frames, stamps, poses, fits, states, t_start, None, rig, write,
+                   left_frames)
 
 
 def _finish(tracker: RT3DPTracker, out_dir: Path, config: dict, frames: list, stamps: list, poses: list,
             fits: list, states: list, t_start: float, stopped: str | None, rig: StereoRig,
-            write: bool = True) -> StereoResult:
+            write: bool = True, left_frames: Any = None) -> StereoResult:
+    """Make the StereoResult and write the run folder. ``left_frames``: a factory of (index, left image)
+    from the input's start (a second pass for colmap/images/), or None when the input cannot be re-read."""
     T_wh = np.stack(poses)
     T_wc = rig_to_left(T_wh, tracker.geo.T_LH)
     phi = np.full((len(T_wh), 4), np.nan)
@@ -472,6 +486,6 @@ def _finish(tracker: RT3DPTracker, out_dir: Path, config: dict, frames: list, st
         t0 = time.perf_counter()
         snapshot = TrackerSnapshot(tracker.map, tracker.dense, tracker.geo.T_LH, int(tracker.ga.evaluations),
                                    tracker._camera_distance(result.depths[0]) if result.depths else None)
-        result.files = write_run(result, snapshot, config, rig)
+        result.files = write_run(result, snapshot, config, rig, left_frames)
         result.timings["write"] = time.perf_counter() - t0
     return result
