@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -271,3 +272,42 @@ def test_seafloor_scenario_within_the_papers_table(tmp_path):
     assert np.all(mean <= [15.5, 10.6, 20.7, 2.9]), mean
     # a video input is read a second time for colmap/images/: one image per model update
     assert len(list((tmp_path / "run" / "colmap" / "images").glob("frame_*.png"))) == len(res.model_frames) > 0
+
+
+def test_interrupted_rerun_keeps_the_complete_run_and_a_second_interrupt_still_saves(scene, cfg, tmp_path,
+                                                                                     monkeypatch):
+    """Ctrl-C on a re-run: the earlier complete run stays as it was (every file, RT-3DP's own too)
+    and the partial run goes to interrupted/; a second Ctrl-C during that save waits for run.json."""
+    import os
+    import signal
+
+    import vbm.io.run_outputs as run_outputs
+
+    rig, T_HL, sc = scene
+    rng = np.random.default_rng(5)
+    pairs = [sc.render_pair(rig, T_HL, syn.rig_pose(*p), 1.5, rng) for p in _path(8, 0.002)]
+    run = tmp_path / "run"
+    track_stereo([p[0] for p in pairs], [p[1] for p in pairs], rig, cfg, run)
+    complete = {p.relative_to(run): p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    assert Path("rig_trajectory.csv") in complete and Path("map2d.png") in complete
+
+    def ctrl_c(frame, state, n):
+        if frame == 3:
+            raise KeyboardInterrupt   # the first Ctrl-C
+
+    real = run_outputs.write_run_folder
+
+    def write_with_second_interrupt(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)   # the impatient second Ctrl-C, while saving
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(run_outputs, "write_run_folder", write_with_second_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        track_stereo([p[0] for p in pairs], [p[1] for p in pairs], rig, cfg, run, progress=ctrl_c)
+    after = {p.relative_to(run): p.read_bytes() for p in run.rglob("*")
+             if p.is_file() and p.parts[len(run.parts)] != "interrupted"}
+    assert after == complete
+    partial = json.loads((run / "interrupted" / "run.json").read_text())
+    assert partial["interrupted"] is True and partial["counts"]["frames"] == 4
+    assert (run / "interrupted" / "rig_trajectory.csv").read_text().count("\n") == 5
+    assert not (run / "interrupted" / "colmap" / "images").exists()   # not re-read after a Ctrl-C

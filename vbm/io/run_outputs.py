@@ -76,6 +76,9 @@ class RunData:
     # writes the keyframes' undistorted images (the COLMAP camera's) into a folder: (folder,
     # keyframe frame numbers) -> file names written; None = images.txt names images not written
     colmap_images: Callable[[Path, np.ndarray], list[str]] | None = None
+    # a tracker's own files (e.g. RT-3DP's rig_trajectory.csv, map2d.png), written into the
+    # staging folder with the rest: folder -> {name relative to it: path}
+    extra_files: Callable[[Path], dict[str, Path]] | None = None
 
 
 @dataclass
@@ -284,6 +287,8 @@ def _write_files(out: Path, d: RunData, sor_neighbors: int, sor_std_ratio: float
         if d.colmap_images is not None and len(d.kf_frames):
             for name in d.colmap_images(out / "colmap" / "images", np.asarray(d.kf_frames, np.int64)):
                 files[f"colmap/images/{name}"] = out / "colmap" / "images" / name
+    if d.extra_files is not None:
+        files.update(d.extra_files(out))
     states = pd.Series(d.states)
     counts = {"frames": int(len(d.frames)), "posed": int(posed.sum()), "posed_main_map": int((posed & (seg == 0)).sum()),
               **{s: int((states == s).sum()) for s in ("tracked", "lost", "relocalized", "initializing")},

@@ -38,25 +38,29 @@ def write_run(result: "StereoResult", tracker: "TrackerSnapshot", config: dict, 
 
     out = Path(result.out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    files: dict[str, str] = {}
     keyframe = np.isin(result.frames, np.array(result.model_frames, dtype=int))
     # the paper's own frame: Σ_H (rig centre) in Σ_W = Σ_H of the first frame, (x, y, z, ε3)
     rig_tab = pd.DataFrame({"frame": result.frames, "timestamp": result.timestamps,
                             "x": result.phi_world[:, 0], "y": result.phi_world[:, 1], "z": result.phi_world[:, 2],
                             "e3": result.phi_world[:, 3], "fitness": result.fitness, "state": result.state,
                             "model_update": keyframe.astype(int)})
-    files["rig_trajectory.csv"] = str(atomic_write_text(out / "rig_trajectory.csv",
-                                                        rig_tab.to_csv(index=False, na_rep="", lineterminator="\n")))
     mcfg = config["maps"]
-    map_origin = None
+    mosaic = None
     if tracker.map.n_models:
-        img, origin = tracker.map.mosaic(float(mcfg["map2d_resolution_m"]), int(mcfg["map2d_margin_px"]),
-                                         int(mcfg["max_side_px"]))
-        files["map2d.png"] = str(write_image(out / "map2d.png", img))
-        map_origin = origin.tolist()
+        mosaic = tracker.map.mosaic(float(mcfg["map2d_resolution_m"]), int(mcfg["map2d_margin_px"]),
+                                    int(mcfg["max_side_px"]))
+    map_origin = None if mosaic is None else mosaic[1].tolist()
     dense = tracker.dense.image(int(mcfg["map2d_margin_px"])) if tracker.dense is not None else None
-    if dense is not None:
-        files["map2d_dense.png"] = str(write_image(out / "map2d_dense.png", dense[0]))
+
+    def own_files(folder: Path) -> dict[str, Path]:
+        """RT-3DP's own files, staged with the shared ones (an interrupted re-run keeps the old run whole)."""
+        own = {"rig_trajectory.csv": atomic_write_text(folder / "rig_trajectory.csv",
+                                                       rig_tab.to_csv(index=False, na_rep="", lineterminator="\n"))}
+        if mosaic is not None:
+            own["map2d.png"] = write_image(folder / "map2d.png", mosaic[0])
+        if dense is not None:
+            own["map2d_dense.png"] = write_image(folder / "map2d_dense.png", dense[0])
+        return own
     xyz_w, rgb, obs, _ = tracker.map.arrays()
     # map.ply lives in the run's world, the first left-camera frame (DESIGN.md)
     T_LH = tracker.T_LH
@@ -107,6 +111,10 @@ def write_run(result: "StereoResult", tracker: "TrackerSnapshot", config: dict, 
                        "undistorted to that camera when the input could be read twice (not for an interrupted run "
                        "or maps.colmap_images: false)",
         "stopped_early": result.stopped_early,
+        # an interrupted or failed run never replaces an earlier complete one (write_run_folder)
+        "interrupted": bool(result.stopped_early) and result.stopped_early.startswith("KeyboardInterrupt"),
+        "error": None if not result.stopped_early or result.stopped_early.startswith("KeyboardInterrupt")
+        else result.stopped_early,
         "vbm_version": __version__,
     }
     d = RunData(frames=result.frames, timestamps=result.timestamps, T_wc=result.T_wc, states=list(result.state),
@@ -115,11 +123,12 @@ def write_run(result: "StereoResult", tracker: "TrackerSnapshot", config: dict, 
                 kf_T_wc=result.T_wc[kf_pos] if len(kf_pos) else np.zeros((0, 4, 4)),
                 points_xyz=xyz_l, points_rgb=rgb, points_n_obs=obs.astype(np.int64),
                 points_error=np.zeros(len(xyz_l)), kf_observations=kf_obs, colmap_camera=colmap_camera,
-                settings=config, info=info)
+                settings=config, info=info, extra_files=own_files)
     if colmap_camera is not None and left_frames is not None and hasattr(cam, "distort"):
         from vbm.io.colmap_images import keyframe_image_writer
         d.colmap_images = keyframe_image_writer(left_frames, cam)
-    files.update({k: str(v) for k, v in write_run_folder(out, d).items()})
-    return files
+    from vbm.interrupts import deferred_interrupts
+    with deferred_interrupts():   # a second Ctrl-C (or SIGTERM) waits until run.json is written
+        return {k: str(v) for k, v in write_run_folder(out, d).items()}
 
 
