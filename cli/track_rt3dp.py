@@ -44,8 +44,17 @@ def run(left: str | Path, right: str | Path, rig: str | Path | StereoRig, out_di
             state["last"] = now
             info(f"rt3dp: frame {frame}  {st}  {state['n'] / (now - t0):.1f} frames/s  {n_points} map points")
 
-    res = track_stereo(str(left), str(right), the_rig, cfg, out_dir, start=start, end=end, stride=stride,
-                       progress=progress)
+    try:
+        res = track_stereo(str(left), str(right), the_rig, cfg, out_dir, start=start, end=end, stride=stride,
+                           progress=progress)
+    except KeyboardInterrupt:
+        beside = Path(out_dir) / "interrupted"
+        if beside.is_dir():
+            info(f"interrupted: what was tracked so far is in {beside} (the earlier complete run in "
+                 f"{Path(out_dir)} is kept)")
+        else:
+            info(f"interrupted: what was tracked so far is in {Path(out_dir)}")
+        raise
     tracked = sum(s == "tracked" for s in res.state)
     info(f"rt3dp: {len(res.frames)} frames, {tracked} tracked, {len(res.model_frames)} model updates, "
          f"{res.ms_per_frame:.1f} ms/frame ({1e3 / max(res.ms_per_frame, 1e-9):.0f} frames/s) -> {out_dir}")
