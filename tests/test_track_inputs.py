@@ -106,3 +106,38 @@ def test_bad_inputs_are_one_line_and_exit_2(clip, capsys, tmp_path):
         assert vbm_main([*args, "--camera", str(CAMERA), "-o", str(tmp_path / "run")]) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("vbm: error: ") and msg in err and "\n" not in err, err
+
+
+def test_vbm_map_decodes_the_keyframes_from_chapter_files_and_from_a_bag(clip):
+    """`vbm map` re-reads the input run.json records: the chapter files of input.files (run.json
+    has no single source) and a bag's image topic (the bag has two). Same frames, same dense cloud."""
+    import shutil
+
+    from vbm.io.ply import read_point_cloud
+
+    frames, fps, root, _ = clip
+    a = lossless_video(root / "map_GX010001.mkv", frames[:40], fps)
+    b = lossless_video(root / "map_GX020001.mkv", frames[40:], fps)
+    run = root / "map_chapters"
+    assert vbm_main(["-q", "track", str(a), str(b), "--camera", str(CAMERA), "-o", str(run)]) == 0
+    small = root / "map_small.yaml"   # a few coarse depth maps: this test is about reading the input
+    small.write_text("depth:\n  scale: 0.25\n  max_keyframes: 4\n")
+    opts = ["--products", "dense", "--config", str(small)]
+    assert vbm_main(["-q", "map", str(run), "-o", str(root / "map_of_chapters"), *opts]) == 0
+    # the same run as if tracked from a bag (same frames, same poses): only the input record differs
+    bag = write_bag(root / "map_dive.bag", frames, fps, 1)
+    bag_run = root / "map_bag"
+    shutil.copytree(run, bag_run)
+    info = json.loads((bag_run / "run.json").read_text())
+    info["source"] = str(bag)
+    info["input"] = {**info["input"], "kind": "bag", "topic": "/cam/image_raw/compressed"}
+    info["input"].pop("files")
+    (bag_run / "run.json").write_text(json.dumps(info))
+    assert vbm_main(["-q", "map", str(bag_run), "-o", str(root / "map_of_bag"), *opts]) == 0
+    ch = read_point_cloud(root / "map_of_chapters" / "dense.ply")[0]
+    bg = read_point_cloud(root / "map_of_bag" / "dense.ply")[0]
+    assert len(ch) > 500 and len(bg) == len(ch)
+    key = lambda p: p[np.lexsort(np.round(p, 6).T)]   # noqa: E731 (the fused cloud's order is not fixed)
+    assert np.allclose(key(bg), key(ch), atol=1e-6)
+    names = json.loads((root / "map_of_chapters" / "map.json").read_text())["video"]
+    assert "map_GX010001.mkv + " in names and names.endswith("map_GX020001.mkv")

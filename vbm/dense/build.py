@@ -150,7 +150,7 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
     timings["depth_and_fusion"] = time.perf_counter() - t0
     if fusion.integrated == 0:
         raise DataError("no keyframe could be given depth (its neighbour frames could not be decoded?)",
-                        path=run.video)
+                        path=run.video_text)
 
     from vbm.dense import outputs as O
     from vbm.io.ply import write_point_cloud
@@ -226,7 +226,7 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
                                  "the flat port's central approximation (exact rays need a metric frame)")},
         "dense_points": int(len(dense_xyz)), "sparse_points": int(len(run.points)),
         "mesh_vertices": int(len(mesh.vertices)), "mesh_triangles": int(len(mesh.triangles)),
-        "run": str(run.run_dir), "video": str(run.video), "camera": str(run.camera_path),
+        "run": str(run.run_dir), "video": run.video_text, "camera": str(run.camera_path),
         "products": list(prods),
     }
     del fusion_count

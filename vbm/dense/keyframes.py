@@ -117,7 +117,7 @@ def stream_keyframes(run: RunInput, plans: list[KeyframePlan], vcam: VirtualCame
         for f in [p.frame, *p.neighbours]:
             needed[f] = needed.get(f, 0) + 1
     first, last = min(needed), max(needed)
-    reader = FrameReader(run.video, start_frame=first, end_frame=last + 1)
+    reader = FrameReader(run.video, start_frame=first, end_frame=last + 1, topic=run.topic)
     cache: dict[int, np.ndarray] = {}
     colour: dict[int, np.ndarray] = {}
     kf_set = {p.frame for p in plans}

@@ -28,7 +28,7 @@ class RunInput:
     info: dict[str, Any]
     camera: CameraModel
     camera_path: Path
-    video: Path
+    video: Path | list[Path]     # one file / folder / glob / bag, or the chapter files of one dive
     frames: np.ndarray           # [N] video frame index of every posed frame (main segment)
     timestamps: np.ndarray       # [N] s
     T_wc: np.ndarray             # [N,4,4]
@@ -36,6 +36,12 @@ class RunInput:
     points: np.ndarray           # [P,3] sparse map (map_filtered.ply, else map.ply)
     kf_points: dict[int, np.ndarray]   # keyframe frame index -> indices into ``points`` it observes (if known)
     metric: bool                 # run.json says the run is metric (stereo / known scale)
+    topic: str | None = None     # the image topic of a ROS bag input
+
+    @property
+    def video_text(self) -> str:
+        """The input as one string, for messages and map.json."""
+        return str(self.video) if isinstance(self.video, Path) else " + ".join(str(v) for v in self.video)
 
     def pose_of(self, frame: int) -> np.ndarray:
         """T_wc of a posed video frame."""
@@ -106,9 +112,22 @@ def load_run(run_dir: str | Path, camera: str | Path | None = None, video: str |
         raise InputError("this camera file differs from the one the run was tracked with (sha256 in run.json); "
                          "give the right one with --camera", path=cam_path, field="camera")
     cam = load_camera(cam_path)
-    vid = Path(video) if video else _resolve(info.get("source"), run, "video", "video")
-    if not vid.exists():
-        raise InputError("video not found", path=vid, field="video")
+    inp = info.get("input") if isinstance(info.get("input"), dict) else {}
+    chapters = inp.get("files") if isinstance(inp.get("files"), list) else []
+    vid: Path | list[Path]
+    if video:
+        vid = Path(video)
+        if not vid.exists():
+            raise InputError("video not found", path=vid, field="video")
+    elif not info.get("source") and chapters:   # a dive tracked from several chapter files
+        try:
+            vid = [_resolve(str(c["file"]), run, "video", "video") for c in chapters]
+        except (KeyError, TypeError):
+            raise InputError("run.json's input.files is not a list of {file: ...}; give the video with --video",
+                             path=rj, field="video") from None
+    else:
+        vid = _resolve(info.get("source"), run, "video", "video")
+    topic = inp.get("topic") if isinstance(inp.get("topic"), str) else None
 
     table = read_trajectory_table(run / "trajectory.csv")
     if "segment" in table.columns:
@@ -145,4 +164,4 @@ def load_run(run_dir: str | Path, camera: str | Path | None = None, video: str |
             points, kf_points = full, obs
     metric = bool(info.get("metric", False)) or str(info.get("scale", "")).startswith("metric")
     return RunInput(run, info, cam, cam_path, vid, frames, ts, T, kf_frames, np.asarray(points, float), kf_points,
-                    metric)
+                    metric, topic)
