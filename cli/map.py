@@ -10,6 +10,7 @@ Examples:
   vbm map run/ -o map/ --align report/alignment.json
   vbm map run/ -o map/ --markers markers.csv --gsd 2mm
   vbm map run/ -o map/ --products ortho,dem
+  vbm map run/ -o map/ --markers markers.csv --reference-ortho orthophoto.tif --reference-dem orthophoto_height.tif
 
 \b
 map/ holds dense.ply (colours, normals), mesh.ply, ortho.png/.tif (+ world files), dem.png/.tif,
@@ -36,10 +37,17 @@ map.json says which. Settings: configs/map.yaml.
               help="Camera file, when the one run.json names has moved.  [default: run.json's]")
 @click.option("--video", "video", type=click.Path(path_type=str), default=None,
               help="Dive video, when the one run.json names has moved.  [default: run.json's]")
+@click.option("--reference-ortho", "reference_ortho", type=click.Path(path_type=str), default=None,
+              help="A true orthophoto (GeoTIFF-style + world file, markers' frame; e.g. vbm simulate's "
+                   "orthophoto.tif): register the orthomosaic against it (offsets in px). Needs --align/--markers.")
+@click.option("--reference-dem", "reference_dem", type=click.Path(path_type=str), default=None,
+              help="A true height raster (e.g. vbm simulate's orthophoto_height.tif): the DEM's height error "
+                   "and rugosity against it. Needs --align/--markers.")
 @click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False, path_type=str), default=None,
               help="YAML deep-merged over configs/map.yaml.")
 def command(run_dir: str, output: str, align: str | None, markers: str | None, gsd: str | None, products: str,
-            camera: str | None, video: str | None, config_path: str | None) -> None:
+            camera: str | None, video: str | None, reference_ortho: str | None, reference_dem: str | None,
+            config_path: str | None) -> None:
     """Make the dense map of RUN (a `vbm track` folder): depth for each keyframe from its posed
     neighbours (plane sweep, ZNCC, multi-view consistency; a flat port's exact rays), fused in a
     TSDF into a cloud and a mesh, then draped on the seabed plane as an orthomosaic and an
@@ -48,6 +56,11 @@ def command(run_dir: str, output: str, align: str | None, markers: str | None, g
     """
     from vbm.config import load_yaml
     from vbm.dense import build_map
+    from vbm.io.paths import check_output_folder
+
+    check_output_folder(output, {"--align": align, "--markers": markers, "--camera": camera, "--video": video,
+                                 "--reference-ortho": reference_ortho, "--reference-dem": reference_dem,
+                                 "--config": config_path})
 
     overrides = load_yaml(config_path) if config_path else None
     info(f"vbm map: {run_dir}")
@@ -64,7 +77,8 @@ def command(run_dir: str, output: str, align: str | None, markers: str | None, g
                 bar.set_postfix_str(stage)
 
         res = build_map(run_dir, output, align=align, markers=markers, gsd=gsd, products=products, camera=camera,
-                        video=video, config=overrides, progress=progress)
+                        video=video, config=overrides, progress=progress, reference_ortho=reference_ortho,
+                        reference_dem=reference_dem)
     n = res.numbers
     unit = "m" if n["frame"]["metric"] else "run units"
     mm = 1000.0 if n["frame"]["metric"] else 1.0
@@ -77,4 +91,14 @@ def command(run_dir: str, output: str, align: str | None, markers: str | None, g
     info(f"{n['dense_points']} dense points ({n['dense_points'] / max(n['sparse_points'], 1):.0f}x the sparse map), "
          f"mesh {n['mesh_triangles']} triangles, {n['keyframes']['with_depth']} keyframes; "
          f"{n['timings_s']['total']:.1f} s wall, {n['timings_s']['cpu_total']:.1f} s CPU")
+    checks = n.get("reference_checks") or {}
+    if "ortho" in checks:
+        o = checks["ortho"]
+        info(f"orthomosaic vs reference: {o['rms_px']:.2f} px RMS ({1000 * o['rms_m']:.2f} mm), median "
+             f"{o['median_px']:.2f} px, {o['tiles']} tiles" if o.get("tiles") else
+             "orthomosaic vs reference: no tile with texture on both")
+    if "dem" in checks:
+        d = checks["dem"]
+        info(f"DEM vs reference: height RMSE {1000 * d['height_rmse_m']:.2f} mm (mean {1000 * d['height_mean_m']:.2f} mm), "
+             f"rugosity {d['rugosity_estimate']:.4f} vs {d['rugosity_true']:.4f}")
     info(f"wrote {output}/ ({', '.join(sorted(res.files))})")

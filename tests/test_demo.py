@@ -59,5 +59,7 @@ def test_demo_runs_the_whole_chain_within_the_documented_bounds(tmp_path: Path, 
     # orthophoto at ~4.6 px RMS, not the 2 px the issue asks for; shown as xfail until it is fixed.
     reg = register_orthophoto(out / "map" / "ortho.tif", sample_data_dir() / "orthophoto.tif").summary()
     assert reg["tiles"] >= 5, reg
+    assert m["reference_checks"]["ortho"]["rms_px"] == pytest.approx(reg["rms_px"])   # vbm map's own check
+    assert m["reference_checks"]["dem"]["height_rmse_m"] == pytest.approx(dem["height_rmse_m"])
     if reg["rms_px"] > 2.0:
         pytest.xfail(f"orthomosaic registration {reg['rms_px']:.2f} px RMS > 2 px (issue 17 open)")

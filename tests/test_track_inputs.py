@@ -139,5 +139,8 @@ def test_vbm_map_decodes_the_keyframes_from_chapter_files_and_from_a_bag(clip):
     assert len(ch) > 500 and len(bg) == len(ch)
     key = lambda p: p[np.lexsort(np.round(p, 6).T)]   # noqa: E731 (the fused cloud's order is not fixed)
     assert np.allclose(key(bg), key(ch), atol=1e-6)
+    # a reference orthophoto is in the markers' frame: refused for a map in the run's own frame
+    assert vbm_main(["map", str(run), "-o", str(root / "map_ref"), "--reference-ortho",
+                     str(REPO / "sample_data" / "orthophoto.tif")]) == 2
     names = json.loads((root / "map_of_chapters" / "map.json").read_text())["video"]
     assert "map_GX010001.mkv + " in names and names.endswith("map_GX020001.mkv")

@@ -163,8 +163,12 @@ def run_demo(data_dir: str | Path | None, out_dir: str | Path,
     def do_map() -> tuple[str, list[Path]]:
         from vbm.dense import build_map
 
-        m = build_map(run_dir, out / "map", align=alignment if alignment.exists() else None,
-                      camera=camera_yaml, video=video, config=settings.get("map"))
+        metric = alignment.exists()
+        ref_ortho, ref_dem = data / "orthophoto.tif", data / "orthophoto_height.tif"
+        m = build_map(run_dir, out / "map", align=alignment if metric else None,
+                      camera=camera_yaml, video=video, config=settings.get("map"),
+                      reference_ortho=ref_ortho if metric and ref_ortho.exists() else None,
+                      reference_dem=ref_dem if metric and ref_dem.exists() else None)
         n = m.numbers
         res.numbers.update(map_dense_points=n["dense_points"], map_covered_area_m2=n.get("covered_area_m2"),
                            map_gsd_m=n["gsd_m"], map_rugosity=n["rugosity"]["whole_map"],
@@ -181,18 +185,13 @@ def run_demo(data_dir: str | Path | None, out_dir: str | Path,
                 res.numbers[f"map_{name.split('.')[0]}_rmse_m"] = acc.summary()["rmse"]
             detail += (f"; RMSE to the true surface: dense {1e3 * res.numbers['map_dense_rmse_m']:.2f} mm, "
                        f"mesh {1e3 * res.numbers['map_mesh_rmse_m']:.2f} mm")
-        if (data / "orthophoto.tif").exists() and n["frame"]["metric"]:
-            from vbm.evaluate.ortho import register_orthophoto
-
-            reg = register_orthophoto(out / "map" / "ortho.tif", data / "orthophoto.tif").summary()
-            if reg.get("tiles"):
-                res.numbers["map_ortho_offset_rms_px"] = reg["rms_px"]
-                detail += f"; ortho within {reg['rms_px']:.2f} px RMS of the true orthophoto"
-        if (data / "orthophoto_height.tif").exists() and n["frame"]["metric"]:
-            from vbm.evaluate.dem import compare_dem
-
-            dem = compare_dem(out / "map" / "dem.tif", data / "orthophoto_height.tif",
-                              n["rugosity"]["resolution_m"])
+        checks = n.get("reference_checks") or {}
+        reg = checks.get("ortho") or {}
+        if reg.get("tiles"):
+            res.numbers["map_ortho_offset_rms_px"] = reg["rms_px"]
+            detail += f"; ortho within {reg['rms_px']:.2f} px RMS of the true orthophoto"
+        if "dem" in checks:
+            dem = checks["dem"]
             res.numbers.update(map_dem_rmse_m=dem["height_rmse_m"], map_rugosity_true=dem["rugosity_true"])
             detail += (f"; DEM RMSE {1e3 * dem['height_rmse_m']:.2f} mm, rugosity {dem['rugosity_estimate']:.3f} "
                        f"vs true {dem['rugosity_true']:.3f}")

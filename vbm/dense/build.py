@@ -14,7 +14,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from vbm.errors import ConfigError, DataError
+from vbm.errors import ConfigError, DataError, InputError
 
 PRODUCTS = ("dense", "mesh", "ortho", "dem")
 
@@ -81,8 +81,14 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
               markers: str | Path | None = None, gsd: str | float | None = None,
               products: str | list[str] | tuple[str, ...] | None = None, camera: str | Path | None = None,
               video: str | Path | None = None, config: dict | None = None,
-              progress: Callable[[str, int, int], None] | None = None) -> MapResult:
+              progress: Callable[[str, int, int], None] | None = None,
+              reference_ortho: str | Path | None = None, reference_dem: str | Path | None = None) -> MapResult:
     """Make the map folder ``out_dir`` from the run folder ``run_dir`` (see the module docstring).
+
+    ``reference_ortho`` / ``reference_dem``: a true orthophoto / height raster (GeoTIFF-style with a
+    world file, in the markers' frame, as ``vbm simulate`` writes or a survey provides); the
+    orthomosaic is registered against it (per-tile offsets in px) and the DEM's height error
+    measured, into map.json / map.md. Both need a metric (markers') frame.
 
     ``progress(stage, done, total)`` is called as work proceeds (stages: depth, fusion, rasters).
     Raises InputError / ConfigError / DataError for a user's mistake.
@@ -107,6 +113,18 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
     if gsd_m is not None and not frame.metric:
         raise ConfigError("--gsd in metres needs a metric frame: give --align or --markers (the run's monocular "
                           "scale is arbitrary)", field="gsd")
+    refs = {"ortho": reference_ortho, "dem": reference_dem}
+    for kind, ref in refs.items():
+        if ref is None:
+            continue
+        if not frame.metric:
+            raise ConfigError(f"--reference-{kind} needs the markers' metric frame: give --align or --markers",
+                              field=f"reference-{kind}")
+        if kind not in prods:
+            raise ConfigError(f"--reference-{kind} needs the {kind} product (--products)", field=f"reference-{kind}")
+        if not Path(ref).is_file():
+            raise InputError(f"reference {'orthophoto' if kind == 'ortho' else 'height raster'} not found",
+                             path=ref, field=f"reference-{kind}")
     res = MapResult(out)
     timings = res.timings
 
@@ -230,6 +248,16 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
         "products": list(prods),
     }
     del fusion_count
+    checks: dict[str, Any] = {}
+    if reference_ortho is not None and "ortho.tif" in res.files:
+        from vbm.evaluate.ortho import register_orthophoto
+        checks["ortho"] = {"reference": str(reference_ortho),
+                           **register_orthophoto(res.files["ortho.tif"], reference_ortho).summary()}
+    if reference_dem is not None and "dem.tif" in res.files:
+        from vbm.evaluate.dem import compare_dem
+        checks["dem"] = {"reference": str(reference_dem), **compare_dem(res.files["dem.tif"], reference_dem, spacing)}
+    if checks:
+        res.numbers["reference_checks"] = checks
     timings["total"] = time.perf_counter() - t_start
     timings["cpu_total"] = time.process_time() - c_start
     res.numbers["timings_s"] = {k: round(v, 3) for k, v in timings.items()}

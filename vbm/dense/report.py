@@ -33,6 +33,20 @@ def map_markdown(n: dict[str, Any], files: list[str]) -> str:
         f"| mesh | {n['mesh_vertices']} vertices, {n['mesh_triangles']} triangles |",
         f"| keyframes with depth | {n['keyframes']['with_depth']} of {n['keyframes']['in_run']} |",
         f"| time (wall / CPU) | {n['timings_s']['total']:.1f} s / {n['timings_s']['cpu_total']:.1f} s |",
-        "", "Files: " + ", ".join(f"`{f}`" for f in files + ["map.md"]), "",
     ]
+    checks = n.get("reference_checks") or {}
+    if checks:
+        lines += ["", "Against the reference rasters:", "", "| check | value |", "|---|---|"]
+    o = checks.get("ortho")
+    if o is not None:
+        lines.append(f"| orthomosaic offset to the reference orthophoto (RMS / median / 90 %, {o.get('tiles', 0)} tiles) | "
+                     + (f"{o['rms_px']:.2f} / {o['median_px']:.2f} / {o['p90_px']:.2f} px "
+                        f"({1000 * o['rms_m']:.2f} mm RMS) |" if o.get("tiles") else "no tile with texture on both |"))
+    d = checks.get("dem")
+    if d is not None:
+        lines.append(f"| DEM height error (RMSE / mean, {d['pixels']} px) | {1000 * d['height_rmse_m']:.2f} / "
+                     f"{1000 * d['height_mean_m']:.2f} mm |")
+        lines.append(f"| rugosity: map / reference | {d['rugosity_estimate']:.4f} / {d['rugosity_true']:.4f} "
+                     f"({d['rugosity_error_pct']:+.1f} %) |")
+    lines += ["", "Files: " + ", ".join(f"`{f}`" for f in files + ["map.md"]), ""]
     return "\n".join(lines)
