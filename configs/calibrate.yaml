@@ -73,6 +73,16 @@ verification:                # every grid a detector returns is checked before u
   # along a plate's edge sit a fraction of a square off the lattice) ...
   larger_residual_ratio: 3.0
   larger_residual_floor_px: 0.1   # ... nor above this many px (× the ratio) when that grid fits very well
+  # A partial board (a hand over it, tape, the image border) no detector returns whole is grown
+  # from a verified grid (or a sub-lattice SB returned: every other corner, filled in) corner by
+  # corner along its lattice (vbm/calibrate/lattice.py); each corner is refined (cornerSubPix) and
+  # must pass the colour (in the seed's phase), saddle and edge checks above.
+  growth:
+    max_shift_ratio: 0.2     # cornerSubPix may move a predicted corner by at most this × its spacing
+    densify_min_fraction: 0.6  # a sub-lattice's half-step points: at least this fraction must be saddles
+    min_seed: 6              # fewer seed corners passing the checks: no growth
+    inner_ring_radius: 0.15  # grown corners pass the saddle check on this ring too (× spacing; ≥ ring_min_px)
+    beyond_max: 2            # more corners than this found beyond the board's size: another board, refused
 
 video:
   candidate_frames: 150      # at most this many evenly spaced frames of a video are searched for the board

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from vbm.calibrate.board import Board
+from vbm.calibrate.lattice import Grown, densify, grid_points, grow
 from vbm.calibrate.verify import board_continues, failure_text, geometry_check, grid_shape, verify_grid
 from vbm.errors import ConfigError
 
@@ -133,6 +134,8 @@ class _Checked:
     grid: np.ndarray | None   # [r, c, 2] verified (possibly trimmed) corners, or None when rejected
     residual: float
     why: str = ""             # why it was rejected
+    raw: np.ndarray | None = None    # the refined grid before verification
+    numbered: tuple[np.ndarray, np.ndarray] | None = None   # a grown partial board: (corners [n,2], ids [n])
 
 
 @dataclass
@@ -220,17 +223,116 @@ class BoardDetector:
                         return out
                     tried[det] += f"; the pattern goes on beyond the grid ({', '.join(beyond)}): cross-checked with SB"
         raw = self._sb_grids(small, scale, tried)
-        if not raw and not verified and scale < 1.0 and self.full_retry:
+        for det, g in raw:
+            verified.append(self._verified(gray, self._refine(gray, g, det), det, tried))
+        if self.partial and not self._whole(verified):
+            self._grow_partial(gray, small, scale, verified, tried)
+        if not raw and not any(ck.grid is not None for ck in verified) and scale < 1.0 and self.full_retry:
             # a small board may only be found at full resolution
             raw = self._sb_grids(gray, 1.0, tried, suffix="@full")
             if self.detector == "auto":
                 raw += self._classic_grids(gray, 1.0, tried, suffix="@full")
-        if not raw and not verified:
+            for det, g in raw:
+                verified.append(self._verified(gray, self._refine(gray, g, det), det, tried))
+            if raw and self.partial and not self._whole(verified):
+                self._grow_partial(gray, gray, 1.0, verified, tried, seed_search=False)
+        if not verified:
             return Outcome(None, "not_found", tried=tried)
-        for det, g in raw:
-            g = self._refine(gray, g, det)
-            verified.append(self._verified(gray, g, det, tried))
         return self._choose(gray, verified, tried, name, frame)
+
+    # ----------------------------------------------------------------------------------------
+    def _whole(self, verified: list[_Checked]) -> bool:
+        """Has a detector given the whole board, verified?"""
+        return any(ck.grid is not None and ck.numbered is None and ck.grid.shape[0] * ck.grid.shape[1]
+                   == self.board.n_corners for ck in verified)
+
+    def _grow_partial(self, gray: np.ndarray, small: np.ndarray, scale: float, verified: list[_Checked],
+                      tried: dict[str, str], seed_search: bool = True) -> None:
+        """A partial board grown (``lattice.grow``) from the largest verified grid, appended to
+        ``verified``. Without one, a rejected grid that is a sub-lattice of the board (every other
+        corner, the diagonal lattice) is filled in (``lattice.densify``) and, with ``seed_search``
+        and still no seed, SB is asked for the smallest sub-board (3×3, allowed to grow) as one."""
+        refine = self._refiner(gray)
+        seeds: list[tuple[str, np.ndarray, np.ndarray, _Checked | None]] = []    # (detector, ij, corners, grid)
+        for ck in verified:
+            if ck.grid is not None and ck.numbered is None and self._fit_board(ck.grid) is not None:
+                seeds.append((ck.detector, *grid_points(ck.grid), ck))
+
+        def fill(ck: _Checked) -> None:
+            if ck.grid is None and ck.raw is not None and min(ck.raw.shape[:2]) >= 2:
+                d = densify(gray, ck.raw, refine, self.vcfg)
+                if d is not None:
+                    tried[ck.detector] += f"; a sub-lattice ({d[2]}): filled in to {len(d[0])} corners"
+                    seeds.append((ck.detector + "+filled", d[0], d[1], None))
+        if not seeds:
+            for ck in verified:
+                fill(ck)
+        if not seeds and seed_search:
+            name = "sb3x3"
+            ok, c = cv2.findChessboardCornersSB(small, (3, 3), flags=self.sb_flags | cv2.CALIB_CB_LARGER)
+            shape = grid_shape(c) if ok and c is not None else None
+            tried[name] = "none" if shape is None else f"{shape[0]}x{shape[1]}"
+            if shape is not None:
+                g = self._refine(gray, self._up(c, scale).reshape(shape[1], shape[0], 2), name)
+                ck = self._verified(gray, g, name, tried)
+                if ck.grid is not None and self._fit_board(ck.grid) is not None:
+                    seeds.append((name, *grid_points(ck.grid), ck))
+                else:
+                    fill(ck if ck.grid is None else _Checked(name, None, float("inf"), raw=g))
+        # the largest seed first; a verified grid whose corners fail the growth's per-corner checks,
+        # or beyond which the pattern goes on past the board's size, is not a part of this board
+        for det, ij, pts, ck in sorted(seeds, key=lambda t: -len(t[1])):
+            why: list[str] = []
+            gr = grow(gray, ij, pts, self.board.pattern_size, refine, self.vcfg, why)
+            if gr is None:
+                tried[det + "+grown"] = f"refused ({'; '.join(why) or 'no lattice fit'})"
+                if ck is not None:
+                    ck.grid, ck.residual = None, float("inf")
+                    ck.why = f"{det}: not grown ({'; '.join(why) or 'no lattice fit'})"
+                continue
+            tried[det + "+grown"] = f"{len(gr.ij)} corners ({gr.added:+d} to the seed's {len(ij)})"
+            if gr.added > 0 or ck is None:
+                verified.append(_Checked(det + "+grown", gr.corners, gr.residual, numbered=self._number(gr)))
+            return
+
+    def _number(self, gr: Grown) -> tuple[np.ndarray, np.ndarray]:
+        """(corners, board ids) of a grown partial board, oriented as ``_orient_grid`` orients a
+        rectangular grid: rows along the board's longer side when they must be, no mirror image,
+        the first corner towards the image top-left."""
+        cols, rows = self.board.pattern_size
+        ij = gr.ij.copy()
+        if np.ptp(ij[:, 1]) + 1 > cols or np.ptp(ij[:, 0]) + 1 > rows:
+            ij = ij[:, ::-1].copy()
+        ni, nj = int(ij[:, 0].max()) + 1, int(ij[:, 1].max()) + 1
+        full = np.full((ni, nj, 2), np.nan)
+        full[ij[:, 0], ij[:, 1]] = gr.corners
+
+        def mean_step(axis: int) -> np.ndarray:
+            d = np.diff(full, axis=axis).reshape(-1, 2)
+            d = d[np.all(np.isfinite(d), axis=1)]
+            return d.mean(axis=0) if len(d) else np.zeros(2)
+        a, b = mean_step(1), mean_step(0)
+        if a[0] * b[1] - a[1] * b[0] < 0:          # mirror image: reverse the rows
+            ij[:, 0] = ni - 1 - ij[:, 0]
+            b = -b
+        d = a * (nj - 1) + b * (ni - 1)
+        if d[0] + d[1] < 0:                         # first corner towards the image top-left
+            ij = np.column_stack([ni - 1 - ij[:, 0], nj - 1 - ij[:, 1]])
+        order = np.lexsort((ij[:, 1], ij[:, 0]))
+        return gr.corners[order], (ij[order, 0] * cols + ij[order, 1]).astype(np.int64)
+
+    def _refiner(self, gray: np.ndarray):
+        """cornerSubPix of points [n,2] whose corner spacing [n] (px) is known: the window's
+        half-width ≤ 0.4 × the smallest spacing, as ``_subpix``."""
+        win, zero, crit = self.subpix
+        h_, w_ = gray.shape[:2]
+
+        def refine(pts: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+            w = int(max(2, min(win[0], np.floor(0.4 * float(np.min(spacing))))))
+            p = np.clip(np.asarray(pts, dtype=np.float64).reshape(-1, 2), 0.0, [w_ - 1.0, h_ - 1.0])
+            q = cv2.cornerSubPix(gray, np.ascontiguousarray(p, dtype=np.float32).reshape(-1, 1, 2), (w, w), zero, crit)
+            return q.reshape(-1, 2).astype(np.float64)
+        return refine
 
     # ----------------------------------------------------------------------------------------
     def _min_pattern(self) -> tuple[int, int]:
@@ -305,7 +407,7 @@ class BoardDetector:
         chk = verify_grid(gray, g, self.vcfg)
         if chk.grid is None:
             tried[det] += f": rejected ({chk.reason}; failed {failure_text(chk.failed)})"
-            return _Checked(det, None, float("inf"), f"{det}: {chk.reason} (failed {failure_text(chk.failed)})")
+            return _Checked(det, None, float("inf"), f"{det}: {chk.reason} (failed {failure_text(chk.failed)})", raw=g)
         if chk.grid.shape != g.shape:
             tried[det] += f": trimmed to {chk.grid.shape[1]}x{chk.grid.shape[0]}"
         return _Checked(det, chk.grid, chk.residual)
@@ -319,10 +421,18 @@ class BoardDetector:
         largest: tuple[int, int] | None = None
         min_corners = max(9, int(np.ceil(self.partial_fraction * self.board.n_corners))) if self.partial \
             else self.board.n_corners
+        grown: list[_Checked] = []
         for ck in verified:
             det, vg, res = ck.detector, ck.grid, ck.residual
             if vg is None:
                 reasons.append(ck.why)
+                continue
+            if ck.numbered is not None:
+                if len(ck.numbered[1]) >= min_corners:
+                    tried[det] += f": verified, residual {res:.3f} px"
+                    grown.append(ck)
+                else:
+                    reasons.append(f"{det}: only {len(ck.numbered[1])} verified corners")
                 continue
             shape = (vg.shape[1], vg.shape[0])
             if largest is None or shape[0] * shape[1] > largest[0] * largest[1]:
@@ -335,6 +445,7 @@ class BoardDetector:
         fitting = [(cd, self._fit_board(cd.grid)) for cd in cands]
         bigger = [cd for cd, f in fitting if f is None]
         fitting = [(cd, f) for cd, f in fitting if f is not None]
+        fitting += [(_Candidate(ck.detector, ck.grid, ck.residual), ck.numbered) for ck in grown]
         if bigger and fitting:
             # Rows grown along a plate's edge or over tape are off the lattice by a fraction of a
             # square: the larger grid's lattice fit is much worse than that of the board-sized grid
@@ -346,8 +457,8 @@ class BoardDetector:
                 if cd.residual > ratio * max(best, floor / ratio):
                     tried[cd.detector] += f"; ignored: lattice residual {cd.residual:.3f} px > {ratio:g} × {best:.3f} px"
             bigger = [cd for cd in bigger if cd.residual <= ratio * max(best, floor / ratio)]
-            largest = max(((cd.grid.shape[1], cd.grid.shape[0]) for cd, _ in fitting), key=lambda t: t[0] * t[1]) \
-                if not bigger else largest
+            largest = max(((cd.grid.shape[1], cd.grid.shape[0]) for cd, _ in fitting if cd.grid.ndim == 3),
+                          key=lambda t: t[0] * t[1], default=largest) if not bigger else largest
         if bigger:
             # a verified grid larger than the board: its corners would be numbered arbitrarily
             g = max(bigger, key=lambda cd: cd.grid.size).grid

@@ -81,22 +81,30 @@ def _sample(gray: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return np.where(vals < 0, np.nan, vals)
 
 
-def colour_check(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """Per corner: (passes the alternating-colour test, signed contrast dark/bright diagonals)."""
-    u, v = _neighbour_vectors(g)
-    # quadrant centres corner + ½(±u ± v), each the mean of a 3×3 patch spanning ±0.15 of a square
+def quadrant_contrast(gray: np.ndarray, p: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """At points p [..., 2] with neighbour vectors u, v (to the next corner along a row / down a
+    column): (mean of the quadrants p + ½(u + v), p − ½(u + v) minus that of the other diagonal,
+    the mean difference within a diagonal). Each quadrant is a 3×3-sample patch spanning ±0.15 of a
+    square around its centre; NaN where a sample falls outside the image."""
     offs = np.array([-0.15, 0.0, 0.15])
+    lead = p.shape[:-1]
     vals = {}
     for s in (1, -1):
         for t in (1, -1):
-            q = g + 0.5 * (s * u + t * v)
-            pts = q[:, :, None, None, :] + offs[None, None, :, None, None] * u[:, :, None, None, :] \
-                + offs[None, None, None, :, None] * v[:, :, None, None, :]
-            vals[(s, t)] = np.nanmean(_sample(gray, pts).reshape(*g.shape[:2], -1), axis=2)
+            q = p + 0.5 * (s * u + t * v)
+            pts = q[..., None, None, :] + offs[:, None, None] * u[..., None, None, :] \
+                + offs[None, :, None] * v[..., None, None, :]
+            vals[(s, t)] = np.nanmean(_sample(gray, pts).reshape(*lead, -1), axis=-1)
     d1 = 0.5 * (vals[(1, 1)] + vals[(-1, -1)])
     d2 = 0.5 * (vals[(1, -1)] + vals[(-1, 1)])
-    contrast = d1 - d2
     spread = 0.5 * (np.abs(vals[(1, 1)] - vals[(-1, -1)]) + np.abs(vals[(1, -1)] - vals[(-1, 1)]))
+    return d1 - d2, spread
+
+
+def colour_check(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Per corner: (passes the alternating-colour test, signed contrast dark/bright diagonals)."""
+    u, v = _neighbour_vectors(g)
+    contrast, spread = quadrant_contrast(gray, g, u, v)
     ii, jj = np.mgrid[0:g.shape[0], 0:g.shape[1]]
     parity = np.where((ii + jj) % 2 == 0, 1.0, -1.0)
     signed = contrast * parity
@@ -111,20 +119,35 @@ def colour_check(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> tuple[
     return ok, contrast
 
 
+def ring_crossings(gray: np.ndarray, p: np.ndarray, radius: np.ndarray, n: int) -> np.ndarray:
+    """How often a ring of ``radius`` (px, per point) around points p [..., 2] crosses its mid
+    level (``n`` samples); -1 where the ring leaves the image."""
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    ring = p[..., None, :] + radius[..., None, None] * np.stack([np.cos(a), np.sin(a)], axis=1)
+    vals = _sample(gray, ring)
+    lo, hi = np.nanmin(vals, axis=-1), np.nanmax(vals, axis=-1)
+    b = vals > (0.5 * (lo + hi))[..., None]
+    crossings = np.sum(b != np.roll(b, 1, axis=-1), axis=-1)
+    return np.where(np.all(np.isfinite(vals), axis=-1), crossings, -1)
+
+
 def saddle_check(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> np.ndarray:
     """Per corner: the ring around it crosses its mid level four times (an X-junction)."""
     u, v = _neighbour_vectors(g)
     spacing = np.minimum(np.linalg.norm(u, axis=2), np.linalg.norm(v, axis=2))
     radius = np.maximum(float(cfg.get("ring_radius", 0.3)) * spacing, float(cfg.get("ring_min_px", 2.0)))
-    n = int(cfg.get("ring_samples", 24))
-    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    ring = g[:, :, None, :] + radius[:, :, None, None] * np.stack([np.cos(a), np.sin(a)], axis=1)[None, None]
-    vals = _sample(gray, ring)
-    lo, hi = np.nanmin(vals, axis=2), np.nanmax(vals, axis=2)
-    mid = 0.5 * (lo + hi)
-    b = vals > mid[:, :, None]
-    crossings = np.sum(b != np.roll(b, 1, axis=2), axis=2)
-    return np.all(np.isfinite(vals), axis=2) & (crossings == 4)
+    return ring_crossings(gray, g, radius, int(cfg.get("ring_samples", 24))) == 4
+
+
+def segment_contrast(gray: np.ndarray, p0: np.ndarray, p1: np.ndarray, cfg: dict[str, Any]) -> np.ndarray:
+    """Intensity differences [..., samples] across segments p0 → p1 [..., 2]: ``edge_samples``
+    points over ``edge_span`` of each, sampled ± ``edge_offset`` × its length to either side."""
+    off = float(cfg.get("edge_offset", 0.25))
+    fr = np.linspace(*cfg.get("edge_span", (0.12, 0.88)), int(cfg.get("edge_samples", 9)))
+    e = p1 - p0
+    nrm = np.stack([-e[..., 1], e[..., 0]], axis=-1) * off
+    pts = p0[..., None, :] + fr[:, None] * e[..., None, :]
+    return _sample(gray, pts + nrm[..., None, :]) - _sample(gray, pts - nrm[..., None, :])
 
 
 def edge_check(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> np.ndarray:
@@ -133,21 +156,14 @@ def edge_check(gray: np.ndarray, g: np.ndarray, cfg: dict[str, Any]) -> np.ndarr
     its length across: the ends are left to the corners' own checks).
     A segment through a board's white margin (a row grown onto the plate or the tape beyond the
     print) is bright on both sides where it crosses the margin, and fails with both its corners."""
-    off = float(cfg.get("edge_offset", 0.25))
-    fr = np.linspace(*cfg.get("edge_span", (0.12, 0.88)), int(cfg.get("edge_samples", 9)))
     ok = np.ones(g.shape[:2], bool)
     diffs = []
     for axis in (0, 1):
         if g.shape[axis] < 2:
             diffs.append(None)
             continue
-        p = g[:-1] if axis == 0 else g[:, :-1]
-        e = np.diff(g, axis=axis)
-        nrm = np.stack([-e[..., 1], e[..., 0]], axis=-1) * off
-        pts = p[..., None, :] + fr[:, None] * e[..., None, :]
-        a = _sample(gray, pts + nrm[..., None, :])
-        b = _sample(gray, pts - nrm[..., None, :])
-        diffs.append(a - b)
+        p0, p1 = (g[:-1], g[1:]) if axis == 0 else (g[:, :-1], g[:, 1:])
+        diffs.append(segment_contrast(gray, p0, p1, cfg))
     mags = np.concatenate([np.abs(d).ravel() for d in diffs if d is not None])
     ref = float(np.nanmedian(mags)) if mags.size and np.isfinite(mags).any() else 0.0
     lim = max(float(cfg.get("min_contrast_ratio", 0.35)) * ref, float(cfg.get("min_contrast", 6.0)))
@@ -204,27 +220,46 @@ def _lattice_jacobian(p: np.ndarray, X: np.ndarray, centre: np.ndarray, scale: f
     return J.reshape(2 * n, 10)
 
 
-def geometry_check(g: np.ndarray, image_size: tuple[int, int], cfg: dict[str, Any]) -> tuple[np.ndarray, float]:
-    """Per corner: close to a homography + radial (r², r⁴) fit of the lattice, on a grid that runs
-    one way along rows and columns without folding; and the fit's RMS residual (px)."""
-    r, c = g.shape[:2]
-    jj, ii = np.meshgrid(np.arange(c, dtype=float), np.arange(r, dtype=float))
-    X = np.column_stack([jj.ravel(), ii.ravel(), np.ones(r * c)])
-    x = g.reshape(-1, 2)
-    H, _ = cv2.findHomography(X[:, :2], x, 0)
+def fit_lattice(X: np.ndarray, x: np.ndarray, image_size: tuple[int, int],
+                cfg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """Soft-L1 fit of board-lattice coordinates X [n,2] (column, row) to image points x [n,2]: a
+    homography plus radial k1 r² + k2 r⁴ about the image centre. Returns (parameters, centre,
+    scale) for ``lattice_points``, or None when the fit fails."""
+    X3 = np.column_stack([X, np.ones(len(X))])
+    H, _ = cv2.findHomography(X3[:, :2], x, 0)
     if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
-        return np.zeros((r, c), bool), float("inf")
+        return None
     H = H / H[2, 2]
     w, h = image_size
     centre = np.array([w / 2.0, h / 2.0])
     scale = 0.5 * float(np.hypot(w, h))
     p0 = np.append(H.ravel()[:8], [0.0, 0.0])
     try:
-        sol = least_squares(lambda p: (_lattice_model(p, X, centre, scale) - x).ravel(), p0,
-                            jac=lambda p: _lattice_jacobian(p, X, centre, scale), loss="soft_l1", f_scale=float(cfg.get("geometry_fscale_px", 1.0)), max_nfev=200)
-        res = (_lattice_model(sol.x, X, centre, scale) - x).reshape(r, c, 2)
+        sol = least_squares(lambda p: (_lattice_model(p, X3, centre, scale) - x).ravel(), p0,
+                            jac=lambda p: _lattice_jacobian(p, X3, centre, scale), loss="soft_l1",
+                            f_scale=float(cfg.get("geometry_fscale_px", 1.0)), max_nfev=200)
     except (ValueError, np.linalg.LinAlgError):
+        return None
+    return (sol.x, centre, scale) if np.all(np.isfinite(sol.x)) else None
+
+
+def lattice_points(fit: tuple[np.ndarray, np.ndarray, float], X: np.ndarray) -> np.ndarray:
+    """Image points [n,2] of lattice coordinates X [n,2] under a ``fit_lattice`` result."""
+    X = np.asarray(X, dtype=np.float64).reshape(-1, 2)
+    return _lattice_model(fit[0], np.column_stack([X, np.ones(len(X))]), fit[1], fit[2])
+
+
+def geometry_check(g: np.ndarray, image_size: tuple[int, int], cfg: dict[str, Any]) -> tuple[np.ndarray, float]:
+    """Per corner: close to a homography + radial (r², r⁴) fit of the lattice, on a grid that runs
+    one way along rows and columns without folding; and the fit's RMS residual (px)."""
+    r, c = g.shape[:2]
+    jj, ii = np.meshgrid(np.arange(c, dtype=float), np.arange(r, dtype=float))
+    X = np.column_stack([jj.ravel(), ii.ravel()])
+    x = g.reshape(-1, 2)
+    fit = fit_lattice(X, x, image_size, cfg)
+    if fit is None:
         return np.zeros((r, c), bool), float("inf")
+    res = (lattice_points(fit, X) - x).reshape(r, c, 2)
     err = np.linalg.norm(res, axis=2)
     u, v = _neighbour_vectors(g)
     spacing = np.minimum(np.linalg.norm(u, axis=2), np.linalg.norm(v, axis=2))
