@@ -227,7 +227,9 @@ class BoardDetector:
             verified.append(self._verified(gray, self._refine(gray, g, det), det, tried))
         if self.partial and not self._whole(verified):
             self._grow_partial(gray, small, scale, verified, tried)
-        if not raw and not any(ck.grid is not None for ck in verified) and scale < 1.0 and self.full_retry:
+        seen = tried.get("sb3x3", "none") != "none"    # a grid at this scale: the board is not too small for it
+        if not raw and not seen and not any(ck.grid is not None for ck in verified) and scale < 1.0 \
+                and self.full_retry:
             # a small board may only be found at full resolution
             raw = self._sb_grids(gray, 1.0, tried, suffix="@full")
             if self.detector == "auto":
