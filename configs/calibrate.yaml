@@ -25,6 +25,12 @@ detection:
   # number the corners alike.
   partial: true
   partial_min_fraction: 0.3
+  # A partial board no detector returns whole is grown from a seed (verification.growth); without
+  # a verified grid, SB is asked for a 3x3 sub-board (allowed to grow) on the search copy scaled by
+  # each of these factors in turn (large squares: SB returns a sub-lattice or a scrambled grid on
+  # the 1000 px copy, the board's own lattice at half of it), down to seed_min_side px.
+  seed_scales: [1.0, 0.5]
+  seed_min_side: 400
   auto_images: 12            # --board auto searches this many evenly spaced images for the grid size
   # cv2.CALIB_CB_* names for findChessboardCornersSB. No ACCURACY: it upsamples the image (3.5x the
   # time: 0.68 -> 0.20 s CPU per GoPro image at 1000 px) for a sub-pixel accuracy that cornerSubPix

@@ -178,6 +178,8 @@ class BoardDetector:
         self.max_side = int(cfg.get("detect_max_side", 1000))
         self.full_retry = bool(cfg.get("full_resolution_retry", True))
         self.early_stop = bool(cfg.get("classic_first", True))
+        self.seed_scales = [float(x) for x in cfg.get("seed_scales", [1.0, 0.5])]
+        self.seed_min_side = int(cfg.get("seed_min_side", 400))
         self.verify = bool(self.vcfg.get("enabled", True))
         self._charuco = None
         if board.kind == "charuco":
@@ -227,7 +229,8 @@ class BoardDetector:
             verified.append(self._verified(gray, self._refine(gray, g, det), det, tried))
         if self.partial and not self._whole(verified):
             self._grow_partial(gray, small, scale, verified, tried)
-        seen = tried.get("sb3x3", "none") != "none"    # a grid at this scale: the board is not too small for it
+        # a grid at this scale: the board is not too small for it
+        seen = any(v != "none" for k, v in tried.items() if k.startswith("sb3x3") or "@0" in k)
         if not raw and not seen and not any(ck.grid is not None for ck in verified) and scale < 1.0 \
                 and self.full_retry:
             # a small board may only be found at full resolution
@@ -270,17 +273,30 @@ class BoardDetector:
             for ck in verified:
                 fill(ck)
         if not seeds and seed_search:
-            name = "sb3x3"
-            ok, c = cv2.findChessboardCornersSB(small, (3, 3), flags=self.sb_flags | cv2.CALIB_CB_LARGER)
-            shape = grid_shape(c) if ok and c is not None else None
-            tried[name] = "none" if shape is None else f"{shape[0]}x{shape[1]}"
-            if shape is not None:
-                g = self._refine(gray, self._up(c, scale).reshape(shape[1], shape[0], 2), name)
-                ck = self._verified(gray, g, name, tried)
-                if ck.grid is not None and self._fit_board(ck.grid) is not None:
-                    seeds.append((name, *grid_points(ck.grid), ck))
-                else:
-                    fill(ck if ck.grid is None else _Checked(name, None, float("inf"), raw=g))
+            # SB asked for the smallest sub-board (3×3, allowed to grow) on the search copy and on
+            # smaller copies: on large squares SB often returns a sub-lattice or a scrambled grid,
+            # on a copy of half the size the board's own lattice (dome_board views with a hand)
+            for rel in self.seed_scales:
+                img = small if rel >= 1.0 else cv2.resize(small, None, fx=rel, fy=rel, interpolation=cv2.INTER_AREA)
+                if rel < 1.0 and max(img.shape) < self.seed_min_side:
+                    break
+                for pat in ((3, 3), self._min_pattern()) if rel < 1.0 else ((3, 3),):
+                    name = f"sb{pat[0]}x{pat[1]}" + ("" if rel >= 1.0 else f"@{rel:g}")
+                    ok, c = cv2.findChessboardCornersSB(img, pat, flags=self.sb_flags | cv2.CALIB_CB_LARGER)
+                    shape = grid_shape(c) if ok and c is not None else None
+                    tried[name] = "none" if shape is None else f"{shape[0]}x{shape[1]}"
+                    if shape is None:
+                        continue
+                    g = self._refine(gray, self._up(c, scale * rel).reshape(shape[1], shape[0], 2), name)
+                    ck = self._verified(gray, g, name, tried)
+                    if ck.grid is not None and self._fit_board(ck.grid) is not None:
+                        seeds.append((name, *grid_points(ck.grid), ck))
+                    else:
+                        fill(ck if ck.grid is None else _Checked(name, None, float("inf"), raw=g))
+                    if seeds:
+                        break
+                if seeds:
+                    break
         # the largest seed first; a verified grid whose corners fail the growth's per-corner checks,
         # or beyond which the pattern goes on past the board's size, is not a part of this board
         for det, ij, pts, ck in sorted(seeds, key=lambda t: -len(t[1])):
