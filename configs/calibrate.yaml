@@ -134,6 +134,11 @@ flatport:
 model_choice:
   candidates: [pinhole, opencv, rational, fisheye]   # --model auto tries these (flatport added when under water)
   folds: 5                   # leave-images-out folds (leave-one-out if there are fewer images)
+  # LM iterations of the folds' central fits (null: fit.criteria_iterations). Fewer than the final
+  # fit's: a fold is judged by its held-out error, which settles long before the parameter vector
+  # stops changing (fisheye folds most of --model auto's time).
+  fold_iterations: null
+  workers: 2                 # candidates cross-validated at once (threads; OpenCV's fits release the GIL)
   # "distance": each fold holds out a block of board distances (tests extrapolation in depth, where
   # refraction absorbed into distortion fails); "interleaved": view i in fold i mod k.
   folds_by: distance

@@ -143,8 +143,11 @@ def _flags_for(model: str, fix_aspect_ratio: bool, fix_principal_point: bool,
 
 def fit_central(views: list[View], board: Board, model: str, image_size: tuple[int, int],
                 fix_aspect_ratio: bool = False, fix_principal_point: bool = False,
-                zero_tangent_dist: bool = False, iterations: int = 100, epsilon: float = 1e-12) -> Fit:
-    """Calibrate one central model on the views (each needs ≥ 4 corners, and ≥ 3 views overall)."""
+                zero_tangent_dist: bool = False, iterations: int = 100, epsilon: float = 1e-12,
+                with_std: bool = True) -> Fit:
+    """Calibrate one central model on the views (each needs ≥ 4 corners, and ≥ 3 views overall).
+    ``with_std=False`` skips the fisheye model's numerical standard deviations (half the time of a
+    fisheye fit; cross-validation folds need none)."""
     if model not in CENTRAL_MODELS:
         raise ValueError(f"not a central model: {model}")
     views = [v for v in views if len(v.ids) >= 6]
@@ -172,7 +175,8 @@ def fit_central(views: list[View], board: Board, model: str, image_size: tuple[i
         cam = camera_dict(model, image_size, K, D)
         rvecs = [np.asarray(r, float).ravel() for r in rvecs]
         tvecs = [np.asarray(t, float).ravel() for t in tvecs]
-        std = _numeric_std(cam, objs, imgs, rvecs, tvecs, ["fx", "fy", "cx", "cy"] + COEFFS[model])
+        if with_std:
+            std = _numeric_std(cam, objs, imgs, rvecs, tvecs, ["fx", "fy", "cx", "cy"] + COEFFS[model])
     else:
         K0 = np.eye(3)  # with FIX_ASPECT_RATIO only the ratio fx/fy = 1 is used, as in OpenCV's sample
         nd = 8 if model == "rational" else 5

@@ -58,8 +58,9 @@ def fold_indices(n: int, folds: int, order: np.ndarray | None = None) -> list[np
 def choose_model(views: list[View], candidates: list[str], fit: Callable[[str, list[View]], Fit],
                  heldout: Callable[[Fit, View], np.ndarray], folds: int = 5, min_improvement: float = 0.03,
                  complexity: list[str] | None = None, progress: Callable[[str], None] | None = None,
-                 distances: np.ndarray | None = None,
-                 preferred: str | None = None) -> tuple[ModelChoice, dict[str, Fit]]:
+                 distances: np.ndarray | None = None, preferred: str | None = None,
+                 fold_fit: Callable[[str, list[View]], Fit] | None = None,
+                 workers: int = 1) -> tuple[ModelChoice, dict[str, Fit]]:
     """Cross-validate every candidate; returns the choice and the full-data fits (by model).
 
     ``fit(model, views) -> Fit``; ``heldout(fit, view) -> residuals [n,2]`` after re-estimating the
@@ -67,6 +68,8 @@ def choose_model(views: list[View], candidates: list[str], fit: Callable[[str, l
     distance blocks (see ``fold_indices``) instead of interleaved. ``preferred`` wins ties: when it
     is within ``min_improvement`` of the best held-out error it is chosen over simpler models
     (under water: flatport, the physically right model, which also holds beyond the boards' distances).
+    ``fold_fit`` fits the folds (default ``fit``): the same fit without what only the final result
+    needs (parameter standard deviations). ``workers`` threads cross-validate candidates at once.
     """
     if len(views) < 4:
         raise DataError(f"--model auto needs at least 4 views to hold some out, got {len(views)}; "
@@ -75,21 +78,19 @@ def choose_model(views: list[View], candidates: list[str], fit: Callable[[str, l
     order = {m: i for i, m in enumerate(complexity)}
     by_dist = None if distances is None else np.argsort(np.asarray(distances, float), kind="stable")
     splits = fold_indices(len(views), folds, by_dist)
-    scores: list[ModelScore] = []
-    fits: dict[str, Fit] = {}
-    for model in candidates:
+    def score(model: str) -> tuple[ModelScore, Fit | None]:
         if progress:
             progress(model)
         s = ModelScore(model)
+        full = None
         try:
             full = fit(model, views)
-            fits[model] = full
             s.train_rms = full.rms
             sq: list[np.ndarray] = []
             for test in splits:
                 mask = np.ones(len(views), bool)
                 mask[test] = False
-                f = fit(model, [v for v, m in zip(views, mask) if m])
+                f = (fold_fit or fit)(model, [v for v, m in zip(views, mask) if m])
                 for i in test:
                     r = heldout(f, views[i])
                     sq.append(np.sum(r ** 2, axis=1))
@@ -103,7 +104,18 @@ def choose_model(views: list[View], candidates: list[str], fit: Callable[[str, l
             if type(err).__name__ != "error":
                 raise
             s.error = str(err).strip().splitlines()[-1]
-        scores.append(s)
+        return s, full
+
+    # The candidates are independent: with ``workers`` > 1 they are cross-validated in threads
+    # (OpenCV's calibration releases the GIL), the results kept in the candidates' order.
+    if workers > 1 and len(candidates) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+        with ThreadPoolExecutor(max_workers=int(workers)) as pool:
+            results = list(pool.map(score, candidates))
+    else:
+        results = [score(m) for m in candidates]
+    scores: list[ModelScore] = [s for s, _ in results]
+    fits: dict[str, Fit] = {s.model: f for s, f in results if f is not None}
     ok = [s for s in scores if not s.error and np.isfinite(s.heldout_rms)]
     if not ok:
         raise DataError("no camera model could be fitted: " + "; ".join(f"{s.model}: {s.error}" for s in scores),

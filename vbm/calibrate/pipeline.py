@@ -80,13 +80,16 @@ class Fitter:
         self.n_views = n_views
         self.full: dict[str, Fit] = {}   # the all-views flat-port fit, whose housing starts the folds' fits
 
-    def fit(self, model: str, views: list[View], reuse: bool = True) -> Fit:
-        """Fit ``model`` to ``views``; flat-port fits of cross-validation folds start from the full fit."""
+    def fit(self, model: str, views: list[View], reuse: bool = True, with_std: bool = True,
+            iterations: int | None = None) -> Fit:
+        """Fit ``model`` to ``views``; flat-port fits of cross-validation folds start from the full
+        fit. ``with_std=False``: no parameter standard deviations where they cost time (folds);
+        ``iterations`` overrides fit.criteria_iterations of central models."""
         crit = self.cfg.get("fit", {})
         if model in CENTRAL_MODELS:
             return fit_central(views, self.board, model, self.size, fix_aspect_ratio=self.fix_aspect_ratio,
-                               iterations=int(crit.get("criteria_iterations", 100)),
-                               epsilon=float(crit.get("criteria_epsilon", 1e-12)))
+                               iterations=int(iterations or crit.get("criteria_iterations", 100)),
+                               epsilon=float(crit.get("criteria_epsilon", 1e-12)), with_std=with_std)
         from vbm.calibrate.fit_flatport import fit_flatport
         fp = self.cfg.get("flatport", {})
         d0 = tuple(float(d) for d in fp.get("initial_distances", (0.005, 0.02, 0.05)))
@@ -254,6 +257,9 @@ def calibrate(inputs: Iterable[str | Path], board: Board | dict | str | Path, mo
                                     min_improvement=float(mc.get("min_improvement", 0.03)),
                                     complexity=[str(c) for c in mc.get("complexity", [])] or None,
                                     progress=lambda m: say(f"cross-validating {m}"), distances=distances,
+                                    fold_fit=lambda m, v: fitter.fit(m, v, with_std=False,
+                                                                     iterations=mc.get("fold_iterations")),
+                                    workers=int(mc.get("workers", 2)),
                                     preferred="flatport" if underwater and mc.get("prefer_flatport_under_water",
                                                                                   True) else None)
         chosen = choice.model
