@@ -46,8 +46,12 @@ def _process_width(value: str | None) -> str | int | None:
                    "model is fitted (default: 0.5x-2x the working distance).")
 @click.option("--refraction", type=click.Choice(["auto", "depth-range", "one-plane", "exact"]), default=None,
               help="Flat-port cameras: depth-range (default) = the central model over the depth range; exact = "
-                   "plus exact-refraction corrections (needs --altitude; experimental); auto = exact when the scale "
+                   "plus exact-refraction corrections (needs --altitude or --scale-markers; experimental); auto = exact when the scale "
                    "is metric; one-plane = fitted at the working distance only.")
+@click.option("--scale-markers", "scale_markers", type=click.Path(exists=True, dir_okay=False, path_type=str),
+              default=None, metavar="LAYOUT",
+              help="markers_layout.yaml: fiducials of known size seen in both initialisation views make the map "
+                   "metric (only their sizes are used, never their poses; vbm evaluate stays independent).")
 @click.option("--altitude", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="METRES",
               help="Known camera-to-seabed distance at initialisation (the first keyframe's median scene "
                    "depth, e.g. from an altimeter): the outputs are in metres (and --refraction exact "
@@ -69,7 +73,8 @@ def _process_width(value: str | None) -> str | int | None:
               help="Do not write colmap/images/ (the keyframes undistorted to colmap/cameras.txt's camera).")
 def command(video: tuple[str, ...], camera_path: str | None, config_path: str | None, out_dir: str,
             start: float | None, end: float | None, stride: int, mask: str | None, working_distance: float | None,
-            depth_range: str | None, refraction: str | None, altitude: float | None, refine: bool,
+            depth_range: str | None, refraction: str | None, scale_markers: str | None, altitude: float | None,
+            refine: bool,
             method: str,
             right: str | None, rig_path: str | None, topic: str | None, process_width: str | None,
             no_colmap_images: bool) -> None:
@@ -87,7 +92,7 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
     from vbm.io.paths import check_output_folder
 
     check_output_folder(out_dir, {"VIDEO": video, "--camera": camera_path, "--config": config_path,
-                                  "--mask": mask, "--right": right, "--rig": rig_path})
+                                  "--mask": mask, "--right": right, "--rig": rig_path, "--scale-markers": scale_markers})
     if method == "rt3dp":
         if right is None or rig_path is None:
             raise ConfigError("--method rt3dp needs --right RIGHT_VIDEO and --rig rig.yaml", field="method")
@@ -124,6 +129,8 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
         config.setdefault("camera", {})["flatport_fit"] = refraction.replace("-", "_")
     if altitude is not None:
         config.setdefault("scale", {})["altitude_m"] = altitude
+    if scale_markers is not None:
+        config.setdefault("scale", {})["markers_layout"] = scale_markers
     pw = _process_width(process_width)
     if no_colmap_images:
         config.setdefault("outputs", {})["colmap_images"] = False

@@ -14,6 +14,11 @@ camera:
 scale:
   altitude_m: null              # known camera-to-scene distance at initialisation (m, the first keyframe's
                                 # median point depth, e.g. from an altimeter): makes the map metric (--altitude)
+  markers_layout: null          # markers_layout.yaml whose fiducials' SIZES (never their poses) fix the scale at
+                                # initialisation: seen in both views, triangulated, compared with the layout (--scale-markers)
+  markers_min_angle_deg: 1.0    # a fiducial counts only if its corners' two rays meet at this angle or more (depth precision)
+  markers_max_wait_frames: 300  # frames a map waits for a pair of views that both see a fiducial; then it starts
+                                # without (not metric; run.json says so)
 
 frontend:
   process_width: null           # tracking width (px); null = auto: auto_width for inputs wider than auto_min_ratio x it; native; or a number

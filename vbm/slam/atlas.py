@@ -90,6 +90,17 @@ class Atlas:
                             "scale": float(np.cbrt(np.linalg.det(S[:3, :3]))), "fused_points": int(len(pairs)),
                             **(info or {})})
 
+    def rescale(self, segment: int, c: float) -> None:
+        """Scale map ``segment`` by ``c`` about its world origin (points, keyframes, and through
+        ``kf_scale`` every frame tracked against them): a metric scale found after tracking."""
+        S = np.diag([c, c, c, 1.0])
+        m = self.map
+        pts = np.flatnonzero(m.alive[: m.n_points] & (m.segment[: m.n_points] == segment))
+        m.xyz[pts] *= c
+        for k, kf in m.keyframes.items():
+            if kf.segment == segment:
+                self.kf_scale[k] = self.kf_scale.get(k, 1.0) * apply_sim3_to_keyframe(kf, S)
+
     def keyframe_pose(self, k: int) -> tuple[np.ndarray, int, float] | None:
         """(world→camera pose, segment, accumulated scale) of keyframe ``k``.
 

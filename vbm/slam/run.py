@@ -170,6 +170,8 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         from vbm.slam.optimizer import BAWorker
         worker = BAWorker()
     slam = SlamSystem(fe, cfg, worker)
+    if cfg["scale"]["markers_layout"] is not None:
+        slam.scale_detector = _scale_marker_detector(cfg["scale"]["markers_layout"])
     interrupted = False
     error: BaseException | None = None
     t_loop = time.perf_counter()
@@ -212,6 +214,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     except KeyboardInterrupt as err:   # the tracked run is kept; poses are written back only at the pass's end
         interrupted, error = True, err
         refinement = {"enabled": True, "interrupted": True}
+    final_scale = slam.set_final_marker_scale() if slam.scale_detector is not None else []
     data, counts = _run_data(slam, cfg, cinfo, cinfo.central.resized(*proc.input_size))
     _add_undecodable_rows(data, failed)
     refraction_info = _to_lens_frame(data, proc.camera, cinfo, cfg, refraction)
@@ -233,7 +236,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
                    "working_distance_m": float(cfg["camera"]["flatport_working_distance_m"])
                    if not cam_model.is_central else None,
                    **refraction_info},
-        "scale": _scale_info(cfg),
+        "scale": {**_scale_info(cfg, slam.scale_events), **({"final": final_scale} if final_scale else {})},
         "warnings": warnings,
         "timings_s": timings,
         "timings_ms_per_frame": {k: round(1000 * v / max(1, n), 3) for k, v in sorted(slam.timer.total.items())},
@@ -316,9 +319,34 @@ def _observations(m: Any, kfs: list[int], label: int, cam: Any) -> tuple[np.ndar
     return alive, err, obs
 
 
-def _scale_info(cfg: dict[str, Any]) -> dict[str, Any]:
+def _metric_scale_given(cfg: dict[str, Any]) -> bool:
+    """A known altitude or fiducials of known size make the map metric from its initialisation."""
+    return cfg["scale"]["altitude_m"] is not None or cfg["scale"]["markers_layout"] is not None
+
+
+def _scale_marker_detector(layout_path: Any) -> Any:
+    """The marker detector of ``--scale-markers`` (configs/markers.yaml's detection settings)."""
+    from vbm.config import load_config
+    from vbm.markers.detection import MarkerDetector
+    from vbm.markers.layout import load_layout
+
+    layout = load_layout(layout_path)
+    if not layout.markers and not layout.boards:
+        raise ConfigError("the layout has no fiducial to take a size from", field="scale.markers_layout")
+    return MarkerDetector(layout, load_config("markers").get("detection", {}))
+
+
+def _scale_info(cfg: dict[str, Any], marker_events: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """run.json's ``scale``: whether the outputs are in metres, and where that came from."""
     alt = cfg["scale"]["altitude_m"]
+    if cfg["scale"]["markers_layout"] is not None:
+        events = list(marker_events or [])
+        scaled = [e for e in events if not e.get("without_markers")]
+        return {"metric": bool(scaled) and len(scaled) == len(events), "source": "markers",
+                "markers_layout": str(cfg["scale"]["markers_layout"]), "initialisations": events,
+                "note": "map and trajectory in metres: the sizes of the layout's fiducials (not their poses) seen "
+                        "in both initialisation views fixed the scale of each map (monocular scale may still "
+                        "drift along the dive); a map listed without_markers is in arbitrary units"}
     if alt is not None:
         return {"metric": True, "source": "altitude", "altitude_m": float(alt),
                 "note": "map and trajectory in metres: the first keyframe's median point depth was set to "
@@ -343,10 +371,10 @@ def _tracking_camera(cam_model: CameraModel, cfg: dict[str, Any]) -> tuple[Any, 
     fit = str(ccfg["flatport_fit"])
     if fit not in ("auto", "one_plane", "depth_range", "exact"):
         raise ConfigError(f"expected auto, one_plane, depth_range or exact, got {fit!r}", field="camera.flatport_fit")
-    metric = cfg["scale"]["altitude_m"] is not None
+    metric = _metric_scale_given(cfg)
     if fit == "exact" and not metric:
         raise ConfigError("exact refraction needs the metric scale: give the altitude at initialisation "
-                          "(--altitude, scale.altitude_m)", field="camera.flatport_fit")
+                          "(--altitude) or fiducials of known size (--scale-markers)", field="camera.flatport_fit")
     exact = fit == "exact" or (fit == "auto" and metric)
     cinfo = central_model(cam_model, wd, depth_range(ccfg), "one_plane" if fit == "one_plane" else "depth_range")
     if exact:
@@ -386,8 +414,8 @@ def _to_lens_frame(data: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str,
     if cam_model.is_central or cinfo.approx is None:
         return {}
     lo, hi = cinfo.depth_range_m
-    alt = cfg["scale"]["altitude_m"]
-    mpu = 1.0 if alt is not None else float(np.sqrt(lo * hi))
+    metric = _metric_scale_given(cfg)
+    mpu = 1.0 if metric else float(np.sqrt(lo * hi))
     data.colmap_kf_T_wc = data.kf_T_wc.copy()
     data.T_wc = to_lens_frame(data.T_wc, cinfo.approx, mpu)
     data.kf_T_wc = to_lens_frame(data.kf_T_wc, cinfo.approx, mpu)
@@ -396,7 +424,7 @@ def _to_lens_frame(data: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str,
             "approximation_note": "central_approximation_rms_px / max_px: error of the central model over the "
                                   "whole depth range (15 planes), before any exact-refraction correction",
             "pose_reference": "lens centre: poses of the central model's centre shifted back by axial_offset_m "
-                              + ("(metric map)" if alt is not None else
+                              + ("(metric map)" if metric else
                                  f"(offset in map units estimated with 1 unit = {mpu:.4g} m)")
                               + "; colmap/ keeps the central model's centre"}
 

@@ -76,6 +76,12 @@ class SlamSystem:
         self.fe = frontend
         self.ba_worker = ba_worker
         self.cfg = cfg
+        # --scale-markers: a vbm.markers MarkerDetector of the layout (fiducial sizes fix the scale
+        # at initialisation, vbm.slam.marker_scale); set by track_video, None otherwise
+        self.scale_detector: Any = None
+        self.scale_events: list[dict[str, Any]] = []
+        self._scale_wait_from: int | None = None
+        self.kf_fiducials: dict[int, Any] = {}    # keyframe id -> its fiducial Observations (--scale-markers)
         self.klt = KLT(cfg["klt"])
         self.atlas = Atlas(Map())
         self.voc = Vocabulary(cfg["place_recognition"])
@@ -152,6 +158,10 @@ class SlamSystem:
         self._init = {"rec": len(self.records), "index": rec.index, "timestamp": rec.timestamp,
                       "px0": px, "xn0": self.fe.normalize(px), "desc0": desc, "rgb0": self.fe.colors(bgr, px),
                       "ids": np.arange(len(px)), "px": px.astype(np.float32), "history": []}
+        if self.scale_detector is not None:
+            self._init["markers0"] = self.scale_detector.detect(gray)
+            if self._scale_wait_from is None:
+                self._scale_wait_from = rec.index    # this map's wait for a marker pair starts
 
     def _init_step(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray) -> None:
         icfg = self.cfg["initializer"]
@@ -207,7 +217,42 @@ class SlamSystem:
         self._create_initial_map(rec, gray, bgr, res)
         return True
 
+    def _scale_from_markers(self, rec: FrameRecord, gray: np.ndarray, res: Any) -> bool:
+        """With --scale-markers: find the metric scale of this initialisation from the fiducials seen
+        in both views (kept in the init state); False = refuse the pair and keep looking, which
+        stops after ``scale.markers_max_wait_frames`` (the map is then made without it)."""
+        st, sc = self._init, self.cfg["scale"]
+        if self.scale_detector is None:
+            return True
+        from vbm.slam.marker_scale import marker_scale
+
+        st["markers1"] = self.scale_detector.detect(gray)
+        found = marker_scale(st["markers0"], st["markers1"], self.fe.normalize, res.T_cw,
+                             float(sc["markers_min_angle_deg"]))
+        if found is not None:
+            st["marker_scale"] = found
+            self._scale_wait_from = None
+            return True
+        if rec.index - (self._scale_wait_from or rec.index) < int(sc["markers_max_wait_frames"]):
+            self.init_failures["no scale marker in both views"] += 1
+            if len(st["markers1"].groups) > len(st["markers0"].groups):
+                st["restart_here"] = True   # this view sees more fiducials: make it the reference
+            return False
+        if not any(e.get("without_markers") for e in self.scale_events if e["segment"] == self.segment):
+            self.scale_events.append({"segment": self.segment, "frame": rec.index, "without_markers": True,
+                                      "note": f"no fiducial of the layout in both initialisation views within "
+                                              f"{int(sc['markers_max_wait_frames'])} frames: this map is not metric"
+                                              + ("; exact refraction turned off (it needs metres)"
+                                                 if self.fe.refraction is not None else "")})
+            self.fe.refraction = None   # exact rays in arbitrary units would bend the map
+        self._scale_wait_from = None
+        return True
+
     def _create_initial_map(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, res: Any) -> None:
+        if not self._scale_from_markers(rec, gray, res):
+            if self._init.get("restart_here"):
+                self._start_reference(rec, gray, bgr)
+            return
         self._collect_ba()
         st = self._init
         m = self.map
@@ -215,6 +260,8 @@ class SlamSystem:
         good = res.good
         kf0 = m.new_keyframe(st["index"], st["timestamp"], np.eye(4), self.segment)
         kf1 = m.new_keyframe(rec.index, rec.timestamp, res.T_cw, self.segment)
+        if "markers0" in st:
+            self.kf_fiducials[kf0.id] = st["markers0"]   # kf1's are detected in its keyframe tasks
         self.atlas.segment_first_kf[self.segment] = kf0.id
         gi = ids[good]
         pids = m.add_points(res.X[good], st["desc0"][gi], st["rgb0"][gi], self.segment)
@@ -233,10 +280,19 @@ class SlamSystem:
                           huber_px=float(self.cfg["mapping"]["huber_px"]),
                           max_iterations=int(self.cfg["initializer"]["ba_iterations"]),
                           outlier_px=float(self.cfg["mapping"]["ba_outlier_px"]), fixed_kfs=[kf0.id], min_fixed=1)
-        # re-impose median depth 1 after BA (ORB-SLAM §IV step 5); a known altitude makes it metric
+        # re-impose median depth 1 after BA (ORB-SLAM §IV step 5); a known altitude makes it
+        # metric, and so do fiducials of known size seen in both views (--scale-markers)
         alive = pids[m.alive[pids]]
         _, z = project(np.eye(4), m.xyz[alive])
         s = float(self.cfg["scale"]["altitude_m"] or 1.0) / float(np.median(z))
+        if st.get("marker_scale") is not None:
+            from vbm.slam.marker_scale import marker_scale
+            # again on the bundle-adjusted second view (the pair was accepted on the first estimate)
+            found = marker_scale(st["markers0"], st["markers1"], self.fe.normalize, kf1.T_cw,
+                                 float(self.cfg["scale"]["markers_min_angle_deg"])) or st["marker_scale"]
+            s = found.metres_per_unit
+            self.scale_events.append({"segment": self.segment, "frame": rec.index, "reference_frame": st["index"],
+                                      **found.to_dict()})
         m.xyz[alive] *= s
         kf1.T_cw[:3, 3] *= s
         self.tracks = Tracks()
@@ -445,6 +501,8 @@ class SlamSystem:
     def _keyframe_tasks(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, kf: KeyFrame) -> None:
         """Local mapping for a new keyframe (the ORB features are extracted here only)."""
         m, tr, fe, mc = self.map, self.tracks, self.fe, self.cfg["mapping"]
+        if self.scale_detector is not None:   # the final metric scale (vbm.slam.marker_scale.map_scale)
+            self.kf_fiducials[kf.id] = self.scale_detector.detect(gray)
         if self.ba_worker is not None and self.ba_worker.pending is not None:
             # the previous keyframe's local BA lands now; this keyframe keeps its pose relative to it
             last = self.last_kf if self.last_kf is not None and self.last_kf.id in m.keyframes else None
@@ -766,6 +824,30 @@ class SlamSystem:
                                             "loop_keyframe": c, "inliers": loop.n_inliers, "at": "finish"})
                         return True
         return False
+
+    def set_final_marker_scale(self) -> list[dict[str, Any]]:
+        """--scale-markers, after tracking: each metric map's scale set again from every keyframe
+        that saw a fiducial (many views, long baselines; the initialisation pair had a short
+        one); returns what was done, for run.json."""
+        from vbm.slam.marker_scale import map_scale
+
+        m, out = self.map, []
+        metric = {e["segment"] for e in self.scale_events if not e.get("without_markers")}
+        for seg in sorted({kf.segment for kf in m.keyframes.values()}):
+            views = [(m.keyframes[k].T_cw, o) for k, o in self.kf_fiducials.items()
+                     if k in m.keyframes and m.keyframes[k].segment == seg and len(o.groups)]
+            found = map_scale(views, self.fe.normalize) if (seg in metric or self.merged_metric(seg, metric)) else None
+            if found is None:
+                continue
+            self.atlas.rescale(seg, found.metres_per_unit)
+            out.append({"map": int(seg), "keyframes_with_fiducials": len(views),
+                        "correction": found.metres_per_unit, **{k: v for k, v in found.to_dict().items()
+                                                               if k != "metres_per_unit"}})
+        return out
+
+    def merged_metric(self, seg: int, metric: set[int]) -> bool:
+        """Whether a metric map was merged into map ``seg`` (so ``seg`` holds metric keyframes)."""
+        return any(self.atlas.merged.get(s) == seg for s in metric)
 
     def keyframe_pose(self, k: int) -> tuple[np.ndarray, int, float] | None:
         """(world→camera pose, segment, accumulated scale) of keyframe ``k`` (see ``Atlas.keyframe_pose``)."""
