@@ -173,6 +173,16 @@ class Frontend:
         # flat port with a metric map: exact-refraction corrections (vbm.slam.refraction), else None
         self.refraction: Any = None
 
+    def warm_up(self) -> None:
+        """Load the camera's compiled kernels (numba, from its on-disk cache) before the first frame.
+
+        The first undistortion of a process costs ~0.7 s of CPU (numba resolving and loading the
+        cached machine code); paid here, at set-up, it is not charged to the first frame (on an
+        80-frame clip it was a third of the tracking loop's time).
+        """
+        px = np.array([[0.5 * self.w, 0.5 * self.h]])
+        self.to_pixels(self.normalize(px))
+
     def preprocess(self, bgr: np.ndarray) -> np.ndarray:
         """Grey (luminance) image at the processing size, with CLAHE; InputError on a frame of the wrong size.
 

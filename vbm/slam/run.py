@@ -165,6 +165,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     # pycolmap (BA, refinement, export) is loaded here, before any thread or child starts: its
     # import takes a second or more and replaces signal handlers (see vbm/_pycolmap.py)
     import vbm._pycolmap  # noqa: F401
+    fe.warm_up()
     worker = None
     if bool(cfg["mapping"]["async_ba"]):
         from vbm.slam.optimizer import BAWorker
