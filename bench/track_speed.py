@@ -128,13 +128,13 @@ def sweep(frames: int, root: Path, sizes: list[tuple[int, int]]) -> None:
     print("Machine load during the sweep: see `uptime`; wall fps are pessimistic on a shared machine, "
           "CPU ms/frame is the cost. 'main' = the tracking thread's CPU, 'decode' = the decode-ahead thread's.")
     print(f"{'input':>10s} {'process':>9s} {'posed %':>8s} {'ATE mm':>7s} {'ATE/640':>8s} {'fps wall':>9s} "
-          f"{'fps loop':>9s} {'CPU ms/f':>9s} {'main ms/f':>10s} {'decode ms/f':>12s}")
+          f"{'fps loop':>9s} {'CPU ms/f':>9s} {'loop CPU':>9s} {'main ms/f':>10s} {'decode ms/f':>12s}")
     ref = {s: r["ate_mm"] for s, lab, r in rows if lab == "640" or s[0] <= 640}
     for size, label, r in rows:
         ratio = r["ate_mm"] / ref[size] if ref.get(size) else float("nan")
         print(f"{size[0]:>5d}×{size[1]:<4d} {r['processing'][0]:>5d}×{r['processing'][1]:<4d}{r['posed_pct']:7.1f} "
               f"{r['ate_mm']:7.2f} {ratio:8.2f} {r['frames'] / r['wall_s']:9.1f} {r['frames'] / r['loop_s']:9.1f} "
-              f"{1000 * r['cpu_s'] / r['frames']:9.1f} {r['main_cpu_ms']:10.1f} {sum(r['decode_ms'].values()):12.1f}")
+              f"{1000 * r['cpu_s'] / r['frames']:9.1f} {r['loop_cpu_ms']:9.1f} {r['main_cpu_ms']:10.1f} {sum(r['decode_ms'].values()):12.1f}")
 
 
 def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | None = None) -> dict:
@@ -159,9 +159,11 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
         (out / "profile.txt").write_text(prof.output_text(unicode=False, color=False))
     info = json.loads((out / "run.json").read_text())
     return {"frames": res.n_frames, "wall_s": wall, "cpu_s": cpu, "loop_s": info["loop_time_s"],
+            "loop_cpu_ms": 1000 * info["loop_cpu_s"] / max(1, res.n_frames),
             "posed_pct": 100 * res.posed_fraction, "keyframes": res.n_keyframes, "points": res.n_map_points,
             "ms_per_frame": info["timings_ms_per_frame"],
-            "main_cpu_ms": sum(v for k, v in info["timings_ms_per_frame"].items() if k not in ("decode", "global_ba")),
+            "main_cpu_ms": sum(v for k, v in info["timings_ms_per_frame"].items()
+                               if k not in ("decode", "global_ba", "final_merge", "refinement")),   # the loop only
             "decode_ms": info["timings_decode_thread_cpu_ms_per_frame"],
             "processing": info["processing"]["processing_size"],
             "peak_mb": peak_rss_mb()}
@@ -182,6 +184,8 @@ def show(label: str, r: dict) -> None:
     print(f"  wall {r['wall_s']:.1f} s ({r['frames'] / r['wall_s']:.1f} fps end to end, "
           f"{r['frames'] / r['loop_s']:.1f} fps in the frame loop); CPU {r['cpu_s']:.1f} s "
           f"({r['frames'] / r['cpu_s']:.1f} fps); peak memory {r['peak_mb']:.0f} MB")
+    print(f"  frame loop CPU {r['loop_cpu_ms']:.1f} ms/frame (all threads of the process: tracking, decode-ahead, "
+          f"OpenCV's pool; not the local-BA child)")
     print(f"  tracking thread CPU {r['main_cpu_ms']:.1f} ms/frame in the loop; decode-ahead thread CPU "
           + ", ".join(f"{k} {v:.1f}" for k, v in r["decode_ms"].items()) + " ms/frame")
     print("  stage ms/frame (tracking-thread CPU; decode = wall time waiting for a frame): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["ms_per_frame"].items(), key=lambda kv: -kv[1])))

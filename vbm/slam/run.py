@@ -175,7 +175,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         slam.scale_detector = _scale_marker_detector(cfg["scale"]["markers_layout"])
     interrupted = False
     error: BaseException | None = None
-    t_loop = time.perf_counter()
+    t_loop, cpu_loop = time.perf_counter(), time.process_time()
     n = 0
     try:
         it = iter(frames)
@@ -195,6 +195,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     except Exception as err:  # keep what we have, then let the caller see the error
         error = err
     loop_time = time.perf_counter() - t_loop
+    loop_cpu = time.process_time() - cpu_loop   # every thread of this process (decode-ahead, OpenCV's pool)
     try:
         slam.finish(global_ba=bool(cfg["global_ba"]["enabled"]) and not interrupted)
     except KeyboardInterrupt as err:
@@ -242,6 +243,9 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         "timings_s": timings,
         "timings_ms_per_frame": {k: round(1000 * v / max(1, n), 3) for k, v in sorted(slam.timer.total.items())},
         "loop_time_s": round(loop_time, 3), "wall_time_s": round(wall, 3),
+        # CPU of the frame loop, all threads of this process (not the local-BA child): the cost
+        # on a shared machine, where wall-clock fps depends on the other load
+        "loop_cpu_s": round(loop_cpu, 3),
         "fps": round(n / loop_time, 2) if loop_time > 0 else None,
         "failed_frames": {"count": len(failed), "indices": failed[:1000]},
         "events": slam.events[:1000],
