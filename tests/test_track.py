@@ -253,3 +253,28 @@ def test_colmap_export_writes_its_keyframe_images_undistorted(tmp_path):
         (inside.mean(), np.median(diff), np.percentile(diff, 99))
     assert main(args + ["--no-colmap-images", "-o", str(tmp_path / "plain")]) == 0
     assert not (tmp_path / "plain" / "colmap" / "images").exists()
+
+
+def test_keyframe_orb_in_its_thread_gives_the_keypoints_of_extracting_in_place():
+    """``SlamSystem._orb_ahead`` starts a keyframe's ORB in a thread beside local mapping; ``_orb``
+    then returns exactly what ``Frontend.detect`` gives in place (only when it is computed changes)."""
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.run import default_config
+    from vbm.slam.system import SlamSystem
+    cam = default_camera()
+    cfg = default_config()
+    fe = Frontend(cam, cfg["frontend"])
+    clip = PlanarClip(cam, survey_path(3))
+    grays = [fe.preprocess(clip.render(i)) for i in range(2)]
+    slam = SlamSystem(fe, cfg)
+    for i, g in enumerate(grays):
+        slam._orb_ahead(i, g)
+        px, desc = slam._orb(i, g)
+        px0, desc0 = fe.detect(g)
+        assert len(px) > 100
+        np.testing.assert_array_equal(px, px0)
+        np.testing.assert_array_equal(desc, desc0)
+        assert slam._orb(i, g)[0] is px          # extracted once per frame
+    assert slam.timer.count["orb"] == 2 and slam.timer.total["orb"] > 0
+    slam.finish(global_ba=False)
+    assert slam._orb_pool is None

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -112,6 +113,8 @@ class SlamSystem:
         self.wide_stats: dict[str, int] = defaultdict(int)   # wide-baseline (descriptor) tracking counts
         self._frame_features: tuple[int, np.ndarray, np.ndarray] | None = None   # this frame's ORB, if extracted
         self._wide_est: Any = None
+        self._orb_pool: ThreadPoolExecutor | None = None   # keyframe ORB beside the rest of local mapping
+        self._orb_pending: tuple[int, Future] | None = None
 
     # ------------------------------------------------------------------------------------
     def process(self, index: int, timestamp: float, bgr: np.ndarray, gray: np.ndarray | None = None) -> FrameRecord:
@@ -399,13 +402,43 @@ class SlamSystem:
             self._keyframe_tasks(rec, gray, bgr, kf)
 
     def _orb(self, index: int, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """This frame's ORB keypoints and descriptors, extracted once per frame."""
+        """This frame's ORB keypoints and descriptors, extracted once per frame (or collected from ``_orb_ahead``)."""
         ff = self._frame_features
         if ff is None or ff[0] != index:
-            with self.timer("orb"):
-                ff = (index, *self.fe.detect(gray))
+            p = self._orb_pending
+            if p is not None and p[0] == index:
+                with self.timer("orb_wait"):
+                    (px, desc), dt = p[1].result()
+                self.timer.total["orb"] += dt    # the extraction's own time, in its thread
+                self.timer.count["orb"] += 1
+                ff = (index, px, desc)
+            else:
+                with self.timer("orb"):
+                    ff = (index, *self.fe.detect(gray))
+            self._orb_pending = None
             self._frame_features = ff
         return ff[1], ff[2]
+
+    def _orb_ahead(self, index: int, gray: np.ndarray) -> None:
+        """Start this frame's ORB extraction in a background thread; ``_orb`` collects it.
+
+        OpenCV releases the GIL while it detects and describes, so at a keyframe the
+        extraction (the largest part of a keyframe's cost: ~40 ms at 968×608) runs beside the
+        keyframe's KLT refinement, triangulation and the local-BA collection on a second core.
+        Same keypoints as extracting in place: only when they are computed changes.
+        """
+        ff = self._frame_features
+        if (ff is not None and ff[0] == index) or (self._orb_pending is not None and self._orb_pending[0] == index):
+            return
+        if self._orb_pool is None:
+            self._orb_pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-orb")
+
+        def work() -> tuple[tuple[np.ndarray, np.ndarray], float]:
+            t0 = time.perf_counter()
+            out = self.fe.detect(gray)
+            return out, time.perf_counter() - t0
+
+        self._orb_pending = (index, self._orb_pool.submit(work))
 
     def _klt_plus_local_map(self, rec: FrameRecord, gray: np.ndarray, est: Any, tracks_before: Tracks) -> bool:
         """TrackLocalMap on top of a thin KLT pose: the local points KLT does not follow, searched by
@@ -501,6 +534,7 @@ class SlamSystem:
     def _keyframe_tasks(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, kf: KeyFrame) -> None:
         """Local mapping for a new keyframe (the ORB features are extracted here only)."""
         m, tr, fe, mc = self.map, self.tracks, self.fe, self.cfg["mapping"]
+        self._orb_ahead(rec.index, gray)
         if self.scale_detector is not None:   # the final metric scale (vbm.slam.marker_scale.map_scale)
             self.kf_fiducials[kf.id] = self.scale_detector.detect(gray)
         if self.ba_worker is not None and self.ba_worker.pending is not None:
@@ -783,6 +817,9 @@ class SlamSystem:
     def finish(self, global_ba: bool = True) -> None:
         """Merge the maps that overlap, then a final global BA per map, fixing each one's first keyframe."""
         self._collect_ba()
+        if self._orb_pool is not None:
+            self._orb_pool.shutdown(wait=True)
+            self._orb_pool, self._orb_pending = None, None
         if self.cfg["loop_closing"]["enabled"] and bool(self.cfg["loop_closing"]["final_merge"]):
             with self.timer("final_merge"):
                 while self._merge_one_pair():
