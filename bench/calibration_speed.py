@@ -113,6 +113,15 @@ def run(name: str, inputs: list[str], board, model: str, workers: int, dataset: 
         say(f"  views showing >= half the board: {len(half)}, used {len(got)} ({100 * len(got) / max(len(half), 1):.1f} %)"
             + (f"; missed: {', '.join(missed)}" if missed else "")
             + f"; views showing less that were used: {len(names - set(half))}")
+        # corners: those the renderer says are visible (inside the image, not under the hand) against
+        # those used, in the views showing at least half the board
+        vis = {r["image"]: int(r["visible_corners"]) for r in rows}
+        n_used = {Path(v.name).name: len(v.ids) for v in res.views if v.name in used}
+        say(f"  corners in those views: {sum(vis[h] for h in half)} visible, "
+            f"{sum(n_used.get(h, 0) for h in half)} used "
+            f"({100 * sum(n_used.get(h, 0) for h in half) / max(sum(vis[h] for h in half), 1):.1f} %); "
+            f"partial views (visible < all): {sum(1 for h in half if vis[h] < board.n_corners)}, used "
+            f"{sum(1 for h in half if vis[h] < board.n_corners and h in n_used)}")
 
 
 def main() -> None:

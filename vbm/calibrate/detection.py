@@ -253,65 +253,69 @@ class BoardDetector:
 
     def _grow_partial(self, gray: np.ndarray, small: np.ndarray, scale: float, verified: list[_Checked],
                       tried: dict[str, str], seed_search: bool = True) -> None:
-        """A partial board grown (``lattice.grow``) from the largest verified grid, appended to
-        ``verified``. Without one, a rejected grid that is a sub-lattice of the board (every other
-        corner, the diagonal lattice) is filled in (``lattice.densify``) and, with ``seed_search``
-        and still no seed, SB is asked for the smallest sub-board (3×3, allowed to grow) as one."""
+        """A partial board grown (``lattice.grow``) from a seed, appended to ``verified``. Seeds, in
+        turn until one grows: the verified grids (largest first); rejected grids that are a
+        sub-lattice of the board (every other corner, the diagonal lattice), filled in
+        (``lattice.densify``); with ``seed_search``, SB asked for a small sub-board (3×3, allowed to
+        grow) on the search copy and on smaller ones (``detection.seed_scales``)."""
         refine = self._refiner(gray)
-        seeds: list[tuple[str, np.ndarray, np.ndarray, _Checked | None]] = []    # (detector, ij, corners, grid)
-        for ck in verified:
-            if ck.grid is not None and ck.numbered is None and self._fit_board(ck.grid) is not None:
-                seeds.append((ck.detector, *grid_points(ck.grid), ck))
+        Seed = tuple[str, np.ndarray, np.ndarray, "_Checked | None"]     # (detector, ij, corners, its grid)
 
-        def fill(ck: _Checked) -> None:
+        def filled(ck: _Checked) -> list[Seed]:
             if ck.grid is None and ck.raw is not None and min(ck.raw.shape[:2]) >= 2:
                 d = densify(gray, ck.raw, refine, self.vcfg)
                 if d is not None:
                     tried[ck.detector] += f"; a sub-lattice ({d[2]}): filled in to {len(d[0])} corners"
-                    seeds.append((ck.detector + "+filled", d[0], d[1], None))
-        if not seeds:
-            for ck in verified:
-                fill(ck)
-        if not seeds and seed_search:
-            # SB asked for the smallest sub-board (3×3, allowed to grow) on the search copy and on
-            # smaller copies: on large squares SB often returns a sub-lattice or a scrambled grid,
-            # on a copy of half the size the board's own lattice (dome_board views with a hand)
-            for rel in self.seed_scales:
-                img = small if rel >= 1.0 else cv2.resize(small, None, fx=rel, fy=rel, interpolation=cv2.INTER_AREA)
-                if rel < 1.0 and max(img.shape) < self.seed_min_side:
-                    break
-                for pat in ((3, 3), self._min_pattern()) if rel < 1.0 else ((3, 3),):
-                    name = f"sb{pat[0]}x{pat[1]}" + ("" if rel >= 1.0 else f"@{rel:g}")
-                    ok, c = cv2.findChessboardCornersSB(img, pat, flags=self.sb_flags | cv2.CALIB_CB_LARGER)
-                    shape = grid_shape(c) if ok and c is not None else None
-                    tried[name] = "none" if shape is None else f"{shape[0]}x{shape[1]}"
-                    if shape is None:
-                        continue
-                    g = self._refine(gray, self._up(c, scale * rel).reshape(shape[1], shape[0], 2), name)
-                    ck = self._verified(gray, g, name, tried)
-                    if ck.grid is not None and self._fit_board(ck.grid) is not None:
-                        seeds.append((name, *grid_points(ck.grid), ck))
-                    else:
-                        fill(ck if ck.grid is None else _Checked(name, None, float("inf"), raw=g))
-                    if seeds:
-                        break
-                if seeds:
-                    break
-        # the largest seed first; a verified grid whose corners fail the growth's per-corner checks,
-        # or beyond which the pattern goes on past the board's size, is not a part of this board
-        for det, ij, pts, ck in sorted(seeds, key=lambda t: -len(t[1])):
-            why: list[str] = []
-            gr = grow(gray, ij, pts, self.board.pattern_size, refine, self.vcfg, why)
-            if gr is None:
-                tried[det + "+grown"] = f"refused ({'; '.join(why) or 'no lattice fit'})"
-                if ck is not None:
-                    ck.grid, ck.residual = None, float("inf")
-                    ck.why = f"{det}: not grown ({'; '.join(why) or 'no lattice fit'})"
-                continue
-            tried[det + "+grown"] = f"{len(gr.ij)} corners ({gr.added:+d} to the seed's {len(ij)})"
-            if gr.added > 0 or ck is None:
-                verified.append(_Checked(det + "+grown", gr.corners, gr.residual, numbered=self._number(gr)))
+                    return [(ck.detector + "+filled", d[0], d[1], None)]
+            return []
+
+        def grown(seeds: list[Seed]) -> bool:
+            # the largest seed first; a verified grid whose corners fail the growth's per-corner
+            # checks, or beyond which the pattern goes on past the board's size, is not this board
+            for det, ij, pts, ck in sorted(seeds, key=lambda t: -len(t[1])):
+                why: list[str] = []
+                gr = grow(gray, ij, pts, self.board.pattern_size, refine, self.vcfg, why)
+                if gr is None:
+                    tried[det + "+grown"] = f"refused ({'; '.join(why) or 'no lattice fit'})"
+                    if ck is not None:
+                        ck.grid, ck.residual = None, float("inf")
+                        ck.why = f"{det}: not grown ({'; '.join(why) or 'no lattice fit'})"
+                    continue
+                tried[det + "+grown"] = f"{len(gr.ij)} corners ({gr.added:+d} to the seed's {len(ij)})"
+                if gr.added > 0 or ck is None:
+                    verified.append(_Checked(det + "+grown", gr.corners, gr.residual, numbered=self._number(gr)))
+                elif not any(v is ck for v in verified):
+                    verified.append(ck)
+                return True
+            return False
+
+        if grown([(ck.detector, *grid_points(ck.grid), ck) for ck in verified
+                  if ck.grid is not None and ck.numbered is None and self._fit_board(ck.grid) is not None]):
             return
+        if grown([sd for ck in verified for sd in filled(ck)]) or not seed_search:
+            return
+        # SB asked for a small sub-board on the search copy and on smaller copies: on large squares
+        # SB often returns a sub-lattice or a scrambled grid, on a copy of half the size the board's
+        # own lattice (dome_board views with a hand)
+        for rel in self.seed_scales:
+            img = small if rel >= 1.0 else cv2.resize(small, None, fx=rel, fy=rel, interpolation=cv2.INTER_AREA)
+            if rel < 1.0 and max(img.shape) < self.seed_min_side:
+                break
+            for pat in ((3, 3), self._min_pattern()) if rel < 1.0 else ((3, 3),):
+                name = f"sb{pat[0]}x{pat[1]}" + ("" if rel >= 1.0 else f"@{rel:g}")
+                ok, c = cv2.findChessboardCornersSB(img, pat, flags=self.sb_flags | cv2.CALIB_CB_LARGER)
+                shape = grid_shape(c) if ok and c is not None else None
+                tried[name] = "none" if shape is None else f"{shape[0]}x{shape[1]}"
+                if shape is None:
+                    continue
+                g = self._refine(gray, self._up(c, scale * rel).reshape(shape[1], shape[0], 2), name)
+                ck = self._verified(gray, g, name, tried)
+                if ck.grid is not None and self._fit_board(ck.grid) is not None:
+                    seeds = [(name, *grid_points(ck.grid), ck)]
+                else:
+                    seeds = filled(ck if ck.grid is None else _Checked(name, None, float("inf"), raw=g))
+                if grown(seeds):
+                    return
 
     def _number(self, gr: Grown) -> tuple[np.ndarray, np.ndarray]:
         """(corners, board ids) of a grown partial board, oriented as ``_orient_grid`` orients a

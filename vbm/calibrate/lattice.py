@@ -240,7 +240,7 @@ def grow(gray: np.ndarray, seed_ij: np.ndarray, seed_pts: np.ndarray, pattern: t
     if not fits_board(pts):
         why.append("the seed is larger than the board")
         return None
-    fit = fit_lattice(lat(np.array(list(pts))), np.array(list(pts.values())), size, cfg) or fit
+    fit = fit_lattice(lat(np.array(list(pts))), np.array(list(pts.values())), size, cfg, start=fit) or fit
     for _ in range(sum(pattern) + 2):
         front = sorted({(i + di, j + dj) for (i, j) in pts for di, dj in _STEPS} - set(pts) - failed - beyond)
         if not front:
@@ -279,11 +279,11 @@ def grow(gray: np.ndarray, seed_ij: np.ndarray, seed_pts: np.ndarray, pattern: t
             return None
         if not added:
             break
-        fit = fit_lattice(lat(np.array(list(pts))), np.array(list(pts.values())), size, cfg) or fit
+        fit = fit_lattice(lat(np.array(list(pts))), np.array(list(pts.values())), size, cfg, start=fit) or fit
     keys = sorted(pts)
     ij = np.array(keys, dtype=np.int64)
     xy = np.array([pts[k] for k in keys])
-    fit = fit_lattice(lat(ij), xy, size, cfg)
+    fit = fit_lattice(lat(ij), xy, size, cfg, start=fit)
     if fit is None:
         return None
     res = np.linalg.norm(lattice_points(fit, lat(ij)) - xy, axis=1)

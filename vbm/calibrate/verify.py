@@ -220,20 +220,24 @@ def _lattice_jacobian(p: np.ndarray, X: np.ndarray, centre: np.ndarray, scale: f
     return J.reshape(2 * n, 10)
 
 
-def fit_lattice(X: np.ndarray, x: np.ndarray, image_size: tuple[int, int],
-                cfg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, float] | None:
+def fit_lattice(X: np.ndarray, x: np.ndarray, image_size: tuple[int, int], cfg: dict[str, Any],
+                start: tuple[np.ndarray, np.ndarray, float] | None = None) -> tuple[np.ndarray, np.ndarray, float] | None:
     """Soft-L1 fit of board-lattice coordinates X [n,2] (column, row) to image points x [n,2]: a
     homography plus radial k1 r² + k2 r⁴ about the image centre. Returns (parameters, centre,
-    scale) for ``lattice_points``, or None when the fit fails."""
+    scale) for ``lattice_points``, or None when the fit fails. ``start``: an earlier fit of the
+    same lattice to start from (a growing grid: a few iterations instead of a fresh start)."""
     X3 = np.column_stack([X, np.ones(len(X))])
-    H, _ = cv2.findHomography(X3[:, :2], x, 0)
-    if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
-        return None
-    H = H / H[2, 2]
     w, h = image_size
     centre = np.array([w / 2.0, h / 2.0])
     scale = 0.5 * float(np.hypot(w, h))
-    p0 = np.append(H.ravel()[:8], [0.0, 0.0])
+    if start is not None:
+        p0 = np.asarray(start[0], dtype=np.float64)
+    else:
+        H, _ = cv2.findHomography(X3[:, :2], x, 0)
+        if H is None or not np.all(np.isfinite(H)) or abs(H[2, 2]) < 1e-12:
+            return None
+        H = H / H[2, 2]
+        p0 = np.append(H.ravel()[:8], [0.0, 0.0])
     try:
         sol = least_squares(lambda p: (_lattice_model(p, X3, centre, scale) - x).ravel(), p0,
                             jac=lambda p: _lattice_jacobian(p, X3, centre, scale), loss="soft_l1",
