@@ -28,6 +28,9 @@ map.json says which. Settings: configs/map.yaml.
               help="alignment.json of `vbm evaluate`: put the map in the markers' metric frame.")
 @click.option("--markers", "markers", type=click.Path(path_type=str), default=None,
               help="markers.csv of `vbm markers`: fit the Sim(3) to it here and map in its metric frame.")
+@click.option("--gcp", "gcp", type=click.Path(path_type=str), default=None, metavar="LAYOUT",
+              help="markers_layout.yaml: place the map by its fiducials' corners as ground control points "
+                   "(triangulated from the posed frames; map.json gives the residuals).")
 @click.option("--gsd", "gsd", default=None, metavar="LENGTH",
               help="Ortho/DEM pixel size, e.g. 2mm, 0.5cm, 0.002 (m); needs a metric frame.  "
                    "[default: the keyframes' median pixel footprint]")
@@ -45,7 +48,8 @@ map.json says which. Settings: configs/map.yaml.
                    "and rugosity against it. Needs --align/--markers.")
 @click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False, path_type=str), default=None,
               help="YAML deep-merged over configs/map.yaml.")
-def command(run_dir: str, output: str, align: str | None, markers: str | None, gsd: str | None, products: str,
+def command(run_dir: str, output: str, align: str | None, markers: str | None, gcp: str | None, gsd: str | None,
+            products: str,
             camera: str | None, video: str | None, reference_ortho: str | None, reference_dem: str | None,
             config_path: str | None) -> None:
     """Make the dense map of RUN (a `vbm track` folder): depth for each keyframe from its posed
@@ -59,7 +63,7 @@ def command(run_dir: str, output: str, align: str | None, markers: str | None, g
     from vbm.io.paths import check_output_folder
 
     check_output_folder(output, {"--align": align, "--markers": markers, "--camera": camera, "--video": video,
-                                 "--reference-ortho": reference_ortho, "--reference-dem": reference_dem,
+                                 "--gcp": gcp, "--reference-ortho": reference_ortho, "--reference-dem": reference_dem,
                                  "--config": config_path})
 
     overrides = load_yaml(config_path) if config_path else None
@@ -78,13 +82,17 @@ def command(run_dir: str, output: str, align: str | None, markers: str | None, g
 
         res = build_map(run_dir, output, align=align, markers=markers, gsd=gsd, products=products, camera=camera,
                         video=video, config=overrides, progress=progress, reference_ortho=reference_ortho,
-                        reference_dem=reference_dem)
+                        reference_dem=reference_dem, gcp=gcp)
     n = res.numbers
     unit = "m" if n["frame"]["metric"] else "run units"
     mm = 1000.0 if n["frame"]["metric"] else 1.0
     lu = "mm" if n["frame"]["metric"] else "run units"
     r = n["rugosity"]
     info(f"frame: {n['frame']['description']}")
+    if "ground_control" in n:
+        g = n["ground_control"]
+        info(f"ground control: {g['corners_used']} of {g['corners']} corners, residual RMS "
+             f"{1000 * g['residual_rms_m']:.2f} mm (max {1000 * g['residual_max_m']:.2f} mm)")
     info(f"covered area {n.get('covered_area_m2', 0):.4g} {unit}², GSD {mm * n['gsd_m']:.3g} {lu}, "
          f"height range {mm * n.get('height_range_m', 0):.3g} {lu} (1-99 %), rugosity {r['whole_map']:.4f}"
          + (f" (per cell {r['cell_min']:.3f}-{r['cell_max']:.3f}, {r['cells']} cells)" if r["cells"] else ""))

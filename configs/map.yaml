@@ -38,3 +38,8 @@ rugosity:
 alignment:
   method: sim3               # --markers: fit this alignment of the trajectory to the marker poses
   t_max_diff: 0.02           # s, pose association tolerance (as vbm evaluate)
+gcp:                         # --gcp markers_layout.yaml: the fiducials' corners place the map (ground control points)
+  max_frames: 150            # posed frames searched for fiducials: the keyframes plus frames evenly spread between them
+  min_views: 3               # a corner is triangulated only from at least this many frames
+  outlier_factor: 3.0        # corners whose residual exceeds this × the median are dropped and the Sim(3) refitted
+  iterations: 4              # refits (a flat port's ray origins are metres off the lens: in run units after a first fit)

@@ -55,11 +55,11 @@ def test_demo_runs_the_whole_chain_within_the_documented_bounds(tmp_path: Path, 
     dem = compare_dem(out / "map" / "dem.tif", sample_data_dir() / "orthophoto_height.tif",
                       m["rugosity"]["resolution_m"])
     assert abs(dem["rugosity_error_pct"]) <= 5.0, dem
-    # Known miss on the merged main (issue 17, open): the demo's orthomosaic registers to the true
-    # orthophoto at ~4.6 px RMS, not the 2 px the issue asks for; shown as xfail until it is fixed.
+    # the map is placed by the fiducials as ground control points (placed by the trajectory's
+    # alignment to the marker poses, the orthomosaic was ~3-4.6 px off: the poses' depth bias)
+    assert m["ground_control"]["corners_used"] >= 8 and m["ground_control"]["residual_rms_m"] < 1e-3
     reg = register_orthophoto(out / "map" / "ortho.tif", sample_data_dir() / "orthophoto.tif").summary()
     assert reg["tiles"] >= 5, reg
     assert m["reference_checks"]["ortho"]["rms_px"] == pytest.approx(reg["rms_px"])   # vbm map's own check
     assert m["reference_checks"]["dem"]["height_rmse_m"] == pytest.approx(dem["height_rmse_m"])
-    if reg["rms_px"] > 2.0:
-        pytest.xfail(f"orthomosaic registration {reg['rms_px']:.2f} px RMS > 2 px (issue 17 open)")
+    assert reg["rms_px"] <= 2.0, reg

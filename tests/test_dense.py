@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from vbm.camera.pinhole import PinholeCamera
 from vbm.dense.depth import plane_sweep, virtual_camera
@@ -139,3 +140,16 @@ def test_map_cli_errors_are_one_line(tmp_path):
     (run / "run.json").write_text("{not json")
     proc = _run_vbm("map", str(run), "-o", str(tmp_path / "map"))
     assert proc.returncode == 2 and "run.json" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000))
+def test_rays_through_a_point_intersect_at_it(seed):
+    """vbm map --gcp triangulates a fiducial corner as the least-squares meeting point of its rays."""
+    from vbm.dense.gcp import intersect_rays
+
+    rng = np.random.default_rng(seed)
+    X = rng.uniform(-1, 1, 3)
+    origins = X + rng.normal(0, 1, (int(rng.integers(2, 8)), 3)) * [1, 1, 0.2] + [0, 0, -3]
+    dirs = (X - origins) * rng.uniform(0.1, 5, (len(origins), 1))       # any length, pointing at X
+    np.testing.assert_allclose(intersect_rays(origins, dirs), X, atol=1e-7)

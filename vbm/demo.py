@@ -163,9 +163,13 @@ def run_demo(data_dir: str | Path | None, out_dir: str | Path,
     def do_map() -> tuple[str, list[Path]]:
         from vbm.dense import build_map
 
-        metric = alignment.exists()
+        # the fiducials place the map as ground control points (their corners, triangulated from
+        # the posed frames); without a layout, the trajectory's alignment to the markers does
+        layout = data / "markers_layout.yaml"
+        gcp = layout if layout.exists() else None
+        metric = gcp is not None or alignment.exists()
         ref_ortho, ref_dem = data / "orthophoto.tif", data / "orthophoto_height.tif"
-        m = build_map(run_dir, out / "map", align=alignment if metric else None,
+        m = build_map(run_dir, out / "map", align=alignment if metric and gcp is None else None, gcp=gcp,
                       camera=camera_yaml, video=video, config=settings.get("map"),
                       reference_ortho=ref_ortho if metric and ref_ortho.exists() else None,
                       reference_dem=ref_dem if metric and ref_dem.exists() else None)

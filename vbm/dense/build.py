@@ -82,13 +82,16 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
               products: str | list[str] | tuple[str, ...] | None = None, camera: str | Path | None = None,
               video: str | Path | None = None, config: dict | None = None,
               progress: Callable[[str, int, int], None] | None = None,
-              reference_ortho: str | Path | None = None, reference_dem: str | Path | None = None) -> MapResult:
+              reference_ortho: str | Path | None = None, reference_dem: str | Path | None = None,
+              gcp: str | Path | None = None) -> MapResult:
     """Make the map folder ``out_dir`` from the run folder ``run_dir`` (see the module docstring).
 
     ``reference_ortho`` / ``reference_dem``: a true orthophoto / height raster (GeoTIFF-style with a
     world file, in the markers' frame, as ``vbm simulate`` writes or a survey provides); the
     orthomosaic is registered against it (per-tile offsets in px) and the DEM's height error
     measured, into map.json / map.md. Both need a metric (markers') frame.
+    ``gcp``: a markers_layout.yaml whose fiducials place the map as ground control points
+    (``vbm.dense.gcp``), instead of ``align`` / ``markers`` (the trajectory's alignment).
 
     ``progress(stage, done, total)`` is called as work proceeds (stages: depth, fusion, rasters).
     Raises InputError / ConfigError / DataError for a user's mistake.
@@ -109,7 +112,15 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
     note = progress or (lambda stage, done, total: None)
     out = Path(out_dir)
     run = load_run(run_dir, camera, video)
-    frame = resolve_frame(run_dir, run.metric, align, markers, cfg.get("alignment"))
+    gcp_report = None
+    if gcp is not None:
+        if align is not None or markers is not None:
+            raise ConfigError("give one of --gcp, --align and --markers", field="gcp")
+        from vbm.dense.gcp import frame_from_gcps
+        note("ground control points", 0, 1)
+        frame, gcp_report = frame_from_gcps(run, gcp, cfg.get("gcp"))
+    else:
+        frame = resolve_frame(run_dir, run.metric, align, markers, cfg.get("alignment"))
     if gsd_m is not None and not frame.metric:
         raise ConfigError("--gsd in metres needs a metric frame: give --align or --markers (the run's monocular "
                           "scale is arbitrary)", field="gsd")
@@ -258,6 +269,8 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
         checks["dem"] = {"reference": str(reference_dem), **compare_dem(res.files["dem.tif"], reference_dem, spacing)}
     if checks:
         res.numbers["reference_checks"] = checks
+    if gcp_report is not None:
+        res.numbers["ground_control"] = gcp_report
     timings["total"] = time.perf_counter() - t_start
     timings["cpu_total"] = time.process_time() - c_start
     res.numbers["timings_s"] = {k: round(v, 3) for k, v in timings.items()}

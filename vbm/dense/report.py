@@ -34,6 +34,11 @@ def map_markdown(n: dict[str, Any], files: list[str]) -> str:
         f"| keyframes with depth | {n['keyframes']['with_depth']} of {n['keyframes']['in_run']} |",
         f"| time (wall / CPU) | {n['timings_s']['total']:.1f} s / {n['timings_s']['cpu_total']:.1f} s |",
     ]
+    g = n.get("ground_control")
+    if g is not None:
+        lines += ["", f"Ground control: {g['corners_used']} of {g['corners']} fiducial corners of "
+                      f"{', '.join(g['fiducials'])} (in {g['frames_searched']} frames), residual RMS "
+                      f"{1000 * g['residual_rms_m']:.2f} mm, max {1000 * g['residual_max_m']:.2f} mm."]
     checks = n.get("reference_checks") or {}
     if checks:
         lines += ["", "Against the reference rasters:", "", "| check | value |", "|---|---|"]
