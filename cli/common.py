@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from contextlib import contextmanager
 from typing import Any, Iterable, Iterator, TypeVar
 
@@ -58,3 +59,13 @@ def frame_bar(desc: str, unit: str = "frame") -> Iterator[Any]:
     finally:
         if bar is not None:
             bar.close()
+
+
+def say_where_the_partial_run_is(out_dir: str | Path) -> None:
+    """After Ctrl-C: where the tracked part went (beside an earlier complete run, which is kept)."""
+    beside = Path(out_dir) / "interrupted"
+    if beside.is_dir():
+        info(f"interrupted: what was tracked so far is in {beside} (the earlier complete run in "
+             f"{Path(out_dir)} is kept)")
+    else:
+        info(f"interrupted: what was tracked so far is in {Path(out_dir)}")

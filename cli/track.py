@@ -6,7 +6,7 @@ from typing import Any
 
 import click
 
-from cli.common import frame_bar, info, is_verbose, warn
+from cli.common import frame_bar, info, is_verbose, say_where_the_partial_run_is, warn
 
 
 EPILOG = """\b
@@ -160,12 +160,7 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
             Path(out_dir).rmdir()   # no run: leave no empty folder that looks like one
         raise
     except KeyboardInterrupt:
-        beside = Path(out_dir) / "interrupted"
-        if beside.is_dir():
-            info(f"interrupted: what was tracked so far is in {beside} (the earlier complete run in "
-                 f"{Path(out_dir)} is kept)")
-        else:
-            info(f"interrupted: what was tracked so far is in {Path(out_dir)}")
+        say_where_the_partial_run_is(out_dir)
         raise
     for w in res.warnings:
         warn(w)

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from cli.common import info, is_quiet
+from cli.common import info, is_quiet, say_where_the_partial_run_is
 from vbm.camera.rig import StereoRig
 from vbm.config import check_settings, load_config, load_user_config, merge
 
@@ -48,12 +48,7 @@ def run(left: str | Path, right: str | Path, rig: str | Path | StereoRig, out_di
         res = track_stereo(str(left), str(right), the_rig, cfg, out_dir, start=start, end=end, stride=stride,
                            progress=progress)
     except KeyboardInterrupt:
-        beside = Path(out_dir) / "interrupted"
-        if beside.is_dir():
-            info(f"interrupted: what was tracked so far is in {beside} (the earlier complete run in "
-                 f"{Path(out_dir)} is kept)")
-        else:
-            info(f"interrupted: what was tracked so far is in {Path(out_dir)}")
+        say_where_the_partial_run_is(out_dir)
         raise
     tracked = sum(s == "tracked" for s in res.state)
     info(f"rt3dp: {len(res.frames)} frames, {tracked} tracked, {len(res.model_frames)} model updates, "

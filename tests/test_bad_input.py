@@ -383,12 +383,9 @@ def test_sigterm_stops_track_like_ctrl_c_and_keeps_the_partial_run(tmp_path):
 
 
 def test_a_second_interrupt_during_the_partial_save_still_writes_run_json(tmp_path, monkeypatch):
-    import os
-    import signal
-
     import cv2
 
-    import vbm.io.run_outputs as run_outputs
+    from second_interrupt import interrupt_again_while_saving
     from vbm.slam import track_video
 
     cap = cv2.VideoCapture(str(SAMPLE / "video.mp4"))
@@ -400,13 +397,7 @@ def test_a_second_interrupt_during_the_partial_save_still_writes_run_json(tmp_pa
             yield SimpleNamespace(index=i, timestamp=i / 30.0, image=img)
         raise KeyboardInterrupt   # the first Ctrl-C
 
-    real = run_outputs.write_run_folder
-
-    def write_with_second_interrupt(*args, **kwargs):
-        os.kill(os.getpid(), signal.SIGINT)   # the impatient second Ctrl-C, while saving
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(run_outputs, "write_run_folder", write_with_second_interrupt)
+    interrupt_again_while_saving(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         track_video(frames(), SAMPLE / "camera_true.yaml", {"frontend": {"auto_mask": {"enabled": False}}},
                     tmp_path / "run")

@@ -278,10 +278,7 @@ def test_interrupted_rerun_keeps_the_complete_run_and_a_second_interrupt_still_s
                                                                                      monkeypatch):
     """Ctrl-C on a re-run: the earlier complete run stays as it was (every file, RT-3DP's own too)
     and the partial run goes to interrupted/; a second Ctrl-C during that save waits for run.json."""
-    import os
-    import signal
-
-    import vbm.io.run_outputs as run_outputs
+    from second_interrupt import interrupt_again_while_saving
 
     rig, T_HL, sc = scene
     rng = np.random.default_rng(5)
@@ -295,13 +292,7 @@ def test_interrupted_rerun_keeps_the_complete_run_and_a_second_interrupt_still_s
         if frame == 3:
             raise KeyboardInterrupt   # the first Ctrl-C
 
-    real = run_outputs.write_run_folder
-
-    def write_with_second_interrupt(*args, **kwargs):
-        os.kill(os.getpid(), signal.SIGINT)   # the impatient second Ctrl-C, while saving
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(run_outputs, "write_run_folder", write_with_second_interrupt)
+    interrupt_again_while_saving(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         track_stereo([p[0] for p in pairs], [p[1] for p in pairs], rig, cfg, run, progress=ctrl_c)
     after = {p.relative_to(run): p.read_bytes() for p in run.rglob("*")

@@ -67,6 +67,23 @@ def _triangulate(xn0: np.ndarray, xn1: np.ndarray, T_cw1: np.ndarray) -> tuple[n
     return X, np.arccos(np.clip(b, -1.0, 1.0))
 
 
+def _size_ratio(X: np.ndarray, W: np.ndarray) -> float:
+    """Metres per map unit of one fiducial: Umeyama's scale c of W ≈ c R X + t; NaN if degenerate."""
+    from vbm.errors import DataError
+    from vbm.geometry.umeyama import umeyama_alignment
+    try:
+        return float(umeyama_alignment(X, W)[2])
+    except DataError:
+        return float("nan")
+
+
+def _median_scale(names: list[str], scales: list[float]) -> MarkerScale | None:
+    keep = [(n, c) for n, c in zip(names, scales) if np.isfinite(c) and c > 0]
+    if not keep:
+        return None
+    return MarkerScale(float(np.median([c for _, c in keep])), [n for n, _ in keep], [c for _, c in keep])
+
+
 def marker_scale(obs0: Any, obs1: Any, normalize: Callable[[np.ndarray], np.ndarray], T_cw1: np.ndarray,
                  min_angle_deg: float = 1.0, min_points: int = 4) -> MarkerScale | None:
     """Metres per map unit from the fiducials seen in both views, or None when none qualifies.
@@ -76,9 +93,6 @@ def marker_scale(obs0: Any, obs1: Any, normalize: Callable[[np.ndarray], np.ndar
     coordinates of the tracking camera. A fiducial needs ``min_points`` corners in both views,
     in front of both cameras, seen under a median ray angle of at least ``min_angle_deg``.
     """
-    from vbm.errors import DataError
-    from vbm.geometry.umeyama import umeyama_alignment
-
     a, b = _keyed(obs0), _keyed(obs1)
     labels = sorted({k[0] for k in a.keys() & b.keys()})
     names, scales = [], []
@@ -93,15 +107,9 @@ def marker_scale(obs0: Any, obs1: Any, normalize: Callable[[np.ndarray], np.ndar
         z1 = (X @ T_cw1[:3, :3].T + T_cw1[:3, 3])[:, 2]
         if np.any(X[:, 2] <= 0) or np.any(z1 <= 0) or np.degrees(np.median(angle)) < min_angle_deg:
             continue
-        try:
-            _, _, c = umeyama_alignment(X, W)     # W ≈ c R X + t: c metres per map unit
-        except DataError:
-            continue
         names.append(label)
-        scales.append(float(c))
-    if not scales:
-        return None
-    return MarkerScale(float(np.median(scales)), names, scales)
+        scales.append(_size_ratio(X, W))
+    return _median_scale(names, scales)
 
 
 def _triangulate_views(T_cws: list[np.ndarray], xns: list[np.ndarray]) -> np.ndarray | None:
@@ -130,9 +138,6 @@ def map_scale(views: list[tuple[np.ndarray, Any]], normalize: Callable[[np.ndarr
     ``min_views`` keyframes is triangulated from all of them — a much longer baseline than the
     initialisation pair, so the scale is set again after tracking from this.
     """
-    from vbm.errors import DataError
-    from vbm.geometry.umeyama import umeyama_alignment
-
     seen: dict[tuple[str, tuple[float, ...]], list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {}
     for T, obs in views:
         for key, (px, w) in _keyed(obs).items():
@@ -151,12 +156,6 @@ def map_scale(views: list[tuple[np.ndarray, Any]], normalize: Callable[[np.ndarr
                 W.append(v[0][2])
         if len(X) < min_points:
             continue
-        try:
-            _, _, c = umeyama_alignment(np.array(X), np.array(W))
-        except DataError:
-            continue
         names.append(label)
-        scales.append(float(c))
-    if not scales:
-        return None
-    return MarkerScale(float(np.median(scales)), names, scales)
+        scales.append(_size_ratio(np.array(X), np.array(W)))
+    return _median_scale(names, scales)
