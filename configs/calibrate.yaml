@@ -88,6 +88,11 @@ verification:                # every grid a detector returns is checked before u
     densify_min_fraction: 0.6  # a sub-lattice's half-step points: at least this fraction must be saddles
     min_seed: 6              # fewer seed corners passing the checks: no growth
     inner_ring_radius: 0.15  # grown corners pass the saddle check on this ring too (× spacing; ≥ ring_min_px)
+    # a grown corner further from the lattice fit than max_residual_ratio × spacing and
+    # max_residual_median_factor × the median residual is dropped, unless within this many px
+    # (the grid checks' max_residual_min_px is 0.75: a corner beside a hand or tape edge, pulled by
+    # cornerSubPix, may sit 0.5-0.8 px off and still pass it)
+    max_residual_min_px: 0.3
     beyond_max: 2            # more corners than this found beyond the board's size: another board, refused
 
 video:

@@ -291,7 +291,7 @@ def grow(gray: np.ndarray, seed_ij: np.ndarray, seed_pts: np.ndarray, pattern: t
     spacing = np.minimum(np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1))
     lim = np.maximum(np.minimum(float(cfg.get("max_residual_ratio", 0.08)) * spacing,
                                 float(cfg.get("max_residual_median_factor", 4.0)) * float(np.median(res))),
-                     float(cfg.get("max_residual_min_px", 0.75)))
+                     float(gc.get("max_residual_min_px", cfg.get("max_residual_min_px", 0.75))))
     ok = res <= lim
     ij, xy = ij[ok], xy[ok]
     ij = ij - ij.min(axis=0)
