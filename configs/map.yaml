@@ -39,7 +39,9 @@ alignment:
   method: sim3               # --markers: fit this alignment of the trajectory to the marker poses
   t_max_diff: 0.02           # s, pose association tolerance (as vbm evaluate)
 gcp:                         # --gcp markers_layout.yaml: the fiducials' corners place the map (ground control points)
-  max_frames: 150            # posed frames searched for fiducials: the keyframes plus frames evenly spread between them
+  max_frames: 600            # posed frames searched for fiducials: the keyframes plus frames evenly spread between them
+                             # (~10 ms each at 640×480)
   min_views: 3               # a corner is triangulated only from at least this many frames
+  min_fiducials: 3           # fewer fiducials cannot hold the map level over its extent: refused (use --align)
   outlier_factor: 3.0        # corners whose residual exceeds this × the median are dropped and the Sim(3) refitted
   iterations: 4              # refits (a flat port's ray origins are metres off the lens: in run units after a first fit)

@@ -165,14 +165,23 @@ def run_demo(data_dir: str | Path | None, out_dir: str | Path,
 
         # the fiducials place the map as ground control points (their corners, triangulated from
         # the posed frames); without a layout, the trajectory's alignment to the markers does
+        from vbm.errors import DataError
+
         layout = data / "markers_layout.yaml"
-        gcp = layout if layout.exists() else None
-        metric = gcp is not None or alignment.exists()
         ref_ortho, ref_dem = data / "orthophoto.tif", data / "orthophoto_height.tif"
-        m = build_map(run_dir, out / "map", align=alignment if metric and gcp is None else None, gcp=gcp,
-                      camera=camera_yaml, video=video, config=settings.get("map"),
-                      reference_ortho=ref_ortho if metric and ref_ortho.exists() else None,
-                      reference_dem=ref_dem if metric and ref_dem.exists() else None)
+
+        def make_map(gcp: Path | None) -> Any:
+            metric = gcp is not None or alignment.exists()
+            return build_map(run_dir, out / "map", align=alignment if metric and gcp is None else None, gcp=gcp,
+                             camera=camera_yaml, video=video, config=settings.get("map"),
+                             reference_ortho=ref_ortho if metric and ref_ortho.exists() else None,
+                             reference_dem=ref_dem if metric and ref_dem.exists() else None)
+        try:
+            m = make_map(layout if layout.exists() else None)
+        except DataError:
+            if not layout.exists():
+                raise
+            m = make_map(None)   # too few fiducials in view to place the map: the trajectory's alignment
         n = m.numbers
         res.numbers.update(map_dense_points=n["dense_points"], map_covered_area_m2=n.get("covered_area_m2"),
                            map_gsd_m=n["gsd_m"], map_rugosity=n["rugosity"]["whole_map"],

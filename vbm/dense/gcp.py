@@ -99,7 +99,12 @@ def frame_from_gcps(run: Any, layout_path: str | Path, cfg: dict[str, Any] | Non
         if keep.sum() < 4:
             keep = res <= np.sort(res)[3]
         units_per_metre = 1.0 / c
-    labels = sorted({k[0] for k in keys})
+    labels = sorted({k[0] for k, ok in zip(keys, keep) if ok})
+    if len(labels) < int(cfg.get("min_fiducials", 3)):
+        raise DataError(f"--gcp: only {len(labels)} fiducial(s) of the layout ({', '.join(labels)}) were seen in "
+                        f"{min_views} or more posed frames; one or two markers cannot hold a map level over its "
+                        f"extent (need {int(cfg.get('min_fiducials', 3))}): place it with --align or --markers",
+                        path=str(layout_path))
     report = {"layout": str(layout_path), "frames_searched": int(len(wanted)), "corners": int(len(keys)),
               "corners_used": int(keep.sum()), "fiducials": labels,
               "residual_rms_m": float(np.sqrt(np.mean(res[keep] ** 2))), "residual_max_m": float(res[keep].max()),
