@@ -214,7 +214,7 @@ def fps_sweep(scenario: str, seconds: float, seed: int, root: Path, rates: list[
     wd = working_distance(out)
     print(f"frame-rate sweep: {scenario}, {frames} frames rendered at {base:g} fps (seed {seed})")
     print(f"{'fps':>6s} {'stride':>6s} {'frames':>6s} {'posed %':>8s} {'ATE mm':>8s} {'ATE %':>7s} {'KFs':>5s} "
-          f"{'wide':>5s} {'cpu ms/fr':>9s} {'wall s':>7s} {'refine cpu s':>12s}")
+          f"{'wide':>5s} {'cpu ms/fr':>9s} {'wall s':>7s} {'refine cpu s':>12s} {'maps':>5s} {'largest %':>7s}")
     for rate in sorted(rates, reverse=True):
         stride = max(1, int(round(base / rate)))
         run = out / f"run_vbm_stride{stride}"
@@ -224,14 +224,17 @@ def fps_sweep(scenario: str, seconds: float, seed: int, root: Path, rates: list[
             continue
         t = read_trajectory_table(run / "trajectory.csv")
         ok = t["x"].notna().to_numpy()
-        ev = evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], out)
+        seg = t["segment"].to_numpy(int, na_value=-1)[ok]
+        ev = evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], out, seg)
         info = json.loads((run / "run.json").read_text())
         n_kf = int(t["keyframe"].astype(bool).sum())
         wide = info.get("wide_baseline", {}).get("frames", 0)
+        main = 100.0 * float(np.max(np.unique(seg, return_counts=True)[1])) / len(t) if len(seg) else 0.0
         print(f"{base / stride:6.2f} {stride:6d} {len(t):6d} {100 * ok.mean():8.1f} {1000 * ev['ate_m']:8.2f} "
               f"{ev['ate_pct']:7.3f} {n_kf:5d} {wide:5d} {1000 * r['cpu_s'] / max(1, len(t)):9.1f} {r['wall_s']:7.1f} "
-              f"{info.get('refinement', {}).get('cpu_s', float('nan')):12.1f}")
-    print("(the ATE is after the offline refinement; refine cpu s: its part of the run's CPU time)")
+              f"{info.get('refinement', {}).get('cpu_s', float('nan')):12.1f} {ev['maps']:5d} {main:7.1f}")
+    print("(the ATE is after the offline refinement, each map aligned on its own (maps of < 3 poses: posed, not in "
+          "the ATE); refine cpu s: its part of the run's CPU time; largest %: frames posed in the largest map)")
 
 
 def housing_dataset(name: str, housing: dict | None, frames: int, seed: int, root: Path,

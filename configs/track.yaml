@@ -50,6 +50,10 @@ frontend:
     levels: 8                   # pyramid levels (ORB-SLAM's 8)
     edge: 19                    # border / patch size in px (31 at full scale in ORB; 19 keeps more near the edge)
     fast_threshold: 10          # FAST corner threshold; low, since underwater contrast is low
+    n_features_wide: 2500       # keypoints kept on frames located by descriptors (wide baseline: stills, low
+                                # frame rates): 1 fps survey frames 0.45 m apart at 1.3 m share ~50 % of the view and
+                                # give 60-100 ratio-test inliers from 1000 keypoints, 120-340 from 2500
+    n_detect_wide: 5000         # ... of this many detected
     grid_cols: 8                # bucketing grid columns
     grid_rows: 6                # bucketing grid rows
 
@@ -159,6 +163,7 @@ relocalization:
   search_radius_px: 10.0        # projection-search window (px)
   projection_ratio: 0.9         # best / second-best Hamming ratio in that projection search
   new_map_after_frames: 60      # lost this long -> start a new map segment
+  new_map_after_s: 4.0          # ... or this long in time (s): 60 frames are 4 s at 15 fps but a minute of 1 Hz stills
 
 global_ba:
   enabled: true                 # bundle-adjust all keyframes at the end

@@ -66,3 +66,35 @@ def test_descriptor_tracking_recovers_after_a_klt_gap(tmp_path):
     assert not [e for e in info["events"] if e["event"] == "lost"]
     assert ok.mean() >= 0.99
     assert ate < 0.003 * length, f"ATE {ate:.4f} m on a {length:.2f} m path"
+
+
+def test_stills_too_far_apart_for_one_map_start_new_maps_at_once(tmp_path):
+    """Two stills 0.75 m apart at 1 m height (half the view each): the frame after them shares no
+    point with the map seen two frames before, so no pose in that map is possible; the pair
+    (last frame, this frame) still initialises a new map at once, and every frame keeps a pose."""
+    cam = default_camera()
+    x = -2.6 + np.r_[np.arange(8) * 0.3, 2.1 + 0.75 * np.arange(1, 3), 3.6 + 0.3 * np.arange(1, 9)]
+    T = np.array([look_down_pose(float(xi), 0.15 * np.sin(i / 4.0), 1.0 + 0.05 * np.sin(i / 3.0),
+                                 roll=0.03 * np.sin(i / 2.0)) for i, xi in enumerate(x)])
+    clip = PlanarClip(cam, T, fps=1.0)
+    track_video(_Frames(clip, list(range(len(T)))), cam, {}, tmp_path / "run")
+    df = pd.read_csv(tmp_path / "run" / "trajectory.csv")
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    restarts = [e for e in info["events"] if e.get("reason") == "lost at a wide baseline"]
+    assert restarts, info["events"]
+    assert df["x"].notna().mean() >= 0.9, df["state"].tolist()
+    assert df["segment"].nunique() >= 2                  # the jump cannot be bridged: a new map
+    for k, g in df[df["x"].notna()].groupby("segment"):  # each map is right on its own
+        if len(g) >= 4:
+            ate, length, _, _ = run_ate_frames(tmp_path / "run", T, g["frame"].to_numpy())
+            assert ate < 0.01 * length, f"map {k}: ATE {ate:.4f} m on {length:.2f} m"
+
+
+def run_ate_frames(run, T_gt, frames):
+    """ATE (Sim(3)-aligned) and true path length over the given frames of a run."""
+    from vbm.geometry.umeyama import umeyama_alignment
+    df = pd.read_csv(run / "trajectory.csv").set_index("frame").loc[frames]
+    est, gt = df[["x", "y", "z"]].to_numpy(), T_gt[frames, :3, 3]
+    R, t, c = umeyama_alignment(est, gt, with_scale=True)
+    err = np.linalg.norm((c * (R @ est.T)).T + t - gt, axis=1)
+    return float(np.sqrt(np.mean(err ** 2))), float(np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1))), None, df

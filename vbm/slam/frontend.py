@@ -157,6 +157,12 @@ class Frontend:
         self.orb = cv2.ORB_create(nfeatures=int(o["n_detect"]), scaleFactor=float(o["scale_factor"]),
                                   nlevels=int(o["levels"]), edgeThreshold=int(o["edge"]),
                                   patchSize=int(o["edge"]), fastThreshold=int(o["fast_threshold"]))
+        # the denser set for frames located by descriptors (wide baseline: low frame rates, stills),
+        # where two frames share only part of the view and every match counts
+        self.orb_wide = cv2.ORB_create(nfeatures=int(o["n_detect_wide"]), scaleFactor=float(o["scale_factor"]),
+                                       nlevels=int(o["levels"]), edgeThreshold=int(o["edge"]),
+                                       patchSize=int(o["edge"]), fastThreshold=int(o["fast_threshold"]))
+        self.n_features_wide = int(o["n_features_wide"])
         self.grid = (int(o["grid_cols"]), int(o["grid_rows"]))
         self.n_features = int(o["n_features"])
         self.border = int(o["edge"]) + 1
@@ -198,16 +204,20 @@ class Frontend:
         return self.clahe.apply(g) if self.clahe is not None else g
 
     def detect(self, gray: np.ndarray, n: int | None = None, avoid: np.ndarray | None = None,
-               avoid_radius: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """ORB keypoints px [K,2] and descriptors [K,32], bucketed over a grid, away from ``avoid`` px."""
-        n = self.n_features if n is None else int(n)
+               avoid_radius: float = 0.0, wide: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """ORB keypoints px [K,2] and descriptors [K,32], bucketed over a grid, away from ``avoid`` px.
+
+        ``wide``: the denser set (``orb.n_features_wide`` of ``n_detect_wide``) for descriptor tracking.
+        """
+        orb = self.orb_wide if wide else self.orb
+        n = (self.n_features_wide if wide else self.n_features) if n is None else int(n)
         mask = self.mask
         if avoid is not None and len(avoid) and avoid_radius > 0:
             mask = np.full((self.h, self.w), 255, np.uint8) if mask is None else mask.copy()
             r = int(round(avoid_radius))
             for x, y in np.round(avoid).astype(int).tolist():
                 cv2.circle(mask, (x, y), r, 0, -1)
-        kps = self.orb.detect(gray, mask)
+        kps = orb.detect(gray, mask)
         if not kps:
             return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
         pts = np.array([k.pt for k in kps])
@@ -226,7 +236,7 @@ class Frontend:
             keep = keep[np.argsort(-resp[keep], kind="stable")[:n]]
         keep = np.sort(keep)
         sel = [kps[i] for i in keep.tolist()]
-        sel, desc = self.orb.compute(gray, sel)
+        sel, desc = orb.compute(gray, sel)
         if desc is None or not sel:
             return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
         return np.array([k.pt for k in sel], float), desc

@@ -268,7 +268,8 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
     poses, seg_of = frame_poses(slam)
     recs = slam.records
     rec_of = {r.index: i for i, r in enumerate(recs) if poses[i] is not None}
-    kf_of_frame = {kf.frame: k for k, kf in m.keyframes.items()}
+    # (frame, map) -> keyframe: a frame that ended one map and started the next is a keyframe of both
+    kf_of_frame = {(kf.frame, kf.segment): k for k, kf in m.keyframes.items()}
     n_posed = len(rec_of)
     store_every = max(1, int(np.ceil(n_posed / max(1, int(cfg["max_stored_frames"])))))
     posed_order = {i: n for n, i in enumerate(sorted(rec_of.values()))}
@@ -332,8 +333,8 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
         gray = getattr(fr, "gray", None)        # prepared like tracking's (vbm.slam.processing)
         if gray is None:
             gray = slam.fe.preprocess(fr.image)
-        k = kf_of_frame.get(int(fr.index), -1)
         seg = int(seg_of[i])
+        k = kf_of_frame.get((int(fr.index), seg), -1)
         if k >= 0 and k in m.keyframes and m.keyframes[k].segment == seg:
             refs.setdefault(seg, deque(maxlen=n_refs)).append((k, int(fr.index), gray))
         pending.append(_Item(i, int(fr.index), gray, poses[i], k, seg))
@@ -373,7 +374,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
             refined[i] = T
     for k, kf in m.keyframes.items():      # keyframes' own records take the keyframe pose
         i = rec_of.get(kf.frame)
-        if i is not None:
+        if i is not None and int(seg_of[i]) == kf.segment:
             refined[i] = kf.T_cw.copy()
     n_written = _write_back(slam, refined)
     t_pose = time.perf_counter() - ts

@@ -103,6 +103,9 @@ class SlamSystem:
         self.frames_since_kf = 0
         self.n_ref = 0
         self.lost_since = -1
+        self.lost_since_t = 0.0
+        self._posed_prev: tuple[FrameRecord, np.ndarray, np.ndarray] | None = None   # last frame, when posed
+        self._lost_prev: tuple[FrameRecord, np.ndarray, np.ndarray] | None = None    # last frame, when lost
         self.n_lost_frames = 0
         self.lost_frames = 0
         self.init_attempts = 0
@@ -111,7 +114,7 @@ class SlamSystem:
         self._init: dict[str, Any] | None = None
         self.ba_stats = {"local": 0, "local_outliers": 0, "global": 0}
         self.wide_stats: dict[str, int] = defaultdict(int)   # wide-baseline (descriptor) tracking counts
-        self._frame_features: tuple[int, np.ndarray, np.ndarray] | None = None   # this frame's ORB, if extracted
+        self._frame_features: tuple[int, np.ndarray, np.ndarray, bool] | None = None   # this frame's ORB (dense?), if extracted
         self._wide_est: Any = None
         self._orb_pool: ThreadPoolExecutor | None = None   # keyframe ORB beside the rest of local mapping
         self._orb_pending: tuple[int, Future] | None = None
@@ -132,6 +135,8 @@ class SlamSystem:
             with self.timer("relocalize"):
                 self._lost_step(rec, gray, bgr)
         self.records.append(rec)
+        self._posed_prev = (rec, gray, bgr) if rec.state in ("tracked", "relocalized") else None
+        self._lost_prev = (rec, gray, bgr) if rec.state == "lost" else None
         self.prev_gray = gray
         self.last_timestamp = rec.timestamp
         return rec
@@ -156,11 +161,27 @@ class SlamSystem:
         return self.map.n_alive
 
     # -- initialisation ------------------------------------------------------------------
-    def _start_reference(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray) -> None:
+    def _start_reference(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, n_rec: int | None = None) -> None:
+        """A new initialisation reference at this frame (record number ``n_rec``, default: the next one).
+
+        KLT follows its ``initializer.n_features`` keypoints; with wide-baseline tracking on, the
+        denser descriptor set (``orb.n_features_wide``) is kept beside them for descriptor
+        initialisation (its keypoints after the KLT ones, so KLT's ids stay valid).
+        """
         px, desc = self.fe.detect(gray, int(self.cfg["initializer"]["n_features"]))
-        self._init = {"rec": len(self.records), "index": rec.index, "timestamp": rec.timestamp,
-                      "px0": px, "xn0": self.fe.normalize(px), "desc0": desc, "rgb0": self.fe.colors(bgr, px),
-                      "ids": np.arange(len(px)), "px": px.astype(np.float32), "history": []}
+        n_klt = len(px)
+        if bool(self.cfg["wide_baseline"]["enabled"]):
+            wpx, wdesc = self._orb(rec.index, gray, wide=True)
+            if len(px) and len(wpx):
+                d, _ = cKDTree(px).query(wpx, k=1)
+                extra = d > float(self.cfg["keyframes"]["min_feature_distance_px"]) / 4
+            else:
+                extra = np.ones(len(wpx), bool)
+            px, desc = np.r_[px.reshape(-1, 2), wpx[extra]], np.r_[desc.reshape(-1, 32), wdesc[extra]]
+        self._init = {"rec": len(self.records) if n_rec is None else n_rec, "index": rec.index,
+                      "timestamp": rec.timestamp, "px0": px, "xn0": self.fe.normalize(px), "desc0": desc,
+                      "rgb0": self.fe.colors(bgr, px), "n_klt": n_klt,
+                      "ids": np.arange(n_klt), "px": px[:n_klt].astype(np.float32), "history": []}
         if self.scale_detector is not None:
             self._init["markers0"] = self.scale_detector.detect(gray)
             if self._scale_wait_from is None:
@@ -177,7 +198,7 @@ class SlamSystem:
         st["px"], st["ids"] = px[ok], st["ids"][ok]
         st["history"].append((len(self.records), st["ids"].copy(), st["px"].copy()))
         st["age"] = st.get("age", 0) + 1
-        klt_thin = len(st["ids"]) < float(icfg["min_track_fraction"]) * len(st["px0"]) or \
+        klt_thin = len(st["ids"]) < float(icfg["min_track_fraction"]) * st["n_klt"] or \
             len(st["ids"]) < int(icfg["min_matches"])
         wc = self.cfg["wide_baseline"]
         if klt_thin and bool(wc["enabled"]):
@@ -202,7 +223,7 @@ class SlamSystem:
     def _init_by_descriptors(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray) -> bool:
         """Initialise from ORB matches between the reference and this frame (any baseline)."""
         icfg, wc, st = self.cfg["initializer"], self.cfg["wide_baseline"], self._init
-        px, desc = self.fe.detect(gray, int(icfg["n_features"]))
+        px, desc = self._orb(rec.index, gray, wide=True)
         qi, ti = match_descriptors(st["desc0"], desc, float(wc["init_ratio"]), int(wc["max_hamming"]))
         st["desc_matches"] = len(qi)
         if len(qi) < int(icfg["min_matches"]):
@@ -305,8 +326,11 @@ class SlamSystem:
         # frames between the two views: locate them with PnP on their KLT positions
         pid_of = dict(zip(gi.tolist(), pids.tolist()))
         ref_rec = self.records[st["rec"]] if st["rec"] < len(self.records) else None
+        if ref_rec is not None and ref_rec.state in ("tracked", "relocalized") and ref_rec.segment != self.segment:
+            ref_rec = None          # a new map started from the last posed frame: that frame keeps its old pose
         if ref_rec is not None:
             ref_rec.state, ref_rec.ref_kf, ref_rec.T_c_ref, ref_rec.keyframe = "tracked", kf0.id, np.eye(4), True
+            ref_rec.segment = self.segment
             ref_rec.inliers = float(len(pids))
         T_prev = np.eye(4)
         for ri, hid, hpx in st["history"][:-1]:
@@ -327,7 +351,10 @@ class SlamSystem:
         self._init = None
         self.mode = "tracking"
         self.T_cw = kf1.T_cw.copy()
-        self.velocity = None
+        # the two views' motion is the first velocity (over their time gap): at low frame rates
+        # the next frame is as far again, beyond any search window around the last pose
+        self.velocity = kf1.T_cw @ pose_inverse(kf0.T_cw)
+        self.velocity_dt = rec.timestamp - st["timestamp"]
         self.last_kf = kf0
         rec.state = "tracked"
         rec.inliers = float(keep.sum())
@@ -376,6 +403,8 @@ class SlamSystem:
             if wide:
                 est, tr = self._wide_est, self.tracks
         if not est.ok:
+            if bool(wc["enabled"]) and self._restart_from(self._posed_prev, rec, gray, bgr):
+                return
             self._become_lost(rec)
             return
         if not wide:
@@ -401,20 +430,24 @@ class SlamSystem:
             kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
             self._keyframe_tasks(rec, gray, bgr, kf)
 
-    def _orb(self, index: int, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """This frame's ORB keypoints and descriptors, extracted once per frame (or collected from ``_orb_ahead``)."""
+    def _orb(self, index: int, gray: np.ndarray, wide: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """This frame's ORB keypoints and descriptors, extracted once per frame (or collected from ``_orb_ahead``).
+
+        ``wide``: the denser set for descriptor tracking; once extracted, it also serves the
+        frame's keyframe (its map points are then as dense as the matching needed).
+        """
         ff = self._frame_features
-        if ff is None or ff[0] != index:
+        if ff is None or ff[0] != index or (wide and not ff[3]):
             p = self._orb_pending
-            if p is not None and p[0] == index:
+            if p is not None and p[0] == index and not wide:
                 with self.timer("orb_wait"):
                     (px, desc), dt = p[1].result()
                 self.timer.total["orb"] += dt    # the extraction's own time, in its thread
                 self.timer.count["orb"] += 1
-                ff = (index, px, desc)
+                ff = (index, px, desc, False)
             else:
                 with self.timer("orb"):
-                    ff = (index, *self.fe.detect(gray))
+                    ff = (index, *self.fe.detect(gray, wide=wide), wide)
             self._orb_pending = None
             self._frame_features = ff
         return ff[1], ff[2]
@@ -487,7 +520,7 @@ class SlamSystem:
         m, fe, wc = self.map, self.fe, self.cfg["wide_baseline"]
         if self.last_kf is None or self.last_kf.id not in m.keyframes:
             return False
-        kp_px, kp_desc = self._orb(rec.index, gray)
+        kp_px, kp_desc = self._orb(rec.index, gray, wide=True)
         ref = self.last_kf.id
         lp = m.local_points(local_window(m, ref, int(wc["window"])))
         tb = tracks_before
@@ -755,6 +788,7 @@ class SlamSystem:
         rec.state = "lost"
         self.mode = "lost"
         self.lost_since = rec.index
+        self.lost_since_t = rec.timestamp
         self.lost_frames = 0
         self.tracks = Tracks()
         self.velocity = None
@@ -767,8 +801,9 @@ class SlamSystem:
         # counted in frames processed, not video frames: with --stride or stills each one counts
         self.lost_frames += 1
         since = self.lost_frames
+        r = None
         if (since - 1) % max(1, int(rc["every_n_frames"])) == 0:    # from the first lost frame on
-            kp_px, kp_desc = self._orb(rec.index, gray)
+            kp_px, kp_desc = self._orb(rec.index, gray, wide=bool(self.cfg["wide_baseline"]["enabled"]))
             r = self._relocalize_wide(rec, kp_px, kp_desc)
             if r is None:
                 # every map of the atlas is searched: the place may be one an older map has seen
@@ -789,7 +824,13 @@ class SlamSystem:
                 kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
                 self._keyframe_tasks(rec, gray, bgr, kf)
                 return
-        if since >= int(rc["new_map_after_frames"]):
+        if r is None and self._lost_prev is not None and bool(self.cfg["wide_baseline"]["enabled"]) and \
+                rec.timestamp - self._lost_prev[0].timestamp >= float(self.cfg["keyframes"]["min_gap_s"]):
+            # low-rate input (frames far apart in time): waiting for relocalisation loses a frame a
+            # second; the previous lost frame and this one may start a new map at once
+            if self._restart_from(self._lost_prev, rec, gray, bgr):
+                return
+        if since >= int(rc["new_map_after_frames"]) or rec.timestamp - self.lost_since_t >= float(rc["new_map_after_s"]):
             # relocalisation keeps failing: start a new map segment from here
             self.segment = self.atlas.new_segment()
             self.mode = "init"
@@ -799,6 +840,38 @@ class SlamSystem:
             self._start_reference(rec, gray, bgr)
             rec.state = "initializing"
             rec.segment = self.segment
+
+    def _restart_from(self, prev: tuple[FrameRecord, np.ndarray, np.ndarray] | None, rec: FrameRecord,
+                      gray: np.ndarray, bgr: np.ndarray) -> bool:
+        """A new map from the previous frame ``prev`` (record, grey, colour) and this one.
+
+        Tried when descriptor tracking failed on this frame (``prev`` the last posed frame), and
+        on lost frames of low-rate input (``prev`` the last lost frame, see ``_lost_step``).
+
+        At low frame rates (stills, ``--stride``) a frame can share no points with the map seen
+        two frames before it (a 1 fps survey at 1.2 m altitude moves half the view per frame), so
+        no pose is possible in the current map; the pair (last frame, this frame) still has the
+        overlap for two-view initialisation. The new map is a segment of the atlas of its own
+        (merged later when place recognition finds the overlap). False, and nothing changed,
+        when the pair does not initialise.
+        """
+        if prev is None or prev[0].index == rec.index:
+            return False
+        keep = (self.segment, self.mode, self._init, self.tracks)
+        self.segment = self.atlas.new_segment()
+        self._start_reference(prev[0], prev[1], prev[2], n_rec=len(self.records) - 1)
+        self.mode = "init"
+        self._init["age"] = 1
+        rec.segment = self.segment
+        with self.timer("initialize"):
+            ok = self._init_by_descriptors(rec, gray, bgr)
+        if not ok:
+            self.segment, self.mode, self._init, self.tracks = keep
+            rec.segment = self.segment
+            return False
+        self.events.append({"event": "new_segment", "frame": rec.index, "segment": self.segment,
+                            "from_frame": prev[0].index, "reason": "lost at a wide baseline"})
+        return True
 
     def _relocalize_wide(self, rec: FrameRecord, kp_px: np.ndarray, kp_desc: np.ndarray) -> Relocalization | None:
         """Relocalisation against the local map where tracking was lost (all its points, not one keyframe's)."""
