@@ -42,7 +42,8 @@ def test_stills_initialise_and_stay_tracked(tmp_path):
     ate, length, ok, df = _ate(tmp_path / "run", T)
     info = json.loads((tmp_path / "run" / "run.json").read_text())
     assert info["wide_baseline"]["init_by_descriptors"] == 1     # KLT could not initialise on its own
-    assert info["wide_baseline"]["frames"] >= 1      # (afterwards KLT guided by the predicted pose mostly follows)
+    # (afterwards KLT guided by the predicted pose follows: the initial pair's motion is the first
+    # velocity; descriptor tracking of frames is tested after a gap, below)
     assert ok.mean() >= 0.95, df["state"].tolist()
     assert (df["state"] != "lost").all()
     assert ate < 0.005 * length, f"ATE {ate:.4f} m on a {length:.2f} m path"

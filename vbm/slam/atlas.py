@@ -35,6 +35,11 @@ class Atlas:
         self._next_label += 1
         return self._next_label - 1
 
+    def release_segment(self, label: int) -> None:
+        """Give back the label ``new_segment`` just returned, unused (a new map that did not start)."""
+        if label == self._next_label - 1:
+            self._next_label -= 1
+
     def keyframe_removed(self, k: int, parent: int, T_k_parent: np.ndarray) -> None:
         """Remember where culled keyframe ``k`` sat relative to ``parent`` (its frames follow it)."""
         self.removed_kf[k] = (parent, T_k_parent, self.kf_scale.get(parent, 1.0))

@@ -866,6 +866,7 @@ class SlamSystem:
         with self.timer("initialize"):
             ok = self._init_by_descriptors(rec, gray, bgr)
         if not ok:
+            self.atlas.release_segment(self.segment)
             self.segment, self.mode, self._init, self.tracks = keep
             rec.segment = self.segment
             return False
