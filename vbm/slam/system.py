@@ -146,7 +146,11 @@ class SlamSystem:
         if self.last_timestamp is None or not self.velocity_dt > 0:
             return 1.0
         r = (timestamp - self.last_timestamp) / self.velocity_dt
-        return float(np.clip(r, 0.0, float(self.cfg["tracking"]["max_velocity_time_ratio"]))) if np.isfinite(r) else 1.0
+        if not np.isfinite(r):
+            return 1.0
+        # rounded to 1e-6: containers store times to the ns (a bag's header stamps, an mp4's time
+        # base), and that rounding must not make the same frames track differently
+        return float(np.clip(round(r, 6), 0.0, float(self.cfg["tracking"]["max_velocity_time_ratio"])))
 
     @property
     def map(self) -> Map:
