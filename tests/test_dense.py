@@ -146,7 +146,7 @@ def test_map_cli_errors_are_one_line(tmp_path):
 @given(st.integers(0, 10_000))
 def test_rays_through_a_point_intersect_at_it(seed):
     """vbm map --gcp triangulates a fiducial corner as the least-squares meeting point of its rays."""
-    from vbm.dense.gcp import intersect_rays
+    from vbm.geometry.triangulation import intersect_rays
 
     rng = np.random.default_rng(seed)
     X = rng.uniform(-1, 1, 3)

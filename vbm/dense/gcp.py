@@ -18,13 +18,7 @@ from typing import Any
 import numpy as np
 
 from vbm.errors import DataError
-
-
-def intersect_rays(origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-    """The point [3] nearest (least squares) to the lines origins[i] + λ dirs[i]."""
-    d = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]        # projectors orthogonal to each ray
-    return np.linalg.solve(P.sum(axis=0), np.einsum("nij,nj->i", P, origins))
+from vbm.geometry.triangulation import intersect_rays
 
 
 def _sample_frames(frames: np.ndarray, kf_frames: np.ndarray, n_max: int) -> np.ndarray:

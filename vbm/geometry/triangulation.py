@@ -50,6 +50,14 @@ def triangulate_midpoint(o1: np.ndarray, d1: np.ndarray, o2: np.ndarray, d2: np.
     return X
 
 
+def intersect_rays(origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """The point [3] nearest (least squares) to the lines origins[i] + λ dirs[i], any number ≥ 2
+    (multi-view midpoint; works for a flat port's refracted rays, which share no centre)."""
+    d = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    P = np.eye(3)[None] - d[:, :, None] * d[:, None, :]        # projectors orthogonal to each ray
+    return np.linalg.solve(P.sum(axis=0), np.einsum("nij,nj->i", P, origins))
+
+
 def camera_centre(T_cw: np.ndarray) -> np.ndarray:
     """Camera centre(s) in world coordinates, −Rᵀt, for poses [...,4,4]."""
     R = T_cw[..., :3, :3]

@@ -51,20 +51,13 @@ def _keyed(obs: Any) -> dict[tuple[str, tuple[float, ...]], tuple[np.ndarray, np
 def _triangulate(xn0: np.ndarray, xn1: np.ndarray, T_cw1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Midpoints [N,3] of the rays through normalised points of view 0 (identity) and view 1
     (``T_cw1``), in view 0's frame, and the angle (rad) between each pair of rays."""
-    R, t = T_cw1[:3, :3], T_cw1[:3, 3]
-    c1 = -R.T @ t
+    from vbm.geometry.triangulation import camera_centre, parallax_angles, triangulate_midpoint
+
+    c1 = camera_centre(T_cw1)
     d0 = np.column_stack([xn0, np.ones(len(xn0))])
-    d1 = np.column_stack([xn1, np.ones(len(xn1))]) @ R      # = (R.T @ ray).T: view-1 rays in view 0
-    d0 /= np.linalg.norm(d0, axis=1, keepdims=True)
-    d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
-    # closest points of the lines 0 + a d0 and c1 + b d1 (least squares per pair)
-    b = np.einsum("ij,ij->i", d0, d1)
-    e, f = d0 @ c1, d1 @ c1
-    denom = np.maximum(1.0 - b ** 2, 1e-12)
-    a = (e - b * f) / denom
-    bb = (b * e - f) / denom
-    X = 0.5 * (a[:, None] * d0 + (c1[None, :] + bb[:, None] * d1))
-    return X, np.arccos(np.clip(b, -1.0, 1.0))
+    d1 = np.column_stack([xn1, np.ones(len(xn1))]) @ T_cw1[:3, :3]     # view-1 rays in view 0: Rᵀ r
+    X = triangulate_midpoint(np.zeros_like(d0), d0, np.broadcast_to(c1, d1.shape), d1)
+    return X, parallax_angles(X, np.zeros(3), c1)
 
 
 def _size_ratio(X: np.ndarray, W: np.ndarray) -> float:
