@@ -29,9 +29,11 @@ also map_accuracy.csv and map_error.png.
               help="Ground-truth trajectory: vbm markers.csv / trajectory.csv, TUM, EuRoC or KITTI file.")
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=str),
               help="Report folder to write (created; existing report files in it are replaced).")
-@click.option("--align", type=click.Choice(["sim3", "se3", "scale", "none"]), default=None,
+@click.option("--align", type=click.Choice(["sim3", "se3", "scale", "none", "sim3_view"]), default=None,
               help="Alignment: sim3 = rotation+translation+scale (7 parameters, evo -as), se3 = rigid "
-                   "(evo -a), scale = scale only (evo -s), none.  [default: sim3, configs/evaluate.yaml]")
+                   "(evo -a), scale = scale only (evo -s), none; sim3_view = sim3 fitted on the camera centres "
+                   "and the seabed points they look at (the frame to place a map in: vbm map --align).  "
+                   "[default: sim3, configs/evaluate.yaml]")
 @click.option("--align-frames", type=click.IntRange(min=1), default=None, metavar="N",
               help="Fit the alignment on the first N matched poses only, then apply it to all. [default: all]")
 @click.option("--align-time", default=None, metavar="T0:T1",
@@ -83,7 +85,7 @@ def command(estimate: str, ground_truth: str, out_dir: str, align: str | None, a
     al = res.alignment
     click.echo(res.association.describe())
     line = f"alignment {al.method} on {al.selection}: scale {al.scale:.6f}"
-    if al.method in ("sim3", "scale"):
+    if al.method in ("sim3", "scale", "sim3_view"):
         line += f" (estimate scale error {res.scale_error_pct:+.3f} %)"
     click.echo(line)
     click.echo("\nAbsolute error after alignment (estimate - ground truth):")

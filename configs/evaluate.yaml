@@ -10,7 +10,8 @@ association:
 
 alignment:
   # sim3 (rotation, translation, scale: the seed paper's seven parameters, evo -as),
-  # se3 (rigid, evo -a), scale (scale only, evo -s), none.
+  # se3 (rigid, evo -a), scale (scale only, evo -s), none; sim3_view: sim3 on the camera centres
+  # and the points they view at the run's viewing distance (the frame to place a map in).
   method: sim3
   # Fit on the first N matched poses only (null = all). The seed fitted on ~150 of ~1000 frames.
   frames: null

@@ -36,7 +36,9 @@ rugosity:
   resolution_gsd: 4.0        # the surface is measured on the DEM averaged to this × GSD (a chain link; finer counts noise as roughness)
   min_cell_coverage: 0.5     # cells with less mapped area than this fraction get no value
 alignment:
-  method: sim3               # --markers: fit this alignment of the trajectory to the marker poses
+  method: sim3_view          # --markers: fit this alignment of the trajectory to the marker poses: the camera
+                             # centres and the points they view (a straight survey line leaves its roll to
+                             # the positions' mm of lateral noise otherwise; vbm.evaluate.alignment)
   t_max_diff: 0.02           # s, pose association tolerance (as vbm evaluate)
 gcp:                         # --gcp markers_layout.yaml: the fiducials' corners place the map (ground control points)
   max_frames: 600            # posed frames searched for fiducials: the keyframes plus frames evenly spread between them

@@ -13,10 +13,10 @@ from hypothesis import given, settings, strategies as st
 from vbm.errors import ConfigError, DataError
 from vbm.evaluate import evaluate
 from vbm.evaluate._fastcsv import write_numeric_csv
-from vbm.evaluate.alignment import fit_alignment, select_fit_pairs
+from vbm.evaluate.alignment import fit_alignment, select_fit_pairs, viewing_distance
 from vbm.evaluate.association import associate, match_timestamps
 from vbm.evaluate import metrics as M
-from vbm.geometry.lie import so3_exp
+from vbm.geometry.lie import so3_exp, so3_log
 from vbm.geometry.quaternion import matrix_to_quat
 from vbm.io.trajectory import Trajectory, write_tum
 
@@ -325,3 +325,56 @@ def test_degenerate_estimate_end_to_end(tmp_path, kind, capsys):
     rc = main(["-q", "evaluate", str(tmp_path / "est.tum"), "-g", str(tmp_path / "gt.tum"), "-o", str(tmp_path / "rep")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "alignment" in err[0]
+
+
+def _survey_line(rng: np.random.Generator, n: int = 300, altitude: float = 1.5):
+    """Down-looking cameras along a straight line (x), altitude varying by ±0.3 m: the roll about
+    the line is fixed by the positions only through the altitude changes."""
+    x = np.linspace(0.0, 10.0, n)
+    p = np.column_stack([x, np.zeros(n), altitude + 0.3 * np.sin(x)])
+    down = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])   # camera z axis points at the seabed
+    R = np.einsum("nij,jk->nik", so3_exp(rng.normal(size=(n, 3)) * 0.002), down)
+    return p, R
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_sim3_view_keeps_the_roll_that_positions_alone_lose(seed):
+    """A lateral position error that follows the altitude (y off by 1 % of the altitude change: a
+    camera rolled by θ and one shifted by θ·h look alike from altitude h, and tracking trades one
+    for the other) tilts a positions-only Sim(3) about the line by ~0.6°; fitted with the points the
+    cameras view, the tilt follows the (accurate) orientations."""
+    rng = np.random.default_rng(seed)
+    p, R = _survey_line(rng)
+    Rs = so3_exp(np.array([0.1, -0.4, 1.2]))
+    s, t = 0.7, np.array([3.0, -2.0, 0.5])
+    # estimate = the truth in another similarity frame, lateral (y) noise on its positions only
+    lateral = 0.01 * (p[:, 2] - p[:, 2].mean()) + rng.normal(size=len(p)) * 0.002
+    noisy = p + np.column_stack([np.zeros(len(p)), lateral, np.zeros(len(p))])
+    est_p = ((noisy - t) @ Rs) / s
+    est_R = np.einsum("ji,njk->nik", Rs, R)
+    pts = np.column_stack([rng.uniform(-1, 11, 4000), rng.uniform(-1, 1, 4000), np.zeros(4000)])
+    L = viewing_distance(est_p, est_R[:, :, 2], ((pts - t) @ Rs) / s)
+    assert L * s == pytest.approx(np.median(p[:, 2]), rel=0.01)   # the median altitude, in the estimate's units
+    tilt = {}
+    for method in ("sim3", "sim3_view"):
+        al = fit_alignment(est_p, p, method, est_axes=est_R[:, :, 2], gt_axes=R[:, :, 2], view_distance=L)
+        tilt[method] = np.degrees(np.linalg.norm(so3_log(al.R @ Rs.T)))
+        assert al.scale == pytest.approx(s, rel=5e-3)
+    assert tilt["sim3"] > 0.4 and tilt["sim3_view"] < 0.3 * tilt["sim3"]
+    with pytest.raises(DataError, match="viewing distance"):
+        fit_alignment(est_p, p, "sim3_view")
+
+
+def test_evaluate_sim3_view_reads_the_viewing_distance_from_the_runs_map(tmp_path):
+    from vbm.errors import InputError
+    from vbm.io.ply import write_point_cloud
+
+    run, gt, Rs = _write_pair(tmp_path, scale=0.5)
+    with pytest.raises(InputError, match="map.ply"):
+        evaluate(run, gt, None, align="sim3_view", plots=False)
+    est = evaluate(run, gt, None, plots=False)   # exact similarity: both fits give it
+    rng = np.random.default_rng(3)
+    write_point_cloud(run / "map.ply", rng.normal(size=(5000, 3)) * 3.0)
+    res = evaluate(run, gt, None, align="sim3_view", plots=False)
+    assert res.alignment.method == "sim3_view" and "view" in res.alignment.selection
+    np.testing.assert_allclose(res.alignment.matrix(), est.alignment.matrix(), atol=1e-9)

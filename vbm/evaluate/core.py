@@ -30,6 +30,22 @@ def resolve_estimate(path: str | Path) -> Path:
     return p
 
 
+def _run_viewing_distance(est_file: Path, positions: np.ndarray, axes: np.ndarray) -> float:
+    """The cameras' viewing distance from the sparse map.ply beside the run's trajectory."""
+    from vbm.evaluate.alignment import viewing_distance
+    from vbm.io.ply import read_point_cloud
+
+    mp = est_file.parent / "map.ply"
+    if not mp.is_file():
+        raise InputError("--align sim3_view needs the run's map.ply beside the trajectory (the cameras' viewing "
+                         "distance); give the run folder as ESTIMATE", path=est_file, field="align")
+    L = viewing_distance(positions, axes, read_point_cloud(mp)[0])
+    if L is None:
+        raise DataError("--align sim3_view: no camera sees enough of map.ply to give a viewing distance",
+                        path=mp, field="align")
+    return L
+
+
 def _find_maps(estimate: Path, map_path: str | Path | None) -> list[Path]:
     """map.ply and map_filtered.ply: from ``map_path`` (and its filtered sibling) or the run folder."""
     if map_path is not None:
@@ -172,7 +188,11 @@ def evaluate(estimate_path: str | Path, ground_truth_path: str | Path, out_dir: 
     note("aligning")
     t1 = time.perf_counter()
     used, selection = select_fit_pairs(len(ei), est_times, align_frames, window)
-    alignment = fit_alignment(est_p, gt_p, method, used, selection)
+    view = {}
+    if method == "sim3_view":
+        view = {"est_axes": est_R[:, :, 2], "gt_axes": gt_R[:, :, 2],
+                "view_distance": _run_viewing_distance(est_file, est_p, est_R[:, :, 2])}
+    alignment = fit_alignment(est_p, gt_p, method, used, selection, **view)
     est_pa = alignment.apply_points(est_p)
     est_Ra = alignment.apply_rotations(est_R)
     timings["align"] = time.perf_counter() - t1

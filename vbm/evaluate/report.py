@@ -168,7 +168,7 @@ def report_markdown(result: "EvaluationResult", plots: dict[str, Path]) -> str:
           f"- ground truth: `{result.ground_truth_path}`",
           f"- association: {a.describe()}",
           f"- alignment: **{al.method}** fitted on {al.selection}; scale {al.scale:.6f}"
-          + (f" (estimate scale error {result.scale_error_pct:+.3f} %)" if al.method in ("sim3", "scale") else ""),
+          + (f" (estimate scale error {result.scale_error_pct:+.3f} %)" if al.method in ("sim3", "scale", "sim3_view") else ""),
           "", "## Absolute error (after alignment)\n", summary_markdown(result),
           "Signed errors are estimate − ground truth along the ground truth's axes; radius is their norm.\n",
           "## Relative error (drift)\n", _rpe_markdown(result)]
