@@ -3,7 +3,9 @@
 depth:
   scale: 0.5                 # depth images at this fraction of the video resolution (1 = full)
   neighbours: 2              # posed frames matched against each keyframe (half before it, half after)
-  neighbours_from: keyframes # keyframes (bundle-adjusted poses) or frames (every posed frame)
+  neighbours_from: auto      # keyframes (bundle-adjusted poses), frames (every posed frame) or auto: a keyframe
+                             # near the wanted baseline, else the posed frame nearest to it (keyframes far apart)
+  keyframe_tolerance: 0.5    # auto: a keyframe is near when |baseline/depth − baseline_ratio| <= this × baseline_ratio
   baseline_ratio: 0.12       # wanted baseline / scene depth of a neighbour (parallax ~7 deg: precise, still alike)
   min_baseline_ratio: 0.04   # below this a neighbour adds no depth information and is not used
   max_frame_gap_s: 4.0       # neighbours are searched this far in time from the keyframe

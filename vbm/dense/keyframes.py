@@ -17,7 +17,7 @@ import numpy as np
 
 from vbm.dense.depth import VirtualCamera
 from vbm.dense.run_input import RunInput
-from vbm.errors import DataError
+from vbm.errors import ConfigError, DataError
 
 
 @dataclass
@@ -59,8 +59,15 @@ def plan_keyframes(run: RunInput, vcam: VirtualCamera, cfg: dict[str, Any]) -> l
     if cap is not None and len(kfs) > int(cap):
         kfs = kfs[np.unique(np.round(np.linspace(0, len(kfs) - 1, int(cap))).astype(int))]
     # keyframe poses are bundle-adjusted; other frames' poses are less exact in rotation, which
-    # depth over a short baseline feels most (0.1 deg at baseline/depth 0.12 is ~1.5 % of depth)
-    kf_only = str(cfg.get("neighbours_from", "keyframes")) == "keyframes"
+    # depth over a short baseline feels most (0.1 deg at baseline/depth 0.12 is ~1.5 % of depth).
+    # But keyframes can lie far apart (a survey over open sand: 17 frames, baseline/depth 0.34,
+    # where ZNCC windows no longer look alike and 16 % of the pixels got depth): "auto" takes a
+    # keyframe when one lies within keyframe_tolerance × the wanted baseline, else the best frame.
+    source = str(cfg.get("neighbours_from", "auto"))
+    if source not in ("auto", "keyframes", "frames"):
+        raise ConfigError(f"depth.neighbours_from must be auto, keyframes or frames, got {source!r}",
+                          field="neighbours_from")
+    tolerance = float(cfg.get("keyframe_tolerance", 0.5))
     is_kf = np.isin(run.frames, run.kf_frames)
     centres = run.T_wc[:, :3, 3]
     axes = run.T_wc[:, :3, 2]
@@ -79,7 +86,7 @@ def plan_keyframes(run: RunInput, vcam: VirtualCamera, cfg: dict[str, Any]) -> l
         same_view = axes @ axes[i] > np.cos(np.radians(30.0))   # roughly the same viewing direction
         usable = near_in_time & same_view & (base >= min_ratio * zm)
         usable[i] = False
-        if kf_only:
+        if source == "keyframes":
             usable &= is_kf
         cost = np.abs(base - ratio * zm)
         chosen: list[int] = []
@@ -88,6 +95,11 @@ def plan_keyframes(run: RunInput, vcam: VirtualCamera, cfg: dict[str, Any]) -> l
         sides = [before, after]
         want = [J // 2, J - J // 2]
         for s, side in enumerate(sides):
+            if source == "auto":
+                kf_side = side[is_kf[side]]
+                good = kf_side[cost[kf_side] <= tolerance * ratio * zm]
+                if len(good) >= want[s]:
+                    side = good
             if len(side):
                 chosen += side[np.argsort(cost[side], kind="stable")[:want[s]]].tolist()
         if len(chosen) < J:     # one side has too few: fill from the rest
