@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from vbm.camera.base import CameraModel
+from vbm.dense._sweep_kernels import keep_best_plane, score_neighbour
 from vbm.errors import DataError
 
 
@@ -154,9 +155,11 @@ def plane_sweep(ref: np.ndarray, neighbours: list[np.ndarray], T_nr: list[np.nda
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
     eps = np.float32(1e-3)
     ones = np.ones((h, w), np.uint8)
+    total = np.zeros((h, w), np.float32)
+    count = np.zeros((h, w), np.float32)
     for k in range(n_planes):
-        total = np.zeros((h, w), np.float32)
-        count = np.zeros((h, w), np.float32)
+        total.fill(0.0)
+        count.fill(0.0)
         for j in range(J):
             Hk = Hs[j][k]
             Wp = cv2.warpPerspective(neighbours[j], Hk, (w, h), flags=flags, borderMode=cv2.BORDER_REPLICATE)
@@ -164,27 +167,9 @@ def plane_sweep(ref: np.ndarray, neighbours: list[np.ndarray], T_nr: list[np.nda
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
             # one 3-channel box filter gives E[W], E[W²], E[IW] over the window
             m = _box(cv2.merge([Wp, Wp * Wp, I * Wp]), win)
-            mw, m2, miw = m[:, :, 0], m[:, :, 1], m[:, :, 2]
-            cov = miw - mu * mw                      # window covariance E[IW] − E[I]E[W]
-            vw = np.maximum(m2 - mw * mw, 0.0)
-            z = cov / np.sqrt(var * vw + eps)
-            z[~inside] = -1.0
-            better = z > own_best[j]
-            np.copyto(own_best[j], z, where=better)
-            np.copyto(own_k[j], np.int32(k), where=better)
-            total += z
-            count += inside
-        score = np.where(count > 0, total / np.maximum(count, 1), np.float32(-1.0))
+            score_neighbour(m, mu, var, inside, own_best[j], own_k[j], total, count, k, eps)
         # any neighbour not seeing the pixel lowers the mean; counted views are what the consistency check uses
-        if k > 0:
-            just = best_k == k - 1
-            np.copyto(right, score, where=just)
-        better = score > best
-        np.copyto(best, score, where=better)
-        np.copyto(best_k, np.int32(k), where=better)
-        np.copyto(left, prev, where=better)
-        np.copyto(right, nan, where=better)
-        prev = score
+        keep_best_plane(total, count, best, best_k, left, right, prev, k)
     # parabola through (k−1, k, k+1) of the joint score
     denom = left - 2 * best + right
     with np.errstate(invalid="ignore", divide="ignore"):
