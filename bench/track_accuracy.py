@@ -333,20 +333,28 @@ def housings_main(a: argparse.Namespace) -> None:
     print(f"{'housing':22s} {'fit':12s} {'ATE mm':>8s} {'posed %':>8s} {'approx rms/max px':>18s} {'offset mm':>9s} "
           f"{'cpu fps':>7s} {'vs no port':>10s}")
     ref = {f: r["ate_m"] for n, f, _, r in rows if n == "no_port" and "error" not in r}
+    # like against like: exact refraction has the altitude (metric scale), so it is compared with
+    # the no-port run given the same altitude ("metric"); the unscaled fits with the unscaled one
+    base_of = {"exact": ref.get("metric"), "metric": ref.get("metric")}
     base_ate = ref.get("none")
     for name, fit, alt, r in rows:
         if "error" in r:
             print(f"{name:22s} {fit:12s} error: {r['error']}")
             continue
         ap = r.get("approx", (0, 0, 0))
-        rel = f"{r['ate_m'] / base_ate:10.2f}" if base_ate else f"{'-':>10s}"
+        b = base_of.get(fit, base_ate)
+        rel = f"{r['ate_m'] / b:10.2f}" if b else f"{'-':>10s}"
         print(f"{name:22s} {fit:12s} {1000 * r['ate_m']:8.2f} {r['posed_pct']:8.1f} {ap[0]:8.2f}/{ap[1]:<9.2f} "
               f"{ap[2]:9.2f} {r['frames'] / r['cpu_s']:7.1f} {rel}")
-    if base_ate:
-        for fit, goal in (("exact", 1.10), ("depth_range", 1.50)):
-            worst = max((r["ate_m"] / base_ate for n, f, _, r in rows if f == fit and "error" not in r), default=np.nan)
-            print(f"{fit}: worst housing / no port = {worst:.2f} (goal <= {goal:.2f}): "
-                  f"{'met' if worst <= goal else 'NOT met'}")
+    for fit, goal, ref_fit in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none")):
+        b = ref.get(ref_fit)
+        if not b:
+            continue
+        worst = max((r["ate_m"] / b for n, f, _, r in rows if f == fit and "error" not in r), default=np.nan)
+        print(f"{fit}: worst housing / no port ({ref_fit}) = {worst:.2f} (goal <= {goal:.2f}): "
+              f"{'met' if worst <= goal else 'NOT met'}")
+    print("(vs no port: exact and metric against the no-port run given the same altitude (metric), the "
+          "unscaled fits against the unscaled no-port run (none))")
 
 
 def print_refinement(label: str, d: dict) -> None:

@@ -6,8 +6,8 @@ camera:
   flatport_depth_range_factors: [0.5, 2.0]   # the dive's depths, as factors of it (the issue's 4x altitude range)
   flatport_depth_range_m: null       # or [min, max] in m (--depth-range MIN:MAX), over the factors
   flatport_fit: depth_range          # depth_range: central model over the range, centre free on the axis;
-                                     # exact: plus exact-refraction corrections (needs scale.altitude_m; on the
-                                     # housings bench it was worse than depth_range: see docs/internals.md);
+                                     # exact: plus exact-refraction corrections (needs scale.altitude_m or
+                                     # markers; experimental: see the README's Track paragraph);
                                      # auto: exact when the scale is metric, else depth_range;
                                      # one_plane: fitted at the working distance only (the old model)
 

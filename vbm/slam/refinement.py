@@ -75,8 +75,10 @@ def frame_poses(slam: Any) -> tuple[list[np.ndarray | None], np.ndarray]:
 
 
 def map_statistics(m: Map, f: float, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
-                   frame_T: dict[int, np.ndarray] | None = None) -> dict[str, float]:
+                   frame_T: dict[int, np.ndarray] | None = None, refraction: Any = None) -> dict[str, float]:
     """Reprojection RMS (px), observation counts and mean track length of the map (and frames).
+
+    With ``refraction`` the residuals are the exact flat-port ones (observations corrected).
 
     Track length: keyframes observing an alive point with ≥ 2 observations, averaged over those
     points; with frame observations also the frames (keyframes included) that observe it.
@@ -89,7 +91,9 @@ def map_statistics(m: Map, f: float, frame_obs: dict[int, tuple[np.ndarray, np.n
             continue
         sel = alive[kf.pids]
         xp, z = project(kf.T_cw, m.xyz[kf.pids[sel]])
-        e = np.sum(((xp - kf.xn[sel]) * f) ** 2, axis=1)
+        xo = kf.xn[sel] if refraction is None else refraction.correct_keyframe(kf.T_cw, m.xyz[kf.pids[sel]],
+                                                                                kf.xn[sel])
+        e = np.sum(((xp - xo) * f) ** 2, axis=1)
         e = e[np.isfinite(e) & (z > 0)]
         sq += float(e.sum())
         n_kf_obs += len(e)
@@ -105,7 +109,8 @@ def map_statistics(m: Map, f: float, frame_obs: dict[int, tuple[np.ndarray, np.n
             n_fr += int(sel.sum())
             if T is not None:
                 xp, z = project(T, m.xyz[pid[sel]])
-                e = np.sum(((xp - xn[sel]) * f) ** 2, axis=1)
+                xo = xn[sel] if refraction is None else refraction.correct_keyframe(T, m.xyz[pid[sel]], xn[sel])
+                e = np.sum(((xp - xo) * f) ** 2, axis=1)
                 e = e[np.isfinite(e) & (z > 0)]
                 sq += float(e.sum())
         out["frame_observations"] = n_fr
@@ -213,12 +218,17 @@ class _Matcher:
 
 
 def refine_pose(T_cw: np.ndarray, X: np.ndarray, xn: np.ndarray, f: float, outlier_px: float,
-                iterations: int = 10) -> tuple[np.ndarray, np.ndarray]:
-    """Motion-only LM refinement with one outlier re-classification: (pose, inlier mask)."""
+                iterations: int = 10, refraction: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """Motion-only LM refinement with one outlier re-classification: (pose, inlier mask).
+
+    With ``refraction`` (``vbm.slam.refraction.ExactRefraction``) the observations are corrected
+    at the current pose before each LM pass and the outlier test is on the exact residuals.
+    """
     if len(X) < 6:
         return T_cw, np.zeros(len(X), bool)
     Xc = np.ascontiguousarray(X, np.float64)
-    xc = np.ascontiguousarray(xn, np.float64)
+    xn = np.ascontiguousarray(xn, np.float64)
+    xc = xn if refraction is None else np.ascontiguousarray(refraction.correct_keyframe(T_cw, Xc, xn))
     I3 = np.eye(3)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(iterations), 1e-10)
     rv, tv = pose_to_rt(T_cw)
@@ -226,6 +236,8 @@ def refine_pose(T_cw: np.ndarray, X: np.ndarray, xn: np.ndarray, f: float, outli
     for _ in range(2):
         rv, tv = cv2.solvePnPRefineLM(Xc[mask], xc[mask], I3, None, rv, tv, crit)
         T = rt_to_pose(rv, tv)
+        if refraction is not None:      # re-linearised at the new pose
+            xc = np.ascontiguousarray(refraction.correct_keyframe(T, Xc, xn))
         xp, z = project(T, Xc)
         mask = (z > 0) & (np.linalg.norm(xp - xc, axis=1) * f < outlier_px)
         if mask.sum() < 6:
@@ -264,7 +276,8 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
     t0, c0 = time.perf_counter(), time.process_time()
     m: Map = slam.map
     f = float(slam.fe.f)
-    before = map_statistics(m, f)
+    rf = slam.fe.refraction         # exact flat-port residuals (metric map), or None
+    before = map_statistics(m, f, refraction=rf)
     poses, seg_of = frame_poses(slam)
     recs = slam.records
     rec_of = {r.index: i for i, r in enumerate(recs) if poses[i] is not None}
@@ -295,17 +308,17 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
         nonlocal n_new_kf_obs, n_fused
         own = list(refs.get(item.segment, ()))
         pid, xn = matcher.match(item, own)
-        T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px)
+        T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px, refraction=rf)
         if inl.sum() < min_obs:
             # the tracked pose is off by more than the search radius: search wider, locate the
             # frame on those finds (looser outlier test), then search again at the normal radius
             pid, xn = matcher.match(item, own, radius_factor=retry_factor)
-            T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px * retry_factor)
+            T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px * retry_factor, refraction=rf)
             if inl.sum() < min_obs:
                 return
             item.T_cw = T
             pid, xn = matcher.match(item, own)
-            T, inl = refine_pose(T, m.xyz[pid], xn, f, outlier_px)
+            T, inl = refine_pose(T, m.xyz[pid], xn, f, outlier_px, refraction=rf)
             if inl.sum() < min_obs:
                 return
         pid, xn = pid[inl], xn[inl]
@@ -369,7 +382,8 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
         if i in refined:
             continue
         ok = m.alive[pid]
-        T, inl = refine_pose(start_T[i], m.xyz[pid[ok]], xn[ok].astype(float), f, outlier_px)
+        T, inl = refine_pose(start_T[i], m.xyz[pid[ok]], xn[ok].astype(float), f, outlier_px,
+                              refraction=rf)
         if inl.sum() >= min_obs:
             refined[i] = T
     for k, kf in m.keyframes.items():      # keyframes' own records take the keyframe pose
@@ -378,7 +392,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
             refined[i] = kf.T_cw.copy()
     n_written = _write_back(slam, refined)
     t_pose = time.perf_counter() - ts
-    after = map_statistics(m, f, frame_obs, refined)
+    after = map_statistics(m, f, frame_obs, refined, rf)
     return {"enabled": True, "time_s": round(time.perf_counter() - t0, 3),
             "cpu_s": round(time.process_time() - c0, 3),
             "timings_s": {"rematch": round(t_match, 3), "bundle_adjustment": round(t_ba, 3),
@@ -402,6 +416,7 @@ def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], p
     """One BA over all keyframes (each segment's first fixed) and a spread subset of frames."""
     m = slam.map
     cam = slam.fe.camera
+    rf = slam.fe.refraction   # observations corrected at the tracked estimate: exact residuals
     kfs = sorted(m.keyframes)
     frames = sorted(frame_obs)
     n_max = int(cfg["ba_max_frames"])
@@ -422,7 +437,8 @@ def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], p
         sel = j >= 0
         ok_.append(np.full(int(sel.sum()), len(ids)))
         opt_.append(j[sel])
-        uv_.append(kf.xn[sel] * f + c)
+        xn = kf.xn[sel] if rf is None else rf.correct_keyframe(kf.T_cw, m.xyz[kf.pids[sel]], kf.xn[sel])
+        uv_.append(xn * f + c)
         ids.append(k)
         Ts.append(kf.T_cw)
     n_per = int(cfg["ba_frame_observations"])
@@ -434,7 +450,10 @@ def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], p
             sel = sel[np.linspace(0, len(sel) - 1, n_per).round().astype(int)]
         ok_.append(np.full(len(sel), len(ids)))
         opt_.append(j[sel])
-        uv_.append(xn[sel].astype(float) * f + c)
+        xs = xn[sel].astype(float)
+        if rf is not None:
+            xs = rf.correct_keyframe(poses[i], m.xyz[pts[j[sel]]], xs)
+        uv_.append(xs * f + c)
         ids.append(-1 - i)                 # negative: not a keyframe (apply_solution skips it)
         Ts.append(poses[i])
     fixed_ids = set()                      # each segment's gauge: its first keyframe held
@@ -448,7 +467,7 @@ def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], p
                    (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height), float(cfg["huber_px"]),
                    int(cfg["ba_iterations"]))
     sol = solve_problem(pb)
-    res = apply_solution(m, pb, sol, float(cfg["ba_outlier_px"]))
+    res = apply_solution(m, pb, sol, float(cfg["ba_outlier_px"]), rf)
     frame_T = {-1 - int(k): sol.T_cw[n] for n, k in enumerate(ids) if k < 0}
     return {"frames": len(frames), "observations": int(len(pb.obs_kf)), "outliers": res.n_outliers,
             "frame_T": frame_T}

@@ -464,9 +464,6 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
         return {"enabled": False, "reason": "live input (cannot be read twice)"}
     if not slam.map.keyframes:
         return {"enabled": False, "reason": "no map"}
-    if slam.fe.refraction is not None:
-        return {"enabled": False, "reason": "exact refraction: the refinement's BA and pose refinement have no "
-                                            "refraction corrections yet"}
     from vbm.slam.processing import prepared_frames
     from vbm.slam.refinement import refine_offline
     frames = prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
