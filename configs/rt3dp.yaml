@@ -14,8 +14,6 @@ search_model:                # the evaluation-point grid around the left image c
   e1_px: 12                  # e1: grid step in x (px); 21 × 19 = 399 points at 12 px
   e2_px: 12                  # e2: grid step in y (px)
   min_saturation: 0.08       # hue is ignored on points greyer than this (0..1): hue is undefined on grey
-  flatport_refit_fraction: 0.05  # flat ports: refit the central model at a new model's seabed distance
-                             # when it moved by more than this fraction since the last fit
 
 fitness:                     # F = (F_H + F_B)/2, eq. 1-3, with mean (not summed) differences
   blur_sigma_px: 1.5         # Gaussian blur of both images before sampling: widens the basin the GA climbs

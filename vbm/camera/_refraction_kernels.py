@@ -75,40 +75,45 @@ def solve_sin_air(rho, h, d, t, mu_g, mu_w, s0):
 
 
 @njit(cache=True, fastmath=False)
+def project_flatport_point(X, Y, Z, code, lp, nx, ny, nz, d, t, mu_g, mu_w):
+    """Pixel (u, v, ok) of one water point (X, Y, Z) in the lens frame (NaN and False where invalid)."""
+    z_v = d * (1.0 - 1.0 / mu_w) + t * (1.0 - mu_g / mu_w)
+    zn = X * nx + Y * ny + Z * nz
+    h = zn - d - t
+    if not (h >= 0.0):  # the point must be in the water, beyond the outer glass surface
+        return np.nan, np.nan, False
+    ex, ey, ez = X - zn * nx, Y - zn * ny, Z - zn * nz
+    rho = math.sqrt(ex * ex + ey * ey + ez * ez)
+    ok = True
+    if rho > 1e-300:
+        # Start from the paraxial solution: the water ray seems to come from the axis point
+        # z_v = d (1 - 1/μw) + t (1 - μg/μw); Snell takes its angle back to air.
+        dz = zn - z_v
+        s0 = rho / math.sqrt(rho * rho + dz * dz) / mu_w
+        s, ok = solve_sin_air(rho, h, d, t, mu_g, mu_w, s0)
+        c = math.sqrt(1.0 - s * s)
+        k = s / rho
+        vx, vy, vz = c * nx + k * ex, c * ny + k * ey, c * nz + k * ez
+    else:
+        vx, vy, vz = nx, ny, nz
+    if not ok:
+        return np.nan, np.nan, False
+    u, v, ok = project_dir(code, lp, vx, vy, vz)
+    if not ok:
+        return np.nan, np.nan, False
+    return u, v, True
+
+
+@njit(cache=True, fastmath=False)
 def project_flatport(P, code, lp, n, d, t, mu_g, mu_w):
     """Pixels [N,2] (NaN where invalid) and validity [N] of water points P [N,3]."""
     m = P.shape[0]
     px = np.empty((m, 2))
     valid = np.empty(m, dtype=np.bool_)
-    nx, ny, nz = n[0], n[1], n[2]
-    z_v = d * (1.0 - 1.0 / mu_w) + t * (1.0 - mu_g / mu_w)
     for i in range(m):
-        X, Y, Z = P[i, 0], P[i, 1], P[i, 2]
-        zn = X * nx + Y * ny + Z * nz
-        h = zn - d - t
-        ok = h >= 0.0  # the point must be in the water, beyond the outer glass surface
-        if ok:
-            ex, ey, ez = X - zn * nx, Y - zn * ny, Z - zn * nz
-            rho = math.sqrt(ex * ex + ey * ey + ez * ez)
-            if rho > 1e-300:
-                # Start from the paraxial solution: the water ray seems to come from the axis point
-                # z_v = d (1 - 1/μw) + t (1 - μg/μw); Snell takes its angle back to air.
-                dz = zn - z_v
-                s0 = rho / math.sqrt(rho * rho + dz * dz) / mu_w
-                s, ok = solve_sin_air(rho, h, d, t, mu_g, mu_w, s0)
-                c = math.sqrt(1.0 - s * s)
-                k = s / rho
-                vx, vy, vz = c * nx + k * ex, c * ny + k * ey, c * nz + k * ez
-            else:
-                vx, vy, vz = nx, ny, nz
-        if ok:
-            u, v, ok = project_dir(code, lp, vx, vy, vz)
-        if ok:
-            px[i, 0] = u
-            px[i, 1] = v
-        else:
-            px[i, 0] = np.nan
-            px[i, 1] = np.nan
+        u, v, ok = project_flatport_point(P[i, 0], P[i, 1], P[i, 2], code, lp, n[0], n[1], n[2], d, t, mu_g, mu_w)
+        px[i, 0] = u
+        px[i, 1] = v
         valid[i] = ok
     return px, valid
 
@@ -129,6 +134,28 @@ def refract(vx, vy, vz, nx, ny, nz, mu):
 
 
 @njit(cache=True, fastmath=False)
+def unproject_flatport_pix(u, v, code, lp, nx, ny, nz, d, t, mu_g, mu_gw):
+    """(ox, oy, oz, wx, wy, wz, ok): the ray of pixel (u, v) in water, from its point on the outer
+    glass surface, unit direction; ``mu_gw`` = n_glass/n_water. NaN and False where invalid."""
+    vx, vy, vz, ok = unproject_pix(code, lp, u, v)
+    c0 = vx * nx + vy * ny + vz * nz
+    if not (ok and c0 > 0.0):
+        return np.nan, np.nan, np.nan, np.nan, np.nan, np.nan, False
+    a = d / c0
+    ox, oy, oz = a * vx, a * vy, a * vz           # on the inner surface
+    wx, wy, wz, ok = refract(vx, vy, vz, nx, ny, nz, mu_g)
+    if ok:
+        c1 = wx * nx + wy * ny + wz * nz
+        b = t / c1
+        ox, oy, oz = ox + b * wx, oy + b * wy, oz + b * wz   # on the outer surface
+        wx, wy, wz, ok = refract(wx, wy, wz, nx, ny, nz, mu_gw)
+    if not ok:
+        return np.nan, np.nan, np.nan, np.nan, np.nan, np.nan, False
+    inv = 1.0 / math.sqrt(wx * wx + wy * wy + wz * wz)
+    return ox, oy, oz, wx * inv, wy * inv, wz * inv, True
+
+
+@njit(cache=True, fastmath=False)
 def unproject_flatport(px, code, lp, n, d, t, mu_g, mu_gw):
     """Ray origins on the outer glass surface [N,3] and unit water directions [N,3] of pixels [N,2].
 
@@ -139,27 +166,29 @@ def unproject_flatport(px, code, lp, n, d, t, mu_g, mu_gw):
     org = np.empty((m, 3))
     dirs = np.empty((m, 3))
     valid = np.empty(m, dtype=np.bool_)
-    nx, ny, nz = n[0], n[1], n[2]
     for i in range(m):
-        vx, vy, vz, ok = unproject_pix(code, lp, px[i, 0], px[i, 1])
-        c0 = vx * nx + vy * ny + vz * nz
-        if ok and c0 > 0.0:
-            a = d / c0
-            ox, oy, oz = a * vx, a * vy, a * vz           # on the inner surface
-            wx, wy, wz, ok = refract(vx, vy, vz, nx, ny, nz, mu_g)
-            if ok:
-                c1 = wx * nx + wy * ny + wz * nz
-                b = t / c1
-                ox, oy, oz = ox + b * wx, oy + b * wy, oz + b * wz   # on the outer surface
-                wx, wy, wz, ok = refract(wx, wy, wz, nx, ny, nz, mu_gw)
-        else:
-            ok = False
-        if ok:
-            inv = 1.0 / math.sqrt(wx * wx + wy * wy + wz * wz)
-            org[i, 0], org[i, 1], org[i, 2] = ox, oy, oz
-            dirs[i, 0], dirs[i, 1], dirs[i, 2] = wx * inv, wy * inv, wz * inv
-        else:
-            org[i, :] = np.nan
-            dirs[i, :] = np.nan
+        ox, oy, oz, wx, wy, wz, ok = unproject_flatport_pix(px[i, 0], px[i, 1], code, lp, n[0], n[1], n[2],
+                                                            d, t, mu_g, mu_gw)
+        org[i, 0], org[i, 1], org[i, 2] = ox, oy, oz
+        dirs[i, 0], dirs[i, 1], dirs[i, 2] = wx, wy, wz
         valid[i] = ok
     return org, dirs, valid
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def project_any(code, lp, hp, X, Y, Z):
+    """Pixel (u, v, ok) of a point through a central lens (``hp`` empty) or behind a flat port,
+    ``hp`` = [nx, ny, nz, d, t, mu_g, mu_w, mu_gw] (``housing_kernel_params``): one kernel for both."""
+    if hp.shape[0] == 0:
+        return project_dir(code, lp, X, Y, Z)
+    return project_flatport_point(X, Y, Z, code, lp, hp[0], hp[1], hp[2], hp[3], hp[4], hp[5], hp[6])
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def unproject_any(code, lp, hp, u, v):
+    """(ox, oy, oz, dx, dy, dz, ok): the ray of pixel (u, v), from the origin for a central lens
+    (``hp`` empty), from the outer glass surface behind a flat port (see ``project_any``)."""
+    if hp.shape[0] == 0:
+        dx, dy, dz, ok = unproject_pix(code, lp, u, v)
+        return 0.0, 0.0, 0.0, dx, dy, dz, ok
+    return unproject_flatport_pix(u, v, code, lp, hp[0], hp[1], hp[2], hp[3], hp[4], hp[5], hp[7])

@@ -160,6 +160,13 @@ class FlatPortCamera(CameraModel):
         h = self.housing
         return (h.normal_array, h.distance, h.thickness, h.n_air / h.n_glass, h.n_air / h.n_water)
 
+    def housing_kernel_params(self) -> np.ndarray:
+        """The housing for ``_refraction_kernels.project_any`` / ``unproject_any``:
+        [nx, ny, nz, distance, thickness, n_air/n_glass, n_air/n_water, n_glass/n_water]."""
+        h = self.housing
+        return np.ascontiguousarray(np.r_[h.normal_array, h.distance, h.thickness, h.n_air / h.n_glass,
+                                          h.n_air / h.n_water, h.n_glass / h.n_water], dtype=float)
+
     def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Pixels [N,2] and validity [N] of points in the water [N,3] (camera frame).
 

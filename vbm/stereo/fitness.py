@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
-from vbm.camera._lens_kernels import project_dir, unproject_pix
+from vbm.camera._refraction_kernels import project_any, unproject_any
 
 HUE_LEVELS = 256.0  # cv2.COLOR_BGR2HSV_FULL: hue 0..255 for 0..360°
 HUE_MAX_DIFF = 128.0  # the largest circular hue difference, in those units
@@ -144,7 +144,7 @@ def sample_hue(img, u, v):
 
 
 @njit(cache=True)
-def _camera_terms(M, c, pts, mh, mb, mw, code, p, hue, bright, origin, margin, dbuf, okbuf):
+def _camera_terms(M, c, pts, mh, mb, mw, code, p, hp, hue, bright, origin, margin, dbuf, okbuf):
     """Hue and brightness difference sums of the model seen by one camera under X_cam = M X + c.
 
     Returns (sum |ΔH| w, sum w, sum |ΔB| (after the optional mean removal is done by the caller),
@@ -159,7 +159,7 @@ def _camera_terms(M, c, pts, mh, mb, mw, code, p, hue, bright, origin, margin, d
         X = M[0, 0] * pts[i, 0] + M[0, 1] * pts[i, 1] + M[0, 2] * pts[i, 2] + c[0]
         Y = M[1, 0] * pts[i, 0] + M[1, 1] * pts[i, 1] + M[1, 2] * pts[i, 2] + c[1]
         Z = M[2, 0] * pts[i, 0] + M[2, 1] * pts[i, 1] + M[2, 2] * pts[i, 2] + c[2]
-        u, v, ok = project_dir(code, p, X, Y, Z)
+        u, v, ok = project_any(code, p, hp, X, Y, Z)
         u -= origin[0]
         v -= origin[1]
         if ok:
@@ -221,12 +221,13 @@ def gene_transforms(genes: np.ndarray, R_LH: np.ndarray, t_LH: np.ndarray, R_RL:
 
 
 @njit(cache=True, parallel=True)
-def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, code_r, p_r, lh, lb, rh, rb,
+def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, h_l, code_r, p_r, h_r, lh, lb, rh, rb,
                               lo, ro, hue_scale, bright_scale, zero_mean, margin):
     """F = (F_H + F_B)/2 (eq. 1) of P candidates given as per-camera transforms; (F[P], in-view fraction[P]).
 
     ``pts`` [N,3] are the model points in Σ_H(m), ``mh, mb, mw`` their hue, brightness and hue
     weight. Eq. 2–3 differences are taken in both images (S(φ) = left ∪ right projections).
+    ``h_l``/``h_r``: the cameras' flat-port housings (empty: central lens), projected exactly.
     """
     P = ML.shape[0]
     n = pts.shape[0]
@@ -235,9 +236,9 @@ def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, code
     dbuf = np.empty((P, n))
     okbuf = np.empty((P, n), dtype=np.bool_)
     for j in prange(P):
-        shl, swl, nl = _camera_terms(ML[j], cL[j], pts, mh, mb, mw, code_l, p_l, lh, lb, lo, margin, dbuf[j], okbuf[j])
+        shl, swl, nl = _camera_terms(ML[j], cL[j], pts, mh, mb, mw, code_l, p_l, h_l, lh, lb, lo, margin, dbuf[j], okbuf[j])
         sbl = _brightness_sum(dbuf[j], okbuf[j], zero_mean)
-        shr, swr, nr = _camera_terms(MR[j], cR[j], pts, mh, mb, mw, code_r, p_r, rh, rb, ro, margin, dbuf[j], okbuf[j])
+        shr, swr, nr = _camera_terms(MR[j], cR[j], pts, mh, mb, mw, code_r, p_r, h_r, rh, rb, ro, margin, dbuf[j], okbuf[j])
         sbr = _brightness_sum(dbuf[j], okbuf[j], zero_mean)
         sw = swl + swr
         dh = (shl + shr) / sw if sw > 0.0 else 0.0   # eq. 2, mean over S(φ)
@@ -250,21 +251,25 @@ def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, code
 
 
 def population_fitness(genes, pts, mh, mb, mw, R_LH, t_LH, R_RL, t_RL, code_l, p_l, code_r, p_r,
-                       lh, lb, rh, rb, hue_scale, bright_scale, zero_mean, margin, lo=None, ro=None):
+                       lh, lb, rh, rb, hue_scale, bright_scale, zero_mean, margin, lo=None, ro=None,
+                       h_l=None, h_r=None):
     """F of every gene [P,4] = (x, y, z, ε3) in one call; (F[P], in-view fraction[P]).
 
-    ``lo``/``ro`` are the image pixels of the planes' origins when they cover only a ROI.
+    ``lo``/``ro`` are the image pixels of the planes' origins when they cover only a ROI;
+    ``h_l``/``h_r`` the flat-port housings (``RigGeometry.h_l``; None: central lenses).
     """
+    h_l = np.zeros(0) if h_l is None else np.ascontiguousarray(h_l, dtype=float)
+    h_r = np.zeros(0) if h_r is None else np.ascontiguousarray(h_r, dtype=float)
     lo = np.zeros(2) if lo is None else np.asarray(lo, dtype=float)
     ro = np.zeros(2) if ro is None else np.asarray(ro, dtype=float)
     ML, cL, MR, cR = gene_transforms(np.asarray(genes, dtype=float).reshape(-1, 4), R_LH, t_LH, R_RL, t_RL)
-    return population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, code_r, p_r,
+    return population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, h_l, code_r, p_r, h_r,
                                      lh, lb, rh, rb, lo, ro, float(hue_scale), float(bright_scale),
                                      bool(zero_mean), float(margin))
 
 
 @njit(cache=True, parallel=True)
-def depth_fitness(depths, A, B, mh, mb, mw, M_RH, c_RH, code_r, p_r, rh, rb, ro,
+def depth_fitness(depths, A, B, mh, mb, mw, M_RH, c_RH, code_r, p_r, h_r, rh, rb, ro,
                   hue_scale, bright_scale, zero_mean, margin):
     """Fitness [K] of the model placed on the seabed plane z_H = depth for each candidate depth [K].
 
@@ -279,7 +284,7 @@ def depth_fitness(depths, A, B, mh, mb, mw, M_RH, c_RH, code_r, p_r, rh, rb, ro,
         pts = A + B * depths[k]
         dbuf = np.empty(n)
         okbuf = np.empty(n, dtype=np.bool_)
-        sh, sw, _ = _camera_terms(M_RH, c_RH, pts, mh, mb, mw, code_r, p_r, rh, rb, ro, margin, dbuf, okbuf)
+        sh, sw, _ = _camera_terms(M_RH, c_RH, pts, mh, mb, mw, code_r, p_r, h_r, rh, rb, ro, margin, dbuf, okbuf)
         sb = _brightness_sum(dbuf, okbuf, zero_mean)
         dh = sh / sw if sw > 0.0 else 0.0
         db = sb / n
@@ -290,7 +295,7 @@ def depth_fitness(depths, A, B, mh, mb, mw, M_RH, c_RH, code_r, p_r, rh, rb, ro,
 
 
 @njit(cache=True, parallel=True)
-def point_depths(depths, A, B, px_l, lb, lo, M_RH, c_RH, R_HL, t_HL, code_l, p_l, code_r, p_r,
+def point_depths(depths, A, B, px_l, lb, lo, M_RH, c_RH, R_HL, t_HL, code_l, p_l, h_l, code_r, p_r, h_r,
                  rb, ro, radius, step, margin):
     """Per-point plane sweep: for each model point the depth [K candidates] whose small patch
     (a (2r+1)² grid of left pixels, ``step`` px apart, carried to the plane z_H = d through its
@@ -298,7 +303,8 @@ def point_depths(depths, A, B, px_l, lb, lo, M_RH, c_RH, R_HL, t_HL, code_l, p_l
 
     Returns (best depth [N] (NaN where no candidate was in view), cost at the best [N],
     second-best cost away from the best's neighbours [N]) for a distinctiveness test.
-    ``px_l`` [N,2] are left pixels; A, B their plane rays (X_H = A + B d) in Σ_H.
+    ``px_l`` [N,2] are left pixels; A, B their plane rays (X_H = A + B d) in Σ_H; ``h_l``/``h_r``
+    the cameras' flat-port housings (empty: central lens).
     """
     n = A.shape[0]
     K = depths.shape[0]
@@ -306,14 +312,17 @@ def point_depths(depths, A, B, px_l, lb, lo, M_RH, c_RH, R_HL, t_HL, code_l, p_l
     best_d = np.full(n, np.nan)
     best_c = np.full(n, np.inf)
     second_c = np.full(n, np.inf)
+    central = h_l.shape[0] == 0
     for i in prange(n):
-        # left patch: values, and the patch pixels' rays in Σ_H. One exact unprojection for the
-        # centre; its neighbours a few px away use the local pinhole step (du/fx, dv/fy), which
-        # is exact to well under 0.01 px for any lens that is smooth over the patch
+        # left patch: values, and the patch pixels' rays in Σ_H. A central lens: one exact
+        # unprojection for the centre, its neighbours a few px away by the local pinhole step
+        # (du/fx, dv/fy), exact to well under 0.01 px for any lens smooth over the patch. Behind
+        # a flat port every patch pixel's ray is unprojected exactly (its origin is on the glass)
         vals = np.empty(w * w)
         rays = np.empty((w * w, 3))
+        orgs = np.empty((w * w, 3))
         ok_l = True
-        dxr, dyr, dzr, okr = unproject_pix(code_l, p_l, px_l[i, 0], px_l[i, 1])
+        _, _, _, dxr, dyr, dzr, okr = unproject_any(code_l, p_l, h_l, px_l[i, 0], px_l[i, 1])
         if not okr:
             continue
         x0 = dxr / dzr
@@ -327,11 +336,17 @@ def point_depths(depths, A, B, px_l, lb, lo, M_RH, c_RH, R_HL, t_HL, code_l, p_l
                 if not ok:
                     ok_l = False
                 vals[k] = b
-                xc = x0 + dx * step / p_l[0]
-                yc = y0 + dy * step / p_l[1]
-                rays[k, 0] = R_HL[0, 0] * xc + R_HL[0, 1] * yc + R_HL[0, 2]
-                rays[k, 1] = R_HL[1, 0] * xc + R_HL[1, 1] * yc + R_HL[1, 2]
-                rays[k, 2] = R_HL[2, 0] * xc + R_HL[2, 1] * yc + R_HL[2, 2]
+                if central:
+                    ox, oy, oz = 0.0, 0.0, 0.0
+                    lx, ly, lz = x0 + dx * step / p_l[0], y0 + dy * step / p_l[1], 1.0
+                else:
+                    ox, oy, oz, lx, ly, lz, okp = unproject_any(code_l, p_l, h_l, u, v)
+                    if not okp:
+                        ok_l = False
+                        ox, oy, oz, lx, ly, lz = 0.0, 0.0, 0.0, 0.0, 0.0, 1.0
+                for r in range(3):
+                    rays[k, r] = R_HL[r, 0] * lx + R_HL[r, 1] * ly + R_HL[r, 2] * lz
+                    orgs[k, r] = R_HL[r, 0] * ox + R_HL[r, 1] * oy + R_HL[r, 2] * oz + t_HL[r]
                 k += 1
         if not ok_l:
             continue
@@ -348,14 +363,17 @@ def point_depths(depths, A, B, px_l, lb, lo, M_RH, c_RH, R_HL, t_HL, code_l, p_l
                 if rays[q, 2] <= 1e-9:
                     good = False
                     break
-                lam = (d - t_HL[2]) / rays[q, 2]
-                X = t_HL[0] + lam * rays[q, 0]
-                Y = t_HL[1] + lam * rays[q, 1]
+                lam = (d - orgs[q, 2]) / rays[q, 2]
+                if not (lam > 0.0):
+                    good = False
+                    break
+                X = orgs[q, 0] + lam * rays[q, 0]
+                Y = orgs[q, 1] + lam * rays[q, 1]
                 Z = d
                 XR = M_RH[0, 0] * X + M_RH[0, 1] * Y + M_RH[0, 2] * Z + c_RH[0]
                 YR = M_RH[1, 0] * X + M_RH[1, 1] * Y + M_RH[1, 2] * Z + c_RH[1]
                 ZR = M_RH[2, 0] * X + M_RH[2, 1] * Y + M_RH[2, 2] * Z + c_RH[2]
-                u, v, ok = project_dir(code_r, p_r, XR, YR, ZR)
+                u, v, ok = project_any(code_r, p_r, h_r, XR, YR, ZR)
                 if not ok:
                     good = False
                     break

@@ -35,18 +35,21 @@ def hand_frame(rig: StereoRig) -> np.ndarray:
     return T
 
 
-def kernel_camera(cam: CameraModel, approx_distance_m: float = 1.0) -> tuple[int, np.ndarray]:
-    """(model code, parameter vector) of a camera for ``_lens_kernels.project_dir``.
+def kernel_camera(cam: CameraModel) -> tuple[int, np.ndarray, np.ndarray]:
+    """(model code, lens parameters, housing parameters) of a camera for the fitness kernels
+    (``_refraction_kernels.project_any`` / ``unproject_any``).
 
-    Flat-port (non-central) cameras are replaced by their best central approximation for points
-    at ``approx_distance_m`` (the tracker passes the measured seabed distance): ~1e-5 px there,
-    and what a per-point projection inside the GA loop can afford.
+    A central lens has no housing parameters (an empty array). A flat port (non-central) is
+    projected exactly: its lens' parameters and its housing (``FlatPortCamera.housing_kernel_params``),
+    refraction through the window solved per point — a stereo rig is metric, so the true
+    distance of each point is known and no central approximation is needed at any distance.
     """
     if hasattr(cam, "kernel_params"):
-        return cam.kernel_params()
-    if hasattr(cam, "central_approximation"):
-        approx, _ = cam.central_approximation(float(approx_distance_m))
-        return approx.kernel_params()
+        code, p = cam.kernel_params()
+        return code, p, np.zeros(0)
+    if hasattr(cam, "housing_kernel_params") and hasattr(getattr(cam, "lens", None), "kernel_params"):
+        code, p = cam.lens.kernel_params()
+        return code, p, cam.housing_kernel_params()
     raise ConfigError(f"camera model '{getattr(cam, 'model_name', type(cam).__name__)}' "
                       "is not supported by rt3dp", field="model")
 
@@ -63,18 +66,30 @@ class RigGeometry:
     p_l: np.ndarray
     code_r: int
     p_r: np.ndarray
+    h_l: np.ndarray         # housing of the left camera (empty: central lens), see kernel_camera
+    h_r: np.ndarray
 
     @property
     def is_central(self) -> bool:
         return bool(self.rig.left.is_central and self.rig.right.is_central)
 
     @classmethod
-    def from_rig(cls, rig: StereoRig, approx_distance_m: float = 1.0) -> "RigGeometry":
-        cl, pl = kernel_camera(rig.left, approx_distance_m)
-        cr, pr = kernel_camera(rig.right, approx_distance_m)
+    def from_rig(cls, rig: StereoRig) -> "RigGeometry":
+        cl, pl, hl = kernel_camera(rig.left)
+        cr, pr, hr = kernel_camera(rig.right)
         return cls(rig, hand_frame(rig), np.ascontiguousarray(rig.R, dtype=float),
                    np.ascontiguousarray(rig.t, dtype=float), int(cl), np.ascontiguousarray(pl, dtype=float),
-                   int(cr), np.ascontiguousarray(pr, dtype=float))
+                   int(cr), np.ascontiguousarray(pr, dtype=float), np.ascontiguousarray(hl, dtype=float),
+                   np.ascontiguousarray(hr, dtype=float))
+
+    @property
+    def focal_px(self) -> float:
+        """The left camera's focal length as the images see it (px): the lens' own, times
+        n_water/n_air behind a flat port (paraxial magnification of the window)."""
+        f = float(self.p_l[0])
+        if len(self.h_l):
+            f /= float(self.h_l[6])                    # h[6] = n_air / n_water
+        return f
 
     @property
     def T_HL(self) -> np.ndarray:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from vbm.camera.base import CameraModel
 from vbm.camera.pinhole import PinholeCamera
 from vbm.camera.rig import StereoRig
 
@@ -73,21 +74,43 @@ class PlaneScene:
                            [0.0, r, centre_xy[1] - r * (h - 1) / 2.0],
                            [0.0, 0.0, self.depth]])
 
-    def render(self, cam: PinholeCamera, T_wc: np.ndarray, noise_sigma: float = 0.0,
+    def render(self, cam: CameraModel, T_wc: np.ndarray, noise_sigma: float = 0.0,
                rng: np.random.Generator | None = None, gain: float = 1.0) -> np.ndarray:
-        """The image (BGR uint8) of camera ``cam`` at pose ``T_wc`` (camera-to-world)."""
-        T_cw = np.linalg.inv(T_wc)
-        M = T_cw[:3, :3] @ self.G
-        M[:, 2] += T_cw[:3, 3]      # the plane point's homogeneous 1 carries the translation
-        H = cam.K @ M
-        img = cv2.warpPerspective(self.texture, H, (cam.width, cam.height), flags=cv2.INTER_LINEAR,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        """The image (BGR uint8) of camera ``cam`` at pose ``T_wc`` (camera-to-world).
+
+        A pinhole camera by the plane's homography; any other model (a lens with distortion, a
+        flat port) by casting every pixel's exact ray (``cam.unproject``) onto the plane.
+        """
+        if isinstance(cam, PinholeCamera):
+            T_cw = np.linalg.inv(T_wc)
+            M = T_cw[:3, :3] @ self.G
+            M[:, 2] += T_cw[:3, 3]      # the plane point's homogeneous 1 carries the translation
+            H = cam.K @ M
+            img = cv2.warpPerspective(self.texture, H, (cam.width, cam.height), flags=cv2.INTER_LINEAR,
+                                      borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        else:
+            img = self._raycast(cam, T_wc)
         if gain != 1.0 or noise_sigma > 0:
             f = img.astype(np.float32) * gain
             if noise_sigma > 0:
                 f += (rng or np.random.default_rng(0)).normal(0.0, noise_sigma, f.shape).astype(np.float32)
             img = np.clip(f + 0.5, 0, 255).astype(np.uint8)
         return img
+
+    def _raycast(self, cam: CameraModel, T_wc: np.ndarray) -> np.ndarray:
+        """Texture seen through each pixel's ray: origin o + λ d meets z_W = depth (bilinear, as the homography)."""
+        w, h = cam.width, cam.height
+        u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        o, d = cam.unproject(np.stack([u.ravel(), v.ravel()], axis=1))
+        o = o @ T_wc[:3, :3].T + T_wc[:3, 3]
+        d = d @ T_wc[:3, :3].T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam = (self.depth - o[:, 2]) / d[:, 2]
+            X = o + np.where(lam > 0, lam, np.nan)[:, None] * d
+        G = self.G
+        a = np.nan_to_num((X[:, 0] - G[0, 2]) / G[0, 0], nan=-1e6).reshape(h, w).astype(np.float32)
+        b = np.nan_to_num((X[:, 1] - G[1, 2]) / G[1, 1], nan=-1e6).reshape(h, w).astype(np.float32)
+        return cv2.remap(self.texture, a, b, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
 
     def render_pair(self, rig: StereoRig, T_HL: np.ndarray, T_wh: np.ndarray, noise_sigma: float = 0.0,
                     rng: np.random.Generator | None = None, right_gain: float = 1.0) -> tuple[np.ndarray, np.ndarray]:

@@ -178,7 +178,6 @@ class RT3DPTracker:
         self.s = settings
         self.ga = GeneticSearch(settings.ga, np.random.default_rng(settings.seed))
         self.model: SearchModel | None = None
-        self._approx_depth: float | None = None   # seabed depth the flat-port approximation was fitted at
         self.T_wm = np.eye(4)                  # ᵂT_m: Σ_H of the model frame in Σ_W
         self.relative: list[np.ndarray] = []   # eq. 4's ᵐ⁻¹T_m of every model update
         self.velocity = np.zeros(4)            # per-frame motion, 4-DOF, smoothed
@@ -198,7 +197,8 @@ class RT3DPTracker:
         F, _ = fit.population_fitness(genes, self._pts, m.hue, m.bright, m.hue_weight, g.R_LH, g.t_LH,
                                       g.R_RL, g.t_RL, g.code_l, g.p_l, g.code_r, g.p_r, im.left_hue,
                                       im.left_bright, im.right_hue, im.right_bright, s.hue_scale,
-                                      s.bright_scale, s.zero_mean, s.margin, im.left_origin, im.right_origin)
+                                      s.bright_scale, s.zero_mean, s.margin, im.left_origin, im.right_origin,
+                                      g.h_l, g.h_r)
         return F
 
     def measure_depth(self, model: SearchModel, guess: float | None) -> float:
@@ -207,7 +207,7 @@ class RT3DPTracker:
 
         def score(d: np.ndarray) -> np.ndarray:
             return fit.depth_fitness(np.ascontiguousarray(d), model.A, model.B, model.hue, model.bright,
-                                     model.hue_weight, g.M_RH, g.c_RH, g.code_r, g.p_r, im.right_hue,
+                                     model.hue_weight, g.M_RH, g.c_RH, g.code_r, g.p_r, g.h_r, im.right_hue,
                                      im.right_bright, im.right_origin, s.hue_scale, s.bright_scale, s.zero_mean, s.margin)
 
         if s.depth_fixed is not None:
@@ -233,19 +233,10 @@ class RT3DPTracker:
         t0 = time.perf_counter()
         m0 = build_search_model(self._images, self.geo, depth_guess or 1.0, frame, self.s.model)
         depth = self.measure_depth(m0, depth_guess)
-        tol = float(self.s.model["flatport_refit_fraction"])
-        if not self.geo.is_central and (self._approx_depth is None
-                                        or abs(depth - self._approx_depth) > tol * self._approx_depth):
-            # flat ports: redo the central approximation for points at the seabed's distance, measure
-            # again — at every model whose seabed moved away from the last fit (the altitude changes)
-            self.geo = RigGeometry.from_rig(self.geo.rig, approx_distance_m=self._camera_distance(depth))
-            self._approx_depth = depth
-            m0 = build_search_model(self._images, self.geo, depth, frame, self.s.model)
-            depth = self.measure_depth(m0, depth)
         self.model = m0.at_depth(depth, self._point_depths(m0, depth))
         self._pts = self.model.points
         xyz_w = self._pts @ self.T_wm[:3, :3].T + self.T_wm[:3, 3]
-        fpx = float(self.geo.p_l[0])  # the focal length the kernels use (under water, of the flat port)
+        fpx = self.geo.focal_px  # the focal length as the images see it (under water behind a flat port)
         step = max(float(self.s.model["e1_px"]), float(self.s.model["e2_px"]))
         self.map.add(xyz_w, self.model.bgr, step * depth / fpx, self.model.pixels)
         if self.dense is not None:
@@ -265,7 +256,7 @@ class RT3DPTracker:
         d, c1, c2 = fit.point_depths(np.ascontiguousarray(cand), model.A, model.B,
                                      np.ascontiguousarray(model.pixels), im.left_bright, im.left_origin,
                                      g.M_RH, g.c_RH, np.ascontiguousarray(g.T_HL[:3, :3]),
-                                     np.ascontiguousarray(g.T_HL[:3, 3]), g.code_l, g.p_l, g.code_r, g.p_r,
+                                     np.ascontiguousarray(g.T_HL[:3, 3]), g.code_l, g.p_l, g.h_l, g.code_r, g.p_r, g.h_r,
                                      im.right_bright, im.right_origin, s.pp_radius, s.pp_step, s.margin)
         good = np.isfinite(d) & (c2 > s.pp_distinct * c1) & (c2 > s.pp_min_contrast)
         d = np.where(good, d, np.nan)
@@ -381,7 +372,7 @@ class RT3DPTracker:
         s = self.s
         if s.every_frames and frame - self.model_frames[-1] >= s.every_frames:
             return True
-        fpx = float(self.geo.p_l[0])
+        fpx = self.geo.focal_px
         shift = np.hypot(phi[0], phi[1]) * fpx / max(self.model.depth, 1e-6)
         # a turn by ε3 moves the grid's corners by ε3 × the grid radius
         radius = np.hypot(max(abs(float(s.model["x_min_px"])), abs(float(s.model["x_max_px"]))),
