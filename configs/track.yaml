@@ -1,5 +1,8 @@
 # vbm track — monocular feature SLAM settings. Pixels (px) are of the undistorted lens model.
 seed: 0                         # OpenCV/numpy RNG seed: same input + config -> same output
+opencv_threads: 1               # OpenCV's worker pool during a run (null: OpenCV's default, one per core): the
+                                # run's own threads already fill both cores; aqualoc clip, same trajectory, loop
+                                # CPU 66.7 -> 55.9 ms/frame with 1 (the pool's workers spin while they wait)
 
 camera:
   flatport_working_distance_m: 2.0   # flat port: typical camera-to-scene distance (m); --working-distance
@@ -30,6 +33,9 @@ frontend:
                                 # of those, the tolerances of feature-localisation noise: scaled up with the width
                                 # but never below their value here (noise stays ~1 px on small images; windows scale both ways)
   aspect_tolerance: 0.01        # camera file vs frames: width and height ratios this close (relative) are one uniform scale
+  decoder: auto                 # videos: auto = PyAV (grey at the processing size straight from the luma plane,
+                                # no full-size BGR) when frames are scaled down and PyAV is installed, else cv2
+                                # (OpenCV's capture); or cv2 / av. 3840x2160 -> 960: 71 -> 23 ms decode CPU/frame
   decode_ahead: 6               # frames decoded (and resized) ahead in a background thread
   clahe:
     enabled: true               # CLAHE on luminance: lifts low underwater contrast

@@ -238,3 +238,52 @@ def test_video_writer_output_has_normal_permissions(tmp_path) -> None:
     finally:
         os.umask(umask)
     assert (path.stat().st_mode & 0o777) == 0o644
+
+
+# ---------------------------------------------------------------- PyAV decoding (frontend.decoder)
+
+@pytest.mark.skipif(not __import__("vbm.io.av_capture", fromlist=["available"]).available(), reason="PyAV not installed")
+def test_av_decoder_gives_opencvs_frames_times_and_failures(tiny_video, tmp_path, monkeypatch):
+    import vbm.io.video as video
+
+    def frames(path, **kw):
+        out = {}
+        for dec in ("cv2", "av"):
+            r = FrameReader(path, decoder=dec, **kw)
+            fr = list(r)
+            out[dec] = ([(f.index, f.timestamp) for f in fr], [np.asarray(f.image) for f in fr], r.failed)
+        assert out["cv2"][0] == out["av"][0] and out["cv2"][2] == out["av"][2]
+        assert all(np.array_equal(a, b) for a, b in zip(out["cv2"][1], out["av"][1]))   # same swscale BGR
+        return out["av"]
+
+    assert len(frames(tiny_video)[0]) == 20
+    assert [i for i, _ in frames(tiny_video, start=0.55, end=1.5, stride=3)[0]] == [6, 9, 12]
+    long = write_video(tmp_path / "long.mp4", 420, fps=10.0)
+    assert [i for i, _ in frames(long, start=36.0, end=37.0)[0]] == list(range(360, 370))   # seeks
+    data = bytearray(tiny_video.read_bytes())
+    mdat, moov = data.find(b"mdat"), data.find(b"moov")
+    a = mdat + (moov - mdat) // 3
+    data[a:a + 400] = bytes(400)
+    (tmp_path / "corrupt.mp4").write_bytes(bytes(data))
+    got, _, failed = frames(tmp_path / "corrupt.mp4")
+    assert failed and sorted([i for i, _ in got] + failed) == list(range(20))
+
+
+@pytest.mark.skipif(not __import__("vbm.io.av_capture", fromlist=["available"]).available(), reason="PyAV not installed")
+def test_av_frame_grey_at_a_smaller_size_is_opencvs_grey_and_area_resize(tmp_path):
+    from vbm.io.av_capture import DecodedFrame
+
+    rng = np.random.default_rng(1)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (240, 320, 3), np.uint8), (5, 5), 1.5)
+    path = tmp_path / "v.mkv"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 10.0, (320, 240))
+    for _ in range(3):
+        w.write(img)
+    w.release()
+    fr = next(iter(FrameReader(path, decoder="av")))
+    assert isinstance(fr.image, DecodedFrame) and fr.image.shape == (240, 320, 3)
+    ref = cv2.resize(cv2.cvtColor(np.asarray(fr.image), cv2.COLOR_BGR2GRAY), (160, 120), interpolation=cv2.INTER_AREA)
+    g = fr.image.gray_at((160, 120))
+    assert g.shape == (120, 160) and g.dtype == np.uint8
+    # luma from the Y plane (full range) vs grey from the clipped BGR: within a few levels
+    assert np.abs(g.astype(int) - ref).mean() < 2.5 and np.abs(g.astype(int) - ref).max() <= 12

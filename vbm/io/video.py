@@ -47,6 +47,12 @@ SEEK_MIN_FRAMES = 300
 # (MKV and AVI store whole milliseconds); a variable frame rate differs by far more.
 CONTAINER_TIME_SNAP_S = 1e-3
 SEEK_MARGIN_FRAMES = 60
+DECODERS = ("cv2", "av")   # OpenCV's capture (BGR frames); PyAV (vbm.io.av_capture: grey at the processing size)
+
+
+def _av_available() -> bool:
+    from vbm.io.av_capture import available
+    return available()
 
 
 class Frame(NamedTuple):
@@ -101,7 +107,13 @@ class VideoFile:
                    int(count) if math.isfinite(count) and count > 0 else None, w, h, mp4_creation_time(path))
 
 
-def _open_video(path: Path) -> "cv2.VideoCapture":
+def _open_video(path: Path, decoder: str = "cv2") -> Any:
+    if decoder == "av":
+        from vbm.io.av_capture import AvCapture
+        try:
+            return AvCapture(path)
+        except Exception:   # PyAV cannot read it (av.error.FFmpegError and kin): OpenCV may
+            pass
     cap = cv2.VideoCapture(str(path), cv2.CAP_ANY)
     if not cap.isOpened():
         cap.release()
@@ -187,7 +199,13 @@ class FrameReader:
 
     def __init__(self, source: str | Path | Sequence[str | Path], start: float | None = None,
                  end: float | None = None, stride: int = 1, fps: float | None = None,
-                 start_frame: int | None = None, end_frame: int | None = None, topic: str | None = None):
+                 start_frame: int | None = None, end_frame: int | None = None, topic: str | None = None,
+                 decoder: str = "cv2"):
+        if decoder not in DECODERS:
+            raise ConfigError(f"expected one of {list(DECODERS)}, got {decoder!r}", field="decoder")
+        # "av": videos decode through PyAV and yield vbm.io.av_capture.DecodedFrame images (BGR on
+        # demand, grey at any size by swscale) - for the tracker's reduced processing size
+        self.decoder = "av" if decoder == "av" and _av_available() else "cv2"
         if isinstance(stride, bool) or int(stride) != stride or int(stride) < 1:
             raise ConfigError(f"expected a positive integer, got {stride!r}", field="stride")
         for name, v in (("start", start), ("end", end), ("fps", fps)):
@@ -376,7 +394,7 @@ class FrameReader:
         if v.frame_count is not None and first_wanted >= v.frame_count:
             return v.frame_count, False   # the whole file is before the selection
         t0 = base / self.fps
-        cap = _open_video(v.path)
+        cap = _open_video(v.path, self.decoder)
         try:
             index = -1  # index (in this file) of the last frame grabbed or lost
             resync = False  # after a seek, the first frame time tells where we landed
@@ -433,7 +451,7 @@ class FrameReader:
                     raise InputError(f"frame {g} is {img.shape[1]}×{img.shape[0]} px but frame {first_size[0]} "
                                      f"is {first_size[1][0]}×{first_size[1][1]} px; every frame must have the "
                                      "same size", path=v.path)
-                yield Frame(g, tg, _to_bgr8(img))
+                yield Frame(g, tg, img if hasattr(img, "gray_at") else _to_bgr8(img))
             # the stream ended: lost grabs count as failed frames only up to the container's count
             n = v.frame_count if v.frame_count is not None else index - len(pending) + 1
             if v.frame_count is not None:

@@ -193,14 +193,18 @@ class Frontend:
         """Grey (luminance) image at the processing size, with CLAHE; InputError on a frame of the wrong size.
 
         Grey first, then scaled: a third of the pixels to resample (colours are sampled from
-        the input frame itself, see ``colors``).
+        the input frame itself, see ``colors``). A frame decoded by PyAV (``frontend.decoder``)
+        is made grey at the processing size in one swscale pass, without a full-size BGR image.
         """
         if (bgr.shape[1], bgr.shape[0]) != self.input_size:
             raise InputError(f"video frames are {bgr.shape[1]}×{bgr.shape[0]} px but the camera file "
                              f"says {self.input_size[0]}×{self.input_size[1]}")
-        g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
-        if self.input_size != (self.w, self.h):
-            g = downscale(g, (self.w, self.h))
+        if hasattr(bgr, "gray_at"):   # a vbm.io.av_capture.DecodedFrame: swscale, straight from its luma plane
+            g = bgr.gray_at((self.w, self.h))
+        else:
+            g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
+            if self.input_size != (self.w, self.h):
+                g = downscale(g, (self.w, self.h))
         return self.clahe.apply(g) if self.clahe is not None else g
 
     def detect(self, gray: np.ndarray, n: int | None = None, avoid: np.ndarray | None = None,

@@ -4,7 +4,7 @@ Tracking cost grows with the pixel count while the accuracy of a pose hardly doe
 ~1000 px of width (features are localised to a fraction of a pixel either way), so large
 inputs are tracked at ``frontend.process_width`` (auto: ``auto_width`` for inputs wider than
 ``auto_min_ratio`` × it). The grey frame is scaled in the decode thread by area averaging
-(``frontend.downscale``); the camera is resized with it (``CameraModel.resized``: a flat
+(``frontend.downscale``, or swscale's area filter when PyAV decodes: ``choose_decoder``); the camera is resized with it (``CameraModel.resized``: a flat
 port's lens intrinsics scale, its housing in metres stays). Every setting named ``*_px`` in
 configs/track.yaml is given at ``pixel_reference_width`` and is multiplied by processing
 width / that, once, here — so one config serves 640×480 and 4K alike. Search windows and
@@ -43,6 +43,24 @@ def processing_width(input_width: int, fcfg: dict[str, Any]) -> int:
     return min(int(pw), int(input_width))   # never upsampled: that adds cost, not detail
 
 
+def choose_decoder(setting: Any, resizes: bool) -> str:
+    """The video decoder (``frontend.decoder``): "cv2" (OpenCV's capture) or "av" (PyAV, see vbm.io.av_capture).
+
+    auto: PyAV when frames are scaled down (it makes the grey image at the processing size from
+    the luma plane in one swscale pass instead of full-size BGR, grey, then a resize: at
+    3840×2160 that halves the decode thread's CPU) and PyAV is installed; otherwise OpenCV, whose
+    grey frames every other input kind (images, bags) shares, so those track alike.
+    """
+    from vbm.io.av_capture import available
+    if setting not in ("auto", "cv2", "av"):
+        raise ConfigError(f"expected 'auto', 'cv2' or 'av', got {setting!r}", field="frontend.decoder")
+    if setting == "auto":
+        return "av" if resizes and available() else "cv2"
+    if setting == "av" and not available():
+        raise ConfigError("decoder 'av' needs PyAV (pip install av)", field="frontend.decoder")
+    return setting
+
+
 def scale_pixel_settings(cfg: dict[str, Any], factor: float) -> dict[str, Any]:
     """A copy of ``cfg`` with every ``*_px`` setting multiplied by ``factor`` (ints stay ints).
 
@@ -73,6 +91,7 @@ class Processing:
     input_camera: CameraModel      # at the input's size (the camera file, scaled when the input is)
     pixel_factor: float            # processing width / pixel_reference_width: the *_px settings' scale
     notes: list[str] = field(default_factory=list)
+    decoder: str = "cv2"           # how videos are decoded (choose_decoder): "cv2" or "av"
 
     @property
     def input_size(self) -> tuple[int, int]:
@@ -96,7 +115,7 @@ class Processing:
         """run.json's record of the two sizes."""
         return {"input_size": list(self.input_size), "processing_size": list(self.size),
                 "scale": round(self.size[0] / self.input_size[0], 6),
-                "pixel_settings_scale": round(self.pixel_factor, 6), "notes": self.notes}
+                "pixel_settings_scale": round(self.pixel_factor, 6), "decoder": self.decoder, "notes": self.notes}
 
 
 def plan_processing(camera: CameraModel, input_size: tuple[int, int] | None, fcfg: dict[str, Any]) -> Processing:

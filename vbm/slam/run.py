@@ -88,7 +88,7 @@ def _auto_mask(reader: Any, am: dict[str, Any]) -> tuple[np.ndarray | None, dict
     n, every = int(am["frames"]), int(am["every"])
     for i, fr in enumerate(reader):
         if i % every == 0:
-            img = fr.image
+            img = np.asarray(fr.image)   # a PyAV DecodedFrame as its BGR image: the same mask either way
             grays.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
         if len(grays) >= n:
             break
@@ -125,9 +125,30 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     import cv2
 
     from vbm.config import merge
+    threads = merge(default_config(), config or {})["opencv_threads"]
+    before = cv2.getNumThreads()
+    if threads is not None:
+        # OpenCV's own worker pool: the run already keeps both cores busy with its threads (tracking,
+        # decode-ahead, keyframe ORB) and the local-BA process; a pool per call only adds spinning
+        # workers. Same results (OpenCV's parallel loops are deterministic); restored afterwards.
+        cv2.setNumThreads(int(threads))
+    try:
+        return _track_video(source, camera, config, out_dir, start, end, stride, mask, progress, topic, on_note)
+    finally:
+        cv2.setNumThreads(before)
+
+
+def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str, Any] | None, out_dir: str | Path,
+                 start: float | None, end: float | None, stride: int, mask: Any,
+                 progress: Callable[[int, str, int], None] | None, topic: str | None,
+                 on_note: Callable[[str], None] | None) -> TrackResult:
+    """``track_video`` with OpenCV's thread count set."""
+    import cv2
+
+    from vbm.config import merge
     from vbm.io.run_outputs import write_run_folder
     from vbm.slam.frontend import Frontend
-    from vbm.slam.processing import plan_processing, prepared_frames, scale_pixel_settings
+    from vbm.slam.processing import choose_decoder, plan_processing, prepared_frames, scale_pixel_settings
     from vbm.slam.refinement import map_statistics
     from vbm.slam.system import SlamSystem
 
@@ -147,6 +168,8 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     reader = _open_source(source, start, end, stride, topic)
     input_size = (reader.width, reader.height) if getattr(reader, "width", None) else None
     proc = plan_processing(cam_model, input_size, cfg["frontend"])
+    if getattr(reader, "kind", None) == "videos":
+        reader.decoder = proc.decoder = choose_decoder(cfg["frontend"]["decoder"], proc.resizes)
     cfg = scale_pixel_settings(cfg, proc.pixel_factor)
     for note in proc.notes if on_note is not None else ():
         on_note(note)

@@ -1,0 +1,175 @@
+"""Video decoding through PyAV (FFmpeg) straight to a reduced-size grey image.
+
+For an input larger than the processing size, OpenCV's capture converts every frame to
+full-size BGR (swscale) before the tracker makes it grey and scales it down: at 3840×2160 the
+colour conversion, ``cvtColor`` and the resize cost more CPU than decoding itself (bench:
+71 ms vs 23 ms per frame). Here the decoder runs with FFmpeg's own threads and each frame is
+converted once, by swscale, from its Y plane to grey at the processing size (area filter);
+the full-size BGR image is made only when asked for (map colours, at keyframes).
+
+``AvCapture`` offers the part of ``cv2.VideoCapture`` that ``vbm.io.video.FrameReader`` uses
+(grab / retrieve / get / set / release), so the frame selection, timestamps, failed-frame
+accounting and chapters stay in one place; ``retrieve`` gives a ``DecodedFrame``.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Iterator
+
+import cv2
+import numpy as np
+
+try:   # optional: without PyAV the reader uses OpenCV's capture
+    import av
+    from av.video.reformatter import ColorRange, Interpolation, VideoReformatter
+except ImportError:   # pragma: no cover - depends on the environment
+    av = None
+
+
+def available() -> bool:
+    """Whether PyAV is installed."""
+    return av is not None
+
+
+class DecodedFrame:
+    """A decoded video frame, converted on demand: ``gray_at(size)`` (swscale) or as BGR (``bgr``).
+
+    Behaves as the BGR uint8 image for what the tracker does with a frame (``shape``, ``ndim``,
+    indexing, ``np.asarray``); the conversion is made once, on first use.
+    """
+
+    __slots__ = ("_frame", "_bgr", "shape")
+
+    def __init__(self, frame: Any):
+        self._frame = frame
+        self._bgr: np.ndarray | None = None
+        self.shape = (int(frame.height), int(frame.width), 3)
+
+    ndim = 3
+    dtype = np.dtype(np.uint8)
+
+    def gray_at(self, size: tuple[int, int]) -> np.ndarray:
+        """The frame's luma as 8-bit grey at ``size`` (w, h), area-averaged when smaller (full range)."""
+        w, h = int(size[0]), int(size[1])
+        # one swscale thread: the decode-ahead thread's CPU is the conversion's (1.8 ms at 1920 -> 960 px)
+        g = VideoReformatter().reformat(self._frame, width=w, height=h, format="gray", interpolation=Interpolation.AREA,
+                                        dst_color_range=ColorRange.JPEG, threads=1)
+        return g.to_ndarray()
+
+    @property
+    def bgr(self) -> np.ndarray:
+        """The full-size BGR uint8 image (made on first use; 10-bit sources are cut to 8 bit)."""
+        if self._bgr is None:
+            self._bgr = self._frame.to_ndarray(format="bgr24")
+        return self._bgr
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        return self.bgr if dtype is None else self.bgr.astype(dtype)
+
+    def __getitem__(self, key: Any) -> Any:
+        return self.bgr[key]
+
+
+class AvCapture:
+    """The subset of ``cv2.VideoCapture`` that FrameReader uses, decoding with PyAV.
+
+    POS_MSEC is the frame's presentation time from the stream's start, as OpenCV's FFmpeg
+    backend reports it; a packet that fails to decode makes ``grab`` return False (a failed
+    frame), as a failed grab does in OpenCV.
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = str(path)
+        self._open()
+
+    def _open(self) -> None:
+        self._container = av.open(self.path)
+        self._stream = self._container.streams.video[0]
+        self._stream.thread_type = "AUTO"   # FFmpeg's frame and slice threads (decoding is deterministic)
+        self._tb = float(self._stream.time_base) if self._stream.time_base else 0.0
+        st = self._stream.start_time
+        self._start = int(st) if st is not None else 0
+        self._frames = self._decode()
+        self._frame: Any = None
+        self._pos = 0
+
+    def isOpened(self) -> bool:   # noqa: N802  (cv2's name)
+        return self._container is not None
+
+    def _decode(self) -> Iterator[Any]:
+        """Frames in order; None for a packet that failed to decode (a lost frame)."""
+        for packet in self._container.demux(self._stream):
+            try:
+                frames = packet.decode()
+            except av.error.FFmpegError:
+                yield None
+                continue
+            yield from frames
+        try:   # the decoder's delayed frames
+            yield from self._stream.decode(None)
+        except av.error.FFmpegError:
+            return
+
+    def grab(self) -> bool:
+        fr = next(self._frames, False)
+        if fr is False:
+            self._frame = None
+            return False
+        self._frame = fr
+        if fr is None:
+            return False
+        self._pos += 1
+        return True
+
+    def retrieve(self) -> tuple[bool, DecodedFrame | None]:
+        if self._frame is None:
+            return False, None
+        return True, DecodedFrame(self._frame)
+
+    def get(self, prop: int) -> float:
+        s = self._stream
+        if prop == cv2.CAP_PROP_POS_MSEC:
+            fr = self._frame
+            pts = None if fr is None else (fr.pts if fr.pts is not None else fr.dts)
+            return math.nan if pts is None else (int(pts) - self._start) * self._tb * 1000.0
+        if prop == cv2.CAP_PROP_POS_FRAMES:
+            return float(self._pos)
+        if prop == cv2.CAP_PROP_FPS:
+            r = s.average_rate or s.guessed_rate
+            return float(r) if r else math.nan
+        if prop == cv2.CAP_PROP_FRAME_COUNT:
+            return float(s.frames) if s.frames else math.nan
+        if prop == cv2.CAP_PROP_FRAME_WIDTH:
+            return float(s.codec_context.width)
+        if prop == cv2.CAP_PROP_FRAME_HEIGHT:
+            return float(s.codec_context.height)
+        return math.nan
+
+    def set(self, prop: int, value: float) -> bool:
+        """Seek to about frame ``value`` (POS_FRAMES): the keyframe at or before it; the reader resyncs by time."""
+        if prop != cv2.CAP_PROP_POS_FRAMES:
+            return False
+        fps = self.get(cv2.CAP_PROP_FPS)
+        if not (math.isfinite(fps) and fps > 0 and self._tb > 0):
+            return False
+        target = self._start + int(float(value) / fps / self._tb)
+        try:
+            self._container.seek(target, stream=self._stream, backward=True, any_frame=False)
+        except av.error.FFmpegError:
+            return False
+        self._frames = self._decode()
+        self._frame = None
+        self._pos = int(value)   # approximate: FrameReader re-derives the index from the first frame's time
+        return True
+
+    def open(self, path: str) -> bool:   # cv2's reopen (after a failed seek)
+        self.release()
+        self.path = str(path)
+        self._open()
+        return True
+
+    def release(self) -> None:
+        if getattr(self, "_container", None) is not None:
+            self._container.close()
+            self._container = None
