@@ -19,6 +19,8 @@ depth:
   consistency_planes: 1.5    # each neighbour's own best plane must lie this close to the joint one (multi-view check)
   border_px: 4               # pixels at the image border get no depth
   max_keyframes: null        # cap on keyframes used (evenly spread); null = all
+  max_spacing_ratio: 0.15    # posed frames get depth too between keyframes farther apart than this × the scene
+                             # depth (a depth map covers ~half the view along the track; null = keyframes only)
 fusion:
   voxel_gsd: 0.8             # TSDF voxel = this × the GSD (finer than the pixels: the fused surface averages many views)
   truncation_voxels: 4.0     # TSDF truncation distance in voxels

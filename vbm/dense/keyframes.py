@@ -46,6 +46,32 @@ def _scene_depths(run: RunInput, frame: int, T_wc: np.ndarray, vcam: VirtualCame
     return Pc[:, 2]
 
 
+def _fill_spacing(run: RunInput, kfs: np.ndarray, vcam: VirtualCamera, ratio: float, gap_s: float) -> np.ndarray:
+    """The keyframes plus posed frames between those farther apart than ``ratio`` × their scene depth.
+
+    A depth map is valid only where both neighbours see the pixel, a band of about half the image
+    along the motion (survey at 1.3 m: 0.75 of 1.4 m); where keyframes lie 14–17 frames apart,
+    seabed between them was seen by one depth map only and TSDF fusion (``fusion.min_weight`` 2)
+    left it out of the map: holes across the track.
+    """
+    out = [int(kfs[0])] if len(kfs) else []
+    centres = run.T_wc[:, :3, 3]
+    for a, b in zip(kfs[:-1], kfs[1:]):
+        ia, ib = int(np.searchsorted(run.frames, a)), int(np.searchsorted(run.frames, b))
+        z = _scene_depths(run, int(a), run.T_wc[ia], vcam)
+        dist = float(np.linalg.norm(centres[ib] - centres[ia]))
+        if len(z) >= 5 and ib - ia > 1 and abs(run.timestamps[ib] - run.timestamps[ia]) <= gap_s:
+            step = ratio * float(np.median(z))
+            n_extra = int(np.ceil(dist / step)) - 1 if step > 0 else 0
+            if n_extra > 0:
+                between = np.arange(ia + 1, ib)
+                along = np.linalg.norm(centres[between] - centres[ia], axis=1)
+                for k in range(1, n_extra + 1):
+                    out.append(int(run.frames[between[np.argmin(np.abs(along - k * dist / (n_extra + 1)))]]))
+        out.append(int(b))
+    return np.unique(np.asarray(out, np.int64))
+
+
 def plan_keyframes(run: RunInput, vcam: VirtualCamera, cfg: dict[str, Any]) -> list[KeyframePlan]:
     """The keyframes that get a depth map, each with its neighbours and depth range."""
     J = int(cfg.get("neighbours", 2))
@@ -58,6 +84,8 @@ def plan_keyframes(run: RunInput, vcam: VirtualCamera, cfg: dict[str, Any]) -> l
     cap = cfg.get("max_keyframes")
     if cap is not None and len(kfs) > int(cap):
         kfs = kfs[np.unique(np.round(np.linspace(0, len(kfs) - 1, int(cap))).astype(int))]
+    elif cfg.get("max_spacing_ratio") is not None:
+        kfs = _fill_spacing(run, kfs, vcam, float(cfg["max_spacing_ratio"]), gap)
     # keyframe poses are bundle-adjusted; other frames' poses are less exact in rotation, which
     # depth over a short baseline feels most (0.1 deg at baseline/depth 0.12 is ~1.5 % of depth).
     # But keyframes can lie far apart (a survey over open sand: 17 frames, baseline/depth 0.34,
