@@ -32,6 +32,10 @@ frontend:
                          epipolar_px, forward_backward_px, keyframe_refine_max_px, fuse_px]
                                 # of those, the tolerances of feature-localisation noise: scaled up with the width
                                 # but never below their value here (noise stays ~1 px on small images; windows scale both ways)
+  pixel_noise_max_scale: 1.0    # ... and never above it x this: a KLT track or corner is localised to ~1 px at any
+                                # processing size (a 4K frame area-averaged to 960 px is cleaner, not noisier); survey
+                                # at 960 px, gates x1.5 -> x1: ATE 3840x2160 0.45 -> 0.29 mm, 1920x1080 0.38 -> 0.28,
+                                # 1280x720 0.45 -> 0.38 (640 px: 0.34, 0.36, 0.43)
   aspect_tolerance: 0.01        # camera file vs frames: width and height ratios this close (relative) are one uniform scale
   decoder: auto                 # videos: auto = PyAV (grey at the processing size straight from the luma plane,
                                 # no full-size BGR) when frames are scaled down and PyAV is installed, else cv2

@@ -257,7 +257,9 @@ def test_pixel_noise_tolerances_are_not_scaled_below_the_reference_width():
     for section, key in (("tracking", "ransac_px"), ("tracking", "outlier_px"), ("loop_closing", "sim3_px"),
                          ("mapping", "ba_outlier_px")):
         assert small[section][key] == cfg[section][key]                 # noise: never tighter
-        assert big[section][key] == pytest.approx(1.5 * cfg[section][key])
+        assert big[section][key] == cfg[section][key]                   # nor looser (pixel_noise_max_scale 1)
+        loose = scale_pixel_settings({**cfg, "frontend": {**cfg["frontend"], "pixel_noise_max_scale": 2.0}}, 1.5)
+        assert loose[section][key] == pytest.approx(1.5 * cfg[section][key])
     for section, key in (("wide_baseline", "search_radius_px"), ("initializer", "min_flow_px")):
         assert small[section][key] == pytest.approx(0.5 * cfg[section][key])   # windows: both ways
         assert big[section][key] == pytest.approx(1.5 * cfg[section][key])

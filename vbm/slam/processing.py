@@ -17,6 +17,7 @@ than about a pixel on a small image, so halving a 2.5 px gate at 320 px rejected
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import dataclass, field
 from typing import Any, Iterator, NamedTuple
@@ -65,17 +66,20 @@ def scale_pixel_settings(cfg: dict[str, Any], factor: float) -> dict[str, Any]:
     """A copy of ``cfg`` with every ``*_px`` setting multiplied by ``factor`` (ints stay ints).
 
     Settings named in ``frontend.pixel_noise_settings`` (noise tolerances) are multiplied by
-    ``max(1, factor)``: never tighter than at the reference width (see the module docstring).
+    ``max(1, factor)`` capped at ``frontend.pixel_noise_max_scale``: never tighter than at the
+    reference width (see the module docstring), and with the cap of 1 never looser either.
     """
     out = copy.deepcopy(cfg)
-    noise = set((cfg.get("frontend") or {}).get("pixel_noise_settings") or ())
+    fc = cfg.get("frontend") or {}
+    noise = set(fc.get("pixel_noise_settings") or ())
+    noise_max = float(fc.get("pixel_noise_max_scale", math.inf))
 
     def walk(d: dict[str, Any]) -> None:
         for k, v in d.items():
             if isinstance(v, dict):
                 walk(v)
             elif k.endswith("_px") and isinstance(v, (int, float)) and not isinstance(v, bool):
-                f = max(1.0, factor) if k in noise else factor
+                f = min(max(1.0, factor), noise_max) if k in noise else factor
                 d[k] = max(1, int(round(v * f))) if isinstance(v, int) else float(v) * f
 
     if factor != 1.0:
