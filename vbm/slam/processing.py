@@ -10,9 +10,10 @@ configs/track.yaml is given at ``pixel_reference_width`` and is multiplied by pr
 width / that, once, here — so one config serves 640×480 and 4K alike. Search windows and
 image distances scale both ways (image motion in pixels is proportional to the width);
 tolerances of feature-localisation noise (``frontend.pixel_noise_settings``: RANSAC, outlier
-and reprojection gates) scale up only: a corner or a KLT track is not localised much better
-than about a pixel on a small image, so halving a 2.5 px gate at 320 px rejected good tracks
-(twice the keyframes, and the Sim(3) check of a loop fell below its inlier count).
+and reprojection gates) do not scale (``frontend.pixel_noise_max_scale``): a corner or a KLT
+track is localised to about a pixel at any size, so halving a 2.5 px gate at 320 px rejected
+good tracks (twice the keyframes, and the Sim(3) check of a loop fell below its inlier count),
+and widening it 1.5× at 960 px let poorer tracks in (the 4K survey's ATE 1.31× its 640 px run's).
 """
 from __future__ import annotations
 
