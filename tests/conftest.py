@@ -36,3 +36,13 @@ def tiny_video(tmp_path: Path) -> Path:
         w.write(np.full((48, 64, 3), 10 * i, np.uint8))
     w.release()
     return path
+
+
+@pytest.fixture(scope="module")
+def one_numba_thread():
+    """numba kernels on one thread for a module's tests (as RT-3DP runs them: configs/rt3dp.yaml threads: 1)."""
+    import numba
+    before = numba.get_num_threads()
+    numba.set_num_threads(1)
+    yield
+    numba.set_num_threads(before)

@@ -15,14 +15,8 @@ from vbm.stereo import synthetic as syn
 from vbm.stereo.rig_frame import RigGeometry
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_numba_thread():
-    """The tracker runs its kernels on one thread (configs/rt3dp.yaml threads: 1); so do the tests."""
-    import numba
-    before = numba.get_num_threads()
-    numba.set_num_threads(1)
-    yield
-    numba.set_num_threads(before)
+# RT-3DP runs its kernels on one thread (configs/rt3dp.yaml threads: 1); so do these tests
+pytestmark = pytest.mark.usefixtures("one_numba_thread")
 
 
 def flatport_rig(housing: str) -> tuple[StereoRig, np.ndarray]:
