@@ -45,6 +45,12 @@ frontend:
     enabled: true               # CLAHE on luminance: lifts low underwater contrast
     clip_limit: 2.0             # contrast limit per tile (OpenCV default 40 is far too strong)
     tiles: 8                    # tiles per image side
+    adaptive:                   # raise the clip limit on hazy frames (turbid water: little fine contrast left)
+      enabled: false
+      target_contrast: 3.0      # grey levels of fine contrast (robust std of image - 5x5 mean) below which the
+                                # clip grows as target / measured: clear survey frames measure 3.2-11, basin 15-20,
+                                # the turbid survey 0.6-1.3
+      max_clip_limit: 12.0      # at most (clip 8 on the turbid survey: 2x the frames posed of clip 2)
   auto_mask:                    # find burnt-in overlays (timestamps) when no --mask is given
     enabled: true
     frames: 20                  # frames sampled in a pre-pass over the start of the video
@@ -174,6 +180,14 @@ relocalization:
   projection_ratio: 0.9         # best / second-best Hamming ratio in that projection search
   new_map_after_frames: 60      # lost this long -> start a new map segment
   new_map_after_s: 4.0          # ... or this long in time (s): 60 frames are 4 s at 15 fps but a minute of 1 Hz stills
+  bridge:                       # lost at video rate (frames < keyframes.min_gap_s apart): a new map starts at once from
+                                # the last posed frame, and is merged by that shared frame when it initialises
+    enabled: true
+    radius_px: 12.0             # an old-map point projected into the shared frame pairs with new points this close (px)
+    min_pairs: 20               # depth-ratio pairs needed for the merge's scale (their median)
+    max_spread: 0.35            # robust std of their log depth ratios above this: no merge (the maps stay apart;
+                                # a new map's first points come from a short baseline: 0.1-0.2 when both are right)
+    max_scale_error: 0.03       # and the median's standard error (relative scale) at most this
 
 global_ba:
   enabled: true                 # bundle-adjust all keyframes at the end

@@ -28,6 +28,9 @@ class Atlas:
         self.kf_scale: dict[int, float] = {}      # accumulated scale of Sim(3) corrections per keyframe
         self.merges: list[dict[str, Any]] = []    # what each merge joined, where and how (for run.json)
         self.loop_edges: set[tuple[int, int]] = set()   # (keyframe, keyframe) of every loop and merge, for the pose graph
+        # keyframes held fixed in a segment's global BA beside its first: the first keyframe of each
+        # map merged in through a shared frame (no points connect the two parts: each needs a gauge)
+        self.gauge_kfs: dict[int, list[int]] = {}
         self._next_label = 1                      # the first map is 0
 
     def new_segment(self) -> int:

@@ -153,6 +153,12 @@ class Frontend:
         c = cfg["clahe"]
         self.clahe = (cv2.createCLAHE(clipLimit=float(c["clip_limit"]), tileGridSize=(int(c["tiles"]),) * 2)
                       if c["enabled"] else None)
+        self.clip_limit = float(c["clip_limit"])
+        ad = c.get("adaptive") or {}
+        self.adaptive = bool(ad.get("enabled", False))
+        self.target_contrast = float(ad.get("target_contrast", 0.0))
+        self.max_clip = float(ad.get("max_clip_limit", self.clip_limit))
+        self.last_clip = self.clip_limit
         o = cfg["orb"]
         self.orb = cv2.ORB_create(nfeatures=int(o["n_detect"]), scaleFactor=float(o["scale_factor"]),
                                   nlevels=int(o["levels"]), edgeThreshold=int(o["edge"]),
@@ -205,7 +211,28 @@ class Frontend:
             g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
             if self.input_size != (self.w, self.h):
                 g = downscale(g, (self.w, self.h))
-        return self.clahe.apply(g) if self.clahe is not None else g
+        if self.clahe is None:
+            return g
+        if self.adaptive:
+            self.clahe.setClipLimit(self.clip_for(g))
+        return self.clahe.apply(g)
+
+    def clip_for(self, gray: np.ndarray) -> float:
+        """CLAHE clip limit for this frame: ``clip_limit``, raised where fine contrast is low.
+
+        CLAHE's clip limit bounds its local contrast gain. In clear water the default (2) is
+        ample, but haze (turbid water: backscatter over an attenuated seabed) leaves a few grey
+        levels of texture, 5-10x less than in clear water, too little for FAST and for KLT's
+        gradients. The fine contrast is measured as the robust spread of the image minus its
+        9x9 box mean (on every 4th pixel: ~1 ms); the clip is scaled by target / measured, so
+        clear frames keep the default and hazy ones get up to ``max_clip_limit``.
+        """
+        x = gray[::2, ::2].astype(np.float32)
+        d = (x - cv2.blur(x, (5, 5)))[::2, ::2]
+        c = 1.4826 * float(np.median(np.abs(d)))
+        f = self.target_contrast / max(c, 1e-3)
+        self.last_clip = float(np.clip(self.clip_limit * f, self.clip_limit, self.max_clip))
+        return self.last_clip
 
     def detect(self, gray: np.ndarray, n: int | None = None, avoid: np.ndarray | None = None,
                avoid_radius: float = 0.0, wide: bool = False) -> tuple[np.ndarray, np.ndarray]:

@@ -112,6 +112,7 @@ class SlamSystem:
         self.init_failures: dict[str, int] = defaultdict(int)
         self.events: list[dict[str, Any]] = []
         self._init: dict[str, Any] | None = None
+        self._bridging = False     # lost at video rate, a new map being initialised (``_bridge_new_map``)
         self.ba_stats = {"local": 0, "local_outliers": 0, "global": 0}
         self.wide_stats: dict[str, int] = defaultdict(int)   # wide-baseline (descriptor) tracking counts
         self._frame_features: tuple[int, np.ndarray, np.ndarray, bool] | None = None   # this frame's ORB (dense?), if extracted
@@ -126,7 +127,18 @@ class SlamSystem:
             with self.timer("preprocess"):
                 gray = self.fe.preprocess(bgr)
         rec = FrameRecord(index, float(timestamp), "initializing", segment=self.segment)
-        if self.mode == "init":
+        placed = False
+        if self.mode == "init" and self._bridging:
+            # lost, with a new map begun at the loss (``_bridge_new_map``): the old maps are
+            # still searched; the frame stays lost until one of the two places it
+            rec.state = "lost"
+            self.n_lost_frames += 1
+            self.lost_frames += 1
+            with self.timer("relocalize"):
+                placed = self._try_relocalize(rec, gray, bgr, self.lost_frames)
+        if placed:
+            pass
+        elif self.mode == "init":
             with self.timer("initialize"):
                 self._init_step(rec, gray, bgr)
         elif self.mode == "tracking":
@@ -352,6 +364,8 @@ class SlamSystem:
         self.events.append({"event": "initialized", "frame": rec.index, "reference_frame": st["index"],
                             "model": res.model, "ratio_h": res.ratio_h, "points": int(keep.sum()),
                             "median_parallax_deg": res.median_parallax_deg, "segment": self.segment})
+        self._merge_bridge(kf0, pids)
+        self._bridging = False
         self._init = None
         self.mode = "tracking"
         self.T_cw = kf1.T_cw.copy()
@@ -409,7 +423,9 @@ class SlamSystem:
         if not est.ok:
             if bool(wc["enabled"]) and self._restart_from(self._posed_prev, rec, gray, bgr):
                 return
+            prev = self._posed_prev
             self._become_lost(rec)
+            self._bridge_new_map(prev, rec, gray, bgr)
             return
         if not wide:
             inl = np.ones(len(tr), bool)
@@ -769,7 +785,9 @@ class SlamSystem:
             for win in windows:
                 r = bundle_adjust(self.map, win, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
                                   huber_px=float(gcfg["huber_px"]), max_iterations=iterations,
-                                  outlier_px=float(gcfg["outlier_px"]), fixed_kfs=[first], min_fixed=1,
+                                  outlier_px=float(gcfg["outlier_px"]),
+                                  fixed_kfs=[first] + [k for k in self.atlas.gauge_kfs.get(segment, []) if k in win],
+                                  min_fixed=1,
                                   refraction=self.fe.refraction)
                 if r is not None:
                     self.ba_stats["global"] += 1
@@ -805,29 +823,9 @@ class SlamSystem:
         # counted in frames processed, not video frames: with --stride or stills each one counts
         self.lost_frames += 1
         since = self.lost_frames
+        if self._try_relocalize(rec, gray, bgr, since):
+            return
         r = None
-        if (since - 1) % max(1, int(rc["every_n_frames"])) == 0:    # from the first lost frame on
-            kp_px, kp_desc = self._orb(rec.index, gray, wide=bool(self.cfg["wide_baseline"]["enabled"]))
-            r = self._relocalize_wide(rec, kp_px, kp_desc)
-            if r is None:
-                # every map of the atlas is searched: the place may be one an older map has seen
-                r = relocalize(self.map, self.voc, self.fe, kp_px, kp_desc, rc, self.cfg["tracking"])
-            if r is not None:
-                self.segment = self.map.keyframes[r.kf_id].segment
-                self.T_cw = r.T_cw
-                self.velocity = None
-                self.tracks = Tracks()
-                xk = self.fe.normalize(kp_px[r.kp_idx])
-                self.tracks.append(kp_px[r.kp_idx], r.pids, r.kf_id, xk, kp_desc[r.kp_idx],
-                                   self.map.color[r.pids])
-                self.mode = "tracking"
-                rec.state = "relocalized"
-                rec.inliers = float(r.n_inliers)
-                self.events.append({"event": "relocalized", "frame": rec.index, "keyframe": r.kf_id,
-                                    "inliers": r.n_inliers, "lost_frames": since, "segment": self.segment})
-                kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
-                self._keyframe_tasks(rec, gray, bgr, kf)
-                return
         if r is None and self._lost_prev is not None and bool(self.cfg["wide_baseline"]["enabled"]) and \
                 rec.timestamp - self._lost_prev[0].timestamp >= float(self.cfg["keyframes"]["min_gap_s"]):
             # low-rate input (frames far apart in time): waiting for relocalisation loses a frame a
@@ -844,6 +842,37 @@ class SlamSystem:
             self._start_reference(rec, gray, bgr)
             rec.state = "initializing"
             rec.segment = self.segment
+
+    def _try_relocalize(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, since: int) -> bool:
+        """Relocalise a lost frame (every ``relocalization.every_n_frames``-th): True when it was placed."""
+        rc = self.cfg["relocalization"]
+        r = None
+        if (since - 1) % max(1, int(rc["every_n_frames"])) == 0:    # from the first lost frame on
+            kp_px, kp_desc = self._orb(rec.index, gray, wide=bool(self.cfg["wide_baseline"]["enabled"]))
+            r = self._relocalize_wide(rec, kp_px, kp_desc)
+            if r is None:
+                # every map of the atlas is searched: the place may be one an older map has seen
+                r = relocalize(self.map, self.voc, self.fe, kp_px, kp_desc, rc, self.cfg["tracking"])
+            if r is not None:
+                if self._bridging:       # the new map begun at the loss is not needed: back to the old one
+                    self.atlas.release_segment(self.segment)
+                    self._init, self._bridging = None, False
+                self.segment = self.map.keyframes[r.kf_id].segment
+                self.T_cw = r.T_cw
+                self.velocity = None
+                self.tracks = Tracks()
+                xk = self.fe.normalize(kp_px[r.kp_idx])
+                self.tracks.append(kp_px[r.kp_idx], r.pids, r.kf_id, xk, kp_desc[r.kp_idx],
+                                   self.map.color[r.pids])
+                self.mode = "tracking"
+                rec.state = "relocalized"
+                rec.inliers = float(r.n_inliers)
+                self.events.append({"event": "relocalized", "frame": rec.index, "keyframe": r.kf_id,
+                                    "inliers": r.n_inliers, "lost_frames": since, "segment": self.segment})
+                kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
+                self._keyframe_tasks(rec, gray, bgr, kf)
+                return True
+        return False
 
     def _restart_from(self, prev: tuple[FrameRecord, np.ndarray, np.ndarray] | None, rec: FrameRecord,
                       gray: np.ndarray, bgr: np.ndarray) -> bool:
@@ -877,6 +906,94 @@ class SlamSystem:
         self.events.append({"event": "new_segment", "frame": rec.index, "segment": self.segment,
                             "from_frame": prev[0].index, "reason": "lost at a wide baseline"})
         return True
+
+    def _bridge_new_map(self, prev: tuple[FrameRecord, np.ndarray, np.ndarray] | None, rec: FrameRecord,
+                        gray: np.ndarray, bgr: np.ndarray) -> None:
+        """Lost at video rate: a new map starts at once, its reference the last posed frame ``prev``.
+
+        In poor water (turbidity, haze) tracking fails when too few points are followed, not
+        because the camera left the map; waiting ``relocalization.new_map_after_frames`` for a
+        relocalisation that descriptors cannot give there throws those frames away. ORB-SLAM3
+        (monocular) also starts a new map as soon as relocalisation fails. Because the new map's
+        first keyframe is a frame the old map posed, the two maps share a camera: once the new
+        map initialises it is merged by that frame's pose and the depth ratio of the two maps'
+        points seen in it (``_merge_bridge``), with no descriptor matching between the maps.
+        Low-rate input keeps its own path (``_lost_step``): there a frame is far from the last.
+        """
+        bc = self.cfg["relocalization"]["bridge"]
+        m = self.map
+        if not bool(bc["enabled"]) or prev is None or self.last_kf is None or self.last_kf.id not in m.keyframes \
+                or self.T_cw is None or prev[0].segment != self.segment \
+                or rec.timestamp - prev[0].timestamp >= float(self.cfg["keyframes"]["min_gap_s"]):
+            return
+        bridge = {"segment": self.segment, "frame": prev[0].index, "kf": self.last_kf.id,
+                  "T_c_kf": self.T_cw @ pose_inverse(self.last_kf.T_cw),
+                  "kf_scale": self.atlas.kf_scale.get(self.last_kf.id, 1.0)}
+        self.segment = self.atlas.new_segment()
+        self.mode = "init"
+        self.tracks = Tracks()
+        self.events.append({"event": "new_segment", "frame": rec.index, "segment": self.segment,
+                            "from_frame": prev[0].index, "reason": "lost: a new map from the last posed frame"})
+        self._start_reference(prev[0], prev[1], prev[2], n_rec=len(self.records) - 1)
+        self._init["bridge"] = bridge
+        self._init["age"] = 0
+        self._bridging = True
+        rec.segment = self.segment
+        with self.timer("initialize"):
+            self._init_step(rec, gray, bgr)
+
+    def _merge_bridge(self, kf0: KeyFrame, new_pids: np.ndarray) -> None:
+        """Merge a map that started from a frame the previous map posed (see ``_bridge_new_map``).
+
+        The old map's pose of that frame gives the rotation and translation of the Sim(3); its
+        scale is the median ratio of the old map's depths to the new map's at the same image
+        places: the old local map's points projected into the frame, each paired with the new
+        points within ``bridge.radius_px`` (a seabed's depth varies smoothly across the image).
+        Refused (the maps stay apart; the final merge pass may still join them) with fewer than
+        ``bridge.min_pairs`` pairs or a spread of log-ratios above ``bridge.max_spread``.
+        """
+        st, m, bc = self._init, self.map, self.cfg["relocalization"]["bridge"]
+        b = st.get("bridge")
+        if b is None or b["kf"] not in m.keyframes or m.keyframes[b["kf"]].segment != b["segment"]:
+            return
+        old_kf = m.keyframes[b["kf"]]
+        T_c_kf = b["T_c_kf"].copy()
+        T_c_kf[:3, 3] *= self.atlas.kf_scale.get(old_kf.id, 1.0) / b["kf_scale"]
+        T_old = T_c_kf @ old_kf.T_cw                 # the shared frame in the old map (world -> camera)
+        lp = m.local_points(local_window(m, old_kf.id, int(self.cfg["wide_baseline"]["window"])))
+        lp = lp[m.alive[lp]]
+        xo, zo = project(T_old, m.xyz[lp])
+        new_pids = new_pids[m.alive[new_pids]]
+        xn, zn = project(kf0.T_cw, m.xyz[new_pids])
+        ok_o, ok_n = zo > 0, zn > 0
+        lr = np.zeros(0)
+        if ok_o.sum() and ok_n.sum():
+            xo, zo, xn, zn = xo[ok_o], zo[ok_o], xn[ok_n], zn[ok_n]
+            r = float(bc["radius_px"]) / self.fe.f
+            d, j = cKDTree(xn).query(xo, k=1, distance_upper_bound=r)
+            hit = np.isfinite(d)
+            lr = np.log(zo[hit] / zn[j[hit]])
+        med = float(np.median(lr)) if len(lr) else float("nan")
+        spread = float(1.4826 * np.median(np.abs(lr - med))) if len(lr) else float("nan")  # MAD as a std
+        # the median's standard error (1.2533 sigma / sqrt(n) for a normal spread): the scale's uncertainty
+        se = 1.2533 * spread / np.sqrt(max(len(lr), 1))
+        if len(lr) < int(bc["min_pairs"]) or not spread <= float(bc["max_spread"]) or \
+                not se <= float(bc["max_scale_error"]):
+            self.wide_stats["bridge_refused"] += 1
+            self.events.append({"event": "bridge_refused", "frame": kf0.frame, "segment": self.segment,
+                                "pairs": int(len(lr)), "log_scale_spread": spread, "scale_error": se})
+            return
+        s = float(np.exp(med))
+        S = pose_inverse(T_old) @ np.diag([s, s, s, 1.0]) @ kf0.T_cw    # X_old = S X_new
+        new = self.segment
+        self.atlas.merge(new, b["segment"], S, np.zeros((0, 2), np.int64),
+                         {"frame": kf0.frame, "keyframe": kf0.id, "loop_keyframe": old_kf.id, "inliers": int(len(lr)),
+                          "found": "shared frame", "log_scale_spread": spread, "scale_error": se})
+        self.atlas.gauge_kfs.setdefault(b["segment"], []).append(kf0.id)
+        self.segment = b["segment"]
+        self.wide_stats["bridged"] += 1
+        self.events.append({"event": "segment_merged", "frame": kf0.frame, "keyframe": kf0.id,
+                            "loop_keyframe": old_kf.id, "inliers": int(len(lr)), "at": "shared frame"})
 
     def _relocalize_wide(self, rec: FrameRecord, kp_px: np.ndarray, kp_desc: np.ndarray) -> Relocalization | None:
         """Relocalisation against the local map where tracking was lost (all its points, not one keyframe's)."""
