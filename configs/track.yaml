@@ -45,12 +45,15 @@ frontend:
     enabled: true               # CLAHE on luminance: lifts low underwater contrast
     clip_limit: 2.0             # contrast limit per tile (OpenCV default 40 is far too strong)
     tiles: 8                    # tiles per image side
-    adaptive:                   # raise the clip limit on hazy frames (turbid water: little fine contrast left)
-      enabled: false
-      target_contrast: 3.0      # grey levels of fine contrast (robust std of image - 5x5 mean) below which the
-                                # clip grows as target / measured: clear survey frames measure 3.2-11, basin 15-20,
-                                # the turbid survey 0.6-1.3
+    adaptive:                   # raise the clip limit on hazy frames (turbid water: little texture contrast left)
+      enabled: true
+      target_contrast: 2.0      # grey levels of texture contrast (robust spread of a band-pass at 3-18 px, every
+                                # other pixel) below which the clip grows as target / measured: clear survey frames
+                                # 2.3-5.1, reef_lens 2.9-4.3, basin 5.4-7.7 (all left at clip_limit), the turbid
+                                # survey 0.5-0.6 (clip 7-9), its white-out past frame 200 0.1-0.2
       max_clip_limit: 12.0      # at most (clip 8 on the turbid survey: 2x the frames posed of clip 2)
+      min_texture_ratio: 0.5    # boost only when that band holds this x the pixel-scale spread: a frame of
+                                # sensor noise alone measures ~0.15, textured frames 0.9-2
   auto_mask:                    # find burnt-in overlays (timestamps) when no --mask is given
     enabled: true
     frames: 20                  # frames sampled in a pre-pass over the start of the video

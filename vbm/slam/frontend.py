@@ -158,6 +158,7 @@ class Frontend:
         self.adaptive = bool(ad.get("enabled", False))
         self.target_contrast = float(ad.get("target_contrast", 0.0))
         self.max_clip = float(ad.get("max_clip_limit", self.clip_limit))
+        self.min_texture_ratio = float(ad.get("min_texture_ratio", 0.5))
         self.last_clip = self.clip_limit
         o = cfg["orb"]
         self.orb = cv2.ORB_create(nfeatures=int(o["n_detect"]), scaleFactor=float(o["scale_factor"]),
@@ -218,21 +219,27 @@ class Frontend:
         return self.clahe.apply(g)
 
     def clip_for(self, gray: np.ndarray) -> float:
-        """CLAHE clip limit for this frame: ``clip_limit``, raised where fine contrast is low.
+        """CLAHE clip limit for this frame: ``clip_limit``, raised where the texture's contrast is low.
 
         CLAHE's clip limit bounds its local contrast gain. In clear water the default (2) is
-        ample, but haze (turbid water: backscatter over an attenuated seabed) leaves a few grey
-        levels of texture, 5-10x less than in clear water, too little for FAST and for KLT's
-        gradients. The fine contrast is measured as the robust spread of the image minus its
-        9x9 box mean (on every 4th pixel: ~1 ms); the clip is scaled by target / measured, so
-        clear frames keep the default and hazy ones get up to ``max_clip_limit``.
+        ample, but haze (turbid water: backscatter over an attenuated seabed) leaves a fraction
+        of a grey level of texture, 5-10x less than clear water, too little for FAST and KLT.
+        The texture's contrast is the robust spread of a band-pass (Gaussian sigma 1.5 px minus
+        its 9x9 box mean, on every other pixel): white sensor noise barely passes it, seabed texture does. The clip is
+        scaled by ``target_contrast`` / that, up to ``max_clip_limit``, but only when the band
+        holds more than ``min_texture_ratio`` x the pixel-scale spread (image minus its 3x3
+        mean, the same pixels): a frame of noise alone (a black or blinded camera) is not boosted into features.
         """
-        x = gray[::2, ::2].astype(np.float32)
-        d = (x - cv2.blur(x, (5, 5)))[::2, ::2]
-        c = 1.4826 * float(np.median(np.abs(d)))
-        f = self.target_contrast / max(c, 1e-3)
-        self.last_clip = float(np.clip(self.clip_limit * f, self.clip_limit, self.max_clip))
-        return self.last_clip
+        x = gray[::2, ::2].astype(np.float32)   # every other pixel: white noise stays white (~2 ms)
+        fine = 1.4826 * float(np.median(np.abs(x - cv2.blur(x, (3, 3)))))
+        b = cv2.GaussianBlur(x, (0, 0), 1.5)
+        band = 1.4826 * float(np.median(np.abs(b - cv2.blur(b, (9, 9)))))
+        clip = self.clip_limit
+        if band > self.min_texture_ratio * fine:
+            clip = float(np.clip(self.clip_limit * self.target_contrast / max(band, 1e-3), self.clip_limit,
+                                 self.max_clip))
+        self.last_clip = clip
+        return clip
 
     def detect(self, gray: np.ndarray, n: int | None = None, avoid: np.ndarray | None = None,
                avoid_radius: float = 0.0, wide: bool = False) -> tuple[np.ndarray, np.ndarray]:
