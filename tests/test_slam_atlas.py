@@ -90,3 +90,41 @@ def test_a_loop_is_closed_and_the_circle_stays_accurate(tmp_path):
     ate = _ate_per_map(tmp_path / "run", T)
     length = float(np.sum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
     assert list(ate) == [0] and ate[0][1] == 150 and ate[0][0] < 0.003 * length   # measured 7.6 mm on 4.3 m
+
+
+def test_lost_at_video_rate_a_new_map_starts_at_once_and_merges_by_the_shared_frame(tmp_path, monkeypatch):
+    """Tracking fails at frames 50-51 (forced; relocalisation too, as in haze): the new map begins
+    from frame 49, the last posed one, and is merged into the old map by that frame as soon as it
+    initialises: one world frame, the scale from the two maps' depths in frame 49."""
+    import vbm.slam.system as system
+
+    real_estimate, real_process = system.estimate_pose, system.SlamSystem.process
+    at = {"frame": -1}
+
+    def process(self, index, *a, **k):
+        at["frame"] = index
+        return real_process(self, index, *a, **k)
+
+    def estimate_pose(*a, **k):
+        est = real_estimate(*a, **k)
+        if 50 <= at["frame"] < 52:
+            est.ok = False
+        return est
+
+    monkeypatch.setattr(system.SlamSystem, "process", process)
+    monkeypatch.setattr(system, "estimate_pose", estimate_pose)
+    monkeypatch.setattr(system, "relocalize", lambda *a, **k: None)
+    T = survey_path(110, speed=0.008)
+    cfg = {"wide_baseline": {"enabled": False}, "refinement": {"enabled": False}}
+    track_video(PlanarClip(CAM, T, texture_size=1024), CAM, cfg, tmp_path / "run")
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    new = [e for e in info["events"] if e["event"] == "new_segment"]
+    assert new and new[0]["frame"] == 50 and new[0]["from_frame"] == 49
+    assert [m["found"] for m in info["merges"]] == ["shared frame"] and info["merges"][0]["into_segment"] == 0
+    assert [s["segment"] for s in info["segments"]] == [0]
+    df = pd.read_csv(tmp_path / "run" / "trajectory.csv")
+    assert not (df["x"].notna() & (df["state"] == "lost")).any()
+    ate = _ate_per_map(tmp_path / "run", T)
+    assert list(ate) == [0] and ate[0][1] >= 100                 # both maps' frames, in one world frame
+    length = float(np.sum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
+    assert ate[0][0] < 0.01 * length
