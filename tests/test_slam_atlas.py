@@ -22,6 +22,9 @@ from vbm.slam.synthetic import PlanarClip, loop_path, survey_path
 
 CAM = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
 FAST_NEW_MAP = {"relocalization": {"new_map_after_frames": 8}}
+# the merge path of a new map begun after a long loss (without the bridge, which would begin it at
+# once and, while it cannot initialise in the dark, relocalise into the old map instead)
+LOSS_THEN_NEW_MAP = {"relocalization": {"new_map_after_frames": 8, "bridge": {"enabled": False}}}
 
 
 def _ate_per_map(run: Path, T_gt: np.ndarray) -> dict[int, tuple[float, int]]:
@@ -38,7 +41,7 @@ def _ate_per_map(run: Path, T_gt: np.ndarray) -> dict[int, tuple[float, int]]:
 def test_a_new_map_after_a_long_loss_merges_into_the_old_one(tmp_path):
     T = survey_path(130, speed=0.008)
     clip = PlanarClip(CAM, T, texture_size=1024, dark=lambda i: 0.02 if 40 <= i < 62 else 1.0)
-    track_video(clip, CAM, FAST_NEW_MAP, tmp_path / "run")
+    track_video(clip, CAM, LOSS_THEN_NEW_MAP, tmp_path / "run")
     info = json.loads((tmp_path / "run" / "run.json").read_text())
     kinds = [e["event"] for e in info["events"]]
     assert "new_segment" in kinds and "segment_merged" in kinds
