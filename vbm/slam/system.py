@@ -825,8 +825,7 @@ class SlamSystem:
         since = self.lost_frames
         if self._try_relocalize(rec, gray, bgr, since):
             return
-        r = None
-        if r is None and self._lost_prev is not None and bool(self.cfg["wide_baseline"]["enabled"]) and \
+        if self._lost_prev is not None and bool(self.cfg["wide_baseline"]["enabled"]) and \
                 rec.timestamp - self._lost_prev[0].timestamp >= float(self.cfg["keyframes"]["min_gap_s"]):
             # low-rate input (frames far apart in time): waiting for relocalisation loses a frame a
             # second; the previous lost frame and this one may start a new map at once
