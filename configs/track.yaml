@@ -2,7 +2,8 @@
 seed: 0                         # OpenCV/numpy RNG seed: same input + config -> same output
 opencv_threads: 1               # OpenCV's worker pool during a run (null: OpenCV's default, one per core): the
                                 # run's own threads already fill both cores; aqualoc clip, same trajectory, loop
-                                # CPU 66.7 -> 55.9 ms/frame with 1 (the pool's workers spin while they wait)
+                                # CPU 67.7/74.8 -> 63.1/66.1 ms/frame with 1 (two runs each, load ~5), loop
+                                # 9.1/9.6 -> 10.6/10.3 fps; the tracking thread +2-3 ms (its KLT no longer split)
 
 camera:
   flatport_working_distance_m: 2.0   # flat port: typical camera-to-scene distance (m); --working-distance
