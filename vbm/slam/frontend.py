@@ -159,6 +159,7 @@ class Frontend:
         self.target_contrast = float(ad.get("target_contrast", 0.0))
         self.max_clip = float(ad.get("max_clip_limit", self.clip_limit))
         self.min_texture_ratio = float(ad.get("min_texture_ratio", 0.5))
+        self.min_median_grey = float(ad.get("min_median_grey", 0.0))
         self.last_clip = self.clip_limit
         o = cfg["orb"]
         self.orb = cv2.ORB_create(nfeatures=int(o["n_detect"]), scaleFactor=float(o["scale_factor"]),
@@ -229,8 +230,14 @@ class Frontend:
         scaled by ``target_contrast`` / that, up to ``max_clip_limit``, but only when the band
         holds more than ``min_texture_ratio`` x the pixel-scale spread (image minus its 3x3
         mean, the same pixels): a frame of noise alone (a black or blinded camera) is not boosted into features.
+        Nor is a dark frame (median grey below ``min_median_grey``): haze is bright (backscattered
+        light veils the seabed), whereas a dark frame's texture is a few quantisation levels, which
+        a boost turns into features that give poses (and a map) of poor accuracy.
         """
         x = gray[::2, ::2].astype(np.float32)   # every other pixel: white noise stays white (~2 ms)
+        if float(np.median(x)) < self.min_median_grey:
+            self.last_clip = self.clip_limit
+            return self.clip_limit
         fine = 1.4826 * float(np.median(np.abs(x - cv2.blur(x, (3, 3)))))
         b = cv2.GaussianBlur(x, (0, 0), 1.5)
         band = 1.4826 * float(np.median(np.abs(b - cv2.blur(b, (9, 9)))))
