@@ -35,7 +35,7 @@ def keyframe_image_writer(frames: Callable[[], Iterable[tuple[int, np.ndarray]]]
         for index, image in frames():
             if int(index) not in wanted:
                 continue
-            img = cv2.remap(image, src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            img = cv2.remap(np.asarray(image), src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             name = f"frame_{int(index):06d}.png"
             if not cv2.imwrite(str(folder / name), img):
                 raise OSError(f"cannot write {folder / name}")

@@ -121,6 +121,26 @@ def detect_static_overlay(grays: list[np.ndarray], max_range: int, max_fraction:
     return mask
 
 
+def _median(a: np.ndarray) -> float:
+    """``np.median`` of a finite array by ``np.partition`` (no NaN pass, no full copy-and-sort)."""
+    a = a.ravel()
+    n = a.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(a, k)[k])
+    p = np.partition(a, [k - 1, k])
+    return 0.5 * (float(p[k - 1]) + float(p[k]))
+
+
+def _median_u8(a: np.ndarray) -> float:
+    """``np.median`` of a uint8 array from its histogram (exact, one pass)."""
+    c = np.cumsum(np.bincount(a.ravel(), minlength=256))
+    n = int(c[-1])
+    lo = int(np.searchsorted(c, (n - 1) // 2, side="right"))
+    hi = int(np.searchsorted(c, n // 2, side="right"))
+    return 0.5 * (lo + hi)
+
+
 def downscale(gray: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """``gray`` resampled to ``size`` (w, h) by area averaging, fast for any factor.
 
@@ -234,13 +254,17 @@ class Frontend:
         light veils the seabed), whereas a dark frame's texture is a few quantisation levels, which
         a boost turns into features that give poses (and a map) of poor accuracy.
         """
-        x = gray[::2, ::2].astype(np.float32)   # every other pixel: white noise stays white (~2 ms)
-        if float(np.median(x)) < self.min_median_grey:
+        g2 = gray[::2, ::2]   # every other pixel: white noise stays white
+        if _median_u8(g2) < self.min_median_grey:
             self.last_clip = self.clip_limit
             return self.clip_limit
-        fine = 1.4826 * float(np.median(np.abs(x - cv2.blur(x, (3, 3)))))
+        x = g2.astype(np.float32)
+        # the spreads' medians over every other pixel of these again: a median of ~30k samples is
+        # as good as of ~130k for a gain, and numpy's float median/partition cost ~3 ms per 130k here
+        # (1080p survey at 960 px: clip_for 12 -> ~3 ms/frame of the decode thread)
+        fine = 1.4826 * _median(cv2.absdiff(x, cv2.blur(x, (3, 3)))[::2, ::2])
         b = cv2.GaussianBlur(x, (0, 0), 1.5)
-        band = 1.4826 * float(np.median(np.abs(b - cv2.blur(b, (9, 9)))))
+        band = 1.4826 * _median(cv2.absdiff(b, cv2.blur(b, (9, 9)))[::2, ::2])
         clip = self.clip_limit
         if band > self.min_texture_ratio * fine:
             clip = float(np.clip(self.clip_limit * self.target_contrast / max(band, 1e-3), self.clip_limit,

@@ -291,7 +291,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     file_input = isinstance(source, (str, Path)) or (isinstance(source, (list, tuple)) and bool(source))
     if bool(oc["colmap_images"]) and file_input and not interrupted and error is None:
         data.colmap_images = _keyframe_image_writer(source, start, end, stride, topic,
-                                                    cinfo.central.resized(*proc.input_size))
+                                                    cinfo.central.resized(*proc.input_size), proc.decoder)
     from vbm.interrupts import deferred_interrupts
     with deferred_interrupts():   # a second Ctrl-C (or SIGTERM) waits until run.json is written
         files = write_run_folder(out_dir, data, int(oc["sor_neighbors"]), float(oc["sor_std_ratio"]),
@@ -495,12 +495,19 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
 
 
 def _keyframe_image_writer(source: Any, start: float | None, end: float | None, stride: int,
-                           topic: str | None, cam: Any) -> Any:
+                           topic: str | None, cam: Any, decoder: str = "cv2") -> Any:
     """A ``RunData.colmap_images`` writer: one more decode pass over the input (~1 ms per 640×480
     frame; nothing kept in memory while tracking) that saves each keyframe undistorted to ``cam``."""
     from vbm.io.colmap_images import keyframe_image_writer
-    return keyframe_image_writer(lambda: ((fr.index, fr.image) for fr in _open_source(source, start, end, stride, topic)),
-                                 cam)
+
+    def frames() -> Any:
+        reader = _open_source(source, start, end, stride, topic)
+        # the tracking pass's decoder (the same frame indices); PyAV's frames become BGR only when
+        # used (the keyframes), where OpenCV's capture converts every frame (1080p: 2.7 ms/frame)
+        if hasattr(reader, "decoder"):
+            reader.decoder = decoder
+        return ((fr.index, fr.image) for fr in reader)
+    return keyframe_image_writer(frames, cam)
 
 
 def _add_undecodable_rows(data: Any, failed: list[int]) -> None:
