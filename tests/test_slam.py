@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vbm.geometry.lie import rotation_angle, se3_exp
 from vbm.geometry.triangulation import (camera_centre, checked_triangulation, parallax_angles,
@@ -342,3 +344,15 @@ def test_ba_worker_pipe_carries_no_pickle():
 
     src = inspect.getsource(optimizer)
     assert "pickle" not in src.replace("allow_pickle=False", "")
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 3000), st.integers(0, 2 ** 32 - 1))
+def test_frontend_medians_equal_numpys(n, seed):
+    """The adaptive CLAHE's medians (partition, uint8 histogram) are np.median's, odd and even sizes."""
+    from vbm.slam.frontend import _median, _median_u8
+    rng = np.random.default_rng(seed)
+    a = rng.integers(0, 256, n).astype(np.uint8)
+    assert _median_u8(a) == float(np.median(a))
+    x = rng.normal(0, 3, n).astype(np.float32)
+    assert _median(x) == pytest.approx(float(np.median(x)), abs=1e-6)
