@@ -109,7 +109,9 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
                         start=start, end=end, stride=stride)
         return
     if camera_path is None:
-        raise ConfigError("--camera camera.yaml is required", field="camera")
+        yamls = [v for v in video if Path(v).suffix.lower() in (".yaml", ".yml")]
+        hint = f" ({yamls[0]} was given as a video: pass it as --camera {yamls[0]})" if yamls else ""
+        raise ConfigError(f"--camera camera.yaml is required{hint}", field="camera")
     from vbm.config import load_user_config
     from vbm.slam import track_video
 

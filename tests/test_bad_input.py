@@ -548,3 +548,12 @@ def test_messages_name_the_field_and_the_real_problem(tmp_path, capsys):
     (tmp_path / "s.yaml").write_text("extends: basin\ncamera:\n  lens:\n    hfov_deg: 200\nduration_s: 1\n")
     rc, err = vbm(capsys, "simulate", tmp_path / "s.yaml", "-o", tmp_path / "out")
     assert rc == 2 and "camera.lens.hfov_deg" in one_error_line(err)
+
+
+def test_track_names_a_camera_file_given_as_a_video(tmp_path, capsys):
+    """``vbm track video.mp4 camera.yaml`` (the camera as a second input) says to pass it as --camera."""
+    rc, err = vbm(capsys, "track", SAMPLE / "video.mp4", SAMPLE / "camera_true.yaml", "-o", tmp_path / "run")
+    assert rc == 2
+    line = one_error_line(err)
+    assert f"pass it as --camera {SAMPLE / 'camera_true.yaml'}" in line, line
+    assert not (tmp_path / "run").exists()
