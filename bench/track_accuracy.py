@@ -65,10 +65,10 @@ def working_distance(ds: Path) -> float:
     return float(max(0.05, np.median(gt.positions[:, 2])))
 
 
-def worker_vbm(ds: Path, out: Path, config: dict, stride: int = 1) -> dict:
+def worker_vbm(ds: Path, out: Path, config: dict, stride: int = 1, camera: str = "camera_true.yaml") -> dict:
     from vbm.slam import track_video
     t0, c0 = time.perf_counter(), time.process_time()
-    res = track_video(ds / "video.mp4", ds / "camera_true.yaml", config, out, stride=stride)
+    res = track_video(ds / "video.mp4", ds / camera, config, out, stride=stride)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ch = resource.getrusage(resource.RUSAGE_CHILDREN)   # the BA worker process, after it exited
     cpu += ch.ru_utime + ch.ru_stime
@@ -289,72 +289,132 @@ def start_altitude(ds: Path) -> float:
     return float(np.median(z[np.isfinite(z)]))
 
 
+def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str]) -> list[tuple[str, dict]]:
+    """The runs of one dataset: (fit label, track config) for the fits asked for."""
+    if housing is None:
+        # control: the exact-refraction pipeline on the same images through a flat port whose
+        # indices are all 1 (no refraction: it must track as the lens does, up to rounding)
+        out = [("none", {"camera": base}), ("metric", {"camera": base, "scale": {"altitude_m": alt}}),
+               ("exact_n1", {"camera": {**base, "flatport_fit": "exact"}, "scale": {"altitude_m": alt}})]
+    else:
+        out = [("one_plane", {"camera": {**base, "flatport_fit": "one_plane"}}),
+               ("depth_range", {"camera": {**base, "flatport_fit": "depth_range"}}),
+               ("exact", {"camera": {**base, "flatport_fit": "exact"}, "scale": {"altitude_m": alt}})]
+    return [(f, c) for f, c in out if f in fits or (housing is None and (f != "exact_n1" or "exact" in fits))]
+
+
+def index_one_camera(ds: Path) -> str:
+    """camera_n1.yaml beside a no-port dataset's camera: its lens behind a flat port of index 1
+    everywhere (air, glass and water), i.e. the same camera through the flat-port code path."""
+    from vbm.camera.flatport import FlatPortCamera, FlatPortHousing
+    from vbm.io.camera_file import load_camera, save_camera
+    out = ds / "camera_n1.yaml"
+    if not out.is_file():
+        h = FlatPortHousing.from_dict({"normal": [0.0, 0.0, 1.0], "distance": 0.03, "thickness": 0.01,
+                                       "n_air": 1.0, "n_glass": 1.0, "n_water": 1.0})
+        save_camera(out, FlatPortCamera(load_camera(ds / "camera_true.yaml"), h))
+    return out.name
+
+
+def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: int) -> list[tuple[str, str, int, dict]]:
+    """Render (or reuse) one housing's dataset for ``seed`` and track it with every fit (cached)."""
+    from vbm.io.trajectory import read_trajectory_table
+    lo, hi = a.altitude
+    ds = a.data / f"housings_{name}{'_' + a.texture if a.texture else ''}_{a.size[0]}x{a.size[1]}_{a.frames}_s{seed}"
+    if not (ds / "dataset.json").is_file() and a.table_only:
+        return []
+    if not (ds / "dataset.json").is_file():   # rendered in a subprocess too (threads here only wait)
+        r = run_worker("render", ds, ds, {"args": [name, housing, a.frames, seed, str(a.data), [lo, hi], a.texture,
+                                                   list(a.size)]})
+        if "error" in r:
+            return [(name, "render", seed, r)]
+    wd = working_distance(ds)
+    alt = start_altitude(ds)
+    base = {"flatport_working_distance_m": wd, "flatport_depth_range_m": [lo, hi]}
+    rows = []
+    for fit, cfg in _housing_fits(housing, base, alt, a.fits):
+        out = ds / f"run_{fit}"
+        cached = ds / f"result_{fit}.json"     # tracking runs are reused: the table can be re-printed
+        if cached.is_file() and not a.rerun:
+            rows.append((name, fit, seed, json.loads(cached.read_text())))
+            continue
+        if a.table_only:
+            continue
+        cam = index_one_camera(ds) if fit == "exact_n1" else "camera_true.yaml"
+        r = run_worker("vbm", ds, out, {"config": cfg, "camera": cam})
+        if "error" not in r:
+            t = read_trajectory_table(out / "trajectory.csv")
+            ok = t["x"].notna().to_numpy()
+            r.update(evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], ds))
+            info = json.loads((out / "run.json").read_text())["camera"]
+            r["approx"] = (info.get("central_approximation_rms_px") or 0.0, info.get("central_approximation_max_px")
+                           or 0.0, 1000 * (info.get("axial_offset_m") or 0.0))
+            cached.write_text(json.dumps(r))
+        rows.append((name, fit, seed, r))
+        print(name, f"seed {seed}", fit, json.dumps({k: v for k, v in r.items() if k in ("ate_m", "posed_pct", "error")}),
+              file=sys.stderr, flush=True)
+    return rows
+
+
 def housings_main(a: argparse.Namespace) -> None:
     """``--housings``: the survey behind every preset housing and behind no port, tracked with the
-    one-plane model, the depth-range model and exact refraction (metric scale from the altitude)."""
+    one-plane model, the depth-range model and exact refraction (metric scale from the altitude),
+    on several seeds (scene, texture and path differ): median and spread of the ATE per housing
+    and fit, and the goal ratios on the medians. One 300-frame clip's ATE is chaotic (a small
+    change moves the scale drift of the whole clip), so one seed decides nothing."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from vbm.camera.flatport import housing_presets
-    from vbm.io.trajectory import read_trajectory_table
     lo, hi = a.altitude
     cases: list[tuple[str, dict | None]] = [("no_port", None)] if not a.only or "no_port" in a.only else []
     cases += [(k, h.to_dict()) for k, h in housing_presets().items() if not a.only or k in a.only]
-    rows = []
-    for name, housing in cases:
-        ds = housing_dataset(name, housing, a.frames, a.seed, a.data, (lo, hi), a.texture, tuple(a.size))
-        wd = working_distance(ds)
-        alt = start_altitude(ds)
-        base = {"flatport_working_distance_m": wd, "flatport_depth_range_m": [lo, hi]}
-        fits = [("none", {"camera": base})] if housing is None else \
-            [("one_plane", {"camera": {**base, "flatport_fit": "one_plane"}}),
-             ("depth_range", {"camera": {**base, "flatport_fit": "depth_range"}}),
-             ("exact", {"camera": {**base, "flatport_fit": "exact"}, "scale": {"altitude_m": alt}})]
-        if housing is None:
-            fits.append(("metric", {"camera": base, "scale": {"altitude_m": alt}}))
-        for fit, cfg in fits:
-            out = ds / f"run_{fit}"
-            cached = ds / f"result_{fit}.json"     # tracking runs are reused: the table can be re-printed
-            if cached.is_file() and not a.rerun:
-                rows.append((name, fit, alt, json.loads(cached.read_text())))
-                continue
-            r = run_worker("vbm", ds, out, {"config": cfg})
-            if "error" not in r:
-                t = read_trajectory_table(out / "trajectory.csv")
-                ok = t["x"].notna().to_numpy()
-                r.update(evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], ds))
-                info = json.loads((out / "run.json").read_text())["camera"]
-                r["approx"] = (info.get("central_approximation_rms_px") or 0.0, info.get("central_approximation_max_px")
-                               or 0.0, 1000 * (info.get("axial_offset_m") or 0.0))
-            rows.append((name, fit, alt, r))
-            if "error" not in r:
-                cached.write_text(json.dumps(r))
-            print(name, fit, json.dumps({k: v for k, v in r.items() if k in ("ate_m", "posed_pct", "error")}),
-                  file=sys.stderr, flush=True)
-    print(f"survey, {a.frames} frames of {a.size[0]}x{a.size[1]}, altitude {lo:g}-{hi:g} m{', texture ' + a.texture if a.texture else ''}; "
-          "ATE after Sim(3) alignment")
-    print(f"{'housing':22s} {'fit':12s} {'ATE mm':>8s} {'posed %':>8s} {'approx rms/max px':>18s} {'offset mm':>9s} "
-          f"{'cpu fps':>7s} {'vs no port':>10s}")
-    ref = {f: r["ate_m"] for n, f, _, r in rows if n == "no_port" and "error" not in r}
+    # each case runs its tracker in subprocesses: threads only wait, --jobs of them at once
+    jobs = [(name, housing, seed) for seed in a.seeds for name, housing in cases]
+    t0, c0 = time.perf_counter(), time.process_time()
+    with ThreadPoolExecutor(max_workers=max(1, a.jobs)) as pool:
+        results = list(pool.map(lambda j: _housing_case(a, *j), jobs))
+    rows = [r for rs in results for r in rs]
+    by: dict[tuple[str, str], list[dict]] = {}
+    for name, fit, seed, r in rows:
+        by.setdefault((name, fit), []).append(r)
+    print(f"survey, {a.frames} frames of {a.size[0]}x{a.size[1]}, altitude {lo:g}-{hi:g} m"
+          f"{', texture ' + a.texture if a.texture else ''}, seeds {' '.join(map(str, a.seeds))}; "
+          "ATE after Sim(3) alignment, median [min-max] over the seeds")
+    print(f"{'housing':22s} {'fit':12s} {'ATE mm median':>13s} {'[min - max]':>17s} {'per seed mm':>28s} "
+          f"{'posed %':>7s} {'approx rms/max px':>17s} {'cpu fps':>7s} {'vs no port':>10s}")
+    med = {k: float(np.median([r["ate_m"] for r in v if "error" not in r])) if any("error" not in r for r in v)
+           else float("nan") for k, v in by.items()}
     # like against like: exact refraction has the altitude (metric scale), so it is compared with
     # the no-port run given the same altitude ("metric"); the unscaled fits with the unscaled one
-    base_of = {"exact": ref.get("metric"), "metric": ref.get("metric")}
-    base_ate = ref.get("none")
-    for name, fit, alt, r in rows:
-        if "error" in r:
-            print(f"{name:22s} {fit:12s} error: {r['error']}")
+    ref_of = {"exact": "metric", "metric": "metric", "exact_n1": "metric"}
+    for (name, fit), v in by.items():
+        ok = [r for r in v if "error" not in r]
+        errs = [r["error"] for r in v if "error" in r]
+        if not ok:
+            print(f"{name:22s} {fit:12s} error: {errs[0] if errs else '?'}")
             continue
-        ap = r.get("approx", (0, 0, 0))
-        b = base_of.get(fit, base_ate)
-        rel = f"{r['ate_m'] / b:10.2f}" if b else f"{'-':>10s}"
-        print(f"{name:22s} {fit:12s} {1000 * r['ate_m']:8.2f} {r['posed_pct']:8.1f} {ap[0]:8.2f}/{ap[1]:<9.2f} "
-              f"{ap[2]:9.2f} {r['frames'] / r['cpu_s']:7.1f} {rel}")
+        ate = np.array([1000 * r["ate_m"] for r in ok])
+        ap = ok[0].get("approx", (0, 0, 0))
+        b = med.get(("no_port", ref_of.get(fit, "none")))
+        rel = f"{med[(name, fit)] / b:10.2f}" if b and np.isfinite(b) else f"{'-':>10s}"
+        per = " ".join(f"{x:.1f}" for x in ate) + (f" +{len(errs)} err" if errs else "")
+        fps = np.median([r["frames"] / r["cpu_s"] for r in ok])
+        print(f"{name:22s} {fit:12s} {np.median(ate):13.2f} {f'[{ate.min():.1f} - {ate.max():.1f}]':>17s} "
+              f"{per:>28s} {min(r['posed_pct'] for r in ok):7.1f} {ap[0]:8.2f}/{ap[1]:<8.2f} {fps:7.1f} {rel}")
     for fit, goal, ref_fit in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none")):
-        b = ref.get(ref_fit)
-        if not b:
+        b = med.get(("no_port", ref_fit))
+        ratios = {n: med[(n, f)] / b for (n, f) in by if f == fit and n != "no_port" and b and np.isfinite(med[(n, f)])}
+        if not ratios:
             continue
-        worst = max((r["ate_m"] / b for n, f, _, r in rows if f == fit and "error" not in r), default=np.nan)
-        print(f"{fit}: worst housing / no port ({ref_fit}) = {worst:.2f} (goal <= {goal:.2f}): "
-              f"{'met' if worst <= goal else 'NOT met'}")
-    print("(vs no port: exact and metric against the no-port run given the same altitude (metric), the "
-          "unscaled fits against the unscaled no-port run (none))")
+        worst = max(ratios, key=ratios.get)
+        print(f"{fit}: worst housing / no port ({ref_fit}), on medians = {ratios[worst]:.2f} ({worst}; goal <= "
+              f"{goal:.2f}): {'met' if ratios[worst] <= goal else 'NOT met'}; met by {sum(v <= goal for v in ratios.values())}"
+              f"/{len(ratios)} housings")
+    print("(exact_n1: the no-port images through the exact flat-port pipeline with all indices 1: the tracker's own "
+          "run-to-run spread, refraction aside)")
+    print(f"(vs no port: medians; exact and metric against the no-port run given the same altitude (metric), the "
+          f"unscaled fits against the unscaled no-port run (none); bench wall {time.perf_counter() - t0:.0f} s, "
+          f"--jobs {a.jobs}, load average {' '.join(f'{x:.1f}' for x in __import__('os').getloadavg())})")
 
 
 def print_refinement(label: str, d: dict) -> None:
@@ -398,6 +458,12 @@ def main() -> None:
                     help="the survey behind each preset housing and no port: one-plane / depth-range / exact ATE")
     ap.add_argument("--only", nargs="*", default=None, help="--housings: only these presets (no_port: the baseline)")
     ap.add_argument("--rerun", action="store_true", help="--housings: track again even when a result is cached")
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2],
+                    help="--housings: dataset seeds (scene, texture and path); median and spread over them")
+    ap.add_argument("--fits", nargs="+", default=["one_plane", "depth_range", "exact"],
+                    choices=["one_plane", "depth_range", "exact"], help="--housings: the housing fits to run")
+    ap.add_argument("--table-only", action="store_true", help="--housings: print the cached runs only, run nothing")
+    ap.add_argument("--jobs", type=int, default=1, help="--housings: tracking runs at once (subprocesses)")
     ap.add_argument("--altitude", nargs=2, type=float, default=[0.5, 3.0], metavar=("MIN", "MAX"),
                     help="--housings: altitude band swept during the clip (m)")
     ap.add_argument("--size", nargs=2, type=int, default=[640, 480], metavar=("W", "H"),
@@ -409,8 +475,15 @@ def main() -> None:
         return
     if a.worker:
         extra = json.loads(a.extra)
-        r = worker_vbm(a.dataset, a.out, extra.get("config", {}), int(extra.get("stride", 1))) if a.worker == "vbm" else \
-            worker_colmap(a.dataset, a.out, float(extra["wd"]))
+        if a.worker == "render":
+            n, h, fr, sd, root, alt, tex, size = extra["args"]
+            t0 = time.process_time()
+            housing_dataset(n, h, int(fr), int(sd), Path(root), tuple(alt), tex, tuple(size))
+            r = {"cpu_s": time.process_time() - t0}
+        else:
+            r = worker_vbm(a.dataset, a.out, extra.get("config", {}), int(extra.get("stride", 1)),
+                           extra.get("camera", "camera_true.yaml")) \
+                if a.worker == "vbm" else worker_colmap(a.dataset, a.out, float(extra["wd"]))
         r["peak_mb"] = peak_rss_mb()
         print(json.dumps(r))
         return

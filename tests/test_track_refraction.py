@@ -94,6 +94,44 @@ def test_exact_correction_makes_central_residuals_exact():
     np.testing.assert_allclose(xn, Xv[:, :2] / Xv[:, 2:3], atol=1e-9)
 
 
+def test_exact_pipeline_on_an_index_one_port_is_the_lens():
+    """A flat port whose indices are all 1 refracts nothing: the depth-range central model must be
+    the lens itself (no axial offset), the exact corrections zero and the exact pose refinement the
+    pinhole one. The bench's control (bench/track_accuracy.py --housings, exact_n1) relies on it."""
+    from vbm.camera.flatport import FlatPortHousing
+    from vbm.camera.opencv import OpenCVCamera
+    from vbm.slam.refraction import ExactRefraction
+    from vbm.slam.synthetic import look_down_pose
+    lens = OpenCVCamera(320, 240, 306.2, 306.2, 159.5, 119.5, -0.06, 0.01, 0.0, 0.0, 0.0)
+    h = FlatPortHousing.from_dict({"normal": [0.0, 0.0, 1.0], "distance": 0.03, "thickness": 0.01,
+                                   "n_air": 1.0, "n_glass": 1.0, "n_water": 1.0})
+    cam = FlatPortCamera(lens, h)
+    approx = cam.central_approximation_range(0.5, 3.0)
+    assert abs(approx.axial_offset_m) < 1e-9 and approx.max_px < 1e-6
+    c = approx.camera.to_dict()
+    for k in ("fx", "fy", "cx", "cy", "k1", "k2"):
+        assert c[k] == pytest.approx(lens.to_dict()[k], abs=1e-7)
+    ex = ExactRefraction(cam, approx, 1.0)
+    rng = np.random.default_rng(1)
+    T = look_down_pose(0.1, -0.2, 1.3, yaw=0.3, roll=0.05)            # camera-to-world
+    T_cw = np.linalg.inv(T)
+    X = np.c_[rng.uniform(-1, 1, (300, 2)) + [0.1, -0.2], rng.uniform(-0.3, 0.3, 300)]
+    Xc = X @ T_cw[:3, :3].T + T_cw[:3, 3]
+    u, ok = lens.project(Xc)
+    xn = approx.camera.undistort(u[ok] + rng.normal(0, 0.5, (ok.sum(), 2)))
+    np.testing.assert_allclose(ex.correct_keyframe(T_cw, X[ok], xn), xn, atol=1e-10)
+    # the exact refinement (passes of corrected LM) from a perturbed pose lands where plain LM does
+    T0 = T_cw.copy()
+    T0[:3, 3] += [0.01, -0.02, 0.015]
+    inl = np.ones(ok.sum(), bool)
+    Te = ex.refine_pose(T0, X[ok], xn, inl, 10, 2)
+    rv, tv = cv2.solvePnPRefineLM(X[ok], xn, np.eye(3), None, cv2.Rodrigues(T0[:3, :3])[0], T0[:3, 3].reshape(3, 1),
+                                  (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-12))
+    np.testing.assert_allclose(Te[:3, :3], cv2.Rodrigues(rv)[0], atol=1e-8)
+    np.testing.assert_allclose(Te[:3, 3], tv.ravel(), atol=1e-8)
+    assert np.linalg.norm(Te[:3, 3] - T_cw[:3, 3]) < 5e-3
+
+
 def local_depth_errors(run_dir, T_gt, max_tan: float) -> np.ndarray:
     """Relative depth errors of map points [M], seen from each keyframe (no global alignment).
 
