@@ -219,3 +219,40 @@ def test_tube_dive_full(tmp_path):
     assert np.median(_dive_checks(res, T, cam)) < 0.01
     info = json.loads((res.out_dir / "run.json").read_text())
     assert info["camera"]["flatport_fit"] == "depth_range" and not info["scale"]["metric"]
+
+
+def test_keyframe_refit_after_a_local_ba_lands():
+    """Async local BA: keyframe k's BA lands at keyframe k+1, tracked against the points before
+    it. Carried over relative to k, k+1 keeps the old scale in the moved map (pixels off);
+    ``refit_pose`` locates it against the moved points again (what the sync BA would have given)."""
+    from vbm.geometry.lie import pose_inverse
+    from vbm.slam.run import default_config
+    from vbm.slam.synthetic import look_down_pose
+    from vbm.slam.tracking import project, refit_pose
+    rng = np.random.default_rng(4)
+    f = 300.0
+    T_k = pose_inverse(look_down_pose(0.0, 0.0, 1.2))                  # world -> camera
+    T_k1 = pose_inverse(look_down_pose(0.09, 0.01, 1.15, yaw=0.02))
+    X = np.c_[rng.uniform(-0.6, 0.7, (400, 2)), rng.uniform(-0.1, 0.1, 400)]
+    xn1, z = project(T_k1, X)
+    xn1 = xn1 + rng.normal(0, 0.3 / f, xn1.shape)
+    # the BA shrank the window by 6 % about keyframe k's centre and moved it by 1 cm
+    s, C = 0.94, pose_inverse(T_k)[:3, 3]
+    X_new = C + s * (X - C) + [0.01, 0.0, 0.0]
+    S = np.eye(4)
+    S[:3, :3] *= s
+    S[:3, 3] = (1 - s) * C + [0.01, 0.0, 0.0]                          # X_new = S · X
+    T_k_new = T_k @ np.linalg.inv(S)
+    T_k_new[:3, :] /= np.cbrt(np.linalg.det(T_k_new[:3, :3]))          # back to a rigid pose
+    carried = T_k1 @ pose_inverse(T_k) @ T_k_new
+    refit = refit_pose(carried, X_new, xn1, f, default_config()["tracking"])
+
+    def rms_px(T):
+        x, _ = project(T, X_new)
+        return float(np.sqrt(np.mean(np.sum((x - xn1) ** 2, 1)))) * f
+
+    assert rms_px(carried) > 1.0                      # the stale pose does not fit the moved map (1.6 px)
+    assert rms_px(refit) < 0.5                        # the refit one does, to the noise
+    T_true = T_k1 @ np.linalg.inv(S)
+    T_true[:3, :] /= np.cbrt(np.linalg.det(T_true[:3, :3]))
+    assert np.linalg.norm(pose_inverse(refit)[:3, 3] - pose_inverse(T_true)[:3, 3]) < 2e-3

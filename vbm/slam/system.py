@@ -28,7 +28,7 @@ from vbm.slam.local_mapping import (add_candidates, cull_keyframes, local_ba_pro
 from vbm.slam.map import KeyFrame, Map
 from vbm.slam.optimizer import BAWorker, apply_solution, bundle_adjust
 from vbm.slam.relocalizer import Relocalization, match_descriptors, relocalize
-from vbm.slam.tracking import KLT, Tracks, estimate_pose, need_keyframe, predict_pose, project
+from vbm.slam.tracking import KLT, Tracks, estimate_pose, need_keyframe, predict_pose, project, refit_pose
 from vbm.slam.wide_baseline import local_window, match_epipolar, search_by_projection, track_wide
 
 
@@ -597,6 +597,7 @@ class SlamSystem:
             self._collect_ba()
             if last is not None and last.id != kf.id:
                 kf.T_cw = kf.T_cw @ pose_inverse(T_last_old) @ last.T_cw
+                kf.T_cw = self._refit_to_map(kf.T_cw)
         kc = self.cfg["klt"]
         if kc["keyframe_refine"] and len(tr):
             with self.timer("klt"):
@@ -674,6 +675,14 @@ class SlamSystem:
         rec.ref_kf = kf.id
         rec.T_c_ref = np.eye(4)
         rec.ref_scale = self.atlas.kf_scale.get(kf.id, 1.0)
+
+    def _refit_to_map(self, T_cw: np.ndarray) -> np.ndarray:
+        """This keyframe's pose against the map points its tracks see, once a local BA landed
+        (``refit_pose``)."""
+        tr, m = self.tracks, self.map
+        mapped = (tr.pid >= 0) & m.alive[np.maximum(tr.pid, 0)]
+        return refit_pose(T_cw, m.xyz[tr.pid[mapped]], self.fe.normalize(tr.px[mapped]), self.fe.f,
+                          self.cfg["tracking"], self.fe.refraction)
 
     def _collect_ba(self) -> None:
         """Apply the pending local BA from the worker (always at a keyframe: deterministic)."""

@@ -185,6 +185,28 @@ def estimate_pose(X: np.ndarray, xn: np.ndarray, T_guess: np.ndarray | None, f: 
     return PoseEstimate(True, T, mask, int(mask.sum()))
 
 
+def refit_pose(T_cw: np.ndarray, X: np.ndarray, xn: np.ndarray, f: float, cfg: dict[str, Any],
+               refraction: Any = None) -> np.ndarray:
+    """A keyframe's pose located again against map points that moved under it (``estimate_pose``
+    from ``T_cw``, then exact refinement with ``refraction``); ``T_cw`` when that fails.
+
+    With the local BA in a worker (``mapping.async_ba``), keyframe k's BA lands at keyframe k+1,
+    which was tracked against the points before it; carrying k+1 over relative to k keeps k's old
+    scale and offset in the new map, the points triangulated next inherit that error, and during
+    a descent it fed on itself: on the housings survey the tracked camera stopped (0.1x the true
+    step over the last 20 frames, 69 mm ATE; 17 mm with the BA in the thread, 21 mm refitted).
+    """
+    if len(X) < 6:
+        return T_cw
+    est = estimate_pose(X, xn, T_cw, f, cfg)
+    if not est.ok:
+        return T_cw
+    if refraction is not None:
+        est.T_cw = refraction.refine_pose(est.T_cw, X, xn, est.inliers, int(cfg["refine_iterations"]),
+                                          int(cfg["refraction_passes"]))
+    return est.T_cw
+
+
 def predict_pose(T_prev: np.ndarray, velocity: np.ndarray | None, time_ratio: float = 1.0) -> np.ndarray:
     """Constant-velocity motion model: T_k = V T_{k-1} with V = T_{k-1} T_{k-2}⁻¹ (ORB-SLAM §V-B).
 
