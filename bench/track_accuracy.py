@@ -142,6 +142,7 @@ def evaluate(positions: np.ndarray, frames: np.ndarray, ds: Path, segments: np.n
     With ``segments`` (vbm's maps, each in its own world frame) every map is aligned on its own
     and the errors of all of them pooled; maps of fewer than 3 poses count as posed, not in the ATE.
     """
+    from vbm.errors import DataError
     from vbm.geometry.umeyama import umeyama_alignment
     from vbm.io.trajectory import read_trajectory_table
     gt = read_trajectory_table(ds / "ground_truth.csv")
@@ -159,7 +160,10 @@ def evaluate(positions: np.ndarray, frames: np.ndarray, ds: Path, segments: np.n
     for k in np.unique(seg):
         a = seg == k
         if a.sum() >= 3:
-            R, t, c = umeyama_alignment(est[a], ref[a], with_scale=True)
+            try:
+                R, t, c = umeyama_alignment(est[a], ref[a], with_scale=True)
+            except DataError:       # a small map along a line: posed, but no Sim(3) to align it by
+                continue
             errs.append((c * (R @ est[a].T)).T + t - ref[a])
     if not errs:
         return {**out, "ate_m": float("nan"), "ate_pct": float("nan"), "axis_mm": [float("nan")] * 3}

@@ -195,6 +195,8 @@ relocalization:
     max_spread: 0.35            # robust std of their log depth ratios above this: no merge (the maps stay apart;
                                 # a new map's first points come from a short baseline: 0.1-0.2 when both are right)
     max_scale_error: 0.03       # and the median's standard error (relative scale) at most this
+    retry_keyframes: 10         # a refused merge is tried again at this many later keyframes (the new map grows
+                                # over the shared frame) and once more after the last frame
 
 global_ba:
   enabled: true                 # bundle-adjust all keyframes at the end

@@ -131,3 +131,43 @@ def test_lost_at_video_rate_a_new_map_starts_at_once_and_merges_by_the_shared_fr
     assert list(ate) == [0] and ate[0][1] >= 100                 # both maps' frames, in one world frame
     length = float(np.sum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
     assert ate[0][0] < 0.01 * length
+
+
+def test_a_refused_shared_frame_merge_is_tried_again_as_the_new_map_grows(tmp_path, monkeypatch):
+    """As above, but the merge at the new map's initialisation is refused (forced: in haze a new
+    map's first points are too few or too noisy for the depth-ratio scale): it is tried again at
+    the new map's next keyframes and joins the two maps then."""
+    import vbm.slam.system as system
+
+    real_estimate, real_process, real_try = system.estimate_pose, system.SlamSystem.process, \
+        system.SlamSystem._try_bridge
+    at = {"frame": -1}
+
+    def process(self, index, *a, **k):
+        at["frame"] = index
+        return real_process(self, index, *a, **k)
+
+    def estimate_pose(*a, **k):
+        est = real_estimate(*a, **k)
+        if 50 <= at["frame"] < 52:
+            est.ok = False
+        return est
+
+    def try_bridge(self, p, retry=False):
+        return False if not retry else real_try(self, p, retry=True)
+
+    monkeypatch.setattr(system.SlamSystem, "process", process)
+    monkeypatch.setattr(system.SlamSystem, "_try_bridge", try_bridge)
+    monkeypatch.setattr(system, "estimate_pose", estimate_pose)
+    monkeypatch.setattr(system, "relocalize", lambda *a, **k: None)
+    T = survey_path(110, speed=0.008)
+    cfg = {"wide_baseline": {"enabled": False}, "refinement": {"enabled": False},
+           "loop_closing": {"final_merge": False}}
+    track_video(PlanarClip(CAM, T, texture_size=1024), CAM, cfg, tmp_path / "run")
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert [m["found"] for m in info["merges"]] == ["shared frame (retried)"]
+    assert [s["segment"] for s in info["segments"]] == [0]
+    ate = _ate_per_map(tmp_path / "run", T)
+    assert list(ate) == [0] and ate[0][1] >= 100
+    length = float(np.sum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
+    assert ate[0][0] < 0.01 * length

@@ -67,13 +67,15 @@ class Atlas:
                     todo.append(new)
         return out
 
+    def root(self, segment: int) -> int:
+        """The label a map has now: its own, or that of the map it was merged into (through others)."""
+        while segment in self.merged:
+            segment = self.merged[segment]
+        return segment
+
     def merges_report(self, number: dict[int, int]) -> list[dict[str, Any]]:
         """The merges for run.json; ``into_segment`` is the file segment number of where the map ended."""
-        def root(s: int) -> int:
-            while s in self.merged:
-                s = self.merged[s]
-            return s
-        return [{**r, "into_segment": number.get(root(r["into"]))} for r in self.merges]
+        return [{**r, "into_segment": number.get(self.root(r["into"]))} for r in self.merges]
 
     def merge(self, new: int, old: int, S: np.ndarray, pairs: np.ndarray, info: dict[str, Any] | None = None) -> None:
         """Move segment ``new`` into ``old``'s world frame by the similarity S (X_old = S X_new).
@@ -92,6 +94,7 @@ class Atlas:
             m.keyframes[k].segment = old
         fuse_points(m, pairs)
         self.merged[new] = old
+        self.gauge_kfs.setdefault(old, []).extend(self.gauge_kfs.pop(new, []))   # its own gauges come along
         if info and "keyframe" in info and "loop_keyframe" in info:
             self.loop_edges.add((int(info["keyframe"]), int(info["loop_keyframe"])))
         self.merges.append({"map": int(new), "into": int(old), "keyframes": len(side),

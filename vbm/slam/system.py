@@ -113,6 +113,7 @@ class SlamSystem:
         self.events: list[dict[str, Any]] = []
         self._init: dict[str, Any] | None = None
         self._bridging = False     # lost at video rate, a new map being initialised (``_bridge_new_map``)
+        self._pending_bridges: list[dict[str, Any]] = []   # refused shared-frame merges, tried again later
         self.ba_stats = {"local": 0, "local_outliers": 0, "global": 0}
         self.wide_stats: dict[str, int] = defaultdict(int)   # wide-baseline (descriptor) tracking counts
         self._frame_features: tuple[int, np.ndarray, np.ndarray, bool] | None = None   # this frame's ORB (dense?), if extracted
@@ -146,6 +147,8 @@ class SlamSystem:
         else:
             with self.timer("relocalize"):
                 self._lost_step(rec, gray, bgr)
+        # a merge during this frame (loop, shared frame) relabelled its map: the frame is in the joined one
+        rec.segment = self.atlas.root(rec.segment)
         self.records.append(rec)
         self._posed_prev = (rec, gray, bgr) if rec.state in ("tracked", "relocalized") else None
         self._lost_prev = (rec, gray, bgr) if rec.state == "lost" else None
@@ -641,6 +644,7 @@ class SlamSystem:
             for k, parent, T_k_parent in cull_keyframes(m, kf, protected, mc):
                 self.atlas.keyframe_removed(k, parent, T_k_parent)
                 self.voc.remove(k)
+        self._retry_bridges()
         self._close_loops(kf)
         if self.ba_worker is not None:
             with self.timer("local_ba"):
@@ -951,28 +955,79 @@ class SlamSystem:
             self._init_step(rec, gray, bgr)
 
     def _merge_bridge(self, kf0: KeyFrame, new_pids: np.ndarray) -> None:
-        """Merge a map that started from a frame the previous map posed (see ``_bridge_new_map``).
+        """A map that started from a frame the previous map posed (see ``_bridge_new_map``): try to
+        merge it by that shared frame now, and if refused keep trying as the new map grows
+        (``_retry_bridges``: at its next ``bridge.retry_keyframes`` keyframes and at the end)."""
+        b = (self._init or {}).get("bridge")
+        if b is None:
+            return
+        p = {"bridge": b, "kf0": kf0.id, "tries": 0}
+        if self._try_bridge(p) is False:
+            self._pending_bridges.append(p)
+
+    def _retry_bridges(self, final: bool = False) -> None:
+        """Try the refused shared-frame merges again: a new map's first points come from a short
+        baseline and cover little of the shared frame; a few keyframes later the map holds many
+        more points there, refined by local BA, and the depth-ratio scale is better determined.
+        During tracking a pending bridge is tried at each of its map's next ``retry_keyframes``
+        keyframes; ``final``: once more after the last frame, with every map as it ended."""
+        if not self._pending_bridges:
+            return
+        n_max = int(self.cfg["relocalization"]["bridge"]["retry_keyframes"])
+        keep = []
+        for p in self._pending_bridges:
+            if not final and p["tries"] >= n_max:
+                keep.append(p)
+                continue
+            p["tries"] += 1
+            if self._try_bridge(p, retry=True) is False:
+                keep.append(p)
+        self._pending_bridges = keep
+
+    def _surviving(self, k: int) -> int | None:
+        """Keyframe ``k``, or the nearest surviving parent it was culled into."""
+        seen = 0
+        while k not in self.map.keyframes:
+            if k not in self.atlas.removed_kf or seen > 10_000:
+                return None
+            k = self.atlas.removed_kf[k][0]
+            seen += 1
+        return k
+
+    def _try_bridge(self, p: dict[str, Any], retry: bool = False) -> bool | None:
+        """Merge two maps by a frame both posed: True merged, False refused (worth another try),
+        None nothing to do (already in one map, or a keyframe is gone).
 
         The old map's pose of that frame gives the rotation and translation of the Sim(3); its
         scale is the median ratio of the old map's depths to the new map's at the same image
-        places: the old local map's points projected into the frame, each paired with the new
-        points within ``bridge.radius_px`` (a seabed's depth varies smoothly across the image).
-        Refused (the maps stay apart; the final merge pass may still join them) with fewer than
-        ``bridge.min_pairs`` pairs or a spread of log-ratios above ``bridge.max_spread``.
+        places: each map's local points around the frame projected into it, old ones paired with
+        new ones within ``bridge.radius_px`` (a seabed's depth varies smoothly across the image).
+        Refused with fewer than ``bridge.min_pairs`` pairs, a spread of log-ratios above
+        ``bridge.max_spread`` or a standard error of their median above ``bridge.max_scale_error``.
+        The map with fewer keyframes moves into the other's frame.
         """
-        st, m, bc = self._init, self.map, self.cfg["relocalization"]["bridge"]
-        b = st.get("bridge")
-        if b is None or b["kf"] not in m.keyframes or m.keyframes[b["kf"]].segment != b["segment"]:
-            return
-        old_kf = m.keyframes[b["kf"]]
+        m, bc, b = self.map, self.cfg["relocalization"]["bridge"], p["bridge"]
+        kp_old = self.atlas.keyframe_pose(b["kf"])
+        k_new = self._surviving(p["kf0"])
+        k_old = self._surviving(b["kf"])
+        if kp_old is None or k_new is None or k_old is None:
+            return None
+        T_kf_old, seg_old, scale_now = kp_old
+        kf0 = m.keyframes[k_new]
+        T_new = self.atlas.keyframe_pose(p["kf0"])[0]    # the shared frame in the new map
+        seg_new = kf0.segment
+        if seg_new == seg_old:
+            return None
         T_c_kf = b["T_c_kf"].copy()
-        T_c_kf[:3, 3] *= self.atlas.kf_scale.get(old_kf.id, 1.0) / b["kf_scale"]
-        T_old = T_c_kf @ old_kf.T_cw                 # the shared frame in the old map (world -> camera)
-        lp = m.local_points(local_window(m, old_kf.id, int(self.cfg["wide_baseline"]["window"])))
-        lp = lp[m.alive[lp]]
-        xo, zo = project(T_old, m.xyz[lp])
-        new_pids = new_pids[m.alive[new_pids]]
-        xn, zn = project(kf0.T_cw, m.xyz[new_pids])
+        T_c_kf[:3, 3] *= scale_now / b["kf_scale"]
+        T_old = T_c_kf @ T_kf_old                       # the shared frame in the old map (world -> camera)
+        win = int(self.cfg["wide_baseline"]["window"])
+        lo = m.local_points(local_window(m, k_old, win))
+        lo = lo[m.alive[lo] & (m.segment[lo] == seg_old)]
+        ln = m.local_points(local_window(m, k_new, win))
+        ln = ln[m.alive[ln] & (m.segment[ln] == seg_new)]
+        xo, zo = project(T_old, m.xyz[lo])
+        xn, zn = project(T_new, m.xyz[ln])
         ok_o, ok_n = zo > 0, zn > 0
         lr = np.zeros(0)
         if ok_o.sum() and ok_n.sum():
@@ -987,21 +1042,41 @@ class SlamSystem:
         se = 1.2533 * spread / np.sqrt(max(len(lr), 1))
         if len(lr) < int(bc["min_pairs"]) or not spread <= float(bc["max_spread"]) or \
                 not se <= float(bc["max_scale_error"]):
-            self.wide_stats["bridge_refused"] += 1
-            self.events.append({"event": "bridge_refused", "frame": kf0.frame, "segment": self.segment,
-                                "pairs": int(len(lr)), "log_scale_spread": spread, "scale_error": se})
-            return
+            if not retry:
+                self.wide_stats["bridge_refused"] += 1
+                self.events.append({"event": "bridge_refused", "frame": kf0.frame, "segment": seg_new,
+                                    "pairs": int(len(lr)), "log_scale_spread": spread, "scale_error": se})
+            return False
         s = float(np.exp(med))
-        S = pose_inverse(T_old) @ np.diag([s, s, s, 1.0]) @ kf0.T_cw    # X_old = S X_new
-        new = self.segment
-        self.atlas.merge(new, b["segment"], S, np.zeros((0, 2), np.int64),
-                         {"frame": kf0.frame, "keyframe": kf0.id, "loop_keyframe": old_kf.id, "inliers": int(len(lr)),
-                          "found": "shared frame", "log_scale_spread": spread, "scale_error": se})
-        self.atlas.gauge_kfs.setdefault(b["segment"], []).append(kf0.id)
-        self.segment = b["segment"]
-        self.wide_stats["bridged"] += 1
-        self.events.append({"event": "segment_merged", "frame": kf0.frame, "keyframe": kf0.id,
-                            "loop_keyframe": old_kf.id, "inliers": int(len(lr)), "at": "shared frame"})
+        S = pose_inverse(T_old) @ np.diag([s, s, s, 1.0]) @ T_new    # X_old = S X_new
+        n_new = sum(1 for x in m.keyframes.values() if x.segment == seg_new)
+        n_old = sum(1 for x in m.keyframes.values() if x.segment == seg_old)
+        info = {"frame": kf0.frame, "keyframe": k_new, "loop_keyframe": k_old, "inliers": int(len(lr)),
+                "found": "shared frame" + (" (retried)" if retry else ""), "log_scale_spread": spread,
+                "scale_error": se}
+        if n_new <= n_old:
+            moved, into, gauge = seg_new, seg_old, k_new
+            self.atlas.merge(seg_new, seg_old, S, np.zeros((0, 2), np.int64), info)
+        else:       # the old map is the smaller one: it moves into the new map's frame
+            moved, into = seg_old, seg_new
+            gauge = self.atlas.segment_first_kf.get(seg_old, k_old)
+            gauge = gauge if gauge in m.keyframes else k_old
+            self.atlas.merge(seg_old, seg_new, np.linalg.inv(S), np.zeros((0, 2), np.int64), info)
+        # no points join the two parts: the moved part keeps a gauge of its own in global BA
+        self.atlas.gauge_kfs.setdefault(into, []).append(gauge)
+        was_moved = self.segment == moved
+        if was_moved:
+            self.segment = into
+        if was_moved and self.velocity is not None:   # the tracked map was rescaled
+            self.velocity = self.velocity.copy()
+            self.velocity[:3, 3] *= s if moved == seg_new else 1.0 / s
+        if was_moved and self.T_cw is not None and self.last_kf is not None and self.last_kf.id in m.keyframes:
+            self.T_cw = self.last_kf.T_cw.copy()
+        self.wide_stats["bridged_late" if retry else "bridged"] += 1
+        self.events.append({"event": "segment_merged", "frame": kf0.frame, "keyframe": k_new,
+                            "loop_keyframe": k_old, "inliers": int(len(lr)),
+                            "at": "shared frame" + (" (retried)" if retry else "")})
+        return True
 
     def _relocalize_wide(self, rec: FrameRecord, kp_px: np.ndarray, kp_desc: np.ndarray) -> Relocalization | None:
         """Relocalisation against the local map where tracking was lost (all its points, not one keyframe's)."""
@@ -1023,6 +1098,7 @@ class SlamSystem:
         if self._orb_pool is not None:
             self._orb_pool.shutdown(wait=True)
             self._orb_pool, self._orb_pending = None, None
+        self._retry_bridges(final=True)
         if self.cfg["loop_closing"]["enabled"] and bool(self.cfg["loop_closing"]["final_merge"]):
             with self.timer("final_merge"):
                 while self._merge_one_pair():
