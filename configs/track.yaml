@@ -209,13 +209,17 @@ global_ba:
 refinement:                     # offline pass after the last frame, for recorded input (vbm track --no-refine skips it)
   enabled: true
   reference_keyframes: 4        # keyframe images kept: a frame is searched for the points of the nearest of them
-  reference: nearest            # search a point from the nearest of them in time that sees it, or the oldest (first)
+  reference: first              # search a point from the oldest of them that sees it (first: every observation of a point
+                                # measures the same patch) or the nearest in time; reef_lens 450 frames 2.52 vs 2.68 mm ATE,
+                                # its --stride 3 (10 fps, not tuned on) 3.71 vs 3.95 mm
   keyframes_ahead: 1            # of which this many come after the frame (frames wait for them in a queue)
   max_pending_frames: 60        # frames waiting in that queue at most (bounds memory between far-apart keyframes)
   max_points_per_frame: 0       # a non-keyframe searches at most this many points, spread over the ORB grid (0: all)
   search_radius_px: 4.0         # a re-found point must lie this close to its projection
   margin_px: 8.0                # projections nearer the image border are not searched (KLT window)
   klt_levels: 2                 # pyramid levels of keyframe-to-frame KLT (seeded at the projection: motion is small)
+  klt_window: 17                # its Lucas-Kanade window (px); 25 gave 3.21 mm ATE on reef_lens 450 frames vs 2.52 (noise σ 3: a wider
+                                # window averages noise but spans more depth change between views)
   fuse_px: 1.5                  # a re-found point this close to another point's observation in a keyframe is that point
   outlier_px: 2.0               # after the frame's pose is refined, observations above this are dropped
   retry_radius_factor: 3.0      # a frame with too few finds is searched again this many times wider, then re-located

@@ -128,7 +128,7 @@ class _Matcher:
         self.m: Map = slam.map
         self.fe = slam.fe
         k = slam.cfg["klt"]
-        w = int(k["window"])
+        w = int(cfg["klt_window"])
         self.win = (w, w)
         self.levels = int(cfg["klt_levels"])
         self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(k["iterations"]), float(k["eps"]))
