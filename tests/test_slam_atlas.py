@@ -89,7 +89,9 @@ def test_a_loop_is_closed_and_the_circle_stays_accurate(tmp_path):
     track_video(clip, CAM, {"loop_closing": {"min_keyframe_gap": 8}}, tmp_path / "run")
     info = json.loads((tmp_path / "run" / "run.json").read_text())
     loops = [e for e in info["events"] if e["event"] == "loop_closed"]
-    assert loops and loops[0]["loop_keyframe"] == 0              # back at the start
+    assert loops
+    kf_frame = pd.read_csv(tmp_path / "run" / "keyframes.csv").set_index("keyframe")["frame"]
+    assert kf_frame[loops[0]["loop_keyframe"]] <= 5             # back at the start (keyframe 0 or the init pair's)
     ate = _ate_per_map(tmp_path / "run", T)
     length = float(np.sum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
     assert list(ate) == [0] and ate[0][1] == 150 and ate[0][0] < 0.003 * length   # measured 7.6 mm on 4.3 m
