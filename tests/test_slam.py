@@ -356,3 +356,31 @@ def test_frontend_medians_equal_numpys(n, seed):
     assert _median_u8(a) == float(np.median(a))
     x = rng.normal(0, 3, n).astype(np.float32)
     assert _median(x) == pytest.approx(float(np.median(x)), abs=1e-6)
+
+
+def test_tracks_stay_one_length_when_interrupted_mid_append(monkeypatch):
+    """A Ctrl-C / SIGTERM inside Tracks.append leaves every column the same length (the save after
+    an interrupt indexes them all with one mask; a half-done append broke it in a clean-clone CI)."""
+    from vbm.slam import tracking
+    from vbm.slam.tracking import Tracks
+
+    tr = Tracks()
+    tr.append(np.zeros((5, 2)), np.arange(5), 0, np.zeros((5, 2)), np.zeros((5, 32), np.uint8),
+              np.zeros((5, 3), np.uint8))
+    calls, real = {"n": 0}, np.concatenate
+
+    def interrupt_on_the_fourth(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(tracking.np, "concatenate", interrupt_on_the_fourth)
+    with pytest.raises(KeyboardInterrupt):
+        tr.append(np.ones((2, 2)), np.arange(2), 1, np.ones((2, 2)), np.ones((2, 32), np.uint8),
+                  np.ones((2, 3), np.uint8))
+    monkeypatch.undo()
+    lengths = {name: len(getattr(tr, name)) for name in Tracks._COLUMNS}
+    assert set(lengths.values()) == {5}, lengths
+    tr.keep(tr.pid >= 0)    # what the save does
+    assert len(tr) == 5

@@ -223,6 +223,12 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         slam.finish(global_ba=bool(cfg["global_ba"]["enabled"]) and not interrupted)
     except KeyboardInterrupt as err:
         interrupted, error = True, err
+    except Exception as err:
+        if not interrupted and error is None:
+            raise
+        # the loop was cut short inside a frame, whose state may be half-updated: the frames
+        # already posed are saved all the same, and run.json says the final steps failed
+        slam.events.append({"event": "finish_failed", "error": f"{type(err).__name__}: {err}"})
     finally:
         if worker is not None:
             worker.close()

@@ -36,24 +36,33 @@ class Tracks:
     def __len__(self) -> int:
         return len(self.pid)
 
+    _COLUMNS = ("px", "pid", "birth_kf", "birth_xn", "birth_desc", "birth_rgb", "birth_kp", "anchor_px", "anchor_kf")
+
+    def _replace(self, columns: dict[str, np.ndarray]) -> None:
+        """Swap in every column at once: one ``dict.update`` (a single C call), so a Ctrl-C or
+        SIGTERM, which Python delivers between bytecodes, never leaves the columns of different
+        lengths for the save that follows it."""
+        self.__dict__.update(columns)
+
     def keep(self, mask: np.ndarray) -> None:
         """Keep only rows where ``mask`` is true."""
-        for name in ("px", "pid", "birth_kf", "birth_xn", "birth_desc", "birth_rgb", "birth_kp", "anchor_px", "anchor_kf"):
-            setattr(self, name, getattr(self, name)[mask])
+        self._replace({name: getattr(self, name)[mask] for name in self._COLUMNS})
 
     def append(self, px: np.ndarray, pid: np.ndarray, birth_kf: int | np.ndarray, birth_xn: np.ndarray,
                birth_desc: np.ndarray, birth_rgb: np.ndarray, birth_kp: np.ndarray | int = -1) -> None:
         """Add rows."""
         m = len(px)
-        self.birth_kp = np.concatenate([self.birth_kp, np.broadcast_to(np.asarray(birth_kp, np.int64), (m,))])
-        self.px = np.concatenate([self.px, np.asarray(px, np.float32).reshape(-1, 2)])
-        self.pid = np.concatenate([self.pid, np.asarray(pid, np.int64).reshape(-1)])
-        self.birth_kf = np.concatenate([self.birth_kf, np.broadcast_to(np.asarray(birth_kf, np.int64), (m,))])
-        self.birth_xn = np.concatenate([self.birth_xn, np.asarray(birth_xn, float).reshape(-1, 2)])
-        self.birth_desc = np.concatenate([self.birth_desc, np.asarray(birth_desc, np.uint8).reshape(-1, 32)])
-        self.birth_rgb = np.concatenate([self.birth_rgb, np.asarray(birth_rgb, np.uint8).reshape(-1, 3)])
-        self.anchor_px = np.concatenate([self.anchor_px, np.full((m, 2), np.nan, np.float32)])
-        self.anchor_kf = np.concatenate([self.anchor_kf, np.full(m, -1, np.int64)])
+        self._replace({
+            "birth_kp": np.concatenate([self.birth_kp, np.broadcast_to(np.asarray(birth_kp, np.int64), (m,))]),
+            "px": np.concatenate([self.px, np.asarray(px, np.float32).reshape(-1, 2)]),
+            "pid": np.concatenate([self.pid, np.asarray(pid, np.int64).reshape(-1)]),
+            "birth_kf": np.concatenate([self.birth_kf, np.broadcast_to(np.asarray(birth_kf, np.int64), (m,))]),
+            "birth_xn": np.concatenate([self.birth_xn, np.asarray(birth_xn, float).reshape(-1, 2)]),
+            "birth_desc": np.concatenate([self.birth_desc, np.asarray(birth_desc, np.uint8).reshape(-1, 32)]),
+            "birth_rgb": np.concatenate([self.birth_rgb, np.asarray(birth_rgb, np.uint8).reshape(-1, 3)]),
+            "anchor_px": np.concatenate([self.anchor_px, np.full((m, 2), np.nan, np.float32)]),
+            "anchor_kf": np.concatenate([self.anchor_kf, np.full(m, -1, np.int64)]),
+        })
 
     @property
     def mapped(self) -> np.ndarray:
