@@ -97,10 +97,8 @@ def test_a_loop_is_closed_and_the_circle_stays_accurate(tmp_path):
     assert list(ate) == [0] and ate[0][1] == 150 and ate[0][0] < 0.003 * length   # measured 7.6 mm on 4.3 m
 
 
-def test_lost_at_video_rate_a_new_map_starts_at_once_and_merges_by_the_shared_frame(tmp_path, monkeypatch):
-    """Tracking fails at frames 50-51 (forced; relocalisation too, as in haze): the new map begins
-    from frame 49, the last posed one, and is merged into the old map by that frame as soon as it
-    initialises: one world frame, the scale from the two maps' depths in frame 49."""
+def _force_loss_at_frames_50_51(monkeypatch) -> None:
+    """Tracking (and relocalisation, as in haze) fails at frames 50-51 of the clip."""
     import vbm.slam.system as system
 
     real_estimate, real_process = system.estimate_pose, system.SlamSystem.process
@@ -119,6 +117,13 @@ def test_lost_at_video_rate_a_new_map_starts_at_once_and_merges_by_the_shared_fr
     monkeypatch.setattr(system.SlamSystem, "process", process)
     monkeypatch.setattr(system, "estimate_pose", estimate_pose)
     monkeypatch.setattr(system, "relocalize", lambda *a, **k: None)
+
+
+def test_lost_at_video_rate_a_new_map_starts_at_once_and_merges_by_the_shared_frame(tmp_path, monkeypatch):
+    """Tracking fails at frames 50-51 (forced; relocalisation too, as in haze): the new map begins
+    from frame 49, the last posed one, and is merged into the old map by that frame as soon as it
+    initialises: one world frame, the scale from the two maps' depths in frame 49."""
+    _force_loss_at_frames_50_51(monkeypatch)
     T = survey_path(110, speed=0.008)
     cfg = {"wide_baseline": {"enabled": False}, "refinement": {"enabled": False}}
     track_video(PlanarClip(CAM, T, texture_size=1024), CAM, cfg, tmp_path / "run")
@@ -141,27 +146,13 @@ def test_a_refused_shared_frame_merge_is_tried_again_as_the_new_map_grows(tmp_pa
     the new map's next keyframes and joins the two maps then."""
     import vbm.slam.system as system
 
-    real_estimate, real_process, real_try = system.estimate_pose, system.SlamSystem.process, \
-        system.SlamSystem._try_bridge
-    at = {"frame": -1}
-
-    def process(self, index, *a, **k):
-        at["frame"] = index
-        return real_process(self, index, *a, **k)
-
-    def estimate_pose(*a, **k):
-        est = real_estimate(*a, **k)
-        if 50 <= at["frame"] < 52:
-            est.ok = False
-        return est
+    _force_loss_at_frames_50_51(monkeypatch)
+    real_try = system.SlamSystem._try_bridge
 
     def try_bridge(self, p, retry=False):
         return False if not retry else real_try(self, p, retry=True)
 
-    monkeypatch.setattr(system.SlamSystem, "process", process)
     monkeypatch.setattr(system.SlamSystem, "_try_bridge", try_bridge)
-    monkeypatch.setattr(system, "estimate_pose", estimate_pose)
-    monkeypatch.setattr(system, "relocalize", lambda *a, **k: None)
     T = survey_path(110, speed=0.008)
     cfg = {"wide_baseline": {"enabled": False}, "refinement": {"enabled": False},
            "loop_closing": {"final_merge": False}}
