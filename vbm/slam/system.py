@@ -28,7 +28,8 @@ from vbm.slam.local_mapping import (add_candidates, cull_keyframes, local_ba_pro
 from vbm.slam.map import KeyFrame, Map
 from vbm.slam.optimizer import BAWorker, apply_solution, bundle_adjust
 from vbm.slam.relocalizer import Relocalization, match_descriptors, relocalize
-from vbm.slam.tracking import KLT, Tracks, estimate_pose, need_keyframe, predict_pose, project, refit_pose
+from vbm.slam.tracking import (KLT, Tracks, estimate_pose, need_keyframe, predict_pose, project, refine_exact,
+                               refit_pose)
 from vbm.slam.wide_baseline import local_window, match_epipolar, search_by_projection, track_wide
 
 
@@ -406,11 +407,9 @@ class SlamSystem:
         with self.timer("pose"):
             mapped = tr.pid >= 0
             xn = fe.normalize(tr.px)
-            est = estimate_pose(m.xyz[tr.pid[mapped]], xn[mapped], T_pred, fe.f, self.cfg["tracking"])
-            if est.ok and fe.refraction is not None:   # metric map behind a flat port: exact residuals
-                tc = self.cfg["tracking"]
-                est.T_cw = fe.refraction.refine_pose(est.T_cw, m.xyz[tr.pid[mapped]], xn[mapped], est.inliers,
-                                                     int(tc["refine_iterations"]), int(tc["refraction_passes"]))
+            X = m.xyz[tr.pid[mapped]]
+            est = refine_exact(estimate_pose(X, xn[mapped], T_pred, fe.f, self.cfg["tracking"]), X, xn[mapped],
+                               self.cfg["tracking"], fe.refraction)
         wc = self.cfg["wide_baseline"]
         wide = False
         if bool(wc["enabled"]) and (not est.ok or est.n_inliers < max(int(wc["klt_min_inliers"]),

@@ -207,13 +207,18 @@ def refit_pose(T_cw: np.ndarray, X: np.ndarray, xn: np.ndarray, f: float, cfg: d
     """
     if len(X) < 6:
         return T_cw
-    est = estimate_pose(X, xn, T_cw, f, cfg)
-    if not est.ok:
-        return T_cw
-    if refraction is not None:
+    est = refine_exact(estimate_pose(X, xn, T_cw, f, cfg), X, xn, cfg, refraction)
+    return est.T_cw if est.ok else T_cw
+
+
+def refine_exact(est: PoseEstimate, X: np.ndarray, xn: np.ndarray, cfg: dict[str, Any],
+                 refraction: Any = None) -> PoseEstimate:
+    """``est`` refined on exact flat-port residuals when ``refraction`` is given (a metric map
+    behind a flat port) and the estimate succeeded; ``est`` unchanged otherwise."""
+    if est.ok and refraction is not None:
         est.T_cw = refraction.refine_pose(est.T_cw, X, xn, est.inliers, int(cfg["refine_iterations"]),
                                           int(cfg["refraction_passes"]))
-    return est.T_cw
+    return est
 
 
 def predict_pose(T_prev: np.ndarray, velocity: np.ndarray | None, time_ratio: float = 1.0) -> np.ndarray:
