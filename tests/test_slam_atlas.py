@@ -144,15 +144,15 @@ def test_a_refused_shared_frame_merge_is_tried_again_as_the_new_map_grows(tmp_pa
     """As above, but the merge at the new map's initialisation is refused (forced: in haze a new
     map's first points are too few or too noisy for the depth-ratio scale): it is tried again at
     the new map's next keyframes and joins the two maps then."""
-    import vbm.slam.system as system
+    import vbm.slam.atlas as atlas
 
     _force_loss_at_frames_50_51(monkeypatch)
-    real_try = system.SlamSystem._try_bridge
+    real_try = atlas.Atlas.try_bridge
 
-    def try_bridge(self, p, retry=False):
-        return False if not retry else real_try(self, p, retry=True)
+    def try_bridge(self, p, f, retry=False):
+        return False if not retry else real_try(self, p, f, retry=True)
 
-    monkeypatch.setattr(system.SlamSystem, "_try_bridge", try_bridge)
+    monkeypatch.setattr(atlas.Atlas, "try_bridge", try_bridge)
     T = survey_path(110, speed=0.008)
     cfg = {"wide_baseline": {"enabled": False}, "refinement": {"enabled": False},
            "loop_closing": {"final_merge": False}}

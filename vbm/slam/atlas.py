@@ -6,22 +6,56 @@ belongs to, the first keyframe of each segment (its gauge), the segments merged 
 the Sim(3) scale each keyframe has accumulated, and the removed keyframes' poses relative to
 the parent that replaced them. All segments share one ``Map`` (one id space for points and
 keyframes); a segment is the label ``KeyFrame.segment`` / ``Map.segment``.
+
+It also decides how maps are joined: by a frame two maps share (a map begun at a loss from
+the last frame the old map posed, ``try_bridge``; refused ones are kept and tried again,
+``retry_bridges``), by a verified place seen again (``close_loop``: a loop within a map or a
+merge of two), and after the last frame by place recognition over every remaining pair
+(``merge_one_pair``). ``SlamSystem`` orchestrates: it calls these and follows a merge that moved
+the map it is tracking (``Joined``).
 """
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from vbm.slam.loop_closing import apply_sim3_to_keyframe, fuse_points
-from vbm.slam.map import Map
+from vbm.geometry.lie import pose_inverse
+from vbm.slam.bow import Vocabulary
+from vbm.slam.loop_closing import (LoopCandidate, apply_sim3_to_keyframe, correct_loop, fuse_points,
+                                   other_maps_near_in_time, verify)
+from vbm.slam.map import KeyFrame, Map
+from vbm.slam.tracking import project
+from vbm.slam.wide_baseline import local_window
+
+
+@dataclass
+class Joined:
+    """A merge that moved map ``moved`` into ``into``'s world frame; ``scale`` multiplies the moved
+    map's translations (the tracker's velocity follows it when it was tracking ``moved``)."""
+
+    moved: int
+    into: int
+    scale: float
 
 
 class Atlas:
-    """Segment bookkeeping over one ``Map``."""
+    """Segment bookkeeping over one ``Map``, and the joining of its segments.
 
-    def __init__(self, m: Map):
+    ``cfg`` is the tracking configuration (``relocalization.bridge``, ``wide_baseline.window``,
+    ``loop_closing``, ``seed``); ``events`` and ``stats`` are the run's event list and counters
+    (shared with ``SlamSystem``, so run.json lists them in the order they happened).
+    """
+
+    def __init__(self, m: Map, cfg: dict[str, Any], events: list[dict[str, Any]] | None = None,
+                 stats: dict[str, int] | None = None):
         self.map = m
+        self.cfg = cfg
+        self.events: list[dict[str, Any]] = [] if events is None else events
+        self.stats: dict[str, int] = {} if stats is None else stats
+        self.pending_bridges: list[dict[str, Any]] = []   # refused shared-frame merges, tried again later
         self.segment_first_kf: dict[int, int] = {}
         self.merged: dict[int, int] = {}          # segment -> segment it was merged into
         self.removed_kf: dict[int, tuple[int, np.ndarray, float]] = {}  # id -> (parent, T_removed_parent, parent scale)
@@ -131,3 +165,184 @@ class Atlas:
             seen += 1
         kf = self.map.keyframes[k]
         return T @ kf.T_cw, kf.segment, self.kf_scale.get(k, 1.0)
+
+    def surviving(self, k: int) -> int | None:
+        """Keyframe ``k``, or the nearest surviving parent it was culled into."""
+        seen = 0
+        while k not in self.map.keyframes:
+            if k not in self.removed_kf or seen > 10_000:
+                return None
+            k = self.removed_kf[k][0]
+            seen += 1
+        return k
+
+    # -- maps joined by a shared frame ---------------------------------------------------
+    def start_bridge(self, bridge: dict[str, Any], kf0: int, f: float) -> Joined | None:
+        """A map that started (first keyframe ``kf0``) from a frame the previous map posed
+        (``bridge``: that map's segment, frame, keyframe, the frame's pose relative to it and
+        the keyframe's scale then): merge it by that shared frame now; if refused, keep it for
+        ``retry_bridges``."""
+        p = {"bridge": bridge, "kf0": kf0, "tries": 0}
+        got = self.try_bridge(p, f)
+        if got is False:
+            self.pending_bridges.append(p)
+        return got or None
+
+    def retry_bridges(self, f: float, final: bool = False) -> list[Joined]:
+        """Try the refused shared-frame merges again: a new map's first points come from a short
+        baseline and cover little of the shared frame; a few keyframes later the map holds many
+        more points there, refined by local BA, and the depth-ratio scale is better determined.
+        During tracking a pending bridge is tried at each of its map's next ``retry_keyframes``
+        keyframes; ``final``: once more after the last frame, with every map as it ended."""
+        if not self.pending_bridges:
+            return []
+        n_max = int(self.cfg["relocalization"]["bridge"]["retry_keyframes"])
+        keep, joined = [], []
+        for p in self.pending_bridges:
+            if not final and p["tries"] >= n_max:
+                keep.append(p)
+                continue
+            p["tries"] += 1
+            got = self.try_bridge(p, f, retry=True)
+            if got is False:
+                keep.append(p)
+            elif got is not None:
+                joined.append(got)
+        self.pending_bridges = keep
+        return joined
+
+    def try_bridge(self, p: dict[str, Any], f: float, retry: bool = False) -> Joined | bool | None:
+        """Merge two maps by a frame both posed: the merge (``Joined``), False refused (worth
+        another try), None nothing to do (already in one map, or a keyframe is gone).
+
+        The old map's pose of that frame gives the rotation and translation of the Sim(3); its
+        scale is the median ratio of the old map's depths to the new map's at the same image
+        places: each map's local points around the frame projected into it, old ones paired with
+        new ones within ``bridge.radius_px`` (a seabed's depth varies smoothly across the image;
+        ``f`` is the focal length in pixels). Refused with fewer than ``bridge.min_pairs`` pairs,
+        a spread of log-ratios above ``bridge.max_spread`` or a standard error of their median
+        above ``bridge.max_scale_error``. The map with fewer keyframes moves into the other's frame.
+        """
+        m, bc, b = self.map, self.cfg["relocalization"]["bridge"], p["bridge"]
+        kp_old = self.keyframe_pose(b["kf"])
+        k_new = self.surviving(p["kf0"])
+        k_old = self.surviving(b["kf"])
+        if kp_old is None or k_new is None or k_old is None:
+            return None
+        T_kf_old, seg_old, scale_now = kp_old
+        kf0 = m.keyframes[k_new]
+        T_new = self.keyframe_pose(p["kf0"])[0]    # the shared frame in the new map
+        seg_new = kf0.segment
+        if seg_new == seg_old:
+            return None
+        T_c_kf = b["T_c_kf"].copy()
+        T_c_kf[:3, 3] *= scale_now / b["kf_scale"]
+        T_old = T_c_kf @ T_kf_old                       # the shared frame in the old map (world -> camera)
+        win = int(self.cfg["wide_baseline"]["window"])
+        lo = m.local_points(local_window(m, k_old, win))
+        lo = lo[m.alive[lo] & (m.segment[lo] == seg_old)]
+        ln = m.local_points(local_window(m, k_new, win))
+        ln = ln[m.alive[ln] & (m.segment[ln] == seg_new)]
+        xo, zo = project(T_old, m.xyz[lo])
+        xn, zn = project(T_new, m.xyz[ln])
+        ok_o, ok_n = zo > 0, zn > 0
+        lr = np.zeros(0)
+        if ok_o.sum() and ok_n.sum():
+            xo, zo, xn, zn = xo[ok_o], zo[ok_o], xn[ok_n], zn[ok_n]
+            r = float(bc["radius_px"]) / f
+            d, j = cKDTree(xn).query(xo, k=1, distance_upper_bound=r)
+            hit = np.isfinite(d)
+            lr = np.log(zo[hit] / zn[j[hit]])
+        med = float(np.median(lr)) if len(lr) else float("nan")
+        spread = float(1.4826 * np.median(np.abs(lr - med))) if len(lr) else float("nan")  # MAD as a std
+        # the median's standard error (1.2533 sigma / sqrt(n) for a normal spread): the scale's uncertainty
+        se = 1.2533 * spread / np.sqrt(max(len(lr), 1))
+        if len(lr) < int(bc["min_pairs"]) or not spread <= float(bc["max_spread"]) or \
+                not se <= float(bc["max_scale_error"]):
+            if not retry:
+                self.stats["bridge_refused"] = self.stats.get("bridge_refused", 0) + 1
+                self.events.append({"event": "bridge_refused", "frame": kf0.frame, "segment": seg_new,
+                                    "pairs": int(len(lr)), "log_scale_spread": spread, "scale_error": se})
+            return False
+        s = float(np.exp(med))
+        S = pose_inverse(T_old) @ np.diag([s, s, s, 1.0]) @ T_new    # X_old = S X_new
+        n_new = sum(1 for x in m.keyframes.values() if x.segment == seg_new)
+        n_old = sum(1 for x in m.keyframes.values() if x.segment == seg_old)
+        info = {"frame": kf0.frame, "keyframe": k_new, "loop_keyframe": k_old, "inliers": int(len(lr)),
+                "found": "shared frame" + (" (retried)" if retry else ""), "log_scale_spread": spread,
+                "scale_error": se}
+        if n_new <= n_old:
+            moved, into, gauge = seg_new, seg_old, k_new
+            self.merge(seg_new, seg_old, S, np.zeros((0, 2), np.int64), info)
+        else:       # the old map is the smaller one: it moves into the new map's frame
+            moved, into = seg_old, seg_new
+            gauge = self.segment_first_kf.get(seg_old, k_old)
+            gauge = gauge if gauge in m.keyframes else k_old
+            self.merge(seg_old, seg_new, np.linalg.inv(S), np.zeros((0, 2), np.int64), info)
+        # no points join the two parts: the moved part keeps a gauge of its own in global BA
+        self.gauge_kfs.setdefault(into, []).append(gauge)
+        key = "bridged_late" if retry else "bridged"
+        self.stats[key] = self.stats.get(key, 0) + 1
+        self.events.append({"event": "segment_merged", "frame": kf0.frame, "keyframe": k_new,
+                            "loop_keyframe": k_old, "inliers": int(len(lr)),
+                            "at": "shared frame" + (" (retried)" if retry else "")})
+        return Joined(moved, into, s if moved == seg_new else 1.0 / s)
+
+    # -- maps joined by a place seen again -----------------------------------------------
+    def close_loop(self, kf: KeyFrame, c: int, loop: LoopCandidate, lc: dict[str, Any]) -> tuple[dict[int, int], int | None]:
+        """Keyframe ``kf`` sees again the place of keyframe ``c`` (``loop``: the verified Sim(3) and
+        matched point pairs). In one map: the loop is corrected (pose graph, ``correct_loop``) with
+        the map's first keyframe fixed. In two: the newer map moves into the older one's world frame
+        (when tracking went back to an older map and meets a newer one, the newer one moves by
+        S⁻¹) and the matched points fuse. Returns the current side's points that became their
+        loop-side twins (for the tracks), and the map tracking is in now when it changed."""
+        m = self.map
+        cand = m.keyframes[c]
+        remap = dict(loop.pairs.tolist())      # current-side point -> its loop-side twin
+        where = {"frame": kf.frame, "keyframe": kf.id, "loop_keyframe": c, "inliers": loop.n_inliers,
+                 "found": "tracking"}
+        if cand.segment != kf.segment and cand.segment < kf.segment:
+            old = cand.segment
+            self.merge(kf.segment, old, loop.S, loop.pairs, where)
+            return remap, old
+        if cand.segment != kf.segment:
+            self.merge(cand.segment, kf.segment, np.linalg.inv(loop.S), loop.pairs[:, ::-1], where)
+            return {}, None
+        side = sorted(k for k, x in m.keyframes.items() if x.segment == kf.segment and k > c)
+        correct_loop(m, loop, side, c, self.kf_scale, self.loop_edges,
+                     {"pose_graph": lc["pose_graph"], "fixed": [self.segment_first_kf.get(kf.segment, -1)]})
+        return remap, None
+
+    def merge_one_pair(self, voc: Vocabulary, f: float, adjust: Callable[[int, list[int]], None]) -> bool:
+        """Try every pair of maps (newer into older) by place recognition and Sim(3) verification;
+        merge the first pair that holds and adjust the joined map (``adjust(segment, around)``: a
+        global BA around the two keyframes). True if a merge happened."""
+        lc = self.cfg["loop_closing"]
+        m = self.map
+        if not voc.ready:
+            return False
+        segs = self.segments()
+        for i, old in enumerate(segs):
+            old_kfs = set(self.keyframes_of(old))
+            for new in segs[i + 1:]:
+                for k in self.keyframes_of(new):
+                    v = voc.vectors.get(k)
+                    if not v:
+                        continue
+                    kf = m.keyframes[k]
+                    cands = [c for c, score in voc.query(v, int(lc["candidates"]), only=old_kfs)
+                             if score >= float(lc["min_score"])]
+                    cands += other_maps_near_in_time(m, kf, set(cands), float(lc["time_window_s"]),
+                                                     int(lc["time_candidates"]), segment=old)
+                    for c in cands:
+                        loop = verify(m, kf, m.keyframes[c], f, lc, seed=int(self.cfg["seed"]) + k)
+                        if loop is None:
+                            continue
+                        self.merge(new, old, loop.S, loop.pairs,
+                                   {"frame": kf.frame, "keyframe": k, "loop_keyframe": c,
+                                    "inliers": loop.n_inliers, "found": "finish"})
+                        adjust(old, [k, c])
+                        self.events.append({"event": "segment_merged", "frame": kf.frame, "keyframe": k,
+                                            "loop_keyframe": c, "inliers": loop.n_inliers, "at": "finish"})
+                        return True
+        return False

@@ -4,7 +4,9 @@ One ``SlamSystem`` per run. ``process`` handles one frame and records its state;
 runs the final global BA and re-expresses every frame's pose relative to its reference
 keyframe, so the trajectory carries the bundle-adjusted (and loop-corrected) poses.
 Map segments: when relocalisation fails for too long a new map is initialised; a segment
-that later meets an earlier one is merged into it by a Sim(3) (the bookkeeping is ``atlas``).
+that later meets an earlier one is merged into it by a Sim(3). ``atlas`` keeps the segments and
+decides how they join (shared frames, loops, the final pass over every pair); this module
+calls it and follows a merge that moved the map it is tracking (``_follow``).
 """
 from __future__ import annotations
 
@@ -21,8 +23,8 @@ from vbm.geometry.lie import pose_inverse
 from vbm.slam.bow import Vocabulary
 from vbm.slam.frontend import Frontend
 from vbm.slam.initializer import initialize
-from vbm.slam.atlas import Atlas
-from vbm.slam.loop_closing import correct_loop, detect_candidates, other_maps_near_in_time, verify
+from vbm.slam.atlas import Atlas, Joined
+from vbm.slam.loop_closing import detect_candidates, verify
 from vbm.slam.local_mapping import (add_candidates, cull_keyframes, local_ba_problem, local_bundle_adjustment,
                                     search_local_map, triangulate_candidates)
 from vbm.slam.map import KeyFrame, Map
@@ -85,7 +87,9 @@ class SlamSystem:
         self._scale_wait_from: int | None = None
         self.kf_fiducials: dict[int, Any] = {}    # keyframe id -> its fiducial Observations (--scale-markers)
         self.klt = KLT(cfg["klt"])
-        self.atlas = Atlas(Map())
+        self.events: list[dict[str, Any]] = []
+        self.wide_stats: dict[str, int] = defaultdict(int)   # wide-baseline (descriptor) tracking counts
+        self.atlas = Atlas(Map(), cfg, self.events, self.wide_stats)
         self.voc = Vocabulary(cfg["place_recognition"])
         self._unindexed: list[int] = []
         self.records: list[FrameRecord] = []
@@ -111,12 +115,9 @@ class SlamSystem:
         self.lost_frames = 0
         self.init_attempts = 0
         self.init_failures: dict[str, int] = defaultdict(int)
-        self.events: list[dict[str, Any]] = []
         self._init: dict[str, Any] | None = None
         self._bridging = False     # lost at video rate, a new map being initialised (``_bridge_new_map``)
-        self._pending_bridges: list[dict[str, Any]] = []   # refused shared-frame merges, tried again later
         self.ba_stats = {"local": 0, "local_outliers": 0, "global": 0}
-        self.wide_stats: dict[str, int] = defaultdict(int)   # wide-baseline (descriptor) tracking counts
         self._frame_features: tuple[int, np.ndarray, np.ndarray, bool] | None = None   # this frame's ORB (dense?), if extracted
         self._wide_est: Any = None
         self._orb_pool: ThreadPoolExecutor | None = None   # keyframe ORB beside the rest of local mapping
@@ -368,7 +369,9 @@ class SlamSystem:
         self.events.append({"event": "initialized", "frame": rec.index, "reference_frame": st["index"],
                             "model": res.model, "ratio_h": res.ratio_h, "points": int(keep.sum()),
                             "median_parallax_deg": res.median_parallax_deg, "segment": self.segment})
-        self._merge_bridge(kf0, pids)
+        b = st.get("bridge")
+        if b is not None:     # a map begun from a frame the previous map posed: merged by it (or later)
+            self._follow(self.atlas.start_bridge(b, kf0.id, self.fe.f))
         self._bridging = False
         self._init = None
         self.mode = "tracking"
@@ -643,7 +646,8 @@ class SlamSystem:
             for k, parent, T_k_parent in cull_keyframes(m, kf, protected, mc):
                 self.atlas.keyframe_removed(k, parent, T_k_parent)
                 self.voc.remove(k)
-        self._retry_bridges()
+        for j in self.atlas.retry_bridges(self.fe.f):
+            self._follow(j)
         self._close_loops(kf)
         if self.ba_worker is not None:
             with self.timer("local_ba"):
@@ -725,24 +729,9 @@ class SlamSystem:
                 if loop is None:
                     continue
                 merged = cand.segment != kf.segment
-                remap = dict(loop.pairs.tolist())      # current-side point -> its loop-side twin
-                where = {"frame": kf.frame, "keyframe": kf.id, "loop_keyframe": c, "inliers": loop.n_inliers,
-                         "found": "tracking"}
-                if merged and cand.segment < kf.segment:
-                    # the newer map (this one) moves into the older one's world frame
-                    old = cand.segment
-                    self.atlas.merge(kf.segment, old, loop.S, loop.pairs, where)
-                    self.segment = old
-                elif merged:
-                    # tracking went back to an older map (relocalised there) and now meets a newer
-                    # one: that one moves, by S⁻¹, and its points fuse into this map's
-                    self.atlas.merge(cand.segment, kf.segment, np.linalg.inv(loop.S), loop.pairs[:, ::-1], where)
-                    remap = {}
-                else:
-                    side = sorted(k for k, x in m.keyframes.items() if x.segment == kf.segment and k > c)
-                    correct_loop(m, loop, side, c, self.atlas.kf_scale, self.atlas.loop_edges,
-                                 {"pose_graph": lc["pose_graph"],
-                                  "fixed": [self.atlas.segment_first_kf.get(kf.segment, -1)]})
+                remap, now_in = self.atlas.close_loop(kf, c, loop, lc)
+                if now_in is not None:
+                    self.segment = now_in
                 # tracks follow fused points
                 tr = self.tracks
                 if len(tr):
@@ -953,129 +942,17 @@ class SlamSystem:
         with self.timer("initialize"):
             self._init_step(rec, gray, bgr)
 
-    def _merge_bridge(self, kf0: KeyFrame, new_pids: np.ndarray) -> None:
-        """A map that started from a frame the previous map posed (see ``_bridge_new_map``): try to
-        merge it by that shared frame now, and if refused keep trying as the new map grows
-        (``_retry_bridges``: at its next ``bridge.retry_keyframes`` keyframes and at the end)."""
-        b = (self._init or {}).get("bridge")
-        if b is None:
+    def _follow(self, j: Joined | None) -> None:
+        """A merge moved the map being tracked (``j.moved``) into another's frame: track in that one,
+        the velocity rescaled with the moved map and the pose the last keyframe's (moved with it)."""
+        if j is None or self.segment != j.moved:
             return
-        p = {"bridge": b, "kf0": kf0.id, "tries": 0}
-        if self._try_bridge(p) is False:
-            self._pending_bridges.append(p)
-
-    def _retry_bridges(self, final: bool = False) -> None:
-        """Try the refused shared-frame merges again: a new map's first points come from a short
-        baseline and cover little of the shared frame; a few keyframes later the map holds many
-        more points there, refined by local BA, and the depth-ratio scale is better determined.
-        During tracking a pending bridge is tried at each of its map's next ``retry_keyframes``
-        keyframes; ``final``: once more after the last frame, with every map as it ended."""
-        if not self._pending_bridges:
-            return
-        n_max = int(self.cfg["relocalization"]["bridge"]["retry_keyframes"])
-        keep = []
-        for p in self._pending_bridges:
-            if not final and p["tries"] >= n_max:
-                keep.append(p)
-                continue
-            p["tries"] += 1
-            if self._try_bridge(p, retry=True) is False:
-                keep.append(p)
-        self._pending_bridges = keep
-
-    def _surviving(self, k: int) -> int | None:
-        """Keyframe ``k``, or the nearest surviving parent it was culled into."""
-        seen = 0
-        while k not in self.map.keyframes:
-            if k not in self.atlas.removed_kf or seen > 10_000:
-                return None
-            k = self.atlas.removed_kf[k][0]
-            seen += 1
-        return k
-
-    def _try_bridge(self, p: dict[str, Any], retry: bool = False) -> bool | None:
-        """Merge two maps by a frame both posed: True merged, False refused (worth another try),
-        None nothing to do (already in one map, or a keyframe is gone).
-
-        The old map's pose of that frame gives the rotation and translation of the Sim(3); its
-        scale is the median ratio of the old map's depths to the new map's at the same image
-        places: each map's local points around the frame projected into it, old ones paired with
-        new ones within ``bridge.radius_px`` (a seabed's depth varies smoothly across the image).
-        Refused with fewer than ``bridge.min_pairs`` pairs, a spread of log-ratios above
-        ``bridge.max_spread`` or a standard error of their median above ``bridge.max_scale_error``.
-        The map with fewer keyframes moves into the other's frame.
-        """
-        m, bc, b = self.map, self.cfg["relocalization"]["bridge"], p["bridge"]
-        kp_old = self.atlas.keyframe_pose(b["kf"])
-        k_new = self._surviving(p["kf0"])
-        k_old = self._surviving(b["kf"])
-        if kp_old is None or k_new is None or k_old is None:
-            return None
-        T_kf_old, seg_old, scale_now = kp_old
-        kf0 = m.keyframes[k_new]
-        T_new = self.atlas.keyframe_pose(p["kf0"])[0]    # the shared frame in the new map
-        seg_new = kf0.segment
-        if seg_new == seg_old:
-            return None
-        T_c_kf = b["T_c_kf"].copy()
-        T_c_kf[:3, 3] *= scale_now / b["kf_scale"]
-        T_old = T_c_kf @ T_kf_old                       # the shared frame in the old map (world -> camera)
-        win = int(self.cfg["wide_baseline"]["window"])
-        lo = m.local_points(local_window(m, k_old, win))
-        lo = lo[m.alive[lo] & (m.segment[lo] == seg_old)]
-        ln = m.local_points(local_window(m, k_new, win))
-        ln = ln[m.alive[ln] & (m.segment[ln] == seg_new)]
-        xo, zo = project(T_old, m.xyz[lo])
-        xn, zn = project(T_new, m.xyz[ln])
-        ok_o, ok_n = zo > 0, zn > 0
-        lr = np.zeros(0)
-        if ok_o.sum() and ok_n.sum():
-            xo, zo, xn, zn = xo[ok_o], zo[ok_o], xn[ok_n], zn[ok_n]
-            r = float(bc["radius_px"]) / self.fe.f
-            d, j = cKDTree(xn).query(xo, k=1, distance_upper_bound=r)
-            hit = np.isfinite(d)
-            lr = np.log(zo[hit] / zn[j[hit]])
-        med = float(np.median(lr)) if len(lr) else float("nan")
-        spread = float(1.4826 * np.median(np.abs(lr - med))) if len(lr) else float("nan")  # MAD as a std
-        # the median's standard error (1.2533 sigma / sqrt(n) for a normal spread): the scale's uncertainty
-        se = 1.2533 * spread / np.sqrt(max(len(lr), 1))
-        if len(lr) < int(bc["min_pairs"]) or not spread <= float(bc["max_spread"]) or \
-                not se <= float(bc["max_scale_error"]):
-            if not retry:
-                self.wide_stats["bridge_refused"] += 1
-                self.events.append({"event": "bridge_refused", "frame": kf0.frame, "segment": seg_new,
-                                    "pairs": int(len(lr)), "log_scale_spread": spread, "scale_error": se})
-            return False
-        s = float(np.exp(med))
-        S = pose_inverse(T_old) @ np.diag([s, s, s, 1.0]) @ T_new    # X_old = S X_new
-        n_new = sum(1 for x in m.keyframes.values() if x.segment == seg_new)
-        n_old = sum(1 for x in m.keyframes.values() if x.segment == seg_old)
-        info = {"frame": kf0.frame, "keyframe": k_new, "loop_keyframe": k_old, "inliers": int(len(lr)),
-                "found": "shared frame" + (" (retried)" if retry else ""), "log_scale_spread": spread,
-                "scale_error": se}
-        if n_new <= n_old:
-            moved, into, gauge = seg_new, seg_old, k_new
-            self.atlas.merge(seg_new, seg_old, S, np.zeros((0, 2), np.int64), info)
-        else:       # the old map is the smaller one: it moves into the new map's frame
-            moved, into = seg_old, seg_new
-            gauge = self.atlas.segment_first_kf.get(seg_old, k_old)
-            gauge = gauge if gauge in m.keyframes else k_old
-            self.atlas.merge(seg_old, seg_new, np.linalg.inv(S), np.zeros((0, 2), np.int64), info)
-        # no points join the two parts: the moved part keeps a gauge of its own in global BA
-        self.atlas.gauge_kfs.setdefault(into, []).append(gauge)
-        was_moved = self.segment == moved
-        if was_moved:
-            self.segment = into
-        if was_moved and self.velocity is not None:   # the tracked map was rescaled
+        self.segment = j.into
+        if self.velocity is not None:   # the tracked map was rescaled
             self.velocity = self.velocity.copy()
-            self.velocity[:3, 3] *= s if moved == seg_new else 1.0 / s
-        if was_moved and self.T_cw is not None and self.last_kf is not None and self.last_kf.id in m.keyframes:
+            self.velocity[:3, 3] *= j.scale
+        if self.T_cw is not None and self.last_kf is not None and self.last_kf.id in self.map.keyframes:
             self.T_cw = self.last_kf.T_cw.copy()
-        self.wide_stats["bridged_late" if retry else "bridged"] += 1
-        self.events.append({"event": "segment_merged", "frame": kf0.frame, "keyframe": k_new,
-                            "loop_keyframe": k_old, "inliers": int(len(lr)),
-                            "at": "shared frame" + (" (retried)" if retry else "")})
-        return True
 
     def _relocalize_wide(self, rec: FrameRecord, kp_px: np.ndarray, kp_desc: np.ndarray) -> Relocalization | None:
         """Relocalisation against the local map where tracking was lost (all its points, not one keyframe's)."""
@@ -1097,48 +974,20 @@ class SlamSystem:
         if self._orb_pool is not None:
             self._orb_pool.shutdown(wait=True)
             self._orb_pool, self._orb_pending = None, None
-        self._retry_bridges(final=True)
-        if self.cfg["loop_closing"]["enabled"] and bool(self.cfg["loop_closing"]["final_merge"]):
+        for j in self.atlas.retry_bridges(self.fe.f, final=True):
+            self._follow(j)
+        lc = self.cfg["loop_closing"]
+        if lc["enabled"] and bool(lc["final_merge"]):
+            def adjust(segment: int, around: list[int]) -> None:
+                self._global_ba(segment, int(lc["ba_iterations"]), around=around)
+
             with self.timer("final_merge"):
-                while self._merge_one_pair():
+                while self.atlas.merge_one_pair(self.voc, self.fe.f, adjust):
                     pass
         if not global_ba:
             return
         for seg in self.atlas.segments():
             self._global_ba(seg, int(self.cfg["global_ba"]["iterations"]))
-
-    def _merge_one_pair(self) -> bool:
-        """Try every pair of maps (newer into older) by place recognition and Sim(3) verification;
-        merge the first pair that holds and adjust the joined map. True if a merge happened."""
-        lc = self.cfg["loop_closing"]
-        m = self.map
-        if not self.voc.ready:
-            return False
-        segs = self.atlas.segments()
-        for i, old in enumerate(segs):
-            old_kfs = set(self.atlas.keyframes_of(old))
-            for new in segs[i + 1:]:
-                for k in self.atlas.keyframes_of(new):
-                    v = self.voc.vectors.get(k)
-                    if not v:
-                        continue
-                    kf = m.keyframes[k]
-                    cands = [c for c, score in self.voc.query(v, int(lc["candidates"]), only=old_kfs)
-                             if score >= float(lc["min_score"])]
-                    cands += other_maps_near_in_time(m, kf, set(cands), float(lc["time_window_s"]),
-                                                     int(lc["time_candidates"]), segment=old)
-                    for c in cands:
-                        loop = verify(m, kf, m.keyframes[c], self.fe.f, lc, seed=int(self.cfg["seed"]) + k)
-                        if loop is None:
-                            continue
-                        self.atlas.merge(new, old, loop.S, loop.pairs,
-                                         {"frame": kf.frame, "keyframe": k, "loop_keyframe": c,
-                                          "inliers": loop.n_inliers, "found": "finish"})
-                        self._global_ba(old, int(lc["ba_iterations"]), around=[k, c])
-                        self.events.append({"event": "segment_merged", "frame": kf.frame, "keyframe": k,
-                                            "loop_keyframe": c, "inliers": loop.n_inliers, "at": "finish"})
-                        return True
-        return False
 
     def set_final_marker_scale(self) -> list[dict[str, Any]]:
         """--scale-markers, after tracking: each metric map's scale set again from every keyframe
