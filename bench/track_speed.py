@@ -111,7 +111,7 @@ def ate_mm(run: Path, ds: Path) -> tuple[float, float]:
     return 1000 * float(np.sqrt(np.mean(err ** 2))), 100 * float(ok.mean())
 
 
-def sweep(frames: int, root: Path, sizes: list[tuple[int, int]]) -> None:
+def sweep(frames: int, root: Path, sizes: list[tuple[int, int]], base: dict | None = None) -> None:
     """Each size tracked at the auto processing width and at 640 px ("640×480-equivalent detail")."""
     rows = []
     for size in sizes:
@@ -119,7 +119,8 @@ def sweep(frames: int, root: Path, sizes: list[tuple[int, int]]) -> None:
         for label, pw in (("auto", None), ("640", 640)):
             if pw is not None and size[0] <= 640:
                 continue
-            cfg = {} if pw is None else {"frontend": {"process_width": pw}}
+            from vbm.config import merge
+            cfg = merge(base or {}, {} if pw is None else {"frontend": {"process_width": pw}})
             r = run(ds / "video.mp4", ds / "camera_true.yaml", root / f"run_{size[0]}x{size[1]}_{label}", False, cfg)
             r["ate_mm"], r["posed_pct"] = ate_mm(root / f"run_{size[0]}x{size[1]}_{label}", ds)
             show(f"{size[0]}×{size[1]} at process width {label} ({r['processing'][0]}×{r['processing'][1]})", r)
@@ -201,6 +202,8 @@ def main() -> None:
                     help="resolution sweep: a planar survey of FRAMES frames at 640x480, 1280x720, 1920x1080, 3840x2160")
     ap.add_argument("--sizes", nargs="*", default=None, help="sweep sizes as WxH (default: the four above)")
     ap.add_argument("--video", nargs=2, metavar=("VIDEO", "CAMERA"), help="one video and its camera file")
+    ap.add_argument("--no-refine", action="store_true", help="every run without the offline refinement pass")
+    ap.add_argument("--config", default="{}", help="a JSON dict merged over configs/track.yaml for every run")
     ap.add_argument("--worker", nargs=3, help=argparse.SUPPRESS)
     ap.add_argument("--worker-config", default="{}", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -208,21 +211,24 @@ def main() -> None:
         print(json.dumps(worker(Path(a.worker[0]), Path(a.worker[1]), Path(a.worker[2]), a.profile,
                                 json.loads(a.worker_config))))
         return
+    base = json.loads(a.config)
+    if a.no_refine:
+        base.setdefault("refinement", {})["enabled"] = False
     if a.video:
         v = Path(a.video[0])
-        show(v.name, run(v, Path(a.video[1]), a.data / f"speed_{v.stem}", a.profile))
+        show(v.name, run(v, Path(a.video[1]), a.data / f"speed_{v.stem}", a.profile, base))
     if a.sweep:
         sizes = [tuple(int(x) for x in s.lower().split("x")) for s in a.sizes] if a.sizes else list(SWEEP_SIZES)
-        sweep(a.sweep, a.data, sizes)
+        sweep(a.sweep, a.data, sizes, base)
     if not a.dataset and not a.minutes and not a.sweep and not a.video:
         a.minutes = [1.0]
     for ds in a.dataset:
         show(ds.name, run(ds / "video.mp4", ds / "camera_true.yaml", a.data / f"speed_{ds.resolve().name}",
-                          a.profile))
+                          a.profile, base))
     curve = []
     for mnt in a.minutes:
         d = make_long_video(mnt, a.data)
-        r = run(d / "video.mp4", d / "camera.yaml", d / "run", a.profile)
+        r = run(d / "video.mp4", d / "camera.yaml", d / "run", a.profile, base)
         show(f"{mnt:g} min synthetic survey", r)
         curve.append((mnt, r))
     if curve:

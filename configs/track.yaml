@@ -83,6 +83,8 @@ frontend:
 klt:
   window: 17                    # Lucas-Kanade window (px): 17 is as accurate as 21 on the basin and ~35 % cheaper
   levels: 3                     # pyramid levels above the image (handles ~ 2^3 x window motion)
+  guided_levels: 3              # levels when seeded by the predicted pose (a frame whose pose then fails or is thin is
+                                # tracked again at levels); see bench/track_speed.py for what fewer cost and give
   iterations: 20                # iterations per level
   eps: 0.03                     # convergence threshold (px)
   max_error: 30.0               # mean absolute patch difference above which a track fails

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+import cv2
+
 import numpy as np
 import pandas as pd
 
@@ -47,3 +49,32 @@ def test_run_folder_files_and_contents(tmp_path):
     # the COLMAP pose is world->camera of the keyframe
     im = rec.image(2)
     assert np.allclose(im.projection_center(), _data().kf_T_wc[1][:3, 3])
+
+
+def test_keyframe_images_staged_while_tracking_equal_the_second_pass_and_leave_nothing_behind(tmp_path):
+    """``KeyframeImageStage``: a keyframe seen while tracking is written then (moved into place at
+    the end, the same pixels as the second decode pass would write); one it never saw is left to
+    that pass; the hidden staging folder and a culled keyframe's image are gone after close."""
+    from vbm.camera.opencv import OpenCVCamera
+    from vbm.io.colmap_images import KeyframeImageStage, keyframe_image_writer
+
+    cam = OpenCVCamera(64, 48, 50.0, 50.0, 31.5, 23.5, k1=-0.1)
+    rng = np.random.default_rng(0)
+    frames = [(i, rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)) for i in range(5)]
+    second_pass = keyframe_image_writer(lambda: iter(frames), cam)
+    asked = []
+
+    def fallback(folder, kf_frames):
+        asked.append(kf_frames.tolist())
+        return second_pass(folder, kf_frames)
+
+    run = tmp_path / "run"
+    with KeyframeImageStage(run, cam) as stage:
+        for i in (1, 3, 4):                # frame 4: a keyframe the map culls later
+            stage.add(i, frames[i][1])
+        names = stage.writer(fallback)(run / "images", np.array([0, 1, 3]))
+    assert sorted(names) == ["frame_000000.png", "frame_000001.png", "frame_000003.png"] and asked == [[0]]
+    second_pass(tmp_path / "ref", np.array([0, 1, 3]))
+    for name in names:
+        assert np.array_equal(cv2.imread(str(run / "images" / name)), cv2.imread(str(tmp_path / "ref" / name)))
+    assert sorted(p.name for p in run.iterdir()) == ["images"]   # no staging folder, no frame 4

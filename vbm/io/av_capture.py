@@ -27,6 +27,12 @@ except ImportError:   # pragma: no cover - depends on the environment
     av = None
 
 
+# 8-bit formats whose first plane is the luma at full size (the grey image, no conversion needed)
+_PLANAR_Y8 = frozenset({"yuv420p", "yuvj420p", "yuv422p", "yuvj422p", "yuv444p", "yuvj444p", "nv12", "nv21"})
+# limited-range luma (16-235) to full range (0-255), rounded as swscale does
+_LIMITED_TO_FULL = np.clip(np.round((np.arange(256) - 16) * 255 / 219), 0, 255).astype(np.uint8)
+
+
 def available() -> bool:
     """Whether PyAV is installed."""
     return av is not None
@@ -50,8 +56,24 @@ class DecodedFrame:
     dtype = np.dtype(np.uint8)
 
     def gray_at(self, size: tuple[int, int]) -> np.ndarray:
-        """The frame's luma as 8-bit grey at ``size`` (w, h), area-averaged when smaller (full range)."""
+        """The frame's luma as 8-bit grey at ``size`` (w, h), area-averaged when smaller (full range).
+
+        8-bit frames scaled by a power of two take their Y plane as it is: OpenCV's area resize
+        of it is a block mean, and limited-range luma is stretched to full range by a table
+        (within 1 grey level of swscale's result, at half its cost: 1.3 vs 2.9 ms at 1920 -> 960 px).
+        """
         w, h = int(size[0]), int(size[1])
+        fr = self._frame
+        W, H = int(fr.width), int(fr.height)
+        k = W // w
+        if fr.format.name in _PLANAR_Y8 and (w * k, h * k) == (W, H) and k & (k - 1) == 0 and k >= 2:
+            p = fr.planes[0]
+            g = np.frombuffer(p, np.uint8).reshape(p.height, p.line_size)[:, :p.width]
+            while g.shape[1] > w:   # halvings: OpenCV's 2x area resize is its vectorised block mean
+                g = cv2.resize(g, (g.shape[1] // 2, g.shape[0] // 2), interpolation=cv2.INTER_AREA)
+            # full-range sources (JPEG range, the yuvj formats) as they are; others are limited (16-235)
+            full = fr.format.name.startswith("yuvj") or int(fr.color_range) == 2
+            return g if full else cv2.LUT(g, _LIMITED_TO_FULL)
         # one swscale thread: the decode-ahead thread's CPU is the conversion's (1.8 ms at 1920 -> 960 px)
         g = VideoReformatter().reformat(self._frame, width=w, height=h, format="gray", interpolation=Interpolation.AREA,
                                         dst_color_range=ColorRange.JPEG, threads=1)

@@ -2,11 +2,19 @@
 
 Both trackers export a COLMAP text model whose images.txt names ``frame_%06d.png``; COLMAP,
 OpenMVS or ``vbm map`` can densify that export as it is only if the images are there, warped to
-the camera the model says. The writer takes a second pass over the input (a file or a
-re-iterable list), so no image is held in memory while tracking.
+the camera the model says. ``keyframe_image_writer`` takes a second pass over the input (a file
+or a re-iterable list), so no image is held in memory while tracking; ``KeyframeImageStage``
+undistorts and writes each keyframe while tracking, in a thread, from the frame already decoded
+(at 1920×1080 the second pass's decoding cost ~6.5 ms per frame of the dive, the images of its
+keyframes ~9 ms per frame more), and only the keyframes it never saw (an initialisation's first
+view, an earlier frame) are decoded again.
 """
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -22,27 +30,98 @@ def keyframe_image_writer(frames: Callable[[], Iterable[tuple[int, np.ndarray]]]
     ``cam`` is the central lens model at the input's size whose ``fx fy cx cy`` colmap/cameras.txt
     writes and whose ``distort`` maps normalised rays to the lens's (distorted) pixels.
     """
-    import cv2
-
     def write(folder: Path, kf_frames: np.ndarray) -> list[str]:
         wanted = set(int(f) for f in np.asarray(kf_frames).tolist())
-        u, v = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
-        xn = np.column_stack([(u.ravel() - cam.cx) / cam.fx, (v.ravel() - cam.cy) / cam.fy])
-        # pinhole pixel -> normalised ray -> the lens's (distorted) pixel, sampled by remap
-        src = np.asarray(cam.distort(xn), np.float32).reshape(cam.height, cam.width, 2)
+        src = _undistortion_map(cam)
         folder.mkdir(parents=True, exist_ok=True)
         names = []
         for index, image in frames():
             if int(index) not in wanted:
                 continue
-            img = cv2.remap(np.asarray(image), src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            name = f"frame_{int(index):06d}.png"
-            if not cv2.imwrite(str(folder / name), img):
-                raise OSError(f"cannot write {folder / name}")
-            names.append(name)
+            names.append(_write_undistorted(folder, int(index), image, src))
             wanted.discard(int(index))
             if not wanted:
                 break
         return names
 
     return write
+
+
+def image_name(index: int) -> str:
+    """The file name images.txt gives frame ``index``."""
+    return f"frame_{int(index):06d}.png"
+
+
+def _undistortion_map(cam: Any) -> np.ndarray:
+    """[H,W,2] float32: for each pixel of the PINHOLE camera, the lens's (distorted) pixel it samples."""
+    u, v = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
+    xn = np.column_stack([(u.ravel() - cam.cx) / cam.fx, (v.ravel() - cam.cy) / cam.fy])
+    # pinhole pixel -> normalised ray -> the lens's (distorted) pixel, sampled by remap
+    return np.asarray(cam.distort(xn), np.float32).reshape(cam.height, cam.width, 2)
+
+
+def _write_undistorted(folder: Path, index: int, image: Any, src: np.ndarray) -> str:
+    import cv2
+
+    img = cv2.remap(np.asarray(image), src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    name = image_name(index)
+    if not cv2.imwrite(str(folder / name), img):
+        raise OSError(f"cannot write {folder / name}")
+    return name
+
+
+class KeyframeImageStage:
+    """Keyframe images undistorted and written while tracking (one background thread).
+
+    ``add(index, image)`` at each new keyframe queues it: OpenCV's remap and PNG encoder release
+    the GIL, so the writing runs beside tracking. The files go to a hidden folder inside
+    ``parent`` (the run folder, so moving them into place is a rename); ``writer(fallback)`` is
+    the ``RunData.colmap_images`` writer that moves in the keyframes the map kept and writes the
+    others it names with ``fallback`` (a second decode pass up to the last of them). ``close()``
+    removes whatever is left (culled keyframes, an interrupted run).
+    """
+
+    def __init__(self, parent: Path, cam: Any):
+        parent.mkdir(parents=True, exist_ok=True)
+        self.folder = Path(tempfile.mkdtemp(prefix=".vbm-keyframe-images-", dir=parent))
+        self.cam = cam
+        self._src: np.ndarray | None = None
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-keyframe-images")
+        self._jobs: dict[int, Future] = {}
+
+    def add(self, index: int, image: Any) -> None:
+        if int(index) in self._jobs:
+            return
+        self._jobs[int(index)] = self._pool.submit(self._write, int(index), np.asarray(image))
+
+    def _write(self, index: int, image: np.ndarray) -> str:
+        if self._src is None:
+            self._src = _undistortion_map(self.cam)
+        return _write_undistorted(self.folder, index, image, self._src)
+
+    def writer(self, fallback: KeyframeImageWriter) -> KeyframeImageWriter:
+        def write(folder: Path, kf_frames: np.ndarray) -> list[str]:
+            folder.mkdir(parents=True, exist_ok=True)
+            names, missing = [], []
+            for index in (int(f) for f in np.asarray(kf_frames).tolist()):
+                job = self._jobs.get(index)
+                if job is None:
+                    missing.append(index)
+                    continue
+                name = job.result()   # an error writing it is raised here
+                os.replace(self.folder / name, folder / name)
+                names.append(name)
+            if missing:
+                names += fallback(folder, np.array(missing, np.int64))
+            return names
+        return write
+
+    def __enter__(self) -> "KeyframeImageStage":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        shutil.rmtree(self.folder, ignore_errors=True)

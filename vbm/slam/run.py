@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import resource
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -99,11 +100,14 @@ def _auto_mask(reader: Any, am: dict[str, Any]) -> tuple[np.ndarray | None, dict
     return m, {"used": True, "frames": len(grays), "masked_fraction": float(np.mean(m == 0))}
 
 
-def _open_source(source: Any, start: float | None, end: float | None, stride: int, topic: str | None) -> Any:
+def _open_source(source: Any, start: float | None, end: float | None, stride: int, topic: str | None,
+                 decoder: str = "cv2") -> Any:
+    """A FrameReader for a path (or a list of paths) decoding videos with ``decoder``; any other
+    ``source`` as it is."""
     if isinstance(source, (str, Path)) or (isinstance(source, (list, tuple)) and source
                                            and all(isinstance(s, (str, Path)) for s in source)):
         from vbm.io.video import FrameReader
-        return FrameReader(source, start=start, end=end, stride=stride, topic=topic)
+        return FrameReader(source, start=start, end=end, stride=stride, topic=topic, decoder=decoder)
     return source  # an iterable of frames with .index, .timestamp, .image (tests, the stereo tracker)
 
 
@@ -133,7 +137,9 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
         # workers. Same results (OpenCV's parallel loops are deterministic); restored afterwards.
         cv2.setNumThreads(int(threads))
     try:
-        return _track_video(source, camera, config, out_dir, start, end, stride, mask, progress, topic, on_note)
+        with ExitStack() as resources:   # closed however the run ends (the keyframe-image thread)
+            return _track_video(source, camera, config, out_dir, start, end, stride, mask, progress, topic, on_note,
+                                resources)
     finally:
         cv2.setNumThreads(before)
 
@@ -141,7 +147,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
 def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str, Any] | None, out_dir: str | Path,
                  start: float | None, end: float | None, stride: int, mask: Any,
                  progress: Callable[[int, str, int], None] | None, topic: str | None,
-                 on_note: Callable[[str], None] | None) -> TrackResult:
+                 on_note: Callable[[str], None] | None, resources: ExitStack) -> TrackResult:
     """``track_video`` with OpenCV's thread count set."""
     import cv2
 
@@ -196,6 +202,13 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     slam = SlamSystem(fe, cfg, worker)
     if cfg["scale"]["markers_layout"] is not None:
         slam.scale_detector = _scale_marker_detector(cfg["scale"]["markers_layout"])
+    oc = cfg["outputs"]
+    file_input = isinstance(source, (str, Path)) or (isinstance(source, (list, tuple)) and bool(source))
+    stage = None
+    if bool(oc["colmap_images"]) and file_input:
+        from vbm.io.colmap_images import KeyframeImageStage
+        # colmap/images/ written while tracking, from the frames decoded for it (no second pass)
+        stage = resources.enter_context(KeyframeImageStage(Path(out_dir), cinfo.central.resized(*proc.input_size)))
     interrupted = False
     error: BaseException | None = None
     t_loop, cpu_loop = time.perf_counter(), time.process_time()
@@ -210,6 +223,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
                 break
             slam.timer.total["decode"] += time.perf_counter() - t0
             rec = slam.process(int(fr.index), float(fr.timestamp), fr.image, fr.gray)
+            if stage is not None and rec.keyframe:
+                stage.add(rec.index, fr.image)
             n += 1
             if progress is not None:
                 progress(rec.index, rec.state, slam.n_map_points)
@@ -293,11 +308,10 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
                        "colmap/images/ holds the keyframes undistorted to that camera (unless --no-colmap-images)",
     })
     data.settings = cfg
-    oc = cfg["outputs"]
-    file_input = isinstance(source, (str, Path)) or (isinstance(source, (list, tuple)) and bool(source))
-    if bool(oc["colmap_images"]) and file_input and not interrupted and error is None:
-        data.colmap_images = _keyframe_image_writer(source, start, end, stride, topic,
-                                                    cinfo.central.resized(*proc.input_size), proc.decoder)
+    if stage is not None and not interrupted and error is None:
+        data.colmap_images = stage.writer(_keyframe_image_writer(source, start, end, stride, topic,
+                                                                 cinfo.central.resized(*proc.input_size),
+                                                                 proc.decoder))
     from vbm.interrupts import deferred_interrupts
     with deferred_interrupts():   # a second Ctrl-C (or SIGTERM) waits until run.json is written
         files = write_run_folder(out_dir, data, int(oc["sor_neighbors"]), float(oc["sor_std_ratio"]),
@@ -503,15 +517,14 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
 def _keyframe_image_writer(source: Any, start: float | None, end: float | None, stride: int,
                            topic: str | None, cam: Any, decoder: str = "cv2") -> Any:
     """A ``RunData.colmap_images`` writer: one more decode pass over the input (~1 ms per 640×480
-    frame; nothing kept in memory while tracking) that saves each keyframe undistorted to ``cam``."""
+    frame; nothing kept in memory while tracking) that saves each keyframe undistorted to ``cam``;
+    for the keyframes ``KeyframeImageStage`` did not see while tracking."""
     from vbm.io.colmap_images import keyframe_image_writer
 
     def frames() -> Any:
-        reader = _open_source(source, start, end, stride, topic)
         # the tracking pass's decoder (the same frame indices); PyAV's frames become BGR only when
         # used (the keyframes), where OpenCV's capture converts every frame (1080p: 2.7 ms/frame)
-        if hasattr(reader, "decoder"):
-            reader.decoder = decoder
+        reader = _open_source(source, start, end, stride, topic, decoder)
         return ((fr.index, fr.image) for fr in reader)
     return keyframe_image_writer(frames, cam)
 

@@ -387,33 +387,20 @@ class SlamSystem:
 
     # -- tracking ------------------------------------------------------------------------
     def _track_step(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, relocalized: bool) -> None:
-        m, tr, fe = self.map, self.tracks, self.fe
-        tracks_before = replace(tr)
-        with self.timer("klt"):
-            T_pred = predict_pose(self.T_cw, self.velocity, self._time_ratio(rec.timestamp))
-            guess = tr.px.copy()
-            mapped = tr.pid >= 0
-            if mapped.any():
-                xn, z = project(T_pred, m.xyz[tr.pid[mapped]])
-                gp = fe.to_pixels(np.where((z > 0)[:, None], xn, 0.0))
-                okp = (z > 0) & np.all(np.isfinite(gp), 1)
-                gm = guess[mapped]
-                gm[okp] = gp[okp]
-                shift = np.median(gm - tr.px[mapped], axis=0) if okp.any() else np.zeros(2)
-                guess[mapped] = gm
-                guess[~mapped] += shift.astype(np.float32)
-            px, ok = self.klt.track(self.prev_gray, gray, tr.px, guess)
-            ok &= fe.in_image(px, 1.0)
-            tr.px = px
-            tr.keep(ok)
-            tr.keep((tr.pid < 0) | m.alive[np.maximum(tr.pid, 0)])
-        with self.timer("pose"):
-            mapped = tr.pid >= 0
-            xn = fe.normalize(tr.px)
-            X = m.xyz[tr.pid[mapped]]
-            est = refine_exact(estimate_pose(X, xn[mapped], T_pred, fe.f, self.cfg["tracking"]), X, xn[mapped],
-                               self.cfg["tracking"], fe.refraction)
+        m, fe = self.map, self.fe
+        tracks_before = replace(self.tracks)
+        T_pred = predict_pose(self.T_cw, self.velocity, self._time_ratio(rec.timestamp))
         wc = self.cfg["wide_baseline"]
+        # KLT seeded by the predicted pose over klt.guided_levels pyramid levels (the prediction is
+        # within ~1 px at video rate, and each level fewer saves a fifth of KLT's cost); a frame
+        # whose pose then fails or is thin (a jerk the prediction missed) is tracked again over
+        # all klt.levels before anything else is tried
+        for levels in dict.fromkeys((self.klt.guided_levels, self.klt.levels)):
+            self.tracks = tr = replace(tracks_before)
+            est, mapped, xn = self._klt_pose(gray, tr, T_pred, levels)
+            if est.ok and est.n_inliers >= max(int(wc["klt_min_inliers"]),
+                                               float(wc["klt_thin_fraction"]) * self.n_ref):
+                break
         wide = False
         if bool(wc["enabled"]) and (not est.ok or est.n_inliers < max(int(wc["klt_min_inliers"]),
                                                                       float(wc["klt_thin_fraction"]) * self.n_ref)):
@@ -454,6 +441,36 @@ class SlamSystem:
         if need_keyframe(est.n_inliers, self.n_ref, self.frames_since_kf, kcfg):
             kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
             self._keyframe_tasks(rec, gray, bgr, kf)
+
+    def _klt_pose(self, gray: np.ndarray, tr: Tracks, T_pred: np.ndarray, levels: int
+                  ) -> tuple[Any, np.ndarray, np.ndarray]:
+        """KLT of the tracks ``tr`` (in place) seeded by ``T_pred`` over ``levels`` pyramid levels,
+        then the pose from the mapped ones: (PoseEstimate, mapped mask, normalised coordinates)."""
+        m, fe = self.map, self.fe
+        with self.timer("klt"):
+            guess = tr.px.copy()
+            mapped = tr.pid >= 0
+            if mapped.any():
+                xn, z = project(T_pred, m.xyz[tr.pid[mapped]])
+                gp = fe.to_pixels(np.where((z > 0)[:, None], xn, 0.0))
+                okp = (z > 0) & np.all(np.isfinite(gp), 1)
+                gm = guess[mapped]
+                gm[okp] = gp[okp]
+                shift = np.median(gm - tr.px[mapped], axis=0) if okp.any() else np.zeros(2)
+                guess[mapped] = gm
+                guess[~mapped] += shift.astype(np.float32)
+            px, ok = self.klt.track(self.prev_gray, gray, tr.px, guess, levels)
+            ok &= fe.in_image(px, 1.0)
+            tr.px = px
+            tr.keep(ok)
+            tr.keep((tr.pid < 0) | m.alive[np.maximum(tr.pid, 0)])
+        with self.timer("pose"):
+            mapped = tr.pid >= 0
+            xn = fe.normalize(tr.px)
+            X = m.xyz[tr.pid[mapped]]
+            est = refine_exact(estimate_pose(X, xn[mapped], T_pred, fe.f, self.cfg["tracking"]), X, xn[mapped],
+                               self.cfg["tracking"], fe.refraction)
+        return est, mapped, xn
 
     def _orb(self, index: int, gray: np.ndarray, wide: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """This frame's ORB keypoints and descriptors, extracted once per frame (or collected from ``_orb_ahead``).

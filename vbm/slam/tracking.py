@@ -98,6 +98,7 @@ class KLT:
         w = int(cfg["window"])
         self.win = (w, w)
         self.levels = int(cfg["levels"])
+        self.guided_levels = min(self.levels, int(cfg.get("guided_levels", self.levels)))
         self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(cfg["iterations"]), float(cfg["eps"]))
         self.max_error = float(cfg["max_error"])
         self.fb = bool(cfg["forward_backward_check"])
@@ -105,8 +106,9 @@ class KLT:
         self._pyr_prev = None
 
     def track(self, prev: np.ndarray, cur: np.ndarray, pts: np.ndarray,
-              guess: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """New positions [N,2] float32 and a success mask [N]."""
+              guess: np.ndarray | None = None, levels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """New positions [N,2] float32 and a success mask [N]; ``levels`` pyramid levels (default: ``klt.levels``)."""
+        levels = self.levels if levels is None else int(levels)
         if not len(pts):
             return np.zeros((0, 2), np.float32), np.zeros(0, bool)
         p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
@@ -115,12 +117,12 @@ class KLT:
         if guess is not None:
             p1 = np.ascontiguousarray(guess, np.float32).reshape(-1, 1, 2).copy()
             flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-        p1, st, err = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=self.win, maxLevel=self.levels,
+        p1, st, err = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=self.win, maxLevel=levels,
                                                criteria=self.criteria, flags=flags)
         ok = (st.ravel() == 1) & (err.ravel() < self.max_error)
         if self.fb and ok.any():
             pb, stb, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=self.win,
-                                                  maxLevel=self.levels, criteria=self.criteria,
+                                                  maxLevel=levels, criteria=self.criteria,
                                                   flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
             ok &= (stb.ravel() == 1) & (np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < self.fb_px)
         return p1.reshape(-1, 2), ok
@@ -186,11 +188,13 @@ def estimate_pose(X: np.ndarray, xn: np.ndarray, T_guess: np.ndarray | None, f: 
     # re-classify all correspondences with the refined pose (ORB-SLAM's pose-optimisation pass)
     xp, z = project(T, Xc)
     err = np.linalg.norm(xp - xc, axis=1) * f
+    inl_mask = mask
     mask = (z > 0) & (err < float(cfg["outlier_px"]))
     if mask.sum() < min_inl:
         return PoseEstimate(False, T, mask, int(mask.sum()))
-    rv, tv = cv2.solvePnPRefineLM(Xc[mask], xc[mask], I3, None, rv, tv, crit)
-    T = rt_to_pose(rv, tv)
+    if not np.array_equal(mask, inl_mask):   # the same set (~90 % of frames): already its optimum
+        rv, tv = cv2.solvePnPRefineLM(Xc[mask], xc[mask], I3, None, rv, tv, crit)
+        T = rt_to_pose(rv, tv)
     return PoseEstimate(True, T, mask, int(mask.sum()))
 
 
