@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/track_speed.py --dataset /tmp/vbm_bench/basin_600_s0    # a simulated dive
     .venv/bin/python bench/track_speed.py --sweep 300      # 640×480 .. 3840×2160 at auto and 640 px processing
+    .venv/bin/python bench/track_speed.py --sweep 300 --no-refine   # the same without the offline refinement pass
     .venv/bin/python bench/track_speed.py --video ../shared/data/real_underwater_clips/aqualoc_snippet.mp4 \
         ../shared/data/real_underwater_clips/aqualoc_camera.yaml
     .venv/bin/python bench/track_speed.py --minutes 1 2 5                          # length scaling

@@ -84,7 +84,10 @@ klt:
   window: 17                    # Lucas-Kanade window (px): 17 is as accurate as 21 on the basin and ~35 % cheaper
   levels: 3                     # pyramid levels above the image (handles ~ 2^3 x window motion)
   guided_levels: 3              # levels when seeded by the predicted pose (a frame whose pose then fails or is thin is
-                                # tracked again at levels); see bench/track_speed.py for what fewer cost and give
+                                # tracked again at levels). 1 gives the same tracks (median 0.0002 px apart; prediction
+                                # error median 0.1-0.9 px) for 20-28 % less KLT (1080p survey 15.9 -> 11.5 ms, AQUALOC
+                                # 15.2 -> 12.3) but ATE rose on every clip tried (1080p survey 0.25 -> 0.41-0.44 mm,
+                                # sample_data 1.35 -> 1.42, its 10 fps stride 1.40 -> 1.51); 2: 0.25 mm (one run)
   iterations: 20                # iterations per level
   eps: 0.03                     # convergence threshold (px)
   max_error: 30.0               # mean absolute patch difference above which a track fails
