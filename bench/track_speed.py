@@ -167,6 +167,7 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
             "main_cpu_ms": sum(v for k, v in info["timings_ms_per_frame"].items()
                                if k not in ("decode", "global_ba", "final_merge", "refinement")),   # the loop only
             "decode_ms": info["timings_decode_thread_cpu_ms_per_frame"],
+            "kf_images_loop_cpu_ms": 1000 * (info.get("timings_keyframe_images_loop_cpu_s") or 0.0) / max(1, res.n_frames),
             "processing": info["processing"]["processing_size"],
             "peak_mb": peak_rss_mb()}
 
@@ -187,7 +188,8 @@ def show(label: str, r: dict) -> None:
           f"{r['frames'] / r['loop_s']:.1f} fps in the frame loop); CPU {r['cpu_s']:.1f} s "
           f"({r['frames'] / r['cpu_s']:.1f} fps); peak memory {r['peak_mb']:.0f} MB")
     print(f"  frame loop CPU {r['loop_cpu_ms']:.1f} ms/frame (all threads of the process: tracking, decode-ahead, "
-          f"OpenCV's pool; not the local-BA child)")
+          f"OpenCV's pool, colmap/images' low-priority writer {r.get('kf_images_loop_cpu_ms', 0.0):.1f}; "
+          "not the local-BA child)")
     print(f"  tracking thread CPU {r['main_cpu_ms']:.1f} ms/frame in the loop; decode-ahead thread CPU "
           + ", ".join(f"{k} {v:.1f}" for k, v in r["decode_ms"].items()) + " ms/frame")
     print("  stage ms/frame (tracking-thread CPU; decode = wall time waiting for a frame): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["ms_per_frame"].items(), key=lambda kv: -kv[1])))

@@ -243,7 +243,10 @@ outputs:
   sor_std_ratio: 2.0            # and the distance threshold in standard deviations
   colmap_images: true           # write colmap/images/: each keyframe undistorted to the PINHOLE camera of
                                 # colmap/cameras.txt, so COLMAP / OpenMVS can densify the export as it is
-                                # (one more decode pass; file inputs only; --no-colmap-images skips it)
+                                # (file inputs only; --no-colmap-images skips it): written while tracking by a
+                                # low-priority thread from the decoded frames, the rest by one more decode pass
+  colmap_images_queue: 8        # keyframe frames waiting for that thread at most (memory: 25 MB each at 4K); more
+                                # are left to the decode pass
 
 loop_closing:
   enabled: true                 # detect loops / older map segments at keyframes

@@ -78,3 +78,7 @@ def test_keyframe_images_staged_while_tracking_equal_the_second_pass_and_leave_n
     for name in names:
         assert np.array_equal(cv2.imread(str(run / "images" / name)), cv2.imread(str(tmp_path / "ref" / name)))
     assert sorted(p.name for p in run.iterdir()) == ["images"]   # no staging folder, no frame 4
+    with KeyframeImageStage(tmp_path / "full", cam, max_queue=0) as stage:   # no room: all left to the pass
+        stage.add(1, frames[1][1])
+        assert sorted(stage.writer(fallback)(tmp_path / "full" / "images", np.array([0, 1]))) == sorted(names)[:2]
+    assert asked[-1] == [0, 1]

@@ -14,6 +14,8 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+import threading
+import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Iterable
@@ -70,34 +72,50 @@ def _write_undistorted(folder: Path, index: int, image: Any, src: np.ndarray) ->
     return name
 
 
+def _lower_priority() -> None:
+    """The calling thread at the lowest CPU priority (Linux: nice is per thread): it uses what
+    tracking leaves idle, and catches up after the last frame, without slowing the tracking loop."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (AttributeError, OSError):   # not Linux, or not permitted: normal priority
+        pass
+
+
 class KeyframeImageStage:
     """Keyframe images undistorted and written while tracking (one background thread).
 
     ``add(index, image)`` at each new keyframe queues it: OpenCV's remap and PNG encoder release
-    the GIL, so the writing runs beside tracking. The files go to a hidden folder inside
+    the GIL, so the writing runs beside tracking, at the lowest priority (on AQUALOC at normal
+    priority it added 10.6 ms per frame to the tracking loop's CPU: 13 keyframes in 80 frames). The files go to a hidden folder inside
     ``parent`` (the run folder, so moving them into place is a rename); ``writer(fallback)`` is
     the ``RunData.colmap_images`` writer that moves in the keyframes the map kept and writes the
     others it names with ``fallback`` (a second decode pass up to the last of them). ``close()``
     removes whatever is left (culled keyframes, an interrupted run).
     """
 
-    def __init__(self, parent: Path, cam: Any):
+    def __init__(self, parent: Path, cam: Any, max_queue: int = 8):
         parent.mkdir(parents=True, exist_ok=True)
         self.folder = Path(tempfile.mkdtemp(prefix=".vbm-keyframe-images-", dir=parent))
         self.cam = cam
+        self.max_queue = int(max_queue)
+        self.cpu_s = 0.0   # the thread's CPU time
         self._src: np.ndarray | None = None
-        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-keyframe-images")
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-keyframe-images", initializer=_lower_priority)
         self._jobs: dict[int, Future] = {}
 
     def add(self, index: int, image: Any) -> None:
-        if int(index) in self._jobs:
+        """Queue keyframe ``index``'s frame, unless ``max_queue`` frames already wait (the decode pass then writes it)."""
+        if int(index) in self._jobs or sum(not j.done() for j in self._jobs.values()) >= self.max_queue:
             return
         self._jobs[int(index)] = self._pool.submit(self._write, int(index), np.asarray(image))
 
     def _write(self, index: int, image: np.ndarray) -> str:
+        t0 = time.thread_time()
         if self._src is None:
             self._src = _undistortion_map(self.cam)
-        return _write_undistorted(self.folder, index, image, self._src)
+        name = _write_undistorted(self.folder, index, image, self._src)
+        self.cpu_s += time.thread_time() - t0
+        return name
 
     def writer(self, fallback: KeyframeImageWriter) -> KeyframeImageWriter:
         def write(folder: Path, kf_frames: np.ndarray) -> list[str]:

@@ -208,7 +208,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     if bool(oc["colmap_images"]) and file_input:
         from vbm.io.colmap_images import KeyframeImageStage
         # colmap/images/ written while tracking, from the frames decoded for it (no second pass)
-        stage = resources.enter_context(KeyframeImageStage(Path(out_dir), cinfo.central.resized(*proc.input_size)))
+        stage = resources.enter_context(KeyframeImageStage(Path(out_dir), cinfo.central.resized(*proc.input_size),
+                                                           int(oc["colmap_images_queue"])))
     interrupted = False
     error: BaseException | None = None
     t_loop, cpu_loop = time.perf_counter(), time.process_time()
@@ -234,6 +235,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         error = err
     loop_time = time.perf_counter() - t_loop
     loop_cpu = time.process_time() - cpu_loop   # every thread of this process (decode-ahead, OpenCV's pool)
+    stage_cpu_loop = stage.cpu_s if stage is not None else None
     try:
         slam.finish(global_ba=bool(cfg["global_ba"]["enabled"]) and not interrupted)
     except KeyboardInterrupt as err:
@@ -275,6 +277,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         "input": _input_info(reader, topic),
         "processing": proc.info(),
         "timings_decode_thread_cpu_ms_per_frame": frames.cpu_ms_per_frame(),
+        # CPU of writing colmap/images/ during the loop (low priority; a part of loop_cpu_s)
+        "timings_keyframe_images_loop_cpu_s": round(stage_cpu_loop, 3) if stage_cpu_loop is not None else None,
         "camera": {"file": str(camera_path) if camera_path else None, "sha256": camera_hash,
                    "model": cinfo.model, "tracking_model": cinfo.approximation,
                    "central_approximation_rms_px": cinfo.approximation_rms_px,
