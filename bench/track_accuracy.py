@@ -294,17 +294,23 @@ def start_altitude(ds: Path) -> float:
 
 
 def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str]) -> list[tuple[str, dict]]:
-    """The runs of one dataset: (fit label, track config) for the fits asked for."""
+    """The runs of one dataset: (fit label, track config).
+
+    Behind a housing: the fits asked for. No port: the controls the housings are compared with,
+    unscaled (``none``, for one_plane and depth_range) and given the altitude (``metric``, for
+    exact), and with ``exact`` asked for also ``exact_n1``: the same images through the exact
+    flat-port pipeline with every index 1 (no refraction: it must track as the lens does)."""
+    metric = {"scale": {"altitude_m": alt}}
+    exact = {"camera": {**base, "flatport_fit": "exact"}, **metric}
     if housing is None:
-        # control: the exact-refraction pipeline on the same images through a flat port whose
-        # indices are all 1 (no refraction: it must track as the lens does, up to rounding)
-        out = [("none", {"camera": base}), ("metric", {"camera": base, "scale": {"altitude_m": alt}}),
-               ("exact_n1", {"camera": {**base, "flatport_fit": "exact"}, "scale": {"altitude_m": alt}})]
-    else:
-        out = [("one_plane", {"camera": {**base, "flatport_fit": "one_plane"}}),
-               ("depth_range", {"camera": {**base, "flatport_fit": "depth_range"}}),
-               ("exact", {"camera": {**base, "flatport_fit": "exact"}, "scale": {"altitude_m": alt}})]
-    return [(f, c) for f, c in out if f in fits or (housing is None and (f != "exact_n1" or "exact" in fits))]
+        runs = [("none", {"camera": base}), ("metric", {"camera": base, **metric})]
+        if "exact" in fits:
+            runs.append(("exact_n1", exact))
+        return runs
+    per_fit = {"one_plane": {"camera": {**base, "flatport_fit": "one_plane"}},
+               "depth_range": {"camera": {**base, "flatport_fit": "depth_range"}},
+               "exact": exact}
+    return [(f, per_fit[f]) for f in fits]
 
 
 def index_one_camera(ds: Path) -> str:
