@@ -293,6 +293,26 @@ def start_altitude(ds: Path) -> float:
     return float(np.median(z[np.isfinite(z)]))
 
 
+DRIFT_FRAMES = 60   # --housings: the early rotation drift is measured over this many frames (4 s at 15 fps)
+
+
+def rotation_drift_deg(run_dir: Path, ds: Path, frames: int) -> float:
+    """RMS over the first ``frames`` posed frames of the orientation error relative to the first
+    one (deg): |log((R_0ᵀ R_k)(G_0ᵀ G_k)ᵀ)| of estimate R and truth G, gauge-free. Behind every port
+    this early rotation drift, coupled to a position error on a near-planar seabed, is what
+    the housings' ATE has in common (README, "Track")."""
+    from vbm.geometry.quaternion import quat_to_matrix
+    from vbm.io.trajectory import read_trajectory_table
+    t = read_trajectory_table(run_dir / "trajectory.csv")
+    t = t[t["x"].notna()].iloc[:frames]
+    g = read_trajectory_table(ds / "ground_truth.csv").set_index("frame").loc[t["frame"].to_numpy(int)]
+    R = quat_to_matrix(t[["qx", "qy", "qz", "qw"]].to_numpy(float))
+    G = quat_to_matrix(g[["qx", "qy", "qz", "qw"]].to_numpy(float))
+    E = R[0].T @ R @ np.transpose(G, (0, 2, 1)) @ G[0]             # (R_0ᵀ R_k)(G_0ᵀ G_k)ᵀ
+    ang = np.arccos(np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    return float(np.degrees(np.sqrt(np.mean(ang ** 2))))
+
+
 def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str]) -> list[tuple[str, dict]]:
     """The runs of one dataset: (fit label, track config).
 
@@ -346,7 +366,10 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
         out = ds / f"run_{fit}"
         cached = ds / f"result_{fit}.json"     # tracking runs are reused: the table can be re-printed
         if cached.is_file() and not a.rerun:
-            rows.append((name, fit, seed, json.loads(cached.read_text())))
+            r = json.loads(cached.read_text())
+            if "rot_drift_deg" not in r and (out / "trajectory.csv").is_file():   # cached before the column
+                r["rot_drift_deg"] = rotation_drift_deg(out, ds, DRIFT_FRAMES)
+            rows.append((name, fit, seed, r))
             continue
         if a.table_only:
             continue
@@ -357,6 +380,7 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
             ok = t["x"].notna().to_numpy()
             r.update(evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], ds))
             info = json.loads((out / "run.json").read_text())["camera"]
+            r["rot_drift_deg"] = rotation_drift_deg(out, ds, DRIFT_FRAMES)
             r["approx"] = (info.get("central_approximation_rms_px") or 0.0, info.get("central_approximation_max_px")
                            or 0.0, 1000 * (info.get("axial_offset_m") or 0.0))
             cached.write_text(json.dumps(r))
@@ -391,7 +415,7 @@ def housings_main(a: argparse.Namespace) -> None:
           f"{', texture ' + a.texture if a.texture else ''}, seeds {' '.join(map(str, a.seeds))}; "
           "ATE after Sim(3) alignment, median [min-max] over the seeds")
     print(f"{'housing':22s} {'fit':12s} {'ATE mm median':>13s} {'[min - max]':>17s} {'per seed mm':>28s} "
-          f"{'posed %':>7s} {'approx rms/max px':>17s} {'cpu fps':>7s} {'vs no port':>10s}")
+          f"{'posed %':>7s} {'approx rms/max px':>17s} {'cpu fps':>7s} {'vs no port':>10s} {'rot drift deg':>13s}")
     med = {k: float(np.median([r["ate_m"] for r in v if "error" not in r])) if any("error" not in r for r in v)
            else float("nan") for k, v in by.items()}
     # like against like: exact refraction has the altitude (metric scale), so it is compared with
@@ -410,7 +434,8 @@ def housings_main(a: argparse.Namespace) -> None:
         per = " ".join(f"{x:.1f}" for x in ate) + (f" +{len(errs)} err" if errs else "")
         fps = np.median([r["frames"] / r["cpu_s"] for r in ok])
         print(f"{name:22s} {fit:12s} {np.median(ate):13.2f} {f'[{ate.min():.1f} - {ate.max():.1f}]':>17s} "
-              f"{per:>28s} {min(r['posed_pct'] for r in ok):7.1f} {ap[0]:8.2f}/{ap[1]:<8.2f} {fps:7.1f} {rel}")
+              f"{per:>28s} {min(r['posed_pct'] for r in ok):7.1f} {ap[0]:8.2f}/{ap[1]:<8.2f} {fps:7.1f} {rel} "
+              f"{np.median([r.get('rot_drift_deg', np.nan) for r in ok]):13.2f}")
     for fit, goal, ref_fit in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none")):
         b = med.get(("no_port", ref_fit))
         ratios = {n: med[(n, f)] / b for (n, f) in by if f == fit and n != "no_port" and b and np.isfinite(med[(n, f)])}
@@ -422,6 +447,8 @@ def housings_main(a: argparse.Namespace) -> None:
               f"/{len(ratios)} housings")
     print("(exact_n1: the no-port images through the exact flat-port pipeline with all indices 1: the tracker's own "
           "run-to-run spread, refraction aside)")
+    print(f"(rot drift deg: median over the seeds of the RMS orientation error relative to the first frame over the "
+          f"first {DRIFT_FRAMES} frames, gauge-free)")
     print(f"(vs no port: medians; exact and metric against the no-port run given the same altitude (metric), the "
           f"unscaled fits against the unscaled no-port run (none); bench wall {time.perf_counter() - t0:.0f} s, "
           f"--jobs {a.jobs}, load average {' '.join(f'{x:.1f}' for x in __import__('os').getloadavg())})")
