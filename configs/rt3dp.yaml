@@ -21,6 +21,10 @@ fitness:                     # F = (F_H + F_B)/2, eq. 1-3, with mean (not summed
   brightness_scale: 6.0      # F_B = 1/(1 + mean|ΔB|/brightness_scale); brightness 0..255
   brightness_zero_mean: true # compare brightness after removing each camera's mean offset (gain, light)
   margin_px: 1.0             # a point closer than this to an image border counts as out of view
+  flatport: corrected        # behind flat ports: corrected = each camera's central model fitted over depth.search_min_m ..
+                             # search_max_m plus every model point's exact-refraction offset, taken once per frame at the
+                             # predicted pose (sub-pixel, ~constant over the search box); exact = solve the refraction
+                             # for every point of every candidate (same optimum, ~2x the time per frame)
   roi_margin_px: 24          # only image regions the GA can reach (+ this blur/safety border) are converted; 0 = whole images
 
 depth:                       # ẑ of a new model: its left rays placed on z_H = ẑ, matched in the right image

@@ -75,3 +75,40 @@ def test_rt3dp_descends_behind_a_thick_port_on_exact_rays():
     # (before), 0.69 mm on the exact rays
     assert errs[:, 2].mean() < 0.9, errs[:, 2]
     assert errs[:, :2].mean() < 0.3, errs
+
+
+def test_corrected_fitness_projection_is_exact_over_the_search_box():
+    """fitness.flatport: corrected projects each model point through the camera's central model
+    (fitted over the depth search range) plus its exact offset taken at one pose (the predicted
+    one); for candidates within the GA's initial mutation σ of it (4 mm, 6 mm in z, 0.6°: the
+    size of a frame's prediction error) the result stays on the exact refraction's pixel. Over
+    the whole search box (±4 cm, ±6 cm, ±6°, where the fitness is low anyway) it is 0.48 px."""
+    from vbm.stereo import fitness as fit
+    from vbm.stereo.tracker import Settings
+
+    s = Settings.from_config(load_yaml(configs_dir() / "rt3dp.yaml"))
+    rig, _ = flatport_rig("deep_glass_port")
+    geo = RigGeometry.from_rig(rig, (s.depth_min, s.depth_max))
+    assert geo.central_l is not None and geo.central_r is not None
+    # model points: a grid of left pixels on the seabed plane z_H = 0.7 m
+    g = np.stack(np.meshgrid(np.linspace(80, 560, 9), np.linspace(60, 420, 7)), -1).reshape(-1, 2)
+    o, d = rig.left.unproject(g)
+    T_HL = geo.T_HL
+    oH, dH = o @ T_HL[:3, :3].T + T_HL[:3, 3], d @ T_HL[:3, :3].T
+    pts = oH + dH * ((0.7 - oH[:, 2]) / dH[:, 2])[:, None]
+    centre = np.array([0.01, -0.005, 0.02, np.radians(1.0)])
+    hw = s.ga.sigma_init
+    genes = centre + np.array([[a, b, c, e] for a in (-1, 0, 1) for b in (-1, 1) for c in (-1, 0, 1)
+                               for e in (-1, 1)]) * hw
+    ML, cL, MR, cR = fit.gene_transforms(np.vstack([centre, genes]), geo.R_LH, geo.t_LH, geo.R_RL, geo.t_RL)
+    worst = 0.0
+    for cam, ap, M, c in ((rig.left, geo.central_l, ML, cL), (rig.right, geo.central_r, MR, cR)):
+        off = fit.exact_offsets(cam, ap, pts @ M[0].T + c[0])
+        assert np.abs(off).max() > 0.05          # the central model alone is not exact
+        for j in range(1, len(M)):
+            X = pts @ M[j].T + c[j]
+            exact, ok = cam.project(X)
+            central, ok_c = ap.camera.project(X - [0.0, 0.0, ap.axial_offset_m])
+            assert ok.all() and ok_c.all()
+            worst = max(worst, float(np.abs(central + off - exact).max()))
+    assert worst < 0.05, worst     # 0.030 px

@@ -144,14 +144,16 @@ def sample_hue(img, u, v):
 
 
 @njit(cache=True)
-def _camera_terms(M, c, pts, mh, mb, mw, code, p, hp, hue, bright, origin, margin, dbuf, okbuf):
+def _camera_terms(M, c, pts, mh, mb, mw, code, p, hp, hue, bright, origin, margin, dbuf, okbuf, off):
     """Hue and brightness difference sums of the model seen by one camera under X_cam = M X + c.
 
     Returns (sum |ΔH| w, sum w, sum |ΔB| (after the optional mean removal is done by the caller),
-    number in view); ΔB per point is left in ``dbuf`` with validity in ``okbuf``.
+    number in view); ΔB per point is left in ``dbuf`` with validity in ``okbuf``. ``off`` [N,2]:
+    pixel offsets added to each point's projection (``exact_offsets``), or [0,2] for none.
     """
     n = pts.shape[0]
     h, w = hue.shape
+    has_off = off.shape[0] == n
     sh = 0.0
     sw = 0.0
     nin = 0
@@ -160,6 +162,9 @@ def _camera_terms(M, c, pts, mh, mb, mw, code, p, hp, hue, bright, origin, margi
         Y = M[1, 0] * pts[i, 0] + M[1, 1] * pts[i, 1] + M[1, 2] * pts[i, 2] + c[1]
         Z = M[2, 0] * pts[i, 0] + M[2, 1] * pts[i, 1] + M[2, 2] * pts[i, 2] + c[2]
         u, v, ok = project_any(code, p, hp, X, Y, Z)
+        if has_off:
+            u += off[i, 0]
+            v += off[i, 1]
         u -= origin[0]
         v -= origin[1]
         if ok:
@@ -222,12 +227,13 @@ def gene_transforms(genes: np.ndarray, R_LH: np.ndarray, t_LH: np.ndarray, R_RL:
 
 @njit(cache=True, parallel=True)
 def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, h_l, code_r, p_r, h_r, lh, lb, rh, rb,
-                              lo, ro, hue_scale, bright_scale, zero_mean, margin):
+                              lo, ro, hue_scale, bright_scale, zero_mean, margin, off_l, off_r):
     """F = (F_H + F_B)/2 (eq. 1) of P candidates given as per-camera transforms; (F[P], in-view fraction[P]).
 
     ``pts`` [N,3] are the model points in Σ_H(m), ``mh, mb, mw`` their hue, brightness and hue
     weight. Eq. 2–3 differences are taken in both images (S(φ) = left ∪ right projections).
-    ``h_l``/``h_r``: the cameras' flat-port housings (empty: central lens), projected exactly.
+    ``h_l``/``h_r``: the cameras' flat-port housings (empty: central lens), projected exactly;
+    ``off_l``/``off_r`` [N,2] per-point pixel offsets ([0,2]: none), see ``exact_offsets``.
     """
     P = ML.shape[0]
     n = pts.shape[0]
@@ -236,9 +242,9 @@ def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, h_l,
     dbuf = np.empty((P, n))
     okbuf = np.empty((P, n), dtype=np.bool_)
     for j in prange(P):
-        shl, swl, nl = _camera_terms(ML[j], cL[j], pts, mh, mb, mw, code_l, p_l, h_l, lh, lb, lo, margin, dbuf[j], okbuf[j])
+        shl, swl, nl = _camera_terms(ML[j], cL[j], pts, mh, mb, mw, code_l, p_l, h_l, lh, lb, lo, margin, dbuf[j], okbuf[j], off_l)
         sbl = _brightness_sum(dbuf[j], okbuf[j], zero_mean)
-        shr, swr, nr = _camera_terms(MR[j], cR[j], pts, mh, mb, mw, code_r, p_r, h_r, rh, rb, ro, margin, dbuf[j], okbuf[j])
+        shr, swr, nr = _camera_terms(MR[j], cR[j], pts, mh, mb, mw, code_r, p_r, h_r, rh, rb, ro, margin, dbuf[j], okbuf[j], off_r)
         sbr = _brightness_sum(dbuf[j], okbuf[j], zero_mean)
         sw = swl + swr
         dh = (shl + shr) / sw if sw > 0.0 else 0.0   # eq. 2, mean over S(φ)
@@ -252,20 +258,60 @@ def population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, h_l,
 
 def population_fitness(genes, pts, mh, mb, mw, R_LH, t_LH, R_RL, t_RL, code_l, p_l, code_r, p_r,
                        lh, lb, rh, rb, hue_scale, bright_scale, zero_mean, margin, lo=None, ro=None,
-                       h_l=None, h_r=None):
+                       h_l=None, h_r=None, corrected=None):
     """F of every gene [P,4] = (x, y, z, ε3) in one call; (F[P], in-view fraction[P]).
 
     ``lo``/``ro`` are the image pixels of the planes' origins when they cover only a ROI;
     ``h_l``/``h_r`` the flat-port housings (``RigGeometry.h_l``; None: central lenses).
+    ``corrected``: ``(left, right)`` :class:`CorrectedCamera` (or None for a central lens) — that
+    camera is projected through its central model plus per-point offsets instead of exactly.
     """
     h_l = np.zeros(0) if h_l is None else np.ascontiguousarray(h_l, dtype=float)
     h_r = np.zeros(0) if h_r is None else np.ascontiguousarray(h_r, dtype=float)
     lo = np.zeros(2) if lo is None else np.asarray(lo, dtype=float)
     ro = np.zeros(2) if ro is None else np.asarray(ro, dtype=float)
     ML, cL, MR, cR = gene_transforms(np.asarray(genes, dtype=float).reshape(-1, 4), R_LH, t_LH, R_RL, t_RL)
+    off_l = off_r = np.zeros((0, 2))
+    cc_l, cc_r = corrected if corrected is not None else (None, None)
+    if cc_l is not None:   # X_central = X_lens − c·e_z: the central model's own frame
+        code_l, p_l, h_l, off_l = cc_l.code, cc_l.params, np.zeros(0), cc_l.offsets
+        cL = cL - np.array([0.0, 0.0, cc_l.axial_offset_m])
+    if cc_r is not None:
+        code_r, p_r, h_r, off_r = cc_r.code, cc_r.params, np.zeros(0), cc_r.offsets
+        cR = cR - np.array([0.0, 0.0, cc_r.axial_offset_m])
     return population_fitness_kernel(ML, cL, MR, cR, pts, mh, mb, mw, code_l, p_l, h_l, code_r, p_r, h_r,
                                      lh, lb, rh, rb, lo, ro, float(hue_scale), float(bright_scale),
-                                     bool(zero_mean), float(margin))
+                                     bool(zero_mean), float(margin), off_l, off_r)
+
+
+@dataclass
+class CorrectedCamera:
+    """A flat-port camera as the GA's fitness sees it: its central model (kernel ``code``/``params``,
+    projection centre ``axial_offset_m`` along the axis) plus ``offsets`` [N,2], each model
+    point's exact pixel minus the central model's, taken at one pose (``exact_offsets``).
+
+    The offsets are sub-pixel over the depth range and change with the pose by far less than a
+    pixel across the GA's search box (a few cm, a few degrees), so the fitness keeps the exact
+    refraction's optimum while every projection is a central one (the exact one solves for the
+    refraction angle per point: ~2.4x the cost of the whole fitness, seed b2fa07b's figures).
+    """
+
+    code: int
+    params: np.ndarray
+    axial_offset_m: float
+    offsets: np.ndarray
+
+
+def exact_offsets(camera, approx, X_cam: np.ndarray) -> np.ndarray:
+    """Per-point pixel offsets [N,2]: the flat-port ``camera``'s exact projection of lens-frame
+    points ``X_cam`` [N,3] minus its central model's (``approx``, a ``CentralApproximation``);
+    0 where either cannot project (those points are out of view under the exact model too)."""
+    X = np.asarray(X_cam, float).reshape(-1, 3)
+    u_e, ok_e = camera.project(X)
+    u_c, ok_c = approx.camera.project(X - np.array([0.0, 0.0, approx.axial_offset_m]))
+    d = u_e - u_c
+    good = ok_e & ok_c & np.all(np.isfinite(d), axis=1)
+    return np.ascontiguousarray(np.where(good[:, None], d, 0.0))
 
 
 @njit(cache=True, parallel=True)
@@ -280,11 +326,13 @@ def depth_fitness(depths, A, B, mh, mb, mw, M_RH, c_RH, code_r, p_r, h_r, rh, rb
     K = depths.shape[0]
     n = A.shape[0]
     F = np.empty(K)
+    no_offsets = np.zeros((0, 2))
     for k in prange(K):
         pts = A + B * depths[k]
         dbuf = np.empty(n)
         okbuf = np.empty(n, dtype=np.bool_)
-        sh, sw, _ = _camera_terms(M_RH, c_RH, pts, mh, mb, mw, code_r, p_r, h_r, rh, rb, ro, margin, dbuf, okbuf)
+        sh, sw, _ = _camera_terms(M_RH, c_RH, pts, mh, mb, mw, code_r, p_r, h_r, rh, rb, ro, margin, dbuf, okbuf,
+                                  no_offsets)
         sb = _brightness_sum(dbuf, okbuf, zero_mean)
         dh = sh / sw if sw > 0.0 else 0.0
         db = sb / n

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vbm.camera.base import CameraModel
+from vbm.camera.flatport import CentralApproximation
 from vbm.camera.rig import StereoRig
 from vbm.errors import ConfigError
 
@@ -68,19 +69,32 @@ class RigGeometry:
     p_r: np.ndarray
     h_l: np.ndarray         # housing of the left camera (empty: central lens), see kernel_camera
     h_r: np.ndarray
+    # a flat port's central model over the tracker's depth range (None: central lens, or not asked
+    # for): the GA's fitness projects through it plus per-point exact corrections (see
+    # vbm.stereo.fitness.exact_offsets), the exact refraction at a fraction of its cost
+    central_l: CentralApproximation | None = None
+    central_r: CentralApproximation | None = None
 
     @property
     def is_central(self) -> bool:
         return bool(self.rig.left.is_central and self.rig.right.is_central)
 
     @classmethod
-    def from_rig(cls, rig: StereoRig) -> "RigGeometry":
+    def from_rig(cls, rig: StereoRig, depth_range: tuple[float, float] | None = None) -> "RigGeometry":
+        """The rig's kernel parameters; with ``depth_range`` (m) each flat-port camera also gets its
+        central model over that range (``central_l``/``central_r``)."""
         cl, pl, hl = kernel_camera(rig.left)
         cr, pr, hr = kernel_camera(rig.right)
+
+        def central(cam: CameraModel) -> CentralApproximation | None:
+            if depth_range is None or cam.is_central or not hasattr(cam, "central_approximation_range"):
+                return None
+            return cam.central_approximation_range(float(depth_range[0]), float(depth_range[1]))
+
         return cls(rig, hand_frame(rig), np.ascontiguousarray(rig.R, dtype=float),
                    np.ascontiguousarray(rig.t, dtype=float), int(cl), np.ascontiguousarray(pl, dtype=float),
                    int(cr), np.ascontiguousarray(pr, dtype=float), np.ascontiguousarray(hl, dtype=float),
-                   np.ascontiguousarray(hr, dtype=float))
+                   np.ascontiguousarray(hr, dtype=float), central(rig.left), central(rig.right))
 
     @property
     def focal_px(self) -> float:

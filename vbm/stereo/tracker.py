@@ -59,6 +59,7 @@ class Settings:
     bright_scale: float
     zero_mean: bool
     margin: float
+    flatport: str
     roi_margin: float
     depth_min: float
     depth_max: float
@@ -99,7 +100,8 @@ class Settings:
             sm, fc, dc = cfg["search_model"], cfg["fitness"], cfg["depth"]
             mu, tr, mp = cfg["model_update"], cfg["tracking"], cfg["maps"]
             s = cls(sm, float(fc["blur_sigma_px"]), float(fc["hue_scale"]), float(fc["brightness_scale"]),
-                    bool(fc["brightness_zero_mean"]), float(fc["margin_px"]), float(fc["roi_margin_px"]),
+                    bool(fc["brightness_zero_mean"]), float(fc["margin_px"]), str(fc["flatport"]),
+                    float(fc["roi_margin_px"]),
                     float(dc["search_min_m"]), float(dc["search_max_m"]), int(dc["search_steps"]),
                     float(dc["refine_half_range_m"]), int(dc["refine_steps"]),
                     None if dc.get("fixed_m") is None else float(dc["fixed_m"]),
@@ -123,6 +125,8 @@ class Settings:
                 raise ConfigError(f"expected a positive number, got {v}", field=name)
         if s.depth_max <= s.depth_min or s.depth_steps < 3 or s.depth_refine_steps < 3:
             raise ConfigError("expected search_min_m < search_max_m and at least 3 steps", field="depth")
+        if s.flatport not in ("corrected", "exact"):
+            raise ConfigError(f"expected corrected or exact, got {s.flatport!r}", field="fitness.flatport")
         if s.every_frames < 0:
             raise ConfigError("expected 0 (only by motion) or a positive number of frames",
                               field="model_update.every_frames")
@@ -174,7 +178,13 @@ class RT3DPTracker:
     """The per-frame state machine of RT-3DP; ``step`` takes one stereo pair."""
 
     def __init__(self, rig: StereoRig, settings: Settings):
-        self.geo = RigGeometry.from_rig(rig)
+        # behind flat ports the GA's fitness runs on each camera's central model over the depth
+        # search range plus per-point exact corrections (fitness.flatport: corrected), or exactly
+        corrected = settings.flatport == "corrected"
+        self.geo = RigGeometry.from_rig(rig, (settings.depth_min, settings.depth_max) if corrected else None)
+        self._central_kernels = [None if a is None else a.camera.kernel_params()
+                                 for a in (self.geo.central_l, self.geo.central_r)]
+        self._corr: tuple | None = None        # this frame's CorrectedCameras (left, right), or None
         self.s = settings
         self.ga = GeneticSearch(settings.ga, np.random.default_rng(settings.seed))
         self.model: SearchModel | None = None
@@ -198,8 +208,26 @@ class RT3DPTracker:
                                       g.R_RL, g.t_RL, g.code_l, g.p_l, g.code_r, g.p_r, im.left_hue,
                                       im.left_bright, im.right_hue, im.right_bright, s.hue_scale,
                                       s.bright_scale, s.zero_mean, s.margin, im.left_origin, im.right_origin,
-                                      g.h_l, g.h_r)
+                                      g.h_l, g.h_r, self._corr)
         return F
+
+    def _linearise(self, gene: np.ndarray) -> None:
+        """The flat-port cameras' per-point exact corrections of the current model, taken at pose
+        ``gene`` (the predicted one, or the GA's result before the update's polish)."""
+        g = self.geo
+        if g.central_l is None and g.central_r is None:
+            self._corr = None
+            return
+        ML, cL, MR, cR = fit.gene_transforms(np.asarray(gene, float).reshape(1, 4), g.R_LH, g.t_LH, g.R_RL, g.t_RL)
+        out = []
+        for cam, ap, kp, M, c in ((g.rig.left, g.central_l, self._central_kernels[0], ML[0], cL[0]),
+                                  (g.rig.right, g.central_r, self._central_kernels[1], MR[0], cR[0])):
+            if ap is None:
+                out.append(None)
+                continue
+            out.append(fit.CorrectedCamera(int(kp[0]), np.ascontiguousarray(kp[1], dtype=float), ap.axial_offset_m,
+                                           fit.exact_offsets(cam, ap, self._pts @ M.T + c)))
+        self._corr = (out[0], out[1])
 
     def measure_depth(self, model: SearchModel, guess: float | None) -> float:
         """ẑ of a new model by stereo: the depth at which its left rays best match the right image."""
@@ -278,9 +306,12 @@ class RT3DPTracker:
         if self.model is None:
             self._new_model(frame, None)
             self.ga.reset(np.zeros(4))
+            self._linearise(np.zeros(4))
             self.ga.evolve(self._evaluate, generations=0)
             return self.T_wm.copy(), self.ga.best_fitness, True
         t0 = time.perf_counter()
+        predicted = compose4(self.ga.best, self.velocity) if self.s.velocity else self.ga.best
+        self._linearise(predicted)
         if self.s.velocity:
             # constant-velocity prediction of the population (body frame); the best few also stay
             # where they were (replacing the worst), so a sudden stop or reversal is not lost
@@ -307,6 +338,9 @@ class RT3DPTracker:
         if self._needs_update(frame, phi, F):
             if self.s.polish_generations:  # the motion is frozen into the chain now: make it the best we can
                 t0 = time.perf_counter()
+                if self._corr is not None:   # corrections at the pose found, every individual re-scored
+                    self._linearise(phi)
+                    self.ga.fitness[:] = -np.inf
                 phi = self.ga.evolve(self._evaluate, generations=self.s.polish_generations)
                 F = self.ga.best_fitness
                 self.t["ga"] += time.perf_counter() - t0
