@@ -263,8 +263,19 @@ def housing_dataset(name: str, housing: dict | None, frames: int, seed: int, roo
         cfg["texture"]["rock_above_m"] = 10.0
     if housing is None:
         lens = cfg["camera"]["lens"]
-        f = (lens["width"] / 2) / np.tan(np.radians(lens.pop("hfov_deg")) / 2) * 1.340
-        lens["fx"] = lens["fy"] = f
+        f_air = (lens["width"] / 2) / np.tan(np.radians(lens.pop("hfov_deg")) / 2)
+        lens["fx"] = lens["fy"] = f_air * 1.340
+        if name == "no_port_fov":
+            # no port, but the pixel -> angle mapping of the lens behind the GoPro's flat port (its
+            # central model over the altitude band): the same field of view at the edges too, where
+            # the port's pincushion narrows it beyond the paraxial x1.34 (25.8 vs 27.9 deg half-width)
+            from vbm.camera.flatport import FlatPortCamera, housing_preset
+            from vbm.camera.opencv import OpenCVCamera
+            w, h = lens["width"], lens["height"]
+            bare = OpenCVCamera(w, h, f_air, f_air, (w - 1) / 2, (h - 1) / 2, *(float(lens.get(k, 0.0)) for k in
+                                                                                ("k1", "k2", "p1", "p2", "k3")))
+            central = FlatPortCamera(bare, housing_preset("gopro_flat")).central_approximation_range(*altitude).camera
+            lens.update({k: v for k, v in central.to_dict().items() if k not in ("model", "width", "height")})
         cfg["camera"]["housing"] = None
     else:
         cfg["camera"]["housing"] = housing
@@ -293,6 +304,9 @@ def start_altitude(ds: Path) -> float:
     return float(np.median(z[np.isfinite(z)]))
 
 
+# --housings controls without a port: the paraxial field of view (focal length x 1.34), and the port's
+# own pixel -> angle mapping (no_port_fov: the same field of view to the image corners)
+CONTROLS = ("no_port", "no_port_fov")
 DRIFT_FRAMES = 60   # --housings: the early rotation drift is measured over this many frames (4 s at 15 fps)
 
 
@@ -362,7 +376,8 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
     alt = start_altitude(ds)
     base = {"flatport_working_distance_m": wd, "flatport_depth_range_m": [lo, hi]}
     rows = []
-    for fit, cfg in _housing_fits(housing, base, alt, a.fits):
+    fits = a.fits if name != "no_port_fov" else [f for f in a.fits if f != "exact"]   # exact_n1: no_port's only
+    for fit, cfg in _housing_fits(housing, base, alt, fits):
         out = ds / f"run_{fit}"
         cached = ds / f"result_{fit}.json"     # tracking runs are reused: the table can be re-printed
         if cached.is_file() and not a.rerun:
@@ -400,7 +415,7 @@ def housings_main(a: argparse.Namespace) -> None:
 
     from vbm.camera.flatport import housing_presets
     lo, hi = a.altitude
-    cases: list[tuple[str, dict | None]] = [("no_port", None)] if not a.only or "no_port" in a.only else []
+    cases: list[tuple[str, dict | None]] = [(c, None) for c in CONTROLS if not a.only or c in a.only]
     cases += [(k, h.to_dict()) for k, h in housing_presets().items() if not a.only or k in a.only]
     # each case runs its tracker in subprocesses: threads only wait, --jobs of them at once
     jobs = [(name, housing, seed) for seed in a.seeds for name, housing in cases]
@@ -436,15 +451,16 @@ def housings_main(a: argparse.Namespace) -> None:
         print(f"{name:22s} {fit:12s} {np.median(ate):13.2f} {f'[{ate.min():.1f} - {ate.max():.1f}]':>17s} "
               f"{per:>28s} {min(r['posed_pct'] for r in ok):7.1f} {ap[0]:8.2f}/{ap[1]:<8.2f} {fps:7.1f} {rel} "
               f"{np.median([r.get('rot_drift_deg', np.nan) for r in ok]):13.2f}")
-    for fit, goal, ref_fit in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none")):
-        b = med.get(("no_port", ref_fit))
-        ratios = {n: med[(n, f)] / b for (n, f) in by if f == fit and n != "no_port" and b and np.isfinite(med[(n, f)])}
-        if not ratios:
-            continue
-        worst = max(ratios, key=ratios.get)
-        print(f"{fit}: worst housing / no port ({ref_fit}), on medians = {ratios[worst]:.2f} ({worst}; goal <= "
-              f"{goal:.2f}): {'met' if ratios[worst] <= goal else 'NOT met'}; met by {sum(v <= goal for v in ratios.values())}"
-              f"/{len(ratios)} housings")
+    for ctrl in CONTROLS:
+        for fit, goal, ref_fit in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none")):
+            b = med.get((ctrl, ref_fit))
+            ratios = {n: med[(n, f)] / b for (n, f) in by if f == fit and n not in CONTROLS and b and np.isfinite(med[(n, f)])}
+            if not ratios:
+                continue
+            worst = max(ratios, key=ratios.get)
+            print(f"{fit}: worst housing / {ctrl} ({ref_fit}), on medians = {ratios[worst]:.2f} ({worst}; goal <= "
+                  f"{goal:.2f}): {'met' if ratios[worst] <= goal else 'NOT met'}; met by {sum(v <= goal for v in ratios.values())}"
+                  f"/{len(ratios)} housings")
     print("(exact_n1: the no-port images through the exact flat-port pipeline with all indices 1: the tracker's own "
           "run-to-run spread, refraction aside)")
     print(f"(rot drift deg: median over the seeds of the RMS orientation error relative to the first frame over the "
