@@ -73,10 +73,12 @@ def _write_undistorted(folder: Path, index: int, image: Any, src: np.ndarray) ->
 
 
 def _lower_priority() -> None:
-    """The calling thread at the lowest CPU priority (Linux: nice is per thread): it uses what
-    tracking leaves idle, and catches up after the last frame, without slowing the tracking loop."""
+    """The calling thread at a low CPU priority (nice 10; Linux: nice is per thread): it takes
+    ~10 % of a core the tracking threads want, and catches up after the last frame; what it has
+    not started by then is written by the caller (``writer``), so a loaded machine never starves it
+    (at nice 19 under load 16 the 4K survey took 729 s end to end after a 100 s frame loop)."""
     try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 10)
     except (AttributeError, OSError):   # not Linux, or not permitted: normal priority
         pass
 
@@ -85,7 +87,7 @@ class KeyframeImageStage:
     """Keyframe images undistorted and written while tracking (one background thread).
 
     ``add(index, image)`` at each new keyframe queues it: OpenCV's remap and PNG encoder release
-    the GIL, so the writing runs beside tracking, at the lowest priority (on AQUALOC at normal
+    the GIL, so the writing runs beside tracking, at a low priority (on AQUALOC at normal
     priority it added 10.6 ms per frame to the tracking loop's CPU: 13 keyframes in 80 frames). The files go to a hidden folder inside
     ``parent`` (the run folder, so moving them into place is a rename); ``writer(fallback)`` is
     the ``RunData.colmap_images`` writer that moves in the keyframes the map kept and writes the
@@ -102,12 +104,18 @@ class KeyframeImageStage:
         self._src: np.ndarray | None = None
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-keyframe-images", initializer=_lower_priority)
         self._jobs: dict[int, Future] = {}
+        self._images: dict[int, np.ndarray] = {}   # queued frames, until written
 
     def add(self, index: int, image: Any) -> None:
         """Queue keyframe ``index``'s frame, unless ``max_queue`` frames already wait (the decode pass then writes it)."""
         if int(index) in self._jobs or sum(not j.done() for j in self._jobs.values()) >= self.max_queue:
             return
-        self._jobs[int(index)] = self._pool.submit(self._write, int(index), np.asarray(image))
+        img = np.asarray(image)
+        self._images[int(index)] = img
+
+        def job(index: int = int(index)) -> str:
+            return self._write(index, self._images.pop(index))
+        self._jobs[int(index)] = self._pool.submit(job)
 
     def _write(self, index: int, image: np.ndarray) -> str:
         t0 = time.thread_time()
@@ -126,7 +134,9 @@ class KeyframeImageStage:
                 if job is None:
                     missing.append(index)
                     continue
-                name = job.result()   # an error writing it is raised here
+                # not started yet: written here, at the caller's priority (a low-priority thread on
+                # a loaded machine would be starved); started: its result (or error) is awaited
+                name = self._write(index, self._images.pop(index)) if job.cancel() else job.result()
                 os.replace(self.folder / name, folder / name)
                 names.append(name)
             if missing:
