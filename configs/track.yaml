@@ -225,6 +225,11 @@ refinement:                     # offline pass after the last frame, for recorde
   klt_levels: 2                 # pyramid levels of keyframe-to-frame KLT (seeded at the projection: motion is small)
   klt_window: 17                # its Lucas-Kanade window (px); 25 gave 3.21 mm ATE on reef_lens 450 frames vs 2.52 (noise σ 3: a wider
                                 # window averages noise but spans more depth change between views)
+  all_keyframes: true           # then every point is searched in every keyframe of its map by ORB descriptor (a place
+                                # seen again: the next survey line, the return to the start)
+  all_keyframes_radius_px: 8.0  # a keypoint this close to the point's projection (px)
+  all_keyframes_max_hamming: 50 # ORB descriptor distance at most (of 256 bits)
+  all_keyframes_ratio: 0.8      # and below this times the second-best keypoint's
   fuse_px: 1.5                  # a re-found point this close to another point's observation in a keyframe is that point
   outlier_px: 2.0               # after the frame's pose is refined, observations above this are dropped
   retry_radius_factor: 3.0      # a frame with too few finds is searched again this many times wider, then re-located

@@ -107,3 +107,44 @@ def test_refinement_is_on_by_default_refines_each_map_and_no_refine_skips_it(tmp
     track_video((fr for fr in few), cam, {}, tmp_path / "live")
     live = json.loads((tmp_path / "live" / "run.json").read_text())
     assert live["refinement"]["enabled"] is False and "live" in live["refinement"]["reason"]
+
+
+def test_search_all_keyframes_finds_a_revisited_point_and_its_duplicate():
+    """A place seen again: points of the first pass are found among a later keyframe's ORB
+    keypoints by projection + descriptor — a free keypoint becomes an observation, one that is
+    already another point (the same place mapped twice) gives a pair to fuse; a keypoint with
+    another descriptor or far from the projection, or a point seen once, is left alone."""
+    from vbm.slam.map import Map
+    from vbm.slam.refinement import search_all_keyframes
+    from vbm.slam.tracking import project
+    rng = np.random.default_rng(0)
+    m = Map()
+    X = np.c_[rng.uniform(-0.5, 0.5, (6, 2)), rng.uniform(1.8, 2.2, 6)]
+    desc = rng.integers(0, 256, (6, 32), dtype=np.uint8)
+    pid = m.add_points(X, desc, np.zeros((6, 3), np.uint8))
+    T = [np.eye(4) for _ in range(3)]
+    T[1][:3, 3] = [-0.1, 0, 0]
+    T[2][:3, 3] = [0.05, 0.02, 0]         # the revisit: no observations of the points yet
+    kfs = [m.new_keyframe(i, float(i), T[i]) for i in range(3)]
+    for kf in kfs[:2]:
+        m.add_observations(kf, pid[:5], project(kf.T_cw, X[:5])[0])
+    m.add_observations(kfs[0], pid[5:], project(kfs[0].T_cw, X[5:])[0])
+    dup = m.add_points(X[[1]] + 0.001, desc[[1]], np.zeros((1, 3), np.uint8))   # point 1 mapped again
+    m.add_observations(kfs[1], dup, project(kfs[1].T_cw, X[[1]])[0])
+    m.add_observations(kfs[2], dup, project(kfs[2].T_cw, X[[1]])[0])
+    xn2 = project(T[2], X)[0]
+    kp_desc = desc.copy()
+    kp_desc[3] ^= 0xFF                     # point 3's keypoint looks different
+    xn2[4] += 20 / 500                     # point 4's keypoint is 20 px off its projection
+    kf2 = kfs[2]
+    kf2.kp_xn, kf2.desc = xn2.astype(np.float32), kp_desc
+    kf2.kp_pid = np.full(6, -1, np.int64)
+    kf2.kp_pid[1] = dup[0]
+    cfg = {"all_keyframes_radius_px": 8.0, "all_keyframes_max_hamming": 50, "all_keyframes_ratio": 0.8}
+    n_added, pairs = search_all_keyframes(m, 500.0, cfg)
+    seen_in_2 = set(kf2.pids.tolist())
+    # point 5 has one observation (unconstrained): not searched
+    assert seen_in_2 == {0, 2, int(dup[0])}
+    assert n_added == 2
+    assert pairs == [(int(dup[0]), 1)] or pairs == [(1, int(dup[0]))]
+    assert kf2.kp_pid[0] == 0 and kf2.kp_pid[3] == -1

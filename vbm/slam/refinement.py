@@ -266,6 +266,51 @@ def _fuse_in_keyframe(m: Map, k: int, pid: np.ndarray, xn: np.ndarray, f: float,
     return pid[~hit], xn[~hit], pairs
 
 
+def search_all_keyframes(m: Map, f: float, cfg: dict[str, Any]) -> tuple[int, list[tuple[int, int]]]:
+    """Re-find every map point in every keyframe of its map that sees it, by ORB descriptor.
+
+    The re-matching pass searches a point only from the few keyframes kept around a frame, so a
+    place seen again later — the next line of a lawn-mower survey, the return to the start — is
+    mapped twice, by two sets of points the BA never links (drift between them stays). Here each
+    keyframe's ORB keypoints are matched to all of its map's points projected into it (its pose
+    after the pass; ORB-SLAM's SearchByProjection / Fuse over the whole map, which COLMAP gets
+    from matching every image pair that overlaps): a keypoint that is no map point yet becomes
+    an observation of the point; one that already is another point fuses the two.
+    Returns (observations added, duplicate pairs (drop, keep) to fuse).
+    """
+    from vbm.slam.local_mapping import match_projected
+
+    radius = float(cfg["all_keyframes_radius_px"])
+    max_ham, ratio = int(cfg["all_keyframes_max_hamming"]), float(cfg["all_keyframes_ratio"])
+    n_obs = m.n_observations()
+    alive = m.alive[: m.n_points] & (n_obs >= 2)
+    n_added, pairs = 0, []
+    for k in sorted(m.keyframes):
+        kf = m.keyframes[k]
+        if not len(kf.kp_xn):
+            continue
+        cand = alive & (m.segment[: m.n_points] == kf.segment)
+        cand[kf.pids] = False
+        pts = np.flatnonzero(cand)
+        if not len(pts):
+            continue
+        xn, z = project(kf.T_cw, m.xyz[pts])
+        ok = (z > 0) & np.all(np.isfinite(xn), 1)
+        pts, xn = pts[ok], xn[ok]
+        pi, kj = match_projected(xn * f, m.desc[pts], kf.kp_xn.astype(float) * f, kf.desc, radius, max_ham, ratio)
+        if not len(pi):
+            continue
+        p, q = pts[pi], kf.kp_pid[kj]
+        twin = (q >= 0) & m.alive[np.maximum(q, 0)] & (q != p)
+        pairs += [(a, b) if n_obs[a] <= n_obs[b] else (b, a) for a, b in zip(p[twin].tolist(), q[twin].tolist())]
+        new = q < 0
+        if new.any():
+            m.add_observations(kf, p[new], kf.kp_xn[kj[new]].astype(float))
+            kf.kp_pid[kj[new]] = p[new]
+            n_added += int(new.sum())
+    return n_added, pairs
+
+
 def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dict[str, Any]:
     """Run the offline refinement on a finished ``SlamSystem`` over the frames read again.
 
@@ -360,6 +405,16 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
         process(pending.popleft())
     t_match += time.perf_counter() - ts
 
+    ts = time.perf_counter()
+    n_kf_found = 0
+    if bool(cfg["all_keyframes"]):
+        n_kf_found, pairs = search_all_keyframes(m, f, cfg)
+        for a, b in pairs:
+            if fuse_points(m, np.array([[a, b]])):
+                alias[a] = b
+                n_fused += 1
+    t_search = time.perf_counter() - ts
+
     # fused points: their frame observations follow the surviving twin
     if alias:
         to = np.arange(m.n_points)
@@ -395,11 +450,12 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
     after = map_statistics(m, f, frame_obs, refined, rf)
     return {"enabled": True, "time_s": round(time.perf_counter() - t0, 3),
             "cpu_s": round(time.process_time() - c0, 3),
-            "timings_s": {"rematch": round(t_match, 3), "bundle_adjustment": round(t_ba, 3),
+            "timings_s": {"rematch": round(t_match, 3), "all_keyframes_search": round(t_search, 3), "bundle_adjustment": round(t_ba, 3),
                           "pose_refinement": round(t_pose, 3)},
             "frames_rematched": n_posed, "frames_with_stored_observations": len(frame_obs),
             "frames_in_ba": ba["frames"], "ba_observations": ba["observations"],
             "ba_outliers_removed": ba["outliers"], "new_keyframe_observations": n_new_kf_obs,
+            "all_keyframes_observations": n_kf_found,
             "points_fused": n_fused, "frame_poses_refined": n_written,
             "maps": len({int(seg_of[i]) for i in rec_of.values()}),
             "maps_with_refined_frames": len({int(seg_of[i]) for i in refined}), "before": before, "after": after}
