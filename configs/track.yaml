@@ -217,12 +217,16 @@ refinement:                     # offline pass after the last frame, for recorde
   reference: first              # search a point from the oldest of them that sees it (first: every observation of a point
                                 # measures the same patch) or the nearest in time; reef_lens 450 frames 2.52 vs 2.68 mm ATE,
                                 # its --stride 3 (10 fps, not tuned on) 3.71 vs 3.95 mm
+  remeasure_keyframes: true     # a keyframe's own observations are measured again from that patch too (tracking's
+                                # followed the point frame to frame and drifts off it)
   keyframes_ahead: 1            # of which this many come after the frame (frames wait for them in a queue)
   max_pending_frames: 60        # frames waiting in that queue at most (bounds memory between far-apart keyframes)
   max_points_per_frame: 0       # a non-keyframe searches at most this many points, spread over the ORB grid (0: all)
   search_radius_px: 4.0         # a re-found point must lie this close to its projection
   margin_px: 8.0                # projections nearer the image border are not searched (KLT window)
   klt_levels: 2                 # pyramid levels of keyframe-to-frame KLT (seeded at the projection: motion is small)
+  warp_min_change: 0.03         # a keyframe image is warped into the frame's view (homography of the points' predicted
+                                # motion) before KLT when that view is turned/scaled by more than this (0.03: ~2°, 3 %)
   klt_window: 17                # its Lucas-Kanade window (px); 25 gave 3.21 mm ATE on reef_lens 450 frames vs 2.52 (noise σ 3: a wider
                                 # window averages noise but spans more depth change between views)
   all_keyframes: true           # then every point is searched in every keyframe of its map by ORB descriptor (a place

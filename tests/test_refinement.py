@@ -141,7 +141,10 @@ def test_search_all_keyframes_finds_a_revisited_point_and_its_duplicate():
     kf2.kp_pid = np.full(6, -1, np.int64)
     kf2.kp_pid[1] = dup[0]
     cfg = {"all_keyframes_radius_px": 8.0, "all_keyframes_max_hamming": 50, "all_keyframes_ratio": 0.8}
-    n_added, pairs = search_all_keyframes(m, 500.0, cfg)
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.slam.frontend import Frontend
+    fe = Frontend(PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5), default_config()["frontend"])
+    n_added, pairs = search_all_keyframes(m, fe, cfg)
     seen_in_2 = set(kf2.pids.tolist())
     # point 5 has one observation (unconstrained): not searched
     assert seen_in_2 == {0, 2, int(dup[0])}

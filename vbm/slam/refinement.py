@@ -137,6 +137,8 @@ class _Matcher:
         self.margin = float(cfg["margin_px"])
         self.f = float(self.fe.f)
         self.reference = str(cfg["reference"])
+        self.remeasure = bool(cfg["remeasure_keyframes"])
+        self.warp_min_change = float(cfg["warp_min_change"])
         self.max_points = int(cfg["max_points_per_frame"])
         self.grid = (int(slam.cfg["frontend"]["orb"]["grid_cols"]), int(slam.cfg["frontend"]["orb"]["grid_rows"]))
         if self.reference not in ("first", "nearest"):
@@ -145,11 +147,14 @@ class _Matcher:
 
     def match(self, item: _Item, refs: list[tuple[int, int, np.ndarray]],
               radius_factor: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        """(point ids, normalised coordinates) re-found in ``item``; refs are (kf id, frame, grey image)."""
+        """(point ids, normalised coordinates) re-found in ``item``; refs are (kf id, frame, grey image).
+
+        A keyframe's own points are searched too when ``remeasure_keyframes`` (their observation
+        is measured again from the same patch as every other observation of the point)."""
         m = self.m
         own = set(m.keyframes[item.kf].pids.tolist()) if item.kf >= 0 and item.kf in m.keyframes else set()
         taken = np.zeros(m.n_points, bool)
-        if own:
+        if own and not self.remeasure:
             taken[np.fromiter(own, np.int64, len(own))] = True
         # each point is searched once, from one keyframe image: the oldest in memory that sees it
         # (the anchor tracking's KLT refinement used too, so all of a point's observations measure
@@ -185,6 +190,7 @@ class _Matcher:
             if not len(pid):
                 continue
             p0 = self.fe.to_pixels(xn_ref)
+            img, p0 = self._warped(img, p0, pred)
             p1, st, err = cv2.calcOpticalFlowPyrLK(img, item.gray, np.ascontiguousarray(p0, np.float32).reshape(-1, 1, 2),
                                                    np.ascontiguousarray(pred, np.float32).reshape(-1, 1, 2).copy(),
                                                    winSize=self.win, maxLevel=self.levels, criteria=self.criteria,
@@ -197,6 +203,32 @@ class _Matcher:
         if not pids_out:
             return np.zeros(0, np.int64), np.zeros((0, 2))
         return np.concatenate(pids_out), self.fe.normalize(np.concatenate(px_out))
+
+    def _warped(self, img: np.ndarray, p0: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The reference image warped into the frame's view when that view is rotated or scaled.
+
+        Lucas–Kanade fits a translation of the template only: a patch turned by a few degrees
+        (a survey's turn) or seen from nearer is measured off its centre or lost. The points'
+        own correspondences (reference pixel → predicted pixel) give a homography; the
+        reference warped by it has the frame's orientation and scale, and warped(H p0) is
+        exactly ref(p0), so the template stays centred on the point. Skipped (no resampling)
+        when the homography's linear part at the points differs from the identity by less
+        than ``warp_min_change``.
+        """
+        if self.warp_min_change <= 0 or len(p0) < 8:
+            return img, p0
+        H, _ = cv2.findHomography(p0.astype(np.float32), pred.astype(np.float32), 0)
+        if H is None or not np.all(np.isfinite(H)):
+            return img, p0
+        c = p0.mean(0)
+        w = H[2, :2] @ c + H[2, 2]
+        u = (H[:2, :2] @ c + H[:2, 2]) / w
+        J = (H[:2, :2] - np.outer(u, H[2, :2])) / w        # d(H p)/dp at the points' centre
+        if np.linalg.norm(J - np.eye(2), 2) < self.warp_min_change:
+            return img, p0
+        warped = cv2.warpPerspective(img, H, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_REPLICATE)
+        return warped, cv2.perspectiveTransform(p0.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
 
     def _spread(self, px: np.ndarray, pid: np.ndarray) -> np.ndarray:
         """Mask keeping at most ``max_points`` over a grid, the most-observed points of each cell first."""
@@ -266,7 +298,7 @@ def _fuse_in_keyframe(m: Map, k: int, pid: np.ndarray, xn: np.ndarray, f: float,
     return pid[~hit], xn[~hit], pairs
 
 
-def search_all_keyframes(m: Map, f: float, cfg: dict[str, Any]) -> tuple[int, list[tuple[int, int]]]:
+def search_all_keyframes(m: Map, fe: Any, cfg: dict[str, Any]) -> tuple[int, list[tuple[int, int]]]:
     """Re-find every map point in every keyframe of its map that sees it, by ORB descriptor.
 
     The re-matching pass searches a point only from the few keyframes kept around a frame, so a
@@ -276,10 +308,17 @@ def search_all_keyframes(m: Map, f: float, cfg: dict[str, Any]) -> tuple[int, li
     after the pass; ORB-SLAM's SearchByProjection / Fuse over the whole map, which COLMAP gets
     from matching every image pair that overlaps): a keypoint that is no map point yet becomes
     an observation of the point; one that already is another point fuses the two.
-    Returns (observations added, duplicate pairs (drop, keep) to fuse).
+    ``fe`` is the tracking frontend (its camera: pixels, image bounds). Returns (observations
+    added, duplicate pairs (drop, keep) to fuse).
     """
     from vbm.slam.local_mapping import match_projected
 
+    f = float(fe.f)
+    # the image's extent in normalised coordinates (its corners undistorted; a margin for the
+    # sides' bulge): a projection beyond it is not distorted, where the lens polynomial can fold
+    # a far point back into the image
+    corners = np.array([[0, 0], [fe.w - 1, 0], [0, fe.h - 1], [fe.w - 1, fe.h - 1]], float)
+    lim = 1.1 * np.abs(fe.normalize(corners)).max(0)
     radius = float(cfg["all_keyframes_radius_px"])
     max_ham, ratio = int(cfg["all_keyframes_max_hamming"]), float(cfg["all_keyframes_ratio"])
     n_obs = m.n_observations()
@@ -295,7 +334,8 @@ def search_all_keyframes(m: Map, f: float, cfg: dict[str, Any]) -> tuple[int, li
         if not len(pts):
             continue
         xn, z = project(kf.T_cw, m.xyz[pts])
-        ok = (z > 0) & np.all(np.isfinite(xn), 1)
+        ok = (z > 0) & np.all(np.abs(xn) < lim, 1)
+        ok[ok] = fe.in_image(fe.to_pixels(xn[ok]), 0.0)      # only what the keyframe sees is matched
         pts, xn = pts[ok], xn[ok]
         pi, kj = match_projected(xn * f, m.desc[pts], kf.kp_xn.astype(float) * f, kf.desc, radius, max_ham, ratio)
         if not len(pi):
@@ -344,13 +384,14 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
     pending: deque[_Item] = deque()
     frame_obs: dict[int, tuple[np.ndarray, np.ndarray]] = {}   # record -> (pids, xn float32)
     n_new_kf_obs = 0
+    n_remeasured = 0
     alias: dict[int, int] = {}                                  # fused point -> its surviving twin
     start_T: dict[int, np.ndarray] = {}                         # frame poses refined on the tracked map
     n_fused = 0
     t_match = 0.0
 
     def process(item: _Item) -> None:
-        nonlocal n_new_kf_obs, n_fused
+        nonlocal n_new_kf_obs, n_fused, n_remeasured
         own = list(refs.get(item.segment, ()))
         pid, xn = matcher.match(item, own)
         T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px, refraction=rf)
@@ -368,6 +409,16 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
                 return
         pid, xn = pid[inl], xn[inl]
         if item.kf >= 0 and item.kf in m.keyframes:
+            kf = m.keyframes[item.kf]
+            if matcher.remeasure and len(kf.pids):
+                # own points: the observation measured again replaces tracking's (which followed
+                # the point frame to frame, drifting off the patch the other observations measure)
+                pos = {p: j for j, p in enumerate(kf.pids.tolist())}
+                mine = np.array([p in pos for p in pid.tolist()], bool)
+                if mine.any():
+                    kf.xn[[pos[p] for p in pid[mine].tolist()]] = xn[mine]
+                    n_remeasured += int(mine.sum())
+                pid, xn = pid[~mine], xn[~mine]
             pid, xn, pairs = _fuse_in_keyframe(m, item.kf, pid, xn, f, fuse_px)
             for a, b in pairs:
                 if fuse_points(m, np.array([[a, b]])):
@@ -408,7 +459,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
     ts = time.perf_counter()
     n_kf_found = 0
     if bool(cfg["all_keyframes"]):
-        n_kf_found, pairs = search_all_keyframes(m, f, cfg)
+        n_kf_found, pairs = search_all_keyframes(m, slam.fe, cfg)
         for a, b in pairs:
             if fuse_points(m, np.array([[a, b]])):
                 alias[a] = b
@@ -455,7 +506,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
             "frames_rematched": n_posed, "frames_with_stored_observations": len(frame_obs),
             "frames_in_ba": ba["frames"], "ba_observations": ba["observations"],
             "ba_outliers_removed": ba["outliers"], "new_keyframe_observations": n_new_kf_obs,
-            "all_keyframes_observations": n_kf_found,
+            "all_keyframes_observations": n_kf_found, "keyframe_observations_remeasured": n_remeasured,
             "points_fused": n_fused, "frame_poses_refined": n_written,
             "maps": len({int(seg_of[i]) for i in rec_of.values()}),
             "maps_with_refined_frames": len({int(seg_of[i]) for i in refined}), "before": before, "after": after}
