@@ -124,7 +124,7 @@ def map_statistics(m: Map, f: float, frame_obs: dict[int, tuple[np.ndarray, np.n
 class _Matcher:
     """Guided KLT search of map points from nearby keyframe images into a frame."""
 
-    def __init__(self, slam: Any, cfg: dict[str, Any]):
+    def __init__(self, slam: Any, cfg: dict[str, Any], approximated: bool = False):
         self.m: Map = slam.map
         self.fe = slam.fe
         k = slam.cfg["klt"]
@@ -138,7 +138,11 @@ class _Matcher:
         self.f = float(self.fe.f)
         self.reference = str(cfg["reference"])
         self.remeasure = bool(cfg["remeasure_keyframes"])
-        self.warp_min_change = float(cfg["warp_min_change"])
+        # a flat port tracked through its central approximation: no warp (the model's error
+        # grows with the spread of viewing directions a track covers, which the warp widens)
+        self.warp_min_change = float(cfg["warp_min_change"]) \
+            if (not approximated or bool(cfg["warp_central_approximation"])) else 0.0
+        self.n_warped = 0
         self.max_points = int(cfg["max_points_per_frame"])
         self.grid = (int(slam.cfg["frontend"]["orb"]["grid_cols"]), int(slam.cfg["frontend"]["orb"]["grid_rows"]))
         if self.reference not in ("first", "nearest"):
@@ -212,8 +216,9 @@ class _Matcher:
         own correspondences (reference pixel → predicted pixel) give a homography; the
         reference warped by it has the frame's orientation and scale, and warped(H p0) is
         exactly ref(p0), so the template stays centred on the point. Skipped (no resampling)
-        when the homography's linear part at the points differs from the identity by less
-        than ``warp_min_change``.
+        when the homography's in-plane rotation at the points is below ``warp_min_change``
+        (rad; a scale change alone KLT's pyramid follows: on reef_lens the rotation-only
+        test gave 1.68 mm ATE vs 1.80 mm with rotation or scale).
         """
         if self.warp_min_change <= 0 or len(p0) < 8:
             return img, p0
@@ -224,8 +229,9 @@ class _Matcher:
         w = H[2, :2] @ c + H[2, 2]
         u = (H[:2, :2] @ c + H[:2, 2]) / w
         J = (H[:2, :2] - np.outer(u, H[2, :2])) / w        # d(H p)/dp at the points' centre
-        if np.linalg.norm(J - np.eye(2), 2) < self.warp_min_change:
+        if abs(np.arctan2(J[1, 0] - J[0, 1], J[0, 0] + J[1, 1])) < self.warp_min_change:   # its rotation (rad)
             return img, p0
+        self.n_warped += 1
         warped = cv2.warpPerspective(img, H, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_REPLICATE)
         return warped, cv2.perspectiveTransform(p0.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
@@ -351,8 +357,11 @@ def search_all_keyframes(m: Map, fe: Any, cfg: dict[str, Any]) -> tuple[int, lis
     return n_added, pairs
 
 
-def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dict[str, Any]:
+def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approximated: bool = False) -> dict[str, Any]:
     """Run the offline refinement on a finished ``SlamSystem`` over the frames read again.
+
+    ``approximated``: the camera is a flat port tracked through its central approximation
+    (keyframe images are then not warped for the search unless ``warp_central_approximation``).
 
     ``frames`` yields objects with ``.index`` and ``.image`` (the same frames as tracking).
     Keyframes, points and the records' poses are updated in place; returns the figures for
@@ -377,7 +386,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
     fuse_px = float(cfg["fuse_px"])
     min_obs = int(cfg["min_observations"])
     retry_factor = float(cfg["retry_radius_factor"])
-    matcher = _Matcher(slam, cfg)
+    matcher = _Matcher(slam, cfg, approximated)
 
     # keyframe images per map: a frame is searched only from keyframes of the map its pose is in
     refs: dict[int, deque[tuple[int, int, np.ndarray]]] = {}
@@ -507,6 +516,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dic
             "frames_in_ba": ba["frames"], "ba_observations": ba["observations"],
             "ba_outliers_removed": ba["outliers"], "new_keyframe_observations": n_new_kf_obs,
             "all_keyframes_observations": n_kf_found, "keyframe_observations_remeasured": n_remeasured,
+            "keyframe_images_warped": matcher.n_warped,
             "points_fused": n_fused, "frame_poses_refined": n_written,
             "maps": len({int(seg_of[i]) for i in rec_of.values()}),
             "maps_with_refined_frames": len({int(seg_of[i]) for i in refined}), "before": before, "after": after}

@@ -258,7 +258,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
                "the input holds no frames")
         raise DataError(f"no frame to track: {why}", path=str(source) if isinstance(source, (str, Path)) else None)
     try:
-        refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None)
+        refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
+                             not proc.camera.is_central and refraction is None)
     except KeyboardInterrupt as err:   # the tracked run is kept; poses are written back only at the pass's end
         interrupted, error = True, err
         refinement = {"enabled": True, "interrupted": True}
@@ -495,12 +496,14 @@ def _input_info(reader: Any, topic: str | None) -> dict[str, Any]:
     return info
 
 
-def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: bool) -> dict[str, Any]:
+def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: bool,
+            approximated: bool = False) -> dict[str, Any]:
     """The offline refinement (``vbm.slam.refinement``) when the input can be read again.
 
     A FrameReader (file, chapters, folder, glob, bag) or a container of frames is read once
     more, through the same decode-ahead preparation as tracking; a one-shot iterator (live
-    input) cannot be, and is not refined.
+    input) cannot be, and is not refined. ``approximated``: a flat port tracked through its
+    central approximation.
     """
     rc = cfg["refinement"]
     if not bool(rc["enabled"]):
@@ -515,7 +518,7 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
     from vbm.slam.refinement import refine_offline
     frames = prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
     with slam.timer("refinement"):
-        return refine_offline(slam, frames, rc)
+        return refine_offline(slam, frames, rc, approximated)
 
 
 def _keyframe_image_writer(source: Any, start: float | None, end: float | None, stride: int,
