@@ -226,9 +226,9 @@ refinement:                     # offline pass after the last frame, for recorde
   margin_px: 8.0                # projections nearer the image border are not searched (KLT window)
   klt_levels: 2                 # pyramid levels of keyframe-to-frame KLT (seeded at the projection: motion is small)
   warp_min_change: 0.03         # a keyframe image is warped into the frame's view (homography of the points' predicted
-                                # motion) before KLT when that view is turned by more than this (rad, ~1.7°): KLT fits
-                                # a translation only; reef_lens 450 frames 2.92 -> 1.68 mm ATE, housings no-port 320x240
-                                # (not tuned on) 14.1 -> 7.7 mm
+                                # motion) before KLT when that view is turned or scaled by more than this (||J - I||:
+                                # ~1.7°, 3 %): KLT fits a translation only; on the same tracked maps reef_lens 450 frames
+                                # 2.92 -> 1.80 mm ATE, housings no-port 320x240 (not tuned on) 14.1 -> 7.7 mm
   warp_central_approximation: false  # ... also for a flat port tracked through its central approximation: off, as
                                 # sample_data (0.33 px approximation rms) went 0.65 -> 0.79 mm with it
   klt_window: 17                # its Lucas-Kanade window (px); 25 gave 3.21 mm ATE on reef_lens 450 frames vs 2.52 (noise σ 3: a wider

@@ -216,9 +216,10 @@ class _Matcher:
         own correspondences (reference pixel → predicted pixel) give a homography; the
         reference warped by it has the frame's orientation and scale, and warped(H p0) is
         exactly ref(p0), so the template stays centred on the point. Skipped (no resampling)
-        when the homography's in-plane rotation at the points is below ``warp_min_change``
-        (rad; a scale change alone KLT's pyramid follows: on reef_lens the rotation-only
-        test gave 1.68 mm ATE vs 1.80 mm with rotation or scale).
+        when the homography's linear part at the points differs from the identity by less
+        than ``warp_min_change`` (a turn of ~1.7° or a 3 % scale change; testing the rotation
+        only gave 1.68 vs 1.80 mm ATE on reef_lens but 12.8 vs 7.7 mm on a survey whose altitude
+        sweeps 0.5–3 m, housings bench no-port 320×240).
         """
         if self.warp_min_change <= 0 or len(p0) < 8:
             return img, p0
@@ -229,7 +230,7 @@ class _Matcher:
         w = H[2, :2] @ c + H[2, 2]
         u = (H[:2, :2] @ c + H[:2, 2]) / w
         J = (H[:2, :2] - np.outer(u, H[2, :2])) / w        # d(H p)/dp at the points' centre
-        if abs(np.arctan2(J[1, 0] - J[0, 1], J[0, 0] + J[1, 1])) < self.warp_min_change:   # its rotation (rad)
+        if np.linalg.norm(J - np.eye(2), 2) < self.warp_min_change:
             return img, p0
         self.n_warped += 1
         warped = cv2.warpPerspective(img, H, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
