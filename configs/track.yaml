@@ -202,6 +202,12 @@ relocalization:
     max_scale_error: 0.03       # and the median's standard error (relative scale) at most this
     retry_keyframes: 10         # a refused merge is tried again at this many later keyframes (the new map grows
                                 # over the shared frame) and once more after the last frame
+    plane:                      # too few depth-ratio pairs (low frame rates: the two maps see different parts of
+                                # the shared frame): the scale from the seabed plane each map's points lie on
+      enabled: true
+      min_points: 30            # points of each map in front of the shared camera
+      max_residual: 0.08        # robust spread of their distances from the plane, over the camera's distance to it
+      max_angle_deg: 8.0        # the two planes' normals (in the shared camera's frame) within this angle
 
 global_ba:
   enabled: true                 # bundle-adjust all keyframes at the end

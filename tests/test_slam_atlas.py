@@ -164,3 +164,28 @@ def test_a_refused_shared_frame_merge_is_tried_again_as_the_new_map_grows(tmp_pa
     assert list(ate) == [0] and ate[0][1] >= 100
     length = float(np.sum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
     assert ate[0][0] < 0.01 * length
+
+
+def test_seabed_plane_scale_joins_maps_that_see_different_parts_of_the_shared_frame():
+    """Low frame rate: two maps seen from one camera cover different image halves (no depth-ratio
+    pairs); the planes their points lie on give the scale between them. A scene that is not one
+    smooth seabed (a step) or planes that disagree are refused."""
+    from vbm.slam.atlas import _plane_scale
+
+    rng = np.random.default_rng(3)
+    cfg = {"min_points": 30, "max_residual": 0.08, "max_angle_deg": 8.0}
+    n = np.array([0.2, -0.1, 1.0]) / np.linalg.norm([0.2, -0.1, 1.0])   # a sloping seabed 1.5 m away
+
+    def seabed(x_range, count, d=1.5, relief=0.01):
+        xy = np.column_stack([rng.uniform(*x_range, count), rng.uniform(-0.5, 0.5, count)])
+        z = (d - n[0] * xy[:, 0] - n[1] * xy[:, 1]) / n[2] + rng.normal(0, relief, count)
+        return np.column_stack([xy, z])
+
+    old, new = seabed((-0.8, -0.1), 120), seabed((0.1, 0.8), 90)
+    got = _plane_scale(old, new / 1.7, cfg)           # the new map's units are 1/1.7 of the old one's
+    assert got is not None and abs(got[0] - np.log(1.7)) < 0.02 and got[1] < 0.02
+    step = new.copy()
+    step[::2, 2] += 0.4                                # half the points on a ledge: no one plane
+    assert _plane_scale(old, step, cfg) is None
+    tilted = new @ np.array([[1, 0, 0], [0, np.cos(0.3), -np.sin(0.3)], [0, np.sin(0.3), np.cos(0.3)]]).T
+    assert _plane_scale(old, tilted, cfg) is None      # 17° apart: not the same seabed in this camera

@@ -31,6 +31,59 @@ from vbm.slam.tracking import project
 from vbm.slam.wide_baseline import local_window
 
 
+def _log_ratio_stats(lr: np.ndarray) -> tuple[float, float, float]:
+    """Median, robust spread (MAD as a std) and the median's standard error of log depth ratios
+    (1.2533 sigma / sqrt(n) for a normal spread: the scale's uncertainty)."""
+    if not len(lr):
+        return float("nan"), float("nan"), float("nan")
+    med = float(np.median(lr))
+    spread = float(1.4826 * np.median(np.abs(lr - med)))
+    return med, spread, 1.2533 * spread / np.sqrt(len(lr))
+
+
+def _seabed_plane(P: np.ndarray, n_min: int) -> tuple[float, np.ndarray, float, int] | None:
+    """Robust plane through points P [N,3] in a camera's frame: (distance of the camera centre from it,
+    unit normal, robust residual spread over that distance, points kept); None with fewer than
+    ``n_min`` points. Least squares (SVD), refitted three times on the points within 2.5 robust
+    standard deviations of it (relief, mismatched points)."""
+    P = P[np.all(np.isfinite(P), 1) & (P[:, 2] > 0)]
+    if len(P) < n_min:
+        return None
+    for _ in range(3):
+        c = P.mean(0)
+        n = np.linalg.svd(P - c, full_matrices=False)[2][2]
+        r = (P - c) @ n
+        sd = 1.4826 * float(np.median(np.abs(r - np.median(r)))) + 1e-12
+        keep = np.abs(r - np.median(r)) < 2.5 * sd
+        if keep.sum() < n_min:
+            return None
+        P = P[keep]
+    c = P.mean(0)
+    n = np.linalg.svd(P - c, full_matrices=False)[2][2]
+    d = abs(float(c @ n))
+    r = (P - c) @ n
+    return d, n, 1.4826 * float(np.median(np.abs(r))) / d, len(P)
+
+
+def _plane_scale(P_old: np.ndarray, P_new: np.ndarray, cfg: dict[str, Any]) -> tuple[float, float] | None:
+    """Log scale (old / new) of two maps seen from one shared camera, from the seabed plane each
+    map's points lie on, when they share too few image places for depth ratios (a low frame rate:
+    the two maps' points sit in different parts of the shared frame). Both planes, in that camera's
+    frame, must fit their points (residuals within ``max_residual`` of the distance) and agree in
+    direction (``max_angle_deg``); the scale is the ratio of the camera's distances to them.
+    Returns (log scale, its standard error) or None. Assumes a seabed smooth at the scale of one
+    view (a slope, not a cliff), which the two checks test."""
+    n_min = int(cfg["min_points"])
+    po, pn = _seabed_plane(P_old, n_min), _seabed_plane(P_new, n_min)
+    if po is None or pn is None:
+        return None
+    (do, no, ro, ko), (dn, nn, rn, kn) = po, pn
+    if max(ro, rn) > float(cfg["max_residual"]) or \
+            abs(float(no @ nn)) < np.cos(np.deg2rad(float(cfg["max_angle_deg"]))):
+        return None
+    return float(np.log(do / dn)), float(np.hypot(ro / np.sqrt(ko), rn / np.sqrt(kn)))
+
+
 @dataclass
 class Joined:
     """A merge that moved map ``moved`` into ``into``'s world frame; ``scale`` multiplies the moved
@@ -56,6 +109,8 @@ class Atlas:
         self.events: list[dict[str, Any]] = [] if events is None else events
         self.stats: dict[str, int] = {} if stats is None else stats
         self.pending_bridges: list[dict[str, Any]] = []   # refused shared-frame merges, tried again later
+        # what the merge checks tried and why they refused, per kind (for run.json)
+        self.checks: dict[str, dict[str, int]] = {"tracking": {}, "final": {}, "shared_frame": {}}
         self.segment_first_kf: dict[int, int] = {}
         self.merged: dict[int, int] = {}          # segment -> segment it was merged into
         self.removed_kf: dict[int, tuple[int, np.ndarray, float]] = {}  # id -> (parent, T_removed_parent, parent scale)
@@ -166,6 +221,11 @@ class Atlas:
         kf = self.map.keyframes[k]
         return T @ kf.T_cw, kf.segment, self.kf_scale.get(k, 1.0)
 
+    def count(self, kind: str, what: str) -> None:
+        """One more ``what`` in the merge checks of ``kind`` (run.json's merge_checks)."""
+        c = self.checks[kind]
+        c[what] = c.get(what, 0) + 1
+
     def surviving(self, k: int) -> int | None:
         """Keyframe ``k``, or the nearest surviving parent it was culled into."""
         seen = 0
@@ -253,23 +313,30 @@ class Atlas:
             d, j = cKDTree(xn).query(xo, k=1, distance_upper_bound=r)
             hit = np.isfinite(d)
             lr = np.log(zo[hit] / zn[j[hit]])
-        med = float(np.median(lr)) if len(lr) else float("nan")
-        spread = float(1.4826 * np.median(np.abs(lr - med))) if len(lr) else float("nan")  # MAD as a std
-        # the median's standard error (1.2533 sigma / sqrt(n) for a normal spread): the scale's uncertainty
-        se = 1.2533 * spread / np.sqrt(max(len(lr), 1))
+        med, spread, se = _log_ratio_stats(lr)
+        self.count("shared_frame", "tries")
+        how = "shared frame"
         if len(lr) < int(bc["min_pairs"]) or not spread <= float(bc["max_spread"]) or \
                 not se <= float(bc["max_scale_error"]):
-            if not retry:
-                self.stats["bridge_refused"] = self.stats.get("bridge_refused", 0) + 1
-                self.events.append({"event": "bridge_refused", "frame": kf0.frame, "segment": seg_new,
-                                    "pairs": int(len(lr)), "log_scale_spread": spread, "scale_error": se})
-            return False
+            refusal = "few pairs" if len(lr) < int(bc["min_pairs"]) else \
+                "log-ratio spread" if not spread <= float(bc["max_spread"]) else "scale error"
+            plane = _plane_scale(m.xyz[lo] @ T_old[:3, :3].T + T_old[:3, 3], m.xyz[ln] @ T_new[:3, :3].T + T_new[:3, 3],
+                                 bc["plane"]) if bool(bc["plane"]["enabled"]) else None
+            if plane is None or not plane[1] <= float(bc["max_scale_error"]):
+                self.count("shared_frame", refusal)
+                if not retry:
+                    self.stats["bridge_refused"] = self.stats.get("bridge_refused", 0) + 1
+                    self.events.append({"event": "bridge_refused", "frame": kf0.frame, "segment": seg_new,
+                                        "pairs": int(len(lr)), "log_scale_spread": spread, "scale_error": se})
+                return False
+            med, se = plane
+            how = "shared frame, seabed plane"
         s = float(np.exp(med))
         S = pose_inverse(T_old) @ np.diag([s, s, s, 1.0]) @ T_new    # X_old = S X_new
         n_new = sum(1 for x in m.keyframes.values() if x.segment == seg_new)
         n_old = sum(1 for x in m.keyframes.values() if x.segment == seg_old)
         info = {"frame": kf0.frame, "keyframe": k_new, "loop_keyframe": k_old, "inliers": int(len(lr)),
-                "found": "shared frame" + (" (retried)" if retry else ""), "log_scale_spread": spread,
+                "found": how + (" (retried)" if retry else ""), "log_scale_spread": spread,
                 "scale_error": se}
         if n_new <= n_old:
             moved, into, gauge = seg_new, seg_old, k_new
@@ -285,7 +352,7 @@ class Atlas:
         self.stats[key] = self.stats.get(key, 0) + 1
         self.events.append({"event": "segment_merged", "frame": kf0.frame, "keyframe": k_new,
                             "loop_keyframe": k_old, "inliers": int(len(lr)),
-                            "at": "shared frame" + (" (retried)" if retry else "")})
+                            "at": how + (" (retried)" if retry else "")})
         return Joined(moved, into, s if moved == seg_new else 1.0 / s)
 
     # -- maps joined by a place seen again -----------------------------------------------
@@ -325,6 +392,7 @@ class Atlas:
         for i, old in enumerate(segs):
             old_kfs = set(self.keyframes_of(old))
             for new in segs[i + 1:]:
+                self.count("final", "map pairs")
                 for k in self.keyframes_of(new):
                     v = voc.vectors.get(k)
                     if not v:
@@ -335,7 +403,9 @@ class Atlas:
                     cands += other_maps_near_in_time(m, kf, set(cands), float(lc["time_window_s"]),
                                                      int(lc["time_candidates"]), segment=old)
                     for c in cands:
-                        loop = verify(m, kf, m.keyframes[c], f, lc, seed=int(self.cfg["seed"]) + k)
+                        self.count("final", "candidates")
+                        loop = verify(m, kf, m.keyframes[c], f, lc, seed=int(self.cfg["seed"]) + k,
+                                      why=self.checks["final"])
                         if loop is None:
                             continue
                         self.merge(new, old, loop.S, loop.pairs,

@@ -192,39 +192,46 @@ def _minimal_sim3_batch(A: np.ndarray, B: np.ndarray, idx: np.ndarray
     return R[ok], t[ok], s[ok]
 
 
-def verify(m: Map, kf: KeyFrame, cand: KeyFrame, f: float, cfg: dict[str, Any], seed: int = 0) -> LoopCandidate | None:
-    """Geometric check of a loop candidate: matched points, Sim(3) RANSAC, reprojection."""
+def verify(m: Map, kf: KeyFrame, cand: KeyFrame, f: float, cfg: dict[str, Any], seed: int = 0,
+           why: dict[str, int] | None = None) -> LoopCandidate | None:
+    """Geometric check of a loop candidate: matched points, Sim(3) RANSAC, reprojection.
+
+    ``why`` (optional) counts the refusals by the step that refused (for run.json)."""
+    def refuse(reason: str) -> None:
+        if why is not None:
+            why[reason] = why.get(reason, 0) + 1
+
     n0 = int(cfg["min_initial_inliers"])   # enough to start; the Sim(3) must reach min_inliers in the end
     a, b = _mapped_keypoints(m, kf), _mapped_keypoints(m, cand)
     if len(a) < n0 or len(b) < n0:
-        return None
+        return refuse("few mapped keypoints")
     qi, ti = match_descriptors(kf.desc[a], cand.desc[b], float(cfg["match_ratio"]), int(cfg["max_hamming"]))
     if len(qi) < n0:
-        return None
+        return refuse("few descriptor matches")
     pc = kf.kp_pid[a[qi]]
     pl = cand.kp_pid[b[ti]]
     keep = pc != pl
     pc, pl = pc[keep], pl[keep]
     if len(pc) < n0:
-        return None
+        return refuse("few descriptor matches")
     Xc, Xl = m.xyz[pc], m.xyz[pl]
     thr = _pair_thresholds(cand, Xl, f, cfg)
     S, inl = _sim3_ransac(Xc, Xl, int(cfg["ransac_iterations"]), thr, np.random.default_rng(seed))
     if S is None or inl.sum() < n0:
-        return None
+        return refuse("few Sim(3) inliers")
     if inl.sum() < int(cfg["min_inliers"]):
         # too few descriptor matches between the two keyframes alone: with the Sim(3) in hand,
         # look for more among the loop side's local map by projection (ORB-SLAM §VII-B), refit
         pc, pl, Xc, Xl, thr, inl, S = _grow_by_projection(m, kf, cand, S, pc[inl], pl[inl], f, cfg)
         if S is None or inl.sum() < int(cfg["min_inliers"]):
-            return None
+            return refuse("few inliers after the projection search")
     # reprojection check in the loop keyframe of the corrected current-side points
     Xs = Xc[inl] @ S[:3, :3].T + S[:3, 3]
     x, z = project(cand.T_cw, Xs)
     x0, _ = project(cand.T_cw, Xl[inl])
     ok = (z > 0) & (np.linalg.norm(x - x0, axis=1) * f < 2 * float(cfg["sim3_px"]))
     if ok.sum() < int(cfg["min_inliers"]):
-        return None
+        return refuse("reprojection check")
     pairs = np.column_stack([pc[inl][ok], pl[inl][ok]])
     return LoopCandidate(kf.id, cand.id, S, pairs, int(ok.sum()))
 

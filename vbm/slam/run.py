@@ -301,6 +301,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         "initialization": {"attempts": slam.init_attempts, "failures": dict(slam.init_failures)},
         "bundle_adjustment": slam.ba_stats,
         "wide_baseline": dict(slam.wide_stats),
+        "merge_checks": slam.atlas.checks,
         "refinement": refinement,
         "map_statistics": map_statistics(slam.map, slam.fe.f),
         "interrupted": interrupted,

@@ -413,7 +413,8 @@ class SlamSystem:
             if wide:
                 est, tr = self._wide_est, self.tracks
         if not est.ok:
-            if bool(wc["enabled"]) and self._restart_from(self._posed_prev, rec, gray, bgr):
+            if bool(wc["enabled"]) and self._restart_from(self._posed_prev, rec, gray, bgr,
+                                                          self._bridge_info(self._posed_prev)):
                 return
             prev = self._posed_prev
             self._become_lost(rec)
@@ -742,7 +743,9 @@ class SlamSystem:
         with self.timer("loop_closing"):
             for c in detect_candidates(m, self.voc, kf, lc):
                 cand = m.keyframes[c]
-                loop = verify(m, kf, cand, self.fe.f, lc, seed=int(self.cfg["seed"]) + kf.id)
+                self.atlas.count("tracking", "candidates" if cand.segment == kf.segment else "other-map candidates")
+                loop = verify(m, kf, cand, self.fe.f, lc, seed=int(self.cfg["seed"]) + kf.id,
+                              why=self.atlas.checks["tracking"])
                 if loop is None:
                     continue
                 merged = cand.segment != kf.segment
@@ -892,7 +895,7 @@ class SlamSystem:
         return False
 
     def _restart_from(self, prev: tuple[FrameRecord, np.ndarray, np.ndarray] | None, rec: FrameRecord,
-                      gray: np.ndarray, bgr: np.ndarray) -> bool:
+                      gray: np.ndarray, bgr: np.ndarray, bridge: dict[str, Any] | None = None) -> bool:
         """A new map from the previous frame ``prev`` (record, grey, colour) and this one.
 
         Tried when descriptor tracking failed on this frame (``prev`` the last posed frame), and
@@ -901,9 +904,10 @@ class SlamSystem:
         At low frame rates (stills, ``--stride``) a frame can share no points with the map seen
         two frames before it (a 1 fps survey at 1.2 m altitude moves half the view per frame), so
         no pose is possible in the current map; the pair (last frame, this frame) still has the
-        overlap for two-view initialisation. The new map is a segment of the atlas of its own
-        (merged later when place recognition finds the overlap). False, and nothing changed,
-        when the pair does not initialise.
+        overlap for two-view initialisation. The new map is a segment of the atlas of its own,
+        merged later when place recognition finds the overlap, or at once by the shared frame
+        when ``prev`` was posed in the old map (``bridge``, see ``_bridge_new_map``). False, and
+        nothing changed, when the pair does not initialise.
         """
         if prev is None or prev[0].index == rec.index:
             return False
@@ -912,6 +916,8 @@ class SlamSystem:
         self._start_reference(prev[0], prev[1], prev[2], n_rec=len(self.records) - 1)
         self.mode = "init"
         self._init["age"] = 1
+        if bridge is not None:
+            self._init["bridge"] = bridge
         rec.segment = self.segment
         with self.timer("initialize"):
             ok = self._init_by_descriptors(rec, gray, bgr)
@@ -923,6 +929,18 @@ class SlamSystem:
         self.events.append({"event": "new_segment", "frame": rec.index, "segment": self.segment,
                             "from_frame": prev[0].index, "reason": "lost at a wide baseline"})
         return True
+
+    def _bridge_info(self, prev: tuple[FrameRecord, np.ndarray, np.ndarray] | None) -> dict[str, Any] | None:
+        """What a new map begun at the last posed frame ``prev`` needs to be merged by it later
+        (``Atlas.start_bridge``): the old map, its keyframe and the frame's pose relative to it;
+        None when ``prev`` is not the last frame posed in the map being tracked."""
+        m = self.map
+        if not bool(self.cfg["relocalization"]["bridge"]["enabled"]) or prev is None or self.last_kf is None \
+                or self.last_kf.id not in m.keyframes or self.T_cw is None or prev[0].segment != self.segment:
+            return None
+        return {"segment": self.segment, "frame": prev[0].index, "kf": self.last_kf.id,
+                "T_c_kf": self.T_cw @ pose_inverse(self.last_kf.T_cw),
+                "kf_scale": self.atlas.kf_scale.get(self.last_kf.id, 1.0)}
 
     def _bridge_new_map(self, prev: tuple[FrameRecord, np.ndarray, np.ndarray] | None, rec: FrameRecord,
                         gray: np.ndarray, bgr: np.ndarray) -> None:
@@ -937,15 +955,9 @@ class SlamSystem:
         points seen in it (``_merge_bridge``), with no descriptor matching between the maps.
         Low-rate input keeps its own path (``_lost_step``): there a frame is far from the last.
         """
-        bc = self.cfg["relocalization"]["bridge"]
-        m = self.map
-        if not bool(bc["enabled"]) or prev is None or self.last_kf is None or self.last_kf.id not in m.keyframes \
-                or self.T_cw is None or prev[0].segment != self.segment \
-                or rec.timestamp - prev[0].timestamp >= float(self.cfg["keyframes"]["min_gap_s"]):
+        bridge = self._bridge_info(prev)
+        if bridge is None or rec.timestamp - prev[0].timestamp >= float(self.cfg["keyframes"]["min_gap_s"]):
             return
-        bridge = {"segment": self.segment, "frame": prev[0].index, "kf": self.last_kf.id,
-                  "T_c_kf": self.T_cw @ pose_inverse(self.last_kf.T_cw),
-                  "kf_scale": self.atlas.kf_scale.get(self.last_kf.id, 1.0)}
         self.segment = self.atlas.new_segment()
         self.mode = "init"
         self.tracks = Tracks()
