@@ -72,7 +72,8 @@ def test_keyframe_images_staged_while_tracking_equal_the_second_pass_and_leave_n
     with KeyframeImageStage(run, cam) as stage:
         for i in (1, 3, 4):                # frame 4: a keyframe the map culls later
             stage.add(i, frames[i][1])
-        names = stage.writer(fallback)(run / "images", np.array([0, 1, 3]))
+        # frame 1 twice: a keyframe of two maps (a map restarted from it) has one image
+        names = stage.writer(fallback)(run / "images", np.array([0, 1, 3, 1]))
     assert sorted(names) == ["frame_000000.png", "frame_000001.png", "frame_000003.png"] and asked == [[0]]
     second_pass(tmp_path / "ref", np.array([0, 1, 3]))
     for name in names:

@@ -129,7 +129,8 @@ class KeyframeImageStage:
         def write(folder: Path, kf_frames: np.ndarray) -> list[str]:
             folder.mkdir(parents=True, exist_ok=True)
             names, missing = [], []
-            for index in (int(f) for f in np.asarray(kf_frames).tolist()):
+            # one image per frame: a frame can be a keyframe of two maps (a map restarted from it)
+            for index in np.unique(np.asarray(kf_frames, np.int64)).tolist():
                 job = self._jobs.get(index)
                 if job is None:
                     missing.append(index)
