@@ -400,8 +400,16 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     n_fused = 0
     t_match = 0.0
 
+    def fuse(pairs: list[tuple[int, int]]) -> None:
+        """Fuse each (drop, keep) pair that still stands; the dropped point's alias is its twin."""
+        nonlocal n_fused
+        for a, b in pairs:
+            if fuse_points(m, np.array([[a, b]])):
+                alias[a] = b
+                n_fused += 1
+
     def process(item: _Item) -> None:
-        nonlocal n_new_kf_obs, n_fused, n_remeasured
+        nonlocal n_new_kf_obs, n_remeasured
         own = list(refs.get(item.segment, ()))
         pid, xn = matcher.match(item, own)
         T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px, refraction=rf)
@@ -430,10 +438,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
                     n_remeasured += int(mine.sum())
                 pid, xn = pid[~mine], xn[~mine]
             pid, xn, pairs = _fuse_in_keyframe(m, item.kf, pid, xn, f, fuse_px)
-            for a, b in pairs:
-                if fuse_points(m, np.array([[a, b]])):
-                    alias[a] = b
-                    n_fused += 1
+            fuse(pairs)
             keep = m.alive[pid]
             m.add_observations(m.keyframes[item.kf], pid[keep], xn[keep])
             n_new_kf_obs += int(keep.sum())
@@ -470,10 +475,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     n_kf_found = 0
     if bool(cfg["all_keyframes"]):
         n_kf_found, pairs = search_all_keyframes(m, slam.fe, cfg)
-        for a, b in pairs:
-            if fuse_points(m, np.array([[a, b]])):
-                alias[a] = b
-                n_fused += 1
+        fuse(pairs)
     t_search = time.perf_counter() - ts
 
     # fused points: their frame observations follow the surviving twin
