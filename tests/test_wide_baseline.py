@@ -72,7 +72,9 @@ def test_descriptor_tracking_recovers_after_a_klt_gap(tmp_path):
 def test_stills_too_far_apart_for_one_map_start_new_maps_at_once(tmp_path):
     """Two stills 0.75 m apart at 1 m height (half the view each): the frame after them shares no
     point with the map seen two frames before, so no pose in that map is possible; the pair
-    (last frame, this frame) still initialises a new map at once, and every frame keeps a pose."""
+    (last frame, this frame) still initialises a new map at once, and every frame keeps a pose.
+    The new map shares that last frame with the old one, which merges the two (scale from the
+    depth ratios or the seabed plane); whether merged or not, each map is right on its own."""
     cam = default_camera()
     x = -2.6 + np.r_[np.arange(8) * 0.3, 2.1 + 0.75 * np.arange(1, 3), 3.6 + 0.3 * np.arange(1, 9)]
     T = np.array([look_down_pose(float(xi), 0.15 * np.sin(i / 4.0), 1.0 + 0.05 * np.sin(i / 3.0),
@@ -84,7 +86,9 @@ def test_stills_too_far_apart_for_one_map_start_new_maps_at_once(tmp_path):
     restarts = [e for e in info["events"] if e.get("reason") == "lost at a wide baseline"]
     assert restarts, info["events"]
     assert df["x"].notna().mean() >= 0.9, df["state"].tolist()
-    assert df["segment"].nunique() >= 2                  # the jump cannot be bridged: a new map
+    info_maps = info["segments"]
+    # the jump cannot be tracked in one map: new maps, kept apart or merged by their shared frame
+    assert len(info_maps) + sum(len(m.get("merged_maps", [])) for m in info_maps) >= 2, info_maps
     for k, g in df[df["x"].notna()].groupby("segment"):  # each map is right on its own
         if len(g) >= 4:
             ate, length, _, _ = run_ate_frames(tmp_path / "run", T, g["frame"].to_numpy())
