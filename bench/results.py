@@ -82,7 +82,8 @@ def main() -> None:
 
     out = bench_output("camera_speed.py")
     un = grab(r"unproject:\s+([\d.]+) M points/s", out, "unproject speed").group(1)
-    pr = grab(r"project:\s+([\d.]+) M points/s", out, "project speed").group(1)
+    # anchored at the line start: "project:" also matches inside the "unproject:" line above it
+    pr = grab(r"(?m)^\s*project:\s+([\d.]+) M points/s", out, "project speed").group(1)
     rows += [("**cameras** (`bench/camera_speed.py`)", "", ""),
              ("flat-port project / unproject, 1 core (M points/s)", f"{pr} / {un}", "≥ 5 each")]
 
