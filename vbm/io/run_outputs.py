@@ -32,6 +32,7 @@ import pandas as pd
 
 from vbm.geometry.quaternion import matrix_to_quat
 from vbm.io.atomic import atomic_write_text
+from vbm.io.colmap_images import image_name
 from vbm.io.ply import write_point_cloud
 from vbm.io.trajectory import Trajectory, trajectory_table, write_trajectory_csv, write_tum
 
@@ -164,7 +165,7 @@ def _colmap_texts(d: RunData) -> tuple[str, str, str]:
         q = [float(v) for v in matrix_to_quat(Rcw[None])[0]]
         tcw = [float(v) for v in tcw]
         img.write(f"{i + 1} {q[3]!r} {q[0]!r} {q[1]!r} {q[2]!r} {tcw[0]!r} {tcw[1]!r} {tcw[2]!r} 1 "
-                  f"frame_{int(d.kf_frames[i]):06d}.png\n")
+                  f"{image_name(d.kf_frames[i])}\n")
         pidx, uv = d.kf_observations.get(i, (np.zeros(0, np.int64), np.zeros((0, 2))))
         if len(pidx):
             rows = np.column_stack([uv, pidx + 1])
