@@ -217,6 +217,40 @@ global_ba:
   huber_px: 2.0                 # Huber loss scale (px)
   outlier_px: 3.0               # observations above this after global BA are removed
 
+registration:                   # after the last frame (recorded input): every frame tracking left without a pose is located
+                                # in the final map by ORB descriptors and PnP-RANSAC, before the refinement (COLMAP's
+                                # registration of the leftover images); vbm/slam/registration.py
+  enabled: true
+  max_frames: 2000              # unposed frames tried at most (an even subset beyond: their ORB features are kept in memory)
+  passes: 3                     # repeated while frames get registered: a run of unposed frames fills in from its ends
+  neighbour_frames: 10          # the nearest posed frame within this many frames on each side predicts the pose
+  window: 10                    # that frame's reference keyframe + this many covisible ones: the local map searched
+  search_radius_px: 80.0        # guided search window around the predicted projections (px)
+  bow_candidates: 10            # otherwise the keyframes of every map most similar by bag of words are matched
+  ransac_iterations: 300        # PnP-RANSAC iterations (descriptor matches hold many outliers)
+  min_inliers: 40               # PnP inliers to accept a registration (tracking's relocalisation asks 30: here nothing
+                                # follows to catch a wrong pose)
+  accept_inliers: 100           # a guided pose with this many inliers is taken without trying place recognition
+  outlier_px: 2.0               # residual above this after refinement: an outlier (px)
+  max_rms_px: 1.2               # RMS reprojection error of the inliers at most this (px)
+  min_spread: 0.08              # the inliers' 5-95 % box covers at least this fraction of the image (not a clump)
+  as_keyframes: true            # a registered frame joins its map as a keyframe with new points triangulated (COLMAP's
+                                # incremental registration: the next leftover frame may register on them)
+  two_view:                     # PnP finds too few map points (a low frame rate: the frame overlaps its neighbour widely,
+                                # the map's points only in a band): relative pose to the neighbour keyframe, map scale
+    enabled: true
+    match_ratio: 0.8            # Lowe ratio for frame <-> keyframe descriptor matches (and new points' matches)
+    ransac_px: 1.5              # essential-matrix RANSAC threshold (px); also the new points' reprojection bound
+    min_inliers: 50             # essential-matrix inliers that triangulate well, at least
+    min_parallax_deg: 1.0       # per new point
+    min_median_parallax_deg: 3.0 # the pair's median parallax: below it the two-view depths (and the scale) are too weak
+    min_depth_pairs: 12         # matched keypoints that are map points: their depth ratios give the scale
+    max_scale_error: 0.03       # standard error of the log scale (depth ratios or seabed plane) at most this
+    max_known_px: 3.0           # the map's own matched points must reproject within this (median, px) by the scaled pose
+    velocity_scale: true        # neither gives a scale: the baseline the camera's speed between the neighbour and the
+                                # frame beyond it predicts (constant velocity; the 1 fps survey's first frame, whose
+                                # band of overlap holds relief the plane test refuses)
+
 refinement:                     # offline pass after the last frame, for recorded input (vbm track --no-refine skips it)
   enabled: true
   reference_keyframes: 4        # keyframe images kept: a frame is searched for the points of the nearest of them

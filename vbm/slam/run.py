@@ -257,7 +257,9 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
                "the --start/--end/--stride selection holds no frame of the input" if (start or end) else
                "the input holds no frames")
         raise DataError(f"no frame to track: {why}", path=str(source) if isinstance(source, (str, Path)) else None)
+    registration: dict[str, Any] = {"enabled": True, "interrupted": True}
     try:
+        registration = _register(slam, reader, proc, cfg, interrupted or error is not None)
         refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
                              not proc.camera.is_central and refraction is None)
     except KeyboardInterrupt as err:   # the tracked run is kept; poses are written back only at the pass's end
@@ -302,6 +304,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         "bundle_adjustment": slam.ba_stats,
         "wide_baseline": dict(slam.wide_stats),
         "merge_checks": slam.atlas.checks,
+        "registration": registration,
         "refinement": refinement,
         "map_statistics": map_statistics(slam.map, slam.fe.f),
         "interrupted": interrupted,
@@ -520,6 +523,23 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
     frames = prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
     with slam.timer("refinement"):
         return refine_offline(slam, frames, rc, approximated)
+
+
+def _register(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: bool) -> dict[str, Any]:
+    """The final registration of the frames left without a pose (``vbm.slam.registration``),
+    before the refinement so that they take part in it; recorded input only (read again)."""
+    rc = cfg["registration"]
+    if not bool(rc["enabled"]):
+        return {"enabled": False, "reason": "switched off (registration.enabled)"}
+    if stopped:
+        return {"enabled": False, "reason": "tracking stopped early"}
+    if not (hasattr(reader, "expected_frames") or iter(reader) is not reader):
+        return {"enabled": False, "reason": "live input (cannot be read twice)"}
+    from vbm.slam.processing import prepared_frames
+    from vbm.slam.registration import register_leftovers
+    frames = prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
+    with slam.timer("registration"):
+        return register_leftovers(slam, frames, rc)
 
 
 def _keyframe_image_writer(source: Any, start: float | None, end: float | None, stride: int,

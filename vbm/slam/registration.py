@@ -1,0 +1,464 @@
+"""Register the leftover frames: every frame tracking left without a pose, located in the final map.
+
+Tracking decides each frame once, in order: frames before the first map initialised, frames
+that failed an essential-matrix test, a loss that relocalisation did not catch. COLMAP ends its
+incremental mapping by trying every image not yet registered against the finished model; this
+is that pass for a recorded run. For each unposed frame (after the last frame and the final
+global BA, before the offline refinement so that the frames it registers are re-matched and
+take part in the refinement's BA):
+
+1. its ORB features (the denser wide-baseline set) are extracted once;
+2. guided: a posed neighbour in time (the nearest posed frame before and after, or a frame this
+   pass registered) predicts the pose — that neighbour's pose, and the constant-velocity
+   extrapolation from it and the frame beyond it — and the local map of the neighbour's
+   reference keyframe is searched around the predicted projections, then matched without a
+   prior and re-searched by the found pose (``wide_baseline.track_wide``: ORB-SLAM's
+   SearchByProjection, TrackReferenceKeyFrame, TrackLocalMap);
+3. otherwise (or as well): the BoW-nearest keyframes of every map are matched by descriptor and
+   PnP-RANSAC locates the frame (``relocalizer.relocalize``, ORB-SLAM's relocalisation);
+4. the best pose is refined on all its inliers (exact flat-port residuals when the map is
+   metric behind a flat port) and accepted only with ``min_inliers`` inliers, an RMS
+   reprojection error ≤ ``max_rms_px`` and enough image coverage (``min_spread``).
+
+Frames are tried nearest-to-a-posed-frame first and the pass repeats while it registers
+frames, so a run of unposed frames is registered from its ends inwards (each one predicting
+the next). A registered frame's record gets the pose relative to the keyframe that sees most
+of its inliers, state ``relocalized`` (located against the map by descriptors: trajectory.csv's
+states are fixed by DESIGN.md). A posed frame is never touched.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any, Iterable
+
+import cv2
+import numpy as np
+
+from vbm.geometry.lie import pose_inverse
+from vbm.geometry.triangulation import checked_triangulation
+from vbm.slam.map import KeyFrame, Map
+from vbm.slam.relocalizer import match_descriptors, relocalize
+from vbm.slam.tracking import estimate_pose, project, refine_exact
+from vbm.slam.wide_baseline import local_window, track_wide
+
+
+def record_poses(slam: Any) -> list[tuple[np.ndarray, int, int] | None]:
+    """(world→camera pose, map segment, surviving reference keyframe) of every record, None without a pose."""
+    out: list[tuple[np.ndarray, int, int] | None] = []
+    atlas = slam.atlas
+    for r in slam.records:
+        kp = slam.keyframe_pose(r.ref_kf) if (r.T_c_ref is not None and r.ref_kf >= 0) else None
+        if kp is None:
+            out.append(None)
+            continue
+        T_kf, seg, scale_now = kp
+        T_rel = r.T_c_ref.copy()
+        T_rel[:3, 3] *= scale_now / r.ref_scale     # Sim(3) corrections since the frame was tracked
+        k = atlas.surviving(r.ref_kf)
+        out.append((T_rel @ T_kf, int(seg), -1 if k is None else int(k)))
+    return out
+
+
+def _spread(xn: np.ndarray, fe: Any) -> float:
+    """Fraction of the image's area that the inliers' bounding box covers (a pose on a clump of
+    points in one corner is poorly constrained)."""
+    if len(xn) < 3:
+        return 0.0
+    px = fe.to_pixels(xn)
+    span = np.percentile(px, 95, axis=0) - np.percentile(px, 5, axis=0)
+    return float(max(0.0, span[0]) * max(0.0, span[1]) / (fe.w * fe.h))
+
+
+def _ransac_plane(P: np.ndarray, cfg: dict[str, Any], iterations: int = 200
+                  ) -> tuple[float, np.ndarray, float, int] | None:
+    """The seabed plane through points P [N,3] in a camera's frame: (the camera's distance to it,
+    unit normal, robust residual spread over that distance, inliers). RANSAC on three points
+    (inliers within ``max_residual`` x the median depth), least squares on the inliers: a few
+    badly triangulated points (depth far off) tilt a plain least-squares fit. None with fewer
+    than ``min_points`` points or inliers."""
+    P = P[np.all(np.isfinite(P), 1) & (P[:, 2] > 0)]
+    n_min = int(cfg["min_points"])
+    if len(P) < n_min:
+        return None
+    thr = 0.3 * float(cfg["max_residual"]) * float(np.median(P[:, 2]))
+    rng = np.random.default_rng(0)
+    best = np.zeros(len(P), bool)
+    for _ in range(iterations):
+        a, b, c = P[rng.choice(len(P), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        if np.linalg.norm(n) < 1e-12:
+            continue
+        n /= np.linalg.norm(n)
+        inl = np.abs((P - a) @ n) < thr
+        if inl.sum() > best.sum():
+            best = inl
+    if best.sum() < max(n_min, 0.5 * len(P)):
+        return None
+    Q = P[best]
+    c = Q.mean(0)
+    n = np.linalg.svd(Q - c, full_matrices=False)[2][2]
+    d = abs(float(c @ n))
+    r = (Q - c) @ n
+    return d, n, 1.4826 * float(np.median(np.abs(r))) / max(d, 1e-12), int(best.sum())
+
+
+@dataclass
+class Registered:
+    """A frame located in a map: pose, map, reference keyframe, and the keypoint ↔ point matches."""
+
+    T_cw: np.ndarray
+    segment: int
+    ref_kf: int
+    n_inliers: int
+    rms_px: float
+    kp_idx: np.ndarray          # inlier keypoints of the frame
+    pids: np.ndarray            # their map points
+    how: str                    # guided, place_recognition or two_view
+    new_points: tuple[np.ndarray, np.ndarray, int] | None = None   # (world xyz, keypoint idx, keyframe idx there)
+    kf_kp: np.ndarray | None = None                                 # for two_view: the keyframe's keypoints matched
+    scale_from: str = ""                                            # two_view: map (depths, seabed plane) or velocity
+
+
+class _Registrar:
+    """Locates one frame's ORB features in the final map (guided by neighbours, then by BoW)."""
+
+    def __init__(self, slam: Any, cfg: dict[str, Any]):
+        self.slam = slam
+        self.m: Map = slam.map
+        self.fe = slam.fe
+        self.cfg = cfg
+        self.track_cfg = {**slam.cfg["tracking"], "outlier_px": float(cfg["outlier_px"])}
+        self.wide_cfg = {**slam.cfg["wide_baseline"], "search_radius_px": float(cfg["search_radius_px"]),
+                         "min_inliers": int(cfg["min_inliers"]),
+                         "ransac_iterations": int(cfg["ransac_iterations"])}
+        self.reloc_cfg = {**slam.cfg["relocalization"], "candidates": int(cfg["bow_candidates"]),
+                          "recent_keyframes": 1, "min_inliers": int(cfg["min_inliers"]),
+                          "ransac_iterations": int(cfg["ransac_iterations"]),
+                          "accept_inliers": int(cfg["accept_inliers"])}
+        self.plane_cfg = slam.cfg["relocalization"]["bridge"]["plane"]
+        self.window = int(cfg["window"])
+        self.stats = {"guided": 0, "place_recognition": 0, "two_view": 0}
+
+    def _neighbours(self, i: int, poses: list[tuple[np.ndarray, int, int] | None]) -> list[int]:
+        """The nearest posed record on each side of ``i`` within ``neighbour_frames``."""
+        out = []
+        n, reach = len(poses), int(self.cfg["neighbour_frames"])
+        for step in (-1, 1):
+            j = i + step
+            while 0 <= j < n and abs(j - i) <= reach and poses[j] is None:
+                j += step
+            if 0 <= j < n and abs(j - i) <= reach and poses[j] is not None and poses[j][2] in self.m.keyframes:
+                out.append(j)
+        return sorted(out, key=lambda j: (abs(j - i), j))
+
+    def predictions(self, i: int, poses: list[tuple[np.ndarray, int, int] | None]
+                    ) -> list[tuple[np.ndarray, int, int]]:
+        """(predicted pose, segment, reference keyframe) from the nearest posed records on each side:
+        the neighbour's pose, and the constant-velocity extrapolation from it and the record beyond."""
+        from vbm.geometry.lie import se3_exp, se3_log
+        out = []
+        for j in self._neighbours(i, poses):
+            T_j, seg, k = poses[j]
+            out.append((T_j, seg, k))
+            b = j + (1 if j > i else -1)
+            if 0 <= b < len(poses) and poses[b] is not None and poses[b][1] == seg:
+                V = T_j @ pose_inverse(poses[b][0])          # motion b -> j, one record
+                out.append((se3_exp(abs(j - i) * se3_log(V)) @ T_j, seg, k))
+        return out
+
+    def register(self, i: int, kp_px: np.ndarray, kp_desc: np.ndarray,
+                 poses: list[tuple[np.ndarray, int, int] | None], seed: int) -> Registered | None:
+        """Record ``i`` located by PnP on the map's points (guided, then place recognition), or
+        failing that by two-view geometry with its neighbour keyframe; None if nothing passes."""
+        m, fe = self.m, self.fe
+        min_inl = int(self.cfg["min_inliers"])
+        if len(kp_px) < min_inl:
+            return None
+        xn_all = fe.normalize(kp_px)
+        best: tuple[np.ndarray, np.ndarray, np.ndarray, str] | None = None      # (T, kp idx, pids, how)
+        for T_pred, seg, k in self.predictions(i, poses):
+            lp = m.local_points(local_window(m, k, self.window))
+            lp = lp[m.segment[lp] == seg]
+            r = track_wide(m, fe, kp_px, kp_desc, lp, T_pred, self.wide_cfg, self.track_cfg, seed)
+            if r is not None and r.est.ok and (best is None or len(r.pids) > len(best[2])):
+                best = (r.est.T_cw, r.kp_idx, r.pids, "guided")
+        if best is None or len(best[2]) < int(self.cfg["accept_inliers"]):
+            cv2.setRNGSeed(seed)
+            r = relocalize(m, self.slam.voc, fe, kp_px, kp_desc, self.reloc_cfg, self.track_cfg)
+            if r is not None and (best is None or r.n_inliers > len(best[2])):
+                best = (r.T_cw, r.kp_idx, r.pids, "place_recognition")
+        out = self._checked(best, xn_all) if best is not None else None
+        if out is None and bool(self.cfg["two_view"]["enabled"]):
+            out = self.two_view(i, kp_px, kp_desc, poses, seed)
+        if out is not None:
+            self.stats[out.how] += 1
+        return out
+
+    def _checked(self, best: tuple[np.ndarray, np.ndarray, np.ndarray, str], xn_all: np.ndarray) -> Registered | None:
+        """The PnP pose refined on its inliers and accepted by inlier count, RMS and image coverage."""
+        m, fe = self.m, self.fe
+        min_inl = int(self.cfg["min_inliers"])
+        T, kp_idx, pids, how = best
+        segs = m.segment[pids]            # one map: a pose holds in one world frame only
+        seg = int(np.bincount(segs).argmax())
+        kp_idx, pids = kp_idx[segs == seg], pids[segs == seg]
+        est = estimate_pose(m.xyz[pids], xn_all[kp_idx], T, fe.f, {**self.track_cfg, "min_inliers": min_inl})
+        est = refine_exact(est, m.xyz[pids], xn_all[kp_idx], self.track_cfg, fe.refraction)
+        if not est.ok or est.n_inliers < min_inl:
+            return None
+        kp_idx, pids = kp_idx[est.inliers], pids[est.inliers]
+        X, xo = m.xyz[pids], xn_all[kp_idx]
+        if fe.refraction is not None:
+            xo = fe.refraction.correct_keyframe(est.T_cw, X, xo)
+        xp, _ = project(est.T_cw, X)
+        rms = float(np.sqrt(np.mean(np.sum((xp - xo) ** 2, 1)))) * float(fe.f)
+        if rms > float(self.cfg["max_rms_px"]) or _spread(xn_all[kp_idx], fe) < float(self.cfg["min_spread"]):
+            return None
+        votes: dict[int, int] = {}        # the reference: the keyframe of that map seeing most inliers
+        for p in pids.tolist():
+            for k in m.point_kfs[p]:
+                if k in m.keyframes and m.keyframes[k].segment == seg:
+                    votes[k] = votes.get(k, 0) + 1
+        if not votes:
+            return None
+        k_ref = max(votes.items(), key=lambda kv: (kv[1], -kv[0]))[0]
+        return Registered(est.T_cw, seg, k_ref, est.n_inliers, rms, kp_idx, pids, how)
+
+    def two_view(self, i: int, kp_px: np.ndarray, kp_desc: np.ndarray,
+                 poses: list[tuple[np.ndarray, int, int] | None], seed: int) -> Registered | None:
+        """Locate record ``i`` from its neighbour's keyframe by the essential matrix, scaled by the map.
+
+        At a low frame rate a leftover frame may overlap its neighbour widely but the map's points
+        (triangulated from the neighbour and the frame beyond it) only in a thin band: PnP has
+        too few points. The two views' ORB matches give the relative pose up to scale (5-point
+        RANSAC, Nistér); the scale is the median ratio of the map's depths to the two-view depths
+        of the matched keypoints that are map points, or with too few of those the ratio of the
+        camera's distances to the seabed plane each set of points lies on (``Atlas``'s plane
+        scale, the same checks). The matches not yet in the map become new points (the next
+        leftover frame may register on them).
+        """
+        m, fe = self.m, self.fe
+        tv = self.cfg["two_view"]
+        f = float(fe.f)
+        xn_all = fe.normalize(kp_px)
+        for j in self._neighbours(i, poses):
+            k = poses[j][2]
+            kf = m.keyframes.get(k)
+            if kf is None or kf.frame != self.slam.records[j].index or not len(kf.desc):
+                continue                  # the neighbour must be a keyframe (its features are kept)
+            qi, ti = match_descriptors(kp_desc, kf.desc, float(tv["match_ratio"]), int(self.wide_cfg["max_hamming"]))
+            if len(qi) < int(tv["min_inliers"]):
+                continue
+            x1, x2 = kf.kp_xn[ti].astype(float), xn_all[qi]
+            cv2.setRNGSeed(seed)
+            E, inl = cv2.findEssentialMat(x1, x2, np.eye(3), cv2.RANSAC, 0.999, float(tv["ransac_px"]) / f)
+            if E is None or E.shape != (3, 3) or inl is None or int(inl.sum()) < int(tv["min_inliers"]):
+                continue
+            n_ok, R, t, inl2 = cv2.recoverPose(E, x1, x2, np.eye(3), mask=inl.copy())
+            good = inl2.ravel() > 0
+            if int(good.sum()) < int(tv["min_inliers"]):
+                continue
+            qi, ti, x1, x2 = qi[good], ti[good], x1[good], x2[good]
+            T_rel = np.eye(4)                 # keyframe camera -> frame camera, unit baseline
+            T_rel[:3, :3], T_rel[:3, 3] = R, t.ravel()
+            X1, ok, par = checked_triangulation(np.eye(4), T_rel, x1, x2, float(tv["ransac_px"]) / f,
+                                                np.deg2rad(float(tv["min_parallax_deg"])))
+            if int(ok.sum()) < int(tv["min_inliers"]) or \
+                    np.rad2deg(np.median(par[ok])) < float(tv["min_median_parallax_deg"]):
+                continue
+            scale, how_scale = self._scale(kf, ti[ok], X1[ok]), "map"
+            if scale is None and bool(tv["velocity_scale"]):
+                scale, how_scale = self._velocity_baseline(i, j, poses), "velocity"
+            if scale is None:
+                continue
+            T_rel[:3, 3] *= scale
+            T_cw = T_rel @ kf.T_cw
+            # the keyframe's matched map points back the pose (observations of the frame); the
+            # others are new points, in world coordinates
+            pid = kf.kp_pid[ti]
+            known = ok & (pid >= 0) & m.alive[np.maximum(pid, 0)] & (m.segment[np.maximum(pid, 0)] == kf.segment)
+            fresh = ok & (pid < 0)
+            Xw = (pose_inverse(kf.T_cw) @ np.c_[scale * X1[fresh], np.ones(int(fresh.sum()))].T).T[:, :3]
+            xp, _ = project(T_cw, m.xyz[pid[known]]) if known.any() else (np.zeros((0, 2)), None)
+            rms = float(np.sqrt(np.mean(np.sum((xp - x2[known]) ** 2, 1)))) * f if known.any() else 0.0
+            if known.any() and np.median(np.linalg.norm(xp - x2[known], axis=1)) * f > float(tv["max_known_px"]):
+                continue                  # the map's own points disagree with the scaled two-view pose
+            return Registered(T_cw, kf.segment, k, int(ok.sum()), rms, qi[known], pid[known], "two_view",
+                              (Xw, qi[fresh], ti[fresh]), ti[known], how_scale)
+        return None
+
+    def _velocity_baseline(self, i: int, j: int, poses: list[tuple[np.ndarray, int, int] | None]) -> float | None:
+        """The distance from neighbour ``j`` to frame ``i`` (map units) if the camera keeps the speed
+        it had between ``j`` and the posed record beyond it (same map): ORB-SLAM's constant-velocity
+        model, the last resort for the scale when the map's points give none (a seabed with relief
+        seen in a band the map does not cover)."""
+        b = j + (1 if j > i else -1)
+        if not (0 <= b < len(poses)) or poses[b] is None or poses[b][1] != poses[j][1]:
+            return None
+        recs = self.slam.records
+        dt_jb = abs(recs[j].timestamp - recs[b].timestamp)
+        if not dt_jb > 0:
+            return None
+        from vbm.geometry.triangulation import camera_centre
+        d = float(np.linalg.norm(camera_centre(poses[j][0]) - camera_centre(poses[b][0])))
+        return d * abs(recs[i].timestamp - recs[j].timestamp) / dt_jb
+
+    def _scale(self, kf: KeyFrame, kf_kp: np.ndarray, X1: np.ndarray) -> float | None:
+        """Map units per two-view unit: depth ratios at the keyframe's map points, else the plane."""
+        m = self.m
+        tv = self.cfg["two_view"]
+        pid = kf.kp_pid[kf_kp]
+        has = (pid >= 0) & m.alive[np.maximum(pid, 0)] & (m.segment[np.maximum(pid, 0)] == kf.segment)
+        if int(has.sum()) >= int(tv["min_depth_pairs"]):
+            z_map = (kf.T_cw[:3, :3] @ m.xyz[pid[has]].T).T[:, 2] + kf.T_cw[2, 3]
+            lr = np.log(np.maximum(z_map, 1e-9) / np.maximum(X1[has, 2], 1e-9))
+            med = float(np.median(lr))
+            spread = 1.4826 * float(np.median(np.abs(lr - med)))
+            if spread / np.sqrt(len(lr)) <= float(tv["max_scale_error"]):
+                return float(np.exp(med))
+        pts = kf.pids[m.alive[kf.pids]] if len(kf.pids) else np.zeros(0, np.int64)
+        if not len(pts):
+            return None
+        P_old = (kf.T_cw[:3, :3] @ m.xyz[pts].T).T + kf.T_cw[:3, 3]
+        po, pn = _ransac_plane(P_old, self.plane_cfg), _ransac_plane(X1, self.plane_cfg)
+        if po is None or pn is None:
+            return None
+        (do, no, ro, ko), (dn, nn, rn, kn) = po, pn
+        if max(ro, rn) > float(self.plane_cfg["max_residual"]) or \
+                abs(float(no @ nn)) < np.cos(np.deg2rad(float(self.plane_cfg["max_angle_deg"]))):
+            return None
+        if np.hypot(ro / np.sqrt(ko), rn / np.sqrt(kn)) > float(tv["max_scale_error"]):
+            return None
+        return do / dn
+
+
+def _triangulate_with(m: Map, fe: Any, kf: KeyFrame, other: KeyFrame, kp_desc: np.ndarray,
+                      colors: np.ndarray, cfg: dict[str, Any]) -> int:
+    """New points from the keypoints of ``kf`` and ``other`` that are no map point yet: ORB
+    matches (ratio test) kept when they triangulate in front of both, reproject within
+    ``max_reproj_px`` and have ``min_parallax_deg`` (ORB-SLAM's new-point checks). Returns how many."""
+    fa = np.flatnonzero(kf.kp_pid < 0)
+    fb = np.flatnonzero(other.kp_pid < 0)
+    if len(fa) < 8 or len(fb) < 8:
+        return 0
+    qa, tb = match_descriptors(kp_desc[fa], other.desc[fb], float(cfg["match_ratio"]), int(cfg["max_hamming"]))
+    if not len(qa):
+        return 0
+    a, b = fa[qa], fb[tb]
+    X, good, _ = checked_triangulation(kf.T_cw, other.T_cw, kf.kp_xn[a].astype(float), other.kp_xn[b].astype(float),
+                                       float(cfg["max_reproj_px"]) / float(fe.f), np.deg2rad(float(cfg["min_parallax_deg"])))
+    if not good.any():
+        return 0
+    a, b, X = a[good], b[good], X[good]
+    ids = m.add_points(X, kp_desc[a], colors[a], kf.segment)
+    m.add_observations(kf, ids, kf.kp_xn[a].astype(float))
+    m.add_observations(other, ids, other.kp_xn[b].astype(float))
+    kf.kp_pid[a], other.kp_pid[b] = ids, ids
+    return len(ids)
+
+
+def _add_keyframe(slam: Any, rec: Any, res: Registered, kp_px: np.ndarray, kp_desc: np.ndarray,
+                  colors: np.ndarray, cfg: dict[str, Any]) -> tuple[KeyFrame, int]:
+    """The registered frame joins its map as a keyframe (COLMAP: every registered image is in the
+    model): its inliers become observations, and new points are triangulated with the keyframe
+    it was located from (two-view) or its most covisible keyframe. Returns (keyframe, new points)."""
+    m, fe = slam.map, slam.fe
+    kf = m.new_keyframe(rec.index, rec.timestamp, res.T_cw, res.segment)
+    kf.kp_xn = fe.normalize(kp_px).astype(np.float32)
+    kf.desc = kp_desc
+    kf.kp_pid = np.full(len(kp_px), -1, np.int64)
+    m.add_observations(kf, res.pids, kf.kp_xn[res.kp_idx].astype(float))
+    kf.kp_pid[res.kp_idx] = res.pids
+    n_new = 0
+    if res.new_points is not None and len(res.new_points[1]):
+        Xw, qi, ti = res.new_points
+        other = m.keyframes[res.ref_kf]
+        free = other.kp_pid[ti] < 0
+        Xw, qi, ti = Xw[free], qi[free], ti[free]
+        ids = m.add_points(Xw, kp_desc[qi], colors[qi], res.segment)
+        m.add_observations(kf, ids, kf.kp_xn[qi].astype(float))
+        m.add_observations(other, ids, other.kp_xn[ti].astype(float))
+        kf.kp_pid[qi], other.kp_pid[ti] = ids, ids
+        n_new = len(ids)
+    else:
+        cov = [k for k in m.covisible(kf.id) if m.keyframes[k].segment == res.segment and len(m.keyframes[k].desc)]
+        if cov:
+            n_new = _triangulate_with(m, fe, kf, m.keyframes[cov[0]], kp_desc, colors,
+                                      {**cfg, "max_hamming": int(slam.cfg["wide_baseline"]["max_hamming"]),
+                                       "max_reproj_px": float(slam.cfg["mapping"]["max_reproj_px"]),
+                                       "min_parallax_deg": float(slam.cfg["mapping"]["min_parallax_deg"])})
+    if slam.voc.ready:
+        slam.voc.add(kf.id, kp_desc)
+    return kf, n_new
+
+
+def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dict[str, Any]:
+    """Register every unposed frame of a finished ``SlamSystem`` in its final map (see the module doc).
+
+    ``frames`` yields the tracked frames again (``.index``, ``.gray`` prepared as tracking's, or
+    ``.image``); only frames up to the last unposed one are read. ``cfg`` is the
+    ``registration`` section of configs/track.yaml. Records (and, with ``as_keyframes``, the
+    map) are updated in place; returns run.json's ``registration`` figures.
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    poses = record_poses(slam)
+    todo = {r.index: i for i, r in enumerate(slam.records) if poses[i] is None}
+    out: dict[str, Any] = {"enabled": True, "unposed_before": len(todo), "registered": 0,
+                           "registered_frames": []}
+    if not todo or not slam.map.keyframes:
+        return {**out, "time_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)}
+    max_frames = int(cfg["max_frames"])
+    if len(todo) > max_frames:        # bounded memory on a long dive: an even subset
+        keep = sorted(todo)[:: int(np.ceil(len(todo) / max_frames))]
+        todo = {f: todo[f] for f in keep}
+    last = max(todo)
+    feats: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}   # record -> (px, desc, colours)
+    for fr in frames:
+        i = todo.get(int(fr.index))
+        if i is not None:
+            gray = getattr(fr, "gray", None)
+            if gray is None:
+                gray = slam.fe.preprocess(fr.image)
+            px, desc = slam.fe.detect(gray, wide=True)
+            feats[i] = (px, desc, slam.fe.colors(fr.image, px))
+        if int(fr.index) >= last:
+            break
+    reg = _Registrar(slam, cfg)
+    as_kf = bool(cfg["as_keyframes"])
+    done: list[int] = []
+    n_points = 0
+    pending = set(feats)
+    for _ in range(int(cfg["passes"])):
+        posed = np.flatnonzero([p is not None for p in poses])
+        if not len(posed):
+            break
+        gap = {i: int(np.min(np.abs(posed - i))) for i in pending}
+        n_before = len(done)
+        for i in sorted(pending, key=lambda i: (gap[i], i)):
+            px, desc, col = feats[i]
+            res = reg.register(i, px, desc, poses, seed=i)
+            if res is None:
+                continue
+            r = slam.records[i]
+            if as_kf:
+                kf, n_new = _add_keyframe(slam, r, res, px, desc, col, cfg["two_view"])
+                n_points += n_new
+                r.ref_kf, r.T_c_ref, r.ref_scale, r.keyframe = kf.id, np.eye(4), 1.0, True
+            else:
+                kf = slam.map.keyframes[res.ref_kf]
+                r.ref_kf, r.T_c_ref = res.ref_kf, res.T_cw @ pose_inverse(kf.T_cw)
+                r.ref_scale = slam.atlas.kf_scale.get(res.ref_kf, 1.0)
+            r.state, r.inliers, r.segment = "relocalized", float(res.n_inliers), res.segment
+            poses[i] = (res.T_cw, res.segment, r.ref_kf)
+            done.append(i)
+            slam.events.append({"event": "registered", "frame": r.index, "how": res.how, "keyframe": res.ref_kf,
+                                "inliers": res.n_inliers, "rms_px": round(res.rms_px, 3),
+                                **({"scale_from": res.scale_from} if res.scale_from else {})})
+        pending -= set(done)
+        if len(done) == n_before or not pending:
+            break
+    out.update({"registered": len(done), "registered_frames": sorted(slam.records[i].index for i in done)[:1000],
+                "tried": len(feats), "by": dict(reg.stats), "new_points": n_points,
+                "time_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)})
+    return out
