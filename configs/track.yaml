@@ -235,7 +235,8 @@ registration:                   # after the last frame (recorded input): every f
   max_rms_px: 1.2               # RMS reprojection error of the inliers at most this (px)
   min_spread: 0.08              # the inliers' 5-95 % box covers at least this fraction of the image (not a clump)
   as_keyframes: true            # a registered frame joins its map as a keyframe with new points triangulated (COLMAP's
-                                # incremental registration: the next leftover frame may register on them)
+                                # incremental registration: the next leftover frame may register on them) ...
+  keyframe_min_new_points: 20   # ... when it brings at least this many (a hovering camera's frames add none: frames stay)
   two_view:                     # PnP finds too few map points (a low frame rate: the frame overlaps its neighbour widely,
                                 # the map's points only in a band): relative pose to the neighbour keyframe, map scale
     enabled: true

@@ -333,64 +333,75 @@ class _Registrar:
         return do / dn
 
 
-def _triangulate_with(m: Map, fe: Any, kf: KeyFrame, other: KeyFrame, kp_desc: np.ndarray,
-                      colors: np.ndarray, cfg: dict[str, Any]) -> int:
-    """New points from the keypoints of ``kf`` and ``other`` that are no map point yet: ORB
-    matches (ratio test) kept when they triangulate in front of both, reproject within
-    ``max_reproj_px`` and have ``min_parallax_deg`` (ORB-SLAM's new-point checks). Returns how many."""
-    fa = np.flatnonzero(kf.kp_pid < 0)
+def _new_point_matches(fe: Any, T_cw: np.ndarray, kp_xn: np.ndarray, free: np.ndarray, kp_desc: np.ndarray,
+                       other: KeyFrame, cfg: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(keypoints of the frame, keypoints of ``other``, world points) for new map points: ORB
+    matches (ratio test) among keypoints that are no map point yet (``free``), kept when they
+    triangulate in front of both views, reproject within ``max_reproj_px`` and have
+    ``min_parallax_deg`` (ORB-SLAM's new-point checks)."""
+    none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)))
+    fa = np.flatnonzero(free)
     fb = np.flatnonzero(other.kp_pid < 0)
     if len(fa) < 8 or len(fb) < 8:
-        return 0
+        return none
     qa, tb = match_descriptors(kp_desc[fa], other.desc[fb], float(cfg["match_ratio"]), int(cfg["max_hamming"]))
     if not len(qa):
-        return 0
+        return none
     a, b = fa[qa], fb[tb]
-    X, good, _ = checked_triangulation(kf.T_cw, other.T_cw, kf.kp_xn[a].astype(float), other.kp_xn[b].astype(float),
+    X, good, _ = checked_triangulation(T_cw, other.T_cw, kp_xn[a].astype(float), other.kp_xn[b].astype(float),
                                        float(cfg["max_reproj_px"]) / float(fe.f), np.deg2rad(float(cfg["min_parallax_deg"])))
-    if not good.any():
-        return 0
-    a, b, X = a[good], b[good], X[good]
-    ids = m.add_points(X, kp_desc[a], colors[a], kf.segment)
-    m.add_observations(kf, ids, kf.kp_xn[a].astype(float))
-    m.add_observations(other, ids, other.kp_xn[b].astype(float))
-    kf.kp_pid[a], other.kp_pid[b] = ids, ids
-    return len(ids)
+    return a[good], b[good], X[good]
 
 
 def _add_keyframe(slam: Any, rec: Any, res: Registered, kp_px: np.ndarray, kp_desc: np.ndarray,
-                  colors: np.ndarray, cfg: dict[str, Any]) -> tuple[KeyFrame, int]:
-    """The registered frame joins its map as a keyframe (COLMAP: every registered image is in the
-    model): its inliers become observations, and new points are triangulated with the keyframe
-    it was located from (two-view) or its most covisible keyframe. Returns (keyframe, new points)."""
+                  colors: np.ndarray, cfg: dict[str, Any]) -> tuple[KeyFrame | None, int]:
+    """The registered frame joins its map as a keyframe when it brings new points (COLMAP: every
+    registered image extends the model): its inliers become observations and the new points are
+    those the two-view pose triangulated, or the matches with its most covisible keyframe. A frame
+    that adds fewer than ``keyframe_min_new_points`` (a hovering camera: no parallax) stays a
+    frame. Returns (keyframe or None, new points)."""
     m, fe = slam.map, slam.fe
-    kf = m.new_keyframe(rec.index, rec.timestamp, res.T_cw, res.segment)
-    kf.kp_xn = fe.normalize(kp_px).astype(np.float32)
-    kf.desc = kp_desc
-    kf.kp_pid = np.full(len(kp_px), -1, np.int64)
-    m.add_observations(kf, res.pids, kf.kp_xn[res.kp_idx].astype(float))
-    kf.kp_pid[res.kp_idx] = res.pids
-    n_new = 0
-    if res.new_points is not None and len(res.new_points[1]):
+    kp_xn = fe.normalize(kp_px).astype(np.float32)
+    free = np.ones(len(kp_px), bool)
+    free[res.kp_idx] = False
+    if res.new_points is not None:
         Xw, qi, ti = res.new_points
         other = m.keyframes[res.ref_kf]
-        free = other.kp_pid[ti] < 0
-        Xw, qi, ti = Xw[free], qi[free], ti[free]
-        ids = m.add_points(Xw, kp_desc[qi], colors[qi], res.segment)
-        m.add_observations(kf, ids, kf.kp_xn[qi].astype(float))
-        m.add_observations(other, ids, other.kp_xn[ti].astype(float))
-        kf.kp_pid[qi], other.kp_pid[ti] = ids, ids
-        n_new = len(ids)
+        keep = (other.kp_pid[ti] < 0) & free[qi]
+        qi, ti, Xw = qi[keep], ti[keep], Xw[keep]
     else:
-        cov = [k for k in m.covisible(kf.id) if m.keyframes[k].segment == res.segment and len(m.keyframes[k].desc)]
-        if cov:
-            n_new = _triangulate_with(m, fe, kf, m.keyframes[cov[0]], kp_desc, colors,
-                                      {**cfg, "max_hamming": int(slam.cfg["wide_baseline"]["max_hamming"]),
-                                       "max_reproj_px": float(slam.cfg["mapping"]["max_reproj_px"]),
-                                       "min_parallax_deg": float(slam.cfg["mapping"]["min_parallax_deg"])})
+        cov = [k for k in _covisible_of(m, res.pids) if m.keyframes[k].segment == res.segment and len(m.keyframes[k].desc)]
+        if not cov:
+            return None, 0
+        other = m.keyframes[cov[0]]
+        tc = {**slam.cfg["mapping"], **cfg, "max_hamming": int(slam.cfg["wide_baseline"]["max_hamming"]),
+              "max_reproj_px": float(slam.cfg["mapping"]["max_reproj_px"]),
+              "min_parallax_deg": float(slam.cfg["mapping"]["min_parallax_deg"])}
+        qi, ti, Xw = _new_point_matches(fe, res.T_cw, kp_xn, free, kp_desc, other, tc)
+    if len(qi) < int(cfg["keyframe_min_new_points"]):
+        return None, 0
+    kf = m.new_keyframe(rec.index, rec.timestamp, res.T_cw, res.segment)
+    kf.kp_xn, kf.desc = kp_xn, kp_desc
+    kf.kp_pid = np.full(len(kp_px), -1, np.int64)
+    m.add_observations(kf, res.pids, kp_xn[res.kp_idx].astype(float))
+    kf.kp_pid[res.kp_idx] = res.pids
+    ids = m.add_points(Xw, kp_desc[qi], colors[qi], res.segment)
+    m.add_observations(kf, ids, kp_xn[qi].astype(float))
+    m.add_observations(other, ids, other.kp_xn[ti].astype(float))
+    kf.kp_pid[qi], other.kp_pid[ti] = ids, ids
     if slam.voc.ready:
         slam.voc.add(kf.id, kp_desc)
-    return kf, n_new
+    return kf, len(ids)
+
+
+def _covisible_of(m: Map, pids: np.ndarray) -> list[int]:
+    """Keyframes seeing the points ``pids``, most of them first (ties by id)."""
+    votes: dict[int, int] = {}
+    for p in pids.tolist():
+        for k in m.point_kfs[p]:
+            if k in m.keyframes:
+                votes[k] = votes.get(k, 0) + 1
+    return [k for k, _ in sorted(votes.items(), key=lambda kv: (-kv[1], kv[0]))]
 
 
 def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dict[str, Any]:
@@ -427,7 +438,7 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
     reg = _Registrar(slam, cfg)
     as_kf = bool(cfg["as_keyframes"])
     done: list[int] = []
-    n_points = 0
+    n_points = n_kf = 0
     pending = set(feats)
     for _ in range(int(cfg["passes"])):
         posed = np.flatnonzero([p is not None for p in poses])
@@ -441,9 +452,14 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
             if res is None:
                 continue
             r = slam.records[i]
-            if as_kf:
-                kf, n_new = _add_keyframe(slam, r, res, px, desc, col, cfg["two_view"])
+            kf = None
+            if as_kf or res.how == "two_view":     # a two-view pose rests on its new points: they must join
+                min_new = 0 if res.how == "two_view" else int(cfg["keyframe_min_new_points"])
+                kf, n_new = _add_keyframe(slam, r, res, px, desc, col,
+                                          {**cfg["two_view"], "keyframe_min_new_points": min_new})
                 n_points += n_new
+            if kf is not None:
+                n_kf += 1
                 r.ref_kf, r.T_c_ref, r.ref_scale, r.keyframe = kf.id, np.eye(4), 1.0, True
             else:
                 kf = slam.map.keyframes[res.ref_kf]
@@ -459,6 +475,6 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
         if len(done) == n_before or not pending:
             break
     out.update({"registered": len(done), "registered_frames": sorted(slam.records[i].index for i in done)[:1000],
-                "tried": len(feats), "by": dict(reg.stats), "new_points": n_points,
+                "tried": len(feats), "by": dict(reg.stats), "new_keyframes": n_kf, "new_points": n_points,
                 "time_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)})
     return out
