@@ -12,7 +12,7 @@ from hypothesis import given, settings, strategies as st
 
 from vbm.errors import ConfigError, DataError
 from vbm.evaluate import evaluate
-from vbm.evaluate._fastcsv import write_numeric_csv
+from vbm.io.numeric_csv import write_numeric_csv
 from vbm.evaluate.alignment import fit_alignment, select_fit_pairs, viewing_distance
 from vbm.evaluate.association import associate, match_timestamps
 from vbm.evaluate import metrics as M
@@ -378,3 +378,25 @@ def test_evaluate_sim3_view_reads_the_viewing_distance_from_the_runs_map(tmp_pat
     res = evaluate(run, gt, None, align="sim3_view", plots=False)
     assert res.alignment.method == "sim3_view" and "view" in res.alignment.selection
     np.testing.assert_allclose(res.alignment.matrix(), est.alignment.matrix(), atol=1e-9)
+
+
+def test_aligned_trajectory_keeps_unix_times_and_lands_on_the_truth(tmp_path):
+    """trajectory_aligned.tum / .csv: every estimated pose in the truth's frame, sub-second times kept.
+
+    pandas' ``float_format="%.9g"`` printed a Unix timestamp as 1.6e+09; a noiseless estimate
+    aligned by the fitted Sim(3) must land on the ground truth."""
+    from vbm.io.trajectory import read_trajectory_csv, read_tum
+
+    run, gt_file, _ = _write_pair(tmp_path)
+    t0 = 1.6e9 + 0.123456  # the same pair at Unix times
+    for f in (gt_file, run / "trajectory.tum"):
+        tr = read_tum(f)
+        write_tum(f, Trajectory(tr.timestamps + t0, tr.positions, tr.quaternions))
+    evaluate(run, gt_file, tmp_path / "rep", plots=False)
+    gt, est = read_tum(gt_file), read_tum(run / "trajectory.tum")
+    for aligned in (read_tum(tmp_path / "rep" / "trajectory_aligned.tum"),
+                    read_trajectory_csv(tmp_path / "rep" / "trajectory_aligned.csv")):
+        np.testing.assert_allclose(aligned.timestamps, est.timestamps, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(aligned.positions, gt.positions, rtol=0, atol=1e-6)
+        dots = np.abs(np.sum(aligned.quaternions * gt.quaternions, axis=1))
+        assert np.all(dots > 1 - 1e-9)

@@ -269,9 +269,8 @@ def write_aligned(result: EvaluationResult, est_file: Path, estimate_format: str
                   map_path: str | Path | None) -> dict[str, Path]:
     """trajectory_aligned.tum / .csv (every estimated pose, in the ground truth's frame) and
     map_aligned.ply (the run's sparse map, likewise), so the aligned results need no more glue."""
-    import pandas as pd
-
     from vbm.geometry.quaternion import matrix_to_quat
+    from vbm.io.numeric_csv import save_numeric_csv
     from vbm.io.ply import read_point_cloud, write_point_cloud
     from vbm.io.trajectory import Trajectory, read_trajectory, write_tum
 
@@ -282,14 +281,14 @@ def write_aligned(result: EvaluationResult, est_file: Path, estimate_format: str
     R = al.apply_rotations(quat_to_matrix(est.quaternions))
     P = al.apply_points(est.positions)
     q = matrix_to_quat(R)
+    # 9 fixed decimals (nanoseconds, nanometres) through the numba writer: pandas' "%.9g" kept 9
+    # significant digits (a Unix timestamp printed as 1.6e+09) and took ~50 s for a million poses
     files["trajectory_aligned.tum"] = write_tum(out / "trajectory_aligned.tum",
-                                                Trajectory(est.timestamps, P, q, est.frames, None))
-    table = pd.DataFrame({"frame": est.frames if est.frames is not None else np.arange(len(est)),
-                          "timestamp": est.timestamps, "x": P[:, 0], "y": P[:, 1], "z": P[:, 2],
-                          "qx": q[:, 0], "qy": q[:, 1], "qz": q[:, 2], "qw": q[:, 3]})
-    from vbm.io.atomic import atomic_write_text
-    files["trajectory_aligned.csv"] = atomic_write_text(out / "trajectory_aligned.csv",
-                                                        table.to_csv(index=False, float_format="%.9g"))
+                                                Trajectory(est.timestamps, P, q, est.frames, None), decimals=9)
+    frames = est.frames if est.frames is not None else np.arange(len(est))
+    files["trajectory_aligned.csv"] = save_numeric_csv(
+        out / "trajectory_aligned.csv", ["frame", "timestamp", "x", "y", "z", "qx", "qy", "qz", "qw"],
+        [np.asarray(frames, float), est.timestamps, *P.T, *q.T], [0] + [9] * 8)
     src = None
     if map_path is not None and Path(map_path).is_file() and Path(map_path).name.startswith("map"):
         src = Path(map_path)

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import pandas as pd
 
-from vbm.evaluate._fastcsv import save_numeric_csv
+from vbm.io.numeric_csv import save_numeric_csv
 from vbm.evaluate.metrics import STAT_NAMES
 from vbm.io.atomic import atomic_write, atomic_write_text
 

@@ -33,6 +33,7 @@ import pandas as pd
 from vbm.geometry.quaternion import matrix_to_quat
 from vbm.io.atomic import atomic_write_text
 from vbm.io.colmap_images import image_name
+from vbm.io.numeric_csv import save_numeric_csv
 from vbm.io.ply import write_point_cloud
 from vbm.io.trajectory import Trajectory, trajectory_table, write_trajectory_csv, write_tum
 
@@ -273,7 +274,10 @@ def _write_files(out: Path, d: RunData, sor_neighbors: int, sor_std_ratio: float
                                             "reprojection_error": np.asarray(c.error, np.float32)})
             segment_files[k].append(ply)
     kt = _keyframes_table(d)
-    files["keyframes.csv"] = atomic_write_text(out / "keyframes.csv", kt.to_csv(index=False, float_format="%.9g"))
+    # fixed decimals, not "%.9g": 9 significant digits would cut a Unix (EXIF) timestamp to seconds
+    files["keyframes.csv"] = save_numeric_csv(out / "keyframes.csv", list(kt.columns),
+                                              [kt[c].to_numpy(float) for c in kt.columns],
+                                              [0 if kt[c].dtype.kind in "iu" else 9 for c in kt.columns])
     attrs = {"n_observations": np.asarray(d.points_n_obs, np.int32),
              "reprojection_error": np.asarray(d.points_error, np.float32)}
     files["map.ply"] = write_point_cloud(out / "map.ply", d.points_xyz, d.points_rgb, attrs)

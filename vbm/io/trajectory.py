@@ -256,15 +256,24 @@ def read_trajectory_csv(path: str | Path) -> Trajectory:
 
 # ---------------------------------------------------------------- TUM
 
-def write_tum(path: str | Path, traj: Trajectory, header: bool = True) -> Path:
-    """Write ``timestamp tx ty tz qx qy qz qw`` lines (space separated, full precision) atomically.
+TUM_HEADER = "# timestamp tx ty tz qx qy qz qw"
 
-    Poses with any non-finite value are skipped: TUM holds only frames with a pose.
+
+def write_tum(path: str | Path, traj: Trajectory, header: bool = True, decimals: int | None = None) -> Path:
+    """Write ``timestamp tx ty tz qx qy qz qw`` lines (space separated) atomically.
+
+    Full precision (shortest round-trip repr) by default; ``decimals`` prints that many fixed
+    decimals instead, through the numba writer (~30× faster: a million-pose evaluation's aligned
+    trajectory). Poses with any non-finite value are skipped: TUM holds only frames with a pose.
     """
     data = np.column_stack([traj.timestamps, traj.positions, traj.quaternions]) if len(traj) \
         else np.zeros((0, 8))
     data = data[np.all(np.isfinite(data), axis=1)]
-    lines = ["# timestamp tx ty tz qx qy qz qw"] if header else []
+    if decimals is not None:
+        from vbm.io.numeric_csv import save_numeric_csv
+
+        return save_numeric_csv(path, TUM_HEADER if header else None, list(data.T), [decimals] * 8, sep=" ")
+    lines = [TUM_HEADER] if header else []
     lines += [" ".join(repr(v) for v in row) for row in data.tolist()]
     return atomic_write_text(path, "\n".join(lines) + "\n")
 
