@@ -256,3 +256,69 @@ def test_keyframe_refit_after_a_local_ba_lands():
     T_true = T_k1 @ np.linalg.inv(S)
     T_true[:3, :] /= np.cbrt(np.linalg.det(T_true[:3, :3]))
     assert np.linalg.norm(pose_inverse(refit)[:3, 3] - pose_inverse(T_true)[:3, 3]) < 2e-3
+
+
+def test_exact_initial_ba_removes_the_central_models_bias_of_the_first_pair():
+    """The first two views are found and bundle-adjusted through the central model (no metres
+    yet); behind a thick port that biases a short baseline's relative rotation, and local BA then
+    holds the pair fixed. Once metric, the pair is adjusted again on exact residuals (noise-free
+    here, so the truth is its optimum): the bias must go, the median depth (the scale) stay."""
+    from vbm.camera.opencv import OpenCVCamera
+    from vbm.slam.initializer import initialize
+    from vbm.slam.map import Map
+    from vbm.slam.optimizer import bundle_adjust
+    from vbm.slam.refraction import ExactRefraction, exact_initial_ba
+    from vbm.slam.run import default_config
+    from vbm.slam.tracking import project
+
+    cfg = default_config()
+    lens = OpenCVCamera(320, 240, 228.5, 228.5, 159.5, 119.5, -0.06, 0.01, 0.0, 0.0, 0.0)
+    cam = FlatPortCamera(lens, housing_preset("deep_glass_port"))
+    approx = cam.central_approximation_range(0.5, 3.0)
+    C, c = approx.camera, approx.axial_offset_m
+    shift = np.eye(4)
+    shift[2, 3] = -c                                           # X_central = X_lens − c·e_z
+    T0 = shift @ np.linalg.inv(look_down_pose(0.0, 0.0, 0.6))   # world -> central frame
+    T1 = shift @ np.linalg.inv(look_down_pose(0.0, 0.03, 0.59, pitch=0.002))
+    rng = np.random.default_rng(3)
+    X = np.c_[rng.uniform(-0.3, 0.3, (1500, 2)), rng.uniform(-0.05, 0.05, 1500)]   # seabed with relief
+
+    def observe(T):
+        Xc = X @ T[:3, :3].T + T[:3, 3] + [0.0, 0.0, c]          # lens frame
+        u, ok = cam.project(Xc)
+        ok &= np.all((u > 2) & (u < [317, 237]), axis=1)
+        xn = np.full((len(X), 2), np.nan)
+        xn[ok] = C.undistort(u[ok])
+        return xn, ok
+
+    (x0, ok0), (x1, ok1) = observe(T0), observe(T1)
+    ok = ok0 & ok1
+    res = initialize(x0[ok], x1[ok], 0.5 * (C.fx + C.fy), cfg["initializer"])
+    assert res.ok
+    m = Map()
+    k0, k1 = m.new_keyframe(0, 0.0, np.eye(4)), m.new_keyframe(1, 0.1, res.T_cw.copy())
+    g = res.good
+    pids = m.add_points(res.X[g], np.zeros((g.sum(), 32), np.uint8), np.zeros((g.sum(), 3), np.uint8))
+    m.add_observations(k0, pids, x0[ok][g])
+    m.add_observations(k1, pids, x1[ok][g])
+    mc = cfg["mapping"]
+    bundle_adjust(m, [k0.id, k1.id], C.fx, C.fy, C.cx, C.cy, 320, 240, float(mc["huber_px"]), 20,
+                  float(mc["ba_outlier_px"]), [k0.id], 1)
+    z_true = float(np.median(project(T0, X[ok][g])[1]))
+    s = z_true / float(np.median(project(np.eye(4), m.xyz[pids])[1]))     # the metric scale (altitude)
+    m.xyz[pids] *= s
+    k1.T_cw[:3, 3] *= s
+    T_rel = T1 @ np.linalg.inv(T0)
+
+    def rot_err_deg() -> float:
+        return float(np.degrees(np.linalg.norm(cv2.Rodrigues(k1.T_cw[:3, :3] @ T_rel[:3, :3].T)[0])))
+
+    before = rot_err_deg()
+    exact_initial_ba(m, k0, k1, pids, C, ExactRefraction(cam, approx, 1.0), 2, float(mc["huber_px"]), 20,
+                     float(mc["ba_outlier_px"]))
+    after = rot_err_deg()
+    print("rotation error of the pair (deg): central", before, "exact", after)
+    assert before > 0.05 and after < 0.2 * before, (before, after)
+    alive = pids[m.alive[pids]]
+    assert float(np.median(project(np.eye(4), m.xyz[alive])[1])) == pytest.approx(z_true, rel=1e-3)
+    np.testing.assert_allclose(k1.T_cw[:3, 3], T_rel[:3, 3], atol=2e-4)

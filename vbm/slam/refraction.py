@@ -95,6 +95,37 @@ class ExactRefraction:
         return T
 
 
+def exact_initial_ba(m: Any, kf0: Any, kf1: Any, pids: np.ndarray, camera: Any, refraction: ExactRefraction,
+                     passes: int, huber_px: float, iterations: int, outlier_px: float) -> None:
+    """The two-view BA of a new map again on exact residuals, once the map is metric (in place).
+
+    The initial pair is found and bundle-adjusted through the central model (there are no
+    metres yet), whose small error biases a short baseline's relative rotation: noise-free,
+    frames 0-1 of the housings survey at 0.6 m behind the deep glass port keep 0.14-0.34° after
+    the central two-view BA, 0.001-0.005° after this one. Local BA then holds that pair fixed
+    (``min_fixed=2``), so the bias would stay in the map. ``passes`` re-linearisations of the
+    corrections with ``kf0`` fixed; the median depth of the points in ``kf0`` (the metric scale
+    just set) is kept, as the two-view BA leaves the scale nearly free.
+    """
+    from vbm.slam.optimizer import bundle_adjust
+    from vbm.slam.tracking import project
+
+    def median_depth() -> float:
+        alive = pids[m.alive[pids]]
+        return float(np.median(project(kf0.T_cw, m.xyz[alive])[1])) if len(alive) else float("nan")
+
+    z0 = median_depth()
+    for _ in range(int(passes)):
+        bundle_adjust(m, [kf0.id, kf1.id], camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height,
+                      huber_px=huber_px, max_iterations=iterations, outlier_px=outlier_px, fixed_kfs=[kf0.id],
+                      min_fixed=1, refraction=refraction)
+    s = z0 / median_depth()
+    if np.isfinite(s) and s > 0:    # kf0 is the world frame: scaling about it keeps it in place
+        alive = pids[m.alive[pids]]
+        m.xyz[alive] *= s
+        kf1.T_cw[:3, 3] *= s
+
+
 def to_lens_frame(T_wc: np.ndarray, approx: CentralApproximation | None, metres_per_unit: float) -> np.ndarray:
     """Camera-to-world poses [N,4,4] of the central model's centre → poses of the lens centre.
 

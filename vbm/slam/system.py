@@ -340,6 +340,13 @@ class SlamSystem:
                                       **found.to_dict()})
         m.xyz[alive] *= s
         kf1.T_cw[:3, 3] *= s
+        if self.fe.refraction is not None:      # metric now: the pair again on exact flat-port residuals
+            from vbm.slam.refraction import exact_initial_ba
+            with self.timer("local_ba"):
+                exact_initial_ba(m, kf0, kf1, pids, cam, self.fe.refraction,
+                                 int(self.cfg["tracking"]["refraction_passes"]),
+                                 float(self.cfg["mapping"]["huber_px"]), int(self.cfg["initializer"]["ba_iterations"]),
+                                 float(self.cfg["mapping"]["ba_outlier_px"]))
         self.tracks = Tracks()
         keep = m.alive[pids]
         self.tracks.append(st["px"][good][keep], pids[keep], kf0.id, st["xn0"][gi][keep], st["desc0"][gi][keep],
@@ -360,8 +367,9 @@ class SlamSystem:
                 continue
             pp = np.array([pid_of[i] for i in hid[sel].tolist()], np.int64)
             alive = m.alive[pp]
-            est = estimate_pose(m.xyz[pp[alive]], self.fe.normalize(hpx[sel][alive]), T_prev, self.fe.f,
-                                self.cfg["tracking"])
+            Xh, xh = m.xyz[pp[alive]], self.fe.normalize(hpx[sel][alive])
+            est = refine_exact(estimate_pose(Xh, xh, T_prev, self.fe.f, self.cfg["tracking"]), Xh, xh,
+                               self.cfg["tracking"], self.fe.refraction)
             if est.ok:
                 r = self.records[ri]
                 r.state, r.ref_kf, r.T_c_ref, r.inliers = "tracked", kf0.id, est.T_cw, float(est.n_inliers)
