@@ -173,6 +173,9 @@ mapping:
   kf_cull_min_points: 20        # keyframes with fewer points are never culled
   kf_redundant_observers: 3     # a point is redundant in a keyframe when this many other keyframes see it (ORB-SLAM)
   kf_redundancy: 0.9            # remove a keyframe when this fraction of its points is seen by >= 3 others
+  kf_cull_min_link: 0.5         # ... and the keyframes before and after it still share this x its points (a chain of
+                                # overlapping views: culled in cascade, two left 73 frames apart with 20 % in common
+                                # folded 0.6 deg over a flat seabed, 1080p survey at 960 px 5.1 mm ATE vs 0.5 unculled)
 
 place_recognition:
   words: 1000                   # size of the online binary vocabulary (descriptors from the first keyframes)

@@ -122,6 +122,29 @@ def test_map_covisibility_and_keyframe_removal():
     assert m.point(int(ids[1])).keyframes == (k0.id,)
 
 
+def test_redundant_keyframe_is_kept_when_it_links_its_neighbours():
+    """A keyframe whose points are all seen by 3 others is culled only if the keyframes before and
+    after it still share kf_cull_min_link x its points (else the chain of views breaks)."""
+    from vbm.slam.local_mapping import cull_keyframes
+
+    def build():
+        m = Map()
+        kfs = [m.new_keyframe(i, i / 30.0, np.eye(4)) for i in range(6)]
+        groups = {(0, 1, 2, 5): 60, (2, 3, 4, 5): 60, (1, 2, 3, 4): 20}   # seen by these keyframes
+        for seen, n in groups.items():
+            pids = m.add_points(np.zeros((n, 3)), np.zeros((n, 32), np.uint8), np.zeros((n, 3), np.uint8))
+            for k in seen:
+                m.add_observations(kfs[k], pids, np.zeros((n, 2)))
+        return m, kfs
+
+    cfg = {**default_config()["mapping"], "kf_redundancy": 0.9, "kf_redundant_observers": 3}
+    for link, culled in ((0.5, []), (0.1, [2])):   # keyframes 1 and 3 share 20 of keyframe 2's 140 points
+        m, kfs = build()
+        out = cull_keyframes(m, kfs[5], {0, 1, 3, 4}, {**cfg, "kf_cull_min_link": link})
+        assert [k for k, _, _ in out] == culled
+        assert (2 in m.keyframes) == (not culled)
+
+
 def test_vocabulary_finds_the_same_place():
     from vbm.slam.bow import Vocabulary
     rng = np.random.default_rng(0)

@@ -185,9 +185,17 @@ def cull_keyframes(m: Map, kf: KeyFrame, protected: set[int], cfg: dict[str, Any
     Returns (removed, parent, T_removed_parent) triples; the parent is the most covisible
     remaining keyframe, so frames tracked against a removed keyframe can be re-expressed
     through the relative pose (ORB-SLAM §VI-E, its spanning tree).
+
+    A keyframe is kept, however redundant, when the keyframes before and after it in its map
+    would share fewer than ``kf_cull_min_link`` × its points: "seen by ≥ 3 others" counts
+    keyframes that are culled in turn, and along a survey line the cascade left neighbours
+    73 frames apart sharing a strip of 135 points (20 % of a keyframe's), over which a flat
+    seabed confounds their relative rotation with a translation (1080p survey at 960 px: a
+    0.6° fold, 5.1 mm ATE against 0.5 mm without culling).
     """
     removed = []
     red = float(cfg["kf_redundancy"])
+    min_link = float(cfg.get("kf_cull_min_link", 0.0))
     for k in m.covisible(kf.id)[: int(cfg["window"])]:
         if k in protected or k == kf.id or k not in m.keyframes:
             continue
@@ -196,7 +204,8 @@ def cull_keyframes(m: Map, kf: KeyFrame, protected: set[int], cfg: dict[str, Any
         if len(p) < int(cfg["kf_cull_min_points"]):
             continue
         nobs = np.fromiter((len(m.point_kfs[q]) for q in p.tolist()), np.int64, len(p))
-        if np.mean(nobs - 1 >= int(cfg["kf_redundant_observers"])) >= red:
+        if np.mean(nobs - 1 >= int(cfg["kf_redundant_observers"])) >= red and \
+                _link_after_removal(m, c) >= min_link * len(p):
             parents = [q for q in m.covisible(k) if q != k and q in m.keyframes]
             if not parents:
                 continue
@@ -207,3 +216,28 @@ def cull_keyframes(m: Map, kf: KeyFrame, protected: set[int], cfg: dict[str, Any
             m.kill_points(p[left < 2])
             removed.append((k, parents[0], T_k_parent))
     return removed
+
+
+def _link_after_removal(m: Map, c: KeyFrame) -> int:
+    """Alive points shared by the keyframes just before and just after ``c`` in its map (by id: in time).
+
+    Without a keyframe on one side, ``c`` is an end of the chain and removing it breaks no link
+    (a large count is returned). The neighbours are found by walking the ids outward from ``c``
+    (ids are consecutive; culling leaves short gaps), not by sorting every keyframe per candidate.
+    """
+    last = next(reversed(m.keyframes))   # the newest id (keyframes are only ever added with a new, larger id)
+
+    def neighbour(step: int) -> KeyFrame | None:
+        k = c.id + step
+        while 0 <= k <= last:
+            x = m.keyframes.get(k)
+            if x is not None and x.segment == c.segment:
+                return x
+            k += step
+        return None
+
+    before, after = neighbour(-1), neighbour(1)
+    if before is None or after is None:
+        return np.iinfo(np.int64).max
+    shared = np.intersect1d(before.pids, after.pids)
+    return int(m.alive[shared].sum())
