@@ -92,7 +92,9 @@ def test_dem_heights_and_georeferencing(tmp_path):
     ok = np.isfinite(height)
     assert ok.mean() > 0.9
     assert np.max(np.abs(height[ok] - slope(X, Y)[ok])) < 1e-5       # the plane, pixel centre by pixel centre
-    assert np.all(rgb[ok] == (51, 128, 204))
+    # within one grey level: the ray caster's float32 barycentrics put 0.5 x 255 = 127.5 on either
+    # side of the rounding (open3d-cpu 0.20.0 rounds one pixel in 10,000 to 127)
+    assert np.abs(rgb[ok].astype(int) - (51, 128, 204)).max() <= 1
     col, row = grid.pixel_of(1.505, -0.255)
     assert np.isclose(height[int(round(row)), int(round(col))], slope(1.505, -0.255), atol=1e-5)
     p = write_geotiff(tmp_path / "dem.tif", height, grid, "test frame", nodata=float("nan"))
