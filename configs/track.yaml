@@ -42,6 +42,8 @@ frontend:
                                 # no full-size BGR) when frames are scaled down and PyAV is installed, else cv2
                                 # (OpenCV's capture); or cv2 / av. 3840x2160 -> 960: 71 -> 23 ms decode CPU/frame
   decode_ahead: 6               # frames decoded (and resized) ahead in a background thread
+  keep_prepared_mb: 256         # an input whose grey frames (processing size) fit in this many MB keeps them for
+                                # the offline refinement instead of decoding it again (0: always decode again)
   clahe:
     enabled: true               # CLAHE on luminance: lifts low underwater contrast
     clip_limit: 2.0             # contrast limit per tile (OpenCV default 40 is far too strong)

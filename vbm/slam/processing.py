@@ -160,14 +160,24 @@ class PreparedFrames:
     The tracker's own thread then only tracks; ``cpu_ms_per_frame`` is the decode thread's
     CPU time for its share (decoding; grey, scaling and CLAHE). ``image`` stays the input
     frame (map colours are sampled from it at full detail).
+
+    ``keep_bytes``: when the whole input's grey frames at the processing size fit in this many
+    bytes (``source.expected_frames`` × w × h), a pass keeps them (index, time and grey; not the
+    input frame), and ``kept()`` hands them to the offline refinement, which otherwise decodes and
+    prepares the input a second time (1920×1080 survey: ~9 ms CPU per frame; 3840×2160: ~25).
+    A longer input is read twice as before: memory stays bounded.
     """
 
-    def __init__(self, source: Any, proc: Processing, frontend: Any, depth: int):
+    def __init__(self, source: Any, proc: Processing, frontend: Any, depth: int, keep_bytes: int = 0):
         self.proc, self.frontend = proc, frontend
         self.cpu = {"decode": 0.0, "preprocess": 0.0}
         self.n = 0
         self._last = 0.0
         self._ahead = DecodeAhead(source, self._prepare, depth)
+        n = getattr(source, "expected_frames", None)
+        w, h = proc.size
+        self._keep_ok = bool(keep_bytes > 0 and n and n * w * h <= keep_bytes)
+        self._kept: list[PreparedFrame] | None = None
 
     def _prepare(self, fr: Any) -> PreparedFrame:
         t0 = time.thread_time()
@@ -181,12 +191,26 @@ class PreparedFrames:
 
     def __iter__(self) -> Iterator[PreparedFrame]:
         self._last = 0.0   # thread_time of the new decode thread starts near 0
-        return iter(self._ahead)
+        if not self._keep_ok:
+            return iter(self._ahead)
+        return self._keeping()
+
+    def _keeping(self) -> Iterator[PreparedFrame]:
+        self._kept = None
+        kept = []
+        for fr in self._ahead:
+            kept.append(PreparedFrame(fr.index, fr.timestamp, None, fr.gray))
+            yield fr
+        self._kept = kept   # only a pass read to its end is handed on
+
+    def kept(self) -> list[PreparedFrame] | None:
+        """The last complete pass's frames (``image`` None, ``gray`` as prepared), or None (not kept)."""
+        return self._kept
 
     def cpu_ms_per_frame(self) -> dict[str, float]:
         return {k: round(1000 * v / max(1, self.n), 3) for k, v in self.cpu.items()}
 
 
-def prepared_frames(source: Any, proc: Processing, frontend: Any, depth: int) -> PreparedFrames:
+def prepared_frames(source: Any, proc: Processing, frontend: Any, depth: int, keep_bytes: int = 0) -> PreparedFrames:
     """``source``'s frames, prepared for tracking in a background thread (see PreparedFrames)."""
-    return PreparedFrames(source, proc, frontend, depth)
+    return PreparedFrames(source, proc, frontend, depth, keep_bytes)

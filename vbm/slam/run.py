@@ -190,7 +190,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         user_mask, auto_mask_info = _auto_mask(reader, am)
     fe = Frontend(cinfo.central, cfg["frontend"], proc.resize_mask(user_mask), proc.input_size)
     fe.refraction = refraction
-    frames = prepared_frames(reader, proc, fe, int(cfg["frontend"]["decode_ahead"]))
+    keep_mb = float(cfg["frontend"].get("keep_prepared_mb", 0)) if bool(cfg["refinement"]["enabled"]) else 0.0
+    frames = prepared_frames(reader, proc, fe, int(cfg["frontend"]["decode_ahead"]), int(keep_mb * 2 ** 20))
     # pycolmap (BA, refinement, export) is loaded here, before any thread or child starts: its
     # import takes a second or more and replaces signal handlers (see vbm/_pycolmap.py)
     import vbm._pycolmap  # noqa: F401
@@ -261,7 +262,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     try:
         registration = _register(slam, reader, proc, cfg, interrupted or error is not None)
         refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
-                             not proc.camera.is_central and refraction is None)
+                             not proc.camera.is_central and refraction is None, frames.kept())
     except KeyboardInterrupt as err:   # the tracked run is kept; poses are written back only at the pass's end
         interrupted, error = True, err
         refinement = {"enabled": True, "interrupted": True}
@@ -501,13 +502,14 @@ def _input_info(reader: Any, topic: str | None) -> dict[str, Any]:
 
 
 def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: bool,
-            approximated: bool = False) -> dict[str, Any]:
+            approximated: bool = False, kept: list[Any] | None = None) -> dict[str, Any]:
     """The offline refinement (``vbm.slam.refinement``) when the input can be read again.
 
     A FrameReader (file, chapters, folder, glob, bag) or a container of frames is read once
     more, through the same decode-ahead preparation as tracking; a one-shot iterator (live
     input) cannot be, and is not refined. ``approximated``: a flat port tracked through its
-    central approximation.
+    central approximation. ``kept``: the tracking pass's prepared frames when they were all kept
+    (``frontend.keep_prepared_mb``): the same greys, without decoding the input again.
     """
     rc = cfg["refinement"]
     if not bool(rc["enabled"]):
@@ -520,9 +522,10 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
         return {"enabled": False, "reason": "no map"}
     from vbm.slam.processing import prepared_frames
     from vbm.slam.refinement import refine_offline
-    frames = prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
+    frames = kept if kept is not None else prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
     with slam.timer("refinement"):
-        return refine_offline(slam, frames, rc, approximated)
+        out = refine_offline(slam, frames, rc, approximated)
+    return {**out, "frames_from": "kept from tracking" if kept is not None else "input read again"}
 
 
 def _register(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: bool) -> dict[str, Any]:

@@ -1,0 +1,37 @@
+"""The tracking pass's prepared grey frames serve the offline refinement when they fit in
+``frontend.keep_prepared_mb``: the same trajectory as decoding the input a second time."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from vbm.slam import track_video
+
+REPO = Path(__file__).resolve().parent.parent
+VIDEO = REPO / "sample_data" / "video.mp4"
+CAMERA = REPO / "sample_data" / "camera_true.yaml"
+END_S = 2.0   # 60 frames: initialisation, keyframes and the refinement over them
+
+
+def test_refinement_uses_the_kept_frames_and_gives_the_same_trajectory(tmp_path):
+    runs = {}
+    for label, mb in (("kept", 256), ("again", 0)):
+        track_video(VIDEO, CAMERA, {"frontend": {"keep_prepared_mb": mb}}, tmp_path / label, end=END_S)
+        info = json.loads((tmp_path / label / "run.json").read_text())
+        assert info["refinement"]["enabled"]
+        runs[label] = (info["refinement"]["frames_from"], pd.read_csv(tmp_path / label / "trajectory.csv"))
+    assert runs["kept"][0] == "kept from tracking" and runs["again"][0] == "input read again"
+    a, b = runs["kept"][1], runs["again"][1]
+    assert len(a) == len(b) > 0 and a["x"].notna().all()
+    cols = ["x", "y", "z", "qx", "qy", "qz", "qw"]
+    assert np.array_equal(a[cols].to_numpy(), b[cols].to_numpy())   # the same greys: the same refinement
+
+
+def test_a_long_input_is_read_again(tmp_path):
+    """60 greys of 640x480 are 17.6 MB: with 10 MB kept the pass decodes the input again (bounded memory)."""
+    track_video(VIDEO, CAMERA, {"frontend": {"keep_prepared_mb": 10}}, tmp_path / "r", end=END_S)
+    info = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert info["refinement"]["frames_from"] == "input read again"
