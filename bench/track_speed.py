@@ -130,13 +130,16 @@ def sweep(frames: int, root: Path, sizes: list[tuple[int, int]], base: dict | No
     print("Machine load during the sweep: see `uptime`; wall fps are pessimistic on a shared machine, "
           "CPU ms/frame is the cost. 'main' = the tracking thread's CPU, 'decode' = the decode-ahead thread's.")
     print(f"{'input':>10s} {'process':>9s} {'posed %':>8s} {'ATE mm':>7s} {'ATE/640':>8s} {'fps wall':>9s} "
-          f"{'fps loop':>9s} {'CPU ms/f':>9s} {'loop CPU':>9s} {'main ms/f':>10s} {'decode ms/f':>12s}")
+          f"{'fps loop':>9s} {'CPU ms/f':>9s} {'loop CPU':>9s} {'main ms/f':>10s} {'decode ms/f':>12s} {'refine ms/f':>12s}")
     ref = {s: r["ate_mm"] for s, lab, r in rows if lab == "640" or s[0] <= 640}
     for size, label, r in rows:
         ratio = r["ate_mm"] / ref[size] if ref.get(size) else float("nan")
         print(f"{size[0]:>5d}×{size[1]:<4d} {r['processing'][0]:>5d}×{r['processing'][1]:<4d}{r['posed_pct']:7.1f} "
               f"{r['ate_mm']:7.2f} {ratio:8.2f} {r['frames'] / r['wall_s']:9.1f} {r['frames'] / r['loop_s']:9.1f} "
-              f"{1000 * r['cpu_s'] / r['frames']:9.1f} {r['loop_cpu_ms']:9.1f} {r['main_cpu_ms']:10.1f} {sum(r['decode_ms'].values()):12.1f}")
+              f"{1000 * r['cpu_s'] / r['frames']:9.1f} {r['loop_cpu_ms']:9.1f} {r['main_cpu_ms']:10.1f} {sum(r['decode_ms'].values()):12.1f} "
+              f"{r['ms_per_frame'].get('refinement', 0.0):12.1f}")
+    print("CPU ms/f: the whole run (all threads and the BA child; fps wall = end to end); loop CPU: the frame loop's "
+          "threads (fps loop); refine ms/f: the offline refinement's tracking-thread CPU, part of the whole run only")
 
 
 def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | None = None) -> dict:
