@@ -400,3 +400,31 @@ def test_aligned_trajectory_keeps_unix_times_and_lands_on_the_truth(tmp_path):
         np.testing.assert_allclose(aligned.positions, gt.positions, rtol=0, atol=1e-6)
         dots = np.abs(np.sum(aligned.quaternions * gt.quaternions, axis=1))
         assert np.all(dots > 1 - 1e-9)
+
+
+def test_ortho_registration_measures_a_shift_and_counts_a_featureless_tile_as_unmatched(tmp_path):
+    """A mosaic shifted by (1.5, -0.75) px is measured tile by tile. One tile is featureless
+    (its mean plus sensor noise: a smeared spot of the mosaic): its phase-correlation peak is
+    noise (15.5 px for this seed with the old threshold of 0.05) and is counted as unmatched, not averaged."""
+    import cv2
+
+    from vbm.evaluate.ortho import register_orthophoto
+    from vbm.io.raster import RasterGrid, write_geotiff
+
+    rng = np.random.default_rng(4)
+    H, W = 256, 320
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (H + 16, W + 16)).astype(np.float32), (0, 0), 1.5)
+    ref = np.repeat(np.clip(tex[8:-8, 8:-8], 0, 255).astype(np.uint8)[:, :, None], 3, 2)
+    M = np.float32([[1, 0, 1.5], [0, 1, -0.75]])                          # est(x) = ref(x - d)
+    est = cv2.warpAffine(tex, M, (W + 16, H + 16), flags=cv2.INTER_CUBIC)[8:-8, 8:-8]
+    est[96:160, 128:192] = est[96:160, 128:192].mean() + rng.normal(0, 3, (64, 64))
+    est = np.clip(est, 0, 255).astype(np.uint8)
+    rgba = np.dstack([np.repeat(est[:, :, None], 3, 2), np.full((H, W), 255, np.uint8)])
+    grid = RasterGrid(0.0, 0.0, 0.001, W, H)
+    summary = register_orthophoto(write_geotiff(tmp_path / "est.tif", rgba, grid, "est"),
+                                  write_geotiff(tmp_path / "ref.tif", ref, grid, "ref")).summary()
+    assert summary["unmatched_tiles"] == 1 and summary["tiles"] == 62, summary
+    # OpenCV's sub-pixel peak is biased by up to ~0.2 px here (-0.58 for -0.75)
+    assert summary["median_dx_px"] == pytest.approx(1.5, abs=0.25)
+    assert summary["median_dy_px"] == pytest.approx(-0.75, abs=0.25)
+    assert summary["rms_px"] < 1.1 * np.hypot(1.5, 0.75), summary     # with the noise tile averaged: 2.37

@@ -5,6 +5,14 @@ both are turned into high-passed grey images (colour and lighting differ — the
 through water, the reference is albedo) and compared tile by tile with phase correlation
 (``cv2.phaseCorrelate``, sub-pixel). The offsets, in orthomosaic pixels, say how far each part
 of the mosaic is from where it should be.
+
+A tile counts only when its peak is stronger than unrelated texture gives: phase correlation of
+two independent 64-px tiles of blurred noise (high-passed like these, 2,000 pairs per blur of
+0.7 / 1.5 / 3 px) peaks at a response of up to 0.35–0.40 (99.9th percentile 0.28–0.37), while a
+true match at a signal-to-noise ratio of 1 stays above 0.78 (1st percentile). Below
+``min_response`` (0.4) a tile is counted as unmatched, not averaged: sample_data's demo had one
+gravel tile at response 0.16 whose noise peak (15.6 px) took the RMS over 35 tiles from 0.75 to
+2.7 px, while every other tile was above 0.66.
 """
 from __future__ import annotations
 
@@ -25,15 +33,17 @@ class OrthoRegistration:
     offsets: np.ndarray       # [T,2] (dx, dy) px
     responses: np.ndarray     # [T] phase-correlation peak strength
     centres: np.ndarray       # [T,2] tile centres (col, row)
+    unmatched: int = 0        # textured, valid tiles whose peak is no stronger than unrelated texture's
 
     def summary(self) -> dict[str, float]:
         if len(self.offsets) == 0:
-            return {"tiles": 0}
+            return {"tiles": 0, "unmatched_tiles": self.unmatched}
         r = np.linalg.norm(self.offsets, axis=1)
         med = np.median(self.offsets, axis=0)
         return {"tiles": int(len(r)), "rms_px": float(np.sqrt(np.mean(r ** 2))), "median_px": float(np.median(r)),
                 "p90_px": float(np.percentile(r, 90)), "median_dx_px": float(med[0]), "median_dy_px": float(med[1]),
-                "rms_m": float(np.sqrt(np.mean(r ** 2)) * self.gsd), "gsd_m": self.gsd}
+                "rms_m": float(np.sqrt(np.mean(r ** 2)) * self.gsd), "gsd_m": self.gsd,
+                "unmatched_tiles": self.unmatched}
 
 
 def _highpass(grey: np.ndarray, sigma: float) -> np.ndarray:
@@ -42,7 +52,7 @@ def _highpass(grey: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def register_orthophoto(estimate: str | Path, reference: str | Path, tile_px: int = 64,
-                        min_valid: float = 0.95, min_response: float = 0.05) -> OrthoRegistration:
+                        min_valid: float = 0.95, min_response: float = 0.4) -> OrthoRegistration:
     """Offsets of ``estimate`` (ortho.tif of vbm map) against ``reference`` (orthophoto.tif of vbm simulate)."""
     from vbm.io.raster import read_geotiff
 
@@ -63,6 +73,7 @@ def register_orthophoto(estimate: str | Path, reference: str | Path, tile_px: in
     a, b = _highpass(ge_grey, 4.0), _highpass(gr_grey, 4.0)
     win = cv2.createHanningWindow((tile_px, tile_px), cv2.CV_32F)
     offs, resp, cents = [], [], []
+    unmatched = 0
     H, W = valid.shape
     for r0 in range(0, H - tile_px + 1, tile_px // 2):
         for c0 in range(0, W - tile_px + 1, tile_px // 2):
@@ -76,8 +87,10 @@ def register_orthophoto(estimate: str | Path, reference: str | Path, tile_px: in
             # phaseCorrelate(ref, est) gives the shift that moves ref onto est: est ≈ ref shifted by (dx, dy)
             (dx, dy), response = cv2.phaseCorrelate(tb, ta, win)
             if response < min_response:
+                unmatched += 1
                 continue
             offs.append((dx, dy))
             resp.append(response)
             cents.append((c0 + tile_px / 2, r0 + tile_px / 2))
-    return OrthoRegistration(ge.gsd, np.array(offs).reshape(-1, 2), np.array(resp), np.array(cents).reshape(-1, 2))
+    return OrthoRegistration(ge.gsd, np.array(offs).reshape(-1, 2), np.array(resp), np.array(cents).reshape(-1, 2),
+                           unmatched)
