@@ -327,6 +327,112 @@ def rotation_drift_deg(run_dir: Path, ds: Path, frames: int) -> float:
     return float(np.degrees(np.sqrt(np.mean(ang ** 2))))
 
 
+def _read_colmap_observations(run_dir: Path) -> tuple[dict[int, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A run's colmap/ keyframe map: {frame: T_cw}, and per observation its frame, point index,
+    undistorted (PINHOLE) pixel, plus the points [P,3] and the PINHOLE intrinsics fx fy cx cy."""
+    from vbm.geometry.quaternion import quat_to_matrix
+    cam = (run_dir / "colmap" / "cameras.txt").read_text().split("\n")
+    fx, fy, cx, cy = map(float, [ln for ln in cam if ln and not ln.startswith("#")][0].split()[4:8])
+    lines = [ln for ln in (run_dir / "colmap" / "images.txt").read_text().split("\n") if not ln.startswith("#")]
+    poses, fr, pid, uv = {}, [], [], []
+    for head, body in zip(lines[0::2], lines[1::2]):
+        h = head.split()
+        if len(h) < 10:
+            continue
+        frame = int(h[9].split("_")[1].split(".")[0])
+        T = np.eye(4)
+        T[:3, :3] = quat_to_matrix(np.array([float(h[2]), float(h[3]), float(h[4]), float(h[1])]))
+        T[:3, 3] = [float(v) for v in h[5:8]]
+        poses[frame] = T
+        a = np.array(body.split(), float).reshape(-1, 3)
+        fr.append(np.full(len(a), frame))
+        pid.append(a[:, 2].astype(np.int64))
+        uv.append(a[:, :2])
+    ids, xyz = [], []
+    for ln in (run_dir / "colmap" / "points3D.txt").read_text().split("\n"):
+        if ln and not ln.startswith("#"):
+            v = ln.split()
+            ids.append(int(v[0]))
+            xyz.append([float(x) for x in v[1:4]])
+    index = {k: i for i, k in enumerate(ids)}
+    pid = np.concatenate(pid)
+    keep = np.array([q in index for q in pid.tolist()])
+    return (poses, np.concatenate(fr)[keep], np.array([index[q] for q in pid[keep].tolist()], np.int64),
+            np.concatenate(uv)[keep], np.array(xyz).reshape(-1, 3), np.array([fx, fy, cx, cy]))
+
+
+def observation_fit_px(run_dir: Path, ds: Path, frames: int) -> tuple[float, float]:
+    """RMS (px, each residual clipped at 3) of a run's keyframe observations in its first ``frames``
+    frames, best fitted at its own poses (its central camera) and at the true ones (the dataset's
+    exact camera): each point triangulated again and refined on its reprojection error, poses fixed
+    (the estimate side in the tracker's central camera: behind a flat port it includes that model's error).
+
+    Gauge- and scale-free, and far less chaotic than an ATE: truth fitting worse than the estimate
+    means the measured observations disagree with the true geometry (the estimate bends to them).
+    """
+    from vbm.io.camera_file import load_camera
+    from vbm.io.trajectory import read_trajectory
+    from vbm.slam.frontend import central_model
+    cam = load_camera(ds / "camera_true.yaml")
+    poses, fr, pid, uv, xyz, (fx, fy, cx, cy) = _read_colmap_observations(run_dir)
+    last = {}
+    for f_, p_ in zip(fr.tolist(), pid.tolist()):
+        last[p_] = max(last.get(p_, -1), f_)
+    early = np.array([last[p_] < frames for p_ in pid.tolist()])
+    fr, pid, uv = fr[early], pid[early], uv[early]
+    n_obs = np.bincount(pid, minlength=len(xyz))
+    sel = n_obs[pid] >= 2
+    fr, pid, uv = fr[sel], pid[sel], uv[sel]
+    if not len(fr):
+        return float("nan"), float("nan")
+    info = json.loads((run_dir / "run.json").read_text())["camera"]
+    central = cam if cam.is_central else central_model(cam, float(info["working_distance_m"]),
+                                                       tuple(info["depth_range_m"]), "depth_range").central
+    px = central.distort(np.c_[(uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy])    # the measured image pixels
+    Te = np.array([poses[f_] for f_ in fr.tolist()])
+    est = _best_fit_rms(central, np.linalg.inv(Te), px, pid, len(xyz))    # the tracker's camera, its poses
+    true = _best_fit_rms(cam, read_trajectory(ds / "ground_truth.csv").poses()[fr], px, pid, len(xyz))
+    return est, true
+
+
+def _best_fit_rms(cam, Twc: np.ndarray, px: np.ndarray, pid: np.ndarray, n_points: int) -> float:
+    """RMS (px, residuals clipped at 3) of observations ``px`` [N,2] of points ``pid`` seen from
+    camera-to-world poses ``Twc`` [N,4,4], each point triangulated on the camera's rays (midpoint)
+    and refined by Gauss-Newton on its reprojection error, poses fixed."""
+    Tcw = np.linalg.inv(Twc)
+    o, d = cam.unproject(px)
+    o = np.einsum("nij,nj->ni", Twc[:, :3, :3], o) + Twc[:, :3, 3]
+    d = np.einsum("nij,nj->ni", Twc[:, :3, :3], d)
+    M = np.eye(3)[None] - d[:, :, None] * d[:, None, :]
+    A = np.zeros((n_points, 3, 3))
+    b = np.zeros((n_points, 3))
+    np.add.at(A, pid, M)
+    np.add.at(b, pid, np.einsum("nij,nj->ni", M, o))
+    used = np.unique(pid)
+    X = np.full((n_points, 3), np.nan)
+    X[used] = np.linalg.solve(A[used] + 1e-12 * np.eye(3), b[used][..., None])[..., 0]
+
+    def residual(Xw: np.ndarray) -> np.ndarray:
+        q, _ = cam.project(np.einsum("nij,nj->ni", Tcw[:, :3, :3], Xw[pid]) + Tcw[:, :3, 3])
+        return q - px
+
+    for _ in range(5):
+        r = residual(X)
+        J = np.zeros((len(px), 2, 3))
+        for k in range(3):
+            dX = X.copy()
+            dX[:, k] += 1e-6 * (1.0 + np.abs(X[:, k]))
+            J[:, :, k] = (residual(dX) - r) / (dX[:, k] - X[:, k])[pid, None]
+        ok = np.all(np.isfinite(r), 1) & np.all(np.isfinite(J), (1, 2))
+        H = np.zeros((n_points, 3, 3))
+        g = np.zeros((n_points, 3))
+        np.add.at(H, pid[ok], np.einsum("nki,nkj->nij", J[ok], J[ok]))
+        np.add.at(g, pid[ok], np.einsum("nki,nk->ni", J[ok], r[ok]))
+        X[used] -= np.linalg.solve(H[used] + 1e-9 * np.eye(3), g[used][..., None])[..., 0]
+    e = np.linalg.norm(residual(X), axis=1)
+    return float(np.sqrt(np.mean(np.minimum(e[np.isfinite(e)], 3.0) ** 2)))
+
+
 def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str]) -> list[tuple[str, dict]]:
     """The runs of one dataset: (fit label, track config).
 
@@ -384,6 +490,8 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
             r = json.loads(cached.read_text())
             if "rot_drift_deg" not in r and (out / "trajectory.csv").is_file():   # cached before the column
                 r["rot_drift_deg"] = rotation_drift_deg(out, ds, DRIFT_FRAMES)
+            if "obs_fit_px" not in r and (out / "colmap" / "points3D.txt").is_file():
+                r["obs_fit_px"] = observation_fit_px(out, ds, DRIFT_FRAMES)
             rows.append((name, fit, seed, r))
             continue
         if a.table_only:
@@ -396,6 +504,7 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
             r.update(evaluate(t[["x", "y", "z"]].to_numpy(float)[ok], t["frame"].to_numpy(int)[ok], ds))
             info = json.loads((out / "run.json").read_text())["camera"]
             r["rot_drift_deg"] = rotation_drift_deg(out, ds, DRIFT_FRAMES)
+            r["obs_fit_px"] = observation_fit_px(out, ds, DRIFT_FRAMES)
             r["approx"] = (info.get("central_approximation_rms_px") or 0.0, info.get("central_approximation_max_px")
                            or 0.0, 1000 * (info.get("axial_offset_m") or 0.0))
             cached.write_text(json.dumps(r))
@@ -430,7 +539,8 @@ def housings_main(a: argparse.Namespace) -> None:
           f"{', texture ' + a.texture if a.texture else ''}, seeds {' '.join(map(str, a.seeds))}; "
           "ATE after Sim(3) alignment, median [min-max] over the seeds")
     print(f"{'housing':22s} {'fit':12s} {'ATE mm median':>13s} {'[min - max]':>17s} {'per seed mm':>28s} "
-          f"{'posed %':>7s} {'approx rms/max px':>17s} {'cpu fps':>7s} {'vs no port':>10s} {'rot drift deg':>13s}")
+          f"{'posed %':>7s} {'approx rms/max px':>17s} {'cpu fps':>7s} {'vs no port':>10s} {'rot drift deg':>13s} "
+          f"{'obs fit est/true px':>19s}")
     med = {k: float(np.median([r["ate_m"] for r in v if "error" not in r])) if any("error" not in r for r in v)
            else float("nan") for k, v in by.items()}
     # like against like: exact refraction has the altitude (metric scale), so it is compared with
@@ -450,7 +560,9 @@ def housings_main(a: argparse.Namespace) -> None:
         fps = np.median([r["frames"] / r["cpu_s"] for r in ok])
         print(f"{name:22s} {fit:12s} {np.median(ate):13.2f} {f'[{ate.min():.1f} - {ate.max():.1f}]':>17s} "
               f"{per:>28s} {min(r['posed_pct'] for r in ok):7.1f} {ap[0]:8.2f}/{ap[1]:<8.2f} {fps:7.1f} {rel} "
-              f"{np.median([r.get('rot_drift_deg', np.nan) for r in ok]):13.2f}")
+              f"{np.median([r.get('rot_drift_deg', np.nan) for r in ok]):13.2f} "
+              f"{np.median([r.get('obs_fit_px', (np.nan, np.nan))[0] for r in ok]):9.3f}/"
+              f"{np.median([r.get('obs_fit_px', (np.nan, np.nan))[1] for r in ok]):<9.3f}")
     for ctrl in CONTROLS:
         for fit, goal, ref_fit in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none")):
             b = med.get((ctrl, ref_fit))
@@ -463,6 +575,9 @@ def housings_main(a: argparse.Namespace) -> None:
                   f"/{len(ratios)} housings")
     print("(exact_n1: the no-port images through the exact flat-port pipeline with all indices 1: the tracker's own "
           "run-to-run spread, refraction aside)")
+    print(f"(obs fit est/true px: RMS of the keyframe observations of the first {DRIFT_FRAMES} frames at the run's "
+          "estimate / at the true poses (points re-triangulated on exact rays): truth fitting worse means the "
+          "observations disagree with the true geometry)")
     print(f"(rot drift deg: median over the seeds of the RMS orientation error relative to the first frame over the "
           f"first {DRIFT_FRAMES} frames, gauge-free)")
     print(f"(vs no port: medians; exact and metric against the no-port run given the same altitude (metric), the "
