@@ -57,6 +57,8 @@ frontend:
       max_clip_limit: 12.0      # at most (clip 8 on the turbid survey: 2x the frames posed of clip 2)
       min_texture_ratio: 0.5    # boost only when that band holds this x the pixel-scale spread: a frame of
                                 # sensor noise alone measures ~0.15, textured frames 0.9-2
+      every_n_frames: 3         # measure the clip on every n-th frame of a video and keep it in between (the
+                                # measure is ~45 % of preparing a frame: AQUALOC 3.4 of 7.5 ms CPU)
       min_median_grey: 16       # no boost on dark frames (median grey below this): haze is bright, a dark frame's
                                 # texture is a few quantisation levels (a 2 %-bright stretch boosted gave a map
                                 # with 1.45 % ATE, 0.11 % without the boost)

@@ -35,3 +35,29 @@ def test_a_long_input_is_read_again(tmp_path):
     track_video(VIDEO, CAMERA, {"frontend": {"keep_prepared_mb": 10}}, tmp_path / "r", end=END_S)
     info = json.loads((tmp_path / "r" / "run.json").read_text())
     assert info["refinement"]["frames_from"] == "input read again"
+
+
+def test_adaptive_clip_is_measured_on_every_nth_frame_and_each_pass_prepares_the_same_greys():
+    from types import SimpleNamespace
+
+    from vbm.slam import default_config
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.processing import plan_processing, prepared_frames
+    from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
+    cfg = default_config()["frontend"]
+    cfg = {**cfg, "clahe": {**cfg["clahe"], "adaptive": {**cfg["clahe"]["adaptive"], "every_n_frames": 3}}}
+    cam = default_camera()
+    clip = PlanarClip(cam, survey_path(8))
+    # hazy frames (a low-contrast band, so the measured clip rises above clip_limit and varies)
+    frames = [SimpleNamespace(index=i, timestamp=i / 30, image=(clip.render(i).astype(np.float32) * (0.08 + 0.01 * i)
+                                                             + 150).astype(np.uint8)) for i in range(8)]
+    fe = Frontend(cam, cfg)
+    measured = []
+    clip_for = fe.clip_for
+    fe.clip_for = lambda g: measured.append(clip_for(g)) or measured[-1]
+    pf = prepared_frames(frames, plan_processing(cam, None, cfg), fe, 2)
+    first = [f.gray for f in pf]
+    assert len(measured) == 3                                  # frames 0, 3 and 6
+    assert len(set(round(c, 6) for c in measured)) > 1 and max(measured) > fe.clip_limit
+    again = [f.gray for f in pf]
+    assert len(measured) == 6 and all(np.array_equal(a, b) for a, b in zip(first, again))

@@ -180,6 +180,7 @@ class Frontend:
         self.max_clip = float(ad.get("max_clip_limit", self.clip_limit))
         self.min_texture_ratio = float(ad.get("min_texture_ratio", 0.5))
         self.min_median_grey = float(ad.get("min_median_grey", 0.0))
+        self.clip_every = max(1, int(ad.get("every_n_frames", 1)))
         self.last_clip = self.clip_limit
         o = cfg["orb"]
         self.orb = cv2.ORB_create(nfeatures=int(o["n_detect"]), scaleFactor=float(o["scale_factor"]),
@@ -217,12 +218,14 @@ class Frontend:
         px = np.array([[0.5 * self.w, 0.5 * self.h]])
         self.to_pixels(self.normalize(px))
 
-    def preprocess(self, bgr: np.ndarray) -> np.ndarray:
+    def preprocess(self, bgr: np.ndarray, clip: float | None = None) -> np.ndarray:
         """Grey (luminance) image at the processing size, with CLAHE; InputError on a frame of the wrong size.
 
         Grey first, then scaled: a third of the pixels to resample (colours are sampled from
         the input frame itself, see ``colors``). A frame decoded by PyAV (``frontend.decoder``)
         is made grey at the processing size in one swscale pass, without a full-size BGR image.
+        ``clip``: the adaptive CLAHE clip limit to use instead of measuring this frame's
+        (``clip_for``; a pass over a video measures every ``adaptive.every_n_frames``-th frame).
         """
         if (bgr.shape[1], bgr.shape[0]) != self.input_size:
             raise InputError(f"video frames are {bgr.shape[1]}×{bgr.shape[0]} px but the camera file "
@@ -236,7 +239,11 @@ class Frontend:
         if self.clahe is None:
             return g
         if self.adaptive:
-            self.clahe.setClipLimit(self.clip_for(g))
+            if clip is None:
+                clip = self.clip_for(g)
+            else:
+                self.last_clip = float(clip)
+            self.clahe.setClipLimit(float(clip))
         return self.clahe.apply(g)
 
     def clip_for(self, gray: np.ndarray) -> float:

@@ -174,6 +174,8 @@ class PreparedFrames:
         self.n = 0
         self._last = 0.0
         self._ahead = DecodeAhead(source, self._prepare, depth)
+        self._clip: float | None = None
+        self._i = 0   # frames of the current pass
         n = getattr(source, "expected_frames", None)
         w, h = proc.size
         self._keep_ok = bool(keep_bytes > 0 and n and n * w * h <= keep_bytes)
@@ -182,7 +184,15 @@ class PreparedFrames:
     def _prepare(self, fr: Any) -> PreparedFrame:
         t0 = time.thread_time()
         self.cpu["decode"] += t0 - self._last   # since the previous frame was handed over: its decoding
-        gray = self.frontend.preprocess(fr.image)
+        # the adaptive clip limit measured on every n-th frame of the pass and kept in between (haze
+        # changes over seconds, not frames; clip_for is ~45 % of preprocessing): the same frames
+        # of every pass measure it, so a second pass prepares the same greys
+        every = int(getattr(self.frontend, "clip_every", 1))
+        reuse = every > 1 and self._clip is not None and self._i % every != 0
+        gray = self.frontend.preprocess(fr.image, self._clip if reuse else None)
+        if every > 1:
+            self._clip = getattr(self.frontend, "last_clip", None)
+        self._i += 1
         t1 = time.thread_time()
         self.cpu["preprocess"] += t1 - t0
         self.n += 1
@@ -191,6 +201,7 @@ class PreparedFrames:
 
     def __iter__(self) -> Iterator[PreparedFrame]:
         self._last = 0.0   # thread_time of the new decode thread starts near 0
+        self._i, self._clip = 0, None
         if not self._keep_ok:
             return iter(self._ahead)
         return self._keeping()
