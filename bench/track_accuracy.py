@@ -602,7 +602,8 @@ def print_refinement(label: str, d: dict) -> None:
           f"+ {af['frame_observations']} in {ref['frames_with_stored_observations']} other frames; "
           f"track length {bf['mean_track_length_keyframes']:.2f} -> {af['mean_track_length_keyframes']:.2f} "
           f"keyframes ({af.get('mean_track_length_frames', float('nan')):.1f} frames); "
-          f"{ref['points_fused']} points fused")
+          f"{ref['points_fused']} points fused, {ref.get('new_points', 0)} new points "
+          f"({ref.get('timings_s', {}).get('new_points', 0.0):.1f} s)")
 
 
 def main() -> None:

@@ -281,6 +281,22 @@ refinement:                     # offline pass after the last frame, for recorde
                                 # sample_data (0.33 px approximation rms) went 0.65 -> 0.79 mm with it
   klt_window: 17                # its Lucas-Kanade window (px); 25 gave 3.21 mm ATE on reef_lens 450 frames vs 2.52 (noise σ 3: a wider
                                 # window averages noise but spans more depth change between views)
+  klt_image: tracking           # the image that KLT searches: tracking's (CLAHE), raw grey, or normalized (local mean
+                                # and contrast removed over klt_image_sigma_px; vignetting-proof). reef_lens 450 frames
+                                # (new points on) 1.27 -> 1.07 mm ATE with normalized, but sample_data 0.15 -> 0.31 mm
+  klt_image_sigma_px: 6.0       # normalized: the Gaussian scale of that local mean and contrast (px)
+  new_points: true              # at each keyframe, corners away from its points found in the previous keyframe
+                                # (KLT seeded at the local map depth, forward-backward checked) become map points;
+                                # reef_lens 450 frames 1.80 -> 1.27 mm ATE (3.9k -> 12.8k points), sample_data 0.22 -> 0.15 mm
+  new_points_per_keyframe: 1000 # corners tried per keyframe (Shi-Tomasi)
+  new_points_spacing_px: 8.0    # at least this far from the keyframe's points and from each other
+  new_points_quality: 0.05      # Shi-Tomasi quality level (of the strongest corner's response); 0.01 let in corners too
+                                # weak to move KLT off its seed, which then "confirmed" frame poses knocked 2-3 px off
+                                # (test_refinement: 5.3 vs 1.2 mm); reef_lens 1.27 (0.01) vs 1.33 mm, sample_data 0.28 both
+  new_points_depth_neighbours: 8  # a corner's depth: the median of this many nearest observed points'
+  new_points_klt_levels: 3      # pyramid levels of that search (the depth guess is off by the relief)
+  new_points_forward_backward_px: 0.5  # tracked back into the keyframe, a find must land this close to its corner
+  new_points_min_parallax_deg: 1.0     # and triangulate with at least this parallax
   all_keyframes: true           # then every point is searched in every keyframe of its map by ORB descriptor (a place
                                 # seen again: the next survey line, the return to the start)
   all_keyframes_radius_px: 8.0  # a keypoint this close to the point's projection (px)

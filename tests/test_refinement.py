@@ -60,6 +60,8 @@ def test_refinement_pulls_perturbed_frame_poses_back_and_lengthens_tracks(tracke
             r.T_c_ref = D @ r.T_c_ref
     idx, c = _centres(slam)
     ate_perturbed = _ate(c, gt[idx])
+    n0 = slam.map.n_points                  # the tracked points (new points start with two observations)
+    len0 = slam.map.n_observations()[:n0][slam.map.alive[:n0]].mean()
     rep = refine_offline(slam, clip, cfg["refinement"])
     idx2, c2 = _centres(slam)
     ate_refined = _ate(c2, gt[idx2])
@@ -69,7 +71,9 @@ def test_refinement_pulls_perturbed_frame_poses_back_and_lengthens_tracks(tracke
     assert ate_refined < 1.2 * ate_tracked, (ate_tracked, ate_refined)
     b, a = rep["before"], rep["after"]
     assert a["keyframe_observations"] > b["keyframe_observations"]
-    assert a["mean_track_length_keyframes"] > b["mean_track_length_keyframes"]
+    alive0 = slam.map.alive[:n0]
+    assert slam.map.n_observations()[:n0][alive0].mean() > len0
+    assert rep["new_points"] > 0.5 * alive0.sum()
     assert a["frame_observations"] > 20 * len(idx)
     assert rep["frame_poses_refined"] >= 0.95 * len(idx)
     assert a["reprojection_rms_px"] < 1.0
@@ -151,3 +155,72 @@ def test_search_all_keyframes_finds_a_revisited_point_and_its_duplicate():
     assert n_added == 2
     assert pairs == [(int(dup[0]), 1)] or pairs == [(1, int(dup[0]))]
     assert kf2.kp_pid[0] == 0 and kf2.kp_pid[3] == -1
+
+
+def _fresh_track():
+    """The 60-frame planar survey of ``tracked``, tracked again (that fixture is changed by its tests)."""
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.processing import scale_pixel_settings
+    from vbm.slam.system import SlamSystem
+    cam = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
+    clip = PlanarClip(cam, survey_path(60, speed=0.008), texture_size=1024)
+    cfg = scale_pixel_settings(default_config(), 0.5)
+    cfg["mapping"]["async_ba"] = False
+    slam = SlamSystem(Frontend(cam, cfg["frontend"]), cfg, None)
+    for fr in clip:
+        slam.process(fr.index, fr.timestamp, fr.image)
+    slam.finish()
+    return slam, clip, cfg
+
+
+def test_densify_keyframe_adds_points_on_the_seabed_away_from_the_tracked_ones():
+    """New points from corners of a keyframe found in the one before it: many, triangulated onto
+    the (planar) seabed the tracked points lie on, none at a tracked point's observation."""
+    from vbm.slam.densify import densify_keyframe
+    from vbm.slam.refinement import _Matcher, search_image
+    from vbm.slam.synthetic import SynthFrame
+    slam, clip, cfg = _fresh_track()
+    m, fe, rc = slam.map, slam.fe, cfg["refinement"]
+    ks = sorted(m.keyframes)
+    a, b = m.keyframes[ks[-2]], m.keyframes[ks[-1]]
+    ga, gb = (search_image(fe, SynthFrame(kf.frame, 0.0, clip.render(kf.frame)), "tracking", 6.0) for kf in (a, b))
+    old_px = fe.to_pixels(b.xn[m.alive[b.pids]])
+    n0 = m.n_points
+    n = densify_keyframe(m, fe, b, gb, a, ga, clip.render(b.frame), rc, _Matcher(slam, rc)._warped)
+    assert n >= 100 and m.n_points == n0 + n
+    new = np.arange(n0, m.n_points)
+    assert np.all(m.n_observations()[new] == 2)
+    # the seabed plane through the tracked points (SVD); the new points on it within 0.5 % of their depth
+    X = m.xyz[: n0][m.alive[: n0]]
+    c = X.mean(0)
+    normal = np.linalg.svd(X - c)[2][2]
+    depth = np.linalg.norm(m.xyz[new] - pose_inverse(b.T_cw)[:3, 3], axis=1)
+    d_new = np.abs((m.xyz[new] - c) @ normal)
+    assert np.median(d_new / depth) < 0.005 and np.mean(d_new / depth < 0.02) > 0.98
+    # away from the keyframe's tracked points
+    sel = np.isin(b.pids, new)
+    gap = np.min(np.linalg.norm(fe.to_pixels(b.xn[sel])[:, None] - old_px[None], axis=2), axis=1)
+    assert np.all(gap >= rc["new_points_spacing_px"] - 1.0)      # the mask's discs are drawn at whole pixels
+
+
+def test_normalized_search_image_ignores_a_smooth_gain():
+    """klt_image 'normalized' (local mean and contrast removed): vignetting or a darker frame
+    leaves the image KLT searches the same, where the plain grey image changes with the gain."""
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.refinement import search_image
+    from vbm.slam.synthetic import SynthFrame
+    cam = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
+    clip = PlanarClip(cam, survey_path(2, speed=0.008), texture_size=1024, noise=0.0)
+    fe = Frontend(cam, default_config()["frontend"])
+    img = clip.render(0).astype(np.float32)
+    yy, xx = np.mgrid[:240, :320]
+    gain = 1.0 - 0.35 * ((xx - 159.5) ** 2 + (yy - 119.5) ** 2) / (159.5 ** 2 + 119.5 ** 2)   # 35 % vignetting
+    dim = np.clip(img * gain[..., None], 0, 255).astype(np.uint8)
+    ims = (img.astype(np.uint8), dim)
+    a, b = (search_image(fe, SynthFrame(0, 0.0, im), "normalized", 6.0).astype(float) for im in ims)
+    ra, rb = (search_image(fe, SynthFrame(0, 0.0, im), "raw", 6.0).astype(float) for im in ims)
+    inner = (slice(20, -20), slice(20, -20))
+    d_norm, d_raw = np.median(np.abs(a - b)[inner]), np.median(np.abs(ra - rb)[inner])
+    assert d_norm < 3.0 and d_raw > 5.0 and d_raw > 2.5 * d_norm, (d_norm, d_raw)

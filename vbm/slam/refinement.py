@@ -9,6 +9,8 @@ map. Recorded input can be read again, so after the last frame (COLMAP-style, of
    by Lucas–Kanade from that keyframe's image, seeded at the projection (guided search;
    ORB-SLAM's SearchByProjection with KLT in place of the descriptor window). A find far from
    the projection is rejected; so is one the refined frame pose does not explain;
+   At each keyframe, before its frames are searched, corners away from its points that the
+   previous keyframe also sees become new points (``vbm.slam.densify``, ``new_points``);
 2. a point re-found in a keyframe at another point's observation is the same point: the two are
    fused (ORB-SLAM's Fuse);
 3. one global BA (pycolmap) over all keyframes with all their observations plus an evenly
@@ -35,6 +37,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vbm.geometry.lie import pose_inverse
+from vbm.slam.densify import densify_keyframe
 from vbm.slam.loop_closing import fuse_points
 from vbm.slam.map import Map
 from vbm.slam.optimizer import BAProblem, apply_solution, solve_problem
@@ -193,12 +196,7 @@ class _Matcher:
         for img, pid, xn_ref, pred in cand:
             if not len(pid):
                 continue
-            p0 = self.fe.to_pixels(xn_ref)
-            img, p0 = self._warped(img, p0, pred)
-            p1, st, err = cv2.calcOpticalFlowPyrLK(img, item.gray, np.ascontiguousarray(p0, np.float32).reshape(-1, 1, 2),
-                                                   np.ascontiguousarray(pred, np.float32).reshape(-1, 1, 2).copy(),
-                                                   winSize=self.win, maxLevel=self.levels, criteria=self.criteria,
-                                                   flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            p1, st, err = self._klt(img, item.gray, self.fe.to_pixels(xn_ref), pred)
             p1 = p1.reshape(-1, 2).astype(float)
             good = (st.ravel() == 1) & (err.ravel() < self.max_error) & \
                 (np.linalg.norm(p1 - pred, axis=1) < self.radius * radius_factor) & self.fe.in_image(p1, 1.0)
@@ -208,34 +206,78 @@ class _Matcher:
             return np.zeros(0, np.int64), np.zeros((0, 2))
         return np.concatenate(pids_out), self.fe.normalize(np.concatenate(px_out))
 
-    def _warped(self, img: np.ndarray, p0: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The reference image warped into the frame's view when that view is rotated or scaled.
+    def _homography(self, p0: np.ndarray, pred: np.ndarray) -> np.ndarray | None:
+        """The homography taking the reference image into the frame's view, or None when it is not worth it.
 
         Lucas–Kanade fits a translation of the template only: a patch turned by a few degrees
         (a survey's turn) or seen from nearer is measured off its centre or lost. The points'
         own correspondences (reference pixel → predicted pixel) give a homography; the
         reference warped by it has the frame's orientation and scale, and warped(H p0) is
-        exactly ref(p0), so the template stays centred on the point. Skipped (no resampling)
+        exactly ref(p0), so the template stays centred on the point. None (no resampling)
         when the homography's linear part at the points differs from the identity by less
         than ``warp_min_change`` (a turn of ~1.7° or a 3 % scale change; testing the rotation
         only gave 1.68 vs 1.80 mm ATE on reef_lens but 12.8 vs 7.7 mm on a survey whose altitude
         sweeps 0.5–3 m, housings bench no-port 320×240).
         """
         if self.warp_min_change <= 0 or len(p0) < 8:
-            return img, p0
+            return None
         H, _ = cv2.findHomography(p0.astype(np.float32), pred.astype(np.float32), 0)
         if H is None or not np.all(np.isfinite(H)):
-            return img, p0
+            return None
         c = p0.mean(0)
         w = H[2, :2] @ c + H[2, 2]
         u = (H[:2, :2] @ c + H[:2, 2]) / w
         J = (H[:2, :2] - np.outer(u, H[2, :2])) / w        # d(H p)/dp at the points' centre
         if np.linalg.norm(J - np.eye(2), 2) < self.warp_min_change:
+            return None
+        return H
+
+    def _warped(self, img: np.ndarray, p0: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The whole reference image warped into the frame's view (see ``_homography``), and ``p0`` with it."""
+        H = self._homography(p0, pred)
+        if H is None:
             return img, p0
         self.n_warped += 1
         warped = cv2.warpPerspective(img, H, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_REPLICATE)
         return warped, cv2.perspectiveTransform(p0.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
+
+    def _klt(self, ref: np.ndarray, gray: np.ndarray, p0: np.ndarray,
+             pred: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """KLT of reference pixels ``p0`` into ``gray`` seeded at ``pred``: (found px, status, error).
+
+        Only the region around the predictions is searched: the reference is resampled (by the
+        homography of ``_homography``, else shifted by whole pixels: an exact copy) into that box
+        of the frame and both are cropped to it, so a reference seeing a few points of the frame
+        costs a small pyramid and warp, not the whole image's (a frame searched from tens of
+        keyframes). The box's corner is a multiple of the coarsest pyramid level's step, so the
+        pyramids sample as the whole image's do.
+        """
+        H = self._homography(p0, pred)
+        exact = H is None
+        if exact:
+            d = np.round(np.median(pred - p0, axis=0))
+            H = np.array([[1.0, 0.0, d[0]], [0.0, 1.0, d[1]], [0.0, 0.0, 1.0]])
+        else:
+            self.n_warped += 1
+        step = 2 ** self.levels
+        pad = 2 * self.win[0] + 8
+        h, w = gray.shape[:2]
+        x0, y0 = (np.maximum(np.floor((pred.min(0) - pad) / step) * step, 0)).astype(int)
+        x1, y1 = np.minimum(np.ceil(pred.max(0) + pad), [w, h]).astype(int)
+        M = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ H
+        size = (int(x1 - x0), int(y1 - y0))
+        if exact:
+            tmpl = cv2.warpAffine(ref, M[:2], size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        else:
+            tmpl = cv2.warpPerspective(ref, M, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        q0 = cv2.perspectiveTransform(p0.reshape(-1, 1, 2).astype(np.float64), M).astype(np.float32)
+        off = np.array([x0, y0], float)
+        p1, st, err = cv2.calcOpticalFlowPyrLK(tmpl, np.ascontiguousarray(gray[y0:y1, x0:x1]), q0,
+                                               np.ascontiguousarray(pred - off, np.float32).reshape(-1, 1, 2),
+                                               winSize=self.win, maxLevel=self.levels, criteria=self.criteria,
+                                               flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        return p1.reshape(-1, 2).astype(float) + off, st, err
 
     def _spread(self, px: np.ndarray, pid: np.ndarray) -> np.ndarray:
         """Mask keeping at most ``max_points`` over a grid, the most-observed points of each cell first."""
@@ -254,6 +296,42 @@ class _Matcher:
         keep = np.zeros(n, bool)
         keep[order[rank < per_cell]] = True
         return keep
+
+
+def search_image(fe: Any, fr: Any, mode: str, sigma: float) -> np.ndarray:
+    """The grey image the refinement's KLT searches in (``refinement.klt_image``).
+
+    ``tracking``: tracking's (CLAHE and the frontend's enhancement); ``raw``: the plain grey
+    image; ``normalized``: the grey image with its local mean and contrast removed,
+    128 + 40 (g − μ) / √(σ_local² + 4), μ and σ_local² Gaussian-weighted over ``sigma`` px
+    (the +4, 2 grey levels, keeps flat sand from being stretched into noise). Lucas–Kanade
+    assumes a patch keeps its brightness between views; vignetting and a light that moves with
+    the camera break that smoothly across the image, which the normalisation removes (tested),
+    while CLAHE's per-tile histogram mapping is fixed to the image, not the scene, so the same
+    patch is mapped differently as it crosses tiles. reef_lens 450 frames (new points on):
+    ATE 1.27 mm (tracking) → 1.07 mm (normalized); raw 1.87 vs 1.77 mm (tracking) on an older map.
+    """
+    if mode not in ("tracking", "raw", "normalized"):
+        from vbm.errors import ConfigError
+        raise ConfigError(f"expected tracking, raw or normalized, got {mode!r}", field="refinement.klt_image")
+    if mode == "tracking":
+        gray = getattr(fr, "gray", None)        # prepared like tracking's (vbm.slam.processing)
+        return gray if gray is not None else fe.preprocess(fr.image)
+    from vbm.slam.frontend import downscale
+    img = fr.image
+    if hasattr(img, "gray_at"):
+        g = img.gray_at((fe.w, fe.h))
+    else:
+        g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
+        if (g.shape[1], g.shape[0]) != (fe.w, fe.h):
+            g = downscale(g, (fe.w, fe.h))
+    if mode == "raw":
+        return g
+    gf = g.astype(np.float32)
+    mu = cv2.GaussianBlur(gf, (0, 0), sigma)
+    d = gf - mu
+    sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), sigma) + 4.0)
+    return np.clip(128.0 + 40.0 * d / sd, 0, 255).astype(np.uint8)
 
 
 def refine_pose(T_cw: np.ndarray, X: np.ndarray, xn: np.ndarray, f: float, outlier_px: float,
@@ -388,6 +466,10 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     min_obs = int(cfg["min_observations"])
     retry_factor = float(cfg["retry_radius_factor"])
     matcher = _Matcher(slam, cfg, approximated)
+    new_points = bool(cfg["new_points"])
+    n_new_points, t_new = 0, 0.0
+    klt_image = str(cfg["klt_image"])
+    klt_sigma = float(cfg["klt_image_sigma_px"])
 
     # keyframe images per map: a frame is searched only from keyframes of the map its pose is in
     refs: dict[int, deque[tuple[int, int, np.ndarray]]] = {}
@@ -454,13 +536,19 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
         i = rec_of.get(int(fr.index))
         if i is None:
             continue
-        gray = getattr(fr, "gray", None)        # prepared like tracking's (vbm.slam.processing)
-        if gray is None:
-            gray = slam.fe.preprocess(fr.image)
+        gray = search_image(slam.fe, fr, klt_image, klt_sigma)
         seg = int(seg_of[i])
         k = kf_of_frame.get((int(fr.index), seg), -1)
         if k >= 0 and k in m.keyframes and m.keyframes[k].segment == seg:
-            refs.setdefault(seg, deque(maxlen=n_refs)).append((k, int(fr.index), gray))
+            own_refs = refs.setdefault(seg, deque(maxlen=n_refs))
+            if new_points and own_refs:
+                ts = time.perf_counter()
+                kp, _, gp = own_refs[-1]
+                orb_gray = gray if klt_image == "tracking" else search_image(slam.fe, fr, "tracking", klt_sigma)
+                n_new_points += densify_keyframe(m, slam.fe, m.keyframes[k], gray, m.keyframes[kp], gp, fr.image,
+                                                 cfg, matcher._warped, orb_gray)
+                t_new += time.perf_counter() - ts
+            own_refs.append((k, int(fr.index), gray))
         pending.append(_Item(i, int(fr.index), gray, poses[i], k, seg))
         ts = time.perf_counter()
         while pending and (ready(pending[0]) or len(pending) > max_pending):
@@ -513,14 +601,15 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     after = map_statistics(m, f, frame_obs, refined, rf)
     return {"enabled": True, "time_s": round(time.perf_counter() - t0, 3),
             "cpu_s": round(time.process_time() - c0, 3),
-            "timings_s": {"rematch": round(t_match, 3), "all_keyframes_search": round(t_search, 3), "bundle_adjustment": round(t_ba, 3),
+            "timings_s": {"new_points": round(t_new, 3), "rematch": round(t_match, 3),
+                          "all_keyframes_search": round(t_search, 3), "bundle_adjustment": round(t_ba, 3),
                           "pose_refinement": round(t_pose, 3)},
             "frames_rematched": n_posed, "frames_with_stored_observations": len(frame_obs),
             "frames_in_ba": ba["frames"], "ba_observations": ba["observations"],
             "ba_outliers_removed": ba["outliers"], "new_keyframe_observations": n_new_kf_obs,
             "all_keyframes_observations": n_kf_found, "keyframe_observations_remeasured": n_remeasured,
             "keyframe_images_warped": matcher.n_warped,
-            "points_fused": n_fused, "frame_poses_refined": n_written,
+            "points_fused": n_fused, "new_points": n_new_points, "frame_poses_refined": n_written,
             "maps": len({int(seg_of[i]) for i in rec_of.values()}),
             "maps_with_refined_frames": len({int(seg_of[i]) for i in refined}), "before": before, "after": after}
 
