@@ -140,7 +140,9 @@ def densify_keyframe(m: Map, fe: Any, kf: KeyFrame, gray: np.ndarray, other: Key
     if desc is None or not len(kps):
         return 0
     idx = np.flatnonzero(ok)[[kp.class_id for kp in kps]]
-    color = fe.colors(bgr, corners[idx]) if bgr is not None else np.full((len(idx), 3), 128, np.uint8)
+    if bgr is None:         # tracking's prepared grey frame only (the input is not read again): its grey
+        bgr = cv2.cvtColor(og, cv2.COLOR_GRAY2BGR)
+    color = fe.colors(bgr, corners[idx])
     new = m.add_points(X[idx], desc, color, segment=kf.segment)
     m.add_observations(kf, new, xn_c[idx])
     m.add_observations(other, new, xn_o[idx])

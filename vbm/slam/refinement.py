@@ -319,6 +319,10 @@ def search_image(fe: Any, fr: Any, mode: str, sigma: float) -> np.ndarray:
         return gray if gray is not None else fe.preprocess(fr.image)
     from vbm.slam.frontend import downscale
     img = fr.image
+    if img is None:         # tracking's prepared frames were kept (vbm.slam.processing): no input image
+        from vbm.errors import ConfigError
+        raise ConfigError(f"klt_image {mode} needs the input read again: set frontend.keep_prepared_mb to 0",
+                          field="refinement.klt_image")
     if hasattr(img, "gray_at"):
         g = img.gray_at((fe.w, fe.h))
     else:
