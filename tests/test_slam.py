@@ -407,3 +407,32 @@ def test_tracks_stay_one_length_when_interrupted_mid_append(monkeypatch):
     assert set(lengths.values()) == {5}, lengths
     tr.keep(tr.pid >= 0)    # what the save does
     assert len(tr) == 5
+
+
+def test_auto_mask_covers_the_same_region_at_any_input_size():
+    """The pre-pass searches full-size frames; its dilate_px margin is a processing-size setting,
+    so on frames twice the size it must be twice as wide (it was not: a quarter of it at 4K)."""
+    import cv2
+
+    from vbm.config import load_config
+    from vbm.slam.run import _auto_mask
+    from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
+
+    class Frames(list):
+        expected_frames = 20
+
+    clip = PlanarClip(default_camera(), survey_path(100))
+    small = []
+    for i in range(0, 100, 5):
+        img = clip.render(i)
+        cv2.putText(img, f"08:00:{i // 30:02d}.{(i * 33) % 1000:03d}", (5, 470),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        small.append(img)
+    big = [cv2.resize(im, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST) for im in small]
+    wrap = lambda ims: Frames(type("F", (), {"image": im}) for im in ims)   # noqa: E731
+    am = {**load_config("track")["frontend"]["auto_mask"], "frames": 20, "every": 1}
+    m1, _ = _auto_mask(wrap(small), am, 1.0)
+    m2, _ = _auto_mask(wrap(big), am, 2.0)
+    assert m1 is not None and m2 is not None
+    down = cv2.resize(m2, (m1.shape[1], m1.shape[0]), interpolation=cv2.INTER_NEAREST)
+    assert np.mean(down != m1) < 5e-4    # the same pixels hidden at either size (0.0029 with an unscaled margin)

@@ -78,8 +78,13 @@ def _load_mask(mask: Any, shape: tuple[int, int] | None = None) -> np.ndarray | 
     return img
 
 
-def _auto_mask(reader: Any, am: dict[str, Any]) -> tuple[np.ndarray | None, dict[str, Any]]:
-    """Static-overlay mask from a pre-pass over the first frames (only for re-iterable readers)."""
+def _auto_mask(reader: Any, am: dict[str, Any], input_scale: float = 1.0) -> tuple[np.ndarray | None, dict[str, Any]]:
+    """Static-overlay mask from a pre-pass over the first frames (only for re-iterable readers).
+
+    The frames are searched at the input's size, so ``dilate_px`` (a processing-size setting,
+    already scaled by scale_pixel_settings) is multiplied by ``input_scale`` = input width /
+    processing width: the margin covers the same part of the image at any input size.
+    """
     import cv2
 
     from vbm.slam.frontend import detect_static_overlay
@@ -93,7 +98,8 @@ def _auto_mask(reader: Any, am: dict[str, Any]) -> tuple[np.ndarray | None, dict
             grays.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
         if len(grays) >= n:
             break
-    m = detect_static_overlay(grays, int(am["max_range"]), float(am["max_static_fraction"]), int(am["dilate_px"]),
+    dilate = int(round(float(am["dilate_px"]) * input_scale))
+    m = detect_static_overlay(grays, int(am["max_range"]), float(am["max_static_fraction"]), dilate,
                               float(am["extend"]))
     if m is None:
         return None, {"used": False, "frames": len(grays)}
@@ -187,7 +193,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     auto_mask_info = None
     am = cfg["frontend"]["auto_mask"]
     if user_mask is None and bool(am["enabled"]):
-        user_mask, auto_mask_info = _auto_mask(reader, am)
+        user_mask, auto_mask_info = _auto_mask(reader, am, proc.input_size[0] / proc.size[0])
     fe = Frontend(cinfo.central, cfg["frontend"], proc.resize_mask(user_mask), proc.input_size)
     fe.refraction = refraction
     keep_mb = float(cfg["frontend"].get("keep_prepared_mb", 0)) if bool(cfg["refinement"]["enabled"]) else 0.0
