@@ -29,7 +29,7 @@ frontend:
   auto_width: 960               # auto's width: past ~1000 px more pixels cost time, not pose accuracy (bench/track_speed.py --sweep)
   auto_min_ratio: 1.25          # auto leaves inputs up to this x auto_width as they are (a 968 px clip is not resampled)
   pixel_reference_width: 640    # every *_px setting in this file is given at this width; scaled by processing width / this
-  pixel_noise_settings: [ransac_px, outlier_px, max_reproj_px, huber_px, ba_outlier_px, sim3_px, attach_px,
+  pixel_noise_settings: [ransac_px, outlier_px, max_outlier_px, max_reproj_px, huber_px, ba_outlier_px, sim3_px, attach_px,
                          epipolar_px, forward_backward_px, keyframe_refine_max_px, fuse_px]
                                 # of those, the tolerances of feature-localisation noise: scaled up with the width
                                 # but never below their value here (noise stays ~1 px on small images; windows scale both ways)
@@ -62,6 +62,12 @@ frontend:
       min_median_grey: 16       # no boost on dark frames (median grey below this): haze is bright, a dark frame's
                                 # texture is a few quantisation levels (a 2 %-bright stretch boosted gave a map
                                 # with 1.45 % ATE, 0.11 % without the boost)
+  specks:                       # hazy frames (contrast below target): no ORB keypoints on bright particle specks (marine snow,
+                                # backscatter), which outrank the seabed's weak corners there; Frontend.speck_free
+    enabled: true
+    size_px: 7                  # blobs narrower than this (the top-hat's opening)
+    factor: 4.0                 # standing out by this x the frame's top-hat spread (90th percentile - median)
+    margin_px: 4                # the mask grown by this around each speck
   auto_mask:                    # find burnt-in overlays (timestamps) when no --mask is given
     enabled: true
     frames: 20                  # frames sampled in a pre-pass over the start of the video
@@ -86,6 +92,8 @@ frontend:
 
 klt:
   window: 17                    # Lucas-Kanade window (px): 17 is as accurate as 21 on the basin and ~35 % cheaper
+  haze_window: 31               # on hazy frames (texture contrast below frontend.clahe.adaptive.target_contrast): the texture is weak,
+                                # a wider window measures it to a fraction of the noise (KLT.window)
   levels: 3                     # pyramid levels above the image (handles ~ 2^3 x window motion)
   guided_levels: 3              # levels when seeded by the predicted pose (a frame whose pose then fails or is thin is
                                 # tracked again at levels). 1 gives the same tracks (median 0.0002 px apart; prediction
@@ -124,6 +132,8 @@ tracking:
   ransac_iterations: 60         # PnP-RANSAC iterations (KLT outliers are few)
   refine_iterations: 10         # LM iterations of the pose-only refinement
   outlier_px: 2.5               # after refinement, residuals above this are outliers
+  max_outlier_px: 6.0           # ... or wider, up to this, when the frame's residuals are noisier (haze: 95 % of a
+                                # 2-D Gaussian of the residuals' own median; tracking.outlier_gate)
   refraction_passes: 2          # exact refraction: re-linearisations of the corrections in pose refinement
   min_inliers: 25               # fewer inliers -> lost
   max_velocity_time_ratio: 10.0 # constant-velocity prediction over uneven frame gaps: extrapolate at most this x the last gap

@@ -182,6 +182,7 @@ class Frontend:
         self.min_median_grey = float(ad.get("min_median_grey", 0.0))
         self.clip_every = max(1, int(ad.get("every_n_frames", 1)))
         self.last_clip = self.clip_limit
+        self.last_hazy = False     # the last preprocessed frame's texture contrast was below target (clip_for)
         o = cfg["orb"]
         self.orb = cv2.ORB_create(nfeatures=int(o["n_detect"]), scaleFactor=float(o["scale_factor"]),
                                   nlevels=int(o["levels"]), edgeThreshold=int(o["edge"]),
@@ -192,6 +193,13 @@ class Frontend:
                                        nlevels=int(o["levels"]), edgeThreshold=int(o["edge"]),
                                        patchSize=int(o["edge"]), fastThreshold=int(o["fast_threshold"]))
         self.n_features_wide = int(o["n_features_wide"])
+        sp = cfg.get("specks") or {}
+        self.specks = bool(sp.get("enabled", False))
+        self.hazy = False          # set per frame by the tracker (its ``last_hazy``): the speck mask applies
+        self.speck_kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (int(sp.get("size_px", 7)),) * 2)
+        self.speck_factor = float(sp.get("factor", 4.0))
+        r = int(sp.get("margin_px", 4))
+        self.speck_grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
         self.grid = (int(o["grid_cols"]), int(o["grid_rows"]))
         self.n_features = int(o["n_features"])
         self.border = int(o["edge"]) + 1
@@ -262,6 +270,7 @@ class Frontend:
         a boost turns into features that give poses (and a map) of poor accuracy.
         """
         g2 = gray[::2, ::2]   # every other pixel: white noise stays white
+        self.last_hazy = False
         if _median_u8(g2) < self.min_median_grey:
             self.last_clip = self.clip_limit
             return self.clip_limit
@@ -273,6 +282,8 @@ class Frontend:
         b = cv2.GaussianBlur(x, (0, 0), 1.5)
         band = 1.4826 * _median(cv2.absdiff(b, cv2.blur(b, (9, 9)))[::2, ::2])
         clip = self.clip_limit
+        # hazy: less texture contrast than the target (boosted, or too faint to tell from noise)
+        self.last_hazy = band < self.target_contrast
         if band > self.min_texture_ratio * fine:
             clip = float(np.clip(self.clip_limit * self.target_contrast / max(band, 1e-3), self.clip_limit,
                                  self.max_clip))
@@ -288,6 +299,9 @@ class Frontend:
         orb = self.orb_wide if wide else self.orb
         n = (self.n_features_wide if wide else self.n_features) if n is None else int(n)
         mask = self.mask
+        if self.specks and self.hazy:
+            keep = self.speck_free(gray)
+            mask = keep if mask is None else cv2.bitwise_and(mask, keep)
         if avoid is not None and len(avoid) and avoid_radius > 0:
             mask = np.full((self.h, self.w), 255, np.uint8) if mask is None else mask.copy()
             r = int(round(avoid_radius))
@@ -316,6 +330,23 @@ class Frontend:
         if desc is None or not sel:
             return np.zeros((0, 2)), np.zeros((0, 32), np.uint8)
         return np.array([k.pt for k in sel], float), desc
+
+    def speck_free(self, gray: np.ndarray) -> np.ndarray:
+        """Detection mask (255 = use) without the bright specks of particles in the water (marine
+        snow, backscatter): blobs smaller than ``specks.size_px`` standing out of the white
+        top-hat (image minus its grey opening) by more than ``specks.factor`` x the top-hat's
+        robust spread (90th percentile minus median, over every other pixel), grown by
+        ``margin_px``. A speck is the strongest corner in its cell, and in haze, where the
+        seabed keeps a fraction of a grey level of texture, most FAST corners are specks
+        (turbid survey: 3 in 4 ORB keypoints on 6 % of the image); they drift with the water,
+        not the seabed, so their tracks are outliers and starve the map of points. Applied on hazy
+        frames only (``hazy``: texture contrast below target): in clear water seabed corners outrank the
+        specks, and the mask took legitimate small bright corners (sample_data 0.20 -> 0.29 mm ATE)."""
+        g = gray.astype(np.float32)
+        top = g - cv2.morphologyEx(g, cv2.MORPH_OPEN, self.speck_kernel)
+        q50, q90 = np.percentile(top[::2, ::2], [50, 90])
+        speck = (top > q50 + self.speck_factor * max(float(q90 - q50), 1.0)).astype(np.uint8)
+        return np.where(cv2.dilate(speck, self.speck_grow) > 0, 0, 255).astype(np.uint8)
 
     def describe(self, gray: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """ORB descriptors at given positions: (descriptors [K,32], indices of px that got one)."""

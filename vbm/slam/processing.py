@@ -152,6 +152,7 @@ class PreparedFrame(NamedTuple):
     timestamp: float
     image: np.ndarray
     gray: np.ndarray
+    hazy: bool | None = None       # ``preprocess`` measured less texture contrast than its target (Frontend.last_hazy)
 
 
 class PreparedFrames:
@@ -193,11 +194,12 @@ class PreparedFrames:
         if every > 1:
             self._clip = getattr(self.frontend, "last_clip", None)
         self._i += 1
+        hazy = bool(getattr(self.frontend, "last_hazy", False))   # as measured by clip_for for this frame (or the one it reuses)
         t1 = time.thread_time()
         self.cpu["preprocess"] += t1 - t0
         self.n += 1
         self._last = t1
-        return PreparedFrame(int(fr.index), float(fr.timestamp), fr.image, gray)
+        return PreparedFrame(int(fr.index), float(fr.timestamp), fr.image, gray, hazy)
 
     def __iter__(self) -> Iterator[PreparedFrame]:
         self._last = 0.0   # thread_time of the new decode thread starts near 0
@@ -210,7 +212,7 @@ class PreparedFrames:
         self._kept = None
         kept = []
         for fr in self._ahead:
-            kept.append(PreparedFrame(fr.index, fr.timestamp, None, fr.gray))
+            kept.append(PreparedFrame(fr.index, fr.timestamp, None, fr.gray, fr.hazy))
             yield fr
         self._kept = kept   # only a pass read to its end is handed on
 

@@ -429,8 +429,11 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
         i = todo.get(int(fr.index))
         if i is not None:
             gray = getattr(fr, "gray", None)
+            hazy = getattr(fr, "hazy", None)
             if gray is None:
                 gray = slam.fe.preprocess(fr.image)
+                hazy = slam.fe.last_hazy
+            slam.fe.hazy = bool(hazy)          # as tracking saw the frame
             px, desc = slam.fe.detect(gray, wide=True)
             feats[i] = (px, desc, slam.fe.colors(fr.image, px))
         if int(fr.index) >= last:

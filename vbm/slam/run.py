@@ -230,7 +230,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
             except StopIteration:
                 break
             slam.timer.total["decode"] += time.perf_counter() - t0
-            rec = slam.process(int(fr.index), float(fr.timestamp), fr.image, fr.gray)
+            rec = slam.process(int(fr.index), float(fr.timestamp), fr.image, fr.gray, fr.hazy)
             if stage is not None and rec.keyframe:
                 stage.add(rec.index, fr.image)
             n += 1

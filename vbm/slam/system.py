@@ -124,11 +124,16 @@ class SlamSystem:
         self._orb_pending: tuple[int, Future] | None = None
 
     # ------------------------------------------------------------------------------------
-    def process(self, index: int, timestamp: float, bgr: np.ndarray, gray: np.ndarray | None = None) -> FrameRecord:
-        """Track one frame and return its record (``gray``: its ``fe.preprocess``, when done already)."""
+    def process(self, index: int, timestamp: float, bgr: np.ndarray, gray: np.ndarray | None = None,
+                hazy: bool | None = None) -> FrameRecord:
+        """Track one frame and return its record (``gray``: its ``fe.preprocess``, when done already,
+        ``hazy`` what that measured: ``Frontend.last_hazy``)."""
         if gray is None:
             with self.timer("preprocess"):
                 gray = self.fe.preprocess(bgr)
+                hazy = self.fe.last_hazy
+        # a hazy frame (little texture contrast): the wider KLT window, no keypoints on specks
+        self.klt.hazy = self.fe.hazy = bool(hazy)
         rec = FrameRecord(index, float(timestamp), "initializing", segment=self.segment)
         placed = False
         if self.mode == "init" and self._bridging:

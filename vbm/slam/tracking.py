@@ -97,6 +97,9 @@ class KLT:
     def __init__(self, cfg: dict[str, Any]):
         w = int(cfg["window"])
         self.win = (w, w)
+        wh = int(cfg.get("haze_window", w))
+        self.haze_win = (wh, wh)
+        self.hazy = False          # set per frame by the tracker: the frame's texture contrast is low
         self.levels = int(cfg["levels"])
         self.guided_levels = min(self.levels, int(cfg.get("guided_levels", self.levels)))
         self.criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(cfg["iterations"]), float(cfg["eps"]))
@@ -104,6 +107,18 @@ class KLT:
         self.fb = bool(cfg["forward_backward_check"])
         self.fb_px = float(cfg["forward_backward_px"])
         self._pyr_prev = None
+
+    @property
+    def window(self) -> tuple[int, int]:
+        """The Lucas-Kanade window for the current frame: ``haze_window`` on a hazy frame (``hazy``).
+
+        KLT's position error is the image noise over the texture gradient, averaged over the
+        window (its 2x2 gradient matrix grows with the window's area); a hazy, CLAHE-boosted frame
+        keeps a fraction of a grey level of texture under amplified noise, and a 17 px window
+        then slides by pixels: on the turbid survey a 31 px window halved the losses (seed 1:
+        30 -> 14 in 300 frames) and poses 98 % of the frames instead of 89 %. Clear frames keep
+        ``window`` (cost: ~3x the pixels per feature)."""
+        return self.haze_win if self.hazy else self.win
 
     def track(self, prev: np.ndarray, cur: np.ndarray, pts: np.ndarray,
               guess: np.ndarray | None = None, levels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -117,11 +132,12 @@ class KLT:
         if guess is not None:
             p1 = np.ascontiguousarray(guess, np.float32).reshape(-1, 1, 2).copy()
             flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-        p1, st, err = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=self.win, maxLevel=levels,
+        win = self.window
+        p1, st, err = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=win, maxLevel=levels,
                                                criteria=self.criteria, flags=flags)
         ok = (st.ravel() == 1) & (err.ravel() < self.max_error)
         if self.fb and ok.any():
-            pb, stb, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=self.win,
+            pb, stb, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=win,
                                                   maxLevel=levels, criteria=self.criteria,
                                                   flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
             ok &= (stb.ravel() == 1) & (np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < self.fb_px)
@@ -140,7 +156,7 @@ class KLT:
             return px
         p0 = np.ascontiguousarray(anchor_px, np.float32).reshape(-1, 1, 2)
         p1 = np.ascontiguousarray(px, np.float32).reshape(-1, 1, 2).copy()
-        p1, st, err = cv2.calcOpticalFlowPyrLK(anchor_img, cur, p0, p1, winSize=self.win, maxLevel=1,
+        p1, st, err = cv2.calcOpticalFlowPyrLK(anchor_img, cur, p0, p1, winSize=self.window, maxLevel=1,
                                                criteria=self.criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         p1 = p1.reshape(-1, 2)
         ok = (st.ravel() == 1) & (err.ravel() < self.max_error) & \
@@ -189,13 +205,33 @@ def estimate_pose(X: np.ndarray, xn: np.ndarray, T_guess: np.ndarray | None, f: 
     xp, z = project(T, Xc)
     err = np.linalg.norm(xp - xc, axis=1) * f
     inl_mask = mask
-    mask = (z > 0) & (err < float(cfg["outlier_px"]))
+    mask = (z > 0) & (err < outlier_gate(err[z > 0], cfg))
     if mask.sum() < min_inl:
         return PoseEstimate(False, T, mask, int(mask.sum()))
     if not np.array_equal(mask, inl_mask):   # the same set (~90 % of frames): already its optimum
         rv, tv = cv2.solvePnPRefineLM(Xc[mask], xc[mask], I3, None, rv, tv, crit)
         T = rt_to_pose(rv, tv)
     return PoseEstimate(True, T, mask, int(mask.sum()))
+
+
+def outlier_gate(err: np.ndarray, cfg: dict[str, Any]) -> float:
+    """Residual (px) above which a correspondence is an outlier after the pose refinement.
+
+    ``outlier_px`` where features are localised to a pixel (clear water); wider when the frame's
+    own residuals say its features are noisier: KLT on a low-contrast, CLAHE-boosted frame (haze,
+    turbid water) measures to 1-2 px, and a fixed 2.5 px gate then drops most of the map's
+    tracks within a few frames (turbid survey: 494 inliers at initialisation, 82 four frames
+    later, lost every 10-40 frames). The noise is estimated from the residuals below
+    ``max_outlier_px`` (gross outliers, particles drifting with the water, lie beyond it): for a
+    2-D Gaussian the residual's median is 1.177 sigma and 95 % lie within 2.45 sigma (ORB-SLAM's
+    chi-square gate of 5.99 sigma^2, 2 degrees of freedom). The gate is that, between
+    ``outlier_px`` and ``max_outlier_px``."""
+    lo = float(cfg["outlier_px"])
+    hi = float(cfg.get("max_outlier_px", lo))
+    near = err[err < hi]
+    if hi <= lo or len(near) < 6:
+        return lo
+    return float(np.clip(2.45 * float(np.median(near)) / 1.177, lo, hi))
 
 
 def refit_pose(T_cw: np.ndarray, X: np.ndarray, xn: np.ndarray, f: float, cfg: dict[str, Any],
