@@ -292,8 +292,9 @@ refinement:                     # offline pass after the last frame, for recorde
   klt_window: 17                # its Lucas-Kanade window (px); 25 gave 3.21 mm ATE on reef_lens 450 frames vs 2.52 (noise σ 3: a wider
                                 # window averages noise but spans more depth change between views)
   klt_image: tracking           # the image that KLT searches: tracking's (CLAHE), raw grey, or normalized (local mean
-                                # and contrast removed over klt_image_sigma_px; vignetting-proof). reef_lens 450 frames
-                                # (new points on) 1.27 -> 1.07 mm ATE with normalized, but sample_data 0.15 -> 0.31 mm
+                                # and contrast removed over klt_image_sigma_px; vignetting-proof; needs
+                                # frontend.keep_prepared_mb 0). With new points, tracking -> normalized: reef_lens 450
+                                # frames seed 0 1.27 -> 1.07 mm ATE, seed 1 1.54 -> 1.28 mm, but sample_data 0.28 -> 0.31 mm
   klt_image_sigma_px: 6.0       # normalized: the Gaussian scale of that local mean and contrast (px)
   new_points: true              # at each keyframe, corners away from its points found in the previous keyframe
                                 # (KLT seeded at the local map depth, forward-backward checked) become map points;

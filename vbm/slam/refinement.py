@@ -308,8 +308,9 @@ def search_image(fe: Any, fr: Any, mode: str, sigma: float) -> np.ndarray:
     assumes a patch keeps its brightness between views; vignetting and a light that moves with
     the camera break that smoothly across the image, which the normalisation removes (tested),
     while CLAHE's per-tile histogram mapping is fixed to the image, not the scene, so the same
-    patch is mapped differently as it crosses tiles. reef_lens 450 frames (new points on):
-    ATE 1.27 mm (tracking) → 1.07 mm (normalized); raw 1.87 vs 1.77 mm (tracking) on an older map.
+    patch is mapped differently as it crosses tiles. With new points, tracking → normalized:
+    reef_lens 450 frames seed 0 1.27 → 1.07 mm ATE, seed 1 1.54 → 1.28 mm, but sample_data
+    0.28 → 0.31 mm, so tracking's stays the default; raw 1.87 vs 1.77 mm (tracking) on an older map.
     """
     if mode not in ("tracking", "raw", "normalized"):
         from vbm.errors import ConfigError
