@@ -45,7 +45,10 @@ def test_demo_runs_the_whole_chain_within_the_documented_bounds(tmp_path: Path, 
     for f in ("dense.ply", "mesh.ply", "ortho.png", "ortho.tif", "ortho.pgw", "dem.png", "dem.tif", "dem.tfw",
               "rugosity.png", "map.md"):
         assert (out / "map" / f).exists(), f
-    assert m["dense_points"] >= 50 * m["sparse_points"]
+    # >= 50x the points tracking mapped (the offline refinement adds its own, vbm/slam/densify.py:
+    # 2.5k -> 9.5k on this dive, so map.ply is no longer what "sparse" meant here)
+    tracked = json.loads((out / "run" / "run.json").read_text())["refinement"]["before"]["points"]
+    assert tracked <= m["sparse_points"] and m["dense_points"] >= 50 * tracked, (tracked, m["sparse_points"])
     from vbm.evaluate.dem import compare_dem
     from vbm.evaluate.map_accuracy import ReferenceSurface, map_accuracy
     from vbm.evaluate.ortho import register_orthophoto

@@ -118,3 +118,22 @@ def test_preprocess_tells_hazy_frames_from_clear_and_dark_ones():
     assert fe.last_hazy and fe.last_clip > fe.clip_limit
     fe.preprocess((img.astype(np.float32) * 0.02).astype(np.uint8))           # a dark frame
     assert not fe.last_hazy
+
+
+def test_the_outlier_gate_opens_on_hazy_frames_only():
+    """The frame's pose settings: the gate may follow the residuals' noise on a hazy frame; on a
+    clear one it stays at outlier_px (opened by sensor noise, it let in mismatches: reef_lens
+    1.33 -> 1.69 mm ATE)."""
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
+    from vbm.slam.system import SlamSystem
+    from vbm.slam.tracking import outlier_gate
+    cam = default_camera()
+    cfg = default_config()
+    img = PlanarClip(cam, survey_path(1), noise=0.5).render(0)
+    slam = SlamSystem(Frontend(cam, cfg["frontend"]), cfg)
+    noisy = np.abs(np.random.default_rng(1).normal(0, 1.8, (500, 2))).sum(1)   # residuals of ~2 px noise
+    slam.process(0, 0.0, img)
+    assert not slam.fe.hazy and outlier_gate(noisy, slam._pose_cfg) == cfg["tracking"]["outlier_px"]
+    slam.process(1, 1 / 15, (img.astype(np.float32) * 0.08 + 180).astype(np.uint8))
+    assert slam.fe.hazy and outlier_gate(noisy, slam._pose_cfg) > cfg["tracking"]["outlier_px"]

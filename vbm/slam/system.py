@@ -80,6 +80,7 @@ class SlamSystem:
         self.fe = frontend
         self.ba_worker = ba_worker
         self.cfg = cfg
+        self._pose_cfg = cfg["tracking"]        # the frame's pose settings (process: the gate follows haze)
         # --scale-markers: a vbm.markers MarkerDetector of the layout (fiducial sizes fix the scale
         # at initialisation, vbm.slam.marker_scale); set by track_video, None otherwise
         self.scale_detector: Any = None
@@ -132,8 +133,13 @@ class SlamSystem:
             with self.timer("preprocess"):
                 gray = self.fe.preprocess(bgr)
                 hazy = self.fe.last_hazy
-        # a hazy frame (little texture contrast): the wider KLT window, no keypoints on specks
+        # a hazy frame (little texture contrast): the wider KLT window, no keypoints on specks, and
+        # the outlier gate follows the residuals' noise (tracking.outlier_gate); on other frames it
+        # stays at outlier_px: opened there by noise (reef_lens, sensor noise sigma 3 grey levels) it
+        # let in mismatches, 1.33 -> 1.69 mm ATE
         self.klt.hazy = self.fe.hazy = bool(hazy)
+        tc = self.cfg["tracking"]
+        self._pose_cfg = tc if hazy else {**tc, "max_outlier_px": tc["outlier_px"]}
         rec = FrameRecord(index, float(timestamp), "initializing", segment=self.segment)
         placed = False
         if self.mode == "init" and self._bridging:
@@ -373,8 +379,8 @@ class SlamSystem:
             pp = np.array([pid_of[i] for i in hid[sel].tolist()], np.int64)
             alive = m.alive[pp]
             Xh, xh = m.xyz[pp[alive]], self.fe.normalize(hpx[sel][alive])
-            est = refine_exact(estimate_pose(Xh, xh, T_prev, self.fe.f, self.cfg["tracking"]), Xh, xh,
-                               self.cfg["tracking"], self.fe.refraction)
+            est = refine_exact(estimate_pose(Xh, xh, T_prev, self.fe.f, self._pose_cfg), Xh, xh,
+                               self._pose_cfg, self.fe.refraction)
             if est.ok:
                 r = self.records[ri]
                 r.state, r.ref_kf, r.T_c_ref, r.inliers = "tracked", kf0.id, est.T_cw, float(est.n_inliers)
@@ -482,8 +488,8 @@ class SlamSystem:
             mapped = tr.pid >= 0
             xn = fe.normalize(tr.px)
             X = m.xyz[tr.pid[mapped]]
-            est = refine_exact(estimate_pose(X, xn[mapped], T_pred, fe.f, self.cfg["tracking"]), X, xn[mapped],
-                               self.cfg["tracking"], fe.refraction)
+            est = refine_exact(estimate_pose(X, xn[mapped], T_pred, fe.f, self._pose_cfg), X, xn[mapped],
+                               self._pose_cfg, fe.refraction)
         return est, mapped, xn
 
     def _orb(self, index: int, gray: np.ndarray, wide: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -551,7 +557,7 @@ class SlamSystem:
         kp_xn = fe.normalize(kp_px[kj])
         X = np.r_[m.xyz[tr.pid[inl]], m.xyz[pj]]
         x = np.r_[fe.normalize(tr.px[inl]), kp_xn]
-        est2 = estimate_pose(X, x, est.T_cw, fe.f, self.cfg["tracking"])
+        est2 = estimate_pose(X, x, est.T_cw, fe.f, self._pose_cfg)
         if not est2.ok or est2.n_inliers <= est.n_inliers:
             return False
         keep = tr.pid < 0                              # candidates stay
