@@ -231,18 +231,26 @@ def test_frontend_mask_hides_overlay_and_checks_size():
         fe.preprocess(np.zeros((240, 320, 3), np.uint8))
 
 
+def _frames_with_a_timestamp(n: int = 100, every: int = 5) -> list[np.ndarray]:
+    """Survey frames (BGR) with a white date/time line burnt in at the bottom, like a camera's overlay."""
+    import cv2
+
+    from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
+    clip = PlanarClip(default_camera(), survey_path(n))
+    frames = []
+    for i in range(0, n, every):
+        img = clip.render(i)
+        cv2.putText(img, f"2020-07-01 08:00:{i // 30:02d}.{(i * 33) % 1000:03d}", (5, 470),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+        frames.append(img)
+    return frames
+
+
 def test_static_overlay_is_found_and_masked():
     import cv2
 
     from vbm.slam.frontend import detect_static_overlay
-    from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
-    clip = PlanarClip(default_camera(), survey_path(100))
-    grays = []
-    for i in range(0, 100, 5):
-        img = clip.render(i)
-        cv2.putText(img, f"2020-07-01 08:00:{i // 30:02d}.{(i * 33) % 1000:03d}", (5, 470),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-        grays.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    grays = [cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) for img in _frames_with_a_timestamp()]
     m = detect_static_overlay(grays, 15, 0.2, 6, 0.5)
     assert m is not None
     ys, xs = np.nonzero(m == 0)
@@ -416,18 +424,11 @@ def test_auto_mask_covers_the_same_region_at_any_input_size():
 
     from vbm.config import load_config
     from vbm.slam.run import _auto_mask
-    from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
 
     class Frames(list):
         expected_frames = 20
 
-    clip = PlanarClip(default_camera(), survey_path(100))
-    small = []
-    for i in range(0, 100, 5):
-        img = clip.render(i)
-        cv2.putText(img, f"08:00:{i // 30:02d}.{(i * 33) % 1000:03d}", (5, 470),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
-        small.append(img)
+    small = _frames_with_a_timestamp()
     big = [cv2.resize(im, None, fx=2, fy=2, interpolation=cv2.INTER_NEAREST) for im in small]
     wrap = lambda ims: Frames(type("F", (), {"image": im}) for im in ims)   # noqa: E731
     am = {**load_config("track")["frontend"]["auto_mask"], "frames": 20, "every": 1}
