@@ -133,7 +133,8 @@ tracking:
   refine_iterations: 10         # LM iterations of the pose-only refinement
   outlier_px: 2.5               # after refinement, residuals above this are outliers
   max_outlier_px: 6.0           # ... or wider, up to this, when the frame's residuals are noisier (haze: 95 % of a
-                                # 2-D Gaussian of the residuals' own median; tracking.outlier_gate)
+                                # 2-D Gaussian of the residuals' own median; tracking.outlier_gate); on hazy frames only
+                                # (SlamSystem.process: opened on clear ones it let in mismatches, reef_lens 1.33 -> 1.69 mm)
   refraction_passes: 2          # exact refraction: re-linearisations of the corrections in pose refinement
   min_inliers: 25               # fewer inliers -> lost
   max_velocity_time_ratio: 10.0 # constant-velocity prediction over uneven frame gaps: extrapolate at most this x the last gap

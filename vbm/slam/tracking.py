@@ -225,7 +225,8 @@ def outlier_gate(err: np.ndarray, cfg: dict[str, Any]) -> float:
     ``max_outlier_px`` (gross outliers, particles drifting with the water, lie beyond it): for a
     2-D Gaussian the residual's median is 1.177 sigma and 95 % lie within 2.45 sigma (ORB-SLAM's
     chi-square gate of 5.99 sigma^2, 2 degrees of freedom). The gate is that, between
-    ``outlier_px`` and ``max_outlier_px``."""
+    ``outlier_px`` and ``max_outlier_px``. The tracker passes ``max_outlier_px`` = ``outlier_px``
+    on frames that are not hazy (SlamSystem.process), which keeps the gate fixed there."""
     lo = float(cfg["outlier_px"])
     hi = float(cfg.get("max_outlier_px", lo))
     near = err[err < hi]
