@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vbm.geometry.lie import pose_inverse
+from vbm.geometry.plane import plane_from_origin
 from vbm.slam.bow import Vocabulary
 from vbm.slam.loop_closing import (LoopCandidate, apply_sim3_to_keyframe, correct_loop, fuse_points,
                                    other_maps_near_in_time, verify)
@@ -58,11 +59,7 @@ def _seabed_plane(P: np.ndarray, n_min: int) -> tuple[float, np.ndarray, float, 
         if keep.sum() < n_min:
             return None
         P = P[keep]
-    c = P.mean(0)
-    n = np.linalg.svd(P - c, full_matrices=False)[2][2]
-    d = abs(float(c @ n))
-    r = (P - c) @ n
-    return d, n, 1.4826 * float(np.median(np.abs(r))) / d, len(P)
+    return plane_from_origin(P)
 
 
 def _plane_scale(P_old: np.ndarray, P_new: np.ndarray, cfg: dict[str, Any]) -> tuple[float, float] | None:

@@ -36,27 +36,26 @@ import cv2
 import numpy as np
 
 from vbm.geometry.lie import pose_inverse
+from vbm.geometry.plane import plane_from_origin
 from vbm.geometry.triangulation import checked_triangulation
 from vbm.slam.map import KeyFrame, Map
+from vbm.slam.refinement import frame_poses
 from vbm.slam.relocalizer import match_descriptors, relocalize
 from vbm.slam.tracking import estimate_pose, project, refine_exact
 from vbm.slam.wide_baseline import local_window, track_wide
 
 
 def record_poses(slam: Any) -> list[tuple[np.ndarray, int, int] | None]:
-    """(world→camera pose, map segment, surviving reference keyframe) of every record, None without a pose."""
+    """(world→camera pose, map segment, surviving reference keyframe) of every record, None without
+    a pose (the poses and segments of ``refinement.frame_poses``)."""
+    poses, seg = frame_poses(slam)
     out: list[tuple[np.ndarray, int, int] | None] = []
-    atlas = slam.atlas
-    for r in slam.records:
-        kp = slam.keyframe_pose(r.ref_kf) if (r.T_c_ref is not None and r.ref_kf >= 0) else None
-        if kp is None:
+    for r, T, s in zip(slam.records, poses, seg.tolist()):
+        if T is None:
             out.append(None)
             continue
-        T_kf, seg, scale_now = kp
-        T_rel = r.T_c_ref.copy()
-        T_rel[:3, 3] *= scale_now / r.ref_scale     # Sim(3) corrections since the frame was tracked
-        k = atlas.surviving(r.ref_kf)
-        out.append((T_rel @ T_kf, int(seg), -1 if k is None else int(k)))
+        k = slam.atlas.surviving(r.ref_kf)
+        out.append((T, int(s), -1 if k is None else int(k)))
     return out
 
 
@@ -95,12 +94,7 @@ def _ransac_plane(P: np.ndarray, cfg: dict[str, Any], iterations: int = 200
             best = inl
     if best.sum() < max(n_min, 0.5 * len(P)):
         return None
-    Q = P[best]
-    c = Q.mean(0)
-    n = np.linalg.svd(Q - c, full_matrices=False)[2][2]
-    d = abs(float(c @ n))
-    r = (Q - c) @ n
-    return d, n, 1.4826 * float(np.median(np.abs(r))) / max(d, 1e-12), int(best.sum())
+    return plane_from_origin(P[best])
 
 
 @dataclass
