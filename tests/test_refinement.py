@@ -31,6 +31,120 @@ def tracked():
     return _fresh_track()
 
 
+def test_refinement_pulls_perturbed_frame_poses_back_and_lengthens_tracks(tracked):
+    from vbm.slam.refinement import refine_offline
+    slam, clip, cfg = tracked
+    gt = clip.T_wc[:, :3, 3]
+    idx, c = _centres(slam)
+    ate_tracked = _ate(c, gt[idx])
+    # knock every non-keyframe pose off by ~2-3 px (within the search radius: refinement is not relocalisation)
+    rng = np.random.default_rng(3)
+    kf_frames = {kf.frame for kf in slam.map.keyframes.values()}
+    for r in slam.records:
+        if r.T_c_ref is not None and r.index not in kf_frames:
+            D = np.eye(4)
+            D[:3, :3] = so3_exp(rng.normal(0, np.radians(0.15), 3))
+            D[:3, 3] = rng.normal(0, 0.006, 3)
+            r.T_c_ref = D @ r.T_c_ref
+    idx, c = _centres(slam)
+    ate_perturbed = _ate(c, gt[idx])
+    n0 = slam.map.n_points                  # the tracked points (new points start with two observations)
+    len0 = slam.map.n_observations()[:n0][slam.map.alive[:n0]].mean()
+    rep = refine_offline(slam, clip, cfg["refinement"])
+    idx2, c2 = _centres(slam)
+    ate_refined = _ate(c2, gt[idx2])
+    assert len(idx2) == len(idx)
+    assert ate_perturbed > 5 * ate_tracked
+    assert ate_refined < 0.2 * ate_perturbed, (ate_tracked, ate_perturbed, ate_refined)
+    assert ate_refined < 1.2 * ate_tracked, (ate_tracked, ate_refined)
+    b, a = rep["before"], rep["after"]
+    assert a["keyframe_observations"] > b["keyframe_observations"]
+    alive0 = slam.map.alive[:n0]
+    assert slam.map.n_observations()[:n0][alive0].mean() > len0
+    assert rep["new_points"] > 0.5 * alive0.sum()
+    assert a["frame_observations"] > 20 * len(idx)
+    assert rep["frame_poses_refined"] >= 0.95 * len(idx)
+    assert a["reprojection_rms_px"] < 1.0
+
+
+def test_refinement_is_on_by_default_refines_each_map_and_no_refine_skips_it(tmp_path):
+    import pandas as pd
+
+    from vbm.camera.pinhole import PinholeCamera
+    cam = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
+    T = survey_path(90, speed=0.008)
+    track_video(TwoSeabeds(cam, T, 40, 50), cam, {"relocalization": {"new_map_after_frames": 6}}, tmp_path / "on")
+    on = json.loads((tmp_path / "on" / "run.json").read_text())
+    ref = on["refinement"]
+    assert ref["enabled"] and ref["time_s"] > 0 and "refinement" in on["timings_s"]
+    for k in ("reprojection_rms_px", "keyframe_observations", "mean_track_length_keyframes"):
+        assert k in ref["before"] and k in ref["after"]
+    # two maps, each refined against its own points; no posed frame loses its pose
+    assert len(on["segments"]) == 2 and ref["maps"] == 2 and ref["maps_with_refined_frames"] == 2
+    df = pd.read_csv(tmp_path / "on" / "trajectory.csv")
+    posed = df["x"].notna()
+    assert posed.sum() == on["counts"]["posed"] == ref["frames_rematched"] >= 70
+    assert not ((df["state"] == "lost") & posed).any()
+    assert ref["frame_poses_refined"] >= 0.9 * ref["frames_rematched"]
+    for k in range(2):
+        g = df[posed & (df["segment"] == k)]
+        est, gt = g[["x", "y", "z"]].to_numpy(), T[g["frame"].to_numpy(), :3, 3]
+        assert _ate(est, gt) < 0.005 * float(np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1)))
+    # switched off: recorded as such (a few frames suffice, it is decided before any work)
+    few = PlanarClip(cam, T[:8], texture_size=1024)
+    track_video(few, cam, {"refinement": {"enabled": False}}, tmp_path / "off")
+    off = json.loads((tmp_path / "off" / "run.json").read_text())
+    assert off["refinement"]["enabled"] is False and "refinement" not in off["timings_s"]
+    # a generator cannot be read twice: tracked, not refined
+    track_video((fr for fr in few), cam, {}, tmp_path / "live")
+    live = json.loads((tmp_path / "live" / "run.json").read_text())
+    assert live["refinement"]["enabled"] is False and "live" in live["refinement"]["reason"]
+
+
+def test_search_all_keyframes_finds_a_revisited_point_and_its_duplicate():
+    """A place seen again: points of the first pass are found among a later keyframe's ORB
+    keypoints by projection + descriptor — a free keypoint becomes an observation, one that is
+    already another point (the same place mapped twice) gives a pair to fuse; a keypoint with
+    another descriptor or far from the projection, or a point seen once, is left alone."""
+    from vbm.slam.map import Map
+    from vbm.slam.refinement import search_all_keyframes
+    from vbm.slam.tracking import project
+    rng = np.random.default_rng(0)
+    m = Map()
+    X = np.c_[rng.uniform(-0.5, 0.5, (6, 2)), rng.uniform(1.8, 2.2, 6)]
+    desc = rng.integers(0, 256, (6, 32), dtype=np.uint8)
+    pid = m.add_points(X, desc, np.zeros((6, 3), np.uint8))
+    T = [np.eye(4) for _ in range(3)]
+    T[1][:3, 3] = [-0.1, 0, 0]
+    T[2][:3, 3] = [0.05, 0.02, 0]         # the revisit: no observations of the points yet
+    kfs = [m.new_keyframe(i, float(i), T[i]) for i in range(3)]
+    for kf in kfs[:2]:
+        m.add_observations(kf, pid[:5], project(kf.T_cw, X[:5])[0])
+    m.add_observations(kfs[0], pid[5:], project(kfs[0].T_cw, X[5:])[0])
+    dup = m.add_points(X[[1]] + 0.001, desc[[1]], np.zeros((1, 3), np.uint8))   # point 1 mapped again
+    m.add_observations(kfs[1], dup, project(kfs[1].T_cw, X[[1]])[0])
+    m.add_observations(kfs[2], dup, project(kfs[2].T_cw, X[[1]])[0])
+    xn2 = project(T[2], X)[0]
+    kp_desc = desc.copy()
+    kp_desc[3] ^= 0xFF                     # point 3's keypoint looks different
+    xn2[4] += 20 / 500                     # point 4's keypoint is 20 px off its projection
+    kf2 = kfs[2]
+    kf2.kp_xn, kf2.desc = xn2.astype(np.float32), kp_desc
+    kf2.kp_pid = np.full(6, -1, np.int64)
+    kf2.kp_pid[1] = dup[0]
+    cfg = {"all_keyframes_radius_px": 8.0, "all_keyframes_max_hamming": 50, "all_keyframes_ratio": 0.8}
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.slam.frontend import Frontend
+    fe = Frontend(PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5), default_config()["frontend"])
+    n_added, pairs = search_all_keyframes(m, fe, cfg)
+    seen_in_2 = set(kf2.pids.tolist())
+    # point 5 has one observation (unconstrained): not searched
+    assert seen_in_2 == {0, 2, int(dup[0])}
+    assert n_added == 2
+    assert pairs == [(int(dup[0]), 1)] or pairs == [(1, int(dup[0]))]
+    assert kf2.kp_pid[0] == 0 and kf2.kp_pid[3] == -1
+
+
 def _fresh_track():
     """The 60-frame planar survey tracked (a new one per call: ``tracked`` is changed by its tests)."""
     from vbm.camera.pinhole import PinholeCamera
