@@ -287,3 +287,48 @@ def test_av_frame_grey_at_a_smaller_size_is_opencvs_grey_and_area_resize(tmp_pat
     assert g.shape == (120, 160) and g.dtype == np.uint8
     # luma from the Y plane (full range) vs grey from the clipped BGR: within a few levels
     assert np.abs(g.astype(int) - ref).mean() < 2.5 and np.abs(g.astype(int) - ref).max() <= 12
+
+
+def _decode_order_stamped_video(path, n=40, fps=20):
+    """An H.264 video with B-frames whose packets are re-stamped pts = dts (decode order), as a
+    muxer that drops the reorder information writes them; each frame's grey level is its index."""
+    av = pytest.importorskip("av")
+    if "libx264" not in av.codecs_available:
+        pytest.skip("PyAV without libx264")
+    raw = path.with_suffix(".raw.mp4")
+    with av.open(str(raw), "w") as out:
+        s = out.add_stream("libx264", rate=fps)
+        s.width, s.height, s.pix_fmt = 64, 48, "yuv420p"
+        s.options = {"bf": "3", "g": "12", "crf": "10"}
+        for i in range(n):
+            img = np.full((48, 64, 3), 5 * i, np.uint8)
+            out.mux(s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")))
+        out.mux(s.encode(None))
+    with av.open(str(raw)) as src, av.open(str(path), "w") as dst:
+        ins = src.streams.video[0]
+        o = dst.add_stream_from_template(ins)
+        packets = [p for p in src.demux(ins) if p.size]
+        d0 = min(p.dts for p in packets)
+        for p in packets:
+            p.dts = p.pts = p.dts - d0   # decode-order times
+            p.stream = o
+            dst.mux(p)
+    return path
+
+
+def test_times_in_decode_order_are_ignored_and_frames_keep_presentation_order(tmp_path):
+    # a real case: AQUALOC's HEVC clip (shared data) is stamped this way: 0, 100, 150, 50 ms
+    from vbm.io.av_capture import times_in_decode_order
+    path = _decode_order_stamped_video(tmp_path / "decode_order.mp4")
+    assert times_in_decode_order(path)
+    for decoder in ("cv2", "av"):
+        r = FrameReader(path, decoder=decoder)
+        assert "decode order" in r.timestamps_from
+        frames = list(r)
+        assert len(frames) == 40
+        assert [f.timestamp for f in frames] == pytest.approx([i / 20 for i in range(40)])
+        levels = [grey_level(np.asarray(f.image)) for f in frames]
+        assert np.all(np.diff(levels) > 2)   # the decoder's output order is the presentation order
+    # a properly stamped B-frame video keeps its container times
+    assert not times_in_decode_order(tmp_path / "decode_order.raw.mp4")
+    assert FrameReader(tmp_path / "decode_order.raw.mp4").timestamps_from == "container frame times"

@@ -38,6 +38,51 @@ def available() -> bool:
     return av is not None
 
 
+# A reordering codec holds at most this many frames back (H.264 / HEVC decoded picture buffer)
+MAX_REORDER_FRAMES = 16
+# Packets looked at before deciding that a reordering stream's times are its decode order
+_STAMP_PROBE_PACKETS = 32
+
+
+def times_in_decode_order(path: str | Path) -> bool:
+    """Whether the container stamps the frames of a reordering (B-frame) stream in decode order.
+
+    Some muxers (a raw H.264 / HEVC stream remuxed without its reorder information) write
+    pts = dts in decode order. Decoders still output the frames in presentation order, so
+    their container times come out permuted: AQUALOC's clip gives 0, 100, 150, 50, 250 ms for
+    its first frames, a 20 fps video whose images are in order. Such times cannot time the
+    frames. The cheap tests first: a stream that does not reorder, or whose packets carry
+    pts != dts, is stamped properly; otherwise the first frames are decoded and their times
+    must increase. False when PyAV is missing or cannot read the file (OpenCV's times are used).
+    """
+    if av is None:
+        return False
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            if not stream.codec_context.has_b_frames:
+                return False
+            for i, packet in enumerate(container.demux(stream)):
+                if packet.pts is not None and packet.dts is not None and packet.pts != packet.dts:
+                    return False
+                if i >= _STAMP_PROBE_PACKETS:
+                    break
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            last = None
+            for i, frame in enumerate(container.decode(stream)):
+                if frame.pts is not None:
+                    if last is not None and frame.pts <= last:
+                        return True
+                    last = frame.pts
+                if i >= 2 * MAX_REORDER_FRAMES:
+                    break
+    except (av.error.FFmpegError, IndexError, OSError):
+        return False
+    return False
+
+
 class DecodedFrame:
     """A decoded video frame, converted on demand: ``gray_at(size)`` (swscale) or as BGR (``bgr``).
 

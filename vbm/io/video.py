@@ -94,6 +94,9 @@ class VideoFile:
     width: int
     height: int
     creation_time: datetime | None
+    # the container's frame times are in decode order (vbm.io.av_capture.times_in_decode_order):
+    # frames are then timed index / fps
+    times_in_decode_order: bool = False
 
     @classmethod
     def probe(cls, path: Path) -> "VideoFile":
@@ -103,8 +106,10 @@ class VideoFile:
         w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         cap.release()
         good_fps = math.isfinite(fps) and 0 < fps < 10000
+        from vbm.io.av_capture import times_in_decode_order
         return cls(path, float(fps) if good_fps else None,
-                   int(count) if math.isfinite(count) and count > 0 else None, w, h, mp4_creation_time(path))
+                   int(count) if math.isfinite(count) and count > 0 else None, w, h, mp4_creation_time(path),
+                   times_in_decode_order(path))
 
 
 def _open_video(path: Path, decoder: str = "cv2") -> Any:
@@ -276,6 +281,8 @@ class FrameReader:
         self.width, self.height = a.width, a.height
         self.start_time = a.creation_time
         self.timestamps_from = "container frame times" if self.fps_from_container else "index / fps"
+        if any(v.times_in_decode_order for v in self._videos):
+            self.timestamps_from = "index / fps (the container's frame times are in decode order)"
         # each file's first frame index in the dive (container counts; corrected as files are read)
         self._first_index = [0]
         for c in counts[:-1]:
@@ -398,11 +405,12 @@ class FrameReader:
         try:
             index = -1  # index (in this file) of the last frame grabbed or lost
             resync = False  # after a seek, the first frame time tells where we landed
-            if first_wanted > SEEK_MIN_FRAMES:
+            # seeking lands by frame time, so a file whose times are in decode order is decoded forward
+            if first_wanted > SEEK_MIN_FRAMES and not v.times_in_decode_order:
                 index = self._seek(cap, v.path, first_wanted - SEEK_MARGIN_FRAMES) - 1
                 resync = index >= 0
             last_msec = -math.inf
-            use_container_time = True
+            use_container_time = not v.times_in_decode_order
             failures = 0
             first_size: tuple[int, tuple[int, int]] | None = None
             pending: list[int] = []  # indices of failed grabs not yet known to be before a good frame
