@@ -280,6 +280,8 @@ refinement:                     # offline pass after the last frame, for recorde
                                 # followed the point frame to frame and drifts off it)
   keyframes_ahead: 1            # of which this many come after the frame (frames wait for them in a queue)
   max_pending_frames: 60        # frames waiting in that queue at most (bounds memory between far-apart keyframes)
+  threads: 2                    # the frames between two keyframes are re-matched by this many threads (the same
+                                # results as 1: only a keyframe changes the map, and it waits for them)
   max_points_per_frame: 0       # a non-keyframe searches at most this many points, spread over the ORB grid (0: all)
   search_radius_px: 4.0         # a re-found point must lie this close to its projection
   margin_px: 8.0                # projections nearer the image border are not searched (KLT window)

@@ -212,3 +212,33 @@ def test_normalized_search_image_ignores_a_smooth_gain():
     inner = (slice(20, -20), slice(20, -20))
     d_norm, d_raw = np.median(np.abs(a - b)[inner]), np.median(np.abs(ra - rb)[inner])
     assert d_norm < 3.0 and d_raw > 5.0 and d_raw > 2.5 * d_norm, (d_norm, d_raw)
+
+
+def test_frames_between_keyframes_are_rematched_concurrently_with_the_same_results(monkeypatch):
+    """refinement.threads 2: the non-keyframes between two keyframes are matched by two threads
+    (one keyframe at a time, in order, since it changes the map), and the poses, points and
+    counts are those of one thread."""
+    import threading
+
+    from vbm.slam.refinement import _Matcher, frame_poses, refine_offline
+    seen: set[int] = set()
+    match = _Matcher.match
+
+    def recording(self, item, *a, **k):
+        if item.kf < 0:
+            seen.add(threading.get_ident())
+        return match(self, item, *a, **k)
+    monkeypatch.setattr(_Matcher, "match", recording)
+    out = []
+    for threads in (1, 2):
+        slam, clip, cfg = _fresh_track()
+        seen.clear()
+        rep = refine_offline(slam, clip, {**cfg["refinement"], "threads": threads})
+        out.append((len(seen), rep, frame_poses(slam)[0], slam.map.xyz[slam.map.alive].copy()))
+    (n1, rep1, poses1, xyz1), (n2, rep2, poses2, xyz2) = out
+    assert n1 == 1 and n2 == 2, (n1, n2)
+    skip = ("time_s", "cpu_s", "timings_s")
+    assert {k: v for k, v in rep1.items() if k not in skip} == {k: v for k, v in rep2.items() if k not in skip}
+    assert len(poses1) == len(poses2)
+    assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(poses1, poses2))
+    assert np.array_equal(xyz1, xyz2)

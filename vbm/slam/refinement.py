@@ -27,8 +27,10 @@ next keyframe (per map); observations of at most ``max_stored_frames`` frames ar
 """
 from __future__ import annotations
 
+import threading
 import time
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Iterable
 
@@ -146,6 +148,7 @@ class _Matcher:
         self.warp_min_change = float(cfg["warp_min_change"]) \
             if (not approximated or bool(cfg["warp_central_approximation"])) else 0.0
         self.n_warped = 0
+        self._count_lock = threading.Lock()     # match() runs in several threads (refinement.threads)
         self.max_points = int(cfg["max_points_per_frame"])
         self.grid = (int(slam.cfg["frontend"]["orb"]["grid_cols"]), int(slam.cfg["frontend"]["orb"]["grid_rows"]))
         if self.reference not in ("first", "nearest"):
@@ -237,7 +240,8 @@ class _Matcher:
         H = self._homography(p0, pred)
         if H is None:
             return img, p0
-        self.n_warped += 1
+        with self._count_lock:
+            self.n_warped += 1
         warped = cv2.warpPerspective(img, H, (img.shape[1], img.shape[0]), flags=cv2.INTER_LINEAR,
                                      borderMode=cv2.BORDER_REPLICATE)
         return warped, cv2.perspectiveTransform(p0.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
@@ -259,7 +263,8 @@ class _Matcher:
             d = np.round(np.median(pred - p0, axis=0))
             H = np.array([[1.0, 0.0, d[0]], [0.0, 1.0, d[1]], [0.0, 0.0, 1.0]])
         else:
-            self.n_warped += 1
+            with self._count_lock:
+                self.n_warped += 1
         step = 2 ** self.levels
         pad = 2 * self.win[0] + 8
         h, w = gray.shape[:2]
@@ -537,6 +542,34 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
         later = sum(1 for _, fr, _ in refs.get(item.segment, ()) if fr > item.frame)
         return later >= ahead
 
+    def drain(everything: bool) -> None:
+        """Process the waiting frames that are ready, in order; the frames between two keyframes
+        concurrently (``threads``). A keyframe's processing changes the map (its observations,
+        fused points), a non-keyframe's only reads it and stores its own observations and
+        pose, so each keyframe is a barrier and the results are those of one thread, frame by frame."""
+        batch = []
+        while pending and (everything or ready(pending[0]) or len(pending) > max_pending):
+            batch.append(pending.popleft())      # readiness depends on refs only, unchanged here
+        j = 0
+        while j < len(batch):
+            e = j + 1                            # batch[j:e]: one keyframe, or a run of other frames
+            while batch[j].kf < 0 and e < len(batch) and batch[e].kf < 0:
+                e += 1
+            if pool is None or e - j == 1:
+                for it in batch[j:e]:
+                    process(it)
+            else:
+                futures = [pool.submit(process, it) for it in batch[j:e]]
+                try:
+                    for fu in futures:
+                        fu.result()
+                finally:                          # an error or Ctrl-C: the rest is not started
+                    for fu in futures:
+                        fu.cancel()
+            j = e
+
+    n_threads = int(cfg.get("threads", 1))
+    pool = ThreadPoolExecutor(n_threads, thread_name_prefix="vbm-refine") if n_threads > 1 else None
     for fr in frames:
         i = rec_of.get(int(fr.index))
         if i is None:
@@ -556,12 +589,12 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             own_refs.append((k, int(fr.index), gray))
         pending.append(_Item(i, int(fr.index), gray, poses[i], k, seg))
         ts = time.perf_counter()
-        while pending and (ready(pending[0]) or len(pending) > max_pending):
-            process(pending.popleft())
+        drain(False)
         t_match += time.perf_counter() - ts
     ts = time.perf_counter()
-    while pending:
-        process(pending.popleft())
+    drain(True)
+    if pool is not None:
+        pool.shutdown()
     t_match += time.perf_counter() - ts
 
     ts = time.perf_counter()
