@@ -35,6 +35,9 @@ gsd:
 raster:
   max_pixels: 40000000       # ortho/DEM grid cap; the GSD is coarsened (and map.json says so) beyond it
   scale_bar_fraction: 0.2    # the scale bar spans about this fraction of the ortho's width
+  max_hole_fraction: 0.25    # holes that the map encloses (no depth on uniform patches), up to this fraction of
+                             # the mapped area, get heights from their rim and colours from the keyframes (vbm.dense.fill); 0 = off
+  max_hole_rim_slope: 0.25   # ... when the rim's height spread (5-95 %) is within this x the hole's diameter (no step)
 rugosity:
   cell_m: 1.0                # rugosity per cell of this side (the 1 m² chain-and-tape convention)
   resolution_gsd: 4.0        # the surface is measured on the DEM averaged to this × GSD (a chain link; finer counts noise as roughness)

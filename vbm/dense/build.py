@@ -218,6 +218,25 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
     grid, coarsened = raster_grid(Gv[:, :2], g, int(rcfg.get("max_pixels", 40_000_000)))
     colours = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else None
     height, rgb = drape(V, np.asarray(mesh.triangles), colours, ground, grid)
+    measured = height   # rugosity and the DEM statistics: measured heights only
+    fill_report = None
+    max_hole = float(rcfg.get("max_hole_fraction", 0.25))
+    if max_hole > 0 and ("ortho" in prods or "dem" in prods):
+        from dataclasses import replace
+
+        from vbm.dense.fill import fill_holes
+
+        def keyframe_views():   # the keyframes decoded again (no neighbours), in the virtual pinhole
+            for plan, colour_img, _, _ in stream_keyframes(run, [replace(p, neighbours=[p.frame]) for p in plans],
+                                                           vcam):
+                yield colour_img, vcam.K, camera_in_map(pose[plan.frame], frame.S)[0], vcam.valid
+
+        note("filling holes", 0, 1)
+        t_fill = time.perf_counter()
+        filled = fill_holes(height, rgb, grid, ground, keyframe_views, max_hole,
+                            float(rcfg.get("max_hole_rim_slope", 0.25)))
+        height, rgb, fill_report = filled.height, filled.rgb, filled.summary()
+        timings["fill_holes"] = time.perf_counter() - t_fill   # part of "rasters"
     mapped = np.isfinite(height)
     if "ortho" in prods and rgb is not None:
         res.files["ortho.png"] = O.ortho_png(out / "ortho.png", rgb, mapped, grid, frame.metric,
@@ -228,18 +247,18 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
                                       height if "dem" in prods else None, grid, frame_text))
     resolution = float(ucfg.get("resolution_gsd", 4.0)) * grid.gsd
     cell = float(ucfg.get("cell_m", 1.0)) / (1.0 if frame.metric else s)
-    whole, per_cell, spacing = rugosity(height, grid.gsd, resolution, cell, float(ucfg.get("min_cell_coverage", 0.5)))
+    whole, per_cell, spacing = rugosity(measured, grid.gsd, resolution, cell, float(ucfg.get("min_cell_coverage", 0.5)))
     if per_cell is not None:
         res.files["rugosity.png"] = O.rugosity_png(out / "rugosity.png", per_cell, cell, whole, frame.metric)
     res.files["mesh.png"] = O.render_mesh(out / "mesh.png", mesh, ground)
     timings["rasters"] = time.perf_counter() - t0
 
-    stats = dem_statistics(height, grid.gsd)
+    stats = dem_statistics(measured, grid.gsd)
     finite_cells = per_cell[np.isfinite(per_cell)] if per_cell is not None else np.zeros(0)
     res.numbers = {
         "frame": frame.to_dict(), "ground": ground.to_dict(), "units": "m" if frame.metric else "run units",
         "gsd_m": grid.gsd, "gsd_auto_m": auto_gsd, "gsd_coarsened_to_fit": coarsened, "voxel_m": voxel,
-        "raster": grid.to_dict(), **stats,
+        "raster": grid.to_dict(), **stats, "holes_filled": fill_report,
         "rugosity": {"whole_map": whole, "resolution_m": spacing, "cell_m": cell,
                      "cells": int(len(finite_cells)),
                      "cell_min": float(finite_cells.min()) if len(finite_cells) else None,

@@ -12,6 +12,16 @@ def _len(v: float | None, metric: bool) -> str:
     return f"{1000 * v:.2f} mm" if abs(v) < 1 else f"{v:.3f} m"
 
 
+def _holes(h: dict[str, Any] | None) -> str:
+    if not h:
+        return "off"
+    left = [f"{h[k]} {what}" for k, what in (("holes_too_large", "too large"), ("holes_not_smooth", "beside a step"))
+            if h.get(k)]
+    return (f"{h['filled_pixels']} px ({100 * h['filled_fraction']:.1f} % of the map) in "
+            f"{h['holes'] - h.get('holes_too_large', 0) - h.get('holes_not_smooth', 0)} of {h['holes']} enclosed holes"
+            + (f"; left: {', '.join(left)}" if left else ""))
+
+
 def map_markdown(n: dict[str, Any], files: list[str]) -> str:
     """The report text of a map.json dictionary ``n``."""
     metric = n["frame"]["metric"]
@@ -32,6 +42,7 @@ def map_markdown(n: dict[str, Any], files: list[str]) -> str:
         f"| dense points / sparse points | {n['dense_points']} / {n['sparse_points']} |",
         f"| mesh | {n['mesh_vertices']} vertices, {n['mesh_triangles']} triangles |",
         f"| keyframes with depth | {n['keyframes']['with_depth']} of {n['keyframes']['in_run']} |",
+        f"| holes closed (heights from the rim, colours from the keyframes) | {_holes(n.get('holes_filled'))} |",
         f"| time (wall / CPU) | {n['timings_s']['total']:.1f} s / {n['timings_s']['cpu_total']:.1f} s |",
     ]
     g = n.get("ground_control")
