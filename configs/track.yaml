@@ -278,6 +278,15 @@ refinement:                     # offline pass after the last frame, for recorde
                                 # its --stride 3 (10 fps, not tuned on) 3.71 vs 3.95 mm
   remeasure_keyframes: true     # a keyframe's own observations are measured again from that patch too (tracking's
                                 # followed the point frame to frame and drifts off it)
+  revisit_keyframes: 6          # a frame is also searched from this many older keyframe images that see most of its view
+                                # (a survey's next line, its return to the start: the same place mapped twice, linked);
+                                # 0 / 3 / 6: reef_lens 450 frames seed 0 1.33 / 0.88 / 0.87 mm ATE, seed 1 1.54 / 1.43 /
+                                # 1.36 mm, sample_data 0.277 / - / 0.267 mm
+  revisit_min_points: 30        # ... each with at least this many of its points projecting into the frame
+  revisit_every: 0              # ... in every keyframe and every this many other frames (0: as the BA spreads its frames,
+                                # every ceil(frames / ba_max_frames)-th); every frame: reef_lens 450 frames seed 0/1
+                                # 0.885/1.418 mm ATE, every 3rd 0.883/1.429 mm at 416 vs 1092 keyframe images searched
+  revisit_images_mb: 256        # keyframe images kept for that at most (beyond it an even spread of them)
   keyframes_ahead: 1            # of which this many come after the frame (frames wait for them in a queue)
   max_pending_frames: 60        # frames waiting in that queue at most (bounds memory between far-apart keyframes)
   threads: 2                    # the frames between two keyframes are re-matched by this many threads (the same

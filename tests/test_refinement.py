@@ -242,3 +242,40 @@ def test_frames_between_keyframes_are_rematched_concurrently_with_the_same_resul
     assert len(poses1) == len(poses2)
     assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(poses1, poses2))
     assert np.array_equal(xyz1, xyz2)
+
+
+def test_revisit_links_a_survey_line_to_the_one_beside_it():
+    """Two overlapping survey lines 0.5 m apart: the second line's frames are searched from the
+    first line's keyframe images too (``revisit_keyframes``), beyond the one keyframe kept around
+    a frame in time here, so the points mapped again on the second line are fused with their
+    twins of the first and most of the second line's points are the first line's
+    (without it: 41 fused, 56 % shared)."""
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.processing import scale_pixel_settings
+    from vbm.slam.refinement import refine_offline
+    from vbm.slam.synthetic import lawnmower_path
+    from vbm.slam.system import SlamSystem
+    cam = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
+    speed, line_m, spacing_m = 0.025, 1.0, 0.5
+    clip = PlanarClip(cam, lawnmower_path(100, speed=speed, line_m=line_m, spacing_m=spacing_m, lines=2),
+                      texture_size=1024)
+    cfg = scale_pixel_settings(default_config(), 0.5)
+    cfg["mapping"]["async_ba"] = False
+    slam = SlamSystem(Frontend(cam, cfg["frontend"]), cfg, None)
+    for fr in clip:
+        slam.process(fr.index, fr.timestamp, fr.image)
+    slam.finish()
+    rc = dict(cfg["refinement"], reference_keyframes=1)
+    rep = refine_offline(slam, clip, rc)
+    m = slam.map
+    first, second = set(), set()
+    for kf in m.keyframes.values():
+        p = set(kf.pids[m.alive[kf.pids]].tolist())
+        if kf.frame < line_m / speed:
+            first |= p
+        elif kf.frame > (line_m + spacing_m) / speed:
+            second |= p
+    assert len(first & second) > 0.66 * len(second), (len(first & second), len(second))
+    assert rep["points_fused"] > 300, rep["points_fused"]
+    assert rep["revisit_searches"] > 0

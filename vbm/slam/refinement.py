@@ -11,6 +11,8 @@ map. Recorded input can be read again, so after the last frame (COLMAP-style, of
    the projection is rejected; so is one the refined frame pose does not explain;
    At each keyframe, before its frames are searched, corners away from its points that the
    previous keyframe also sees become new points (``vbm.slam.densify``, ``new_points``);
+   a frame that sees again a place mapped long before (a survey's next line, its return to the
+   start) is also searched from the older keyframes seeing most of its view (``_Revisits``);
 2. a point re-found in a keyframe at another point's observation is the same point: the two are
    fused (ORB-SLAM's Fuse);
 3. one global BA (pycolmap) over all keyframes with all their observations plus an evenly
@@ -303,6 +305,73 @@ class _Matcher:
         return keep
 
 
+class _Revisits:
+    """Older keyframe images searched in a frame that sees their points again (a survey's return).
+
+    The re-matching pass searches a frame from the few keyframes kept around it in time, so a
+    place seen again — the next line of a lawn-mower survey, the return to the start — is
+    mapped twice by two sets of points that only ORB descriptors (``search_all_keyframes``)
+    link, and few: the view has turned by up to 180°. Every keyframe image is kept (within
+    ``revisit_images_mb``); a frame is also searched from the ``revisit_keyframes`` older
+    keyframes, beyond those kept around it, of which most points project into it (at least
+    ``revisit_min_points``), by the same warped KLT, so the points of the first pass are
+    re-found and, in a keyframe, fused with their twins of the second (COLMAP links them by
+    matching every overlapping image pair).
+    """
+
+    def __init__(self, m: Map, fe: Any, cfg: dict[str, Any]):
+        self.m, self.fe = m, fe
+        self.n = int(cfg["revisit_keyframes"])
+        self.min_points = int(cfg["revisit_min_points"])
+        self.margin = float(cfg["margin_px"])
+        self.max_images = max(2, int(float(cfg["revisit_images_mb"]) * 2 ** 20 / max(1, fe.w * fe.h)))
+        self.images: dict[int, tuple[int, int, np.ndarray]] = {}   # added between drains only (main thread)
+        self.n_used = 0
+        self._lock = threading.Lock()       # references() runs in several threads (refinement.threads)
+        # the image's extent in normalised coordinates (as in search_all_keyframes): beyond it the
+        # lens polynomial can fold a far point back into the image
+        corners = np.array([[0, 0], [fe.w - 1, 0], [0, fe.h - 1], [fe.w - 1, fe.h - 1]], float)
+        self.lim = 1.1 * np.abs(fe.normalize(corners)).max(0)
+
+    def add(self, k: int, frame: int, gray: np.ndarray) -> None:
+        if self.n <= 0:
+            return
+        self.images[k] = (k, frame, gray)
+        if len(self.images) > self.max_images:      # over the memory bound: an even spread of every other one
+            for j in sorted(self.images)[:-1:2]:
+                del self.images[j]
+
+    def references(self, item: _Item, skip: set[int]) -> list[tuple[int, int, np.ndarray]]:
+        """Up to ``n`` stored keyframe images (not in ``skip``) of the frame's map that see most of its view."""
+        if self.n <= 0 or not self.images:
+            return []
+        m = self.m
+        C = pose_inverse(item.T_cw)[:3, 3]
+        scored = []
+        for k, ref in self.images.items():
+            kf = m.keyframes.get(k)
+            if k in skip or k == item.kf or kf is None or kf.segment != item.segment or not len(kf.pids):
+                continue
+            pid = kf.pids[m.alive[kf.pids]]
+            if len(pid) < self.min_points:
+                continue
+            X = m.xyz[pid]
+            # cheap test first: the keyframe's points must lie within the frame's view distance
+            if np.linalg.norm(np.median(X, 0) - C) > 3.0 * np.median(np.linalg.norm(X - pose_inverse(kf.T_cw)[:3, 3], axis=1)):
+                continue
+            xp, z = project(item.T_cw, X)
+            front = (z > 0) & np.all(np.abs(xp) < self.lim, 1)
+            if front.sum() < self.min_points:
+                continue
+            n_in = int(self.fe.in_image(self.fe.to_pixels(xp[front]), self.margin).sum())
+            if n_in >= self.min_points:
+                scored.append((n_in, k, ref))
+        scored.sort(key=lambda t: (-t[0], t[1]))
+        with self._lock:
+            self.n_used += min(self.n, len(scored))
+        return [ref for _, _, ref in scored[: self.n]]
+
+
 def search_image(fe: Any, fr: Any, mode: str, sigma: float) -> np.ndarray:
     """The grey image the refinement's KLT searches in (``refinement.klt_image``).
 
@@ -335,8 +404,11 @@ def search_image(fe: Any, fr: Any, mode: str, sigma: float) -> np.ndarray:
         g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img
         if (g.shape[1], g.shape[0]) != (fe.w, fe.h):
             g = downscale(g, (fe.w, fe.h))
-    if mode == "raw":
-        return g
+    return g if mode == "raw" else _normalize(g, sigma)
+
+
+def _normalize(g: np.ndarray, sigma: float) -> np.ndarray:
+    """128 + 40 (g − μ) / √(σ_local² + 4) (see ``search_image``)."""
     gf = g.astype(np.float32)
     mu = cv2.GaussianBlur(gf, (0, 0), sigma)
     d = gf - mu
@@ -480,6 +552,10 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     n_new_points, t_new = 0, 0.0
     klt_image = str(cfg["klt_image"])
     klt_sigma = float(cfg["klt_image_sigma_px"])
+    revisit = _Revisits(m, slam.fe, cfg)
+    # 0: the spacing of the BA's even spread of frames (a revisit's observations tie the maps
+    # together in the BA; in the other frames they would refine only that frame's pose)
+    revisit_every = int(cfg["revisit_every"]) or max(1, int(np.ceil(n_posed / max(1, int(cfg["ba_max_frames"])))))
 
     # keyframe images per map: a frame is searched only from keyframes of the map its pose is in
     refs: dict[int, deque[tuple[int, int, np.ndarray]]] = {}
@@ -503,6 +579,8 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     def process(item: _Item) -> None:
         nonlocal n_new_kf_obs, n_remeasured
         own = list(refs.get(item.segment, ()))
+        if item.kf >= 0 or (revisit_every > 0 and posed_order[item.rec] % revisit_every == 0):
+            own += revisit.references(item, {r[0] for r in own})
         pid, xn = matcher.match(item, own)
         T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px, refraction=rf)
         if inl.sum() < min_obs:
@@ -587,6 +665,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
                                                  cfg, matcher._warped, orb_gray)
                 t_new += time.perf_counter() - ts
             own_refs.append((k, int(fr.index), gray))
+            revisit.add(k, int(fr.index), gray)
         pending.append(_Item(i, int(fr.index), gray, poses[i], k, seg))
         ts = time.perf_counter()
         drain(False)
@@ -646,7 +725,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             "frames_in_ba": ba["frames"], "ba_observations": ba["observations"],
             "ba_outliers_removed": ba["outliers"], "new_keyframe_observations": n_new_kf_obs,
             "all_keyframes_observations": n_kf_found, "keyframe_observations_remeasured": n_remeasured,
-            "keyframe_images_warped": matcher.n_warped,
+            "keyframe_images_warped": matcher.n_warped, "revisit_searches": revisit.n_used,
             "points_fused": n_fused, "new_points": n_new_points, "frame_poses_refined": n_written,
             "maps": len({int(seg_of[i]) for i in rec_of.values()}),
             "maps_with_refined_frames": len({int(seg_of[i]) for i in refined}), "before": before, "after": after}
