@@ -83,3 +83,44 @@ def test_keyframe_images_staged_while_tracking_equal_the_second_pass_and_leave_n
         stage.add(1, frames[1][1])
         assert sorted(stage.writer(fallback)(tmp_path / "full" / "images", np.array([0, 1]))) == sorted(names)[:2]
     assert asked[-1] == [0, 1]
+
+
+def test_keyframe_images_catch_up_before_the_end_in_another_thread(tmp_path):
+    """``KeyframeImageStage.catch_up``: once the keyframes are final, the queued frames and the
+    ones the stage never saw (by the decode pass) are written in another thread while the caller
+    goes on (the refinement); the end's writer only moves them in (no decode pass then), the
+    same pixels; a keyframe not named then is still left to the end's pass."""
+    import threading
+
+    from vbm.camera.opencv import OpenCVCamera
+    from vbm.io.colmap_images import KeyframeImageStage, keyframe_image_writer
+
+    cam = OpenCVCamera(64, 48, 50.0, 50.0, 31.5, 23.5, k1=-0.1)
+    rng = np.random.default_rng(1)
+    frames = [(i, rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)) for i in range(6)]
+    second_pass = keyframe_image_writer(lambda: iter(frames), cam)
+    asked = []
+
+    def fallback(folder, kf_frames):
+        asked.append((kf_frames.tolist(), threading.get_ident()))
+        return second_pass(folder, kf_frames)
+
+    run = tmp_path / "run"
+    with KeyframeImageStage(run, cam) as stage:
+        gate = threading.Event()
+        stage._pool.submit(gate.wait)           # the low-priority thread busy: frames 2 and 3 stay queued
+        for i in (2, 3):
+            stage.add(i, frames[i][1])
+        stage.catch_up(fallback, np.array([0, 2, 3]))
+        stage._catch_up.result()
+        assert asked == [([0], asked[0][1])] and asked[0][1] != threading.get_ident()
+        assert sorted(p.name for p in stage.folder.iterdir()) == ["frame_000000.png", "frame_000002.png",
+                                                                "frame_000003.png"]
+        gate.set()
+        names = stage.writer(fallback)(run / "images", np.array([0, 2, 3, 5]))
+    assert sorted(names) == ["frame_000000.png", "frame_000002.png", "frame_000003.png", "frame_000005.png"]
+    assert [a for a, _ in asked] == [[0], [5]]
+    second_pass(tmp_path / "ref", np.array([0, 2, 3, 5]))
+    for name in names:
+        assert np.array_equal(cv2.imread(str(run / "images" / name)), cv2.imread(str(tmp_path / "ref" / name)))
+    assert sorted(p.name for p in run.iterdir()) == ["images"]

@@ -105,6 +105,8 @@ class KeyframeImageStage:
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-keyframe-images", initializer=_lower_priority)
         self._jobs: dict[int, Future] = {}
         self._images: dict[int, np.ndarray] = {}   # queued frames, until written
+        self._catch_up: Future | None = None        # see catch_up
+        self._catch_pool: ThreadPoolExecutor | None = None
 
     def add(self, index: int, image: Any) -> None:
         """Queue keyframe ``index``'s frame, unless ``max_queue`` frames already wait (the decode pass then writes it)."""
@@ -125,12 +127,45 @@ class KeyframeImageStage:
         self.cpu_s += time.thread_time() - t0
         return name
 
+    def catch_up(self, fallback: KeyframeImageWriter, kf_frames: np.ndarray) -> None:
+        """Write the keyframes ``kf_frames`` the stage has not written yet, now, in a thread at the
+        caller's priority: the queued frames, then the ones it never saw by ``fallback`` (a decode pass).
+
+        Called once the keyframes are final and before the offline refinement, whose global BA
+        keeps one core only: the low-priority thread falls behind while tracking keeps both cores
+        busy (a 4K survey under load: 13 of 16 keyframes left, 10 s of CPU after the refinement),
+        and this work no longer waits for the refinement's end. ``writer`` then moves the files in.
+        """
+        wanted = np.unique(np.asarray(kf_frames, np.int64)).tolist()
+
+        def job() -> set[int]:
+            done, missing = set(), []
+            for index in wanted:
+                j = self._jobs.get(index)
+                if j is None:
+                    missing.append(index)
+                elif j.cancel():        # queued, not started: written here at normal priority
+                    self._write(index, self._images.pop(index))
+                    done.add(index)
+            if missing:
+                fallback(self.folder, np.array(missing, np.int64))
+                done.update(missing)
+            return done
+        self._catch_pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-keyframe-images-catch-up")
+        self._catch_up = self._catch_pool.submit(job)
+
     def writer(self, fallback: KeyframeImageWriter) -> KeyframeImageWriter:
         def write(folder: Path, kf_frames: np.ndarray) -> list[str]:
             folder.mkdir(parents=True, exist_ok=True)
             names, missing = [], []
+            caught = self._catch_up.result() if self._catch_up is not None else set()
             # one image per frame: a frame can be a keyframe of two maps (a map restarted from it)
             for index in np.unique(np.asarray(kf_frames, np.int64)).tolist():
+                if index in caught:
+                    name = image_name(index)
+                    os.replace(self.folder / name, folder / name)
+                    names.append(name)
+                    continue
                 job = self._jobs.get(index)
                 if job is None:
                     missing.append(index)
@@ -153,4 +188,6 @@ class KeyframeImageStage:
 
     def close(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._catch_pool is not None:
+            self._catch_pool.shutdown(wait=True)
         shutil.rmtree(self.folder, ignore_errors=True)

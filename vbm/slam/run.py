@@ -267,6 +267,12 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     registration: dict[str, Any] = {"enabled": True, "interrupted": True}
     try:
         registration = _register(slam, reader, proc, cfg, interrupted or error is not None)
+        if stage is not None and not interrupted and error is None:
+            # the keyframes are final: the images the stage has not written yet are written
+            # beside the refinement (its BA leaves a core idle) rather than after it
+            stage.catch_up(_keyframe_image_writer(source, start, end, stride, topic,
+                                                  cinfo.central.resized(*proc.input_size), proc.decoder),
+                           _main_keyframe_frames(slam))
         refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
                              not proc.camera.is_central and refraction is None, frames.kept())
     except KeyboardInterrupt as err:   # the tracked run is kept; poses are written back only at the pass's end
@@ -339,6 +345,15 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     if error is not None:
         raise error
     return result
+
+
+def _main_keyframe_frames(slam: Any) -> np.ndarray:
+    """Frame indices of the main map's keyframes, as ``_run_data`` will find them (the refinement
+    moves poses but neither poses a frame nor changes its map)."""
+    from vbm.slam.refinement import frame_poses
+    _, seg_of = frame_poses(slam)
+    main = next((s for s, k in output_segments(seg_of).items() if k == 0), 0)
+    return np.array([kf.frame for kf in slam.map.keyframes.values() if kf.segment == main], np.int64)
 
 
 def output_segments(seg_of: np.ndarray) -> dict[int, int]:
