@@ -130,16 +130,18 @@ def sweep(frames: int, root: Path, sizes: list[tuple[int, int]], base: dict | No
     print("Machine load during the sweep: see `uptime`; wall fps are pessimistic on a shared machine, "
           "CPU ms/frame is the cost. 'main' = the tracking thread's CPU, 'decode' = the decode-ahead thread's.")
     print(f"{'input':>10s} {'process':>9s} {'posed %':>8s} {'ATE mm':>7s} {'ATE/640':>8s} {'fps wall':>9s} "
-          f"{'fps loop':>9s} {'CPU ms/f':>9s} {'loop CPU':>9s} {'main ms/f':>10s} {'decode ms/f':>12s} {'refine ms/f':>12s}")
+          f"{'fps loop':>9s} {'CPU ms/f':>9s} {'loop CPU':>9s} {'main ms/f':>10s} {'decode ms/f':>12s} {'refine ms/f':>12s} "
+          f"{'refine all':>11s}")
     ref = {s: r["ate_mm"] for s, lab, r in rows if lab == "640" or s[0] <= 640}
     for size, label, r in rows:
         ratio = r["ate_mm"] / ref[size] if ref.get(size) else float("nan")
         print(f"{size[0]:>5d}×{size[1]:<4d} {r['processing'][0]:>5d}×{r['processing'][1]:<4d}{r['posed_pct']:7.1f} "
               f"{r['ate_mm']:7.2f} {ratio:8.2f} {r['frames'] / r['wall_s']:9.1f} {r['frames'] / r['loop_s']:9.1f} "
               f"{1000 * r['cpu_s'] / r['frames']:9.1f} {r['loop_cpu_ms']:9.1f} {r['main_cpu_ms']:10.1f} {sum(r['decode_ms'].values()):12.1f} "
-              f"{r['ms_per_frame'].get('refinement', 0.0):12.1f}")
+              f"{r['ms_per_frame'].get('refinement', 0.0):12.1f} {r.get('refine_cpu_ms', 0.0):11.1f}")
     print("CPU ms/f: the whole run (all threads and the BA child; fps wall = end to end); loop CPU: the frame loop's "
-          "threads (fps loop); refine ms/f: the offline refinement's tracking-thread CPU, part of the whole run only")
+          "threads (fps loop); refine ms/f: the offline refinement's tracking-thread CPU, part of the whole run only; refine all: the pass's CPU in "
+          "every thread of the process (its re-matching threads, refinement.threads, and the keyframe images written beside it)")
 
 
 def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | None = None) -> dict:
@@ -170,6 +172,8 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
             "main_cpu_ms": sum(v for k, v in info["timings_ms_per_frame"].items()
                                if k not in ("decode", "global_ba", "final_merge", "refinement")),   # the loop only
             "decode_ms": info["timings_decode_thread_cpu_ms_per_frame"],
+            # the pass's process CPU: its re-matching threads (refinement.threads) and what runs beside it
+            "refine_cpu_ms": 1000 * float((info.get("refinement") or {}).get("cpu_s") or 0.0) / max(1, res.n_frames),
             "kf_images_loop_cpu_ms": 1000 * (info.get("timings_keyframe_images_loop_cpu_s") or 0.0) / max(1, res.n_frames),
             "processing": info["processing"]["processing_size"],
             "peak_mb": peak_rss_mb()}
