@@ -151,6 +151,17 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
     from vbm.slam import track_video
     # the stage timers count the tracking thread's CPU time, not wall time (the machine is shared)
     system.time = types.SimpleNamespace(perf_counter=time.thread_time)
+    # the tracking thread's own CPU per frame, measured on it: the stage timers' "orb" is the ORB
+    # thread's time when a keyframe's extraction ran ahead (SlamSystem._orb_ahead), not this thread's
+    process, spent = system.SlamSystem.process, [0.0]
+
+    def timed_process(self, *a, **k):
+        t = time.thread_time()
+        try:
+            return process(self, *a, **k)
+        finally:
+            spent[0] += time.thread_time() - t
+    system.SlamSystem.process = timed_process
     prof = None
     if profile:
         from pyinstrument import Profiler
@@ -169,8 +180,9 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
             "loop_cpu_ms": 1000 * info["loop_cpu_s"] / max(1, res.n_frames),
             "posed_pct": 100 * res.posed_fraction, "keyframes": res.n_keyframes, "points": res.n_map_points,
             "ms_per_frame": info["timings_ms_per_frame"],
-            "main_cpu_ms": sum(v for k, v in info["timings_ms_per_frame"].items()
-                               if k not in ("decode", "global_ba", "final_merge", "refinement")),   # the loop only
+            "main_cpu_ms": 1000 * spent[0] / max(1, res.n_frames),
+            "stage_sum_ms": sum(v for k, v in info["timings_ms_per_frame"].items()    # the loop only
+                                if k not in ("decode", "global_ba", "final_merge", "refinement")),
             "decode_ms": info["timings_decode_thread_cpu_ms_per_frame"],
             # the pass's process CPU: its re-matching threads (refinement.threads) and what runs beside it
             "refine_cpu_ms": 1000 * float((info.get("refinement") or {}).get("cpu_s") or 0.0) / max(1, res.n_frames),
@@ -197,7 +209,8 @@ def show(label: str, r: dict) -> None:
     print(f"  frame loop CPU {r['loop_cpu_ms']:.1f} ms/frame (all threads of the process: tracking, decode-ahead, "
           f"OpenCV's pool, colmap/images' low-priority writer {r.get('kf_images_loop_cpu_ms', 0.0):.1f}; "
           "not the local-BA child)")
-    print(f"  tracking thread CPU {r['main_cpu_ms']:.1f} ms/frame in the loop; decode-ahead thread CPU "
+    print(f"  tracking thread CPU {r['main_cpu_ms']:.1f} ms/frame in the loop (measured on the thread; its stages "
+          f"sum to {r.get('stage_sum_ms', 0.0):.1f} with the ORB thread's extraction); decode-ahead thread CPU "
           + ", ".join(f"{k} {v:.1f}" for k, v in r["decode_ms"].items()) + " ms/frame")
     print("  stage ms/frame (tracking-thread CPU; decode = wall time waiting for a frame): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["ms_per_frame"].items(), key=lambda kv: -kv[1])))
 
