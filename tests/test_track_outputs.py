@@ -124,3 +124,36 @@ def test_keyframe_images_catch_up_before_the_end_in_another_thread(tmp_path):
     for name in names:
         assert np.array_equal(cv2.imread(str(run / "images" / name)), cv2.imread(str(tmp_path / "ref" / name)))
     assert sorted(p.name for p in run.iterdir()) == ["images"]
+
+
+def test_closing_the_stage_ends_its_catch_up_decode_pass(tmp_path):
+    """An early end (Ctrl-C during the refinement): ``close()`` stops the catch-up's decode pass at
+    the next frame instead of waiting for it to reach the last keyframe."""
+    import threading
+
+    from vbm.camera.opencv import OpenCVCamera
+    from vbm.io.colmap_images import KeyframeImageStage, keyframe_image_writer
+
+    cam = OpenCVCamera(64, 48, 50.0, 50.0, 31.5, 23.5, k1=-0.1)
+    img = np.zeros((48, 64, 3), np.uint8)
+    started, release = threading.Event(), threading.Event()
+    read = []
+
+    def frames():
+        for i in range(1000):
+            read.append(i)
+            if i == 1:
+                started.set()
+                release.wait()          # the pass is under way when the stage closes
+            yield i, img
+
+    stage = KeyframeImageStage(tmp_path / "run", cam)
+    stage.catch_up(keyframe_image_writer(frames, cam, stage.stopping), np.array([0, 999]))
+    started.wait()
+    closer = threading.Thread(target=stage.close)
+    closer.start()
+    stage.stopping.wait()
+    release.set()
+    closer.join()
+    assert len(read) < 10, len(read)
+    assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())

@@ -25,12 +25,14 @@ import numpy as np
 KeyframeImageWriter = Callable[[Path, np.ndarray], list[str]]
 
 
-def keyframe_image_writer(frames: Callable[[], Iterable[tuple[int, np.ndarray]]], cam: Any) -> KeyframeImageWriter:
+def keyframe_image_writer(frames: Callable[[], Iterable[tuple[int, np.ndarray]]], cam: Any,
+                          stop: threading.Event | None = None) -> KeyframeImageWriter:
     """A writer ``(folder, keyframe indices) -> file names`` for ``RunData.colmap_images``.
 
     ``frames()`` yields (frame index, image) from the start of the input each time it is called;
     ``cam`` is the central lens model at the input's size whose ``fx fy cx cy`` colmap/cameras.txt
-    writes and whose ``distort`` maps normalised rays to the lens's (distorted) pixels.
+    writes and whose ``distort`` maps normalised rays to the lens's (distorted) pixels. Once
+    ``stop`` is set the pass ends at the next frame (what it wrote is returned).
     """
     def write(folder: Path, kf_frames: np.ndarray) -> list[str]:
         wanted = set(int(f) for f in np.asarray(kf_frames).tolist())
@@ -38,6 +40,8 @@ def keyframe_image_writer(frames: Callable[[], Iterable[tuple[int, np.ndarray]]]
         folder.mkdir(parents=True, exist_ok=True)
         names = []
         for index, image in frames():
+            if stop is not None and stop.is_set():
+                break
             if int(index) not in wanted:
                 continue
             names.append(_write_undistorted(folder, int(index), image, src))
@@ -107,6 +111,7 @@ class KeyframeImageStage:
         self._images: dict[int, np.ndarray] = {}   # queued frames, until written
         self._catch_up: Future | None = None        # see catch_up
         self._catch_pool: ThreadPoolExecutor | None = None
+        self.stopping = threading.Event()           # set by close(): catch_up's decode pass ends (``stop``)
 
     def add(self, index: int, image: Any) -> None:
         """Queue keyframe ``index``'s frame, unless ``max_queue`` frames already wait (the decode pass then writes it)."""
@@ -129,7 +134,9 @@ class KeyframeImageStage:
 
     def catch_up(self, fallback: KeyframeImageWriter, kf_frames: np.ndarray) -> None:
         """Write the keyframes ``kf_frames`` the stage has not written yet, now, in a thread at the
-        caller's priority: the queued frames, then the ones it never saw by ``fallback`` (a decode pass).
+        caller's priority: the queued frames, then the ones it never saw by ``fallback`` (a decode pass,
+        made with ``stop=self.stopping`` so that closing the stage early, e.g. on Ctrl-C during the
+        refinement, ends it instead of waiting for it).
 
         Called once the keyframes are final and before the offline refinement, whose global BA
         keeps one core only: the low-priority thread falls behind while tracking keeps both cores
@@ -149,7 +156,7 @@ class KeyframeImageStage:
                     done.add(index)
             if missing:
                 fallback(self.folder, np.array(missing, np.int64))
-                done.update(missing)
+                done.update(i for i in missing if (self.folder / image_name(i)).is_file())
             return done
         self._catch_pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-keyframe-images-catch-up")
         self._catch_up = self._catch_pool.submit(job)
@@ -187,6 +194,7 @@ class KeyframeImageStage:
         self.close()
 
     def close(self) -> None:
+        self.stopping.set()
         self._pool.shutdown(wait=True, cancel_futures=True)
         if self._catch_pool is not None:
             self._catch_pool.shutdown(wait=True)

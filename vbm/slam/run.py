@@ -271,7 +271,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
             # the keyframes are final: the images the stage has not written yet are written
             # beside the refinement (its BA leaves a core idle) rather than after it
             stage.catch_up(_keyframe_image_writer(source, start, end, stride, topic,
-                                                  cinfo.central.resized(*proc.input_size), proc.decoder),
+                                                  cinfo.central.resized(*proc.input_size), proc.decoder,
+                                                  stage.stopping),
                            _main_keyframe_frames(slam))
         refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
                              not proc.camera.is_central and refraction is None, frames.kept())
@@ -567,10 +568,11 @@ def _register(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: b
 
 
 def _keyframe_image_writer(source: Any, start: float | None, end: float | None, stride: int,
-                           topic: str | None, cam: Any, decoder: str = "cv2") -> Any:
+                           topic: str | None, cam: Any, decoder: str = "cv2", stop: Any = None) -> Any:
     """A ``RunData.colmap_images`` writer: one more decode pass over the input (~1 ms per 640×480
     frame; nothing kept in memory while tracking) that saves each keyframe undistorted to ``cam``;
-    for the keyframes ``KeyframeImageStage`` did not see while tracking."""
+    for the keyframes ``KeyframeImageStage`` did not see while tracking. ``stop`` (an Event) ends
+    the pass early."""
     from vbm.io.colmap_images import keyframe_image_writer
 
     def frames() -> Any:
@@ -578,7 +580,7 @@ def _keyframe_image_writer(source: Any, start: float | None, end: float | None, 
         # used (the keyframes), where OpenCV's capture converts every frame (1080p: 2.7 ms/frame)
         reader = _open_source(source, start, end, stride, topic, decoder)
         return ((fr.index, fr.image) for fr in reader)
-    return keyframe_image_writer(frames, cam)
+    return keyframe_image_writer(frames, cam, stop)
 
 
 def _add_undecodable_rows(data: Any, failed: list[int]) -> None:
