@@ -159,6 +159,10 @@ wide_baseline:                  # ORB descriptor tracking when KLT cannot follow
   keyframe_min_gap: 1           # a wide-baseline frame may become a keyframe right after the last one
   init_ratio: 0.8               # Lowe ratio for reference <-> frame matching at initialisation
   init_max_frames: 30           # frames a reference is kept while KLT is dead but descriptors still match it
+  restart_min_triangulated: 80  # a new map begun at a loss from the last frame (then joined to the old one by it)
+                                # needs this many points (as initializer.min_triangulated). 50 joins the 1 fps
+                                # survey's turns too (27 -> 3 maps, 100 % posed) but each joint's scale is 3-5 %
+                                # off, so the one trajectory's ATE is 0.76 % of the path (80: 15 maps, main 0.10 %)
   cull_min_visible: 6           # found/visible culling: judge a point once it should have been seen this often
   cull_found_ratio: 0.25        # and kill it when found in fewer than this fraction of those frames (ORB-SLAM)
 
@@ -218,6 +222,10 @@ relocalization:
     max_spread: 0.35            # robust std of their log depth ratios above this: no merge (the maps stay apart;
                                 # a new map's first points come from a short baseline: 0.1-0.2 when both are right)
     max_scale_error: 0.03       # and the median's standard error (relative scale) at most this
+    speed:                      # no pairs and no plane (three consecutive frames see nothing in common): the scale
+                                # from the camera's speed, the old map's last step against the new map's first
+      enabled: true
+      max_change: 0.25          # not when the old map's last two speeds differ by more than this (relative)
     retry_keyframes: 10         # a refused merge is tried again at this many later keyframes (the new map grows
                                 # over the shared frame) and once more after the last frame
     plane:                      # too few depth-ratio pairs (low frame rates: the two maps see different parts of

@@ -189,3 +189,60 @@ def test_seabed_plane_scale_joins_maps_that_see_different_parts_of_the_shared_fr
     assert _plane_scale(old, step, cfg) is None
     tilted = new @ np.array([[1, 0, 0], [0, np.cos(0.3), -np.sin(0.3)], [0, np.sin(0.3), np.cos(0.3)]]).T
     assert _plane_scale(old, tilted, cfg) is None      # 17° apart: not the same seabed in this camera
+
+
+def test_a_new_map_sharing_no_image_places_takes_its_scale_from_the_camera_speed():
+    """1 fps over rough ground: the old map (frames 0, 1) and the new one (frames 1, 2, in units
+    2.5x smaller) see different halves of the shared frame 1, over a stepped seabed no plane fits:
+    no depth-ratio pairs, no plane. The old map's steady speed against the new map's first step
+    gives the scale, the new map moves into the old one's frame, and frame 2 lands where it is."""
+    from vbm.config import load_config
+    from vbm.geometry.lie import pose_inverse
+    from vbm.slam.atlas import Atlas
+    from vbm.slam.map import Map
+    from vbm.slam.synthetic import look_down_pose
+
+    cfg = load_config("track")
+    rng = np.random.default_rng(5)
+    T_cw = [pose_inverse(look_down_pose(0.5 * i, 0.0, 1.0)) for i in range(3)]   # 0.5 m/s, stills 1 s apart
+    m = Map()
+    atlas = Atlas(m, cfg)
+
+    def points(x0, x1, count, scale, segment):
+        xy = np.column_stack([rng.uniform(x0, x1, count), rng.uniform(-0.5, 0.5, count)])
+        z = np.where(xy[:, 0] % 0.2 < 0.1, 0.0, 0.3)           # a stepped reef: no one plane
+        X = np.column_stack([xy, z]) * scale
+        return m.add_points(X, np.zeros((count, 32), np.uint8), np.zeros((count, 3), np.uint8), segment)
+
+    def keyframe(i, scale, segment, pids):
+        T = T_cw[i].copy()
+        T[:3, 3] *= scale
+        kf = m.new_keyframe(i, float(i), T, segment)
+        m.add_observations(kf, pids, np.zeros((len(pids), 2)))
+        return kf
+
+    s_new = 1 / 2.5
+    old = points(0.1, 0.4, 80, 1.0, 0)                 # seen by frames 0 and 1 (frame 1's one half)
+    k0, k1 = keyframe(0, 1.0, 0, old), keyframe(1, 1.0, 0, old)
+    seg = atlas.new_segment()
+    new = points(0.6, 0.9, 80, s_new, seg)             # seen by frames 1 and 2 (its other half)
+    n1, n2 = keyframe(1, s_new, seg, new), keyframe(2, s_new, seg, new)
+    bridge = {"segment": 0, "frame": 1, "kf": k1.id, "T_c_kf": np.eye(4), "kf_scale": 1.0,
+              "speed": (0.5, 0.5)}                       # the old map's last two speeds (its units / s)
+    joined = atlas.start_bridge(bridge, n1.id, 500.0)
+    assert joined is not None and joined.moved == seg and joined.into == 0
+    assert atlas.merges[0]["found"] == "shared frame, camera speed"
+    assert abs(joined.scale - 2.5) < 1e-6
+    C2 = pose_inverse(m.keyframes[n2.id].T_cw)[:3, 3]
+    assert np.allclose(C2, [1.0, 0.0, 1.0], atol=1e-6)  # frame 2 where it is, in the old map's metres
+    # an unsteady camera (its last two speeds 40 % apart) is not trusted: the maps stay apart
+    m2 = Map()
+    atlas2 = Atlas(m2, cfg)
+    m, atlas = m2, atlas2
+    old = points(0.1, 0.4, 80, 1.0, 0)
+    k0, k1 = keyframe(0, 1.0, 0, old), keyframe(1, 1.0, 0, old)
+    seg = atlas.new_segment()
+    new = points(0.6, 0.9, 80, s_new, seg)
+    n1, n2 = keyframe(1, s_new, seg, new), keyframe(2, s_new, seg, new)
+    assert atlas.start_bridge({**bridge, "kf": k1.id, "speed": (0.5, 0.3)}, n1.id, 500.0) is None
+    assert not atlas.merges and atlas.pending_bridges

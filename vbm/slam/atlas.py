@@ -32,6 +32,11 @@ from vbm.slam.tracking import project
 from vbm.slam.wide_baseline import local_window
 
 
+def _centre(T_cw: np.ndarray) -> np.ndarray:
+    """Camera centre of a world→camera pose."""
+    return -T_cw[:3, :3].T @ T_cw[:3, 3]
+
+
 def _log_ratio_stats(lr: np.ndarray) -> tuple[float, float, float]:
     """Median, robust spread (MAD as a std) and the median's standard error of log depth ratios
     (1.2533 sigma / sqrt(n) for a normal spread: the scale's uncertainty)."""
@@ -79,6 +84,22 @@ def _plane_scale(P_old: np.ndarray, P_new: np.ndarray, cfg: dict[str, Any]) -> t
             abs(float(no @ nn)) < np.cos(np.deg2rad(float(cfg["max_angle_deg"]))):
         return None
     return float(np.log(do / dn)), float(np.hypot(ro / np.sqrt(ko), rn / np.sqrt(kn)))
+
+
+def _depth_log_ratios(T_old: np.ndarray, X_old: np.ndarray, T_new: np.ndarray, X_new: np.ndarray,
+                      r: float) -> np.ndarray:
+    """Log depth ratios (old / new) of two maps' points seen from one camera (T_old, T_new: that
+    camera in each map), each old point paired with the nearest new one within ``r`` (normalised
+    image units)."""
+    xo, zo = project(T_old, X_old)
+    xn, zn = project(T_new, X_new)
+    ok_o, ok_n = zo > 0, zn > 0
+    if not ok_o.any() or not ok_n.any():
+        return np.zeros(0)
+    xo, zo, xn, zn = xo[ok_o], zo[ok_o], xn[ok_n], zn[ok_n]
+    d, j = cKDTree(xn).query(xo, k=1, distance_upper_bound=r)
+    hit = np.isfinite(d)
+    return np.log(zo[hit] / zn[j[hit]])
 
 
 @dataclass
@@ -300,16 +321,7 @@ class Atlas:
         lo = lo[m.alive[lo] & (m.segment[lo] == seg_old)]
         ln = m.local_points(local_window(m, k_new, win))
         ln = ln[m.alive[ln] & (m.segment[ln] == seg_new)]
-        xo, zo = project(T_old, m.xyz[lo])
-        xn, zn = project(T_new, m.xyz[ln])
-        ok_o, ok_n = zo > 0, zn > 0
-        lr = np.zeros(0)
-        if ok_o.sum() and ok_n.sum():
-            xo, zo, xn, zn = xo[ok_o], zo[ok_o], xn[ok_n], zn[ok_n]
-            r = float(bc["radius_px"]) / f
-            d, j = cKDTree(xn).query(xo, k=1, distance_upper_bound=r)
-            hit = np.isfinite(d)
-            lr = np.log(zo[hit] / zn[j[hit]])
+        lr = _depth_log_ratios(T_old, m.xyz[lo], T_new, m.xyz[ln], float(bc["radius_px"]) / f)
         med, spread, se = _log_ratio_stats(lr)
         self.count("shared_frame", "tries")
         how = "shared frame"
@@ -317,9 +329,15 @@ class Atlas:
                 not se <= float(bc["max_scale_error"]):
             refusal = "few pairs" if len(lr) < int(bc["min_pairs"]) else \
                 "log-ratio spread" if not spread <= float(bc["max_spread"]) else "scale error"
-            plane = _plane_scale(m.xyz[lo] @ T_old[:3, :3].T + T_old[:3, 3], m.xyz[ln] @ T_new[:3, :3].T + T_new[:3, 3],
-                                 bc["plane"]) if bool(bc["plane"]["enabled"]) else None
-            if plane is None or not plane[1] <= float(bc["max_scale_error"]):
+            # no image places in common: the camera's steady speed, else the seabed plane (on a
+            # rough reef the plane of one half of a view tilts from the other's: 1 fps survey,
+            # first 40 s, ATE 1.54 % of the path with the plane first, 0.16 % with the speed
+            # first). The speed only then: pairs that disagree say one map is wrong.
+            speed = self._speed_scale(b, k_new, T_new, scale_now) if refusal == "few pairs" else None
+            plane = (speed, float("nan")) if speed is not None else \
+                _plane_scale(m.xyz[lo] @ T_old[:3, :3].T + T_old[:3, 3], m.xyz[ln] @ T_new[:3, :3].T + T_new[:3, 3],
+                             bc["plane"]) if bool(bc["plane"]["enabled"]) else None
+            if plane is None or (speed is None and not plane[1] <= float(bc["max_scale_error"])):
                 self.count("shared_frame", refusal)
                 if not retry:
                     self.stats["bridge_refused"] = self.stats.get("bridge_refused", 0) + 1
@@ -327,7 +345,7 @@ class Atlas:
                                         "pairs": int(len(lr)), "log_scale_spread": spread, "scale_error": se})
                 return False
             med, se = plane
-            how = "shared frame, seabed plane"
+            how = "shared frame, seabed plane" if speed is None else "shared frame, camera speed"
         s = float(np.exp(med))
         S = pose_inverse(T_old) @ np.diag([s, s, s, 1.0]) @ T_new    # X_old = S X_new
         n_new = sum(1 for x in m.keyframes.values() if x.segment == seg_new)
@@ -351,6 +369,37 @@ class Atlas:
                             "loop_keyframe": k_old, "inliers": int(len(lr)),
                             "at": how + (" (retried)" if retry else "")})
         return Joined(moved, into, s if moved == seg_new else 1.0 / s)
+
+    def _speed_scale(self, b: dict[str, Any], k_new: int, T_new: np.ndarray, scale_now: float) -> float | None:
+        """Log scale (old / new) of two maps sharing a frame from the camera's speed: the old map's
+        last frame-to-frame motion (``bridge["speed"]``, map units per second when the bridge
+        began) against the new map's first step (the shared frame to the next keyframe).
+
+        The last resort when the maps share no image places and no seabed plane fits both: at
+        low frame rates over rough ground (a 1 fps survey at ~1 m altitude, where three
+        consecutive frames have no view in common) nothing in the images fixes the new map's
+        scale, and a map of its own is one more trajectory a user cannot join. A survey camera
+        moves at a steady speed over one frame gap; ``bridge.speed.max_change`` bounds how far
+        the old map's last two speeds may differ (when both are known: a map of two frames has
+        one) for it to be trusted. None when disabled, unknown or unsteady."""
+        sc = self.cfg["relocalization"]["bridge"].get("speed", {})
+        v = b.get("speed")
+        if not sc or not bool(sc["enabled"]) or v is None or v[0] is None or not v[0] > 0:
+            return None
+        if v[1] is not None and v[1] > 0 and abs(np.log(v[0] / v[1])) > np.log1p(float(sc["max_change"])):
+            return None
+        m = self.map
+        kf0 = m.keyframes[k_new]
+        nxt = [x for x in m.keyframes.values() if x.segment == kf0.segment and x.timestamp > kf0.timestamp]
+        if not nxt:
+            return None
+        k1 = min(nxt, key=lambda x: x.timestamp)
+        dt = k1.timestamp - kf0.timestamp
+        step = float(np.linalg.norm(_centre(k1.T_cw) - _centre(T_new)))
+        if not dt > 0 or not step > 0:
+            return None
+        v_old = v[0] * scale_now / b["kf_scale"]
+        return float(np.log(v_old / (step / dt)))
 
     # -- maps joined by a place seen again -----------------------------------------------
     def close_loop(self, kf: KeyFrame, c: int, loop: LoopCandidate, lc: dict[str, Any]) -> tuple[dict[int, int], int | None]:

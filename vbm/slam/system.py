@@ -104,6 +104,9 @@ class SlamSystem:
         self.T_cw: np.ndarray | None = None
         self.velocity: np.ndarray | None = None
         self.velocity_dt = 0.0                   # time (s) over which ``velocity`` was measured
+        # the camera's last two speeds (map units / s, newest first; None unknown): a new map begun
+        # at a loss may take its scale from them (``Atlas._speed_scale``)
+        self._speeds: tuple[float | None, float | None] = (None, None)
         self.last_timestamp: float | None = None
         self.last_kf: KeyFrame | None = None
         self.frames_since_kf = 0
@@ -262,6 +265,12 @@ class SlamSystem:
             self.init_failures["descriptor matches"] += 1
             return False
         self.init_attempts += 1
+        if st.get("restart"):
+            # a map begun at a loss from the last frame (``_restart_from``), to be joined to the
+            # old one by it: at low frame rates the pair sees a strip of seabed at a wide angle
+            # (a 1 fps survey at ~1 m altitude: ~150 matches, 60-80 of them triangulate); see
+            # configs/track.yaml for what a lower bound than a first map's gains and costs
+            icfg = {**icfg, "min_triangulated": int(wc["restart_min_triangulated"])}
         res = initialize(st["xn0"][qi], self.fe.normalize(px[ti]), self.fe.f, icfg)
         if not res.ok:
             self.init_failures[res.reason.split(" ")[0].rstrip(":")] += 1
@@ -399,6 +408,7 @@ class SlamSystem:
         # the next frame is as far again, beyond any search window around the last pose
         self.velocity = kf1.T_cw @ pose_inverse(kf0.T_cw)
         self.velocity_dt = rec.timestamp - st["timestamp"]
+        self._note_speed(prev_known=False)
         self.last_kf = kf0
         rec.state = "tracked"
         rec.inliers = float(keep.sum())
@@ -446,6 +456,7 @@ class SlamSystem:
             self._count_found(tracks_before.pid, tr.pid)
         self.velocity = est.T_cw @ pose_inverse(self.T_cw)
         self.velocity_dt = rec.timestamp - self.last_timestamp if self.last_timestamp is not None else 0.0
+        self._note_speed(prev_known=not relocalized)
         self.T_cw = est.T_cw
         self.frames_since_kf += 1
         rec.state = "relocalized" if relocalized else "tracked"
@@ -461,6 +472,12 @@ class SlamSystem:
         if need_keyframe(est.n_inliers, self.n_ref, self.frames_since_kf, kcfg):
             kf = self.map.new_keyframe(rec.index, rec.timestamp, self.T_cw, self.segment)
             self._keyframe_tasks(rec, gray, bgr, kf)
+
+    def _note_speed(self, prev_known: bool) -> None:
+        """Push the speed of ``velocity`` onto ``_speeds`` (the older one dropped when it is not
+        of the same map and motion: a new map's first step, a relocalisation)."""
+        v = float(np.linalg.norm(self.velocity[:3, 3])) / self.velocity_dt if self.velocity_dt > 0 else None
+        self._speeds = (v, self._speeds[0] if prev_known else None)
 
     def _klt_pose(self, gray: np.ndarray, tr: Tracks, T_pred: np.ndarray, levels: int
                   ) -> tuple[Any, np.ndarray, np.ndarray]:
@@ -935,6 +952,7 @@ class SlamSystem:
         self._start_reference(prev[0], prev[1], prev[2], n_rec=len(self.records) - 1)
         self.mode = "init"
         self._init["age"] = 1
+        self._init["restart"] = True
         if bridge is not None:
             self._init["bridge"] = bridge
         rec.segment = self.segment
@@ -959,7 +977,8 @@ class SlamSystem:
             return None
         return {"segment": self.segment, "frame": prev[0].index, "kf": self.last_kf.id,
                 "T_c_kf": self.T_cw @ pose_inverse(self.last_kf.T_cw),
-                "kf_scale": self.atlas.kf_scale.get(self.last_kf.id, 1.0)}
+                "kf_scale": self.atlas.kf_scale.get(self.last_kf.id, 1.0),
+                "speed": self._speeds}
 
     def _bridge_new_map(self, prev: tuple[FrameRecord, np.ndarray, np.ndarray] | None, rec: FrameRecord,
                         gray: np.ndarray, bgr: np.ndarray) -> None:
@@ -999,6 +1018,7 @@ class SlamSystem:
         if self.velocity is not None:   # the tracked map was rescaled
             self.velocity = self.velocity.copy()
             self.velocity[:3, 3] *= j.scale
+        self._speeds = tuple(None if v is None else v * j.scale for v in self._speeds)
         if self.T_cw is not None and self.last_kf is not None and self.last_kf.id in self.map.keyframes:
             self.T_cw = self.last_kf.T_cw.copy()
 
