@@ -327,6 +327,62 @@ def rotation_drift_deg(run_dir: Path, ds: Path, frames: int) -> float:
     return float(np.degrees(np.sqrt(np.mean(ang ** 2))))
 
 
+def rotation_drift_cross_track_deg(run_dir: Path, ds: Path, frames: int) -> float:
+    """The part of ``rotation_drift_deg`` about the horizontal axis across the track (deg, RMS over
+    the same frames): the world-frame error rotation (G_0 R_0ᵀ) R_k G_kᵀ projected on ẑ × travel.
+
+    Over a flat seabed a pitch along the direction of travel and a translation along it move the
+    image alike (to first order in the field of view): monocular tracking's weak direction there.
+    A drift mostly about this axis is that ambiguity, not a housing-specific error."""
+    from scipy.spatial.transform import Rotation
+
+    from vbm.geometry.quaternion import quat_to_matrix
+    from vbm.io.trajectory import read_trajectory_table
+    t = read_trajectory_table(run_dir / "trajectory.csv")
+    t = t[t["x"].notna()].iloc[:frames]
+    g = read_trajectory_table(ds / "ground_truth.csv").set_index("frame").loc[t["frame"].to_numpy(int)]
+    R = quat_to_matrix(t[["qx", "qy", "qz", "qw"]].to_numpy(float))
+    G = quat_to_matrix(g[["qx", "qy", "qz", "qw"]].to_numpy(float))
+    Ew = G[0] @ R[0].T @ R @ np.transpose(G, (0, 2, 1))
+    travel = np.diff(g[["x", "y", "z"]].to_numpy(float)[[0, -1]], axis=0)[0] * [1.0, 1.0, 0.0]
+    axis = np.cross([0.0, 0.0, 1.0], travel / max(np.linalg.norm(travel), 1e-12))
+    comp = Rotation.from_matrix(Ew).as_rotvec() @ axis
+    return float(np.degrees(np.sqrt(np.mean(comp ** 2))))
+
+
+def view_relief_pct(ds: Path, frames: int, step: int = 10) -> float:
+    """Median over the first ``frames`` frames (every ``step``-th) of the seabed's depth spread in
+    view, (95th − 5th percentile) / median of the depth along a 16-px grid of rays, in %: how far the
+    scene the tracker starts on is from a plane (a plane leaves pitch and along-track translation
+    apart only through the field of view). Cached in the dataset folder (view_relief.json)."""
+    import open3d as o3d
+
+    from vbm.io.camera_file import load_camera
+    from vbm.io.ply import read_triangle_mesh
+    from vbm.io.trajectory import read_trajectory
+    cache = ds / "view_relief.json"
+    key = f"{frames}/{step}"
+    known = json.loads(cache.read_text()) if cache.is_file() else {}
+    if key in known:
+        return float(known[key])
+    cam = load_camera(ds / "camera_true.yaml")
+    o, d = cam.unproject(cam.pixel_grid(16).astype(float))
+    ok = np.all(np.isfinite(d), axis=1)
+    o, d = o[ok], d[ok]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(read_triangle_mesh(ds / "scene.ply")))
+    spread = []
+    for T in read_trajectory(ds / "ground_truth.csv").poses()[:frames:step]:
+        rays = np.hstack([o @ T[:3, :3].T + T[:3, 3], d @ T[:3, :3].T]).astype(np.float32)
+        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        z = (o + t[:, None] * d)[:, 2]
+        z = z[np.isfinite(z)]
+        spread.append(100.0 * (np.percentile(z, 95) - np.percentile(z, 5)) / np.median(z))
+    known[key] = float(np.median(spread))
+    cache.write_text(json.dumps(known))
+    return known[key]
+
+
 def _read_colmap_observations(run_dir: Path) -> tuple[dict[int, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """A run's colmap/ keyframe map: {frame: T_cw}, and per observation its frame, point index,
     undistorted (PINHOLE) pixel, plus the points [P,3] and the PINHOLE intrinsics fx fy cx cy."""
@@ -492,6 +548,9 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
                 r["rot_drift_deg"] = rotation_drift_deg(out, ds, DRIFT_FRAMES)
             if "obs_fit_px" not in r and (out / "colmap" / "points3D.txt").is_file():
                 r["obs_fit_px"] = observation_fit_px(out, ds, DRIFT_FRAMES)
+            if "rot_drift_xtrack_deg" not in r and (out / "trajectory.csv").is_file():
+                r["rot_drift_xtrack_deg"] = rotation_drift_cross_track_deg(out, ds, DRIFT_FRAMES)
+            r["relief_pct"] = view_relief_pct(ds, DRIFT_FRAMES)
             rows.append((name, fit, seed, r))
             continue
         if a.table_only:
@@ -505,6 +564,8 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
             info = json.loads((out / "run.json").read_text())["camera"]
             r["rot_drift_deg"] = rotation_drift_deg(out, ds, DRIFT_FRAMES)
             r["obs_fit_px"] = observation_fit_px(out, ds, DRIFT_FRAMES)
+            r["rot_drift_xtrack_deg"] = rotation_drift_cross_track_deg(out, ds, DRIFT_FRAMES)
+            r["relief_pct"] = view_relief_pct(ds, DRIFT_FRAMES)
             r["approx"] = (info.get("central_approximation_rms_px") or 0.0, info.get("central_approximation_max_px")
                            or 0.0, 1000 * (info.get("axial_offset_m") or 0.0))
             cached.write_text(json.dumps(r))
@@ -540,7 +601,7 @@ def housings_main(a: argparse.Namespace) -> None:
           "ATE after Sim(3) alignment, median [min-max] over the seeds")
     print(f"{'housing':22s} {'fit':12s} {'ATE mm median':>13s} {'[min - max]':>17s} {'per seed mm':>28s} "
           f"{'posed %':>7s} {'approx rms/max px':>17s} {'cpu fps':>7s} {'vs no port':>10s} {'rot drift deg':>13s} "
-          f"{'obs fit est/true px':>19s}")
+          f"{'obs fit est/true px':>19s} {'x-track deg':>11s} {'relief %':>8s}")
     med = {k: float(np.median([r["ate_m"] for r in v if "error" not in r])) if any("error" not in r for r in v)
            else float("nan") for k, v in by.items()}
     # like against like: exact refraction has the altitude (metric scale), so it is compared with
@@ -562,7 +623,9 @@ def housings_main(a: argparse.Namespace) -> None:
               f"{per:>28s} {min(r['posed_pct'] for r in ok):7.1f} {ap[0]:8.2f}/{ap[1]:<8.2f} {fps:7.1f} {rel} "
               f"{np.median([r.get('rot_drift_deg', np.nan) for r in ok]):13.2f} "
               f"{np.median([r.get('obs_fit_px', (np.nan, np.nan))[0] for r in ok]):9.3f}/"
-              f"{np.median([r.get('obs_fit_px', (np.nan, np.nan))[1] for r in ok]):<9.3f}")
+              f"{np.median([r.get('obs_fit_px', (np.nan, np.nan))[1] for r in ok]):<9.3f} "
+              f"{np.median([r.get('rot_drift_xtrack_deg', np.nan) for r in ok]):11.2f} "
+              f"{np.median([r.get('relief_pct', np.nan) for r in ok]):8.1f}")
     for ctrl in CONTROLS:
         for fit, goal, ref_fit in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none")):
             b = med.get((ctrl, ref_fit))
@@ -579,7 +642,9 @@ def housings_main(a: argparse.Namespace) -> None:
           "estimate / at the true poses (points re-triangulated on exact rays): truth fitting worse means the "
           "observations disagree with the true geometry)")
     print(f"(rot drift deg: median over the seeds of the RMS orientation error relative to the first frame over the "
-          f"first {DRIFT_FRAMES} frames, gauge-free)")
+          f"first {DRIFT_FRAMES} frames, gauge-free; x-track deg: its part about the horizontal axis across the track, "
+          "the pitch a flat seabed confuses with along-track motion; relief %: the seabed's depth spread in view over "
+          "those frames, 95th - 5th percentile / median)")
     print(f"(vs no port: medians; exact and metric against the no-port run given the same altitude (metric), the "
           f"unscaled fits against the unscaled no-port run (none); bench wall {time.perf_counter() - t0:.0f} s, "
           f"--jobs {a.jobs}, load average {' '.join(f'{x:.1f}' for x in __import__('os').getloadavg())})")
