@@ -276,6 +276,19 @@ def housing_dataset(name: str, housing: dict | None, frames: int, seed: int, roo
                                                                                 ("k1", "k2", "p1", "p2", "k3")))
             central = FlatPortCamera(bare, housing_preset("gopro_flat")).central_approximation_range(*altitude).camera
             lens.update({k: v for k, v in central.to_dict().items() if k not in ("model", "width", "height")})
+        if name == "no_port_vig":
+            # no port, but the vignetting of the videos behind a port: there the lens (f_air) sees
+            # its whole angle, so the rim is darker than with the x1.34 lens of the no-port control
+            # (corner 0.52 vs 0.64 of the centre at the survey's 0.7 cos^4). The same light lost at
+            # the corner (the renderer's vignetting_corner, its cos^4 of the bare lens' undistorted
+            # corner ray); mid-edge within 0.03 of the port's.
+            from vbm.camera.opencv import OpenCVCamera
+            w, h = lens["width"], lens["height"]
+            bare = OpenCVCamera(w, h, f_air, f_air, (w - 1) / 2, (h - 1) / 2, *(float(lens.get(k, 0.0)) for k in
+                                                                                ("k1", "k2", "p1", "p2", "k3")))
+            r2 = float(np.sum(bare.undistort(np.array([[0.0, 0.0]])) ** 2))
+            strength = float(cfg["sensor"].get("vignetting", 0.0))
+            cfg["sensor"]["vignetting_corner"] = strength * (1.0 - 1.0 / (1.0 + r2) ** 2)
         cfg["camera"]["housing"] = None
     else:
         cfg["camera"]["housing"] = housing
@@ -304,9 +317,10 @@ def start_altitude(ds: Path) -> float:
     return float(np.median(z[np.isfinite(z)]))
 
 
-# --housings controls without a port: the paraxial field of view (focal length x 1.34), and the port's
-# own pixel -> angle mapping (no_port_fov: the same field of view to the image corners)
-CONTROLS = ("no_port", "no_port_fov")
+# --housings controls without a port: the paraxial field of view (focal length x 1.34), the port's
+# own pixel -> angle mapping (no_port_fov: the same field of view to the image corners), and the
+# port videos' vignetting (no_port_vig: the darker rim of the wider bare lens, refraction aside)
+CONTROLS = ("no_port", "no_port_fov", "no_port_vig")
 DRIFT_FRAMES = 60   # --housings: the early rotation drift is measured over this many frames (4 s at 15 fps)
 
 
@@ -381,6 +395,63 @@ def view_relief_pct(ds: Path, frames: int, step: int = 10) -> float:
     known[key] = float(np.median(spread))
     cache.write_text(json.dumps(known))
     return known[key]
+
+
+def klt_flow_error_px(ds: Path, frames: int = 40, step: int = 2) -> tuple[float, float]:
+    """RMS error (px; raw grey, CLAHE'd grey) of frame-to-frame KLT against the true flow over the
+    first ``frames`` frames (every ``step``-th pair): corners of frame k, their scene points by
+    casting the exact camera's rays at the true pose into the mesh, projected into frame k+1
+    (errors above 3 px: lost tracks, left out). The tracker's KLT (17 px window, 3 levels) and
+    CLAHE (clip 2, 8 tiles). Tracking-free, so not chaotic: whether a housing's video is measured
+    worse than the no-port one, before any estimation. Cached in the dataset folder."""
+    import cv2
+    import open3d as o3d
+
+    from vbm.io.camera_file import load_camera
+    from vbm.io.ply import read_triangle_mesh
+    from vbm.io.trajectory import read_trajectory
+    cache = ds / "klt_flow_error.json"
+    key = f"{frames}/{step}"
+    known = json.loads(cache.read_text()) if cache.is_file() else {}
+    if key in known:
+        return tuple(known[key])
+    cam = load_camera(ds / "camera_true.yaml")
+    Ts = read_trajectory(ds / "ground_truth.csv").poses()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(read_triangle_mesh(ds / "scene.ply")))
+    cap = cv2.VideoCapture(str(ds / "video.mp4"))
+    grey = []
+    for _ in range(frames + 1):
+        ok, im = cap.read()
+        if not ok:
+            break
+        grey.append(cv2.cvtColor(im, cv2.COLOR_BGR2GRAY))
+    clahe = cv2.createCLAHE(2.0, (8, 8))
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
+    errs: dict[str, list[np.ndarray]] = {"raw": [], "clahe": []}
+    for k in range(0, len(grey) - 1, step):
+        p = cv2.goodFeaturesToTrack(grey[k], 3000, 0.002, 5)
+        if p is None:
+            continue
+        p = p.reshape(-1, 2).astype(float)
+        o, d = cam.unproject(p)
+        R, t = Ts[k][:3, :3], Ts[k][:3, 3]
+        hit = scene.cast_rays(o3d.core.Tensor(np.hstack([o @ R.T + t, d @ R.T]).astype(np.float32)))["t_hit"].numpy()
+        ok = np.isfinite(hit) & np.all(np.isfinite(d), axis=1)
+        Xw = (o[ok] + hit[ok, None] * d[ok]) @ R.T + t
+        T1 = np.linalg.inv(Ts[k + 1])
+        q, okq = cam.project(Xw @ T1[:3, :3].T + T1[:3, 3])
+        p, q = p[ok][okq], q[okq]
+        for kind, (a, b) in (("raw", (grey[k], grey[k + 1])),
+                             ("clahe", (clahe.apply(grey[k]), clahe.apply(grey[k + 1])))):
+            est, st, _ = cv2.calcOpticalFlowPyrLK(a, b, p.astype(np.float32).reshape(-1, 1, 2), None,
+                                                  winSize=(17, 17), maxLevel=3, criteria=crit)
+            e = np.linalg.norm(est.reshape(-1, 2) - q, axis=1)
+            errs[kind].append(e[(st.ravel() == 1) & (e < 3.0)])
+    out = [float(np.sqrt(np.mean(np.concatenate(errs[k]) ** 2))) if errs[k] else float("nan") for k in ("raw", "clahe")]
+    known[key] = out
+    cache.write_text(json.dumps(known))
+    return out[0], out[1]
 
 
 def _read_colmap_observations(run_dir: Path) -> tuple[dict[int, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -538,7 +609,7 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
     alt = start_altitude(ds)
     base = {"flatport_working_distance_m": wd, "flatport_depth_range_m": [lo, hi]}
     rows = []
-    fits = a.fits if name != "no_port_fov" else [f for f in a.fits if f != "exact"]   # exact_n1: no_port's only
+    fits = a.fits if name not in CONTROLS[1:] else [f for f in a.fits if f != "exact"]   # exact_n1: no_port's only
     for fit, cfg in _housing_fits(housing, base, alt, fits):
         out = ds / f"run_{fit}"
         cached = ds / f"result_{fit}.json"     # tracking runs are reused: the table can be re-printed
@@ -551,6 +622,7 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
             if "rot_drift_xtrack_deg" not in r and (out / "trajectory.csv").is_file():
                 r["rot_drift_xtrack_deg"] = rotation_drift_cross_track_deg(out, ds, DRIFT_FRAMES)
             r["relief_pct"] = view_relief_pct(ds, DRIFT_FRAMES)
+            r["klt_err_px"] = klt_flow_error_px(ds)
             rows.append((name, fit, seed, r))
             continue
         if a.table_only:
@@ -566,6 +638,7 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
             r["obs_fit_px"] = observation_fit_px(out, ds, DRIFT_FRAMES)
             r["rot_drift_xtrack_deg"] = rotation_drift_cross_track_deg(out, ds, DRIFT_FRAMES)
             r["relief_pct"] = view_relief_pct(ds, DRIFT_FRAMES)
+            r["klt_err_px"] = klt_flow_error_px(ds)
             r["approx"] = (info.get("central_approximation_rms_px") or 0.0, info.get("central_approximation_max_px")
                            or 0.0, 1000 * (info.get("axial_offset_m") or 0.0))
             cached.write_text(json.dumps(r))
@@ -601,7 +674,7 @@ def housings_main(a: argparse.Namespace) -> None:
           "ATE after Sim(3) alignment, median [min-max] over the seeds")
     print(f"{'housing':22s} {'fit':12s} {'ATE mm median':>13s} {'[min - max]':>17s} {'per seed mm':>28s} "
           f"{'posed %':>7s} {'approx rms/max px':>17s} {'cpu fps':>7s} {'vs no port':>10s} {'rot drift deg':>13s} "
-          f"{'obs fit est/true px':>19s} {'x-track deg':>11s} {'relief %':>8s}")
+          f"{'obs fit est/true px':>19s} {'x-track deg':>11s} {'relief %':>8s} {'klt err raw/clahe px':>20s}")
     med = {k: float(np.median([r["ate_m"] for r in v if "error" not in r])) if any("error" not in r for r in v)
            else float("nan") for k, v in by.items()}
     # like against like: exact refraction has the altitude (metric scale), so it is compared with
@@ -625,7 +698,9 @@ def housings_main(a: argparse.Namespace) -> None:
               f"{np.median([r.get('obs_fit_px', (np.nan, np.nan))[0] for r in ok]):9.3f}/"
               f"{np.median([r.get('obs_fit_px', (np.nan, np.nan))[1] for r in ok]):<9.3f} "
               f"{np.median([r.get('rot_drift_xtrack_deg', np.nan) for r in ok]):11.2f} "
-              f"{np.median([r.get('relief_pct', np.nan) for r in ok]):8.1f}")
+              f"{np.median([r.get('relief_pct', np.nan) for r in ok]):8.1f} "
+              f"{np.median([r.get('klt_err_px', (np.nan, np.nan))[0] for r in ok]):10.3f}/"
+              f"{np.median([r.get('klt_err_px', (np.nan, np.nan))[1] for r in ok]):<9.3f}")
     for ctrl in CONTROLS:
         for fit, goal, ref_fit in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none")):
             b = med.get((ctrl, ref_fit))
@@ -645,6 +720,8 @@ def housings_main(a: argparse.Namespace) -> None:
           f"first {DRIFT_FRAMES} frames, gauge-free; x-track deg: its part about the horizontal axis across the track, "
           "the pitch a flat seabed confuses with along-track motion; relief %: the seabed's depth spread in view over "
           "those frames, 95th - 5th percentile / median)")
+    print("(klt err raw/clahe px: RMS of frame-to-frame KLT against the true flow over the first 40 frames, on the "
+          "raw and the CLAHE'd grey video: the housing's images measured before any estimation, not chaotic)")
     print(f"(vs no port: medians; exact and metric against the no-port run given the same altitude (metric), the "
           f"unscaled fits against the unscaled no-port run (none); bench wall {time.perf_counter() - t0:.0f} s, "
           f"--jobs {a.jobs}, load average {' '.join(f'{x:.1f}' for x in __import__('os').getloadavg())})")
