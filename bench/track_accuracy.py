@@ -454,6 +454,44 @@ def klt_flow_error_px(ds: Path, frames: int = 40, step: int = 2) -> tuple[float,
     return out[0], out[1]
 
 
+RPE_FRAMES = 15     # --housings: relative pose error over this many frames (1 s at 15 fps)
+
+
+def relative_pose_error(run_dir: Path, ds: Path, delta: int = RPE_FRAMES) -> tuple[float, float]:
+    """RMS relative pose error over ``delta``-frame steps: translation in % of the true step and
+    rotation in degrees, after one Sim(3) alignment of the whole run (Umeyama on positions).
+
+    The ATE of one 300-frame clip is chaotic: the same no-port images through the unscaled, the
+    metric and the index-1 exact pipelines gave 4.5 / 9.5 / 8.0 mm (640x480, seed 1), while their
+    1-s RPE was 0.53 / 0.60 / 0.54 %. The ATE integrates an early drift in the weak direction; the
+    RPE measures how well each stretch is tracked, averaged over the whole clip."""
+    from vbm.geometry.quaternion import quat_to_matrix
+    from vbm.geometry.umeyama import umeyama_alignment
+    from vbm.io.trajectory import read_trajectory_table
+    t = read_trajectory_table(run_dir / "trajectory.csv")
+    t = t[t["x"].notna()]
+    g = read_trajectory_table(ds / "ground_truth.csv").set_index("frame")
+    frames = t["frame"].to_numpy(int)
+    keep = np.isin(frames, g.index.to_numpy(int))
+    t, frames = t[keep], frames[keep]
+    g = g.loc[frames]
+    if len(t) <= delta:
+        return float("nan"), float("nan")
+    P, Q = t[["x", "y", "z"]].to_numpy(float), g[["x", "y", "z"]].to_numpy(float)
+    R, tr, c = umeyama_alignment(P, Q, with_scale=True)
+    Pe = c * P @ R.T + tr
+    Re = R @ quat_to_matrix(t[["qx", "qy", "qz", "qw"]].to_numpy(float))
+    G = quat_to_matrix(g[["qx", "qy", "qz", "qw"]].to_numpy(float))
+    i = np.flatnonzero(frames[delta:] - frames[:-delta] == delta)   # steps of exactly delta frames (no gap)
+    j = i + delta
+    de = np.einsum("nji,nj->ni", Re[i], Pe[j] - Pe[i])              # R_iᵀ (p_j − p_i), in camera i
+    dg = np.einsum("nji,nj->ni", G[i], Q[j] - Q[i])
+    et = np.linalg.norm(de - dg, axis=1) / np.maximum(np.linalg.norm(dg, axis=1), 1e-9)
+    dR = np.einsum("nji,njk->nik", np.einsum("nji,njk->nik", Re[i], Re[j]), np.einsum("nji,njk->nik", G[i], G[j]))
+    er = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    return float(100 * np.sqrt(np.mean(et ** 2))), float(np.degrees(np.sqrt(np.mean(er ** 2))))
+
+
 def _read_colmap_observations(run_dir: Path) -> tuple[dict[int, np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """A run's colmap/ keyframe map: {frame: T_cw}, and per observation its frame, point index,
     undistorted (PINHOLE) pixel, plus the points [P,3] and the PINHOLE intrinsics fx fy cx cy."""
@@ -623,6 +661,8 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
                 r["rot_drift_xtrack_deg"] = rotation_drift_cross_track_deg(out, ds, DRIFT_FRAMES)
             r["relief_pct"] = view_relief_pct(ds, DRIFT_FRAMES)
             r["klt_err_px"] = klt_flow_error_px(ds)
+            if (out / "trajectory.csv").is_file():
+                r["rpe"] = relative_pose_error(out, ds)
             rows.append((name, fit, seed, r))
             continue
         if a.table_only:
@@ -639,6 +679,7 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
             r["rot_drift_xtrack_deg"] = rotation_drift_cross_track_deg(out, ds, DRIFT_FRAMES)
             r["relief_pct"] = view_relief_pct(ds, DRIFT_FRAMES)
             r["klt_err_px"] = klt_flow_error_px(ds)
+            r["rpe"] = relative_pose_error(out, ds)
             r["approx"] = (info.get("central_approximation_rms_px") or 0.0, info.get("central_approximation_max_px")
                            or 0.0, 1000 * (info.get("axial_offset_m") or 0.0))
             cached.write_text(json.dumps(r))
@@ -674,12 +715,15 @@ def housings_main(a: argparse.Namespace) -> None:
           "ATE after Sim(3) alignment, median [min-max] over the seeds")
     print(f"{'housing':22s} {'fit':12s} {'ATE mm median':>13s} {'[min - max]':>17s} {'per seed mm':>28s} "
           f"{'posed %':>7s} {'approx rms/max px':>17s} {'cpu fps':>7s} {'vs no port':>10s} {'rot drift deg':>13s} "
-          f"{'obs fit est/true px':>19s} {'x-track deg':>11s} {'relief %':>8s} {'klt err raw/clahe px':>20s}")
+          f"{'obs fit est/true px':>19s} {'x-track deg':>11s} {'relief %':>8s} {'klt err raw/clahe px':>20s} "
+          f"{'RPE % / deg':>14s} {'RPE vs no port':>14s}")
     med = {k: float(np.median([r["ate_m"] for r in v if "error" not in r])) if any("error" not in r for r in v)
            else float("nan") for k, v in by.items()}
     # like against like: exact refraction has the altitude (metric scale), so it is compared with
     # the no-port run given the same altitude ("metric"); the unscaled fits with the unscaled one
     ref_of = {"exact": "metric", "metric": "metric", "exact_n1": "metric"}
+    rpe_med = {k: float(np.median([r["rpe"][0] for r in v if "rpe" in r])) if any("rpe" in r for r in v)
+               else float("nan") for k, v in by.items()}
     for (name, fit), v in by.items():
         ok = [r for r in v if "error" not in r]
         errs = [r["error"] for r in v if "error" in r]
@@ -690,6 +734,8 @@ def housings_main(a: argparse.Namespace) -> None:
         ap = ok[0].get("approx", (0, 0, 0))
         b = med.get(("no_port", ref_of.get(fit, "none")))
         rel = f"{med[(name, fit)] / b:10.2f}" if b and np.isfinite(b) else f"{'-':>10s}"
+        rb = rpe_med.get(("no_port", ref_of.get(fit, "none")))
+        rpe_rel = f"{rpe_med[(name, fit)] / rb:14.2f}" if rb and np.isfinite(rb) else f"{'-':>14s}"
         per = " ".join(f"{x:.1f}" for x in ate) + (f" +{len(errs)} err" if errs else "")
         fps = np.median([r["frames"] / r["cpu_s"] for r in ok])
         print(f"{name:22s} {fit:12s} {np.median(ate):13.2f} {f'[{ate.min():.1f} - {ate.max():.1f}]':>17s} "
@@ -700,15 +746,18 @@ def housings_main(a: argparse.Namespace) -> None:
               f"{np.median([r.get('rot_drift_xtrack_deg', np.nan) for r in ok]):11.2f} "
               f"{np.median([r.get('relief_pct', np.nan) for r in ok]):8.1f} "
               f"{np.median([r.get('klt_err_px', (np.nan, np.nan))[0] for r in ok]):10.3f}/"
-              f"{np.median([r.get('klt_err_px', (np.nan, np.nan))[1] for r in ok]):<9.3f}")
-    for ctrl in CONTROLS:
+              f"{np.median([r.get('klt_err_px', (np.nan, np.nan))[1] for r in ok]):<9.3f} "
+              f"{rpe_med[(name, fit)]:7.2f}/{np.median([r.get('rpe', (np.nan, np.nan))[1] for r in ok]):<6.3f} "
+              f"{rpe_rel}")
+    for what, figure, ctrl in [(w, f, c) for w, f in (("ATE", med), ("RPE", rpe_med)) for c in CONTROLS]:
         for fit, goal, ref_fit in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none")):
-            b = med.get((ctrl, ref_fit))
-            ratios = {n: med[(n, f)] / b for (n, f) in by if f == fit and n not in CONTROLS and b and np.isfinite(med[(n, f)])}
+            b = figure.get((ctrl, ref_fit))
+            ratios = {n: figure[(n, f)] / b for (n, f) in by if f == fit and n not in CONTROLS and b and
+                      np.isfinite(figure[(n, f)])}
             if not ratios:
                 continue
             worst = max(ratios, key=ratios.get)
-            print(f"{fit}: worst housing / {ctrl} ({ref_fit}), on medians = {ratios[worst]:.2f} ({worst}; goal <= "
+            print(f"{what} {fit}: worst housing / {ctrl} ({ref_fit}), on medians = {ratios[worst]:.2f} ({worst}; goal <= "
                   f"{goal:.2f}): {'met' if ratios[worst] <= goal else 'NOT met'}; met by {sum(v <= goal for v in ratios.values())}"
                   f"/{len(ratios)} housings")
     print("(exact_n1: the no-port images through the exact flat-port pipeline with all indices 1: the tracker's own "
@@ -722,6 +771,8 @@ def housings_main(a: argparse.Namespace) -> None:
           "those frames, 95th - 5th percentile / median)")
     print("(klt err raw/clahe px: RMS of frame-to-frame KLT against the true flow over the first 40 frames, on the "
           "raw and the CLAHE'd grey video: the housing's images measured before any estimation, not chaotic)")
+    print(f"(RPE: relative pose error over {RPE_FRAMES}-frame steps after one Sim(3) alignment, translation in % of the "
+          "true step / rotation in deg; RPE vs no port as 'vs no port': far less chaotic than one clip's ATE)")
     print(f"(vs no port: medians; exact and metric against the no-port run given the same altitude (metric), the "
           f"unscaled fits against the unscaled no-port run (none); bench wall {time.perf_counter() - t0:.0f} s, "
           f"--jobs {a.jobs}, load average {' '.join(f'{x:.1f}' for x in __import__('os').getloadavg())})")
