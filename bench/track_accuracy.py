@@ -694,7 +694,10 @@ def housings_main(a: argparse.Namespace) -> None:
     one-plane model, the depth-range model and exact refraction (metric scale from the altitude),
     on several seeds (scene, texture and path differ): median and spread of the ATE per housing
     and fit, and the goal ratios on the medians. One 300-frame clip's ATE is chaotic (a small
-    change moves the scale drift of the whole clip), so one seed decides nothing."""
+    change moves the scale drift of the whole clip), so one seed decides nothing: the same
+    no-port images through three pipelines that should agree gave 4.5-9.5 mm. The 1-s RPE
+    (``relative_pose_error``) of those runs agreed within 13 %, so the goal ratios are printed on
+    it too; klt err (tracking-free) and the controls say whether a gap is in the images."""
     from concurrent.futures import ThreadPoolExecutor
 
     from vbm.camera.flatport import housing_presets
