@@ -311,11 +311,17 @@ refinement:                     # offline pass after the last frame, for recorde
                                 # sample_data (0.33 px approximation rms) went 0.65 -> 0.79 mm with it
   klt_window: 17                # its Lucas-Kanade window (px); 25 gave 3.21 mm ATE on reef_lens 450 frames vs 2.52 (noise σ 3: a wider
                                 # window averages noise but spans more depth change between views)
-  klt_image: tracking           # the image that KLT searches: tracking's (CLAHE), raw grey, or normalized (local mean
-                                # and contrast removed over klt_image_sigma_px; vignetting-proof; needs
-                                # frontend.keep_prepared_mb 0). With new points, tracking -> normalized: reef_lens 450
-                                # frames seed 0 1.27 -> 1.07 mm ATE, seed 1 1.54 -> 1.28 mm, but sample_data 0.28 -> 0.31 mm
-  klt_image_sigma_px: 6.0       # normalized: the Gaussian scale of that local mean and contrast (px)
+  klt_image: tracking_normalized  # the image that KLT searches: tracking's (CLAHE), raw grey, normalized (raw grey with
+                                # its local mean and contrast removed over klt_image_sigma_px; vignetting-proof; needs
+                                # frontend.keep_prepared_mb 0) or tracking_normalized (tracking's, so removed: no second
+                                # decode). With revisits, tracking -> tracking_normalized (σ 10): reef_lens 450 frames
+                                # seed 0 0.872 -> 0.745 mm ATE, seed 1 1.362 -> 0.952 mm (same tracked maps), sample_data
+                                # 0.267 -> 0.261 mm (before revisits, tracking -> normalized σ 6: seed 0 1.27 -> 1.07,
+                                # seed 1 1.54 -> 1.28, sample_data 0.28 -> 0.31 mm)
+  klt_image_sigma_px: 10.0      # normalized, tracking_normalized: the Gaussian scale of that local mean and contrast (px);
+                                # reef_lens seed 0/1, sample_data: σ 6 0.749/1.164, 0.254 mm but test_refinement's poses
+                                # knocked 2-3 px off stay 7.1 mm off (tracked 2.7 mm: the coarse pyramid levels lose
+                                # their texture); σ 16 0.794/1.074, 0.300 mm
   new_points: true              # at each keyframe, corners away from its points found in the previous keyframe
                                 # (KLT seeded at the local map depth, forward-backward checked) become map points;
                                 # reef_lens 450 frames 1.80 -> 1.27 mm ATE (3.9k -> 12.8k points), sample_data 0.22 -> 0.15 mm

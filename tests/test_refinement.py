@@ -194,7 +194,8 @@ def test_densify_keyframe_adds_points_on_the_seabed_away_from_the_tracked_ones()
 
 def test_normalized_search_image_ignores_a_smooth_gain():
     """klt_image 'normalized' (local mean and contrast removed): vignetting or a darker frame
-    leaves the image KLT searches the same, where the plain grey image changes with the gain."""
+    leaves the image KLT searches the same, where the plain grey image changes with the gain;
+    'tracking_normalized' (the default) removes what tracking's CLAHE leaves of it."""
     from vbm.camera.pinhole import PinholeCamera
     from vbm.slam.frontend import Frontend
     from vbm.slam.refinement import search_image
@@ -212,6 +213,11 @@ def test_normalized_search_image_ignores_a_smooth_gain():
     inner = (slice(20, -20), slice(20, -20))
     d_norm, d_raw = np.median(np.abs(a - b)[inner]), np.median(np.abs(ra - rb)[inner])
     assert d_norm < 3.0 and d_raw > 5.0 and d_raw > 2.5 * d_norm, (d_norm, d_raw)
+    # tracking's image (CLAHE) keeps part of the gain; normalised, less of it (2 vs 4 grey levels)
+    ta, tb = (search_image(fe, SynthFrame(0, 0.0, im), "tracking", 6.0).astype(float) for im in ims)
+    na, nb = (search_image(fe, SynthFrame(0, 0.0, im), "tracking_normalized", 6.0).astype(float) for im in ims)
+    d_track, d_tn = np.median(np.abs(ta - tb)[inner]), np.median(np.abs(na - nb)[inner])
+    assert d_tn < 0.6 * d_track, (d_tn, d_track)
 
 
 def test_frames_between_keyframes_are_rematched_concurrently_with_the_same_results(monkeypatch):

@@ -382,16 +382,24 @@ def search_image(fe: Any, fr: Any, mode: str, sigma: float) -> np.ndarray:
     assumes a patch keeps its brightness between views; vignetting and a light that moves with
     the camera break that smoothly across the image, which the normalisation removes (tested),
     while CLAHE's per-tile histogram mapping is fixed to the image, not the scene, so the same
-    patch is mapped differently as it crosses tiles. With new points, tracking → normalized:
-    reef_lens 450 frames seed 0 1.27 → 1.07 mm ATE, seed 1 1.54 → 1.28 mm, but sample_data
-    0.28 → 0.31 mm, so tracking's stays the default; raw 1.87 vs 1.77 mm (tracking) on an older map.
+    patch is mapped differently as it crosses tiles. ``tracking_normalized`` (the default):
+    tracking's image so normalised — what CLAHE leaves of the gain is removed, and the frame is
+    not decoded a second time. With revisits (a patch seen again from the other side of the
+    image, where the vignetting differs most), tracking → tracking_normalized (σ 10 px): reef_lens
+    450 frames seed 0 0.872 → 0.745 mm ATE, seed 1 1.362 → 0.952 mm (the same tracked maps),
+    sample_data 0.267 → 0.261 mm; σ 6 px lost frames 2-3 px off (test_refinement: the coarse
+    pyramid levels lose their texture), σ 16 px gave sample_data 0.300 mm.
+    Before revisits, tracking → normalized: seed 0 1.27 → 1.07 mm, seed 1 1.54 → 1.28 mm, but
+    sample_data 0.28 → 0.31 mm; raw 1.87 vs 1.77 mm (tracking) on an older map.
     """
-    if mode not in ("tracking", "raw", "normalized"):
+    if mode not in ("tracking", "raw", "normalized", "tracking_normalized"):
         from vbm.errors import ConfigError
-        raise ConfigError(f"expected tracking, raw or normalized, got {mode!r}", field="refinement.klt_image")
-    if mode == "tracking":
+        raise ConfigError(f"expected tracking, raw, normalized or tracking_normalized, got {mode!r}",
+                          field="refinement.klt_image")
+    if mode in ("tracking", "tracking_normalized"):
         gray = getattr(fr, "gray", None)        # prepared like tracking's (vbm.slam.processing)
-        return gray if gray is not None else fe.preprocess(fr.image)
+        g = gray if gray is not None else fe.preprocess(fr.image)
+        return g if mode == "tracking" else _normalize(g, sigma)
     from vbm.slam.frontend import downscale
     img = fr.image
     if img is None:         # tracking's prepared frames were kept (vbm.slam.processing): no input image
@@ -408,11 +416,25 @@ def search_image(fe: Any, fr: Any, mode: str, sigma: float) -> np.ndarray:
 
 
 def _normalize(g: np.ndarray, sigma: float) -> np.ndarray:
-    """128 + 40 (g − μ) / √(σ_local² + 4) (see ``search_image``)."""
+    """128 + 40 (g − μ) / √(σ_local² + 4) (see ``search_image``).
+
+    μ and σ_local² are smooth over ``sigma``: they are blurred at 1/s of the size (area
+    averages, s the power of two keeping the blur's σ/s ≥ 3 px) and interpolated back, a
+    1/s² of the full-size blur's cost (a 97-tap kernel at σ 16 px costs about as much per
+    frame as the KLT search itself).
+    """
     gf = g.astype(np.float32)
-    mu = cv2.GaussianBlur(gf, (0, 0), sigma)
-    d = gf - mu
-    sd = np.sqrt(cv2.GaussianBlur(d * d, (0, 0), sigma) + 4.0)
+    h, w = gf.shape[:2]
+    s = int(2 ** max(0, np.floor(np.log2(max(sigma, 1e-6) / 3.0))))
+
+    def smooth(a: np.ndarray) -> np.ndarray:
+        if s == 1:
+            return cv2.GaussianBlur(a, (0, 0), sigma)
+        small = cv2.resize(a, (max(1, w // s), max(1, h // s)), interpolation=cv2.INTER_AREA)
+        return cv2.resize(cv2.GaussianBlur(small, (0, 0), sigma / s), (w, h), interpolation=cv2.INTER_LINEAR)
+
+    d = gf - smooth(gf)
+    sd = np.sqrt(np.maximum(smooth(d * d), 0.0) + 4.0)
     return np.clip(128.0 + 40.0 * d / sd, 0, 255).astype(np.uint8)
 
 
