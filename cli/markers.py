@@ -36,12 +36,15 @@ Detection and pose settings: configs/markers.yaml.
               help="Stop before this video time (s).  [default: the end]")
 @click.option("--stride", type=click.IntRange(min=1), default=1, show_default=True,
               help="Process every N-th frame.")
+@click.option("--fps", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="RATE",
+              help="Frames per second of real time for an input without times of its own (image folders without "
+                   "EXIF times: default 30); give the value given to vbm track.")
 @click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False, path_type=str), default=None,
               help="YAML deep-merged over configs/markers.yaml (detection and pose settings).")
 @click.option("--topic", type=str, default=None,
               help="ROS bag input: the image topic (optional when the bag has one image topic).")
 def command(video: str, camera: str, layout: str, output: str, start: float | None, end: float | None,
-            stride: int, config_path: str | None, topic: str | None) -> None:
+            stride: int, fps: float | None, config_path: str | None, topic: str | None) -> None:
     """Detect the fiducials of LAYOUT in every frame of VIDEO and write the camera pose of each frame.
 
     One pose per frame from all visible marker corners jointly (ArUco, AprilTag and ChArUco,
@@ -69,7 +72,8 @@ def command(video: str, camera: str, layout: str, output: str, start: float | No
                     bar.set_postfix_str(f"{posed} with a pose")
 
             df = estimate_marker_poses(video, camera, layout, start=start, end=end, stride=stride,
-                                       config=overrides, progress=progress, out_path=output, topic=topic)
+                                       config=overrides, progress=progress, out_path=output, topic=topic,
+                                       fps=fps)
     except KeyboardInterrupt:
         info(f"vbm markers: interrupted; the frames done so far are in {output}")
         raise

@@ -36,6 +36,10 @@ def _process_width(value: str | None) -> str | int | None:
 @click.option("--start", type=float, default=None, help="Start at this time in the video (s).")
 @click.option("--end", type=float, default=None, help="Stop before this time in the video (s).")
 @click.option("--stride", type=int, default=1, show_default=True, help="Use every K-th frame.")
+@click.option("--fps", type=click.FloatRange(min=0.0, min_open=True), default=None, metavar="RATE",
+              help="Frames per second of real time for an input without times of its own: an image folder or "
+                   "glob whose images carry no EXIF times (default 30), a video stream without a frame rate. "
+                   "Keyframe and relocalisation timing follow it: give it for stills.")
 @click.option("--mask", type=click.Path(dir_okay=False), default=None,
               help="Static-overlay mask image: white = use, black = ignore (burnt-in timestamps).")
 @click.option("--working-distance", type=click.FloatRange(min=0.01), default=None, metavar="METRES",
@@ -72,7 +76,8 @@ def _process_width(value: str | None) -> str | int | None:
 @click.option("--no-colmap-images", "no_colmap_images", is_flag=True,
               help="Do not write colmap/images/ (the keyframes undistorted to colmap/cameras.txt's camera).")
 def command(video: tuple[str, ...], camera_path: str | None, config_path: str | None, out_dir: str,
-            start: float | None, end: float | None, stride: int, mask: str | None, working_distance: float | None,
+            start: float | None, end: float | None, stride: int, fps: float | None, mask: str | None,
+            working_distance: float | None,
             depth_range: str | None, refraction: str | None, scale_markers: str | None, altitude: float | None,
             refine: bool,
             method: str,
@@ -156,7 +161,7 @@ def command(video: tuple[str, ...], camera_path: str | None, config_path: str | 
             source = video[0] if len(video) == 1 else list(video)
             res = track_video(source, camera_path, config, out_dir, start=start, end=end,
                               stride=stride, mask=mask, progress=progress, topic=topic,
-                              on_note=info)
+                              on_note=info, fps=fps)
     except VbmError:
         if not existed and Path(out_dir).is_dir() and not any(Path(out_dir).iterdir()):
             Path(out_dir).rmdir()   # no run: leave no empty folder that looks like one

@@ -144,3 +144,34 @@ def test_vbm_map_decodes_the_keyframes_from_chapter_files_and_from_a_bag(clip):
                      str(REPO / "sample_data" / "orthophoto.tif")]) == 2
     names = json.loads((root / "map_of_chapters" / "map.json").read_text())["video"]
     assert "map_GX010001.mkv + " in names and names.endswith("map_GX020001.mkv")
+
+
+def test_image_folder_timed_by_fps_gives_the_mp4_trajectory(clip, capsys):
+    # stills carry no container times: --fps gives them their real rate, which the tracker's keyframe
+    # and relocalisation timing follow (a 1 Hz still sequence timed at the default 30 fps lost its map
+    # 5 times, 3.8 % ATE, against 1 map and 0.09 % timed at 1 fps)
+    frames, fps, root, ref = clip
+    folder = root / "stills"
+    folder.mkdir()
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(folder / f"IMG_{i:04d}.png"), f)
+    out = root / "stills_run"
+    assert vbm_main(["track", str(folder), "--fps", f"{fps!r}", "--camera", str(CAMERA), "-o", str(out)]) == 0
+    assert "EXIF" not in capsys.readouterr().err
+    same_trajectory(out, ref)
+    assert json.loads((out / "run.json").read_text())["input"]["fps"] == pytest.approx(fps)
+    # without --fps: the guess is said in one line
+    out30 = root / "stills_run30"
+    assert vbm_main(["track", str(folder), "--camera", str(CAMERA), "-o", str(out30), "--no-refine"]) == 0
+    assert "the images carry no EXIF times: frames timed at 30 per second (give --fps" in capsys.readouterr().err
+    assert np.allclose(pd.read_csv(out30 / "trajectory.csv")["timestamp"], np.arange(N) / 30.0)
+    # a video times its own frames: --fps is not used, and said so
+    assert vbm_main(["track", str(VIDEO), "--end", "1", "--fps", "2", "--camera", str(CAMERA),
+                     "-o", str(root / "video_fps"), "--no-refine"]) == 0
+    assert "--fps 2 not used: the frames are timed by their container frame times" in capsys.readouterr().err
+    # vbm markers times the same frames the same way, so the tables associate
+    layout = REPO / "sample_data" / "markers_layout.yaml"
+    assert vbm_main(["-q", "markers", str(folder / "IMG_006*.png"), "--camera", str(CAMERA), "--layout", str(layout),
+                     "--fps", "2.5", "-o", str(root / "m.csv")]) == 0   # frames 60-69 see fiducials
+    m = pd.read_csv(root / "m.csv")
+    assert len(m) == 10 and m["x"].notna().all() and np.allclose(m["timestamp"], m["frame"] / 2.5)

@@ -33,11 +33,13 @@ def _check_size(camera: CameraModel, image: np.ndarray, source: str) -> None:
 def estimate_marker_poses(source: Any, camera: CameraModel | str | Path, layout_path: str | Path | MarkerLayout,
                           start: float | None = None, end: float | None = None, stride: int = 1,
                           config: dict | None = None, progress: Callable[[int, int, int], None] | None = None,
-                          out_path: str | Path | None = None, topic: str | None = None) -> pd.DataFrame:
+                          out_path: str | Path | None = None, topic: str | None = None,
+                          fps: float | None = None) -> pd.DataFrame:
     """One row per frame in markers.csv columns; T_wc from all visible fiducials, empty where none.
 
     ``source`` is a video, an image folder, a glob, a list of images or a ROS bag with its image
-    ``topic`` (``vbm.io.video.FrameReader``).
+    ``topic`` (``vbm.io.video.FrameReader``); ``fps`` times the frames of an input without times of
+    its own (as ``vbm track --fps``, so that the two tables associate).
     ``progress(frames_done, frames_with_pose, frame_index)`` is called after each frame. With
     ``out_path``, markers.csv is written atomically at the end — and, if the run is interrupted
     or fails part-way, the frames done so far are written there before the error propagates.
@@ -53,7 +55,7 @@ def estimate_marker_poses(source: Any, camera: CameraModel | str | Path, layout_
     cam = _camera(camera)
     layout = layout_path if isinstance(layout_path, MarkerLayout) else load_layout(layout_path)
     detector = MarkerDetector(layout, dcfg)
-    reader = FrameReader(source, start=start, end=end, stride=stride, topic=topic)
+    reader = FrameReader(source, start=start, end=end, stride=stride, topic=topic, fps=fps)
     max_rms = float(pcfg.get("max_reproj_rms_px", 3.0))
     history = int(pcfg.get("history_frames", 10))
 

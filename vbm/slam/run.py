@@ -106,25 +106,40 @@ def _auto_mask(reader: Any, am: dict[str, Any], input_scale: float = 1.0) -> tup
     return m, {"used": True, "frames": len(grays), "masked_fraction": float(np.mean(m == 0))}
 
 
+def _timing_notes(reader: Any, fps: float | None) -> list[str]:
+    """One line when the frame times are a guess (stills without EXIF times, no --fps) or ``fps`` is
+    not used (the input times its frames): the tracker's keyframe and relocalisation timing follow them."""
+    how = getattr(reader, "timestamps_from", None)
+    if how is None:
+        return []
+    if fps is not None and how != "index / fps":
+        return [f"--fps {fps:g} not used: the frames are timed by their {how}"]
+    if fps is None and getattr(reader, "kind", None) == "images" and how == "index / fps":
+        return [f"the images carry no EXIF times: frames timed at {reader.fps:g} per second "
+                "(give --fps for stills taken at another rate)"]
+    return []
+
+
 def _open_source(source: Any, start: float | None, end: float | None, stride: int, topic: str | None,
-                 decoder: str = "cv2") -> Any:
-    """A FrameReader for a path (or a list of paths) decoding videos with ``decoder``; any other
-    ``source`` as it is."""
+                 decoder: str = "cv2", fps: float | None = None) -> Any:
+    """A FrameReader for a path (or a list of paths) decoding videos with ``decoder``, timing frames
+    at ``fps`` where the input has no times of its own; any other ``source`` as it is."""
     if isinstance(source, (str, Path)) or (isinstance(source, (list, tuple)) and source
                                            and all(isinstance(s, (str, Path)) for s in source)):
         from vbm.io.video import FrameReader
-        return FrameReader(source, start=start, end=end, stride=stride, topic=topic, decoder=decoder)
+        return FrameReader(source, start=start, end=end, stride=stride, topic=topic, decoder=decoder, fps=fps)
     return source  # an iterable of frames with .index, .timestamp, .image (tests, the stereo tracker)
 
 
 def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str, Any] | None, out_dir: str | Path,
                 start: float | None = None, end: float | None = None, stride: int = 1, mask: Any = None,
                 progress: Callable[[int, str, int], None] | None = None, topic: str | None = None,
-                on_note: Callable[[str], None] | None = None) -> TrackResult:
+                on_note: Callable[[str], None] | None = None, fps: float | None = None) -> TrackResult:
     """Track a video (file, chapter files, folder, glob, ROS bag or an iterable of frames) and write the run folder.
 
     ``start``/``end`` select frames by time (s, as FrameReader), ``stride`` keeps every k-th;
-    ``topic`` is the image topic of a ROS bag; ``on_note(line)`` hears how the camera was
+    ``topic`` is the image topic of a ROS bag; ``fps`` the frame rate of an input without times
+    of its own (an image folder without EXIF times: 30 unless told); ``on_note(line)`` hears how the camera was
     fitted to the input and the processing size, before tracking starts. Frames are decoded ahead in a thread that also
     makes their grey image at the processing size (``frontend.process_width``, see
     ``vbm.slam.processing``).
@@ -145,7 +160,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
     try:
         with ExitStack() as resources:   # closed however the run ends (the keyframe-image thread)
             return _track_video(source, camera, config, out_dir, start, end, stride, mask, progress, topic, on_note,
-                                resources)
+                                resources, fps)
     finally:
         cv2.setNumThreads(before)
 
@@ -153,7 +168,7 @@ def track_video(source: Any, camera: CameraModel | str | Path, config: dict[str,
 def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str, Any] | None, out_dir: str | Path,
                  start: float | None, end: float | None, stride: int, mask: Any,
                  progress: Callable[[int, str, int], None] | None, topic: str | None,
-                 on_note: Callable[[str], None] | None, resources: ExitStack) -> TrackResult:
+                 on_note: Callable[[str], None] | None, resources: ExitStack, fps: float | None = None) -> TrackResult:
     """``track_video`` with OpenCV's thread count set."""
     import cv2
 
@@ -177,13 +192,17 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         cam_model = camera
     if stride < 1:
         raise ConfigError("stride must be ≥ 1", field="stride")
-    reader = _open_source(source, start, end, stride, topic)
+
+    def open_input(decoder: str = "cv2") -> Any:   # every pass over the input selects the same frames
+        return _open_source(source, start, end, stride, topic, decoder, fps)
+
+    reader = open_input()
     input_size = (reader.width, reader.height) if getattr(reader, "width", None) else None
     proc = plan_processing(cam_model, input_size, cfg["frontend"])
     if getattr(reader, "kind", None) == "videos":
         reader.decoder = proc.decoder = choose_decoder(cfg["frontend"]["decoder"], proc.resizes)
     cfg = scale_pixel_settings(cfg, proc.pixel_factor)
-    for note in proc.notes if on_note is not None else ():
+    for note in [*_timing_notes(reader, fps), *proc.notes] if on_note is not None else ():
         on_note(note)
     cinfo, refraction = _tracking_camera(proc.camera, cfg)
     seed = int(cfg["seed"])
@@ -270,8 +289,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         if stage is not None and not interrupted and error is None:
             # the keyframes are final: the images the stage has not written yet are written
             # beside the refinement (its BA leaves a core idle) rather than after it
-            stage.catch_up(_keyframe_image_writer(source, start, end, stride, topic,
-                                                  cinfo.central.resized(*proc.input_size), proc.decoder,
+            stage.catch_up(_keyframe_image_writer(open_input, cinfo.central.resized(*proc.input_size), proc.decoder,
                                                   stage.stopping),
                            _main_keyframe_frames(slam))
         refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
@@ -332,8 +350,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     })
     data.settings = cfg
     if stage is not None and not interrupted and error is None:
-        data.colmap_images = stage.writer(_keyframe_image_writer(source, start, end, stride, topic,
-                                                                 cinfo.central.resized(*proc.input_size),
+        data.colmap_images = stage.writer(_keyframe_image_writer(open_input, cinfo.central.resized(*proc.input_size),
                                                                  proc.decoder))
     from vbm.interrupts import deferred_interrupts
     with deferred_interrupts():   # a second Ctrl-C (or SIGTERM) waits until run.json is written
@@ -567,8 +584,7 @@ def _register(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: b
         return register_leftovers(slam, frames, rc)
 
 
-def _keyframe_image_writer(source: Any, start: float | None, end: float | None, stride: int,
-                           topic: str | None, cam: Any, decoder: str = "cv2", stop: Any = None) -> Any:
+def _keyframe_image_writer(open_input: Callable[[str], Any], cam: Any, decoder: str = "cv2", stop: Any = None) -> Any:
     """A ``RunData.colmap_images`` writer: one more decode pass over the input (~1 ms per 640×480
     frame; nothing kept in memory while tracking) that saves each keyframe undistorted to ``cam``;
     for the keyframes ``KeyframeImageStage`` did not see while tracking. ``stop`` (an Event) ends
@@ -578,8 +594,7 @@ def _keyframe_image_writer(source: Any, start: float | None, end: float | None, 
     def frames() -> Any:
         # the tracking pass's decoder (the same frame indices); PyAV's frames become BGR only when
         # used (the keyframes), where OpenCV's capture converts every frame (1080p: 2.7 ms/frame)
-        reader = _open_source(source, start, end, stride, topic, decoder)
-        return ((fr.index, fr.image) for fr in reader)
+        return ((fr.index, fr.image) for fr in open_input(decoder))
     return keyframe_image_writer(frames, cam, stop)
 
 
