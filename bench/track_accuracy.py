@@ -319,7 +319,9 @@ def start_altitude(ds: Path) -> float:
 
 # --housings controls without a port: the paraxial field of view (focal length x 1.34), the port's
 # own pixel -> angle mapping (no_port_fov: the same field of view to the image corners), and the
-# port videos' vignetting (no_port_vig: the darker rim of the wider bare lens, refraction aside)
+# port videos' vignetting (no_port_vig: the darker rim of the wider bare lens, refraction aside).
+# 640x480, 300 frames, RPE medians (metric runs): no port 0.55 %, no_port_vig 0.58 % (seed 0),
+# no_port_fov 0.63 % (seeds 0 1), GoPro exact 0.72 %: the mapping costs part of the GoPro's gap, vignetting none
 CONTROLS = ("no_port", "no_port_fov", "no_port_vig")
 DRIFT_FRAMES = 60   # --housings: the early rotation drift is measured over this many frames (4 s at 15 fps)
 
