@@ -38,6 +38,18 @@ class KeyFrame:
 
     def remove_observations(self, pids: np.ndarray) -> None:
         """Drop the observations of the given map point ids."""
+        pids = np.asarray(pids, np.int64).ravel()
+        if len(pids) == 1:
+            # one id (a fused point, a BA outlier: the common case): find it and cut it out by slices,
+            # ~10x faster than isin and a boolean mask over ~1,000 observations
+            at = np.flatnonzero(self.pids == pids[0])
+            if len(at) == 0:
+                return
+            if len(at) == 1:
+                i = int(at[0])
+                self.pids = np.concatenate([self.pids[:i], self.pids[i + 1:]])
+                self.xn = np.concatenate([self.xn[:i], self.xn[i + 1:]])
+                return
         keep = ~np.isin(self.pids, pids)
         self.pids, self.xn = self.pids[keep], self.xn[keep]
 
