@@ -30,6 +30,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 
@@ -366,27 +367,43 @@ def rotation_drift_cross_track_deg(run_dir: Path, ds: Path, frames: int) -> floa
     return float(np.degrees(np.sqrt(np.mean(comp ** 2))))
 
 
+def _cached(ds: Path, name: str, key: str, compute: Callable[[], Any]) -> Any:
+    """``compute()``'s JSON value, cached under ``key`` in the dataset folder's ``name``."""
+    cache = ds / name
+    known = json.loads(cache.read_text()) if cache.is_file() else {}
+    if key not in known:
+        known[key] = compute()
+        cache.write_text(json.dumps(known))
+    return known[key]
+
+
+def _true_camera_and_scene(ds: Path) -> tuple[Any, Any]:
+    """The dataset's exact camera and an Open3D ray-casting scene of its mesh."""
+    import open3d as o3d
+
+    from vbm.io.camera_file import load_camera
+    from vbm.io.ply import read_triangle_mesh
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(read_triangle_mesh(ds / "scene.ply")))
+    return load_camera(ds / "camera_true.yaml"), scene
+
+
 def view_relief_pct(ds: Path, frames: int, step: int = 10) -> float:
     """Median over the first ``frames`` frames (every ``step``-th) of the seabed's depth spread in
     view, (95th − 5th percentile) / median of the depth along a 16-px grid of rays, in %: how far the
     scene the tracker starts on is from a plane (a plane leaves pitch and along-track translation
     apart only through the field of view). Cached in the dataset folder (view_relief.json)."""
+    return float(_cached(ds, "view_relief.json", f"{frames}/{step}", lambda: _view_relief_pct(ds, frames, step)))
+
+
+def _view_relief_pct(ds: Path, frames: int, step: int) -> float:
     import open3d as o3d
 
-    from vbm.io.camera_file import load_camera
-    from vbm.io.ply import read_triangle_mesh
     from vbm.io.trajectory import read_trajectory
-    cache = ds / "view_relief.json"
-    key = f"{frames}/{step}"
-    known = json.loads(cache.read_text()) if cache.is_file() else {}
-    if key in known:
-        return float(known[key])
-    cam = load_camera(ds / "camera_true.yaml")
+    cam, scene = _true_camera_and_scene(ds)
     o, d = cam.unproject(cam.pixel_grid(16).astype(float))
     ok = np.all(np.isfinite(d), axis=1)
     o, d = o[ok], d[ok]
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(read_triangle_mesh(ds / "scene.ply")))
     spread = []
     for T in read_trajectory(ds / "ground_truth.csv").poses()[:frames:step]:
         rays = np.hstack([o @ T[:3, :3].T + T[:3, 3], d @ T[:3, :3].T]).astype(np.float32)
@@ -394,9 +411,7 @@ def view_relief_pct(ds: Path, frames: int, step: int = 10) -> float:
         z = (o + t[:, None] * d)[:, 2]
         z = z[np.isfinite(z)]
         spread.append(100.0 * (np.percentile(z, 95) - np.percentile(z, 5)) / np.median(z))
-    known[key] = float(np.median(spread))
-    cache.write_text(json.dumps(known))
-    return known[key]
+    return float(np.median(spread))
 
 
 def klt_flow_error_px(ds: Path, frames: int = 40, step: int = 2) -> tuple[float, float]:
@@ -406,21 +421,17 @@ def klt_flow_error_px(ds: Path, frames: int = 40, step: int = 2) -> tuple[float,
     (errors above 3 px: lost tracks, left out). The tracker's KLT (17 px window, 3 levels) and
     CLAHE (clip 2, 8 tiles). Tracking-free, so not chaotic: whether a housing's video is measured
     worse than the no-port one, before any estimation. Cached in the dataset folder."""
+    raw, clahe = _cached(ds, "klt_flow_error.json", f"{frames}/{step}", lambda: _klt_flow_error_px(ds, frames, step))
+    return raw, clahe
+
+
+def _klt_flow_error_px(ds: Path, frames: int, step: int) -> list[float]:
     import cv2
     import open3d as o3d
 
-    from vbm.io.camera_file import load_camera
-    from vbm.io.ply import read_triangle_mesh
     from vbm.io.trajectory import read_trajectory
-    cache = ds / "klt_flow_error.json"
-    key = f"{frames}/{step}"
-    known = json.loads(cache.read_text()) if cache.is_file() else {}
-    if key in known:
-        return tuple(known[key])
-    cam = load_camera(ds / "camera_true.yaml")
+    cam, scene = _true_camera_and_scene(ds)
     Ts = read_trajectory(ds / "ground_truth.csv").poses()
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(read_triangle_mesh(ds / "scene.ply")))
     cap = cv2.VideoCapture(str(ds / "video.mp4"))
     grey = []
     for _ in range(frames + 1):
@@ -450,10 +461,7 @@ def klt_flow_error_px(ds: Path, frames: int = 40, step: int = 2) -> tuple[float,
                                                   winSize=(17, 17), maxLevel=3, criteria=crit)
             e = np.linalg.norm(est.reshape(-1, 2) - q, axis=1)
             errs[kind].append(e[(st.ravel() == 1) & (e < 3.0)])
-    out = [float(np.sqrt(np.mean(np.concatenate(errs[k]) ** 2))) if errs[k] else float("nan") for k in ("raw", "clahe")]
-    known[key] = out
-    cache.write_text(json.dumps(known))
-    return out[0], out[1]
+    return [float(np.sqrt(np.mean(np.concatenate(errs[k]) ** 2))) if errs[k] else float("nan") for k in ("raw", "clahe")]
 
 
 RPE_FRAMES = 15     # --housings: relative pose error over this many frames (1 s at 15 fps)

@@ -51,17 +51,24 @@ def test_run_folder_files_and_contents(tmp_path):
     assert np.allclose(im.projection_center(), _data().kf_T_wc[1][:3, 3])
 
 
+def _stage_inputs(seed, n):
+    """A small distorted camera, ``n`` random frames and the decode pass that writes their images."""
+    from vbm.camera.opencv import OpenCVCamera
+    from vbm.io.colmap_images import keyframe_image_writer
+
+    cam = OpenCVCamera(64, 48, 50.0, 50.0, 31.5, 23.5, k1=-0.1)
+    rng = np.random.default_rng(seed)
+    frames = [(i, rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)) for i in range(n)]
+    return cam, frames, keyframe_image_writer(lambda: iter(frames), cam)
+
+
 def test_keyframe_images_staged_while_tracking_equal_the_second_pass_and_leave_nothing_behind(tmp_path):
     """``KeyframeImageStage``: a keyframe seen while tracking is written then (moved into place at
     the end, the same pixels as the second decode pass would write); one it never saw is left to
     that pass; the hidden staging folder and a culled keyframe's image are gone after close."""
-    from vbm.camera.opencv import OpenCVCamera
-    from vbm.io.colmap_images import KeyframeImageStage, keyframe_image_writer
+    from vbm.io.colmap_images import KeyframeImageStage
 
-    cam = OpenCVCamera(64, 48, 50.0, 50.0, 31.5, 23.5, k1=-0.1)
-    rng = np.random.default_rng(0)
-    frames = [(i, rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)) for i in range(5)]
-    second_pass = keyframe_image_writer(lambda: iter(frames), cam)
+    cam, frames, second_pass = _stage_inputs(0, 5)
     asked = []
 
     def fallback(folder, kf_frames):
@@ -92,13 +99,9 @@ def test_keyframe_images_catch_up_before_the_end_in_another_thread(tmp_path):
     same pixels; a keyframe not named then is still left to the end's pass."""
     import threading
 
-    from vbm.camera.opencv import OpenCVCamera
-    from vbm.io.colmap_images import KeyframeImageStage, keyframe_image_writer
+    from vbm.io.colmap_images import KeyframeImageStage
 
-    cam = OpenCVCamera(64, 48, 50.0, 50.0, 31.5, 23.5, k1=-0.1)
-    rng = np.random.default_rng(1)
-    frames = [(i, rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)) for i in range(6)]
-    second_pass = keyframe_image_writer(lambda: iter(frames), cam)
+    cam, frames, second_pass = _stage_inputs(1, 6)
     asked = []
 
     def fallback(folder, kf_frames):
