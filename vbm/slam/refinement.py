@@ -670,33 +670,35 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
 
     n_threads = int(cfg.get("threads", 1))
     pool = ThreadPoolExecutor(n_threads, thread_name_prefix="vbm-refine") if n_threads > 1 else None
-    for fr in frames:
-        i = rec_of.get(int(fr.index))
-        if i is None:
-            continue
-        gray = search_image(slam.fe, fr, klt_image, klt_sigma)
-        seg = int(seg_of[i])
-        k = kf_of_frame.get((int(fr.index), seg), -1)
-        if k >= 0 and k in m.keyframes and m.keyframes[k].segment == seg:
-            own_refs = refs.setdefault(seg, deque(maxlen=n_refs))
-            if new_points and own_refs:
-                ts = time.perf_counter()
-                kp, _, gp = own_refs[-1]
-                orb_gray = gray if klt_image == "tracking" else search_image(slam.fe, fr, "tracking", klt_sigma)
-                n_new_points += densify_keyframe(m, slam.fe, m.keyframes[k], gray, m.keyframes[kp], gp, fr.image,
-                                                 cfg, matcher._warped, orb_gray)
-                t_new += time.perf_counter() - ts
-            own_refs.append((k, int(fr.index), gray))
-            revisit.add(k, int(fr.index), gray)
-        pending.append(_Item(i, int(fr.index), gray, poses[i], k, seg))
+    try:   # the pool is shut down however the pass ends (an error, Ctrl-C)
+        for fr in frames:
+            i = rec_of.get(int(fr.index))
+            if i is None:
+                continue
+            gray = search_image(slam.fe, fr, klt_image, klt_sigma)
+            seg = int(seg_of[i])
+            k = kf_of_frame.get((int(fr.index), seg), -1)
+            if k >= 0 and k in m.keyframes and m.keyframes[k].segment == seg:
+                own_refs = refs.setdefault(seg, deque(maxlen=n_refs))
+                if new_points and own_refs:
+                    ts = time.perf_counter()
+                    kp, _, gp = own_refs[-1]
+                    orb_gray = gray if klt_image == "tracking" else search_image(slam.fe, fr, "tracking", klt_sigma)
+                    n_new_points += densify_keyframe(m, slam.fe, m.keyframes[k], gray, m.keyframes[kp], gp, fr.image,
+                                                     cfg, matcher._warped, orb_gray)
+                    t_new += time.perf_counter() - ts
+                own_refs.append((k, int(fr.index), gray))
+                revisit.add(k, int(fr.index), gray)
+            pending.append(_Item(i, int(fr.index), gray, poses[i], k, seg))
+            ts = time.perf_counter()
+            drain(False)
+            t_match += time.perf_counter() - ts
         ts = time.perf_counter()
-        drain(False)
+        drain(True)
         t_match += time.perf_counter() - ts
-    ts = time.perf_counter()
-    drain(True)
-    if pool is not None:
-        pool.shutdown()
-    t_match += time.perf_counter() - ts
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
 
     ts = time.perf_counter()
     n_kf_found = 0
