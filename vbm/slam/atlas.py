@@ -24,17 +24,13 @@ from scipy.spatial import cKDTree
 
 from vbm.geometry.lie import pose_inverse
 from vbm.geometry.plane import plane_from_origin
+from vbm.geometry.triangulation import camera_centre
 from vbm.slam.bow import Vocabulary
 from vbm.slam.loop_closing import (LoopCandidate, apply_sim3_to_keyframe, correct_loop, fuse_points,
                                    other_maps_near_in_time, verify)
 from vbm.slam.map import KeyFrame, Map
 from vbm.slam.tracking import project
 from vbm.slam.wide_baseline import local_window
-
-
-def _centre(T_cw: np.ndarray) -> np.ndarray:
-    """Camera centre of a world→camera pose."""
-    return -T_cw[:3, :3].T @ T_cw[:3, 3]
 
 
 def _log_ratio_stats(lr: np.ndarray) -> tuple[float, float, float]:
@@ -395,7 +391,7 @@ class Atlas:
             return None
         k1 = min(nxt, key=lambda x: x.timestamp)
         dt = k1.timestamp - kf0.timestamp
-        step = float(np.linalg.norm(_centre(k1.T_cw) - _centre(T_new)))
+        step = float(np.linalg.norm(camera_centre(k1.T_cw) - camera_centre(T_new)))
         if not dt > 0 or not step > 0:
             return None
         v_old = v[0] * scale_now / b["kf_scale"]
