@@ -17,6 +17,7 @@ import numpy as np
 
 from vbm.camera.base import CameraModel, CentralCamera
 from vbm.errors import ConfigError, InputError
+from vbm.slam.clahe import Clahe
 
 
 @dataclass
@@ -171,8 +172,8 @@ class Frontend:
         # frames arrive at input_size and are tracked at the camera's (processing) size
         self.input_size = (int(input_size[0]), int(input_size[1])) if input_size else (self.w, self.h)
         c = cfg["clahe"]
-        self.clahe = (cv2.createCLAHE(clipLimit=float(c["clip_limit"]), tileGridSize=(int(c["tiles"]),) * 2)
-                      if c["enabled"] else None)
+        # OpenCV's CLAHE to the bit, faster and without the GIL (vbm.slam.clahe)
+        self.clahe = Clahe(float(c["clip_limit"]), int(c["tiles"])) if c["enabled"] else None
         self.clip_limit = float(c["clip_limit"])
         ad = c.get("adaptive") or {}
         self.adaptive = bool(ad.get("enabled", False))
@@ -217,7 +218,7 @@ class Frontend:
         self.refraction: Any = None
 
     def warm_up(self) -> None:
-        """Load the camera's compiled kernels (numba, from its on-disk cache) before the first frame.
+        """Load the camera's and CLAHE's compiled kernels (numba, from their on-disk caches) before the first frame.
 
         The first undistortion of a process costs ~0.7 s of CPU (numba resolving and loading the
         cached machine code); paid here, at set-up, it is not charged to the first frame (on an
@@ -225,6 +226,8 @@ class Frontend:
         """
         px = np.array([[0.5 * self.w, 0.5 * self.h]])
         self.to_pixels(self.normalize(px))
+        if self.clahe is not None:   # the same for the CLAHE kernels (in the decode thread otherwise)
+            self.clahe.warm_up()
 
     def preprocess(self, bgr: np.ndarray, clip: float | None = None) -> np.ndarray:
         """Grey (luminance) image at the processing size, with CLAHE; InputError on a frame of the wrong size.
