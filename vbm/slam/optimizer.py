@@ -276,6 +276,8 @@ def _serve(fd_in: int, fd_out: int) -> None:  # pragma: no cover - runs in the c
     """Child-process loop: read problems, write solutions, as arrays (an end message or EOF stops it)."""
     import signal
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # Ctrl-C is the parent's to handle
+    # pycolmap now, while the parent sets up and initialises, not when the first local BA waits for it
+    import vbm._pycolmap  # noqa: F401
     with os.fdopen(fd_in, "rb") as fin, os.fdopen(fd_out, "wb") as fout:
         while True:
             try:
@@ -303,7 +305,9 @@ class BAWorker:
     def __init__(self) -> None:
         r1, w1 = os.pipe()   # parent -> child
         r2, w2 = os.pipe()   # child -> parent
-        code = f"from vbm.slam.optimizer import _serve; _serve({r1}, {w2})"
+        # SIGINT ignored from the first statement: a Ctrl-C during the child's imports is the parent's too
+        code = (f"import signal; signal.signal(signal.SIGINT, signal.SIG_IGN); "
+                f"from vbm.slam.optimizer import _serve; _serve({r1}, {w2})")
         self._proc = subprocess.Popen([sys.executable, "-c", code], pass_fds=(r1, w2),
                                       stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
         os.close(r1)

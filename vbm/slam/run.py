@@ -205,6 +205,14 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     for note in [*_timing_notes(reader, fps), *proc.notes] if on_note is not None else ():
         on_note(note)
     cinfo, refraction = _tracking_camera(proc.camera, cfg)
+    worker = None
+    if bool(cfg["mapping"]["async_ba"]):
+        from vbm.slam.optimizer import BAWorker
+        # the local-BA child starts now: its start-up (Python, numpy, vbm, pycolmap: ~1 s of CPU)
+        # overlaps the set-up below instead of the first frames (on AQUALOC's 80 frames it was
+        # ~14 ms of CPU per frame of the loop, on the second core the decode-ahead thread needs)
+        worker = BAWorker()
+        resources.callback(worker.close)   # however the set-up or the run ends (close() twice is harmless)
     seed = int(cfg["seed"])
     cv2.setRNGSeed(seed)
     np.random.seed(seed)
@@ -217,14 +225,10 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     fe.refraction = refraction
     keep_mb = float(cfg["frontend"].get("keep_prepared_mb", 0)) if bool(cfg["refinement"]["enabled"]) else 0.0
     frames = prepared_frames(reader, proc, fe, int(cfg["frontend"]["decode_ahead"]), int(keep_mb * 2 ** 20))
-    # pycolmap (BA, refinement, export) is loaded here, before any thread or child starts: its
-    # import takes a second or more and replaces signal handlers (see vbm/_pycolmap.py)
+    # pycolmap (BA, refinement, export) is loaded here, before any thread starts: its import
+    # takes a second or more and replaces signal handlers (see vbm/_pycolmap.py)
     import vbm._pycolmap  # noqa: F401
     fe.warm_up()
-    worker = None
-    if bool(cfg["mapping"]["async_ba"]):
-        from vbm.slam.optimizer import BAWorker
-        worker = BAWorker()
     slam = SlamSystem(fe, cfg, worker)
     if cfg["scale"]["markers_layout"] is not None:
         slam.scale_detector = _scale_marker_detector(cfg["scale"]["markers_layout"])
