@@ -235,6 +235,14 @@ relocalization:
       max_residual: 0.08        # robust spread of their distances from the plane, over the camera's distance to it
       max_angle_deg: 8.0        # the two planes' normals (in the shared camera's frame) within this angle
 
+twin_keyframes:                 # after the last frame: a frame that is a keyframe of two joined maps (a shared-frame
+                                # merge) becomes one keyframe; their observations of one feature fuse into one point
+  enabled: true
+  fuse_px: 1.5                  # the same image place within this (px) ...
+  max_log_depth: 0.05           # ... the same depth from the frame within this (|log ratio|) ...
+  max_hamming: 64               # ... and ORB descriptors within this distance
+  min_joined: 20                # with fewer fused points the dropped twin's part keeps a gauge of its own in global BA
+
 global_ba:
   enabled: true                 # bundle-adjust all keyframes at the end
   iterations: 30                # Ceres iterations

@@ -140,6 +140,44 @@ def test_lost_at_video_rate_a_new_map_starts_at_once_and_merges_by_the_shared_fr
     assert ate[0][0] < 0.01 * length
 
 
+def test_a_frame_that_is_a_keyframe_of_both_maps_becomes_one_keyframe(tmp_path, monkeypatch):
+    """As above, with the shared frame 49 a keyframe of the old map too (every frame is one at low
+    frame rates): after the last frame the two keyframes of frame 49 are one, their observations
+    of the same features fused into one point each, so keyframes.csv and COLMAP's images.txt name
+    each frame once and the two parts of the map share points."""
+    import vbm.slam.system as system
+
+    _force_loss_at_frames_50_51(monkeypatch)
+    real_need, real_process = system.need_keyframe, system.SlamSystem.process
+    at = {"frame": -1}
+
+    def process(self, index, *a, **k):
+        at["frame"] = index
+        return real_process(self, index, *a, **k)
+
+    def need_keyframe(*a, **k):
+        return True if at["frame"] == 49 else real_need(*a, **k)
+
+    monkeypatch.setattr(system.SlamSystem, "process", process)
+    monkeypatch.setattr(system, "need_keyframe", need_keyframe)
+    T = survey_path(110, speed=0.008)
+    cfg = {"wide_baseline": {"enabled": False}, "refinement": {"enabled": False}}
+    track_video(PlanarClip(CAM, T, texture_size=1024), CAM, cfg, tmp_path / "run")
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert [m["found"] for m in info["merges"]] == ["shared frame"] and info["merges"][0]["frame"] == 49
+    twins = info["twin_keyframes_fused"]
+    assert [t["frame"] for t in twins] == [49] and twins[0]["fused"] >= 20
+    kf = pd.read_csv(tmp_path / "run" / "keyframes.csv")
+    assert kf["frame"].is_unique and 49 in set(kf["frame"])
+    names = (tmp_path / "run" / "colmap" / "images.txt").read_text().splitlines()[4::2]
+    names = [ln.split()[-1] for ln in names]
+    assert len(names) == len(set(names)) == len(kf)
+    ate = _ate_per_map(tmp_path / "run", T)
+    assert list(ate) == [0] and ate[0][1] >= 100
+    length = float(np.sum(np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)))
+    assert ate[0][0] < 0.01 * length
+
+
 def test_a_refused_shared_frame_merge_is_tried_again_as_the_new_map_grows(tmp_path, monkeypatch):
     """As above, but the merge at the new map's initialisation is refused (forced: in haze a new
     map's first points are too few or too noisy for the depth-ratio scale): it is tried again at

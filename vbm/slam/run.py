@@ -697,6 +697,7 @@ def _run_data(slam: Any, cfg: dict[str, Any], cinfo: Any, cam: Any) -> tuple[Any
         colmap_camera=("PINHOLE", cam.width, cam.height, [cam.fx, cam.fy, cam.cx, cam.cy]),
         segment=seg_out, segment_maps=others,
         info={"segments": segments, "merges": slam.atlas.merges_report(number),
+              "twin_keyframes_fused": [vars(t) for t in slam.twins],
               "segments_note": "segment 0 is the main map (most posed frames): keyframes.csv, map.ply, colmap/ "
                                "and trajectory.tum; every other map keeps its own world frame and scale in "
                                "trajectory_segment_<k>.tum and map_segment_<k>.ply"})

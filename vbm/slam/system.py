@@ -87,6 +87,7 @@ class SlamSystem:
         self.scale_events: list[dict[str, Any]] = []
         self._scale_wait_from: int | None = None
         self.kf_fiducials: dict[int, Any] = {}    # keyframe id -> its fiducial Observations (--scale-markers)
+        self.twins: list[Any] = []                # twin keyframes fused after the last frame (TwinFusion)
         self.klt = KLT(cfg["klt"])
         self.events: list[dict[str, Any]] = []
         self.wide_stats: dict[str, int] = defaultdict(int)   # wide-baseline (descriptor) tracking counts
@@ -1052,10 +1053,48 @@ class SlamSystem:
             with self.timer("final_merge"):
                 while self.atlas.merge_one_pair(self.voc, self.fe.f, adjust):
                     pass
+        self._fuse_twins()
         if not global_ba:
             return
         for seg in self.atlas.segments():
             self._global_ba(seg, int(self.cfg["global_ba"]["iterations"]))
+
+    def _fuse_twins(self) -> None:
+        """One keyframe per frame: the twins a shared-frame merge left (``vbm.slam.twin_keyframes``)
+        are fused; the dropped one follows the kept one like a culled keyframe. A twin that was a
+        joined part's gauge in global BA is no longer one when enough points now join the two parts
+        (``min_joined``); otherwise the kept twin stays one, or the dropped twin's most covisible
+        keyframe (of its own part) takes over."""
+        from vbm.slam.twin_keyframes import find_twins, fuse_twin
+
+        tc = self.cfg["twin_keyframes"]
+        if not bool(tc["enabled"]):
+            return
+        m = self.map
+        firsts = {self.atlas.segment_first_kf.get(s) for s in self.atlas.segments()}
+        for a, b in find_twins(m):
+            if a not in m.keyframes or b not in m.keyframes:
+                continue
+            keep, drop = (b, a) if a not in firsts and b in firsts else (a, b)
+            seg = m.keyframes[keep].segment
+            neighbours = [k for k in m.covisible(drop) if k != keep]
+            r = fuse_twin(m, m.keyframes[keep], m.keyframes[drop], self.fe.f, tc)
+            gauges = self.atlas.gauge_kfs.get(seg, [])
+            was = [k for k in (keep, drop) if k in gauges]
+            for k in was:
+                gauges.remove(k)
+            if was and r.fused < int(tc["min_joined"]):      # the parts are not joined by enough points
+                stand_in = keep if keep in was else (neighbours[0] if neighbours else None)
+                if stand_in is not None:
+                    gauges.append(stand_in)
+            T_drop_keep = m.keyframes[drop].T_cw @ np.linalg.inv(m.keyframes[keep].T_cw)
+            if drop in self.kf_fiducials and keep not in self.kf_fiducials:
+                self.kf_fiducials[keep] = self.kf_fiducials[drop]
+            self.kf_fiducials.pop(drop, None)
+            m.remove_keyframe(drop)
+            self.atlas.keyframe_removed(drop, keep, T_drop_keep)
+            self.voc.remove(drop)
+            self.twins.append(r)
 
     def set_final_marker_scale(self) -> list[dict[str, Any]]:
         """--scale-markers, after tracking: each metric map's scale set again from every keyframe
