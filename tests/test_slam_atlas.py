@@ -97,8 +97,9 @@ def test_a_loop_is_closed_and_the_circle_stays_accurate(tmp_path):
     assert list(ate) == [0] and ate[0][1] == 150 and ate[0][0] < 0.003 * length   # measured 7.6 mm on 4.3 m
 
 
-def _force_loss_at_frames_50_51(monkeypatch) -> None:
-    """Tracking (and relocalisation, as in haze) fails at frames 50-51 of the clip."""
+def _force_loss_at_frames_50_51(monkeypatch) -> dict[str, int]:
+    """Tracking (and relocalisation, as in haze) fails at frames 50-51 of the clip; returns the
+    frame being processed ({"frame": index}, kept current) for other forced events."""
     import vbm.slam.system as system
 
     real_estimate, real_process = system.estimate_pose, system.SlamSystem.process
@@ -117,6 +118,7 @@ def _force_loss_at_frames_50_51(monkeypatch) -> None:
     monkeypatch.setattr(system.SlamSystem, "process", process)
     monkeypatch.setattr(system, "estimate_pose", estimate_pose)
     monkeypatch.setattr(system, "relocalize", lambda *a, **k: None)
+    return at
 
 
 def test_lost_at_video_rate_a_new_map_starts_at_once_and_merges_by_the_shared_frame(tmp_path, monkeypatch):
@@ -147,18 +149,12 @@ def test_a_frame_that_is_a_keyframe_of_both_maps_becomes_one_keyframe(tmp_path, 
     each frame once and the two parts of the map share points."""
     import vbm.slam.system as system
 
-    _force_loss_at_frames_50_51(monkeypatch)
-    real_need, real_process = system.need_keyframe, system.SlamSystem.process
-    at = {"frame": -1}
-
-    def process(self, index, *a, **k):
-        at["frame"] = index
-        return real_process(self, index, *a, **k)
+    at = _force_loss_at_frames_50_51(monkeypatch)
+    real_need = system.need_keyframe
 
     def need_keyframe(*a, **k):
         return True if at["frame"] == 49 else real_need(*a, **k)
 
-    monkeypatch.setattr(system.SlamSystem, "process", process)
     monkeypatch.setattr(system, "need_keyframe", need_keyframe)
     T = survey_path(110, speed=0.008)
     cfg = {"wide_baseline": {"enabled": False}, "refinement": {"enabled": False}}
