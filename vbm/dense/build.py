@@ -222,13 +222,10 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
     fill_report = None
     max_hole = float(rcfg.get("max_hole_fraction", 0.25))
     if max_hole > 0 and ("ortho" in prods or "dem" in prods):
-        from dataclasses import replace
-
         from vbm.dense.fill import fill_holes
 
-        def keyframe_views():   # the keyframes decoded again (no neighbours), in the virtual pinhole
-            for plan, colour_img, _, _ in stream_keyframes(run, [replace(p, neighbours=[p.frame]) for p in plans],
-                                                           vcam):
+        def keyframe_views():   # the keyframes decoded again (colour only), in the virtual pinhole
+            for plan, colour_img, _, _ in stream_keyframes(run, plans, vcam, depth=False):
                 yield colour_img, vcam.K, camera_in_map(pose[plan.frame], frame.S)[0], vcam.valid
 
         note("filling holes", 0, 1)

@@ -9,7 +9,7 @@ long the dive is.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Iterator
 
 import cv2
@@ -143,15 +143,18 @@ def plan_keyframes(run: RunInput, vcam: VirtualCamera, cfg: dict[str, Any]) -> l
 
 
 def stream_keyframes(run: RunInput, plans: list[KeyframePlan], vcam: VirtualCamera,
-                     on_frame: Callable[[int], None] | None = None
-                     ) -> Iterator[tuple[KeyframePlan, np.ndarray, np.ndarray, list[np.ndarray]]]:
+                     on_frame: Callable[[int], None] | None = None, depth: bool = True
+                     ) -> Iterator[tuple[KeyframePlan, np.ndarray, np.ndarray | None, list[np.ndarray]]]:
     """Decode the video once and yield (plan, keyframe colour BGR [virtual], its grey, neighbours' grey).
 
     Grey images are float32 in the virtual camera; a decoded frame is kept only while a
-    pending keyframe needs it.
+    pending keyframe needs it. ``depth`` False: the keyframes' colour images only (grey None,
+    no neighbours decoded), for colouring after the depth maps.
     """
     from vbm.io.video import FrameReader
 
+    if not depth:
+        plans = [replace(p, neighbours=[]) for p in plans]
     needed: dict[int, int] = {}
     for p in plans:
         for f in [p.frame, *p.neighbours]:
@@ -161,17 +164,17 @@ def stream_keyframes(run: RunInput, plans: list[KeyframePlan], vcam: VirtualCame
     cache: dict[int, np.ndarray] = {}
     colour: dict[int, np.ndarray] = {}
     kf_set = {p.frame for p in plans}
-    pending = sorted(plans, key=lambda p: max(p.frame, *p.neighbours))
+    pending = sorted(plans, key=lambda p: max([p.frame, *p.neighbours]))
     pi = 0
     for fr in reader:
         if on_frame is not None:
             on_frame(fr.index)
         if fr.index in needed:
             img = vcam.remap(fr.image)
-            cache[fr.index] = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32)
+            cache[fr.index] = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32) if depth else None
             if fr.index in kf_set:
                 colour[fr.index] = img
-        while pi < len(pending) and max(pending[pi].frame, *pending[pi].neighbours) <= fr.index:
+        while pi < len(pending) and max([pending[pi].frame, *pending[pi].neighbours]) <= fr.index:
             p = pending[pi]
             pi += 1
             if all(f in cache for f in [p.frame, *p.neighbours]):
