@@ -127,24 +127,62 @@ def sweep(frames: int, root: Path, sizes: list[tuple[int, int]], base: dict | No
             show(f"{size[0]}×{size[1]} at process width {label} ({r['processing'][0]}×{r['processing'][1]})", r)
             rows.append((size, label, r))
     print()
-    print("Machine load during the sweep: see `uptime`; wall fps are pessimistic on a shared machine, "
-          "CPU ms/frame is the cost. 'main' = the tracking thread's CPU, 'decode' = the decode-ahead thread's.")
+    print("fps wall = end to end: decoding, tracking, global BA, the offline refinement and the run folder (what "
+          "`vbm track` takes); fps loop = the frame loop alone (decode-ahead, tracking, local mapping). Wall fps are "
+          "pessimistic on a shared machine, CPU ms/frame is the cost. 'main' = the tracking thread's CPU, "
+          "'decode' = the decode-ahead thread's.")
     print(f"{'input':>10s} {'process':>9s} {'posed %':>8s} {'ATE mm':>7s} {'ATE/640':>8s} {'fps wall':>9s} "
           f"{'fps loop':>9s} {'CPU ms/f':>9s} {'loop CPU':>9s} {'main ms/f':>10s} {'decode ms/f':>12s} {'refine ms/f':>12s} "
-          f"{'refine all':>11s}")
+          f"{'refine all':>11s} {'load':>9s}")
     ref = {s: r["ate_mm"] for s, lab, r in rows if lab == "640" or s[0] <= 640}
     for size, label, r in rows:
         ratio = r["ate_mm"] / ref[size] if ref.get(size) else float("nan")
         print(f"{size[0]:>5d}×{size[1]:<4d} {r['processing'][0]:>5d}×{r['processing'][1]:<4d}{r['posed_pct']:7.1f} "
               f"{r['ate_mm']:7.2f} {ratio:8.2f} {r['frames'] / r['wall_s']:9.1f} {r['frames'] / r['loop_s']:9.1f} "
               f"{1000 * r['cpu_s'] / r['frames']:9.1f} {r['loop_cpu_ms']:9.1f} {r['main_cpu_ms']:10.1f} {sum(r['decode_ms'].values()):12.1f} "
-              f"{r['ms_per_frame'].get('refinement', 0.0):12.1f} {r.get('refine_cpu_ms', 0.0):11.1f}")
+              f"{r['ms_per_frame'].get('refinement', 0.0):12.1f} {r.get('refine_cpu_ms', 0.0):11.1f} "
+              f"{r['load'][0]:4.1f}-{r['load'][1]:<4.1f}")
     print("CPU ms/f: the whole run (all threads and the BA child; fps wall = end to end); loop CPU: the frame loop's "
           "threads (fps loop); refine ms/f: the offline refinement's tracking-thread CPU, part of the whole run only; refine all: the pass's CPU in "
-          "every thread of the process (its re-matching threads, refinement.threads, and the keyframe images written beside it)")
+          "every thread of the process (its re-matching threads, refinement.threads, and the keyframe images written beside it); "
+          "load: the machine's 1-minute load average at the run's start and end (2 cores: above 2, wall fps measure the other load too)")
+
+
+def _thread_cpu() -> dict[int, tuple[str, float]]:
+    """{native thread id: (name, CPU s)} of this process's live threads (Linux /proc; {} elsewhere).
+
+    Python names are used where the thread is a Python one, the kernel's otherwise (FFmpeg's
+    decoder threads: ``av:mpeg4:df0``...)."""
+    import os
+    import threading
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    tck = os.sysconf("SC_CLK_TCK")
+    out = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            st = Path(f"/proc/self/task/{tid}/stat").read_text()
+            comm = Path(f"/proc/self/task/{tid}/comm").read_text().strip()
+        except OSError:   # the thread ended meanwhile
+            continue
+        f = st.rsplit(")", 1)[1].split()
+        out[int(tid)] = (names.get(int(tid), comm), (int(f[11]) + int(f[12])) / tck)
+    return out
+
+
+def _pid_cpu(pid: int) -> float:
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return 0.0
+    return (int(f[11]) + int(f[12])) / __import__("os").sysconf("SC_CLK_TCK")
 
 
 def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | None = None) -> dict:
+    import re
     import types
 
     import vbm.slam.system as system
@@ -154,14 +192,39 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
     # the tracking thread's own CPU per frame, measured on it: the stage timers' "orb" is the ORB
     # thread's time when a keyframe's extraction ran ahead (SlamSystem._orb_ahead), not this thread's
     process, spent = system.SlamSystem.process, [0.0]
+    # the frame loop's CPU per thread: /proc/self/task read at the first frame, every 5th frame
+    # (a thread that ends before the loop does, the decode-ahead one, keeps its last reading) and
+    # at the loop's end; and the local-BA child's CPU over the same span
+    first: dict[int, tuple[str, float]] = {}
+    last: dict[int, tuple[str, float]] = {}
+    child = {"pid": None, "start": 0.0, "end": 0.0}
+    count = [0]
 
     def timed_process(self, *a, **k):
+        if count[0] % 5 == 0:
+            snap = _thread_cpu()
+            if count[0] == 0:
+                first.update(snap)
+                if self.ba_worker is not None:
+                    child["pid"] = self.ba_worker._proc.pid
+                    child["start"] = _pid_cpu(child["pid"])
+            last.update(snap)
+        count[0] += 1
         t = time.thread_time()
         try:
             return process(self, *a, **k)
         finally:
             spent[0] += time.thread_time() - t
     system.SlamSystem.process = timed_process
+    finish = system.SlamSystem.finish
+
+    def timed_finish(self, *a, **k):
+        last.update(_thread_cpu())
+        if child["pid"] is not None:
+            child["end"] = _pid_cpu(child["pid"])
+        return finish(self, *a, **k)
+    system.SlamSystem.finish = timed_finish
+    load0 = __import__("os").getloadavg()[0]
     prof = None
     if profile:
         from pyinstrument import Profiler
@@ -176,7 +239,14 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
         prof.stop()
         (out / "profile.txt").write_text(prof.output_text(unicode=False, color=False))
     info = json.loads((out / "run.json").read_text())
-    return {"frames": res.n_frames, "wall_s": wall, "cpu_s": cpu, "loop_s": info["loop_time_s"],
+    threads: dict[str, float] = {}
+    for tid, (name, c) in last.items():
+        key = re.sub(r"_\d+$", "", name)   # a pool's workers together
+        threads[key] = threads.get(key, 0.0) + 1000 * (c - first.get(tid, (name, 0.0))[1]) / max(1, res.n_frames)
+    if child["pid"] is not None:
+        threads["local-BA child"] = 1000 * (child["end"] - child["start"]) / max(1, res.n_frames)
+    return {"frames": res.n_frames, "load": [round(load0, 1), round(__import__("os").getloadavg()[0], 1)],
+            "thread_cpu_ms": {k: round(v, 2) for k, v in sorted(threads.items(), key=lambda kv: -kv[1]) if v >= 0.01}, "wall_s": wall, "cpu_s": cpu, "loop_s": info["loop_time_s"],
             "loop_cpu_ms": 1000 * info["loop_cpu_s"] / max(1, res.n_frames),
             "posed_pct": 100 * res.posed_fraction, "keyframes": res.n_keyframes, "points": res.n_map_points,
             "ms_per_frame": info["timings_ms_per_frame"],
@@ -212,6 +282,9 @@ def show(label: str, r: dict) -> None:
     print(f"  tracking thread CPU {r['main_cpu_ms']:.1f} ms/frame in the loop (measured on the thread; its stages "
           f"sum to {r.get('stage_sum_ms', 0.0):.1f} with the ORB thread's extraction); decode-ahead thread CPU "
           + ", ".join(f"{k} {v:.1f}" for k, v in r["decode_ms"].items()) + " ms/frame")
+    if r.get("thread_cpu_ms"):
+        print("  frame loop CPU by thread, ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["thread_cpu_ms"].items())
+              + f"; machine load average {r['load'][0]:.1f} at the start, {r['load'][1]:.1f} at the end")
     print("  stage ms/frame (tracking-thread CPU; decode = wall time waiting for a frame): " + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["ms_per_frame"].items(), key=lambda kv: -kv[1])))
 
 
