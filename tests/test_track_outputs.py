@@ -160,3 +160,27 @@ def test_closing_the_stage_ends_its_catch_up_decode_pass(tmp_path):
     closer.join()
     assert len(read) < 10, len(read)
     assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
+
+
+def test_undistortion_map_in_row_blocks_equals_the_whole_image_at_once_and_is_shared_within_a_run():
+    from vbm.camera.opencv import OpenCVCamera
+    from vbm.io import colmap_images as ci
+    # a strongly distorted lens, a height that the row blocks do not divide
+    cam = OpenCVCamera(203, 131, 180.0, 178.0, 101.3, 64.8, -0.3, 0.12, 0.001, -0.002, 0.0)
+    u, v = np.meshgrid(np.arange(cam.width, dtype=float), np.arange(cam.height, dtype=float))
+    xn = np.column_stack([(u.ravel() - cam.cx) / cam.fx, (v.ravel() - cam.cy) / cam.fy])
+    ref = np.asarray(cam.distort(xn), np.float32).reshape(cam.height, cam.width, 2)
+    ci._forget_map()
+    rows = ci._MAP_ROWS
+    try:
+        ci._MAP_ROWS = 16
+        a = ci._undistortion_map(cam)
+    finally:
+        ci._MAP_ROWS = rows
+    assert a.dtype == np.float32 and np.array_equal(a, ref, equal_nan=True)
+    assert ci._undistortion_map(OpenCVCamera(203, 131, 180.0, 178.0, 101.3, 64.8, -0.3, 0.12, 0.001, -0.002, 0.0)) is a
+    other = ci._undistortion_map(OpenCVCamera(203, 131, 181.0, 178.0, 101.3, 64.8, -0.3, 0.12, 0.001, -0.002, 0.0))
+    assert other is not a and not np.array_equal(other, a)
+    ci._forget_map()
+    assert ci._undistortion_map(cam) is not a
+    ci._forget_map()
