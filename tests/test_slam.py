@@ -231,6 +231,31 @@ def test_frontend_mask_hides_overlay_and_checks_size():
         fe.preprocess(np.zeros((240, 320, 3), np.uint8))
 
 
+def test_frontend_detect_descriptors_are_those_orb_computes_for_the_kept_keypoints():
+    """Frontend.detect takes keypoints and descriptors from one detectAndCompute pass and keeps the
+    bucketed subset: detect() finds the same keypoints, and compute() on a subset (the pyramid built
+    again for it) gives those rows' descriptors, masked or not; detect() returns such rows."""
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.synthetic import PlanarClip, default_camera, survey_path
+    cam = default_camera()
+    cfg = default_config()["frontend"]
+    mask = np.full((480, 640), 255, np.uint8)
+    mask[:120, 500:] = 0
+    for m in (None, mask):
+        fe = Frontend(cam, cfg, m)
+        g = fe.preprocess(PlanarClip(cam, survey_path(3)).render(2))
+        kps, desc = fe.orb.detectAndCompute(g, fe.mask)
+        det = fe.orb.detect(g, fe.mask)
+        assert [(k.pt, k.octave, k.angle) for k in det] == [(k.pt, k.octave, k.angle) for k in kps]
+        sub = list(range(0, len(kps), 3))
+        kept, ref = fe.orb.compute(g, [det[i] for i in sub])
+        assert len(kept) == len(sub) and np.array_equal(ref, desc[sub])
+        px, d = fe.detect(g)
+        assert 300 < len(px) <= fe.n_features and d.shape == (len(px), 32)
+        rows = {(k.pt, bytes(desc[i])) for i, k in enumerate(kps)}
+        assert all((tuple(np.float32(p).tolist()), bytes(r)) in rows for p, r in zip(px, d))
+
+
 def _frames_with_a_timestamp(n: int = 100, every: int = 5) -> list[np.ndarray]:
     """Survey frames (BGR) with a white date/time line burnt in at the bottom, like a camera's overlay."""
     import cv2
