@@ -383,6 +383,33 @@ def test_timestamp_overlay_and_marine_snow_are_drawn(tmp_path):
     assert (diff[: h - 40] > 30).sum() > 50               # bright particles elsewhere
 
 
+def test_marine_snow_behind_a_flat_port_is_as_large_as_through_the_same_view_without_one():
+    """A particle at range r spans size * f_water / r pixels: behind a flat port the lens (fx) sees
+    the water's angles magnified by n_water / n_air, so a port and a bare lens of fx * n_water (the
+    same field of view) draw the same spots. With the bare fx the port's spots were 1/1.34 as wide
+    (the housings bench compared port videos with 44 % less snow area than its no-port controls)."""
+    from vbm.camera import PinholeCamera
+    from vbm.camera.flatport import FlatPortCamera, FlatPortHousing
+    f, n = 120.0, 1.34
+    port = FlatPortCamera(PinholeCamera(160, 120, f, f, 79.5, 59.5),
+                          FlatPortHousing(distance=0.002, thickness=0.001, n_glass=1.5, n_water=n))
+    bare = PinholeCamera(160, 120, f * n, f * n, 79.5, 59.5)
+    beta = np.array([0.1, 0.05, 0.05])
+    med = Medium(beta, beta, np.array([0.3, 0.3, 0.3]), beta, np.ones(3), 0.3, np.array([0, 0, 1.0]),
+                 np.array([0, 0, 10.0]), np.zeros(3))
+    snow = {"density": 1000, "cell": 0.1, "size": 0.004, "brightness": 2.5, "defocus": 0.4, "min_range": 0.05,
+            "max_range": 0.5, "sink_speed": 0.0, "seed": 3}
+    T = look_down(0.0, 0.0, 5.0)
+    area = {}
+    for name, cam in (("port", port), ("bare", bare)):
+        r = Renderer(_plane_scene(0.3, 0.0), cam, med, Sensor(1e9, 0, 1.0, 0.8, 99, 0.0, 0.0))
+        lin = np.zeros((120, 160, 3), np.float32)
+        r.add_snow(lin, np.full((120, 160), 100.0, np.float32), T, snow, 0.0)
+        area[name] = float((lin[30:90, 40:120, 1] > 0.02).sum())   # the centre: the port's rim sees less
+    assert area["bare"] > 150
+    assert area["port"] == pytest.approx(area["bare"], rel=0.08)
+
+
 def test_corner_vignetting_and_grey_level_noise_are_what_the_sensor_says():
     """``vignetting_corner`` loses that fraction of light at the darkest corner; ``noise_dn`` adds σ grey levels."""
     from vbm.camera import PinholeCamera

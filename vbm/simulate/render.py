@@ -379,6 +379,16 @@ def lens_of(camera: CameraModel):
     return getattr(camera, "lens", camera)
 
 
+def focal_in_water(camera: CameraModel) -> float:
+    """Pixels per radian of a small object in the water near the axis (the apparent size of a
+    particle: size · f / range). Behind a flat port the lens sees angles in the water magnified by
+    n_water / n_air (Snell, small angles), so it is the lens' fx times that ratio, as the no-port
+    lens of the same field of view; a central camera's own fx."""
+    housing = getattr(camera, "housing", None)
+    f = float(getattr(lens_of(camera), "fx", 500.0))
+    return f * float(housing.n_water) / float(housing.n_air) if housing is not None else f
+
+
 class Renderer:
     """Renders frames of one camera in one scene; rays are computed once here."""
 
@@ -515,6 +525,6 @@ class Renderer:
         px, ok = self.camera.project(Pc)
         _splat_snow(lin, np.ascontiguousarray(depth, np.float32), np.ascontiguousarray(px, np.float64),
                     np.ascontiguousarray(ok), np.ascontiguousarray(Pc, np.float64),
-                    float(getattr(self.camera, "fx", 500.0)), float(p["size"]), float(p["defocus"]),
+                    focal_in_water(self.camera), float(p["size"]), float(p["defocus"]),
                     float(p["brightness"]), np.asarray(m.veiling_light(T_wc[:3, 3]), np.float64),
                     np.asarray(m.beta_D, np.float64))
