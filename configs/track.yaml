@@ -250,6 +250,8 @@ global_ba:
   window_sweeps: 1              # passes over those windows (forth, back, ...): each lets corrections travel further, and costs as much
   huber_px: 2.0                 # Huber loss scale (px)
   outlier_px: 3.0               # observations above this after global BA are removed
+  connect_min_shared: 30        # a map joined by a shared frame keeps a fixed keyframe of its own (its gauge) until
+                                # this many shared points connect it to the rest (a later merge or loop fused them)
 
 registration:                   # after the last frame (recorded input): every frame tracking left without a pose is located
                                 # in the final map by ORB descriptors and PnP-RANSAC, before the refinement (COLMAP's
@@ -384,7 +386,9 @@ loop_closing:
   match_ratio: 0.8              # Lowe ratio for descriptor matching between the two keyframes
   max_hamming: 64               # descriptor distance accepted
   ransac_iterations: 200        # Sim(3) RANSAC iterations
-  sim3_px: 3.0                  # 3D inlier threshold, as a reprojection tolerance (px) at the point's depth
+  sim3_check: reprojection      # Sim(3) inliers by reprojection into both keyframes (ORB-SLAM's Sim3Solver), or 3d:
+                                # the distance of the two copies of a point (penalises the maps' depth errors)
+  sim3_px: 3.0                  # inlier threshold (px): reprojection error, or the 3D distance as a tolerance at its depth
   min_inliers: 40               # point pairs supporting the Sim(3)
   min_initial_inliers: 15       # fewer from descriptor matching alone: no loop; else grow by projection
   projection_window: 5          # loop keyframe + this many covisible ones: points projected into the current keyframe
@@ -392,6 +396,7 @@ loop_closing:
   projection_ratio: 0.9         # best / second-best Hamming ratio in that search
   ba_iterations: 15             # global BA iterations right after a correction
   final_merge: true             # at the end, try every remaining pair of maps (newer into older) by place recognition
+  final_candidates: 10          # keyframes of the older map proposed by place recognition per keyframe there
   pose_graph:                   # essential-graph optimisation of the keyframes' Sim(3) before the global BA
     enabled: true               # false: only spread the loop's Sim(3) along the keyframes since the loop end
     min_shared: 100             # covisibility edges need this many shared points (ORB-SLAM's 100)

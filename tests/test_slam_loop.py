@@ -117,3 +117,54 @@ def test_batched_minimal_sim3_equals_umeyama_per_sample() -> None:
     for k in range(40):
         R1, t1, s1 = umeyama_alignment(A[idx[k]], B[idx[k]], with_scale=True)
         assert np.allclose(R[k], R1, atol=1e-9) and np.allclose(t[k], t1, atol=1e-9) and abs(s[k] - s1) < 1e-9
+
+
+def test_loop_sim3_inliers_are_judged_by_reprojection_not_by_the_maps_depth_errors() -> None:
+    """A revisit where the loop side's points carry the depth errors of a short-baseline map (4 %
+    of the depth along its rays: a low-frame-rate map's first triangulations): their images agree,
+    so the loop holds with every pair (ORB-SLAM's Sim3Solver test); a 3D distance within 3 px at the
+    depth refuses it. Shuffled matches are still refused."""
+    import numpy as np
+
+    from vbm.geometry.lie import so3_exp
+    from vbm.slam import default_config
+    from vbm.slam.loop_closing import verify
+    from vbm.slam.map import Map
+    from vbm.slam.tracking import project
+
+    rng = np.random.default_rng(4)
+    n = 150
+    Xc = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-0.7, 0.7, n), rng.uniform(1.5, 2.5, n)])
+    R = so3_exp(np.array([0.02, -0.03, 3.1]))              # the next survey line, flown the other way
+    s, t = 0.8, np.array([0.3, -0.1, 0.05])
+    T_c = np.eye(4)
+    T_c[:3, :3] = R.T
+    T_c[:3, 3] = -R.T @ t                                   # the loop keyframe sees s·Xc where cur sees Xc
+    Xl = s * Xc @ R.T + t
+    C_l = -T_c[:3, :3].T @ T_c[:3, 3]
+    Xl = C_l + (Xl - C_l) * (1 + rng.normal(0, 0.04, n))[:, None]   # depth errors along the loop camera's rays
+    desc = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+
+    def build(desc_l: np.ndarray) -> tuple:
+        m = Map()
+        lid = m.add_points(Xl, desc_l, np.zeros((n, 3), np.uint8))
+        cid = m.add_points(Xc, desc, np.zeros((n, 3), np.uint8))
+        cand = m.new_keyframe(0, 0.0, T_c)
+        xl, _ = project(T_c, Xl)
+        m.add_observations(cand, lid, xl)
+        cand.kp_xn, cand.desc, cand.kp_pid = xl, desc_l, lid
+        cur = m.new_keyframe(50, 5.0, np.eye(4))
+        xc, _ = project(np.eye(4), Xc)
+        m.add_observations(cur, cid, xc)
+        cur.kp_xn, cur.desc, cur.kp_pid = xc, desc, cid
+        return m, cur, cand
+
+    cfg = dict(default_config()["loop_closing"])
+    assert cfg["sim3_check"] == "reprojection"
+    m, cur, cand = build(desc)
+    loop = verify(m, cur, cand, 500.0, cfg)
+    assert loop is not None and loop.n_inliers >= 0.9 * n
+    assert abs(np.cbrt(np.linalg.det(loop.S[:3, :3])) / s - 1) < 0.02
+    assert verify(m, cur, cand, 500.0, {**cfg, "sim3_check": "3d"}) is None
+    m, cur, cand = build(desc[rng.permutation(n)])          # every match wrong
+    assert verify(m, cur, cand, 500.0, cfg) is None

@@ -135,6 +135,7 @@ class Atlas:
         # map merged in through a shared frame (no points connect the two parts: each needs a gauge)
         self.gauge_kfs: dict[int, list[int]] = {}
         self._next_label = 1                      # the first map is 0
+        self.final_tried: set[tuple[int, int]] = set()   # keyframe pairs the final pass verified (and refused)
 
     def new_segment(self) -> int:
         """Label for a new map (never one in use, even after tracking returned to an older map)."""
@@ -234,6 +235,34 @@ class Atlas:
             seen += 1
         kf = self.map.keyframes[k]
         return T @ kf.T_cw, kf.segment, self.kf_scale.get(k, 1.0)
+
+    def gauges(self, segment: int, first: int, min_shared: int) -> list[int]:
+        """Keyframes a global BA of ``segment`` holds fixed: ``first``, and the gauge of each part
+        merged in through a shared frame that no points connect (``min_shared`` shared points make a
+        covisibility edge) to a part already held. Once a merge by place recognition or a loop fuses
+        points across a shared-frame join, the parts are one problem: a second fixed keyframe there
+        would hold the join's scale error in place instead of letting the BA remove it."""
+        m = self.map
+        kfs = {k for k, x in m.keyframes.items() if x.segment == segment}
+        comp: dict[int, int] = {}
+        for k0 in sorted(kfs):
+            if k0 in comp:
+                continue
+            comp[k0] = k0
+            todo = [k0]
+            while todo:
+                k = todo.pop()
+                for k2, n in m.covis.get(k, {}).items():
+                    if n >= min_shared and k2 in kfs and k2 not in comp:
+                        comp[k2] = k0
+                        todo.append(k2)
+        out = [first]
+        held = {comp.get(first)}
+        for g in self.gauge_kfs.get(segment, []):
+            if g in comp and comp[g] not in held:
+                out.append(g)
+                held.add(comp[g])
+        return out
 
     def count(self, kind: str, what: str) -> None:
         """One more ``what`` in the merge checks of ``kind`` (run.json's merge_checks)."""
@@ -425,12 +454,19 @@ class Atlas:
     def merge_one_pair(self, voc: Vocabulary, f: float, adjust: Callable[[int, list[int]], None]) -> bool:
         """Try every pair of maps (newer into older) by place recognition and Sim(3) verification;
         merge the first pair that holds and adjust the joined map (``adjust(segment, around)``: a
-        global BA around the two keyframes). True if a merge happened."""
+        global BA around the two keyframes). True if a merge happened.
+
+        Each keyframe of the newer map proposes ``final_candidates`` of the older one by bag of
+        words (offline there is time for more than tracking's ``candidates``: on a lawn-mower survey
+        the neighbouring line's keyframes, seen turned by 180° and from another altitude, rank
+        10th–60th of the map's by appearance) plus the ones nearest in time. A keyframe pair verified
+        once is not verified again when a merge restarts the pass."""
         lc = self.cfg["loop_closing"]
         m = self.map
         if not voc.ready:
             return False
         segs = self.segments()
+        n_cand = int(lc.get("final_candidates", lc["candidates"]))
         for i, old in enumerate(segs):
             old_kfs = set(self.keyframes_of(old))
             for new in segs[i + 1:]:
@@ -440,11 +476,14 @@ class Atlas:
                     if not v:
                         continue
                     kf = m.keyframes[k]
-                    cands = [c for c, score in voc.query(v, int(lc["candidates"]), only=old_kfs)
+                    cands = [c for c, score in voc.query(v, n_cand, only=old_kfs)
                              if score >= float(lc["min_score"])]
                     cands += other_maps_near_in_time(m, kf, set(cands), float(lc["time_window_s"]),
                                                      int(lc["time_candidates"]), segment=old)
                     for c in cands:
+                        if (k, c) in self.final_tried:    # refused before a merge re-started the pass
+                            continue
+                        self.final_tried.add((k, c))
                         self.count("final", "candidates")
                         loop = verify(m, kf, m.keyframes[c], f, lc, seed=int(self.cfg["seed"]) + k,
                                       why=self.checks["final"])

@@ -19,7 +19,7 @@ places meet (``atlas``).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -111,17 +111,23 @@ def nearby_keyframes(m: Map, kf: KeyFrame, exclude: set[int], radius: float, max
     return [ids[i] for i in order[:n].tolist()]
 
 
-def _sim3_ransac(A: np.ndarray, B: np.ndarray, iters: int, thr: np.ndarray, rng: np.random.Generator
+def _sim3_ransac(A: np.ndarray, B: np.ndarray, iters: int, thr: np.ndarray | float, rng: np.random.Generator,
+                 errors: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None
                  ) -> tuple[np.ndarray | None, np.ndarray]:
-    """Sim(3) with B ≈ s R A + t by RANSAC over 3-point Umeyama fits; per-pair thresholds ``thr``."""
+    """Sim(3) with B ≈ s R A + t by RANSAC over 3-point Umeyama fits.
+
+    A pair is an inlier of a hypothesis when its error is below ``thr`` (per pair, or one value):
+    by default the 3D distance |s R A + t − B|; ``errors(R [K,3,3], t [K,3], s [K]) -> [K, n]``
+    replaces it (the reprojection errors of ``_ReprojectionCheck``)."""
     n = len(A)
     best, best_in = None, np.zeros(n, bool)
     if n >= 3 and iters > 0:
         R, t, s = _minimal_sim3_batch(A, B, _distinct_triples(n, iters, rng))
         if len(s):
-            # residuals of every hypothesis on every pair, in one go: [K, n]
-            e = np.linalg.norm(s[:, None, None] * np.einsum("kij,nj->kni", R, A) + t[:, None, :] - B[None], axis=2)
-            inl = e < thr[None, :]
+            # errors of every hypothesis on every pair, in one go: [K, n]
+            e = np.linalg.norm(s[:, None, None] * np.einsum("kij,nj->kni", R, A) + t[:, None, :] - B[None], axis=2) \
+                if errors is None else errors(R, t, s)
+            inl = e < np.asarray(thr)[None] if np.ndim(thr) else e < thr
             k = int(np.argmax(inl.sum(1)))      # the first of the best, as a sequential loop would pick
             best, best_in = (R[k], t[k], s[k]), inl[k]
     if best is None or best_in.sum() < 3:
@@ -130,6 +136,46 @@ def _sim3_ransac(A: np.ndarray, B: np.ndarray, iters: int, thr: np.ndarray, rng:
     if S is None:  # inliers on a line (or one point matched many times): no unique Sim(3), no loop
         return None, np.zeros(n, bool)
     return S, best_in
+
+
+class _ReprojectionCheck:
+    """Inliers of a Sim(3) between two keyframes by reprojection, as ORB-SLAM's Sim3Solver does:
+    the current side's point mapped by S and seen from the loop keyframe must land on its
+    observation there, and the loop side's point mapped by S⁻¹ on its observation in the current
+    keyframe (normalised image coordinates ``oc``, ``ol``).
+
+    A 3D distance between the two maps' copies of a point would have to allow for their depth
+    errors — at a low frame rate a new map's first points come from one baseline of a few
+    tenths of the depth, several times less precise in depth than across the image — while the
+    reprojection error is what both maps' bundle adjustments hold small."""
+
+    def __init__(self, Xc: np.ndarray, Xl: np.ndarray, oc: np.ndarray, ol: np.ndarray,
+                 T_c: np.ndarray, T_l: np.ndarray):
+        self.Xc, self.Xl, self.oc, self.ol, self.T_c, self.T_l = Xc, Xl, oc, ol, T_c, T_l
+
+    @staticmethod
+    def _err(P: np.ndarray, o: np.ndarray) -> np.ndarray:
+        z = P[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            e = np.linalg.norm(P[..., :2] / z[..., None] - o, axis=-1)
+        return np.where(z > 1e-9, e, np.inf)
+
+    def __call__(self, R: np.ndarray, t: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """[K, n] larger of the two reprojection errors per hypothesis (R [K,3,3], t [K,3], s [K]) and pair."""
+        Rl, tl, Rc, tc = self.T_l[:3, :3], self.T_l[:3, 3], self.T_c[:3, :3], self.T_c[:3, 3]
+        Y = s[:, None, None] * np.einsum("kij,nj->kni", R, self.Xc) + t[:, None, :]      # in the loop map
+        el = self._err(Y @ Rl.T + tl, self.ol)
+        Z = np.einsum("kji,knj->kni", R, self.Xl[None] - t[:, None, :]) / s[:, None, None]   # in the current map
+        ec = self._err(Z @ Rc.T + tc, self.oc)
+        return np.maximum(el, ec)
+
+    def of(self, S: np.ndarray) -> np.ndarray:
+        """[n] errors of one similarity S (4×4)."""
+        sc = float(np.cbrt(np.linalg.det(S[:3, :3])))
+        return self(S[None, :3, :3] / sc, S[None, :3, 3], np.array([sc]))[0]
+
+    def subset(self, sel: np.ndarray) -> "_ReprojectionCheck":
+        return _ReprojectionCheck(self.Xc[sel], self.Xl[sel], self.oc[sel], self.ol[sel], self.T_c, self.T_l)
 
 
 def _fit_sim3(A: np.ndarray, B: np.ndarray) -> np.ndarray | None:
@@ -196,7 +242,11 @@ def verify(m: Map, kf: KeyFrame, cand: KeyFrame, f: float, cfg: dict[str, Any], 
            why: dict[str, int] | None = None) -> LoopCandidate | None:
     """Geometric check of a loop candidate: matched points, Sim(3) RANSAC, reprojection.
 
-    ``why`` (optional) counts the refusals by the step that refused (for run.json)."""
+    ``cfg["sim3_check"]``: ``reprojection`` (ORB-SLAM's Sim3Solver: a pair supports a Sim(3)
+    when each side's point, mapped into the other keyframe, lands within ``sim3_px`` of its
+    observation there) or ``3d`` (the distance between the two copies of a point within
+    ``sim3_px`` at its depth). ``why`` (optional) counts the refusals by the step that refused
+    (for run.json)."""
     def refuse(reason: str) -> None:
         if why is not None:
             why[reason] = why.get(reason, 0) + 1
@@ -215,31 +265,66 @@ def verify(m: Map, kf: KeyFrame, cand: KeyFrame, f: float, cfg: dict[str, Any], 
     if len(pc) < n0:
         return refuse("few descriptor matches")
     Xc, Xl = m.xyz[pc], m.xyz[pl]
-    thr = _pair_thresholds(cand, Xl, f, cfg)
-    S, inl = _sim3_ransac(Xc, Xl, int(cfg["ransac_iterations"]), thr, np.random.default_rng(seed))
+    reproj = str(cfg.get("sim3_check", "3d")) == "reprojection"
+    rng = np.random.default_rng(seed)
+    if reproj:
+        chk = _ReprojectionCheck(Xc, Xl, kf.kp_xn[a[qi][keep]], cand.kp_xn[b[ti][keep]], kf.T_cw, cand.T_cw)
+        thr: np.ndarray | float = float(cfg["sim3_px"]) / f
+        S, inl = _sim3_ransac(Xc, Xl, int(cfg["ransac_iterations"]), thr, rng, errors=chk)
+        if S is not None:
+            S, inl = _refit_reprojection(S, Xc, Xl, chk, thr)
+    else:
+        chk = None
+        thr = _pair_thresholds(cand, Xl, f, cfg)
+        S, inl = _sim3_ransac(Xc, Xl, int(cfg["ransac_iterations"]), thr, rng)
     if S is None or inl.sum() < n0:
         return refuse("few Sim(3) inliers")
     if inl.sum() < int(cfg["min_inliers"]):
         # too few descriptor matches between the two keyframes alone: with the Sim(3) in hand,
         # look for more among the loop side's local map by projection (ORB-SLAM §VII-B), refit
-        pc, pl, Xc, Xl, thr, inl, S = _grow_by_projection(m, kf, cand, S, pc[inl], pl[inl], f, cfg)
+        pc, pl, Xc, Xl, thr, inl, S, chk = _grow_by_projection(m, kf, cand, S, pc[inl], pl[inl], f, cfg,
+                                                               chk.subset(inl) if chk is not None else None)
         if S is None or inl.sum() < int(cfg["min_inliers"]):
             return refuse("few inliers after the projection search")
-    # reprojection check in the loop keyframe of the corrected current-side points
-    Xs = Xc[inl] @ S[:3, :3].T + S[:3, 3]
-    x, z = project(cand.T_cw, Xs)
-    x0, _ = project(cand.T_cw, Xl[inl])
-    ok = (z > 0) & (np.linalg.norm(x - x0, axis=1) * f < 2 * float(cfg["sim3_px"]))
+    if chk is not None:
+        ok = chk.subset(inl).of(S) * f < 2 * float(cfg["sim3_px"])
+    else:
+        # reprojection check in the loop keyframe of the corrected current-side points
+        Xs = Xc[inl] @ S[:3, :3].T + S[:3, 3]
+        x, z = project(cand.T_cw, Xs)
+        x0, _ = project(cand.T_cw, Xl[inl])
+        ok = (z > 0) & (np.linalg.norm(x - x0, axis=1) * f < 2 * float(cfg["sim3_px"]))
     if ok.sum() < int(cfg["min_inliers"]):
         return refuse("reprojection check")
     pairs = np.column_stack([pc[inl][ok], pl[inl][ok]])
     return LoopCandidate(kf.id, cand.id, S, pairs, int(ok.sum()))
 
 
+def _refit_reprojection(S: np.ndarray, Xc: np.ndarray, Xl: np.ndarray, chk: "_ReprojectionCheck", thr: float,
+                        rounds: int = 3) -> tuple[np.ndarray | None, np.ndarray]:
+    """Refit S (Umeyama) on the pairs it explains by reprojection and select again, a few rounds."""
+    inl = chk.of(S) < thr
+    for _ in range(rounds):
+        if inl.sum() < 3:
+            return None, inl
+        S2 = _fit_sim3(Xc[inl], Xl[inl])
+        if S2 is None:
+            return None, np.zeros(len(Xc), bool)
+        inl2 = chk.of(S2) < thr
+        if inl2.sum() < inl.sum():      # the 3D fit weighs depth errors the reprojection test forgives
+            break
+        S, inl = S2, inl2
+    return S, inl
+
+
 def _grow_by_projection(m: Map, kf: KeyFrame, cand: KeyFrame, S: np.ndarray, pc0: np.ndarray, pl0: np.ndarray,
-                        f: float, cfg: dict[str, Any]):
+                        f: float, cfg: dict[str, Any], chk0: "_ReprojectionCheck | None" = None):
     """More (current, loop) point pairs for a tentative loop S: the loop side's local map projected
-    into ``kf`` through S⁻¹ and matched to its keypoints; then S refitted on all pairs it explains."""
+    into ``kf`` through S⁻¹ and matched to its keypoints; then S refitted on all pairs it explains.
+
+    With ``chk0`` (the reprojection check of the pairs so far) the new pairs are checked by
+    reprojection too: in ``kf`` against the matched keypoint, in ``cand`` against the loop-side
+    point's own projection (it may not be observed there)."""
     from vbm.slam.local_mapping import match_projected
 
     win = [cand.id] + m.covisible(cand.id)[: int(cfg["projection_window"])]
@@ -254,17 +339,34 @@ def _grow_by_projection(m: Map, kf: KeyFrame, cand: KeyFrame, S: np.ndarray, pc0
                              float(cfg["projection_ratio"]))
     pc = np.concatenate([pc0, kf.kp_pid[kp[kj]]])
     pl = np.concatenate([pl0, pl_all[front][pi]])
-    pairs = np.unique(np.column_stack([pc, pl]), axis=0)
-    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    if chk0 is not None:
+        ol_new = project(cand.T_cw, m.xyz[pl_all[front][pi]])[0]
+        oc = np.concatenate([chk0.oc, kf.kp_xn[kp[kj]]])
+        ol = np.concatenate([chk0.ol, ol_new])
+        pairs, first = np.unique(np.column_stack([pc, pl]), axis=0, return_index=True)
+        oc, ol = oc[first], ol[first]
+    else:
+        pairs = np.unique(np.column_stack([pc, pl]), axis=0)
+    dif = pairs[:, 0] != pairs[:, 1]
+    pairs = pairs[dif]
     pc, pl = pairs[:, 0], pairs[:, 1]
     Xc, Xl = m.xyz[pc], m.xyz[pl]
-    thr = _pair_thresholds(cand, Xl, f, cfg)
-    for _ in range(3):   # refit on the pairs S explains, then re-select (a small IRLS)
-        inl = _sim3_errors(S, Xc, Xl) < thr
-        S = _fit_sim3(Xc[inl], Xl[inl]) if inl.sum() >= 3 else None
+    chk = None
+    if chk0 is not None:
+        chk = _ReprojectionCheck(Xc, Xl, oc[dif], ol[dif], kf.T_cw, cand.T_cw)
+        thr: np.ndarray | float = float(cfg["sim3_px"]) / f
+        S, inl = _refit_reprojection(S, Xc, Xl, chk, thr)
         if S is None:
-            return pc, pl, Xc, Xl, thr, inl, None
-    e = _sim3_errors(S, Xc, Xl)
+            return pc, pl, Xc, Xl, thr, inl, None, chk
+        e = chk.of(S)
+    else:
+        thr = _pair_thresholds(cand, Xl, f, cfg)
+        for _ in range(3):   # refit on the pairs S explains, then re-select (a small IRLS)
+            inl = _sim3_errors(S, Xc, Xl) < thr
+            S = _fit_sim3(Xc[inl], Xl[inl]) if inl.sum() >= 3 else None
+            if S is None:
+                return pc, pl, Xc, Xl, thr, inl, None, chk
+        e = _sim3_errors(S, Xc, Xl)
     inl = e < thr
     # one partner per point: the pair S explains best wins
     order = np.argsort(np.where(inl, e, np.inf), kind="stable")
@@ -272,7 +374,7 @@ def _grow_by_projection(m: Map, kf: KeyFrame, cand: KeyFrame, S: np.ndarray, pc0
     first_l = np.zeros(len(pc), bool)
     first_c[order[np.unique(pc[order], return_index=True)[1]]] = True
     first_l[order[np.unique(pl[order], return_index=True)[1]]] = True
-    return pc, pl, Xc, Xl, thr, inl & first_c & first_l, S
+    return pc, pl, Xc, Xl, thr, inl & first_c & first_l, S, chk
 
 
 def apply_sim3_to_keyframe(kf: KeyFrame, S: np.ndarray) -> float:

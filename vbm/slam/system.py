@@ -839,12 +839,13 @@ class SlamSystem:
             windows = []
             for k in range(max(1, int(gcfg["window_sweeps"]))):
                 windows += sweep if k % 2 == 0 else sweep[::-1]
+        gauges = self.atlas.gauges(segment, first, int(gcfg["connect_min_shared"]))
         with self.timer("global_ba"):
             for win in windows:
                 r = bundle_adjust(self.map, win, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
                                   huber_px=float(gcfg["huber_px"]), max_iterations=iterations,
                                   outlier_px=float(gcfg["outlier_px"]),
-                                  fixed_kfs=[first] + [k for k in self.atlas.gauge_kfs.get(segment, []) if k in win],
+                                  fixed_kfs=[first] + [k for k in gauges[1:] if k in win],
                                   min_fixed=1,
                                   refraction=self.fe.refraction)
                 if r is not None:
