@@ -280,3 +280,26 @@ def test_a_new_map_sharing_no_image_places_takes_its_scale_from_the_camera_speed
     n1, n2 = keyframe(1, s_new, seg, new), keyframe(2, s_new, seg, new)
     assert atlas.start_bridge({**bridge, "kf": k1.id, "speed": (0.5, 0.3)}, n1.id, 500.0) is None
     assert not atlas.merges and atlas.pending_bridges
+
+
+def test_a_shared_frame_join_keeps_its_own_gauge_only_until_points_connect_it():
+    """A map joined by a shared frame shares no points with the old one: global BA holds one of its
+    keyframes fixed as well (its gauge). Once points connect the two parts (a merge or loop fused
+    them), that second fixed keyframe would hold the join's scale error in place: it is released."""
+    from vbm.config import load_config
+    from vbm.slam.atlas import Atlas
+    from vbm.slam.map import Map
+
+    m = Map()
+    atlas = Atlas(m, load_config("track"))
+    rng = np.random.default_rng(0)
+    a = m.add_points(rng.normal(size=(60, 3)), np.zeros((60, 32), np.uint8), np.zeros((60, 3), np.uint8))
+    b = m.add_points(rng.normal(size=(60, 3)), np.zeros((60, 32), np.uint8), np.zeros((60, 3), np.uint8))
+    k = [m.new_keyframe(i, float(i), np.eye(4)) for i in range(4)]
+    for kf, p in zip(k, [a, a, b, b]):
+        m.add_observations(kf, p, np.zeros((len(p), 2)))
+    atlas.gauge_kfs[0] = [k[2].id]                     # frames 2-3: a map bridged in by a shared frame
+    assert atlas.gauges(0, k[0].id, 30) == [k[0].id, k[2].id]
+    m.add_observations(k[2], a[:40], np.zeros((40, 2)))   # 40 of the old part's points found again there
+    assert atlas.gauges(0, k[0].id, 30) == [k[0].id]
+    assert atlas.gauges(0, k[0].id, 50) == [k[0].id, k[2].id]   # too few to count as connected
