@@ -392,6 +392,16 @@ def test_windowed_global_ba_recovers_poses_like_the_full_one():
     assert errors["windows"][0] < 5e-3 and errors["windows2"][0] < 3.5e-3
 
 
+def test_an_unused_ba_worker_is_ended_at_once_not_after_its_imports():
+    """A run that fails in its set-up closes a child that never got a problem: killed, not waited
+    for (it may still be importing); one that solved problems ends on the end message."""
+    from vbm.slam.optimizer import BAWorker
+    w = BAWorker()
+    w.close()
+    assert w._proc.returncode is not None and w._proc.returncode < 0   # killed
+    w.close()   # twice is harmless (the run's ExitStack closes it again)
+
+
 def test_ba_worker_pipe_carries_no_pickle():
     """The local-BA child reads and writes .npy arrays only (issue 18): nothing executable crosses."""
     import inspect

@@ -315,12 +315,14 @@ class BAWorker:
         self._out = os.fdopen(w1, "wb")
         self._in = os.fdopen(r2, "rb")
         self.pending: BAProblem | None = None
+        self._used = False   # a problem was sent: the child is past its imports (see close)
 
     def submit(self, pb: BAProblem) -> None:
         if self.pending is not None:
             raise RuntimeError("collect the previous BA first")
         _send_problem(self._out, pb)
         self.pending = pb
+        self._used = True
 
     def collect(self) -> tuple[BAProblem, BASolution] | None:
         """Block until the pending BA is solved; None if nothing was pending."""
@@ -337,6 +339,10 @@ class BAWorker:
         return pb, BASolution(T_cw, xyz, float(costs[0]), float(costs[1]))
 
     def close(self) -> None:
+        """End the child: an end message, or, if it never got a problem (a run that ended in its set-up,
+        bad input), at once: it may still be importing, which would hold the error's exit ~1 s."""
+        if not self._used and self._proc.poll() is None:
+            self._proc.kill()
         try:
             _write_arrays(self._out, _END, [])
             self._out.close()
