@@ -641,6 +641,14 @@ def index_one_camera(ds: Path) -> str:
     return out.name
 
 
+def code_version() -> str:
+    """The commit the tracker runs from (``git describe --always --dirty``), kept with each cached
+    run: the --housings table reuses runs, and runs of different code are not comparable (the
+    revisits and tracking_normalized refinement changed the survey's RPE by ~2x)."""
+    p = subprocess.run(["git", "-C", str(REPO), "describe", "--always", "--dirty"], capture_output=True, text=True)
+    return p.stdout.strip() or "unknown"
+
+
 def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: int) -> list[tuple[str, str, int, dict]]:
     """Render (or reuse) one housing's dataset for ``seed`` and track it with every fit (cached)."""
     from vbm.io.trajectory import read_trajectory_table
@@ -692,6 +700,7 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
             r["rpe"] = relative_pose_error(out, ds)
             r["approx"] = (info.get("central_approximation_rms_px") or 0.0, info.get("central_approximation_max_px")
                            or 0.0, 1000 * (info.get("axial_offset_m") or 0.0))
+            r["code"] = code_version()
             cached.write_text(json.dumps(r))
         rows.append((name, fit, seed, r))
         print(name, f"seed {seed}", fit, json.dumps({k: v for k, v in r.items() if k in ("ate_m", "posed_pct", "error")}),
@@ -773,6 +782,10 @@ def housings_main(a: argparse.Namespace) -> None:
             print(f"{what} {fit}: worst housing / {ctrl} ({ref_fit}), on medians = {ratios[worst]:.2f} ({worst}; goal <= "
                   f"{goal:.2f}): {'met' if ratios[worst] <= goal else 'NOT met'}; met by {sum(v <= goal for v in ratios.values())}"
                   f"/{len(ratios)} housings")
+    codes = sorted({r.get("code", "unrecorded") for _, _, _, r in rows if "error" not in r})
+    if len(codes) > 1:
+        print(f"WARNING: cached runs of {len(codes)} code versions ({', '.join(codes)}): not comparable; --rerun "
+              "the older ones")
     print("(exact_n1: the no-port images through the exact flat-port pipeline with all indices 1: the tracker's own "
           "run-to-run spread, refraction aside)")
     print(f"(obs fit est/true px: RMS of the keyframe observations of the first {DRIFT_FRAMES} frames at the run's "
