@@ -356,24 +356,47 @@ def test_a_read_only_output_folder_fails_before_any_work(tmp_path, capsys, monke
 # ------------------------------------------------------------------ 9. interrupts
 
 def test_sigterm_stops_track_like_ctrl_c_and_keeps_the_partial_run(tmp_path):
+    import fcntl
     import json
+    import os
+    import pty
+    import select
     import signal
+    import struct
     import subprocess
     import sys
-    import time
+    import termios
 
     out = tmp_path / "run"
     exe = Path(sys.executable).parent / "vbm"
+    # stderr on a terminal, as a user's: the progress bar says when frames are being tracked (the
+    # set-up before the loop keeps nothing to save)
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))   # no bar on 0 columns
     proc = subprocess.Popen([str(exe), "track", str(SAMPLE / "video.mp4"), "--camera",
                              str(SAMPLE / "camera_true.yaml"), "-o", str(out)],
-                            stderr=subprocess.PIPE, text=True, cwd=REPO)
-    # the local-BA child process starts just before the loop over frames (pycolmap imported by then)
-    children = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
-    while proc.poll() is None and not children.read_text().strip():
-        time.sleep(0.2)
-    time.sleep(3.0)   # a few frames tracked
-    proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=600)
+                            stderr=slave, stdout=subprocess.DEVNULL, cwd=REPO)
+    os.close(slave)
+    seen, sent = b"", False
+    while True:
+        ready, _, _ = select.select([master], [], [], 1.0)
+        if ready:
+            try:
+                chunk = os.read(master, 4096)
+            except OSError:           # the child closed the terminal: it has ended
+                break
+            if not chunk:
+                break
+            seen += chunk
+        if not sent and b" tracked map " in seen:     # the bar's note every 10 frames: tracking under way
+            proc.send_signal(signal.SIGTERM)
+            sent = True
+        if proc.poll() is not None and not ready:
+            break
+    os.close(master)
+    proc.wait(timeout=600)
+    err = seen.decode(errors="replace").replace("\r", "\n")
+    assert sent, err
     assert proc.returncode == 130, err
     assert "vbm: interrupted" in err and "Traceback" not in err and "SIGTERM" not in err.replace(
         "signal SIGTERM", ""), err
