@@ -312,7 +312,8 @@ refinement:                     # offline pass after the last frame, for recorde
   max_points_per_frame: 0       # a non-keyframe searches at most this many points, spread over the ORB grid (0: all)
   search_radius_px: 4.0         # a re-found point must lie this close to its projection
   margin_px: 8.0                # projections nearer the image border are not searched (KLT window)
-  klt_levels: 2                 # pyramid levels of keyframe-to-frame KLT (seeded at the projection: motion is small)
+  klt_levels: 2                 # pyramid levels of keyframe-to-frame KLT (seeded at the projection: motion is small;
+                                # 1 did not pull test_refinement's frame poses knocked 2-3 px off back: 7.1 vs 1.4 mm)
   warp_min_change: 0.03         # a keyframe image is warped into the frame's view (homography of the points' predicted
                                 # motion) before KLT when that view is turned or scaled by more than this (||J - I||:
                                 # ~1.7°, 3 %): KLT fits a translation only; on the same tracked maps reef_lens 450 frames
