@@ -241,7 +241,6 @@ twin_keyframes:                 # after the last frame: a frame that is a keyfra
   fuse_px: 1.5                  # the same image place within this (px) ...
   max_log_depth: 0.05           # ... the same depth from the frame within this (|log ratio|) ...
   max_hamming: 64               # ... and ORB descriptors within this distance
-  min_joined: 20                # with fewer fused points the dropped twin's part keeps a gauge of its own in global BA
 
 global_ba:
   enabled: true                 # bundle-adjust all keyframes at the end

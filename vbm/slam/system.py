@@ -1062,10 +1062,10 @@ class SlamSystem:
 
     def _fuse_twins(self) -> None:
         """One keyframe per frame: the twins a shared-frame merge left (``vbm.slam.twin_keyframes``)
-        are fused; the dropped one follows the kept one like a culled keyframe. A twin that was a
-        joined part's gauge in global BA is no longer one when enough points now join the two parts
-        (``min_joined``); otherwise the kept twin stays one, or the dropped twin's most covisible
-        keyframe (of its own part) takes over."""
+        are fused; the dropped one follows the kept one like a culled keyframe. A dropped twin that
+        was a joined part's gauge in global BA hands it to its most covisible keyframe (of its own
+        part); ``Atlas.gauges`` releases it once points connect the parts (the fused ones, and the
+        kept twin now seeing both parts' points)."""
         from vbm.slam.twin_keyframes import find_twins, fuse_twin
 
         tc = self.cfg["twin_keyframes"]
@@ -1081,13 +1081,8 @@ class SlamSystem:
             neighbours = [k for k in m.covisible(drop) if k != keep]
             r = fuse_twin(m, m.keyframes[keep], m.keyframes[drop], self.fe.f, tc)
             gauges = self.atlas.gauge_kfs.get(seg, [])
-            was = [k for k in (keep, drop) if k in gauges]
-            for k in was:
-                gauges.remove(k)
-            if was and r.fused < int(tc["min_joined"]):      # the parts are not joined by enough points
-                stand_in = keep if keep in was else (neighbours[0] if neighbours else None)
-                if stand_in is not None:
-                    gauges.append(stand_in)
+            if drop in gauges:      # its part's gauge passes to that part's keyframe nearest to it
+                gauges[gauges.index(drop)] = neighbours[0] if neighbours else keep
             T_drop_keep = m.keyframes[drop].T_cw @ np.linalg.inv(m.keyframes[keep].T_cw)
             if drop in self.kf_fiducials and keep not in self.kf_fiducials:
                 self.kf_fiducials[keep] = self.kf_fiducials[drop]
