@@ -317,8 +317,10 @@ refinement:                     # offline pass after the last frame, for recorde
                                 # motion) before KLT when that view is turned or scaled by more than this (||J - I||:
                                 # ~1.7°, 3 %): KLT fits a translation only; on the same tracked maps reef_lens 450 frames
                                 # 2.92 -> 1.80 mm ATE, housings no-port 320x240 (not tuned on) 14.1 -> 7.7 mm
-  warp_central_approximation: false  # ... also for a flat port tracked through its central approximation: off, as
-                                # sample_data (0.33 px approximation rms) went 0.65 -> 0.79 mm with it
+  warp_central_approximation: true   # ... also for a flat port tracked through its central approximation (depth-range
+                                # fit): sample_data 0.224 -> 0.205 mm ATE (1-s RPE 1.60 -> 1.09 %), housings survey
+                                # 640x480 seeds 0 1 GoPro depth-range RPE 0.54/0.60 -> 0.44/0.46 %, deep glass
+                                # 3.46/2.36 -> 3.45/2.33 % (off before the revisits: sample_data 0.65 -> 0.79 mm then)
   klt_window: 17                # its Lucas-Kanade window (px); 25 gave 3.21 mm ATE on reef_lens 450 frames vs 2.52 (noise σ 3: a wider
                                 # window averages noise but spans more depth change between views)
   klt_image: tracking_normalized  # the image that KLT searches: tracking's (CLAHE), raw grey, normalized (raw grey with

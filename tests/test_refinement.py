@@ -285,3 +285,14 @@ def test_revisit_links_a_survey_line_to_the_one_beside_it():
     assert len(first & second) > 0.66 * len(second), (len(first & second), len(second))
     assert rep["points_fused"] > 300, rep["points_fused"]
     assert rep["revisit_searches"] > 0
+
+
+def test_a_flat_port_tracked_through_its_central_model_is_warped_too():
+    """``refine_offline(approximated=True)`` (a flat port on its depth-range central model) warps the
+    keyframe images as for a central camera: on the housings survey (640x480, seeds 0 1) the GoPro
+    port's depth-range RPE went 0.54 / 0.60 -> 0.44 / 0.46 % with the warp (the deep glass port's
+    3.46 / 2.36 -> 3.45 / 2.33 %); it was off by default (``warp_central_approximation``)."""
+    from vbm.slam.refinement import refine_offline
+    slam, clip, cfg = _fresh_track()
+    rep = refine_offline(slam, clip, cfg["refinement"], approximated=True)
+    assert rep["keyframe_images_warped"] > 0
