@@ -388,8 +388,10 @@ loop_closing:
   match_ratio: 0.8              # Lowe ratio for descriptor matching between the two keyframes
   max_hamming: 64               # descriptor distance accepted
   ransac_iterations: 200        # Sim(3) RANSAC iterations
-  sim3_check: reprojection      # Sim(3) inliers by reprojection into both keyframes (ORB-SLAM's Sim3Solver), or 3d:
-                                # the distance of the two copies of a point (penalises the maps' depth errors)
+  sim3_check: 3d                # during tracking: Sim(3) inliers by the 3D distance of the two copies of a point, or
+                                # reprojection (into both keyframes, ORB-SLAM's Sim3Solver; its Umeyama refit weighs
+                                # depth errors: an untuned 1 fps render's loops 52 -> 88 mm ATE with it)
+  final_sim3_check: reprojection   # the final pass over map pairs (the 3D test refused most true revisits at 1 fps)
   sim3_px: 3.0                  # inlier threshold (px): reprojection error, or the 3D distance as a tolerance at its depth
   min_inliers: 40               # point pairs supporting the Sim(3)
   min_initial_inliers: 15       # fewer from descriptor matching alone: no loop; else grow by projection

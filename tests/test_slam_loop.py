@@ -160,7 +160,8 @@ def test_loop_sim3_inliers_are_judged_by_reprojection_not_by_the_maps_depth_erro
         return m, cur, cand
 
     cfg = dict(default_config()["loop_closing"])
-    assert cfg["sim3_check"] == "reprojection"
+    assert cfg["final_sim3_check"] == "reprojection"        # the final pass over map pairs
+    cfg["sim3_check"] = cfg["final_sim3_check"]
     m, cur, cand = build(desc)
     loop = verify(m, cur, cand, 500.0, cfg)
     assert loop is not None and loop.n_inliers >= 0.9 * n

@@ -459,14 +459,16 @@ class Atlas:
         Each keyframe of the newer map proposes ``final_candidates`` of the older one by bag of
         words (offline there is time for more than tracking's ``candidates``: on a lawn-mower survey
         the neighbouring line's keyframes, seen turned by 180° and from another altitude, rank
-        10th–60th of the map's by appearance) plus the ones nearest in time. A keyframe pair verified
-        once is not verified again when a merge restarts the pass."""
+        10th–60th of the map's by appearance) plus the ones nearest in time, and the Sim(3) is checked
+        by ``final_sim3_check`` (reprojection). A keyframe pair verified once is not verified again
+        when a merge restarts the pass."""
         lc = self.cfg["loop_closing"]
         m = self.map
         if not voc.ready:
             return False
         segs = self.segments()
         n_cand = int(lc.get("final_candidates", lc["candidates"]))
+        vcfg = {**lc, "sim3_check": lc.get("final_sim3_check", lc["sim3_check"])}
         for i, old in enumerate(segs):
             old_kfs = set(self.keyframes_of(old))
             for new in segs[i + 1:]:
@@ -485,7 +487,7 @@ class Atlas:
                             continue
                         self.final_tried.add((k, c))
                         self.count("final", "candidates")
-                        loop = verify(m, kf, m.keyframes[c], f, lc, seed=int(self.cfg["seed"]) + k,
+                        loop = verify(m, kf, m.keyframes[c], f, vcfg, seed=int(self.cfg["seed"]) + k,
                                       why=self.checks["final"])
                         if loop is None:
                             continue
