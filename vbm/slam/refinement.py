@@ -633,7 +633,6 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     fuse_px = float(cfg["fuse_px"])
     min_obs = int(cfg["min_observations"])
     retry_factor = float(cfg["retry_radius_factor"])
-    pose_it = 10
     grid_frames: set[int] = set()     # non-keyframes searched from revisits too: the BA's frames
     matcher = _Matcher(slam, cfg, approximated)
     new_points = bool(cfg["new_points"])
@@ -671,17 +670,17 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
         if item.kf >= 0 or on_grid:
             own += revisit.references(item, {r[0] for r in own})
         pid, xn = matcher.match(item, own)
-        T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px, pose_it, rf)
+        T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px, refraction=rf)
         if inl.sum() < min_obs:
             # the tracked pose is off by more than the search radius: search wider, locate the
             # frame on those finds (looser outlier test), then search again at the normal radius
             pid, xn = matcher.match(item, own, radius_factor=retry_factor)
-            T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px * retry_factor, pose_it, rf)
+            T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px * retry_factor, refraction=rf)
             if inl.sum() < min_obs:
                 return
             item.T_cw = T
             pid, xn = matcher.match(item, own)
-            T, inl = refine_pose(T, m.xyz[pid], xn, f, outlier_px, pose_it, rf)
+            T, inl = refine_pose(T, m.xyz[pid], xn, f, outlier_px, refraction=rf)
             if inl.sum() < min_obs:
                 return
         pid, xn = pid[inl], xn[inl]
@@ -799,7 +798,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             continue
         ok = m.alive[pid]
         T, inl = refine_pose(start_T[i], m.xyz[pid[ok]], xn[ok].astype(float), f, outlier_px,
-                              pose_it, rf)
+                              refraction=rf)
         if inl.sum() >= min_obs:
             refined[i] = T
     for k, kf in m.keyframes.items():      # keyframes' own records take the keyframe pose
