@@ -44,7 +44,7 @@ def find_twins(m: Map) -> list[tuple[int, int]]:
     for k, kf in m.keyframes.items():
         by.setdefault((kf.segment, kf.frame), []).append(k)
     out = []
-    for (_, _), ks in sorted(by.items(), key=lambda kv: kv[0][::-1]):
+    for _, ks in sorted(by.items(), key=lambda kv: kv[0][::-1]):      # by frame
         ks = sorted(ks)
         out += [(ks[0], k) for k in ks[1:]]
     return out
@@ -85,9 +85,7 @@ def fuse_twin(m: Map, kept: KeyFrame, dropped: KeyFrame, f: float, cfg: dict[str
     ``dropped`` from the map and tells the atlas (``Atlas.keyframe_removed``)."""
     pairs = same_points(m, kept, dropped, f, cfg)
     fused = fuse_points(m, pairs)
-    mine = set(kept.pids.tolist())
-    alive = m.alive[dropped.pids]
-    move = np.array([p not in mine for p in dropped.pids.tolist()], bool) & alive
+    move = ~np.isin(dropped.pids, kept.pids) & m.alive[dropped.pids]
     if move.any():
         m.add_observations(kept, dropped.pids[move], dropped.xn[move])
     return TwinFusion(int(kept.frame), int(kept.id), int(dropped.id), int(fused), int(move.sum()))
