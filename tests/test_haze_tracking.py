@@ -137,3 +137,23 @@ def test_the_outlier_gate_opens_on_hazy_frames_only():
     assert not slam.fe.hazy and outlier_gate(noisy, slam._pose_cfg) == cfg["tracking"]["outlier_px"]
     slam.process(1, 1 / 15, (img.astype(np.float32) * 0.08 + 180).astype(np.uint8))
     assert slam.fe.hazy and outlier_gate(noisy, slam._pose_cfg) > cfg["tracking"]["outlier_px"]
+
+
+def test_speck_mask_is_made_once_per_image(monkeypatch):
+    """A hazy reference frame is detected twice (its KLT set, the denser descriptor set): the speck
+    mask is computed once for it, and again for another image."""
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.synthetic import default_camera
+    rng = np.random.default_rng(5)
+    tex = cv2.GaussianBlur(rng.normal(0, 1, (480, 640)).astype(np.float32), (0, 0), 2.0)
+    gray = np.clip(128 + 12 * tex / tex.std(), 0, 255).astype(np.uint8)
+    fe = Frontend(default_camera(), default_config()["frontend"])
+    fe.hazy = True
+    calls = []
+    real = fe.speck_free
+    monkeypatch.setattr(fe, "speck_free", lambda g: calls.append(1) or real(g))
+    a = fe.detect(gray)
+    b = fe.detect(gray, wide=True)
+    assert len(calls) == 1 and len(a[0]) > 100 and len(b[0]) > len(a[0])
+    fe.detect(gray.copy())
+    assert len(calls) == 2

@@ -278,3 +278,32 @@ def test_keyframe_orb_in_its_thread_gives_the_keypoints_of_extracting_in_place()
     assert slam.timer.count["orb"] == 2 and slam.timer.total["orb"] > 0
     slam.finish(global_ba=False)
     assert slam._orb_pool is None
+
+
+def test_keyframe_words_found_in_the_orb_thread_are_those_of_quantizing_in_place():
+    """Once the vocabulary is ready, ``_orb_ahead`` also finds the keyframe descriptors' words in its
+    thread (with its own matcher); the keyframe's place-recognition vector is the one made in place."""
+    from vbm.slam.bow import Vocabulary
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.run import default_config
+    from vbm.slam.system import SlamSystem
+    cam = default_camera()
+    cfg = default_config()
+    fe = Frontend(cam, cfg["frontend"])
+    clip = PlanarClip(cam, survey_path(40))
+    grays = [fe.preprocess(clip.render(i)) for i in (0, 39)]
+    slam = SlamSystem(fe, cfg)
+    for i in range(0, 40, 4):   # the first keyframes' descriptors train it, as in a run
+        slam.voc.train(fe.detect(fe.preprocess(clip.render(i)), wide=True)[1])
+    assert slam.voc.ready
+    slam._orb_ahead(1, grays[1])
+    px, desc = slam._orb(1, grays[1])
+    idx, words = slam._orb_words
+    assert idx == 1 and words is not None and len(words) == len(desc)
+    np.testing.assert_array_equal(words, slam.voc.quantize(desc))
+    ref = Vocabulary(cfg["place_recognition"])
+    ref.words = slam.voc.words
+    v0, v1 = ref.add(0, desc), slam.voc.add(0, desc, words)
+    np.testing.assert_array_equal(v0.words, v1.words)
+    np.testing.assert_array_equal(v0.weights, v1.weights)
+    slam.finish(global_ba=False)

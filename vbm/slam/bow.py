@@ -59,15 +59,20 @@ class Vocabulary:
             desc = desc[np.linspace(0, len(desc) - 1, need).astype(int)]
         self.words = np.concatenate([self.words, desc])
 
-    def quantize(self, desc: np.ndarray) -> np.ndarray:
-        """Word index of each descriptor."""
+    def quantize(self, desc: np.ndarray, matcher: Any = None) -> np.ndarray:
+        """Word index of each descriptor.
+
+        ``matcher``: a ``cv2.BFMatcher(NORM_HAMMING)`` of the caller's own, for a call from another
+        thread (the words do not change once the vocabulary is ready; a matcher object is not
+        shared across threads). The tracker quantizes a keyframe's descriptors in its ORB thread.
+        """
         if not len(desc) or not len(self.words):
             return np.zeros(0, np.int64)
-        return np.array([x.trainIdx for x in self.matcher.match(desc, self.words)], np.int64)
+        return np.array([x.trainIdx for x in (matcher or self.matcher).match(desc, self.words)], np.int64)
 
-    def transform(self, desc: np.ndarray) -> BowVector:
-        """Sparse L1-normalised tf-idf vector of a descriptor set."""
-        w = self.quantize(desc)
+    def transform(self, desc: np.ndarray, words: np.ndarray | None = None) -> BowVector:
+        """Sparse L1-normalised tf-idf vector of a descriptor set (``words``: its ``quantize``, if done)."""
+        w = self.quantize(desc) if words is None else words
         if not len(w):
             return BowVector()
         u, c = np.unique(w, return_counts=True)
@@ -76,9 +81,9 @@ class Vocabulary:
         v /= v.sum()
         return BowVector(u.astype(np.int32), v.astype(np.float32))
 
-    def add(self, kf_id: int, desc: np.ndarray) -> BowVector:
-        """Index a keyframe's descriptors; returns its vector."""
-        v = self.transform(desc)
+    def add(self, kf_id: int, desc: np.ndarray, words: np.ndarray | None = None) -> BowVector:
+        """Index a keyframe's descriptors (``words``: their ``quantize``, if done); returns its vector."""
+        v = self.transform(desc, words)
         for w in v.words.tolist():
             self.inverted.setdefault(w, array("i")).append(kf_id)
         self.df[v.words] += 1

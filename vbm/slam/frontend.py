@@ -201,6 +201,7 @@ class Frontend:
         self.speck_factor = float(sp.get("factor", 4.0))
         r = int(sp.get("margin_px", 4))
         self.speck_grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1,) * 2)
+        self._speck_cache: tuple[np.ndarray, np.ndarray] | None = None   # (image, its speck_free mask)
         self.grid = (int(o["grid_cols"]), int(o["grid_rows"]))
         self.n_features = int(o["n_features"])
         self.border = int(o["edge"]) + 1
@@ -303,7 +304,14 @@ class Frontend:
         n = (self.n_features_wide if wide else self.n_features) if n is None else int(n)
         mask = self.mask
         if self.specks and self.hazy:
-            keep = self.speck_free(gray)
+            # one mask per image: a new map's reference frame is detected twice (its KLT set and
+            # the denser descriptor set), and the mask costs ~20 ms at 968x608
+            sc = self._speck_cache
+            if sc is not None and sc[0] is gray:
+                keep = sc[1]
+            else:
+                keep = self.speck_free(gray)
+                self._speck_cache = (gray, keep)
             mask = keep if mask is None else cv2.bitwise_and(mask, keep)
         if avoid is not None and len(avoid) and avoid_radius > 0:
             mask = np.full((self.h, self.w), 255, np.uint8) if mask is None else mask.copy()

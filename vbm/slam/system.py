@@ -16,6 +16,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -127,6 +128,8 @@ class SlamSystem:
         self._wide_est: Any = None
         self._orb_pool: ThreadPoolExecutor | None = None   # keyframe ORB beside the rest of local mapping
         self._orb_pending: tuple[int, Future] | None = None
+        self._orb_matcher: Any = None                      # the ORB thread's own matcher (Vocabulary.quantize)
+        self._orb_words: tuple[int, np.ndarray | None] | None = None   # (frame, its words) from the ORB thread
 
     # ------------------------------------------------------------------------------------
     def process(self, index: int, timestamp: float, bgr: np.ndarray, gray: np.ndarray | None = None,
@@ -519,12 +522,14 @@ class SlamSystem:
         ff = self._frame_features
         if ff is None or ff[0] != index or (wide and not ff[3]):
             p = self._orb_pending
+            self._orb_words = None
             if p is not None and p[0] == index and not wide:
                 with self.timer("orb_wait"):
-                    (px, desc), dt = p[1].result()
-                self.timer.total["orb"] += dt    # the extraction's own time, in its thread
+                    (px, desc), words, dt = p[1].result()
+                self.timer.total["orb"] += dt    # the extraction's own time (and its words'), in its thread
                 self.timer.count["orb"] += 1
                 ff = (index, px, desc, False)
+                self._orb_words = (index, words)
             else:
                 with self.timer("orb"):
                     ff = (index, *self.fe.detect(gray, wide=wide), wide)
@@ -538,18 +543,24 @@ class SlamSystem:
         OpenCV releases the GIL while it detects and describes, so at a keyframe the
         extraction (the largest part of a keyframe's cost: ~40 ms at 968×608) runs beside the
         keyframe's KLT refinement, triangulation and the local-BA collection on a second core.
-        Same keypoints as extracting in place: only when they are computed changes.
+        Once the vocabulary is ready the descriptors' words (``Vocabulary.quantize``, a brute-force
+        Hamming match against its 1000 words: 4-6 ms, also without the GIL) are found there too,
+        with the thread's own matcher. Same keypoints and words as in place: only when they are
+        computed changes.
         """
         ff = self._frame_features
         if (ff is not None and ff[0] == index) or (self._orb_pending is not None and self._orb_pending[0] == index):
             return
         if self._orb_pool is None:
             self._orb_pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-orb")
+            self._orb_matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        voc = self.voc if self.voc.ready else None   # ready stays ready; its words no longer change
 
-        def work() -> tuple[tuple[np.ndarray, np.ndarray], float]:
+        def work() -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray | None, float]:
             t0 = time.perf_counter()
             out = self.fe.detect(gray)
-            return out, time.perf_counter() - t0
+            words = voc.quantize(out[1], self._orb_matcher) if voc is not None else None
+            return out, words, time.perf_counter() - t0
 
         self._orb_pending = (index, self._orb_pool.submit(work))
 
@@ -693,7 +704,8 @@ class SlamSystem:
             kf.kp_xn = fe.normalize(kp_px).astype(np.float32)   # for relocalisation / loops: float32 is ample
             kf.desc = kp_desc
             kf.kp_pid = kp_pid
-            self._index_keyframe(kf, kp_desc)
+            ow = self._orb_words
+            self._index_keyframe(kf, kp_desc, ow[1] if ow is not None and ow[0] == rec.index else None)
         with self.timer("mapping"):
             protected = {self.atlas.segment_first_kf.get(kf.segment, -1), kf.id}
             if self.last_kf is not None:
@@ -851,7 +863,9 @@ class SlamSystem:
                 if r is not None:
                     self.ba_stats["global"] += 1
 
-    def _index_keyframe(self, kf: KeyFrame, desc: np.ndarray) -> None:
+    def _index_keyframe(self, kf: KeyFrame, desc: np.ndarray, words: np.ndarray | None = None) -> None:
+        """Add the keyframe to place recognition (``words``: its descriptors' ``Vocabulary.quantize``, if known);
+        the first keyframes' descriptors train the vocabulary until it is full."""
         if not self.voc.ready:
             self.voc.train(desc)
             self._unindexed.append(kf.id)
@@ -862,7 +876,7 @@ class SlamSystem:
                     self.voc.add(k, self.map.keyframes[k].desc)
             self._unindexed = []
             return
-        self.voc.add(kf.id, desc)
+        self.voc.add(kf.id, desc, words)
 
     # -- lost / relocalisation -----------------------------------------------------------
     def _become_lost(self, rec: FrameRecord) -> None:
