@@ -192,6 +192,7 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
     # the tracking thread's own CPU per frame, measured on it: the stage timers' "orb" is the ORB
     # thread's time when a keyframe's extraction ran ahead (SlamSystem._orb_ahead), not this thread's
     process, spent = system.SlamSystem.process, [0.0]
+    by_kind: dict[str, list[float]] = {}
     # the frame loop's CPU per thread: /proc/self/task read at the first frame, every 5th frame
     # (a thread that ends before the loop does, the decode-ahead one, keeps its last reading) and
     # at the loop's end; and the local-BA child's CPU over the same span
@@ -211,10 +212,18 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
             last.update(snap)
         count[0] += 1
         t = time.thread_time()
+        rec = None
         try:
-            return process(self, *a, **k)
+            rec = process(self, *a, **k)
+            return rec
         finally:
-            spent[0] += time.thread_time() - t
+            dt = time.thread_time() - t
+            spent[0] += dt
+            # split by what the frame was: a keyframe (local mapping), a tracked frame, or the rest
+            # (initialisation, lost, relocalised)
+            kind = ("keyframe" if rec.keyframe else "tracked" if rec.state == "tracked" else "other") \
+                if rec is not None else "other"
+            by_kind.setdefault(kind, []).append(dt)
     system.SlamSystem.process = timed_process
     finish = system.SlamSystem.finish
 
@@ -251,6 +260,7 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
             "posed_pct": 100 * res.posed_fraction, "keyframes": res.n_keyframes, "points": res.n_map_points,
             "ms_per_frame": info["timings_ms_per_frame"],
             "main_cpu_ms": 1000 * spent[0] / max(1, res.n_frames),
+            "main_by_kind": {k: [len(v), 1000 * sum(v) / len(v)] for k, v in by_kind.items()},
             "stage_sum_ms": sum(v for k, v in info["timings_ms_per_frame"].items()    # the loop only
                                 if k not in ("decode", "global_ba", "final_merge", "refinement")),
             "decode_ms": info["timings_decode_thread_cpu_ms_per_frame"],
@@ -282,6 +292,9 @@ def show(label: str, r: dict) -> None:
     print(f"  tracking thread CPU {r['main_cpu_ms']:.1f} ms/frame in the loop (measured on the thread; its stages "
           f"sum to {r.get('stage_sum_ms', 0.0):.1f} with the ORB thread's extraction); decode-ahead thread CPU "
           + ", ".join(f"{k} {v:.1f}" for k, v in r["decode_ms"].items()) + " ms/frame")
+    if r.get("main_by_kind"):
+        print("  tracking thread CPU by frame kind: " + ", ".join(
+            f"{k} {n} frames x {ms:.1f} ms" for k, (n, ms) in sorted(r["main_by_kind"].items())))
     if r.get("thread_cpu_ms"):
         print("  frame loop CPU by thread, ms/frame: " + ", ".join(f"{k} {v:.1f}" for k, v in r["thread_cpu_ms"].items())
               + f"; machine load average {r['load'][0]:.1f} at the start, {r['load'][1]:.1f} at the end")
