@@ -501,10 +501,9 @@ class SlamSystem:
                 guess[mapped] = gm
                 guess[~mapped] += shift.astype(np.float32)
             px, ok = self.klt.track(self.prev_gray, gray, tr.px, guess, levels)
-            ok &= fe.in_image(px, 1.0)
+            ok &= fe.in_image(px, 1.0) & ((tr.pid < 0) | m.alive[np.maximum(tr.pid, 0)])
             tr.px = px
             tr.keep(ok)
-            tr.keep((tr.pid < 0) | m.alive[np.maximum(tr.pid, 0)])
         with self.timer("pose"):
             mapped = tr.pid >= 0
             xn = fe.normalize(tr.px)
