@@ -610,20 +610,22 @@ def _best_fit_rms(cam, Twc: np.ndarray, px: np.ndarray, pid: np.ndarray, n_point
     return float(np.sqrt(np.mean(np.minimum(e[np.isfinite(e)], 3.0) ** 2)))
 
 
-def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str]) -> list[tuple[str, dict]]:
+def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str],
+                  controls: list[str] | None = None) -> list[tuple[str, dict]]:
     """The runs of one dataset: (fit label, track config).
 
     Behind a housing: the fits asked for. No port: the controls the housings are compared with,
     unscaled (``none``, for one_plane and depth_range) and given the altitude (``metric``, for
     exact), and with ``exact`` asked for also ``exact_n1``: the same images through the exact
-    flat-port pipeline with every index 1 (no refraction: it must track as the lens does)."""
+    flat-port pipeline with every index 1 (no refraction: it must track as the lens does).
+    ``controls``: only those no-port runs (``--controls``), e.g. ``metric`` alone beside exact."""
     metric = {"scale": {"altitude_m": alt}}
     exact = {"camera": {**base, "flatport_fit": "exact"}, **metric}
     if housing is None:
         runs = [("none", {"camera": base}), ("metric", {"camera": base, **metric})]
         if "exact" in fits:
             runs.append(("exact_n1", exact))
-        return runs
+        return [r for r in runs if controls is None or r[0] in controls]
     per_fit = {"one_plane": {"camera": {**base, "flatport_fit": "one_plane"}},
                "depth_range": {"camera": {**base, "flatport_fit": "depth_range"}},
                "exact": exact}
@@ -668,7 +670,7 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
     base = {"flatport_working_distance_m": wd, "flatport_depth_range_m": [lo, hi]}
     rows = []
     fits = a.fits if name not in CONTROLS[1:] else [f for f in a.fits if f != "exact"]   # exact_n1: no_port's only
-    for fit, cfg in _housing_fits(housing, base, alt, fits):
+    for fit, cfg in _housing_fits(housing, base, alt, fits, a.controls):
         out = ds / f"run_{fit}"
         cached = ds / f"result_{fit}.json"     # tracking runs are reused: the table can be re-printed
         if cached.is_file() and not a.rerun:
@@ -852,6 +854,8 @@ def main() -> None:
                     help="--housings: dataset seeds (scene, texture and path); median and spread over them")
     ap.add_argument("--fits", nargs="+", default=["one_plane", "depth_range", "exact"],
                     choices=["one_plane", "depth_range", "exact"], help="--housings: the housing fits to run")
+    ap.add_argument("--controls", nargs="+", default=None, choices=["none", "metric", "exact_n1"],
+                    help="--housings: only these no-port runs (default: those the fits call for)")
     ap.add_argument("--table-only", action="store_true", help="--housings: print the cached runs only, run nothing")
     ap.add_argument("--jobs", type=int, default=1, help="--housings: tracking runs at once (subprocesses)")
     ap.add_argument("--altitude", nargs=2, type=float, default=[0.5, 3.0], metavar=("MIN", "MAX"),
