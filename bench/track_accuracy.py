@@ -671,6 +671,8 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
     rows = []
     fits = a.fits if name not in CONTROLS[1:] else [f for f in a.fits if f != "exact"]   # exact_n1: no_port's only
     for fit, cfg in _housing_fits(housing, base, alt, fits, a.controls):
+        if a.no_refine:   # the tracking stage alone (its own runs: fit label + _noref)
+            fit, cfg = f"{fit}_noref", {**cfg, "refinement": {"enabled": False}}
         out = ds / f"run_{fit}"
         cached = ds / f"result_{fit}.json"     # tracking runs are reused: the table can be re-printed
         if cached.is_file() and not a.rerun:
@@ -689,7 +691,7 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
             continue
         if a.table_only:
             continue
-        cam = index_one_camera(ds) if fit == "exact_n1" else "camera_true.yaml"
+        cam = index_one_camera(ds) if fit.startswith("exact_n1") else "camera_true.yaml"
         r = run_worker("vbm", ds, out, {"config": cfg, "camera": cam})
         if "error" not in r:
             t = read_trajectory_table(out / "trajectory.csv")
@@ -748,6 +750,8 @@ def housings_main(a: argparse.Namespace) -> None:
     # like against like: exact refraction has the altitude (metric scale), so it is compared with
     # the no-port run given the same altitude ("metric"); the unscaled fits with the unscaled one
     ref_of = {"exact": "metric", "metric": "metric", "exact_n1": "metric"}
+    ref_of.update({f"{k}_noref": f"{v}_noref" for k, v in ref_of.items()})
+    ref_of.update({f"{k}_noref": "none_noref" for k in ("none", "one_plane", "depth_range")})
     rpe_med = {k: float(np.median([r["rpe"][0] for r in v if "rpe" in r])) if any("rpe" in r for r in v)
                else float("nan") for k, v in by.items()}
     for (name, fit), v in by.items():
@@ -776,7 +780,8 @@ def housings_main(a: argparse.Namespace) -> None:
               f"{rpe_med[(name, fit)]:7.2f}/{np.median([r.get('rpe', (np.nan, np.nan))[1] for r in ok]):<6.3f} "
               f"{rpe_rel}")
     for what, figure, ctrl in [(w, f, c) for w, f in (("ATE", med), ("RPE", rpe_med)) for c in CONTROLS]:
-        for fit, goal, ref_fit in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none")):
+        for fit, goal, ref_fit in [(f + sfx, g, r + sfx) for sfx in ("", "_noref")
+                                   for f, g, r in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none"))]:
             b = figure.get((ctrl, ref_fit))
             ratios = {n: figure[(n, f)] / b for (n, f) in by if f == fit and n not in CONTROLS and b and
                       np.isfinite(figure[(n, f)])}
@@ -856,6 +861,8 @@ def main() -> None:
                     choices=["one_plane", "depth_range", "exact"], help="--housings: the housing fits to run")
     ap.add_argument("--controls", nargs="+", default=None, choices=["none", "metric", "exact_n1"],
                     help="--housings: only these no-port runs (default: those the fits call for)")
+    ap.add_argument("--no-refine", action="store_true",
+                    help="--housings: the runs without the offline refinement (the tracking stage's figures)")
     ap.add_argument("--table-only", action="store_true", help="--housings: print the cached runs only, run nothing")
     ap.add_argument("--jobs", type=int, default=1, help="--housings: tracking runs at once (subprocesses)")
     ap.add_argument("--altitude", nargs=2, type=float, default=[0.5, 3.0], metavar=("MIN", "MAX"),
