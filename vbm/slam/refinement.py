@@ -145,8 +145,9 @@ class _Matcher:
         self.f = float(self.fe.f)
         self.reference = str(cfg["reference"])
         self.remeasure = bool(cfg["remeasure_keyframes"])
-        # a flat port tracked through its central approximation: no warp (the model's error
-        # grows with the spread of viewing directions a track covers, which the warp widens)
+        # a flat port tracked through its central approximation is warped as that central camera
+        # too unless warp_central_approximation is off (the model's error grows with the spread of
+        # viewing directions a track covers, which the warp widens; on, measured better: d4a38a6)
         self.warp_min_change = float(cfg["warp_min_change"]) \
             if (not approximated or bool(cfg["warp_central_approximation"])) else 0.0
         self.n_warped = 0
@@ -608,7 +609,8 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     """Run the offline refinement on a finished ``SlamSystem`` over the frames read again.
 
     ``approximated``: the camera is a flat port tracked through its central approximation
-    (keyframe images are then not warped for the search unless ``warp_central_approximation``).
+    (its keyframe images are warped for the search as that central camera's, unless
+    ``warp_central_approximation`` is off).
 
     ``frames`` yields objects with ``.index`` and ``.image`` (the same frames as tracking).
     Keyframes, points and the records' poses are updated in place; returns the figures for
