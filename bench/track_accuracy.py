@@ -324,7 +324,8 @@ def start_altitude(ds: Path) -> float:
 # 640x480, 300 frames, RPE medians (metric runs): no port 0.55 %, no_port_vig 0.58 % (seed 0),
 # no_port_fov 0.63 % (seeds 0 1), GoPro exact 0.72 %: the mapping costs part of the GoPro's gap, vignetting none.
 # Those figures predate the refinement's revisits and the port videos' snow at its true size (render.focal_in_water);
-# since (seeds 0 1): no port 0.33 %, GoPro exact 0.36 %, deep glass exact 0.38 % (the controls not re-run)
+# re-run on b3d0caf (seeds 0 1 2, metric / exact): no port 0.34 %, no_port_fov 0.39 %, GoPro exact 0.40 %, deep glass
+# exact 0.43 %: the exact runs are within 1.03x / 1.10x of the control with their own mapping, 1.19x / 1.28x of no port
 CONTROLS = ("no_port", "no_port_fov", "no_port_vig")
 DRIFT_FRAMES = 60   # --housings: the early rotation drift is measured over this many frames (4 s at 15 fps)
 
