@@ -173,6 +173,15 @@ def _thread_cpu() -> dict[int, tuple[str, float]]:
     return out
 
 
+def _sched() -> tuple[float, float, float] | None:
+    """(wall, on-CPU, run-queue wait) seconds of the calling thread: Linux schedstat, else None."""
+    try:
+        f = Path("/proc/thread-self/schedstat").read_text().split()
+    except OSError:
+        return None
+    return time.perf_counter(), int(f[0]) / 1e9, int(f[1]) / 1e9
+
+
 def _pid_cpu(pid: int) -> float:
     try:
         f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -193,6 +202,7 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
     # thread's time when a keyframe's extraction ran ahead (SlamSystem._orb_ahead), not this thread's
     process, spent = system.SlamSystem.process, [0.0]
     by_kind: dict[str, list[float]] = {}
+    sched = [0.0, 0.0, 0.0]   # the tracking thread in process(): wall, on a core, runnable waiting for one (s)
     # the frame loop's CPU per thread: /proc/self/task read at the first frame, every 5th frame
     # (a thread that ends before the loop does, the decode-ahead one, keeps its last reading) and
     # at the loop's end; and the local-BA child's CPU over the same span
@@ -212,6 +222,7 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
             last.update(snap)
         count[0] += 1
         t = time.thread_time()
+        s0 = _sched()
         rec = None
         try:
             rec = process(self, *a, **k)
@@ -219,6 +230,10 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
         finally:
             dt = time.thread_time() - t
             spent[0] += dt
+            s1 = _sched()
+            if s0 is not None and s1 is not None:
+                for i in range(3):
+                    sched[i] += s1[i] - s0[i]
             # split by what the frame was: a keyframe (local mapping), a tracked frame, or the rest
             # (initialisation, lost, relocalised)
             kind = ("keyframe" if rec.keyframe else "tracked" if rec.state == "tracked" else "other") \
@@ -261,6 +276,7 @@ def worker(video: Path, camera: Path, out: Path, profile: bool, config: dict | N
             "ms_per_frame": info["timings_ms_per_frame"],
             "main_cpu_ms": 1000 * spent[0] / max(1, res.n_frames),
             "main_by_kind": {k: [len(v), 1000 * sum(v) / len(v)] for k, v in by_kind.items()},
+            "main_wall_ms": [1000 * x / max(1, res.n_frames) for x in sched],
             "stage_sum_ms": sum(v for k, v in info["timings_ms_per_frame"].items()    # the loop only
                                 if k not in ("decode", "global_ba", "final_merge", "refinement")),
             "decode_ms": info["timings_decode_thread_cpu_ms_per_frame"],
@@ -292,6 +308,11 @@ def show(label: str, r: dict) -> None:
     print(f"  tracking thread CPU {r['main_cpu_ms']:.1f} ms/frame in the loop (measured on the thread; its stages "
           f"sum to {r.get('stage_sum_ms', 0.0):.1f} with the ORB thread's extraction); decode-ahead thread CPU "
           + ", ".join(f"{k} {v:.1f}" for k, v in r["decode_ms"].items()) + " ms/frame")
+    w = r.get("main_wall_ms")
+    if w and w[0] > 0:
+        print(f"  tracking thread wall in process() {w[0]:.1f} ms/frame = on a core {w[1]:.1f} + runnable, waiting "
+              f"for a core {w[2]:.1f} (other threads, other processes) + asleep {max(0.0, w[0] - w[1] - w[2]):.1f} "
+              "(waiting for the keyframe ORB, the local BA, the GIL)")
     if r.get("main_by_kind"):
         print("  tracking thread CPU by frame kind: " + ", ".join(
             f"{k} {n} frames x {ms:.1f} ms" for k, (n, ms) in sorted(r["main_by_kind"].items())))
