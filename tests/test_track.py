@@ -307,3 +307,26 @@ def test_keyframe_words_found_in_the_orb_thread_are_those_of_quantizing_in_place
     np.testing.assert_array_equal(v0.words, v1.words)
     np.testing.assert_array_equal(v0.weights, v1.weights)
     slam.finish(global_ba=False)
+
+
+def test_a_new_maps_reference_frame_gets_its_denser_orb_set_from_the_orb_thread():
+    """The reference frame's two ORB sets (KLT's and the denser descriptor set) are extracted at once:
+    the denser one in the ORB thread, with exactly the keypoints of extracting it in place."""
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.run import default_config
+    from vbm.slam.system import SlamSystem
+    cam = default_camera()
+    cfg = default_config()
+    fe = Frontend(cam, cfg["frontend"])
+    clip = PlanarClip(cam, survey_path(3))
+    img = clip.render(0)
+    gray = fe.preprocess(img)
+    slam = SlamSystem(fe, cfg)
+    slam.process(0, 0.0, img, gray, False)
+    assert slam._orb_pool is not None and slam.timer.count["orb"] == 1
+    idx, px, desc, wide = slam._frame_features
+    wpx, wdesc = fe.detect(gray, wide=True)
+    assert idx == 0 and wide and len(px) > 1000
+    np.testing.assert_array_equal(px, wpx)
+    np.testing.assert_array_equal(desc, wdesc)
+    slam.finish(global_ba=False)

@@ -127,7 +127,7 @@ class SlamSystem:
         self._frame_features: tuple[int, np.ndarray, np.ndarray, bool] | None = None   # this frame's ORB (dense?), if extracted
         self._wide_est: Any = None
         self._orb_pool: ThreadPoolExecutor | None = None   # keyframe ORB beside the rest of local mapping
-        self._orb_pending: tuple[int, Future] | None = None
+        self._orb_pending: tuple[int, Future, bool] | None = None   # (frame, its extraction, the denser set?)
         self._orb_matcher: Any = None                      # the ORB thread's own matcher (Vocabulary.quantize)
         self._orb_words: tuple[int, np.ndarray | None] | None = None   # (frame, its words) from the ORB thread
 
@@ -207,9 +207,12 @@ class SlamSystem:
         denser descriptor set (``orb.n_features_wide``) is kept beside them for descriptor
         initialisation (its keypoints after the KLT ones, so KLT's ids stay valid).
         """
+        wide = bool(self.cfg["wide_baseline"]["enabled"])
+        if wide:   # the denser set in the ORB thread, beside this one (the same keypoints as in place)
+            self._orb_ahead(rec.index, gray, wide=True)
         px, desc = self.fe.detect(gray, int(self.cfg["initializer"]["n_features"]))
         n_klt = len(px)
-        if bool(self.cfg["wide_baseline"]["enabled"]):
+        if wide:
             wpx, wdesc = self._orb(rec.index, gray, wide=True)
             if len(px) and len(wpx):
                 d, _ = cKDTree(px).query(wpx, k=1)
@@ -257,6 +260,9 @@ class SlamSystem:
         if not res.ok:
             self.init_failures[res.reason.split(" ")[0].rstrip(":")] += 1
             return
+        # this frame becomes the map's second keyframe: its ORB runs beside the two-view BA and
+        # the map's set-up (~50 ms at 968x608) instead of after them
+        self._orb_ahead(rec.index, gray)
         self._create_initial_map(rec, gray, bgr, res)
 
     def _init_by_descriptors(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray) -> bool:
@@ -522,12 +528,12 @@ class SlamSystem:
         if ff is None or ff[0] != index or (wide and not ff[3]):
             p = self._orb_pending
             self._orb_words = None
-            if p is not None and p[0] == index and not wide:
+            if p is not None and p[0] == index and (p[2] or not wide):
                 with self.timer("orb_wait"):
                     (px, desc), words, dt = p[1].result()
                 self.timer.total["orb"] += dt    # the extraction's own time (and its words'), in its thread
                 self.timer.count["orb"] += 1
-                ff = (index, px, desc, False)
+                ff = (index, px, desc, p[2])
                 self._orb_words = (index, words)
             else:
                 with self.timer("orb"):
@@ -536,7 +542,7 @@ class SlamSystem:
             self._frame_features = ff
         return ff[1], ff[2]
 
-    def _orb_ahead(self, index: int, gray: np.ndarray) -> None:
+    def _orb_ahead(self, index: int, gray: np.ndarray, wide: bool = False) -> None:
         """Start this frame's ORB extraction in a background thread; ``_orb`` collects it.
 
         OpenCV releases the GIL while it detects and describes, so at a keyframe the
@@ -545,10 +551,12 @@ class SlamSystem:
         Once the vocabulary is ready the descriptors' words (``Vocabulary.quantize``, a brute-force
         Hamming match against its 1000 words: 4-6 ms, also without the GIL) are found there too,
         with the thread's own matcher. Same keypoints and words as in place: only when they are
-        computed changes.
+        computed changes. ``wide``: the denser set (``_orb(wide=True)``; no words: it is a new map's
+        reference frame, extracted beside the KLT set).
         """
         ff = self._frame_features
-        if (ff is not None and ff[0] == index) or (self._orb_pending is not None and self._orb_pending[0] == index):
+        if (ff is not None and ff[0] == index and (ff[3] or not wide)) or \
+                (self._orb_pending is not None and self._orb_pending[0] == index and (self._orb_pending[2] or not wide)):
             return
         if self._orb_pool is None:
             self._orb_pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-orb")
@@ -557,11 +565,11 @@ class SlamSystem:
 
         def work() -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray | None, float]:
             t0 = time.perf_counter()
-            out = self.fe.detect(gray)
-            words = voc.quantize(out[1], self._orb_matcher) if voc is not None else None
+            out = self.fe.detect(gray, wide=wide)
+            words = voc.quantize(out[1], self._orb_matcher) if voc is not None and not wide else None
             return out, words, time.perf_counter() - t0
 
-        self._orb_pending = (index, self._orb_pool.submit(work))
+        self._orb_pending = (index, self._orb_pool.submit(work), wide)
 
     def _klt_plus_local_map(self, rec: FrameRecord, gray: np.ndarray, est: Any, tracks_before: Tracks) -> bool:
         """TrackLocalMap on top of a thin KLT pose: the local points KLT does not follow, searched by
