@@ -313,6 +313,10 @@ refinement:                     # offline pass after the last frame, for recorde
   margin_px: 8.0                # projections nearer the image border are not searched (KLT window)
   klt_levels: 2                 # pyramid levels of keyframe-to-frame KLT (seeded at the projection: motion is small;
                                 # 1 did not pull test_refinement's frame poses knocked 2-3 px off back: 7.1 vs 1.4 mm)
+  fast_klt_levels: 1            # a non-keyframe is searched with this many levels first (-1: off); again at klt_levels
+                                # when its refined pose moves the projections by more than fast_max_shift_px (its tracked
+                                # pose was off) or it finds too few. The coarse levels cost ~1/4 of the search each
+  fast_max_shift_px: 1.0        # (median over its points)
   warp_min_change: 0.03         # a keyframe image is warped into the frame's view (homography of the points' predicted
                                 # motion) before KLT when that view is turned or scaled by more than this (||J - I||:
                                 # ~1.7°, 3 %): KLT fits a translation only; on the same tracked maps reef_lens 450 frames

@@ -65,6 +65,10 @@ def test_refinement_pulls_perturbed_frame_poses_back_and_lengthens_tracks(tracke
     assert a["frame_observations"] > 20 * len(idx)
     assert rep["frame_poses_refined"] >= 0.95 * len(idx)
     assert a["reprojection_rms_px"] < 1.0
+    # poses 2-3 px off: the search with fewer pyramid levels moved them too far, so they were
+    # searched again at every level (with one level fewer only: 7.1 mm ATE here)
+    n_other = sum(1 for r in slam.records if r.T_c_ref is not None and r.index not in kf_frames)
+    assert rep["frames_searched_at_all_levels"] > 0.8 * n_other, (rep["frames_searched_at_all_levels"], n_other)
 
 
 def test_refinement_is_on_by_default_refines_each_map_and_no_refine_skips_it(tmp_path):
@@ -296,3 +300,51 @@ def test_a_flat_port_tracked_through_its_central_model_is_warped_too():
     slam, clip, cfg = _fresh_track()
     rep = refine_offline(slam, clip, cfg["refinement"], approximated=True)
     assert rep["keyframe_images_warped"] > 0
+
+
+def test_refine_pose_reaches_the_least_squares_pose_and_drops_outliers():
+    """The compiled Gauss–Newton (``_gauss_newton``): from a pose ~2 cm / 0.6° off, the pose on
+    the inliers is their least-squares minimum (its cost at most the true pose's, on noisy
+    observations) and lies within the noise of the truth; refine_pose drops the observations
+    moved 20 px away and ends near it (its second pass fits the inliers of the first)."""
+    from vbm.slam.refinement import _pose_gauss_newton
+    from vbm.slam.refinement import refine_pose
+    rng = np.random.default_rng(5)
+    X = np.c_[rng.uniform(-1, 1, (800, 2)), rng.uniform(1.5, 2.5, 800)]
+    T = np.eye(4)
+    T[:3, :3] = so3_exp(np.array([0.05, -0.1, 0.2]))
+    T[:3, 3] = [0.1, -0.05, 0.3]
+    P = X @ T[:3, :3].T + T[:3, 3]
+    xn = P[:, :2] / P[:, 2:] + rng.normal(0, 0.3 / 460, (800, 2))
+    xn[:40] += 20 / 460
+    T0 = np.eye(4)
+    T0[:3, :3] = so3_exp(np.radians([0.4, -0.3, 0.3])) @ T[:3, :3]
+    T0[:3, 3] = T[:3, 3] + [0.02, -0.01, 0.015]
+
+    def cost(T_cw):
+        Q = X[40:] @ T_cw[:3, :3].T + T_cw[:3, 3]
+        return float(np.sum((Q[:, :2] / Q[:, 2:] - xn[40:]) ** 2))
+    Tg = _pose_gauss_newton(T0, np.ascontiguousarray(X[40:]), np.ascontiguousarray(xn[40:]), 10)
+    assert cost(Tg) <= cost(T) < 0.01 * cost(T0)
+    Te, inl = refine_pose(T0, X, xn, 460.0, 2.0)
+    assert not inl[:40].any() and inl[40:].mean() > 0.99
+    assert cost(Te) < 1.05 * cost(Tg)
+    for T_ in (Tg, Te):
+        assert np.abs(T_[:3, :3] - T[:3, :3]).max() < 1e-3 and np.abs(T_[:3, 3] - T[:3, 3]).max() < 2e-3
+
+
+def test_frames_whose_tracked_pose_is_good_are_searched_with_fewer_pyramid_levels():
+    """``fast_klt_levels``: a non-keyframe whose tracked pose is good needs no coarse pyramid
+    levels (its seeds are within the points' own error), so most frames are not searched again at
+    every level, and the refined poses are as good as with every level for every frame."""
+    from vbm.slam.refinement import refine_offline
+    ates, reps = [], []
+    for fast in (1, -1):
+        slam, clip, cfg = _fresh_track()
+        reps.append(refine_offline(slam, clip, {**cfg["refinement"], "fast_klt_levels": fast}))
+        idx, c = _centres(slam)
+        ates.append(_ate(c, clip.T_wc[idx, :3, 3]))
+    n_other = reps[0]["frames_rematched"] - len(slam.map.keyframes)
+    assert reps[0]["frames_searched_at_all_levels"] < 0.5 * n_other, (reps[0]["frames_searched_at_all_levels"], n_other)
+    assert reps[1]["frames_searched_at_all_levels"] == 0
+    assert ates[0] < 1.2 * ates[1], ates

@@ -33,11 +33,12 @@ import threading
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Iterable
 
 import cv2
 import numpy as np
+from numba import njit
 from scipy.spatial import cKDTree
 
 from vbm.geometry.lie import pose_inverse
@@ -46,6 +47,9 @@ from vbm.slam.loop_closing import fuse_points
 from vbm.slam.map import Map
 from vbm.slam.optimizer import BAProblem, apply_solution, solve_problem
 from vbm.slam.tracking import project
+
+
+_HOMOGRAPHY_POINTS = 300     # points a keyframe-to-frame homography is fitted to at most (``_Matcher._homography``)
 
 
 @dataclass
@@ -159,11 +163,12 @@ class _Matcher:
             raise ConfigError(f"expected first or nearest, got {self.reference!r}", field="refinement.reference")
 
     def match(self, item: _Item, refs: list[tuple[int, int, np.ndarray]],
-              radius_factor: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+              radius_factor: float = 1.0, levels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(point ids, normalised coordinates) re-found in ``item``; refs are (kf id, frame, grey image).
 
         A keyframe's own points are searched too when ``remeasure_keyframes`` (their observation
-        is measured again from the same patch as every other observation of the point)."""
+        is measured again from the same patch as every other observation of the point).
+        ``levels``: KLT pyramid levels (default ``klt_levels``)."""
         m = self.m
         own = set(m.keyframes[item.kf].pids.tolist()) if item.kf >= 0 and item.kf in m.keyframes else set()
         taken = np.zeros(m.n_points, bool)
@@ -202,7 +207,8 @@ class _Matcher:
         for img, pid, xn_ref, pred in cand:
             if not len(pid):
                 continue
-            p1, st, err = self._klt(img, item.gray, self.fe.to_pixels(xn_ref), pred)
+            p1, st, err = self._klt(img, item.gray, self.fe.to_pixels(xn_ref), pred,
+                                    self.levels if levels is None else int(levels))
             p1 = p1.reshape(-1, 2).astype(float)
             good = (st.ravel() == 1) & (err.ravel() < self.max_error) & \
                 (np.linalg.norm(p1 - pred, axis=1) < self.radius * radius_factor) & self.fe.in_image(p1, 1.0)
@@ -223,10 +229,16 @@ class _Matcher:
         when the homography's linear part at the points differs from the identity by less
         than ``warp_min_change`` (a turn of ~1.7° or a 3 % scale change; testing the rotation
         only gave 1.68 vs 1.80 mm ATE on reef_lens but 12.8 vs 7.7 mm on a survey whose altitude
-        sweeps 0.5–3 m, housings bench no-port 320×240).
+        sweeps 0.5–3 m, housings bench no-port 320×240). The fit takes at most
+        ``_HOMOGRAPHY_POINTS`` of the points, evenly through their list: OpenCV's fit costs ~1 ms
+        per 1,000 points, and the refinement fits ~2,500 homographies (reef_lens 450 frames, all
+        points: 1.5 s CPU; 300 points: 0.694 vs 0.695 mm ATE, 100 points: 0.733 mm).
         """
         if self.warp_min_change <= 0 or len(p0) < 8:
             return None
+        if len(p0) > _HOMOGRAPHY_POINTS:     # a least-squares fit to exact projections: a spread subset is as good
+            j = np.linspace(0, len(p0) - 1, _HOMOGRAPHY_POINTS).round().astype(int)
+            p0, pred = p0[j], pred[j]
         H, _ = cv2.findHomography(p0.astype(np.float32), pred.astype(np.float32), 0)
         if H is None or not np.all(np.isfinite(H)):
             return None
@@ -250,7 +262,7 @@ class _Matcher:
         return warped, cv2.perspectiveTransform(p0.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
 
     def _klt(self, ref: np.ndarray, gray: np.ndarray, p0: np.ndarray,
-             pred: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+             pred: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """KLT of reference pixels ``p0`` into ``gray`` seeded at ``pred``: (found px, status, error).
 
         Only the region around the predictions is searched: the reference is resampled (by the
@@ -268,7 +280,7 @@ class _Matcher:
         else:
             with self._count_lock:
                 self.n_warped += 1
-        step = 2 ** self.levels
+        step = 2 ** levels
         pad = 2 * self.win[0] + 8
         h, w = gray.shape[:2]
         x0, y0 = (np.maximum(np.floor((pred.min(0) - pad) / step) * step, 0)).astype(int)
@@ -283,7 +295,7 @@ class _Matcher:
         off = np.array([x0, y0], float)
         p1, st, err = cv2.calcOpticalFlowPyrLK(tmpl, np.ascontiguousarray(gray[y0:y1, x0:x1]), q0,
                                                np.ascontiguousarray(pred - off, np.float32).reshape(-1, 1, 2),
-                                               winSize=self.win, maxLevel=self.levels, criteria=self.criteria,
+                                               winSize=self.win, maxLevel=levels, criteria=self.criteria,
                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
         return p1.reshape(-1, 2).astype(float) + off, st, err
 
@@ -336,6 +348,7 @@ class _Revisits:
         self.images: dict[int, tuple[int, int, np.ndarray]] = {}   # added between drains only (main thread)
         self.n_used = 0
         self._lock = threading.Lock()       # references() runs in several threads (refinement.threads)
+        self._extents: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}   # per keyframe, see _extent
         # the image's extent in normalised coordinates (as in search_all_keyframes): beyond it the
         # lens polynomial can fold a far point back into the image
         corners = np.array([[0, 0], [fe.w - 1, 0], [0, fe.h - 1], [fe.w - 1, fe.h - 1]], float)
@@ -349,6 +362,25 @@ class _Revisits:
             for j in sorted(self.images)[:-1:2]:
                 del self.images[j]
 
+    def changed(self) -> None:
+        """The map's observations or points changed (a keyframe was processed): extents are stale."""
+        self._extents.clear()
+
+    def _extent(self, k: int, kf: Any) -> tuple[np.ndarray, np.ndarray, float]:
+        """Keyframe ``k``'s alive points, their median and 3× their median distance from its centre.
+
+        The same for every frame until the map changes (``changed``), so kept: a frame weighs
+        every stored keyframe, ~30 medians per frame otherwise."""
+        e = self._extents.get(k)
+        if e is None:
+            pid = kf.pids[self.m.alive[kf.pids]]
+            X = self.m.xyz[pid]
+            e = (pid, np.median(X, 0) if len(pid) else np.zeros(3),
+                 3.0 * float(np.median(np.linalg.norm(X - pose_inverse(kf.T_cw)[:3, 3], axis=1))) if len(pid) else 0.0)
+            with self._lock:
+                self._extents[k] = e
+        return e
+
     def references(self, item: _Item, skip: set[int]) -> list[tuple[int, int, np.ndarray]]:
         """Up to ``n`` stored keyframe images (not in ``skip``) of the frame's map that see most of its view."""
         if self.n <= 0 or not self.images:
@@ -360,12 +392,11 @@ class _Revisits:
             kf = m.keyframes.get(k)
             if k in skip or k == item.kf or kf is None or kf.segment != item.segment or not len(kf.pids):
                 continue
-            pid = kf.pids[m.alive[kf.pids]]
+            pid, centre, reach = self._extent(k, kf)
             if len(pid) < self.min_points:
                 continue
-            X = m.xyz[pid]
             # cheap test first: the keyframe's points must lie within the frame's view distance
-            if np.linalg.norm(np.median(X, 0) - C) > 3.0 * np.median(np.linalg.norm(X - pose_inverse(kf.T_cw)[:3, 3], axis=1)):
+            if np.linalg.norm(centre - C) > reach:
                 continue
             cand.append((k, ref, pid))
         if not cand:
@@ -487,48 +518,137 @@ def refine_pose(T_cw: np.ndarray, X: np.ndarray, xn: np.ndarray, f: float, outli
 
 def _pose_gauss_newton(T_cw: np.ndarray, X: np.ndarray, xn: np.ndarray, iterations: int,
                        tol: float = 1e-10) -> np.ndarray:
-    """Least-squares pose on normalised reprojection errors by Gauss–Newton (numpy, vectorised).
+    """Least-squares pose on normalised reprojection errors by Gauss–Newton.
 
     The cost OpenCV's ``solvePnPRefineLM`` (K = I) minimises, from a start near its minimum (a
     tracked pose): a left perturbation exp(δ)·T, δ = (ω, v), with the pinhole Jacobian
     d(x/z, y/z)/dδ (Hartley–Zisserman; Barfoot, State Estimation 7.1); a step that raises the
-    cost is halved (at most 4 times), and it stops when the step is below ``tol``.
+    cost is halved (at most 4 times), and it stops when the step is below ``tol``. Compiled
+    (``_gauss_newton``): the refinement calls this ~1,500 times on ~2,000 points, where numpy's
+    N×6 temporaries and per-step calls cost ~2.5 of the pass's ~25 s CPU (reef_lens 450 frames).
     """
-    R, t = T_cw[:3, :3].copy(), T_cw[:3, 3].copy()
-
-    def residual(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        P = X @ R.T + t
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return P, P[:, :2] / P[:, 2:3] - xn
-
-    P, r = residual(R, t)
-    cost = float(np.sum(r * r))
-    for _ in range(max(0, iterations)):
-        iz = 1.0 / P[:, 2]
-        a, b = P[:, 0] * iz, P[:, 1] * iz
-        ab, zero = a * b, np.zeros_like(a)
-        Ju = np.stack([-ab, 1.0 + a * a, -b, iz, zero, -a * iz], 1)      # d(x/z)/dδ
-        Jv = np.stack([-1.0 - b * b, ab, a, zero, iz, -b * iz], 1)       # d(y/z)/dδ
-        try:
-            d = -np.linalg.solve(Ju.T @ Ju + Jv.T @ Jv, Ju.T @ r[:, 0] + Jv.T @ r[:, 1])
-        except np.linalg.LinAlgError:
-            break
-        for _ in range(5):
-            dR = cv2.Rodrigues(np.ascontiguousarray(d[:3]).reshape(3, 1))[0]
-            R1, t1 = dR @ R, dR @ t + d[3:]
-            P1, r1 = residual(R1, t1)
-            c1 = float(np.sum(r1 * r1))
-            if c1 <= cost * (1.0 + 1e-9):    # (at the minimum the cost changes by rounding only)
-                break
-            d = 0.5 * d
-        else:
-            break
-        R, t, P, r, cost = R1, t1, P1, r1, c1
-        if np.linalg.norm(d) < tol:
-            break
+    R, t = _gauss_newton(np.ascontiguousarray(T_cw[:3, :3], np.float64),
+                         np.ascontiguousarray(T_cw[:3, 3], np.float64), X, xn, int(iterations), float(tol))
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     return T
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _gauss_newton(R: np.ndarray, t: np.ndarray, X: np.ndarray, xn: np.ndarray, iterations: int,
+                  tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """``_pose_gauss_newton``'s iterations on (R, t); the normal equations of each step are those
+    summed at the previous step's end point (one pass over the points per step)."""
+    A, g = np.empty((6, 6)), np.empty(6)
+    A1, g1 = np.empty((6, 6)), np.empty(6)
+    R1, t1 = np.empty((3, 3)), np.empty(3)
+    cost = _normal_equations(R, t, X, xn, A, g)
+    for _ in range(max(0, iterations)):
+        d = _solve_spd6(A, g)
+        if not np.all(np.isfinite(d)):
+            break
+        accepted = False
+        for _ in range(5):
+            dR = _rodrigues(-d[0], -d[1], -d[2])
+            for r in range(3):
+                for c in range(3):
+                    R1[r, c] = dR[r, 0] * R[0, c] + dR[r, 1] * R[1, c] + dR[r, 2] * R[2, c]
+                t1[r] = dR[r, 0] * t[0] + dR[r, 1] * t[1] + dR[r, 2] * t[2] - d[3 + r]
+            c1 = _normal_equations(R1, t1, X, xn, A1, g1)
+            if c1 <= cost * (1.0 + 1e-9):    # (at the minimum the cost changes by rounding only)
+                accepted = True
+                break
+            d = 0.5 * d
+        if not accepted:
+            break
+        R, R1, t, t1, A, A1, g, g1 = R1, R, t1, t, A1, A, g1, g
+        cost = c1
+        if np.sqrt(np.sum(d * d)) < tol:
+            break
+    return R.copy(), t.copy()
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _solve_spd6(A: np.ndarray, g: np.ndarray) -> np.ndarray:
+    """x with A x = g for the 6×6 JᵀJ by Cholesky; nan when A is not positive definite (a degenerate view)."""
+    L = np.zeros((6, 6))
+    for j in range(6):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return np.full(6, np.nan)
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, 6):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    y = np.empty(6)
+    for i in range(6):
+        s = g[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    x = np.empty(6)
+    for i in range(5, -1, -1):
+        s = y[i]
+        for k in range(i + 1, 6):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    return x
+
+
+@njit(cache=True, nogil=True)
+def _rodrigues(wx: float, wy: float, wz: float) -> np.ndarray:
+    """The rotation exp([ω]×) (Rodrigues' formula, as cv2.Rodrigues)."""
+    th = np.sqrt(wx * wx + wy * wy + wz * wz)
+    K = np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+    if th < 1e-12:
+        return np.eye(3) + K
+    a, b = np.sin(th) / th, (1.0 - np.cos(th)) / (th * th)
+    return np.eye(3) + a * K + b * (K @ K)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _normal_equations(R: np.ndarray, t: np.ndarray, X: np.ndarray, xn: np.ndarray, A: np.ndarray,
+                      g: np.ndarray) -> float:
+    """The cost Σ ‖r‖² (inf or nan with a point behind the camera, as numpy's) and, in ``A`` and ``g``,
+    JᵀJ and Jᵀr of the residuals r = (a, b) − xn, a = x/z, b = y/z, over δ = (ω, v):
+    d a/dδ = (−ab, 1 + a², −b, 1/z, 0, −a/z), d b/dδ = (−1 − b², ab, a, 0, 1/z, −b/z)."""
+    cost = 0.0
+    A[:] = 0.0
+    g[:] = 0.0
+    ju = np.empty(6)
+    jv = np.empty(6)
+    for i in range(X.shape[0]):
+        px = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
+        py = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
+        pz = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+        iz = 1.0 / pz
+        a, b = px * iz, py * iz
+        ab = a * b
+        ju[0], ju[1], ju[2], ju[3], ju[4], ju[5] = -ab, 1.0 + a * a, -b, iz, 0.0, -a * iz
+        jv[0], jv[1], jv[2], jv[3], jv[4], jv[5] = -1.0 - b * b, ab, a, 0.0, iz, -b * iz
+        ru, rv = a - xn[i, 0], b - xn[i, 1]
+        cost += ru * ru + rv * rv
+        for r in range(6):
+            g[r] += ju[r] * ru + jv[r] * rv
+            for c in range(r, 6):
+                A[r, c] += ju[r] * ju[c] + jv[r] * jv[c]
+    for r in range(6):
+        for c in range(r):
+            A[r, c] = A[c, r]
+    return cost
+
+
+def _shift_px(T0: np.ndarray, T1: np.ndarray, X: np.ndarray, f: float) -> float:
+    """Median distance (px, focal ``f``) between the projections of ``X`` by the two poses (inf without points)."""
+    if not len(X):
+        return float("inf")
+    a, _ = project(T0, X)
+    b, _ = project(T1, X)
+    return float(np.median(np.linalg.norm(a - b, axis=1))) * f
 
 
 def _fuse_in_keyframe(m: Map, k: int, pid: np.ndarray, xn: np.ndarray, f: float,
@@ -637,6 +757,10 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     retry_factor = float(cfg["retry_radius_factor"])
     grid_frames: set[int] = set()     # non-keyframes searched from revisits too: the BA's frames
     matcher = _Matcher(slam, cfg, approximated)
+    fast_levels = int(cfg["fast_klt_levels"])
+    fast_shift = float(cfg["fast_max_shift_px"])
+    n_full = [0]                      # non-keyframes searched again at every level
+    count_lock = threading.Lock()
     new_points = bool(cfg["new_points"])
     n_new_points, t_new = 0, 0.0
     klt_image = str(cfg["klt_image"])
@@ -671,8 +795,21 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
         on_grid = item.kf < 0 and revisit_every > 0 and posed_order[item.rec] % revisit_every == 0
         if item.kf >= 0 or on_grid:
             own += revisit.references(item, {r[0] for r in own})
-        pid, xn = matcher.match(item, own)
+        fast = item.kf < 0 and 0 <= fast_levels < matcher.levels
+        pid, xn = matcher.match(item, own, levels=fast_levels if fast else None)
         T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px, refraction=rf)
+        if fast:
+            # a non-keyframe is searched with fewer pyramid levels first (its seeds are within
+            # the points' own error when its tracked pose is good); when the refined pose moved
+            # the projections further than fast_max_shift_px, or too few were found, the seeds
+            # were not that good: searched again at every level, from the refined pose if any
+            located = inl.sum() >= min_obs
+            if not located or _shift_px(item.T_cw, T, m.xyz[pid[inl]], f) > fast_shift:
+                start = replace(item, T_cw=T) if located else item
+                pid, xn = matcher.match(start, own)
+                T, inl = refine_pose(start.T_cw, m.xyz[pid], xn, f, outlier_px, refraction=rf)
+                with count_lock:
+                    n_full[0] += 1
         if inl.sum() < min_obs:
             # the tracked pose is off by more than the search radius: search wider, locate the
             # frame on those finds (looser outlier test), then search again at the normal radius
@@ -702,6 +839,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             keep = m.alive[pid]
             m.add_observations(m.keyframes[item.kf], pid[keep], xn[keep])
             n_new_kf_obs += int(keep.sum())
+            revisit.changed()
         elif on_grid or posed_order[item.rec] % store_every == 0:     # (the BA's frames: always kept)
             frame_obs[item.rec] = (pid.astype(np.int64), xn.astype(np.float32))
             start_T[item.rec] = T
@@ -756,6 +894,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
                     orb_gray = gray if klt_image == "tracking" else search_image(slam.fe, fr, "tracking", klt_sigma)
                     n_new_points += densify_keyframe(m, slam.fe, m.keyframes[k], gray, m.keyframes[kp], gp, fr.image,
                                                      cfg, matcher._warped, orb_gray)
+                    revisit.changed()
                     t_new += time.perf_counter() - ts
                 own_refs.append((k, int(fr.index), gray))
                 revisit.add(k, int(fr.index), gray)
@@ -819,7 +958,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             "frames_in_ba": ba["frames"], "ba_observations": ba["observations"],
             "ba_outliers_removed": ba["outliers"], "new_keyframe_observations": n_new_kf_obs,
             "all_keyframes_observations": n_kf_found, "keyframe_observations_remeasured": n_remeasured,
-            "keyframe_images_warped": matcher.n_warped, "revisit_searches": revisit.n_used,
+            "keyframe_images_warped": matcher.n_warped, "frames_searched_at_all_levels": n_full[0], "revisit_searches": revisit.n_used,
             "points_fused": n_fused, "new_points": n_new_points, "frame_poses_refined": n_written,
             "maps": len({int(seg_of[i]) for i in rec_of.values()}),
             "maps_with_refined_frames": len({int(seg_of[i]) for i in refined}), "before": before, "after": after}
