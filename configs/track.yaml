@@ -286,6 +286,16 @@ registration:                   # after the last frame (recorded input): every f
     velocity_scale: true        # neither gives a scale: the baseline the camera's speed between the neighbour and the
                                 # frame beyond it predicts (constant velocity; the 1 fps survey's first frame, whose
                                 # band of overlap holds relief the plane test refuses)
+  small_maps:                   # the frames of a small map (a 1 fps survey's turn: 3-6 frames, too few points for a
+                                # Sim(3) to be verified) registered one by one into the main map, which holds the frames
+                                # before and after it in time; a frame that fails keeps its pose in its own map
+    enabled: true
+    max_frames: 10              # maps with at most this many posed frames (the main map: the one with the most)
+    min_inliers: 25             # PnP inliers enough when its own map confirms the pose (below); else min_inliers above
+    max_rotation_deg: 2.0       # its rotation to a neighbour it shares with its own map (a twin keyframe, a frame
+                                # registered before) within this of that map's rotation between them ...
+    max_direction_deg: 10.0     # ... and the direction of the step between them within this of that map's, where
+    min_step: 0.05              # the step is at least this x the scene depth (a video frame's step is the poses' noise)
 
 refinement:                     # offline pass after the last frame, for recorded input (vbm track --no-refine skips it)
   enabled: true

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from vbm.geometry.lie import pose_inverse
@@ -243,19 +245,13 @@ class Atlas:
         points across a shared-frame join, the parts are one problem: a second fixed keyframe there
         would hold the join's scale error in place instead of letting the BA remove it."""
         m = self.map
-        kfs = {k for k, x in m.keyframes.items() if x.segment == segment}
-        comp: dict[int, int] = {}
-        for k0 in sorted(kfs):
-            if k0 in comp:
-                continue
-            comp[k0] = k0
-            todo = [k0]
-            while todo:
-                k = todo.pop()
-                for k2, n in m.covis.get(k, {}).items():
-                    if n >= min_shared and k2 in kfs and k2 not in comp:
-                        comp[k2] = k0
-                        todo.append(k2)
+        kfs = sorted(k for k, x in m.keyframes.items() if x.segment == segment)
+        row = {k: r for r, k in enumerate(kfs)}
+        edges = np.array([(row[k], row[k2]) for k in kfs for k2, n in m.covis.get(k, {}).items()
+                          if n >= min_shared and k2 in row], np.int64).reshape(-1, 2)
+        graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(kfs), len(kfs)))
+        labels = connected_components(graph, directed=False)[1]
+        comp = dict(zip(kfs, labels.tolist()))
         out = [first]
         held = {comp.get(first)}
         for g in self.gauge_kfs.get(segment, []):

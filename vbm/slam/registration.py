@@ -24,7 +24,16 @@ Frames are tried nearest-to-a-posed-frame first and the pass repeats while it re
 frames, so a run of unposed frames is registered from its ends inwards (each one predicting
 the next). A registered frame's record gets the pose relative to the keyframe that sees most
 of its inliers, state ``relocalized`` (located against the map by descriptors: trajectory.csv's
-states are fixed by DESIGN.md). A posed frame is never touched.
+states are fixed by DESIGN.md). A posed frame is never touched, except a frame of a small map:
+
+The frames of the maps that hold at most ``small_maps.max_frames`` frames (the main map: the one
+with the most) are registered into the main map the same way, one by one (``small_map_frames``):
+a map of a few frames has too few points for its Sim(3) to be verified, yet the main map may
+hold the frames just before and after it in time. The small map's own motion from a neighbour it
+shares with the main map (a twin keyframe, a frame of it registered before) predicts the pose
+too, and checks it: the rotation and the step's direction between them must be those of the
+small map (``_agrees``). A frame that registers moves to the main map (state ``relocalized``);
+one that fails keeps its pose in its own map.
 """
 from __future__ import annotations
 
@@ -133,66 +142,143 @@ class _Registrar:
         self.plane_cfg = slam.cfg["relocalization"]["bridge"]["plane"]
         self.window = int(cfg["window"])
         self.stats = {"guided": 0, "place_recognition": 0, "two_view": 0}
+        # frames of small maps: record -> (pose in its own map, that map); and every record's pose
+        # in the small maps that see its frame (record -> {map: pose}: a twin keyframe, or the
+        # record's own pose before it was registered elsewhere)
+        self.own: dict[int, tuple[np.ndarray, int]] = {}
+        self.twin: dict[int, dict[int, np.ndarray]] = {}
 
-    def _neighbours(self, i: int, poses: list[tuple[np.ndarray, int, int] | None]) -> list[int]:
-        """The nearest posed record on each side of ``i`` within ``neighbour_frames``."""
+    def _neighbours(self, i: int, poses: list[tuple[np.ndarray, int, int] | None],
+                    target: int | None = None) -> list[int]:
+        """The nearest posed record on each side of ``i`` within ``neighbour_frames`` (posed in map
+        ``target`` when given)."""
         out = []
         n, reach = len(poses), int(self.cfg["neighbour_frames"])
+
+        def usable(j: int) -> bool:
+            return poses[j] is not None and (target is None or poses[j][1] == target)
+
         for step in (-1, 1):
             j = i + step
-            while 0 <= j < n and abs(j - i) <= reach and poses[j] is None:
+            while 0 <= j < n and abs(j - i) <= reach and not usable(j):
                 j += step
-            if 0 <= j < n and abs(j - i) <= reach and poses[j] is not None and poses[j][2] in self.m.keyframes:
+            if 0 <= j < n and abs(j - i) <= reach and usable(j) and poses[j][2] in self.m.keyframes:
                 out.append(j)
         return sorted(out, key=lambda j: (abs(j - i), j))
 
-    def predictions(self, i: int, poses: list[tuple[np.ndarray, int, int] | None]
-                    ) -> list[tuple[np.ndarray, int, int]]:
+    def predictions(self, i: int, poses: list[tuple[np.ndarray, int, int] | None],
+                    target: int | None = None) -> list[tuple[np.ndarray, int, int]]:
         """(predicted pose, segment, reference keyframe) from the nearest posed records on each side:
-        the neighbour's pose, and the constant-velocity extrapolation from it and the record beyond."""
+        the neighbour's pose, and the constant-velocity extrapolation from it and the record beyond.
+        For a frame of a small map (``target``: the map it is registered into), also its motion from
+        the neighbour in its own map (the neighbour's pose there: a twin keyframe of the same frame,
+        or a frame of that map registered before), the translation at the target map's speed: at a
+        turn the rotation between the frames is what constant velocity gets wrong."""
         from vbm.geometry.lie import se3_exp, se3_log
         out = []
-        for j in self._neighbours(i, poses):
+        recs = self.slam.records
+        own = self.own.get(i)
+        for j in self._neighbours(i, poses, target):
             T_j, seg, k = poses[j]
             out.append((T_j, seg, k))
             b = j + (1 if j > i else -1)
+            speed = None
             if 0 <= b < len(poses) and poses[b] is not None and poses[b][1] == seg:
                 V = T_j @ pose_inverse(poses[b][0])          # motion b -> j, one record
                 out.append((se3_exp(abs(j - i) * se3_log(V)) @ T_j, seg, k))
+                dt = abs(recs[j].timestamp - recs[b].timestamp)
+                speed = float(np.linalg.norm(V[:3, 3])) / dt if dt > 0 else None
+            if own is not None and own[1] in self.twin.get(j, {}):
+                T_rel = own[0] @ pose_inverse(self.twin[j][own[1]])     # j -> i in the small map
+                step = float(np.linalg.norm(T_rel[:3, 3]))
+                if speed is not None and step > 0:
+                    T_rel[:3, 3] *= speed * abs(recs[i].timestamp - recs[j].timestamp) / step
+                else:
+                    T_rel[:3, 3] = 0.0
+                out.append((T_rel @ T_j, seg, k))
         return out
 
     def register(self, i: int, kp_px: np.ndarray, kp_desc: np.ndarray,
-                 poses: list[tuple[np.ndarray, int, int] | None], seed: int) -> Registered | None:
+                 poses: list[tuple[np.ndarray, int, int] | None], seed: int,
+                 target: int | None = None) -> Registered | None:
         """Record ``i`` located by PnP on the map's points (guided, then place recognition), or
-        failing that by two-view geometry with its neighbour keyframe; None if nothing passes."""
+        failing that by two-view geometry with its neighbour keyframe; None if nothing passes.
+        With ``target`` only in that map (a frame of a small map, see ``small_map_frames``), and the
+        pose must agree with the frame's own map (``_agrees``)."""
         m, fe = self.m, self.fe
-        min_inl = int(self.cfg["min_inliers"])
+        # a small map's frame may pass with fewer inliers when its own map confirms the pose (``_agrees``)
+        min_inl = int(self.cfg["min_inliers"] if target is None else self.cfg["small_maps"]["min_inliers"])
         if len(kp_px) < min_inl:
             return None
+        wide_cfg = {**self.wide_cfg, "min_inliers": min_inl}
+        reloc_cfg = {**self.reloc_cfg, "min_inliers": min_inl}
         xn_all = fe.normalize(kp_px)
         best: tuple[np.ndarray, np.ndarray, np.ndarray, str] | None = None      # (T, kp idx, pids, how)
-        for T_pred, seg, k in self.predictions(i, poses):
+        for T_pred, seg, k in self.predictions(i, poses, target):
             lp = m.local_points(local_window(m, k, self.window))
             lp = lp[m.segment[lp] == seg]
-            r = track_wide(m, fe, kp_px, kp_desc, lp, T_pred, self.wide_cfg, self.track_cfg, seed)
+            r = track_wide(m, fe, kp_px, kp_desc, lp, T_pred, wide_cfg, self.track_cfg, seed)
             if r is not None and r.est.ok and (best is None or len(r.pids) > len(best[2])):
                 best = (r.est.T_cw, r.kp_idx, r.pids, "guided")
         if best is None or len(best[2]) < int(self.cfg["accept_inliers"]):
             cv2.setRNGSeed(seed)
-            r = relocalize(m, self.slam.voc, fe, kp_px, kp_desc, self.reloc_cfg, self.track_cfg)
+            r = relocalize(m, self.slam.voc, fe, kp_px, kp_desc, reloc_cfg, self.track_cfg,
+                           segments=None if target is None else {target})
             if r is not None and (best is None or r.n_inliers > len(best[2])):
                 best = (r.T_cw, r.kp_idx, r.pids, "place_recognition")
-        out = self._checked(best, xn_all) if best is not None else None
+        out = self._checked(best, xn_all, min_inl) if best is not None else None
         if out is None and bool(self.cfg["two_view"]["enabled"]):
-            out = self.two_view(i, kp_px, kp_desc, poses, seed)
+            out = self.two_view(i, kp_px, kp_desc, poses, seed, target)
+        if out is not None and target is not None:
+            agree, n_checked = self._agrees(i, out, poses)
+            if out.segment != target or not agree or \
+                    (out.n_inliers < int(self.cfg["min_inliers"]) and n_checked == 0):
+                out = None
         if out is not None:
             self.stats[out.how] += 1
         return out
 
-    def _checked(self, best: tuple[np.ndarray, np.ndarray, np.ndarray, str], xn_all: np.ndarray) -> Registered | None:
+    def _agrees(self, i: int, res: Registered, poses: list[tuple[np.ndarray, int, int] | None]) -> tuple[bool, int]:
+        """Whether a small map's frame registered elsewhere moved from its neighbours there as it
+        moved in its own map, and how many neighbours were checked: for each posed neighbour it
+        shares with its own map (a twin keyframe, a frame of its map registered before) the rotation
+        between the two within ``small_maps.max_rotation_deg`` and the direction of the step within
+        ``max_direction_deg`` of those in its own map (a small map's relative poses are accurate up
+        to its scale; a wrong pose on a few matches is not held to them). Without such a neighbour
+        only the PnP checks decide, with the leftover frames' ``min_inliers``."""
+        own = self.own.get(i)
+        if own is None:
+            return True, 0
+        sc = self.cfg["small_maps"]
+        lim_r, lim_t = np.deg2rad(float(sc["max_rotation_deg"])), np.deg2rad(float(sc["max_direction_deg"]))
+        reach = int(self.cfg["neighbour_frames"])
+        depth = float(np.median((self.m.xyz[res.pids] @ res.T_cw[:3, :3].T + res.T_cw[:3, 3])[:, 2])) \
+            if len(res.pids) else np.inf        # (a two-view pose on new points only: the rotation alone)
+
+        def angle(c: float) -> float:
+            return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+        n = 0
+        for j in range(max(0, i - reach), min(len(poses), i + reach + 1)):
+            if j == i or poses[j] is None or poses[j][1] != res.segment or own[1] not in self.twin.get(j, {}):
+                continue
+            A = res.T_cw @ pose_inverse(poses[j][0])                 # j -> i where it is registered
+            B = own[0] @ pose_inverse(self.twin[j][own[1]])          # j -> i in its own map
+            if angle((np.trace(A[:3, :3].T @ B[:3, :3]) - 1.0) / 2.0) > lim_r:
+                return False, n + 1
+            ta, tb = A[:3, 3], B[:3, 3]
+            # the step's direction only where the step is long against the scene depth (a step of a
+            # video frame is mostly the poses' noise)
+            if np.linalg.norm(ta) >= float(sc["min_step"]) * depth and np.linalg.norm(tb) > 0 and \
+                    angle(float(ta @ tb) / (np.linalg.norm(ta) * np.linalg.norm(tb))) > lim_t:
+                return False, n + 1
+            n += 1
+        return True, n
+
+    def _checked(self, best: tuple[np.ndarray, np.ndarray, np.ndarray, str], xn_all: np.ndarray,
+                 min_inl: int) -> Registered | None:
         """The PnP pose refined on its inliers and accepted by inlier count, RMS and image coverage."""
         m, fe = self.m, self.fe
-        min_inl = int(self.cfg["min_inliers"])
         T, kp_idx, pids, how = best
         segs = m.segment[pids]            # one map: a pose holds in one world frame only
         seg = int(np.bincount(segs).argmax())
@@ -220,7 +306,8 @@ class _Registrar:
         return Registered(est.T_cw, seg, k_ref, est.n_inliers, rms, kp_idx, pids, how)
 
     def two_view(self, i: int, kp_px: np.ndarray, kp_desc: np.ndarray,
-                 poses: list[tuple[np.ndarray, int, int] | None], seed: int) -> Registered | None:
+                 poses: list[tuple[np.ndarray, int, int] | None], seed: int,
+                 target: int | None = None) -> Registered | None:
         """Locate record ``i`` from its neighbour's keyframe by the essential matrix, scaled by the map.
 
         At a low frame rate a leftover frame may overlap its neighbour widely but the map's points
@@ -236,7 +323,7 @@ class _Registrar:
         tv = self.cfg["two_view"]
         f = float(fe.f)
         xn_all = fe.normalize(kp_px)
-        for j in self._neighbours(i, poses):
+        for j in self._neighbours(i, poses, target):
             k = poses[j][2]
             kf = m.keyframes.get(k)
             if kf is None or kf.frame != self.slam.records[j].index or not len(kf.desc):
@@ -398,6 +485,30 @@ def _covisible_of(m: Map, pids: np.ndarray) -> list[int]:
     return [k for k, _ in sorted(votes.items(), key=lambda kv: (-kv[1], kv[0]))]
 
 
+def small_map_frames(slam: Any, poses: list[tuple[np.ndarray, int, int] | None],
+                     cfg: dict[str, Any]) -> tuple[int | None, dict[int, int]]:
+    """(the main map, {record: its map} for every frame of a small map): the maps other than the
+    one with the most posed frames that hold at most ``max_frames`` posed frames.
+
+    A map of a few frames (a lawn-mower survey's turn at 1 fps: the camera turns between two
+    frames faster than tracking can follow, a new map of 3-6 frames begins and is lost again) has
+    too few points for a Sim(3) to be verified against the main map (5-14 descriptor matches),
+    yet the main map holds the frames just before and after it in time. Each of its frames is
+    then registered into the main map like a leftover frame (guided by the main map's neighbouring
+    poses in time, and by the small map's own rotation from a neighbour it shares), every pose
+    checked on its own; a frame that fails keeps its pose in its own map."""
+    if not bool(cfg["enabled"]):
+        return None, {}
+    seg = np.array([-1 if p is None else p[1] for p in poses], np.int64)
+    labels, counts = np.unique(seg[seg >= 0], return_counts=True)
+    if len(labels) < 2:
+        return None, {}
+    target = int(labels[np.argmax(counts)])
+    small_labels = {int(s) for s, n in zip(labels.tolist(), counts.tolist())
+                    if s != target and n <= int(cfg["max_frames"])}
+    return target, {i: int(s) for i, s in enumerate(seg.tolist()) if s in small_labels}
+
+
 def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dict[str, Any]:
     """Register every unposed frame of a finished ``SlamSystem`` in its final map (see the module doc).
 
@@ -409,14 +520,18 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
     t0, c0 = time.perf_counter(), time.process_time()
     poses = record_poses(slam)
     todo = {r.index: i for i, r in enumerate(slam.records) if poses[i] is None}
+    target, small = small_map_frames(slam, poses, cfg["small_maps"])
     out: dict[str, Any] = {"enabled": True, "unposed_before": len(todo), "registered": 0,
-                           "registered_frames": []}
-    if not todo or not slam.map.keyframes:
+                           "registered_frames": [],
+                           "small_maps": {"maps": len(set(small.values())), "frames": len(small),
+                                          "registered": 0, "maps_left": len(set(small.values()))}}
+    if not (todo or small) or not slam.map.keyframes:
         return {**out, "time_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)}
     max_frames = int(cfg["max_frames"])
     if len(todo) > max_frames:        # bounded memory on a long dive: an even subset
         keep = sorted(todo)[:: int(np.ceil(len(todo) / max_frames))]
         todo = {f: todo[f] for f in keep}
+    todo.update({slam.records[i].index: i for i in small})
     last = max(todo)
     feats: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}   # record -> (px, desc, colours)
     for fr in frames:
@@ -433,6 +548,15 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
         if int(fr.index) >= last:
             break
     reg = _Registrar(slam, cfg)
+    for i, seg in small.items():
+        reg.own[i] = (poses[i][0], seg)
+        reg.twin.setdefault(i, {})[seg] = poses[i][0]
+    rec_of = {r.index: i for i, r in enumerate(slam.records)}
+    small_segs = set(small.values())
+    for k, kf in slam.map.keyframes.items():     # a small map's keyframe at a frame posed in another map
+        j = rec_of.get(kf.frame)
+        if kf.segment in small_segs and j is not None and j not in small:
+            reg.twin.setdefault(j, {})[kf.segment] = kf.T_cw
     as_kf = bool(cfg["as_keyframes"])
     done: list[int] = []
     n_points = n_kf = 0
@@ -441,11 +565,13 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
         posed = np.flatnonzero([p is not None for p in poses])
         if not len(posed):
             break
-        gap = {i: int(np.min(np.abs(posed - i))) for i in pending}
+        # a small map's frame: its distance to the map it is registered into
+        in_target = np.flatnonzero([p is not None and p[1] == target for p in poses])
+        gap = {i: int(np.min(np.abs((in_target if i in small else posed) - i))) for i in pending}
         n_before = len(done)
         for i in sorted(pending, key=lambda i: (gap[i], i)):
             px, desc, col = feats[i]
-            res = reg.register(i, px, desc, poses, seed=i)
+            res = reg.register(i, px, desc, poses, seed=i, target=target if i in small else None)
             if res is None:
                 continue
             r = slam.records[i]
@@ -458,19 +584,25 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
             if kf is not None:
                 n_kf += 1
                 r.ref_kf, r.T_c_ref, r.ref_scale, r.keyframe = kf.id, np.eye(4), 1.0, True
-            else:
+            else:       # (a small map's keyframe stays its map's: the record is now a frame of the other)
                 kf = slam.map.keyframes[res.ref_kf]
-                r.ref_kf, r.T_c_ref = res.ref_kf, res.T_cw @ pose_inverse(kf.T_cw)
+                r.ref_kf, r.T_c_ref, r.keyframe = res.ref_kf, res.T_cw @ pose_inverse(kf.T_cw), False
                 r.ref_scale = slam.atlas.kf_scale.get(res.ref_kf, 1.0)
             r.state, r.inliers, r.segment = "relocalized", float(res.n_inliers), res.segment
             poses[i] = (res.T_cw, res.segment, r.ref_kf)
             done.append(i)
             slam.events.append({"event": "registered", "frame": r.index, "how": res.how, "keyframe": res.ref_kf,
                                 "inliers": res.n_inliers, "rms_px": round(res.rms_px, 3),
-                                **({"scale_from": res.scale_from} if res.scale_from else {})})
+                                **({"scale_from": res.scale_from} if res.scale_from else {}),
+                                **({"from_map": small[i]} if i in small else {})})
         pending -= set(done)
         if len(done) == n_before or not pending:
             break
+    moved = [i for i in done if i in small]
+    done = [i for i in done if i not in small]
+    left = {small[i] for i in small if i not in moved}
+    out["small_maps"].update({"registered": len(moved), "maps_left": len(left),
+                              "registered_frames": sorted(slam.records[i].index for i in moved)[:1000]})
     out.update({"registered": len(done), "registered_frames": sorted(slam.records[i].index for i in done)[:1000],
                 "tried": len(feats), "by": dict(reg.stats), "new_keyframes": n_kf, "new_points": n_points,
                 "time_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)})
