@@ -266,27 +266,24 @@ def housing_dataset(name: str, housing: dict | None, frames: int, seed: int, roo
         lens = cfg["camera"]["lens"]
         f_air = (lens["width"] / 2) / np.tan(np.radians(lens.pop("hfov_deg")) / 2)
         lens["fx"] = lens["fy"] = f_air * 1.340
-        if name == "no_port_fov":
+        from vbm.camera.opencv import OpenCVCamera
+        w, h = lens["width"], lens["height"]
+        bare = OpenCVCamera(w, h, f_air, f_air, (w - 1) / 2, (h - 1) / 2, *(float(lens.get(k, 0.0)) for k in
+                                                                            ("k1", "k2", "p1", "p2", "k3")))
+        if name in ("no_port_fov", "no_port_fov_vig"):
             # no port, but the pixel -> angle mapping of the lens behind the GoPro's flat port (its
             # central model over the altitude band): the same field of view at the edges too, where
             # the port's pincushion narrows it beyond the paraxial x1.34 (25.8 vs 27.9 deg half-width)
             from vbm.camera.flatport import FlatPortCamera, housing_preset
-            from vbm.camera.opencv import OpenCVCamera
-            w, h = lens["width"], lens["height"]
-            bare = OpenCVCamera(w, h, f_air, f_air, (w - 1) / 2, (h - 1) / 2, *(float(lens.get(k, 0.0)) for k in
-                                                                                ("k1", "k2", "p1", "p2", "k3")))
             central = FlatPortCamera(bare, housing_preset("gopro_flat")).central_approximation_range(*altitude).camera
             lens.update({k: v for k, v in central.to_dict().items() if k not in ("model", "width", "height")})
-        if name == "no_port_vig":
+        if name in ("no_port_vig", "no_port_fov_vig"):
             # no port, but the vignetting of the videos behind a port: there the lens (f_air) sees
             # its whole angle, so the rim is darker than with the x1.34 lens of the no-port control
             # (corner 0.52 vs 0.64 of the centre at the survey's 0.7 cos^4). The same light lost at
             # the corner (the renderer's vignetting_corner, its cos^4 of the bare lens' undistorted
-            # corner ray); mid-edge within 0.03 of the port's.
-            from vbm.camera.opencv import OpenCVCamera
-            w, h = lens["width"], lens["height"]
-            bare = OpenCVCamera(w, h, f_air, f_air, (w - 1) / 2, (h - 1) / 2, *(float(lens.get(k, 0.0)) for k in
-                                                                                ("k1", "k2", "p1", "p2", "k3")))
+            # corner ray); mid-edge within 0.03 of the port's. no_port_fov_vig: both, the GoPro
+            # port's video without its refraction (its mapping and its rim)
             r2 = float(np.sum(bare.undistort(np.array([[0.0, 0.0]])) ** 2))
             strength = float(cfg["sensor"].get("vignetting", 0.0))
             cfg["sensor"]["vignetting_corner"] = strength * (1.0 - 1.0 / (1.0 + r2) ** 2)
@@ -326,7 +323,9 @@ def start_altitude(ds: Path) -> float:
 # Those figures predate the refinement's revisits and the port videos' snow at its true size (render.focal_in_water);
 # re-run on b3d0caf (seeds 0 1 2, metric / exact): no port 0.34 %, no_port_fov 0.39 %, GoPro exact 0.40 %, deep glass
 # exact 0.43 %: the exact runs are within 1.03x / 1.10x of the control with their own mapping, 1.19x / 1.28x of no port
-CONTROLS = ("no_port", "no_port_fov", "no_port_vig")
+# no_port_fov_vig, both (the GoPro port's video without its refraction; cb5115b, seeds 0 1 2): 3.1 5.4 10.0 mm,
+# RPE 0.40 % (no_port_fov 2.8 3.1 3.2 mm): GoPro exact against it 1.18x ATE, 1.00x RPE; seed 2's gap is the vignetting.
+CONTROLS = ("no_port", "no_port_fov", "no_port_vig", "no_port_fov_vig")
 DRIFT_FRAMES = 60   # --housings: the early rotation drift is measured over this many frames (4 s at 15 fps)
 
 
