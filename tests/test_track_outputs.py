@@ -184,3 +184,66 @@ def test_undistortion_map_in_row_blocks_equals_the_whole_image_at_once_and_is_sh
     ci._forget_map()
     assert ci._undistortion_map(cam) is not a
     ci._forget_map()
+
+
+def _sample_frame():
+    from pathlib import Path
+    cap = cv2.VideoCapture(str(Path(__file__).resolve().parent.parent / "sample_data" / "video.mp4"))
+    for _ in range(5):
+        ok, img = cap.read()
+    cap.release()
+    assert ok
+    return img
+
+
+def test_keyframe_image_is_the_remapped_frame_losslessly_and_smaller_than_opencvs_default_png(tmp_path):
+    """``_write_undistorted``: the file holds exactly the bilinear remap of the frame by the lens's
+    undistortion map (given to OpenCV as one two-channel map), in a PNG smaller than OpenCV's
+    default settings make of the same image (run-length on the "up" filter: less to deflate)."""
+    from vbm.camera.opencv import OpenCVCamera
+    from vbm.io import colmap_images as ci
+
+    img = _sample_frame()
+    h, w = img.shape[:2]
+    cam = OpenCVCamera(w, h, 520.0, 520.0, w / 2 - 0.5, h / 2 - 0.5, k1=-0.2, k2=0.05)
+    ci._forget_map()
+    try:
+        src = ci._undistortion_map(cam)
+        name = ci._write_undistorted(tmp_path, 7, img, src)
+    finally:
+        ci._forget_map()
+    ref = cv2.remap(img, np.ascontiguousarray(src[..., 0]), np.ascontiguousarray(src[..., 1]), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_CONSTANT)
+    assert name == "frame_000007.png"
+    assert np.array_equal(cv2.imread(str(tmp_path / name)), ref)
+    default = len(cv2.imencode(".png", ref)[1])
+    assert (tmp_path / name).stat().st_size < 0.95 * default
+
+
+def test_an_undistorted_lens_writes_its_keyframes_as_they_are(tmp_path):
+    """A lens without distortion (its PINHOLE camera is itself): no undistortion map is made or
+    kept, and the image written is the frame, which is what the remap by the identity would give."""
+    from vbm.camera.opencv import OpenCVCamera
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.io import colmap_images as ci
+
+    img = _sample_frame()
+    h, w = img.shape[:2]
+    u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    by_remap = cv2.remap(img, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    for cam in (PinholeCamera(w, h, 500.0, 498.0, 319.5, 241.25), OpenCVCamera(w, h, 500.0, 498.0, 319.5, 241.25)):
+        ci._forget_map()
+        try:
+            assert ci._undistortion_map(cam) is None
+            writer = ci.keyframe_image_writer(lambda: iter([(0, img), (1, img)]), cam)
+            assert writer(tmp_path, np.array([1])) == ["frame_000001.png"]
+        finally:
+            ci._forget_map()
+        out = cv2.imread(str(tmp_path / "frame_000001.png"))
+        assert np.array_equal(out, img) and np.array_equal(out, by_remap)
+    # a slight distortion is not the identity
+    ci._forget_map()
+    try:
+        assert ci._undistortion_map(OpenCVCamera(w, h, 500.0, 498.0, 319.5, 241.25, k1=1e-3)) is not None
+    finally:
+        ci._forget_map()

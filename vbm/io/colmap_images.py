@@ -20,6 +20,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+import cv2
 import numpy as np
 
 KeyframeImageWriter = Callable[[Path, np.ndarray], list[str]]
@@ -60,8 +61,14 @@ def image_name(index: int) -> str:
 
 
 _MAP_ROWS = 64                     # rows of the map computed at a time (temporaries of ~4 MB at 4K)
+_IDENTITY_PX = 1.0 / 128           # a map this close to every pixel itself is the identity (see _undistortion_map)
+# PNG: lossless whatever the settings; zlib's run-length strategy on the "up" filter (each row minus
+# the one above) is the fastest of OpenCV's choices on video frames and smaller than its default
+# (run-length on "sub"): undistorted keyframes 968×608 18.0 -> 16.2 ms, 0.58 -> 0.50 MB;
+# 1920×1080 64 -> 49 ms, 1.88 -> 1.39 MB (level 1 on "up": 53 ms, 1.44 MB; no compression: 15 ms, 6.2 MB)
+_PNG_PARAMS = [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
 _map_lock = threading.Lock()
-_last_map: tuple[Any, np.ndarray] | None = None   # (camera key, map): the stage and the decode pass share it
+_last_map: tuple[Any, np.ndarray | None] | None = None   # (camera key, map): the stage and the decode pass share it
 
 
 def _camera_key(cam: Any) -> Any:
@@ -73,12 +80,15 @@ def _camera_key(cam: Any) -> Any:
     return type(cam).__qualname__, int(cam.width), int(cam.height), int(code), np.asarray(p, float).tobytes()
 
 
-def _undistortion_map(cam: Any) -> np.ndarray:
-    """[H,W,2] float32: for each pixel of the PINHOLE camera, the lens's (distorted) pixel it samples.
+def _undistortion_map(cam: Any) -> np.ndarray | None:
+    """[H,W,2] float32: for each pixel of the PINHOLE camera, the lens's (distorted) pixel it samples;
+    None when that is the pixel itself (an undistorted lens: the image is written as it is).
 
     Computed in blocks of rows (the same per-pixel values as all at once: 3840×2160 869 -> 284 ms
     CPU, without 130 MB temporaries) and kept for the next call with the same camera: a run's
-    low-priority stage and its decode pass for the keyframes it missed use one map.
+    low-priority stage and its decode pass for the keyframes it missed use one map. Identity
+    within ``_IDENTITY_PX``: OpenCV's bilinear remap rounds its coordinates to 1/32 px
+    (INTER_TAB_SIZE), so such a map returns every pixel unchanged (1920×1080: 17 ms per keyframe saved).
     """
     global _last_map
     key = _camera_key(cam)
@@ -86,6 +96,7 @@ def _undistortion_map(cam: Any) -> np.ndarray:
         if key is not None and _last_map is not None and _last_map[0] == key:
             return _last_map[1]
         out = np.empty((cam.height, cam.width, 2), np.float32)
+        identity = True
         xu = (np.arange(cam.width, dtype=float) - cam.cx) / cam.fx
         for y0 in range(0, cam.height, _MAP_ROWS):
             yv = (np.arange(y0, min(cam.height, y0 + _MAP_ROWS), dtype=float) - cam.cy) / cam.fy
@@ -93,11 +104,16 @@ def _undistortion_map(cam: Any) -> np.ndarray:
             xn[..., 0] = xu
             xn[..., 1] = yv[:, None]
             # pinhole pixel -> normalised ray -> the lens's (distorted) pixel, sampled by remap
-            out[y0:y0 + len(yv)] = np.asarray(cam.distort(xn.reshape(-1, 2)), np.float32).reshape(len(yv), cam.width, 2)
+            block = np.asarray(cam.distort(xn.reshape(-1, 2)), np.float32).reshape(len(yv), cam.width, 2)
+            out[y0:y0 + len(yv)] = block
+            if identity:   # every pixel samples itself (NaN: not)
+                identity = bool(np.all(np.abs(block[..., 0] - np.arange(cam.width)) < _IDENTITY_PX)
+                                and np.all(np.abs(block[..., 1] - np.arange(y0, y0 + len(yv))[:, None]) < _IDENTITY_PX))
         out.flags.writeable = False
+        result = None if identity else out
         if key is not None:
-            _last_map = (key, out)
-        return out
+            _last_map = (key, result)
+        return result
 
 
 def _forget_map() -> None:
@@ -107,12 +123,15 @@ def _forget_map() -> None:
         _last_map = None
 
 
-def _write_undistorted(folder: Path, index: int, image: Any, src: np.ndarray) -> str:
-    import cv2
-
-    img = cv2.remap(np.asarray(image), src[..., 0], src[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+def _write_undistorted(folder: Path, index: int, image: Any, src: np.ndarray | None) -> str:
+    """Frame ``index`` remapped by ``src`` (``_undistortion_map``; None: as it is) into ``folder`` as PNG."""
+    img = np.asarray(image)
+    if src is not None:
+        # the two-channel map as it is: its x / y planes as two maps are strided views that OpenCV
+        # copies on every call (same pixels; 1920×1080 23 -> 17 ms)
+        img = cv2.remap(img, src, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     name = image_name(index)
-    if not cv2.imwrite(str(folder / name), img):
+    if not cv2.imwrite(str(folder / name), img, _PNG_PARAMS):
         raise OSError(f"cannot write {folder / name}")
     return name
 
@@ -147,6 +166,7 @@ class KeyframeImageStage:
         self.max_queue = int(max_queue)
         self.cpu_s = 0.0   # the thread's CPU time
         self._src: np.ndarray | None = None
+        self._have_src = False                       # _src computed (None is the identity)
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-keyframe-images", initializer=_lower_priority)
         self._jobs: dict[int, Future] = {}
         self._images: dict[int, np.ndarray] = {}   # queued frames, until written
@@ -167,8 +187,8 @@ class KeyframeImageStage:
 
     def _write(self, index: int, image: np.ndarray) -> str:
         t0 = time.thread_time()
-        if self._src is None:
-            self._src = _undistortion_map(self.cam)
+        if not self._have_src:
+            self._src, self._have_src = _undistortion_map(self.cam), True
         name = _write_undistorted(self.folder, index, image, self._src)
         self.cpu_s += time.thread_time() - t0
         return name
