@@ -63,9 +63,11 @@ def image_name(index: int) -> str:
 _MAP_ROWS = 64                     # rows of the map computed at a time (temporaries of ~4 MB at 4K)
 _IDENTITY_PX = 1.0 / 128           # a map this close to every pixel itself is the identity (see _undistortion_map)
 # PNG: lossless whatever the settings; zlib's run-length strategy on the "up" filter (each row minus
-# the one above) is the fastest of OpenCV's choices on video frames and smaller than its default
-# (run-length on "sub"): undistorted keyframes 968×608 18.0 -> 16.2 ms, 0.58 -> 0.50 MB;
-# 1920×1080 64 -> 49 ms, 1.88 -> 1.39 MB (level 1 on "up": 53 ms, 1.44 MB; no compression: 15 ms, 6.2 MB)
+# the one above) was the fastest of OpenCV's choices on every clip tried, and mostly smaller than its
+# default (run-length on "sub"); undistorted keyframes: AQUALOC 968×608 16.7 -> 15.2 ms, 0.53 -> 0.45 MB;
+# 1920×1080 survey 60 -> 45 ms, 1.85 -> 1.32 MB; sample_data 640×480 10.7 -> 9.8 ms, 0.46 -> 0.42 MB;
+# Sparus 384×288 4.35 -> 4.19 ms but 0.155 -> 0.170 MB (level 1 on "up": smaller, 5-15 % slower;
+# no compression: 4x faster, 3-4x larger)
 _PNG_PARAMS = [cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP]
 _map_lock = threading.Lock()
 _last_map: tuple[Any, np.ndarray | None] | None = None   # (camera key, map): the stage and the decode pass share it
