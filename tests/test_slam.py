@@ -402,6 +402,23 @@ def test_an_unused_ba_worker_is_ended_at_once_not_after_its_imports():
     w.close()   # twice is harmless (the run's ExitStack closes it again)
 
 
+def test_the_ba_worker_child_imports_the_optimizer_alone_not_the_tracker():
+    """The local-BA child starts at every run (``BAWorker``): ``import vbm.slam.optimizer`` (its
+    ``python -c`` line) loads neither the tracker's modules nor numba, only numpy and the map
+    (``vbm.slam`` hands out ``track_video`` and co on first use)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import vbm.slam.optimizer; "
+            "print(sorted(m for m in ('numba', 'cv2', 'vbm.slam.run', 'vbm.slam.system', 'vbm.camera') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]", out
+    import vbm.slam
+    assert vbm.slam.track_video.__module__ == "vbm.slam.run" and callable(vbm.slam.default_config)
+    with pytest.raises(AttributeError):
+        vbm.slam.no_such_name
+
+
 def test_ba_worker_pipe_carries_no_pickle():
     """The local-BA child reads and writes .npy arrays only (issue 18): nothing executable crosses."""
     import inspect

@@ -8,7 +8,18 @@ descriptor tracking when KLT cannot follow), ``optimizer`` (pycolmap BA),
 ``bow`` / ``relocalizer`` / ``loop_closing`` (place recognition, relocalisation, loop
 correction), ``atlas`` (map segments, their merges, keyframe poses through removals),
 ``system`` (the loop over frames).
+
+The names below come from ``run`` on first use, not on ``import vbm.slam``: the local-BA child
+process (``optimizer.BAWorker``) imports ``vbm.slam.optimizer`` alone, and the tracker's modules
+(the camera models' numba kernels among them) cost it ~0.25 s of CPU at every run's start.
 """
-from vbm.slam.run import TrackResult, default_config, peak_rss_mb, track_video
+from typing import Any
 
 __all__ = ["track_video", "TrackResult", "default_config", "peak_rss_mb"]
+
+
+def __getattr__(name: str) -> Any:
+    if name in __all__:
+        from vbm.slam import run
+        return getattr(run, name)
+    raise AttributeError(f"module 'vbm.slam' has no attribute {name!r}")
