@@ -628,7 +628,12 @@ def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str],
         return [r for r in runs if controls is None or r[0] in controls]
     per_fit = {"one_plane": {"camera": {**base, "flatport_fit": "one_plane"}},
                "depth_range": {"camera": {**base, "flatport_fit": "depth_range"}},
-               "exact": exact}
+               "exact": exact,
+               # exact refraction given a guessed altitude, the depth range's geometric mean (what the
+               # depth-range model assumes of the scale to place its centre): the corrections at a scale
+               # off by the start altitude's ratio to it
+               "exact_assumed": {"camera": {**base, "flatport_fit": "exact"},
+                                 "scale": {"altitude_m": float(np.sqrt(np.prod(base["flatport_depth_range_m"])))}}}
     return [(f, per_fit[f]) for f in fits]
 
 
@@ -673,6 +678,8 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
     for fit, cfg in _housing_fits(housing, base, alt, fits, a.controls):
         if a.no_refine:   # the tracking stage alone (its own runs: fit label + _noref)
             fit, cfg = f"{fit}_noref", {**cfg, "refinement": {"enabled": False}}
+        if a.flat_field:  # the video's vignetting removed before CLAHE (frontend.flat_field): label + _ff
+            fit, cfg = f"{fit}_ff", {**cfg, "frontend": {"flat_field": {"enabled": True}}}
         out = ds / f"run_{fit}"
         cached = ds / f"result_{fit}.json"     # tracking runs are reused: the table can be re-printed
         if cached.is_file() and not a.rerun:
@@ -751,7 +758,10 @@ def housings_main(a: argparse.Namespace) -> None:
     # the no-port run given the same altitude ("metric"); the unscaled fits with the unscaled one
     ref_of = {"exact": "metric", "metric": "metric", "exact_n1": "metric"}
     ref_of.update({f"{k}_noref": f"{v}_noref" for k, v in ref_of.items()})
-    ref_of.update({f"{k}_noref": "none_noref" for k in ("none", "one_plane", "depth_range")})
+    ref_of.update({f"{k}_noref": "none_noref" for k in ("none", "one_plane", "depth_range", "exact_assumed")})
+    ref_of.update({f"{k}_ff": f"{v}_ff" for k, v in list(ref_of.items())})
+    ref_of.update({f"{k}_ff": "none_ff" for k in ("none", "one_plane", "depth_range", "exact_assumed")})
+    ref_of.update({f"{k}_noref_ff": "none_noref_ff" for k in ("none", "one_plane", "depth_range", "exact_assumed")})
     rpe_med = {k: float(np.median([r["rpe"][0] for r in v if "rpe" in r])) if any("rpe" in r for r in v)
                else float("nan") for k, v in by.items()}
     for (name, fit), v in by.items():
@@ -780,8 +790,8 @@ def housings_main(a: argparse.Namespace) -> None:
               f"{rpe_med[(name, fit)]:7.2f}/{np.median([r.get('rpe', (np.nan, np.nan))[1] for r in ok]):<6.3f} "
               f"{rpe_rel}")
     for what, figure, ctrl in [(w, f, c) for w, f in (("ATE", med), ("RPE", rpe_med)) for c in CONTROLS]:
-        for fit, goal, ref_fit in [(f + sfx, g, r + sfx) for sfx in ("", "_noref")
-                                   for f, g, r in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none"))]:
+        for fit, goal, ref_fit in [(f + sfx, g, r + sfx) for sfx in ("", "_noref", "_ff", "_noref_ff")
+                                   for f, g, r in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none"), ("exact_assumed", 1.50, "none"))]:
             b = figure.get((ctrl, ref_fit))
             ratios = {n: figure[(n, f)] / b for (n, f) in by if f == fit and n not in CONTROLS and b and
                       np.isfinite(figure[(n, f)])}
@@ -858,7 +868,7 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2],
                     help="--housings: dataset seeds (scene, texture and path); median and spread over them")
     ap.add_argument("--fits", nargs="+", default=["one_plane", "depth_range", "exact"],
-                    choices=["one_plane", "depth_range", "exact"], help="--housings: the housing fits to run")
+                    choices=["one_plane", "depth_range", "exact", "exact_assumed"], help="--housings: the housing fits to run")
     ap.add_argument("--controls", nargs="+", default=None, choices=["none", "metric", "exact_n1"],
                     help="--housings: only these no-port runs (default: those the fits call for)")
     ap.add_argument("--no-refine", action="store_true",
@@ -869,6 +879,8 @@ def main() -> None:
                     help="--housings: altitude band swept during the clip (m)")
     ap.add_argument("--size", nargs=2, type=int, default=[640, 480], metavar=("W", "H"),
                     help="--housings: image size (the survey lens' field of view is kept)")
+    ap.add_argument("--flat-field", action="store_true",
+                    help="--housings: the runs with frontend.flat_field on (the video's vignetting removed)")
     ap.add_argument("--texture", default=None, choices=["sand"], help="--housings: another seabed (not tuned on)")
     a = ap.parse_args()
     if a.housings and not a.worker:

@@ -217,6 +217,8 @@ class Frontend:
         self.f = 0.5 * (camera.fx + camera.fy)
         # flat port with a metric map: exact-refraction corrections (vbm.slam.refraction), else None
         self.refraction: Any = None
+        # the video's own radial falloff, removed before CLAHE (vbm.slam.flatfield), else None
+        self.flat_field: Any = None
 
     def warm_up(self) -> None:
         """Load the camera's and CLAHE's compiled kernels (numba, from their on-disk caches) before the first frame.
@@ -248,6 +250,8 @@ class Frontend:
             g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
             if self.input_size != (self.w, self.h):
                 g = downscale(g, (self.w, self.h))
+        if self.flat_field is not None:   # vignetting removed before CLAHE (vbm.slam.flatfield)
+            g = self.flat_field.apply(g)
         if self.clahe is None:
             return g
         if self.adaptive:

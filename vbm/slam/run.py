@@ -78,6 +78,30 @@ def _load_mask(mask: Any, shape: tuple[int, int] | None = None) -> np.ndarray | 
     return img
 
 
+def _sample_grays(reader: Any, n: int, every: int) -> list[np.ndarray]:
+    """Every ``every``-th of the first frames of a re-iterable reader as grey, ``n`` of them (input size)."""
+    import cv2
+    grays = []
+    for i, fr in enumerate(reader):
+        if i % every == 0:
+            img = np.asarray(fr.image)   # a PyAV DecodedFrame as its BGR image: the same grey either way
+            grays.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
+        if len(grays) >= n:
+            break
+    return grays
+
+
+def _flat_field(reader: Any, cam: Any, input_size: tuple[int, int], ff: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """The run's flat field (``frontend.flat_field``, vbm.slam.flatfield) from a pre-pass over the first frames."""
+    from vbm.slam.flatfield import estimate_flat_field
+    if not hasattr(reader, "expected_frames"):   # a FrameReader: can be read twice
+        return None, {"used": False, "reason": "source cannot be read twice"}
+    grays = _sample_grays(reader, int(ff["frames"]), int(ff["every"]))
+    sx, sy = input_size[0] / cam.width, input_size[1] / cam.height   # pixel centres: (c + 0.5) s - 0.5
+    return estimate_flat_field(grays, ((cam.cx + 0.5) * sx - 0.5, (cam.cy + 0.5) * sy - 0.5),
+                               (cam.width, cam.height), (cam.cx, cam.cy), ff)
+
+
 def _auto_mask(reader: Any, am: dict[str, Any], input_scale: float = 1.0) -> tuple[np.ndarray | None, dict[str, Any]]:
     """Static-overlay mask from a pre-pass over the first frames (only for re-iterable readers).
 
@@ -85,19 +109,10 @@ def _auto_mask(reader: Any, am: dict[str, Any], input_scale: float = 1.0) -> tup
     already scaled by scale_pixel_settings) is multiplied by ``input_scale`` = input width /
     processing width: the margin covers the same part of the image at any input size.
     """
-    import cv2
-
     from vbm.slam.frontend import detect_static_overlay
     if not hasattr(reader, "expected_frames"):   # a FrameReader: can be read twice
         return None, {"used": False, "reason": "source cannot be read twice"}
-    grays = []
-    n, every = int(am["frames"]), int(am["every"])
-    for i, fr in enumerate(reader):
-        if i % every == 0:
-            img = np.asarray(fr.image)   # a PyAV DecodedFrame as its BGR image: the same mask either way
-            grays.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
-        if len(grays) >= n:
-            break
+    grays = _sample_grays(reader, int(am["frames"]), int(am["every"]))
     dilate = int(round(float(am["dilate_px"]) * input_scale))
     m = detect_static_overlay(grays, int(am["max_range"]), float(am["max_static_fraction"]), dilate,
                               float(am["extend"]))
@@ -223,6 +238,9 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         user_mask, auto_mask_info = _auto_mask(reader, am, proc.input_size[0] / proc.size[0])
     fe = Frontend(cinfo.central, cfg["frontend"], proc.resize_mask(user_mask), proc.input_size)
     fe.refraction = refraction
+    flat_field_info: dict[str, Any] = {"used": False}
+    if bool(cfg["frontend"]["flat_field"]["enabled"]):
+        fe.flat_field, flat_field_info = _flat_field(reader, cinfo.central, proc.input_size, cfg["frontend"]["flat_field"])
     keep_mb = float(cfg["frontend"].get("keep_prepared_mb", 0)) if bool(cfg["refinement"]["enabled"]) else 0.0
     frames = prepared_frames(reader, proc, fe, int(cfg["frontend"]["decode_ahead"]), int(keep_mb * 2 ** 20))
     # pycolmap (BA, refinement, export) is loaded here, before any thread starts: its import
@@ -347,6 +365,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         "error": None if error is None or interrupted else f"{type(error).__name__}: {error}",
         "stopped_at_frame": slam.records[-1].index if slam.records else None,
         "peak_memory_mb": round(peak_rss_mb(), 1),
+        "flat_field": flat_field_info,
         "static_overlay_mask": auto_mask_info if auto_mask_info is not None else
         {"used": mask is not None, "source": "user" if mask is not None else "none"},
         "colmap_note": "PINHOLE camera of the undistorted lens model; points2D are undistorted pixels; "
