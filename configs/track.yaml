@@ -65,9 +65,9 @@ frontend:
   flat_field:                   # the video's radial brightness falloff (vignetting, a port's darker rim, a light's
                                 # falloff) measured on its first frames and removed before CLAHE (vbm.slam.flatfield)
     enabled: false              # opt-in: on the housings survey (640x480, 300 frames, seeds 0 1 2, exact refraction)
-                                # it halved the GoPro port's ATE (5.3 -> 2.9 mm median, seed 2 12.7 -> 4.4) but cost
-                                # the deep glass port (3.7 -> 5.8 mm, 1-s RPE 0.43 -> 0.49 %) and the no-port video
-                                # (RPE 0.34 -> 0.36 %): not a general gain (README, issue 16)
+                                # it halved the GoPro port's ATE (5.3 -> 2.9 mm median, seed 2 12.7 -> 4.4) and the
+                                # 30 mm tube's (4.7 -> 2.8) but cost the deep glass port (3.7 -> 5.8 mm, 1-s RPE
+                                # 0.43 -> 0.49 %) and the no-port video (0.34 -> 0.36 %): not a general gain (README)
     frames: 20                  # frames sampled in a pre-pass over the start of the video (per-pixel median)
     every: 5                    # every n-th frame (the scene must move for its texture to average out)
     degree: 3                   # log falloff: polynomial of this degree in r^2 about the principal point
