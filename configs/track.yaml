@@ -294,6 +294,8 @@ registration:                   # after the last frame (recorded input): every f
     min_depth_pairs: 12         # matched keypoints that are map points: their depth ratios give the scale
     max_scale_error: 0.03       # standard error of the log scale (depth ratios or seabed plane) at most this
     max_known_px: 3.0           # the map's own matched points must reproject within this (median, px) by the scaled pose
+    min_known: 6                # ... when there are at least this many (a median of 1-5 points is a few matches' noise;
+                                # the 1 fps survey's lost frames had 1-5 at 3.2-30 px: 13 -> 7 maps with bridging below)
     velocity_scale: true        # neither gives a scale: the baseline the camera's speed between the neighbour and the
                                 # frame beyond it predicts (constant velocity; the 1 fps survey's first frame, whose
                                 # band of overlap holds relief the plane test refuses)
@@ -307,6 +309,11 @@ registration:                   # after the last frame (recorded input): every f
                                 # registered before) within this of that map's rotation between them ...
     max_direction_deg: 10.0     # ... and the direction of the step between them within this of that map's, where
     min_step: 0.05              # the step is at least this x the scene depth (a video frame's step is the poses' noise)
+    bridge_rounds: 2            # then a small map with frames registered there moves whole by them (one: its two poses,
+                                # scale from depth ratios, else the camera's speed; two or more: fitted to all, scale
+                                # from their span) and the passes run again; this many times
+    bridge_max_rotation_deg: 3.0  # a registered frame (two or more) or another frame found in the main map (its PnP)
+    bridge_max_offset: 0.25     # this far from where the join puts it (deg; x the span / its scene depth) refuses it
 
 refinement:                     # offline pass after the last frame, for recorded input (vbm track --no-refine skips it)
   enabled: true

@@ -72,3 +72,94 @@ def test_the_frames_of_a_small_map_are_registered_into_the_main_map_one_by_one(t
     length = float(np.sum(np.linalg.norm(np.diff(gt, axis=0), axis=1)))
     assert np.sqrt(np.mean(err ** 2)) < 0.003 * length
     assert err[main["frame"].isin(between["frame"]).to_numpy()].max() < 0.005 * length
+
+
+def test_a_small_map_moves_whole_by_a_frame_registered_from_it():
+    """A small map (three frames, its own world: the true one moved by a similarity) of which one
+    frame was registered into the main map: ``_bridge_small_maps`` moves the whole map into the
+    main map by that frame's two poses, the scale from the depths of both maps' points seen from
+    it, so its other frames land where the camera was (none of them has features here: no check
+    can refuse). Without the join they keep their own map."""
+    from types import SimpleNamespace
+
+    from vbm.geometry.lie import pose_inverse, se3_exp
+    from vbm.slam.atlas import Atlas
+    from vbm.slam.map import Map
+    from vbm.slam.registration import _bridge_small_maps, _Registrar, _sim3_pose
+    from vbm.config import load_config
+    from vbm.slam.tracking import project
+
+    cfg = load_config("track")
+    rng = np.random.default_rng(0)
+    m = Map()
+    seabed = np.c_[rng.uniform(-2.0, 4.0, (400, 2)), rng.normal(0.0, 0.02, 400)]
+
+    def cam(x):            # 1.5 m above the seabed, looking down, moving along x
+        T = np.diag([1.0, -1.0, -1.0, 1.0])
+        T[:3, 3] = -T[:3, :3] @ np.array([x, 0.0, 1.5])
+        return T
+
+    true = [cam(0.4 * k) for k in range(6)]        # frames 0-2 main map, 3-5 the small map
+    S_true = np.diag([0.5, 0.5, 0.5, 1.0]) @ se3_exp(np.array([0.3, -0.2, 0.1, 0.05, 0.1, -0.2]))  # X_L = S X
+    desc = np.zeros((400, 32), np.uint8)
+    pid_main = m.add_points(seabed, desc, np.zeros((400, 3), np.uint8), 0)
+    pid_L = m.add_points(seabed @ S_true[:3, :3].T + S_true[:3, 3], desc, np.zeros((400, 3), np.uint8), 1)
+    kfs = []
+    for k, T in enumerate(true):
+        seg, pids = (0, pid_main) if k < 3 else (1, pid_L)
+        Tk = T if k < 3 else _sim3_pose(T, S_true)       # the camera in its own map
+        kf = m.new_keyframe(k, float(k), Tk, seg)
+        xn, z = project(Tk, m.xyz[pids])
+        vis = (z > 0) & (np.abs(xn).max(axis=1) < 0.6)
+        m.add_observations(kf, pids[vis], xn[vis])
+        kfs.append(kf)
+    slam = SimpleNamespace(map=m, cfg=cfg, events=[], fe=SimpleNamespace(f=500.0, w=640, h=480))
+    slam.atlas = Atlas(m, cfg, slam.events)
+    slam.keyframe_pose = slam.atlas.keyframe_pose
+    slam.records = [SimpleNamespace(index=k, timestamp=float(k), inliers=100.0, ref_kf=k, T_c_ref=np.eye(4),
+                                    ref_scale=1.0, segment=0 if k < 3 else 1) for k in range(6)]
+    slam.voc = SimpleNamespace(ready=False)
+    # frame 3 was registered into the main map (a keyframe there at the true pose); the small map
+    # keeps its own keyframe of that frame (a twin)
+    kf3 = m.new_keyframe(3, 3.0, true[3], 0)
+    xn, z = project(true[3], m.xyz[pid_main])
+    vis = (z > 0) & (np.abs(xn).max(axis=1) < 0.6)
+    m.add_observations(kf3, pid_main[vis], xn[vis])
+    slam.records[3].ref_kf = kf3.id
+    reg = _Registrar(slam, cfg["registration"])
+    small = {3: 1, 4: 1, 5: 1}
+    for i in small:
+        reg.own[i] = (kfs[i].T_cw.copy(), 1)
+    got = _bridge_small_maps(slam, reg, small, 0, {}, cfg["registration"])
+    assert len(got) == 1 and got[0]["scale_from"] == "depths", got
+    assert abs(got[0]["scale"] - 2.0) < 1e-6
+    for k in (4, 5):                  # the small map's other frames: in the main map, where the camera was
+        kf = kfs[k]
+        assert kf.segment == 0
+        C, C_true = pose_inverse(kf.T_cw)[:3, 3], pose_inverse(true[k])[:3, 3]
+        assert np.linalg.norm(C - C_true) < 1e-6
+    assert slam.atlas.root(1) == 0
+
+
+def test_a_small_map_registered_at_two_frames_takes_its_scale_from_their_span():
+    """Two frames of a small map registered in the main map fix its Sim(3) (the scale from the
+    distance between them in both maps, not one step's speed); an anchor its registration put
+    elsewhere (10° off) refuses the join."""
+    from vbm.geometry.lie import se3_exp
+    from vbm.slam.registration import _sim3_pose, _two_anchor_sim3
+
+    def cam(x):
+        T = np.diag([1.0, -1.0, -1.0, 1.0])
+        T[:3, 3] = -T[:3, :3] @ np.array([x, 0.1 * x, 1.5])
+        return T
+
+    S_true = np.diag([0.5, 0.5, 0.5, 1.0]) @ se3_exp(np.array([0.3, -0.2, 0.1, 0.05, 0.1, -0.2]))  # X_small = S X
+    true = [cam(0.4 * k) for k in range(4)]
+    anchors = [(k, true[k], _sim3_pose(true[k], S_true)) for k in (0, 3)]
+    S, s = _two_anchor_sim3(anchors, 2.0, 0.25)
+    assert abs(s - 2.0) < 1e-9
+    assert np.allclose(S, np.linalg.inv(S_true), atol=1e-9)
+    assert _two_anchor_sim3(anchors[:1], 2.0, 0.25) is None
+    bad = se3_exp(np.array([0.0, 0.0, 0.0, 0.0, 0.0, np.deg2rad(10.0)])) @ true[3]
+    assert _two_anchor_sim3([anchors[0], (3, bad, anchors[1][2]), (1, true[1], _sim3_pose(true[1], S_true))],
+                            2.0, 0.25) is False

@@ -33,7 +33,10 @@ hold the frames just before and after it in time. The small map's own motion fro
 shares with the main map (a twin keyframe, a frame of it registered before) predicts the pose
 too, and checks it: the rotation and the step's direction between them must be those of the
 small map (``_agrees``). A frame that registers moves to the main map (state ``relocalized``);
-one that fails keeps its pose in its own map.
+one that fails keeps its pose in its own map. A small map with frames registered there then moves
+whole by them (``_bridge_small_maps``: by their two poses, as a shared frame, its scale from the
+span between two of them, the depths seen from one, or the camera's speed), and the passes run
+again from its frames (``small_maps.bridge_rounds``).
 """
 from __future__ import annotations
 
@@ -46,7 +49,8 @@ import numpy as np
 
 from vbm.geometry.lie import pose_inverse
 from vbm.geometry.plane import plane_from_origin
-from vbm.geometry.triangulation import checked_triangulation
+from vbm.geometry.triangulation import camera_centre, checked_triangulation
+from vbm.slam.atlas import _depth_log_ratios, _log_ratio_stats
 from vbm.slam.map import KeyFrame, Map
 from vbm.slam.refinement import frame_poses
 from vbm.slam.relocalizer import match_descriptors, relocalize
@@ -363,7 +367,8 @@ class _Registrar:
             Xw = (pose_inverse(kf.T_cw) @ np.c_[scale * X1[fresh], np.ones(int(fresh.sum()))].T).T[:, :3]
             xp, _ = project(T_cw, m.xyz[pid[known]]) if known.any() else (np.zeros((0, 2)), None)
             rms = float(np.sqrt(np.mean(np.sum((xp - x2[known]) ** 2, 1)))) * f if known.any() else 0.0
-            if known.any() and np.median(np.linalg.norm(xp - x2[known], axis=1)) * f > float(tv["max_known_px"]):
+            if int(known.sum()) >= int(tv["min_known"]) and \
+                    np.median(np.linalg.norm(xp - x2[known], axis=1)) * f > float(tv["max_known_px"]):
                 continue                  # the map's own points disagree with the scaled two-view pose
             return Registered(T_cw, kf.segment, k, int(ok.sum()), rms, qi[known], pid[known], "two_view",
                               (Xw, qi[fresh], ti[fresh]), ti[known], how_scale)
@@ -509,6 +514,162 @@ def small_map_frames(slam: Any, poses: list[tuple[np.ndarray, int, int] | None],
     return target, {i: int(s) for i, s in enumerate(seg.tolist()) if s in small_labels}
 
 
+def _sim3_pose(T_cw: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """A camera pose (world -> camera) moved with its world by the similarity S (X' = s R X + t):
+    R' = R_cw Rᵀ, t' = s t_cw − R' t (``loop_closing.apply_sim3_to_keyframe``)."""
+    s = float(np.cbrt(np.linalg.det(S[:3, :3])))
+    out = np.eye(4)
+    out[:3, :3] = T_cw[:3, :3] @ (S[:3, :3] / s).T
+    out[:3, 3] = s * T_cw[:3, 3] - out[:3, :3] @ S[:3, 3]
+    return out
+
+
+def _speed(recs: Any, steps: list[tuple[int, np.ndarray]]) -> float | None:
+    """The camera's speed (map units per second) over consecutive records of one map
+    (``steps``: (record, pose) in time order): the median of its steps, a survey's steady speed
+    (one step of a loosely tracked frame is off by tens of per cent)."""
+    v = []
+    for (i, T_i), (j, T_j) in zip(steps[:-1], steps[1:]):
+        dt = abs(recs[j].timestamp - recs[i].timestamp)
+        if j - i <= 2 and dt > 0:
+            v.append(float(np.linalg.norm(camera_centre(T_j) - camera_centre(T_i))) / dt)
+    return float(np.median(v)) if v and np.median(v) > 0 else None
+
+
+def _two_anchor_sim3(anchors: list[tuple[int, np.ndarray, np.ndarray]], max_rot_deg: float,
+                     max_offset: float) -> tuple[np.ndarray, float] | None | bool:
+    """(S, scale) placing a small map by two or more of its frames registered in the main map
+    (``anchors``: (record, pose there, pose in the small map)): the scale from the distance between
+    the two farthest apart in both maps (the map's whole span, not one step's speed), the rotation
+    the mean of theirs, the translation through their centroid (X_main = S X_small). None with
+    fewer than two apart; False when an anchor sits more than ``max_rot_deg`` or ``max_offset`` x
+    that span from where S puts it (its registrations disagree: no join)."""
+    if len(anchors) < 2:
+        return None
+    Ct = np.array([camera_centre(T_t) for _, T_t, _ in anchors])
+    Co = np.array([camera_centre(T_o) for _, _, T_o in anchors])
+    d_o = np.linalg.norm(Co[:, None] - Co[None], axis=2)
+    a, b = np.unravel_index(np.argmax(d_o), d_o.shape)
+    span = float(np.linalg.norm(Ct[a] - Ct[b]))
+    if not d_o[a, b] > 0 or not span > 0:
+        return None
+    s = span / float(d_o[a, b])
+    M = sum(T_t[:3, :3].T @ T_o[:3, :3] for _, T_t, T_o in anchors)        # R: small-map world -> main
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    t = np.mean(Ct - s * Co @ R.T, axis=0)
+    S = np.eye(4)
+    S[:3, :3], S[:3, 3] = s * R, t
+    for (_, T_t, T_o), c_t in zip(anchors, Ct):
+        T = _sim3_pose(T_o, S)
+        dR = T[:3, :3] @ T_t[:3, :3].T
+        if np.rad2deg(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0))) > max_rot_deg or \
+                np.linalg.norm(camera_centre(T) - c_t) > max_offset * span:
+            return False
+    return S, s
+
+
+def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target: int | None,
+                       feats: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+                       cfg: dict[str, Any]) -> list[dict[str, Any]]:
+    """Move a whole small map into the main map by a frame of it the registration placed there.
+
+    A frame registered from a small map into the main map (``register``: its PnP or two-view pose
+    checked against the map and against its own map's motion) is a camera both maps pose, as a
+    shared frame (``Atlas.try_bridge``): its two poses give the Sim(3)'s rotation and translation,
+    the depth ratio of both maps' points seen from it the scale, else the camera's speed there
+    in each map (a 1 fps survey's side piece on seabed the main map never mapped: its other frames
+    see too few of the main map's points to be registered one by one, and its scale from one
+    joint does not carry on into the main map, which holds the frames after it). With two or more
+    such frames the Sim(3) is fitted to all of them, the scale from the span between the two farthest
+    apart (``_two_anchor_sim3``; frames that disagree refuse the join). Each remaining
+    frame of the map is then searched in the main map around the pose the Sim(3) gives it; one
+    that is located elsewhere (``bridge_max_rotation_deg``, ``bridge_max_offset`` x its scene
+    depth) refuses the join. Returns what each join used (run.json)."""
+    if target is None:
+        return []
+    m, fe, sc = slam.map, slam.fe, cfg["small_maps"]
+    bc = slam.cfg["relocalization"]["bridge"]
+    recs = slam.records
+    poses = record_poses(slam)
+    out: list[dict[str, Any]] = []
+    tgt_pts = np.flatnonzero(m.alive[: m.n_points] & (m.segment[: m.n_points] == target))
+    min_inl = int(sc["min_inliers"])
+    win = int(slam.cfg["wide_baseline"]["window"])
+    for L in sorted({s for i, s in small.items() if poses[i] is not None and poses[i][1] == s}):
+        members = sorted(i for i, s in small.items() if s == L)
+        rest = [i for i in members if poses[i] is not None and poses[i][1] == L]
+        kfs_L = sorted(k for k, x in m.keyframes.items() if x.segment == L)
+        if not rest or not kfs_L:
+            continue
+        # anchors: (record, pose in the main map, pose in L)
+        anchors = [(i, poses[i][0], reg.own[i][0]) for i in members
+                   if poses[i] is not None and poses[i][1] == target and i in reg.own]
+        anchors += [(j, poses[j][0], tw[L]) for j, tw in reg.twin.items()
+                    if L in tw and j not in small and poses[j] is not None and poses[j][1] == target]
+        anchors.sort(key=lambda a: (-float(recs[a[0]].inliers or 0), a[0]))
+        own_poses = [(i, reg.own[i][0]) for i in members if i in reg.own]
+        pts_L = np.flatnonzero(m.alive[: m.n_points] & (m.segment[: m.n_points] == L))
+        two = _two_anchor_sim3(anchors, float(sc["bridge_max_rotation_deg"]), float(sc["bridge_max_offset"]))
+        if two is False:
+            continue                  # its frames registered there disagree on where the map lies
+        for a, T_t, T_o in anchors[:1] if two is not None else anchors:
+            k_a = poses[a][2]
+            lo = m.local_points(local_window(m, k_a, win)) if k_a in m.keyframes else tgt_pts
+            lo = lo[m.alive[lo] & (m.segment[lo] == target)]
+            lr = _depth_log_ratios(T_t, m.xyz[lo], T_o, m.xyz[pts_L], float(bc["radius_px"]) / float(fe.f))
+            med, spread, se = _log_ratio_stats(lr)
+            if two is not None:
+                S, s, how = two[0], two[1], f"{len(anchors)} frames registered"
+            elif len(lr) >= int(bc["min_pairs"]) and spread <= float(bc["max_spread"]) and \
+                    se <= float(bc["max_scale_error"]):
+                s, how = float(np.exp(med)), "depths"
+            else:
+                reach = int(cfg["neighbour_frames"])
+                tgt_near = [(j, poses[j][0]) for j in range(max(0, a - reach), min(len(poses), a + reach + 1))
+                            if poses[j] is not None and poses[j][1] == target and small.get(j) != L]
+                own_steps = sorted({**dict(own_poses), **{j: tw[L] for j, tw in reg.twin.items() if L in tw}}.items())
+                v_t, v_o = _speed(recs, tgt_near), _speed(recs, own_steps)
+                if v_t is None or v_o is None:
+                    continue
+                s, how = v_t / v_o, "camera speed"
+            if two is None:
+                S = pose_inverse(T_t) @ np.diag([s, s, s, 1.0]) @ T_o        # X_main = S X_L
+            agree = against = 0
+            for k in rest:
+                if k not in feats:
+                    continue
+                T_pred = _sim3_pose(poses[k][0], S)
+                px, desc, _ = feats[k]
+                r = track_wide(m, fe, px, desc, tgt_pts, T_pred, {**reg.wide_cfg, "min_inliers": min_inl},
+                               reg.track_cfg, k)
+                res = reg._checked((r.est.T_cw, r.kp_idx, r.pids, "guided"), fe.normalize(px), min_inl) \
+                    if r is not None and r.est.ok else None
+                if res is None or res.segment != target:
+                    continue
+                dR = res.T_cw[:3, :3] @ T_pred[:3, :3].T
+                ang = np.rad2deg(np.arccos(np.clip((np.trace(dR) - 1.0) / 2.0, -1.0, 1.0)))
+                off = float(np.linalg.norm(camera_centre(res.T_cw) - camera_centre(T_pred)))
+                depth = float(np.median((m.xyz[res.pids] @ res.T_cw[:3, :3].T + res.T_cw[:3, 3])[:, 2]))
+                if ang <= float(sc["bridge_max_rotation_deg"]) and off <= float(sc["bridge_max_offset"]) * depth:
+                    agree += 1
+                else:
+                    against += 1
+            if against:
+                continue
+            info = {"frame": int(recs[a].index), "keyframe": int(kfs_L[0]), "loop_keyframe": int(k_a),
+                    "inliers": int(len(lr)), "found": f"registered frame, {how}", "checked_frames": agree}
+            slam.atlas.merge(L, target, S, np.zeros((0, 2), np.int64), info)
+            slam.atlas.gauge_kfs.setdefault(target, []).append(int(kfs_L[0]))   # no points join the parts
+            slam.events.append({"event": "segment_merged", "frame": int(recs[a].index), "keyframe": int(kfs_L[0]),
+                                "loop_keyframe": int(k_a), "inliers": int(len(lr)), "at": f"registered frame, {how}"})
+            out.append({"map": int(L), "frame": int(recs[a].index), "scale_from": how, "scale": round(s, 4), "anchors": len(anchors),
+                        "frames": len(rest), "checked_frames": agree})
+            poses = record_poses(slam)
+            break
+    return out
+
+
 def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) -> dict[str, Any]:
     """Register every unposed frame of a finished ``SlamSystem`` in its final map (see the module doc).
 
@@ -557,10 +718,44 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
         j = rec_of.get(kf.frame)
         if kf.segment in small_segs and j is not None and j not in small:
             reg.twin.setdefault(j, {})[kf.segment] = kf.T_cw
-    as_kf = bool(cfg["as_keyframes"])
     done: list[int] = []
     n_points = n_kf = 0
     pending = set(feats)
+    bridged: list[dict[str, Any]] = []
+    n_rounds = 1 + (int(cfg["small_maps"]["bridge_rounds"]) if small else 0)
+    for round_ in range(n_rounds):
+        if round_:      # the small maps a registered frame of theirs places whole (``_bridge_small_maps``)
+            got = _bridge_small_maps(slam, reg, small, target, feats, cfg)
+            if not got:
+                break
+            bridged += got
+            poses = record_poses(slam)
+            moved_now = {i for i in small if poses[i] is not None and poses[i][1] == target}
+            for i in moved_now - set(done):
+                slam.records[i].segment = target
+            pending -= moved_now
+            if not pending:
+                break
+        n_points, n_kf = _passes(slam, reg, cfg, poses, pending, feats, small, target, done, n_points, n_kf)
+    moved = [i for i in done if i in small]
+    moved_all = sorted({*moved, *(i for i in small if poses[i] is not None and poses[i][1] == target)})
+    done = [i for i in done if i not in small]
+    left = {small[i] for i in small if i not in set(moved_all)}
+    out["small_maps"].update({"registered": len(moved), "moved_with_their_map": len(moved_all) - len(moved),
+                              "maps_left": len(left), "bridged": bridged,
+                              "registered_frames": sorted(slam.records[i].index for i in moved_all)[:1000]})
+    out.update({"registered": len(done), "registered_frames": sorted(slam.records[i].index for i in done)[:1000],
+                "tried": len(feats), "by": dict(reg.stats), "new_keyframes": n_kf, "new_points": n_points,
+                "time_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)})
+    return out
+
+
+def _passes(slam: Any, reg: _Registrar, cfg: dict[str, Any], poses: list[tuple[np.ndarray, int, int] | None],
+            pending: set[int], feats: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]], small: dict[int, int],
+            target: int | None, done: list[int], n_points: int, n_kf: int) -> tuple[int, int]:
+    """The registration passes over the ``pending`` records (updated in place, as ``poses`` and
+    ``done``); returns the new points and keyframes counted on."""
+    as_kf = bool(cfg["as_keyframes"])
     for _ in range(int(cfg["passes"])):
         posed = np.flatnonzero([p is not None for p in poses])
         if not len(posed):
@@ -598,12 +793,4 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
         pending -= set(done)
         if len(done) == n_before or not pending:
             break
-    moved = [i for i in done if i in small]
-    done = [i for i in done if i not in small]
-    left = {small[i] for i in small if i not in moved}
-    out["small_maps"].update({"registered": len(moved), "maps_left": len(left),
-                              "registered_frames": sorted(slam.records[i].index for i in moved)[:1000]})
-    out.update({"registered": len(done), "registered_frames": sorted(slam.records[i].index for i in done)[:1000],
-                "tried": len(feats), "by": dict(reg.stats), "new_keyframes": n_kf, "new_points": n_points,
-                "time_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)})
-    return out
+    return n_points, n_kf
