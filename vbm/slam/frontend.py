@@ -205,20 +205,30 @@ class Frontend:
         self.grid = (int(o["grid_cols"]), int(o["grid_rows"]))
         self.n_features = int(o["n_features"])
         self.border = int(o["edge"]) + 1
-        self.mask = None
-        if mask is not None:
-            m = np.asarray(mask)
-            if m.ndim == 3:
-                m = m[..., 0]
-            if m.shape != (self.h, self.w):
-                raise InputError(f"mask is {m.shape[1]}×{m.shape[0]} px but the camera is {self.w}×{self.h}")
-            self.mask = np.where(m > 0, 255, 0).astype(np.uint8)
+        self.mask: np.ndarray | None = None
+        self.set_mask(mask)
         # normalised-coordinate scale: mean focal length, for thresholds given in pixels
         self.f = 0.5 * (camera.fx + camera.fy)
         # flat port with a metric map: exact-refraction corrections (vbm.slam.refraction), else None
         self.refraction: Any = None
         # the video's own radial falloff, removed before CLAHE (vbm.slam.flatfield), else None
         self.flat_field: Any = None
+
+    def set_mask(self, mask: np.ndarray | None) -> None:
+        """The detection mask (non-zero = use) at the processing size, or None; InputError on another size.
+
+        Settable after construction: the static-overlay pre-pass (vbm.slam.run) runs beside the
+        rest of the set-up and hands its mask over before the first frame.
+        """
+        if mask is None:
+            self.mask = None
+            return
+        m = np.asarray(mask)
+        if m.ndim == 3:
+            m = m[..., 0]
+        if m.shape != (self.h, self.w):
+            raise InputError(f"mask is {m.shape[1]}×{m.shape[0]} px but the camera is {self.w}×{self.h}")
+        self.mask = np.where(m > 0, 255, 0).astype(np.uint8)
 
     def warm_up(self) -> None:
         """Load the camera's and CLAHE's compiled kernels (numba, from their on-disk caches) before the first frame.

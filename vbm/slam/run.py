@@ -121,6 +121,34 @@ def _auto_mask(reader: Any, am: dict[str, Any], input_scale: float = 1.0) -> tup
     return m, {"used": True, "frames": len(grays), "masked_fraction": float(np.mean(m == 0))}
 
 
+def _auto_mask_beside(source: Any, reader: Any, open_input: Callable[[str], Any], am: dict[str, Any],
+                      input_scale: float, resources: ExitStack) -> Callable[[], tuple[np.ndarray | None, dict[str, Any]]]:
+    """``_auto_mask`` started in a thread; the returned function waits for its (mask, info).
+
+    A FrameReader of a path gets a reader of its own (the same frames: every pass selects
+    alike), so the flat-field pre-pass and the tracking pass never share an iteration with it;
+    any other source is searched in place, before this returns (as ``_auto_mask`` did). The
+    thread starts with SIGINT/SIGTERM blocked: it runs while pycolmap loads, whose glog handler
+    must not meet a signal (see vbm/_pycolmap.py); Ctrl-C reaches the main thread as before.
+    """
+    import signal
+    from concurrent.futures import ThreadPoolExecutor
+
+    from vbm.io.video import FrameReader
+    if not isinstance(reader, FrameReader) or reader is source:   # given as a reader: read in place
+        got = _auto_mask(reader, am, input_scale)
+        return lambda: got
+    pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-mask-pre-pass")
+    resources.callback(pool.shutdown)   # however the set-up ends, the pass ends first
+    sigs = {signal.SIGINT, signal.SIGTERM}
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:   # the pool's thread starts on the first submit and keeps this thread's signal mask
+        fut = pool.submit(lambda: _auto_mask(open_input(reader.decoder), am, input_scale))
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+    return fut.result
+
+
 def _timing_notes(reader: Any, fps: float | None) -> list[str]:
     """One line when the frame times are a guess (stills without EXIF times, no --fps) or ``fps`` is
     not used (the input times its frames): the tracker's keyframe and relocalisation timing follow them."""
@@ -219,6 +247,15 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     cfg = scale_pixel_settings(cfg, proc.pixel_factor)
     for note in [*_timing_notes(reader, fps), *proc.notes] if on_note is not None else ():
         on_note(note)
+    user_mask = _load_mask(mask)
+    auto_mask_info = None
+    am = cfg["frontend"]["auto_mask"]
+    mask_pass = None
+    if user_mask is None and bool(am["enabled"]):
+        # the overlay pre-pass (decoding ~100 frames: 0.3-0.6 s at 1920×1080) runs beside the rest
+        # of the set-up (camera models, the local-BA child's start, pycolmap, numba's caches) on a
+        # reader of its own; its mask reaches the front end before the first frame
+        mask_pass = _auto_mask_beside(source, reader, open_input, am, proc.input_size[0] / proc.size[0], resources)
     cinfo, refraction = _tracking_camera(proc.camera, cfg)
     worker = None
     if bool(cfg["mapping"]["async_ba"]):
@@ -231,11 +268,6 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     seed = int(cfg["seed"])
     cv2.setRNGSeed(seed)
     np.random.seed(seed)
-    user_mask = _load_mask(mask)
-    auto_mask_info = None
-    am = cfg["frontend"]["auto_mask"]
-    if user_mask is None and bool(am["enabled"]):
-        user_mask, auto_mask_info = _auto_mask(reader, am, proc.input_size[0] / proc.size[0])
     fe = Frontend(cinfo.central, cfg["frontend"], proc.resize_mask(user_mask), proc.input_size)
     fe.refraction = refraction
     flat_field_info: dict[str, Any] = {"used": False}
@@ -258,6 +290,9 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         # colmap/images/ written while tracking, from the frames decoded for it (no second pass)
         stage = resources.enter_context(KeyframeImageStage(Path(out_dir), cinfo.central.resized(*proc.input_size),
                                                            int(oc["colmap_images_queue"])))
+    if mask_pass is not None:
+        user_mask, auto_mask_info = mask_pass()
+        fe.set_mask(proc.resize_mask(user_mask))
     interrupted = False
     error: BaseException | None = None
     t_loop, cpu_loop = time.perf_counter(), time.process_time()
