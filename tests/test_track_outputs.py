@@ -247,3 +247,34 @@ def test_an_undistorted_lens_writes_its_keyframes_as_they_are(tmp_path):
         assert ci._undistortion_map(OpenCVCamera(w, h, 500.0, 498.0, 319.5, 241.25, k1=1e-3)) is not None
     finally:
         ci._forget_map()
+
+
+def test_deferring_keyframe_image_stage_writes_only_at_catch_up(tmp_path):
+    """``KeyframeImageStage(defer=True)`` (a run with the offline refinement): ``add`` keeps the
+    frames (``max_queue`` at most) and writes nothing during the frame loop; ``catch_up`` writes
+    them and the unseen ones (decode pass), the same pixels; without catch_up the end's writer
+    writes them itself."""
+    from vbm.io.colmap_images import KeyframeImageStage
+
+    cam, frames, second_pass = _stage_inputs(1, 6)
+    asked = []
+
+    def fallback(folder, kf_frames):
+        asked.append(kf_frames.tolist())
+        return second_pass(folder, kf_frames)
+
+    second_pass(tmp_path / "ref", np.array([0, 2, 3, 5]))
+    for catch in (True, False):
+        run = tmp_path / f"run_{catch}"
+        with KeyframeImageStage(run, cam, max_queue=2, defer=True) as stage:
+            for i in (2, 3, 5):                 # frame 5: no room left, left to the decode pass
+                stage.add(i, frames[i][1])
+            assert list(stage.folder.iterdir()) == [] and stage.cpu_s == 0.0 and not stage._jobs
+            if catch:
+                stage.catch_up(fallback, np.array([0, 2, 3, 5]))
+                stage._catch_up.result()
+            names = stage.writer(fallback)(run / "images", np.array([0, 2, 3, 5]))
+        assert sorted(names) == ["frame_000000.png", "frame_000002.png", "frame_000003.png", "frame_000005.png"]
+        for name in names:
+            assert np.array_equal(cv2.imread(str(run / "images" / name)), cv2.imread(str(tmp_path / "ref" / name)))
+    assert asked == [[0, 5], [0, 5]]

@@ -161,8 +161,12 @@ class KeyframeImageStage:
     removes whatever is left (culled keyframes, an interrupted run).
     """
 
-    def __init__(self, parent: Path, cam: Any, max_queue: int = 8):
+    def __init__(self, parent: Path, cam: Any, max_queue: int = 8, defer: bool = False):
         parent.mkdir(parents=True, exist_ok=True)
+        # defer: ``add`` only keeps the frames (``max_queue`` at most) for ``catch_up`` to write:
+        # when an offline refinement follows, whose BA leaves a core idle, the writing waits for
+        # it instead of taking CPU from the frame loop (AQUALOC 968x608: 3.4 ms/frame of the loop)
+        self.defer = bool(defer)
         self.folder = Path(tempfile.mkdtemp(prefix=".vbm-keyframe-images-", dir=parent))
         self.cam = cam
         self.max_queue = int(max_queue)
@@ -179,6 +183,10 @@ class KeyframeImageStage:
     def add(self, index: int, image: Any) -> None:
         """Queue keyframe ``index``'s frame, unless ``max_queue`` frames already wait (the decode pass then writes it)."""
         if int(index) in self._jobs or sum(not j.done() for j in self._jobs.values()) >= self.max_queue:
+            return
+        if self.defer:
+            if int(index) not in self._images and len(self._images) < self.max_queue:
+                self._images[int(index)] = np.asarray(image)
             return
         img = np.asarray(image)
         self._images[int(index)] = img
@@ -212,7 +220,10 @@ class KeyframeImageStage:
             done, missing = set(), []
             for index in wanted:
                 j = self._jobs.get(index)
-                if j is None:
+                if j is None and index in self._images:   # kept by a deferring stage
+                    self._write(index, self._images.pop(index))
+                    done.add(index)
+                elif j is None:
                     missing.append(index)
                 elif j.cancel():        # queued, not started: written here at normal priority
                     self._write(index, self._images.pop(index))
@@ -237,6 +248,11 @@ class KeyframeImageStage:
                     names.append(name)
                     continue
                 job = self._jobs.get(index)
+                if job is None and index in self._images:   # kept by a deferring stage, no catch_up
+                    name = self._write(index, self._images.pop(index))
+                    os.replace(self.folder / name, folder / name)
+                    names.append(name)
+                    continue
                 if job is None:
                     missing.append(index)
                     continue

@@ -289,7 +289,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         from vbm.io.colmap_images import KeyframeImageStage
         # colmap/images/ written while tracking, from the frames decoded for it (no second pass)
         stage = resources.enter_context(KeyframeImageStage(Path(out_dir), cinfo.central.resized(*proc.input_size),
-                                                           int(oc["colmap_images_queue"])))
+                                                           int(oc["colmap_images_queue"]),
+                                                           defer=bool(cfg["refinement"]["enabled"])))
     if mask_pass is not None:
         user_mask, auto_mask_info = mask_pass()
         fe.set_mask(proc.resize_mask(user_mask))
