@@ -94,14 +94,20 @@ def detect_static_overlay(grays: list[np.ndarray], max_range: int, max_fraction:
     """
     if len(grays) < 3:
         return None
-    stack = np.stack(grays)
-    rng = stack.max(0).astype(np.int16) - stack.min(0).astype(np.int16)
-    static = rng <= max_range
+    # running max / min / AND frame by frame, not over a stack of the frames: the pass's memory
+    # stays one frame's worth beside the frames themselves (at 3840×2160, 20 frames: ~350 MB less)
+    hi, lo = grays[0].copy(), grays[0].copy()
+    for g in grays[1:]:
+        np.maximum(hi, g, out=hi)
+        np.minimum(lo, g, out=lo)
+    static = (hi.astype(np.int16) - lo.astype(np.int16)) <= max_range
     # flat static areas (black borders) hold no features either way; only textured ones matter,
     # textured in every sampled frame (an overlay's edges are; a seabed spot that happened to stay
     # within ``max_range`` in low-contrast water is not)
     kernel = np.ones((3, 3), np.uint8)
-    texture = np.logical_and.reduce([cv2.morphologyEx(g, cv2.MORPH_GRADIENT, kernel) > 20 for g in grays])
+    texture = np.ones(grays[0].shape, bool)
+    for g in grays:
+        texture &= cv2.morphologyEx(g, cv2.MORPH_GRADIENT, kernel) > 20
     overlay = static & texture
     if overlay.sum() < 20:
         return None
