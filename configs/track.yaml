@@ -405,6 +405,9 @@ outputs:
                                 # low-priority thread from the decoded frames, the rest by one more decode pass
   colmap_images_queue: 8        # keyframe frames waiting for that thread at most (memory: 25 MB each at 4K); more
                                 # are left to the decode pass
+  colmap_images_defer_mb: 256   # with the refinement on, keyframe frames up to this much memory wait for it (written
+                                # beside its BA, not in the frame loop: AQUALOC 3.4 ms/frame of the loop's CPU); the
+                                # rest are written while tracking as without it (1080p: 41 frames, 4K: 10)
 
 loop_closing:
   enabled: true                 # detect loops / older map segments at keyframes

@@ -250,10 +250,12 @@ def test_an_undistorted_lens_writes_its_keyframes_as_they_are(tmp_path):
 
 
 def test_deferring_keyframe_image_stage_writes_only_at_catch_up(tmp_path):
-    """``KeyframeImageStage(defer=True)`` (a run with the offline refinement): ``add`` keeps the
-    frames (``max_queue`` at most) and writes nothing during the frame loop; ``catch_up`` writes
-    them and the unseen ones (decode pass), the same pixels; without catch_up the end's writer
-    writes them itself."""
+    """``KeyframeImageStage(defer_bytes=...)`` (a run with the offline refinement): ``add`` keeps
+    the frames the budget holds and writes nothing of them during the frame loop; a frame over the
+    budget is written by the low-priority thread as without deferral (never left to a second
+    decode pass, which a long dive's keyframes would otherwise all need); ``catch_up`` writes the
+    kept ones and the unseen ones (decode pass), the same pixels; without catch_up the end's
+    writer writes them itself."""
     from vbm.io.colmap_images import KeyframeImageStage
 
     cam, frames, second_pass = _stage_inputs(1, 6)
@@ -266,10 +268,14 @@ def test_deferring_keyframe_image_stage_writes_only_at_catch_up(tmp_path):
     second_pass(tmp_path / "ref", np.array([0, 2, 3, 5]))
     for catch in (True, False):
         run = tmp_path / f"run_{catch}"
-        with KeyframeImageStage(run, cam, max_queue=2, defer=True) as stage:
-            for i in (2, 3, 5):                 # frame 5: no room left, left to the decode pass
+        with KeyframeImageStage(run, cam, max_queue=2, defer_bytes=2 * frames[0][1].nbytes) as stage:
+            for i in (2, 3):
                 stage.add(i, frames[i][1])
             assert list(stage.folder.iterdir()) == [] and stage.cpu_s == 0.0 and not stage._jobs
+            stage.add(5, frames[5][1])          # over the budget: written while tracking
+            assert list(stage._jobs) == [5]
+            stage._jobs[5].result()
+            assert [p.name for p in stage.folder.iterdir()] == ["frame_000005.png"]
             if catch:
                 stage.catch_up(fallback, np.array([0, 2, 3, 5]))
                 stage._catch_up.result()
@@ -277,4 +283,4 @@ def test_deferring_keyframe_image_stage_writes_only_at_catch_up(tmp_path):
         assert sorted(names) == ["frame_000000.png", "frame_000002.png", "frame_000003.png", "frame_000005.png"]
         for name in names:
             assert np.array_equal(cv2.imread(str(run / "images" / name)), cv2.imread(str(tmp_path / "ref" / name)))
-    assert asked == [[0, 5], [0, 5]]
+    assert asked == [[0], [0]]

@@ -161,12 +161,15 @@ class KeyframeImageStage:
     removes whatever is left (culled keyframes, an interrupted run).
     """
 
-    def __init__(self, parent: Path, cam: Any, max_queue: int = 8, defer: bool = False):
+    def __init__(self, parent: Path, cam: Any, max_queue: int = 8, defer_bytes: int = 0):
         parent.mkdir(parents=True, exist_ok=True)
-        # defer: ``add`` only keeps the frames (``max_queue`` at most) for ``catch_up`` to write:
-        # when an offline refinement follows, whose BA leaves a core idle, the writing waits for
-        # it instead of taking CPU from the frame loop (AQUALOC 968x608: 3.4 ms/frame of the loop)
-        self.defer = bool(defer)
+        # defer_bytes: ``add`` keeps frames up to this many bytes for ``catch_up`` to write: when an
+        # offline refinement follows, whose BA leaves a core idle, the writing waits for it instead
+        # of taking CPU from the frame loop (AQUALOC 968x608: 3.4 ms/frame of the loop). A frame
+        # over the budget is written in the loop as without deferral, never left to a decode pass
+        # (a long dive would otherwise decode its whole video once more for its keyframes).
+        self.defer_bytes = int(defer_bytes)
+        self._kept_bytes = 0
         self.folder = Path(tempfile.mkdtemp(prefix=".vbm-keyframe-images-", dir=parent))
         self.cam = cam
         self.max_queue = int(max_queue)
@@ -181,14 +184,17 @@ class KeyframeImageStage:
         self.stopping = threading.Event()           # set by close(): catch_up's decode pass ends (``stop``)
 
     def add(self, index: int, image: Any) -> None:
-        """Queue keyframe ``index``'s frame, unless ``max_queue`` frames already wait (the decode pass then writes it)."""
-        if int(index) in self._jobs or sum(not j.done() for j in self._jobs.values()) >= self.max_queue:
-            return
-        if self.defer:
-            if int(index) not in self._images and len(self._images) < self.max_queue:
-                self._images[int(index)] = np.asarray(image)
+        """Keep keyframe ``index``'s frame for ``catch_up`` while ``defer_bytes`` allow, else queue it
+        for the low-priority thread, unless ``max_queue`` frames already wait (the decode pass then writes it)."""
+        if int(index) in self._jobs or int(index) in self._images:
             return
         img = np.asarray(image)
+        if self._kept_bytes + img.nbytes <= self.defer_bytes:
+            self._images[int(index)] = img
+            self._kept_bytes += img.nbytes
+            return
+        if sum(not j.done() for j in self._jobs.values()) >= self.max_queue:
+            return
         self._images[int(index)] = img
 
         def job(index: int = int(index)) -> str:

@@ -290,7 +290,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         # colmap/images/ written while tracking, from the frames decoded for it (no second pass)
         stage = resources.enter_context(KeyframeImageStage(Path(out_dir), cinfo.central.resized(*proc.input_size),
                                                            int(oc["colmap_images_queue"]),
-                                                           defer=bool(cfg["refinement"]["enabled"])))
+                                                           int(float(oc["colmap_images_defer_mb"]) * 2 ** 20)
+                                                           if bool(cfg["refinement"]["enabled"]) else 0))
     if mask_pass is not None:
         user_mask, auto_mask_info = mask_pass()
         fe.set_mask(proc.resize_mask(user_mask))
