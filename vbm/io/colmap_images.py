@@ -226,13 +226,10 @@ class KeyframeImageStage:
             done, missing = set(), []
             for index in wanted:
                 j = self._jobs.get(index)
-                if j is None and index in self._images:   # kept by a deferring stage
-                    self._write(index, self._images.pop(index))
-                    done.add(index)
-                elif j is None:
+                if j is None and index not in self._images:
                     missing.append(index)
-                elif j.cancel():        # queued, not started: written here at normal priority
-                    self._write(index, self._images.pop(index))
+                elif j is None or j.cancel():   # kept by a deferring stage, or queued and not started:
+                    self._write(index, self._images.pop(index))   # written here at normal priority
                     done.add(index)
             if missing:
                 fallback(self.folder, np.array(missing, np.int64))
@@ -254,17 +251,13 @@ class KeyframeImageStage:
                     names.append(name)
                     continue
                 job = self._jobs.get(index)
-                if job is None and index in self._images:   # kept by a deferring stage, no catch_up
-                    name = self._write(index, self._images.pop(index))
-                    os.replace(self.folder / name, folder / name)
-                    names.append(name)
-                    continue
-                if job is None:
+                if job is None and index not in self._images:
                     missing.append(index)
                     continue
-                # not started yet: written here, at the caller's priority (a low-priority thread on
-                # a loaded machine would be starved); started: its result (or error) is awaited
-                name = self._write(index, self._images.pop(index)) if job.cancel() else job.result()
+                # kept by a deferring stage (no catch_up) or not started yet: written here, at the
+                # caller's priority (a low-priority thread on a loaded machine would be starved);
+                # started: its result (or error) is awaited
+                name = self._write(index, self._images.pop(index)) if job is None or job.cancel() else job.result()
                 os.replace(self.folder / name, folder / name)
                 names.append(name)
             if missing:
