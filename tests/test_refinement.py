@@ -254,6 +254,65 @@ def test_frames_between_keyframes_are_rematched_concurrently_with_the_same_resul
     assert np.array_equal(xyz1, xyz2)
 
 
+def test_frames_between_keyframes_are_normalised_in_the_rematching_threads(monkeypatch):
+    """Frames carrying tracking's grey image (kept or prepared again): a non-keyframe's search
+    image is normalised where it is matched, in the re-matching threads beside each other, not by
+    the reading thread one after another; the results are those of normalising every frame as it
+    is read. The compiled normalisation gives numpy's formula's bytes."""
+    import threading
+    from typing import NamedTuple
+
+    import cv2
+
+    import vbm.slam.refinement as refinement
+    from vbm.slam.refinement import frame_poses, refine_offline
+
+    g = cv2.GaussianBlur((np.random.default_rng(0).random((90, 130)) * 255).astype(np.uint8), (0, 0), 1.5)
+    g[:20] = 3
+    for sigma in (2.0, 10.0):
+        gf = g.astype(np.float32)
+        s = int(2 ** max(0, np.floor(np.log2(sigma / 3.0))))
+
+        def smooth(a):
+            if s == 1:
+                return cv2.GaussianBlur(a, (0, 0), sigma)
+            small = cv2.resize(a, (130 // s, 90 // s), interpolation=cv2.INTER_AREA)
+            return cv2.resize(cv2.GaussianBlur(small, (0, 0), sigma / s), (130, 90), interpolation=cv2.INTER_LINEAR)
+        d = gf - smooth(gf)
+        want = np.clip(128.0 + 40.0 * d / np.sqrt(np.maximum(smooth(d * d), 0.0) + 4.0), 0, 255).astype(np.uint8)
+        assert np.array_equal(refinement._normalize(g, sigma), want)
+
+    class Prepared(NamedTuple):
+        index: int
+        timestamp: float
+        image: np.ndarray
+        gray: np.ndarray
+
+    where: list[str] = []
+    normalize = refinement._normalize
+
+    def recording(*a, **k):
+        where.append(threading.current_thread().name)
+        return normalize(*a, **k)
+    monkeypatch.setattr(refinement, "_normalize", recording)
+    out = []
+    for prepared in (False, True):
+        slam, clip, cfg = _fresh_track()
+        frames = [Prepared(fr.index, fr.timestamp, fr.image, slam.fe.preprocess(fr.image)) if prepared else fr
+                  for fr in clip]
+        where.clear()
+        rep = refine_offline(slam, frames, {**cfg["refinement"], "threads": 2})
+        out.append((list(where), rep, frame_poses(slam)[0]))
+    (w_read, rep_read, poses_read), (w_pool, rep_pool, poses_pool) = out
+    assert set(w_read) == {threading.main_thread().name}
+    n_main = sum(1 for name in w_pool if name == threading.main_thread().name)    # keyframes (and a lone frame)
+    assert n_main >= len(slam.map.keyframes) and len(w_pool) == len(w_read), (n_main, len(w_pool), len(w_read))
+    assert any(name.startswith("vbm-refine") for name in w_pool)
+    skip = ("time_s", "cpu_s", "timings_s")
+    assert {k: v for k, v in rep_read.items() if k not in skip} == {k: v for k, v in rep_pool.items() if k not in skip}
+    assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(poses_read, poses_pool))
+
+
 def test_revisit_links_a_survey_line_to_the_one_beside_it():
     """Two overlapping survey lines 0.5 m apart: the second line's frames are searched from the
     first line's keyframe images too (``revisit_keyframes``), beyond the one keyframe kept around

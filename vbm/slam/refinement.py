@@ -58,10 +58,11 @@ class _Item:
 
     rec: int                 # index into the records
     frame: int               # video frame index
-    gray: np.ndarray
+    gray: np.ndarray | None  # the image searched (``search_image``); None until ``prepared`` is normalised
     T_cw: np.ndarray
     kf: int                  # keyframe id, or −1
     segment: int             # the map the frame's pose is in (its reference keyframe's, after merges)
+    prepared: np.ndarray | None = None   # tracking's grey image, normalised into ``gray`` where it is searched
 
 
 def frame_poses(slam: Any) -> tuple[list[np.ndarray | None], np.ndarray]:
@@ -471,10 +472,11 @@ def _normalize(g: np.ndarray, sigma: float) -> np.ndarray:
     μ and σ_local² are smooth over ``sigma``: they are blurred at 1/s of the size (area
     averages, s the power of two keeping the blur's σ/s ≥ 3 px) and interpolated back, a
     1/s² of the full-size blur's cost (a 97-tap kernel at σ 16 px costs about as much per
-    frame as the KLT search itself).
+    frame as the KLT search itself). The per-pixel arithmetic is compiled (``_centre``,
+    ``_scale``: one pass each, float32 as numpy's, the same bytes), not numpy's eight passes
+    over float temporaries.
     """
-    gf = g.astype(np.float32)
-    h, w = gf.shape[:2]
+    h, w = g.shape[:2]
     s = int(2 ** max(0, np.floor(np.log2(max(sigma, 1e-6) / 3.0))))
 
     def smooth(a: np.ndarray) -> np.ndarray:
@@ -483,9 +485,34 @@ def _normalize(g: np.ndarray, sigma: float) -> np.ndarray:
         small = cv2.resize(a, (max(1, w // s), max(1, h // s)), interpolation=cv2.INTER_AREA)
         return cv2.resize(cv2.GaussianBlur(small, (0, 0), sigma / s), (w, h), interpolation=cv2.INTER_LINEAR)
 
-    d = gf - smooth(gf)
-    sd = np.sqrt(np.maximum(smooth(d * d), 0.0) + 4.0)
-    return np.clip(128.0 + 40.0 * d / sd, 0, 255).astype(np.uint8)
+    g = np.ascontiguousarray(g)
+    d, dd = _centre(g, smooth(g.astype(np.float32)))
+    return _scale(d, smooth(dd))
+
+
+@njit(cache=True, nogil=True)
+def _centre(g: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d = g − μ and d² (float32)."""
+    d = np.empty(g.shape, np.float32)
+    dd = np.empty(g.shape, np.float32)
+    for i in range(g.shape[0]):
+        for j in range(g.shape[1]):
+            v = np.float32(g[i, j]) - mu[i, j]
+            d[i, j] = v
+            dd[i, j] = v * v
+    return d, dd
+
+
+@njit(cache=True, nogil=True)
+def _scale(d: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """clip(128 + 40 d / √(max(var, 0) + 4), 0, 255) as uint8, in float32 (numpy's order of operations)."""
+    out = np.empty(d.shape, np.uint8)
+    for i in range(d.shape[0]):
+        for j in range(d.shape[1]):
+            sd = np.sqrt(max(var[i, j], np.float32(0.0)) + np.float32(4.0))
+            v = np.float32(128.0) + np.float32(40.0) * d[i, j] / sd
+            out[i, j] = np.uint8(min(max(v, np.float32(0.0)), np.float32(255.0)))
+    return out
 
 
 def refine_pose(T_cw: np.ndarray, X: np.ndarray, xn: np.ndarray, f: float, outlier_px: float,
@@ -791,6 +818,8 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
 
     def process(item: _Item) -> None:
         nonlocal n_new_kf_obs, n_remeasured
+        if item.gray is None:       # a non-keyframe's image is normalised here, in the re-matching threads
+            item.gray, item.prepared = _normalize(item.prepared, klt_sigma), None
         own = list(refs.get(item.segment, ()))
         on_grid = item.kf < 0 and revisit_every > 0 and posed_order[item.rec] % revisit_every == 0
         if item.kf >= 0 or on_grid:
@@ -883,10 +912,14 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             i = rec_of.get(int(fr.index))
             if i is None:
                 continue
-            gray = search_image(slam.fe, fr, klt_image, klt_sigma)
             seg = int(seg_of[i])
             k = kf_of_frame.get((int(fr.index), seg), -1)
-            if k >= 0 and k in m.keyframes and m.keyframes[k].segment == seg:
+            is_kf = k >= 0 and k in m.keyframes and m.keyframes[k].segment == seg
+            prepared = getattr(fr, "gray", None) if klt_image == "tracking_normalized" else None
+            # a keyframe's image is searched in the frames after it: made now; another frame's, when it
+            # is processed (by the re-matching threads, beside each other: the same image either way)
+            gray = search_image(slam.fe, fr, klt_image, klt_sigma) if is_kf or prepared is None else None
+            if is_kf:
                 own_refs = refs.setdefault(seg, deque(maxlen=n_refs))
                 if new_points and own_refs:
                     ts = time.perf_counter()
@@ -898,7 +931,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
                     t_new += time.perf_counter() - ts
                 own_refs.append((k, int(fr.index), gray))
                 revisit.add(k, int(fr.index), gray)
-            pending.append(_Item(i, int(fr.index), gray, poses[i], k, seg))
+            pending.append(_Item(i, int(fr.index), gray, poses[i], k, seg, prepared if gray is None else None))
             ts = time.perf_counter()
             drain(False)
             t_match += time.perf_counter() - ts
