@@ -392,6 +392,12 @@ refinement:                     # offline pass after the last frame, for recorde
   ba_frame_observations: 1000   # of each such frame's observations, an even subset of at most this many
   ba_iterations: 6              # Ceres iterations of that BA (it starts near the optimum: on basin 300 frames the cost
                                 # after 5 iterations is within 1e-7 of 20 iterations, at 7 vs 25 s CPU)
+  ba_function_tolerance: 1.0e-5 # ... fewer when an iteration changes the cost by less than this fraction (converged: the
+                                # 1920x1080 survey's BA changes it by 2e-5, 3e-6, 8e-8 in iterations 3-5, 0.1877 vs
+                                # 0.1886 mm ATE stopped after 3 or 4; reef_lens 450 frames still 1e-4 at 6, unchanged)
+  ba_dense_max_images: 200      # up to this many images (keyframes + frames) the BA's Schur complement is factored dense,
+                                # not sparse (COLMAP: 50): the frames see the same points, so it is dense anyway; same
+                                # solution (1e-14), 1920x1080 survey 156 images 2.66 -> 2.29 s CPU, reef_lens 170 3.29 -> 2.65
   huber_px: 2.0                 # Huber loss scale (px)
   ba_outlier_px: 3.0            # keyframe observations above this after the BA are removed
 

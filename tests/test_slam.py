@@ -108,6 +108,32 @@ def test_bundle_adjustment_reduces_error_and_rejects_outliers():
     assert not np.isin(ids[:20], m.keyframes[3].pids).any()
 
 
+def test_bundle_adjustment_dense_schur_and_convergence_stop():
+    """BAProblem.dense_max_images: a BA of more images than COLMAP's 50 factored dense reaches the
+    sparse factorisation's solution; function_tolerance: a converged BA stops before
+    max_iterations (the refinement's global BA, refinement.ba_function_tolerance) at the same cost."""
+    from dataclasses import replace
+
+    from vbm.slam.optimizer import build_problem, solve_problem
+    rng = np.random.default_rng(1)
+    X = _scene(300)
+    m = Map()
+    ids = m.add_points(X + rng.normal(0, 0.01, X.shape), np.zeros((len(X), 32), np.uint8),
+                       np.zeros((len(X), 3), np.uint8))
+    for k in range(60):
+        T = se3_exp(np.array([-0.01 * k, 0.004 * k, 0, 0, 0.002 * k, 0]))
+        Tn = T if k < 2 else se3_exp(np.r_[rng.normal(0, 0.002, 3), rng.normal(0, 0.002, 3)]) @ T
+        m.add_observations(m.new_keyframe(k, k / 30, Tn), ids, _proj(T, X) + rng.normal(0, 0.3 / 450, (len(X), 2)))
+    pb = build_problem(m, list(range(60)), 450, 450, 320, 240, 640, 480, max_iterations=30, fixed_kfs=[0, 1])
+    sparse = solve_problem(pb)
+    dense = solve_problem(replace(pb, dense_max_images=100))
+    assert np.allclose(dense.xyz, sparse.xyz, atol=1e-9) and np.allclose(dense.T_cw, sparse.T_cw, atol=1e-9)
+    assert sparse.final_cost < 0.1 * sparse.initial_cost
+    early = solve_problem(replace(pb, dense_max_images=100, function_tolerance=1e-4))
+    assert 0 < early.iterations < dense.iterations, (early.iterations, dense.iterations)
+    assert early.final_cost < (1 + 1e-3) * dense.final_cost
+
+
 def test_map_covisibility_and_keyframe_removal():
     m = Map(capacity=2)
     ids = m.add_points(np.zeros((5, 3)), np.zeros((5, 32), np.uint8), np.zeros((5, 3), np.uint8))

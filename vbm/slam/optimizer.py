@@ -52,6 +52,11 @@ class BAProblem:
     camera: tuple[float, float, float, float, int, int]   # fx fy cx cy width height
     huber_px: float
     max_iterations: int
+    # Ceres stops when an iteration changes the cost by less than this fraction (0: only
+    # max_iterations stops it, the local BAs' setting)
+    function_tolerance: float = 0.0
+    # up to this many images the Schur complement is factored dense (COLMAP's default: 50)
+    dense_max_images: int = 50
 
 
 @dataclass
@@ -60,6 +65,7 @@ class BASolution:
     xyz: np.ndarray
     initial_cost: float
     final_cost: float
+    iterations: int = -1     # Ceres' iterations (steps taken; -1 unknown)
 
 
 def build_problem(m: Map, variable_kfs: list[int], fx: float, fy: float, cx: float, cy: float,
@@ -160,6 +166,10 @@ def solve_problem(pb: BAProblem) -> BASolution:
     so = opt_.ceres.solver_options
     so.num_threads = 1
     so.max_num_iterations = pb.max_iterations
+    so.function_tolerance = float(pb.function_tolerance)
+    opt_.ceres.max_num_images_direct_dense_cpu_solver = int(pb.dense_max_images)
+    opt_.ceres.max_num_images_direct_sparse_cpu_solver = max(int(pb.dense_max_images) + 1,
+                                                            opt_.ceres.max_num_images_direct_sparse_cpu_solver)
     summary = pycolmap.create_default_bundle_adjuster(opt_, cfg, rec).solve()
     cs = getattr(summary, "ceres_summary", None)
     T_out = pb.T_cw.copy()
@@ -170,7 +180,9 @@ def solve_problem(pb: BAProblem) -> BASolution:
         T_out[i, :3, :3] = cw.rotation.matrix()
         T_out[i, :3, 3] = cw.translation
     xyz = np.array([rec.point3D(int(q)).xyz for q in cid.tolist()]).reshape(-1, 3)
-    return BASolution(T_out, xyz, float(getattr(cs, "initial_cost", np.nan)), float(getattr(cs, "final_cost", np.nan)))
+    steps = int(getattr(cs, "num_successful_steps", 0)) + int(getattr(cs, "num_unsuccessful_steps", 0))
+    return BASolution(T_out, xyz, float(getattr(cs, "initial_cost", np.nan)), float(getattr(cs, "final_cost", np.nan)),
+                      steps - 1)     # (Ceres counts the start as a successful step)
 
 
 def apply_solution(m: Map, pb: BAProblem, sol: BASolution, outlier_px: float, refraction=None) -> BAResult:
@@ -262,14 +274,16 @@ def _read_arrays(f) -> tuple[int, list[np.ndarray]]:
 
 def _send_problem(f, pb: BAProblem) -> None:
     _write_arrays(f, _PROBLEM, [getattr(pb, k) for k in _PROBLEM_FIELDS]
-                  + [np.array(pb.camera, np.float64), np.array([pb.huber_px, pb.max_iterations], np.float64)])
+                  + [np.array(pb.camera, np.float64), np.array([pb.huber_px, pb.max_iterations, pb.function_tolerance, pb.dense_max_images],
+                                       np.float64)])
 
 
 def _problem_from(arrays: list[np.ndarray]) -> BAProblem:
     fields = dict(zip(_PROBLEM_FIELDS, arrays))
-    cam, (huber, iters) = arrays[len(_PROBLEM_FIELDS)], arrays[len(_PROBLEM_FIELDS) + 1]
+    cam, (huber, iters, ftol, dense) = arrays[len(_PROBLEM_FIELDS)], arrays[len(_PROBLEM_FIELDS) + 1]
     camera = (float(cam[0]), float(cam[1]), float(cam[2]), float(cam[3]), int(cam[4]), int(cam[5]))
-    return BAProblem(**fields, camera=camera, huber_px=float(huber), max_iterations=int(iters))
+    return BAProblem(**fields, camera=camera, huber_px=float(huber), max_iterations=int(iters),
+                     function_tolerance=float(ftol), dense_max_images=int(dense))
 
 
 def _serve(fd_in: int, fd_out: int) -> None:  # pragma: no cover - runs in the child process

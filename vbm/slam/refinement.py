@@ -989,7 +989,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
                           "pose_refinement": round(t_pose, 3)},
             "frames_rematched": n_posed, "frames_with_stored_observations": len(frame_obs),
             "frames_in_ba": ba["frames"], "ba_observations": ba["observations"],
-            "ba_outliers_removed": ba["outliers"], "new_keyframe_observations": n_new_kf_obs,
+            "ba_outliers_removed": ba["outliers"], "ba_iterations": ba["iterations"], "new_keyframe_observations": n_new_kf_obs,
             "all_keyframes_observations": n_kf_found, "keyframe_observations_remeasured": n_remeasured,
             "keyframe_images_warped": matcher.n_warped, "frames_searched_at_all_levels": n_full[0], "revisit_searches": revisit.n_used,
             "points_fused": n_fused, "new_points": n_new_points, "frame_poses_refined": n_written,
@@ -1024,7 +1024,7 @@ def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], p
     n_obs = m.n_observations()
     pts = np.flatnonzero(m.alive[: m.n_points] & (n_obs >= 2))
     if len(kfs) < 2 or len(pts) < 10:
-        return {"frames": 0, "observations": 0, "outliers": 0, "frame_T": {}}
+        return {"frames": 0, "observations": 0, "outliers": 0, "iterations": 0, "frame_T": {}}
     index_of = np.full(m.n_points, -1, np.int64)
     index_of[pts] = np.arange(len(pts))
     f = np.array([cam.fx, cam.fy])
@@ -1064,12 +1064,12 @@ def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], p
     pb = BAProblem(kfs_arr, np.isin(kfs_arr, list(fixed_ids)), np.array(Ts), pts, m.xyz[pts].copy(),
                    np.concatenate(ok_), np.concatenate(opt_), np.concatenate(uv_),
                    (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height), float(cfg["huber_px"]),
-                   int(cfg["ba_iterations"]))
+                   int(cfg["ba_iterations"]), float(cfg["ba_function_tolerance"]), int(cfg["ba_dense_max_images"]))
     sol = solve_problem(pb)
     res = apply_solution(m, pb, sol, float(cfg["ba_outlier_px"]), rf)
     frame_T = {-1 - int(k): sol.T_cw[n] for n, k in enumerate(ids) if k < 0}
     return {"frames": len(frames), "observations": int(len(pb.obs_kf)), "outliers": res.n_outliers,
-            "frame_T": frame_T}
+            "iterations": sol.iterations, "frame_T": frame_T}
 
 
 def _write_back(slam: Any, refined: dict[int, np.ndarray]) -> int:
