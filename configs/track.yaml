@@ -341,9 +341,13 @@ refinement:                     # offline pass after the last frame, for recorde
   margin_px: 8.0                # projections nearer the image border are not searched (KLT window)
   klt_levels: 2                 # pyramid levels of keyframe-to-frame KLT (seeded at the projection: motion is small;
                                 # 1 did not pull test_refinement's frame poses knocked 2-3 px off back: 7.1 vs 1.4 mm)
-  fast_klt_levels: 1            # a non-keyframe is searched with this many levels first (-1: off); again at klt_levels
+  fast_klt_levels: 0            # a non-keyframe is searched with this many levels first (-1: off); again at klt_levels
                                 # when its refined pose moves the projections by more than fast_max_shift_px (its tracked
-                                # pose was off) or it finds too few. The coarse levels cost ~1/4 of the search each
+                                # pose was off) or it finds too few. Each level costs about as much per point (the same
+                                # window); 1 -> 0, same tracked maps, refinement CPU (1 thread, loaded machine) / ATE:
+                                # 1920x1080 survey 7.5, 6.6 -> 6.9, 6.1 s / 0.1877 -> 0.1878 mm, 1280x720 (untuned) 7.7 -> 6.9 s
+                                # / 0.2200 -> 0.2198, 640x480 7.3 -> 6.5 s / 0.3675 -> 0.3673, reef_lens 450 frames 18.4,
+                                # 17.9 -> 17.4, 15.1 s / 0.6907 -> 0.6930, sample_data 15.6 -> 15.2 s / 1.2785 -> 1.2806 mm
   fast_max_shift_px: 1.0        # (median over its points)
   warp_min_change: 0.03         # a keyframe image is warped into the frame's view (homography of the points' predicted
                                 # motion) before KLT when that view is turned or scaled by more than this (||J - I||:

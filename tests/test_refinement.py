@@ -71,6 +71,31 @@ def test_refinement_pulls_perturbed_frame_poses_back_and_lengthens_tracks(tracke
     assert rep["frames_searched_at_all_levels"] > 0.8 * n_other, (rep["frames_searched_at_all_levels"], n_other)
 
 
+def test_frames_with_good_poses_are_searched_at_the_full_resolution_only(monkeypatch):
+    """fast_klt_levels 0 (the default): a non-keyframe whose tracked pose is good is searched by
+    KLT at the image's own resolution only (no pyramid: each level costs about as much per point),
+    not searched again, and its pose is refined as well as the tracked map allows."""
+    from vbm.slam.refinement import _Matcher, refine_offline
+    levels: list[tuple[int, int]] = []
+    klt = _Matcher._klt
+
+    def recording(self, ref, gray, p0, pred, lv):
+        levels.append(lv)
+        return klt(self, ref, gray, p0, pred, lv)
+    monkeypatch.setattr(_Matcher, "_klt", recording)
+    slam, clip, cfg = _fresh_track()
+    gt = clip.T_wc[:, :3, 3]
+    idx, c = _centres(slam)
+    ate_tracked = _ate(c, gt[idx])
+    rep = refine_offline(slam, clip, cfg["refinement"])
+    idx2, c2 = _centres(slam)
+    assert cfg["refinement"]["fast_klt_levels"] == 0
+    n_other = len(idx) - len(slam.map.keyframes)
+    assert rep["frames_searched_at_all_levels"] < 0.1 * n_other, (rep["frames_searched_at_all_levels"], n_other)
+    assert levels.count(0) > 0.7 * len(levels), (levels.count(0), len(levels))
+    assert len(idx2) == len(idx) and _ate(c2, gt[idx2]) < 1.2 * ate_tracked
+
+
 def test_refinement_is_on_by_default_refines_each_map_and_no_refine_skips_it(tmp_path):
     import pandas as pd
 
