@@ -338,6 +338,46 @@ def test_frames_between_keyframes_are_normalised_in_the_rematching_threads(monke
     assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(poses_read, poses_pool))
 
 
+def test_a_keyframe_is_searched_from_its_reference_images_by_the_idle_threads(monkeypatch):
+    """A keyframe is re-matched alone (it changes the map): its searches from the several
+    reference images run on the re-matching threads, which would be idle, not one after another
+    on the reading thread; the results are those of one thread."""
+    import threading
+
+    from vbm.slam.refinement import _Matcher, frame_poses, refine_offline
+    in_keyframe = threading.Event()
+    where: list[str] = []
+    match, klt = _Matcher.match, _Matcher._klt
+
+    def matching(self, item, *a, **k):
+        if item.kf >= 0:
+            in_keyframe.set()
+        try:
+            return match(self, item, *a, **k)
+        finally:
+            in_keyframe.clear()
+
+    def searching(self, *a, **k):
+        if in_keyframe.is_set():
+            where.append(threading.current_thread().name)
+        return klt(self, *a, **k)
+    monkeypatch.setattr(_Matcher, "match", matching)
+    monkeypatch.setattr(_Matcher, "_klt", searching)
+    out = []
+    for threads in (1, 2):
+        slam, clip, cfg = _fresh_track()
+        where.clear()
+        rep = refine_offline(slam, clip, {**cfg["refinement"], "threads": threads})
+        out.append((list(where), rep, frame_poses(slam)[0], slam.map.xyz[slam.map.alive].copy()))
+    (w1, rep1, poses1, xyz1), (w2, rep2, poses2, xyz2) = out
+    assert w1 and set(w1) == {threading.main_thread().name}
+    assert len(w2) == len(w1) and sum(name.startswith("vbm-refine") for name in w2) > 0.5 * len(w2)
+    skip = ("time_s", "cpu_s", "timings_s")
+    assert {k: v for k, v in rep1.items() if k not in skip} == {k: v for k, v in rep2.items() if k not in skip}
+    assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(poses1, poses2))
+    assert np.array_equal(xyz1, xyz2)
+
+
 def test_revisit_links_a_survey_line_to_the_one_beside_it():
     """Two overlapping survey lines 0.5 m apart: the second line's frames are searched from the
     first line's keyframe images too (``revisit_keyframes``), beyond the one keyframe kept around

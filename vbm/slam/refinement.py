@@ -164,12 +164,14 @@ class _Matcher:
             raise ConfigError(f"expected first or nearest, got {self.reference!r}", field="refinement.reference")
 
     def match(self, item: _Item, refs: list[tuple[int, int, np.ndarray]],
-              radius_factor: float = 1.0, levels: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+              radius_factor: float = 1.0, levels: int | None = None,
+              executor: ThreadPoolExecutor | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(point ids, normalised coordinates) re-found in ``item``; refs are (kf id, frame, grey image).
 
         A keyframe's own points are searched too when ``remeasure_keyframes`` (their observation
         is measured again from the same patch as every other observation of the point).
-        ``levels``: KLT pyramid levels (default ``klt_levels``)."""
+        ``levels``: KLT pyramid levels (default ``klt_levels``). ``executor``: idle threads the
+        searches from the reference images are spread over (not one of its own threads)."""
         m = self.m
         own = set(m.keyframes[item.kf].pids.tolist()) if item.kf >= 0 and item.kf in m.keyframes else set()
         taken = np.zeros(m.n_points, bool)
@@ -205,11 +207,14 @@ class _Matcher:
             cand = [(img, pid[keep[a:b]], xr[keep[a:b]], pr[keep[a:b]])
                     for (img, pid, xr, pr), a, b in zip(cand, bounds[:-1], bounds[1:])]
         pids_out, px_out = [], []
-        for img, pid, xn_ref, pred in cand:
-            if not len(pid):
-                continue
-            p1, st, err = self._klt(img, item.gray, self.fe.to_pixels(xn_ref), pred,
-                                    self.levels if levels is None else int(levels))
+        cand = [c for c in cand if len(c[1])]
+        lv = self.levels if levels is None else int(levels)
+        jobs = [(img, item.gray, self.fe.to_pixels(xn_ref), pred, lv) for img, _, xn_ref, pred in cand]
+        # each reference image's search is independent (OpenCV releases the GIL): a frame processed
+        # alone (a keyframe) spreads them over the idle re-matching threads; the same results in order
+        found = list(executor.map(lambda a: self._klt(*a), jobs)) if executor is not None and len(jobs) > 1 \
+            else [self._klt(*a) for a in jobs]
+        for (img, pid, xn_ref, pred), (p1, st, err) in zip(cand, found):
             p1 = p1.reshape(-1, 2).astype(float)
             good = (st.ravel() == 1) & (err.ravel() < self.max_error) & \
                 (np.linalg.norm(p1 - pred, axis=1) < self.radius * radius_factor) & self.fe.in_image(p1, 1.0)
@@ -816,8 +821,10 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
                 alias[a] = b
                 n_fused += 1
 
-    def process(item: _Item) -> None:
+    def process(item: _Item, alone: bool = False) -> None:
+        """Re-match one frame; ``alone``: nothing else runs (the pool's threads are idle and search for it)."""
         nonlocal n_new_kf_obs, n_remeasured
+        ex = pool if alone else None
         if item.gray is None:       # a non-keyframe's image is normalised here, in the re-matching threads
             item.gray, item.prepared = _normalize(item.prepared, klt_sigma), None
         own = list(refs.get(item.segment, ()))
@@ -825,7 +832,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
         if item.kf >= 0 or on_grid:
             own += revisit.references(item, {r[0] for r in own})
         fast = item.kf < 0 and 0 <= fast_levels < matcher.levels
-        pid, xn = matcher.match(item, own, levels=fast_levels if fast else None)
+        pid, xn = matcher.match(item, own, levels=fast_levels if fast else None, executor=ex)
         T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px, refraction=rf)
         if fast:
             # a non-keyframe is searched with fewer pyramid levels first (its seeds are within
@@ -835,19 +842,19 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             located = inl.sum() >= min_obs
             if not located or _shift_px(item.T_cw, T, m.xyz[pid[inl]], f) > fast_shift:
                 start = replace(item, T_cw=T) if located else item
-                pid, xn = matcher.match(start, own)
+                pid, xn = matcher.match(start, own, executor=ex)
                 T, inl = refine_pose(start.T_cw, m.xyz[pid], xn, f, outlier_px, refraction=rf)
                 with count_lock:
                     n_full[0] += 1
         if inl.sum() < min_obs:
             # the tracked pose is off by more than the search radius: search wider, locate the
             # frame on those finds (looser outlier test), then search again at the normal radius
-            pid, xn = matcher.match(item, own, radius_factor=retry_factor)
+            pid, xn = matcher.match(item, own, radius_factor=retry_factor, executor=ex)
             T, inl = refine_pose(item.T_cw, m.xyz[pid], xn, f, outlier_px * retry_factor, refraction=rf)
             if inl.sum() < min_obs:
                 return
             item.T_cw = T
-            pid, xn = matcher.match(item, own)
+            pid, xn = matcher.match(item, own, executor=ex)
             T, inl = refine_pose(T, m.xyz[pid], xn, f, outlier_px, refraction=rf)
             if inl.sum() < min_obs:
                 return
@@ -894,7 +901,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
                 e += 1
             if pool is None or e - j == 1:
                 for it in batch[j:e]:
-                    process(it)
+                    process(it, alone=True)
             else:
                 futures = [pool.submit(process, it) for it in batch[j:e]]
                 try:
