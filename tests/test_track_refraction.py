@@ -132,20 +132,22 @@ def test_exact_pipeline_on_an_index_one_port_is_the_lens():
     assert np.linalg.norm(Te[:3, 3] - T_cw[:3, 3]) < 5e-3
 
 
-def local_depth_errors(run_dir, T_gt, max_tan: float) -> np.ndarray:
-    """Relative depth errors of map points [M], seen from each keyframe (no global alignment).
+def local_depth_errors(run_dir, T_gt, max_tan: float, scale: str = "keyframe") -> np.ndarray:
+    """Relative errors of map points' distances along their rays from each keyframe [M].
 
     For every keyframe, the map points in its field of view (|x/z|, |y/z| < ``max_tan``) are taken
     to its camera frame; each point's distance along its ray is compared with the distance from
-    the true camera to the true plane z = 0 along the same ray, after one scale per keyframe
-    (the median ratio: monocular scale may drift slowly; what refraction does is bend the map).
+    the true camera to the true plane z = 0 along the same ray, after ``scale``: ``"keyframe"``
+    one scale per keyframe (the median ratio: what refraction does is bend the map, whatever the
+    scale drift), ``"global"`` one scale for the whole map (a monocular map's unknown unit: its
+    drift along the dive counts), ``"metric"`` none (a map in metres must be in metres).
     """
     from vbm.geometry.quaternion import quat_to_matrix
     from vbm.io.ply import read_point_cloud
     import pandas as pd
     kfs = pd.read_csv(run_dir / "keyframes.csv")
     xyz, _, _ = read_point_cloud(run_dir / "map_filtered.ply")
-    out = []
+    ratios = []
     for _, r in kfs.iterrows():
         R = quat_to_matrix(np.array([r.qx, r.qy, r.qz, r.qw]))
         X = (xyz - [r.x, r.y, r.z]) @ R                     # camera frame of the keyframe
@@ -156,14 +158,16 @@ def local_depth_errors(run_dir, T_gt, max_tan: float) -> np.ndarray:
         G = T_gt[int(r.frame)]
         ray = (X[sel] / d_est[:, None]) @ G[:3, :3].T
         d_true = -G[2, 3] / ray[:, 2]
-        ratio = d_true / d_est
-        out.append(np.abs(np.median(ratio) * d_est / d_true - 1))
-    return np.concatenate(out)
+        ratios.append(d_est / d_true)
+    if scale == "keyframe":
+        return np.concatenate([np.abs(q / np.median(q) - 1) for q in ratios])
+    q = np.concatenate(ratios)
+    return np.abs(q / (np.median(q) if scale == "global" else 1.0) - 1)
 
 
-def _dive_checks(res, T_gt, cam):
+def _dive_checks(res, T_gt, cam, scale: str = "keyframe"):
     assert res.posed_fraction >= 0.99
-    rel = local_depth_errors(res.out_dir, T_gt, 0.8 * (cam.width / 2) / (cam.lens.fx * 1.34))
+    rel = local_depth_errors(res.out_dir, T_gt, 0.8 * (cam.width / 2) / (cam.lens.fx * 1.34), scale)
     assert len(rel) > 500
     return rel
 
@@ -186,8 +190,11 @@ def track_tube_dive(root, n: int, size: tuple[int, int], fits: tuple[str, ...]):
 
 
 def check_exact(cam, T, res):
-    rel = _dive_checks(res, T, cam)
-    assert np.median(rel) < 0.01
+    assert np.median(_dive_checks(res, T, cam)) < 0.01
+    # given the lens' altitude, the map is in metres: no scale at all. The tracker's centre (the
+    # central model's) lies |c| = 11 mm behind the lens, so a map scaled to put the points at the
+    # altitude from it was 1.9 % short at 0.6 m (2.0 % measured: 240 frames, 480x360)
+    assert np.median(_dive_checks(res, T, cam, "metric")) < 0.01
     info = json.loads((res.out_dir / "run.json").read_text())
     assert info["scale"]["metric"] and info["scale"]["source"] == "altitude"
     c = info["camera"]
@@ -217,6 +224,7 @@ def test_tube_dive_full(tmp_path):
     check_exact(cam, T, runs["exact"])
     res = runs["depth_range"]
     assert np.median(_dive_checks(res, T, cam)) < 0.01
+    assert np.median(_dive_checks(res, T, cam, "global")) < 0.01     # one unit over the 4x climb
     info = json.loads((res.out_dir / "run.json").read_text())
     assert info["camera"]["flatport_fit"] == "depth_range" and not info["scale"]["metric"]
 

@@ -217,6 +217,9 @@ class Frontend:
         self.f = 0.5 * (camera.fx + camera.fy)
         # flat port with a metric map: exact-refraction corrections (vbm.slam.refraction), else None
         self.refraction: Any = None
+        # a flat port's central model has its centre c metres along the axis from the lens
+        # (X_central = X_lens − c·e_z, c < 0: behind it); 0 for a central camera
+        self.axial_offset_m = 0.0
         # the video's own radial falloff, removed before CLAHE (vbm.slam.flatfield), else None
         self.flat_field: Any = None
 

@@ -270,6 +270,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     np.random.seed(seed)
     fe = Frontend(cinfo.central, cfg["frontend"], proc.resize_mask(user_mask), proc.input_size)
     fe.refraction = refraction
+    fe.axial_offset_m = float(cinfo.approx.axial_offset_m) if cinfo.approx is not None else 0.0
     flat_field_info: dict[str, Any] = {"used": False}
     if bool(cfg["frontend"]["flat_field"]["enabled"]):
         fe.flat_field, flat_field_info = _flat_field(reader, cinfo.central, proc.input_size, cfg["frontend"]["flat_field"])

@@ -359,7 +359,11 @@ class SlamSystem:
         # metric, and so do fiducials of known size seen in both views (--scale-markers)
         alive = pids[m.alive[pids]]
         _, z = project(np.eye(4), m.xyz[alive])
-        s = float(self.cfg["scale"]["altitude_m"] or 1.0) / float(np.median(z))
+        alt = self.cfg["scale"]["altitude_m"]
+        # the altitude is the lens'; behind a flat port the tracker's centre (the central model's)
+        # lies |c| further back, so the points' depths from it are altitude − c (tube: +1.1 cm,
+        # 1.9 % at 0.6 m; deep glass +2.3 cm)
+        s = (float(alt) - self.fe.axial_offset_m if alt is not None else 1.0) / float(np.median(z))
         if st.get("marker_scale") is not None:
             from vbm.slam.marker_scale import marker_scale
             # again on the bundle-adjusted second view (the pair was accepted on the first estimate)
