@@ -404,6 +404,9 @@ refinement:                     # offline pass after the last frame, for recorde
                                 # solution (1e-14), 1920x1080 survey 156 images 2.66 -> 2.29 s CPU, reef_lens 170 3.29 -> 2.65
   huber_px: 2.0                 # Huber loss scale (px)
   ba_outlier_px: 3.0            # keyframe observations above this after the BA are removed
+  ba_refraction_passes: 2       # exact refraction: that BA this many times, the corrections taken again at each solution
+                                # (housings survey 640x480, seeds 0 1 2, 1 -> 2: deep glass RPE 0.364/0.477/0.473 ->
+                                # 0.356/0.457/0.457 %, 30 mm tube 0.357/0.613/0.480 -> 0.348/0.499/0.470 %; +4-16 s CPU)
 
 outputs:
   min_observations: 3           # map_filtered.ply keeps points seen by at least this many keyframes

@@ -330,3 +330,66 @@ def test_exact_initial_ba_removes_the_central_models_bias_of_the_first_pair():
     alive = pids[m.alive[pids]]
     assert float(np.median(project(np.eye(4), m.xyz[alive])[1])) == pytest.approx(z_true, rel=1e-3)
     np.testing.assert_allclose(k1.T_cw[:3, 3], T_rel[:3, 3], atol=2e-4)
+
+
+def _deep_glass_map(perturb: bool):
+    """A metric map behind the deep glass port (noise-free exact observations) for the refinement's
+    global BA: 6 keyframes over a seabed at 0.55-0.7 m, its points and poses knocked off the truth."""
+    from vbm.camera.opencv import OpenCVCamera
+    from vbm.slam.map import Map
+    from vbm.slam.refraction import ExactRefraction
+    lens = OpenCVCamera(320, 240, 228.5, 228.5, 159.5, 119.5, -0.06, 0.01, 0.0, 0.0, 0.0)
+    cam = FlatPortCamera(lens, housing_preset("deep_glass_port"))
+    approx = cam.central_approximation_range(0.5, 3.0)
+    C, c = approx.camera, approx.axial_offset_m
+    shift = np.eye(4)
+    shift[2, 3] = -c                                           # X_central = X_lens − c·e_z
+    rng = np.random.default_rng(5)
+    X = np.c_[rng.uniform([-0.3, -0.2], [0.6, 0.25], (1500, 2)), rng.uniform(-0.08, 0.08, 1500)]
+    m = Map()
+    pids = m.add_points(X + (rng.normal(0, 0.01, X.shape) if perturb else 0), np.zeros((len(X), 32), np.uint8),
+                        np.zeros((len(X), 3), np.uint8))
+    truth = []
+    for k in range(6):
+        T = shift @ np.linalg.inv(look_down_pose(0.06 * k, 0.01 * k, 0.55 + 0.03 * k, yaw=0.02 * k, roll=0.01))
+        truth.append(T)
+        Xc = X @ T[:3, :3].T + T[:3, 3] + [0.0, 0.0, c]          # lens frame
+        u, ok = cam.project(Xc)
+        ok &= np.all((u > 2) & (u < [317, 237]), axis=1)
+        T0 = T.copy()
+        if perturb and k > 0:
+            T0[:3, 3] += rng.normal(0, 0.005, 3)
+        m.add_observations(m.new_keyframe(k, 0.1 * k, T0), pids[ok], C.undistort(u[ok]))
+    return m, C, ExactRefraction(cam, approx, 1.0), truth
+
+
+def test_refinement_global_ba_passes_reach_the_exact_optimum():
+    """The refinement's global BA solves on observations corrected at the estimate it starts from;
+    the corrections depend on where the points are (in metres), so one solve stops short of the
+    exact optimum (here the truth: noise-free) and each further pass, corrected again at the last
+    solution, closes on it (``refinement.ba_refraction_passes``)."""
+    from types import SimpleNamespace
+    from vbm.slam.refinement import _global_ba
+    from vbm.slam.run import default_config
+    from vbm.slam.tracking import project
+
+    def exact_rms_px(m, C, rf) -> float:
+        r = []
+        for kf in m.keyframes.values():
+            a = m.alive[kf.pids] & (m.n_observations()[kf.pids] >= 2)     # the points the BA adjusts
+            x = rf.correct_keyframe(kf.T_cw, m.xyz[kf.pids[a]], kf.xn[a])
+            r.append(x - project(kf.T_cw, m.xyz[kf.pids[a]])[0])
+        return float(np.sqrt(np.mean(np.concatenate(r) ** 2))) * C.fx
+
+    m0, C, rf, _ = _deep_glass_map(False)
+    assert exact_rms_px(m0, C, rf) < 1e-6                  # the truth fits exactly
+    rms = {}
+    for passes in (1, 3):
+        m, C, rf, _ = _deep_glass_map(True)
+        cfg = {**default_config()["refinement"], "ba_refraction_passes": passes, "ba_iterations": 30}
+        slam = SimpleNamespace(map=m, fe=SimpleNamespace(camera=C, refraction=rf),
+                               atlas=SimpleNamespace(segment_first_kf={0: 0}))
+        _global_ba(slam, {}, {}, cfg)
+        rms[passes] = exact_rms_px(m, C, rf)
+    print("exact residual RMS px after the global BA, passes 1 / 3:", rms)
+    assert rms[3] < 0.3 * rms[1], rms

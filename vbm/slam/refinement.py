@@ -1028,55 +1028,66 @@ def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], p
     n_max = int(cfg["ba_max_frames"])
     if len(frames) > n_max:
         frames = [frames[j] for j in np.unique(np.linspace(0, len(frames) - 1, n_max).round().astype(int))]
-    n_obs = m.n_observations()
-    pts = np.flatnonzero(m.alive[: m.n_points] & (n_obs >= 2))
-    if len(kfs) < 2 or len(pts) < 10:
-        return {"frames": 0, "observations": 0, "outliers": 0, "iterations": 0, "frame_T": {}}
-    index_of = np.full(m.n_points, -1, np.int64)
-    index_of[pts] = np.arange(len(pts))
     f = np.array([cam.fx, cam.fy])
     c = np.array([cam.cx, cam.cy])
-    ids, Ts, ok_, opt_, uv_ = [], [], [], [], []
-    for k in kfs:
-        kf = m.keyframes[k]
-        j = index_of[kf.pids] if len(kf.pids) else np.zeros(0, np.int64)
-        sel = j >= 0
-        ok_.append(np.full(int(sel.sum()), len(ids)))
-        opt_.append(j[sel])
-        xn = kf.xn[sel] if rf is None else rf.correct_keyframe(kf.T_cw, m.xyz[kf.pids[sel]], kf.xn[sel])
-        uv_.append(xn * f + c)
-        ids.append(k)
-        Ts.append(kf.T_cw)
-    n_per = int(cfg["ba_frame_observations"])
-    for i in frames:
-        pid, xn = frame_obs[i]
-        j = index_of[pid]
-        sel = np.flatnonzero(j >= 0)
-        if len(sel) > n_per:               # an even subset: the frame's pose needs no more, the BA stays small
-            sel = sel[np.linspace(0, len(sel) - 1, n_per).round().astype(int)]
-        ok_.append(np.full(len(sel), len(ids)))
-        opt_.append(j[sel])
-        xs = xn[sel].astype(float)
-        if rf is not None:
-            xs = rf.correct_keyframe(poses[i], m.xyz[pts[j[sel]]], xs)
-        uv_.append(xs * f + c)
-        ids.append(-1 - i)                 # negative: not a keyframe (apply_solution skips it)
-        Ts.append(poses[i])
-    fixed_ids = set()                      # each segment's gauge: its first keyframe held
-    for s in {m.keyframes[k].segment for k in kfs}:
-        seg_kfs = [k for k in kfs if m.keyframes[k].segment == s]
-        k0 = slam.atlas.segment_first_kf.get(s)
-        fixed_ids.add(k0 if k0 in seg_kfs else seg_kfs[0])
-    kfs_arr = np.array(ids, np.int64)
-    pb = BAProblem(kfs_arr, np.isin(kfs_arr, list(fixed_ids)), np.array(Ts), pts, m.xyz[pts].copy(),
-                   np.concatenate(ok_), np.concatenate(opt_), np.concatenate(uv_),
-                   (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height), float(cfg["huber_px"]),
-                   int(cfg["ba_iterations"]), float(cfg["ba_function_tolerance"]), int(cfg["ba_dense_max_images"]))
-    sol = solve_problem(pb)
-    res = apply_solution(m, pb, sol, float(cfg["ba_outlier_px"]), rf)
-    frame_T = {-1 - int(k): sol.T_cw[n] for n, k in enumerate(ids) if k < 0}
-    return {"frames": len(frames), "observations": int(len(pb.obs_kf)), "outliers": res.n_outliers,
-            "iterations": sol.iterations, "frame_T": frame_T}
+    # exact refraction: the corrections are taken at the current estimate, so the BA's optimum with
+    # them is the exact one only once they no longer move; each further pass takes them again at
+    # the previous pass' solution (frames at their BA poses)
+    passes = max(1, int(cfg["ba_refraction_passes"])) if rf is not None else 1
+    n_outliers, n_iter, frame_T, poses, n_ba_obs = 0, 0, {}, dict(poses), None
+    for _ in range(passes):
+        n_obs = m.n_observations()
+        pts = np.flatnonzero(m.alive[: m.n_points] & (n_obs >= 2))
+        if len(kfs) < 2 or len(pts) < 10:
+            break
+        index_of = np.full(m.n_points, -1, np.int64)
+        index_of[pts] = np.arange(len(pts))
+        ids, Ts, ok_, opt_, uv_ = [], [], [], [], []
+        for k in kfs:
+            kf = m.keyframes[k]
+            j = index_of[kf.pids] if len(kf.pids) else np.zeros(0, np.int64)
+            sel = j >= 0
+            ok_.append(np.full(int(sel.sum()), len(ids)))
+            opt_.append(j[sel])
+            xn = kf.xn[sel] if rf is None else rf.correct_keyframe(kf.T_cw, m.xyz[kf.pids[sel]], kf.xn[sel])
+            uv_.append(xn * f + c)
+            ids.append(k)
+            Ts.append(kf.T_cw)
+        n_per = int(cfg["ba_frame_observations"])
+        for i in frames:
+            pid, xn = frame_obs[i]
+            j = index_of[pid]
+            sel = np.flatnonzero(j >= 0)
+            if len(sel) > n_per:               # an even subset: the frame's pose needs no more, the BA stays small
+                sel = sel[np.linspace(0, len(sel) - 1, n_per).round().astype(int)]
+            ok_.append(np.full(len(sel), len(ids)))
+            opt_.append(j[sel])
+            xs = xn[sel].astype(float)
+            if rf is not None:
+                xs = rf.correct_keyframe(poses[i], m.xyz[pts[j[sel]]], xs)
+            uv_.append(xs * f + c)
+            ids.append(-1 - i)                 # negative: not a keyframe (apply_solution skips it)
+            Ts.append(poses[i])
+        fixed_ids = set()                      # each segment's gauge: its first keyframe held
+        for s in {m.keyframes[k].segment for k in kfs}:
+            seg_kfs = [k for k in kfs if m.keyframes[k].segment == s]
+            k0 = slam.atlas.segment_first_kf.get(s)
+            fixed_ids.add(k0 if k0 in seg_kfs else seg_kfs[0])
+        kfs_arr = np.array(ids, np.int64)
+        pb = BAProblem(kfs_arr, np.isin(kfs_arr, list(fixed_ids)), np.array(Ts), pts, m.xyz[pts].copy(),
+                       np.concatenate(ok_), np.concatenate(opt_), np.concatenate(uv_),
+                       (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height), float(cfg["huber_px"]),
+                       int(cfg["ba_iterations"]), float(cfg["ba_function_tolerance"]), int(cfg["ba_dense_max_images"]))
+        sol = solve_problem(pb)
+        n_iter += sol.iterations
+        n_outliers += apply_solution(m, pb, sol, float(cfg["ba_outlier_px"]), rf).n_outliers
+        frame_T = {-1 - int(k): sol.T_cw[n] for n, k in enumerate(ids) if k < 0}
+        poses.update(frame_T)
+        n_ba_obs = int(len(pb.obs_kf))
+    if n_ba_obs is None:
+        return {"frames": 0, "observations": 0, "outliers": 0, "iterations": 0, "frame_T": {}}
+    return {"frames": len(frames), "observations": n_ba_obs, "outliers": n_outliers, "iterations": n_iter,
+            "frame_T": frame_T}
 
 
 def _write_back(slam: Any, refined: dict[int, np.ndarray]) -> int:
