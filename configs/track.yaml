@@ -299,6 +299,23 @@ registration:                   # after the last frame (recorded input): every f
     velocity_scale: true        # neither gives a scale: the baseline the camera's speed between the neighbour and the
                                 # frame beyond it predicts (constant velocity; the 1 fps survey's first frame, whose
                                 # band of overlap holds relief the plane test refuses)
+  sift:                         # ORB's two views fail too (a turn at 1 fps): the motion to the neighbour keyframe
+                                # from SIFT, its scale from the SIFT tracks over the neighbour, the record beyond it
+                                # and the frame (_Registrar.sift_view, vbm/slam/sift_pair.py). Off: on the 1 fps
+                                # survey it placed 2 frames (seed 0: still 7 maps, main map 0.092 -> 0.098 % ATE;
+                                # seed 1, not tuned on: 90.7 -> 91.1 % posed, 2 -> 3 maps): the frames left in small
+                                # maps are 2-10 records from the main map (README, 2026-12-18)
+    enabled: false
+    records: 2                  # SIFT extracted on the records this near a frame to register
+    n_features: 2000            # SIFT keypoints per image (~50 ms at 640x480)
+    ratio: 0.8                  # Lowe ratio of RootSIFT matches
+    epipolar_px: 2.0            # ORB keypoints within this distance of their epipolar line under SIFT's motion compete
+    orb_ratio: 0.8              # best / second-best Hamming ratio among them
+    max_hamming: 64             # ORB descriptor distance accepted (of 256 bits)
+    depth_spread: 1.5           # ORB points kept between the SIFT points' 5th / 95th depth percentiles / and x this
+    inlier_px: 2.0              # three-view scale: a SIFT track's reprojection in the two other views at most this
+    three_view_min_tracks: 8    # SIFT tracks over the three views that agree on the scale, at least
+    three_view_min_parallax_deg: 0.5
   small_maps:                   # the frames of a small map (a 1 fps survey's turn: 3-6 frames, too few points for a
                                 # Sim(3) to be verified) registered one by one into the main map, which holds the frames
                                 # before and after it in time; a frame that fails keeps its pose in its own map

@@ -37,10 +37,15 @@ one that fails keeps its pose in its own map. A small map with frames registered
 whole by them (``_bridge_small_maps``: by their two poses, as a shared frame, its scale from the
 span between two of them, the depths seen from one, or the camera's speed), and the passes run
 again from its frames (``small_maps.bridge_rounds``).
+
+With ``sift`` on (off by default: see configs/track.yaml), a frame that neither PnP nor ORB's two
+views place is tried by SIFT from its neighbour keyframe, scaled by the SIFT tracks it shares with
+that neighbour and the record beyond it (``sift_view``, ``vbm.slam.sift_pair``).
 """
 from __future__ import annotations
 
 import time
+from collections import defaultdict
 from dataclasses import dataclass
 from typing import Any, Iterable
 
@@ -146,6 +151,10 @@ class _Registrar:
         self.plane_cfg = slam.cfg["relocalization"]["bridge"]["plane"]
         self.window = int(cfg["window"])
         self.stats = {"guided": 0, "place_recognition": 0, "two_view": 0}
+        if bool(cfg["sift"]["enabled"]):
+            self.stats["sift_view"] = 0
+        self.sift: dict[int, tuple[Any, np.ndarray]] = {}   # record -> (SIFT features, normalised), for sift_view
+        self.sift_refused: dict[str, int] = defaultdict(int)
         # frames of small maps: record -> (pose in its own map, that map); and every record's pose
         # in the small maps that see its frame (record -> {map: pose}: a twin keyframe, or the
         # record's own pose before it was registered elsewhere)
@@ -233,13 +242,21 @@ class _Registrar:
         out = self._checked(best, xn_all, min_inl) if best is not None else None
         if out is None and bool(self.cfg["two_view"]["enabled"]):
             out = self.two_view(i, kp_px, kp_desc, poses, seed, target)
+        out = self._in_target(i, out, poses, target)
+        if out is None and self.sift:     # (also when ORB's pose was refused by the small map's own)
+            out = self._in_target(i, self.sift_view(i, kp_px, kp_desc, poses, target), poses, target)
+        if out is not None:
+            self.stats[out.how] = self.stats.get(out.how, 0) + 1
+        return out
+
+    def _in_target(self, i: int, out: Registered | None, poses: list[tuple[np.ndarray, int, int] | None],
+                   target: int | None) -> Registered | None:
+        """``out`` if it may stand: with ``target``, in that map and agreeing with the frame's own map."""
         if out is not None and target is not None:
             agree, n_checked = self._agrees(i, out, poses)
             if out.segment != target or not agree or \
                     (out.n_inliers < int(self.cfg["min_inliers"]) and n_checked == 0):
-                out = None
-        if out is not None:
-            self.stats[out.how] += 1
+                return None
         return out
 
     def _agrees(self, i: int, res: Registered, poses: list[tuple[np.ndarray, int, int] | None]) -> tuple[bool, int]:
@@ -357,22 +374,84 @@ class _Registrar:
                 scale, how_scale = self._velocity_baseline(i, j, poses), "velocity"
             if scale is None:
                 continue
-            T_rel[:3, 3] *= scale
-            T_cw = T_rel @ kf.T_cw
-            # the keyframe's matched map points back the pose (observations of the frame); the
-            # others are new points, in world coordinates
-            pid = kf.kp_pid[ti]
-            known = ok & (pid >= 0) & m.alive[np.maximum(pid, 0)] & (m.segment[np.maximum(pid, 0)] == kf.segment)
-            fresh = ok & (pid < 0)
-            Xw = (pose_inverse(kf.T_cw) @ np.c_[scale * X1[fresh], np.ones(int(fresh.sum()))].T).T[:, :3]
-            xp, _ = project(T_cw, m.xyz[pid[known]]) if known.any() else (np.zeros((0, 2)), None)
-            rms = float(np.sqrt(np.mean(np.sum((xp - x2[known]) ** 2, 1)))) * f if known.any() else 0.0
-            if int(known.sum()) >= int(tv["min_known"]) and \
-                    np.median(np.linalg.norm(xp - x2[known], axis=1)) * f > float(tv["max_known_px"]):
-                continue                  # the map's own points disagree with the scaled two-view pose
-            return Registered(T_cw, kf.segment, k, int(ok.sum()), rms, qi[known], pid[known], "two_view",
-                              (Xw, qi[fresh], ti[fresh]), ti[known], how_scale)
+            out = self._two_view_result(kf, k, T_rel, scale, qi, ti, x2, X1, ok, how_scale, "two_view")
+            if out is not None:
+                return out
         return None
+
+    def sift_view(self, i: int, kp_px: np.ndarray, kp_desc: np.ndarray,
+                  poses: list[tuple[np.ndarray, int, int] | None], target: int | None = None) -> Registered | None:
+        """Record ``i`` located from its neighbour keyframe j by SIFT, scaled by three views.
+
+        Where ORB's two views fail (a turn at 1 fps: the pair shares a strip of seabed, ORB's
+        ratio test over the image keeps few right matches), SIFT gives the motion j -> i up to
+        scale (``sift_pair.initialize_by_sift``: its points are ORB keypoints matched along the
+        epipolar lines) and the SIFT tracks over the record beyond j, j and i give its scale
+        in the map (``sift_pair.three_view_scale``: j and the record beyond it posed there). The
+        pose is then that of a two-view registration (``_two_view_result``)."""
+        from vbm.slam.sift_pair import initialize_by_sift, three_view_scale
+        m, fe, tv = self.m, self.fe, self.cfg["two_view"]
+        sc = self.cfg["sift"]
+        if i not in self.sift:
+            return None
+        icfg = {**self.slam.cfg["initializer"], "min_triangulated": int(tv["min_inliers"])}
+        f = float(fe.f)
+        xn_all = fe.normalize(kp_px)
+        for j in self._neighbours(i, poses, target):
+            b = j + (1 if j > i else -1)
+            k = poses[j][2]
+            kf = m.keyframes.get(k)
+            refused = self.sift_refused
+            if kf is None or kf.frame != self.slam.records[j].index or not len(kf.desc):
+                refused["neighbour not a keyframe"] += 1
+                continue
+            if not (0 <= b < len(poses)) or poses[b] is None or poses[b][1] != poses[j][1] or \
+                    j not in self.sift or b not in self.sift:
+                refused["record beyond the neighbour not posed"] += 1
+                continue
+            (sj, xj), (si, xi), (sb, xb) = self.sift[j], self.sift[i], self.sift[b]
+            res, ti, qi = initialize_by_sift(sj, si, xj, xi, kf.kp_xn.astype(float), kf.desc, xn_all, kp_desc, f,
+                                             icfg, sc)
+            if not res.ok or res.median_parallax_deg < float(tv["min_median_parallax_deg"]):
+                refused[(res.reason.split(":")[0] if not res.ok else "parallax") + f" (gap {abs(j - i)})"] += 1
+                continue
+            T_rel = res.T_cw                     # j's camera -> i's, view j's median SIFT depth 1
+            hint = three_view_scale(sb, sj, si, xb, xj, xi, poses[b][0] @ pose_inverse(poses[j][0]), T_rel, f, sc)
+            if hint is None or not hint[1] <= float(tv["max_scale_error"]):
+                refused["three-view scale"] += 1
+                continue
+            ok = res.good
+            out = self._two_view_result(kf, k, T_rel, float(np.exp(hint[0])), qi, ti, xn_all[qi], res.X, ok,
+                                        "three views", "sift_view")
+            if out is not None:
+                return out
+            refused["map points disagree"] += 1
+        return None
+
+    def _two_view_result(self, kf: KeyFrame, k: int, T_rel: np.ndarray, scale: float, qi: np.ndarray,
+                         ti: np.ndarray, x2: np.ndarray, X1: np.ndarray, ok: np.ndarray, how_scale: str,
+                         how: str) -> Registered | None:
+        """The frame's pose from keyframe ``kf`` by the relative pose ``T_rel`` (two-view units) times
+        ``scale``: the keyframe's matched map points (``ti`` its keypoints, ``qi`` the frame's, ``ok``
+        the matches that triangulated, ``X1`` in the keyframe's camera) back the pose, the others become
+        new points; None when the map's own points disagree with it."""
+        m, tv, f = self.m, self.cfg["two_view"], float(self.fe.f)
+        T_rel = T_rel.copy()
+        T_rel[:3, 3] *= scale
+        T_cw = T_rel @ kf.T_cw
+        # the keyframe's matched map points back the pose (observations of the frame); the
+        # others are new points, in world coordinates
+        pid = kf.kp_pid[ti]
+        known = ok & (pid >= 0) & m.alive[np.maximum(pid, 0)] & (m.segment[np.maximum(pid, 0)] == kf.segment)
+        fresh = ok & (pid < 0)
+        Xw = (pose_inverse(kf.T_cw) @ np.c_[scale * X1[fresh], np.ones(int(fresh.sum()))].T).T[:, :3]
+        xp, _ = project(T_cw, m.xyz[pid[known]]) if known.any() else (np.zeros((0, 2)), None)
+        rms = float(np.sqrt(np.mean(np.sum((xp - x2[known]) ** 2, 1)))) * f if known.any() else 0.0
+        if int(known.sum()) >= int(tv["min_known"]) and \
+                np.median(np.linalg.norm(xp - x2[known], axis=1)) * f > float(tv["max_known_px"]):
+            return None               # the map's own points disagree with the scaled two-view pose
+        return Registered(T_cw, kf.segment, k, int(ok.sum()), rms, qi[known], pid[known], how,
+                          (Xw, qi[fresh], ti[fresh]), ti[known], how_scale)
 
     def _velocity_baseline(self, i: int, j: int, poses: list[tuple[np.ndarray, int, int] | None]) -> float | None:
         """The distance from neighbour ``j`` to frame ``i`` (map units) if the camera keeps the speed
@@ -695,20 +774,34 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
     todo.update({slam.records[i].index: i for i in small})
     last = max(todo)
     feats: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}   # record -> (px, desc, colours)
+    sift_on = bool(cfg["sift"]["enabled"])
+    # SIFT for ``sift_view``: the frames to register and the records near them (neighbours, and the ones beyond)
+    reach = int(cfg["sift"]["records"])
+    near = {j for i in todo.values() for j in range(i - reach, i + reach + 1)} if sift_on else set()
+    rec_index = {r.index: i for i, r in enumerate(slam.records)}
+    sift: dict[int, tuple[Any, np.ndarray]] = {}
+    last = max(last, max((slam.records[j].index for j in near if 0 <= j < len(slam.records)), default=last))
     for fr in frames:
         i = todo.get(int(fr.index))
-        if i is not None:
+        j = rec_index.get(int(fr.index))
+        if i is not None or j in near:
             gray = getattr(fr, "gray", None)
             hazy = getattr(fr, "hazy", None)
             if gray is None:
                 gray = slam.fe.preprocess(fr.image)
                 hazy = slam.fe.last_hazy
+            if j in near:
+                from vbm.slam.sift_pair import SiftFeatures
+                sf = SiftFeatures(gray, int(cfg["sift"]["n_features"]), slam.fe.mask)
+                sift[j] = (sf, slam.fe.normalize(sf.px))
+        if i is not None:
             slam.fe.hazy = bool(hazy)          # as tracking saw the frame
             px, desc = slam.fe.detect(gray, wide=True)
             feats[i] = (px, desc, slam.fe.colors(fr.image, px))
         if int(fr.index) >= last:
             break
     reg = _Registrar(slam, cfg)
+    reg.sift = sift
     for i, seg in small.items():
         reg.own[i] = (poses[i][0], seg)
         reg.twin.setdefault(i, {})[seg] = poses[i][0]
@@ -745,7 +838,9 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
                               "maps_left": len(left), "bridged": bridged,
                               "registered_frames": sorted(slam.records[i].index for i in moved_all)[:1000]})
     out.update({"registered": len(done), "registered_frames": sorted(slam.records[i].index for i in done)[:1000],
-                "tried": len(feats), "by": dict(reg.stats), "new_keyframes": n_kf, "new_points": n_points,
+                "tried": len(feats), "by": dict(reg.stats),
+                **({"sift_view_refused": dict(reg.sift_refused)} if sift_on else {}),
+                "new_keyframes": n_kf, "new_points": n_points,
                 "time_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)})
     return out
 
@@ -771,8 +866,9 @@ def _passes(slam: Any, reg: _Registrar, cfg: dict[str, Any], poses: list[tuple[n
                 continue
             r = slam.records[i]
             kf = None
-            if as_kf or res.how == "two_view":     # a two-view pose rests on its new points: they must join
-                min_new = 0 if res.how == "two_view" else int(cfg["keyframe_min_new_points"])
+            two_view = res.how in ("two_view", "sift_view")
+            if as_kf or two_view:     # a two-view pose rests on its new points: they must join
+                min_new = 0 if two_view else int(cfg["keyframe_min_new_points"])
                 kf, n_new = _add_keyframe(slam, r, res, px, desc, col,
                                           {**cfg["two_view"], "keyframe_min_new_points": min_new})
                 n_points += n_new
