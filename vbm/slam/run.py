@@ -508,7 +508,8 @@ def _scale_info(cfg: dict[str, Any], marker_events: list[dict[str, Any]] | None 
     if alt is not None:
         return {"metric": True, "source": "altitude", "altitude_m": float(alt),
                 "note": "map and trajectory in metres: the first keyframe's median point depth was set to "
-                        "the known altitude (monocular scale may still drift along the dive)"}
+                        "the known altitude of the lens (behind a flat port, from the central model's centre: "
+                        "plus -axial_offset_m; monocular scale may still drift along the dive)"}
     return {"metric": False, "source": None,
             "note": "monocular: arbitrary units (the first keyframe's median point depth is 1)"}
 
