@@ -266,12 +266,23 @@ def test_keyframe_refit_after_a_local_ba_lands():
     assert np.linalg.norm(pose_inverse(refit)[:3, 3] - pose_inverse(T_true)[:3, 3]) < 2e-3
 
 
+def _deep_glass_320():
+    """A 320x240 lens behind the deep glass port, its depth-range central approximation (0.5-3 m)
+    and ``shift``: the lens frame to that model's centre (its axial offset)."""
+    from vbm.camera.opencv import OpenCVCamera
+    lens = OpenCVCamera(320, 240, 228.5, 228.5, 159.5, 119.5, -0.06, 0.01, 0.0, 0.0, 0.0)
+    cam = FlatPortCamera(lens, housing_preset("deep_glass_port"))
+    approx = cam.central_approximation_range(0.5, 3.0)
+    shift = np.eye(4)
+    shift[2, 3] = -approx.axial_offset_m                       # X_central = X_lens − c·e_z
+    return cam, approx, shift
+
+
 def test_exact_initial_ba_removes_the_central_models_bias_of_the_first_pair():
     """The first two views are found and bundle-adjusted through the central model (no metres
     yet); behind a thick port that biases a short baseline's relative rotation, and local BA then
     holds the pair fixed. Once metric, the pair is adjusted again on exact residuals (noise-free
     here, so the truth is its optimum): the bias must go, the median depth (the scale) stay."""
-    from vbm.camera.opencv import OpenCVCamera
     from vbm.slam.initializer import initialize
     from vbm.slam.map import Map
     from vbm.slam.optimizer import bundle_adjust
@@ -280,12 +291,8 @@ def test_exact_initial_ba_removes_the_central_models_bias_of_the_first_pair():
     from vbm.slam.tracking import project
 
     cfg = default_config()
-    lens = OpenCVCamera(320, 240, 228.5, 228.5, 159.5, 119.5, -0.06, 0.01, 0.0, 0.0, 0.0)
-    cam = FlatPortCamera(lens, housing_preset("deep_glass_port"))
-    approx = cam.central_approximation_range(0.5, 3.0)
+    cam, approx, shift = _deep_glass_320()
     C, c = approx.camera, approx.axial_offset_m
-    shift = np.eye(4)
-    shift[2, 3] = -c                                           # X_central = X_lens − c·e_z
     T0 = shift @ np.linalg.inv(look_down_pose(0.0, 0.0, 0.6))   # world -> central frame
     T1 = shift @ np.linalg.inv(look_down_pose(0.0, 0.03, 0.59, pitch=0.002))
     rng = np.random.default_rng(3)
@@ -335,15 +342,10 @@ def test_exact_initial_ba_removes_the_central_models_bias_of_the_first_pair():
 def _deep_glass_map(perturb: bool):
     """A metric map behind the deep glass port (noise-free exact observations) for the refinement's
     global BA: 6 keyframes over a seabed at 0.55-0.7 m, its points and poses knocked off the truth."""
-    from vbm.camera.opencv import OpenCVCamera
     from vbm.slam.map import Map
     from vbm.slam.refraction import ExactRefraction
-    lens = OpenCVCamera(320, 240, 228.5, 228.5, 159.5, 119.5, -0.06, 0.01, 0.0, 0.0, 0.0)
-    cam = FlatPortCamera(lens, housing_preset("deep_glass_port"))
-    approx = cam.central_approximation_range(0.5, 3.0)
+    cam, approx, shift = _deep_glass_320()
     C, c = approx.camera, approx.axial_offset_m
-    shift = np.eye(4)
-    shift[2, 3] = -c                                           # X_central = X_lens − c·e_z
     rng = np.random.default_rng(5)
     X = np.c_[rng.uniform([-0.3, -0.2], [0.6, 0.25], (1500, 2)), rng.uniform(-0.08, 0.08, 1500)]
     m = Map()
