@@ -100,9 +100,20 @@ def _matches(kind: str, value: Any) -> bool:
             "a mapping": lambda v: isinstance(v, Mapping)}[kind](value)
 
 
+# The lowest value of a config's numbers (dotted key, or "*" for every number): configs/track.yaml's
+# numbers all count or measure something (sizes, pixel thresholds, iterations, times, weights), so
+# none may be negative - a negative one reaches OpenCV's or Ceres' own checks, which abort the run
+# with their traceback - except where a sign means something (``fast_klt_levels: -1``: off).
+SETTING_FLOORS: dict[str, dict[str, float]] = {
+    "track": {"*": 0.0, "refinement.fast_klt_levels": -1.0},
+}
+
+
 def check_settings(defaults: Mapping[str, Any], overrides: Mapping[str, Any] | None,
-                   source: str | Path | None = None, prefix: str = "") -> None:
-    """Refuse an override key that the defaults do not have, or a value of another type.
+                   source: str | Path | None = None, prefix: str = "",
+                   floors: Mapping[str, float] | None = None) -> None:
+    """Refuse an override key that the defaults do not have, a value of another type, or a number
+    below its floor (``floors``: see ``SETTING_FLOORS``).
 
     A misspelt key (``trackng:``) would otherwise be accepted and silently ignored, and a string
     where a number belongs would fail deep inside the run. Keys are named dotted
@@ -126,8 +137,13 @@ def check_settings(defaults: Mapping[str, Any], overrides: Mapping[str, Any] | N
         if not _matches(kind, value):
             raise ConfigError(f"expected {kind} (default {_value_text(base)}), got {_value_text(value)}",
                               path=source, field=name)
+        if kind == "a number" and value is not None and floors:
+            low = floors.get(name, floors.get("*"))
+            if low is not None and value < low:
+                raise ConfigError(f"expected a number >= {low:g} (default {_value_text(base)}), got "
+                                  f"{_value_text(value)}", path=source, field=name)
         if kind == "a mapping" and value is not None:
-            check_settings(base, value, source, prefix=f"{name}.")
+            check_settings(base, value, source, prefix=f"{name}.", floors=floors)
 
 
 def _value_text(value: Any) -> str:
@@ -147,5 +163,5 @@ def load_user_config(name: str, path: str | Path | None) -> dict[str, Any]:
     if path is None:
         return {}
     data = load_yaml(path)
-    check_settings(load_config(name), data, source=path)
+    check_settings(load_config(name), data, source=path, floors=SETTING_FLOORS.get(name))
     return data
