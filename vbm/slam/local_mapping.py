@@ -27,6 +27,16 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return _POPCOUNT[np.bitwise_xor(a, b)].sum(-1)
 
 
+def one_to_one(query: np.ndarray, train: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Matches (query, train) with each train index kept once: a keypoint claimed twice goes to
+    the closest descriptor (ties: the lower query index). Sorted by train index."""
+    q, t = np.asarray(query, np.int64), np.asarray(train, np.int64)
+    o = np.lexsort((q, np.asarray(dist, float), t))
+    q, t = q[o], t[o]
+    first = np.r_[True, t[1:] != t[:-1]] if len(t) else np.zeros(0, bool)
+    return q[first], t[first]
+
+
 def triangulate_candidates(m: Map, tracks: Tracks, kf: KeyFrame, xn_cur: np.ndarray, f: float,
                            cfg: dict[str, Any], refraction=None) -> int:
     """Turn candidate tracks with enough parallax into map points; drop inconsistent ones.
@@ -105,13 +115,7 @@ def match_projected(px_proj: np.ndarray, desc_proj: np.ndarray, kp_px: np.ndarra
     pi = np.flatnonzero(ok)
     if not len(pi):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    kj = bj[ok]
-    hb = best[ok]
-    # one-to-one: a keypoint claimed twice goes to the closest descriptor
-    o = np.lexsort((pi, hb, kj))
-    pi, kj = pi[o], kj[o]
-    first = np.r_[True, kj[1:] != kj[:-1]]
-    return pi[first], kj[first]
+    return one_to_one(pi, bj[ok], best[ok])
 
 
 def search_local_map(m: Map, tracks: Tracks, kf: KeyFrame, fe: Frontend, kp_px: np.ndarray,

@@ -15,7 +15,7 @@ import numpy as np
 
 from vbm.slam.bow import Vocabulary
 from vbm.slam.frontend import Frontend
-from vbm.slam.local_mapping import match_projected
+from vbm.slam.local_mapping import match_projected, one_to_one
 from vbm.slam.map import Map
 from vbm.slam.tracking import estimate_pose, project
 
@@ -43,11 +43,7 @@ def match_descriptors(d1: np.ndarray, d2: np.ndarray, ratio: float, max_hamming:
             q.append(pair[0].queryIdx)
             t.append(pair[0].trainIdx)
             dist.append(pair[0].distance)
-    q, t, dist = np.array(q, np.int64), np.array(t, np.int64), np.array(dist)
-    o = np.lexsort((q, dist, t))
-    q, t = q[o], t[o]
-    first = np.r_[True, t[1:] != t[:-1]] if len(t) else np.zeros(0, bool)
-    return q[first], t[first]
+    return one_to_one(np.array(q, np.int64), np.array(t, np.int64), np.array(dist))
 
 
 def relocalize(m: Map, voc: Vocabulary, fe: Frontend, kp_px: np.ndarray, kp_desc: np.ndarray,

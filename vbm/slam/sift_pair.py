@@ -26,6 +26,8 @@ import numpy as np
 from vbm.geometry.lie import hat
 from vbm.geometry.triangulation import camera_centre, checked_triangulation, parallax_angles
 from vbm.slam.initializer import InitResult, initialize
+from vbm.slam.local_mapping import one_to_one
+from vbm.slam.wide_baseline import masked_ratio_matches
 
 
 class SiftFeatures:
@@ -47,15 +49,8 @@ def match_sift(a: SiftFeatures, b: SiftFeatures, ratio: float) -> tuple[np.ndarr
     if len(a.px) < 2 or len(b.px) < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.desc, b.desc, k=2)
-    rows = [(p[0].queryIdx, p[0].trainIdx, p[0].distance) for p in knn
-            if len(p) == 2 and p[0].distance < ratio * p[1].distance]
-    if not rows:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    r = np.array(rows)
-    o = np.lexsort((r[:, 2], r[:, 1]))
-    r = r[o]
-    first = np.r_[True, r[1:, 1] != r[:-1, 1]]
-    return r[first, 0].astype(np.int64), r[first, 1].astype(np.int64)
+    ok = [p for p in knn if len(p) == 2 and p[0].distance < ratio * p[1].distance]
+    return one_to_one([p[0].queryIdx for p in ok], [p[0].trainIdx for p in ok], [p[0].distance for p in ok])
 
 
 def epipolar_orb_matches(xn1: np.ndarray, d1: np.ndarray, xn2: np.ndarray, d2: np.ndarray, T21: np.ndarray,
@@ -69,25 +64,7 @@ def epipolar_orb_matches(xn1: np.ndarray, d1: np.ndarray, xn2: np.ndarray, d2: n
     lines = np.c_[xn1, np.ones(len(xn1))] @ E.T
     norm = np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-12)[:, None]
     d = np.abs(lines @ np.c_[xn2, np.ones(len(xn2))].T) / norm
-    mask = (d * f < band_px).astype(np.uint8)
-    rows = np.flatnonzero(mask.any(1))
-    if not len(rows):
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(np.ascontiguousarray(d1[rows]), np.ascontiguousarray(d2), k=2,
-                                                    mask=np.ascontiguousarray(mask[rows]))
-    out = []
-    for r, p in zip(rows.tolist(), knn):
-        if not p or p[0].distance > max_hamming:
-            continue
-        if len(p) == 2 and not p[0].distance < ratio * p[1].distance:
-            continue
-        out.append((r, p[0].trainIdx, p[0].distance))
-    if not out:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    a = np.array(out)
-    a = a[np.lexsort((a[:, 2], a[:, 1]))]
-    first = np.r_[True, a[1:, 1] != a[:-1, 1]]
-    return a[first, 0].astype(np.int64), a[first, 1].astype(np.int64)
+    return masked_ratio_matches(d1, d2, d * f < band_px, ratio, max_hamming)
 
 
 def initialize_by_sift(s1: SiftFeatures, s2: SiftFeatures, xn_s1: np.ndarray, xn_s2: np.ndarray,
@@ -99,7 +76,7 @@ def initialize_by_sift(s1: SiftFeatures, s2: SiftFeatures, xn_s1: np.ndarray, xn
     ``s1``/``s2`` with their normalised keypoints ``xn_s1``/``xn_s2``; ``xn1, d1`` / ``xn2, d2``
     the two views' ORB keypoints (normalised) and descriptors. ``icfg`` is the ``initializer``
     section (its thresholds apply to the SIFT fit and to the ORB points), ``scfg`` the
-    ``wide_baseline.sift`` one. Returns (result over the ORB matches, i1, i2): ``result.good``
+    ``registration.sift`` one. Returns (result over the ORB matches, i1, i2): ``result.good``
     and ``result.X`` index the matches (i1[k], i2[k]).
     """
     none = np.zeros(0, np.int64)
@@ -142,7 +119,7 @@ def three_view_scale(sa: SiftFeatures, sb: SiftFeatures, sc: SiftFeatures, xa: n
     turn the three views share a strip of 0-15 % of the image (tens of SIFT tracks, some wrong):
     the scale is a one-parameter RANSAC over the tracks, an inlier being a track whose old point
     projects into c by the new pose so scaled, and whose new point into a, within ``inlier_px``.
-    ``xa, xb, xc``: the SIFT keypoints normalised; ``cfg``: ``wide_baseline.sift``. None with fewer
+    ``xa, xb, xc``: the SIFT keypoints normalised; ``cfg``: ``registration.sift``. None with fewer
     than ``three_view_min_tracks`` inliers.
     """
     ratio = float(cfg["ratio"])

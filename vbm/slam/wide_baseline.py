@@ -27,7 +27,7 @@ import numpy as np
 
 from vbm.geometry.lie import hat, pose_inverse
 from vbm.slam.frontend import Frontend
-from vbm.slam.local_mapping import match_projected
+from vbm.slam.local_mapping import match_projected, one_to_one
 from vbm.slam.map import Map
 from vbm.slam.relocalizer import match_descriptors
 from vbm.slam.tracking import PoseEstimate, Tracks, estimate_pose, project
@@ -145,24 +145,28 @@ def match_epipolar(tracks: Tracks, cand: np.ndarray, m: Map, T_cw: np.ndarray, k
         lines = np.c_[tracks.birth_xn[cand[rows]], np.ones(len(rows))] @ E.T      # [R,3] in the current frame
         d = np.abs(lines @ h2.T) / np.maximum(np.linalg.norm(lines[:, :2], axis=1), 1e-12)[:, None]
         mask[rows] = d < thr
+    ti, kj = masked_ratio_matches(tracks.birth_desc[cand], kp_desc[fk], mask, float(cfg["epipolar_ratio"]),
+                                  int(cfg["max_hamming"]))
+    return cand[ti], fk[kj]
+
+
+def masked_ratio_matches(d1: np.ndarray, d2: np.ndarray, mask: np.ndarray, ratio: float,
+                         max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
+    """Hamming matches (i1, i2), one-to-one, where view 1's descriptor i1 competes only among the
+    d2 that ``mask`` [N1,N2] allows (an epipolar band): the best must be within ``max_hamming``
+    and below ``ratio`` times the second best (a lone candidate passes)."""
     rows = np.flatnonzero(mask.any(1))
     if not len(rows):
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(np.ascontiguousarray(tracks.birth_desc[cand[rows]]),
-                                                    np.ascontiguousarray(kp_desc[fk]), k=2,
-                                                    mask=np.ascontiguousarray(mask[rows]))
-    ratio, mh = float(cfg["epipolar_ratio"]), int(cfg["max_hamming"])
+    knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(np.ascontiguousarray(d1[rows]), np.ascontiguousarray(d2), k=2,
+                                                    mask=np.ascontiguousarray(mask[rows], dtype=np.uint8))
     ti, kj, hb = [], [], []
     for r, pair in zip(rows.tolist(), knn):
-        if not pair or pair[0].distance > mh:
+        if not pair or pair[0].distance > max_hamming:
             continue
         if len(pair) == 2 and not pair[0].distance < ratio * pair[1].distance:
             continue
         ti.append(r)
         kj.append(pair[0].trainIdx)
         hb.append(pair[0].distance)
-    ti, kj, hb = np.array(ti, np.int64), np.array(kj, np.int64), np.array(hb)
-    o = np.lexsort((ti, hb, kj))        # one-to-one: a keypoint claimed twice goes to the closest
-    ti, kj = ti[o], kj[o]
-    first = np.r_[True, kj[1:] != kj[:-1]] if len(kj) else np.zeros(0, bool)
-    return cand[ti[first]], fk[kj[first]]
+    return one_to_one(ti, kj, hb)
