@@ -115,8 +115,40 @@ def main(argv: list[str] | None = None) -> int:
         if err.errno in (errno.EROFS, errno.EACCES, errno.EPERM):
             click.echo(f"vbm: error: {err.filename or 'an output file'}: cannot write ({err.strerror})", err=True)
             return 2
-        raise
+        return _internal_error(err, args)
+    except Exception as err:  # noqa: BLE001 - the last line of defence: never a bare traceback
+        return _internal_error(err, args)
     return rv if isinstance(rv, int) else 0
+
+
+def _internal_error(err: BaseException, args: list[str]) -> int:
+    """An error vbm did not foresee (a bug, or input no check knew): one line and exit 1.
+
+    The traceback is what a bug report needs, so it is not thrown away: with ``-v`` it is printed,
+    otherwise written to a file in the temporary folder that the line names. Exit 1, not 2:
+    a user error (exit 2) was explained; this one was not.
+    """
+    import tempfile
+    import time
+    import traceback
+
+    text = "".join(traceback.format_exception(type(err), err, err.__traceback__))
+    message = " ".join(str(err).split()) or "no message"
+    if len(message) > 200:
+        message = message[:197] + "..."
+    if {"-v", "--verbose"} & set(args):
+        click.echo(text, err=True, nl=False)
+        where = "traceback above"
+    else:
+        try:
+            fd, path = tempfile.mkstemp(prefix=time.strftime("vbm-error-%Y%m%d-%H%M%S-"), suffix=".txt")
+            with os.fdopen(fd, "w") as fh:
+                fh.write(f"vbm {__version__}: vbm {' '.join(args)}\n{text}")
+            where = f"traceback in {path}"
+        except OSError:
+            where = "rerun with -v for the traceback"
+    click.echo(f"vbm: internal error: {type(err).__name__}: {message} ({where}; please report it)", err=True)
+    return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -584,3 +584,33 @@ def test_track_names_a_camera_file_given_as_a_video(tmp_path, capsys):
     line = one_error_line(err)
     assert f"pass it as --camera {SAMPLE / 'camera_true.yaml'}" in line, line
     assert not (tmp_path / "run").exists()
+
+
+# ------------------------------------------------------------------ an error no check foresaw
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_an_unforeseen_error_is_one_line_and_its_traceback_is_kept(tmp_path, capsys, monkeypatch, verbose):
+    """A bug (or input no check knew) deep in a command: one ``vbm: internal error:`` line and exit 1;
+    the traceback goes to a file the line names (``-v``: to the terminal) so a bug report has it."""
+    import vbm.io.camera_file as camera_file
+
+    def broken(*_a, **_k):
+        raise ValueError("operands could not be broadcast together with shapes (3,) (4,)")
+
+    monkeypatch.setattr(camera_file, "save_camera", broken)
+    import tempfile
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    args = ["rescale-camera", SAMPLE / "camera_true.yaml", "--size", "320x240", "-o", tmp_path / "c.yaml"]
+    rc, err = vbm(capsys, *(["-v"] if verbose else []), *args)
+    assert rc == 1
+    lines = [ln for ln in err.splitlines() if ln.startswith("vbm: internal error:")]
+    assert len(lines) == 1, err
+    assert "ValueError: operands could not be broadcast" in lines[0]
+    if verbose:
+        assert "Traceback" in err and "broken" in err
+    else:
+        assert "Traceback" not in err
+        logs = list(tmp_path.glob("vbm-error-*.txt"))
+        assert len(logs) == 1 and str(logs[0]) in lines[0]
+        text = logs[0].read_text()
+        assert "Traceback" in text and "in broken" in text and "rescale-camera" in text

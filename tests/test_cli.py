@@ -104,10 +104,16 @@ def test_user_error_is_one_line_exit_2(fake_command, capsys, exc, line):
     assert captured.out == ""
 
 
-def test_real_bug_is_not_swallowed(fake_command):
+def test_real_bug_is_not_swallowed(fake_command, capsys, tmp_path, monkeypatch):
+    """A bug is not passed off as a user error (exit 2) nor as success: exit 1, named as an internal
+    error, its traceback kept in a file (test_bad_input checks the file and -v)."""
+    import tempfile
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     fake_command(ZeroDivisionError("a bug"))
-    with pytest.raises(ZeroDivisionError):
-        cli_main.main(["fake"])
+    assert cli_main.main(["fake"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("vbm: internal error: ZeroDivisionError: a bug (traceback in ")
+    assert len(list(tmp_path.glob("vbm-error-*.txt"))) == 1
 
 
 def test_quiet_and_verbose_flags_reach_context(monkeypatch):
