@@ -426,3 +426,63 @@ def test_corner_vignetting_and_grey_level_noise_are_what_the_sensor_says():
     assert clean.std() == 0.0
     assert abs(float((noisy - clean).std()) - 3.0) < 0.15
     assert abs(float((noisy - clean).mean())) < 0.1
+
+
+def test_caustics_focus_sunlight_into_a_net_that_moves():
+    from vbm.simulate.caustics import Caustics
+    spec = {"tile_m": 1.0, "grid": 96, "wavelength_m": [0.08, 0.5], "rms_slope": 0.03}
+    c = Caustics.from_config(spec, 2.0, 1.333, 0)
+    E0, E_soon, E1 = c.irradiance(0.0).copy(), c.irradiance(0.004).copy(), c.irradiance(1.0).copy()
+    assert E0.shape == (96, 96) and abs(float(E0.mean()) - 1.0) < 1e-4      # the light is moved, not made
+    p5, p95 = np.percentile(E0, [5, 95])
+    assert p95 / p5 > 2.5                       # bright lines and dark cells
+    corr = lambda a, b: float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+    assert corr(E0, E_soon) > 0.9               # a smooth motion at video rate ...
+    assert abs(corr(E0, E1)) < 0.3              # ... but stills 1 s apart see another net
+    flat = Caustics.from_config({**spec, "rms_slope": 0.0}, 2.0, 1.333, 0).irradiance(0.0)
+    np.testing.assert_allclose(flat, 1.0, atol=1e-4)   # a calm surface: uniform sunlight
+    shallow = Caustics.from_config(spec, 0.3, 1.333, 0).irradiance(0.0)
+    assert np.std(shallow) < 0.5 * np.std(E0)   # rays have not converged yet in shallow water
+    with pytest.raises(ConfigError, match="wavelength_m"):
+        Caustics.from_config({**spec, "wavelength_m": [0.5, 0.1]}, 2.0, 1.333, 0)
+
+
+# A small pool for the default test run: 2 × 1 m floor, coarse texture, two stills, no motion blur.
+SMALL_POOL = {"extends": "pool", "duration_s": 3,
+              "pool": {"size_m": [2.0, 1.0], "floor_texture": {"texel_m": 0.004, "lanes": []}},
+              "render": {"motion_blur_subframes": 1, "caustics": {"tile_m": 1.0, "grid": 96}},
+              "motion": {"waypoints": [[0.8, 0.5, 0.6], [1.2, 0.5, 0.6]]}}
+
+
+def test_pool_stills_carry_caustics_on_the_tiles_and_no_exif(tmp_path):
+    cfg, _ = load_scenario(SMALL_POOL)
+    presets = load_water_presets(scenarios_dir() / "water.yaml")
+    b = build(cfg, np.random.default_rng(0), presets, np.random.default_rng(1))
+    r = Renderer(b.scene, b.camera, b.medium, Sensor.from_config(cfg["sensor"]))
+    T = look_down(1.0, 0.5, 0.6)
+    plain = r.radiance(T, 0.0)[0]
+    from vbm.simulate.caustics import Caustics
+    r.caustics = Caustics.from_config(cfg["render"]["caustics"], 2.0, 1.333, 0)
+    a, b1 = r.radiance(T, 0.0)[0], r.radiance(T, 1.0)[0]
+    ratio_a = (a / plain).mean(axis=2)
+    # the floor's light is ambient (0.4) + sunlight (0.6) × the caustic map
+    assert ratio_a.min() > 0.4 - 1e-3 and np.std(ratio_a) > 0.15
+    assert np.std(ratio_a - (b1 / plain).mean(axis=2)) > 0.15     # and the net moves between stills
+    # the tiles: grout lines (dark) every 12.5 cm = 97 px at 0.6 m (fx 349 px × n 1.333 in water)
+    g = plain.mean(axis=2)
+    prof = g[150:210].mean(axis=0)
+    spec = np.abs(np.fft.rfft(prof - prof.mean()))
+    period = len(prof) / (np.argmax(spec[2:]) + 2)
+    assert 85 < period < 110
+    # a still camera meters every shot (sensor.ae_lock: false): twice the light, half the exposure
+    r.expose(a, 1)
+    e1 = r.exposure
+    r.expose(2 * a, 2)
+    assert r.exposure == pytest.approx(e1 / 2, rel=1e-3)
+    out = generate_dataset(SMALL_POOL, tmp_path / "pool", seed=0, frames=2)
+    names = sorted(p.name for p in (out / "stills").iterdir())
+    assert names == ["IMG_0000.jpg", "IMG_0001.jpg"]
+    data = (out / "stills" / "IMG_0001.jpg").read_bytes()
+    assert data[:2] == b"\xff\xd8" and b"Exif" not in data[:4096]     # vbm times such a folder by --fps
+    im0, im1 = (cv2.imread(str(out / "stills" / n)) for n in names)
+    assert im0.shape == (360, 640, 3) and not np.array_equal(im0, im1)

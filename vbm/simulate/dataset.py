@@ -209,6 +209,22 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
     for _, cam, _ in cams[1:]:
         renderers.append(Renderer(built.scene, cam, built.medium, sensor, float(rcfg.get("lod_bias", 0.0)),
                                   packed=r0.packed, raycaster=r0.raycaster))
+    if rcfg.get("caustics"):
+        from vbm.simulate.caustics import Caustics
+        cc = dict(rcfg["caustics"]) if isinstance(rcfg["caustics"], dict) else {}
+        if "caustics_depth_m" not in built.info:
+            raise ConfigError(f"caustics are rendered on a flat floor; the {cfg['scenario']} scenario has none",
+                              field="render.caustics")
+        for r in renderers:
+            r.caustics = Caustics.from_config(cc, float(built.info["caustics_depth_m"]),
+                                              float(cc.get("n_water", 1.333)), int(seed))
+    stills = cfg.get("stills")
+    if stills:
+        fmt = str(stills.get("format", "jpg")).lower()
+        if fmt not in ("png", "jpg"):
+            raise ConfigError(f"expected png or jpg, got {fmt!r}", field="stills.format")
+        still_params = [cv2.IMWRITE_JPEG_QUALITY, int(stills.get("jpeg_quality", 85))] if fmt == "jpg" else []
+        (out / "stills").mkdir(exist_ok=True)
     nsub = max(1, int(rcfg.get("motion_blur_subframes", 1)))
     t_exp = float(rcfg.get("exposure_time_s", 0.0))
     snow = _snow_params(rcfg, int(seed), cfg.get("snow_defaults", {}))
@@ -231,6 +247,8 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
                 if overlay:
                     img = _overlay(img, timestamp_text(epoch, t))
                 wr.write(img)
+                if stills and ci == 0:   # no EXIF: vbm times such a folder by --fps
+                    write_image(out / "stills" / f"{stills.get('prefix', 'IMG_')}{k:04d}.{fmt}", img, still_params)
             prog("video", k + 1, n)
         for wr in writers:
             wr.close()

@@ -146,8 +146,11 @@ _SHADE_BLOCK = 256
 @nb.njit(parallel=True, cache=True, fastmath=_FAST)
 def _shade(rays, t_hit, prim, bary, pix_angle, valid, faces, uv, normals, face_mat, tex, tex_off, tex_w, tex_h,
            tex_levels, mat_texel, mat_wrap, lut, up, surface_d, ambient, tab_t, t_scale, tab_d,
-           d_scale, miss, lod_bias, out, depth_out):  # pragma: no cover - numba
+           d_scale, miss, lod_bias, caus, caus_ax, out, depth_out):  # pragma: no cover - numba
     """Linear radiance out[i, rgb] and in-water path length depth_out[i] of every pixel ray.
+
+    ``caus`` [n, n] is a periodic caustic irradiance map (mean 1; 1 × 1: none) that scales the
+    downwelling (non-ambient) light at a hit point p; its cell is (p · caus_ax[0:3], p · caus_ax[3:6]).
 
     tab_t[k] = (exp(−β^D_c t_k), B_c (1 − exp(−β^B_c t_k))) for c = r, g, b at t_k = k / t_scale and
     tab_d[k, c] = E0_c exp(−K_d,c d_k) at depth d_k = k / d_scale: the exponentials of the image
@@ -157,6 +160,7 @@ def _shade(rays, t_hit, prim, bary, pix_angle, valid, faces, uv, normals, face_m
     nt = tab_t.shape[0] - 1
     nd = tab_d.shape[0] - 1
     nblk = (n + _SHADE_BLOCK - 1) // _SHADE_BLOCK
+    nc = caus.shape[0]
     for blk in nb.prange(nblk):
         i0 = blk * _SHADE_BLOCK
         i1 = min(n, i0 + _SHADE_BLOCK)
@@ -227,7 +231,21 @@ def _shade(rays, t_hit, prim, bary, pix_angle, valid, faces, uv, normals, face_m
             if depth < 0.0:
                 depth = 0.0
             nup = nx * up[0] + ny * up[1] + nz * up[2]
-            sky = ambient + (1.0 - ambient) * max(nup, 0.0)
+            direct = (1.0 - ambient) * max(nup, 0.0)
+            if nc > 1 and direct > 0.0:
+                cx = px * caus_ax[0] + py * caus_ax[1] + pz * caus_ax[2] - 0.5
+                cy = px * caus_ax[3] + py * caus_ax[4] + pz * caus_ax[5] - 0.5
+                fx0 = math.floor(cx)
+                fy0 = math.floor(cy)
+                wx = cx - fx0
+                wy = cy - fy0
+                ia = int(fx0) % nc
+                ja = int(fy0) % nc
+                ib = (ia + 1) % nc
+                jb = (ja + 1) % nc
+                direct *= ((1 - wx) * (1 - wy) * caus[ja, ia] + wx * (1 - wy) * caus[ja, ib]
+                           + (1 - wx) * wy * caus[jb, ia] + wx * wy * caus[jb, ib])
+            sky = ambient + direct
             s_e[j, 0] = t
             s_e[j, 1] = depth
             s_e[j, 2] = sky
@@ -431,11 +449,22 @@ class Renderer:
         self._d_scale = (self._n_tab - 1) / depth_span
         self.exposure = sensor.exposure
         self.white_balance: np.ndarray | None = None    # per-channel gains, set with the exposure
+        self.caustics = None                             # a vbm.simulate.caustics.Caustics, or none
+        self._no_caustics = np.ones((1, 1), np.float32)
+        # Two horizontal axes (perpendicular to up) along which the caustic map is laid out.
+        e1 = np.cross(medium.up, [0.0, 1.0, 0.0])
+        if np.linalg.norm(e1) < 0.5:
+            e1 = np.cross(medium.up, [1.0, 0.0, 0.0])
+        e1 = -e1 / np.linalg.norm(e1) if e1 @ [1.0, 0.0, 0.0] < 0 else e1 / np.linalg.norm(e1)
+        self._caus_axes = np.stack([e1, np.cross(medium.up, e1)])
 
     # The two stages are public so that motion blur (several radiance images) and the
     # calibration renders can share them.
-    def radiance(self, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Linear radiance [H,W,3] float32 and in-water ray length [H,W] (inf on a miss) at pose T_wc."""
+    def radiance(self, T_wc: np.ndarray, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Linear radiance [H,W,3] float32 and in-water ray length [H,W] (inf on a miss) at pose T_wc.
+
+        ``t`` (s) is the time of the caustics, when there are any.
+        """
         T = np.asarray(T_wc, dtype=np.float64)
         _transform_rays(self.o_cam, self.d_cam, np.ascontiguousarray(T[:3, :3]), np.ascontiguousarray(T[:3, 3]),
                         self._rays)
@@ -451,10 +480,15 @@ class Renderer:
         miss = B_cam if m.in_water else m.miss_radiance
         surface_d = float(np.dot(m.surface, m.up))
         tab_t, tab_d = self._tables(B_cam)
+        if self.caustics is not None:
+            caus = self.caustics.irradiance(float(t))
+            caus_ax = (self._caus_axes * (caus.shape[0] / self.caustics.tile_m)).ravel()
+        else:
+            caus, caus_ax = self._no_caustics, np.zeros(6)
         _shade(self._rays, t_hit, prim, bary, self.pix_angle, self.valid, p.faces, p.uv, p.normals,
                p.face_material, p.tex_data, p.tex_offset, p.tex_w, p.tex_h, p.tex_levels, p.mat_texel,
                p.mat_wrap, p.lut, m.up.astype(np.float64), surface_d, float(m.ambient), tab_t, self._t_scale,
-               tab_d, self._d_scale, np.asarray(miss, np.float64), self.lod_bias, out, depth)
+               tab_d, self._d_scale, np.asarray(miss, np.float64), self.lod_bias, caus, caus_ax, out, depth)
         h, w = self.camera.height, self.camera.width
         return out.reshape(h, w, 3), depth.reshape(h, w)
 
@@ -487,7 +521,7 @@ class Renderer:
         """Optical blur, vignetting, exposure, sensor noise and sRGB encoding: BGR uint8 [H,W,3]."""
         if self.white_balance is None:
             self.white_balance = (self.auto_white_balance(lin) if self.sensor.awb_strength > 0 else np.ones(3))
-        if self.exposure is None:
+        if self.exposure is None or not self.sensor.ae_lock:
             self.exposure = self.auto_exposure(lin * self.white_balance.astype(np.float32))
         if self.sensor.blur_sigma_px > 0:
             lin = cv2.GaussianBlur(lin, (0, 0), self.sensor.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
@@ -499,11 +533,14 @@ class Renderer:
 
     def render(self, poses: np.ndarray, noise_key: int, snow: dict | None = None,
                snow_time: float = 0.0) -> np.ndarray:
-        """A frame: the mean radiance over ``poses`` [k,4,4] (k > 1: motion blur), then the sensor."""
+        """A frame: the mean radiance over ``poses`` [k,4,4] (k > 1: motion blur), then the sensor.
+
+        ``snow_time`` is the frame's time (s), for the marine snow and the caustics.
+        """
         poses = np.asarray(poses, float).reshape(-1, 4, 4)
         acc = None
         for T in poses:
-            lin, depth = self.radiance(T)
+            lin, depth = self.radiance(T, snow_time)
             acc = lin if acc is None else acc + lin
         lin = acc / len(poses) if len(poses) > 1 else acc
         if snow:

@@ -558,7 +558,43 @@ def build_survey(cfg: dict[str, Any], rng: np.random.Generator, presets: dict[st
                        "lens": lens.to_dict()})
 
 
-BUILDERS = {"basin": build_basin, "seafloor": build_seafloor, "survey": build_survey}
+# --- pool (a diver's still camera over a tiled swimming-pool floor) ---------------------------
+
+def build_pool(cfg: dict[str, Any], rng: np.random.Generator, presets: dict[str, Any],
+               rng_motion: np.random.Generator) -> Built:
+    """A swimming pool: a flat tiled floor with lane lines, tiled walls, and a diver-held camera.
+
+    World frame: a floor corner, x along the pool, y across, z up; the floor is z = 0 and the
+    water surface z = ``pool.water_depth`` (the caustics' depth).
+    """
+    b = cfg["pool"]
+    L, Wd = (float(v) for v in b["size_m"])
+    depth = float(get(b, "water_depth", "pool"))
+    sc = S.Scene()
+    up = np.array([0.0, 0.0, 1.0])
+    fm = sc.add_texture(tex(b["floor_texture"], (L, Wd), rng, "pool.floor_texture", wrap=False))
+    sc.add(S.quad(np.array([0.0, 0.0, 0.0]), np.array([L, 0.0, 0.0]), np.array([0.0, Wd, 0.0]), fm,
+                  name="floor"))
+    wall_h = float(b.get("wall_height", depth + 0.3))
+    wt = sc.add_texture(tex(b["wall_texture"], (2.0, 2.0), rng, "pool.wall_texture", wrap=True))
+    for o, r in (([0, 0, wall_h], [L, 0, 0]), ([L, Wd, wall_h], [-L, 0, 0]),
+                 ([L, 0, wall_h], [0, Wd, 0]), ([0, Wd, wall_h], [0, -Wd, 0])):
+        rv = np.array(r, float)
+        sc.add(S.quad(np.array(o, float), rv, np.array([0, 0, -wall_h - 0.01]), wt,
+                      (np.linalg.norm(rv) / 2.0, (wall_h + 0.01) / 2.0), name="wall"))
+    camera, lens = make_camera(cfg["camera"])
+    medium = make_medium(cfg, presets, up, np.array([0.0, 0.0, depth]))
+    m = cfg["motion"]
+    duration = float(get(cfg, "duration_s", ""))
+    W = np.asarray(m["waypoints"], float)       # [x, y, altitude above the floor]
+    motion = HandheldMotion(W, duration, rng_motion, float(m["pos_jitter_m"]), float(m["tilt_deg"]),
+                            float(m["yaw_deg"]), tuple(m["band_hz"]), float(m.get("start_yaw_deg", 0.0)))
+    return Built(sc, camera, medium, motion, duration,
+                 info={"world_frame": "pool floor corner; x along the pool, y across, z up; floor at z = 0",
+                       "water_surface_z": depth, "caustics_depth_m": depth, "lens": lens.to_dict()})
+
+
+BUILDERS = {"basin": build_basin, "seafloor": build_seafloor, "survey": build_survey, "pool": build_pool}
 
 
 def build(cfg: dict[str, Any], rng: np.random.Generator, presets: dict[str, Any],

@@ -261,7 +261,59 @@ def pool_tiles(shape: tuple[int, int], texel_m: float, p: dict[str, Any], rng: n
     tone = (1.0 + var * np.sin(ti * 12.9898) * 1.0).astype(np.float32)[..., None]
     fine = 1.0 + 0.02 * rng.standard_normal(shape).astype(np.float32)[..., None]
     img = tcol[None, None] * tone * fine * (1 - g) + gcol[None, None] * g
+    mottle = float(p.get("mottle", 0.0))
+    if mottle > 0:   # the glaze's own speckle and clouding within each tile, ~5 mm-5 cm
+        m = spectral_noise(shape, rng, beta=1.0, min_wavelength=max(2.0, 0.005 / texel_m), max_wavelength=0.05 / texel_m)
+        img *= 1.0 + mottle * m[..., None] * (1 - g)
+    grime = float(p.get("grime", 0.0))
+    if grime > 0:   # a real pool floor's slow blotches of dirt and wear, ~20 cm and larger
+        img *= (1.0 + grime * spectral_noise(shape, rng, beta=2.0, min_wavelength=0.2 / texel_m))[..., None]
+    for i, ln in enumerate(p.get("lanes", [])):
+        img = _lane(img, texel_m, ln, f"lanes[{i}]")
+    debris = float(p.get("debris_per_m2", 0.0))
+    if debris > 0:
+        img = _debris(img, texel_m, debris, p, rng)
     return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+def _lane(img: np.ndarray, texel_m: float, ln: dict[str, Any], name: str) -> np.ndarray:
+    """A dark lane line painted over whole tiles: a stripe along x at ``y_m`` from ``x_m[0]`` to ``x_m[1]``,
+    ending in a cross-bar (the "T" 2 m before a pool wall) when ``t_bar_m`` is set."""
+    try:
+        y, wd = float(ln["y_m"]) / texel_m, float(ln.get("width_m", 0.25)) / texel_m
+        x0, x1 = (float(v) / texel_m for v in ln["x_m"])
+    except (KeyError, TypeError, ValueError):
+        raise ConfigError("expected {y_m, x_m: [start, end], width_m, colour, t_bar_m}", field=name) from None
+    col = _colour(ln.get("colour", [0.03, 0.04, 0.08]), f"{name}.colour")
+    out = img.copy()
+    r = [(x0, x1, y - wd / 2, y + wd / 2)]
+    bar = float(ln.get("t_bar_m", 0.0)) / texel_m
+    if bar > 0:
+        r += [(x, x + wd, y - bar / 2, y + bar / 2) for x in (x0, x1 - wd)]
+    h, w = img.shape[:2]
+    for a, b, c, d in r:
+        i0, i1 = max(0, int(round(a))), min(w, int(round(b)))
+        j0, j1 = max(0, int(round(c))), min(h, int(round(d)))
+        # The lane tiles are glazed like the others: keep their relative texture (tone, grout).
+        rel = img[j0:j1, i0:i1] / np.maximum(img[j0:j1, i0:i1].mean(axis=(0, 1)), 1e-6)
+        out[j0:j1, i0:i1] = col * np.clip(rel, 0.5, 1.5)
+    return out
+
+
+def _debris(img: np.ndarray, texel_m: float, per_m2: float, p: dict[str, Any], rng: np.random.Generator) -> np.ndarray:
+    """Sparse small dark or pale flecks (leaves, hair, plaster chips) on the floor, ``per_m2`` of them."""
+    h, w = img.shape[:2]
+    n = rng.poisson(per_m2 * h * w * texel_m * texel_m)
+    r_lo, r_hi = (float(v) / texel_m for v in p.get("debris_radius_m", [0.004, 0.02]))
+    cols = np.array(p.get("debris_colours", [[0.10, 0.09, 0.06], [0.25, 0.20, 0.10], [0.65, 0.65, 0.60]]), np.float32)
+    out = np.ascontiguousarray(img)
+    for _ in range(n):
+        c = (float(rng.uniform(0, w)), float(rng.uniform(0, h)))
+        ax = (max(1.0, rng.uniform(r_lo, r_hi)), max(1.0, rng.uniform(r_lo, r_hi) * rng.uniform(0.3, 1.0)))
+        col = tuple(float(v) for v in cols[rng.integers(len(cols))] * rng.uniform(0.8, 1.2))
+        cv2.ellipse(out, (int(c[0] * 16), int(c[1] * 16)), (int(ax[0] * 16), int(ax[1] * 16)),
+                    float(rng.uniform(0, 180)), 0, 360, col, -1, cv2.LINE_AA, shift=4)
+    return out
 
 
 def plastic(shape: tuple[int, int], texel_m: float, p: dict[str, Any], rng: np.random.Generator) -> np.ndarray:

@@ -104,6 +104,7 @@ class Sensor:
     awb_strength: float = 0.0  # auto white balance: 0 none, 1 full grey-world correction (locked after frame 0)
     vignetting_corner: float | None = None  # light lost at the image corner (0.35: 35 %); overrides ``vignetting``
     noise_dn: float = 0.0      # extra Gaussian noise σ in 8-bit grey levels after encoding (ADC, codec, fixed-pattern)
+    ae_lock: bool = True       # auto-exposure set from the first frame and kept (video); False: metered every frame (stills)
 
     @classmethod
     def from_config(cls, d: dict[str, Any]) -> "Sensor":
@@ -121,7 +122,14 @@ class Sensor:
                    blur_sigma_px=f("blur_sigma_px"),
                    awb_strength=f("awb_strength") if "awb_strength" in d else 0.0,
                    vignetting_corner=f("vignetting_corner") if "vignetting_corner" in d else None,
-                   noise_dn=f("noise_dn") if "noise_dn" in d else 0.0)
+                   noise_dn=f("noise_dn") if "noise_dn" in d else 0.0, ae_lock=_flag(d, "ae_lock", True))
+
+
+def _flag(d: dict[str, Any], key: str, default: bool) -> bool:
+    v = d.get(key, default)
+    if not isinstance(v, bool):
+        raise ConfigError(f"expected true or false, got {v!r}", field=f"sensor.{key}")
+    return v
 
 
 def load_water_presets(path) -> dict[str, dict[str, Any]]:
