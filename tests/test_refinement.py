@@ -283,7 +283,7 @@ def test_frames_between_keyframes_are_normalised_in_the_rematching_threads(monke
     """Frames carrying tracking's grey image (kept or prepared again): a non-keyframe's search
     image is normalised where it is matched, in the re-matching threads beside each other, not by
     the reading thread one after another; the results are those of normalising every frame as it
-    is read. The compiled normalisation gives numpy's formula's bytes."""
+    is read. The compiled normalisation is within a grey level of numpy's per-pixel formula."""
     import threading
     from typing import NamedTuple
 
@@ -305,7 +305,9 @@ def test_frames_between_keyframes_are_normalised_in_the_rematching_threads(monke
             return cv2.resize(cv2.GaussianBlur(small, (0, 0), sigma / s), (130, 90), interpolation=cv2.INTER_LINEAR)
         d = gf - smooth(gf)
         want = np.clip(128.0 + 40.0 * d / np.sqrt(np.maximum(smooth(d * d), 0.0) + 4.0), 0, 255).astype(np.uint8)
-        assert np.array_equal(refinement._normalize(g, sigma), want)
+        # the gain is taken at the blur's size and interpolated (one square root per s² pixels)
+        diff = np.abs(refinement._normalize(g, sigma).astype(int) - want)
+        assert diff.max() <= 1 and diff.mean() < 0.1, (sigma, diff.max(), diff.mean())
 
     class Prepared(NamedTuple):
         index: int
@@ -472,3 +474,33 @@ def test_frames_whose_tracked_pose_is_good_are_searched_with_fewer_pyramid_level
     assert reps[0]["frames_searched_at_all_levels"] < 0.5 * n_other, (reps[0]["frames_searched_at_all_levels"], n_other)
     assert reps[1]["frames_searched_at_all_levels"] == 0
     assert ates[0] < 1.2 * ates[1], ates
+
+
+def test_views_that_need_no_warp_are_decided_without_a_homography_fit(monkeypatch):
+    """``_Matcher._homography``: the points' least-squares affine map decides the views that turn
+    or scale by well under ``warp_min_change`` (most of a video's), so OpenCV's homography fit (3/4
+    of those fits were discarded) runs only near or past the limit; the decisions are the fit's."""
+    import cv2
+    from vbm.slam import refinement as R
+
+    rng = np.random.default_rng(3)
+    p0 = rng.uniform(20, 620, (400, 2))
+
+    def view(deg: float, scale: float) -> np.ndarray:
+        c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        return (p0 - 320) @ (scale * np.array([[c, -s], [s, c]])).T + 320 + [4.0, -3.0]
+
+    m = R._Matcher.__new__(R._Matcher)
+    m.warp_min_change = 0.03
+    calls = []
+    fit = cv2.findHomography
+    monkeypatch.setattr(R.cv2, "findHomography", lambda *a: calls.append(1) or fit(*a))
+    assert m._homography(p0, view(0.3, 1.002)) is None and not calls      # a video's next view: no fit
+    assert m._homography(p0, view(4.0, 1.0)) is not None and calls        # a survey's turn: fitted and warped
+    # the affine measure is the linear part of the least-squares map, as numpy's solve gives it
+    q = view(1.2, 1.01) + rng.normal(0, 0.05, p0.shape)
+    P, Q = p0 - p0.mean(0), q - q.mean(0)
+    A = np.linalg.solve(P.T @ P, P.T @ Q).T
+    assert abs(R._affine_change(p0, q) - np.linalg.norm(A - np.eye(2), 2)) < 1e-9
+    assert R._affine_change(np.zeros((5, 2)), np.zeros((5, 2))) == np.inf   # no spread: the fit decides
+

@@ -50,6 +50,8 @@ from vbm.slam.tracking import project
 
 
 _HOMOGRAPHY_POINTS = 300     # points a keyframe-to-frame homography is fitted to at most (``_Matcher._homography``)
+_AFFINE_MARGIN = 0.8         # no homography fit when the points' affine map changes the view by less than this x the
+                             # warp limit (``_Matcher._homography``)
 
 
 @dataclass
@@ -245,6 +247,13 @@ class _Matcher:
         if len(p0) > _HOMOGRAPHY_POINTS:     # a least-squares fit to exact projections: a spread subset is as good
             j = np.linspace(0, len(p0) - 1, _HOMOGRAPHY_POINTS).round().astype(int)
             p0, pred = p0[j], pred[j]
+        # most views need no warp (a video's keyframes a few frames apart): the least-squares affine
+        # map of the points, ~20x cheaper than the homography's fit, decides those (its linear part
+        # is the homography's Jacobian averaged over the points); the homography is fitted only
+        # when that is within _AFFINE_MARGIN of the limit or beyond it
+        if _affine_change(np.ascontiguousarray(p0, np.float64), np.ascontiguousarray(pred, np.float64)) \
+                < _AFFINE_MARGIN * self.warp_min_change:
+            return None
         H, _ = cv2.findHomography(p0.astype(np.float32), pred.astype(np.float32), 0)
         if H is None or not np.all(np.isfinite(H)):
             return None
@@ -322,6 +331,42 @@ class _Matcher:
         keep = np.zeros(n, bool)
         keep[order[rank < per_cell]] = True
         return keep
+
+
+@njit(cache=True, nogil=True)
+def _affine_change(p: np.ndarray, q: np.ndarray) -> float:
+    """‖A − I‖₂ of the least-squares affine map p → q (A = QᵀP (PᵀP)⁻¹ on centred points; inf
+    when the points are collinear): how much the view turns or scales (``_Matcher._homography``)."""
+    n = p.shape[0]
+    mp0, mp1, mq0, mq1 = 0.0, 0.0, 0.0, 0.0
+    for i in range(n):
+        mp0 += p[i, 0]
+        mp1 += p[i, 1]
+        mq0 += q[i, 0]
+        mq1 += q[i, 1]
+    mp0, mp1, mq0, mq1 = mp0 / n, mp1 / n, mq0 / n, mq1 / n
+    s00, s01, s11, c00, c01, c10, c11 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    for i in range(n):
+        x, y = p[i, 0] - mp0, p[i, 1] - mp1
+        u, v = q[i, 0] - mq0, q[i, 1] - mq1
+        s00 += x * x
+        s01 += x * y
+        s11 += y * y
+        c00 += u * x
+        c01 += u * y
+        c10 += v * x
+        c11 += v * y
+    det = s00 * s11 - s01 * s01
+    if not det > 1e-9 * (s00 * s11 + 1e-300):
+        return np.inf
+    i00, i01, i11 = s11 / det, -s01 / det, s00 / det
+    a00 = c00 * i00 + c01 * i01 - 1.0
+    a01 = c00 * i01 + c01 * i11
+    a10 = c10 * i00 + c11 * i01
+    a11 = c10 * i01 + c11 * i11 - 1.0
+    fro = a00 * a00 + a01 * a01 + a10 * a10 + a11 * a11
+    dd = a00 * a11 - a01 * a10
+    return np.sqrt(0.5 * (fro + np.sqrt(max(fro * fro - 4.0 * dd * dd, 0.0))))
 
 
 def _norm2x2(A: np.ndarray) -> float:
@@ -475,24 +520,31 @@ def _normalize(g: np.ndarray, sigma: float) -> np.ndarray:
     """128 + 40 (g − μ) / √(σ_local² + 4) (see ``search_image``).
 
     μ and σ_local² are smooth over ``sigma``: they are blurred at 1/s of the size (area
-    averages, s the power of two keeping the blur's σ/s ≥ 3 px) and interpolated back, a
-    1/s² of the full-size blur's cost (a 97-tap kernel at σ 16 px costs about as much per
-    frame as the KLT search itself). The per-pixel arithmetic is compiled (``_centre``,
-    ``_scale``: one pass each, float32 as numpy's, the same bytes), not numpy's eight passes
-    over float temporaries.
+    averages, s the power of two keeping the blur's σ/s ≥ 3 px) and interpolated back, a 1/s²
+    of the full-size blur's cost (a 97-tap kernel at σ 16 px costs about as much per
+    frame as the KLT search itself). The gain 40 / √(σ_local² + 4) is as smooth, so it is taken
+    at 1/s of the size too and interpolated (one square root per s² pixels). The per-pixel
+    arithmetic is compiled (``_centre``, ``_apply``: one pass each, float32), not numpy's
+    passes over float temporaries. A 960×540 frame of the 1080p survey: ~4.8 → ~3.5 ms CPU (loaded
+    machine), the bytes within 1 grey level of the full-size gain's (mean 0.03; σ 6 px: 2, mean 0.1;
+    cutting the kernel at 3σ instead of OpenCV's 4σ would save ~0.8 ms more but moves them by up
+    to 4 levels where the contrast is low and the gain high).
     """
     h, w = g.shape[:2]
     s = int(2 ** max(0, np.floor(np.log2(max(sigma, 1e-6) / 3.0))))
+    size = (max(1, w // s), max(1, h // s))
 
-    def smooth(a: np.ndarray) -> np.ndarray:
-        if s == 1:
-            return cv2.GaussianBlur(a, (0, 0), sigma)
-        small = cv2.resize(a, (max(1, w // s), max(1, h // s)), interpolation=cv2.INTER_AREA)
-        return cv2.resize(cv2.GaussianBlur(small, (0, 0), sigma / s), (w, h), interpolation=cv2.INTER_LINEAR)
+    def small(a: np.ndarray) -> np.ndarray:
+        a = a if s == 1 else cv2.resize(a, size, interpolation=cv2.INTER_AREA)
+        return cv2.GaussianBlur(a, (0, 0), sigma / s)
+
+    def full(a: np.ndarray) -> np.ndarray:
+        return a if s == 1 else cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR)
 
     g = np.ascontiguousarray(g)
-    d, dd = _centre(g, smooth(g.astype(np.float32)))
-    return _scale(d, smooth(dd))
+    d, dd = _centre(g, full(small(g.astype(np.float32))))
+    gain = np.float32(40.0) / np.sqrt(np.maximum(small(dd), np.float32(0.0)) + np.float32(4.0))
+    return _apply(d, full(gain))
 
 
 @njit(cache=True, nogil=True)
@@ -509,13 +561,12 @@ def _centre(g: np.ndarray, mu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @njit(cache=True, nogil=True)
-def _scale(d: np.ndarray, var: np.ndarray) -> np.ndarray:
-    """clip(128 + 40 d / √(max(var, 0) + 4), 0, 255) as uint8, in float32 (numpy's order of operations)."""
+def _apply(d: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """clip(128 + d · gain, 0, 255) as uint8 (float32)."""
     out = np.empty(d.shape, np.uint8)
     for i in range(d.shape[0]):
         for j in range(d.shape[1]):
-            sd = np.sqrt(max(var[i, j], np.float32(0.0)) + np.float32(4.0))
-            v = np.float32(128.0) + np.float32(40.0) * d[i, j] / sd
+            v = np.float32(128.0) + d[i, j] * gain[i, j]
             out[i, j] = np.uint8(min(max(v, np.float32(0.0)), np.float32(255.0)))
     return out
 
@@ -973,12 +1024,12 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
 
     # every frame's pose against the final map
     ts = time.perf_counter()
+    # (the BA's frames too, from their BA pose: the BA took an even subset of their observations,
+    # ba_frame_observations; with all of them, 1080p survey 0.1877 -> 0.1868 mm ATE)
     refined: dict[int, np.ndarray] = dict(ba.pop("frame_T"))
     for i, (pid, xn) in frame_obs.items():
-        if i in refined:
-            continue
         ok = m.alive[pid]
-        T, inl = refine_pose(start_T[i], m.xyz[pid[ok]], xn[ok].astype(float), f, outlier_px,
+        T, inl = refine_pose(refined.get(i, start_T[i]), m.xyz[pid[ok]], xn[ok].astype(float), f, outlier_px,
                               refraction=rf)
         if inl.sum() >= min_obs:
             refined[i] = T
