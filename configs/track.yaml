@@ -73,6 +73,17 @@ frontend:
     degree: 3                   # log falloff: polynomial of this degree in r^2 about the principal point
     max_gain: 2.0               # the rim is lifted by at most this factor (never darkened)
     min_corner_gain: 1.05       # below this corner gain nothing is applied (no falloff worth a multiply)
+  illumination:                 # moving caustics (sunlit shallow water, pools): the grey image divided by its local
+                                # mean (Gaussian sigma_px) before CLAHE, so corners and patches follow the seabed's
+                                # albedo, not the light nets that sweep it (Frontend.normalise_illumination). Pool
+                                # proxy (configs/simulate/pool.yaml, 220 stills at 1 Hz, --fps 1): ORB ratio matches
+                                # between consecutive stills right 0-6 % -> 29-57 %, posed 19.1 -> 43.6 % (seed 1:
+                                # 10.9 -> 42.7 %), still in 2-17-frame maps. Off: on a reef the shading of the relief
+                                # is texture too (1 fps survey, --stride 15: 100 % posed in 7 maps, main 257 frames,
+                                # 0.092 % ATE -> 93.6 % in 14 maps, main 107 frames, 0.83 m); sample_data 0.22 -> 0.24 mm
+    normalise: false
+    sigma_px: 3.0               # the local mean's scale: wider than grout and mottling, narrower than a caustic cell
+    offset: 8.0                 # grey levels added to both before dividing: dark pixels' noise is not blown up
   specks:                       # hazy frames (contrast below target): no ORB keypoints on bright particle specks (marine snow,
                                 # backscatter), which outrank the seabed's weak corners there; Frontend.speck_free
     enabled: true

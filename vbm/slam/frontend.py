@@ -200,6 +200,10 @@ class Frontend:
                                        nlevels=int(o["levels"]), edgeThreshold=int(o["edge"]),
                                        patchSize=int(o["edge"]), fastThreshold=int(o["fast_threshold"]))
         self.n_features_wide = int(o["n_features_wide"])
+        il = cfg.get("illumination") or {}
+        self.normalise = bool(il.get("normalise", False))
+        self.norm_sigma = float(il.get("sigma_px", 3.0))
+        self.norm_offset = float(il.get("offset", 8.0))
         sp = cfg.get("specks") or {}
         self.specks = bool(sp.get("enabled", False))
         self.hazy = False          # set per frame by the tracker (its ``last_hazy``): the speck mask applies
@@ -271,6 +275,8 @@ class Frontend:
                 g = downscale(g, (self.w, self.h))
         if self.flat_field is not None:   # vignetting removed before CLAHE (vbm.slam.flatfield)
             g = self.flat_field.apply(g)
+        if self.normalise:
+            g = self.normalise_illumination(g)
         if self.clahe is None:
             return g
         if self.adaptive:
@@ -280,6 +286,21 @@ class Frontend:
                 self.last_clip = float(clip)
             self.clahe.setClipLimit(float(clip))
         return self.clahe.apply(g)
+
+    def normalise_illumination(self, gray: np.ndarray) -> np.ndarray:
+        """``gray`` divided by its local mean (Gaussian ``sigma_px``), as 8 bits: 128 at the mean, ±50 % = ±127.
+
+        Moving caustics multiply the seabed's albedo by bright nets that change from frame to frame;
+        at a still's rate every ORB corner and KLT patch on them is a feature of the light, not of
+        the floor. The ratio to a local mean a few pixels wide keeps what varies faster than the
+        light (edges, grout, mottling, grains) and drops the light's own variation (a multiplicative
+        illumination, Land's retinex; any smooth falloff of brightness goes with it). ``offset``
+        grey levels on both sides keep dark pixels' noise from being divided up.
+        """
+        x = gray.astype(np.float32) + self.norm_offset
+        m = cv2.GaussianBlur(x, (0, 0), self.norm_sigma)
+        r = cv2.divide(x, m)
+        return np.clip(r * 254.0 - 126.0 + 0.5, 0.0, 255.0).astype(np.uint8)
 
     def clip_for(self, gray: np.ndarray) -> float:
         """CLAHE clip limit for this frame: ``clip_limit``, raised where the texture's contrast is low.
