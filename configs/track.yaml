@@ -339,9 +339,21 @@ registration:                   # after the last frame (recorded input): every f
     min_step: 0.05              # the step is at least this x the scene depth (a video frame's step is the poses' noise)
     bridge_rounds: 2            # then a small map with frames registered there moves whole by them (one: its two poses,
                                 # scale from depth ratios, else the camera's speed; two or more: fitted to all, scale
-                                # from their span) and the passes run again; this many times
+                                # from their span) and the passes run again; this many times (and a last join after them)
     bridge_max_rotation_deg: 3.0  # a registered frame (two or more) or another frame found in the main map (its PnP)
     bridge_max_offset: 0.25     # this far from where the join puts it (deg; x the span / its scene depth) refuses it
+  gap_closure:                  # a run of small maps left between two frames of the main map (a 1 fps turn) placed by
+                                # both ends: the chain of its maps' own motions and the two-view steps between them must
+                                # close on the main map's frame after it (vbm/slam/gap_closure.py)
+    enabled: true
+    speed_records: 5            # the prior lengths: the main map's median speed over this many records around the gap
+    direction_sigma: 0.05       # the solve: a step's direction error (radians) against ...
+    speed_sigma: 0.2            # ... the relative error of a small map's scale or a joint's length at the prior speed
+    max_rotation_deg_per_step: 1.0  # the chained rotations arrive at the main map's within this x the steps (the 1 fps
+                                # survey's small maps: 0.2-2.8 deg per step against the truth; 9.3 deg over its 14-step turn)
+    max_miss: 0.25              # the chain at the prior speed misses the main map's frame by at most this x its length
+    max_speed_change: 0.5       # no scale / joint length further than this (relative) from its prior once closed ...
+    max_bend_deg: 10.0          # ... and no step turned further than this from its measured direction
 
 refinement:                     # offline pass after the last frame, for recorded input (vbm track --no-refine skips it)
   enabled: true

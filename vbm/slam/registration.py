@@ -650,7 +650,7 @@ def _two_anchor_sim3(anchors: list[tuple[int, np.ndarray, np.ndarray]], max_rot_
 
 def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target: int | None,
                        feats: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
-                       cfg: dict[str, Any]) -> list[dict[str, Any]]:
+                       cfg: dict[str, Any], refused: dict[int, str] | None = None) -> list[dict[str, Any]]:
     """Move a whole small map into the main map by a frame of it the registration placed there.
 
     A frame registered from a small map into the main map (``register``: its PnP or two-view pose
@@ -664,7 +664,9 @@ def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target
     apart (``_two_anchor_sim3``; frames that disagree refuse the join). Each remaining
     frame of the map is then searched in the main map around the pose the Sim(3) gives it; one
     that is located elsewhere (``bridge_max_rotation_deg``, ``bridge_max_offset`` x its scene
-    depth) refuses the join. Returns what each join used (run.json)."""
+    depth) refuses the join. Returns what each join used (run.json); ``refused`` gets, per small map
+    not joined, why (the last reason)."""
+    refused = {} if refused is None else refused
     if target is None:
         return []
     m, fe, sc = slam.map, slam.fe, cfg["small_maps"]
@@ -680,6 +682,7 @@ def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target
         rest = [i for i in members if poses[i] is not None and poses[i][1] == L]
         kfs_L = sorted(k for k, x in m.keyframes.items() if x.segment == L)
         if not rest or not kfs_L:
+            refused[int(L)] = "no frames left"
             continue
         # anchors: (record, pose in the main map, pose in L)
         anchors = [(i, poses[i][0], reg.own[i][0]) for i in members
@@ -691,7 +694,11 @@ def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target
         pts_L = np.flatnonzero(m.alive[: m.n_points] & (m.segment[: m.n_points] == L))
         two = _two_anchor_sim3(anchors, float(sc["bridge_max_rotation_deg"]), float(sc["bridge_max_offset"]))
         if two is False:
+            refused[int(L)] = "its frames registered there disagree"
             continue                  # its frames registered there disagree on where the map lies
+        if not anchors:
+            refused[int(L)] = "no frame of it registered in the main map"
+            continue
         for a, T_t, T_o in anchors[:1] if two is not None else anchors:
             k_a = poses[a][2]
             lo = m.local_points(local_window(m, k_a, win)) if k_a in m.keyframes else tgt_pts
@@ -710,6 +717,7 @@ def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target
                 own_steps = sorted({**dict(own_poses), **{j: tw[L] for j, tw in reg.twin.items() if L in tw}}.items())
                 v_t, v_o = _speed(recs, tgt_near), _speed(recs, own_steps)
                 if v_t is None or v_o is None:
+                    refused[int(L)] = "no scale (depths, camera speed)"
                     continue
                 s, how = v_t / v_o, "camera speed"
             if two is None:
@@ -735,6 +743,7 @@ def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target
                 else:
                     against += 1
             if against:
+                refused[int(L)] = f"{against} of its frames found elsewhere"
                 continue
             info = {"frame": int(recs[a].index), "keyframe": int(kfs_L[0]), "loop_keyframe": int(k_a),
                     "inliers": int(len(lr)), "found": f"registered frame, {how}", "checked_frames": agree}
@@ -745,6 +754,7 @@ def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target
             out.append({"map": int(L), "frame": int(recs[a].index), "scale_from": how, "scale": round(s, 4), "anchors": len(anchors),
                         "frames": len(rest), "checked_frames": agree})
             poses = record_poses(slam)
+            refused.pop(int(L), None)
             break
     return out
 
@@ -780,10 +790,22 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
     near = {j for i in todo.values() for j in range(i - reach, i + reach + 1)} if sift_on else set()
     rec_index = {r.index: i for i, r in enumerate(slam.records)}
     sift: dict[int, tuple[Any, np.ndarray]] = {}
-    last = max(last, max((slam.records[j].index for j in near if 0 <= j < len(slam.records)), default=last))
+    # SIFT for gap closure's joints (``close_gaps``: a two-view step ORB cannot fit): a small map's
+    # frames and the records next to them
+    gap_on = bool(cfg["gap_closure"]["enabled"])
+    joint_recs = {j for i in small for j in (i - 1, i, i + 1) if 0 <= j < len(slam.records)} if gap_on else set()
+    gap_sift: dict[int, tuple[Any, np.ndarray]] = {}
+    last = max(last, max((slam.records[j].index for j in near | joint_recs if 0 <= j < len(slam.records)),
+                         default=last))
     for fr in frames:
         i = todo.get(int(fr.index))
         j = rec_index.get(int(fr.index))
+        if j in joint_recs:
+            from vbm.slam.sift_pair import SiftFeatures
+            g = getattr(fr, "gray", None)
+            g = slam.fe.preprocess(fr.image) if g is None else g
+            sf = SiftFeatures(g, int(cfg["sift"]["n_features"]), slam.fe.mask)
+            gap_sift[j] = (sf, slam.fe.normalize(sf.px))
         if i is not None or j in near:
             gray = getattr(fr, "gray", None)
             hazy = getattr(fr, "hazy", None)
@@ -816,9 +838,12 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
     pending = set(feats)
     bridged: list[dict[str, Any]] = []
     n_rounds = 1 + (int(cfg["small_maps"]["bridge_rounds"]) if small else 0)
-    for round_ in range(n_rounds):
-        if round_:      # the small maps a registered frame of theirs places whole (``_bridge_small_maps``)
-            got = _bridge_small_maps(slam, reg, small, target, feats, cfg)
+    bridge_refused: dict[int, str] = {}
+    for round_ in range(n_rounds + (1 if small else 0)):
+        # the small maps a registered frame of theirs places whole (``_bridge_small_maps``), also after
+        # the last passes (the frames they registered last are anchors too: the 1 fps survey's first map)
+        if round_:
+            got = _bridge_small_maps(slam, reg, small, target, feats, cfg, bridge_refused)
             if not got:
                 break
             bridged += got
@@ -827,15 +852,24 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
             for i in moved_now - set(done):
                 slam.records[i].segment = target
             pending -= moved_now
-            if not pending:
+            if not pending or round_ == n_rounds:
                 break
         n_points, n_kf = _passes(slam, reg, cfg, poses, pending, feats, small, target, done, n_points, n_kf)
+    # the runs of small maps left between two frames of the main map: placed by both ends (gap_closure)
+    from vbm.slam.gap_closure import close_gaps
+    poses = record_poses(slam)
+    _, small_now = small_map_frames(slam, poses, cfg["small_maps"])
+    gaps, gaps_refused = close_gaps(slam, poses, target, set(small_now.values()), cfg, gap_sift)
+    if gaps:
+        poses = record_poses(slam)
+    out["gap_closure"] = {"joined": gaps, "refused": gaps_refused}
     moved = [i for i in done if i in small]
     moved_all = sorted({*moved, *(i for i in small if poses[i] is not None and poses[i][1] == target)})
     done = [i for i in done if i not in small]
     left = {small[i] for i in small if i not in set(moved_all)}
     out["small_maps"].update({"registered": len(moved), "moved_with_their_map": len(moved_all) - len(moved),
                               "maps_left": len(left), "bridged": bridged,
+                              "bridge_refused": {str(k): v for k, v in sorted(bridge_refused.items())},
                               "registered_frames": sorted(slam.records[i].index for i in moved_all)[:1000]})
     out.update({"registered": len(done), "registered_frames": sorted(slam.records[i].index for i in done)[:1000],
                 "tried": len(feats), "by": dict(reg.stats),

@@ -1,0 +1,86 @@
+"""Gap closure: small maps between two frames of the main map placed by the chain closed at both ends."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from vbm.geometry.lie import pose_inverse
+from vbm.geometry.triangulation import camera_centre
+from vbm.slam.gap_closure import Step, solve_chain
+
+
+def _turn(n: int = 12, step: float = 0.45) -> list[np.ndarray]:
+    """World -> camera poses of a downward camera along a lawn-mower turn (a half circle of radius
+    0.75 m after a straight leg), one pose a second at a steady 0.45 m/s, the altitude varying."""
+    T = []
+    for k in range(n):
+        s = k * step
+        if s < 1.5:
+            c, yaw = np.array([s, 0.0, 1.0]), 0.0
+        else:
+            a = (s - 1.5) / 0.75
+            c, yaw = np.array([1.5 + 0.75 * np.sin(a), 0.75 - 0.75 * np.cos(a), 1.0 + 0.1 * np.sin(a)]), a
+        R_wc = Rotation.from_euler("z", yaw).as_matrix() @ np.diag([1.0, -1.0, -1.0])   # looking down
+        Tk = np.eye(4)
+        Tk[:3, :3], Tk[:3, 3] = R_wc.T, -R_wc.T @ c
+        T.append(Tk)
+    return T
+
+
+def _chain(T: list[np.ndarray], maps: list[list[int]], scales: list[float], rng: np.random.Generator,
+           joint_error_deg: float = 0.0) -> tuple[list[Step], np.ndarray]:
+    """Steps A -> ... -> B: within map u the relative pose in its own units (true / scales[u]),
+    between maps a joint with unit translation; priors at the true mean speed x (1 ± 10 %)."""
+    of = {k: u for u, ks in enumerate(maps) for k in ks}
+    steps, prior = [], [0.0] * len(maps)
+    own = np.zeros(len(maps))
+    for k in range(len(T) - 1):
+        rel = T[k + 1] @ pose_inverse(T[k])
+        if k in of and k + 1 in of and of[k] == of[k + 1]:
+            u = of[k]
+            steps.append(Step(rel[:3, :3], rel[:3, 3] / scales[u], u, 1.0))
+            own[u] += np.linalg.norm(rel[:3, 3]) / scales[u]
+            continue
+        R = rel[:3, :3]
+        if joint_error_deg:
+            R = Rotation.from_rotvec(np.deg2rad(joint_error_deg) * np.array([0.0, 0.6, 0.8])).as_matrix() @ R
+        steps.append(Step(R, rel[:3, 3] / np.linalg.norm(rel[:3, 3]), len(prior), 1.0))
+        prior.append(0.45 * (1 + 0.1 * rng.standard_normal()))
+    for u, ks in enumerate(maps):
+        prior[u] = 0.45 * (len(ks) - 1) / own[u] * (1 + 0.1 * rng.standard_normal())
+    return steps, np.array(prior)
+
+
+def test_a_turn_in_two_small_maps_is_placed_by_both_ends():
+    """A turn tracked as two small maps (records 1-5 and 6-10, each at its own scale) between two
+    frames of the main map (0 and 11): the joints A->1, 5->6 and 10->B are known in direction only.
+    Closed at both ends with priors 10 % off, every camera lands within 10 cm of the truth (a step
+    is 45 cm) and the maps' scales within 10 %, closer than the free run at the priors, which
+    misses the main map's frame B."""
+    rng = np.random.default_rng(3)
+    T = _turn()
+    maps, scales = [list(range(1, 6)), list(range(6, 11))], [0.3, 2.5]
+    steps, prior = _chain(T, maps, scales, rng)
+    sol = solve_chain(T[0], T[-1], steps, prior)
+    assert sol is not None
+    assert sol.rotation_closure_deg < 1e-6
+    err = [np.linalg.norm(camera_centre(a) - camera_centre(b)) for a, b in zip(sol.T_cw, T)]
+    free = solve_chain(T[0], T[-1], steps, prior)
+    c, free_err = camera_centre(T[0]), []
+    for st, Tk in zip(steps, sol.T_cw[1:]):           # the priors' lengths along the same directions
+        c = c - Tk[:3, :3].T @ st.t * prior[st.unknown]
+        free_err.append(np.linalg.norm(c - camera_centre(T[len(free_err) + 1])))
+    assert free is not None
+    assert max(err) < 0.10 and max(err) < max(free_err), (err, free_err)
+    assert np.allclose(sol.x[:2], scales, rtol=0.10), sol.x
+    assert sol.miss > 0.02 and sol.max_change < 0.35
+
+
+def test_a_wrong_joint_does_not_close():
+    """A joint whose rotation is 8 deg off (a wrong two-view pose) leaves the rotation chain 8 deg
+    from the main map's frame after the gap: the figure gap_closure's check refuses."""
+    rng = np.random.default_rng(4)
+    T = _turn()
+    steps, prior = _chain(T, [list(range(1, 6)), list(range(6, 11))], [0.3, 2.5], rng, joint_error_deg=8.0)
+    sol = solve_chain(T[0], T[-1], steps, prior)
+    assert sol is not None and sol.rotation_closure_deg > 7.0
