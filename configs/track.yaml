@@ -354,6 +354,8 @@ registration:                   # after the last frame (recorded input): every f
     max_miss: 0.25              # the chain at the prior speed misses the main map's frame by at most this x its length
     max_speed_change: 0.5       # no scale / joint length further than this (relative) from its prior once closed ...
     max_bend_deg: 10.0          # ... and no step turned further than this from its measured direction
+    max_turn_deg: 75.0          # consecutive steps change course by at most this (a survey's turn: ~35 deg a step at 1 fps;
+                                # a flipped two-view direction ~180, which the lengths alone could absorb)
 
 refinement:                     # offline pass after the last frame, for recorded input (vbm track --no-refine skips it)
   enabled: true

@@ -65,12 +65,10 @@ def test_a_turn_in_two_small_maps_is_placed_by_both_ends():
     assert sol is not None
     assert sol.rotation_closure_deg < 1e-6
     err = [np.linalg.norm(camera_centre(a) - camera_centre(b)) for a, b in zip(sol.T_cw, T)]
-    free = solve_chain(T[0], T[-1], steps, prior)
     c, free_err = camera_centre(T[0]), []
     for st, Tk in zip(steps, sol.T_cw[1:]):           # the priors' lengths along the same directions
         c = c - Tk[:3, :3].T @ st.t * prior[st.unknown]
         free_err.append(np.linalg.norm(c - camera_centre(T[len(free_err) + 1])))
-    assert free is not None
     assert max(err) < 0.10 and max(err) < max(free_err), (err, free_err)
     assert np.allclose(sol.x[:2], scales, rtol=0.10), sol.x
     assert sol.miss > 0.02 and sol.max_change < 0.35
@@ -84,3 +82,20 @@ def test_a_wrong_joint_does_not_close():
     steps, prior = _chain(T, [list(range(1, 6)), list(range(6, 11))], [0.3, 2.5], rng, joint_error_deg=8.0)
     sol = solve_chain(T[0], T[-1], steps, prior)
     assert sol is not None and sol.rotation_closure_deg > 7.0
+
+
+def test_a_joint_pointing_backwards_is_seen_as_a_reversal_of_course():
+    """A joint whose direction is flipped (a two-view fit on wrong matches, the twofold ambiguity of
+    the essential matrix): the lengths alone can absorb it (with two joints and two scales free the
+    endpoint still closes within gap_closure's max_speed_change 0.5), so the chain is also held to
+    the vehicle's course: consecutive steps of a 0.75 m-radius turn at 0.45 m a step turn by ~34 deg,
+    a flipped one by ~180 (max_turn_deg 75 in configs/track.yaml)."""
+    rng = np.random.default_rng(5)
+    T = _turn()
+    steps, prior = _chain(T, [list(range(1, 6)), list(range(6, 11))], [0.3, 2.5], rng)
+    ok = solve_chain(T[0], T[-1], steps, prior)
+    k = next(q for q, st in enumerate(steps) if st.unknown >= 2 and q > 0)
+    steps[k].t = -steps[k].t
+    bad = solve_chain(T[0], T[-1], steps, prior)
+    assert ok is not None and ok.max_turn_deg < 40.0 and ok.max_bend_deg < 10.0 and ok.max_change < 0.5
+    assert bad is not None and bad.max_turn_deg > 120.0, bad.max_turn_deg

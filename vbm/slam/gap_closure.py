@@ -60,6 +60,7 @@ class ChainSolution:
     miss: float                  # free run at the priors: distance to B / the gap's length
     max_change: float            # largest relative change of an unknown from its prior
     max_bend_deg: float          # largest angle between a step as solved and its measured direction
+    max_turn_deg: float          # largest change of course between consecutive measured steps
 
 
 def solve_chain(T_A: np.ndarray, T_B: np.ndarray, steps: list[Step], prior: np.ndarray,
@@ -117,13 +118,15 @@ def solve_chain(T_A: np.ndarray, T_B: np.ndarray, steps: list[Step], prior: np.n
     moved = np.diff(c, axis=0)
     cosb = np.sum(moved * d, axis=1) / np.maximum(np.linalg.norm(moved, axis=1) * np.linalg.norm(d, axis=1), 1e-12)
     bend = float(np.rad2deg(np.arccos(np.clip(cosb, -1.0, 1.0))).max())
+    dn = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    turn = float(np.rad2deg(np.arccos(np.clip(np.sum(dn[1:] * dn[:-1], axis=1), -1.0, 1.0))).max())
     T = []
     for k, Rk in enumerate(R):
         Tk = np.eye(4)
         Tk[:3, :3], Tk[:3, 3] = Rk, -Rk @ c[k]
         T.append(Tk)
     return ChainSolution(r * prior, T, closure, float(np.linalg.norm(C_B - free)) / float(L.sum()),
-                         float(np.max(np.abs(r - 1.0))), bend)
+                         float(np.max(np.abs(r - 1.0))), bend, turn)
 
 
 def joint_step(kf1: Any, kf2: Any, tv: dict[str, Any], max_hamming: int, f: float, seed: int
@@ -281,12 +284,14 @@ def close_gaps(slam: Any, poses: list, target: int | None, small_labels: set[int
             continue
         figs = {"rotation_closure_deg": round(sol.rotation_closure_deg, 3), "miss": round(sol.miss, 4),
                 "max_change": round(sol.max_change, 4), "max_bend_deg": round(sol.max_bend_deg, 2),
-                "steps": [[int(recs[a + q].index), int(recs[a + q + 1].index), int(st.unknown),
-                           [round(float(x), 5) for x in cv2.Rodrigues(st.R)[0].ravel()],
-                           [round(float(x), 5) for x in st.t], round(float(sol.x[st.unknown] / prior[st.unknown]), 3)]
-                          for q, st in enumerate(steps)]}
+                "max_turn_deg": round(sol.max_turn_deg, 1),
+                # per step: frames, the map whose motion it is (else a two-view joint), its length / prior
+                "steps": [[int(recs[a + q].index), int(recs[a + q + 1].index),
+                           int(order[st.unknown]) if st.unknown < len(order) else "joint",
+                           round(float(sol.x[st.unknown] / prior[st.unknown]), 3)] for q, st in enumerate(steps)]}
         if sol.rotation_closure_deg > float(gc["max_rotation_deg_per_step"]) * len(steps) or sol.miss > float(gc["max_miss"]) or \
-                sol.max_change > float(gc["max_speed_change"]) or sol.max_bend_deg > float(gc["max_bend_deg"]):
+                sol.max_change > float(gc["max_speed_change"]) or sol.max_bend_deg > float(gc["max_bend_deg"]) or \
+                sol.max_turn_deg > float(gc["max_turn_deg"]):
             refused.append({**run, **figs, "why": "checks"})
             continue
         for L in order:
