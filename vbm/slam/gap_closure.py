@@ -12,13 +12,16 @@ direction, must arrive at B's position. That is a pose graph over the gap with r
 edges whose lengths are unknown (one scale per small map, one length per joint), closed at both
 ends: ORB-SLAM's essential-graph loop correction applied to a chain whose scales are free.
 
-``solve_chain`` takes the steps' directions and the unknowns' priors (the main map's speed around
-the gap, a survey's steady speed) and finds the lengths closest to the priors that reach B
-exactly (least squares with the endpoint as a linear constraint). The run is joined only when it
-is checked on both ends: the rotation chain closes within ``max_rotation_deg``, the free run at
-the prior speed misses B by at most ``max_miss`` x the gap's length, and no length moves by more
-than ``max_speed_change`` (relative) from its prior. Each small map then moves into the main map
-by its Sim(3) (its scale, the chain's rotation at its first frame, the chain's position there).
+``solve_chain`` spreads the rotation closure at B over the steps and finds the camera centres
+and the unknown lengths by linear least squares, both ends fixed, the steps' measured directions
+and the main map's speed around the gap (a survey's steady speed) as priors. The run is joined
+only when it is checked on both ends: the rotation chain closes within ``max_rotation_deg_per_step``
+x its steps, the free run at the prior speed misses B by at most ``max_miss`` x the gap's length,
+no length moves by more than ``max_speed_change`` (relative) from its prior, no step bends by more
+than ``max_bend_deg`` from its measured direction, and no two consecutive steps change course by
+more than ``max_turn_deg`` (a flipped two-view direction, which free lengths could absorb). Each
+small map then moves into the main map by its Sim(3): its scale, the chain's rotation and position
+at its first frame; its first keyframe is a gauge of the global BA (no points join the parts).
 """
 from __future__ import annotations
 
@@ -289,9 +292,9 @@ def close_gaps(slam: Any, poses: list, target: int | None, small_labels: set[int
                 "steps": [[int(recs[a + q].index), int(recs[a + q + 1].index),
                            int(order[st.unknown]) if st.unknown < len(order) else "joint",
                            round(float(sol.x[st.unknown] / prior[st.unknown]), 3)] for q, st in enumerate(steps)]}
-        if sol.rotation_closure_deg > float(gc["max_rotation_deg_per_step"]) * len(steps) or sol.miss > float(gc["max_miss"]) or \
-                sol.max_change > float(gc["max_speed_change"]) or sol.max_bend_deg > float(gc["max_bend_deg"]) or \
-                sol.max_turn_deg > float(gc["max_turn_deg"]):
+        if sol.rotation_closure_deg > float(gc["max_rotation_deg_per_step"]) * len(steps) or \
+                sol.miss > float(gc["max_miss"]) or sol.max_change > float(gc["max_speed_change"]) or \
+                sol.max_bend_deg > float(gc["max_bend_deg"]) or sol.max_turn_deg > float(gc["max_turn_deg"]):
             refused.append({**run, **figs, "why": "checks"})
             continue
         for L in order:
