@@ -36,7 +36,10 @@ small map (``_agrees``). A frame that registers moves to the main map (state ``r
 one that fails keeps its pose in its own map. A small map with frames registered there then moves
 whole by them (``_bridge_small_maps``: by their two poses, as a shared frame, its scale from the
 span between two of them, the depths seen from one, or the camera's speed), and the passes run
-again from its frames (``small_maps.bridge_rounds``).
+again from its frames (``small_maps.bridge_rounds``, and once more after the last passes). A run of
+small maps still left between two frames of the main map (a 1 fps turn: no frame of it registers)
+is then placed by both ends (``vbm.slam.gap_closure``: the chain of its maps' motions and the
+two-view steps between them, closed on the main map's frames before and after it).
 
 With ``sift`` on (off by default: see configs/track.yaml), a frame that neither PnP nor ORB's two
 views place is tried by SIFT from its neighbour keyframe, scaled by the SIFT tracks it shares with
