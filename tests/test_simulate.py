@@ -261,6 +261,10 @@ def test_bad_scenarios_name_the_file_and_field(tmp_path):
         generate_dataset(bad, tmp_path / "o", frames=1)
     with pytest.raises(ConfigError, match="frames"):
         generate_dataset({**LIGHT_BASIN, "duration_s": 0.1}, tmp_path / "o2", frames=50)
+    with pytest.raises(ConfigError, match="stills"):
+        generate_dataset({**LIGHT_BASIN, "stills": "yes"}, tmp_path / "o3", frames=1)
+    with pytest.raises(ConfigError, match="caustics"):     # the basin has no flat floor to lay them on
+        generate_dataset({**LIGHT_BASIN, "render": {"caustics": True}}, tmp_path / "o4", frames=1)
 
 
 def test_cli_missing_scenario_is_one_line_and_nonzero(tmp_path):

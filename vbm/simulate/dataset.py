@@ -219,7 +219,12 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
             r.caustics = Caustics.from_config(cc, float(built.info["caustics_depth_m"]),
                                               float(cc.get("n_water", 1.333)), int(seed))
     stills = cfg.get("stills")
-    if stills:
+    if stills is True:
+        stills = {}
+    if stills is not None and stills is not False and not isinstance(stills, dict):
+        raise ConfigError(f"expected true, false or a mapping (format, jpeg_quality, prefix), got {stills!r}",
+                          field="stills")
+    if stills is not None and stills is not False:
         fmt = str(stills.get("format", "jpg")).lower()
         if fmt not in ("png", "jpg"):
             raise ConfigError(f"expected png or jpg, got {fmt!r}", field="stills.format")
@@ -247,7 +252,7 @@ def _generate(cfg: dict[str, Any], src: str, out: Path, seed: int, frames: int |
                 if overlay:
                     img = _overlay(img, timestamp_text(epoch, t))
                 wr.write(img)
-                if stills and ci == 0:   # no EXIF: vbm times such a folder by --fps
+                if stills is not None and stills is not False and ci == 0:   # no EXIF: vbm times such a folder by --fps
                     write_image(out / "stills" / f"{stills.get('prefix', 'IMG_')}{k:04d}.{fmt}", img, still_params)
             prog("video", k + 1, n)
         for wr in writers:
