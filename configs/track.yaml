@@ -356,6 +356,9 @@ registration:                   # after the last frame (recorded input): every f
     max_bend_deg: 10.0          # ... and no step turned further than this from its measured direction
     max_turn_deg: 75.0          # consecutive steps change course by at most this (a survey's turn: ~35 deg a step at 1 fps;
                                 # a flipped two-view direction ~180, which the lengths alone could absorb)
+    unposed_frames: true        # a run may hold frames no map posed (the 1 fps survey seed 1: 23 frames at a turn whose
+                                # pairs tracking could not initialise): their steps are SIFT two-view joints, and they
+                                # take the chain's poses
 
 refinement:                     # offline pass after the last frame, for recorded input (vbm track --no-refine skips it)
   enabled: true

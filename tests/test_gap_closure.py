@@ -99,3 +99,70 @@ def test_a_joint_pointing_backwards_is_seen_as_a_reversal_of_course():
     bad = solve_chain(T[0], T[-1], steps, prior)
     assert ok is not None and ok.max_turn_deg < 40.0 and ok.max_bend_deg < 10.0 and ok.max_change < 0.5
     assert bad is not None and bad.max_turn_deg > 120.0, bad.max_turn_deg
+
+
+def _unposed_case(rng: np.random.Generator, n: int = 14, unposed: range = range(3, 10)):
+    """A turn of ``n`` records one a second whose records ``unposed`` no map posed (tracking could
+    not initialise there) and whose others the main map (0) holds at their true poses; every
+    record has SIFT-like features: a textured seabed's points (z = 0 +- 5 cm) seen by it, one
+    descriptor per point (RootSIFT-normalised), 0.5 px noise at f = 500 px."""
+    from types import SimpleNamespace
+
+    from vbm.config import load_config
+    from vbm.slam.sift_pair import SiftFeatures
+    T = _turn(n)
+    cfg = load_config("track")
+    f = 500.0
+    P = np.c_[rng.uniform(-1.5, 3.5, (8000, 2)), rng.uniform(-0.05, 0.05, 8000)]
+    D = rng.random((len(P), 128)).astype(np.float32)
+    D = np.sqrt(D / D.sum(1, keepdims=True))
+    sift, recs, poses = {}, [], []
+    for k, Tk in enumerate(T):
+        Xc = P @ Tk[:3, :3].T + Tk[:3, 3]
+        xn = Xc[:, :2] / Xc[:, 2:3]
+        seen = (Xc[:, 2] > 0) & (np.abs(xn[:, 0]) < 0.64) & (np.abs(xn[:, 1]) < 0.48)
+        sf = SiftFeatures.__new__(SiftFeatures)
+        xs = xn[seen] + rng.normal(0, 0.5 / f, (int(seen.sum()), 2))
+        sf.px, sf.desc = xs * f, D[seen]
+        sift[k] = (sf, xs)
+        main = k not in unposed
+        recs.append(SimpleNamespace(index=15 * k, timestamp=float(k), ref_kf=100 + k if main else -1,
+                                    T_c_ref=np.eye(4) if main else None, ref_scale=1.0, keyframe=main,
+                                    state="tracked" if main else "lost", inliers=0.0, segment=0 if main else -1))
+        poses.append((Tk, 0, 100 + k) if main else None)
+    slam = SimpleNamespace(map=SimpleNamespace(keyframes={}), records=recs, fe=SimpleNamespace(f=f),
+                           cfg=cfg, atlas=None, events=[],
+                           keyframe_pose=lambda kf: (T[kf - 100], 0, 1.0))
+    return slam, poses, cfg["registration"], sift, T
+
+
+def test_unposed_frames_between_two_main_map_frames_take_the_chain_of_sift_joints():
+    """Seven consecutive records tracking never posed (the 1 fps survey seed 1's turn, where the
+    initialiser failed on every pair) between two frames of the main map: each step is a SIFT
+    two-view joint of unknown length, the chain is closed on both ends, and every record gets its
+    pose in the main map, held to the keyframe before the gap, within 10 cm of the truth (a step
+    is 45 cm)."""
+    from vbm.slam.gap_closure import close_gaps
+    from vbm.slam.refinement import frame_poses
+    import cv2
+    cv2.setRNGSeed(0)
+    slam, poses, cfg, sift, T = _unposed_case(np.random.default_rng(6))
+    joins, refused = close_gaps(slam, poses, 0, set(), cfg, sift)
+    assert refused == [] and len(joins) == 1, (joins, refused)
+    assert joins[0]["posed_frames"] == [15 * k for k in range(3, 10)]
+    est, seg = frame_poses(slam)
+    for k in range(3, 10):
+        assert slam.records[k].state == "relocalized" and seg[k] == 0
+        assert np.linalg.norm(camera_centre(est[k]) - camera_centre(T[k])) < 0.10, k
+
+
+def test_unposed_frames_stay_unposed_when_a_joint_fails():
+    """The same gap with one record's features replaced by another view's (a pair of it that cannot
+    be fitted): the run is refused, no record gets a pose."""
+    from vbm.slam.gap_closure import close_gaps
+    slam, poses, cfg, sift, T = _unposed_case(np.random.default_rng(7))
+    sift[6] = (sift[6][0].__class__.__new__(sift[6][0].__class__), np.zeros((0, 2)))
+    sift[6][0].px, sift[6][0].desc = np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+    joins, refused = close_gaps(slam, poses, 0, set(), cfg, sift)
+    assert joins == [] and len(refused) == 1 and "two views fail" in refused[0]["why"]
+    assert all(r.state == "lost" for r in slam.records[3:10])

@@ -211,23 +211,30 @@ def close_gaps(slam: Any, poses: list, target: int | None, small_labels: set[int
     refused: list[dict[str, Any]] = []
     i = 0
     n = len(poses)
+    unposed = bool(gc["unposed_frames"])
+
+    def in_run(k: int) -> bool:         # a small map's frame, or (``unposed_frames``) a frame without a pose
+        return (seg[k] is None and unposed) or (seg[k] is not None and seg[k] in small_labels)
+
     while i < n:
-        if seg[i] is None or seg[i] not in small_labels:
+        if not in_run(i):
             i += 1
             continue
         j = i
-        while j + 1 < n and seg[j + 1] is not None and seg[j + 1] in small_labels:
+        while j + 1 < n and in_run(j + 1):
             j += 1
         a, b = i - 1, j + 1
         i = j + 1
         run = {"frames": [int(recs[i0].index) for i0 in (a + 1, b - 1)]}
+        lone = all(seg[k] is None for k in range(a + 1, b))
         if a < 0 or b >= n or seg[a] != target or seg[b] != target:
-            refused.append({**run, "why": "not between two frames of the main map"})
+            if not lone:            # (unposed frames at a map's end or beside another map: as before, no entry)
+                refused.append({**run, "why": "not between two frames of the main map"})
             continue
-        labels = sorted({seg[k] for k in range(a + 1, b)})
+        labels = sorted({seg[k] for k in range(a + 1, b) if seg[k] is not None})
         order = []
         for k in range(a + 1, b):
-            if seg[k] not in order:
+            if seg[k] is not None and seg[k] not in order:
                 order.append(seg[k])
         if len(order) != len(labels):
             refused.append({**run, "why": "a small map twice in the run"})
@@ -316,6 +323,18 @@ def close_gaps(slam: Any, poses: list, target: int | None, small_labels: set[int
             for k in range(a + 1, b):
                 if seg[k] == L:
                     recs[k].segment = target
-        joins.append({**run, **figs, "maps": [int(L) for L in order],
+        k_a = poses[a][2]
+        kp = slam.keyframe_pose(k_a) if k_a >= 0 else None
+        posed_here = []
+        for k in range(a + 1, b):    # an unposed frame: the chain's pose, held to A's keyframe as tracking's frames are
+            if seg[k] is not None or kp is None:
+                continue
+            r = recs[k]
+            r.ref_kf, r.T_c_ref, r.ref_scale, r.keyframe = int(k_a), sol.T_cw[k - a] @ pose_inverse(kp[0]), kp[2], False
+            r.state, r.inliers, r.segment = "relocalized", 0.0, target
+            slam.events.append({"event": "registered", "frame": int(r.index), "how": "gap_closure", "keyframe": int(k_a),
+                                "inliers": 0})
+            posed_here.append(int(r.index))
+        joins.append({**run, **figs, "maps": [int(L) for L in order], "posed_frames": posed_here,
                       "scales": [round(float(sol.x[unknown_of[L]]), 4) for L in order]})
     return joins, refused

@@ -796,7 +796,8 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
     # SIFT for gap closure's joints (``close_gaps``: a two-view step ORB cannot fit): a small map's
     # frames and the records next to them
     gap_on = bool(cfg["gap_closure"]["enabled"])
-    joint_recs = {j for i in small for j in (i - 1, i, i + 1) if 0 <= j < len(slam.records)} if gap_on else set()
+    gap_recs = set(small) | (set(todo.values()) if gap_on and bool(cfg["gap_closure"]["unposed_frames"]) else set())
+    joint_recs = {j for i in gap_recs for j in (i - 1, i, i + 1) if 0 <= j < len(slam.records)} if gap_on else set()
     gap_sift: dict[int, tuple[Any, np.ndarray]] = {}
     last = max(last, max((slam.records[j].index for j in near | joint_recs if 0 <= j < len(slam.records)),
                          default=last))
