@@ -359,6 +359,9 @@ registration:                   # after the last frame (recorded input): every f
     unposed_frames: true        # a run may hold frames no map posed (the 1 fps survey seed 1: 23 frames at a turn whose
                                 # pairs tracking could not initialise): their steps are SIFT two-view joints, and they
                                 # take the chain's poses
+    unposed_speed_sigma: 0.05   # ... and the relative error of such a joint's length at the prior speed: nothing else
+                                # measures it, and 24 free lengths at speed_sigma absorbed the closure (seed 1's turn:
+                                # 0.73-1.21 x the prior, the truth 0.98-1.03; a survey's speed is steady a step apart)
 
 refinement:                     # offline pass after the last frame, for recorded input (vbm track --no-refine skips it)
   enabled: true

@@ -22,6 +22,11 @@ than ``max_bend_deg`` from its measured direction, and no two consecutive steps 
 more than ``max_turn_deg`` (a flipped two-view direction, which free lengths could absorb). Each
 small map then moves into the main map by its Sim(3): its scale, the chain's rotation and position
 at its first frame; its first keyframe is a gauge of the global BA (no points join the parts).
+
+A run may also hold frames no map posed (``unposed_frames``: the 1 fps survey seed 1's turn, 23 frames
+where tracking's initialiser failed on every pair and RootSIFT fits them all): their steps are SIFT
+two-view joints whose lengths only the speed prior measures (``unposed_speed_sigma``, tighter: free,
+they absorbed the closure), and each frame takes the closed chain's pose, held to A's keyframe.
 """
 from __future__ import annotations
 
@@ -67,7 +72,7 @@ class ChainSolution:
 
 
 def solve_chain(T_A: np.ndarray, T_B: np.ndarray, steps: list[Step], prior: np.ndarray,
-                direction_sigma: float = 0.05, speed_sigma: float = 0.2) -> ChainSolution | None:
+                direction_sigma: float = 0.05, speed_sigma: float | np.ndarray = 0.2) -> ChainSolution | None:
     """The cameras of the chain of ``steps`` from pose ``T_A`` to ``T_B``, and its unknowns.
 
     Rotations are chained from A (R_{k+1} = R_k^rel R_k) and the closure rotation at B is spread
@@ -110,8 +115,9 @@ def solve_chain(T_A: np.ndarray, T_B: np.ndarray, steps: list[Step], prior: np.n
         else:
             b[rows] += wk * C_A
         A[rows, nc + u[k]] -= wk * prior[u[k]] * d[k]
-    A[3 * N:, nc:] = np.eye(n) / speed_sigma
-    b[3 * N:] = 1.0 / speed_sigma
+    sig = np.broadcast_to(np.asarray(speed_sigma, float), (n,))
+    A[3 * N:, nc:] = np.diag(1.0 / sig)
+    b[3 * N:] = 1.0 / sig
     z, _, rank, _ = np.linalg.lstsq(A, b, rcond=None)       # (the fixed ends moved to b's side)
     if rank < A.shape[1]:
         return None
@@ -242,6 +248,7 @@ def close_gaps(slam: Any, poses: list, target: int | None, small_labels: set[int
         unknown_of = {L: u for u, L in enumerate(order)}
         steps: list[Step] = []
         prior: list[float] = [0.0] * len(order)
+        sigma: list[float] = [float(gc["speed_sigma"])] * len(order)
         why = None
         v = _main_speed(recs, poses, a - int(gc["speed_records"]), b + int(gc["speed_records"]), target)
         if v is None:
@@ -276,6 +283,8 @@ def close_gaps(slam: Any, poses: list, target: int | None, small_labels: set[int
                 break
             steps.append(Step(rel[0], rel[1], len(prior), dt))
             prior.append(v * dt)
+            sigma.append(float(gc["unposed_speed_sigma"]) if seg[k] is None or seg[k + 1] is None
+                         else float(gc["speed_sigma"]))
         if why is not None:
             refused.append({**run, "why": why})
             continue
@@ -288,7 +297,7 @@ def close_gaps(slam: Any, poses: list, target: int | None, small_labels: set[int
             refused.append({**run, "why": why})
             continue
         sol = solve_chain(poses[a][0], poses[b][0], steps, np.array(prior), float(gc["direction_sigma"]),
-                          float(gc["speed_sigma"]))
+                          np.array(sigma))
         if sol is None:
             refused.append({**run, "why": "degenerate chain"})
             continue
