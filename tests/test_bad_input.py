@@ -64,6 +64,9 @@ def test_batch_refuses_an_alias_bomb_in_overrides(tmp_path, capsys):
     ("refinement: {ba_iterations: -3}", "field 'refinement.ba_iterations': expected a number >= 0 (default 6), got -3"),
     ("refinement: {huber_px: -1.0}", "field 'refinement.huber_px': expected a number >= 0"),
     ("refinement: {fast_klt_levels: -2}", "field 'refinement.fast_klt_levels': expected a number >= -1"),
+    # a Huber scale of 0 made every residual cost nothing: exit 0 and a map the BA never moved
+    ("mapping: {huber_px: 0}", "field 'mapping.huber_px': expected a number > 0 (default 2.0), got 0"),
+    ("klt: {window: 0}", "field 'klt.window': expected a number > 0"),
 ])
 def test_track_config_and_batch_overrides_refuse_unknown_or_mistyped_settings(tmp_path, capsys, override,
                                                                              expected):
@@ -614,3 +617,24 @@ def test_an_unforeseen_error_is_one_line_and_its_traceback_is_kept(tmp_path, cap
         assert len(logs) == 1 and str(logs[0]) in lines[0]
         text = logs[0].read_text()
         assert "Traceback" in text and "in broken" in text and "rescale-camera" in text
+
+
+def test_every_positive_setting_names_a_number_of_the_track_config():
+    """SETTING_POSITIVE's names are real keys (a misspelt one would silently check nothing)."""
+    from vbm.config import SETTING_POSITIVE, load_config
+
+    cfg = load_config("track")
+
+    def numbers(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from numbers(v, f"{prefix}{k}.")
+            elif isinstance(v, (int, float)) and not isinstance(v, bool):
+                yield f"{prefix}{k}"
+
+    names = set(numbers(cfg))
+    for entry in SETTING_POSITIVE["track"]:
+        if entry.startswith("*."):
+            assert any(n.rsplit(".", 1)[-1] == entry[2:] for n in names), entry
+        else:
+            assert entry in names, entry

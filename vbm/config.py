@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import copy
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Collection, Mapping
 
 import vbm
 from vbm.errors import ConfigError, InputError
@@ -108,12 +108,22 @@ SETTING_FLOORS: dict[str, dict[str, float]] = {
     "track": {"*": 0.0, "refinement.fast_klt_levels": -1.0},
 }
 
+# Numbers that must also not be 0 (dotted key, or "*.LEAF" for that key in every section): a Huber
+# scale of 0 makes every residual cost nothing, so the BA silently leaves the map as it was
+# (sample_data with mapping.huber_px 0: exit 0, ATE 1.38 vs 0.19 mm); a 0 px KLT window or
+# reference width fails inside OpenCV or divides by zero.
+SETTING_POSITIVE: dict[str, tuple[str, ...]] = {
+    "track": ("*.huber_px", "klt.window", "refinement.klt_window", "frontend.pixel_reference_width",
+              "frontend.auto_width"),
+}
+
 
 def check_settings(defaults: Mapping[str, Any], overrides: Mapping[str, Any] | None,
                    source: str | Path | None = None, prefix: str = "",
-                   floors: Mapping[str, float] | None = None) -> None:
-    """Refuse an override key that the defaults do not have, a value of another type, or a number
-    below its floor (``floors``: see ``SETTING_FLOORS``).
+                   floors: Mapping[str, float] | None = None, positive: Collection[str] = ()) -> None:
+    """Refuse an override key that the defaults do not have, a value of another type, a number
+    below its floor (``floors``: see ``SETTING_FLOORS``) or a number <= 0 where it must be
+    positive (``positive``: see ``SETTING_POSITIVE``).
 
     A misspelt key (``trackng:``) would otherwise be accepted and silently ignored, and a string
     where a number belongs would fail deep inside the run. Keys are named dotted
@@ -142,8 +152,12 @@ def check_settings(defaults: Mapping[str, Any], overrides: Mapping[str, Any] | N
             if low is not None and value < low:
                 raise ConfigError(f"expected a number >= {low:g} (default {_value_text(base)}), got "
                                   f"{_value_text(value)}", path=source, field=name)
+        if kind == "a number" and value is not None and value <= 0 and (
+                name in positive or f"*.{key}" in positive):
+            raise ConfigError(f"expected a number > 0 (default {_value_text(base)}), got {_value_text(value)}",
+                              path=source, field=name)
         if kind == "a mapping" and value is not None:
-            check_settings(base, value, source, prefix=f"{name}.", floors=floors)
+            check_settings(base, value, source, prefix=f"{name}.", floors=floors, positive=positive)
 
 
 def _value_text(value: Any) -> str:
@@ -163,5 +177,6 @@ def load_user_config(name: str, path: str | Path | None) -> dict[str, Any]:
     if path is None:
         return {}
     data = load_yaml(path)
-    check_settings(load_config(name), data, source=path, floors=SETTING_FLOORS.get(name))
+    check_settings(load_config(name), data, source=path, floors=SETTING_FLOORS.get(name),
+                   positive=SETTING_POSITIVE.get(name, ()))
     return data

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from vbm.config import SETTING_FLOORS, check_settings, load_config, load_yaml, merge
+from vbm.config import SETTING_FLOORS, SETTING_POSITIVE, check_settings, load_config, load_yaml, merge
 from vbm.errors import ConfigError
 
 _DIVE_KEYS = {"name", "video", "camera", "config", "ground_truth", "layout", "overrides",
@@ -122,9 +122,11 @@ def _check_overrides(config: str | None, overrides: dict[str, Any], path: Path, 
     defaults = load_config("track")
     if config is not None and "://" not in config and Path(config).is_file():
         user = load_yaml(config)
-        check_settings(defaults, user, source=config, floors=SETTING_FLOORS["track"])
+        check_settings(defaults, user, source=config, floors=SETTING_FLOORS["track"],
+                       positive=SETTING_POSITIVE["track"])
         defaults = merge(defaults, user)
     try:
-        check_settings(defaults, overrides, source=path, prefix="", floors=SETTING_FLOORS["track"])
+        check_settings(defaults, overrides, source=path, prefix="", floors=SETTING_FLOORS["track"],
+                       positive=SETTING_POSITIVE["track"])
     except ConfigError as err:
         raise ConfigError(f"{where}.overrides: {err.args[0].split(': ', 1)[1]}", path=path) from None
