@@ -37,8 +37,9 @@ import cv2
 import numpy as np
 
 from vbm.geometry.lie import pose_inverse
-from vbm.geometry.triangulation import camera_centre, checked_triangulation
+from vbm.geometry.triangulation import camera_centre
 from vbm.slam.relocalizer import match_descriptors
+from vbm.slam.two_view import essential_two_view
 
 
 def _angle_deg(R: np.ndarray) -> float:
@@ -141,28 +142,16 @@ def solve_chain(T_A: np.ndarray, T_B: np.ndarray, steps: list[Step], prior: np.n
 def joint_step(kf1: Any, kf2: Any, tv: dict[str, Any], max_hamming: int, f: float, seed: int
                ) -> tuple[np.ndarray, np.ndarray] | None:
     """(R, unit t) from keyframe ``kf1``'s camera to ``kf2``'s by the essential matrix of their
-    ORB matches (``registration.two_view``'s tests: inliers that triangulate, median parallax),
+    ORB matches (``two_view.essential_two_view``: inliers that triangulate, median parallax),
     None if it fails."""
     q, t_ = match_descriptors(kf2.desc, kf1.desc, float(tv["match_ratio"]), int(max_hamming))
     if len(q) < int(tv["min_inliers"]):
         return None
-    x1, x2 = kf1.kp_xn[t_].astype(float), kf2.kp_xn[q].astype(float)
-    cv2.setRNGSeed(seed)
-    E, inl = cv2.findEssentialMat(x1, x2, np.eye(3), cv2.RANSAC, 0.999, float(tv["ransac_px"]) / f)
-    if E is None or E.shape != (3, 3) or inl is None or int(inl.sum()) < int(tv["min_inliers"]):
+    fit = essential_two_view(kf1.kp_xn[t_].astype(float), kf2.kp_xn[q].astype(float), tv, f, seed)
+    if fit is None:
         return None
-    _, R, t, inl2 = cv2.recoverPose(E, x1, x2, np.eye(3), mask=inl.copy())
-    good = inl2.ravel() > 0
-    if int(good.sum()) < int(tv["min_inliers"]):
-        return None
-    T_rel = np.eye(4)
-    T_rel[:3, :3], T_rel[:3, 3] = R, t.ravel()
-    _, ok, par = checked_triangulation(np.eye(4), T_rel, x1[good], x2[good], float(tv["ransac_px"]) / f,
-                                       np.deg2rad(float(tv["min_parallax_deg"])))
-    if int(ok.sum()) < int(tv["min_inliers"]) or \
-            np.rad2deg(np.median(par[ok])) < float(tv["min_median_parallax_deg"]):
-        return None
-    return R, t.ravel() / np.linalg.norm(t)
+    T_rel = fit[0]
+    return T_rel[:3, :3], T_rel[:3, 3] / np.linalg.norm(T_rel[:3, 3])
 
 
 def _main_speed(recs: Any, poses: list, lo: int, hi: int, target: int) -> float | None:

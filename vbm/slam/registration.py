@@ -63,6 +63,7 @@ from vbm.slam.map import KeyFrame, Map
 from vbm.slam.refinement import frame_poses
 from vbm.slam.relocalizer import match_descriptors, relocalize
 from vbm.slam.tracking import estimate_pose, project, refine_exact
+from vbm.slam.two_view import essential_two_view
 from vbm.slam.wide_baseline import local_window, track_wide
 
 
@@ -356,22 +357,11 @@ class _Registrar:
             if len(qi) < int(tv["min_inliers"]):
                 continue
             x1, x2 = kf.kp_xn[ti].astype(float), xn_all[qi]
-            cv2.setRNGSeed(seed)
-            E, inl = cv2.findEssentialMat(x1, x2, np.eye(3), cv2.RANSAC, 0.999, float(tv["ransac_px"]) / f)
-            if E is None or E.shape != (3, 3) or inl is None or int(inl.sum()) < int(tv["min_inliers"]):
+            fit = essential_two_view(x1, x2, tv, f, seed)
+            if fit is None:
                 continue
-            n_ok, R, t, inl2 = cv2.recoverPose(E, x1, x2, np.eye(3), mask=inl.copy())
-            good = inl2.ravel() > 0
-            if int(good.sum()) < int(tv["min_inliers"]):
-                continue
-            qi, ti, x1, x2 = qi[good], ti[good], x1[good], x2[good]
-            T_rel = np.eye(4)                 # keyframe camera -> frame camera, unit baseline
-            T_rel[:3, :3], T_rel[:3, 3] = R, t.ravel()
-            X1, ok, par = checked_triangulation(np.eye(4), T_rel, x1, x2, float(tv["ransac_px"]) / f,
-                                                np.deg2rad(float(tv["min_parallax_deg"])))
-            if int(ok.sum()) < int(tv["min_inliers"]) or \
-                    np.rad2deg(np.median(par[ok])) < float(tv["min_median_parallax_deg"]):
-                continue
+            T_rel, good, X1, ok = fit         # keyframe camera -> frame camera, unit baseline
+            qi, ti, x2 = qi[good], ti[good], x2[good]
             scale, how_scale = self._scale(kf, ti[ok], X1[ok]), "map"
             if scale is None and bool(tv["velocity_scale"]):
                 scale, how_scale = self._velocity_baseline(i, j, poses), "velocity"
