@@ -204,7 +204,7 @@ def test_seabed_plane_scale_joins_maps_that_see_different_parts_of_the_shared_fr
     """Low frame rate: two maps seen from one camera cover different image halves (no depth-ratio
     pairs); the planes their points lie on give the scale between them. A scene that is not one
     smooth seabed (a step) or planes that disagree are refused."""
-    from vbm.slam.atlas import _plane_scale
+    from vbm.slam.map_scale import plane_scale
 
     rng = np.random.default_rng(3)
     cfg = {"min_points": 30, "max_residual": 0.08, "max_angle_deg": 8.0}
@@ -216,13 +216,13 @@ def test_seabed_plane_scale_joins_maps_that_see_different_parts_of_the_shared_fr
         return np.column_stack([xy, z])
 
     old, new = seabed((-0.8, -0.1), 120), seabed((0.1, 0.8), 90)
-    got = _plane_scale(old, new / 1.7, cfg)           # the new map's units are 1/1.7 of the old one's
+    got = plane_scale(old, new / 1.7, cfg)           # the new map's units are 1/1.7 of the old one's
     assert got is not None and abs(got[0] - np.log(1.7)) < 0.02 and got[1] < 0.02
     step = new.copy()
     step[::2, 2] += 0.4                                # half the points on a ledge: no one plane
-    assert _plane_scale(old, step, cfg) is None
+    assert plane_scale(old, step, cfg) is None
     tilted = new @ np.array([[1, 0, 0], [0, np.cos(0.3), -np.sin(0.3)], [0, np.sin(0.3), np.cos(0.3)]]).T
-    assert _plane_scale(old, tilted, cfg) is None      # 17° apart: not the same seabed in this camera
+    assert plane_scale(old, tilted, cfg) is None      # 17° apart: not the same seabed in this camera
 
 
 def test_a_new_map_sharing_no_image_places_takes_its_scale_from_the_camera_speed():

@@ -58,7 +58,7 @@ import numpy as np
 from vbm.geometry.lie import pose_inverse
 from vbm.geometry.plane import plane_from_origin
 from vbm.geometry.triangulation import camera_centre, checked_triangulation
-from vbm.slam.atlas import _depth_log_ratios, _log_ratio_stats
+from vbm.slam.map_scale import depth_log_ratios, log_ratio_stats
 from vbm.slam.map import KeyFrame, Map
 from vbm.slam.refinement import frame_poses
 from vbm.slam.relocalizer import match_descriptors, relocalize
@@ -696,8 +696,8 @@ def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target
             k_a = poses[a][2]
             lo = m.local_points(local_window(m, k_a, win)) if k_a in m.keyframes else tgt_pts
             lo = lo[m.alive[lo] & (m.segment[lo] == target)]
-            lr = _depth_log_ratios(T_t, m.xyz[lo], T_o, m.xyz[pts_L], float(bc["radius_px"]) / float(fe.f))
-            med, spread, se = _log_ratio_stats(lr)
+            lr = depth_log_ratios(T_t, m.xyz[lo], T_o, m.xyz[pts_L], float(bc["radius_px"]) / float(fe.f))
+            med, spread, se = log_ratio_stats(lr)
             if two is not None:
                 S, s, how = two[0], two[1], f"{len(anchors)} frames registered"
             elif len(lr) >= int(bc["min_pairs"]) and spread <= float(bc["max_spread"]) and \
