@@ -127,6 +127,8 @@ klt:
   max_error: 30.0               # mean absolute patch difference above which a track fails
   forward_backward_check: false # track back and compare: twice the cost; PnP-RANSAC already rejects outliers
   forward_backward_px: 1.0      # allowed forward-backward discrepancy (px) when the check is on
+  split_points: 300             # a frame's KLT with this many points or more runs half of them in a helper thread
+                                # (the same tracks to the bit; the tracking thread is the loop's critical path); 0: off
   keyframe_refine: true         # at a keyframe, re-track features from an earlier keyframe's image (bounds KLT drift)
   keyframe_refine_from: first   # first: the track's first keyframe still in memory; last: the previous keyframe
   keyframe_refine_images: 5     # keyframe images kept for it (grey, 0.3 MB each at 640x480)

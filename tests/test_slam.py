@@ -375,6 +375,71 @@ def test_keyframe_refinement_removes_accumulated_klt_drift():
     assert np.array_equal(klt.refine(anchor, cur, a_px, far, max_shift_px=2.0), far)
 
 
+def test_klt_split_over_a_helper_thread_gives_the_same_tracks(monkeypatch):
+    """A frame's KLT with ``klt.split_points`` or more points runs half of them in a helper
+    thread (the tracking thread is the frame loop's critical path): positions, and which points
+    are kept, are those of one call over all of them, to the bit, with and without a guess; a
+    helper that cannot start in time is not waited for."""
+    import threading
+
+    import cv2
+
+    import vbm.slam.tracking as tracking
+    from vbm.slam.tracking import KLT
+
+    rng = np.random.default_rng(3)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (480, 640)).astype(np.float32), (0, 0), 1.5)
+    prev = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    M = np.float32([[1.01, 0.02, 5.2], [-0.02, 1.01, -3.1]])
+    cur = cv2.warpAffine(prev, M, (640, 480), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    pts = np.column_stack([rng.uniform(-20, 660, 701), rng.uniform(-20, 500, 701)]).astype(np.float32)
+    guess = (pts + [5.0, -3.0]).astype(np.float32)      # some start outside the image: lost points too
+    cfg = default_config()["klt"]
+    one = KLT({**cfg, "split_points": 0})
+    split = KLT({**cfg, "split_points": 300})
+    lk = cv2.calcOpticalFlowPyrLK
+    helper_in, sync, seen = threading.Event(), [True], set()
+
+    def traced(*a, **k):
+        # on a loaded machine the helper may start late: here this thread waits for it (the
+        # fall-back when it does not start is tested below, deterministically)
+        name = threading.current_thread().name
+        seen.add(name)
+        if name.startswith("vbm-klt"):
+            helper_in.set()
+        elif sync[0] and len(a[2]) == len(pts) // 2:   # this thread's half of a split call
+            assert helper_in.wait(10.0)
+            helper_in.clear()
+        return lk(*a, **k)
+
+    monkeypatch.setattr(tracking, "_LATE", np.inf)
+    monkeypatch.setattr(cv2, "calcOpticalFlowPyrLK", traced)
+    try:
+        for g in (None, guess):
+            p1, ok1 = one.track(prev, cur, pts, g)
+            p2, ok2 = split.track(prev, cur, pts, g)
+            assert np.array_equal(ok1, ok2) and 50 < ok1.sum() < len(pts)
+            assert np.array_equal(p1[ok1], p2[ok2])
+        assert split.n_split == 2 and one.n_split == 0 and any(n.startswith("vbm-klt") for n in seen)
+        small = split.track(prev, cur, pts[:299], None)          # below split_points: one call
+        assert split.n_split == 2 and np.array_equal(small[1], one.track(prev, cur, pts[:299], None)[1])
+        # a helper that cannot start (its thread held by another task here; a busy core in a run)
+        # is not waited for: this thread takes its half back, and the next calls run whole
+        sync[0] = False
+        hold = threading.Event()
+        split._pool.submit(hold.wait, 10.0)
+        try:
+            p3, ok3 = split.track(prev, cur, pts, guess)
+        finally:
+            hold.set()
+        assert split.n_late == 1 and split.n_split == 2
+        assert np.array_equal(ok3, ok2) and np.array_equal(p3[ok3], p2[ok2])
+        split.track(prev, cur, pts, guess)
+        assert split.n_split == 2 and split._skip == tracking._BACKOFF - 1
+    finally:
+        split.close()
+
+
 def test_windowed_global_ba_recovers_poses_like_the_full_one():
     """Global BA of a 14-keyframe strip in windows of 6 (the bounded-memory path of long dives)
     pulls keyframes perturbed by ~17 mm back to within a few mm of the truth. It is a block

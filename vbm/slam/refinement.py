@@ -364,16 +364,21 @@ def _affine_change(p: np.ndarray, q: np.ndarray) -> float:
     a01 = c00 * i01 + c01 * i11
     a10 = c10 * i00 + c11 * i01
     a11 = c10 * i01 + c11 * i11 - 1.0
+    return _spectral_norm(a00, a01, a10, a11)
+
+
+@njit(cache=True, nogil=True)
+def _spectral_norm(a00: float, a01: float, a10: float, a11: float) -> float:
+    """Spectral norm of the 2×2 matrix [[a00, a01], [a10, a11]]: its larger singular value,
+    √((‖A‖²_F + √(‖A‖⁴_F − 4 det²)) / 2)."""
     fro = a00 * a00 + a01 * a01 + a10 * a10 + a11 * a11
-    dd = a00 * a11 - a01 * a10
-    return np.sqrt(0.5 * (fro + np.sqrt(max(fro * fro - 4.0 * dd * dd, 0.0))))
+    det = a00 * a11 - a01 * a10
+    return np.sqrt(0.5 * (fro + np.sqrt(max(fro * fro - 4.0 * det * det, 0.0))))
 
 
 def _norm2x2(A: np.ndarray) -> float:
-    """Spectral norm of a 2×2 matrix: the larger singular value, √((‖A‖²_F + √(‖A‖⁴_F − 4 det²)) / 2)."""
-    fro = float(np.sum(A * A))
-    det = float(A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0])
-    return float(np.sqrt(0.5 * (fro + np.sqrt(max(fro * fro - 4.0 * det * det, 0.0)))))
+    """Spectral norm of a 2×2 matrix (``_spectral_norm``)."""
+    return float(_spectral_norm(float(A[0, 0]), float(A[0, 1]), float(A[1, 0]), float(A[1, 1])))
 
 
 class _Revisits:

@@ -1069,6 +1069,7 @@ class SlamSystem:
         if self._orb_pool is not None:
             self._orb_pool.shutdown(wait=True)
             self._orb_pool, self._orb_pending = None, None
+        self.klt.close()
         for j in self.atlas.retry_bridges(self.fe.f, final=True):
             self._follow(j)
         lc = self.cfg["loop_closing"]

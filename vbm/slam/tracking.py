@@ -11,6 +11,8 @@ from the image of its first keyframe still in memory (``KLT.refine``), which bou
 """
 from __future__ import annotations
 
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -95,6 +97,14 @@ def project(T_cw: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return P[:, :2] / z[:, None], z
 
 
+# KLT split over two threads (``KLT._lk``): a helper that kept the tracking thread waiting for
+# more than this fraction of its own half's time cost more than it saved (one call alone takes
+# about twice that half less one image pair's pyramids, ~20 % of it), and then the next this
+# many calls run whole before the helper is tried again
+_LATE = 0.75
+_BACKOFF = 30
+
+
 class KLT:
     """Pyramidal Lucas–Kanade with settings from the ``klt`` config section."""
 
@@ -110,7 +120,11 @@ class KLT:
         self.max_error = float(cfg["max_error"])
         self.fb = bool(cfg["forward_backward_check"])
         self.fb_px = float(cfg["forward_backward_px"])
-        self._pyr_prev = None
+        self.split_points = int(cfg.get("split_points", 0))
+        self.n_split = 0            # calls whose points were shared with the helper thread
+        self.n_late = 0             # calls whose helper had not started when this thread's half was done
+        self._pool: ThreadPoolExecutor | None = None
+        self._skip = 0              # calls left without the helper (it was late: the second core is busy)
 
     @property
     def window(self) -> tuple[int, int]:
@@ -137,15 +151,64 @@ class KLT:
             p1 = np.ascontiguousarray(guess, np.float32).reshape(-1, 1, 2).copy()
             flags = cv2.OPTFLOW_USE_INITIAL_FLOW
         win = self.window
-        p1, st, err = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=win, maxLevel=levels,
-                                               criteria=self.criteria, flags=flags)
+        p1, st, err = self._lk(prev, cur, p0, p1, win, levels, flags)
         ok = (st.ravel() == 1) & (err.ravel() < self.max_error)
         if self.fb and ok.any():
-            pb, stb, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, p0.copy(), winSize=win,
-                                                  maxLevel=levels, criteria=self.criteria,
-                                                  flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+            pb, stb, _ = self._lk(cur, prev, p1, p0.copy(), win, levels, cv2.OPTFLOW_USE_INITIAL_FLOW)
             ok &= (stb.ravel() == 1) & (np.linalg.norm((pb - p0).reshape(-1, 2), axis=1) < self.fb_px)
         return p1.reshape(-1, 2), ok
+
+    def _lk(self, prev: np.ndarray, cur: np.ndarray, p0: np.ndarray, p1: np.ndarray | None,
+            win: tuple[int, int], levels: int, flags: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``cv2.calcOpticalFlowPyrLK``, its second half of the points in a helper thread when
+        there are ``split_points`` or more.
+
+        Lucas–Kanade solves each point alone on pyramids that depend on the images only, so the
+        halves give the same positions and status to the bit (the error of a lost point is not
+        set by OpenCV, it is unused). The tracking thread is the frame loop's critical path and
+        KLT most of its work (AQUALOC: ~45 %); OpenCV releases the GIL, so the two halves run on
+        both cores where the second one has time (each call builds both images' pyramids again:
+        ~1 ms more CPU per frame at 968×608). OpenCV's own pool (``opencv_threads``) would share
+        them but also splits every other OpenCV call of the process's threads.
+
+        On a machine whose other core is busy the helper starts late: when it has not started by
+        the time this thread's half is done, this thread takes the other half back; when it ran
+        but kept this thread waiting for more than ``_LATE`` of its own half's time, the next
+        ``_BACKOFF`` calls run whole. Either way the tracks are the same; only who computes them
+        depends on the machine's load.
+        """
+        n = len(p0)
+        if self.split_points <= 0 or n < max(2, self.split_points) or self._skip > 0:
+            self._skip = max(0, self._skip - 1)
+            return cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=win, maxLevel=levels,
+                                            criteria=self.criteria, flags=flags)
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-klt")
+        h = n // 2
+        tail = self._pool.submit(cv2.calcOpticalFlowPyrLK, prev, cur, p0[h:], None if p1 is None else p1[h:],
+                                 winSize=win, maxLevel=levels, criteria=self.criteria, flags=flags)
+        c0 = time.thread_time()
+        a = cv2.calcOpticalFlowPyrLK(prev, cur, p0[:h], None if p1 is None else p1[:h], winSize=win,
+                                     maxLevel=levels, criteria=self.criteria, flags=flags)
+        own = time.thread_time() - c0
+        if tail.cancel():     # not started: no core was free for it
+            b = cv2.calcOpticalFlowPyrLK(prev, cur, p0[h:], None if p1 is None else p1[h:], winSize=win,
+                                         maxLevel=levels, criteria=self.criteria, flags=flags)
+            self.n_late += 1
+            self._skip = _BACKOFF
+        else:
+            t0 = time.perf_counter()
+            b = tail.result()
+            if time.perf_counter() - t0 > _LATE * own:
+                self._skip = _BACKOFF
+            self.n_split += 1
+        return np.concatenate([a[0], b[0]]), np.concatenate([a[1], b[1]]), np.concatenate([a[2], b[2]])
+
+    def close(self) -> None:
+        """Stop the helper thread (``_lk``); a later call starts it again."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
 
     def refine(self, anchor_img: np.ndarray, cur: np.ndarray, anchor_px: np.ndarray, px: np.ndarray,
                max_shift_px: float) -> np.ndarray:
