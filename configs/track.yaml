@@ -344,6 +344,8 @@ registration:                   # after the last frame (recorded input): every f
                                 # from their span) and the passes run again; this many times (and a last join after them)
     bridge_max_rotation_deg: 3.0  # a registered frame (two or more) or another frame found in the main map (its PnP)
     bridge_max_offset: 0.25     # this far from where the join puts it (deg; x the span / its scene depth) refuses it
+    defer_two_ended: true       # a map with one frame registered there whose run has main-map frames on both sides is
+                                # left to gap_closure (placed by both ends) instead of moved by that one frame
   gap_closure:                  # a run of small maps left between two frames of the main map (a 1 fps turn) placed by
                                 # both ends: the chain of its maps' own motions and the two-view steps between them must
                                 # close on the main map's frame after it (vbm/slam/gap_closure.py)

@@ -163,3 +163,23 @@ def test_a_small_map_registered_at_two_frames_takes_its_scale_from_their_span():
     bad = se3_exp(np.array([0.0, 0.0, 0.0, 0.0, 0.0, np.deg2rad(10.0)])) @ true[3]
     assert _two_anchor_sim3([anchors[0], (3, bad, anchors[1][2]), (1, true[1], _sim3_pose(true[1], S_true))],
                             2.0, 0.25) is False
+
+
+def test_a_small_map_with_the_main_map_on_both_sides_is_left_to_gap_closure():
+    """``_between_main_frames``: a small map's run (past unposed records and other small maps)
+    with main-map frames on both sides is closed at both ends (gap closure places it by both);
+    at the start of the dive, or beside another large map, it is not (one frame moves it)."""
+    from vbm.slam.registration import _between_main_frames
+
+    T = np.eye(4)
+    # records: 0 main, 1 unposed, 2-3 small map 5, 4 small map 6, 5 main, 6 map 7 (not small)
+    poses = [(T, 0, 0), None, (T, 5, 1), (T, 5, 2), (T, 6, 3), (T, 0, 4), (T, 7, 5)]
+    small = {2: 5, 3: 5, 4: 6}
+    assert _between_main_frames([2, 3], poses, small, 0)
+    assert _between_main_frames([4], poses, small, 0)
+    start = [None, (T, 5, 1), (T, 5, 2), (T, 0, 3)]           # the dive's first frames: one end only
+    assert not _between_main_frames([1, 2], start, {1: 5, 2: 5}, 0)
+    beside = [(T, 7, 0), (T, 5, 1), (T, 0, 2)]                 # another map (not small) before it
+    assert not _between_main_frames([1], beside, {1: 5}, 0)
+    moved = [(T, 0, 0), (T, 0, 1), (T, 0, 2)]                  # its own frames already moved into the main map
+    assert _between_main_frames([1], moved, {1: 5}, 0)

@@ -641,6 +641,18 @@ def _two_anchor_sim3(anchors: list[tuple[int, np.ndarray, np.ndarray]], max_rot_
     return S, s
 
 
+def _between_main_frames(members: list[int], poses: list[tuple[np.ndarray, int, int] | None],
+                         small: dict[int, int], target: int) -> bool:
+    """Whether the nearest records before and after a small map's frames (``members``, in time
+    order), past unposed records and other small maps' frames, are both posed in the main map: the
+    run it lies in is closed at both ends, as ``gap_closure`` needs."""
+    def end(k: int, step: int) -> bool:
+        while 0 <= k < len(poses) and (poses[k] is None or (k in small and poses[k][1] != target)):
+            k += step
+        return 0 <= k < len(poses) and poses[k][1] == target
+    return end(members[0] - 1, -1) and end(members[-1] + 1, 1)
+
+
 def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target: int | None,
                        feats: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
                        cfg: dict[str, Any], refused: dict[int, str] | None = None) -> list[dict[str, Any]]:
@@ -654,7 +666,11 @@ def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target
     see too few of the main map's points to be registered one by one, and its scale from one
     joint does not carry on into the main map, which holds the frames after it). With two or more
     such frames the Sim(3) is fitted to all of them, the scale from the span between the two farthest
-    apart (``_two_anchor_sim3``; frames that disagree refuse the join). Each remaining
+    apart (``_two_anchor_sim3``; frames that disagree refuse the join). A map with one such frame
+    whose run has main-map frames on both sides (``_between_main_frames``) is left to
+    ``gap_closure``, which places it by both ends and checks that they meet (``defer_two_ended``:
+    one frame's pose cannot be checked: the 1 fps survey seed 1's map 17 followed a frame registered
+    1.5 m off, 12 deg turned, and its other frames landed 0.9 m off). Each remaining
     frame of the map is then searched in the main map around the pose the Sim(3) gives it; one
     that is located elsewhere (``bridge_max_rotation_deg``, ``bridge_max_offset`` x its scene
     depth) refuses the join. Returns what each join used (run.json); ``refused`` gets, per small map
@@ -670,6 +686,7 @@ def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target
     tgt_pts = np.flatnonzero(m.alive[: m.n_points] & (m.segment[: m.n_points] == target))
     min_inl = int(sc["min_inliers"])
     win = int(slam.cfg["wide_baseline"]["window"])
+    defer = bool(sc["defer_two_ended"]) and bool(cfg["gap_closure"]["enabled"])
     for L in sorted({s for i, s in small.items() if poses[i] is not None and poses[i][1] == s}):
         members = sorted(i for i, s in small.items() if s == L)
         rest = [i for i in members if poses[i] is not None and poses[i][1] == L]
@@ -691,6 +708,9 @@ def _bridge_small_maps(slam: Any, reg: _Registrar, small: dict[int, int], target
             continue                  # its frames registered there disagree on where the map lies
         if not anchors:
             refused[int(L)] = "no frame of it registered in the main map"
+            continue
+        if two is None and defer and _between_main_frames(members, poses, small, target):
+            refused[int(L)] = "one frame registered, main map on both sides: left to gap closure"
             continue
         for a, T_t, T_o in anchors[:1] if two is not None else anchors:
             k_a = poses[a][2]
