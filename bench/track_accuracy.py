@@ -611,7 +611,7 @@ def _best_fit_rms(cam, Twc: np.ndarray, px: np.ndarray, pid: np.ndarray, n_point
 
 
 def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str],
-                  controls: list[str] | None = None) -> list[tuple[str, dict]]:
+                  controls: list[str] | None = None, model_max_px: float = 0.0) -> list[tuple[str, dict]]:
     """The runs of one dataset: (fit label, track config).
 
     Behind a housing: the fits asked for. No port: the controls the housings are compared with,
@@ -634,7 +634,43 @@ def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str],
                # off by the start altitude's ratio to it
                "exact_assumed": {"camera": {**base, "flatport_fit": "exact"},
                                  "scale": {"altitude_m": float(np.sqrt(np.prod(base["flatport_depth_range_m"])))}}}
+    # approx_exact: depth-range tracking, then the map scaled so that its keyframes' median depth is
+    # the working distance, and the refinement on exact refraction; _lo / _hi give a working distance
+    # 25 % short / 30 % long (what a user's guess may be off by; the bench's is the dive's median altitude)
+    for f, k in (("approx_exact", 1.0), ("approx_exact_lo", 0.75), ("approx_exact_hi", 1.3)):
+        per_fit[f] = {"camera": {**base, "flatport_fit": "approx_exact",
+                                 "flatport_working_distance_m": k * base["flatport_working_distance_m"]}}
+    # diagnostic: the depth-range model with every outlier gate widened by the model's own maximum
+    # error over the range (does the depth-range model lose its off-plane observations to the gates?)
+    if "depth_range_wide" in fits:
+        per_fit["depth_range_wide"] = {"camera": {**base, "flatport_fit": "depth_range"},
+                                       **_widened_gates(model_max_px)}
     return [(f, per_fit[f]) for f in fits]
+
+
+def _widened_gates(extra_px: float) -> dict:
+    """Track-config overrides: every outlier / reprojection gate (``*outlier_px``, ``max_reproj_px``)
+    of configs/track.yaml plus ``extra_px`` (the central model's max error over the range)."""
+    from vbm.config import load_config
+
+    def walk(d: dict) -> dict:
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, dict):
+                sub = walk(v)
+                if sub:
+                    out[k] = sub
+            elif (k.endswith("outlier_px") or k == "max_reproj_px") and isinstance(v, (int, float)) \
+                    and not isinstance(v, bool):
+                out[k] = float(v) + extra_px
+        return out
+    return walk(load_config("track"))
+
+
+def _model_max_px(ds: Path, lo: float, hi: float) -> float:
+    """The depth-range central model's max error over [lo, hi] m (px), for the camera of ``ds``."""
+    from vbm.io.camera_file import load_camera
+    return float(load_camera(ds / "camera_true.yaml").central_approximation_range(lo, hi).max_px)
 
 
 def index_one_camera(ds: Path) -> str:
@@ -675,7 +711,8 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
     base = {"flatport_working_distance_m": wd, "flatport_depth_range_m": [lo, hi]}
     rows = []
     fits = a.fits if name not in CONTROLS[1:] else [f for f in a.fits if f != "exact"]   # exact_n1: no_port's only
-    for fit, cfg in _housing_fits(housing, base, alt, fits, a.controls):
+    wide = _model_max_px(ds, lo, hi) if housing is not None and "depth_range_wide" in fits else 0.0
+    for fit, cfg in _housing_fits(housing, base, alt, fits, a.controls, wide):
         if a.no_refine:   # the tracking stage alone (its own runs: fit label + _noref)
             fit, cfg = f"{fit}_noref", {**cfg, "refinement": {"enabled": False}}
         if a.flat_field:  # the video's vignetting removed before CLAHE (frontend.flat_field): label + _ff
@@ -791,7 +828,9 @@ def housings_main(a: argparse.Namespace) -> None:
               f"{rpe_rel}")
     for what, figure, ctrl in [(w, f, c) for w, f in (("ATE", med), ("RPE", rpe_med)) for c in CONTROLS]:
         for fit, goal, ref_fit in [(f + sfx, g, r + sfx) for sfx in ("", "_noref", "_ff", "_noref_ff")
-                                   for f, g, r in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none"), ("exact_assumed", 1.50, "none"))]:
+                                   for f, g, r in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none"), ("exact_assumed", 1.50, "none"),
+                                                   ("approx_exact", 1.50, "none"), ("approx_exact_lo", 1.50, "none"),
+                                                   ("approx_exact_hi", 1.50, "none"), ("depth_range_wide", 1.50, "none"))]:
             b = figure.get((ctrl, ref_fit))
             ratios = {n: figure[(n, f)] / b for (n, f) in by if f == fit and n not in CONTROLS and b and
                       np.isfinite(figure[(n, f)])}
@@ -868,7 +907,8 @@ def main() -> None:
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2],
                     help="--housings: dataset seeds (scene, texture and path); median and spread over them")
     ap.add_argument("--fits", nargs="+", default=["one_plane", "depth_range", "exact"],
-                    choices=["one_plane", "depth_range", "exact", "exact_assumed"], help="--housings: the housing fits to run")
+                    choices=["one_plane", "depth_range", "exact", "exact_assumed", "approx_exact", "approx_exact_lo",
+                             "approx_exact_hi", "depth_range_wide"], help="--housings: the housing fits to run")
     ap.add_argument("--controls", nargs="+", default=None, choices=["none", "metric", "exact_n1"],
                     help="--housings: only these no-port runs (default: those the fits call for)")
     ap.add_argument("--no-refine", action="store_true",

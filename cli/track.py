@@ -48,10 +48,13 @@ def _process_width(value: str | None) -> str | int | None:
 @click.option("--depth-range", type=str, default=None, metavar="MIN:MAX",
               help="Flat-port cameras: camera-to-scene distances the dive spans (m), over which the central "
                    "model is fitted (default: 0.5x-2x the working distance).")
-@click.option("--refraction", type=click.Choice(["auto", "depth-range", "one-plane", "exact"]), default=None,
+@click.option("--refraction", type=click.Choice(["auto", "depth-range", "one-plane", "exact", "approx-exact"]),
+              default=None,
               help="Flat-port cameras: depth-range (default) = the central model over the depth range; exact = "
                    "plus exact-refraction corrections (needs --altitude or --scale-markers; experimental); auto = exact when the scale "
-                   "is metric; one-plane = fitted at the working distance only.")
+                   "is metric; one-plane = fitted at the working distance only; approx-exact = depth-range while "
+                   "tracking, then the map scaled to --working-distance (approximate, not metric) and refined "
+                   "on exact refraction (experimental).")
 @click.option("--scale-markers", "scale_markers", type=click.Path(exists=True, dir_okay=False, path_type=str),
               default=None, metavar="LAYOUT",
               help="markers_layout.yaml: fiducials of known size seen in both initialisation views make the map "

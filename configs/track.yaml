@@ -13,7 +13,12 @@ camera:
                                      # exact: plus exact-refraction corrections (needs scale.altitude_m or
                                      # markers; experimental: see the README's Track paragraph);
                                      # auto: exact when the scale is metric, else depth_range;
-                                     # one_plane: fitted at the working distance only (the old model)
+                                     # one_plane: fitted at the working distance only (the old model);
+                                     # approx_exact: depth_range while tracking, then each map scaled so its
+                                     # frames' median scene depth is the working distance (approximate, not
+                                     # metric) and the offline refinement on exact refraction (experimental)
+  approx_exact_ba_passes: 2          # approx_exact: before the refinement, the global BA this many times on exact
+                                     # residuals at that scale, then the scale measured again (0: once, no BA)
 
 scale:
   altitude_m: null              # known camera-to-scene distance at initialisation (m, the first keyframe's

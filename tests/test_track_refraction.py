@@ -162,6 +162,8 @@ def local_depth_errors(run_dir, T_gt, max_tan: float, scale: str = "keyframe") -
     if scale == "keyframe":
         return np.concatenate([np.abs(q / np.median(q) - 1) for q in ratios])
     q = np.concatenate(ratios)
+    if scale == "ratio":            # the ratios themselves: estimated / true distance
+        return q
     return np.abs(q / (np.median(q) if scale == "global" else 1.0) - 1)
 
 
@@ -216,6 +218,30 @@ def check_exact(cam, T, res):
 def test_tube_dive_exact_refraction_short(tmp_path):
     cam, T, runs = track_tube_dive(tmp_path, 120, (320, 240), ("exact",))
     check_exact(cam, T, runs["exact"])
+
+
+def test_tube_dive_approx_exact_scales_to_the_working_distance(tmp_path):
+    """``flatport_fit: approx_exact`` without a metric scale: tracked on the depth-range model, then
+    the map scaled so its keyframes' median depth is the working distance and refined on exact
+    refraction; run.json says the scale came from the working distance and is not metric."""
+    from vbm.slam import track_video
+    cam = tube_camera(320, 240)
+    T = rising_path(120, 0.6, 2.4, 1.2 / 120)
+    clip = RayPlanarClip(cam, T, fps=30.0, seed=3, metres_per_texel=0.002, texture_size=4096)
+    wd = 1.3
+    res = track_video(clip, cam, {"camera": {"flatport_working_distance_m": wd, "flatport_fit": "approx_exact",
+                                             "flatport_depth_range_m": [0.6, 2.4]}}, tmp_path / "ae")
+    assert np.median(_dive_checks(res, T, cam, "global")) < 0.01
+    info = json.loads((res.out_dir / "run.json").read_text())
+    sc = info["scale"]
+    assert not sc["metric"] and sc["source"] == "working_distance" and sc["approximate"]
+    assert info["camera"]["flatport_fit"] == "approx_exact"
+    assert sc["maps"] and all(m["factor"] > 0 for m in sc["maps"])
+    # the map is in approximate metres: the frames' median altitude (0.6 -> 2.4 m) is put at wd,
+    # so the map's distances are wd / that median times the truth's (without it the first keyframe's
+    # depth is 1 unit: ratios near 1 / 0.6)
+    q = local_depth_errors(res.out_dir, T, 0.8 * (cam.width / 2) / (cam.lens.fx * 1.34), "ratio")
+    assert np.median(q) == pytest.approx(wd / np.median(T[:, 2, 3]), rel=0.1)
 
 
 @pytest.mark.slow

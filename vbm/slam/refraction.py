@@ -164,3 +164,51 @@ def depth_range(cfg_camera: dict[str, Any]) -> tuple[float, float]:
     if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
         raise ConfigError(f"expected 0 < min <= max, got {lo:g}:{hi:g} m", field="camera.flatport_depth_range_m")
     return lo, hi
+
+
+def working_distance_scale(slam: Any, working_distance_m: float, axial_offset_m: float) -> list[dict[str, Any]]:
+    """Scale each map so that its median scene depth over the dive is the working distance (in place).
+
+    ``camera.flatport_fit: approx_exact``: a monocular map has no metric scale, and the exact
+    flat-port corrections need one; the user's ``--working-distance`` is the dive's typical
+    distance to the scene, so each map's median over its posed frames of the frame's median
+    scene depth (its reference keyframe's points seen from the frame's pose, from the central
+    model's centre, hence ``working_distance − c``) is set to it. Over frames, not keyframes,
+    which are denser where the view changes fast (low altitude: on the housings survey, 0.5-3 m,
+    the keyframes' median altitude is 0.74-0.80x the frames'); nor the first keyframe's depth,
+    0.33-1.15x the dive's median there. The result is approximate metres (as good as the working
+    distance), for the corrections, whose error at a wrong scale grows with that scale error
+    (not with the depth range, as the central model's does); the outputs are not claimed metric.
+    Returns one record per map scaled.
+    """
+    from vbm.slam.refinement import frame_poses
+    from vbm.slam.tracking import project
+
+    m, atlas = slam.map, slam.atlas
+    poses, seg_of = frame_poses(slam)
+    depths: dict[int, list[float]] = {}
+    for rec, T, seg in zip(slam.records, poses, seg_of):
+        if T is None or rec.ref_kf < 0:
+            continue
+        k, seen = int(rec.ref_kf), 0
+        while k not in m.keyframes and k in atlas.removed_kf and seen < 10_000:   # a removed one: its parent
+            k, seen = int(atlas.removed_kf[k][0]), seen + 1
+        if k not in m.keyframes:
+            continue
+        pids = np.asarray(m.keyframes[k].pids)
+        pids = pids[(pids >= 0) & m.alive[pids]] if len(pids) else pids
+        if len(pids) < 10:
+            continue
+        z = project(T, m.xyz[pids])[1]
+        z = z[np.isfinite(z) & (z > 0)]
+        if len(z) >= 10:
+            depths.setdefault(int(seg), []).append(float(np.median(z)))
+    target = float(working_distance_m) - float(axial_offset_m)
+    out = []
+    for seg, zs in sorted(depths.items()):
+        s = target / float(np.median(zs))
+        if not (np.isfinite(s) and s > 0):
+            continue
+        atlas.rescale(seg, s)
+        out.append({"map": seg, "frames": len(zs), "factor": s, "median_depth_m": target + float(axial_offset_m)})
+    return out

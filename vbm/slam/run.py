@@ -352,15 +352,16 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
             stage.catch_up(_keyframe_image_writer(open_input, cinfo.central.resized(*proc.input_size), proc.decoder,
                                                   stage.stopping),
                            _main_keyframe_frames(slam))
+        wd_scale = _approx_exact(slam, proc.camera, cinfo, cfg, interrupted or error is not None)
         refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
-                             not proc.camera.is_central and refraction is None, frames.kept())
+                             not proc.camera.is_central and slam.fe.refraction is None, frames.kept())
     except KeyboardInterrupt as err:   # the tracked run is kept; poses are written back only at the pass's end
         interrupted, error = True, err
         refinement = {"enabled": True, "interrupted": True}
     final_scale = slam.set_final_marker_scale() if slam.scale_detector is not None else []
     data, counts = _run_data(slam, cfg, cinfo, cinfo.central.resized(*proc.input_size))
     _add_undecodable_rows(data, failed)
-    refraction_info = _to_lens_frame(data, proc.camera, cinfo, cfg, refraction)
+    refraction_info = _to_lens_frame(data, proc.camera, cinfo, cfg, refraction, wd_scale is not None)
     warnings = _approximation_warnings(cinfo, cfg, refraction)
     wall = time.perf_counter() - t_start
     timings = {k: round(v, 4) for k, v in sorted(slam.timer.total.items())}
@@ -381,7 +382,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
                    "working_distance_m": float(cfg["camera"]["flatport_working_distance_m"])
                    if not cam_model.is_central else None,
                    **refraction_info},
-        "scale": {**_scale_info(cfg, slam.scale_events), **({"final": final_scale} if final_scale else {})},
+        "scale": {**_scale_info(cfg, slam.scale_events, wd_scale),
+                  **({"final": final_scale} if final_scale else {})},
         "warnings": warnings,
         "timings_s": timings,
         "timings_ms_per_frame": {k: round(1000 * v / max(1, n), 3) for k, v in sorted(slam.timer.total.items())},
@@ -494,9 +496,17 @@ def _scale_marker_detector(layout_path: Any) -> Any:
     return MarkerDetector(layout, load_config("markers").get("detection", {}))
 
 
-def _scale_info(cfg: dict[str, Any], marker_events: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+def _scale_info(cfg: dict[str, Any], marker_events: list[dict[str, Any]] | None = None,
+                wd_scale: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """run.json's ``scale``: whether the outputs are in metres, and where that came from."""
     alt = cfg["scale"]["altitude_m"]
+    if wd_scale is not None:
+        return {"metric": False, "source": "working_distance", "approximate": True,
+                "working_distance_m": float(cfg["camera"]["flatport_working_distance_m"]), "maps": wd_scale,
+                "note": "NOT metric: after tracking, each map was scaled so that its keyframes' median scene "
+                        "depth is the working distance (approximate metres, as good as --working-distance), "
+                        "for the offline refinement's exact-refraction corrections (camera.flatport_fit: "
+                        "approx_exact)"}
     if cfg["scale"]["markers_layout"] is not None:
         events = list(marker_events or [])
         scaled = [e for e in events if not e.get("without_markers")]
@@ -528,14 +538,21 @@ def _tracking_camera(cam_model: CameraModel, cfg: dict[str, Any]) -> tuple[Any, 
     if cam_model.is_central:
         return central_model(cam_model, wd), None
     fit = str(ccfg["flatport_fit"])
-    if fit not in ("auto", "one_plane", "depth_range", "exact"):
-        raise ConfigError(f"expected auto, one_plane, depth_range or exact, got {fit!r}", field="camera.flatport_fit")
+    if fit not in ("auto", "one_plane", "depth_range", "exact", "approx_exact"):
+        raise ConfigError(f"expected auto, one_plane, depth_range, exact or approx_exact, got {fit!r}",
+                          field="camera.flatport_fit")
     metric = _metric_scale_given(cfg)
     if fit == "exact" and not metric:
         raise ConfigError("exact refraction needs the metric scale: give the altitude at initialisation "
                           "(--altitude) or fiducials of known size (--scale-markers)", field="camera.flatport_fit")
     exact = fit == "exact" or (fit == "auto" and metric)
     cinfo = central_model(cam_model, wd, depth_range(ccfg), "one_plane" if fit == "one_plane" else "depth_range")
+    if fit == "approx_exact" and not metric:     # tracked on the depth-range model; exact in the refinement
+        cinfo.fit = "approx_exact"
+        cinfo.approximation += ("; exact refraction in the offline refinement, at the approximate scale of the "
+                                "working distance")
+        return cinfo, None
+    exact = exact or fit == "approx_exact"      # approx_exact with a metric scale is exact
     if exact:
         cinfo.fit = "exact"
         cinfo.approximation += "; exact refraction (per-observation corrections in pose refinement and BA)"
@@ -560,8 +577,35 @@ def _approximation_warnings(cinfo: Any, cfg: dict[str, Any], refraction: Any) ->
             f"gates: {fix}"]
 
 
-def _to_lens_frame(data: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str, Any], refraction: Any
-                   ) -> dict[str, Any]:
+def _approx_exact(slam: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str, Any], stopped: bool
+                  ) -> list[dict[str, Any]] | None:
+    """``flatport_fit: approx_exact`` without a metric scale: each map scaled to the working
+    distance (``vbm.slam.refraction.working_distance_scale``) and the exact corrections switched
+    on for the offline refinement; the maps scaled, or None when not asked / not refined."""
+    from vbm.slam.refraction import ExactRefraction, working_distance_scale
+
+    if cinfo.fit != "approx_exact" or stopped or not bool(cfg["refinement"]["enabled"]) or not slam.map.keyframes:
+        return None
+    wd, c = float(cfg["camera"]["flatport_working_distance_m"]), float(cinfo.approx.axial_offset_m)
+    done = working_distance_scale(slam, wd, c)
+    slam.fe.refraction = ExactRefraction(cam_model, cinfo.approx, 1.0)
+    passes = int(cfg["camera"]["approx_exact_ba_passes"])
+    if passes > 0 and done:
+        # the depth-range map's scale drifts with the altitude (its error depends on depth), which
+        # biases the median depth just measured: every keyframe bundle-adjusted on exact residuals
+        # at that scale, then the scale measured again on the corrected map
+        for _ in range(passes):
+            for seg in sorted({kf.segment for kf in slam.map.keyframes.values()}):
+                slam._global_ba(seg, int(cfg["global_ba"]["iterations"]))
+        again = {d["map"]: d["factor"] for d in working_distance_scale(slam, wd, c)}
+        for d in done:
+            d["factor"] *= again.get(d["map"], 1.0)
+            d["second_factor"] = again.get(d["map"], 1.0)
+    return done
+
+
+def _to_lens_frame(data: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str, Any], refraction: Any,
+                   wd_scaled: bool = False) -> dict[str, Any]:
     """Poses of the central model's centre → poses of the lens (in place); run.json's camera fields.
 
     COLMAP's export keeps the central centre's poses (its PINHOLE camera is that model's).
@@ -574,7 +618,7 @@ def _to_lens_frame(data: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str,
         return {}
     lo, hi = cinfo.depth_range_m
     metric = _metric_scale_given(cfg)
-    mpu = 1.0 if metric else float(np.sqrt(lo * hi))
+    mpu = 1.0 if metric or wd_scaled else float(np.sqrt(lo * hi))   # wd_scaled: approximate metres
     data.colmap_kf_T_wc = data.kf_T_wc.copy()
     data.T_wc = to_lens_frame(data.T_wc, cinfo.approx, mpu)
     data.kf_T_wc = to_lens_frame(data.kf_T_wc, cinfo.approx, mpu)
@@ -583,7 +627,7 @@ def _to_lens_frame(data: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str,
             "approximation_note": "central_approximation_rms_px / max_px: error of the central model over the "
                                   "whole depth range (15 planes), before any exact-refraction correction",
             "pose_reference": "lens centre: poses of the central model's centre shifted back by axial_offset_m "
-                              + ("(metric map)" if metric else
+                              + ("(metric map)" if metric else "(map in approximate metres)" if wd_scaled else
                                  f"(offset in map units estimated with 1 unit = {mpu:.4g} m)")
                               + "; colmap/ keeps the central model's centre"}
 
