@@ -372,6 +372,29 @@ registration:                   # after the last frame (recorded input): every f
                                 # measures it, and 24 free lengths at speed_sigma absorbed the closure (seed 1's turn:
                                 # 0.73-1.21 x the prior, the truth 0.98-1.03; a survey's speed is steady a step apart)
 
+stills:                         # stills mode (vbm/slam/stills.py): after tracking, recorded input at <= max_rate_hz of which
+                                # tracking's main map posed < min_main_fraction is registered by pycolmap's incremental
+                                # mapper from RootSIFT on the illumination-normalised image, sequential pairs verified by
+                                # pycolmap; kept (segments, trajectory, map, colmap/) if its largest model holds more frames
+                                # than tracking's main map, and then the offline refinement does not run (COLMAP's BA is it)
+  enabled: true
+  max_rate_hz: 2.0              # photo-mode stills and low frame rates (1 fps reef survey: 1 map, never runs)
+  min_main_fraction: 0.9        # tracking's main map posed at least this fraction of the frames: no SfM
+  normalise: true               # SIFT on the grey image over its local mean (frontend.illumination's sigma/offset)
+  n_features: 2000              # SIFT keypoints per still at most
+  contrast_threshold: 0.02      # OpenCV SIFT's (0.04 default: ~900 keypoints a normalised 640x360 pool still)
+  ratio: 0.8                    # Lowe ratio, one-to-one
+  neighbours: 8                 # each still matched to this many stills after it in time
+  loop_candidates: 3            # plus, per still, this many stills most like it farther apart in time (bag of RootSIFT words)
+  vocabulary_words: 256         # k-means words of that bag, trained on the stills themselves
+  vocabulary_sample: 30000      # descriptors sampled (evenly over the stills) to train it
+  verify_max_error_px: 4.0      # two-view geometric verification RANSAC threshold (pycolmap's default)
+  min_pair_inliers: 15          # verified pairs with fewer inliers are dropped (COLMAP's min_num_matches)
+  init_min_inliers: 50          # COLMAP mapper's initial pair inliers (its default 100)
+  abs_pose_min_inliers: 15      # and a next image's PnP inliers (its default 30: pool proxy seed 0 in 2 models, 121 + 98 stills)
+  min_model_size: 3             # models with fewer stills are discarded
+  threads: 2                    # COLMAP's threads
+
 refinement:                     # offline pass after the last frame, for recorded input (vbm track --no-refine skips it)
   enabled: true
   reference_keyframes: 4        # keyframe images kept: a frame is searched for the points of the nearest of them

@@ -344,22 +344,33 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
                "the input holds no frames")
         raise DataError(f"no frame to track: {why}", path=str(source) if isinstance(source, (str, Path)) else None)
     registration: dict[str, Any] = {"enabled": True, "interrupted": True}
+    stills_info: dict[str, Any] = {"used": False}
+    stills_model = None
+    wd_scale = None
     try:
         registration = _register(slam, reader, proc, cfg, interrupted or error is not None)
-        if stage is not None and not interrupted and error is None:
+        stills_model, stills_info = _stills(slam, open_input, proc, cfg, interrupted or error is not None, out_dir)
+        if stills_model is not None:
+            refinement = {"enabled": False, "reason": "stills mode: the stills were registered by SfM (its BA)"}
+        elif stage is not None and not interrupted and error is None:
             # the keyframes are final: the images the stage has not written yet are written
             # beside the refinement (its BA leaves a core idle) rather than after it
             stage.catch_up(_keyframe_image_writer(open_input, cinfo.central.resized(*proc.input_size), proc.decoder,
                                                   stage.stopping),
                            _main_keyframe_frames(slam))
-        wd_scale = _approx_exact(slam, proc.camera, cinfo, cfg, interrupted or error is not None)
-        refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
-                             not proc.camera.is_central and slam.fe.refraction is None, frames.kept())
+        if stills_model is None:
+            wd_scale = _approx_exact(slam, proc.camera, cinfo, cfg, interrupted or error is not None)
+            refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
+                                 not proc.camera.is_central and slam.fe.refraction is None, frames.kept())
     except KeyboardInterrupt as err:   # the tracked run is kept; poses are written back only at the pass's end
         interrupted, error = True, err
         refinement = {"enabled": True, "interrupted": True}
     final_scale = slam.set_final_marker_scale() if slam.scale_detector is not None else []
-    data, counts = _run_data(slam, cfg, cinfo, cinfo.central.resized(*proc.input_size))
+    if stills_model is not None:
+        from vbm.slam.stills import stills_run_data
+        data, counts = stills_run_data(slam, stills_model, cinfo.central.resized(*proc.input_size))
+    else:
+        data, counts = _run_data(slam, cfg, cinfo, cinfo.central.resized(*proc.input_size))
     _add_undecodable_rows(data, failed)
     refraction_info = _to_lens_frame(data, proc.camera, cinfo, cfg, refraction, wd_scale is not None)
     warnings = _approximation_warnings(cinfo, cfg, refraction)
@@ -399,6 +410,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         "wide_baseline": dict(slam.wide_stats),
         "merge_checks": slam.atlas.checks,
         "registration": registration,
+        "stills": stills_info,
         "refinement": refinement,
         "map_statistics": map_statistics(slam.map, slam.fe.f),
         "interrupted": interrupted,
@@ -688,6 +700,35 @@ def _register(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: b
     frames = prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
     with slam.timer("registration"):
         return register_leftovers(slam, frames, rc)
+
+
+def _stills(slam: Any, open_input: Callable[[str], Any], proc: Any, cfg: dict[str, Any], stopped: bool,
+            out_dir: str | Path) -> tuple[Any, dict[str, Any]]:
+    """The stills mode (``vbm.slam.stills``) when tracking posed too little of a low-rate recorded
+    input: (its model if it is kept, else None; run.json's ``stills``)."""
+    from vbm.slam.stills import frame_rate, main_map_posed, register_frames, wanted
+    sc = cfg["stills"]
+    if stopped:
+        return None, {"used": False, "reason": "tracking stopped early"}
+    recs = slam.records
+    rate = frame_rate(np.array([r.timestamp for r in recs], float))
+    tracked_main = main_map_posed(slam)
+    run, why = wanted(rate, len(recs), tracked_main, sc)
+    if not run:
+        return None, {"used": False, "reason": why}
+    reader = open_input(proc.decoder)
+    if not (hasattr(reader, "expected_frames") or iter(reader) is not reader):
+        return None, {"used": False, "reason": "live input (cannot be read twice)"}
+    parent = Path(out_dir).resolve().parent
+    with slam.timer("stills"):
+        model = register_frames(reader, slam.fe.camera, slam.fe, sc, parent if parent.is_dir() else None)
+    main = int(np.sum(model.model == 0))
+    keep = main > tracked_main
+    info = {"used": keep, "ran": True, "reason": why, "tracked_main_map_frames": tracked_main,
+            "sfm_largest_model_frames": main, **model.info,
+            "kept": "the SfM model (more frames in its largest model than tracking's main map)" if keep else
+            "tracking's maps (the SfM's largest model holds no more frames)"}
+    return (model if keep else None), info
 
 
 def _keyframe_image_writer(open_input: Callable[[str], Any], cam: Any, decoder: str = "cv2", stop: Any = None) -> Any:

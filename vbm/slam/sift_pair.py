@@ -33,8 +33,9 @@ from vbm.slam.wide_baseline import masked_ratio_matches
 class SiftFeatures:
     """RootSIFT keypoints of one image: pixels [K,2] and descriptors [K,128] (float32)."""
 
-    def __init__(self, gray: np.ndarray, n_features: int, mask: np.ndarray | None = None):
-        sift = cv2.SIFT_create(nfeatures=int(n_features))
+    def __init__(self, gray: np.ndarray, n_features: int, mask: np.ndarray | None = None,
+                 contrast_threshold: float = 0.04):
+        sift = cv2.SIFT_create(nfeatures=int(n_features), contrastThreshold=float(contrast_threshold))
         kps, desc = sift.detectAndCompute(gray, mask)
         if not kps or desc is None:
             self.px, self.desc = np.zeros((0, 2)), np.zeros((0, 128), np.float32)
