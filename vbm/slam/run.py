@@ -716,7 +716,7 @@ def _stills(slam: Any, open_input: Callable[[str], Any], proc: Any, cfg: dict[st
     run, why = wanted(rate, len(recs), tracked_main, sc)
     if not run:
         return None, {"used": False, "reason": why}
-    reader = open_input(proc.decoder)
+    reader = open_input("cv2")   # BGR arrays (PyAV's frames are not); the same frames as tracking's pass
     if not (hasattr(reader, "expected_frames") or iter(reader) is not reader):
         return None, {"used": False, "reason": "live input (cannot be read twice)"}
     parent = Path(out_dir).resolve().parent
