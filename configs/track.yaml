@@ -385,7 +385,8 @@ stills:                         # stills mode (vbm/slam/stills.py): after tracki
   contrast_threshold: 0.02      # OpenCV SIFT's (0.04 default: ~900 keypoints a normalised 640x360 pool still)
   ratio: 0.8                    # Lowe ratio, one-to-one
   neighbours: 8                 # each still matched to this many stills after it in time
-  loop_candidates: 3            # plus, per still, this many stills most like it farther apart in time (bag of RootSIFT words)
+  loop_candidates: 6            # plus, per still, this many stills most like it farther apart in time (bag of RootSIFT words);
+                                # pool proxy ATE seed 0 / 1: 0 -> 14.7 / -, 3 -> 8.56 / 6.35, 6 -> 6.50 / 4.55 cm (SfM CPU 362 -> 416 s)
   vocabulary_words: 256         # k-means words of that bag, trained on the stills themselves
   vocabulary_sample: 30000      # descriptors sampled (evenly over the stills) to train it
   verify_max_error_px: 4.0      # two-view geometric verification RANSAC threshold (pycolmap's default)
