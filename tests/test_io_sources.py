@@ -197,6 +197,43 @@ def test_decode_ahead_gives_the_same_frames_and_raises_in_the_consumer(tmp_path)
         list(DecodeAhead(broken()))
 
 
+def test_an_interrupt_that_leaves_the_queue_locked_does_not_hang_the_consumer(monkeypatch):
+    """A Ctrl-C / SIGTERM can raise inside ``Queue.get`` after it took the queue's lock (a
+    with-statement is not signal-safe); leaving the loop must not take that lock again (it drained
+    the queue before: the interrupted ``vbm track`` hung there in CI instead of saving). Simulated:
+    the second ``get`` takes the lock and raises KeyboardInterrupt holding it."""
+    import queue
+    import threading
+
+    import vbm.io.decode_ahead as da
+
+    class Leaky(queue.Queue):
+        calls = 0
+
+        def get(self, block=True, timeout=None):
+            Leaky.calls += 1
+            if Leaky.calls == 2:
+                self.mutex.acquire()          # never released: the interrupted with-statement
+                raise KeyboardInterrupt("signal SIGTERM")
+            return super().get(block, timeout)
+
+    monkeypatch.setattr(da.queue, "Queue", Leaky)
+    frames = [np.zeros((4, 4), np.uint8)] * 50
+    outcome: list[str] = []
+
+    def consume() -> None:
+        try:
+            for _ in DecodeAhead(frames, depth=2):
+                pass
+        except KeyboardInterrupt:
+            outcome.append("interrupted")
+
+    t = threading.Thread(target=consume, daemon=True)
+    t.start()
+    t.join(60.0)                  # a deadlock detector, not a speed limit (it returns in ~2 s)
+    assert outcome == ["interrupted"] and not t.is_alive()
+
+
 # ---------------------------------------------------------------- camera at another size
 
 def test_camera_resized_is_the_camera_of_the_resampled_image():

@@ -76,10 +76,11 @@ class DecodeAhead:
                     raise item.err
                 yield item
         finally:
+            # The producer's puts time out every 0.1 s and then see ``stop``: nothing to drain.
+            # Draining would take the queue's lock, which a Ctrl-C / SIGTERM raised inside
+            # ``q.get`` can leave held (a with-statement is not signal-safe: the KeyboardInterrupt
+            # may land between the lock's acquire and the block), and the interrupted run then
+            # hung here instead of saving (CI, test_sigterm_stops_track_like_ctrl_c). A producer
+            # stuck on such a lock is a daemon thread: the join gives up on it.
             stop.set()
-            while True:   # unblock a producer waiting on a full queue
-                try:
-                    q.get_nowait()
-                except queue.Empty:
-                    break
-            t.join(timeout=5.0)
+            t.join(timeout=2.0)
