@@ -47,8 +47,10 @@ def test_stills_initialise_and_stay_tracked(tmp_path):
     assert ok.mean() >= 0.95, df["state"].tolist()
     assert (df["state"] != "lost").all()
     assert ate < 0.005 * length, f"ATE {ate:.4f} m on a {length:.2f} m path"
-    # the same stills without descriptor tracking never get going: what this test guards
-    track_video(_Frames(clip, list(range(len(T)))), cam, {"wide_baseline": {"enabled": False}}, tmp_path / "klt")
+    # the same stills without descriptor tracking never get going: what this test guards (the stills
+    # mode, SfM after tracking for low-rate input tracking posed little of, is off for the control)
+    track_video(_Frames(clip, list(range(len(T)))), cam, {"wide_baseline": {"enabled": False},
+                                                          "stills": {"enabled": False}}, tmp_path / "klt")
     assert pd.read_csv(tmp_path / "klt" / "trajectory.csv")["x"].notna().mean() < 0.5
 
 
