@@ -473,7 +473,7 @@ def test_windowed_global_ba_recovers_poses_like_the_full_one():
         cfg["global_ba"]["window_sweeps"] = sweeps
         s = SlamSystem(Frontend(cam, cfg["frontend"]), cfg)
         s.map, s.atlas.segment_first_kf = m, {0: 0}
-        s._global_ba(0, 30)
+        s.global_ba(0, 30)
         C = np.array([m.keyframes[k].T_wc[:3, 3] for k in range(14)])
         Ct = np.array([np.linalg.inv(T)[:3, 3] for T in poses])
         R, t, c = umeyama_alignment(C, Ct, with_scale=True)

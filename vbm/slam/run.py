@@ -608,7 +608,7 @@ def _approx_exact(slam: Any, cam_model: CameraModel, cinfo: Any, cfg: dict[str, 
         # at that scale, then the scale measured again on the corrected map
         for _ in range(passes):
             for seg in sorted({kf.segment for kf in slam.map.keyframes.values()}):
-                slam._global_ba(seg, int(cfg["global_ba"]["iterations"]))
+                slam.global_ba(seg, int(cfg["global_ba"]["iterations"]))
         again = {d["map"]: d["factor"] for d in working_distance_scale(slam, wd, c)}
         for d in done:
             d["factor"] *= again.get(d["map"], 1.0)

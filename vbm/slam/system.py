@@ -817,7 +817,7 @@ class SlamSystem:
                 if len(tr):
                     tr.pid = np.array([remap.get(p, p) for p in tr.pid.tolist()], np.int64)
                     tr.keep((tr.pid < 0) | m.alive[np.maximum(tr.pid, 0)])
-                self._global_ba(kf.segment, int(lc["ba_iterations"]), around=[kf.id, c])
+                self.global_ba(kf.segment, int(lc["ba_iterations"]), around=[kf.id, c])
                 self.T_cw = kf.T_cw.copy()
                 self.velocity = None
                 self.last_loop_kf = kf.id
@@ -827,7 +827,7 @@ class SlamSystem:
                                     "translation": float(np.linalg.norm(loop.S[:3, 3]))})
                 break
 
-    def _global_ba(self, segment: int, iterations: int, around: list[int] | None = None) -> None:
+    def global_ba(self, segment: int, iterations: int, around: list[int] | None = None) -> None:
         """BA of a segment's keyframes, fixing its first; large maps in windows of bounded size.
 
         A map with more than ``global_ba.max_keyframes`` keyframes is adjusted in windows of that
@@ -1075,7 +1075,7 @@ class SlamSystem:
         lc = self.cfg["loop_closing"]
         if lc["enabled"] and bool(lc["final_merge"]):
             def adjust(segment: int, around: list[int]) -> None:
-                self._global_ba(segment, int(lc["ba_iterations"]), around=around)
+                self.global_ba(segment, int(lc["ba_iterations"]), around=around)
 
             with self.timer("final_merge"):
                 while self.atlas.merge_one_pair(self.voc, self.fe.f, adjust):
@@ -1084,7 +1084,7 @@ class SlamSystem:
         if not global_ba:
             return
         for seg in self.atlas.segments():
-            self._global_ba(seg, int(self.cfg["global_ba"]["iterations"]))
+            self.global_ba(seg, int(self.cfg["global_ba"]["iterations"]))
 
     def _fuse_twins(self) -> None:
         """One keyframe per frame: the twins a shared-frame merge left (``vbm.slam.twin_keyframes``)
