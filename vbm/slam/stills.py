@@ -30,6 +30,7 @@ from typing import Any, Iterable
 import cv2
 import numpy as np
 
+from vbm.io.camera_file import COLMAP_PIXEL_OFFSET, camera_to_colmap
 from vbm.slam.sift_pair import SiftFeatures, match_sift
 
 
@@ -113,11 +114,11 @@ class StillsModel:
 
 
 def _colmap_camera(cam: Any) -> Any:
-    """The tracking camera as a pycolmap FULL_OPENCV camera (COLMAP's OPENCV stops at k2)."""
+    """The tracking camera as a pycolmap camera (``camera_to_colmap``: COLMAP's model and pixel
+    convention, so the keypoints written for it are shifted by ``COLMAP_PIXEL_OFFSET`` too)."""
     from vbm._pycolmap import pycolmap
-    d = cam.to_dict()
-    params = [cam.fx, cam.fy, cam.cx, cam.cy, *(float(d.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"))]
-    c = pycolmap.Camera(model="FULL_OPENCV", width=int(cam.width), height=int(cam.height), params=params)
+    model, w, h, params = camera_to_colmap(cam)
+    c = pycolmap.Camera(model=model, width=int(w), height=int(h), params=params.tolist())
     c.has_prior_focal_length = True
     return c
 
@@ -195,7 +196,7 @@ def register(stills: list[StillsFeatures], cam: Any, fe: Any, cfg: dict[str, Any
             frame.rig_id = rid
             frame.add_data_id(pycolmap.data_t(sensor, iid))
             db.write_frame(frame)
-            db.write_keypoints(iid, s.sift.px.astype(np.float32))
+            db.write_keypoints(iid, (s.sift.px + COLMAP_PIXEL_OFFSET).astype(np.float32))
             ids.append(iid)
         tvo = pycolmap.TwoViewGeometryOptions()
         tvo.ransac.max_error = float(cfg["verify_max_error_px"])
@@ -213,7 +214,8 @@ def register(stills: list[StillsFeatures], cam: Any, fe: Any, cfg: dict[str, Any
             M = np.c_[ia, ib].astype(np.uint32)
             db.write_matches(ids[i], ids[j], M)
             idx = np.c_[np.arange(len(M)), np.arange(len(M))].astype(np.uint32)
-            tvg = pycolmap.estimate_calibrated_two_view_geometry(pc, a.px[ia].astype(float), pc, b.px[ib].astype(float),
+            tvg = pycolmap.estimate_calibrated_two_view_geometry(pc, (a.px[ia] + COLMAP_PIXEL_OFFSET).astype(float), pc,
+                                                                 (b.px[ib] + COLMAP_PIXEL_OFFSET).astype(float),
                                                                  idx, tvo)
             inl = tvg.inlier_matches
             if inl is None or len(inl) < min_inl:
