@@ -177,23 +177,24 @@ class KLT:
         ``_BACKOFF`` calls run whole. Either way the tracks are the same; only who computes them
         depends on the machine's load.
         """
+        def lk(q0: np.ndarray, q1: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            return cv2.calcOpticalFlowPyrLK(prev, cur, q0, q1, winSize=win, maxLevel=levels,
+                                            criteria=self.criteria, flags=flags)
+
         n = len(p0)
         if self.split_points <= 0 or n < max(2, self.split_points) or self._skip > 0:
             self._skip = max(0, self._skip - 1)
-            return cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1, winSize=win, maxLevel=levels,
-                                            criteria=self.criteria, flags=flags)
+            return lk(p0, p1)
         if self._pool is None:
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-klt")
         h = n // 2
-        tail = self._pool.submit(cv2.calcOpticalFlowPyrLK, prev, cur, p0[h:], None if p1 is None else p1[h:],
-                                 winSize=win, maxLevel=levels, criteria=self.criteria, flags=flags)
+        g_head, g_tail = (None, None) if p1 is None else (p1[:h], p1[h:])
+        tail = self._pool.submit(lk, p0[h:], g_tail)
         c0 = time.thread_time()
-        a = cv2.calcOpticalFlowPyrLK(prev, cur, p0[:h], None if p1 is None else p1[:h], winSize=win,
-                                     maxLevel=levels, criteria=self.criteria, flags=flags)
+        a = lk(p0[:h], g_head)
         own = time.thread_time() - c0
         if tail.cancel():     # not started: no core was free for it
-            b = cv2.calcOpticalFlowPyrLK(prev, cur, p0[h:], None if p1 is None else p1[h:], winSize=win,
-                                         maxLevel=levels, criteria=self.criteria, flags=flags)
+            b = lk(p0[h:], g_tail)
             self.n_late += 1
             self._skip = _BACKOFF
         else:
