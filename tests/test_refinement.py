@@ -279,6 +279,32 @@ def test_frames_between_keyframes_are_rematched_concurrently_with_the_same_resul
     assert np.array_equal(xyz1, xyz2)
 
 
+def test_the_global_ba_solved_in_the_local_ba_child_gives_the_same_refinement():
+    """``refine_offline(ba_worker=...)`` (``vbm track``: the local-BA child solves the pass's global
+    BA, this process's GIL free meanwhile for the keyframe images): the same poses, points and
+    figures as solved in this process; the child's CPU is counted in ``cpu_s``."""
+    from vbm.slam.optimizer import BAWorker
+    from vbm.slam.refinement import frame_poses, refine_offline
+    out = []
+    for use_child in (False, True):
+        slam, clip, cfg = _fresh_track()
+        w = BAWorker() if use_child else None
+        try:
+            rep = refine_offline(slam, clip, cfg["refinement"], ba_worker=w)
+        finally:
+            if w is not None:
+                w.close()
+        out.append((rep, frame_poses(slam)[0], slam.map.xyz[slam.map.alive].copy()))
+    (rep1, poses1, xyz1), (rep2, poses2, xyz2) = out
+    assert rep1["ba_child_cpu_s"] is None and rep2["ba_child_cpu_s"] > 0.0
+    assert rep2["cpu_s"] >= rep2["ba_child_cpu_s"]
+    skip = ("time_s", "cpu_s", "timings_s", "ba_child_cpu_s")
+    assert {k: v for k, v in rep1.items() if k not in skip} == {k: v for k, v in rep2.items() if k not in skip}
+    assert rep1["ba_iterations"] >= 1
+    assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(poses1, poses2))
+    assert np.array_equal(xyz1, xyz2)
+
+
 def test_frames_between_keyframes_are_normalised_in_the_rematching_threads(monkeypatch):
     """Frames carrying tracking's grey image (kept or prepared again): a non-keyframe's search
     image is normalised where it is matched, in the re-matching threads beside each other, not by

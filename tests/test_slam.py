@@ -236,6 +236,35 @@ def test_ba_worker_process_gives_the_in_process_solution():
     assert got_pb is pb
     assert np.array_equal(local.T_cw, remote.T_cw) and np.array_equal(local.xyz, remote.xyz)
     assert remote.final_cost < remote.initial_cost
+    assert remote.iterations == local.iterations >= 1
+
+
+def test_ba_worker_solve_waits_for_the_same_solution_and_counts_the_childs_cpu():
+    """``BAWorker.solve`` (the offline refinement's global BA in the child, this process's GIL free
+    meanwhile): the in-process solution to the bit, its iterations, the child's solve CPU in ``cpu_s``."""
+    from vbm.slam.optimizer import BAWorker, build_problem, solve_problem
+    rng = np.random.default_rng(1)
+    X = _scene(300)
+    m = Map()
+    ids = m.add_points(X + rng.normal(0, 0.02, X.shape), np.zeros((len(X), 32), np.uint8),
+                       np.zeros((len(X), 3), np.uint8))
+    for k in range(5):
+        T = se3_exp(np.array([-0.12 * k, 0.02 * k, 0, 0, 0.01 * k, 0]))
+        kf = m.new_keyframe(k, 0.0, se3_exp(np.r_[rng.normal(0, 0.01, 3), 0, 0, 0]) @ T if k > 1 else T)
+        m.add_observations(kf, ids, _proj(T, X))
+    pb = build_problem(m, [0, 1, 2, 3, 4], 450, 450, 320, 240, 640, 480, fixed_kfs=[0, 1], min_fixed=2)
+    local = solve_problem(pb)
+    w = BAWorker()
+    try:
+        remote = w.solve(pb)
+        assert w.pending is None
+        again = w.solve(pb)
+    finally:
+        w.close()
+    for r in (remote, again):
+        assert np.array_equal(local.T_cw, r.T_cw) and np.array_equal(local.xyz, r.xyz)
+        assert r.iterations == local.iterations and r.final_cost == local.final_cost
+    assert w.cpu_s > 0.0
 
 
 def test_frontend_mask_hides_overlay_and_checks_size():

@@ -93,10 +93,11 @@ def test_keyframe_images_staged_while_tracking_equal_the_second_pass_and_leave_n
 
 
 def test_keyframe_images_catch_up_before_the_end_in_another_thread(tmp_path):
-    """``KeyframeImageStage.catch_up``: once the keyframes are final, the queued frames and the
-    ones the stage never saw (by the decode pass) are written in another thread while the caller
-    goes on (the refinement); the end's writer only moves them in (no decode pass then), the
-    same pixels; a keyframe not named then is still left to the end's pass."""
+    """``KeyframeImageStage.catch_up``: once the keyframes are final, the ones the stage never saw
+    are written by the decode pass in another thread while the caller goes on (the refinement);
+    the queued frames stay with the low-priority thread (the core the refinement's BA leaves idle);
+    the end's writer only moves them in (no decode pass then), the same pixels; a keyframe not
+    named then is still left to the end's pass."""
     import threading
 
     from vbm.io.colmap_images import KeyframeImageStage
@@ -117,9 +118,11 @@ def test_keyframe_images_catch_up_before_the_end_in_another_thread(tmp_path):
         stage.catch_up(fallback, np.array([0, 2, 3]))
         stage._catch_up.result()
         assert asked == [([0], asked[0][1])] and asked[0][1] != threading.get_ident()
+        assert sorted(p.name for p in stage.folder.iterdir()) == ["frame_000000.png"]   # 2, 3: still queued
+        gate.set()
+        stage._jobs[3].result()
         assert sorted(p.name for p in stage.folder.iterdir()) == ["frame_000000.png", "frame_000002.png",
                                                                 "frame_000003.png"]
-        gate.set()
         names = stage.writer(fallback)(run / "images", np.array([0, 2, 3, 5]))
     assert sorted(names) == ["frame_000000.png", "frame_000002.png", "frame_000003.png", "frame_000005.png"]
     assert [a for a, _ in asked] == [[0], [5]]
@@ -253,9 +256,10 @@ def test_deferring_keyframe_image_stage_writes_only_at_catch_up(tmp_path):
     """``KeyframeImageStage(defer_bytes=...)`` (a run with the offline refinement): ``add`` keeps
     the frames the budget holds and writes nothing of them during the frame loop; a frame over the
     budget is written by the low-priority thread as without deferral (never left to a second
-    decode pass, which a long dive's keyframes would otherwise all need); ``catch_up`` writes the
-    kept ones and the unseen ones (decode pass), the same pixels; without catch_up the end's
-    writer writes them itself."""
+    decode pass, which a long dive's keyframes would otherwise all need); ``catch_up`` queues the
+    kept ones for the low-priority thread (beside the refinement's one-core BA, not against its
+    re-matching threads) and writes the unseen ones (decode pass), the same pixels; without
+    catch_up the end's writer writes them itself."""
     from vbm.io.colmap_images import KeyframeImageStage
 
     cam, frames, second_pass = _stage_inputs(1, 6)
@@ -278,6 +282,7 @@ def test_deferring_keyframe_image_stage_writes_only_at_catch_up(tmp_path):
             assert [p.name for p in stage.folder.iterdir()] == ["frame_000005.png"]
             if catch:
                 stage.catch_up(fallback, np.array([0, 2, 3, 5]))
+                assert sorted(stage._jobs) == [2, 3, 5]      # the kept frames: on the low-priority thread
                 stage._catch_up.result()
             names = stage.writer(fallback)(run / "images", np.array([0, 2, 3, 5]))
         assert sorted(names) == ["frame_000000.png", "frame_000002.png", "frame_000003.png", "frame_000005.png"]

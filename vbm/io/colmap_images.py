@@ -210,33 +210,38 @@ class KeyframeImageStage:
         return name
 
     def catch_up(self, fallback: KeyframeImageWriter, kf_frames: np.ndarray) -> None:
-        """Write the keyframes ``kf_frames`` the stage has not written yet, now, in a thread at the
-        caller's priority: the queued frames, then the ones it never saw by ``fallback`` (a decode pass,
-        made with ``stop=self.stopping`` so that closing the stage early, e.g. on Ctrl-C during the
-        refinement, ends it instead of waiting for it).
+        """Write the keyframes ``kf_frames`` the stage has not written yet: the frames it kept
+        (a deferring stage) are queued for its low-priority thread; the ones it never saw are
+        written by ``fallback`` (a decode pass, made with ``stop=self.stopping`` so that closing the
+        stage early, e.g. on Ctrl-C during the refinement, ends it instead of waiting for it), in a
+        thread at the caller's priority.
 
-        Called once the keyframes are final and before the offline refinement, whose global BA
-        keeps one core only: the low-priority thread falls behind while tracking keeps both cores
-        busy (a 4K survey under load: 13 of 16 keyframes left, 10 s of CPU after the refinement),
-        and this work no longer waits for the refinement's end. ``writer`` then moves the files in.
+        Called once the keyframes are final and before the offline refinement. The refinement
+        re-matches frames on every core, then runs its global BA on one (in the local-BA child,
+        so this process's GIL stays free: ``BAWorker.solve``); at a low priority the images take
+        the core the BA leaves idle rather than CPU from the re-matching (1080p survey: the 15
+        catch-up images were all written during the re-matching at normal priority, none beside the
+        BA). What the thread has not started when ``writer`` runs is written there, at the caller's
+        priority, as for the frames queued while tracking (a loaded machine never starves them).
         """
         wanted = np.unique(np.asarray(kf_frames, np.int64)).tolist()
+        missing = []
+        for index in wanted:
+            j = self._jobs.get(index)
+            if j is None and index not in self._images:
+                missing.append(index)
+            elif j is None:   # kept by a deferring stage: queued now (a frame queued while tracking stays queued)
+                def job(index: int = int(index)) -> str:
+                    return self._write(index, self._images.pop(index))
+                self._jobs[index] = self._pool.submit(job)
+        if not missing:
+            return
 
-        def job() -> set[int]:
-            done, missing = set(), []
-            for index in wanted:
-                j = self._jobs.get(index)
-                if j is None and index not in self._images:
-                    missing.append(index)
-                elif j is None or j.cancel():   # kept by a deferring stage, or queued and not started:
-                    self._write(index, self._images.pop(index))   # written here at normal priority
-                    done.add(index)
-            if missing:
-                fallback(self.folder, np.array(missing, np.int64))
-                done.update(i for i in missing if (self.folder / image_name(i)).is_file())
-            return done
+        def decode_pass() -> set[int]:
+            fallback(self.folder, np.array(missing, np.int64))
+            return {i for i in missing if (self.folder / image_name(i)).is_file()}
         self._catch_pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-keyframe-images-catch-up")
-        self._catch_up = self._catch_pool.submit(job)
+        self._catch_up = self._catch_pool.submit(decode_pass)
 
     def writer(self, fallback: KeyframeImageWriter) -> KeyframeImageWriter:
         def write(folder: Path, kf_frames: np.ndarray) -> list[str]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -301,9 +302,10 @@ def _serve(fd_in: int, fd_out: int) -> None:  # pragma: no cover - runs in the c
             if code != _PROBLEM:
                 break
             try:
+                c0 = time.process_time()
                 sol = solve_problem(_problem_from(arrays))
-                _write_arrays(fout, _SOLUTION, [sol.T_cw, sol.xyz,
-                                                np.array([sol.initial_cost, sol.final_cost], np.float64)])
+                costs = [sol.initial_cost, sol.final_cost, sol.iterations, time.process_time() - c0]
+                _write_arrays(fout, _SOLUTION, [sol.T_cw, sol.xyz, np.array(costs, np.float64)])
             except Exception as err:  # report, keep serving
                 msg = f"{type(err).__name__}: {err}".encode("utf-8", "replace")
                 _write_arrays(fout, _ERROR, [np.frombuffer(msg, np.uint8)])
@@ -330,6 +332,7 @@ class BAWorker:
         self._in = os.fdopen(r2, "rb")
         self.pending: BAProblem | None = None
         self._used = False   # a problem was sent: the child is past its imports (see close)
+        self.cpu_s = 0.0     # the child's CPU time in its solves (its process, not this one's)
 
     def submit(self, pb: BAProblem) -> None:
         if self.pending is not None:
@@ -349,8 +352,21 @@ class BAWorker:
             raise RuntimeError("the bundle-adjustment worker process died") from None
         if code == _ERROR:
             raise RuntimeError(arrays[0].tobytes().decode("utf-8", "replace"))
-        T_cw, xyz, costs = arrays
-        return pb, BASolution(T_cw, xyz, float(costs[0]), float(costs[1]))
+        T_cw, xyz, costs = arrays   # initial and final cost, Ceres' iterations, the solve's CPU s
+        self.cpu_s += float(costs[3])
+        return pb, BASolution(T_cw, xyz, float(costs[0]), float(costs[1]), int(costs[2]))
+
+    def solve(self, pb: BAProblem) -> BASolution:
+        """``solve_problem(pb)`` in the child, waiting for it (nothing may be pending).
+
+        The same solver on the same arrays, so the same solution to the bit; what it adds is
+        that this process's GIL is free meanwhile (pycolmap's solver holds it for the whole
+        solve): its other threads (the keyframe images written beside the offline refinement's
+        global BA) run on the core the single-threaded BA leaves idle."""
+        self.submit(pb)
+        got = self.collect()
+        assert got is not None
+        return got[1]
 
     def close(self) -> None:
         """End the child: an end message, or, if it never got a problem (a run that ended in its set-up,

@@ -813,18 +813,22 @@ def search_all_keyframes(m: Map, fe: Any, cfg: dict[str, Any]) -> tuple[int, lis
     return n_added, pairs
 
 
-def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approximated: bool = False) -> dict[str, Any]:
+def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approximated: bool = False,
+                   ba_worker: Any = None) -> dict[str, Any]:
     """Run the offline refinement on a finished ``SlamSystem`` over the frames read again.
 
     ``approximated``: the camera is a flat port tracked through its central approximation
     (its keyframe images are warped for the search as that central camera's, unless
-    ``warp_central_approximation`` is off).
+    ``warp_central_approximation`` is off). ``ba_worker``: the tracker's local-BA child
+    (``optimizer.BAWorker``), which then solves the global BA (the same solution; this process's
+    GIL stays free for what runs beside it, see ``BAWorker.solve``); its CPU is in ``cpu_s``.
 
     ``frames`` yields objects with ``.index`` and ``.image`` (the same frames as tracking).
     Keyframes, points and the records' poses are updated in place; returns the figures for
     run.json (time, before/after reprojection RMS, observation counts, track lengths).
     """
     t0, c0 = time.perf_counter(), time.process_time()
+    child0 = float(getattr(ba_worker, "cpu_s", 0.0))
     m: Map = slam.map
     f = float(slam.fe.f)
     rf = slam.fe.refraction         # exact flat-port residuals (metric map), or None
@@ -1024,7 +1028,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             frame_obs[i] = _dedupe(to[pid], xn)
 
     t_ba0 = time.perf_counter()
-    ba = _global_ba(slam, frame_obs, start_T, cfg, grid_frames)
+    ba = _global_ba(slam, frame_obs, start_T, cfg, grid_frames, ba_worker)
     t_ba = time.perf_counter() - t_ba0
 
     # every frame's pose against the final map
@@ -1045,8 +1049,10 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     n_written = _write_back(slam, refined)
     t_pose = time.perf_counter() - ts
     after = map_statistics(m, f, frame_obs, refined, rf)
+    child_cpu = float(getattr(ba_worker, "cpu_s", 0.0)) - child0
     return {"enabled": True, "time_s": round(time.perf_counter() - t0, 3),
-            "cpu_s": round(time.process_time() - c0, 3),
+            "cpu_s": round(time.process_time() - c0 + child_cpu, 3),   # this process's and the BA child's
+            "ba_child_cpu_s": round(child_cpu, 3) if ba["in_child"] else None,
             "timings_s": {"new_points": round(t_new, 3), "rematch": round(t_match, 3),
                           "all_keyframes_search": round(t_search, 3), "bundle_adjustment": round(t_ba, 3),
                           "pose_refinement": round(t_pose, 3)},
@@ -1067,8 +1073,9 @@ def _dedupe(pid: np.ndarray, xn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], poses: dict[int, np.ndarray],
-               cfg: dict[str, Any], preferred: set[int] | None = None) -> dict[str, Any]:
-    """One BA over all keyframes (each segment's first fixed) and a spread subset of frames.
+               cfg: dict[str, Any], preferred: set[int] | None = None, worker: Any = None) -> dict[str, Any]:
+    """One BA over all keyframes (each segment's first fixed) and a spread subset of frames,
+    solved by ``worker`` (a ``BAWorker``) when given and alive, else in this process.
 
     The frames are taken from ``preferred`` when it holds any (those also searched from revisits:
     their observations tie a place's two passes together), else from all with observations.
@@ -1134,16 +1141,23 @@ def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], p
                        np.concatenate(ok_), np.concatenate(opt_), np.concatenate(uv_),
                        (cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height), float(cfg["huber_px"]),
                        int(cfg["ba_iterations"]), float(cfg["ba_function_tolerance"]), int(cfg["ba_dense_max_images"]))
-        sol = solve_problem(pb)
+        sol = None
+        if worker is not None:
+            try:
+                sol = worker.solve(pb)
+            except (RuntimeError, OSError, EOFError):   # the child is gone: solved here instead
+                worker = None
+        if sol is None:
+            sol = solve_problem(pb)
         n_iter += sol.iterations
         n_outliers += apply_solution(m, pb, sol, float(cfg["ba_outlier_px"]), rf).n_outliers
         frame_T = {-1 - int(k): sol.T_cw[n] for n, k in enumerate(ids) if k < 0}
         poses.update(frame_T)
         n_ba_obs = int(len(pb.obs_kf))
     if n_ba_obs is None:
-        return {"frames": 0, "observations": 0, "outliers": 0, "iterations": 0, "frame_T": {}}
+        return {"frames": 0, "observations": 0, "outliers": 0, "iterations": 0, "frame_T": {}, "in_child": False}
     return {"frames": len(frames), "observations": n_ba_obs, "outliers": n_outliers, "iterations": n_iter,
-            "frame_T": frame_T}
+            "frame_T": frame_T, "in_child": worker is not None}
 
 
 def _write_back(slam: Any, refined: dict[int, np.ndarray]) -> int:

@@ -333,7 +333,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         # already posed are saved all the same, and run.json says the final steps failed
         slam.events.append({"event": "finish_failed", "error": f"{type(err).__name__}: {err}"})
     finally:
-        if worker is not None:
+        # the child solves the offline refinement's global BA too (BAWorker.solve); else it ends now
+        if worker is not None and (interrupted or error is not None or not bool(cfg["refinement"]["enabled"])):
             worker.close()
     failed = list(getattr(reader, "failed", []) or [])   # before the reader is read again
     if n == 0 and error is None and not interrupted:
@@ -361,10 +362,14 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         if stills_model is None:
             wd_scale = _approx_exact(slam, proc.camera, cinfo, cfg, interrupted or error is not None)
             refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
-                                 not proc.camera.is_central and slam.fe.refraction is None, frames.kept())
+                                 not proc.camera.is_central and slam.fe.refraction is None, frames.kept(),
+                                 slam.ba_worker)
     except KeyboardInterrupt as err:   # the tracked run is kept; poses are written back only at the pass's end
         interrupted, error = True, err
         refinement = {"enabled": True, "interrupted": True}
+    finally:
+        if worker is not None:
+            worker.close()
     final_scale = slam.set_final_marker_scale() if slam.scale_detector is not None else []
     if stills_model is not None:
         from vbm.slam.stills import stills_run_data
@@ -659,7 +664,7 @@ def _input_info(reader: Any, topic: str | None) -> dict[str, Any]:
 
 
 def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: bool,
-            approximated: bool = False, kept: list[Any] | None = None) -> dict[str, Any]:
+            approximated: bool = False, kept: list[Any] | None = None, ba_worker: Any = None) -> dict[str, Any]:
     """The offline refinement (``vbm.slam.refinement``) when the input can be read again.
 
     A FrameReader (file, chapters, folder, glob, bag) or a container of frames is read once
@@ -667,6 +672,7 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
     input) cannot be, and is not refined. ``approximated``: a flat port tracked through its
     central approximation. ``kept``: the tracking pass's prepared frames when they were all kept
     (``frontend.keep_prepared_mb``): the same greys, without decoding the input again.
+    ``ba_worker``: the local-BA child, which solves the pass's global BA (``refine_offline``).
     """
     rc = cfg["refinement"]
     if not bool(rc["enabled"]):
@@ -681,7 +687,8 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
     from vbm.slam.refinement import refine_offline
     frames = kept if kept is not None else prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
     with slam.timer("refinement"):
-        out = refine_offline(slam, frames, rc, approximated)
+        idle = ba_worker if ba_worker is not None and ba_worker.pending is None else None
+        out = refine_offline(slam, frames, rc, approximated, idle)
     return {**out, "frames_from": "kept from tracking" if kept is not None else "input read again"}
 
 
