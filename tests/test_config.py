@@ -18,6 +18,29 @@ def test_load_yaml_reads_mapping_and_empty_file(tmp_path):
     assert load_yaml(tmp_path / "empty.yaml") == {}
 
 
+def test_load_yaml_parses_an_unchanged_file_once_and_hands_out_copies(tmp_path, monkeypatch):
+    """``vbm track`` loads configs/track.yaml 2-3 times in its set-up (~50 ms of parsing each):
+    the same text is parsed once; every caller gets its own copy; an edited file is parsed again."""
+    import vbm.config as config
+    calls = []
+    parse = config.parse_yaml
+
+    def counting(text, path=None):
+        calls.append(path)
+        return parse(text, path)
+    monkeypatch.setattr(config, "parse_yaml", counting)
+    p = tmp_path / "c.yaml"
+    p.write_text("a:\n  b: 1\n  c: [1, 2]\n")
+    first = load_yaml(p)
+    first["a"]["c"].append(3)
+    second = load_yaml(p)
+    assert second == {"a": {"b": 1, "c": [1, 2]}} and len(calls) == 1
+    assert load_config(p) == second and len(calls) == 1
+    p.write_text("a:\n  b: 2\n")
+    assert load_yaml(p) == {"a": {"b": 2}} and len(calls) == 2
+    assert load_yaml(tmp_path / "c.yaml") == {"a": {"b": 2}} and len(calls) == 2
+
+
 def test_load_yaml_missing_file_names_it(tmp_path):
     with pytest.raises(InputError, match="nope.yaml: file not found"):
         load_yaml(tmp_path / "nope.yaml")

@@ -522,6 +522,24 @@ def test_an_unused_ba_worker_is_ended_at_once_not_after_its_imports():
     w.close()   # twice is harmless (the run's ExitStack closes it again)
 
 
+def test_closing_the_ba_worker_without_waiting_leaves_its_exit_to_a_later_close():
+    """``close(wait=False)`` (track_video after its last BA): the end message is sent and the
+    child's exit is not awaited; the run's final ``close()`` reaps it (exit code 0: it ended on the message)."""
+    from vbm.slam.optimizer import BAWorker, build_problem
+    X = _scene(60)
+    m = Map()
+    ids = m.add_points(X, np.zeros((len(X), 32), np.uint8), np.zeros((len(X), 3), np.uint8))
+    for k in range(3):
+        T = se3_exp(np.array([-0.15 * k, 0, 0, 0, 0, 0]))
+        m.add_observations(m.new_keyframe(k, 0.0, T), ids, _proj(T, X))
+    w = BAWorker()
+    w.solve(build_problem(m, [0, 1, 2], 450, 450, 320, 240, 640, 480, fixed_kfs=[0, 1], min_fixed=2))
+    w.close(wait=False)
+    assert w._proc.returncode is None          # not reaped by this call
+    w.close()
+    assert w._proc.returncode == 0 and w._in.closed
+
+
 def test_the_ba_worker_child_imports_the_optimizer_alone_not_the_tracker():
     """The local-BA child starts at every run (``BAWorker``): ``import vbm.slam.optimizer`` (its
     ``python -c`` line) loads neither the tracker's modules nor numba, only numpy and the map

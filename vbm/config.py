@@ -19,11 +19,19 @@ def configs_dir() -> Path:
     return Path(vbm.__file__).resolve().parent.parent / "configs"
 
 
+# parsed files by text: configs/track.yaml (~600 lines) takes ~50 ms of CPU to parse (pure-Python
+# YAML) and ``vbm track`` loads it 2-3 times in its set-up (the CLI, track_video, its run); a file
+# whose text is unchanged is parsed once per process and handed out as a deep copy
+_PARSED: dict[tuple[str, str], Any] = {}
+_PARSED_MAX = 32
+
+
 def load_yaml(path: str | Path) -> dict[str, Any]:
     """Parse a YAML file with ``vbm.io.yaml_text.parse_yaml``; an empty file gives ``{}``.
 
     Raises InputError when the file is missing, unreadable, not YAML (naming the line), or
-    its top level is not a mapping.
+    its top level is not a mapping. The file is read every time; its parse is reused while its
+    text is the same (the caller gets its own copy).
     """
     path = Path(path)
     try:
@@ -34,13 +42,19 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
         raise InputError("expected a YAML file, found a folder", path=path) from None
     except (OSError, UnicodeDecodeError) as err:
         raise InputError(f"cannot read the file: {err}", path=path) from None
+    key = (str(path), text)
+    if key in _PARSED:
+        return copy.deepcopy(_PARSED[key])
     data = parse_yaml(text, path)
     if data is None:
-        return {}
+        data = {}
     if not isinstance(data, dict):
         raise InputError(f"expected a YAML mapping (key: value lines) at the top level, "
                          f"found a {type(data).__name__}", path=path)
-    return data
+    if len(_PARSED) >= _PARSED_MAX:
+        _PARSED.clear()
+    _PARSED[key] = data
+    return copy.deepcopy(data)
 
 
 def merge(base: Mapping[str, Any], override: Mapping[str, Any] | None) -> dict[str, Any]:

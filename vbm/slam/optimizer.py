@@ -368,9 +368,13 @@ class BAWorker:
         assert got is not None
         return got[1]
 
-    def close(self) -> None:
+    def close(self, wait: bool = True) -> None:
         """End the child: an end message, or, if it never got a problem (a run that ended in its set-up,
-        bad input), at once: it may still be importing, which would hold the error's exit ~1 s."""
+        bad input), at once: it may still be importing, which would hold the error's exit ~1 s.
+
+        ``wait=False``: the message only; the child's own exit (its interpreter's shutdown, ~50-70
+        ms) runs on the other core while the caller writes the run folder, and a later ``close()``
+        reaps it (``track_video`` does at its end)."""
         if not self._used and self._proc.poll() is None:
             self._proc.kill()
         try:
@@ -378,6 +382,8 @@ class BAWorker:
             self._out.close()
         except (OSError, ValueError):
             pass
+        if not wait:
+            return
         try:
             self._proc.wait(timeout=10)
         except subprocess.TimeoutExpired:

@@ -335,7 +335,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     finally:
         # the child solves the offline refinement's global BA too (BAWorker.solve); else it ends now
         if worker is not None and (interrupted or error is not None or not bool(cfg["refinement"]["enabled"])):
-            worker.close()
+            worker.close(wait=False)   # reaped by ``resources`` at the end
     failed = list(getattr(reader, "failed", []) or [])   # before the reader is read again
     if n == 0 and error is None and not interrupted:
         # an empty run folder would read as a result; say why there is none instead
@@ -369,7 +369,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         refinement = {"enabled": True, "interrupted": True}
     finally:
         if worker is not None:
-            worker.close()
+            worker.close(wait=False)
     final_scale = slam.set_final_marker_scale() if slam.scale_detector is not None else []
     if stills_model is not None:
         from vbm.slam.stills import stills_run_data
