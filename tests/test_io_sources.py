@@ -197,6 +197,39 @@ def test_decode_ahead_gives_the_same_frames_and_raises_in_the_consumer(tmp_path)
         list(DecodeAhead(broken()))
 
 
+def test_decode_ahead_started_before_the_loop_hands_the_same_frames_to_the_next_pass():
+    """``DecodeAhead.start`` (track_video: the first frames decoded during its set-up): the
+    producer runs before any ``next``, up to the queue's depth; the next pass takes those frames,
+    the same as a pass begun by iterating; an iterator never advanced starts nothing; ``close``
+    ends a started pass that is never iterated."""
+    import threading
+    import time
+
+    seen = []
+    src = list(range(10))
+
+    def transform(i):
+        seen.append(i)
+        return i * 10
+    ahead = DecodeAhead(src, transform=transform, depth=3)
+    iter(ahead)
+    time.sleep(0.2)
+    assert seen == []                                  # lazy: no pass without a next
+    ahead.start()
+    for _ in range(200):                               # the producer fills the queue on its own
+        if len(seen) >= 4:
+            break
+        time.sleep(0.01)
+    assert seen[:4] == [0, 1, 2, 3] and len(seen) <= 5  # depth 3 queued, one more waiting to be put
+    assert list(ahead) == [10 * i for i in src]
+    assert list(ahead) == [10 * i for i in src]        # and a later pass starts over as before
+    ahead.start()
+    names = {t.name for t in threading.enumerate()}
+    assert "vbm-decode-ahead" in names
+    ahead.close()
+    assert all(t.name != "vbm-decode-ahead" or not t.is_alive() for t in threading.enumerate())
+
+
 def test_an_interrupt_that_leaves_the_queue_locked_does_not_hang_the_consumer(monkeypatch):
     """A Ctrl-C / SIGTERM can raise inside ``Queue.get`` after it took the queue's lock (a
     with-statement is not signal-safe); leaving the loop must not take that lock again (it drained

@@ -61,3 +61,6 @@ def test_adaptive_clip_is_measured_on_every_nth_frame_and_each_pass_prepares_the
     assert len(set(round(c, 6) for c in measured)) > 1 and max(measured) > fe.clip_limit
     again = [f.gray for f in pf]
     assert len(measured) == 6 and all(np.array_equal(a, b) for a, b in zip(first, again))
+    pf.start()                                                 # begun before iterating (track_video's set-up)
+    early = [f.gray for f in pf]
+    assert len(measured) == 9 and all(np.array_equal(a, b) for a, b in zip(first, early))

@@ -35,13 +35,37 @@ class DecodeAhead:
         self.frames = frames
         self.transform = transform
         self.depth = int(depth)
+        self._started: tuple[queue.Queue, threading.Event, threading.Thread] | None = None
 
     def __getattr__(self, name: str) -> Any:   # .failed, .fps, .source ... of the wrapped reader
-        if name in ("frames", "transform", "depth"):
+        if name in ("frames", "transform", "depth", "_started"):
             raise AttributeError(name)
         return getattr(self.frames, name)
 
+    def start(self) -> None:
+        """Begin the next pass now, before it is iterated: its first ``depth`` frames are decoded
+        while the caller sets up (``track_video``: pycolmap's import, the kernels' loading), and the
+        next ``iter`` takes them. ``close()`` ends a pass that is then never iterated."""
+        if self._started is None:
+            self._started = self._launch()
+
+    def close(self) -> None:
+        """Stop a pass begun by ``start`` and not iterated (harmless otherwise)."""
+        started, self._started = self._started, None
+        if started is not None:
+            started[1].set()
+            started[2].join(timeout=2.0)
+
     def __iter__(self) -> Iterator[Any]:
+        started, self._started = self._started, None
+        return self._consume(*started) if started is not None else self._lazy()
+
+    def _lazy(self) -> Iterator[Any]:
+        """A pass begun at its first ``next`` (an iterator never advanced starts no thread)."""
+        yield from self._consume(*self._launch())
+
+    def _launch(self) -> tuple[queue.Queue, threading.Event, threading.Thread]:
+        """The producer thread of one pass, started, with its queue and stop flag."""
         q: queue.Queue = queue.Queue(maxsize=self.depth)
         stop = threading.Event()
 
@@ -67,6 +91,10 @@ class DecodeAhead:
 
         t = threading.Thread(target=work, name="vbm-decode-ahead", daemon=True)
         t.start()
+        return q, stop, t
+
+    @staticmethod
+    def _consume(q: queue.Queue, stop: threading.Event, t: threading.Thread) -> Iterator[Any]:
         try:
             while True:
                 item = q.get()

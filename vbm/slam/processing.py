@@ -181,6 +181,7 @@ class PreparedFrames:
         w, h = proc.size
         self._keep_ok = bool(keep_bytes > 0 and n and n * w * h <= keep_bytes)
         self._kept: list[PreparedFrame] | None = None
+        self._begun = False   # start(): the next pass's decoding is under way
 
     def _prepare(self, fr: Any) -> PreparedFrame:
         t0 = time.thread_time()
@@ -201,9 +202,31 @@ class PreparedFrames:
         self._last = t1
         return PreparedFrame(int(fr.index), float(fr.timestamp), fr.image, gray, hazy)
 
-    def __iter__(self) -> Iterator[PreparedFrame]:
+    def start(self) -> None:
+        """Begin the next pass's decoding and preparation now (``DecodeAhead.start``): ``track_video``
+        calls it before its last set-up steps (pycolmap's import, the kernels' loading, the local-BA
+        child's start: ~1 s of one thread's CPU), so the first frames wait in the queue when the
+        loop starts instead of being decoded then, on the other core. ``close()`` ends it if the
+        pass never comes. The same frames and greys as a pass begun by ``iter``."""
+        if not self._begun:
+            self._reset()
+            self._ahead.start()
+            self._begun = True
+
+    def close(self) -> None:
+        """End a pass begun by ``start`` that was never iterated (harmless otherwise)."""
+        self._begun = False
+        self._ahead.close()
+
+    def _reset(self) -> None:
         self._last = 0.0   # thread_time of the new decode thread starts near 0
         self._i, self._clip = 0, None
+
+    def __iter__(self) -> Iterator[PreparedFrame]:
+        if self._begun:    # begun by start(): its state is this pass's
+            self._begun = False
+        else:
+            self._reset()
         if not self._keep_ok:
             return iter(self._ahead)
         return self._keeping()

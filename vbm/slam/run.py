@@ -276,6 +276,17 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         fe.flat_field, flat_field_info = _flat_field(reader, cinfo.central, proc.input_size, cfg["frontend"]["flat_field"])
     keep_mb = float(cfg["frontend"].get("keep_prepared_mb", 0)) if bool(cfg["refinement"]["enabled"]) else 0.0
     frames = prepared_frames(reader, proc, fe, int(cfg["frontend"]["decode_ahead"]), int(keep_mb * 2 ** 20))
+    # its first frames decoded during the rest of the set-up, in a thread (and FFmpeg's threads)
+    # started with SIGINT/SIGTERM blocked, as the mask pre-pass's: pycolmap loads meanwhile (see
+    # vbm/_pycolmap.py); the signals reach the main thread as before
+    import signal
+    sigs = {signal.SIGINT, signal.SIGTERM}
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        frames.start()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+    resources.callback(frames.close)
     # pycolmap (BA, refinement, export) is loaded here, before any thread starts: its import
     # takes a second or more and replaces signal handlers (see vbm/_pycolmap.py)
     import vbm._pycolmap  # noqa: F401
