@@ -143,8 +143,9 @@ def sweep(frames: int, root: Path, sizes: list[tuple[int, int]], base: dict | No
               f"{r['ms_per_frame'].get('refinement', 0.0):12.1f} {r.get('refine_cpu_ms', 0.0):11.1f} "
               f"{r['load'][0]:4.1f}-{r['load'][1]:<4.1f}")
     print("CPU ms/f: the whole run (all threads and the BA child; fps wall = end to end); loop CPU: the frame loop's "
-          "threads (fps loop); refine ms/f: the offline refinement's tracking-thread CPU, part of the whole run only; refine all: the pass's CPU in "
-          "every thread of the process (its re-matching threads, refinement.threads, and the keyframe images written beside it); "
+          "threads (fps loop); refine ms/f: the offline refinement's tracking-thread CPU, part of the whole run only (its global BA is "
+          "solved in the BA child, not on this thread); refine all: the pass's CPU in every thread of the process (its re-matching "
+          "threads, refinement.threads, and the keyframe images written beside it) and the BA child's solve; "
           "load: the machine's 1-minute load average at the run's start and end (2 cores: above 2, wall fps measure the other load too)")
 
 
