@@ -303,3 +303,43 @@ def test_a_shared_frame_join_keeps_its_own_gauge_only_until_points_connect_it():
     m.add_observations(k[2], a[:40], np.zeros((40, 2)))   # 40 of the old part's points found again there
     assert atlas.gauges(0, k[0].id, 30) == [k[0].id]
     assert atlas.gauges(0, k[0].id, 50) == [k[0].id, k[2].id]   # too few to count as connected
+
+
+def test_a_keyframe_culled_twice_follows_every_rescale_of_its_chain():
+    """Frames tracked against a keyframe culled into another that was culled in turn take the pose
+    through both links; a map rescaled after tracking (approx_exact's working distance, the final
+    marker scale) must rescale both links. Before, the first link kept the scale it had when culled:
+    the 30 mm tube survey's frames of such a keyframe sat up to 0.09 map units off, and the
+    refinement, searching from there, found a few dozen of their ~900 points and turned them by 11.5°."""
+    from vbm.config import load_config
+    from vbm.geometry.lie import pose_inverse
+    from vbm.slam.atlas import Atlas
+    from vbm.slam.map import Map
+
+    def pose(c: np.ndarray, yaw: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+        T[:3, 3] = -T[:3, :3] @ c
+        return T
+
+    m = Map()
+    atlas = Atlas(m, load_config("track"))
+    true = [pose(np.array([0.3 * i, 0.1 * i * i, 1.0]), 0.2 * i) for i in range(3)]
+    k = [m.new_keyframe(i, float(i), t.copy()) for i, t in enumerate(true)]
+
+    def cull(child: int, parent: int) -> None:
+        atlas.keyframe_removed(k[child].id, k[parent].id, m.keyframes[k[child].id].T_cw
+                               @ pose_inverse(m.keyframes[k[parent].id].T_cw))
+        m.remove_keyframe(k[child].id)
+
+    cull(2, 1)
+    atlas.rescale(0, 2.0)          # the world doubled: k1 (alive) gains the scale, k2's link was made before
+    cull(1, 0)
+    atlas.rescale(0, 0.25)         # net scale 0.5
+    T, seg, s = atlas.keyframe_pose(k[2].id)
+    expect = true[2].copy()
+    expect[:3, 3] *= 0.5
+    assert seg == 0 and s == pytest.approx(0.5)   # a frame recorded against k2 (ref_scale 1) scales by 0.5 too
+    assert np.allclose(T, expect, atol=1e-12)
+    T1, _, s1 = atlas.keyframe_pose(k[1].id)
+    assert s1 == pytest.approx(0.5) and np.allclose(T1[:3, 3], 0.5 * true[1][:3, 3], atol=1e-12)

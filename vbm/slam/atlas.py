@@ -154,22 +154,40 @@ class Atlas:
     def keyframe_pose(self, k: int) -> tuple[np.ndarray, int, float] | None:
         """(world→camera pose, segment, accumulated scale) of keyframe ``k``.
 
-        A removed keyframe follows its parent: T_k = T_k_parent · T_parent, the translation of
-        T_k_parent rescaled by the Sim(3) corrections the parent received since the removal.
+        A removed keyframe follows its parent: T_k = T_k_parent · T_parent. The translation of
+        each link of a chain k → p₀ → p₁ → … → root (each culled into the next) is rescaled by
+        every Sim(3) correction since that link was made: g_j = s(p_j) / s_at_j, where s(p_j) is
+        p_j's accumulated scale (frozen at its own removal, after which its corrections went to
+        p_{j+1}), and link i takes ∏_{j≥i} g_j. The accumulated scale returned for a removed ``k``
+        is its own (frozen) scale times ∏_j g_j, so a frame recorded against ``k`` with
+        ``ref_scale`` = k's scale then is rescaled by the whole chain's corrections too. (Link i
+        took g_i alone before: a map rescaled after tracking, ``approx_exact``'s working-distance
+        scale 0.68 on the 30 mm tube survey, left the frames of a keyframe culled twice up to
+        0.09 map units off, and the refinement, which searches from those poses, found 12-60 of
+        their ~900 points and turned them by up to 11.5°.)
         """
-        T = np.eye(4)
-        seen = 0
+        links: list[tuple[np.ndarray, float]] = []
+        k0, seen = k, 0
         while k not in self.map.keyframes:
             if k not in self.removed_kf or seen > 10_000:
                 return None
             parent, T_k_p, s_at = self.removed_kf[k]
-            T_k_p = T_k_p.copy()
-            T_k_p[:3, 3] *= self.kf_scale.get(parent, 1.0) / s_at
-            T = T @ T_k_p
+            links.append((T_k_p, self.kf_scale.get(parent, 1.0) / s_at))
             k = parent
             seen += 1
         kf = self.map.keyframes[k]
-        return T @ kf.T_cw, kf.segment, self.kf_scale.get(k, 1.0)
+        G, g = [1.0] * len(links), 1.0
+        for i in range(len(links) - 1, -1, -1):  # link i takes prod_{j>=i} g_j
+            g *= links[i][1]
+            G[i] = g
+        T = np.eye(4)
+        for (T_k_p, _), G_i in zip(links, G):    # T_k0,p0 · T_p0,p1 · … (in that order: the same bits as before
+            T_k_p = T_k_p.copy()                 # when nothing was rescaled)
+            T_k_p[:3, 3] *= G_i
+            T = T @ T_k_p
+        T = T @ kf.T_cw
+        scale = self.kf_scale.get(k0, 1.0) * g if links else self.kf_scale.get(k, 1.0)
+        return T, kf.segment, scale
 
     def gauges(self, segment: int, first: int, min_shared: int) -> list[int]:
         """Keyframes a global BA of ``segment`` holds fixed: ``first``, and the gauge of each part
