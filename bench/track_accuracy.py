@@ -315,6 +315,35 @@ def start_altitude(ds: Path) -> float:
     return float(np.median(z[np.isfinite(z)]))
 
 
+def scene_depth_m(ds: Path, step: int = 5) -> float:
+    """Median over the clip (every ``step``-th frame) of each frame's median scene depth along the
+    optical axis from the lens (m; true pose, rays of the exact camera on a 16-px grid cast on the
+    scene mesh): what ``--working-distance`` stands for, the dive's typical distance to the scene,
+    and what ``approx_exact`` scales each map to (its frames' median depth). ``working_distance``
+    is the camera's height above the seabed's datum instead (relief and tilt make the two differ by
+    several %). Cached in the dataset folder (scene_depth.json)."""
+    return float(_cached(ds, "scene_depth.json", str(step), lambda: _scene_depth_m(ds, step)))
+
+
+def _scene_depth_m(ds: Path, step: int) -> float:
+    import open3d as o3d
+
+    from vbm.io.trajectory import read_trajectory
+    cam, scene = _true_camera_and_scene(ds)
+    o, d = cam.unproject(cam.pixel_grid(16).astype(float))
+    ok = np.all(np.isfinite(d), axis=1)
+    o, d = o[ok], d[ok]
+    med = []
+    for T in read_trajectory(ds / "ground_truth.csv").poses()[::step]:
+        rays = np.hstack([o @ T[:3, :3].T + T[:3, 3], d @ T[:3, :3].T]).astype(np.float32)
+        t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        z = (o + t[:, None] * d)[:, 2]
+        z = z[np.isfinite(z)]
+        if len(z):
+            med.append(float(np.median(z)))
+    return float(np.median(med))
+
+
 # --housings controls without a port: the paraxial field of view (focal length x 1.34), the port's
 # own pixel -> angle mapping (no_port_fov: the same field of view to the image corners), and the
 # port videos' vignetting (no_port_vig: the darker rim of the wider bare lens, refraction aside).
@@ -611,7 +640,8 @@ def _best_fit_rms(cam, Twc: np.ndarray, px: np.ndarray, pid: np.ndarray, n_point
 
 
 def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str],
-                  controls: list[str] | None = None, model_max_px: float = 0.0) -> list[tuple[str, dict]]:
+                  controls: list[str] | None = None, model_max_px: float = 0.0,
+                  scene_depth: float | None = None) -> list[tuple[str, dict]]:
     """The runs of one dataset: (fit label, track config).
 
     Behind a housing: the fits asked for. No port: the controls the housings are compared with,
@@ -640,6 +670,11 @@ def _housing_fits(housing: dict | None, base: dict, alt: float, fits: list[str],
     for f, k in (("approx_exact", 1.0), ("approx_exact_lo", 0.75), ("approx_exact_hi", 1.3)):
         per_fit[f] = {"camera": {**base, "flatport_fit": "approx_exact",
                                  "flatport_working_distance_m": k * base["flatport_working_distance_m"]}}
+    # approx_exact given the clip's true median scene depth as the working distance (scene_depth_m), not
+    # the camera's median height: the mode as good as its input can be
+    if scene_depth is not None:
+        per_fit["approx_exact_depth"] = {"camera": {**base, "flatport_fit": "approx_exact",
+                                                    "flatport_working_distance_m": float(scene_depth)}}
     # diagnostic: the depth-range model with every outlier gate widened by the model's own maximum
     # error over the range (does the depth-range model lose its off-plane observations to the gates?)
     if "depth_range_wide" in fits:
@@ -712,7 +747,8 @@ def _housing_case(a: argparse.Namespace, name: str, housing: dict | None, seed: 
     rows = []
     fits = a.fits if name not in CONTROLS[1:] else [f for f in a.fits if f != "exact"]   # exact_n1: no_port's only
     wide = _model_max_px(ds, lo, hi) if housing is not None and "depth_range_wide" in fits else 0.0
-    for fit, cfg in _housing_fits(housing, base, alt, fits, a.controls, wide):
+    depth = scene_depth_m(ds) if housing is not None and "approx_exact_depth" in fits else None
+    for fit, cfg in _housing_fits(housing, base, alt, fits, a.controls, wide, depth):
         if a.no_refine:   # the tracking stage alone (its own runs: fit label + _noref)
             fit, cfg = f"{fit}_noref", {**cfg, "refinement": {"enabled": False}}
         if a.flat_field:  # the video's vignetting removed before CLAHE (frontend.flat_field): label + _ff
@@ -830,7 +866,8 @@ def housings_main(a: argparse.Namespace) -> None:
         for fit, goal, ref_fit in [(f + sfx, g, r + sfx) for sfx in ("", "_noref", "_ff", "_noref_ff")
                                    for f, g, r in (("exact", 1.10, "metric"), ("depth_range", 1.50, "none"), ("exact_assumed", 1.50, "none"),
                                                    ("approx_exact", 1.50, "none"), ("approx_exact_lo", 1.50, "none"),
-                                                   ("approx_exact_hi", 1.50, "none"), ("depth_range_wide", 1.50, "none"))]:
+                                                   ("approx_exact_hi", 1.50, "none"), ("approx_exact_depth", 1.50, "none"),
+                                                   ("depth_range_wide", 1.50, "none"))]:
             b = figure.get((ctrl, ref_fit))
             ratios = {n: figure[(n, f)] / b for (n, f) in by if f == fit and n not in CONTROLS and b and
                       np.isfinite(figure[(n, f)])}
@@ -908,7 +945,9 @@ def main() -> None:
                     help="--housings: dataset seeds (scene, texture and path); median and spread over them")
     ap.add_argument("--fits", nargs="+", default=["one_plane", "depth_range", "exact"],
                     choices=["one_plane", "depth_range", "exact", "exact_assumed", "approx_exact", "approx_exact_lo",
-                             "approx_exact_hi", "depth_range_wide"], help="--housings: the housing fits to run")
+                             "approx_exact_hi", "approx_exact_depth", "depth_range_wide"],
+                    help="--housings: the housing fits to run (approx_exact_depth: approx_exact given the true median "
+                         "scene depth as the working distance)")
     ap.add_argument("--controls", nargs="+", default=None, choices=["none", "metric", "exact_n1"],
                     help="--housings: only these no-port runs (default: those the fits call for)")
     ap.add_argument("--no-refine", action="store_true",
