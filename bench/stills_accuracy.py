@@ -5,7 +5,9 @@
 
 The dataset folder holds ``stills/``, ``camera_true.yaml`` and ``ground_truth.csv`` (render one
 with ``vbm simulate pool --seed N -o DIR``). The run is tracked at ``--fps`` (1 by default, the
-stills' rate; with ``--stride k`` the input rate is 1/k of it). The ATE is after a Sim(3)
+stills' rate; with ``--stride k`` the input rate is 1/k of it). A folder without ``stills/`` is
+tracked from its ``video.mp4`` at the video's rate (a ``vbm simulate`` survey; ``--config`` with
+``stills: {min_main_fraction: 1.01}`` forces the stills mode on). The ATE is after a Sim(3)
 (Umeyama) alignment of the largest map's posed frames, and pooled over every map of 3 frames
 or more (each aligned on its own), as ``bench/track_accuracy.py``'s ``evaluate``. CPU time is
 of the ``vbm track`` child (user + system); wall time on a shared machine is pessimistic.
@@ -40,8 +42,10 @@ def main() -> None:
     from vbm.io.trajectory import read_trajectory_table
     wall = cpu = float("nan")
     if not a.reuse:
-        cmd = [str(Path(sys.executable).parent / "vbm"), "track", str(a.dataset / "stills"), "--camera",
-               str(a.dataset / "camera_true.yaml"), "--fps", str(a.fps), "--stride", str(a.stride), "-o", str(a.out)]
+        stills = a.dataset / "stills"
+        src = [str(stills), "--fps", str(a.fps)] if stills.is_dir() else [str(a.dataset / "video.mp4")]
+        cmd = [str(Path(sys.executable).parent / "vbm"), "track", *src, "--camera",
+               str(a.dataset / "camera_true.yaml"), "--stride", str(a.stride), "-o", str(a.out)]
         if a.config:
             cmd += ["--config", a.config]
         r0 = resource.getrusage(resource.RUSAGE_CHILDREN)

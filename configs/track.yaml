@@ -391,8 +391,15 @@ stills:                         # stills mode (vbm/slam/stills.py): after tracki
   vocabulary_sample: 30000      # descriptors sampled (evenly over the stills) to train it
   verify_max_error_px: 4.0      # two-view geometric verification RANSAC threshold (pycolmap's default)
   min_pair_inliers: 15          # verified pairs with fewer inliers are dropped (COLMAP's min_num_matches)
+  refuse_uncalibrated: true     # and pairs only a fundamental matrix explains (pycolmap's UNCALIBRATED). Pool proxy by the
+                                # ground truth: such pairs with < 50 % of their inliers on the true epipolar geometry 95 of
+                                # 161 (seed 1, 0.5 Hz) and 155 of 377 (seed 0, 1 Hz); PLANAR pairs 0 of 318 and 0 of 1186
+  max_overlap_misfit: 0.5       # two models of the same stills disagreeing by more (Sim(3) RMS residual, in median
+                                # steps between those stills): the one explaining fewer of their matches is refused
   init_min_inliers: 50          # COLMAP mapper's initial pair inliers (its default 100)
-  abs_pose_min_inliers: 15      # and a next image's PnP inliers (its default 30: pool proxy seed 0 in 2 models, 121 + 98 stills)
+  abs_pose_min_inliers: 15      # and a next image's PnP inliers (its default 30: pool proxy seed 0 in 2 models, 121 + 98 stills;
+                                # 30 avoided the wrong 27-still model of seed 1 at 0.5 Hz in the SfM alone, but registers
+                                # 2 of the 12 stills of tests/test_stills.py's synthetic floor)
   min_model_size: 3             # models with fewer stills are discarded
   threads: 2                    # COLMAP's threads
 

@@ -13,6 +13,12 @@ next image against the model's tracks, triangulation, local and global BA, retri
 the tracking camera's intrinsics fixed. Each reconstruction becomes a segment of the run, the
 largest segment 0 (as the atlas's maps).
 
+Two checks keep wrong geometry out, because a wrong map is worse than a frame without a pose: a
+pair counts only in a configuration the known camera explains (``verify_pair``: chance matches of
+repetitive tiles fit only a fundamental matrix), and of two models that contradict each other on
+stills both registered, the one explaining fewer of their verified matches is refused
+(``refuse_conflicting_models``).
+
 It runs only after tracking, on recorded input whose frame rate is at most ``max_rate_hz`` and of
 which tracking's main map posed less than ``min_main_fraction`` (``wanted``), and its result is
 kept only if its largest model holds more frames than tracking's main map: on video, and on a
@@ -173,6 +179,137 @@ def retrieval_pairs(stills: list[StillsFeatures], cfg: dict[str, Any]) -> list[t
     return sorted(out)
 
 
+def verify_pair(camera: Any, px_a: np.ndarray, px_b: np.ndarray, options: Any, min_inliers: int,
+                refuse_uncalibrated: bool = True) -> tuple[Any, Any]:
+    """Geometric verification of one still pair's matches (pixels [M,2] each, OpenCV's convention):
+    (pycolmap's TwoViewGeometry or None, the inlier rows or None when the pair is refused).
+
+    ``estimate_calibrated_two_view_geometry`` fits E, F and H; a pair counts only in a configuration
+    the known camera explains: CALIBRATED (E), PLANAR (H of a plane), PANORAMIC (a rotation). Where only
+    F fits (UNCALIBRATED: fewer E than F inliers), the known camera rules the matches out: these are
+    the chance matches of repetitive texture that F's 7 degrees of freedom absorb. On the pool proxy at
+    0.5 Hz (seed 1) 161 pairs were UNCALIBRATED (median 16 inliers), 95 of them with less than half of
+    their inliers on the true epipolar geometry, against 0 of 318 PLANAR pairs; COLMAP's mapper takes
+    them as correspondences, and its largest model was 34 stills at 150 cm ATE with them, 31 at 1.4 cm
+    without. The cost: on a plane F is degenerate and also absorbs outliers of true pairs, so some true
+    pairs go too (``refuse_uncalibrated: false`` keeps them)."""
+    from vbm._pycolmap import pycolmap
+    C = pycolmap.TwoViewGeometryConfiguration
+    idx = np.c_[np.arange(len(px_a)), np.arange(len(px_a))].astype(np.uint32)
+    tvg = pycolmap.estimate_calibrated_two_view_geometry(camera, (px_a + COLMAP_PIXEL_OFFSET).astype(float), camera,
+                                                         (px_b + COLMAP_PIXEL_OFFSET).astype(float), idx, options)
+    inl = tvg.inlier_matches
+    if inl is None or len(inl) < min_inliers:
+        return None, None
+    if refuse_uncalibrated and int(tvg.config) not in {int(C.CALIBRATED), int(C.PLANAR), int(C.PANORAMIC),
+                                                       int(C.PLANAR_OR_PANORAMIC)}:
+        return tvg, None
+    return tvg, np.asarray(inl)[:, 0].astype(np.int64)
+
+
+def _poses(rec: Any, by_name: dict[str, int]) -> dict[int, np.ndarray]:
+    """{still: camera-to-world [4,4]} of a pycolmap reconstruction's registered images."""
+    out = {}
+    for im in rec.images.values():
+        if im.has_pose and im.name in by_name:
+            cw = im.cam_from_world()
+            T = np.eye(4)
+            T[:3, :3] = cw.rotation.matrix().T
+            T[:3, 3] = -T[:3, :3] @ np.asarray(cw.translation)
+            out[by_name[im.name]] = T
+    return out
+
+
+def overlap_misfit(Ta: np.ndarray, Tb: np.ndarray) -> float:
+    """How far two models disagree on the stills both registered (camera-to-world ``Ta``, ``Tb``
+    [n,4,4], in time order): the RMS residual of the best Sim(3) b -> a, in units of model a's
+    median step between consecutive shared stills.
+
+    Each camera contributes its centre and two points one step ahead along its optical and x axes,
+    so that the alignment is defined (orientations too) on a straight run of stills, where centres
+    alone leave a rotation about the line free.
+    """
+    from vbm.geometry.umeyama import umeyama_alignment
+
+    def pts(T: np.ndarray) -> tuple[np.ndarray, float]:
+        C = T[:, :3, 3]
+        d = float(np.median(np.linalg.norm(np.diff(C, axis=0), axis=1)))
+        d = d if d > 1e-12 else max(float(np.sqrt(np.mean(np.sum((C - C.mean(0)) ** 2, 1)))), 1e-12)
+        return np.concatenate([C, C + d * T[:, :3, 2], C + d * T[:, :3, 0]]), d
+    Xa, da = pts(Ta)
+    Xb, _ = pts(Tb)
+    R, t, sc = umeyama_alignment(Xb, Xa, with_scale=True)
+    return float(np.sqrt(np.mean(np.sum(((sc * (R @ Xb.T)).T + t - Xa) ** 2, 1)))) / da
+
+
+def pose_consistency(T: dict[int, np.ndarray], stills: list[StillsFeatures],
+                     pair_inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], fe: Any, f: float,
+                     max_px: float, among: set[int]) -> float:
+    """Fraction of the verified pairs' inlier matches among the stills ``among`` that a model's
+    relative poses explain: Sampson distance (Hartley & Zisserman eq. 11.9) under E = [t]x R below
+    ``max_px`` (f px per normalised unit). A model whose poses are wrong (a wrong homography
+    decomposition grown by PnP, a collapse of the scale) no longer explains matches it was built on."""
+    ok = tot = 0
+    for (i, j), (ia, ib) in pair_inliers.items():
+        if i not in among or j not in among or i not in T or j not in T:
+            continue
+        rel = np.linalg.inv(T[j]) @ T[i]                # cam_j from cam_i
+        tn = rel[:3, 3] / max(np.linalg.norm(rel[:3, 3]), 1e-12)
+        E = np.array([[0, -tn[2], tn[1]], [tn[2], 0, -tn[0]], [-tn[1], tn[0], 0]]) @ rel[:3, :3]
+        x1 = np.c_[fe.normalize(stills[i].sift.px[ia]), np.ones(len(ia))]
+        x2 = np.c_[fe.normalize(stills[j].sift.px[ib]), np.ones(len(ib))]
+        l2, l1 = x1 @ E.T, x2 @ E
+        d = np.abs(np.sum(x2 * l2, 1)) / np.sqrt(l2[:, 0] ** 2 + l2[:, 1] ** 2 + l1[:, 0] ** 2 + l1[:, 1] ** 2 + 1e-30)
+        ok += int(np.sum(d * f < max_px))
+        tot += len(d)
+    return ok / tot if tot else float("nan")
+
+
+def refuse_conflicting_models(poses: list[dict[int, np.ndarray]], stills: list[StillsFeatures],
+                              pair_inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], fe: Any, f: float,
+                              cfg: dict[str, Any]) -> tuple[list[int], list[dict[str, Any]], list[dict[str, Any]]]:
+    """Drop every model that contradicts another on the stills both registered.
+
+    COLMAP's mapper starts a new model where the last one stopped and lets it re-register up to
+    ``max_model_overlap`` (20) stills of earlier models. Two models of the same stills must agree up
+    to a Sim(3); where they do not (``overlap_misfit`` above ``max_overlap_misfit`` steps), one is
+    wrong, and the one whose poses explain fewer of the shared stills' verified matches
+    (``pose_consistency``) is refused whole: its stills stay unposed (a wrong map is worse than a
+    frame without a pose). ``poses``: per model {still: camera-to-world [4,4]}, largest first.
+    Returns (the models kept, by index, in order; every overlap checked; the models refused).
+    """
+    alive = list(range(len(poses)))
+    overlaps, refused = [], []
+    max_mis = float(cfg["max_overlap_misfit"])
+    err = float(cfg["verify_max_error_px"])
+    while True:
+        worst = None
+        for x, a in enumerate(alive):
+            for b in alive[x + 1:]:
+                shared = sorted(set(poses[a]) & set(poses[b]))
+                if len(shared) < 3:
+                    continue
+                try:
+                    mis = overlap_misfit(np.array([poses[a][k] for k in shared]), np.array([poses[b][k] for k in shared]))
+                except Exception:                 # a degenerate set (every shared camera at one place in a model)
+                    mis = float("inf")
+                rec = {"models": [len(poses[a]), len(poses[b])], "shared": len(shared), "misfit_steps": round(mis, 3)}
+                if rec not in overlaps:
+                    overlaps.append(rec)
+                if mis > max_mis and (worst is None or mis > worst[0]):
+                    worst = (mis, a, b, set(shared))
+        if worst is None:
+            break
+        mis, a, b, shared = worst
+        ca, cb = (pose_consistency(poses[m], stills, pair_inliers, fe, f, err, shared) for m in (a, b))
+        lose = b if not (cb > ca) else a          # a tie keeps the larger model (COLMAP's first)
+        alive.remove(lose)
+        refused.append({"stills": len(poses[lose]), "misfit_steps": round(mis, 3), "overlap": len(shared),
+                        "consistency": round(cb if lose == b else ca, 3),
+                        "consistency_kept": round(ca if lose == b else cb, 3)})
+    return alive, overlaps, refused
+
+
 def register(stills: list[StillsFeatures], cam: Any, fe: Any, cfg: dict[str, Any],
              workdir: str | Path | None = None) -> StillsModel:
     """Match, verify and register ``stills`` with pycolmap's incremental mapper; ``cam`` is the
@@ -202,8 +339,10 @@ def register(stills: list[StillsFeatures], cam: Any, fe: Any, cfg: dict[str, Any
         tvo.ransac.max_error = float(cfg["verify_max_error_px"])
         min_inl = int(cfg["min_pair_inliers"])
         ratio = float(cfg["ratio"])
-        n_matched = n_verified = n_loops = 0
+        tvo.ransac.random_seed = 0               # the same pairs on every run
+        n_matched = n_verified = n_loops = n_uncal = 0
         inliers = []
+        pair_inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
         loops = retrieval_pairs(stills, cfg)
         for i, j in pairs_in_time(len(stills), int(cfg["neighbours"])) + loops:
             a, b = stills[i].sift, stills[j].sift
@@ -213,14 +352,12 @@ def register(stills: list[StillsFeatures], cam: Any, fe: Any, cfg: dict[str, Any
             n_matched += 1
             M = np.c_[ia, ib].astype(np.uint32)
             db.write_matches(ids[i], ids[j], M)
-            idx = np.c_[np.arange(len(M)), np.arange(len(M))].astype(np.uint32)
-            tvg = pycolmap.estimate_calibrated_two_view_geometry(pc, (a.px[ia] + COLMAP_PIXEL_OFFSET).astype(float), pc,
-                                                                 (b.px[ib] + COLMAP_PIXEL_OFFSET).astype(float),
-                                                                 idx, tvo)
-            inl = tvg.inlier_matches
-            if inl is None or len(inl) < min_inl:
+            tvg, inl = verify_pair(pc, a.px[ia], b.px[ib], tvo, min_inl, bool(cfg["refuse_uncalibrated"]))
+            if inl is None:
+                n_uncal += int(tvg is not None)
                 continue
-            tvg.inlier_matches = M[np.asarray(inl)[:, 0]]
+            tvg.inlier_matches = M[inl]
+            pair_inliers[(i, j)] = (ia[inl], ib[inl])
             db.write_two_view_geometry(ids[i], ids[j], tvg)
             n_verified += 1
             n_loops += int(j - i > int(cfg["neighbours"]))
@@ -242,6 +379,9 @@ def register(stills: list[StillsFeatures], cam: Any, fe: Any, cfg: dict[str, Any
         recs = pycolmap.incremental_mapping(str(db_path), tmp, str(sparse), mo)
     by_name = {f"{s.index:06d}": k for k, s in enumerate(stills)}
     models = sorted(recs.values(), key=lambda r: -r.num_reg_images())
+    kept, overlaps, refused = refuse_conflicting_models([_poses(r, by_name) for r in models], stills, pair_inliers,
+                                                        fe, cam.fx, cfg)
+    models = [models[m] for m in kept]
     frames, T_wc, model, n_obs_frame = [], [], [], []
     main_pts = None
     observations: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -294,7 +434,8 @@ def register(stills: list[StillsFeatures], cam: Any, fe: Any, cfg: dict[str, Any
     info = {"stills": len(stills), "pairs_matched": n_matched, "pairs_verified": n_verified,
             "loop_pairs_tried": len(loops), "loop_pairs_verified": n_loops,
             "median_pair_inliers": float(np.median(inliers)) if inliers else 0.0,
-            "models": sizes, "registered": int(sum(sizes)),
+            "pairs_refused_uncalibrated": n_uncal, "models": sizes, "registered": int(sum(sizes)),
+            "model_overlaps": overlaps, "models_refused": refused,
             "mean_keypoints": round(float(np.mean([len(s.sift.px) for s in stills])), 1) if stills else 0.0,
             "match_wall_s": round(t_match, 2), "match_cpu_s": round(c_match, 2),
             "wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(time.process_time() - c0, 2)}
