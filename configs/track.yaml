@@ -316,7 +316,11 @@ registration:                   # after the last frame (recorded input): every f
                                 # the 1 fps survey's lost frames had 1-5 at 3.2-30 px: 13 -> 7 maps with bridging below)
     velocity_scale: true        # neither gives a scale: the baseline the camera's speed between the neighbour and the
                                 # frame beyond it predicts (constant velocity; the 1 fps survey's first frame, whose
-                                # band of overlap holds relief the plane test refuses)
+                                # band of overlap holds relief the plane test refuses) ...
+    defer_unchecked_velocity: true  # ... but not for a frame of a run gap closure places by both ends (main-map frames
+                                # on both sides past unposed / small-map frames) when fewer than min_known map points
+                                # check it: left to gap closure (the 1 fps survey seed 1: frames 1215-1425 placed by
+                                # such guesses, 1-39 px off on their few known points, the main map ~1 m off there)
   sift:                         # ORB's two views fail too (a turn at 1 fps): the motion to the neighbour keyframe
                                 # from SIFT, its scale from the SIFT tracks over the neighbour, the record beyond it
                                 # and the frame (_Registrar.sift_view, vbm/slam/sift_pair.py). Off: on the 1 fps
@@ -360,11 +364,15 @@ registration:                   # after the last frame (recorded input): every f
     speed_sigma: 0.2            # ... the relative error of a small map's scale or a joint's length at the prior speed
     max_rotation_deg_per_step: 1.0  # the chained rotations arrive at the main map's within this x the steps (the 1 fps
                                 # survey's small maps: 0.2-2.8 deg per step against the truth; 9.3 deg over its 14-step turn)
+    min_rotation_deg: 6.0       # ... or this, whichever is more (a short run's 2-5 joints: seed 1's single lost frame
+                                # 3.0 deg over 2 joints, its hairpin 5.3 over 5; 2.8 deg a joint seen)
     max_miss: 0.25              # the chain at the prior speed misses the main map's frame by at most this x its length
     max_speed_change: 0.5       # no scale / joint length further than this (relative) from its prior once closed ...
     max_bend_deg: 10.0          # ... and no step turned further than this from its measured direction
-    max_turn_deg: 75.0          # consecutive steps change course by at most this (a survey's turn: ~35 deg a step at 1 fps;
-                                # a flipped two-view direction ~180, which the lengths alone could absorb)
+    max_turn_deg: 75.0          # consecutive steps change course by at most this, each seen from its first (or its last)
+                                # camera (a survey's turn: ~35 deg a step at 1 fps in the world, the heading with it; a
+                                # hairpin in one step: 180 in the world, ~0 from the cameras at its end; a flipped
+                                # two-view direction ~180 from either, which the lengths alone could absorb)
     unposed_frames: true        # a run may hold frames no map posed (the 1 fps survey seed 1: 23 frames at a turn whose
                                 # pairs tracking could not initialise): their steps are SIFT two-view joints, and they
                                 # take the chain's poses

@@ -166,3 +166,31 @@ def test_unposed_frames_stay_unposed_when_a_joint_fails():
     joins, refused = close_gaps(slam, poses, 0, set(), cfg, sift)
     assert joins == [] and len(refused) == 1 and "two views fail" in refused[0]["why"]
     assert all(r.state == "lost" for r in slam.records[3:10])
+
+
+def test_a_hairpin_in_one_step_is_a_turn_of_the_camera_too_not_a_flipped_joint():
+    """A lawn-mower's end of line at 1 fps: the camera turns 180 deg between two records and the
+    next leg runs back beside the last (the 1 fps survey seed 1, frames 3465-3480). The course
+    reverses in the world as a flipped two-view direction would, but seen from the cameras at the
+    step's end it goes straight ahead: the chain closes with a small turn figure. A joint flipped
+    on the straight leg still points behind its cameras (> 120 deg)."""
+    rng = np.random.default_rng(8)
+    T = []
+    for k in range(9):                       # 4 steps along +x, the hairpin, 3 steps back along -x
+        c, yaw = (np.array([0.45 * k, 0.0, 1.6]), 0.0) if k <= 4 else \
+            (np.array([0.45 * (8 - k), 0.2, 1.6]), np.pi)
+        R_wc = Rotation.from_euler("z", yaw).as_matrix() @ np.diag([1.0, -1.0, -1.0])
+        Tk = np.eye(4)
+        Tk[:3, :3], Tk[:3, 3] = R_wc.T, -R_wc.T @ c
+        T.append(Tk)
+    steps, prior = _chain(T, [list(range(1, 4)), list(range(5, 8))], [0.4, 1.7], rng)
+    ok = solve_chain(T[0], T[-1], steps, prior)
+    assert ok is not None and ok.max_turn_deg < 40.0, ok.max_turn_deg
+    # out and back: the two legs' scales trade against each other at the ends, only the speed
+    # priors (10 % off here) tell them apart
+    err = [np.linalg.norm(camera_centre(a) - camera_centre(b)) for a, b in zip(ok.T_cw, T)]
+    assert max(err) < 0.30, err
+    k = next(q for q, st in enumerate(steps) if st.unknown >= 2 and q < 3)    # the joint A -> record 1
+    steps[k].t = -steps[k].t
+    bad = solve_chain(T[0], T[-1], steps, prior)
+    assert bad is not None and bad.max_turn_deg > 120.0, bad.max_turn_deg

@@ -183,3 +183,67 @@ def test_a_small_map_with_the_main_map_on_both_sides_is_left_to_gap_closure():
     assert not _between_main_frames([1], beside, {1: 5}, 0)
     moved = [(T, 0, 0), (T, 0, 1), (T, 0, 2)]                  # its own frames already moved into the main map
     assert _between_main_frames([1], moved, {1: 5}, 0)
+
+
+def test_a_velocity_scaled_two_view_pose_no_map_point_checks_is_left_to_gap_closure():
+    """A leftover frame's two-view pose from its neighbour keyframe (real essential matrix on a
+    seabed) whose scale only the camera's speed guesses (no matched map point, no plane) is taken
+    at the dive's end, where nothing else would place the frame, but refused when main-map frames
+    lie on both sides of it (gap closure places such a run by both ends and checks that they meet:
+    the 1 fps survey's frames registered this way landed 1-1.5 m off). Without the deferral the
+    guess is taken there too."""
+    from types import SimpleNamespace
+
+    from vbm.config import load_config
+    from vbm.slam.map import Map
+    from vbm.slam.registration import _Registrar
+    from vbm.slam.tracking import project
+
+    cfg = load_config("track")
+    rng = np.random.default_rng(1)
+    seabed = np.c_[rng.uniform(-1.0, 2.0, (600, 2)), rng.normal(0.0, 0.05, 600)]
+
+    def cam(x):            # 1.5 m above the seabed, looking down, 0.3 m a record along x
+        T = np.diag([1.0, -1.0, -1.0, 1.0])
+        T[:3, 3] = -T[:3, :3] @ np.array([x, 0.0, 1.5])
+        return T
+
+    true = [cam(0.3 * k) for k in range(5)]
+    desc_all = rng.integers(0, 256, (600, 32), dtype=np.uint8)
+
+    def seen(T):
+        xn, z = project(T, seabed)
+        vis = np.flatnonzero((z > 0) & (np.abs(xn).max(axis=1) < 0.5))
+        return xn[vis], desc_all[vis]
+
+    m = Map()
+    kfs = [m.new_keyframe(k, float(k), true[k], 0) for k in (0, 1, 4)]
+    xn1, d1 = seen(true[1])
+    kfs[1].kp_xn, kfs[1].desc, kfs[1].kp_pid = xn1.astype(np.float32), d1, np.full(len(xn1), -1, np.int64)
+    f = 500.0
+    fe = SimpleNamespace(f=f, w=640, h=480, normalize=lambda px: (np.asarray(px, float) - 320.0) / f)
+    slam = SimpleNamespace(map=m, fe=fe, cfg=cfg, records=[SimpleNamespace(index=k, timestamp=float(k)) for k in range(5)])
+    xn2, d2 = seen(true[2])
+    px2 = xn2 * f + 320.0
+    # records 0, 1 and 4 posed in the main map (map 0), 2 (the frame) and 3 without a pose
+    poses = [(true[0], 0, kfs[0].id), (true[1], 0, kfs[1].id), None, None, (true[4], 0, kfs[2].id)]
+    reg = _Registrar(slam, cfg["registration"])
+    reg.main = 0
+    assert reg.two_view(2, px2, d2, poses, seed=2) is None           # main map on both sides: gap closure's
+    assert reg.deferred == {2}
+    # a record the pass registered into a small map (3: map 7, whose frame 4 is a small map's) is of
+    # the run gap closure places too: the main map still lies on both sides
+    reg.small = {4: 7}
+    I = np.eye(4)
+    assert reg._left_to_gap_closure(2, [(I, 0, 0), (I, 0, 1), None, (I, 7, 2), (I, 7, 3), (I, 0, 4)])
+    assert not reg._left_to_gap_closure(2, [(I, 0, 0), (I, 0, 1), None, (I, 7, 2), (I, 7, 3), (I, 9, 4)])
+    reg.small = {}
+    ends = poses[:4] + [None]                                        # the dive ends: nothing else places it
+    out = reg.two_view(2, px2, d2, ends, seed=2)
+    assert out is not None and out.scale_from == "velocity" and len(out.pids) == 0
+    C = -out.T_cw[:3, :3].T @ out.T_cw[:3, 3]
+    assert np.linalg.norm(C - np.array([0.6, 0.0, 1.5])) < 0.02      # constant speed: the guess is right here
+    off = _Registrar(slam, {**cfg["registration"],
+                            "two_view": {**cfg["registration"]["two_view"], "defer_unchecked_velocity": False}})
+    off.main = 0
+    assert off.two_view(2, px2, d2, poses, seed=2) is not None

@@ -19,7 +19,8 @@ only when it is checked on both ends: the rotation chain closes within ``max_rot
 x its steps, the free run at the prior speed misses B by at most ``max_miss`` x the gap's length,
 no length moves by more than ``max_speed_change`` (relative) from its prior, no step bends by more
 than ``max_bend_deg`` from its measured direction, and no two consecutive steps change course by
-more than ``max_turn_deg`` (a flipped two-view direction, which free lengths could absorb). Each
+more than ``max_turn_deg`` as seen from their cameras (a flipped two-view direction, which free
+lengths could absorb, points behind the camera; at a hairpin the heading turns with the course). Each
 small map then moves into the main map by its Sim(3): its scale, the chain's rotation and position
 at its first frame; its first keyframe is a gauge of the global BA (no points join the parts).
 
@@ -69,7 +70,8 @@ class ChainSolution:
     miss: float                  # free run at the priors: distance to B / the gap's length
     max_change: float            # largest relative change of an unknown from its prior
     max_bend_deg: float          # largest angle between a step as solved and its measured direction
-    max_turn_deg: float          # largest change of course between consecutive measured steps
+    max_turn_deg: float          # largest change of course between consecutive measured steps, seen
+                                 # from their cameras
 
 
 def solve_chain(T_A: np.ndarray, T_B: np.ndarray, steps: list[Step], prior: np.ndarray,
@@ -129,7 +131,18 @@ def solve_chain(T_A: np.ndarray, T_B: np.ndarray, steps: list[Step], prior: np.n
     cosb = np.sum(moved * d, axis=1) / np.maximum(np.linalg.norm(moved, axis=1) * np.linalg.norm(d, axis=1), 1e-12)
     bend = float(np.rad2deg(np.arccos(np.clip(cosb, -1.0, 1.0))).max())
     dn = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    turn = float(np.rad2deg(np.arccos(np.clip(np.sum(dn[1:] * dn[:-1], axis=1), -1.0, 1.0))).max())
+    # the change of course between consecutive steps seen from the camera: each step's direction in
+    # the frame of its first camera, and in that of its last, the smaller change of the two. A
+    # vehicle's heading follows its course (a 1 fps hairpin: course and camera turn ~180 deg in one
+    # step, the step straight ahead of the camera at its end); a flipped two-view direction points
+    # behind the camera in both frames
+    turn = 0.0
+    for k in range(N - 1):
+        changes = []
+        for a_, b_ in ((R[k], R[k + 1]), (R[k + 1], R[k + 2])):
+            x, y = a_ @ dn[k], b_ @ dn[k + 1]
+            changes.append(float(np.rad2deg(np.arccos(np.clip(x @ y, -1.0, 1.0)))))
+        turn = max(turn, min(changes))
     T = []
     for k, Rk in enumerate(R):
         Tk = np.eye(4)
@@ -297,7 +310,8 @@ def close_gaps(slam: Any, poses: list, target: int | None, small_labels: set[int
                 "steps": [[int(recs[a + q].index), int(recs[a + q + 1].index),
                            int(order[st.unknown]) if st.unknown < len(order) else "joint",
                            round(float(sol.x[st.unknown] / prior[st.unknown]), 3)] for q, st in enumerate(steps)]}
-        if sol.rotation_closure_deg > float(gc["max_rotation_deg_per_step"]) * len(steps) or \
+        if sol.rotation_closure_deg > max(float(gc["max_rotation_deg_per_step"]) * len(steps),
+                                          float(gc["min_rotation_deg"])) or \
                 sol.miss > float(gc["max_miss"]) or sol.max_change > float(gc["max_speed_change"]) or \
                 sol.max_bend_deg > float(gc["max_bend_deg"]) or sol.max_turn_deg > float(gc["max_turn_deg"]):
             refused.append({**run, **figs, "why": "checks"})

@@ -164,6 +164,24 @@ class _Registrar:
         # record's own pose before it was registered elsewhere)
         self.own: dict[int, tuple[np.ndarray, int]] = {}
         self.twin: dict[int, dict[int, np.ndarray]] = {}
+        # the main map and the small maps' frames ({record: map}), for ``_left_to_gap_closure``
+        self.main: int | None = None
+        self.small: dict[int, int] = {}
+        self.deferred: set[int] = set()       # records whose unchecked velocity-scaled pose was refused
+
+    def _left_to_gap_closure(self, i: int, poses: list[tuple[np.ndarray, int, int] | None]) -> bool:
+        """Whether record ``i`` lies in a run that gap closure will place by both ends: past unposed
+        records and small maps' frames, the nearest records before and after it are the main map's
+        (``_between_main_frames``), with gap closure on (and taking unposed frames, for one)."""
+        gc = self.cfg["gap_closure"]
+        if self.main is None or not bool(gc["enabled"]) or not bool(self.cfg["two_view"]["defer_unchecked_velocity"]):
+            return False
+        if i not in self.small and not bool(gc["unposed_frames"]):
+            return False
+        # a record this pass registered into a small map is of the run too
+        labels = set(self.small.values())
+        in_small = {**{k: p[1] for k, p in enumerate(poses) if p is not None and p[1] in labels}, **self.small}
+        return _between_main_frames([i], poses, in_small, self.main)
 
     def _neighbours(self, i: int, poses: list[tuple[np.ndarray, int, int] | None],
                     target: int | None = None) -> list[int]:
@@ -368,6 +386,10 @@ class _Registrar:
             if scale is None:
                 continue
             out = self._two_view_result(kf, k, T_rel, scale, qi, ti, x2, X1, ok, how_scale, "two_view")
+            if out is not None and how_scale == "velocity" and len(out.pids) < int(tv["min_known"]) and \
+                    self._left_to_gap_closure(i, poses):
+                self.deferred.add(i)     # a guessed baseline no map point checks: both ends will place it
+                continue
             if out is not None:
                 return out
         return None
@@ -838,6 +860,7 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
             break
     reg = _Registrar(slam, cfg)
     reg.sift = sift
+    reg.main, reg.small = target, small
     for i, seg in small.items():
         reg.own[i] = (poses[i][0], seg)
         reg.twin.setdefault(i, {})[seg] = poses[i][0]
@@ -887,6 +910,7 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
                               "registered_frames": sorted(slam.records[i].index for i in moved_all)[:1000]})
     out.update({"registered": len(done), "registered_frames": sorted(slam.records[i].index for i in done)[:1000],
                 "tried": len(feats), "by": dict(reg.stats),
+                "velocity_deferred": sorted(slam.records[i].index for i in reg.deferred)[:1000],
                 **({"sift_view_refused": dict(reg.sift_refused)} if sift_on else {}),
                 "new_keyframes": n_kf, "new_points": n_points,
                 "time_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)})
