@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import resource
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
@@ -121,6 +121,20 @@ def _auto_mask(reader: Any, am: dict[str, Any], input_scale: float = 1.0) -> tup
     return m, {"used": True, "frames": len(grays), "masked_fraction": float(np.mean(m == 0))}
 
 
+@contextmanager
+def _stop_signals_blocked() -> Iterator[None]:
+    """SIGINT/SIGTERM blocked in this thread for the block: a thread started inside keeps that mask,
+    so the set-up's background threads (the mask pre-pass, the first frames' decoding) never meet a
+    signal while pycolmap loads, whose glog handler must not (see vbm/_pycolmap.py); the signals reach
+    the main thread as before once the block ends."""
+    import signal
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+
+
 def _auto_mask_beside(source: Any, reader: Any, open_input: Callable[[str], Any], am: dict[str, Any],
                       input_scale: float, resources: ExitStack) -> Callable[[], tuple[np.ndarray | None, dict[str, Any]]]:
     """``_auto_mask`` started in a thread; the returned function waits for its (mask, info).
@@ -131,7 +145,6 @@ def _auto_mask_beside(source: Any, reader: Any, open_input: Callable[[str], Any]
     thread starts with SIGINT/SIGTERM blocked: it runs while pycolmap loads, whose glog handler
     must not meet a signal (see vbm/_pycolmap.py); Ctrl-C reaches the main thread as before.
     """
-    import signal
     from concurrent.futures import ThreadPoolExecutor
 
     from vbm.io.video import FrameReader
@@ -140,12 +153,8 @@ def _auto_mask_beside(source: Any, reader: Any, open_input: Callable[[str], Any]
         return lambda: got
     pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-mask-pre-pass")
     resources.callback(pool.shutdown)   # however the set-up ends, the pass ends first
-    sigs = {signal.SIGINT, signal.SIGTERM}
-    before = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-    try:   # the pool's thread starts on the first submit and keeps this thread's signal mask
+    with _stop_signals_blocked():   # the pool's thread starts on the first submit and keeps this mask
         fut = pool.submit(lambda: _auto_mask(open_input(reader.decoder), am, input_scale))
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, before)
     return fut.result
 
 
@@ -277,18 +286,12 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     keep_mb = float(cfg["frontend"].get("keep_prepared_mb", 0)) if bool(cfg["refinement"]["enabled"]) else 0.0
     frames = prepared_frames(reader, proc, fe, int(cfg["frontend"]["decode_ahead"]), int(keep_mb * 2 ** 20))
     # its first frames decoded during the rest of the set-up, in a thread (and FFmpeg's threads)
-    # started with SIGINT/SIGTERM blocked, as the mask pre-pass's: pycolmap loads meanwhile (see
-    # vbm/_pycolmap.py); the signals reach the main thread as before
-    import signal
-    sigs = {signal.SIGINT, signal.SIGTERM}
-    before = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
-    try:
+    # started with the stop signals blocked, as the mask pre-pass's: pycolmap loads meanwhile
+    with _stop_signals_blocked():
         frames.start()
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, before)
     resources.callback(frames.close)
-    # pycolmap (BA, refinement, export) is loaded here, before any thread starts: its import
-    # takes a second or more and replaces signal handlers (see vbm/_pycolmap.py)
+    # pycolmap (BA, refinement, export) is loaded here, once the set-up's threads run with the stop
+    # signals blocked: its import takes a second or more and replaces signal handlers (see vbm/_pycolmap.py)
     import vbm._pycolmap  # noqa: F401
     fe.warm_up()
     slam = SlamSystem(fe, cfg, worker)
