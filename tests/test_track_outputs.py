@@ -223,6 +223,35 @@ def test_keyframe_image_is_the_remapped_frame_losslessly_and_smaller_than_opencv
     assert (tmp_path / name).stat().st_size < 0.95 * default
 
 
+def test_png_encoder_is_lossless_for_grey_and_bgr_of_any_shape_and_declines_other_kinds():
+    """``encode_png`` (ISA-L's deflate on the "up" filter): what OpenCV and PIL read back is the image
+    (BGR as RGB for PIL) at every size, odd ones and single rows or columns included; 16-bit or
+    4-channel images are left to OpenCV (None)."""
+    import io
+
+    import pytest
+    from PIL import Image
+
+    from vbm.io import colmap_images as ci
+
+    if ci._isal_zlib is None:
+        pytest.skip("isal not installed: OpenCV writes the PNGs")
+    rng = np.random.default_rng(3)
+    frame = _sample_frame()
+    cases = [frame, cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), frame[5:200:3, 7:301:2],
+             rng.integers(0, 256, (1, 1, 3), dtype=np.uint8), rng.integers(0, 256, (9, 1), dtype=np.uint8),
+             rng.integers(0, 256, (1, 17, 3), dtype=np.uint8)]
+    for img in cases:
+        data = ci.encode_png(img)
+        assert data is not None and data[:8] == b"\x89PNG\r\n\x1a\n"
+        assert np.array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED), img)
+        pil = Image.open(io.BytesIO(data))
+        pil.load()      # PIL checks the chunks' CRCs
+        assert np.array_equal(np.asarray(pil), img[..., ::-1] if img.ndim == 3 else img)
+    assert ci.encode_png(np.zeros((4, 4), np.uint16)) is None
+    assert ci.encode_png(np.zeros((4, 4, 4), np.uint8)) is None
+
+
 def test_an_undistorted_lens_writes_its_keyframes_as_they_are(tmp_path):
     """A lens without distortion (its PINHOLE camera is itself): no undistortion map is made or
     kept, and the image written is the frame, which is what the remap by the identity would give."""

@@ -21,6 +21,9 @@ SCRIPT = textwrap.dedent("""
     assert cv2.imwrite(out + "/cv2.png", img)
     back = cv2.imread(out + "/cv2.png")
     assert back is not None and (back == img).all(), "cv2 PNG did not read back"
+    from vbm.io.colmap_images import encode_png   # ISA-L's deflate (None without isal: nothing to check)
+    data = encode_png(img)
+    assert data is None or (cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) == img).all()
     fig, ax = plt.subplots()
     ax.plot([0, 1, 2], [2, 0, 1])
     fig.savefig(out + "/mpl.png")

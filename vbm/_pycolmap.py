@@ -13,6 +13,10 @@ try:  # PIL is optional (matplotlib brings it); bind its zlib-using modules firs
 except ImportError:  # pragma: no cover
     pass
 import cv2  # noqa: F401,E402  (OpenCV's libpng also before pycolmap)
+try:  # ISA-L's deflate (vbm.io.colmap_images' PNGs) loaded before it too
+    from isal import isal_zlib  # noqa: F401,E402
+except ImportError:  # pragma: no cover
+    pass
 
 import signal  # noqa: E402
 

@@ -13,15 +13,23 @@ from __future__ import annotations
 
 import os
 import shutil
+import struct
 import tempfile
 import threading
 import time
+import zlib
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import cv2
 import numpy as np
+from numba import njit
+
+try:   # ISA-L's deflate for the PNGs (``encode_png``); without it OpenCV writes them
+    from isal import isal_zlib as _isal_zlib
+except ImportError:  # pragma: no cover
+    _isal_zlib = None
 
 KeyframeImageWriter = Callable[[Path, np.ndarray], list[str]]
 
@@ -133,9 +141,68 @@ def _write_undistorted(folder: Path, index: int, image: Any, src: np.ndarray | N
         # copies on every call (same pixels; 1920×1080 23 -> 17 ms)
         img = cv2.remap(img, src, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
     name = image_name(index)
-    if not cv2.imwrite(str(folder / name), img, _PNG_PARAMS):
+    data = encode_png(img)
+    if data is not None:
+        try:
+            (folder / name).write_bytes(data)
+        except OSError as e:
+            raise OSError(f"cannot write {folder / name}: {e.strerror or e}") from e
+    elif not cv2.imwrite(str(folder / name), img, _PNG_PARAMS):
         raise OSError(f"cannot write {folder / name}")
     return name
+
+
+def encode_png(img: np.ndarray) -> bytes | None:
+    """An 8-bit grey or BGR image as PNG bytes (RGB, the "up" filter on every row, deflated by ISA-L),
+    or None when ISA-L (the ``isal`` package) is missing or the image is of another kind (then
+    ``cv2.imwrite`` writes it, as before).
+
+    Lossless like OpenCV's (the same pixels read back), ~2.3x less CPU: zlib's deflate was most of
+    a keyframe image's cost (1920×1080: 59 ms of which ~45 deflating, even with its fastest,
+    run-length strategy) where ISA-L's level 1 deflate, made for speed (SIMD hashing and
+    Huffman coding), takes ~20 ms for a file of the same size (1.39 vs 1.40 MB). The filter
+    (each row minus the one above, the channels reordered to RGB) is one compiled pass
+    (``_png_up_filter``); CRCs by zlib's ``crc32``.
+    """
+    if _isal_zlib is None or img.dtype != np.uint8 or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
+        return None
+    h, w = img.shape[:2]
+    if h == 0 or w == 0:
+        return None
+    raw = _png_up_filter(np.ascontiguousarray(img).reshape(h, -1), 1 if img.ndim == 2 else 3)
+    idat = _isal_zlib.compress(memoryview(raw.reshape(-1)), 1)
+    header = struct.pack(">IIBBBBB", w, h, 8, 0 if img.ndim == 2 else 2, 0, 0, 0)
+    return b"".join([b"\x89PNG\r\n\x1a\n", _png_chunk(b"IHDR", header), _png_chunk(b"IDAT", idat),
+                     _png_chunk(b"IEND", b"")])
+
+
+def _png_chunk(tag: bytes, data: bytes) -> bytes:
+    """A PNG chunk: length, tag, data, CRC-32 of tag and data."""
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(tag)) & 0xFFFFFFFF)
+
+
+@njit(cache=True, nogil=True)
+def _png_up_filter(rows: np.ndarray, channels: int) -> np.ndarray:
+    """[H, 1 + W·C] uint8: each row's filter-type byte (2, "up") and its bytes minus the row above's
+    (modulo 256; the first row as it is), the channels of a BGR row reversed (PNG stores RGB)."""
+    h, n = rows.shape
+    out = np.empty((h, n + 1), np.uint8)
+    for y in range(h):
+        out[y, 0] = 2
+        cur = rows[y]
+        if channels == 3:
+            for x in range(0, n, 3):
+                if y == 0:
+                    out[y, 1 + x], out[y, 2 + x], out[y, 3 + x] = cur[x + 2], cur[x + 1], cur[x]
+                else:
+                    up = rows[y - 1]
+                    out[y, 1 + x] = np.uint8(cur[x + 2] - up[x + 2])
+                    out[y, 2 + x] = np.uint8(cur[x + 1] - up[x + 1])
+                    out[y, 3 + x] = np.uint8(cur[x] - up[x])
+        else:
+            for x in range(n):
+                out[y, 1 + x] = cur[x] if y == 0 else np.uint8(cur[x] - rows[y - 1, x])
+    return out
 
 
 def _lower_priority() -> None:
