@@ -169,3 +169,52 @@ def test_loop_sim3_inliers_are_judged_by_reprojection_not_by_the_maps_depth_erro
     assert verify(m, cur, cand, 500.0, {**cfg, "sim3_check": "3d"}) is None
     m, cur, cand = build(desc[rng.permutation(n)])          # every match wrong
     assert verify(m, cur, cand, 500.0, cfg) is None
+
+
+def test_fuse_points_edits_the_keyframes_as_fusing_pair_by_pair_does() -> None:
+    """``fuse_points`` edits each keyframe's arrays once per call: observations, their order and
+    positions, keypoint labels, the points' keyframe lists, covisibility and which points die are
+    those of editing them pair by pair (``_fuse_points_pairwise``), on random maps with chains
+    (a into b, then b into c), repeated and dead points, duplicate observations in a keyframe and
+    keyframes listed for a point they no longer observe."""
+    import copy
+
+    import numpy as np
+
+    from vbm.slam.loop_closing import _fuse_points_pairwise, fuse_points
+    from vbm.slam.map import Map
+
+    for seed in range(12):
+        rng = np.random.default_rng(seed)
+        m = Map(capacity=64)
+        n_pts = 60
+        m.add_points(rng.normal(size=(n_pts, 3)), np.zeros((n_pts, 32), np.uint8), np.zeros((n_pts, 3), np.uint8))
+        for k in range(8):
+            kf = m.new_keyframe(k, float(k), np.eye(4))
+            pids = rng.choice(n_pts, size=int(rng.integers(5, 30)), replace=False)
+            m.add_observations(kf, pids, rng.normal(size=(len(pids), 2)))
+            if k % 3 == 0:                       # a duplicate observation of one point
+                kf.pids = np.r_[kf.pids, kf.pids[:1]]
+                kf.xn = np.r_[kf.xn, rng.normal(size=(1, 2))]
+            kf.kp_pid = np.r_[kf.pids[rng.permutation(len(kf.pids))], np.full(4, -1)]
+        m.point_kfs[int(m.keyframes[2].pids[0])].append(5) if int(m.keyframes[2].pids[0]) not in \
+            m.keyframes[5].pids.tolist() else None   # a keyframe listed for a point it does not observe
+        m.kill_points(np.array([n_pts - 1]))
+        pairs = rng.integers(0, n_pts, size=(40, 2))
+        pairs[5] = pairs[3][::-1]                # b into a after a into b (skipped: a is dead)
+        pairs[7] = [pairs[3][1], pairs[6][1]]    # a chain
+        pairs[8] = [4, 4]
+        a, b = copy.deepcopy(m), copy.deepcopy(m)
+        n_ref = _fuse_points_pairwise(a, pairs.copy())
+        done: list[int] = []
+        assert fuse_points(b, pairs.copy(), done) == n_ref == len(done)
+        assert np.array_equal(a.alive, b.alive)
+        assert a.point_kfs == b.point_kfs
+        assert {k: dict(c) for k, c in a.covis.items()} == {k: dict(c) for k, c in b.covis.items()}
+        for k in a.keyframes:
+            ka, kb = a.keyframes[k], b.keyframes[k]
+            assert np.array_equal(ka.pids, kb.pids) and ka.pids.dtype == kb.pids.dtype
+            assert np.array_equal(ka.xn, kb.xn) and ka.xn.dtype == kb.xn.dtype
+            assert np.array_equal(ka.kp_pid, kb.kp_pid)
+        # the pairs reported fused are those whose current point died in the call
+        assert all(not b.alive[pairs[j][0]] for j in done)

@@ -492,8 +492,139 @@ def move_points_with_first_observer(m: Map, S_of: dict[int, np.ndarray]) -> int:
     return len(pts)
 
 
-def fuse_points(m: Map, pairs: np.ndarray) -> int:
-    """Replace each current-side point by its loop-side twin in every keyframe that sees it."""
+def fuse_points(m: Map, pairs: np.ndarray, fused: list[int] | None = None) -> int:
+    """Replace each current-side point by its loop-side twin in every keyframe that sees it.
+
+    The pairs (current, loop) are taken in order, each as if alone: a pair whose points are one,
+    or either of them dead by then (fused by an earlier pair), is skipped; in each keyframe that
+    observes the current point, its observations go (all of them) and, unless the keyframe sees
+    the twin already, the twin is observed at the first one's position (appended), its keypoints
+    relabelled; then the current point dies. ``fused``: the indices of the pairs that were fused
+    are appended to it.
+
+    The keyframes' arrays are edited once per call, not once per pair and keyframe (``_KeyframeEdit``:
+    the same arrays, in the same order, as editing them pair by pair): the refinement fuses ~3,000
+    pairs on a 300-frame survey, each touching ~4 keyframes with ~6 passes over their ~1,500
+    observations (1080p survey: 0.32 s CPU).
+    """
+    n = 0
+    edits: dict[int, _KeyframeEdit] = {}
+    covis, point_kfs = m.covis, m.point_kfs
+    for j, (pc, pl) in enumerate(np.asarray(pairs, np.int64).reshape(-1, 2).tolist()):
+        if pc == pl or not (m.alive[pc] and m.alive[pl]):
+            continue
+        for k in list(point_kfs[pc]):
+            kf = m.keyframes.get(k)
+            if kf is None:
+                continue
+            e = edits.get(k)
+            if e is None:
+                e = edits[k] = _KeyframeEdit(kf)
+            xn = e.first_xn(pc)
+            if xn is None:                      # listed, but not among its observations
+                continue
+            # Map.remove_observation(kf, [pc])
+            e.remove(pc)
+            cv, lst = covis[k], point_kfs[pc]
+            if k in lst:
+                lst.remove(k)
+                for k2 in lst:
+                    cv[k2] -= 1
+                    covis[k2][k] -= 1
+            # Map.add_observations(kf, [pl], xn)
+            lpl = point_kfs[pl]
+            if k not in lpl:
+                e.append(pl, xn)
+                for k2 in lpl:
+                    cv[k2] += 1
+                    covis[k2][k] += 1
+                lpl.append(k)
+            e.relabel(pc, pl)
+        m.alive[pc] = False
+        n += 1
+        if fused is not None:
+            fused.append(j)
+    for e in edits.values():
+        e.apply()
+    return n
+
+
+class _KeyframeEdit:
+    """A keyframe's observations and keypoint labels edited in place of its arrays (``fuse_points``).
+
+    Each observation is a token: its row for the keyframe's observations, ``n0 + i`` for the i-th
+    appended one; ``apply`` writes back the tokens still there in token order (the rows kept in
+    order, then the appended ones), as cutting rows out and appending them one at a time would.
+    Keypoint relabellings (every keypoint labelled a → b) are composed and applied once.
+    """
+
+    def __init__(self, kf: KeyFrame):
+        self.kf = kf
+        self.n0 = len(kf.pids)
+        # a point's rows among the keyframe's observations: looked up in them sorted (stable: in row
+        # order), not indexed into a dict of all ~1,500 (most are never asked for)
+        self._order = np.argsort(kf.pids, kind="stable")
+        self._sorted = kf.pids[self._order]
+        self._gone: set[int] = set()                 # points whose rows were removed
+        self.removed: list[int] = []
+        self.new: dict[int, tuple[int, np.ndarray]] = {}   # token -> (point id, xn [1,2])
+        self.new_of: dict[int, list[int]] = {}      # point id -> its appended tokens, in order
+        self.origins: dict[int, list[int]] = {}     # current label -> the original labels it stands for
+        self._next = self.n0                          # the next appended observation's token
+
+    def _rows(self, p: int) -> np.ndarray:
+        if p in self._gone:
+            return self._order[:0]
+        return self._order[np.searchsorted(self._sorted, p, "left"): np.searchsorted(self._sorted, p, "right")]
+
+    def first_xn(self, p: int) -> np.ndarray | None:
+        """The position [1,2] of ``p``'s first observation (None: it has none)."""
+        rows = self._rows(p)
+        if len(rows):
+            r = int(rows[0])
+            return self.kf.xn[r: r + 1]
+        t = self.new_of.get(p)
+        return self.new[t[0]][1] if t else None
+
+    def remove(self, p: int) -> None:
+        self.removed.extend(self._rows(p).tolist())
+        self._gone.add(p)
+        for t in self.new_of.pop(p, ()):
+            del self.new[t]
+
+    def append(self, p: int, xn: np.ndarray) -> None:
+        t = self._next
+        self._next += 1
+        self.new[t] = (p, np.asarray(xn, float).reshape(1, 2))
+        self.new_of.setdefault(p, []).append(t)
+
+    def relabel(self, a: int, b: int) -> None:
+        got = self.origins.pop(a, [a])
+        self.origins.setdefault(b, [b]).extend(got)
+
+    def apply(self) -> None:
+        kf = self.kf
+        if self.removed or self.new:
+            keep = np.ones(self.n0, bool)
+            keep[self.removed] = False
+            pids, xn = kf.pids[keep], kf.xn[keep]
+            if self.new:
+                pids = np.concatenate([pids, np.array([p for p, _ in self.new.values()], np.int64)])
+                xn = np.concatenate([xn, np.concatenate([x for _, x in self.new.values()])])
+            kf.pids, kf.xn = pids, xn
+        src = [(o, cur) for cur, os_ in self.origins.items() for o in os_ if o != cur]
+        if src and len(kf.kp_pid):
+            frm = np.array([o for o, _ in src], np.int64)
+            to = np.array([c for _, c in src], np.int64)
+            order = np.argsort(frm)
+            frm, to = frm[order], to[order]
+            j = np.minimum(np.searchsorted(frm, kf.kp_pid), len(frm) - 1)
+            hit = frm[j] == kf.kp_pid
+            kf.kp_pid[hit] = to[j[hit]]
+
+
+def _fuse_points_pairwise(m: Map, pairs: np.ndarray) -> int:
+    """``fuse_points`` as it was, editing the keyframes' arrays pair by pair (the reference its tests compare with)."""
     n = 0
     for pc, pl in pairs.tolist():
         if pc == pl or not (m.alive[pc] and m.alive[pl]):

@@ -876,10 +876,12 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     def fuse(pairs: list[tuple[int, int]]) -> None:
         """Fuse each (drop, keep) pair that still stands; the dropped point's alias is its twin."""
         nonlocal n_fused
-        for a, b in pairs:
-            if fuse_points(m, np.array([[a, b]])):
-                alias[a] = b
-                n_fused += 1
+        done: list[int] = []
+        fuse_points(m, np.array(pairs, np.int64).reshape(-1, 2), done)
+        for j in done:
+            a, b = pairs[j]
+            alias[a] = b
+            n_fused += 1
 
     def process(item: _Item, alone: bool = False) -> None:
         """Re-match one frame; ``alone``: nothing else runs (the pool's threads are idle and search for it)."""
