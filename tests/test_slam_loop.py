@@ -171,6 +171,32 @@ def test_loop_sim3_inliers_are_judged_by_reprojection_not_by_the_maps_depth_erro
     assert verify(m, cur, cand, 500.0, cfg) is None
 
 
+def _fuse_points_pairwise(m, pairs):
+    """``vbm.slam.loop_closing.fuse_points`` as it was before 52b63b1, editing the keyframes' arrays pair by pair
+    through ``Map``'s own methods: the reference ``fuse_points`` is compared with."""
+    import numpy as np
+
+    n = 0
+    for pc, pl in pairs.tolist():
+        if pc == pl or not (m.alive[pc] and m.alive[pl]):
+            continue
+        for k in list(m.point_kfs[pc]):
+            kf = m.keyframes.get(k)
+            if kf is None:
+                continue
+            sel = kf.pids == pc
+            if not sel.any():
+                continue
+            xn = kf.xn[sel][:1]
+            m.remove_observation(kf, np.array([pc]))
+            if k not in m.point_kfs[pl]:
+                m.add_observations(kf, np.array([pl]), xn)
+            kf.kp_pid[kf.kp_pid == pc] = pl
+        m.kill_points(np.array([pc]))
+        n += 1
+    return n
+
+
 def test_fuse_points_edits_the_keyframes_as_fusing_pair_by_pair_does() -> None:
     """``fuse_points`` edits each keyframe's arrays once per call: observations, their order and
     positions, keypoint labels, the points' keyframe lists, covisibility and which points die are
@@ -181,7 +207,7 @@ def test_fuse_points_edits_the_keyframes_as_fusing_pair_by_pair_does() -> None:
 
     import numpy as np
 
-    from vbm.slam.loop_closing import _fuse_points_pairwise, fuse_points
+    from vbm.slam.loop_closing import fuse_points
     from vbm.slam.map import Map
 
     for seed in range(12):

@@ -621,26 +621,3 @@ class _KeyframeEdit:
             j = np.minimum(np.searchsorted(frm, kf.kp_pid), len(frm) - 1)
             hit = frm[j] == kf.kp_pid
             kf.kp_pid[hit] = to[j[hit]]
-
-
-def _fuse_points_pairwise(m: Map, pairs: np.ndarray) -> int:
-    """``fuse_points`` as it was, editing the keyframes' arrays pair by pair (the reference its tests compare with)."""
-    n = 0
-    for pc, pl in pairs.tolist():
-        if pc == pl or not (m.alive[pc] and m.alive[pl]):
-            continue
-        for k in list(m.point_kfs[pc]):
-            kf = m.keyframes.get(k)
-            if kf is None:
-                continue
-            sel = kf.pids == pc
-            if not sel.any():
-                continue
-            xn = kf.xn[sel][:1]
-            m.remove_observation(kf, np.array([pc]))
-            if k not in m.point_kfs[pl]:
-                m.add_observations(kf, np.array([pl]), xn)
-            kf.kp_pid[kf.kp_pid == pc] = pl
-        m.kill_points(np.array([pc]))
-        n += 1
-    return n
