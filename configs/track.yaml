@@ -404,6 +404,15 @@ stills:                         # stills mode (vbm/slam/stills.py): after tracki
                                 # 161 (seed 1, 0.5 Hz) and 155 of 377 (seed 0, 1 Hz); PLANAR pairs 0 of 318 and 0 of 1186
   max_overlap_misfit: 0.5       # two models of the same stills disagreeing by more (Sim(3) RMS residual, in median
                                 # steps between those stills): the one explaining fewer of their matches is refused
+  collapse_ratio: 0.3           # a still both this much closer to the points it sees and this much nearer its neighbour than
+                                # the model's medians is where the model's scale collapsed: cut out (refused if most of it);
+                                # pool proxy seed 1 at 0.5 Hz: collapsed stills <= 0.21 / 0.18, correct ones' depth >= 0.43
+  merge: false                  # join models that verified matches link (a Sim(3) from their 3D-3D matches, then COLMAP's
+                                # track merging and global BA; kept if the joint model agrees with both parts). Off: on the
+                                # pool proxy seed 0 (1 Hz) its two models share 24 such matches (< merge_min_inliers); forced
+                                # (8) they join into one of 220 stills at 15.5 cm ATE, where apart they are 5.47 / 3.37 cm
+  merge_min_inliers: 30         # 3D-3D matches within the Sim(3)'s inlier threshold needed to try a join
+  merge_max_error: 0.05         # that threshold, as a fraction of the larger model's median camera-to-point depth
   init_min_inliers: 50          # COLMAP mapper's initial pair inliers (its default 100)
   abs_pose_min_inliers: 15      # and a next image's PnP inliers (its default 30: pool proxy seed 0 in 2 models, 121 + 98 stills;
                                 # 30 avoided the wrong 27-still model of seed 1 at 0.5 Hz in the SfM alone, but registers

@@ -145,3 +145,164 @@ def test_a_model_contradicting_another_on_shared_stills_is_refused():
     for order in ([true, collapsed], [collapsed, true]):
         kept, overlaps, refused = refuse_conflicting_models(order, stills, pairs, _Normalise(f, c), f, cfg)
         assert [order[k] is true for k in kept] == [True] and len(refused) == 1, (overlaps, refused)
+
+
+def _synthetic_database(tmp_path, n: int = 14, seed: int = 0):
+    """A COLMAP database of ``n`` stills 0.25 m apart at 1.2 m over a floor with 3 cm of relief, each
+    still's keypoints the projections (0.3 px noise) of the floor points it sees, every pair within 4
+    stills matched and verified by ``match_and_verify``'s own ``verify_pair``: (db path, image ids,
+    pair inliers, camera-to-world [n,4,4], the stills, the mapper's config)."""
+    from vbm._pycolmap import pycolmap
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.io.camera_file import COLMAP_PIXEL_OFFSET
+    from vbm.slam.sift_pair import SiftFeatures
+    from vbm.slam.stills import StillsFeatures, _colmap_camera, verify_pair
+
+    rng = np.random.default_rng(seed)
+    cam = PinholeCamera(640, 360, 400.0, 400.0, 319.5, 179.5)
+    T = np.array([look_down_pose(0.25 * i, 0.1 * np.sin(i / 3.0), 1.2 + 0.1 * np.sin(i / 4.0), yaw=0.04 * np.sin(i),
+                                 roll=0.03 * np.cos(i / 2.0)) for i in range(n)])
+    X = np.c_[rng.uniform(-1.2, 0.25 * n + 1.0, 6000), rng.uniform(-1.0, 1.2, 6000), rng.uniform(-0.03, 0.03, 6000)]
+    seen, px = [], []
+    for Twc in T:
+        Xc = (X - Twc[:3, 3]) @ Twc[:3, :3]
+        p = 400.0 * Xc[:, :2] / Xc[:, 2:3] + np.array([319.5, 179.5])
+        ok = np.flatnonzero((p[:, 0] > 5) & (p[:, 0] < 635) & (p[:, 1] > 5) & (p[:, 1] < 355))
+        seen.append(ok)
+        px.append(p[ok] + rng.normal(0.0, 0.3, (len(ok), 2)))
+    pc = _colmap_camera(cam)
+    db_path = tmp_path / "database.db"
+    db = pycolmap.Database.open(str(db_path))
+    cid = db.write_camera(pc)
+    sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, cid)
+    rig = pycolmap.Rig()
+    rig.add_ref_sensor(sensor)
+    rid = db.write_rig(rig)
+    ids, stills = [], []
+    for i in range(n):
+        iid = db.write_image(pycolmap.Image(name=f"{i:06d}", camera_id=cid))
+        frame = pycolmap.Frame()
+        frame.rig_id = rid
+        frame.add_data_id(pycolmap.data_t(sensor, iid))
+        db.write_frame(frame)
+        db.write_keypoints(iid, (px[i] + COLMAP_PIXEL_OFFSET).astype(np.float32))
+        ids.append(iid)
+        s = SiftFeatures.__new__(SiftFeatures)
+        s.px, s.desc = px[i], np.zeros((len(px[i]), 128), np.float32)
+        stills.append(StillsFeatures(i, float(i), s, np.zeros((len(px[i]), 3), np.uint8)))
+    opt = pycolmap.TwoViewGeometryOptions()
+    opt.ransac.random_seed = 0
+    pairs = {}
+    for i in range(n):
+        for j in range(i + 1, min(n, i + 5)):
+            _, ia, ib = np.intersect1d(seen[i], seen[j], return_indices=True)
+            if len(ia) < 30:
+                continue
+            M = np.c_[ia, ib].astype(np.uint32)
+            db.write_matches(ids[i], ids[j], M)
+            tvg, inl = verify_pair(pc, px[i][ia], px[j][ib], opt, 15)
+            tvg.inlier_matches = M[inl]
+            db.write_two_view_geometry(ids[i], ids[j], tvg)
+            pairs[(i, j)] = (ia[inl], ib[inl])
+    db.close()
+    cfg = {**default_config()["stills"], "threads": 1, "merge": True}
+    return db_path, ids, pairs, T, stills, cfg, cam
+
+
+def _ate(rec, T_true) -> tuple[int, float]:
+    from vbm.slam.stills import _T_wc
+    ims = [rec.image(i) for i in rec.reg_image_ids()]
+    est = np.array([_T_wc(im)[:3, 3] for im in ims])
+    ref = T_true[[int(im.name) for im in ims], :3, 3]
+    R, tr, s = umeyama_alignment(est, ref, with_scale=True)
+    return len(ims), float(np.sqrt(np.mean(np.sum(((s * (R @ est.T)).T + tr - ref) ** 2, 1))))
+
+
+def test_two_models_linked_by_verified_pairs_are_joined(tmp_path):
+    """The stills' first and second halves mapped apart (each model in its own frame and scale, as
+    the mapper leaves them where a still fails to register) and joined by ``merge_models``: one
+    model of every still at its true place up to a Sim(3); with no pair between the halves, none."""
+    from vbm._pycolmap import pycolmap
+    from vbm.slam.stills import mapper_options, merge_all, merge_models
+
+    db_path, ids, pairs, T, stills, cfg, _ = _synthetic_database(tmp_path)
+    n = len(ids)
+    halves = []
+    for names in ([f"{i:06d}" for i in range(8)], [f"{i:06d}" for i in range(7, n)], [f"{i:06d}" for i in range(8, n)]):
+        mo = mapper_options(cfg)
+        mo.image_names = names
+        out = tmp_path / f"sparse_{len(halves)}"
+        out.mkdir()
+        recs = pycolmap.incremental_mapping(str(db_path), str(tmp_path), str(out), mo)
+        halves.append(max(recs.values(), key=lambda r: r.num_reg_images()))
+    assert [h.num_reg_images() for h in halves] == [8, n - 7, n - 8]
+    for b in halves[1:]:                                          # linked by still 7, or by pairs only
+        m, rec = merge_models(halves[0], b, db_path, ids, pairs, mapper_options(cfg), cfg)
+        assert m is not None and rec["sim3_inliers"] >= 30, rec
+        k, ate = _ate(m, T)
+        assert k == n and ate < 0.01, (k, ate)                     # metres, over a 3.3 m path
+    models, tried = merge_all(halves[:2], db_path, ids, pairs, cfg)
+    assert len(models) == 1 and models[0].num_reg_images() == n and tried[0]["joined"], tried
+    apart = {p: v for p, v in pairs.items() if p[1] < 8 or p[0] >= 8}  # no pair across the halves
+    assert merge_models(halves[0], halves[2], db_path, ids, apart, mapper_options(cfg), cfg)[0] is None
+
+
+def _reconstruction(T_wc: np.ndarray, X: np.ndarray, shrink_from: int | None = None, scale: float = 0.1):
+    """A pycolmap reconstruction of cameras ``T_wc`` [n,4,4] over floor points ``X`` [M,3], each
+    camera observing the points in its view; with ``shrink_from`` the cameras from that index on,
+    and copies of the points they see, shrunk by ``scale`` about the camera before: a model whose
+    scale collapsed (self-consistent, as the mapper leaves one)."""
+    from vbm._pycolmap import pycolmap
+    rec = pycolmap.Reconstruction()
+    cam = pycolmap.Camera(model="PINHOLE", width=640, height=360, params=[400.0, 400.0, 320.0, 180.0], camera_id=1)
+    rec.add_camera_with_trivial_rig(cam)
+    P = T_wc[shrink_from - 1, :3, 3] if shrink_from is not None else None
+    tracks: dict[tuple[int, bool], list[tuple[int, int]]] = {}
+    for i, T in enumerate(T_wc):
+        Xc = (X - T[:3, 3]) @ T[:3, :3]
+        uv = 400.0 * Xc[:, :2] / Xc[:, 2:3] + np.array([320.0, 180.0])
+        vis = np.flatnonzero((uv[:, 0] > 0) & (uv[:, 0] < 640) & (uv[:, 1] > 0) & (uv[:, 1] < 360))
+        late = shrink_from is not None and i >= shrink_from
+        C = P + scale * (T[:3, 3] - P) if late else T[:3, 3]
+        R = T[:3, :3]
+        im = pycolmap.Image(name=f"{i:06d}", keypoints=uv[vis], camera_id=1, image_id=i + 1)
+        rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(pycolmap.Rotation3d(R.T), -R.T @ C))
+        for k, p in enumerate(vis):
+            tracks.setdefault((int(p), late), []).append((i + 1, k))
+    for (p, late), els in tracks.items():
+        if len(els) < 2:
+            continue
+        xyz = P + scale * (X[p] - P) if late else X[p]
+        tr = pycolmap.Track()
+        for iid, k in els:
+            tr.add_element(iid, k)
+        rec.add_point3D(xyz, tr)
+    return rec
+
+
+def test_a_model_whose_scale_collapsed_is_cut_where_it_did():
+    """14 stills 0.25 m apart at 1.2 m: a model whose last 5 stills (and what they see) shrank to a
+    tenth has those 5 cut out, the true model keeps every still; a diver who stops (steps ~0 at the
+    same height) or swims down to 0.3 m at the same pace is not a collapse; a model mostly collapsed
+    is refused whole."""
+    from vbm.slam.stills import collapsed_stills, repair_collapse
+
+    rng = np.random.default_rng(0)
+    n = 14
+    X = np.c_[rng.uniform(-1.5, 0.25 * n + 1.2, 4000), rng.uniform(-1.0, 1.2, 4000), np.zeros(4000)]
+    T = np.array([look_down_pose(0.25 * i, 0.1 * np.sin(i / 3.0), 1.2, yaw=0.04 * np.sin(i)) for i in range(n)])
+    cfg = {**default_config()["stills"]}
+    assert collapsed_stills(_reconstruction(T, X), cfg)[:2] == ([], [])
+    bad = _reconstruction(T, X, shrink_from=9)
+    ids, high, ratios = collapsed_stills(bad, cfg)
+    assert sorted(ids) == [10, 11, 12, 13, 14] and not high, ratios                  # image ids = still + 1
+    cut, rec = repair_collapse(bad, cfg)
+    assert rec["action"] == "cut" and sorted(cut.reg_image_ids()) == list(range(1, 10))
+    stop = T.copy()
+    stop[9:, :3, 3] = T[8, :3, 3] + 0.01 * np.arange(1, n - 8)[:, None] * np.array([1.0, 0, 0])
+    assert collapsed_stills(_reconstruction(stop, X), cfg)[:2] == ([], [])
+    down = T.copy()
+    down[9:, 2, 3] = 0.3
+    assert collapsed_stills(_reconstruction(down, X), cfg)[:2] == ([], [])
+    m, rec = repair_collapse(_reconstruction(T, X, shrink_from=4), cfg)
+    assert m is None and rec["action"] == "refused", rec

@@ -13,11 +13,15 @@ next image against the model's tracks, triangulation, local and global BA, retri
 the tracking camera's intrinsics fixed. Each reconstruction becomes a segment of the run, the
 largest segment 0 (as the atlas's maps).
 
-Two checks keep wrong geometry out, because a wrong map is worse than a frame without a pose: a
+Three checks keep wrong geometry out, because a wrong map is worse than a frame without a pose: a
 pair counts only in a configuration the known camera explains (``verify_pair``: chance matches of
-repetitive tiles fit only a fundamental matrix), and of two models that contradict each other on
-stills both registered, the one explaining fewer of their verified matches is refused
-(``refuse_conflicting_models``).
+repetitive tiles fit only a fundamental matrix); the stills where a model's scale collapsed (closer
+to the floor and nearer each other by the same large factor) are cut out of it, or the model is
+refused where that is most of it (``repair_collapse``); and of two models that contradict each
+other on stills both registered, the one explaining fewer of their verified matches is refused
+(``refuse_conflicting_models``). Models that verified matches link are then joined
+(``merge_all``: a Sim(3) from their 3D-3D matches, then COLMAP's track merging and global BA),
+where the joint model still agrees with both parts.
 
 It runs only after tracking, on recorded input whose frame rate is at most ``max_rate_hz`` and of
 which tracking's main map posed less than ``min_main_fraction`` (``wanted``), and its result is
@@ -310,78 +314,378 @@ def refuse_conflicting_models(poses: list[dict[int, np.ndarray]], stills: list[S
     return alive, overlaps, refused
 
 
+def match_and_verify(stills: list[StillsFeatures], pc: Any, cfg: dict[str, Any],
+                     db_path: str | Path) -> tuple[dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], dict[str, Any],
+                                                   list[int]]:
+    """Write a COLMAP database of ``stills`` for the mapper: the camera ``pc`` (``_colmap_camera``),
+    one image a still, its keypoints, and every pair in time (``neighbours``) or proposed as a loop
+    (``retrieval_pairs``) whose ratio matches ``verify_pair`` accepts, with its two-view geometry.
+    Returns ({(i, j): (inlier keypoints in i, in j)}, counts for run.json, each still's image id)."""
+    from vbm._pycolmap import pycolmap
+    db = pycolmap.Database.open(str(db_path))
+    cid = db.write_camera(pc)
+    sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, cid)
+    rig = pycolmap.Rig()
+    rig.add_ref_sensor(sensor)
+    rid = db.write_rig(rig)
+    ids = []
+    for s in stills:
+        iid = db.write_image(pycolmap.Image(name=f"{s.index:06d}", camera_id=cid))
+        frame = pycolmap.Frame()
+        frame.rig_id = rid
+        frame.add_data_id(pycolmap.data_t(sensor, iid))
+        db.write_frame(frame)
+        db.write_keypoints(iid, (s.sift.px + COLMAP_PIXEL_OFFSET).astype(np.float32))
+        ids.append(iid)
+    tvo = pycolmap.TwoViewGeometryOptions()
+    tvo.ransac.max_error = float(cfg["verify_max_error_px"])
+    min_inl = int(cfg["min_pair_inliers"])
+    ratio = float(cfg["ratio"])
+    tvo.ransac.random_seed = 0               # the same pairs on every run
+    n_matched = n_verified = n_loops = n_uncal = 0
+    inliers = []
+    pair_inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+    loops = retrieval_pairs(stills, cfg)
+    for i, j in pairs_in_time(len(stills), int(cfg["neighbours"])) + loops:
+        a, b = stills[i].sift, stills[j].sift
+        ia, ib = match_sift(a, b, ratio)
+        if len(ia) < min_inl:
+            continue
+        n_matched += 1
+        M = np.c_[ia, ib].astype(np.uint32)
+        db.write_matches(ids[i], ids[j], M)
+        tvg, inl = verify_pair(pc, a.px[ia], b.px[ib], tvo, min_inl, bool(cfg["refuse_uncalibrated"]))
+        if inl is None:
+            n_uncal += int(tvg is not None)
+            continue
+        tvg.inlier_matches = M[inl]
+        pair_inliers[(i, j)] = (ia[inl], ib[inl])
+        db.write_two_view_geometry(ids[i], ids[j], tvg)
+        n_verified += 1
+        n_loops += int(j - i > int(cfg["neighbours"]))
+        inliers.append(len(inl))
+    db.close()
+    return pair_inliers, {"pairs_matched": n_matched, "pairs_verified": n_verified,
+                          "loop_pairs_tried": len(loops), "loop_pairs_verified": n_loops,
+                          "median_pair_inliers": float(np.median(inliers)) if inliers else 0.0,
+                          "pairs_refused_uncalibrated": n_uncal}, ids
+
+
+def map_database(db_path: str | Path, workdir: str | Path, cfg: dict[str, Any]) -> list[Any]:
+    """pycolmap's incremental mapper over the database ``match_and_verify`` wrote, the camera's
+    intrinsics held fixed: its reconstructions, the most stills first."""
+    mo = mapper_options(cfg)
+    sparse = Path(workdir) / "sparse"
+    sparse.mkdir(exist_ok=True)
+    from vbm._pycolmap import pycolmap
+    recs = pycolmap.incremental_mapping(str(db_path), str(workdir), str(sparse), mo)
+    return sorted(recs.values(), key=lambda r: -r.num_reg_images())
+
+
+def mapper_options(cfg: dict[str, Any]) -> Any:
+    """pycolmap's IncrementalPipelineOptions of the stills mode (``stills:`` keys)."""
+    from vbm._pycolmap import pycolmap
+    mo = pycolmap.IncrementalPipelineOptions()
+    mo.ba_refine_focal_length = False        # the camera is calibrated: COLMAP only poses and triangulates
+    mo.ba_refine_principal_point = False
+    mo.ba_refine_extra_params = False
+    mo.extract_colors = False                # colours from the stills' keypoints (no image files here)
+    mo.random_seed = 0
+    mo.num_threads = int(cfg["threads"])
+    mo.min_model_size = int(cfg["min_model_size"])
+    mo.mapper.abs_pose_min_num_inliers = int(cfg["abs_pose_min_inliers"])
+    mo.mapper.init_min_num_inliers = int(cfg["init_min_inliers"])
+    return mo
+
+
+def _point_of(rec: Any, image_id: int) -> np.ndarray:
+    """[K] the 3D point id of each keypoint of a registered image of ``rec`` (-1: none)."""
+    out = []
+    for p in rec.image(image_id).points2D:
+        out.append(int(p.point3D_id) if p.has_point3D() else -1)
+    return np.array(out, np.int64)
+
+
+def model_correspondences(a: Any, b: Any, image_ids: list[int],
+                          pair_inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """3D-3D correspondences between two reconstructions of the same database: [n,2] (point of
+    ``a``, point of ``b``), from the stills both registered (one keypoint triangulated in each) and
+    from every verified pair with one still in ``a`` and the other in ``b`` (an inlier match whose
+    keypoints are triangulated in their models). ``image_ids[k]``: still k's image id."""
+    reg_a, reg_b = set(a.reg_image_ids()), set(b.reg_image_ids())
+    pa = {k: _point_of(a, iid) for k, iid in enumerate(image_ids) if iid in reg_a}
+    pb = {k: _point_of(b, iid) for k, iid in enumerate(image_ids) if iid in reg_b}
+    pairs = []
+    for k in set(pa) & set(pb):
+        ok = (pa[k] >= 0) & (pb[k] >= 0)
+        pairs.append(np.c_[pa[k][ok], pb[k][ok]])
+    for (i, j), (ki, kj) in pair_inliers.items():
+        for (u, ku), (v, kv) in (((i, ki), (j, kj)), ((j, kj), (i, ki))):
+            if u in pa and v in pb:
+                x, y = pa[u][ku], pb[v][kv]
+                ok = (x >= 0) & (y >= 0)
+                pairs.append(np.c_[x[ok], y[ok]])
+    if not pairs:
+        return np.zeros((0, 2), np.int64)
+    return np.unique(np.concatenate(pairs), axis=0)
+
+
+def merge_models(a: Any, b: Any, db_path: str | Path, image_ids: list[int],
+                 pair_inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], mo: Any,
+                 cfg: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """Join model ``b`` into ``a`` where verified matches link them: (the joint model or None, a
+    record for run.json).
+
+    The Sim(3) a <- b is estimated robustly (LO-RANSAC, ``pycolmap.estimate_sim3d_robust``) from the
+    3D-3D correspondences ``model_correspondences`` gives, with an inlier threshold of
+    ``merge_max_error`` of ``a``'s median camera-to-point depth; it needs ``merge_min_inliers`` of
+    them. ``b``'s stills that ``a`` lacks are then registered in a copy of ``a`` at their mapped
+    poses and COLMAP's mapper joins the two as its own models are grown: each such still's
+    correspondences triangulated or continued into ``a``'s tracks (``triangulate_image``), tracks
+    completed and merged where they reproject within the triangulation's 4 px, and the iterative
+    global BA (with its point filtering) over every still (``iterative_global_refinement``).
+    """
+    from vbm._pycolmap import pycolmap
+    rec: dict[str, Any] = {"models": [a.num_reg_images(), b.num_reg_images()]}
+    corr = model_correspondences(a, b, image_ids, pair_inliers)
+    rec["correspondences"] = int(len(corr))
+    min_inl = int(cfg["merge_min_inliers"])
+    if len(corr) < min_inl:
+        return None, rec
+    Xa = np.array([a.points3D[int(p)].xyz for p in corr[:, 0]])
+    Xb = np.array([b.points3D[int(p)].xyz for p in corr[:, 1]])
+    depths = []
+    for iid in a.reg_image_ids():
+        im = a.image(iid)
+        X = np.array([a.points3D[int(q.point3D_id)].xyz for q in im.points2D if q.has_point3D()]).reshape(-1, 3)
+        if len(X):
+            cw = im.cam_from_world()
+            depths.append(float(np.median((cw.rotation.matrix() @ X.T)[2] + cw.translation[2])))
+    ro = pycolmap.RANSACOptions()
+    ro.max_error = float(cfg["merge_max_error"]) * float(np.median(depths))
+    ro.random_seed = 0
+    ro.min_inlier_ratio = 0.05
+    sim = pycolmap.estimate_sim3d_robust(Xb, Xa, ro)
+    if sim is None:
+        return None, rec
+    tb = sim["tgt_from_src"] if isinstance(sim, dict) else sim
+    res = np.linalg.norm((tb.matrix()[:, :3] @ Xb.T).T + tb.matrix()[:, 3] - Xa, axis=1)
+    n_in = int(np.sum(res < ro.max_error))
+    rec["sim3_inliers"] = n_in
+    if n_in < min_inl:
+        return None, rec
+    b2 = pycolmap.Reconstruction(b)
+    b2.transform(tb)
+    db = pycolmap.Database.open(str(db_path))
+    cache_opts = pycolmap.DatabaseCacheOptions()
+    cache_opts.min_num_matches = int(mo.min_num_matches)
+    cache = pycolmap.DatabaseCache.create(db, cache_opts)
+    db.close()
+    m = pycolmap.Reconstruction(a)
+    m.load(cache)                              # the stills the mapper tore down (unregistered in a) back
+    reg_a = set(a.reg_image_ids())
+    added = []
+    for iid in b2.reg_image_ids():
+        if iid in reg_a:
+            continue
+        fid = b2.image(iid).frame_id
+        m.frame(fid).rig_from_world = b2.frame(fid).rig_from_world
+        m.register_frame(fid)
+        added.append(iid)
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(m)
+    tri = mo.get_triangulation()
+    for iid in added:
+        mapper.triangulate_image(tri, iid)
+    mapper.complete_and_merge_tracks(tri)
+    mapper.iterative_global_refinement(int(mo.ba_global_max_refinements), float(mo.ba_global_max_refinement_change),
+                                       mo.get_mapper(), mo.get_global_bundle_adjustment(), tri, False)
+    mapper.end_reconstruction(False)
+    rec["added_stills"] = len(added)
+    return m, rec
+
+
+def merge_all(models: list[Any], db_path: str | Path, image_ids: list[int],
+              pair_inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]],
+              cfg: dict[str, Any]) -> tuple[list[Any], list[dict[str, Any]]]:
+    """Join the models (largest first) wherever ``merge_models`` can, the largest first, until no
+    pair joins: (the models, largest first; a record per join tried). A join is kept only if the
+    joint model still agrees with both of its parts (``overlap_misfit`` of the joint model's poses
+    against each part's on that part's stills within ``max_overlap_misfit`` median steps): a Sim(3)
+    from wrong 3D-3D matches, or a BA that had to bend one part to fit the other, is undone."""
+    models = list(models)
+    tried: list[dict[str, Any]] = []
+    if not bool(cfg["merge"]) or len(models) < 2:
+        return models, tried
+    mo = mapper_options(cfg)
+    max_mis = float(cfg["max_overlap_misfit"])
+    by_id = {iid: k for k, iid in enumerate(image_ids)}
+    failed: set[tuple[int, int]] = set()
+
+    def poses(r: Any) -> dict[int, np.ndarray]:
+        return {by_id[i]: _T_wc(r.image(i)) for i in r.reg_image_ids() if i in by_id}
+    while True:
+        joined = False
+        for x in range(len(models)):
+            for y in range(x + 1, len(models)):
+                key = (id(models[x]), id(models[y]))
+                if key in failed:
+                    continue
+                m, rec = merge_models(models[x], models[y], db_path, image_ids, pair_inliers, mo, cfg)
+                if m is not None:
+                    pm = poses(m)
+                    mis = []
+                    for part in (models[x], models[y]):
+                        pp = poses(part)
+                        shared = sorted(set(pp) & set(pm))
+                        try:
+                            mis.append(overlap_misfit(np.array([pm[k] for k in shared]),
+                                                      np.array([pp[k] for k in shared])))
+                        except Exception:
+                            mis.append(float("inf"))
+                    rec["misfit_steps"] = [round(v, 3) for v in mis]
+                    rec["joined"] = bool(max(mis) <= max_mis)
+                    if not rec["joined"]:
+                        m = None
+                else:
+                    rec["joined"] = False
+                tried.append(rec)
+                if m is None:
+                    failed.add(key)
+                    continue
+                models = [mm for k, mm in enumerate(models) if k not in (x, y)] + [m]
+                models.sort(key=lambda r: -r.num_reg_images())
+                joined = True
+                break
+            if joined:
+                break
+        if not joined:
+            return models, tried
+
+
+def _T_wc(im: Any) -> np.ndarray:
+    """Camera-to-world [4,4] of a registered pycolmap image."""
+    cw = im.cam_from_world()
+    T = np.eye(4)
+    T[:3, :3] = cw.rotation.matrix().T
+    T[:3, 3] = -T[:3, :3] @ np.asarray(cw.translation)
+    return T
+
+
 def register(stills: list[StillsFeatures], cam: Any, fe: Any, cfg: dict[str, Any],
              workdir: str | Path | None = None) -> StillsModel:
     """Match, verify and register ``stills`` with pycolmap's incremental mapper; ``cam`` is the
     tracking camera (processing size), ``fe`` the front end (its ``normalize`` gives the
     observations' normalised coordinates)."""
-    from vbm._pycolmap import pycolmap
     t0, c0 = time.perf_counter(), time.process_time()
     with tempfile.TemporaryDirectory(prefix="vbm_stills_", dir=workdir) as tmp:
         db_path = Path(tmp) / "database.db"
-        pc = _colmap_camera(cam)
-        db = pycolmap.Database.open(str(db_path))
-        cid = db.write_camera(pc)
-        sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, cid)
-        rig = pycolmap.Rig()
-        rig.add_ref_sensor(sensor)
-        rid = db.write_rig(rig)
-        ids = []
-        for s in stills:
-            iid = db.write_image(pycolmap.Image(name=f"{s.index:06d}", camera_id=cid))
-            frame = pycolmap.Frame()
-            frame.rig_id = rid
-            frame.add_data_id(pycolmap.data_t(sensor, iid))
-            db.write_frame(frame)
-            db.write_keypoints(iid, (s.sift.px + COLMAP_PIXEL_OFFSET).astype(np.float32))
-            ids.append(iid)
-        tvo = pycolmap.TwoViewGeometryOptions()
-        tvo.ransac.max_error = float(cfg["verify_max_error_px"])
-        min_inl = int(cfg["min_pair_inliers"])
-        ratio = float(cfg["ratio"])
-        tvo.ransac.random_seed = 0               # the same pairs on every run
-        n_matched = n_verified = n_loops = n_uncal = 0
-        inliers = []
-        pair_inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-        loops = retrieval_pairs(stills, cfg)
-        for i, j in pairs_in_time(len(stills), int(cfg["neighbours"])) + loops:
-            a, b = stills[i].sift, stills[j].sift
-            ia, ib = match_sift(a, b, ratio)
-            if len(ia) < min_inl:
-                continue
-            n_matched += 1
-            M = np.c_[ia, ib].astype(np.uint32)
-            db.write_matches(ids[i], ids[j], M)
-            tvg, inl = verify_pair(pc, a.px[ia], b.px[ib], tvo, min_inl, bool(cfg["refuse_uncalibrated"]))
-            if inl is None:
-                n_uncal += int(tvg is not None)
-                continue
-            tvg.inlier_matches = M[inl]
-            pair_inliers[(i, j)] = (ia[inl], ib[inl])
-            db.write_two_view_geometry(ids[i], ids[j], tvg)
-            n_verified += 1
-            n_loops += int(j - i > int(cfg["neighbours"]))
-            inliers.append(len(inl))
-        db.close()
+        pair_inliers, counts, image_ids = match_and_verify(stills, _colmap_camera(cam), cfg, db_path)
         t_match, c_match = time.perf_counter() - t0, time.process_time() - c0
-        mo = pycolmap.IncrementalPipelineOptions()
-        mo.ba_refine_focal_length = False        # the camera is calibrated: COLMAP only poses and triangulates
-        mo.ba_refine_principal_point = False
-        mo.ba_refine_extra_params = False
-        mo.extract_colors = False                # colours from the stills' keypoints (no image files here)
-        mo.random_seed = 0
-        mo.num_threads = int(cfg["threads"])
-        mo.min_model_size = int(cfg["min_model_size"])
-        mo.mapper.abs_pose_min_num_inliers = int(cfg["abs_pose_min_inliers"])
-        mo.mapper.init_min_num_inliers = int(cfg["init_min_inliers"])
-        sparse = Path(tmp) / "sparse"
-        sparse.mkdir()
-        recs = pycolmap.incremental_mapping(str(db_path), tmp, str(sparse), mo)
+        models = map_database(db_path, tmp, cfg)
+        models, checks = check_models(models, stills, pair_inliers, cam, fe, cfg)
+        models, merges = merge_all(models, db_path, image_ids, pair_inliers, cfg)
+    return model_from_reconstructions(models, stills, {**counts, **checks, "merges": merges}, fe, t0, c0,
+                                      t_match, c_match)
+
+
+def collapsed_stills(rec: Any, cfg: dict[str, Any]) -> tuple[list[int], list[int], dict[int, tuple[float, float]]]:
+    """Registered images of ``rec`` where the model's scale has collapsed: (their image ids; the
+    ids of images at a scale as much above the model's median, which means most of the model
+    collapsed; per image (depth ratio, step ratio)).
+
+    Monocular SfM fixes its scale only through the scene it has triangulated; grown by PnP on few
+    inliers (15-29 on the pool proxy at 0.5 Hz) from a weak pair, a model can drift into a smaller
+    copy of itself: the stills it adds keep their baselines in proportion to the floor they see,
+    but both shrink together (seed 1, ``--stride 2``: 12 of a 27-still model at 0.03-0.21 of its
+    median camera-to-point depth and 0.02-0.18 of its median step; its ATE 88 cm, the 15 other
+    stills alone 1.0 cm). The model is self-consistent there (its reprojection errors and the
+    Sampson errors of the verified matches stay small), so the evidence is the scale itself: a
+    still whose median depth (over the points it observes) is below ``collapse_ratio`` of the
+    model's median AND whose step to its nearer neighbour in time (of the stills the model
+    registered) is below ``collapse_ratio`` of the model's median step. Either alone is a diver
+    descending to the floor or stopping; both at once (closer and slower by the same factor) is
+    the signature of a shrinking scale. On the proxy the correct models' stills never fall below
+    0.43 (depth) where the collapsed ones are all below 0.22. Where most of a model collapsed, its
+    medians are the collapsed scale and the stills it registered first stand out above it by as
+    much (depth and step above 1 / ``collapse_ratio`` of the medians)."""
+    c = float(cfg["collapse_ratio"])
+    ims = sorted((rec.image(i) for i in rec.reg_image_ids()), key=lambda im: im.name)
+    if len(ims) < 3 or c <= 0:
+        return [], [], {}
+    depth = []
+    for im in ims:
+        X = np.array([rec.points3D[int(q.point3D_id)].xyz for q in im.points2D if q.has_point3D()]).reshape(-1, 3)
+        cw = im.cam_from_world()
+        depth.append(float(np.median((cw.rotation.matrix() @ X.T)[2] + cw.translation[2])) if len(X) else np.nan)
+    d = np.array(depth)
+    C = np.array([im.projection_center() for im in ims])
+    steps = np.linalg.norm(np.diff(C, axis=0), axis=1)
+    near = np.minimum(np.r_[np.inf, steps], np.r_[steps, np.inf])
+    d_med, s_med = float(np.nanmedian(d)), float(np.median(steps))
+    if not (d_med > 0 and s_med > 0):
+        return [], [], {}
+    rd, rs = d / d_med, near / s_med
+    low = [int(im.image_id) for im, a, b in zip(ims, rd, rs) if a < c and b < c]
+    high = [int(im.image_id) for im, a, b in zip(ims, rd, rs) if a * c > 1 and b * c > 1]
+    return low, high, {int(im.image_id): (float(a), float(b)) for im, a, b in zip(ims, rd, rs)}
+
+
+def repair_collapse(rec: Any, cfg: dict[str, Any]) -> tuple[Any, dict[str, Any] | None]:
+    """``rec`` with its collapsed stills (``collapsed_stills``) taken out, or None when they are
+    most of it (then the model as a whole is refused; its stills stay unposed): (the model or None,
+    a record for run.json, None where nothing collapsed). The stills left are bundle-adjusted again
+    (pycolmap's global BA, intrinsics fixed) once the collapsed ones' observations are gone."""
+    from vbm._pycolmap import pycolmap
+    bad, high, ratios = collapsed_stills(rec, cfg)
+    if not bad and not high:
+        return rec, None
+    n = rec.num_reg_images()
+    info = {"stills": n, "collapsed": len(bad) if not high else n - len(high)}
+    if bad:
+        info.update({"min_depth_ratio": round(min(ratios[i][0] for i in bad), 3),
+                     "min_step_ratio": round(min(ratios[i][1] for i in bad), 3)})
+    if high or n - len(bad) < max(int(cfg["min_model_size"]), n - n // 2):
+        info["action"] = "refused"
+        return None, info
+    m = pycolmap.Reconstruction(rec)
+    for iid in bad:
+        m.deregister_frame(m.image(iid).frame_id)
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = ba.refine_principal_point = ba.refine_extra_params = False
+    ba.print_summary = False
+    pycolmap.bundle_adjustment(m, ba)
+    info["action"] = "cut"
+    return m, info
+
+
+def check_models(models: list[Any], stills: list[StillsFeatures],
+                 pair_inliers: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], cam: Any, fe: Any,
+                 cfg: dict[str, Any]) -> tuple[list[Any], dict[str, Any]]:
+    """The mapper's reconstructions (largest first) that pass the checks: each one's collapsed
+    stills cut out or the model refused (``repair_collapse``), then models contradicting another on
+    shared stills refused (``refuse_conflicting_models``). Returns (the models kept, largest first;
+    run.json's record of the checks)."""
     by_name = {f"{s.index:06d}": k for k, s in enumerate(stills)}
-    models = sorted(recs.values(), key=lambda r: -r.num_reg_images())
+    collapses = []
+    fixed = []
+    for r in models:
+        m, rec = repair_collapse(r, cfg)
+        if rec is not None:
+            collapses.append(rec)
+        if m is not None:
+            fixed.append(m)
+    models = sorted(fixed, key=lambda r: -r.num_reg_images())
     kept, overlaps, refused = refuse_conflicting_models([_poses(r, by_name) for r in models], stills, pair_inliers,
                                                         fe, cam.fx, cfg)
-    models = [models[m] for m in kept]
+    return [models[m] for m in kept], {"scale_collapses": collapses, "model_overlaps": overlaps,
+                                       "models_refused": refused}
+
+
+def model_from_reconstructions(models: list[Any], stills: list[StillsFeatures], counts: dict[str, Any], fe: Any,
+                               t0: float, c0: float, t_match: float, c_match: float) -> StillsModel:
+    """The reconstructions kept (largest first) as a ``StillsModel``; ``counts`` go to its info."""
+    by_name = {f"{s.index:06d}": k for k, s in enumerate(stills)}
     frames, T_wc, model, n_obs_frame = [], [], [], []
     main_pts = None
     observations: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -431,11 +735,7 @@ def register(stills: list[StillsFeatures], cam: Any, fe: Any, cfg: dict[str, Any
     if main_pts is None:
         main_pts = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros(0), np.zeros(0, np.int64))
     order = np.argsort(np.array(frames, np.int64), kind="stable")
-    info = {"stills": len(stills), "pairs_matched": n_matched, "pairs_verified": n_verified,
-            "loop_pairs_tried": len(loops), "loop_pairs_verified": n_loops,
-            "median_pair_inliers": float(np.median(inliers)) if inliers else 0.0,
-            "pairs_refused_uncalibrated": n_uncal, "models": sizes, "registered": int(sum(sizes)),
-            "model_overlaps": overlaps, "models_refused": refused,
+    info = {"stills": len(stills), **counts, "models": sizes, "registered": int(sum(sizes)),
             "mean_keypoints": round(float(np.mean([len(s.sift.px) for s in stills])), 1) if stills else 0.0,
             "match_wall_s": round(t_match, 2), "match_cpu_s": round(c_match, 2),
             "wall_s": round(time.perf_counter() - t0, 2), "cpu_s": round(time.process_time() - c0, 2)}
