@@ -154,9 +154,8 @@ def _synthetic_database(tmp_path, n: int = 14, seed: int = 0):
     pair inliers, camera-to-world [n,4,4], the stills, the mapper's config)."""
     from vbm._pycolmap import pycolmap
     from vbm.camera.pinhole import PinholeCamera
-    from vbm.io.camera_file import COLMAP_PIXEL_OFFSET
     from vbm.slam.sift_pair import SiftFeatures
-    from vbm.slam.stills import StillsFeatures, _colmap_camera, verify_pair
+    from vbm.slam.stills import StillsFeatures, _colmap_camera, verify_pair, write_images
 
     rng = np.random.default_rng(seed)
     cam = PinholeCamera(640, 360, 400.0, 400.0, 319.5, 179.5)
@@ -173,20 +172,9 @@ def _synthetic_database(tmp_path, n: int = 14, seed: int = 0):
     pc = _colmap_camera(cam)
     db_path = tmp_path / "database.db"
     db = pycolmap.Database.open(str(db_path))
-    cid = db.write_camera(pc)
-    sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, cid)
-    rig = pycolmap.Rig()
-    rig.add_ref_sensor(sensor)
-    rid = db.write_rig(rig)
-    ids, stills = [], []
+    ids = write_images(db, pc, [f"{i:06d}" for i in range(n)], px)
+    stills = []
     for i in range(n):
-        iid = db.write_image(pycolmap.Image(name=f"{i:06d}", camera_id=cid))
-        frame = pycolmap.Frame()
-        frame.rig_id = rid
-        frame.add_data_id(pycolmap.data_t(sensor, iid))
-        db.write_frame(frame)
-        db.write_keypoints(iid, (px[i] + COLMAP_PIXEL_OFFSET).astype(np.float32))
-        ids.append(iid)
         s = SiftFeatures.__new__(SiftFeatures)
         s.px, s.desc = px[i], np.zeros((len(px[i]), 128), np.float32)
         stills.append(StillsFeatures(i, float(i), s, np.zeros((len(px[i]), 3), np.uint8)))

@@ -314,6 +314,28 @@ def refuse_conflicting_models(poses: list[dict[int, np.ndarray]], stills: list[S
     return alive, overlaps, refused
 
 
+def write_images(db: Any, pc: Any, names: list[str], keypoints_px: list[np.ndarray]) -> list[int]:
+    """Write to the open COLMAP database ``db`` the camera ``pc``, a rig of that one camera, and per name an
+    image with its frame and keypoints (vbm's pixel convention, shifted to COLMAP's); returns the image ids
+    in order (pycolmap's mapper reaches each image through its frame and rig rows)."""
+    from vbm._pycolmap import pycolmap
+    cid = db.write_camera(pc)
+    sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, cid)
+    rig = pycolmap.Rig()
+    rig.add_ref_sensor(sensor)
+    rid = db.write_rig(rig)
+    ids = []
+    for name, px in zip(names, keypoints_px):
+        iid = db.write_image(pycolmap.Image(name=name, camera_id=cid))
+        frame = pycolmap.Frame()
+        frame.rig_id = rid
+        frame.add_data_id(pycolmap.data_t(sensor, iid))
+        db.write_frame(frame)
+        db.write_keypoints(iid, (np.asarray(px) + COLMAP_PIXEL_OFFSET).astype(np.float32))
+        ids.append(iid)
+    return ids
+
+
 def match_and_verify(stills: list[StillsFeatures], pc: Any, cfg: dict[str, Any],
                      db_path: str | Path) -> tuple[dict[tuple[int, int], tuple[np.ndarray, np.ndarray]], dict[str, Any],
                                                    list[int]]:
@@ -323,20 +345,7 @@ def match_and_verify(stills: list[StillsFeatures], pc: Any, cfg: dict[str, Any],
     Returns ({(i, j): (inlier keypoints in i, in j)}, counts for run.json, each still's image id)."""
     from vbm._pycolmap import pycolmap
     db = pycolmap.Database.open(str(db_path))
-    cid = db.write_camera(pc)
-    sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, cid)
-    rig = pycolmap.Rig()
-    rig.add_ref_sensor(sensor)
-    rid = db.write_rig(rig)
-    ids = []
-    for s in stills:
-        iid = db.write_image(pycolmap.Image(name=f"{s.index:06d}", camera_id=cid))
-        frame = pycolmap.Frame()
-        frame.rig_id = rid
-        frame.add_data_id(pycolmap.data_t(sensor, iid))
-        db.write_frame(frame)
-        db.write_keypoints(iid, (s.sift.px + COLMAP_PIXEL_OFFSET).astype(np.float32))
-        ids.append(iid)
+    ids = write_images(db, pc, [f"{s.index:06d}" for s in stills], [s.sift.px for s in stills])
     tvo = pycolmap.TwoViewGeometryOptions()
     tvo.ransac.max_error = float(cfg["verify_max_error_px"])
     min_inl = int(cfg["min_pair_inliers"])
