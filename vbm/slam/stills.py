@@ -213,15 +213,7 @@ def verify_pair(camera: Any, px_a: np.ndarray, px_b: np.ndarray, options: Any, m
 
 def _poses(rec: Any, by_name: dict[str, int]) -> dict[int, np.ndarray]:
     """{still: camera-to-world [4,4]} of a pycolmap reconstruction's registered images."""
-    out = {}
-    for im in rec.images.values():
-        if im.has_pose and im.name in by_name:
-            cw = im.cam_from_world()
-            T = np.eye(4)
-            T[:3, :3] = cw.rotation.matrix().T
-            T[:3, 3] = -T[:3, :3] @ np.asarray(cw.translation)
-            out[by_name[im.name]] = T
-    return out
+    return {by_name[im.name]: _T_wc(im) for im in rec.images.values() if im.has_pose and im.name in by_name}
 
 
 def overlap_misfit(Ta: np.ndarray, Tb: np.ndarray) -> float:
@@ -465,11 +457,9 @@ def merge_models(a: Any, b: Any, db_path: str | Path, image_ids: list[int],
     Xb = np.array([b.points3D[int(p)].xyz for p in corr[:, 1]])
     depths = []
     for iid in a.reg_image_ids():
-        im = a.image(iid)
-        X = np.array([a.points3D[int(q.point3D_id)].xyz for q in im.points2D if q.has_point3D()]).reshape(-1, 3)
-        if len(X):
-            cw = im.cam_from_world()
-            depths.append(float(np.median((cw.rotation.matrix() @ X.T)[2] + cw.translation[2])))
+        d = _median_depth(a, a.image(iid))
+        if np.isfinite(d):
+            depths.append(d)
     ro = pycolmap.RANSACOptions()
     ro.max_error = float(cfg["merge_max_error"]) * float(np.median(depths))
     ro.random_seed = 0
@@ -581,6 +571,16 @@ def _T_wc(im: Any) -> np.ndarray:
     return T
 
 
+def _median_depth(rec: Any, im: Any) -> float:
+    """Median depth (along the optical axis) of the 3D points a registered image of ``rec`` observes; NaN
+    when it observes none."""
+    X = np.array([rec.points3D[int(q.point3D_id)].xyz for q in im.points2D if q.has_point3D()]).reshape(-1, 3)
+    if not len(X):
+        return float("nan")
+    cw = im.cam_from_world()
+    return float(np.median((cw.rotation.matrix() @ X.T)[2] + cw.translation[2]))
+
+
 def register(stills: list[StillsFeatures], cam: Any, fe: Any, cfg: dict[str, Any],
              workdir: str | Path | None = None) -> StillsModel:
     """Match, verify and register ``stills`` with pycolmap's incremental mapper; ``cam`` is the
@@ -622,12 +622,7 @@ def collapsed_stills(rec: Any, cfg: dict[str, Any]) -> tuple[list[int], list[int
     ims = sorted((rec.image(i) for i in rec.reg_image_ids()), key=lambda im: im.name)
     if len(ims) < 3 or c <= 0:
         return [], [], {}
-    depth = []
-    for im in ims:
-        X = np.array([rec.points3D[int(q.point3D_id)].xyz for q in im.points2D if q.has_point3D()]).reshape(-1, 3)
-        cw = im.cam_from_world()
-        depth.append(float(np.median((cw.rotation.matrix() @ X.T)[2] + cw.translation[2])) if len(X) else np.nan)
-    d = np.array(depth)
+    d = np.array([_median_depth(rec, im) for im in ims])
     C = np.array([im.projection_center() for im in ims])
     steps = np.linalg.norm(np.diff(C, axis=0), axis=1)
     near = np.minimum(np.r_[np.inf, steps], np.r_[steps, np.inf])
@@ -717,13 +712,7 @@ def model_from_reconstructions(models: list[Any], stills: list[StillsFeatures], 
                 continue
             seen.add(k)
             n_here += 1
-            cw = im.cam_from_world()
-            T = np.eye(4)
-            T[:3, :3] = cw.rotation.matrix()
-            T[:3, 3] = cw.translation
-            Twc = np.eye(4)
-            Twc[:3, :3] = T[:3, :3].T
-            Twc[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+            Twc = _T_wc(im)
             p2 = [(j, int(p.point3D_id)) for j, p in enumerate(im.points2D) if p.has_point3D()]
             kp = np.array([j for j, _ in p2], np.int64)
             rows = np.array([row_of[p] for _, p in p2], np.int64)
