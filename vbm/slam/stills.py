@@ -306,6 +306,11 @@ def refuse_conflicting_models(poses: list[dict[int, np.ndarray]], stills: list[S
     return alive, overlaps, refused
 
 
+def still_name(index: int) -> str:
+    """The image name of frame ``index`` in the stills mode's COLMAP database (how its models name it back)."""
+    return f"{index:06d}"
+
+
 def write_images(db: Any, pc: Any, names: list[str], keypoints_px: list[np.ndarray]) -> list[int]:
     """Write to the open COLMAP database ``db`` the camera ``pc``, a rig of that one camera, and per name an
     image with its frame and keypoints (vbm's pixel convention, shifted to COLMAP's); returns the image ids
@@ -337,7 +342,7 @@ def match_and_verify(stills: list[StillsFeatures], pc: Any, cfg: dict[str, Any],
     Returns ({(i, j): (inlier keypoints in i, in j)}, counts for run.json, each still's image id)."""
     from vbm._pycolmap import pycolmap
     db = pycolmap.Database.open(str(db_path))
-    ids = write_images(db, pc, [f"{s.index:06d}" for s in stills], [s.sift.px for s in stills])
+    ids = write_images(db, pc, [still_name(s.index) for s in stills], [s.sift.px for s in stills])
     tvo = pycolmap.TwoViewGeometryOptions()
     tvo.ransac.max_error = float(cfg["verify_max_error_px"])
     min_inl = int(cfg["min_pair_inliers"])
@@ -670,7 +675,7 @@ def check_models(models: list[Any], stills: list[StillsFeatures],
     stills cut out or the model refused (``repair_collapse``), then models contradicting another on
     shared stills refused (``refuse_conflicting_models``). Returns (the models kept, largest first;
     run.json's record of the checks)."""
-    by_name = {f"{s.index:06d}": k for k, s in enumerate(stills)}
+    by_name = {still_name(s.index): k for k, s in enumerate(stills)}
     collapses = []
     fixed = []
     for r in models:
@@ -689,7 +694,7 @@ def check_models(models: list[Any], stills: list[StillsFeatures],
 def model_from_reconstructions(models: list[Any], stills: list[StillsFeatures], counts: dict[str, Any], fe: Any,
                                t0: float, c0: float, t_match: float, c_match: float) -> StillsModel:
     """The reconstructions kept (largest first) as a ``StillsModel``; ``counts`` go to its info."""
-    by_name = {f"{s.index:06d}": k for k, s in enumerate(stills)}
+    by_name = {still_name(s.index): k for k, s in enumerate(stills)}
     frames, T_wc, model, n_obs_frame = [], [], [], []
     main_pts = None
     observations: dict[int, tuple[np.ndarray, np.ndarray]] = {}
