@@ -201,6 +201,9 @@ keyframes:
   max_gap: 20                   # and at most
   tracked_ratio: 0.8            # new keyframe when tracked points < this x those at the last keyframe
   min_tracked: 120              # or when fewer than this many are tracked
+  orb_ahead: true               # a frame that will likely be a keyframe (its tracked points falling as they fell the frame
+                                # before) has its ORB extracted beside its tracking, not after it (the same keypoints;
+                                # AQUALOC: the tracking thread waited ~13-15 ms per keyframe for them)
   target_tracks: 700            # candidate + mapped tracks kept alive (new ones are added at keyframes)
   min_feature_distance_px: 10.0 # a new candidate must be this far from existing tracks
 

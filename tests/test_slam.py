@@ -627,3 +627,45 @@ def test_auto_mask_covers_the_same_region_at_any_input_size():
     assert m1 is not None and m2 is not None
     down = cv2.resize(m2, (m1.shape[1], m1.shape[0]), interpolation=cv2.INTER_NEAREST)
     assert np.mean(down != m1) < 5e-4    # the same pixels hidden at either size (0.0029 with an unscaled margin)
+
+
+def test_keyframe_orb_started_on_a_guess_changes_no_trajectory(monkeypatch):
+    """``keyframes.orb_ahead``: a frame that will likely be a keyframe has its ORB extraction
+    started before it is tracked (in the ORB thread, beside its KLT and pose); a guess that was
+    wrong is dropped. Keyframes, points and every frame's pose are those of the extraction made
+    after the keyframe decision, to the bit, and most keyframes were guessed."""
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.slam.frontend import Frontend
+    from vbm.slam.processing import scale_pixel_settings
+    from vbm.slam.synthetic import PlanarClip, survey_path
+    from vbm.slam.system import SlamSystem
+
+    guessed: list[int] = []
+    likely = SlamSystem._orb_if_keyframe_likely
+
+    def recording(self, index, timestamp, gray):
+        before = self._orb_pending
+        likely(self, index, timestamp, gray)
+        if self._orb_pending is not before:
+            guessed.append(index)
+    monkeypatch.setattr(SlamSystem, "_orb_if_keyframe_likely", recording)
+    cam = PinholeCamera(320, 240, 228.5, 228.5, 159.5, 119.5)
+    clip = PlanarClip(cam, survey_path(60, speed=0.008), texture_size=1024)
+    out = []
+    for ahead in (False, True):
+        cfg = scale_pixel_settings(default_config(), 0.5)
+        cfg["mapping"]["async_ba"] = False
+        cfg["keyframes"]["orb_ahead"] = ahead
+        guessed.clear()
+        slam = SlamSystem(Frontend(cam, cfg["frontend"]), cfg, None)
+        for fr in clip:
+            slam.process(fr.index, fr.timestamp, fr.image)
+        slam.finish()
+        kfs = sorted(r.index for r in slam.records if r.keyframe)
+        out.append((list(guessed), kfs, [r.T_c_ref for r in slam.records], slam.map.xyz[: slam.map.n_points].copy()))
+    (g0, k0, T0, x0), (g1, k1, T1, x1) = out
+    assert g0 == [] and k0 == k1 and len(k1) >= 4
+    hits = set(g1) & set(k1)
+    assert len(hits) >= len(k1) // 2, (g1, k1)
+    assert all((a is None and b is None) or np.array_equal(a, b) for a, b in zip(T0, T1))
+    assert np.array_equal(x0, x1)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from collections import defaultdict
 from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -147,6 +148,12 @@ class SlamSystem:
         self.klt.hazy = self.fe.hazy = bool(hazy)
         tc = self.cfg["tracking"]
         self._pose_cfg = tc if hazy else {**tc, "max_outlier_px": tc["outlier_px"]}
+        if self.mode == "tracking":
+            self._orb_if_keyframe_likely(index, float(timestamp), gray)
+        elif self._orb_pending is not None and self._orb_pending[0] != index:
+            # an earlier frame's ORB started on a guess (_orb_if_keyframe_likely) may still run: it
+            # ends before this frame detects anything outside _orb (one extraction at a time)
+            futures_wait([self._orb_pending[1]])
         rec = FrameRecord(index, float(timestamp), "initializing", segment=self.segment)
         placed = False
         if self.mode == "init" and self._bridging:
@@ -522,6 +529,35 @@ class SlamSystem:
                                self._pose_cfg, fe.refraction)
         return est, mapped, xn
 
+    def _orb_if_keyframe_likely(self, index: int, timestamp: float, gray: np.ndarray) -> None:
+        """Start this frame's ORB extraction (``_orb_ahead``) before it is tracked when it will
+        likely be a keyframe (``keyframes.orb_ahead``).
+
+        A keyframe's ORB (~26 ms at 968×608) runs beside its local mapping on the other core, but
+        that starts only once the frame is tracked and found to need a keyframe, and the tracking
+        thread then waits for it (AQUALOC clip: ~175 ms in its 80 frames on an idle machine, as
+        estimated from the threads' CPU times; ~95 ms so started). The keyframe test (``need_keyframe``) is predicted from the last two
+        frames: the tracked points fall by about as much as they fell last frame. Started on the
+        guess, the extraction runs while the frame's KLT and pose are computed; when the frame is
+        no keyframe its result is dropped (the cost: one extraction on the other core). The
+        keypoints and descriptors are the same either way (the same function on the same image),
+        so no trajectory changes; only when they are computed does.
+        """
+        kc = self.cfg["keyframes"]
+        if not bool(kc["orb_ahead"]) or self.last_kf is None or len(self.records) < 2:
+            return
+        last, before = self.records[-1], self.records[-2]
+        posed = ("tracked", "relocalized")
+        if last.state not in posed or last.keyframe or not np.isfinite(last.inliers):
+            return
+        drop = max(0.0, before.inliers - last.inliers) \
+            if before.state in posed and not before.keyframe and np.isfinite(before.inliers) else 0.0
+        min_gap = int(kc["min_gap"])
+        if timestamp - self.last_kf.timestamp >= float(kc["min_gap_s"]):
+            min_gap = int(self.cfg["wide_baseline"]["keyframe_min_gap"])
+        if need_keyframe(int(last.inliers - drop), self.n_ref, self.frames_since_kf + 1, {**kc, "min_gap": min_gap}):
+            self._orb_ahead(index, gray)
+
     def _orb(self, index: int, gray: np.ndarray, wide: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """This frame's ORB keypoints and descriptors, extracted once per frame (or collected from ``_orb_ahead``).
 
@@ -540,6 +576,8 @@ class SlamSystem:
                 ff = (index, px, desc, p[2])
                 self._orb_words = (index, words)
             else:
+                if p is not None and p[0] != index:
+                    futures_wait([p[1]])   # an earlier frame's guessed extraction: one at a time
                 with self.timer("orb"):
                     ff = (index, *self.fe.detect(gray, wide=wide), wide)
             self._orb_pending = None
@@ -566,6 +604,8 @@ class SlamSystem:
             self._orb_pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-orb")
             self._orb_matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         voc = self.voc if self.voc.ready else None   # ready stays ready; its words no longer change
+        if self._orb_pending is not None:
+            self._orb_pending[1].cancel()    # an earlier frame's guessed extraction not started yet is dropped
 
         def work() -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray | None, float]:
             t0 = time.perf_counter()
