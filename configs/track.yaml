@@ -442,6 +442,9 @@ refinement:                     # offline pass after the last frame, for recorde
   revisit_images_mb: 256        # keyframe images kept for that at most (beyond it an even spread of them)
   keyframes_ahead: 1            # of which this many come after the frame (frames wait for them in a queue)
   max_pending_frames: 60        # frames waiting in that queue at most (bounds memory between far-apart keyframes)
+  defer_mb: 256                 # a frame outside the global BA (its observations serve its own pose only) is searched
+                                # after the pass, beside the BA (solved in the local-BA child on one core), within this
+                                # many MB of such frames' images; 0: each in its turn, on the map as it was then
   threads: 2                    # the frames between two keyframes are re-matched by this many threads (the same
                                 # results as 1: only a keyframe changes the map, and it waits for them)
   max_points_per_frame: 0       # a non-keyframe searches at most this many points, spread over the ORB grid (0: all)

@@ -530,3 +530,48 @@ def test_views_that_need_no_warp_are_decided_without_a_homography_fit(monkeypatc
     assert abs(R._affine_change(p0, q) - np.linalg.norm(A - np.eye(2), 2)) < 1e-9
     assert R._affine_change(np.zeros((5, 2)), np.zeros((5, 2))) == np.inf   # no spread: the fit decides
 
+
+
+def test_frames_outside_the_ba_are_searched_beside_it_and_the_ba_is_unchanged(monkeypatch):
+    """``defer_mb``: a non-keyframe outside the global BA (its observations serve its own pose
+    only) is searched after the pass while the local-BA child solves the BA, from the keyframe
+    images it would have been searched from in its turn. The BA's problem does not change, so the
+    keyframes and points are those of ``defer_mb: 0`` to the bit; the frames searched later are
+    located as well (they see the map as the pass left it) and none is lost."""
+    from vbm.slam.optimizer import BAWorker
+    from vbm.slam.refinement import _Matcher, frame_poses, refine_offline
+    in_flight: list[bool] = []
+    match = _Matcher.match
+    worker: list[BAWorker] = []
+
+    def recording(self, item, *a, **k):
+        if item.kf < 0 and worker:
+            in_flight.append(worker[0].pending is not None)
+        return match(self, item, *a, **k)
+    monkeypatch.setattr(_Matcher, "match", recording)
+    out = []
+    for defer_mb in (0, 256):
+        slam, clip, cfg = _fresh_track()
+        gt = clip.T_wc[:, :3, 3]
+        w = BAWorker()
+        worker[:] = [w]
+        in_flight.clear()
+        try:
+            rep = refine_offline(slam, clip, {**cfg["refinement"], "ba_max_frames": 10, "defer_mb": defer_mb},
+                                 ba_worker=w)
+        finally:
+            w.close()
+        idx, C = _centres(slam)
+        kf_T = {k: kf.T_cw.copy() for k, kf in slam.map.keyframes.items()}
+        out.append((rep, frame_poses(slam)[0], kf_T, slam.map.xyz[slam.map.alive].copy(), _ate(C, gt[idx]),
+                    sum(in_flight)))
+    (rep0, poses0, kf0, xyz0, ate0, fl0), (rep1, poses1, kf1, xyz1, ate1, fl1) = out
+    assert rep0["frames_rematched_beside_ba"] == 0 and fl0 == 0
+    n = rep1["frames_rematched_beside_ba"]
+    assert n >= 20 and fl1 >= n, (n, fl1)          # each searched while the child held the BA
+    assert rep0["ba_observations"] == rep1["ba_observations"] and rep0["frames_in_ba"] == rep1["frames_in_ba"]
+    assert kf0.keys() == kf1.keys() and all(np.array_equal(kf0[k], kf1[k]) for k in kf0)
+    assert np.array_equal(xyz0, xyz1)
+    assert rep1["frame_poses_refined"] == rep0["frame_poses_refined"]
+    assert sum(p is not None for p in poses1) == sum(p is not None for p in poses0)
+    assert ate1 < 1.1 * ate0 + 1e-4, (ate0, ate1)

@@ -19,6 +19,9 @@ map. Recorded input can be read again, so after the last frame (COLMAP-style, of
    spread subset of the non-keyframes with theirs (bounded problem size on long dives);
 4. every frame's pose is refined against the final map (motion-only LM on its observations).
 
+A non-keyframe outside the BA needs its observations for its own pose only (step 4): it is
+searched after the pass, while the local-BA child solves step 3 on one core (``defer_mb``).
+
 Each map of the atlas is refined on its own: a frame is searched only from the keyframes of
 the map its pose is in (after merges), with that map's points, and each map's first keyframe
 holds its gauge in the BA. A frame the pass cannot re-locate keeps its tracked pose — a posed
@@ -883,14 +886,19 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             alias[a] = b
             n_fused += 1
 
-    def process(item: _Item, alone: bool = False) -> None:
-        """Re-match one frame; ``alone``: nothing else runs (the pool's threads are idle and search for it)."""
+    def grid(item: _Item) -> bool:
+        """A non-keyframe of the BA's even spread (also searched from revisits)."""
+        return item.kf < 0 and revisit_every > 0 and posed_order[item.rec] % revisit_every == 0
+
+    def process(item: _Item, alone: bool = False, own: list[tuple[int, int, np.ndarray]] | None = None) -> None:
+        """Re-match one frame; ``alone``: nothing else runs (the pool's threads are idle and search for it).
+        ``own``: the keyframe images to search it from (default: those kept for its map now)."""
         nonlocal n_new_kf_obs, n_remeasured
         ex = pool if alone else None
         if item.gray is None:       # a non-keyframe's image is normalised here, in the re-matching threads
             item.gray, item.prepared = _normalize(item.prepared, klt_sigma), None
-        own = list(refs.get(item.segment, ()))
-        on_grid = item.kf < 0 and revisit_every > 0 and posed_order[item.rec] % revisit_every == 0
+        own = list(refs.get(item.segment, ())) if own is None else own
+        on_grid = grid(item)
         if item.kf >= 0 or on_grid:
             own += revisit.references(item, {r[0] for r in own})
         fast = item.kf < 0 and 0 <= fast_levels < matcher.levels
@@ -961,19 +969,61 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             e = j + 1                            # batch[j:e]: one keyframe, or a run of other frames
             while batch[j].kf < 0 and e < len(batch) and batch[e].kf < 0:
                 e += 1
-            if pool is None or e - j == 1:
-                for it in batch[j:e]:
-                    process(it, alone=True)
-            else:
-                futures = [pool.submit(process, it) for it in batch[j:e]]
-                try:
-                    for fu in futures:
-                        fu.result()
-                finally:                          # an error or Ctrl-C: the rest is not started
-                    for fu in futures:
-                        fu.cancel()
+            run = batch[j:e] if batch[j].kf >= 0 else [it for it in batch[j:e] if not later(it)]
+            run_all(run)
             j = e
 
+    def run_all(items: list[_Item], own: list[list[tuple[int, int, np.ndarray]]] | None = None) -> None:
+        """``process`` the items: one alone, several (non-keyframes) over the threads."""
+        if pool is None or len(items) == 1:
+            for n, it in enumerate(items):
+                process(it, alone=True, own=None if own is None else own[n])
+            return
+        futures = [pool.submit(process, it, False, None if own is None else own[n]) for n, it in enumerate(items)]
+        try:
+            for fu in futures:
+                fu.result()
+        finally:                                  # an error or Ctrl-C: the rest is not started
+            for fu in futures:
+                fu.cancel()
+
+    def later(item: _Item) -> bool:
+        """True for a non-keyframe outside the BA, whose search waits for the global BA (``defer_mb``).
+
+        Such a frame's observations serve its own final pose only (the BA takes keyframes and its
+        even spread of frames, ``grid``), so it is searched after the pass, from the same keyframe
+        images (kept for it), while the BA is solved in the local-BA child: the single-threaded
+        solve leaves a core idle that these searches then use. It then sees the map as the pass left it
+        (more observations, fused points) instead of as it was at its turn. At most ``defer_mb`` of
+        such frames' images are kept for that (the rest is searched in turn, as before); a frame
+        whose observations would not be kept at all (``max_stored_frames``) is not searched.
+        Decided in order on the main thread: the same frames wait whatever the threads do."""
+        nonlocal deferred_bytes
+        if item.kf >= 0 or grid(item):
+            return False
+        if posed_order[item.rec] % store_every:
+            return True                           # its observations would not be kept
+        img = item.prepared if item.gray is None else item.gray
+        if deferred_bytes + img.nbytes > defer_bytes:
+            return False
+        deferred_bytes += img.nbytes
+        deferred.append((item, list(refs.get(item.segment, ()))))
+        return True
+
+    def late() -> None:
+        """Search the frames ``later`` kept back (on the map as the pass left it; beside the global BA)."""
+        nonlocal t_late, c_late
+        ts, cs = time.perf_counter(), time.process_time()
+        nonlocal n_late
+        items = list(deferred)
+        deferred.clear()
+        n_late += len(items)
+        run_all([it for it, _ in items], [o for _, o in items])
+        t_late += time.perf_counter() - ts
+        c_late += time.process_time() - cs
+
+    deferred: list[tuple[_Item, list[tuple[int, int, np.ndarray]]]] = []   # (frame, its keyframe images): ``later``
+    deferred_bytes, defer_bytes, t_late, c_late, n_late = 0, int(float(cfg["defer_mb"]) * 2 ** 20), 0.0, 0.0, 0
     n_threads = int(cfg.get("threads", 1))
     pool = ThreadPoolExecutor(n_threads, thread_name_prefix="vbm-refine") if n_threads > 1 else None
     try:   # the pool is shut down however the pass ends (an error, Ctrl-C)
@@ -1007,31 +1057,34 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
         ts = time.perf_counter()
         drain(True)
         t_match += time.perf_counter() - ts
+
+        ts = time.perf_counter()
+        n_kf_found = 0
+        if bool(cfg["all_keyframes"]):
+            n_kf_found, pairs = search_all_keyframes(m, slam.fe, cfg)
+            fuse(pairs)
+        t_search = time.perf_counter() - ts
+
+        # fused points: their frame observations follow the surviving twin
+        if alias:
+            to = np.arange(m.n_points)
+            for a in alias:
+                b = a
+                while b in alias:
+                    b = alias[b]
+                to[a] = b
+            for i, (pid, xn) in list(frame_obs.items()):
+                frame_obs[i] = _dedupe(to[pid], xn)
+
+        t_ba0 = time.perf_counter()
+        if not grid_frames:                # the BA then takes its frames from all: these among them
+            late()
+        ba = _global_ba(slam, frame_obs, start_T, cfg, grid_frames, ba_worker, beside=late)
+        late()                             # (a BA that did not run: none left otherwise)
+        t_ba = time.perf_counter() - t_ba0
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-
-    ts = time.perf_counter()
-    n_kf_found = 0
-    if bool(cfg["all_keyframes"]):
-        n_kf_found, pairs = search_all_keyframes(m, slam.fe, cfg)
-        fuse(pairs)
-    t_search = time.perf_counter() - ts
-
-    # fused points: their frame observations follow the surviving twin
-    if alias:
-        to = np.arange(m.n_points)
-        for a in alias:
-            b = a
-            while b in alias:
-                b = alias[b]
-            to[a] = b
-        for i, (pid, xn) in list(frame_obs.items()):
-            frame_obs[i] = _dedupe(to[pid], xn)
-
-    t_ba0 = time.perf_counter()
-    ba = _global_ba(slam, frame_obs, start_T, cfg, grid_frames, ba_worker)
-    t_ba = time.perf_counter() - t_ba0
 
     # every frame's pose against the final map
     ts = time.perf_counter()
@@ -1057,8 +1110,10 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             "ba_child_cpu_s": round(child_cpu, 3) if ba["in_child"] else None,
             "timings_s": {"new_points": round(t_new, 3), "rematch": round(t_match, 3),
                           "all_keyframes_search": round(t_search, 3), "bundle_adjustment": round(t_ba, 3),
+                          "rematch_beside_ba": round(t_late, 3), "rematch_beside_ba_cpu": round(c_late, 3),
                           "pose_refinement": round(t_pose, 3)},
-            "frames_rematched": n_posed, "frames_with_stored_observations": len(frame_obs),
+            "frames_rematched": n_posed, "frames_rematched_beside_ba": n_late,
+            "frames_with_stored_observations": len(frame_obs),
             "frames_in_ba": ba["frames"], "ba_observations": ba["observations"],
             "ba_outliers_removed": ba["outliers"], "ba_iterations": ba["iterations"], "new_keyframe_observations": n_new_kf_obs,
             "all_keyframes_observations": n_kf_found, "keyframe_observations_remeasured": n_remeasured,
@@ -1075,9 +1130,14 @@ def _dedupe(pid: np.ndarray, xn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], poses: dict[int, np.ndarray],
-               cfg: dict[str, Any], preferred: set[int] | None = None, worker: Any = None) -> dict[str, Any]:
+               cfg: dict[str, Any], preferred: set[int] | None = None, worker: Any = None,
+               beside: Any = None) -> dict[str, Any]:
     """One BA over all keyframes (each segment's first fixed) and a spread subset of frames,
     solved by ``worker`` (a ``BAWorker``) when given and alive, else in this process.
+
+    ``beside``: a function run while the first solve is in the child (before it, when solved
+    here), which may read the map and add to ``frame_obs`` / ``poses`` (not the BA's frames):
+    the problem is built before it runs and the map changes only after it returns.
 
     The frames are taken from ``preferred`` when it holds any (those also searched from revisits:
     their observations tie a place's two passes together), else from all with observations.
@@ -1146,11 +1206,20 @@ def _global_ba(slam: Any, frame_obs: dict[int, tuple[np.ndarray, np.ndarray]], p
         sol = None
         if worker is not None:
             try:
-                sol = worker.solve(pb)
+                worker.submit(pb)
+                try:
+                    if beside is not None:
+                        beside()
+                finally:
+                    got = worker.collect()      # (also after an error in beside: the child's reply is read)
+                sol = got[1] if got is not None else None
             except (RuntimeError, OSError, EOFError):   # the child is gone: solved here instead
                 worker = None
         if sol is None:
+            if beside is not None:
+                beside()                        # (a no-op when it ran already)
             sol = solve_problem(pb)
+        beside = None
         n_iter += sol.iterations
         n_outliers += apply_solution(m, pb, sol, float(cfg["ba_outlier_px"]), rf).n_outliers
         frame_T = {-1 - int(k): sol.T_cw[n] for n, k in enumerate(ids) if k < 0}
