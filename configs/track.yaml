@@ -386,8 +386,10 @@ registration:                   # after the last frame (recorded input): every f
 stills:                         # stills mode (vbm/slam/stills.py): after tracking, recorded input at <= max_rate_hz of which
                                 # tracking's main map posed < min_main_fraction is registered by pycolmap's incremental
                                 # mapper from RootSIFT on the illumination-normalised image, sequential pairs verified by
-                                # pycolmap; kept (segments, trajectory, map, colmap/) if its largest model holds more frames
-                                # than tracking's main map, and then the offline refinement does not run (COLMAP's BA is it)
+                                # pycolmap; kept (segments, trajectory, map, colmap/) if it poses more frames over all its
+                                # models (of >= min_model_size) than tracking over its maps and its largest model is no
+                                # smaller than tracking's main map (vbm.slam.stills.choose); then the offline refinement
+                                # does not run (COLMAP's BA is it)
   enabled: true
   max_rate_hz: 2.0              # photo-mode stills and low frame rates (1 fps reef survey: 1 map, never runs)
   min_main_fraction: 0.9        # tracking's main map posed at least this fraction of the frames: no SfM
@@ -560,6 +562,8 @@ loop_closing:
   ba_iterations: 15             # global BA iterations right after a correction
   final_merge: true             # at the end, try every remaining pair of maps (newer into older) by place recognition
   final_candidates: 10          # keyframes of the older map proposed by place recognition per keyframe there
+  final_standardised: true      # ranked by the score over the candidate's typical score against other maps (its mean and
+                                # spread): 1 fps reef survey seed 0, return line's true overlaps ranked 22-62nd -> 0-8th
   pose_graph:                   # essential-graph optimisation of the keyframes' Sim(3) before the global BA
     enabled: true               # false: only spread the loop's Sim(3) along the keyframes since the loop end
     min_shared: 100             # covisibility edges need this many shared points (ORB-SLAM's 100)

@@ -188,6 +188,31 @@ def test_vocabulary_finds_the_same_place():
     assert best[0][0] == 3
 
 
+def test_a_keyframe_that_scores_high_against_anything_does_not_hide_the_true_match():
+    """A hub (every common seabed word) beats the true match by the plain score; standardised by each
+    candidate's typical score against the other maps' keyframes, the true match comes first."""
+    from vbm.slam.bow import BowVector, Vocabulary
+
+    def vec(words: np.ndarray) -> BowVector:
+        w = np.array(sorted(words.tolist()), np.int32)
+        return BowVector(w, np.full(len(w), 1.0 / len(w), np.float32))
+    rng = np.random.default_rng(0)
+    common = np.arange(50)
+    voc = Vocabulary({"words": 100, "min_word_distance": 40})
+    voc.vectors[0] = vec(common)                                                   # the hub
+    voc.vectors[1] = vec(np.r_[rng.choice(common, 12, replace=False), 60 + np.arange(10)])   # the true match
+    for k in [*range(2, 12), *range(100, 120)]:          # the old map's other keyframes, then other maps'
+        voc.vectors[k] = vec(rng.choice(common, 25, replace=False))
+    q = vec(np.r_[rng.choice(common, 25, replace=False), 60 + np.arange(10)])
+    old = set(range(12))
+    raw = max(old, key=lambda k: Vocabulary.score(q, voc.vectors[k]))
+    assert raw == 0
+    typical = voc.typical_scores(sorted(old), list(range(100, 120)))
+    best = voc.query_standardised(q, 3, old, typical)
+    assert best[0][0] == 1 and best[0][1] > 3.0
+    assert voc.query_standardised(q, 3, old, typical, min_score=0.9) == []
+
+
 def test_statistical_outlier_removal_matches_open3d():
     import open3d as o3d
 

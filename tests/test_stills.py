@@ -8,7 +8,7 @@ import numpy as np
 
 from vbm.geometry.umeyama import umeyama_alignment
 from vbm.slam.run import default_config
-from vbm.slam.stills import frame_rate, wanted
+from vbm.slam.stills import choose, frame_rate, wanted
 from vbm.slam.synthetic import PlanarClip, look_down_pose
 
 
@@ -28,6 +28,21 @@ def test_wanted_only_for_low_rate_input_tracking_posed_too_little_of():
     assert wanted(1.0, 220, 44, sc)[0]                       # the pool sequence: 44 of 220 posed
     assert not wanted(1.0, 220, 44, {**sc, "enabled": False})[0]
     assert abs(frame_rate(np.arange(10) * 1.0) - 1.0) < 1e-9
+
+
+def test_the_sfm_replaces_tracking_only_where_it_poses_more_and_its_largest_model_is_no_smaller():
+    # the 1 fps reef survey seed 0: tracking posed every frame in 9 maps (main 187), the SfM 260 in 5 (largest 246)
+    assert not choose([187, 60, 9, 6, 5, 5, 4, 3, 2], [246, 6, 4, 2, 2], 3)[0]
+    # the pool proxy: tracking's maps of 2-7 frames, the SfM's two models of every still
+    assert choose([7, 5, 4, 3, 2, 2, 2], [122, 98], 3)[0]
+    assert choose([2], [31, 23, 18, 15], 3)[0]
+    assert not choose([100], [60, 30, 5], 3)[0]          # more frames, but a smaller largest model
+    assert not choose([100, 50], [120, 20], 3)[0]        # a larger largest model, but fewer frames
+    assert not choose([50, 50], [50, 50], 3)[0]          # ties: tracking
+    assert choose([50, 50], [100], 3)[0]                 # as many frames, in one model
+    assert choose([2, 2, 2], [3], 3)[0]                  # maps of fewer than min_size frames do not count
+    keep, why = choose([187, 60, 9, 6], [246, 6], 3)
+    assert not keep and why.startswith("tracking") and "262 in 4 maps" in why
 
 
 def test_stills_under_moving_light_are_registered_whole(tmp_path):

@@ -404,11 +404,13 @@ class Atlas:
         global BA around the two keyframes). True if a merge happened.
 
         Each keyframe of the newer map proposes ``final_candidates`` of the older one by bag of
-        words (offline there is time for more than tracking's ``candidates``: on a lawn-mower survey
-        the neighbouring line's keyframes, seen turned by 180° and from another altitude, rank
-        10th–60th of the map's by appearance) plus the ones nearest in time, and the Sim(3) is checked
-        by ``final_sim3_check`` (reprojection). A keyframe pair verified once is not verified again
-        when a merge restarts the pass."""
+        words (offline there is time for more than tracking's ``candidates``) plus the ones nearest in
+        time, and the Sim(3) is checked by ``final_sim3_check`` (reprojection). The older map's
+        keyframes are ranked by their score standardised by their own typical score against the
+        other maps' keyframes (``Vocabulary.query_standardised``): by the plain score, on a
+        lawn-mower survey the neighbouring line's keyframes, seen turned by 180° and from another
+        altitude, rank 10th–60th of the map's behind keyframes that score high against anything.
+        A keyframe pair verified once is not verified again when a merge restarts the pass."""
         lc = self.cfg["loop_closing"]
         m = self.map
         if not voc.ready:
@@ -416,8 +418,11 @@ class Atlas:
         segs = self.segments()
         n_cand = int(lc.get("final_candidates", lc["candidates"]))
         vcfg = {**lc, "sim3_check": lc.get("final_sim3_check", lc["sim3_check"])}
+        standardised = bool(lc["final_standardised"])
         for i, old in enumerate(segs):
             old_kfs = set(self.keyframes_of(old))
+            typical = voc.typical_scores(sorted(old_kfs), [k for k in m.keyframes if k not in old_kfs]) \
+                if standardised else {}
             for new in segs[i + 1:]:
                 self.count("final", "map pairs")
                 for k in self.keyframes_of(new):
@@ -425,8 +430,12 @@ class Atlas:
                     if not v:
                         continue
                     kf = m.keyframes[k]
-                    cands = [c for c, score in voc.query(v, n_cand, only=old_kfs)
-                             if score >= float(lc["min_score"])]
+                    if standardised:
+                        cands = [c for c, _ in voc.query_standardised(v, n_cand, old_kfs, typical,
+                                                                      float(lc["min_score"]))]
+                    else:
+                        cands = [c for c, score in voc.query(v, n_cand, only=old_kfs)
+                                 if score >= float(lc["min_score"])]
                     cands += other_maps_near_in_time(m, kf, set(cands), float(lc["time_window_s"]),
                                                      int(lc["time_candidates"]), segment=old)
                     for c in cands:

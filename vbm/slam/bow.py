@@ -133,3 +133,46 @@ class Vocabulary:
         scored = sorted(((int(k), self.score(v, self.vectors[int(k)])) for k in ids.tolist()),
                         key=lambda t: (-t[1], t[0]))
         return scored[:top]
+
+    def typical_scores(self, ids: list[int], against: list[int]) -> dict[int, tuple[float, float]]:
+        """Mean and standard deviation of each keyframe's score against the keyframes ``against``
+        (those of the other maps): how much any keyframe there looks like it."""
+        out: dict[int, tuple[float, float]] = {}
+        ref = [self.vectors[k] for k in against if k in self.vectors]
+        for c in ids:
+            v = self.vectors.get(c)
+            if v is None or len(ref) < 2:
+                continue
+            s = np.array([self.score(v, r) for r in ref])
+            out[c] = (float(s.mean()), float(s.std()))
+        return out
+
+    def query_standardised(self, v: BowVector, top: int, only: set[int],
+                           typical: dict[int, tuple[float, float]], min_score: float = 0.0
+                           ) -> list[tuple[int, float]]:
+        """Best ``top`` (kf_id, standardised score) of the keyframes ``only``, ranked by how much more
+        each one resembles ``v`` than it resembles keyframes in general: (score − its mean) / its
+        standard deviation, the statistics from ``typical_scores`` (keyframes without them keep the
+        plain score's order after those with them). Raw scores below ``min_score`` are left out.
+
+        Why: a small vocabulary trained on the dive itself quantises most of a keyframe's
+        descriptors to words every keyframe of the seabed has (1 fps reef survey: ~460 of ~615
+        words shared with almost any keyframe), so some keyframes (low over fine texture, many
+        words) score high against every query — hubs — and the plain score's top ten of the other
+        map were all hubs for every keyframe of a return line: its true overlaps (60-80 % of the
+        image) ranked 22nd-62nd, none verified. Standardised by each candidate's own statistics
+        (Jégou et al. 2007's cure for hubness in retrieval) they rank 0-8th (17 of 18 keyframes)."""
+        scored = []
+        for k in only:
+            w = self.vectors.get(k)
+            if w is None:
+                continue
+            s = self.score(v, w)
+            if s < min_score:
+                continue
+            mu_sd = typical.get(k)
+            z = (s - mu_sd[0]) / max(mu_sd[1], 1e-6) if mu_sd is not None else -np.inf
+            scored.append((int(k), float(z), s))
+        scored.sort(key=lambda t: (-t[1], -t[2], t[0]))
+        return [(k, z) for k, z, _ in scored[:top]]
+

@@ -727,13 +727,14 @@ def _stills(slam: Any, open_input: Callable[[str], Any], proc: Any, cfg: dict[st
             out_dir: str | Path) -> tuple[Any, dict[str, Any]]:
     """The stills mode (``vbm.slam.stills``) when tracking posed too little of a low-rate recorded
     input: (its model if it is kept, else None; run.json's ``stills``)."""
-    from vbm.slam.stills import frame_rate, main_map_posed, register_frames, wanted
+    from vbm.slam.stills import choose, frame_rate, maps_posed, register_frames, wanted
     sc = cfg["stills"]
     if stopped:
         return None, {"used": False, "reason": "tracking stopped early"}
     recs = slam.records
     rate = frame_rate(np.array([r.timestamp for r in recs], float))
-    tracked_main = main_map_posed(slam)
+    tracked = sorted(maps_posed(slam).values(), reverse=True)
+    tracked_main = tracked[0] if tracked else 0
     run, why = wanted(rate, len(recs), tracked_main, sc)
     if not run:
         return None, {"used": False, "reason": why}
@@ -744,11 +745,9 @@ def _stills(slam: Any, open_input: Callable[[str], Any], proc: Any, cfg: dict[st
     with slam.timer("stills"):
         model = register_frames(reader, slam.fe.camera, slam.fe, sc, parent if parent.is_dir() else None)
     main = int(np.sum(model.model == 0))
-    keep = main > tracked_main
+    keep, kept = choose(tracked, list(model.info.get("models", [main])), int(sc["min_model_size"]))
     info = {"used": keep, "ran": True, "reason": why, "tracked_main_map_frames": tracked_main,
-            "sfm_largest_model_frames": main, **model.info,
-            "kept": "the SfM model (more frames in its largest model than tracking's main map)" if keep else
-            "tracking's maps (the SfM's largest model holds no more frames)"}
+            "tracked_maps_frames": tracked, "sfm_largest_model_frames": main, **model.info, "kept": kept}
     return (model if keep else None), info
 
 

@@ -25,9 +25,9 @@ where the joint model still agrees with both parts.
 
 It runs only after tracking, on recorded input whose frame rate is at most ``max_rate_hz`` and of
 which tracking's main map posed less than ``min_main_fraction`` (``wanted``), and its result is
-kept only if its largest model holds more frames than tracking's main map: on video, and on a
-low-rate sequence tracking handles (the 1 fps reef survey: one map over every frame), nothing
-changes. run.json's ``stills`` says whether it ran, why, and what it gave.
+kept only if it poses more frames than tracking over all maps and its largest model is no smaller
+than tracking's main map (``choose``): on video, and on a low-rate sequence tracking handles (the
+1 fps reef survey: every frame posed, in one map or several), nothing changes. run.json's ``stills`` says whether it ran, why, and what it gave.
 """
 from __future__ import annotations
 
@@ -758,8 +758,8 @@ def register_frames(frames: Iterable[Any], cam: Any, fe: Any, cfg: dict[str, Any
     return out
 
 
-def main_map_posed(slam: Any) -> int:
-    """Frames tracking posed in its largest map (as ``vbm.slam.run._run_data`` will number it 0)."""
+def maps_posed(slam: Any) -> dict[int, int]:
+    """Frames tracking posed in each of its maps (segment label -> frames), after registration."""
     segs: dict[int, int] = {}
     cache: dict[int, Any] = {}
     for r in slam.records:
@@ -770,7 +770,40 @@ def main_map_posed(slam: Any) -> int:
         kp = cache[r.ref_kf]
         if kp is not None:
             segs[kp[1]] = segs.get(kp[1], 0) + 1
-    return max(segs.values(), default=0)
+    return segs
+
+
+def main_map_posed(slam: Any) -> int:
+    """Frames tracking posed in its largest map (as ``vbm.slam.run._run_data`` will number it 0)."""
+    return max(maps_posed(slam).values(), default=0)
+
+
+def choose(tracked: list[int], models: list[int], min_size: int) -> tuple[bool, str]:
+    """Whether the stills mode's models replace tracking's maps: (yes/no, why, for run.json).
+
+    ``tracked`` and ``models``: frames posed per map / per model. Both are counted alike, over the
+    maps or models of at least ``min_size`` frames (the SfM discards smaller models; a 2-frame map
+    is no map either), and the SfM replaces tracking only when it is at least as good on both counts
+    and better on one of them: more frames posed in all, and a largest model no smaller than
+    tracking's main map (or as many frames and a larger largest model). Frame counts alone, largest
+    map against largest model, traded a tracked survey's main map for a less accurate SfM model that
+    held more frames while posing fewer frames in all (the 1 fps reef survey: 187 of 281 frames in
+    tracking's main map at 0.094 % of the path, every frame posed in 9 maps; the SfM's largest model
+    246 at 0.60 %, 260 posed in 5). Tracking keeps the ties: its frames are refined against the final
+    map, and where they are in several maps each one is the tracked map (and the atlas can join
+    them). Where tracking fails (stills under moving light: its maps of 2-7 frames) the SfM
+    dominates on both counts and is kept."""
+    t = sorted((int(n) for n in tracked if int(n) >= min_size), reverse=True)
+    s = sorted((int(n) for n in models if int(n) >= min_size), reverse=True)
+    t_all, s_all = sum(t), sum(s)
+    t_main, s_main = (t[0] if t else 0), (s[0] if s else 0)
+    counts = (f"the SfM {s_all} frames in {len(s)} models (largest {s_main}), tracking {t_all} in {len(t)} maps "
+              f"(main {t_main}), counting maps / models of >= {min_size} frames")
+    if (s_all > t_all and s_main >= t_main) or (s_all == t_all and s_main > t_main):
+        return True, f"the SfM model: {counts}"
+    if s_all <= t_all:
+        return False, f"tracking's maps: they pose at least as many frames ({counts})"
+    return False, f"tracking's maps: its main map is larger than the SfM's largest model ({counts})"
 
 
 def stills_run_data(slam: Any, model: StillsModel, cam: Any) -> tuple[Any, dict[str, int]]:
