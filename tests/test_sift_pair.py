@@ -111,3 +111,31 @@ def test_registration_places_a_frame_by_sift_from_its_two_posed_neighbours():
     assert np.rad2deg(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.5
     # without the record beyond its neighbour (no third view) there is no scale: nothing is placed
     assert reg.sift_view(2, px, desc, [None, poses[1], None]) is None
+
+
+def test_sift_matching_is_opencv_brute_force_knn_with_a_ratio_test():
+    """``match_sift`` (nearest two by one matrix product a block of rows at a time) keeps exactly the
+    matches OpenCV's brute-force 2-NN with Lowe's ratio and one-to-one would: descriptors of 300 points
+    seen twice with noise, among 200 others, RootSIFT-normalised; a block of 64 rows changes nothing."""
+    import cv2
+
+    from vbm.slam.local_mapping import one_to_one
+    from vbm.slam.sift_pair import match_sift
+    rng = np.random.default_rng(3)
+
+    def feats(desc: np.ndarray) -> SiftFeatures:
+        s = SiftFeatures.__new__(SiftFeatures)
+        desc = np.abs(desc)
+        s.desc = np.sqrt(desc / desc.sum(1, keepdims=True)).astype(np.float32)
+        s.px = rng.uniform(0, 640, (len(desc), 2))
+        return s
+    common = rng.gamma(0.5, 1.0, (300, 128))
+    a = feats(np.r_[common + rng.normal(0, 0.05, common.shape), rng.gamma(0.5, 1.0, (200, 128))])
+    b = feats(np.r_[rng.gamma(0.5, 1.0, (150, 128)), common + rng.normal(0, 0.05, common.shape)])
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.desc, b.desc, k=2)
+    ok = [p for p in knn if p[0].distance < 0.8 * p[1].distance]
+    want = one_to_one([p[0].queryIdx for p in ok], [p[0].trainIdx for p in ok], [p[0].distance for p in ok])
+    for block in (1024, 64):
+        got = match_sift(a, b, 0.8, block=block)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    assert len(want[0]) > 250 and np.all(want[1] == want[0] + 150)
