@@ -182,6 +182,10 @@ wide_baseline:                  # ORB descriptor tracking when KLT cannot follow
   min_inliers: 30               # PnP inliers to accept a wide-baseline pose
   refine_radius_px: 10.0        # TrackLocalMap: search window around each point projected by the found pose (px)
   refine_ratio: 0.9             # its best / second-best Hamming ratio
+  max_turn_deg: 5.0             # a thin KLT pose neither the local-map search nor descriptors confirmed, turning more than
+                                # this from the motion model's prediction, is solved again with that rotation as a prior:
+                                # a strip of overlap at one image edge (low frame rates) barely fixes the rotation about it
+  turn_prior_deg: 2.0           # that prior's sigma (deg), against a 1 px reprojection noise
   min_added: 10                 # a thin KLT frame keeps its KLT tracks when TrackLocalMap re-finds fewer points than this
   epipolar_px: 2.0              # candidate tracks re-found within this distance of their epipolar line (px)
   epipolar_ratio: 0.8           # best / second-best Hamming ratio among the keypoints near that line

@@ -33,7 +33,7 @@ from vbm.slam.map import KeyFrame, Map
 from vbm.slam.optimizer import BAWorker, apply_solution, bundle_adjust
 from vbm.slam.relocalizer import Relocalization, match_descriptors, relocalize
 from vbm.slam.tracking import (KLT, Tracks, estimate_pose, need_keyframe, predict_pose, project, refine_exact,
-                               refit_pose)
+                               refit_pose, rotation_angle_deg, pose_with_rotation_prior)
 from vbm.slam.wide_baseline import local_window, match_epipolar, search_by_projection, track_wide
 
 
@@ -462,6 +462,8 @@ class SlamSystem:
                                            est.n_inliers if est.ok else 0)
             if wide:
                 est, tr = self._wide_est, self.tracks
+            elif est.ok:
+                est = self._turn_prior(est, T_pred, xn[mapped], self.map.xyz[tr.pid[mapped]])
         if not est.ok:
             if bool(wc["enabled"]) and self._restart_from(self._posed_prev, rec, gray, bgr,
                                                           self._bridge_info(self._posed_prev)):
@@ -614,6 +616,26 @@ class SlamSystem:
             return out, words, time.perf_counter() - t0
 
         self._orb_pending = (index, self._orb_pool.submit(work), wide)
+
+    def _turn_prior(self, est: Any, T_pred: np.ndarray, xn: np.ndarray, X: np.ndarray) -> Any:
+        """A thin KLT pose that neither the local-map search nor descriptors confirmed, turned more
+        than ``wide_baseline.max_turn_deg`` from the motion model's prediction: solved again with
+        the prediction's rotation as a prior (``pose_with_rotation_prior``, sigma
+        ``turn_prior_deg``). At low frame rates such a frame sees the map only in a strip at one
+        edge, whose points fix the rotation about the strip barely at all; a survey, a diver or a
+        vehicle turns smoothly from one second to the next, so the motion so far is the better guess
+        in that one direction. At video rate the prediction is within a fraction of a degree and
+        the rule does not act. ``est`` when the prior solve keeps fewer than half its inliers (the
+        points then say the turn is real)."""
+        wc = self.cfg["wide_baseline"]
+        if rotation_angle_deg(est.T_cw, T_pred) <= float(wc["max_turn_deg"]):
+            return est
+        est2 = pose_with_rotation_prior(X, xn, est.T_cw, T_pred, self.fe.f, float(wc["turn_prior_deg"]),
+                                        self._pose_cfg)
+        if not est2.ok or est2.n_inliers < 0.5 * est.n_inliers:
+            return est
+        self.wide_stats["turn_prior"] += 1
+        return est2
 
     def _klt_plus_local_map(self, rec: FrameRecord, gray: np.ndarray, est: Any, tracks_before: Tracks) -> bool:
         """TrackLocalMap on top of a thin KLT pose: the local points KLT does not follow, searched by

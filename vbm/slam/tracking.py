@@ -284,6 +284,71 @@ def estimate_pose(X: np.ndarray, xn: np.ndarray, T_guess: np.ndarray | None, f: 
     return PoseEstimate(True, T, mask, int(mask.sum()))
 
 
+def pose_with_rotation_prior(X: np.ndarray, xn: np.ndarray, T_est: np.ndarray, T_prior: np.ndarray, f: float,
+                             sigma_deg: float, cfg: dict[str, Any]) -> PoseEstimate:
+    """The pose of ``X`` -> ``xn`` (normalised coordinates, K = I) that minimises the squared
+    reprojection error (px, a 1 px noise) plus ``(angle(R R_prior^T) / sigma_deg)^2``: a MAP pose
+    whose rotation leans on the motion model's ``T_prior`` only where the points cannot fix it.
+
+    Why: at low frame rates over a near-flat seabed a frame may overlap the map only in a strip
+    at one image edge (1 fps survey: 53 KLT inliers within 224 x 78 px); a plane strip fixes the
+    rotation about its long axis barely at all (it trades against the translation), so PnP can
+    turn 18 deg where the truth turns 3 deg, a few wrong tracks absorbed as inliers. A well-spread
+    set of points outweighs the prior by orders of magnitude (each degree moves every point by
+    ~f/57 px), so only the unobservable direction follows the prior. The reprojection terms are
+    Huber-weighted (scale ``outlier_px``, IRLS) so wrong tracks cannot outvote it; solved from
+    ``T_est`` and from ``T_prior``, the lower cost kept; the correspondences are then classified by
+    ``outlier_gate``. No exact-refraction step: it would drop the prior.
+    """
+    from scipy.optimize import least_squares
+    n = len(X)
+    min_inl = int(cfg["min_inliers"])
+    R0 = T_prior[:3, :3]
+    w = 1.0 / np.deg2rad(max(float(sigma_deg), 1e-3))
+    Xc = np.asarray(X, np.float64)
+    xc = np.asarray(xn, np.float64)
+
+    k = float(cfg["outlier_px"])              # Huber scale (px): wrong tracks weigh like k px, not their 20 px
+
+    def solve(T_start: np.ndarray) -> tuple[np.ndarray, float]:
+        """Huber-weighted (IRLS) reprojection + the unweighted prior, from ``T_start``: (pose, cost)."""
+        wts = np.ones(n)
+        p = np.r_[[v.ravel() for v in pose_to_rt(T_start)]].ravel()
+
+        def res(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            R = cv2.Rodrigues(q[:3])[0]
+            Y = Xc @ R.T + q[3:]
+            z = np.where(np.abs(Y[:, 2]) > 1e-9, Y[:, 2], 1e-9)
+            e = ((Y[:, :2] / z[:, None]) - xc) * f
+            return e, cv2.Rodrigues(R @ R0.T)[0].ravel() * w
+
+        for _ in range(4):
+            sw = np.sqrt(wts)[:, None]
+            p = least_squares(lambda q: np.r_[(res(q)[0] * sw).ravel(), res(q)[1]], p, method="lm",
+                              max_nfev=100).x
+            e, dr = res(p)
+            en = np.linalg.norm(e, axis=1)
+            wts = np.where(en <= k, 1.0, k / np.maximum(en, 1e-12))
+        hub = np.where(en <= k, 0.5 * en ** 2, k * (en - 0.5 * k))
+        return rt_to_pose(p[:3], p[3:]), float(hub.sum() + 0.5 * dr @ dr)
+
+    if n < max(6, min_inl):
+        return PoseEstimate(False, T_est, np.zeros(n, bool), 0)
+    T = min((solve(T_start) for T_start in (T_est, T_prior)), key=lambda s: s[1])[0]
+    xp, z = project(T, Xc)
+    err = np.linalg.norm(xp - xc, axis=1) * f
+    mask = (z > 0) & (err < outlier_gate(err[z > 0], cfg))
+    if mask.sum() < min_inl:
+        return PoseEstimate(False, T, mask, int(mask.sum()))
+    return PoseEstimate(True, T, mask, int(mask.sum()))
+
+
+def rotation_angle_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Angle (deg) of the rotation between the poses ``T_a`` and ``T_b``."""
+    c = (np.trace(T_a[:3, :3] @ T_b[:3, :3].T) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
 def outlier_gate(err: np.ndarray, cfg: dict[str, Any]) -> float:
     """Residual (px) above which a correspondence is an outlier after the pose refinement.
 
