@@ -254,10 +254,6 @@ class Frontend:
         self.to_pixels(self.normalize(px))
         if self.clahe is not None:   # the same for the CLAHE kernels (in the decode thread otherwise)
             self.clahe.warm_up()
-        # and tracking's pose refinement (vbm.slam.tracking.estimate_pose), first called in the frame loop
-        from vbm.slam.pose_gn import pose_gauss_newton
-        X = np.array([[0.0, 0.0, 2.0], [1.0, 0.0, 2.0], [0.0, 1.0, 2.0], [1.0, 1.0, 3.0]])
-        pose_gauss_newton(np.eye(4), X, X[:, :2] / X[:, 2:], 1)
 
     def preprocess(self, bgr: np.ndarray, clip: float | None = None) -> np.ndarray:
         """Grey (luminance) image at the processing size, with CLAHE; InputError on a frame of the wrong size.

@@ -19,8 +19,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from vbm.slam.pose_gn import pose_gauss_newton
-
 
 
 @dataclass
@@ -246,7 +244,7 @@ class PoseEstimate:
 
 def estimate_pose(X: np.ndarray, xn: np.ndarray, T_guess: np.ndarray | None, f: float,
                   cfg: dict[str, Any]) -> PoseEstimate:
-    """PnP-RANSAC then a pose-only least-squares refinement on the inliers (normalised coordinates, K = I)."""
+    """PnP-RANSAC then LM pose-only refinement on the inliers (normalised coordinates, K = I)."""
     n = len(X)
     min_inl = int(cfg["min_inliers"])
     if n < max(6, min_inl):
@@ -268,10 +266,9 @@ def estimate_pose(X: np.ndarray, xn: np.ndarray, T_guess: np.ndarray | None, f: 
                             0 if inl is None else len(inl))
     mask = np.zeros(n, bool)
     mask[inl.ravel()] = True
-    # the inliers' least-squares pose: OpenCV's solvePnPRefineLM's cost, by the compiled Gauss–Newton
-    # (pose_gauss_newton: ~6x less CPU, the cost as low or lower)
-    iters = int(cfg["refine_iterations"])
-    T = pose_gauss_newton(rt_to_pose(rv, tv), Xc[mask], xc[mask], iters)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, int(cfg["refine_iterations"]), 1e-10)
+    rv, tv = cv2.solvePnPRefineLM(Xc[mask], xc[mask], I3, None, rv, tv, crit)
+    T = rt_to_pose(rv, tv)
     # re-classify all correspondences with the refined pose (ORB-SLAM's pose-optimisation pass)
     xp, z = project(T, Xc)
     err = np.linalg.norm(xp - xc, axis=1) * f
@@ -280,7 +277,8 @@ def estimate_pose(X: np.ndarray, xn: np.ndarray, T_guess: np.ndarray | None, f: 
     if mask.sum() < min_inl:
         return PoseEstimate(False, T, mask, int(mask.sum()))
     if not np.array_equal(mask, inl_mask):   # the same set (~90 % of frames): already its optimum
-        T = pose_gauss_newton(T, Xc[mask], xc[mask], iters)
+        rv, tv = cv2.solvePnPRefineLM(Xc[mask], xc[mask], I3, None, rv, tv, crit)
+        T = rt_to_pose(rv, tv)
     return PoseEstimate(True, T, mask, int(mask.sum()))
 
 
