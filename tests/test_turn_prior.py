@@ -2,8 +2,13 @@
 import cv2
 import numpy as np
 
-from vbm.geometry.lie import make_pose
-from vbm.slam.tracking import estimate_pose, pose_with_rotation_prior, project, rotation_angle_deg
+from vbm.geometry.lie import make_pose, rotation_angle
+from vbm.slam.tracking import estimate_pose, pose_with_rotation_prior, project
+
+
+def rotation_angle_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    return float(np.degrees(rotation_angle(T_a[:3, :3] @ T_b[:3, :3].T)))
+
 
 CFG = {"min_inliers": 15, "outlier_px": 2.5, "max_outlier_px": 2.5}
 F = 500.0

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from vbm.geometry.lie import pose_inverse
+from vbm.geometry.lie import pose_inverse, rotation_angle
 from vbm.slam.bow import Vocabulary
 from vbm.slam.frontend import Frontend
 from vbm.slam.initializer import initialize
@@ -33,7 +33,7 @@ from vbm.slam.map import KeyFrame, Map
 from vbm.slam.optimizer import BAWorker, apply_solution, bundle_adjust
 from vbm.slam.relocalizer import Relocalization, match_descriptors, relocalize
 from vbm.slam.tracking import (KLT, Tracks, estimate_pose, need_keyframe, predict_pose, project, refine_exact,
-                               refit_pose, rotation_angle_deg, pose_with_rotation_prior)
+                               refit_pose, pose_with_rotation_prior)
 from vbm.slam.wide_baseline import local_window, match_epipolar, search_by_projection, track_wide
 
 
@@ -628,7 +628,7 @@ class SlamSystem:
         the rule does not act. ``est`` when the prior solve keeps fewer than half its inliers (the
         points then say the turn is real)."""
         wc = self.cfg["wide_baseline"]
-        if rotation_angle_deg(est.T_cw, T_pred) <= float(wc["max_turn_deg"]):
+        if np.degrees(rotation_angle(est.T_cw[:3, :3] @ T_pred[:3, :3].T)) <= float(wc["max_turn_deg"]):
             return est
         est2 = pose_with_rotation_prior(X, xn, est.T_cw, T_pred, self.fe.f, float(wc["turn_prior_deg"]),
                                         self._pose_cfg)

@@ -322,8 +322,10 @@ def pose_with_rotation_prior(X: np.ndarray, xn: np.ndarray, T_est: np.ndarray, T
 
         for _ in range(4):
             sw = np.sqrt(wts)[:, None]
-            p = least_squares(lambda q: np.r_[(res(q)[0] * sw).ravel(), res(q)[1]], p, method="lm",
-                              max_nfev=100).x
+            def weighted(q: np.ndarray) -> np.ndarray:
+                e, dr = res(q)
+                return np.r_[(e * sw).ravel(), dr]
+            p = least_squares(weighted, p, method="lm", max_nfev=100).x
             e, dr = res(p)
             en = np.linalg.norm(e, axis=1)
             wts = np.where(en <= k, 1.0, k / np.maximum(en, 1e-12))
@@ -339,12 +341,6 @@ def pose_with_rotation_prior(X: np.ndarray, xn: np.ndarray, T_est: np.ndarray, T
     if mask.sum() < min_inl:
         return PoseEstimate(False, T, mask, int(mask.sum()))
     return PoseEstimate(True, T, mask, int(mask.sum()))
-
-
-def rotation_angle_deg(T_a: np.ndarray, T_b: np.ndarray) -> float:
-    """Angle (deg) of the rotation between the poses ``T_a`` and ``T_b``."""
-    c = (np.trace(T_a[:3, :3] @ T_b[:3, :3].T) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def outlier_gate(err: np.ndarray, cfg: dict[str, Any]) -> float:
