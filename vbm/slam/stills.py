@@ -773,11 +773,6 @@ def maps_posed(slam: Any) -> dict[int, int]:
     return segs
 
 
-def main_map_posed(slam: Any) -> int:
-    """Frames tracking posed in its largest map (as ``vbm.slam.run._run_data`` will number it 0)."""
-    return max(maps_posed(slam).values(), default=0)
-
-
 def choose(tracked: list[int], models: list[int], min_size: int) -> tuple[bool, str]:
     """Whether the stills mode's models replace tracking's maps: (yes/no, why, for run.json).
 
