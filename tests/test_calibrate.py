@@ -273,3 +273,16 @@ def test_stereo_from_two_videos(chess: Path, tmp_path: Path, capsys) -> None:
     assert m, out
     assert int(m.group(1)) == 10
     assert 75 < float(m.group(2)) < 92 and float(m.group(3)) < 0.5
+
+
+def test_gopro_wide_angle_2_7k_boards(shared_data: Path) -> None:
+    """A real GoPro 2.7K wide-angle set (20 frames, 2704×1520; OpenCV's detectors find the board in 17):
+    every board found, a wide-angle model chosen by held-out error, and the focal length of OpenCV's own
+    fit on the same images (shared/data README: calibrateCamera fx 1216, fisheye.calibrate fx 1228,
+    RMS 0.53 / 0.55 px). 2026-12-18: 20 of 20 views, fisheye, RMS 0.532 px, fx 1230.1."""
+    res = calibrate([str(shared_data / "gopro_chessboard_air")], make_board("9x6", "9.35mm"), "auto")
+    assert len(res.fit.view_names) >= 17
+    assert res.fit.camera["model"] in ("fisheye", "rational")     # the lens is far beyond k1..k3 + p
+    assert res.rms < 0.6
+    assert 1205 < res.fit.camera["fx"] < 1245
+    assert abs(res.fit.camera["cx"] - 2704 / 2) < 30 and abs(res.fit.camera["cy"] - 1520 / 2) < 30
