@@ -24,7 +24,6 @@ from typing import Any, Callable, Iterable
 
 import cv2
 import numpy as np
-from numba import njit
 
 try:   # ISA-L's deflate for the PNGs (``encode_png``); without it OpenCV writes them
     from isal import isal_zlib as _isal_zlib
@@ -161,7 +160,7 @@ def encode_png(img: np.ndarray) -> bytes | None:
     a keyframe image's cost (1920×1080: 59 ms of which ~45 deflating, even with its fastest,
     run-length strategy) where ISA-L's level 1 deflate, made for speed (SIMD hashing and
     Huffman coding), takes ~20 ms for a file of the same size (1.39 vs 1.40 MB). The filter
-    (each row minus the one above, the channels reordered to RGB) is one compiled pass
+    (each row minus the one above, the channels reordered to RGB) is one vectorised pass
     (``_png_up_filter``); CRCs by zlib's ``crc32``.
     """
     if _isal_zlib is None or img.dtype != np.uint8 or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
@@ -181,27 +180,22 @@ def _png_chunk(tag: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(data, zlib.crc32(tag)) & 0xFFFFFFFF)
 
 
-@njit(cache=True, nogil=True)
 def _png_up_filter(rows: np.ndarray, channels: int) -> np.ndarray:
     """[H, 1 + W·C] uint8: each row's filter-type byte (2, "up") and its bytes minus the row above's
-    (modulo 256; the first row as it is), the channels of a BGR row reversed (PNG stores RGB)."""
+    (modulo 256; the first row as it is), the channels of a BGR row reversed (PNG stores RGB).
+
+    OpenCV's BGR→RGB copy and one numpy subtraction of the rows (uint8 wraps modulo 256): the
+    same bytes as a compiled per-pixel loop at ~1/5 of its CPU (3840×2160 ~43 → ~9 ms, 1920×1080
+    6.9 → 1.5 ms; both release the GIL)."""
     h, n = rows.shape
     out = np.empty((h, n + 1), np.uint8)
-    for y in range(h):
-        out[y, 0] = 2
-        cur = rows[y]
-        if channels == 3:
-            for x in range(0, n, 3):
-                if y == 0:
-                    out[y, 1 + x], out[y, 2 + x], out[y, 3 + x] = cur[x + 2], cur[x + 1], cur[x]
-                else:
-                    up = rows[y - 1]
-                    out[y, 1 + x] = np.uint8(cur[x + 2] - up[x + 2])
-                    out[y, 2 + x] = np.uint8(cur[x + 1] - up[x + 1])
-                    out[y, 3 + x] = np.uint8(cur[x] - up[x])
-        else:
-            for x in range(n):
-                out[y, 1 + x] = cur[x] if y == 0 else np.uint8(cur[x] - rows[y - 1, x])
+    out[:, 0] = 2
+    if h == 0 or n == 0:
+        return out
+    src = cv2.cvtColor(np.ascontiguousarray(rows).reshape(h, n // 3, 3), cv2.COLOR_BGR2RGB).reshape(h, n) \
+        if channels == 3 else rows
+    out[0, 1:] = src[0]
+    np.subtract(src[1:], src[:-1], out=out[1:, 1:])
     return out
 
 

@@ -16,6 +16,7 @@ tracked points, and the global BA refines them.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import cv2
@@ -70,6 +71,18 @@ def intensity_centroid_angles(gray: np.ndarray, px: np.ndarray, radius: int = 15
     return out
 
 
+@dataclass
+class NewPoints:
+    """Points ``find_new_points`` made, not yet in the map (``add_new_points`` adds them)."""
+
+    X: np.ndarray            # [N,3] world points
+    desc: np.ndarray         # [N,32] ORB descriptors
+    color: np.ndarray        # [N,3] colours
+    xn_kf: np.ndarray        # [N,2] their observations in the keyframe ...
+    xn_other: np.ndarray     # ... and in the other keyframe (normalised)
+    segment: int
+
+
 def densify_keyframe(m: Map, fe: Any, kf: KeyFrame, gray: np.ndarray, other: KeyFrame, other_gray: np.ndarray,
                      bgr: np.ndarray | None, cfg: dict[str, Any],
                      warp: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
@@ -82,16 +95,36 @@ def densify_keyframe(m: Map, fe: Any, kf: KeyFrame, gray: np.ndarray, other: Key
     ``warp(img, p0, pred)`` returns the template image and points warped into the other view
     (``refinement._Matcher._warped``). Returns the number of points added.
     """
+    return add_new_points(m, kf, other, find_new_points(m, fe, kf, gray, other, other_gray, bgr, cfg, warp, orb_gray))
+
+
+def add_new_points(m: Map, kf: KeyFrame, other: KeyFrame, new: NewPoints | None) -> int:
+    """Add ``find_new_points``' points to the map, observed in both keyframes; their number."""
+    if new is None:
+        return 0
+    pid = m.add_points(new.X, new.desc, new.color, segment=new.segment)
+    m.add_observations(kf, pid, new.xn_kf)
+    m.add_observations(other, pid, new.xn_other)
+    return len(pid)
+
+
+def find_new_points(m: Map, fe: Any, kf: KeyFrame, gray: np.ndarray, other: KeyFrame, other_gray: np.ndarray,
+                    bgr: np.ndarray | None, cfg: dict[str, Any],
+                    warp: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
+                    orb_gray: np.ndarray | None = None) -> NewPoints | None:
+    """``densify_keyframe``'s points without adding them: it only reads the map (and ``warp``'s
+    counter), so it can run beside work that reads the map too (the refinement's re-matching of
+    the frames before ``kf``); None when there are none."""
     sel = m.alive[kf.pids]
     pids, xn = kf.pids[sel], kf.xn[sel]
     if len(pids) < 10:
-        return 0
+        return None
     f = float(fe.f)
     px_known = fe.to_pixels(xn)
     corners = corners_to_add(gray, px_known, int(cfg["new_points_per_keyframe"]), float(cfg["new_points_spacing_px"]),
                              float(cfg["new_points_quality"]), float(cfg["margin_px"]))
     if len(corners) < 8:
-        return 0
+        return None
     # each corner's point at the local depth of the map, projected into the other keyframe
     _, z_known = project(kf.T_cw, m.xyz[pids])
     ok = z_known > 0
@@ -107,7 +140,7 @@ def densify_keyframe(m: Map, fe: Any, kf: KeyFrame, gray: np.ndarray, other: Key
     keep = front & fe.in_image(pred, float(cfg["margin_px"]))
     corners, xn_c, pred = corners[keep], xn_c[keep], pred[keep]
     if len(corners) < 8:
-        return 0
+        return None
     win = (int(cfg["klt_window"]),) * 2
     levels = int(cfg["new_points_klt_levels"])
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
@@ -124,12 +157,12 @@ def densify_keyframe(m: Map, fe: Any, kf: KeyFrame, gray: np.ndarray, other: Key
     good = (st.ravel() == 1) & (stb.ravel() == 1) & fe.in_image(p1, float(cfg["margin_px"])) & \
         (np.linalg.norm(pb.reshape(-1, 2) - corners, axis=1) < float(cfg["new_points_forward_backward_px"]))
     if good.sum() < 8:
-        return 0
+        return None
     corners, xn_c, xn_o = corners[good], xn_c[good], fe.normalize(p1[good])
     X, ok, _ = checked_triangulation(kf.T_cw, other.T_cw, xn_c, xn_o, float(cfg["outlier_px"]) / f,
                                      np.radians(float(cfg["new_points_min_parallax_deg"])))
     if not ok.any():
-        return 0
+        return None
     # ORB descriptors (the all-keyframes search and loop closing match points by them); a corner
     # too near the border for ORB's patch gets none and is not added
     og = gray if orb_gray is None else orb_gray
@@ -138,12 +171,9 @@ def densify_keyframe(m: Map, fe: Any, kf: KeyFrame, gray: np.ndarray, other: Key
            for j, ((u, v), a) in enumerate(zip(corners[ok].tolist(), angles.tolist()))]
     kps, desc = fe.orb.compute(og, kps)
     if desc is None or not len(kps):
-        return 0
+        return None
     idx = np.flatnonzero(ok)[[kp.class_id for kp in kps]]
     if bgr is None:         # tracking's prepared grey frame only (the input is not read again): its grey
         bgr = cv2.cvtColor(og, cv2.COLOR_GRAY2BGR)
     color = fe.colors(bgr, corners[idx])
-    new = m.add_points(X[idx], desc, color, segment=kf.segment)
-    m.add_observations(kf, new, xn_c[idx])
-    m.add_observations(other, new, xn_o[idx])
-    return len(new)
+    return NewPoints(X[idx], desc, color, xn_c[idx], xn_o[idx], kf.segment)

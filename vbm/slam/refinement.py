@@ -45,7 +45,7 @@ from numba import njit
 from scipy.spatial import cKDTree
 
 from vbm.geometry.lie import pose_inverse
-from vbm.slam.densify import densify_keyframe
+from vbm.slam.densify import add_new_points, find_new_points
 from vbm.slam.loop_closing import fuse_points
 from vbm.slam.map import Map
 from vbm.slam.optimizer import BAProblem, apply_solution, solve_problem
@@ -969,9 +969,37 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             e = j + 1                            # batch[j:e]: one keyframe, or a run of other frames
             while batch[j].kf < 0 and e < len(batch) and batch[e].kf < 0:
                 e += 1
-            run = batch[j:e] if batch[j].kf >= 0 else [it for it in batch[j:e] if not later(it)]
-            run_all(run)
+            if batch[j].kf >= 0:
+                settle()                         # a keyframe changes the map: the frames before it are done
+                run_all(batch[j:e])
+            else:
+                start([it for it in batch[j:e] if not later(it)])
             j = e
+        if everything:
+            settle()
+
+    def start(items: list[_Item]) -> None:
+        """Re-match non-keyframes over the threads without waiting for them (``settle`` does): they
+        only read the map, so the main thread meanwhile goes on to the next keyframe's image and new
+        points (``find_new_points``, which only reads it too), and waits for them before anything
+        changes the map. Each is given the keyframe images kept for its map now, as it would see
+        them if it ran now (the main thread adds the next keyframe's meanwhile)."""
+        if pool is None:
+            run_all(items)
+            return
+        for it in items:
+            outstanding.append(pool.submit(process, it, False, list(refs.get(it.segment, ()))))
+
+    def settle() -> None:
+        """Wait for the re-matching ``start`` started (its first error raised, the rest cancelled)."""
+        try:
+            while outstanding:
+                outstanding[0].result()
+                outstanding.pop(0)
+        finally:
+            for fu in outstanding:
+                fu.cancel()
+            outstanding.clear()
 
     def run_all(items: list[_Item], own: list[list[tuple[int, int, np.ndarray]]] | None = None) -> None:
         """``process`` the items: one alone, several (non-keyframes) over the threads."""
@@ -1026,6 +1054,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     deferred_bytes, defer_bytes, t_late, c_late, n_late = 0, int(float(cfg["defer_mb"]) * 2 ** 20), 0.0, 0.0, 0
     n_threads = int(cfg.get("threads", 1))
     pool = ThreadPoolExecutor(n_threads, thread_name_prefix="vbm-refine") if n_threads > 1 else None
+    outstanding: list[Any] = []          # non-keyframes being re-matched (``start``, ``settle``)
     try:   # the pool is shut down however the pass ends (an error, Ctrl-C)
         for fr in frames:
             i = rec_of.get(int(fr.index))
@@ -1039,16 +1068,24 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             # is processed (by the re-matching threads, beside each other: the same image either way)
             gray = search_image(slam.fe, fr, klt_image, klt_sigma) if is_kf or prepared is None else None
             if is_kf:
-                own_refs = refs.setdefault(seg, deque(maxlen=n_refs))
+                own_refs = list(refs.get(seg, ()))
+                found = None
                 if new_points and own_refs:
                     ts = time.perf_counter()
                     kp, _, gp = own_refs[-1]
                     orb_gray = gray if klt_image == "tracking" else search_image(slam.fe, fr, "tracking", klt_sigma)
-                    n_new_points += densify_keyframe(m, slam.fe, m.keyframes[k], gray, m.keyframes[kp], gp, fr.image,
-                                                     cfg, matcher._warped, orb_gray)
-                    revisit.changed()
+                    # beside the re-matching of the frames before the previous keyframe (``start``)
+                    found = find_new_points(m, slam.fe, m.keyframes[k], gray, m.keyframes[kp], gp, fr.image,
+                                            cfg, matcher._warped, orb_gray)
                     t_new += time.perf_counter() - ts
-                own_refs.append((k, int(fr.index), gray))
+                ts = time.perf_counter()
+                settle()
+                t_match += time.perf_counter() - ts
+                if found is not None:
+                    n_new_points += add_new_points(m, m.keyframes[k], m.keyframes[kp], found)
+                if new_points and own_refs:
+                    revisit.changed()
+                refs.setdefault(seg, deque(maxlen=n_refs)).append((k, int(fr.index), gray))
                 revisit.add(k, int(fr.index), gray)
             pending.append(_Item(i, int(fr.index), gray, poses[i], k, seg, prepared if gray is None else None))
             ts = time.perf_counter()
@@ -1082,21 +1119,28 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
         ba = _global_ba(slam, frame_obs, start_T, cfg, grid_frames, ba_worker, beside=late)
         late()                             # (a BA that did not run: none left otherwise)
         t_ba = time.perf_counter() - t_ba0
+
+        # every frame's pose against the final map
+        ts = time.perf_counter()
+        # (the BA's frames too, from their BA pose: the BA took an even subset of their observations,
+        # ba_frame_observations; with all of them, 1080p survey 0.1877 -> 0.1868 mm ATE)
+        refined: dict[int, np.ndarray] = dict(ba.pop("frame_T"))
+
+        def final_pose(i: int) -> tuple[np.ndarray, np.ndarray]:
+            pid, xn = frame_obs[i]
+            ok = m.alive[pid]
+            return refine_pose(refined.get(i, start_T[i]), m.xyz[pid[ok]], xn[ok].astype(float), f, outlier_px,
+                               refraction=rf)
+        # each frame on its own (the map is final, a frame's start is its own BA or pass pose): over the
+        # re-matching threads (the compiled Gauss-Newton releases the GIL), the results in order as one thread's
+        order_ = list(frame_obs)
+        results = list(pool.map(final_pose, order_)) if pool is not None else [final_pose(i) for i in order_]
+        for i, (T, inl) in zip(order_, results):
+            if inl.sum() >= min_obs:
+                refined[i] = T
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-
-    # every frame's pose against the final map
-    ts = time.perf_counter()
-    # (the BA's frames too, from their BA pose: the BA took an even subset of their observations,
-    # ba_frame_observations; with all of them, 1080p survey 0.1877 -> 0.1868 mm ATE)
-    refined: dict[int, np.ndarray] = dict(ba.pop("frame_T"))
-    for i, (pid, xn) in frame_obs.items():
-        ok = m.alive[pid]
-        T, inl = refine_pose(refined.get(i, start_T[i]), m.xyz[pid[ok]], xn[ok].astype(float), f, outlier_px,
-                              refraction=rf)
-        if inl.sum() >= min_obs:
-            refined[i] = T
     for k, kf in m.keyframes.items():      # keyframes' own records take the keyframe pose
         i = rec_of.get(kf.frame)
         if i is not None and int(seg_of[i]) == kf.segment:
