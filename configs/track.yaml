@@ -387,7 +387,7 @@ registration:                   # after the last frame (recorded input): every f
                                 # measures it, and 24 free lengths at speed_sigma absorbed the closure (seed 1's turn:
                                 # 0.73-1.21 x the prior, the truth 0.98-1.03; a survey's speed is steady a step apart)
 
-stills:                         # stills mode (vbm/slam/stills.py): after tracking, recorded input at <= max_rate_hz of which
+stills:                         # stills mode (vbm/slam/stills/): after tracking, recorded input at <= max_rate_hz of which
                                 # tracking's main map posed < min_main_fraction is registered by pycolmap's incremental
                                 # mapper from RootSIFT on the illumination-normalised image, sequential pairs verified by
                                 # pycolmap; kept (segments, trajectory, map, colmap/) if it poses more frames over all its

@@ -5,6 +5,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from vbm.geometry.umeyama import umeyama_alignment
 from vbm.slam.run import default_config
@@ -47,7 +48,8 @@ def test_the_sfm_replaces_tracking_only_where_it_poses_more_and_its_largest_mode
 
 def test_stills_under_moving_light_are_registered_whole(tmp_path):
     """12 stills 1 s apart, 0.22 m apart at 1.1-1.3 m over a textured floor, each under a light net of its
-    own: the stills mode registers them all in one model, at their true positions up to a Sim(3)."""
+    own: the stills mode registers them all in one model, at their true positions up to a Sim(3); given
+    the altitude of the first still (--altitude 1.2), that model is in metres and run.json says so."""
     from vbm.camera.pinhole import PinholeCamera
     from vbm.io.camera_file import save_camera
     from vbm.slam import track_video
@@ -65,7 +67,7 @@ def test_stills_under_moving_light_are_registered_whole(tmp_path):
         cv2.imwrite(str(folder / f"IMG_{i:04d}.jpg"), np.clip(img, 0, 255).astype(np.uint8))
     save_camera(tmp_path / "camera.yaml", cam)
     # tracking may pose much of this clip: the stills mode is made to run whatever it posed
-    cfg = {"stills": {"min_main_fraction": 1.01}, "outputs": {"colmap_images": False}}
+    cfg = {"stills": {"min_main_fraction": 1.01}, "outputs": {"colmap_images": False}, "scale": {"altitude_m": 1.2}}
     out = tmp_path / "run"
     track_video(str(folder), tmp_path / "camera.yaml", cfg, out, fps=1.0)
     info = json.loads((out / "run.json").read_text())
@@ -78,6 +80,13 @@ def test_stills_under_moving_light_are_registered_whole(tmp_path):
     R, tr, s = umeyama_alignment(est, ref, with_scale=True)
     err = np.linalg.norm((s * (R @ est.T)).T + tr - ref, axis=1)
     assert np.sqrt(np.mean(err ** 2)) < 0.02                 # metres, over a 2.4 m path
+    sc = info["scale"]
+    assert sc["metric"] and sc["source"] == "altitude", sc
+    # in metres, where the model's first still (as tracking's first keyframe) is at the given altitude: its true
+    # height, over the floor, is 1.2 m for still 0 (the model may start a still or two later, 1.21-1.26 m)
+    first = sc["stills_models"][0]["first_frame"]
+    assert first == int(t["frame"].to_numpy(int)[main].min())
+    assert abs(s * 1.2 / T_wc[first, 2, 3] - 1.0) < 0.03, (s, first)
 
 
 def _floor_views(T_wc: np.ndarray, f: float, c: np.ndarray, n_pts: int = 400, seed: int = 0):
@@ -89,6 +98,13 @@ def _floor_views(T_wc: np.ndarray, f: float, c: np.ndarray, n_pts: int = 400, se
         Xc = (X - T[:3, 3]) @ T[:3, :3]
         out.append(f * Xc[:, :2] / Xc[:, 2:3] + c)
     return out
+
+
+def _still(i: int, px: np.ndarray):
+    """A still of keypoints ``px`` [K,2] without descriptors (what the checks and the database use)."""
+    from vbm.slam.stills.features import StillsFeatures
+    return StillsFeatures(i, float(i), np.asarray(px, np.float32), np.zeros((len(px), 128), np.uint8),
+                          np.zeros((len(px), 3), np.uint8))
 
 
 class _Normalise:
@@ -104,10 +120,10 @@ def test_a_pair_only_a_fundamental_matrix_explains_is_refused():
     refused even where RANSAC finds enough F inliers among them; true matches of a floor are kept."""
     from vbm._pycolmap import pycolmap
     from vbm.camera.pinhole import PinholeCamera
-    from vbm.slam.stills import _colmap_camera, verify_pair
+    from vbm.slam.stills.matching import colmap_camera, verify_pair
 
     cam = PinholeCamera(640, 360, 400.0, 400.0, 319.5, 179.5)
-    pc = _colmap_camera(cam)
+    pc = colmap_camera(cam)
     opt = pycolmap.TwoViewGeometryOptions()
     opt.ransac.random_seed = 0
     T = np.array([look_down_pose(0.0, 0.0, 1.2), look_down_pose(0.3, 0.05, 1.2, yaw=0.1)])
@@ -130,8 +146,7 @@ def test_a_model_contradicting_another_on_shared_stills_is_refused():
     later stills at one place: what a wrong homography decomposition grown by PnP gave on the pool
     proxy at 0.5 Hz). The collapsed one is refused, whichever comes first; a model that only differs
     by a Sim(3) is kept."""
-    from vbm.slam.sift_pair import SiftFeatures
-    from vbm.slam.stills import StillsFeatures, refuse_conflicting_models
+    from vbm.slam.stills.checks import refuse_conflicting_models
 
     f, c = 400.0, np.array([319.5, 179.5])
     n = 10
@@ -139,9 +154,7 @@ def test_a_model_contradicting_another_on_shared_stills_is_refused():
     px = _floor_views(T, f, c)
     stills = []
     for i in range(n):
-        s = SiftFeatures.__new__(SiftFeatures)
-        s.px, s.desc = px[i], np.zeros((len(px[i]), 128), np.float32)
-        stills.append(StillsFeatures(i, float(i), s, np.zeros((len(px[i]), 3), np.uint8)))
+        stills.append(_still(i, px[i]))
     idx = np.arange(len(px[0]))
     pairs = {(i, j): (idx, idx) for i in range(n) for j in range(i + 1, min(n, i + 4))}
     cfg = {"max_overlap_misfit": 0.5, "verify_max_error_px": 4.0}
@@ -169,8 +182,7 @@ def _synthetic_database(tmp_path, n: int = 14, seed: int = 0):
     pair inliers, camera-to-world [n,4,4], the stills, the mapper's config)."""
     from vbm._pycolmap import pycolmap
     from vbm.camera.pinhole import PinholeCamera
-    from vbm.slam.sift_pair import SiftFeatures
-    from vbm.slam.stills import StillsFeatures, _colmap_camera, verify_pair, write_images
+    from vbm.slam.stills.matching import colmap_camera, verify_pair, write_images
 
     rng = np.random.default_rng(seed)
     cam = PinholeCamera(640, 360, 400.0, 400.0, 319.5, 179.5)
@@ -184,15 +196,13 @@ def _synthetic_database(tmp_path, n: int = 14, seed: int = 0):
         ok = np.flatnonzero((p[:, 0] > 5) & (p[:, 0] < 635) & (p[:, 1] > 5) & (p[:, 1] < 355))
         seen.append(ok)
         px.append(p[ok] + rng.normal(0.0, 0.3, (len(ok), 2)))
-    pc = _colmap_camera(cam)
+    pc = colmap_camera(cam)
     db_path = tmp_path / "database.db"
     db = pycolmap.Database.open(str(db_path))
     ids = write_images(db, pc, [f"{i:06d}" for i in range(n)], px)
     stills = []
     for i in range(n):
-        s = SiftFeatures.__new__(SiftFeatures)
-        s.px, s.desc = px[i], np.zeros((len(px[i]), 128), np.float32)
-        stills.append(StillsFeatures(i, float(i), s, np.zeros((len(px[i]), 3), np.uint8)))
+        stills.append(_still(i, px[i]))
     opt = pycolmap.TwoViewGeometryOptions()
     opt.ransac.random_seed = 0
     pairs = {}
@@ -213,9 +223,9 @@ def _synthetic_database(tmp_path, n: int = 14, seed: int = 0):
 
 
 def _ate(rec, T_true) -> tuple[int, float]:
-    from vbm.slam.stills import _T_wc
+    from vbm.slam.stills.mapping import camera_to_world
     ims = [rec.image(i) for i in rec.reg_image_ids()]
-    est = np.array([_T_wc(im)[:3, 3] for im in ims])
+    est = np.array([camera_to_world(im)[:3, 3] for im in ims])
     ref = T_true[[int(im.name) for im in ims], :3, 3]
     R, tr, s = umeyama_alignment(est, ref, with_scale=True)
     return len(ims), float(np.sqrt(np.mean(np.sum(((s * (R @ est.T)).T + tr - ref) ** 2, 1))))
@@ -226,7 +236,8 @@ def test_two_models_linked_by_verified_pairs_are_joined(tmp_path):
     the mapper leaves them where a still fails to register) and joined by ``merge_models``: one
     model of every still at its true place up to a Sim(3); with no pair between the halves, none."""
     from vbm._pycolmap import pycolmap
-    from vbm.slam.stills import mapper_options, merge_all, merge_models
+    from vbm.slam.stills.mapping import mapper_options
+    from vbm.slam.stills.merge import merge_all, merge_models
 
     db_path, ids, pairs, T, stills, cfg, _ = _synthetic_database(tmp_path)
     n = len(ids)
@@ -288,7 +299,7 @@ def test_a_model_whose_scale_collapsed_is_cut_where_it_did():
     tenth has those 5 cut out, the true model keeps every still; a diver who stops (steps ~0 at the
     same height) or swims down to 0.3 m at the same pace is not a collapse; a model mostly collapsed
     is refused whole."""
-    from vbm.slam.stills import collapsed_stills, repair_collapse
+    from vbm.slam.stills.checks import collapsed_stills, repair_collapse
 
     rng = np.random.default_rng(0)
     n = 14
@@ -309,3 +320,105 @@ def test_a_model_whose_scale_collapsed_is_cut_where_it_did():
     assert collapsed_stills(_reconstruction(down, X), cfg)[:2] == ([], [])
     m, rec = repair_collapse(_reconstruction(T, X, shrink_from=4), cfg)
     assert m is None and rec["action"] == "refused", rec
+
+
+def test_models_are_scaled_by_the_altitude_or_by_fiducials_seen_in_their_stills():
+    """A model in map units (the true one shrunk by 0.37) is put back in metres by the altitude of its
+    first still (its median depth), or by a 20 cm marker on the floor seen in its stills
+    (``vbm.slam.marker_scale.map_scale``); a model whose stills saw no fiducial stays in map units and
+    run.json's ``scale`` then says the result is not metric."""
+    from vbm.markers.detection import Observations
+    from vbm.slam.stills.mapping import camera_to_world
+    from vbm.slam.stills.scale import scale_info, scale_models
+
+    rng = np.random.default_rng(0)
+    n, c_true = 10, 0.37
+    f, c = 400.0, np.array([320.0, 180.0])
+    X = np.c_[rng.uniform(-1.5, 0.25 * n + 1.2, 3000), rng.uniform(-1.0, 1.2, 3000), np.zeros(3000)]
+    T = np.array([look_down_pose(0.25 * i, 0.1 * np.sin(i / 3.0), 1.2 + 0.1 * np.sin(i / 2.0), yaw=0.04 * i)
+                  for i in range(n)])
+    Tu = T.copy()
+    Tu[:, :3, 3] *= c_true                                     # metres -> map units: x 0.37
+    corners = np.array([[-0.1, 0.1, 0], [0.1, 0.1, 0], [0.1, -0.1, 0], [-0.1, -0.1, 0]]) + [1.1, 0.05, 0.0]
+    layout = corners - corners.mean(0)                         # its size, not its place, counts
+    stills = []
+    for i in range(n):
+        Xc = (corners - T[i, :3, 3]) @ T[i, :3, :3]
+        px = f * Xc[:, :2] / Xc[:, 2:3] + c
+        seen = bool(np.all((px > 0) & (px < [640, 360])))
+        stills.append(_still(i, np.zeros((0, 2))))
+        stills[-1].fiducials = Observations(px, layout, [("DICT_4X4_50:3", 0, 4)], 1) if seen else None
+    assert sum(s.fiducials is not None for s in stills) >= 3
+    fe = _Normalise(f, c)
+
+    def model():
+        return _reconstruction(Tu, X * c_true)
+
+    def centres(rec):
+        return np.array([camera_to_world(rec.image(i + 1))[:3, 3] for i in range(n)])
+    for kind in ("altitude", "markers"):
+        rec = model()
+        out = scale_models([rec], stills, fe, 1.2 if kind == "altitude" else None, kind == "markers")
+        assert len(out) == 1 and "metres_per_unit" in out[0], out
+        assert np.allclose(centres(rec), T[:, :3, 3], atol=1e-3 if kind == "altitude" else 1e-6), kind
+    for s_ in stills:
+        s_.fiducials = None
+    rec = model()
+    out = scale_models([rec], stills, fe, None, True)
+    assert out[0]["without_markers"] and np.allclose(centres(rec), Tu[:, :3, 3])
+    cfg = default_config()
+    info = scale_info({**cfg, "scale": {**cfg["scale"], "markers_layout": "layout.yaml"}}, out)
+    assert info["metric"] is False and info["source"] == "markers"
+    assert scale_info(cfg, [])["metric"] is False
+
+
+@pytest.mark.slow
+def test_stills_with_a_fiducial_of_known_size_are_in_metres(tmp_path):
+    """The 12 stills under moving light over a floor with a 20 cm ArUco marker in the middle of the path
+    (seen in ~7 of them), tracked with --scale-markers: the stills mode's model is scaled by the marker's
+    size (every still that saw it, ``map_scale``) and is in metres within 3 %."""
+    import yaml
+
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.io.camera_file import save_camera
+    from vbm.io.trajectory import read_trajectory_table
+    from vbm.slam import track_video
+
+    cam = PinholeCamera(480, 320, 330.0, 330.0, 239.5, 159.5)
+    n = 12
+    T_wc = np.array([look_down_pose(-1.2 + 0.22 * i, 0.08 * np.sin(i / 2.0), 1.2 + 0.1 * np.sin(i / 3.0),
+                                    yaw=0.05 * np.sin(i / 4.0), roll=0.04 * np.sin(i / 2.5)) for i in range(n)])
+    clip = PlanarClip(cam, T_wc, fps=1.0, texture_size=1024, metres_per_texel=0.004)
+    size, x0, y0 = 0.2, 0.1, -0.1                       # metres: the marker's side and its corner of least x, y
+    k = int(round(size / clip.metres_per_texel))
+    pattern = cv2.aruco.generateImageMarker(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), 3, k)
+    o = clip.texture_size * clip.metres_per_texel / 2
+    u0, v0 = int(round((x0 + o) / clip.metres_per_texel)), int(round((y0 + o) / clip.metres_per_texel))
+    m = 8                                               # white quiet zone, texels
+    clip.texture[v0 - m:v0 + k + m, u0 - m:u0 + k + m] = 235
+    # texture rows run along +y, which the look-down camera shows upwards: the pattern's first row at +y
+    clip.texture[v0:v0 + k, u0:u0 + k] = pattern[::-1, :, None]
+    corners = [[x0, y0 + size, 0.0], [x0 + size, y0 + size, 0.0], [x0 + size, y0, 0.0], [x0, y0, 0.0]]
+    layout = tmp_path / "markers_layout.yaml"
+    layout.write_text(yaml.safe_dump({"dictionary": "DICT_4X4_50", "markers": [{"id": 3, "size": size,
+                                                                                "corners": corners}]}))
+    folder = tmp_path / "stills"
+    folder.mkdir()
+    for i in range(n):
+        img = clip.render(i).astype(np.float32) * _light(i, (cam.height, cam.width))
+        cv2.imwrite(str(folder / f"IMG_{i:04d}.jpg"), np.clip(img, 0, 255).astype(np.uint8))
+    save_camera(tmp_path / "camera.yaml", cam)
+    cfg = {"stills": {"min_main_fraction": 1.01}, "outputs": {"colmap_images": False},
+           "scale": {"markers_layout": str(layout)}}
+    out = tmp_path / "run"
+    track_video(str(folder), tmp_path / "camera.yaml", cfg, out, fps=1.0)
+    info = json.loads((out / "run.json").read_text())
+    assert info["stills"]["used"], info["stills"]
+    sc = info["scale"]
+    assert sc["metric"] and sc["source"] == "markers" and sc["stills_models"][0]["stills_with_fiducials"] >= 3, sc
+    t = read_trajectory_table(out / "trajectory.csv")
+    main = (t["segment"].to_numpy(float) == 0) & t["x"].notna().to_numpy()
+    est = t[["x", "y", "z"]].to_numpy(float)[main]
+    ref = T_wc[t["frame"].to_numpy(int)[main], :3, 3]
+    s = umeyama_alignment(est, ref, with_scale=True)[2]
+    assert abs(s - 1.0) < 0.03, (s, sc)

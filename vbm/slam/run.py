@@ -384,12 +384,16 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     finally:
         if worker is not None:
             worker.close(wait=False)
-    final_scale = slam.set_final_marker_scale() if slam.scale_detector is not None else []
+    # the stills mode's models were scaled by its own pass (vbm.slam.stills.scale); tracking's maps are not the result
+    final_scale = slam.set_final_marker_scale() if slam.scale_detector is not None and stills_model is None else []
     if stills_model is not None:
         from vbm.slam.stills import stills_run_data
+        from vbm.slam.stills.scale import scale_info
         data, counts = stills_run_data(slam, stills_model, cinfo.central.resized(*proc.input_size))
+        scale = scale_info(cfg, stills_model.info.get("scale", []))
     else:
         data, counts = _run_data(slam, cfg, cinfo, cinfo.central.resized(*proc.input_size))
+        scale = {**_scale_info(cfg, slam.scale_events, wd_scale), **({"final": final_scale} if final_scale else {})}
     _add_undecodable_rows(data, failed)
     refraction_info = _to_lens_frame(data, proc.camera, cinfo, cfg, refraction, wd_scale is not None)
     warnings = _approximation_warnings(cinfo, cfg, refraction)
@@ -412,8 +416,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
                    "working_distance_m": float(cfg["camera"]["flatport_working_distance_m"])
                    if not cam_model.is_central else None,
                    **refraction_info},
-        "scale": {**_scale_info(cfg, slam.scale_events, wd_scale),
-                  **({"final": final_scale} if final_scale else {})},
+        "scale": scale,
         "warnings": warnings,
         "timings_s": timings,
         "timings_ms_per_frame": {k: round(1000 * v / max(1, n), 3) for k, v in sorted(slam.timer.total.items())},
@@ -742,8 +745,12 @@ def _stills(slam: Any, open_input: Callable[[str], Any], proc: Any, cfg: dict[st
     if not (hasattr(reader, "expected_frames") or iter(reader) is not reader):
         return None, {"used": False, "reason": "live input (cannot be read twice)"}
     parent = Path(out_dir).resolve().parent
+    alt = cfg["scale"]["altitude_m"]
+    # as tracking's initialisation: depths from the central model's centre, |c| behind the lens
+    altitude_depth = float(alt) - slam.fe.axial_offset_m if alt is not None else None
     with slam.timer("stills"):
-        model = register_frames(reader, slam.fe.camera, slam.fe, sc, parent if parent.is_dir() else None)
+        model = register_frames(reader, slam.fe.camera, slam.fe, sc, parent if parent.is_dir() else None,
+                                altitude_depth, slam.scale_detector)
     main = int(np.sum(model.model == 0))
     keep, kept = choose(tracked, list(model.info.get("models", [main])), int(sc["min_model_size"]))
     info = {"used": keep, "ran": True, "reason": why, "tracked_main_map_frames": tracked_main,
