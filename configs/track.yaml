@@ -383,6 +383,11 @@ registration:                   # after the last frame (recorded input): every f
     unposed_frames: true        # a run may hold frames no map posed (the 1 fps survey seed 1: 23 frames at a turn whose
                                 # pairs tracking could not initialise): their steps are SIFT two-view joints, and they
                                 # take the chain's poses
+    enclosed_max_frames: 30     # a map of up to this many frames whose frames all lie between two consecutive frames of
+                                # the main map joins a run as a small map does (a 1 fps survey's low pass, ~1 m above the
+                                # seabed: maps of 3-15 frames; one above small_maps.max_frames ended the run at it: seed 0
+                                # frames 1095-1395, 7 -> 4 maps). Larger ones are left to place recognition (the check
+                                # allows max_rotation_deg_per_step a step: loose over a run of 100 steps); 0: off
     unposed_speed_sigma: 0.05   # ... and the relative error of such a joint's length at the prior speed: nothing else
                                 # measures it, and 24 free lengths at speed_sigma absorbed the closure (seed 1's turn:
                                 # 0.73-1.21 x the prior, the truth 0.98-1.03; a survey's speed is steady a step apart)

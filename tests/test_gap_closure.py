@@ -194,3 +194,55 @@ def test_a_hairpin_in_one_step_is_a_turn_of_the_camera_too_not_a_flipped_joint()
     steps[k].t = -steps[k].t
     bad = solve_chain(T[0], T[-1], steps, prior)
     assert bad is not None and bad.max_turn_deg > 120.0, bad.max_turn_deg
+
+
+def test_enclosed_maps_are_the_maps_inside_one_gap_of_the_main_map_up_to_a_size():
+    """A map of 12 records between two consecutive main-map records is enclosed (more than
+    small_maps.max_frames, within gap_closure.enclosed_max_frames); one before the main map's first
+    record, one whose records straddle a main-map record, or one larger than the bound, is not."""
+    from vbm.config import load_config
+    from vbm.slam.gap_closure import enclosed_maps
+    I = np.eye(4)
+    labels = [3, 3, 0, 0] + [5] * 12 + [0, 7, 0, 7, 0, None, 9, 0]
+    poses = [None if s is None else (I, s, k) for k, s in enumerate(labels)]
+    bound = int(load_config("track")["registration"]["gap_closure"]["enclosed_max_frames"])
+    assert 12 <= bound < 50
+    assert enclosed_maps(poses, 0, bound) == {5, 9}
+    assert enclosed_maps(poses, 0, 11) == {9}
+    assert enclosed_maps(poses, 0, 0) == enclosed_maps(poses, None, bound) == set()
+
+
+def test_a_map_larger_than_a_small_one_inside_a_gap_is_placed_by_both_ends():
+    """A turn whose records 2-13 one map of its own holds (12 frames: its own world and scale, more
+    than small_maps.max_frames) between two frames of the main map: as an enclosed map it joins the
+    run, the joints to the main map are SIFT two-view steps, and the Sim(3) the closed chain gives
+    puts its cameras within 10 cm of the truth (a step is 45 cm)."""
+    from types import SimpleNamespace
+
+    from vbm.slam.gap_closure import close_gaps, enclosed_maps
+    import cv2
+    cv2.setRNGSeed(0)
+    slam, poses, cfg, sift, T = _unposed_case(np.random.default_rng(9), n=16, unposed=range(2, 14))
+    s_true = 0.37                                   # the map's own units: X_main = s R X_L + t
+    R_true = Rotation.from_euler("xyz", [0.3, -0.2, 1.1]).as_matrix()
+    t_true = np.array([0.5, -1.0, 0.2])
+    for k in range(2, 14):
+        TL = np.eye(4)
+        TL[:3, :3] = T[k][:3, :3] @ R_true
+        TL[:3, 3] = (T[k][:3, :3] @ t_true + T[k][:3, 3]) / s_true
+        poses[k] = (TL, 5, 200 + k)
+        slam.records[k].segment, slam.records[k].state = 5, "tracked"
+    bound = int(cfg["gap_closure"]["enclosed_max_frames"])
+    assert enclosed_maps(poses, 0, bound) == {5} and len(poses) - 4 > int(cfg["small_maps"]["max_frames"])
+    merged = []
+    slam.map = SimpleNamespace(keyframes={202: SimpleNamespace(segment=5, frame=30, desc=np.zeros((0, 32), np.uint8),
+                                                               kp_xn=np.zeros((0, 2)))})
+    slam.atlas = SimpleNamespace(merge=lambda L, into, S, *a: merged.append((L, into, S)), gauge_kfs={})
+    joins, refused = close_gaps(slam, poses, 0, enclosed_maps(poses, 0, bound), cfg, sift)
+    assert refused == [] and len(joins) == 1 and joins[0]["maps"] == [5], (joins, refused)
+    assert len(merged) == 1 and merged[0][:2] == (5, 0)
+    S = merged[0][2]
+    for k in range(2, 14):
+        c = S[:3, :3] @ camera_centre(poses[k][0]) + S[:3, 3]
+        assert np.linalg.norm(c - camera_centre(T[k])) < 0.10, k
+        assert slam.records[k].segment == 0

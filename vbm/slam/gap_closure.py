@@ -198,6 +198,39 @@ def sift_joint(a: tuple[Any, np.ndarray], b: tuple[Any, np.ndarray], f: float, i
     return r.T_cw[:3, :3], t / np.linalg.norm(t)
 
 
+def enclosed_maps(poses: list, target: int | None, max_frames: int) -> set[int]:
+    """The maps other than the main one ``target``, of at most ``max_frames`` posed records, whose
+    posed records all lie between two consecutive records of the main map (``poses``:
+    ``registration.record_poses``).
+
+    Such a map sits inside one gap of the main map: a 1 fps survey's low pass (the seabed ~1 m
+    below, consecutive frames ~55-65 % overlapping and three of them ~10-30 %)
+    breaks tracking into maps of 3-15 frames, and one of more than ``small_maps.max_frames`` ended
+    the run at it ("not between two frames of the main map"), so the small maps beside it were not
+    placed either. Its own motion is a chain of steps up to one scale like a small map's, and the
+    same closure at both ends checks it. The bound keeps the runs short: the rotation check allows
+    ``max_rotation_deg_per_step`` per step, loose over a run of a hundred steps, and a map of
+    dozens of frames is for place recognition to merge, not the camera's speed."""
+    if target is None or max_frames <= 0:
+        return set()
+    seg = [None if p is None else int(p[1]) for p in poses]
+    main = np.asarray([i for i, s in enumerate(seg) if s == target])
+    if len(main) < 2:
+        return set()
+    span: dict[int, list[int]] = {}
+    for i, s in enumerate(seg):
+        if s is not None and s != target:
+            span.setdefault(s, [i, i, 0])
+            span[s][1] = i
+            span[s][2] += 1
+    out = set()
+    for L, (lo, hi, n) in span.items():
+        k = int(np.searchsorted(main, lo))        # the first main-map record after lo
+        if n <= max_frames and 0 < k < len(main) and main[k] > hi:
+            out.add(int(L))
+    return out
+
+
 def close_gaps(slam: Any, poses: list, target: int | None, small_labels: set[int], cfg: dict[str, Any],
                sift: dict[int, tuple[Any, np.ndarray]] | None = None
                ) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:

@@ -608,6 +608,17 @@ def small_map_frames(slam: Any, poses: list[tuple[np.ndarray, int, int] | None],
     return target, {i: int(s) for i, s in enumerate(seg.tolist()) if s in small_labels}
 
 
+def _enclosed(poses: list[tuple[np.ndarray, int, int] | None], target: int | None, cfg: dict[str, Any]) -> set[int]:
+    """The maps that gap closure may place besides the small ones: those of at most
+    ``gap_closure.enclosed_max_frames`` frames inside one gap of the main map
+    (``vbm.slam.gap_closure.enclosed_maps``); empty when that is 0."""
+    gc = cfg["gap_closure"]
+    if not bool(gc["enabled"]):
+        return set()
+    from vbm.slam.gap_closure import enclosed_maps
+    return enclosed_maps(poses, target, int(gc["enclosed_max_frames"]))
+
+
 def _sim3_pose(T_cw: np.ndarray, S: np.ndarray) -> np.ndarray:
     """A camera pose (world -> camera) moved with its world by the similarity S (X' = s R X + t):
     R' = R_cw Rᵀ, t' = s t_cw − R' t (``loop_closing.apply_sim3_to_keyframe``)."""
@@ -806,18 +817,19 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
     poses = record_poses(slam)
     todo = {r.index: i for i, r in enumerate(slam.records) if poses[i] is None}
     target, small = small_map_frames(slam, poses, cfg["small_maps"])
+    enclosed = _enclosed(poses, target, cfg) - set(small.values())
     out: dict[str, Any] = {"enabled": True, "unposed_before": len(todo), "registered": 0,
                            "registered_frames": [],
                            "small_maps": {"maps": len(set(small.values())), "frames": len(small),
                                           "registered": 0, "maps_left": len(set(small.values()))}}
-    if not (todo or small) or not slam.map.keyframes:
+    if not (todo or small or enclosed) or not slam.map.keyframes:
         return {**out, "time_s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)}
     max_frames = int(cfg["max_frames"])
     if len(todo) > max_frames:        # bounded memory on a long dive: an even subset
         keep = sorted(todo)[:: int(np.ceil(len(todo) / max_frames))]
         todo = {f: todo[f] for f in keep}
     todo.update({slam.records[i].index: i for i in small})
-    last = max(todo)
+    last = max(todo, default=-1)         # (none: only enclosed maps, for gap closure)
     feats: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}   # record -> (px, desc, colours)
     sift_on = bool(cfg["sift"]["enabled"])
     # SIFT for ``sift_view``: the frames to register and the records near them (neighbours, and the ones beyond)
@@ -828,7 +840,8 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
     # SIFT for gap closure's joints (``close_gaps``: a two-view step ORB cannot fit): a small map's
     # frames and the records next to them
     gap_on = bool(cfg["gap_closure"]["enabled"])
-    gap_recs = set(small) | (set(todo.values()) if gap_on and bool(cfg["gap_closure"]["unposed_frames"]) else set())
+    gap_recs = set(small) | (set(todo.values()) if gap_on and bool(cfg["gap_closure"]["unposed_frames"]) else set()) \
+        | {i for i, p in enumerate(poses) if p is not None and p[1] in enclosed}
     joint_recs = {j for i in gap_recs for j in (i - 1, i, i + 1) if 0 <= j < len(slam.records)} if gap_on else set()
     gap_sift: dict[int, tuple[Any, np.ndarray]] = {}
     last = max(last, max((slam.records[j].index for j in near | joint_recs if 0 <= j < len(slam.records)),
@@ -896,7 +909,8 @@ def register_leftovers(slam: Any, frames: Iterable[Any], cfg: dict[str, Any]) ->
     from vbm.slam.gap_closure import close_gaps
     poses = record_poses(slam)
     _, small_now = small_map_frames(slam, poses, cfg["small_maps"])
-    gaps, gaps_refused = close_gaps(slam, poses, target, set(small_now.values()), cfg, gap_sift)
+    gaps, gaps_refused = close_gaps(slam, poses, target, set(small_now.values()) | _enclosed(poses, target, cfg),
+                                    cfg, gap_sift)
     if gaps:
         poses = record_poses(slam)
     out["gap_closure"] = {"joined": gaps, "refused": gaps_refused}
