@@ -31,18 +31,37 @@ from vbm.slam.wide_baseline import masked_ratio_matches
 
 
 class SiftFeatures:
-    """RootSIFT keypoints of one image: pixels [K,2] and descriptors [K,128] (float32)."""
+    """RootSIFT keypoints of one image: pixels [K,2] and descriptors [K,128] (float32, ``desc``).
+
+    The descriptors are kept as OpenCV computed them, whole numbers 0-255, in uint8 (its float32
+    SIFT descriptors are rounded: lossless), and ``desc`` makes the RootSIFT from them when asked
+    (~1 ms for 2000): a quarter of the memory. Registration keeps one for nearly every frame of a
+    low-rate dive (gap closure's joints, ``register_leftovers``): as float32 ~1 MB a frame, 0.6 GB
+    over 640 stills. ``desc`` may also be set to float descriptors of the caller's own (tests)."""
 
     def __init__(self, gray: np.ndarray, n_features: int, mask: np.ndarray | None = None,
                  contrast_threshold: float = 0.04):
         sift = cv2.SIFT_create(nfeatures=int(n_features), contrastThreshold=float(contrast_threshold))
         kps, desc = sift.detectAndCompute(gray, mask)
+        self._desc: np.ndarray | None = None
         if not kps or desc is None:
-            self.px, self.desc = np.zeros((0, 2)), np.zeros((0, 128), np.float32)
+            self.px, self.sift = np.zeros((0, 2)), np.zeros((0, 128), np.uint8)
             return
         self.px = np.array([k.pt for k in kps], float)
-        # RootSIFT: L1-normalise, then square root (Hellinger kernel as an L2 distance)
-        self.desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-9)).astype(np.float32)
+        self.sift = np.clip(np.rint(desc), 0, 255).astype(np.uint8)
+
+    @property
+    def desc(self) -> np.ndarray:
+        """RootSIFT [K,128] float32: L1-normalised, then square root (Hellinger kernel as an L2 distance)."""
+        d = getattr(self, "_desc", None)
+        if d is not None:
+            return d
+        d = np.asarray(self.sift, np.float32)
+        return np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-9)).astype(np.float32)
+
+    @desc.setter
+    def desc(self, value: np.ndarray) -> None:
+        self._desc = np.asarray(value, np.float32)
 
 
 def match_sift(a: SiftFeatures, b: SiftFeatures, ratio: float, block: int = 1024) -> tuple[np.ndarray, np.ndarray]:
