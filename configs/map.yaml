@@ -17,13 +17,18 @@ depth:
   min_zncc: 0.6              # a pixel's best mean ZNCC below this has no trusted depth
   min_texture: 2.0           # grey-level std (0..255) in the window below this: no texture, no depth
   consistency_planes: 1.5    # each neighbour's own best plane must lie this close to the joint one (multi-view check)
+  min_views: 2               # ... for at least this many neighbours (all when fewer), and a plane is scored where at
+                             # least this many see the pixel: a neighbour that does not see it no longer vetoes it
   border_px: 4               # pixels at the image border get no depth
   max_keyframes: null        # cap on keyframes used (evenly spread); null = all
   max_spacing_ratio: 0.15    # posed frames get depth too between keyframes farther apart than this × the scene
                              # depth (a depth map covers ~half the view along the track; null = keyframes only)
 fusion:
   voxel_gsd: 0.8             # TSDF voxel = this × the GSD (finer than the pixels: the fused surface averages many views)
-  truncation_voxels: 4.0     # TSDF truncation distance in voxels
+  truncation_voxels: 4.0     # TSDF truncation distance in voxels ...
+  truncation_planes: 1.0     # ... or this many plane-sweep depth steps at the keyframe's median depth if wider: real
+                             # footage's depths are good to ~1 plane (~6 GSD), and views one plane apart must overlap
+                             # (AQUALOC clip: 47 -> 56 % of the well-lit footprint mapped; docs/measurements.md)
   max_surface_voxels: 4000000    # voxel grows so that seabed area / voxel² stays below this (~500 B each: ≤ 2 GB)
   min_weight: 2.0            # surface kept where at least this many keyframe views were fused (trims to the observed area)
   max_depth_factor: 3.0      # depths beyond this × the keyframe's median depth are not integrated

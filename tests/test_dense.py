@@ -155,3 +155,60 @@ def test_rays_through_a_point_intersect_at_it(seed):
     origins = X + rng.normal(0, 1, (int(rng.integers(2, 8)), 3)) * [1, 1, 0.2] + [0, 0, -3]
     dirs = (X - origins) * rng.uniform(0.1, 5, (len(origins), 1))       # any length, pointing at X
     np.testing.assert_allclose(intersect_rays(origins, dirs), X, atol=1e-7)
+
+
+def test_plane_sweep_keeps_depth_where_one_of_three_neighbours_does_not_see():
+    # the third neighbour is displaced so far that the image's right band lies outside it at the
+    # true depth: two agreeing views (min_views) still give that band its depth
+    cam = PinholeCamera(160, 120, 150.0, 150.0, 79.5, 59.5)
+    vcam = virtual_camera(cam, 1.0, None)
+    ref = _texture(120, 160, 3)
+    z0 = 1.0
+    n = np.array([0.0, 0.0, 1.0])
+    neighbours, T_nr = [], []
+    for bx in (-0.1, 0.12, 0.3):   # 0.3: a disparity of 45 px, columns > 115 outside it
+        T = np.eye(4)
+        T[:3, 3] = [bx * z0, 0.01 * z0, 0.0]
+        H = vcam.K @ (np.eye(3) + np.outer(T[:3, 3], n) / z0) @ np.linalg.inv(vcam.K)
+        neighbours.append(cv2.warpPerspective(ref, H, (160, 120), flags=cv2.INTER_LINEAR,
+                                              borderMode=cv2.BORDER_REFLECT))
+        T_nr.append(T)
+    cfg = {"window_px": 7, "plane_step_px": 0.5, "max_planes": 256, "min_zncc": 0.6, "min_texture": 2.0,
+           "consistency_planes": 1.5, "border_px": 4, "min_views": 2}
+    dm = plane_sweep(ref, neighbours, T_nr, vcam, (0.5 * z0, 2.0 * z0), cfg)
+    band = dm.depth[10:110, 120:138]   # the 0.12 neighbour sees up to column 141
+    assert np.isfinite(band).mean() > 0.8
+    assert np.percentile(np.abs(band[np.isfinite(band)] / z0 - 1), 90) < 0.01
+    # all three must see it: the band is left without depth
+    dm3 = plane_sweep(ref, neighbours, T_nr, vcam, (0.5 * z0, 2.0 * z0), {**cfg, "min_views": 3})
+    assert np.isfinite(dm3.depth[10:110, 120:138]).mean() < 0.05
+
+
+def test_fusion_of_depths_a_plane_step_apart_leaves_no_holes():
+    # views of a plane whose depths scatter by ±1 plane-sweep step (real footage) fused with a
+    # truncation of 4 voxels (< one step) leave a third of the surface out; with the truncation
+    # widened to the step (fusion.truncation_planes) the surface is whole, at the right depth
+    import open3d as o3d
+
+    from vbm.dense.fusion import Fusion, sweep_truncation
+
+    K = np.array([[100.0, 0, 39.5], [0, 100.0, 29.5], [0, 0, 1]])
+    z, voxel, step = 1.0, 0.01, 0.06
+    uu, vv = np.meshgrid(np.arange(8, 72), np.arange(8, 52))
+    dirs = np.stack([(uu - 39.5) / 100, (vv - 29.5) / 100, np.ones(uu.shape)], -1).reshape(-1, 3)
+    rays = o3d.core.Tensor(np.hstack([np.zeros_like(dirs), dirs]).astype(np.float32))
+    hit = {}
+    for trunc in (None, sweep_truncation(step, 1.0)):
+        rng = np.random.default_rng(0)
+        f = Fusion(voxel, 4.0, K, 80, 60, 2000)
+        for _ in range(4):
+            noise = step * rng.uniform(-1, 1, (60, 80)) * (rng.uniform(size=(60, 80)) < 0.6)
+            f.integrate(np.full((60, 80, 3), 128, np.uint8), (z + noise).astype(np.float32), np.eye(4), 1.0,
+                        3.0, trunc)
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(f.mesh(2.0, 0)))
+        t = scene.cast_rays(rays)["t_hit"].numpy()
+        hit[trunc is None] = np.isfinite(t).mean()
+        if trunc is not None:
+            assert abs(np.median(t[np.isfinite(t)]) - z) < voxel
+    assert hit[False] > 0.95 and hit[True] < 0.8

@@ -99,7 +99,7 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
     from vbm.config import load_config
     from vbm.dense.depth import plane_sweep, virtual_camera
     from vbm.dense.frame import resolve_frame
-    from vbm.dense.fusion import Fusion, camera_in_map, voxel_size
+    from vbm.dense.fusion import Fusion, camera_in_map, sweep_truncation, voxel_size
     from vbm.dense.keyframes import plan_keyframes, stream_keyframes
     from vbm.dense.run_input import load_run
 
@@ -157,6 +157,7 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
     blocks = int(3 * area_est / (8 * voxel) ** 2) + 1000
     fusion = Fusion(voxel, float(fcfg.get("truncation_voxels", 4.0)), vcam.K, vcam.width, vcam.height, blocks)
     max_depth_factor = float(fcfg.get("max_depth_factor", 3.0))
+    trunc_planes = float(fcfg.get("truncation_planes", 1.5))
     timings["setup"] = time.perf_counter() - t_start
 
     # --- depth per keyframe, integrated as it comes
@@ -172,7 +173,8 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
             T[:3, 3] *= s          # metric relative poses when the frame is metric (s = 1 otherwise)
         dm = plane_sweep(grey, neigh, T_nr, vcam, (s * plan.depth_range[0], s * plan.depth_range[1]), dcfg)
         T_mc, _ = camera_in_map(T_wr, frame.S)   # rigid pose of the (now map-scaled) camera
-        fusion.integrate(colour, dm.depth, T_mc, 1.0, max_depth_factor * s * plan.median_depth)
+        trunc = sweep_truncation(dm.depth_step(s * plan.median_depth), trunc_planes)
+        fusion.integrate(colour, dm.depth, T_mc, 1.0, max_depth_factor * s * plan.median_depth, trunc)
         n_depth += len(dm.pixels)
         kept_fraction.append(len(dm.pixels) / float(vcam.width * vcam.height))
         note("depth", fusion.integrated, len(plans))

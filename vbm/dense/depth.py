@@ -10,9 +10,13 @@ inverse depth, by warping each neighbour with the plane's homography
 (robust to the gain and backscatter differences between views under water). The score is
 tracked plane by plane (no cost volume is held), the winner refined by a parabola.
 
-Confidence is multi-view consistency: a depth is kept only when every neighbour that sees
-the pixel prefers (on its own) a plane within ``consistency_planes`` of the joint winner, the
-joint ZNCC is high and the window has texture.
+Confidence is multi-view consistency: a plane's joint score is the mean ZNCC of the neighbours
+that see the pixel there, scored only where at least ``min_views`` do, and a depth is kept
+only when at least ``min_views`` neighbours prefer (each on its own) a plane within
+``consistency_planes`` of the joint winner, the joint ZNCC is high and the window has texture.
+With two neighbours that is both (every view must agree); with more, a neighbour that does not
+see the pixel (the image's leading or trailing band along the track) or is occluded there no
+longer vetoes it (COLMAP's geometric-consistency filter keeps a depth seen consistently by 2).
 
 Geometry is then exact: with a non-central camera (flat port), each match — the keyframe's
 raw pixel and the neighbours' raw pixels at the winning plane — is triangulated from the
@@ -103,6 +107,11 @@ class DepthMap:
     n_planes: int
     depth_range: tuple[float, float]
 
+    def depth_step(self, z: float) -> float:
+        """The depth between two adjacent sweep planes at depth ``z``: z² Δ(1/z)."""
+        near, far = self.depth_range
+        return float(z) ** 2 * (1.0 / near - 1.0 / far) / max(self.n_planes - 1, 1)
+
 
 def _box(img: np.ndarray, win: int) -> np.ndarray:
     return cv2.boxFilter(img, cv2.CV_32F, (win, win), normalize=True, borderType=cv2.BORDER_REPLICATE)
@@ -143,6 +152,7 @@ def plane_sweep(ref: np.ndarray, neighbours: list[np.ndarray], T_nr: list[np.nda
     var = np.maximum(_box(I * I, win) - mu * mu, 0.0)
     texture = np.sqrt(var) >= float(cfg.get("min_texture", 2.0))
     J = len(neighbours)
+    min_views = max(1, min(int(cfg.get("min_views", 2)), J))
     Hs = [_plane_homographies(vcam.K, R, t, inv) for R, t in zip(Rs, ts)]
     nan = np.float32(np.nan)
     best = np.full((h, w), -np.inf, np.float32)
@@ -168,8 +178,8 @@ def plane_sweep(ref: np.ndarray, neighbours: list[np.ndarray], T_nr: list[np.nda
             # one 3-channel box filter gives E[W], E[W²], E[IW] over the window
             m = _box(cv2.merge([Wp, Wp * Wp, I * Wp]), win)
             score_neighbour(m, mu, var, inside, own_best[j], own_k[j], total, count, k, eps)
-        # any neighbour not seeing the pixel lowers the mean; counted views are what the consistency check uses
-        keep_best_plane(total, count, best, best_k, left, right, prev, k)
+        # the mean over the neighbours that see the pixel at this plane (at least min_views of them)
+        keep_best_plane(total, count, best, best_k, left, right, prev, k, min_views)
     # parabola through (k−1, k, k+1) of the joint score
     denom = left - 2 * best + right
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -178,12 +188,11 @@ def plane_sweep(ref: np.ndarray, neighbours: list[np.ndarray], T_nr: list[np.nda
     interior = (best_k > 0) & (best_k < n_planes - 1)
     keep = interior & texture & vcam.valid & (best >= float(cfg.get("min_zncc", 0.6)))
     tol = float(cfg.get("consistency_planes", 1.5))
-    seen = np.zeros((h, w), np.int32)
+    agree = np.zeros((h, w), np.int32)
     for j in range(J):
         has = own_best[j] > -1.0
-        seen += has
-        keep &= ~has | (np.abs(own_k[j] - best_k) <= tol)
-    keep &= seen >= min(2, J)
+        agree += has & (np.abs(own_k[j] - best_k) <= tol)
+    keep &= agree >= min_views
     bpx = int(cfg.get("border_px", 4))
     if bpx > 0:
         keep[:bpx], keep[-bpx:], keep[:, :bpx], keep[:, -bpx:] = False, False, False, False

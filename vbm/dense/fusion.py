@@ -21,6 +21,20 @@ def voxel_size(gsd: float, area: float, cfg: dict[str, Any]) -> float:
     return max(v, float(np.sqrt(max(area, 0.0) / cap)))
 
 
+def sweep_truncation(depth_map_step: float, planes: float) -> float:
+    """The TSDF truncation distance that a plane-sweep depth map needs: ``planes`` × its depth step.
+
+    A plane sweep's depth is quantised to its planes (refined by a parabola, but on real footage
+    — sensor noise, compression, low texture — to about one plane). The step in depth of one
+    plane at depth z is z² Δ(1/z); at the default baseline (0.12 of the depth) and plane spacing
+    (0.75 px) that is ~6 GSD, while ``truncation_voxels`` 4 of 0.8-GSD voxels is 3.2 GSD: views
+    whose depths differ by one plane then have no overlapping band of signed distance, the
+    average flips sign from voxel to voxel and marching cubes leaves the surface in fragments
+    (the AQUALOC clip: 47 % of its well-lit footprint mapped, 56 % with a band of one step).
+    """
+    return float(planes) * float(depth_map_step)
+
+
 def camera_in_map(T_wc: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, float]:
     """The rigid camera-to-map pose and the depth scale for a Sim(3) ``S`` (map ≈ S · run)."""
     sR = S[:3, :3]
@@ -52,8 +66,13 @@ class Fusion:
         self.integrated = 0
 
     def integrate(self, colour_bgr: np.ndarray, depth: np.ndarray, T_map_cam: np.ndarray, depth_scale: float,
-                  max_depth: float) -> None:
-        """Add one view: colour [h,w,3] BGR uint8, depth [h,w] (NaN = none, camera units), camera-to-map pose."""
+                  max_depth: float, truncation: float | None = None) -> None:
+        """Add one view: colour [h,w,3] BGR uint8, depth [h,w] (NaN = none, camera units), camera-to-map pose.
+
+        ``truncation`` (map units): this view's TSDF truncation distance, if wider than the
+        volume's (``truncation_voxels``): a depth map whose depth steps are coarser than the
+        voxels must be fused over its own uncertainty (see ``sweep_truncation``).
+        """
         o3d, o3c = self._o3d, self._o3c
         d = np.ascontiguousarray(np.where(np.isfinite(depth), depth * depth_scale, 0.0), np.float32)
         if not np.any(d > 0):
@@ -63,8 +82,9 @@ class Fusion:
         cimg = o3d.t.geometry.Image(o3c.Tensor(rgb))
         ext = o3c.Tensor(np.linalg.inv(T_map_cam), o3c.float64)
         trunc = float(max_depth * depth_scale)
-        blocks = self.grid.compute_unique_block_coordinates(dimg, self.K, ext, 1.0, trunc, self.trunc / self.voxel)
-        self.grid.integrate(blocks, dimg, cimg, self.K, self.K, ext, 1.0, trunc, self.trunc / self.voxel)
+        mult = max(self.trunc, float(truncation or 0.0)) / self.voxel
+        blocks = self.grid.compute_unique_block_coordinates(dimg, self.K, ext, 1.0, trunc, mult)
+        self.grid.integrate(blocks, dimg, cimg, self.K, self.K, ext, 1.0, trunc, mult)
         self.integrated += 1
 
     def mesh(self, min_weight: float, min_component_triangles: int):
