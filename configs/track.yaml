@@ -397,7 +397,7 @@ stills:                         # stills mode (vbm/slam/stills/): after tracking
                                 # mapper from RootSIFT on the illumination-normalised image, sequential pairs verified by
                                 # pycolmap; kept (segments, trajectory, map, colmap/) if it poses more frames over all its
                                 # models (of >= min_model_size) than tracking over its maps and its largest model is no
-                                # smaller than tracking's main map (vbm.slam.stills.choose); then the offline refinement
+                                # smaller than tracking's main map (vbm.slam.stills.mode.choose); then the offline refinement
                                 # does not run (COLMAP's BA is it)
   enabled: true
   max_rate_hz: 2.0              # photo-mode stills and low frame rates (1 fps reef survey: 1 map, never runs)

@@ -9,7 +9,7 @@ import pytest
 
 from vbm.geometry.umeyama import umeyama_alignment
 from vbm.slam.run import default_config
-from vbm.slam.stills import choose, frame_rate, wanted
+from vbm.slam.stills.mode import choose, frame_rate, wanted
 from vbm.slam.synthetic import PlanarClip, look_down_pose
 
 

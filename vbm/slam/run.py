@@ -387,7 +387,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     # the stills mode's models were scaled by its own pass (vbm.slam.stills.scale); tracking's maps are not the result
     final_scale = slam.set_final_marker_scale() if slam.scale_detector is not None and stills_model is None else []
     if stills_model is not None:
-        from vbm.slam.stills import stills_run_data
+        from vbm.slam.stills.mode import stills_run_data
         from vbm.slam.stills.scale import scale_info
         data, counts = stills_run_data(slam, stills_model, cinfo.central.resized(*proc.input_size))
         scale = scale_info(cfg, stills_model.info.get("scale", []))
@@ -730,7 +730,7 @@ def _stills(slam: Any, open_input: Callable[[str], Any], proc: Any, cfg: dict[st
             out_dir: str | Path) -> tuple[Any, dict[str, Any]]:
     """The stills mode (``vbm.slam.stills``) when tracking posed too little of a low-rate recorded
     input: (its model if it is kept, else None; run.json's ``stills``)."""
-    from vbm.slam.stills import choose, frame_rate, maps_posed, register_frames, wanted
+    from vbm.slam.stills.mode import choose, frame_rate, maps_posed, register_frames, wanted
     sc = cfg["stills"]
     if stopped:
         return None, {"used": False, "reason": "tracking stopped early"}
