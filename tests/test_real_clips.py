@@ -14,10 +14,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from vbm.geometry.umeyama import umeyama_alignment
 from vbm.slam.run import track_video
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def _clips(shared_data: Path) -> Path:
@@ -47,24 +49,14 @@ def test_aqualoc_deep_sea_clip_fully_posed_in_one_map(shared_data: Path, tmp_pat
     assert np.count_nonzero(steps > 1e-6) >= 70
 
 
-def _sparus_camera_centres(clips: Path, times: np.ndarray) -> tuple[np.ndarray, Rotation]:
-    """The navigation's camera centres and world→camera rotations at the video's frame times.
-
-    sparus_snippet.csv holds world→camera poses (x_c = R x_w + t) at 10 Hz, of which only every ~3.5th sample
-    is new (the rest repeat it); sparus_time_offset.yaml gives the video's first frame on that clock.
-    """
-    import yaml
-
-    nav = pd.read_csv(clips / "sparus_snippet.csv")
-    t0 = float(yaml.safe_load((clips / "sparus_time_offset.yaml").read_text())["video"])
-    values = nav[["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(float)
-    fresh = np.r_[True, np.any(np.diff(values, axis=0) != 0, axis=1)]
-    ts = nav["ts"].to_numpy(float)[fresh] - t0
-    rot = Rotation.from_quat(values[fresh, 3:])
-    centres = -np.einsum("nji,nj->ni", rot.as_matrix(), values[fresh, :3])   # C = -R^T t
-    at = np.clip(times, ts[0], ts[-1])
-    c = np.stack([np.interp(at, ts, centres[:, k]) for k in range(3)], axis=1)
-    return c, Slerp(ts, rot)(at)
+def _sparus_navigation(clips: Path, times: np.ndarray) -> dict:
+    """The navigation's camera centres and camera→world rotations at the frames' times, read by
+    bench/real_clips.py's ``navigation`` (one reader of that file for the bench and the test)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("real_clips_bench", REPO / "bench" / "real_clips.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    return bench.navigation(clips, times)
 
 
 def test_sparus_auv_clip_agrees_with_the_vehicle_navigation(shared_data: Path, tmp_path: Path) -> None:
@@ -72,7 +64,8 @@ def test_sparus_auv_clip_agrees_with_the_vehicle_navigation(shared_data: Path, t
     res = track_video(clips / "sparus_snippet.mp4", clips / "sparus_camera.yaml", None, tmp_path / "sp")
     assert res.n_frames == 22 and res.n_posed == 22
     table = _one_map_fully_posed(tmp_path / "sp", 22)
-    nav_c, nav_r = _sparus_camera_centres(clips, table["timestamp"].to_numpy(float))
+    nav = _sparus_navigation(clips, table["timestamp"].to_numpy(float))
+    nav_c, nav_q = nav["C"], Rotation.from_quat(nav["q"])
     est = table[["x", "y", "z"]].to_numpy(float)
     r, t, s = umeyama_alignment(est, nav_c, with_scale=True)
     err = np.linalg.norm((s * (r @ est.T)).T + t - nav_c, axis=1)
@@ -80,10 +73,10 @@ def test_sparus_auv_clip_agrees_with_the_vehicle_navigation(shared_data: Path, t
     assert path > 0.3                                   # the vehicle moved ~0.5 m in the clip's 4.4 s
     # 2026-12-18: 2.4 cm RMS over 0.48 m (4.9 %); the navigation itself is dead reckoning at ~3 Hz
     assert np.sqrt(np.mean(err ** 2)) < 0.10 * path
-    # the turn between the first and last frame, in the camera's own frame: vbm's camera→world poses
-    # (R_wc_i^T R_wc_j) against the navigation's world→camera ones (R_cw_i R_cw_j^T); 24.6° vs 23.3° then
+    # the turn between the first and last frame, in the camera's own frame (R_wc_i^T R_wc_j), both
+    # camera→world (the navigation's world→camera poses inverted); 24.6° vs 23.3° then
     vbm_q = Rotation.from_quat(table[["qx", "qy", "qz", "qw"]].to_numpy(float))
     turn_vbm = (vbm_q[0].inv() * vbm_q[-1]).as_rotvec()
-    turn_nav = (nav_r[0] * nav_r[-1].inv()).as_rotvec()
+    turn_nav = (nav_q[0].inv() * nav_q[-1]).as_rotvec()
     assert np.degrees(np.linalg.norm(turn_nav)) > 15.0
     assert np.degrees(np.linalg.norm(turn_vbm - turn_nav)) < 5.0

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -20,6 +22,28 @@ def _light(i: int, shape: tuple[int, int]) -> np.ndarray:
                    interpolation=cv2.INTER_CUBIC)
     ridge = np.exp(-(n / 0.25) ** 2)               # thin bright lines where the field crosses zero
     return (0.55 + 0.9 * ridge)[..., None]
+
+
+def _floor_clip(n: int = 12) -> tuple[Any, np.ndarray, PlanarClip]:
+    """``n`` stills 1 s and ~0.22 m apart at 1.1-1.3 m over a textured floor: (camera, T_wc, clip)."""
+    from vbm.camera.pinhole import PinholeCamera
+    cam = PinholeCamera(480, 320, 330.0, 330.0, 239.5, 159.5)
+    T_wc = np.array([look_down_pose(-1.2 + 0.22 * i, 0.08 * np.sin(i / 2.0), 1.2 + 0.1 * np.sin(i / 3.0),
+                                    yaw=0.05 * np.sin(i / 4.0), roll=0.04 * np.sin(i / 2.5)) for i in range(n)])
+    return cam, T_wc, PlanarClip(cam, T_wc, fps=1.0, texture_size=1024, metres_per_texel=0.004)
+
+
+def _write_stills(clip: Any, cam: Any, n: int, tmp_path: Path) -> Path:
+    """The clip's first ``n`` frames under their own light nets as JPEG stills in tmp_path/stills, and
+    tmp_path/camera.yaml; the stills folder."""
+    from vbm.io.camera_file import save_camera
+    folder = tmp_path / "stills"
+    folder.mkdir()
+    for i in range(n):
+        img = clip.render(i).astype(np.float32) * _light(i, (cam.height, cam.width))
+        cv2.imwrite(str(folder / f"IMG_{i:04d}.jpg"), np.clip(img, 0, 255).astype(np.uint8))
+    save_camera(tmp_path / "camera.yaml", cam)
+    return folder
 
 
 def test_wanted_only_for_low_rate_input_tracking_posed_too_little_of():
@@ -50,22 +74,12 @@ def test_stills_under_moving_light_are_registered_whole(tmp_path):
     """12 stills 1 s apart, 0.22 m apart at 1.1-1.3 m over a textured floor, each under a light net of its
     own: the stills mode registers them all in one model, at their true positions up to a Sim(3); given
     the altitude of the first still (--altitude 1.2), that model is in metres and run.json says so."""
-    from vbm.camera.pinhole import PinholeCamera
-    from vbm.io.camera_file import save_camera
-    from vbm.slam import track_video
     from vbm.io.trajectory import read_trajectory_table
+    from vbm.slam import track_video
 
-    cam = PinholeCamera(480, 320, 330.0, 330.0, 239.5, 159.5)
-    n = 12
-    T_wc = np.array([look_down_pose(-1.2 + 0.22 * i, 0.08 * np.sin(i / 2.0), 1.2 + 0.1 * np.sin(i / 3.0),
-                                    yaw=0.05 * np.sin(i / 4.0), roll=0.04 * np.sin(i / 2.5)) for i in range(n)])
-    clip = PlanarClip(cam, T_wc, fps=1.0, texture_size=1024, metres_per_texel=0.004)
-    folder = tmp_path / "stills"
-    folder.mkdir()
-    for i in range(n):
-        img = clip.render(i).astype(np.float32) * _light(i, (cam.height, cam.width))
-        cv2.imwrite(str(folder / f"IMG_{i:04d}.jpg"), np.clip(img, 0, 255).astype(np.uint8))
-    save_camera(tmp_path / "camera.yaml", cam)
+    cam, T_wc, clip = _floor_clip()
+    n = len(T_wc)
+    folder = _write_stills(clip, cam, n, tmp_path)
     # tracking may pose much of this clip: the stills mode is made to run whatever it posed
     cfg = {"stills": {"min_main_fraction": 1.01}, "outputs": {"colmap_images": False}, "scale": {"altitude_m": 1.2}}
     out = tmp_path / "run"
@@ -379,16 +393,11 @@ def test_stills_with_a_fiducial_of_known_size_are_in_metres(tmp_path):
     size (every still that saw it, ``map_scale``) and is in metres within 3 %."""
     import yaml
 
-    from vbm.camera.pinhole import PinholeCamera
-    from vbm.io.camera_file import save_camera
     from vbm.io.trajectory import read_trajectory_table
     from vbm.slam import track_video
 
-    cam = PinholeCamera(480, 320, 330.0, 330.0, 239.5, 159.5)
-    n = 12
-    T_wc = np.array([look_down_pose(-1.2 + 0.22 * i, 0.08 * np.sin(i / 2.0), 1.2 + 0.1 * np.sin(i / 3.0),
-                                    yaw=0.05 * np.sin(i / 4.0), roll=0.04 * np.sin(i / 2.5)) for i in range(n)])
-    clip = PlanarClip(cam, T_wc, fps=1.0, texture_size=1024, metres_per_texel=0.004)
+    cam, T_wc, clip = _floor_clip()
+    n = len(T_wc)
     size, x0, y0 = 0.2, 0.1, -0.1                       # metres: the marker's side and its corner of least x, y
     k = int(round(size / clip.metres_per_texel))
     pattern = cv2.aruco.generateImageMarker(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_4X4_50), 3, k)
@@ -402,12 +411,7 @@ def test_stills_with_a_fiducial_of_known_size_are_in_metres(tmp_path):
     layout = tmp_path / "markers_layout.yaml"
     layout.write_text(yaml.safe_dump({"dictionary": "DICT_4X4_50", "markers": [{"id": 3, "size": size,
                                                                                 "corners": corners}]}))
-    folder = tmp_path / "stills"
-    folder.mkdir()
-    for i in range(n):
-        img = clip.render(i).astype(np.float32) * _light(i, (cam.height, cam.width))
-        cv2.imwrite(str(folder / f"IMG_{i:04d}.jpg"), np.clip(img, 0, 255).astype(np.uint8))
-    save_camera(tmp_path / "camera.yaml", cam)
+    folder = _write_stills(clip, cam, n, tmp_path)
     cfg = {"stills": {"min_main_fraction": 1.01}, "outputs": {"colmap_images": False},
            "scale": {"markers_layout": str(layout)}}
     out = tmp_path / "run"
