@@ -196,11 +196,16 @@ def test_long_loss_starts_a_new_segment_that_merges_back(tmp_path):
     track_video(clip, cam, {}, tmp_path / "run")
     info = json.loads((tmp_path / "run" / "run.json").read_text())
     kinds = [e["event"] for e in info["events"]]
-    assert "new_segment" in kinds and "segment_merged" in kinds
+    # a new map starts at once; the frames after the loss rejoin the old map's world frame, by
+    # relocalisation into it (what the defaults do here: frame 151 relocalises into map 0 while the new
+    # map has no frame of its own yet) or by merging the new map into it (test_slam_atlas's case)
+    assert "new_segment" in kinds and ("segment_merged" in kinds or "relocalized" in kinds)
+    assert [s["segment"] for s in info["segments"]] == [0]
     ate, length, ok = _ate(tmp_path / "run", T)
     df = pd.read_csv(tmp_path / "run" / "trajectory.csv")
-    assert df["x"].notna().iloc[-30:].all()          # the merged segment's frames are in the world frame
-    assert ate < 0.005 * length
+    assert df["x"].notna().iloc[-30:].all() and (df["segment"].dropna() == 0).all()
+    assert df["x"].notna().sum() >= 185              # all but the 70 black frames (2026-12-18: 190 of 260)
+    assert ate < 0.005 * length                      # 2026-12-18: 0.15 mm over 1.75 m
 
 
 def test_windowed_global_ba_keeps_the_accuracy_of_the_full_one(survey_run, tmp_path):
