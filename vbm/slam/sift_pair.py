@@ -30,6 +30,13 @@ from vbm.slam.local_mapping import one_to_one
 from vbm.slam.wide_baseline import masked_ratio_matches
 
 
+def rootsift(desc: np.ndarray) -> np.ndarray:
+    """RootSIFT [K,128] float32 of SIFT descriptors [K,128] (any dtype): L1-normalised, then square
+    root (Hellinger kernel as an L2 distance; Arandjelović & Zisserman 2012)."""
+    d = np.asarray(desc, np.float32)
+    return np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-9)).astype(np.float32)
+
+
 class SiftFeatures:
     """RootSIFT keypoints of one image: pixels [K,2] and descriptors [K,128] (float32, ``desc``).
 
@@ -52,12 +59,9 @@ class SiftFeatures:
 
     @property
     def desc(self) -> np.ndarray:
-        """RootSIFT [K,128] float32: L1-normalised, then square root (Hellinger kernel as an L2 distance)."""
+        """RootSIFT [K,128] float32 (``rootsift``), or the descriptors set on it."""
         d = getattr(self, "_desc", None)
-        if d is not None:
-            return d
-        d = np.asarray(self.sift, np.float32)
-        return np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-9)).astype(np.float32)
+        return d if d is not None else rootsift(self.sift)
 
     @desc.setter
     def desc(self, value: np.ndarray) -> None:

@@ -17,12 +17,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-
-def rootsift(desc: np.ndarray) -> np.ndarray:
-    """RootSIFT [K,128] float32 of SIFT descriptors [K,128] (any dtype): L1-normalised, then square
-    root (Hellinger kernel as an L2 distance; Arandjelović & Zisserman 2012), as ``SiftFeatures``."""
-    d = np.asarray(desc, np.float32)
-    return np.sqrt(d / np.maximum(d.sum(1, keepdims=True), 1e-9)).astype(np.float32)
+from vbm.slam.sift_pair import rootsift
 
 
 @dataclass
