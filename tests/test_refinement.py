@@ -191,10 +191,10 @@ def _fresh_track():
     return slam, clip, cfg
 
 
-def test_densify_keyframe_adds_points_on_the_seabed_away_from_the_tracked_ones():
+def test_new_points_of_a_keyframe_lie_on_the_seabed_away_from_the_tracked_ones():
     """New points from corners of a keyframe found in the one before it: many, triangulated onto
     the (planar) seabed the tracked points lie on, none at a tracked point's observation."""
-    from vbm.slam.densify import densify_keyframe
+    from vbm.slam.densify import add_new_points, find_new_points
     from vbm.slam.refinement import _Matcher, search_image
     from vbm.slam.synthetic import SynthFrame
     slam, clip, cfg = _fresh_track()
@@ -204,7 +204,8 @@ def test_densify_keyframe_adds_points_on_the_seabed_away_from_the_tracked_ones()
     ga, gb = (search_image(fe, SynthFrame(kf.frame, 0.0, clip.render(kf.frame)), "tracking", 6.0) for kf in (a, b))
     old_px = fe.to_pixels(b.xn[m.alive[b.pids]])
     n0 = m.n_points
-    n = densify_keyframe(m, fe, b, gb, a, ga, clip.render(b.frame), rc, _Matcher(slam, rc)._warped)
+    found = find_new_points(m, fe, b, gb, a, ga, clip.render(b.frame), rc, _Matcher(slam, rc)._warped)
+    n = add_new_points(m, b, a, found)
     assert n >= 100 and m.n_points == n0 + n
     new = np.arange(n0, m.n_points)
     assert np.all(m.n_observations()[new] == 2)

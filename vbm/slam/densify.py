@@ -83,21 +83,6 @@ class NewPoints:
     segment: int
 
 
-def densify_keyframe(m: Map, fe: Any, kf: KeyFrame, gray: np.ndarray, other: KeyFrame, other_gray: np.ndarray,
-                     bgr: np.ndarray | None, cfg: dict[str, Any],
-                     warp: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
-                     orb_gray: np.ndarray | None = None) -> int:
-    """Add map points from corners of ``kf`` found in ``other`` (an earlier keyframe of its map).
-
-    ``gray`` / ``other_gray``: the two keyframes' images as the refinement searches them;
-    ``orb_gray``: ``kf``'s image as tracking prepared it (default ``gray``), where the new points'
-    ORB descriptors are computed, so that they match the keypoints tracking extracted.
-    ``warp(img, p0, pred)`` returns the template image and points warped into the other view
-    (``refinement._Matcher._warped``). Returns the number of points added.
-    """
-    return add_new_points(m, kf, other, find_new_points(m, fe, kf, gray, other, other_gray, bgr, cfg, warp, orb_gray))
-
-
 def add_new_points(m: Map, kf: KeyFrame, other: KeyFrame, new: NewPoints | None) -> int:
     """Add ``find_new_points``' points to the map, observed in both keyframes; their number."""
     if new is None:
@@ -112,9 +97,16 @@ def find_new_points(m: Map, fe: Any, kf: KeyFrame, gray: np.ndarray, other: KeyF
                     bgr: np.ndarray | None, cfg: dict[str, Any],
                     warp: Callable[[np.ndarray, np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]],
                     orb_gray: np.ndarray | None = None) -> NewPoints | None:
-    """``densify_keyframe``'s points without adding them: it only reads the map (and ``warp``'s
-    counter), so it can run beside work that reads the map too (the refinement's re-matching of
-    the frames before ``kf``); None when there are none."""
+    """New map points from corners of ``kf`` found in ``other`` (an earlier keyframe of its map), not
+    yet added (``add_new_points`` adds them): it only reads the map (and ``warp``'s counter), so it
+    can run beside work that reads the map too (the refinement's re-matching of the frames before
+    ``kf``); None when there are none.
+
+    ``gray`` / ``other_gray``: the two keyframes' images as the refinement searches them;
+    ``orb_gray``: ``kf``'s image as tracking prepared it (default ``gray``), where the new points'
+    ORB descriptors are computed, so that they match the keypoints tracking extracted.
+    ``warp(img, p0, pred)`` returns the template image and points warped into the other view
+    (``refinement._Matcher._warped``)."""
     sel = m.alive[kf.pids]
     pids, xn = kf.pids[sel], kf.xn[sel]
     if len(pids) < 10:
