@@ -157,7 +157,7 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
     blocks = int(3 * area_est / (8 * voxel) ** 2) + 1000
     fusion = Fusion(voxel, float(fcfg.get("truncation_voxels", 4.0)), vcam.K, vcam.width, vcam.height, blocks)
     max_depth_factor = float(fcfg.get("max_depth_factor", 3.0))
-    trunc_planes = float(fcfg.get("truncation_planes", 1.5))
+    trunc_planes = float(fcfg.get("truncation_planes", 1.0))   # configs/map.yaml's default
     timings["setup"] = time.perf_counter() - t_start
 
     # --- depth per keyframe, integrated as it comes
