@@ -43,6 +43,12 @@ raster:
   max_hole_fraction: 0.25    # holes that the map encloses (no depth on uniform patches), up to this fraction of
                              # the mapped area, get heights from their rim and colours from the keyframes (vbm.dense.fill); 0 = off
   max_hole_rim_slope: 0.25   # ... when the rim's height spread (5-95 %) is within this x the hole's diameter (no step)
+coverage:                    # map.json `coverage`: the share of the seabed the keyframes saw well lit that has a height
+  enabled: true              # (vbm.dense.coverage; the vehicle's dark corners and a vignetted rim are not expected in a map)
+  lit_fraction: 0.25         # a keyframe pixel is well lit where its blurred grey >= this × the image's 95th percentile
+  blur_fraction: 0.02        # ... blurred over this fraction of the image width
+  min_views: 2               # ... by at least this many keyframes (the fusion keeps what fusion.min_weight keyframes saw)
+  max_cells: 250000          # the raster is sampled on a grid coarsened to at most this many cells (one projection each per keyframe)
 rugosity:
   cell_m: 1.0                # rugosity per cell of this side (the 1 m² chain-and-tape convention)
   resolution_gsd: 4.0        # the surface is measured on the DEM averaged to this × GSD (a chain link; finer counts noise as roughness)

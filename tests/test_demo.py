@@ -66,3 +66,7 @@ def test_demo_runs_the_whole_chain_within_the_documented_bounds(tmp_path: Path, 
     assert m["reference_checks"]["ortho"]["rms_px"] == pytest.approx(reg["rms_px"])   # vbm map's own check
     assert m["reference_checks"]["dem"]["height_rmse_m"] == pytest.approx(dem["height_rmse_m"])
     assert reg["rms_px"] <= 2.0, reg
+    # coverage of the seabed >= 2 keyframes saw well lit (vbm.dense.coverage): ~49 % here, the rest the
+    # fiducials' white borders, the dive's ends and the map's ragged edge; filling adds to it, never removes
+    cov = m["coverage"]
+    assert cov["footprint_cells"] > 10_000 and 0.35 <= cov["measured_fraction"] <= cov["mapped_fraction"] <= 1.0, cov

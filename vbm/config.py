@@ -120,6 +120,8 @@ def _matches(kind: str, value: Any) -> bool:
 # with their traceback - except where a sign means something (``fast_klt_levels: -1``: off).
 SETTING_FLOORS: dict[str, dict[str, float]] = {
     "track": {"*": 0.0, "refinement.fast_klt_levels": -1.0},
+    "map": {"coverage.max_cells": 1.0, "coverage.lit_fraction": 0.0, "coverage.blur_fraction": 0.0,
+            "coverage.min_views": 1.0},
 }
 
 # Numbers that must also not be 0 (dotted key, or "*.LEAF" for that key in every section): a Huber

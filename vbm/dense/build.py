@@ -223,12 +223,13 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
     measured = height   # rugosity and the DEM statistics: measured heights only
     fill_report = None
     max_hole = float(rcfg.get("max_hole_fraction", 0.25))
+
+    def keyframe_views():   # the keyframes decoded again (colour only), in the virtual pinhole
+        for plan, colour_img, _, _ in stream_keyframes(run, plans, vcam, depth=False):
+            yield colour_img, vcam.K, camera_in_map(pose[plan.frame], frame.S)[0], vcam.valid
+
     if max_hole > 0 and ("ortho" in prods or "dem" in prods):
         from vbm.dense.fill import fill_holes
-
-        def keyframe_views():   # the keyframes decoded again (colour only), in the virtual pinhole
-            for plan, colour_img, _, _ in stream_keyframes(run, plans, vcam, depth=False):
-                yield colour_img, vcam.K, camera_in_map(pose[plan.frame], frame.S)[0], vcam.valid
 
         note("filling holes", 0, 1)
         t_fill = time.perf_counter()
@@ -237,6 +238,17 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
         height, rgb, fill_report = filled.height, filled.rgb, filled.summary()
         timings["fill_holes"] = time.perf_counter() - t_fill   # part of "rasters"
     mapped = np.isfinite(height)
+    coverage = None
+    ccfg = cfg.get("coverage", {})
+    if ccfg.get("enabled", True) and ("ortho" in prods or "dem" in prods):
+        from vbm.dense.coverage import footprint_coverage
+
+        note("coverage", 0, 1)
+        t_cov = time.perf_counter()
+        coverage = footprint_coverage(measured, height, grid, ground, keyframe_views(),
+                                      int(ccfg.get("max_cells", 250_000)), float(ccfg.get("blur_fraction", 0.02)),
+                                      float(ccfg.get("lit_fraction", 0.25)), int(ccfg.get("min_views", 2))).to_dict()
+        timings["coverage"] = time.perf_counter() - t_cov   # part of "rasters"
     if "ortho" in prods and rgb is not None:
         res.files["ortho.png"] = O.ortho_png(out / "ortho.png", rgb, mapped, grid, frame.metric,
                                              float(rcfg.get("scale_bar_fraction", 0.2)))
@@ -257,7 +269,7 @@ def build_map(run_dir: str | Path, out_dir: str | Path, *, align: str | Path | N
     res.numbers = {
         "frame": frame.to_dict(), "ground": ground.to_dict(), "units": "m" if frame.metric else "run units",
         "gsd_m": grid.gsd, "gsd_auto_m": auto_gsd, "gsd_coarsened_to_fit": coarsened, "voxel_m": voxel,
-        "raster": grid.to_dict(), **stats, "holes_filled": fill_report,
+        "raster": grid.to_dict(), **stats, "holes_filled": fill_report, "coverage": coverage,
         "rugosity": {"whole_map": whole, "resolution_m": spacing, "cell_m": cell,
                      "cells": int(len(finite_cells)),
                      "cell_min": float(finite_cells.min()) if len(finite_cells) else None,

@@ -22,6 +22,12 @@ def _holes(h: dict[str, Any] | None) -> str:
             + (f"; left: {', '.join(left)}" if left else ""))
 
 
+def _coverage(c: dict[str, Any] | None) -> str:
+    if not c:
+        return "off"
+    return f"{100 * c['measured_fraction']:.1f} % / {100 * c['mapped_fraction']:.1f} % of {c['footprint_cells']} sampled cells"
+
+
 def map_markdown(n: dict[str, Any], files: list[str]) -> str:
     """The report text of a map.json dictionary ``n``."""
     metric = n["frame"]["metric"]
@@ -43,6 +49,7 @@ def map_markdown(n: dict[str, Any], files: list[str]) -> str:
         f"| mesh | {n['mesh_vertices']} vertices, {n['mesh_triangles']} triangles |",
         f"| keyframes with depth | {n['keyframes']['with_depth']} of {n['keyframes']['in_run']} |",
         f"| holes closed (heights from the rim, colours from the keyframes) | {_holes(n.get('holes_filled'))} |",
+        f"| coverage of the seabed the keyframes saw well lit (measured / after filling) | {_coverage(n.get('coverage'))} |",
         f"| time (wall / CPU) | {n['timings_s']['total']:.1f} s / {n['timings_s']['cpu_total']:.1f} s |",
     ]
     g = n.get("ground_control")
