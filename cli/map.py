@@ -58,7 +58,7 @@ def command(run_dir: str, output: str, align: str | None, markers: str | None, g
     elevation model, with the surface rugosity per cell. The keyframes are decoded again from
     the video that run.json names.
     """
-    from vbm.config import load_yaml
+    from vbm.config import load_user_config
     from vbm.dense import build_map
     from vbm.io.paths import check_output_folder
 
@@ -66,7 +66,8 @@ def command(run_dir: str, output: str, align: str | None, markers: str | None, g
                                  "--gcp": gcp, "--reference-ortho": reference_ortho, "--reference-dem": reference_dem,
                                  "--config": config_path})
 
-    overrides = load_yaml(config_path) if config_path else None
+    # checked now (unknown keys, types, negative or zero sizes): not after minutes of depth maps
+    overrides = load_user_config("map", config_path) or None
     info(f"vbm map: {run_dir}")
     with frame_bar("vbm map", unit="keyframe") as bar:
         def progress(stage: str, done: int, total: int) -> None:

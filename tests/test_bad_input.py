@@ -84,6 +84,25 @@ def test_track_config_and_batch_overrides_refuse_unknown_or_mistyped_settings(tm
     assert not (tmp_path / "out" / "d1").exists()
 
 
+@pytest.mark.parametrize("override, expected", [
+    # vbm map read --config unchecked: a misspelt key built the whole map with the default, a 0 or a
+    # negative size failed minutes later as a ZeroDivisionError or inside OpenCV
+    ("depth: {scael: 0.25}", "field 'depth.scael': unknown setting"),
+    ("depth: {scale: 0}", "field 'depth.scale': expected a number > 0 (default 0.5), got 0"),
+    ("depth: {window_px: -3}", "field 'depth.window_px': expected a number >= 0"),
+    ("coverage: {max_cells: -5}", "field 'coverage.max_cells': expected a number >= 0"),
+    ("fusion: {voxel_gsd: fine}", "field 'fusion.voxel_gsd': expected a number"),
+])
+def test_map_config_refuses_unknown_mistyped_or_nonpositive_settings(tmp_path, capsys, override, expected):
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text(override + "\n")
+    run = tmp_path / "run"
+    run.mkdir()
+    rc, err = vbm(capsys, "map", run, "--config", cfg, "-o", tmp_path / "map")
+    assert rc == 2 and expected in one_error_line(err)
+    assert not (tmp_path / "map").exists()
+
+
 @pytest.mark.parametrize("command", ["markers", "calibrate"])
 def test_markers_and_calibrate_configs_refuse_unknown_sections(tmp_path, capsys, command):
     cfg = tmp_path / "cfg.yaml"

@@ -120,8 +120,7 @@ def _matches(kind: str, value: Any) -> bool:
 # with their traceback - except where a sign means something (``fast_klt_levels: -1``: off).
 SETTING_FLOORS: dict[str, dict[str, float]] = {
     "track": {"*": 0.0, "refinement.fast_klt_levels": -1.0},
-    "map": {"coverage.max_cells": 1.0, "coverage.lit_fraction": 0.0, "coverage.blur_fraction": 0.0,
-            "coverage.min_views": 1.0},
+    "map": {"*": 0.0},
 }
 
 # Numbers that must also not be 0 (dotted key, or "*.LEAF" for that key in every section): a Huber
@@ -131,6 +130,14 @@ SETTING_FLOORS: dict[str, dict[str, float]] = {
 SETTING_POSITIVE: dict[str, tuple[str, ...]] = {
     "track": ("*.huber_px", "klt.window", "refinement.klt_window", "frontend.pixel_reference_width",
               "frontend.auto_width"),
+    # configs/map.yaml: sizes, counts and factors that a 0 turns into a division by zero, an empty
+    # window or an empty grid (``depth.scale: 0`` failed as a ZeroDivisionError, ``window_px`` in OpenCV)
+    "map": ("depth.scale", "depth.neighbours", "depth.baseline_ratio", "depth.plane_step_px", "depth.max_planes",
+            "depth.window_px", "depth.min_views", "depth.max_keyframes", "depth.max_spacing_ratio",
+            "fusion.voxel_gsd", "fusion.truncation_voxels", "fusion.max_surface_voxels", "gsd.auto_factor",
+            "gsd.min_m", "gsd.max_m", "raster.max_pixels", "raster.scale_bar_fraction", "coverage.max_cells",
+            "coverage.min_views", "rugosity.cell_m", "rugosity.resolution_gsd", "alignment.t_max_diff",
+            "gcp.max_frames", "gcp.min_views", "gcp.min_fiducials", "gcp.outlier_factor"),
 }
 
 
