@@ -492,6 +492,10 @@ refinement:                     # offline pass after the last frame, for recorde
                                 # reef_lens seed 0/1, sample_data: σ 6 0.749/1.164, 0.254 mm but test_refinement's poses
                                 # knocked 2-3 px off stay 7.1 mm off (tracked 2.7 mm: the coarse pyramid levels lose
                                 # their texture); σ 16 0.794/1.074, 0.300 mm
+  normalize_ahead_mb: 256       # tracking_normalized: frames kept from tracking (frontend.keep_prepared_mb) are
+                                # normalised during the frame loop by a low-priority thread (the core it leaves
+                                # partly idle), up to this many MB of images; the pass makes the rest. The same
+                                # bytes either way (0: all made by the pass)
   new_points: true              # at each keyframe, corners away from its points found in the previous keyframe
                                 # (KLT seeded at the local map depth, forward-backward checked) become map points;
                                 # reef_lens 450 frames 1.80 -> 1.27 mm ATE (3.9k -> 12.8k points), sample_data 0.22 -> 0.15 mm

@@ -64,3 +64,37 @@ def test_adaptive_clip_is_measured_on_every_nth_frame_and_each_pass_prepares_the
     pf.start()                                                 # begun before iterating (track_video's set-up)
     early = [f.gray for f in pf]
     assert len(measured) == 9 and all(np.array_equal(a, b) for a, b in zip(first, early))
+
+
+def test_search_images_made_during_the_loop_are_the_refinements_own_bytes():
+    """``NormalizeAhead`` (refinement.normalize_ahead_mb): the frames it reaches get exactly the
+    image the pass would make; frames beyond its memory budget are left to the pass; stop() hands
+    over what is done and ends the thread."""
+    import time
+
+    from vbm.slam.refinement import NormalizeAhead, _normalize
+    rng = np.random.default_rng(3)
+    greys = [(rng.random((60, 80)) * 255).astype(np.uint8) for _ in range(6)]
+    ahead = NormalizeAhead(10.0, 4 * greys[0].nbytes)          # room for 4 of the 6
+    for i, g in enumerate(greys):
+        ahead.add(i, g)
+    for _ in range(20000):                                     # until the thread has reached the queued frames
+        if len(ahead._done) == 4:
+            break
+        time.sleep(0.005)
+    done = ahead.stop()
+    assert sorted(done) == [0, 1, 2, 3]
+    assert all(np.array_equal(done[i], _normalize(greys[i], 10.0)) for i in done)
+    assert not ahead._thread.is_alive() and ahead.stop() is done   # stopping twice is harmless
+
+
+def test_refinement_with_its_search_images_made_during_the_loop_gives_the_same_trajectory(tmp_path):
+    runs = {}
+    for label, mb in (("ahead", 256), ("in_pass", 0)):
+        track_video(VIDEO, CAMERA, {"refinement": {"normalize_ahead_mb": mb}}, tmp_path / label, end=END_S)
+        info = json.loads((tmp_path / label / "run.json").read_text())
+        runs[label] = (info["refinement"], pd.read_csv(tmp_path / label / "trajectory.csv"))
+    assert runs["in_pass"][0]["frames_normalized_ahead"] == 0 and "normalize_ahead_cpu_s" not in runs["in_pass"][0]
+    assert 0 <= runs["ahead"][0]["frames_normalized_ahead"] <= len(runs["ahead"][1])
+    a, b = runs["ahead"][1], runs["in_pass"][1]
+    assert a.equals(b)   # the same search images, whichever thread made them

@@ -239,6 +239,11 @@ class PreparedFrames:
             yield fr
         self._kept = kept   # only a pass read to its end is handed on
 
+    @property
+    def keeping(self) -> bool:
+        """True when a pass keeps its prepared frames for ``kept()`` (the input fits ``keep_bytes``)."""
+        return self._keep_ok
+
     def kept(self) -> list[PreparedFrame] | None:
         """The last complete pass's frames (``image`` None, ``gray`` as prepared), or None (not kept)."""
         return self._kept

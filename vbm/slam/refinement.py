@@ -524,6 +524,70 @@ def search_image(fe: Any, fr: Any, mode: str, sigma: float) -> np.ndarray:
     return g if mode == "raw" else _normalize(g, sigma)
 
 
+class NormalizeAhead:
+    """Tracking's kept grey frames normalised (``_normalize``) for the refinement during the frame loop.
+
+    The refinement searches every frame's ``tracking_normalized`` image (~4 ms of CPU per 960×540
+    frame, a fifth of the pass's CPU on the 1080p survey); the image depends on the frame alone,
+    not on the map, so it can be made before the pass, on the core the frame loop leaves partly
+    idle. One thread at the lowest CPU priority (nice 19: it gets a core when the loop's threads,
+    at normal priority, leave one) takes each frame after the loop has tracked it; ``stop()`` (at
+    the refinement's start) ends it after the frame in hand, and the frames it had not reached are
+    normalised by the pass as before, so a loaded machine loses nothing and the images are the
+    same bytes either way. It holds the GIL only between OpenCV's and the compiled kernels' calls
+    (which release it). Its images are kept within ``max_bytes`` (beside the kept grey frames);
+    frames beyond that are left to the pass.
+    """
+
+    def __init__(self, sigma: float, max_bytes: int):
+        self.sigma, self.max_bytes = float(sigma), int(max_bytes)
+        self._queue: deque[tuple[int, np.ndarray]] = deque()
+        self._done: dict[int, np.ndarray] = {}
+        self._bytes = 0
+        self._stop = False
+        self._cv = threading.Condition()
+        self.cpu_s = 0.0
+        self._thread = threading.Thread(target=self._run, name="vbm-normalize-ahead", daemon=True)
+        self._thread.start()
+
+    def add(self, index: int, gray: np.ndarray) -> None:
+        """Queue a tracked frame's prepared grey image (not copied: it is not written to again)."""
+        if gray is None or self._bytes + gray.nbytes > self.max_bytes:
+            return
+        self._bytes += gray.nbytes
+        with self._cv:
+            self._queue.append((int(index), gray))
+            self._cv.notify()
+
+    def _run(self) -> None:
+        import os
+        try:   # the lowest priority (Linux: nice is per thread): what it does not reach, the pass makes
+            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+        except (AttributeError, OSError):
+            pass
+        t0 = time.thread_time()
+        try:
+            while True:
+                with self._cv:
+                    while not self._queue and not self._stop:
+                        self._cv.wait()
+                    if self._stop:
+                        return
+                    index, gray = self._queue.popleft()
+                self._done[index] = _normalize(gray, self.sigma)
+        finally:
+            self.cpu_s = time.thread_time() - t0
+
+    def stop(self) -> dict[int, np.ndarray]:
+        """End the thread (after the frame it is on) and hand over {frame index: normalised image}."""
+        with self._cv:
+            self._stop = True
+            self._queue.clear()
+            self._cv.notify()
+        self._thread.join()
+        return self._done
+
+
 def _normalize(g: np.ndarray, sigma: float) -> np.ndarray:
     """128 + 40 (g − μ) / √(σ_local² + 4) (see ``search_image``).
 
@@ -817,7 +881,7 @@ def search_all_keyframes(m: Map, fe: Any, cfg: dict[str, Any]) -> tuple[int, lis
 
 
 def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approximated: bool = False,
-                   ba_worker: Any = None) -> dict[str, Any]:
+                   ba_worker: Any = None, normalized: dict[int, np.ndarray] | None = None) -> dict[str, Any]:
     """Run the offline refinement on a finished ``SlamSystem`` over the frames read again.
 
     ``approximated``: the camera is a flat port tracked through its central approximation
@@ -825,6 +889,8 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     ``warp_central_approximation`` is off). ``ba_worker``: the tracker's local-BA child
     (``optimizer.BAWorker``), which then solves the global BA (the same solution; this process's
     GIL stays free for what runs beside it, see ``BAWorker.solve``); its CPU is in ``cpu_s``.
+    ``normalized``: frames' search images already made (``NormalizeAhead``, frame index -> image; with
+    ``klt_image: tracking_normalized`` only), taken from the dict as they are used.
 
     ``frames`` yields objects with ``.index`` and ``.image`` (the same frames as tracking).
     Keyframes, points and the records' poses are updated in place; returns the figures for
@@ -875,6 +941,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
     start_T: dict[int, np.ndarray] = {}                         # frame poses refined on the tracked map
     n_fused = 0
     t_match = 0.0
+    n_ahead = 0
 
     def fuse(pairs: list[tuple[int, int]]) -> None:
         """Fuse each (drop, keep) pair that still stands; the dropped point's alias is its twin."""
@@ -1064,9 +1131,13 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
             k = kf_of_frame.get((int(fr.index), seg), -1)
             is_kf = k >= 0 and k in m.keyframes and m.keyframes[k].segment == seg
             prepared = getattr(fr, "gray", None) if klt_image == "tracking_normalized" else None
+            # made during the frame loop (``NormalizeAhead``): the same bytes as _normalize(prepared) here
+            ahead_gray = normalized.pop(int(fr.index), None) if normalized and prepared is not None else None
+            n_ahead += int(ahead_gray is not None)
             # a keyframe's image is searched in the frames after it: made now; another frame's, when it
             # is processed (by the re-matching threads, beside each other: the same image either way)
-            gray = search_image(slam.fe, fr, klt_image, klt_sigma) if is_kf or prepared is None else None
+            gray = ahead_gray if ahead_gray is not None else \
+                search_image(slam.fe, fr, klt_image, klt_sigma) if is_kf or prepared is None else None
             if is_kf:
                 own_refs = list(refs.get(seg, ()))
                 found = None
@@ -1156,7 +1227,7 @@ def refine_offline(slam: Any, frames: Iterable[Any], cfg: dict[str, Any], approx
                           "all_keyframes_search": round(t_search, 3), "bundle_adjustment": round(t_ba, 3),
                           "rematch_beside_ba": round(t_late, 3), "rematch_beside_ba_cpu": round(c_late, 3),
                           "pose_refinement": round(t_pose, 3)},
-            "frames_rematched": n_posed, "frames_rematched_beside_ba": n_late,
+            "frames_rematched": n_posed, "frames_rematched_beside_ba": n_late, "frames_normalized_ahead": n_ahead,
             "frames_with_stored_observations": len(frame_obs),
             "frames_in_ba": ba["frames"], "ba_observations": ba["observations"],
             "ba_outliers_removed": ba["outliers"], "ba_iterations": ba["iterations"], "new_keyframe_observations": n_new_kf_obs,

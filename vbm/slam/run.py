@@ -285,6 +285,13 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
         fe.flat_field, flat_field_info = _flat_field(reader, cinfo.central, proc.input_size, cfg["frontend"]["flat_field"])
     keep_mb = float(cfg["frontend"].get("keep_prepared_mb", 0)) if bool(cfg["refinement"]["enabled"]) else 0.0
     frames = prepared_frames(reader, proc, fe, int(cfg["frontend"]["decode_ahead"]), int(keep_mb * 2 ** 20))
+    ahead = None
+    rc = cfg["refinement"]
+    if frames.keeping and str(rc["klt_image"]) == "tracking_normalized" and float(rc["normalize_ahead_mb"]) > 0:
+        from vbm.slam.refinement import NormalizeAhead
+        # the refinement's search images made during the loop, on the core it leaves partly idle
+        ahead = NormalizeAhead(float(rc["klt_image_sigma_px"]), int(float(rc["normalize_ahead_mb"]) * 2 ** 20))
+        resources.callback(ahead.stop)
     # its first frames decoded during the rest of the set-up, in a thread (and FFmpeg's threads)
     # started with the stop signals blocked, as the mask pre-pass's: pycolmap loads meanwhile
     with _stop_signals_blocked():
@@ -324,6 +331,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
                 break
             slam.timer.total["decode"] += time.perf_counter() - t0
             rec = slam.process(int(fr.index), float(fr.timestamp), fr.image, fr.gray, fr.hazy)
+            if ahead is not None:
+                ahead.add(int(fr.index), fr.gray)
             if stage is not None and rec.keyframe:
                 stage.add(rec.index, fr.image)
             n += 1
@@ -377,7 +386,7 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
             wd_scale = _approx_exact(slam, proc.camera, cinfo, cfg, interrupted or error is not None)
             refinement = _refine(slam, reader, proc, cfg, interrupted or error is not None,
                                  not proc.camera.is_central and slam.fe.refraction is None, frames.kept(),
-                                 slam.ba_worker)
+                                 slam.ba_worker, ahead)
     except KeyboardInterrupt as err:   # the tracked run is kept; poses are written back only at the pass's end
         interrupted, error = True, err
         refinement = {"enabled": True, "interrupted": True}
@@ -681,7 +690,8 @@ def _input_info(reader: Any, topic: str | None) -> dict[str, Any]:
 
 
 def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: bool,
-            approximated: bool = False, kept: list[Any] | None = None, ba_worker: Any = None) -> dict[str, Any]:
+            approximated: bool = False, kept: list[Any] | None = None, ba_worker: Any = None,
+            ahead: Any = None) -> dict[str, Any]:
     """The offline refinement (``vbm.slam.refinement``) when the input can be read again.
 
     A FrameReader (file, chapters, folder, glob, bag) or a container of frames is read once
@@ -690,7 +700,10 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
     central approximation. ``kept``: the tracking pass's prepared frames when they were all kept
     (``frontend.keep_prepared_mb``): the same greys, without decoding the input again.
     ``ba_worker``: the local-BA child, which solves the pass's global BA (``refine_offline``).
+    ``ahead``: the ``NormalizeAhead`` thread of the frame loop, stopped here; the search images it
+    made are used when the kept frames are (the same frames).
     """
+    normalized = ahead.stop() if ahead is not None else None
     rc = cfg["refinement"]
     if not bool(rc["enabled"]):
         return {"enabled": False, "reason": "switched off (--no-refine or refinement.enabled)"}
@@ -705,7 +718,9 @@ def _refine(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: boo
     frames = kept if kept is not None else prepared_frames(reader, proc, slam.fe, int(cfg["frontend"]["decode_ahead"]))
     with slam.timer("refinement"):
         idle = ba_worker if ba_worker is not None and ba_worker.pending is None else None
-        out = refine_offline(slam, frames, rc, approximated, idle)
+        out = refine_offline(slam, frames, rc, approximated, idle, normalized if kept is not None else None)
+    if ahead is not None:   # made during the frame loop (its CPU is in loop_cpu_s, not in cpu_s above)
+        out["normalize_ahead_cpu_s"] = round(ahead.cpu_s, 3)
     return {**out, "frames_from": "kept from tracking" if kept is not None else "input read again"}
 
 
