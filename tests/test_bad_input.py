@@ -103,10 +103,17 @@ def test_map_config_refuses_unknown_mistyped_or_nonpositive_settings(tmp_path, c
     assert not (tmp_path / "map").exists()
 
 
-@pytest.mark.parametrize("command", ["markers", "calibrate"])
-def test_markers_and_calibrate_configs_refuse_unknown_sections(tmp_path, capsys, command):
+@pytest.mark.parametrize("command, text, expected", [
+    ("markers", "detecton: {}", "field 'detecton': unknown setting"),
+    ("calibrate", "detecton: {}", "field 'detecton': unknown setting"),
+    # negative sizes reached OpenCV's own checks
+    ("markers", "detection: {corner_refinement_win_size: -5}",
+     "field 'detection.corner_refinement_win_size': expected a number >= 0"),
+    ("calibrate", "detection: {subpix_window: -11}", "field 'detection.subpix_window': expected a number >= 0"),
+])
+def test_markers_and_calibrate_configs_refuse_unknown_sections(tmp_path, capsys, command, text, expected):
     cfg = tmp_path / "cfg.yaml"
-    cfg.write_text("detecton: {}\n")
+    cfg.write_text(text + "\n")
     if command == "markers":
         args = ["markers", SAMPLE / "video.mp4", "--camera", SAMPLE / "camera_true.yaml",
                 "--layout", SAMPLE / "markers_layout.yaml", "-o", tmp_path / "m.csv"]
@@ -114,7 +121,7 @@ def test_markers_and_calibrate_configs_refuse_unknown_sections(tmp_path, capsys,
         args = ["calibrate", SAMPLE / "calib" / "water", "--board-file", SAMPLE / "calib" / "board.yaml",
                 "-o", tmp_path / "cam.yaml"]
     rc, err = vbm(capsys, *args, "--config", cfg)
-    assert rc == 2 and "field 'detecton': unknown setting" in one_error_line(err)
+    assert rc == 2 and expected in one_error_line(err)
 
 
 # ------------------------------------------------------------------ 5. deeply nested YAML, 11. duplicate keys

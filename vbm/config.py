@@ -121,6 +121,11 @@ def _matches(kind: str, value: Any) -> bool:
 SETTING_FLOORS: dict[str, dict[str, float]] = {
     "track": {"*": 0.0, "refinement.fast_klt_levels": -1.0},
     "map": {"*": 0.0},
+    # calibrate / markers: counts, sizes, tolerances and weights only (none has a default below 0)
+    "calibrate": {"*": 0.0},
+    "markers": {"*": 0.0},
+    # rt3dp: the search window's lower edges are offsets (negative by design)
+    "rt3dp": {"*": 0.0, "search_model.x_min_px": float("-inf"), "search_model.y_min_px": float("-inf")},
 }
 
 # Numbers that must also not be 0 (dotted key, or "*.LEAF" for that key in every section): a Huber
