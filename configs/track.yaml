@@ -520,8 +520,11 @@ refinement:                     # offline pass after the last frame, for recorde
   max_stored_frames: 5000       # frames whose observations are kept for the last pose refinement (evenly spread; ~10 MB per 1000)
   ba_max_frames: 150            # non-keyframes in the global BA beside all keyframes (evenly spread; bounds its size)
   ba_frame_observations: 1000   # of each such frame's observations, an even subset of at most this many
-  ba_iterations: 6              # Ceres iterations of that BA (it starts near the optimum: on basin 300 frames the cost
-                                # after 5 iterations is within 1e-7 of 20 iterations, at 7 vs 25 s CPU)
+  ba_iterations: 3              # Ceres iterations of that BA at most (it starts near the optimum: on basin 300 frames the
+                                # cost after 5 iterations is within 1e-7 of 20 iterations, at 7 vs 25 s CPU); 6 -> 3 (the
+                                # BA child's CPU / ATE): sample_data 2.81 -> 1.73 s / 0.2034 -> 0.1929 mm, reef_lens 450
+                                # frames 2.96 -> 1.86 s / 0.659 -> 0.650 mm, 3840x2160 survey auto 2.13 -> 1.44 s / 0.1263
+                                # -> 0.1272 mm (it stopped at 4), 1920x1080 unchanged (stops at 3); 2: 4K 0.1402 mm
   ba_function_tolerance: 1.0e-5 # ... fewer when an iteration changes the cost by less than this fraction (converged: the
                                 # 1920x1080 survey's BA changes it by 2e-5, 3e-6, 8e-8 in iterations 3-5, 0.1877 vs
                                 # 0.1886 mm ATE stopped after 3 or 4; reef_lens 450 frames still 1e-4 at 6, unchanged)

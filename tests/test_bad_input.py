@@ -61,7 +61,7 @@ def test_batch_refuses_an_alias_bomb_in_overrides(tmp_path, capsys):
     ("tracking: {min_inliers: abc}", "field 'tracking.min_inliers': expected a number (default 25), got 'abc'"),
     ("tracking: 3", "field 'tracking': expected a mapping"),
     # a negative count or threshold reached Ceres' / OpenCV's own checks (a C++ message and a traceback)
-    ("refinement: {ba_iterations: -3}", "field 'refinement.ba_iterations': expected a number >= 0 (default 6), got -3"),
+    ("refinement: {ba_iterations: -3}", "field 'refinement.ba_iterations': expected a number >= 0 (default 3), got -3"),
     ("refinement: {huber_px: -1.0}", "field 'refinement.huber_px': expected a number >= 0"),
     ("refinement: {fast_klt_levels: -2}", "field 'refinement.fast_klt_levels': expected a number >= -1"),
     # a Huber scale of 0 made every residual cost nothing: exit 0 and a map the BA never moved
