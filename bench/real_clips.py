@@ -114,19 +114,19 @@ def run_colmap(video: Path, camera: Path, out: Path, rerun: bool) -> dict:
 
 def navigation(clips: Path, times: np.ndarray) -> dict:
     """Sparus navigation (world→camera poses, ~3 Hz of fresh samples at 10 Hz) at the frames' times."""
-    import pandas as pd
     import yaml
     from scipy.spatial.transform import Rotation, Slerp
-    nav = pd.read_csv(clips / "sparus_snippet.csv")
+
+    from vbm.io.trajectory import read_pose_table
+    nav = read_pose_table(clips / "sparus_snippet.csv")      # its world→camera rows, as camera→world poses
     t0 = float(yaml.safe_load((clips / "sparus_time_offset.yaml").read_text())["video"])
-    v = nav[["x", "y", "z", "qx", "qy", "qz", "qw"]].to_numpy(float)
+    v = np.hstack([nav.positions, nav.quaternions])
     fresh = np.r_[True, np.any(np.diff(v, axis=0) != 0, axis=1)]
-    ts = nav["ts"].to_numpy(float)[fresh] - t0
-    rcw = Rotation.from_quat(v[fresh, 3:])
-    C = -np.einsum("nji,nj->ni", rcw.as_matrix(), v[fresh, :3])
+    ts = nav.timestamps[fresh] - t0
+    C = nav.positions[fresh]
     at = np.clip(times, ts[0], ts[-1])
     return {"C": np.stack([np.interp(at, ts, C[:, k]) for k in range(3)], 1),
-            "q": Slerp(ts, rcw)(at).inv().as_quat()}
+            "q": Slerp(ts, Rotation.from_quat(nav.quaternions[fresh]))(at).as_quat()}
 
 
 def compare(est_C: np.ndarray, est_q: np.ndarray, ref_C: np.ndarray, ref_q: np.ndarray, delta: int) -> dict:

@@ -26,7 +26,8 @@ also map_accuracy.csv and map_error.png.
                short_help="Align a trajectory to ground truth (Sim(3)) and report APE, RPE, drift, map error.")
 @click.argument("estimate", type=click.Path(path_type=str))
 @click.option("--ground-truth", "-g", "ground_truth", required=True, type=click.Path(path_type=str),
-              help="Ground-truth trajectory: vbm markers.csv / trajectory.csv, TUM, EuRoC or KITTI file.")
+              help="Ground-truth trajectory: vbm markers.csv / trajectory.csv, TUM, EuRoC or KITTI file, or a "
+                   "navigation log / tf export with named columns (time, x..qw, optional source/target).")
 @click.option("-o", "--output", "out_dir", required=True, type=click.Path(path_type=str),
               help="Report folder to write (created; existing report files in it are replaced).")
 @click.option("--align", type=click.Choice(["sim3", "se3", "scale", "none", "sim3_view"]), default=None,
@@ -42,7 +43,7 @@ also map_accuracy.csv and map_error.png.
               help="Largest time difference (s) between paired poses.  [default: 0.02]")
 @click.option("--t-offset", type=float, default=None, metavar="S",
               help="Seconds added to the estimate's timestamps before pairing.  [default: 0]")
-@click.option("--format", "fmt", type=click.Choice(["auto", "csv", "tum", "euroc", "kitti"]), default="auto",
+@click.option("--format", "fmt", type=click.Choice(["auto", "csv", "tum", "euroc", "kitti", "table"]), default="auto",
               show_default=True, help="Format of the ground-truth file (auto sniffs it from its first lines).")
 @click.option("--gt-times", type=click.Path(exists=True, dir_okay=False, path_type=str), default=None,
               help="KITTI only: times.txt giving the ground truth's timestamps (s). [default: frame index]")

@@ -7,7 +7,7 @@ import pytest
 
 from vbm.errors import InputError
 from vbm.geometry.lie import se3_exp
-from vbm.geometry.quaternion import matrix_to_quat
+from vbm.geometry.quaternion import matrix_to_quat, quat_to_matrix
 from vbm.io.trajectory import (MARKERS_COLUMNS, TRAJECTORY_COLUMNS, Trajectory, markers_table,
                                read_euroc, read_kitti, read_trajectory, read_trajectory_csv,
                                read_trajectory_table, read_tum, sniff_trajectory_format, trajectory_table,
@@ -332,3 +332,66 @@ def test_tum_and_csv_keep_every_bit_of_any_float(tmp_path_factory, vals, qraw):
     np.testing.assert_array_equal(csv.positions, vals[:, 1:])
     np.testing.assert_array_equal(csv.quaternions, q)
     np.testing.assert_array_equal(csv.timestamps, ts)
+
+
+# ---------------------------------------------------------------- named-column tables (navigation logs, tf exports)
+
+def _rows(T: np.ndarray) -> list[str]:
+    q = matrix_to_quat(T[:, :3, :3])
+    return [",".join(repr(float(v)) for v in (*T[i, :3, 3], *q[i])) for i in range(len(T))]
+
+
+@pytest.mark.parametrize("columns, a, b, inverted", [
+    ("source,target", "world", "camera", True),        # tf2 lookupTransform(camera, world): world -> camera
+    ("source,target", "camera", "world", False),
+    ("frame_id,child_frame_id", "odom", "cam0", False),  # TransformStamped: the child's pose in frame_id
+    ("frame_id,child_frame_id", "left_camera", "map", True),
+])
+def test_pose_tables_with_frame_columns_give_camera_to_world(tmp_path, rng, columns, a, b, inverted):
+    T_wc = random_poses(rng, 6, scale=1.0)
+    rows = _rows(np.linalg.inv(T_wc) if inverted else T_wc)
+    f = tmp_path / "nav.csv"
+    f.write_text(f"ts,{columns},x,y,z,qx,qy,qz,qw\n"
+                 + "".join(f"{100.0 + 0.1 * i!r},{a},{b},{r}\n" for i, r in enumerate(rows)))
+    assert sniff_trajectory_format(f) == "table"
+    traj = read_trajectory(f)
+    np.testing.assert_allclose(traj.poses(), T_wc, atol=1e-12)
+    np.testing.assert_allclose(traj.timestamps, 100.0 + 0.1 * np.arange(len(T_wc)))
+
+
+def test_pose_table_without_frames_is_camera_to_world_and_ns_stamps_become_seconds(tmp_path, rng):
+    T_wc = random_poses(rng, 6, scale=1.0)
+    ns = 1_372_687_208_633_787_600 + 100_000_000 * np.arange(len(T_wc))
+    f = tmp_path / "nav.csv"
+    f.write_text("qw,qx,qy,qz,z,y,x,timestamp [ns]\n" + "".join(
+        ",".join(r.split(",")[i] for i in (6, 3, 4, 5, 2, 1, 0)) + f",{t}\n" for r, t in zip(_rows(T_wc), ns)))
+    traj = read_trajectory(f)
+    np.testing.assert_allclose(traj.poses(), T_wc, atol=1e-12)
+    np.testing.assert_allclose(traj.timestamps - 1_372_687_208.0, 0.6337876 + 0.1 * np.arange(len(T_wc)), atol=1e-6)
+
+
+def test_pose_table_refuses_frames_it_cannot_tell_apart_and_bad_numbers(tmp_path):
+    f = tmp_path / "nav.csv"
+    f.write_text("ts,source,target,x,y,z,qx,qy,qz,qw\n0.0,base_link,payload,0,0,0,0,0,0,1\n")
+    with pytest.raises(InputError, match="cannot tell which of the frames 'base_link' and 'payload'"):
+        read_trajectory(f)
+    f.write_text("t,x,y,z,qx,qy,qz,qw\n0.0,0,0,oops,0,0,0,1\n")
+    with pytest.raises(InputError, match="line 2: expected a number, got 'oops'"):
+        read_trajectory(f)
+    f.write_text("t,x,y,z,qx,qy,qz,qw\n0.0,0,0,0,0,0,0,2\n")
+    with pytest.raises(InputError, match="line 2: quaternion has norm 2"):
+        read_trajectory(f)
+
+
+def test_the_real_sparus_navigation_log_reads_as_a_camera_path(shared_data):
+    nav = shared_data / "real_underwater_clips" / "sparus_snippet.csv"
+    if not nav.is_file():
+        pytest.skip("shared data missing")
+    traj = read_trajectory(nav)      # ts,source=world,target=camera rows: world -> camera, inverted
+    assert len(traj) > 40
+    raw = pd.read_csv(nav)
+    R_cw = quat_to_matrix(raw[["qx", "qy", "qz", "qw"]].to_numpy(float))
+    C = -np.einsum("nji,nj->ni", R_cw, raw[["x", "y", "z"]].to_numpy(float))
+    np.testing.assert_allclose(traj.positions, C, atol=1e-9)
+    # the vehicle moved ~0.5 m during the clip's ~4.4 s (the bench's and test_real_clips' figure)
+    assert 0.3 < np.linalg.norm(np.diff(traj.positions, axis=0), axis=1).sum() < 1.0

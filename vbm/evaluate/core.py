@@ -122,7 +122,7 @@ def evaluate(estimate_path: str | Path, ground_truth_path: str | Path, out_dir: 
     """Align an estimated trajectory to ground truth and write the report folder ``out_dir``.
 
     Options override ``configs/evaluate.yaml`` (``config`` deep-merges over it first).
-    ``fmt`` names the ground truth's format (auto|csv|tum|euroc|kitti); ``gt_kwargs`` go to
+    ``fmt`` names the ground truth's format (auto|csv|tum|euroc|kitti|table); ``gt_kwargs`` go to
     its reader (KITTI: ``times=``/``fps=``). ``out_dir=None`` computes without writing.
     ``progress(stage)`` is called as stages start. Raises InputError/ConfigError/DataError.
     """

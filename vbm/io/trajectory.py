@@ -1,4 +1,4 @@
-"""Trajectory files: vbm's trajectory.csv / markers.csv, TUM, EuRoC and KITTI.
+"""Trajectory files: vbm's trajectory.csv / markers.csv, TUM, EuRoC, KITTI and named-column tables.
 
 Every pose is camera-to-world T_wc: position = camera centre in the world, unit Hamilton
 quaternion in TUM order ``qx qy qz qw``. Timestamps are seconds. Floats are written with
@@ -23,7 +23,7 @@ POSE_COLUMNS = ["frame", "timestamp", "x", "y", "z", "qx", "qy", "qz", "qw"]
 TRAJECTORY_COLUMNS = POSE_COLUMNS + ["state", "keyframe", "inliers", "segment"]
 MARKERS_COLUMNS = POSE_COLUMNS + ["markers", "reproj_rmse_px"]
 TRACKING_STATES = ("tracked", "lost", "relocalized", "initializing")
-FORMATS = ("csv", "tum", "euroc", "kitti")
+FORMATS = ("csv", "tum", "euroc", "kitti", "table")
 
 
 @dataclass
@@ -475,6 +475,108 @@ def read_kitti(path: str | Path, times: str | Path | None = None, fps: float | N
     return Trajectory.from_poses(ts, T, frames)
 
 
+# ---------------------------------------------------------------- tables with named columns
+
+# A time column's accepted names (lower case, a trailing unit in brackets dropped: "timestamp [s]")
+TIME_NAMES = ("timestamp", "time", "ts", "t", "stamp", "secs", "seconds")
+# Frame names that mean the fixed frame of a navigation log (a tf tree's root, ROS REP 105)
+WORLD_NAMES = {"world", "map", "odom", "earth", "ned", "enu", "local", "global", "origin", "utm", "fixed"}
+_TABLE_POSE = ("x", "y", "z", "qx", "qy", "qz", "qw")
+
+
+def _table_names(header: list[str]) -> list[str]:
+    return [re.sub(r"\s*\[.*?\]\s*$", "", h.strip().lstrip("#%").strip()).lower() for h in header]
+
+
+def _is_table_header(header: list[str]) -> bool:
+    names = _table_names(header)
+    return set(_TABLE_POSE) <= set(names) and any(n in names for n in TIME_NAMES)
+
+
+def _camera_is_target(source: str, target: str) -> bool | None:
+    """True when the frame named ``target`` is the camera (``source`` the world), False for the
+    reverse, None when the names do not tell."""
+    s, t = source.strip().lower(), target.strip().lower()
+    world_s, world_t = s in WORLD_NAMES, t in WORLD_NAMES
+    cam_s, cam_t = "cam" in s or "sensor" in s, "cam" in t or "sensor" in t
+    if (world_s or cam_t) and not (world_t or cam_s):
+        return True
+    if (world_t or cam_s) and not (world_s or cam_t):
+        return False
+    return None
+
+
+def read_pose_table(path: str | Path) -> Trajectory:
+    """Read a CSV whose header names its columns: a time column, x y z and qx qy qz qw (any order).
+
+    Navigation logs and tf exports come this way (e.g. the Sparus AUV log
+    ``ts,source,target,x,y,z,qx,qy,qz,qw``). The time column is the first of ``TIME_NAMES``
+    present, in seconds (nanoseconds when every stamp is above 1e15, as ROS writes them). What a
+    row's pose means depends on its frame columns:
+
+    - ``source`` / ``target``: the transform that takes points from ``source`` into ``target``
+      (tf2's lookupTransform(target, source)); world→camera rows are inverted to camera→world;
+    - ``frame_id`` / ``child_frame_id`` (a ROS TransformStamped): the child's pose in
+      ``frame_id``; a camera→world row (child = world) is inverted;
+    - neither: the camera's pose in the world (camera→world, as TUM).
+
+    Which frame is the world is told by its name (``WORLD_NAMES``, or a name with "cam" / "sensor"
+    for the camera); when the names do not tell, the file is refused rather than guessed.
+    """
+    path = _existing(path)
+    try:
+        df = pd.read_csv(path, skipinitialspace=True, encoding="utf-8-sig")
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as err:
+        raise InputError(f"not a readable CSV table ({str(err).strip().splitlines()[0]})", path=path) from None
+    raw = [str(c) for c in df.columns]
+    names = _table_names(raw)
+    if len(set(names)) != len(names):
+        raise InputError("two columns have the same name", path=path)
+    df.columns = names
+    missing = [c for c in _TABLE_POSE if c not in names]
+    tcol = next((n for n in TIME_NAMES if n in names), None)
+    if missing or tcol is None:
+        raise InputError(f"a pose table needs a time column ({', '.join(TIME_NAMES)}) and "
+                         f"{', '.join(_TABLE_POSE)}; missing {', '.join(missing or ['a time column'])}", path=path)
+    if not len(df):
+        raise InputError("no pose rows (a header only)", path=path)
+    vals = {}
+    for c in (tcol, *_TABLE_POSE):
+        v = pd.to_numeric(df[c], errors="coerce")
+        if v.isna().any():
+            row = int(np.flatnonzero(v.isna().to_numpy())[0]) + 2      # +1 header, +1 one-based
+            raise InputError(f"line {row}: expected a number, got {df[c].iloc[row - 2]!r}", path=path, field=c)
+        vals[c] = v.to_numpy(float)
+    t = vals[tcol]
+    if np.all(np.abs(t) > 1e15):       # ROS nanoseconds; split so the seconds keep sub-microsecond detail
+        ns = pd.to_numeric(df[tcol], errors="coerce").astype(np.int64).to_numpy()
+        t = (ns // 1_000_000_000).astype(float) + (ns % 1_000_000_000).astype(float) * 1e-9
+    p = np.column_stack([vals[c] for c in ("x", "y", "z")])
+    q = np.column_stack([vals[c] for c in ("qx", "qy", "qz", "qw")])
+    _check_quaternions(q, path, first_line=2)
+    pairs = [("source", "target", True), ("frame_id", "child_frame_id", False)]
+    invert = np.zeros(len(df), bool)
+    for a, b, transform_into_b in pairs:
+        if a in names and b in names:
+            for src, dst in df[[a, b]].astype(str).drop_duplicates().itertuples(index=False):
+                # source/target: T maps source points into target, so camera = target means T_cw;
+                # frame_id/child: T is the child's pose in frame_id, so camera = frame_id means T_cw
+                cam_target = _camera_is_target(src, dst) if transform_into_b else _camera_is_target(dst, src)
+                if cam_target is None:
+                    raise InputError(f"cannot tell which of the frames '{src}' and '{dst}' ({a} / {b}) is the world: "
+                                     f"name it one of {', '.join(sorted(WORLD_NAMES))}, or drop the two columns if "
+                                     "the rows are camera-to-world poses", path=path)
+                rows = ((df[a].astype(str) == src) & (df[b].astype(str) == dst)).to_numpy()
+                invert[rows] = cam_target
+            break
+    if invert.any():
+        R = quat_to_matrix(q[invert])
+        p[invert] = -np.einsum("nji,nj->ni", R, p[invert])     # C = -R^T t
+        q[invert] = matrix_to_quat(np.swapaxes(R, 1, 2))
+    extra = [c for c in names if c not in (tcol, *_TABLE_POSE)]
+    return Trajectory(t, p, q, None, df[extra].reset_index(drop=True) if extra else None)
+
+
 # ---------------------------------------------------------------- sniffing
 
 def sniff_trajectory_format(path: str | Path) -> str:
@@ -492,6 +594,8 @@ def sniff_trajectory_format(path: str | Path) -> str:
     header = [h.strip() for h in first.split(",")]
     if set(POSE_COLUMNS) <= set(header):  # trajectory.csv, markers.csv, keyframes.csv
         return "csv"
+    if _is_table_header(header):          # a navigation log / tf export with named columns
+        return "table"
     if first.startswith("#") and ("p_RS_R_x" in first or "timestamp [ns]" in first):
         return "euroc"
     data = [h for h in head if not h.startswith("#") and not h.startswith("%")]
@@ -509,7 +613,8 @@ def sniff_trajectory_format(path: str | Path) -> str:
         return "tum"
     raise InputError(f"cannot tell the trajectory format: first data row has {len(parts)} fields "
                      "(TUM has 8, KITTI 12, EuRoC ≥ 8 comma-separated with ns timestamps, "
-                     "vbm CSV a 'frame,timestamp,...' header); name it with --format", path=path)
+                     "vbm CSV a 'frame,timestamp,...' header, a table a header naming a time column and "
+                     "x,y,z,qx,qy,qz,qw); name it with --format", path=path)
 
 
 def read_trajectory(path: str | Path, fmt: str = "auto", **kwargs: Any) -> Trajectory:
@@ -517,7 +622,8 @@ def read_trajectory(path: str | Path, fmt: str = "auto", **kwargs: Any) -> Traje
     fmt = fmt.lower()
     if fmt == "auto":
         fmt = sniff_trajectory_format(path)
-    readers = {"csv": read_trajectory_csv, "tum": read_tum, "euroc": read_euroc, "kitti": read_kitti}
+    readers = {"csv": read_trajectory_csv, "tum": read_tum, "euroc": read_euroc, "kitti": read_kitti,
+               "table": read_pose_table}
     if fmt not in readers:
         raise InputError(f"unknown trajectory format '{fmt}'; expected auto, {', '.join(FORMATS)}",
                          path=path, field="format")
