@@ -370,16 +370,16 @@ def test_pose_table_without_frames_is_camera_to_world_and_ns_stamps_become_secon
     np.testing.assert_allclose(traj.timestamps - 1_372_687_208.0, 0.6337876 + 0.1 * np.arange(len(T_wc)), atol=1e-6)
 
 
-def test_pose_table_refuses_frames_it_cannot_tell_apart_and_bad_numbers(tmp_path):
+@pytest.mark.parametrize("text, message", [
+    ("ts,source,target,x,y,z,qx,qy,qz,qw\n0.0,base_link,payload,0,0,0,0,0,0,1\n",
+     "cannot tell which of the frames 'base_link' and 'payload'"),
+    ("t,x,y,z,qx,qy,qz,qw\n0.0,0,0,oops,0,0,0,1\n", "line 2: expected a number, got 'oops'"),
+    ("t,x,y,z,qx,qy,qz,qw\n0.0,0,0,0,0,0,0,2\n", "line 2: quaternion has norm 2"),
+])
+def test_pose_table_refuses_frames_it_cannot_tell_apart_and_bad_numbers(tmp_path, text, message):
     f = tmp_path / "nav.csv"
-    f.write_text("ts,source,target,x,y,z,qx,qy,qz,qw\n0.0,base_link,payload,0,0,0,0,0,0,1\n")
-    with pytest.raises(InputError, match="cannot tell which of the frames 'base_link' and 'payload'"):
-        read_trajectory(f)
-    f.write_text("t,x,y,z,qx,qy,qz,qw\n0.0,0,0,oops,0,0,0,1\n")
-    with pytest.raises(InputError, match="line 2: expected a number, got 'oops'"):
-        read_trajectory(f)
-    f.write_text("t,x,y,z,qx,qy,qz,qw\n0.0,0,0,0,0,0,0,2\n")
-    with pytest.raises(InputError, match="line 2: quaternion has norm 2"):
+    f.write_text(text)
+    with pytest.raises(InputError, match=message):
         read_trajectory(f)
 
 
