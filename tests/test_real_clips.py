@@ -49,6 +49,24 @@ def test_aqualoc_deep_sea_clip_fully_posed_in_one_map(shared_data: Path, tmp_pat
     assert np.count_nonzero(steps > 1e-6) >= 70
 
 
+def test_aqualoc_clip_at_a_low_frame_rate_follows_the_full_rate_path(shared_data: Path, tmp_path: Path) -> None:
+    # every 8th frame of the 20 fps clip (2.5 Hz, ~8 cm between frames at ~1 m from the amphorae):
+    # the real-footage side of issue 14's low-frame-rate input. 2026-12-18: 10/10 posed in one map,
+    # 0.040 % of the path from the full-rate run after Sim(3) (every 4th: 0.042 %, every 13th: 0.062 %)
+    clips = _clips(shared_data)
+    track_video(clips / "aqualoc_snippet.mp4", clips / "aqualoc_camera.yaml", None, tmp_path / "full")
+    res = track_video(clips / "aqualoc_snippet.mp4", clips / "aqualoc_camera.yaml", None, tmp_path / "s8", stride=8)
+    assert res.n_frames == 10 and res.n_posed == 10
+    low = _one_map_fully_posed(tmp_path / "s8", 10).set_index("frame")
+    full = pd.read_csv(tmp_path / "full" / "trajectory.csv").set_index("frame")
+    a = low[["x", "y", "z"]].to_numpy(float)
+    b = full.loc[low.index, ["x", "y", "z"]].to_numpy(float)
+    r, t, s = umeyama_alignment(a, b, with_scale=True)
+    err = np.linalg.norm((s * (r @ a.T)).T + t - b, axis=1)
+    path = float(np.sum(np.linalg.norm(np.diff(full[["x", "y", "z"]].to_numpy(float), axis=0), axis=1)))
+    assert np.sqrt(np.mean(err ** 2)) < 0.005 * path
+
+
 def _sparus_navigation(clips: Path, times: np.ndarray) -> dict:
     """The navigation's camera centres and camera→world rotations at the frames' times, read by
     bench/real_clips.py's ``navigation`` (one reader of that file for the bench and the test)."""
