@@ -155,6 +155,48 @@ def test_a_pair_only_a_fundamental_matrix_explains_is_refused():
     assert uncal >= 1          # RANSAC did find 15+ F inliers among chance matches, and they were refused
 
 
+def test_ransac_bounded_by_the_ratio_a_pair_needs_gives_the_full_verification_s_outcome():
+    """``verify_pair`` bounds RANSAC's trials by the inlier ratio a pair must have to pass
+    (min_inliers of its matches): pairs at or near that bound (15 true matches of a 3D scene among
+    24, 16 among 28, ...) and chance matches get the outcome, configuration and inliers of pycolmap's
+    full 10000-trial verification, and the caller's options are left as they were."""
+    from vbm._pycolmap import pycolmap
+    from vbm.camera.pinhole import PinholeCamera
+    from vbm.io.camera_file import COLMAP_PIXEL_OFFSET
+    from vbm.slam.stills.matching import colmap_camera, verify_pair
+
+    cam = PinholeCamera(640, 360, 400.0, 400.0, 319.5, 179.5)
+    pc = colmap_camera(cam)
+    opt = pycolmap.TwoViewGeometryOptions()
+    opt.ransac.random_seed = 0
+    rng = np.random.default_rng(5)
+    T = [look_down_pose(0.0, 0.0, 1.0), look_down_pose(0.25, 0.05, 1.05, yaw=0.08, roll=0.03)]
+    n_passed = 0
+    for n, k in ((24, 15), (30, 20), (45, 25), (28, 16), (60, 0)):      # matches, of which true
+        X = np.c_[rng.uniform(-0.5, 0.5, k), rng.uniform(-0.3, 0.3, k), rng.uniform(-0.6, 0.2, k)]
+        views = []
+        for Twc in T:
+            Xc = (X - Twc[:3, 3]) @ Twc[:3, :3]
+            views.append(400.0 * Xc[:, :2] / Xc[:, 2:3] + np.array([319.5, 179.5]))
+        a = np.r_[views[0], rng.uniform([0, 0], [640, 360], (n - k, 2))]
+        b = np.r_[views[1], rng.uniform([0, 0], [640, 360], (n - k, 2))]
+        tvg, inl = verify_pair(pc, a, b, opt, 15)
+        assert opt.ransac.min_inlier_ratio == 0.25          # restored
+        idx = np.c_[np.arange(n), np.arange(n)].astype(np.uint32)
+        full = pycolmap.estimate_calibrated_two_view_geometry(pc, a + COLMAP_PIXEL_OFFSET, pc, b + COLMAP_PIXEL_OFFSET,
+                                                              idx, opt)
+        full_inl = full.inlier_matches
+        if tvg is None:
+            assert full_inl is None or len(full_inl) < 15
+            continue
+        assert int(tvg.config) == int(full.config)
+        np.testing.assert_array_equal(np.asarray(tvg.inlier_matches), np.asarray(full_inl))
+        if inl is not None:
+            n_passed += 1
+            assert set(range(k)) <= set(inl.tolist())
+    assert n_passed >= 2          # some pairs at the bound did pass (the test covers the accepted case)
+
+
 def test_a_model_contradicting_another_on_shared_stills_is_refused():
     """Two models of the same 10 stills: the true one, and one whose scale collapses half-way (the
     later stills at one place: what a wrong homography decomposition grown by PnP gave on the pool

@@ -92,6 +92,36 @@ def test_keyframe_images_staged_while_tracking_equal_the_second_pass_and_leave_n
     assert asked[-1] == [0, 1]
 
 
+def test_flush_writes_a_deferring_stage_s_frames_out_of_memory(tmp_path):
+    """``KeyframeImageStage.flush`` (before the stills mode): the frames a deferring stage keeps are
+    written by its thread and leave memory; the end's writer moves them in without a decode pass,
+    the same pixels, and still leaves a frame it never saw to that pass."""
+    from vbm.io.colmap_images import KeyframeImageStage
+
+    cam, frames, second_pass = _stage_inputs(2, 4)
+    asked = []
+
+    def fallback(folder, kf_frames):
+        asked.append(kf_frames.tolist())
+        return second_pass(folder, kf_frames)
+
+    run = tmp_path / "run"
+    with KeyframeImageStage(run, cam, defer_bytes=1 << 30) as stage:
+        for i in (1, 2):
+            stage.add(i, frames[i][1])
+        assert sorted(stage._images) == [1, 2] and not stage._jobs     # kept, not written
+        stage.flush()
+        for i in (1, 2):
+            stage._jobs[i].result()
+        assert not stage._images
+        assert sorted(p.name for p in stage.folder.iterdir()) == ["frame_000001.png", "frame_000002.png"]
+        names = stage.writer(fallback)(run / "images", np.array([0, 1, 2]))
+    assert sorted(names) == ["frame_000000.png", "frame_000001.png", "frame_000002.png"] and asked == [[0]]
+    second_pass(tmp_path / "ref", np.array([0, 1, 2]))
+    for name in names:
+        assert np.array_equal(cv2.imread(str(run / "images" / name)), cv2.imread(str(tmp_path / "ref" / name)))
+
+
 def test_keyframe_images_catch_up_before_the_end_in_another_thread(tmp_path):
     """``KeyframeImageStage.catch_up``: once the keyframes are final, the ones the stage never saw
     are written by the decode pass in another thread while the caller goes on (the refinement);

@@ -304,6 +304,17 @@ class KeyframeImageStage:
         self._catch_pool = ThreadPoolExecutor(1, thread_name_prefix="vbm-keyframe-images-catch-up")
         self._catch_up = self._catch_pool.submit(decode_pass)
 
+    def flush(self) -> None:
+        """Queue every frame a deferring stage keeps on its low-priority thread, so that they leave
+        memory as they are written: for a long pass that follows tracking and needs the memory more
+        than the frames wait for an idle core (the stills mode: up to ``defer_bytes``, 256 MB, would
+        otherwise stay in memory through it). ``catch_up`` and ``writer`` find them written."""
+        for index in list(self._images):
+            if index not in self._jobs:
+                def job(index: int = int(index)) -> str:
+                    return self._write(index, self._images.pop(index))
+                self._jobs[index] = self._pool.submit(job)
+
     def writer(self, fallback: KeyframeImageWriter) -> KeyframeImageWriter:
         def write(folder: Path, kf_frames: np.ndarray) -> list[str]:
             folder.mkdir(parents=True, exist_ok=True)

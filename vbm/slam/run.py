@@ -373,7 +373,8 @@ def _track_video(source: Any, camera: CameraModel | str | Path, config: dict[str
     wd_scale = None
     try:
         registration = _register(slam, reader, proc, cfg, interrupted or error is not None)
-        stills_model, stills_info = _stills(slam, open_input, proc, cfg, interrupted or error is not None, out_dir)
+        stills_model, stills_info = _stills(slam, open_input, proc, cfg, interrupted or error is not None, out_dir,
+                                            stage.flush if stage is not None else None)
         if stills_model is not None:
             refinement = {"enabled": False, "reason": "stills mode: the stills were registered by SfM (its BA)"}
         elif stage is not None and not interrupted and error is None:
@@ -742,9 +743,10 @@ def _register(slam: Any, reader: Any, proc: Any, cfg: dict[str, Any], stopped: b
 
 
 def _stills(slam: Any, open_input: Callable[[str], Any], proc: Any, cfg: dict[str, Any], stopped: bool,
-            out_dir: str | Path) -> tuple[Any, dict[str, Any]]:
+            out_dir: str | Path, release: Callable[[], None] | None = None) -> tuple[Any, dict[str, Any]]:
     """The stills mode (``vbm.slam.stills``) when tracking posed too little of a low-rate recorded
-    input: (its model if it is kept, else None; run.json's ``stills``)."""
+    input: (its model if it is kept, else None; run.json's ``stills``). ``release`` is called when it
+    runs, before it starts (the keyframe images deferred for colmap/images are written out of memory)."""
     from vbm.slam.stills.mode import choose, frame_rate, maps_posed, register_frames, wanted
     sc = cfg["stills"]
     if stopped:
@@ -763,6 +765,8 @@ def _stills(slam: Any, open_input: Callable[[str], Any], proc: Any, cfg: dict[st
     alt = cfg["scale"]["altitude_m"]
     # as tracking's initialisation: depths from the central model's centre, |c| behind the lens
     altitude_depth = float(alt) - slam.fe.axial_offset_m if alt is not None else None
+    if release is not None:
+        release()
     with slam.timer("stills"):
         model = register_frames(reader, slam.fe.camera, slam.fe, sc, parent if parent.is_dir() else None,
                                 altitude_depth, slam.scale_detector)

@@ -83,8 +83,10 @@ def match_sift(a: SiftFeatures, b: SiftFeatures, ratio: float, block: int = 1024
     j1 = np.empty(len(da), np.int64)
     d1, d2 = np.empty(len(da), np.float32), np.empty(len(da), np.float32)
     for s in range(0, len(da), block):
-        D = da[s:s + block] @ db.T
-        D *= -2.0
+        # OpenCV's GEMM on the run's one OpenCV thread: numpy's matrix product here ran on
+        # OpenBLAS's threads, which spin on a loaded machine (2000 x 2000 pairs of the pool proxy:
+        # ~36 ms of CPU a pair with its 2 threads, ~17 with one); the same matches (330 of 330 pairs)
+        D = cv2.gemm(da[s:s + block], db, -2.0, None, 0.0, flags=cv2.GEMM_2_T)
         D += na[s:s + block, None]
         D += nb[None, :]
         rows = np.arange(len(D))

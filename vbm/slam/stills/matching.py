@@ -48,12 +48,29 @@ def verify_pair(camera: Any, px_a: np.ndarray, px_b: np.ndarray, options: Any, m
     their inliers on the true epipolar geometry, against 0 of 318 PLANAR pairs; COLMAP's mapper takes
     them as correspondences, and its largest model was 34 stills at 150 cm ATE with them, 31 at 1.4 cm
     without. The cost: on a plane F is degenerate and also absorbs outliers of true pairs, so some true
-    pairs go too (``refuse_uncalibrated: false`` keeps them)."""
+    pairs go too (``refuse_uncalibrated: false`` keeps them).
+
+    RANSAC's trials are bounded by the inlier ratio the pair needs to pass, ``min_inliers`` of its
+    matches (COLMAP's a-priori ``ransac.min_inlier_ratio``, raised to that for the call). COLMAP stops
+    once its best model's inlier ratio says enough trials were run (confidence 0.999, times its
+    ``dyn_num_trials_multiplier`` 3); the bound is that rule at the least ratio a passing pair can
+    have. A pair of 25 matches passes only with 60 % inliers, for which ~250 trials of the 5-point
+    solver suffice, not 10000: pairs that share nothing (a few dozen chance matches: half the pairs
+    of a dive, most loop candidates) stop early, pairs with many matches (where a low ratio is
+    possible) keep the full count. Pool proxy seed 0, all 2466 pairs: the same verified pairs,
+    configurations and inliers; verification CPU 158 -> 44 s."""
     from vbm._pycolmap import pycolmap
     C = pycolmap.TwoViewGeometryConfiguration
     idx = np.c_[np.arange(len(px_a)), np.arange(len(px_a))].astype(np.uint32)
-    tvg = pycolmap.estimate_calibrated_two_view_geometry(camera, np.asarray(px_a, float) + COLMAP_PIXEL_OFFSET, camera,
-                                                         np.asarray(px_b, float) + COLMAP_PIXEL_OFFSET, idx, options)
+    ransac = options.ransac
+    base = float(ransac.min_inlier_ratio)
+    ransac.min_inlier_ratio = max(base, min(1.0, float(min_inliers) / max(len(px_a), 1)))
+    try:
+        tvg = pycolmap.estimate_calibrated_two_view_geometry(camera, np.asarray(px_a, float) + COLMAP_PIXEL_OFFSET,
+                                                             camera, np.asarray(px_b, float) + COLMAP_PIXEL_OFFSET,
+                                                             idx, options)
+    finally:
+        ransac.min_inlier_ratio = base
     inl = tvg.inlier_matches
     if inl is None or len(inl) < min_inliers:
         return None, None
