@@ -196,6 +196,25 @@ wide_baseline:                  # ORB descriptor tracking when KLT cannot follow
                                 # needs this many points (as initializer.min_triangulated). 50 joins the 1 fps
                                 # survey's turns too (27 -> 3 maps, 100 % posed) but each joint's scale is 3-5 %
                                 # off, so the one trajectory's ATE is 0.76 % of the path (80: 15 maps, main 0.10 %)
+  chain:                        # a low-rate frame (>= keyframes.min_gap_s after the last) the local map cannot locate
+                                # (a low pass at 1 fps: ~55-65 % overlap with the last frame, ~10-30 % with the one
+                                # before, too few points for PnP) is posed by its relative motion to the last keyframe
+                                # (homography or essential matrix), scaled by the depths of the map points the keyframe
+                                # observes near the matched keypoints (vbm/slam/chain.py), before a new two-view map is
+                                # begun (restart_*)
+    enabled: true
+    match_ratio: 0.8            # Lowe ratio of frame <-> keyframe ORB matches
+    min_inliers: 50             # matches, and points they triangulate, at least (the motion: initializer's model
+                                # selection and checks; essential matrix alone: wrong on a flat seabed, a forward
+                                # motion for a sideways one)
+    pair_px: 12.0               # a two-view point and the keyframe's map point observed this near it (px): a depth pair
+    min_depth_pairs: 15         # at least this many: the median ratio of their depths is the scale (with 8, steps of
+                                # seed 2's low pass came out 15-20 % short; the camera's speed instead when fewer: 38
+                                # frames of seed 2 chained by it, its main map 0.36 -> 0.67 % of its path)
+    max_scale_error: 0.03       # standard error of their log depth ratio at most this
+    attach_px: 2.0              # a map point observed this near a matched keyframe keypoint is seen in the frame ...
+    max_known_px: 3.0           # ... and must reproject within this (median, px) by the scaled pose ...
+    min_known: 6                # ... when there are this many
   cull_min_visible: 6           # found/visible culling: judge a point once it should have been seen this often
   cull_found_ratio: 0.25        # and kill it when found in fewer than this fraction of those frames (ORB-SLAM)
 

@@ -23,6 +23,7 @@ from scipy.spatial import cKDTree
 
 from vbm.geometry.lie import pose_inverse, rotation_angle
 from vbm.slam.bow import Vocabulary
+from vbm.slam.chain import chain_from_keyframe
 from vbm.slam.frontend import Frontend
 from vbm.slam.initializer import initialize
 from vbm.slam.atlas import Atlas, Joined
@@ -460,6 +461,8 @@ class SlamSystem:
                 if not wide:
                     wide = self._wide_step(rec, gray, tracks_before, est.T_cw if est.ok else T_pred,
                                            est.n_inliers if est.ok else 0)
+                if not wide and not est.ok:
+                    wide = self._chain_step(rec, gray, bgr, tracks_before)
             if wide:
                 est, tr = self._wide_est, self.tracks
             elif est.ok:
@@ -709,6 +712,58 @@ class SlamSystem:
         self._wide_est = r.est
         self.wide_stats["frames"] += 1
         self.wide_stats[r.method] += 1
+        return True
+
+    def _chain_step(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, tracks_before: Tracks) -> bool:
+        """Pose a frame of low-rate input that the local map cannot locate by its relative motion to
+        the last keyframe, scaled by the map's depths where both views see the seabed (``vbm.slam.chain``).
+
+        Only for frames at least ``keyframes.min_gap_s`` after the last one (stills, low frame
+        rates, ``--stride``): at video rate a lost frame is not one that moved too far. On
+        success the tracks are rebuilt as in ``_wide_step`` (the shared points, then candidate
+        tracks re-found along their epipolar lines, triangulated when the frame becomes a
+        keyframe); ``self._wide_est`` holds the pose. False, nothing changed, when any check fails.
+        """
+        m, fe, wc = self.map, self.fe, self.cfg["wide_baseline"]
+        if not bool(wc["chain"]["enabled"]) or self.last_kf is None or self.last_kf.id not in m.keyframes \
+                or self.last_timestamp is None \
+                or rec.timestamp - self.last_timestamp < float(self.cfg["keyframes"]["min_gap_s"]):
+            return False
+        kf = self.last_kf
+        kp_px, kp_desc = self._orb(rec.index, gray, wide=True)
+        lp = m.local_points(local_window(m, kf.id, int(wc["window"])))
+        lp = lp[m.alive[lp]]
+        r = chain_from_keyframe(m, fe, kf, kp_px, kp_desc, lp, wc, self.cfg["tracking"], self.cfg["initializer"],
+                                seed=int(self.cfg["seed"]) + rec.index)
+        if isinstance(r, str):
+            self.wide_stats[f"chain_failed_{r.replace(' ', '_')}"] += 1
+            return False
+        np.add.at(m.n_visible, r.visible_pids, 1)
+        np.add.at(m.n_found, r.pids, 1)
+        kp_xn = fe.normalize(kp_px)
+        tr = Tracks()
+        tr.append(kp_px[r.kp_idx], r.pids, kf.id, kp_xn[r.kp_idx], kp_desc[r.kp_idx], m.color[r.pids])
+        free = np.ones(len(kp_px), bool)
+        free[r.kp_idx] = False
+        # the two-view matches that are no map point yet: candidates born in the keyframe (dense
+        # where the map is thin: they become points when this frame becomes a keyframe)
+        new = free[r.new_kp]
+        nk, nb = r.new_kp[new], r.new_kf_kp[new]
+        if len(nk):
+            tr.append(kp_px[nk], np.full(len(nk), -1), kf.id, kf.kp_xn[nb].astype(float), kf.desc[nb],
+                      fe.colors(bgr, kp_px[nk]), nb)
+            free[nk] = False
+        tb = tracks_before
+        cand = np.flatnonzero((tb.pid < 0) & ~((tb.birth_kf == kf.id) & np.isin(tb.birth_kp, nb)))
+        ti, kj = match_epipolar(tb, cand, m, r.est.T_cw, kp_xn, kp_desc, free, fe.f, wc)
+        if len(ti):
+            tr.append(kp_px[kj], np.full(len(ti), -1), tb.birth_kf[ti], tb.birth_xn[ti], tb.birth_desc[ti],
+                      tb.birth_rgb[ti], tb.birth_kp[ti])
+        self.tracks = tr
+        self._wide_est = r.est
+        self.wide_stats["chained"] += 1
+        self.events.append({"event": "chained", "frame": rec.index, "keyframe": kf.id, "depth_pairs": r.n_shared,
+                            "points": int(r.est.n_inliers), "scale_error": round(r.scale_error, 4)})
         return True
 
     def _count_found(self, before: np.ndarray, after: np.ndarray) -> None:
