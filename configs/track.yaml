@@ -597,6 +597,13 @@ loop_closing:
   ba_iterations: 15             # global BA iterations right after a correction
   final_merge: true             # at the end, try every remaining pair of maps (newer into older) by place recognition
   final_candidates: 10          # keyframes of the older map proposed by place recognition per keyframe there
+  pnp_merge: true               # a final-pass candidate the 3D-3D check refuses: the newer map's keyframe located in the
+                                # older map by PnP (all its keypoints against the points the candidate shows), the scale
+                                # from both maps' depths there (relocalization.bridge's checks); 1 fps maps share too few
+                                # keypoints mapped by both for 3D-3D matches (vbm.slam.loop_closing.locate_keyframe)
+  pnp_min_inliers: 20           # PnP-RANSAC inliers among the descriptor matches to go on
+  pnp_min_inliers_grown: 40     # inliers after the projection search of the candidate's local map to merge (1 fps
+                                # survey seed 2: true overlaps 48-145, none of ~9,700 other candidates reached 20)
   final_standardised: true      # ranked by the score over the candidate's typical score against other maps (its mean and
                                 # spread): 1 fps reef survey seed 0, return line's true overlaps ranked 22-62nd -> 0-8th
   pose_graph:                   # essential-graph optimisation of the keyframes' Sim(3) before the global BA

@@ -244,3 +244,112 @@ def test_fuse_points_edits_the_keyframes_as_fusing_pair_by_pair_does() -> None:
             assert np.array_equal(ka.kp_pid, kb.kp_pid)
         # the pairs reported fused are those whose current point died in the call
         assert all(not b.alive[pairs[j][0]] for j in done)
+
+
+def _two_maps_of_one_seabed(mapped_new: int, seed: int = 4):
+    """An older map (segment 0) whose keyframe ``cand`` shows 300 seabed points by its keypoints,
+    and a newer map (segment 1, in units 2.5x smaller, turned and shifted) whose keyframe ``kf``,
+    0.3 m aside and turned by 170° (a lawn-mower's next lane), sees the same seabed: every point
+    is one of its ~450 keypoints (plus 150 of its own seabed's), but only ``mapped_new`` of them
+    show a point of its own map (a 1 fps keyframe's points come from a neighbour of little
+    overlap); its map holds 200 of the points the old map holds, seen by its tracks."""
+    import numpy as np
+
+    from vbm.geometry.lie import pose_inverse, so3_exp
+    from vbm.slam.map import Map
+    from vbm.slam.synthetic import look_down_pose
+    from vbm.slam.tracking import project
+
+    rng = np.random.default_rng(seed)
+    n = 300
+    P = np.column_stack([rng.uniform(-0.9, 0.9, n), rng.uniform(-0.7, 0.7, n), rng.normal(0, 0.05, n)])
+    desc = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+    s_new = 1 / 2.5
+    S_new_old = np.eye(4)                                  # X_new = S_new_old X_old
+    S_new_old[:3, :3] = s_new * so3_exp(np.array([0.1, -0.2, 0.7]))
+    S_new_old[:3, 3] = [0.4, -0.2, 0.1]
+    m = Map()
+    old_ids = m.add_points(P, desc, np.zeros((n, 3), np.uint8), 0)
+    T_l = pose_inverse(look_down_pose(0.0, 0.0, 2.0))
+    cand = m.new_keyframe(10, 10.0, T_l, 0)
+    xl, _ = project(T_l, P)
+    m.add_observations(cand, old_ids, xl)
+    cand.kp_xn, cand.desc, cand.kp_pid = xl.astype(np.float32), desc, old_ids.copy()
+    T_c_old = pose_inverse(look_down_pose(0.3, 0.1, 2.2, yaw=np.deg2rad(170)))   # in the old map's frame
+    Pn = P @ S_new_old[:3, :3].T + S_new_old[:3, 3]
+    T_c = np.eye(4)
+    R_c = T_c_old[:3, :3] @ (S_new_old[:3, :3] / s_new).T
+    T_c[:3, :3] = R_c
+    T_c[:3, 3] = s_new * T_c_old[:3, 3] - R_c @ S_new_old[:3, 3]
+    seen = np.arange(200)
+    new_ids = m.add_points(Pn[seen], desc[seen], np.zeros((200, 3), np.uint8), 1)
+    kf = m.new_keyframe(50, 50.0, T_c, 1)
+    xc, z = project(T_c, Pn)
+    assert np.all(z > 0)
+    m.add_observations(kf, new_ids, xc[seen])
+    other = rng.integers(0, 256, (150, 32), dtype=np.uint8)          # keypoints on seabed the old map never saw
+    kf.kp_xn = np.concatenate([xc, rng.uniform(-0.5, 0.5, (150, 2))]).astype(np.float32)
+    kf.desc = np.concatenate([desc, other])
+    kf.kp_pid = np.full(n + 150, -1, np.int64)
+    kf.kp_pid[:mapped_new] = new_ids[:mapped_new]
+    return m, kf, cand, s_new, S_new_old
+
+
+def test_a_keyframe_of_a_thin_map_is_located_in_an_older_map_by_pnp() -> None:
+    """Two maps of one seabed whose keyframes share only 25 keypoints that both maps mapped: the 3D–3D
+    check cannot merge them (25 pairs, fewer than it needs); the newer map's keyframe, located in the
+    older map by PnP from all its keypoints, gives the Sim(3) between the maps (scale from the two
+    maps' depths at the same image places) and the point pairs to fuse. A keyframe of another seabed
+    (other descriptors) is not located."""
+    import numpy as np
+
+    from vbm.slam import default_config
+    from vbm.slam.loop_closing import locate_keyframe, verify
+
+    cfg = default_config()
+    lc = dict(cfg["loop_closing"])
+    m, kf, cand, s_new, S_new_old = _two_maps_of_one_seabed(25)
+    why: dict[str, int] = {}
+    assert verify(m, kf, cand, 500.0, {**lc, "sim3_check": lc["final_sim3_check"]}, why=why) is None
+    assert why == {"few inliers after the projection search": 1}     # 25 pairs < min_inliers (40)
+    args = (500.0, lc, cfg["tracking"], cfg["relocalization"]["bridge"], int(cfg["wide_baseline"]["window"]))
+    r = locate_keyframe(m, kf, cand, *args)
+    assert r is not None and r.n_inliers >= 290
+    S_true = np.linalg.inv(S_new_old)                       # X_old = S X_new
+    assert np.allclose(r.S, S_true, atol=1e-4)
+    assert abs(np.cbrt(np.linalg.det(r.S[:3, :3])) - 1 / s_new) < 1e-4
+    assert r.scale_pairs >= 150 and r.scale_error < 1e-3
+    assert set(map(tuple, r.pairs.tolist())) == set(zip(kf.kp_pid[:25].tolist(), cand.kp_pid[:25].tolist()))
+    # another seabed: none of its descriptors are the old map's
+    m2, kf2, cand2, _, _ = _two_maps_of_one_seabed(25)
+    kf2.desc = np.random.default_rng(9).integers(0, 256, kf2.desc.shape, dtype=np.uint8)
+    why2: dict[str, int] = {}
+    assert locate_keyframe(m2, kf2, cand2, *args, why=why2) is None and sum(why2.values()) == 1
+
+
+def test_the_final_pass_merges_a_map_by_its_keyframe_located_by_pnp() -> None:
+    """``Atlas._merge_by_pnp``: the newer map moves into the older one's frame (its keyframe where the
+    older map puts it, its points on the older map's, the 25 pairs fused), keeps a gauge of its own in
+    global BA, and run.json's merge says how it was found."""
+    import numpy as np
+
+    from vbm.geometry.lie import pose_inverse
+    from vbm.slam import default_config
+    from vbm.slam.atlas import Atlas
+    from vbm.slam.synthetic import look_down_pose
+
+    cfg = default_config()
+    m, kf, cand, _, S_new_old = _two_maps_of_one_seabed(25)
+    atlas = Atlas(m, cfg)
+    atlas._next_label = 2
+    atlas.segment_first_kf = {0: cand.id, 1: kf.id}
+    around: list = []
+    assert atlas._merge_by_pnp(1, 0, kf, cand, 500.0, lambda seg, a: around.append((seg, a)))
+    assert around == [(0, [kf.id, cand.id])] and atlas.segments() == [0]
+    assert np.allclose(kf.T_cw, pose_inverse(look_down_pose(0.3, 0.1, 2.2, yaw=np.deg2rad(170))), atol=1e-4)
+    new_pts = np.flatnonzero(m.alive[: m.n_points] & (np.arange(m.n_points) >= 300))
+    assert len(new_pts) == 200 - 25                      # the 25 shown by both maps' keypoints fused
+    assert np.allclose(m.xyz[new_pts], m.xyz[new_pts - 300], atol=1e-4)   # on the old map's copies
+    assert atlas.gauge_kfs == {0: [kf.id]}
+    r = atlas.merges[0]
+    assert r["map"] == 1 and r["into"] == 0 and r["found"] == "finish, PnP" and r["fused_points"] == 25

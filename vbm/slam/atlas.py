@@ -445,13 +445,55 @@ class Atlas:
                         self.count("final", "candidates")
                         loop = verify(m, kf, m.keyframes[c], f, vcfg, seed=int(self.cfg["seed"]) + k,
                                       why=self.checks["final"])
-                        if loop is None:
-                            continue
-                        self.merge(new, old, loop.S, loop.pairs,
-                                   {"frame": kf.frame, "keyframe": k, "loop_keyframe": c,
-                                    "inliers": loop.n_inliers, "found": "finish"})
-                        adjust(old, [k, c])
-                        self.events.append({"event": "segment_merged", "frame": kf.frame, "keyframe": k,
-                                            "loop_keyframe": c, "inliers": loop.n_inliers, "at": "finish"})
-                        return True
+                        if loop is not None:
+                            self.merge(new, old, loop.S, loop.pairs,
+                                       {"frame": kf.frame, "keyframe": k, "loop_keyframe": c,
+                                        "inliers": loop.n_inliers, "found": "finish"})
+                            adjust(old, [k, c])
+                            self.events.append({"event": "segment_merged", "frame": kf.frame, "keyframe": k,
+                                                "loop_keyframe": c, "inliers": loop.n_inliers, "at": "finish"})
+                            return True
+                        if bool(lc["pnp_merge"]) and self._merge_by_pnp(new, old, kf, m.keyframes[c], f, adjust):
+                            return True
         return False
+
+    def _merge_by_pnp(self, new: int, old: int, kf: KeyFrame, cand: KeyFrame, f: float,
+                      adjust: Callable[[int, list[int]], None]) -> bool:
+        """Merge map ``new`` into ``old`` by keyframe ``kf`` located in ``old`` around ``cand`` by
+        PnP (``loop_closing.locate_keyframe``), when the 3D–3D check refused the pair: at low frame
+        rates the two keyframes share too few keypoints that both maps mapped (1 fps reef survey,
+        seed 2: lanes seen again at 50-70 % overlap gave 15-57 3D–3D matches, nearly all wrong;
+        located by PnP, 19 of its ~150 truly overlapping candidate pairs held with 48-145 inliers and
+        none of its ~9,700 other candidates did). The located keyframe is then a frame both maps
+        pose, as in a shared-frame merge: the rotation and translation from its two poses, the scale
+        from the two maps' depths there; the keypoints that show a point of each map fuse the two.
+        With fewer than ``global_ba.connect_min_shared`` such points the moved map keeps a gauge of
+        its own in global BA (``gauges``) until a later merge or loop connects the parts."""
+        from vbm.slam.loop_closing import locate_keyframe
+
+        lc = self.cfg["loop_closing"]
+        args = (f, lc, self.cfg["tracking"], self.cfg["relocalization"]["bridge"], int(self.cfg["wide_baseline"]["window"]))
+        r = locate_keyframe(self.map, kf, cand, *args, why=self.checks["final"])
+        S = pairs = None
+        if r is not None:
+            S, pairs = r.S, r.pairs
+        else:
+            # the other way round: the older map's keyframe in the newer map (PnP is not symmetric:
+            # the keyframe with more of its keypoints in the overlap, or more mapped points, wins)
+            r = locate_keyframe(self.map, cand, kf, *args, why=self.checks["final"])
+            if r is None:
+                return False
+            S, pairs = np.linalg.inv(r.S), r.pairs[:, ::-1]
+        first = self.segment_first_kf.get(new, kf.id)
+        gauge = first if first in self.map.keyframes else kf.id
+        self.merge(new, old, S, pairs,
+                   {"frame": kf.frame, "keyframe": kf.id, "loop_keyframe": cand.id, "inliers": r.n_inliers,
+                    "found": "finish, PnP" + (" (older map's keyframe)" if r.kf_current == cand.id else ""),
+                    "fused_pairs": int(len(pairs)), "depth_pairs": r.scale_pairs,
+                    "log_scale_spread": r.log_scale_spread, "scale_error": r.scale_error})
+        self.gauge_kfs.setdefault(old, []).append(gauge)
+        adjust(old, [kf.id, cand.id])
+        self.events.append({"event": "segment_merged", "frame": kf.frame, "keyframe": kf.id,
+                            "loop_keyframe": cand.id, "inliers": r.n_inliers, "at": "finish, PnP"})
+        self.count("final", "merged by PnP")
+        return True

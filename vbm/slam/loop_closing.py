@@ -21,6 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable
 
+import cv2
 import numpy as np
 
 from vbm.errors import DataError
@@ -621,3 +622,120 @@ class _KeyframeEdit:
             j = np.minimum(np.searchsorted(frm, kf.kp_pid), len(frm) - 1)
             hit = frm[j] == kf.kp_pid
             kf.kp_pid[hit] = to[j[hit]]
+
+
+@dataclass
+class PnPMerge:
+    """Keyframe ``kf_current`` of one map located in another map around ``kf_loop`` by 2D–3D
+    matches (``locate_keyframe``), with the two maps' scale from the depths both give it.
+
+    ``S`` maps the current map's coordinates to the loop map's (X_l = S X_c); ``T_cw`` is the
+    keyframe's pose in the loop map; its keypoints ``kp`` show the loop map's points ``pids``
+    (PnP inliers); ``pairs`` (current-map point, loop-map point) are those of them whose keypoint
+    also shows a point of its own map (fused by the merge)."""
+
+    kf_current: int
+    kf_loop: int
+    S: np.ndarray
+    T_cw: np.ndarray
+    kp: np.ndarray
+    pids: np.ndarray
+    pairs: np.ndarray
+    n_inliers: int
+    scale_pairs: int
+    log_scale_spread: float
+    scale_error: float
+
+
+def locate_keyframe(m: Map, kf: KeyFrame, cand: KeyFrame, f: float, cfg: dict[str, Any],
+                    track_cfg: dict[str, Any], scale_cfg: dict[str, Any], window: int,
+                    why: dict[str, int] | None = None) -> PnPMerge | None:
+    """Locate keyframe ``kf`` (of a map other than ``cand``'s) in ``cand``'s map by PnP, and the
+    Sim(3) between the two maps from that pose and the scale its two depth maps agree on.
+
+    The 3D–3D check (``verify``) needs keypoints of both keyframes that each show a point of its
+    own map. At low frame rates a keyframe's points come from one or two neighbours of little
+    overlap (1 fps survey: 5-30 % of its ~2,000 keypoints mapped), so two overlapping keyframes
+    of different maps rarely share more than a few such keypoints (a lane seen again at 60-70 %
+    overlap: 15-57 descriptor matches, nearly all wrong, while all their keypoints give 250-430).
+    Here every keypoint of ``kf`` is matched to the points ``cand`` shows (ratio test), the pose
+    found by PnP-RANSAC (``cfg["pnp_min_inliers"]``), then grown by projecting ``cand``'s local
+    map (``projection_window`` covisible keyframes) into ``kf`` and refitted (ORB-SLAM's
+    relocalisation). The scale is the median log ratio of the two maps' depths at the same image
+    places of ``kf`` (``vbm.slam.map_scale.depth_log_ratios``, ``scale_cfg`` = the shared-frame
+    merge's ``relocalization.bridge``: ``radius_px``, ``min_pairs``, ``max_spread``,
+    ``max_scale_error``), as a merge by a shared frame takes it: the located keyframe is a frame
+    both maps pose. ``why`` counts the refusals by step (run.json's merge_checks)."""
+    from vbm.slam.local_mapping import match_projected
+    from vbm.slam.map_scale import depth_log_ratios, log_ratio_stats
+    from vbm.slam.tracking import estimate_pose
+    from vbm.slam.wide_baseline import local_window
+
+    def refuse(reason: str) -> None:
+        if why is not None:
+            why[reason] = why.get(reason, 0) + 1
+
+    n_min = int(cfg["pnp_min_inliers"])
+    b = _mapped_keypoints(m, cand)
+    if len(b) < n_min or not len(kf.desc):
+        return refuse("PnP: few mapped keypoints")
+    qi, ti = match_descriptors(kf.desc, cand.desc[b], float(cfg["match_ratio"]), int(cfg["max_hamming"]))
+    if len(qi) < n_min:
+        return refuse("PnP: few descriptor matches")
+    pids = cand.kp_pid[b[ti]]
+    first = np.unique(pids, return_index=True)[1]      # one keypoint per point (a point shown twice)
+    qi, pids = qi[np.sort(first)], pids[np.sort(first)]
+    if len(qi) < n_min:
+        return refuse("PnP: few descriptor matches")
+    tc = {**track_cfg, "min_inliers": n_min, "ransac_iterations": int(cfg["ransac_iterations"])}
+    try:
+        est = estimate_pose(m.xyz[pids], kf.kp_xn[qi].astype(np.float64), None, f, tc)
+    except cv2.error:        # SQPnP refuses degenerate point sets (nearly all on one point)
+        return refuse("PnP: few inliers")
+    if not est.ok:
+        return refuse("PnP: few inliers")
+    kp_idx, pl = qi[est.inliers], pids[est.inliers]
+    seg_l = cand.segment
+    win = [cand.id] + [k for k in m.covisible(cand.id) if m.keyframes[k].segment == seg_l][: int(cfg["projection_window"])]
+    lp = np.setdiff1d(m.local_points(win), pl)
+    lp = lp[m.segment[lp] == seg_l]
+    if len(lp):
+        xn, z = project(est.T_cw, m.xyz[lp])
+        front = (z > 0) & np.all(np.isfinite(xn), 1)
+        free = np.ones(len(kf.kp_xn), bool)
+        free[kp_idx] = False
+        fidx = np.flatnonzero(free)
+        pi, kj = match_projected(xn[front] * f, m.desc[lp[front]], kf.kp_xn[fidx].astype(np.float64) * f,
+                                 kf.desc[fidx], float(cfg["projection_radius_px"]), int(cfg["max_hamming"]),
+                                 float(cfg["projection_ratio"]))
+        if len(pi):
+            kp_all = np.r_[kp_idx, fidx[kj]]
+            pl_all = np.r_[pl, lp[front][pi]]
+            est2 = estimate_pose(m.xyz[pl_all], kf.kp_xn[kp_all].astype(np.float64), est.T_cw, f, tc)
+            if est2.ok and est2.n_inliers >= est.n_inliers:
+                est, kp_idx, pl = est2, kp_all[est2.inliers], pl_all[est2.inliers]
+    if len(pl) < int(cfg["pnp_min_inliers_grown"]):
+        return refuse("PnP: few inliers after the projection search")
+    # the scale: both maps' depths at the same places of kf's image
+    T_old, T_new = est.T_cw, kf.T_cw
+    ww = int(window)
+    lo = m.local_points(local_window(m, cand.id, ww))
+    lo = lo[m.alive[lo] & (m.segment[lo] == seg_l)]
+    ln = m.local_points(local_window(m, kf.id, ww))
+    ln = ln[m.alive[ln] & (m.segment[ln] == kf.segment)]
+    lr = depth_log_ratios(T_old, m.xyz[lo], T_new, m.xyz[ln], float(scale_cfg["radius_px"]) / f)
+    med, spread, se = log_ratio_stats(lr)
+    if len(lr) < int(scale_cfg["min_pairs"]):
+        return refuse("PnP: few depth-ratio pairs")
+    if not spread <= float(scale_cfg["max_spread"]) or not se <= float(scale_cfg["max_scale_error"]):
+        return refuse("PnP: scale spread")
+    s = float(np.exp(med))
+    S = np.linalg.inv(T_old) @ np.diag([s, s, s, 1.0]) @ T_new     # X_old = S X_new
+    own = kf.kp_pid[kp_idx]
+    has = (own >= 0) & m.alive[np.maximum(own, 0)] & (m.segment[np.maximum(own, 0)] == kf.segment)
+    pairs = np.unique(np.column_stack([own[has], pl[has]]), axis=0).reshape(-1, 2)
+    if len(pairs):   # one partner per point
+        pairs = pairs[np.unique(pairs[:, 0], return_index=True)[1]]
+        pairs = pairs[np.unique(pairs[:, 1], return_index=True)[1]]
+    return PnPMerge(kf.id, cand.id, S, T_old, kp_idx, pl, pairs, int(len(pl)), int(len(lr)),
+                    float(spread), float(se))
