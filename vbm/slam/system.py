@@ -704,15 +704,23 @@ class SlamSystem:
         tr.append(kp_px[r.kp_idx], r.pids, ref, kp_xn[r.kp_idx], kp_desc[r.kp_idx], m.color[r.pids])
         free = np.ones(len(kp_px), bool)
         free[r.kp_idx] = False
-        ti, kj = match_epipolar(tb, np.flatnonzero(tb.pid < 0), m, r.est.T_cw, kp_xn, kp_desc, free, fe.f, wc)
+        self._adopt_wide_pose(tr, tb, np.flatnonzero(tb.pid < 0), r.est, kp_px, kp_xn, kp_desc, free)
+        self.wide_stats["frames"] += 1
+        self.wide_stats[r.method] += 1
+        return True
+
+    def _adopt_wide_pose(self, tr: Tracks, tb: Tracks, cand: np.ndarray, est, kp_px: np.ndarray,
+                         kp_xn: np.ndarray, kp_desc: np.ndarray, free: np.ndarray) -> None:
+        """Finish the tracks ``tr`` of a frame posed by descriptors (``est``): the candidate tracks
+        ``cand`` of ``tb`` re-found along their epipolar lines among the ``free`` keypoints are
+        appended, and ``tr`` / ``est`` become the frame's tracks and pose (``self._wide_est``)."""
+        ti, kj = match_epipolar(tb, cand, self.map, est.T_cw, kp_xn, kp_desc, free, self.fe.f,
+                                self.cfg["wide_baseline"])
         if len(ti):
             tr.append(kp_px[kj], np.full(len(ti), -1), tb.birth_kf[ti], tb.birth_xn[ti], tb.birth_desc[ti],
                       tb.birth_rgb[ti], tb.birth_kp[ti])
         self.tracks = tr
-        self._wide_est = r.est
-        self.wide_stats["frames"] += 1
-        self.wide_stats[r.method] += 1
-        return True
+        self._wide_est = est
 
     def _chain_step(self, rec: FrameRecord, gray: np.ndarray, bgr: np.ndarray, tracks_before: Tracks) -> bool:
         """Pose a frame of low-rate input that the local map cannot locate by its relative motion to
@@ -755,12 +763,7 @@ class SlamSystem:
             free[nk] = False
         tb = tracks_before
         cand = np.flatnonzero((tb.pid < 0) & ~((tb.birth_kf == kf.id) & np.isin(tb.birth_kp, nb)))
-        ti, kj = match_epipolar(tb, cand, m, r.est.T_cw, kp_xn, kp_desc, free, fe.f, wc)
-        if len(ti):
-            tr.append(kp_px[kj], np.full(len(ti), -1), tb.birth_kf[ti], tb.birth_xn[ti], tb.birth_desc[ti],
-                      tb.birth_rgb[ti], tb.birth_kp[ti])
-        self.tracks = tr
-        self._wide_est = r.est
+        self._adopt_wide_pose(tr, tb, cand, r.est, kp_px, kp_xn, kp_desc, free)
         self.wide_stats["chained"] += 1
         self.events.append({"event": "chained", "frame": rec.index, "keyframe": kf.id, "depth_pairs": r.n_shared,
                             "points": int(r.est.n_inliers), "scale_error": round(r.scale_error, 4)})
