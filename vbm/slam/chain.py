@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 from vbm.slam.frontend import Frontend
 from vbm.slam.initializer import initialize
 from vbm.slam.map import KeyFrame, Map
+from vbm.slam.map_scale import log_ratio_stats
 from vbm.slam.relocalizer import match_descriptors
 from vbm.slam.tracking import PoseEstimate, estimate_pose, project
 from vbm.slam.wide_baseline import search_by_projection
@@ -101,8 +102,8 @@ def chain_from_keyframe(m: Map, fe: Frontend, kf: KeyFrame, kp_px: np.ndarray, k
         return "shared points"
     z_map = (kf.T_cw[:3, :3] @ m.xyz[pk[near[has]]].T).T[:, 2] + kf.T_cw[2, 3]
     lr = np.log(np.maximum(z_map, 1e-9) / np.maximum(X1[has, 2], 1e-9))
-    med = float(np.median(lr))
-    spread = 1.4826 * float(np.median(np.abs(lr - med)))
+    med, spread, _ = log_ratio_stats(lr)
+    # the spread over sqrt(n), not log_ratio_stats' 1.2533 x that (chain.max_scale_error was set on this)
     err = spread / np.sqrt(len(lr))
     if not err <= float(cc["max_scale_error"]):
         return "scale error"
